@@ -11,10 +11,7 @@ import logging
 import sys
 
 from . import __version__
-
-
-class UserError(Exception):
-    """A problem the user can fix; printed as one sentence, exit code 2."""
+from .errors import OAMatcherError
 
 
 # ---- section: reconstruct / match / triangulate (sfm) -------------------------------
@@ -52,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return int(args.func(args) or 0)
-    except UserError as err:
+    except OAMatcherError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
