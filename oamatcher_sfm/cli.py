@@ -13,7 +13,6 @@ import sys
 from . import __version__
 from .errors import OAMatcherError
 
-
 # ---- section: reconstruct / match / triangulate (sfm) -------------------------------
 
 # ---- section: pairs / localize -------------------------------------------------------

@@ -1,0 +1,31 @@
+"""Pixel-frame conventions, defined once (see DESIGN.md).
+
+Inside the project the centre of the top-left pixel is (0, 0) (OpenCV / hloc).
+COLMAP puts the top-left *corner* at (0, 0); `to_colmap` / `from_colmap` are the
+only places that shift by half a pixel.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def scale_points(points: np.ndarray, scale: tuple[float, float] | float) -> np.ndarray:
+    """Map (N, 2) points from an image into the same image resized by ``scale``.
+
+    ``scale`` is (sx, sy) = new_size / old_size per axis. Pixel centres are
+    mapped onto pixel centres: x_new = (x_old + 0.5) * sx - 0.5.
+    """
+    s = np.broadcast_to(np.asarray(scale, dtype=np.float64), (2,))
+    pts = np.asarray(points, dtype=np.float64)
+    return ((pts + 0.5) * s - 0.5).astype(np.asarray(points).dtype, copy=False)
+
+
+def to_colmap(points: np.ndarray) -> np.ndarray:
+    """Project convention (pixel centre at 0) to COLMAP's (pixel corner at 0)."""
+    return np.asarray(points) + 0.5
+
+
+def from_colmap(points: np.ndarray) -> np.ndarray:
+    """COLMAP convention (pixel corner at 0) to the project's (pixel centre at 0)."""
+    return np.asarray(points) - 0.5

@@ -1,0 +1,148 @@
+"""Reading images the one way used for matching and for the COLMAP database.
+
+`read_image` returns the *upright* image: EXIF orientation applied, 16-bit
+scaled to 8-bit, grayscale expanded to RGB, alpha dropped. `exif_orientation`
+and `upright_to_raw` let callers move keypoints into the stored (raw) pixel
+frame when they need it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import ImageError
+
+IMAGE_EXTENSIONS = (
+    ".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm",
+)  # fmt: skip
+
+
+def is_image_file(path: Path) -> bool:
+    """True when the file name has an image extension we read."""
+    return path.suffix.lower() in IMAGE_EXTENSIONS
+
+
+def _check_complete(path: Path, data: bytes) -> None:
+    # libjpeg/libpng decode truncated files into partly grey images with only a
+    # warning; look for the end markers so such files are reported, not used.
+    head = data[:8]
+    if head[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-4096:]:
+        raise ImageError(path, "the JPEG is truncated (no end marker); re-copy it")
+    if head == b"\x89PNG\r\n\x1a\n" and b"IEND" not in data[-64:]:
+        raise ImageError(path, "the PNG is truncated (no IEND chunk); re-copy it")
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read an image file as upright (H, W, 3) uint8 RGB.
+
+    Raises `ImageError` naming the file when it is missing, empty, truncated
+    or not an image.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(path, "no such file; check the path")
+    data = path.read_bytes()
+    if not data:
+        raise ImageError(path, "the file is empty; remove or replace it")
+    _check_complete(path, data)
+    buf = np.frombuffer(data, dtype=np.uint8)
+    # ANYDEPTH keeps 16-bit, ANYCOLOR keeps gray/colour; EXIF orientation is
+    # applied because IGNORE_ORIENTATION is not set.
+    image = cv2.imdecode(buf, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    if image is None:
+        raise ImageError(path, "not a readable image (corrupt or unknown format)")
+    return _to_rgb8(image)
+
+
+def _to_rgb8(image: np.ndarray) -> np.ndarray:
+    if image.dtype == np.uint16:
+        image = (image.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
+    elif image.dtype in (np.float32, np.float64):
+        image = (np.clip(image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        image = cv2.normalize(image, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+    if image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def to_gray_float(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB or (H, W) gray -> (H, W) float32 in [0, 1]."""
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    if image.dtype == np.uint8:
+        return image.astype(np.float32) / 255.0
+    return image.astype(np.float32)
+
+
+def resize_max_side(
+    image: np.ndarray, max_side: int | None
+) -> tuple[np.ndarray, tuple[float, float]]:
+    """Downscale so the longer side is at most ``max_side`` (never upscale).
+
+    Returns the image and the scale (sx, sy) = new / old for `scale_points`.
+    """
+    h, w = image.shape[:2]
+    if max_side is None or max(h, w) <= max_side:
+        return image, (1.0, 1.0)
+    s = max_side / max(h, w)
+    nw, nh = max(1, round(w * s)), max(1, round(h * s))
+    out = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+    return out, (nw / w, nh / h)
+
+
+def exif_orientation(path: str | Path) -> int:
+    """The EXIF orientation tag (1..8) of a JPEG/TIFF, 1 when absent."""
+    data = Path(path).read_bytes()[: 1 << 17]
+    start = data.find(b"Exif\x00\x00")
+    if start < 0:
+        return 1
+    tiff = data[start + 6 :]
+    if len(tiff) < 8 or tiff[:2] not in (b"II", b"MM"):
+        return 1
+    order = "little" if tiff[:2] == b"II" else "big"
+
+    def u16(off: int) -> int:
+        return int.from_bytes(tiff[off : off + 2], order)
+
+    ifd = int.from_bytes(tiff[4:8], order)
+    if ifd + 2 > len(tiff):
+        return 1
+    for k in range(u16(ifd)):
+        entry = ifd + 2 + 12 * k
+        if entry + 12 > len(tiff):
+            break
+        if u16(entry) == 0x0112:
+            value = u16(entry + 8)
+            return value if 1 <= value <= 8 else 1
+    return 1
+
+
+def upright_to_raw(
+    points: np.ndarray, orientation: int, raw_size: tuple[int, int]
+) -> np.ndarray:
+    """Map (N, 2) points of the upright image back into the stored pixel frame.
+
+    ``raw_size`` is (width, height) of the image as stored in the file.
+    Orientation values follow the EXIF standard (1 = upright already).
+    """
+    w, h = raw_size
+    x, y = points[:, 0], points[:, 1]
+    # For each orientation, where the upright pixel (x, y) sits in the raw frame.
+    table = {
+        1: (x, y),
+        2: (w - 1 - x, y),
+        3: (w - 1 - x, h - 1 - y),
+        4: (x, h - 1 - y),
+        5: (y, x),
+        6: (y, h - 1 - x),
+        7: (w - 1 - y, h - 1 - x),
+        8: (w - 1 - y, x),
+    }
+    rx, ry = table.get(orientation, (x, y))
+    return np.stack([rx, ry], axis=1).astype(points.dtype, copy=False)

@@ -1,0 +1,87 @@
+import struct
+
+import cv2
+import numpy as np
+import pytest
+
+from oamatcher_sfm.errors import ImageError
+from oamatcher_sfm.io.geometry import from_colmap, scale_points, to_colmap
+from oamatcher_sfm.io.images import (
+    exif_orientation,
+    read_image,
+    resize_max_side,
+    to_gray_float,
+    upright_to_raw,
+)
+
+
+def jpeg_with_orientation(image_bgr: np.ndarray, orientation: int) -> bytes:
+    ok, enc = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, 100])
+    assert ok
+    tiff = b"II*\x00" + struct.pack("<I", 8)
+    tiff += struct.pack("<H", 1) + struct.pack("<HHIHH", 0x0112, 3, 1, orientation, 0)
+    tiff += struct.pack("<I", 0)
+    payload = b"Exif\x00\x00" + tiff
+    app1 = b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload
+    data = enc.tobytes()
+    return data[:2] + app1 + data[2:]
+
+
+@pytest.mark.parametrize("orientation", [1, 3, 6, 8])
+def test_exif_orientation_applied_and_mapped_back(tmp_path, orientation):
+    raw = np.zeros((40, 64, 3), np.uint8)
+    raw[5:9, 10:14] = 255  # a white square whose centre is raw (11.5, 6.5)
+    path = tmp_path / "rot.jpg"
+    path.write_bytes(jpeg_with_orientation(raw, orientation))
+    assert exif_orientation(path) == orientation
+    up = read_image(path)
+    assert up.shape[:2] == ((64, 40) if orientation in (6, 8) else (40, 64))
+    ys, xs = np.nonzero(to_gray_float(up) > 0.5)
+    centre = np.array([[xs.mean(), ys.mean()]])
+    back = upright_to_raw(centre, orientation, (64, 40))
+    np.testing.assert_allclose(back[0], [11.5, 6.5], atol=0.3)
+
+
+def test_sixteen_bit_gray_and_alpha(tmp_path):
+    g16 = np.full((8, 10), 65535, np.uint16)
+    cv2.imwrite(str(tmp_path / "a.png"), g16)
+    im = read_image(tmp_path / "a.png")
+    assert im.shape == (8, 10, 3) and im.dtype == np.uint8 and im.min() == 255
+    rgba = np.zeros((8, 10, 4), np.uint8)
+    rgba[..., 2] = 200  # red in BGRA
+    cv2.imwrite(str(tmp_path / "b.png"), rgba)
+    im = read_image(tmp_path / "b.png")
+    assert im.shape == (8, 10, 3) and im[0, 0, 0] == 200 and im[0, 0, 2] == 0
+
+
+def test_bad_files_name_the_file(tmp_path):
+    (tmp_path / "empty.jpg").write_bytes(b"")
+    (tmp_path / "text.jpg").write_text("not an image")
+    ok, enc = cv2.imencode(".jpg", np.full((64, 64, 3), 128, np.uint8))
+    (tmp_path / "cut.jpg").write_bytes(enc.tobytes()[: len(enc) // 2])
+    for name, words in [
+        ("missing.jpg", "no such file"),
+        ("empty.jpg", "empty"),
+        ("text.jpg", "not a readable image"),
+        ("cut.jpg", "truncated"),
+    ]:
+        with pytest.raises(ImageError, match=words) as err:
+            read_image(tmp_path / name)
+        assert name in str(err.value)
+
+
+def test_pixel_centre_conventions():
+    pts = np.array([[0.0, 0.0], [9.0, 19.0]])
+    # Halving a 10x20 image: pixel centre 0 -> 0.5 *0.5 - 0.5 = -0.25.
+    np.testing.assert_allclose(scale_points(pts, 0.5), [[-0.25, -0.25], [4.25, 9.25]])
+    np.testing.assert_allclose(scale_points(scale_points(pts, 0.5), 2.0), pts)
+    np.testing.assert_allclose(from_colmap(to_colmap(pts)), pts)
+    assert to_colmap(pts)[0, 0] == 0.5
+
+
+def test_resize_max_side_never_upscales():
+    im = np.zeros((100, 200, 3), np.uint8)
+    out, s = resize_max_side(im, 50)
+    assert out.shape[:2] == (25, 50) and s == (0.25, 0.25)
+    out, s = resize_max_side(im, 500)
+    assert out is im and s == (1.0, 1.0)
