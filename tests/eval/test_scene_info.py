@@ -1,0 +1,88 @@
+"""The scene-info loader on the real LoFTR MegaDepth-1500 and staged files."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from oamatcher_sfm.data.scene_info import load_scene_info, load_scene_infos
+from oamatcher_sfm.errors import DataError
+
+
+def test_megadepth1500_files(shared_data):
+    infos = load_scene_infos(shared_data / "megadepth1500_scene_info")
+    assert [i.name for i in infos] == [
+        "0015_0.1_0.3",
+        "0015_0.3_0.5",
+        "0022_0.1_0.3",
+        "0022_0.3_0.5",
+        "0022_0.5_0.7",
+    ]
+    assert sum(len(i) for i in infos) == 1500
+    pair = infos[0].pair(0)
+    assert (pair.index0, pair.index1) == (580, 1398)
+    assert pair.image0 == "Undistorted_SfM/0015/images/2248320068_7553a48263_o.jpg"
+    assert pair.depth0.endswith(".h5")
+    assert pair.overlap == pytest.approx(0.2325796031)
+    assert pair.K0.shape == (3, 3) and pair.K0[2, 2] == 1.0
+    # The bin of each file holds: 0.1 < overlap <= 0.3 for the first file.
+    overlaps = [p.overlap for p in infos[0].pairs()]
+    assert 0.1 <= min(overlaps) and max(overlaps) <= 0.3
+    assert len(infos[0].pairs(min_overlap=0.2)) < 300
+
+
+def test_relative_pose_matches_pairs_txt(shared_data):
+    folder = shared_data / "pose" / "scannet_sample"
+    info = load_scene_info(folder / "scene_info.npz")
+    assert info.name == "scannet_sample" and len(info) == 15
+    lines = (folder / "pairs.txt").read_text().splitlines()
+    for pair, line in zip(info.pairs(), lines, strict=True):
+        fields = line.split()
+        assert [pair.image0, pair.image1] == fields[:2]
+        np.testing.assert_allclose(pair.K0.ravel(), np.float64(fields[2:11]))
+        T = np.float64(fields[20:36]).reshape(4, 4)
+        np.testing.assert_allclose(pair.T_0to1, T, atol=1e-8)
+        np.testing.assert_allclose(pair.T_1to0 @ pair.T_0to1, np.eye(4), atol=1e-9)
+
+
+def test_strecha_scene_info(shared_data):
+    info = load_scene_info(shared_data / "strecha" / "fountain-P11" / "scene_info.npz")
+    assert info.name == "fountain-P11" and len(info) == 41
+    pair = info.pair(0)
+    assert pair.image0 == "images/0000.jpg" and pair.depth0 is None
+    R = pair.T_0to1[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+
+
+def test_bad_files_raise_data_error(tmp_path):
+    with pytest.raises(DataError, match="does not exist"):
+        load_scene_info(tmp_path / "missing.npz")
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a pickle")
+    with pytest.raises(DataError, match="cannot read"):
+        load_scene_info(bad)
+    wrong = tmp_path / "wrong.npz"
+    wrong.write_bytes(pickle.dumps({"image_paths": []}))
+    with pytest.raises(DataError, match="lacks the keys"):
+        load_scene_info(wrong)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(DataError, match="no scene-info"):
+        load_scene_infos(empty)
+
+
+def test_missing_entry_of_a_used_image(tmp_path):
+    raw = {
+        "image_paths": np.array(["a.jpg", None], dtype=object),
+        "depth_paths": np.array([None, None], dtype=object),
+        "intrinsics": np.array([np.eye(3), np.eye(3)], dtype=object),
+        "poses": np.array([np.eye(4), np.eye(4)], dtype=object),
+        "pair_infos": [(np.array([0, 1]), 0.5, np.zeros(4))],
+    }
+    path = tmp_path / "scene.npz"
+    path.write_bytes(pickle.dumps(raw, protocol=4))
+    info = load_scene_info(path)
+    with pytest.raises(DataError, match="image_paths\\[1\\] is missing"):
+        info.pairs()
