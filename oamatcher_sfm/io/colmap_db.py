@@ -1,0 +1,203 @@
+"""COLMAP database writing and reading: the one place of the +0.5 pixel shift.
+
+Keypoints enter as project-convention points (OpenCV: the centre of the top-left
+pixel is 0, 0) and are stored as COLMAP points (the corner is 0, 0) through
+`io.geometry.to_colmap`; `read_keypoints` undoes it. Each image gets a trivial rig
+and frame, as COLMAP >= 3.12 expects.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import pycolmap
+
+from ..errors import DataError
+from .geometry import from_colmap, to_colmap
+
+CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """How cameras are made for the database.
+
+    mode: `single` (one camera for all, all images the same size), `per_folder`,
+      `per_image`, or `auto` (one per folder, size and EXIF focal, as COLMAP's AUTO).
+    model: a COLMAP camera model name.
+    focal_prior: focal = focal_prior * max(w, h) when EXIF has none (COLMAP's 1.2).
+    """
+
+    mode: str = "auto"
+    model: str = "SIMPLE_RADIAL"
+    focal_prior: float = 1.2
+
+
+class ImageRecord(Protocol):
+    """What the database needs of an image (see `sfm.images.ImageInfo`)."""
+
+    name: str
+    width: int
+    height: int
+    focal: float | None
+
+    @property
+    def folder(self) -> str: ...
+
+
+def _camera_key(image: ImageRecord, mode: str) -> tuple:
+    if mode == "single":
+        return ()
+    if mode == "per_folder":
+        return (image.folder, image.width, image.height)
+    if mode == "per_image":
+        return (image.name,)
+    if mode == "auto":
+        return (image.folder, image.width, image.height, image.focal)
+    choices = ", ".join(CAMERA_MODES)
+    raise DataError(f"unknown camera mode {mode!r}; use one of {choices}")
+
+
+def make_camera(image: ImageRecord, conf: CameraConfig) -> pycolmap.Camera:
+    """A camera for `image`: EXIF focal length when known, else the prior."""
+    focal = image.focal or conf.focal_prior * max(image.width, image.height)
+    camera = pycolmap.Camera.create_from_model_name(
+        0, conf.model, focal, image.width, image.height
+    )
+    camera.has_prior_focal_length = image.focal is not None
+    return camera
+
+
+def _write_camera(db: pycolmap.Database, camera: pycolmap.Camera, keep_id=False):
+    """Write a camera and its one-sensor rig (a sensor belongs to one rig)."""
+    camera_id = db.write_camera(camera, use_camera_id=keep_id)
+    rig = pycolmap.Rig()
+    rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id))
+    return camera_id, db.write_rig(rig)
+
+
+def _write_image(
+    db: pycolmap.Database, name: str, camera_id: int, rig_id: int, image_id=None
+):
+    """Write an image and its frame (one image per frame)."""
+    image = pycolmap.Image(name=name, camera_id=camera_id)
+    if image_id is not None:
+        image.image_id = image_id
+    image_id = db.write_image(image, use_image_id=image_id is not None)
+    frame = pycolmap.Frame()
+    frame.rig_id = rig_id
+    sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
+    frame.add_data_id(pycolmap.data_t(sensor, image_id))
+    db.write_frame(frame)
+    return image_id
+
+
+def create_database(
+    path: Path, images: Sequence[ImageRecord], conf: CameraConfig = CameraConfig()
+) -> dict[str, int]:
+    """Write cameras, rigs, frames and images into a new database at `path`.
+
+    Returns `{image name: image_id}`.
+
+    Raises:
+        DataError: the file exists, or `single` mode with images of several sizes.
+    """
+    path = Path(path)
+    if path.exists():
+        raise DataError(f"database {path} already exists; remove it first")
+    if conf.mode == "single" and len({(i.width, i.height) for i in images}) > 1:
+        raise DataError(
+            "--camera-mode single needs all images the same size; use auto or per_image"
+        )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cameras: dict[tuple, tuple[int, int]] = {}
+    ids = {}
+    with pycolmap.Database.open(str(path)) as db:
+        for image in images:
+            key = _camera_key(image, conf.mode)
+            if key not in cameras:
+                cameras[key] = _write_camera(db, make_camera(image, conf))
+            ids[image.name] = _write_image(db, image.name, *cameras[key])
+    return ids
+
+
+def create_database_from_model(
+    path: Path, reconstruction: pycolmap.Reconstruction
+) -> dict[str, int]:
+    """A new database with the cameras and image ids of a known model.
+
+    `pycolmap.triangulate_points` pairs database and model images by id, so ids are
+    kept. Returns `{image name: image_id}`.
+    """
+    path = Path(path)
+    if path.exists():
+        raise DataError(f"database {path} already exists; remove it first")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with pycolmap.Database.open(str(path)) as db:
+        rigs = {
+            camera_id: _write_camera(db, camera, keep_id=True)[1]
+            for camera_id, camera in reconstruction.cameras.items()
+        }
+        ids = {}
+        for image_id in sorted(reconstruction.images):
+            image = reconstruction.images[image_id]
+            ids[image.name] = _write_image(
+                db, image.name, image.camera_id, rigs[image.camera_id], image_id
+            )
+    return ids
+
+
+def write_keypoints(
+    path: Path, name_to_id: Mapping[str, int], keypoints: Mapping[str, np.ndarray]
+) -> None:
+    """Write project-convention keypoints `{name: (N, 2)}` in COLMAP's convention."""
+    with pycolmap.Database.open(str(path)) as db:
+        for name, kpts in keypoints.items():
+            pts = to_colmap(np.asarray(kpts, np.float64)).astype(np.float32)
+            db.write_keypoints(name_to_id[name], pts.reshape(-1, 2))
+
+
+def write_matches(
+    path: Path,
+    name_to_id: Mapping[str, int],
+    matches: Iterable[tuple[str, str, np.ndarray]],
+) -> int:
+    """Write `(name0, name1, (K, 2) keypoint indices)` matches; returns pairs written.
+
+    A pair given twice (in either order) is an error, as COLMAP stores one per pair.
+    """
+    n = 0
+    with pycolmap.Database.open(str(path)) as db:
+        for name0, name1, idx in matches:
+            id0, id1 = name_to_id[name0], name_to_id[name1]
+            if db.exists_matches(id0, id1):
+                raise DataError(f"pair ({name0}, {name1}) is listed twice")
+            db.write_matches(id0, id1, np.asarray(idx, np.uint32).reshape(-1, 2))
+            n += 1
+    return n
+
+
+def read_image_ids(path: Path) -> dict[str, int]:
+    """`{image name: image_id}` of a database."""
+    with pycolmap.Database.open(str(path)) as db:
+        return {image.name: image.image_id for image in db.read_all_images()}
+
+
+def read_keypoints(path: Path, image_id: int) -> np.ndarray:
+    """(N, 2) float64 keypoints of an image, in the project's convention."""
+    with pycolmap.Database.open(str(path)) as db:
+        return from_colmap(db.read_keypoints(image_id)[:, :2].astype(np.float64))
+
+
+def read_matches(path: Path, id0: int, id1: int, verified: bool = False) -> np.ndarray:
+    """(K, 2) keypoint indices of a pair (the inliers when `verified`)."""
+    with pycolmap.Database.open(str(path)) as db:
+        if verified:
+            m = db.read_two_view_geometry(id0, id1).inlier_matches
+        else:
+            m = db.read_matches(id0, id1)
+    return np.asarray(m, np.int64).reshape(-1, 2)

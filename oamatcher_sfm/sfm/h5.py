@@ -1,0 +1,205 @@
+"""The h5 files of a run: hloc's `features.h5` / `matches.h5` and the raw cache.
+
+Layouts (DESIGN.md):
+- `features.h5[name]`: `keypoints` (N, 2) float32, `scores` (N,) float32,
+  `image_size` (2,) int (w, h). Names with `/` become nested groups, as in hloc.
+- `matches.h5[names_to_pair(name0, name1)]`: `matches0` (N0,) int32 (-1 =
+  unmatched), `matching_scores0` (N0,) float16.
+- `raw_matches.h5[names_to_pair(name0, name1)]`: `keypoints0`, `keypoints1` (M, 2)
+  float32, `scores` (M,) float32; attributes `name0`, `name1`. A group is written
+  whole and then flagged `complete`, so an interrupted run never trusts half a pair.
+
+All keypoints are in the OpenCV convention (centre of the top-left pixel at 0, 0)
+of the image as stored on disk (the frame COLMAP reads, see `sfm/images.py`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..errors import DataError
+
+
+def names_to_pair(name0: str, name1: str, separator: str = "_") -> str:
+    """The h5 key of a pair, as hloc names it (`/` in names replaced by `-`)."""
+    return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
+
+
+def _open(path: Path, mode: str) -> h5py.File:
+    try:
+        return h5py.File(str(path), mode)
+    except OSError as err:
+        raise DataError(
+            f"cannot open h5 file {path} ({err}); it may be truncated by an "
+            "interrupted run: delete it or rerun with --overwrite"
+        ) from err
+
+
+# ---- raw dense matches cache --------------------------------------------------------
+
+
+def raw_done(path: Path) -> set[str]:
+    """Keys of the pairs that are completely written in the raw cache at `path`."""
+    if not Path(path).exists():
+        return set()
+    with _open(path, "r") as f:
+        return {k for k, g in f.items() if g.attrs.get("complete", False)}
+
+
+def write_raw(
+    f: h5py.File,
+    name0: str,
+    name1: str,
+    keypoints0: np.ndarray,
+    keypoints1: np.ndarray,
+    scores: np.ndarray,
+) -> None:
+    """Write one pair's dense matches into the open raw cache `f` and flush it."""
+    key = names_to_pair(name0, name1)
+    if key in f:
+        del f[key]  # an incomplete group from an interrupted run
+    g = f.create_group(key)
+    g.create_dataset("keypoints0", data=np.asarray(keypoints0, np.float32))
+    g.create_dataset("keypoints1", data=np.asarray(keypoints1, np.float32))
+    g.create_dataset("scores", data=np.asarray(scores, np.float32))
+    g.attrs["name0"], g.attrs["name1"] = name0, name1
+    g.attrs["complete"] = True
+    f.flush()
+
+
+def open_raw(path: Path, signature: str | None = None) -> h5py.File:
+    """Open (creating) a raw cache for appending; check the matcher signature.
+
+    Raises:
+        DataError: the cache was made by a matcher with other settings.
+    """
+    f = _open(path, "a")
+    if signature is not None:
+        old = f.attrs.get("matcher")
+        if old is None:
+            f.attrs["matcher"] = signature
+        elif old != signature:
+            f.close()
+            raise DataError(
+                f"the match cache {path} was made with other matcher settings "
+                f"({old}, now {signature}); use another --output or --overwrite"
+            )
+    return f
+
+
+def iter_raw(
+    path: Path, pairs: list[tuple[str, str]] | None = None
+) -> Iterator[tuple[str, str, np.ndarray, np.ndarray, np.ndarray]]:
+    """Yield `(name0, name1, kpts0, kpts1, scores)` of the complete pairs at `path`.
+
+    With `pairs`, in that order and only those (missing ones skipped); otherwise in
+    sorted key order, so that the result never depends on the writing order.
+    """
+    with _open(path, "r") as f:
+        if pairs is None:
+            keys = sorted(k for k in f if f[k].attrs.get("complete", False))
+        else:
+            keys = [names_to_pair(a, b) for a, b in pairs]
+        for key in keys:
+            g = f.get(key)
+            if g is None or not g.attrs.get("complete", False):
+                continue
+            yield (
+                str(g.attrs["name0"]),
+                str(g.attrs["name1"]),
+                g["keypoints0"][()],
+                g["keypoints1"][()],
+                g["scores"][()],
+            )
+
+
+def merge_raw_shards(shards: list[Path], dest: Path) -> Path:
+    """Copy the complete pairs of shard caches into `dest`, in sorted key order.
+
+    The same shards give the same file whatever order they finished in.
+
+    Raises:
+        DataError: two shards hold the same pair with different matches, or the
+            shards were made with different matcher settings.
+    """
+    signatures = set()
+    groups: dict[str, Path] = {}
+    for shard in sorted(shards):
+        with _open(shard, "r") as f:
+            signatures.add(f.attrs.get("matcher", ""))
+            for key, g in f.items():
+                if g.attrs.get("complete", False):
+                    groups.setdefault(key, shard)
+    if len(signatures) > 1:
+        raise DataError(
+            f"the shards {[str(s) for s in shards]} were matched with different "
+            "matcher settings; rerun them with the same options"
+        )
+    with _open(dest, "a") as out:
+        if signatures:
+            out.attrs["matcher"] = signatures.pop()
+        for key in sorted(groups):
+            if key in out and out[key].attrs.get("complete", False):
+                continue
+            with _open(groups[key], "r") as f:
+                if key in out:
+                    del out[key]
+                f.copy(f[key], out, name=key)
+    return dest
+
+
+# ---- hloc features.h5 / matches.h5 ---------------------------------------------------
+
+
+def write_features(
+    path: Path, features: Mapping[str, tuple[np.ndarray, np.ndarray, tuple[int, int]]]
+) -> Path:
+    """Write `{name: (keypoints (N, 2), scores (N,), (w, h))}` to a new features.h5."""
+    with _open(path, "w") as f:
+        for name, (kpts, scores, size) in features.items():
+            g = f.create_group(name)
+            g.create_dataset("keypoints", data=np.asarray(kpts, np.float32))
+            g.create_dataset("scores", data=np.asarray(scores, np.float32))
+            g.create_dataset("image_size", data=np.asarray(size, np.int64))
+    return Path(path)
+
+
+def read_features(path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """`(keypoints (N, 2), scores (N,))` of image `name` in features.h5."""
+    with _open(path, "r") as f:
+        if name not in f:
+            raise DataError(f"image {name} has no keypoints in {path}")
+        return f[name]["keypoints"][()], f[name]["scores"][()]
+
+
+def write_matches(
+    path: Path, matches: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray]]
+) -> Path:
+    """Write `{(name0, name1): (matches0 (N0,), scores0 (N0,))}` to a new matches.h5."""
+    with _open(path, "w") as f:
+        for (name0, name1), (m0, s0) in matches.items():
+            g = f.create_group(names_to_pair(name0, name1))
+            g.create_dataset("matches0", data=np.asarray(m0, np.int32))
+            g.create_dataset("matching_scores0", data=np.asarray(s0, np.float16))
+    return Path(path)
+
+
+def read_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (K, 2) into the keypoints of name0 / name1, and their scores (K,).
+
+    Finds the pair in either order, as hloc's `find_pair` does.
+    """
+    with _open(path, "r") as f:
+        for a, b, rev in ((name0, name1, False), (name1, name0, True)):
+            key = names_to_pair(a, b)
+            if key in f:
+                m0 = f[key]["matches0"][()]
+                s0 = f[key]["matching_scores0"][()].astype(np.float32)
+                idx = np.flatnonzero(m0 >= 0)
+                pairs = np.stack([idx, m0[idx]], 1)
+                return (pairs[:, ::-1] if rev else pairs), s0[idx]
+    raise DataError(f"pair ({name0}, {name1}) is not in {path}")

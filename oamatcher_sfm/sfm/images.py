@@ -1,0 +1,115 @@
+"""The images of a run: which files are usable, and the pixel frame of each.
+
+Frame decision: the database, `features.h5`, `matches.h5` and `sparse/` are all in
+the *stored* (raw) pixel frame, the frame COLMAP itself reads (it does not apply
+EXIF orientation). Matching runs on the *upright* image from `io.images.read_image`
+(the network is not rotation invariant) and its keypoints are mapped back with
+`upright_to_raw`. So `colmap gui`, the undistorter and MVS, which all read the
+stored pixels, see cameras and keypoints that fit the files on disk.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from ..errors import DataError, ImageError
+from ..io.images import exif_orientation, is_image_file, read_image, upright_to_raw
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    """One usable image: its name, stored size, EXIF orientation and focal length.
+
+    `width`, `height` are of the stored pixels (as COLMAP reads them);
+    `focal` is COLMAP's EXIF focal length in pixels, None without EXIF.
+    """
+
+    name: str
+    path: Path
+    width: int
+    height: int
+    orientation: int = 1
+    focal: float | None = None
+
+    @property
+    def folder(self) -> str:
+        """The folder part of `name` ('' for images at the root)."""
+        return self.name.rpartition("/")[0]
+
+    def to_raw(self, points: np.ndarray) -> np.ndarray:
+        """Map (N, 2) points of the upright image into the stored frame."""
+        return upright_to_raw(points, self.orientation, (self.width, self.height))
+
+
+def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
+    """Names of the image files under `root` (sorted) and the other files skipped.
+
+    Raises:
+        DataError: `root` is not a folder.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise DataError(f"image folder {root} does not exist; pass --images DIR")
+    names, skipped = [], {}
+    for path in sorted(root.rglob("*")):
+        if not path.is_file() or any(p.startswith(".") for p in path.parts[-1:]):
+            continue
+        name = path.relative_to(root).as_posix()
+        if is_image_file(path):
+            names.append(name)
+        else:
+            skipped[name] = f"not an image file (extension {path.suffix or 'none'})"
+    return names, skipped
+
+
+def inspect_image(root: Path, name: str) -> ImageInfo:
+    """Check that both readers open the image and read its stored-frame facts.
+
+    Raises:
+        ImageError: our reader or COLMAP's cannot decode it, or they disagree.
+    """
+    path = Path(root) / name
+    upright = read_image(path)  # raises ImageError on corrupt / truncated files
+    bitmap = pycolmap.Bitmap.read(str(path), False)
+    if bitmap is None or bitmap.width <= 0:
+        raise ImageError(path, "COLMAP cannot read it; convert it to JPEG or PNG")
+    orientation = exif_orientation(path)
+    w, h = bitmap.width, bitmap.height
+    expect = (w, h) if orientation <= 4 else (h, w)
+    if (upright.shape[1], upright.shape[0]) != expect:
+        raise ImageError(
+            path,
+            f"its upright size {upright.shape[1]}x{upright.shape[0]} does not fit "
+            f"the stored size {w}x{h} with EXIF orientation {orientation}; "
+            "re-save it without the orientation tag",
+        )
+    return ImageInfo(name, path, w, h, orientation, bitmap.exif_focal_length())
+
+
+def scan_images(
+    root: Path, names: Sequence[str] | None = None, progress: bool = True
+) -> tuple[list[ImageInfo], dict[str, str]]:
+    """Usable images under `root` and `{name: reason}` of every file skipped."""
+    from tqdm import tqdm
+
+    if names is None:
+        names, skipped = list_image_files(root)
+    else:
+        names, skipped = list(names), {}
+    infos = []
+    for name in tqdm(names, desc="reading images", disable=not progress):
+        try:
+            infos.append(inspect_image(root, name))
+        except ImageError as err:
+            skipped[name] = err.reason
+    for name, reason in sorted(skipped.items()):
+        logger.warning("skipping %s: %s", name, reason)
+    return infos, skipped

@@ -1,0 +1,92 @@
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+import pytest
+
+from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.io import colmap_db
+from oamatcher_sfm.io.colmap_db import CameraConfig
+
+
+@dataclass(frozen=True)
+class Img:
+    name: str
+    width: int
+    height: int
+    focal: float | None = None
+
+    @property
+    def folder(self) -> str:
+        return self.name.rpartition("/")[0]
+
+
+IMAGES = [
+    Img("a/1.jpg", 640, 480, 500.0),
+    Img("a/2.jpg", 640, 480, 500.0),
+    Img("b/3.jpg", 480, 640),
+]
+
+
+def test_database_round_trip_through_pycolmap(tmp_path):
+    path = tmp_path / "database.db"
+    ids = colmap_db.create_database(path, IMAGES, CameraConfig(mode="auto"))
+    kpts = {
+        "a/1.jpg": np.array([[0.0, 0.0], [639.0, 479.0], [10.25, 20.75]]),
+        "a/2.jpg": np.array([[5.0, 6.0], [7.0, 8.0]]),
+        "b/3.jpg": np.zeros((0, 2)),
+    }
+    colmap_db.write_keypoints(path, ids, kpts)
+    n = colmap_db.write_matches(
+        path, ids, [("a/1.jpg", "a/2.jpg", np.array([[0, 1], [2, 0]]))]
+    )
+    assert n == 1
+    with pycolmap.Database.open(str(path)) as db:
+        counts = (db.num_images(), db.num_cameras(), db.num_frames(), db.num_rigs())
+        assert counts == (3, 2, 3, 2)
+        cams = {c.camera_id: c for c in db.read_all_cameras()}
+        images = {i.name: i for i in db.read_all_images()}
+        cam1 = cams[images["a/1.jpg"].camera_id]
+        assert images["a/2.jpg"].camera_id == cam1.camera_id
+        assert (cam1.width, cam1.height, cam1.model_name) == (640, 480, "SIMPLE_RADIAL")
+        assert cam1.focal_length == 500.0 and cam1.has_prior_focal_length
+        cam3 = cams[images["b/3.jpg"].camera_id]
+        assert cam3.focal_length == pytest.approx(1.2 * 640)
+        assert not cam3.has_prior_focal_length
+        # COLMAP sees the corner convention: the centre of pixel (0, 0) is 0.5.
+        raw = db.read_keypoints(ids["a/1.jpg"])[:, :2]
+        np.testing.assert_allclose(raw, kpts["a/1.jpg"] + 0.5)
+        m = db.read_matches(ids["a/1.jpg"], ids["a/2.jpg"])
+        np.testing.assert_array_equal(m, [[0, 1], [2, 0]])
+    back = colmap_db.read_keypoints(path, ids["a/1.jpg"])
+    np.testing.assert_allclose(back, kpts["a/1.jpg"], atol=1e-4)
+    assert colmap_db.read_image_ids(path) == ids
+
+
+def test_camera_modes(tmp_path):
+    for mode, cams in (("single", None), ("per_folder", 2), ("per_image", 3)):
+        path = tmp_path / f"{mode}.db"
+        if cams is None:
+            with pytest.raises(DataError, match="same size"):
+                colmap_db.create_database(path, IMAGES, CameraConfig(mode=mode))
+            continue
+        colmap_db.create_database(path, IMAGES, CameraConfig(mode=mode))
+        with pycolmap.Database.open(str(path)) as db:
+            assert db.num_cameras() == cams
+    ids = colmap_db.create_database(
+        tmp_path / "s.db", IMAGES[:2], CameraConfig(mode="single")
+    )
+    assert len(ids) == 2
+    with pytest.raises(DataError, match="already exists"):
+        colmap_db.create_database(tmp_path / "s.db", IMAGES[:2])
+
+
+def test_database_from_model_keeps_ids(tmp_path):
+    pycolmap.set_random_seed(1)
+    opts = pycolmap.SyntheticDatasetOptions(num_frames_per_rig=3, num_rigs=1)
+    rec = pycolmap.synthesize_dataset(opts)
+    ids = colmap_db.create_database_from_model(tmp_path / "m.db", rec)
+    assert ids == {im.name: im_id for im_id, im in rec.images.items()}
+    with pycolmap.Database.open(str(tmp_path / "m.db")) as db:
+        for cam in db.read_all_cameras():
+            np.testing.assert_allclose(cam.params, rec.cameras[cam.camera_id].params)

@@ -1,0 +1,68 @@
+import numpy as np
+import pytest
+
+from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.sfm import h5
+from oamatcher_sfm.sfm.pairs import (
+    pairs_exhaustive,
+    pairs_sequential,
+    read_pairs,
+    write_pairs,
+)
+
+
+def test_pairs_and_file_round_trip(tmp_path):
+    names = ["a.jpg", "b.jpg", "c.jpg", "d.jpg"]
+    assert len(pairs_exhaustive(names)) == 6
+    assert pairs_sequential(names, 2) == [
+        ("a.jpg", "b.jpg"),
+        ("a.jpg", "c.jpg"),
+        ("b.jpg", "c.jpg"),
+        ("b.jpg", "d.jpg"),
+        ("c.jpg", "d.jpg"),
+    ]
+    path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
+    assert read_pairs(path) == pairs_exhaustive(names)
+    (tmp_path / "bad.txt").write_text("a.jpg b.jpg\nc.jpg\n")
+    with pytest.raises(DataError, match="line 2"):
+        read_pairs(tmp_path / "bad.txt")
+    with pytest.raises(DataError, match="does not exist"):
+        read_pairs(tmp_path / "none.txt")
+
+
+def test_names_to_pair_like_hloc():
+    assert h5.names_to_pair("x/a.jpg", "y/b.jpg") == "x-a.jpg_y-b.jpg"
+
+
+def test_hloc_layout_round_trip(tmp_path):
+    feats = {"x/a.jpg": (np.array([[1.0, 2.0], [3.0, 4.0]]), np.ones(2), (10, 20))}
+    h5.write_features(tmp_path / "f.h5", feats)
+    k, s = h5.read_features(tmp_path / "f.h5", "x/a.jpg")
+    assert k.dtype == np.float32 and k.shape == (2, 2)
+    m0 = np.array([1, -1, 0], np.int32)
+    h5.write_matches(tmp_path / "m.h5", {("x/a.jpg", "b"): (m0, np.ones(3) * 0.5)})
+    idx, sc = h5.read_matches(tmp_path / "m.h5", "b", "x/a.jpg")  # reversed order
+    np.testing.assert_array_equal(idx, [[1, 0], [0, 2]])
+    np.testing.assert_allclose(sc, [0.5, 0.5])
+
+
+def test_shards_merge_deterministically(tmp_path):
+    rng = np.random.default_rng(0)
+    data = {(f"i{k}", f"i{k + 1}"): rng.normal(size=(5, 2)) for k in range(6)}
+    shards = []
+    for s in range(2):
+        path = tmp_path / f"raw.shard{s}.h5"
+        with h5.open_raw(path, "sig") as f:
+            for n, ((a, b), k) in enumerate(reversed(data.items())):
+                if n % 2 == s:
+                    h5.write_raw(f, a, b, k, k + 1, np.ones(5))
+        shards.append(path)
+    out1 = h5.merge_raw_shards(shards, tmp_path / "m1.h5")
+    out2 = h5.merge_raw_shards(shards[::-1], tmp_path / "m2.h5")
+    r1, r2 = list(h5.iter_raw(out1)), list(h5.iter_raw(out2))
+    assert [x[:2] for x in r1] == sorted(data) == [x[:2] for x in r2]
+    for x in r1:
+        np.testing.assert_allclose(x[2], data[x[:2]].astype(np.float32))
+    assert h5.raw_done(out1) == {h5.names_to_pair(a, b) for a, b in data}
+    with pytest.raises(DataError, match="other matcher settings"):
+        h5.open_raw(out1, "other")
