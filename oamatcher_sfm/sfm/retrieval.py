@@ -1,0 +1,336 @@
+"""Image retrieval without downloaded weights: rank database images for each query.
+
+Three descriptors, all computed offline on CPU from the collection itself:
+
+- ``vocab_tree``: pycolmap's `VisualIndex` (a vocabulary tree with Hamming
+  embedding) trained on the SIFT descriptors of the database images, queried
+  through COLMAP's `VocabTreePairGenerator`. It only ranks, it gives no scores.
+- ``gist``: a handcrafted global descriptor (gradient-orientation histograms on a
+  4x4 and a 2x2 grid plus a coarse colour layout of a thumbnail).
+- ``backbone``: GeM-pooled coarse features of the OAMatcher backbone
+  (`Matcher.extract`); only as good as the weights it is given.
+
+Global descriptors are centred on the database mean and compared by cosine.
+`benchmark_localization.py` measures the three against ground-truth overlap on
+the Strecha scenes; the default is the best of that measurement (`vocab_tree`).
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import DataError
+
+logger = logging.getLogger(__name__)
+
+METHODS = ("vocab_tree", "gist", "backbone")
+Ranking = dict[str, list[str]]  # query name -> database names, best first
+
+
+@dataclass(frozen=True)
+class RetrievalConfig:
+    """How images are described and ranked."""
+
+    method: str = "vocab_tree"  # one of METHODS
+    resize_max: int = 1024  # longer image side the descriptors are computed at
+    max_features: int = 2048  # SIFT features per image (vocab_tree)
+    num_visual_words: int = 4096  # upper bound; small collections get fewer
+    num_iterations: int = 10  # k-means iterations of the vocabulary
+    max_ranked: int = 1000  # beyond this many images only the top set is ranked
+
+
+# ---- image loading -------------------------------------------------------------------
+
+
+def _load(root: Path, name: str, resize_max: int) -> np.ndarray:
+    from ..io.images import read_image, resize_max_side
+
+    image, _ = resize_max_side(read_image(Path(root) / name), resize_max)
+    return image
+
+
+# ---- handcrafted global descriptor ---------------------------------------------------
+
+
+def gist_descriptor(image: np.ndarray) -> np.ndarray:
+    """A handcrafted global descriptor of an (H, W, 3) uint8 RGB image, (D,) float32.
+
+    Gradient-orientation histograms (8 unsigned bins, magnitude-weighted) on a 4x4
+    and a 2x2 grid of a 160x120 grey thumbnail, plus the 4x4 mean colour in Lab;
+    square-rooted and L2-normalised, so it is a Hellinger-style similarity.
+    """
+    small = cv2.resize(image, (160, 120), interpolation=cv2.INTER_AREA)
+    gray = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+    mag = np.hypot(gx, gy)
+    ang = np.mod(np.arctan2(gy, gx), np.pi)
+    bins = np.minimum((ang / np.pi * 8).astype(int), 7)
+    parts = []
+    for grid in (4, 2):
+        hs, ws = 120 // grid, 160 // grid
+        for i in range(grid):
+            for j in range(grid):
+                sl = np.s_[i * hs : (i + 1) * hs, j * ws : (j + 1) * ws]
+                hist = np.bincount(bins[sl].ravel(), mag[sl].ravel(), minlength=8)
+                parts.append(hist / (hist.sum() + 1e-6))
+    lab = cv2.cvtColor(small, cv2.COLOR_RGB2LAB).astype(np.float32) / 255.0
+    colour = cv2.resize(lab, (4, 4), interpolation=cv2.INTER_AREA).ravel()
+    desc = np.sqrt(np.concatenate(parts + [0.5 * colour]))
+    return (desc / (np.linalg.norm(desc) + 1e-12)).astype(np.float32)
+
+
+# ---- backbone descriptor -------------------------------------------------------------
+
+
+def backbone_descriptor(features: object, p: float = 3.0) -> np.ndarray:
+    """GeM-pool (power `p`) backbone features into one L2-normalised (C,) vector.
+
+    `features` is what `Matcher.extract` returns: a tensor or array (C, H, W) /
+    (1, C, H, W), or a dict holding one under `feat_c` / `coarse` / `features`.
+    """
+    if isinstance(features, Mapping):
+        for key in ("feat_c", "coarse", "features", "feat_c0"):
+            if key in features:
+                features = features[key]
+                break
+        else:
+            raise DataError(
+                f"backbone features have keys {sorted(features)}; expected one of "
+                "feat_c, coarse, features"
+            )
+    arr = features.detach().cpu().numpy() if hasattr(features, "detach") else features
+    arr = np.asarray(arr, np.float64)
+    arr = arr.reshape(arr.shape[-3], -1)  # (C, H*W)
+    # Backbone activations can be negative (no final ReLU): GeM on |x| keeps the
+    # magnitude statistics, a signed mean keeps the rest.
+    gem = np.mean(np.abs(arr) ** p, axis=1) ** (1.0 / p)
+    desc = np.concatenate([gem, arr.mean(axis=1)])
+    return (desc / (np.linalg.norm(desc) + 1e-12)).astype(np.float32)
+
+
+def global_descriptors(
+    root: Path,
+    names: Sequence[str],
+    conf: RetrievalConfig,
+    describe: Callable[[np.ndarray], np.ndarray] | None = None,
+    progress: bool = False,
+) -> np.ndarray:
+    """(N, D) descriptors of `names` under `root`; `describe` defaults to GIST."""
+    from tqdm import tqdm
+
+    describe = describe or gist_descriptor
+    out = [
+        describe(_load(root, n, conf.resize_max))
+        for n in tqdm(names, desc="global descriptors", disable=not progress)
+    ]
+    return np.stack(out).astype(np.float32)
+
+
+def rank_by_descriptors(
+    db_desc: np.ndarray,
+    db_names: Sequence[str],
+    q_desc: np.ndarray,
+    q_names: Sequence[str],
+) -> Ranking:
+    """Rank database images by cosine similarity after centring on the db mean.
+
+    Centring removes what every image of the collection shares (sky, the same
+    facade colour), which otherwise dominates small, homogeneous collections.
+    A query never retrieves itself (same name).
+    """
+    mean = db_desc.mean(axis=0, keepdims=True)
+
+    def norm(x: np.ndarray) -> np.ndarray:
+        x = x - mean
+        return x / (np.linalg.norm(x, axis=1, keepdims=True) + 1e-12)
+
+    sim = norm(q_desc) @ norm(db_desc).T
+    ranking = {}
+    for qi, q in enumerate(q_names):
+        order = np.argsort(-sim[qi], kind="stable")
+        ranking[q] = [db_names[j] for j in order if db_names[j] != q]
+    return ranking
+
+
+# ---- vocabulary tree (pycolmap) ------------------------------------------------------
+
+
+def _sift(images: Mapping[str, np.ndarray], max_features: int) -> dict:
+    import pycolmap
+
+    opts = pycolmap.FeatureExtractionOptions()
+    opts.sift.max_num_features = max_features
+    opts.num_threads = 1
+    extractor = pycolmap.FeatureExtractor.create(opts)
+    out = {}
+    for name, image in images.items():
+        gray = np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))
+        out[name] = extractor.extract_from_uint8_array(gray)
+    return out
+
+
+def _build_vocab_tree(descriptors: np.ndarray, conf: RetrievalConfig, path: Path):
+    import pycolmap
+
+    # faiss wants >= 39 training descriptors per centroid; fewer words on small
+    # collections keep the words populated (and the build fast).
+    words = int(max(16, min(conf.num_visual_words, len(descriptors) // 39)))
+    index = pycolmap.VisualIndex.create(128, 64)
+    opts = pycolmap.VisualIndex.BuildOptions()
+    opts.num_visual_words = words
+    opts.num_iterations = conf.num_iterations
+    opts.num_rounds = 1
+    opts.num_threads = 2
+    data = pycolmap.FeatureDescriptorsFloat(
+        pycolmap.FeatureExtractorType.SIFT, descriptors.astype(np.float32)
+    )
+    index.build(opts, data)
+    index.write(str(path))
+    return words
+
+
+def rank_vocab_tree(
+    root: Path,
+    db_names: Sequence[str],
+    q_names: Sequence[str] | None = None,
+    conf: RetrievalConfig = RetrievalConfig(),
+    q_root: Path | None = None,
+    progress: bool = False,
+) -> Ranking:
+    """Rank `db_names` for each query with a vocabulary tree built on the database.
+
+    The tree is trained on the database images' SIFT descriptors only, so it is
+    valid for queries that were never seen. COLMAP returns its top set unordered
+    unless it returns every image, so up to `conf.max_ranked` images the full
+    ranking is requested; beyond it each query gets an unordered top-100 set.
+    """
+    import pycolmap
+    from tqdm import tqdm
+
+    q_root = Path(q_root or root)
+    self_query = q_names is None
+    q_names = list(db_names if q_names is None else q_names)
+    images = {
+        ("db", n): _load(root, n, conf.resize_max)
+        for n in tqdm(db_names, desc="retrieval: database", disable=not progress)
+    }
+    if not self_query:
+        for n in tqdm(q_names, desc="retrieval: queries", disable=not progress):
+            images[("q", n)] = _load(q_root, n, conf.resize_max)
+    feats = _sift(images, conf.max_features)
+    with tempfile.TemporaryDirectory(prefix="oamatcher_vt_") as tmp:
+        tmp = Path(tmp)
+        db_desc = np.concatenate(
+            [feats[("db", n)][1].to_float().data for n in db_names]
+        )
+        words = _build_vocab_tree(db_desc, conf, tmp / "tree.bin")
+        db = pycolmap.Database.open(str(tmp / "retrieval.db"))
+        try:
+            camera = pycolmap.Camera.create(0, pycolmap.CameraModelId.PINHOLE, 1, 1, 1)
+            cam_id = db.write_camera(camera)
+            ids: dict[int, tuple[str, str]] = {}
+            for key, (kps, desc) in feats.items():
+                name = f"{key[0]}:{key[1]}"
+                image_id = db.write_image(pycolmap.Image(name=name, camera_id=cam_id))
+                kp = np.array([[k.x, k.y, k.a11, k.a12, k.a21, k.a22] for k in kps])
+                db.write_keypoints(image_id, kp.reshape(-1, 6).astype(np.float32))
+                db.write_descriptors(image_id, desc)
+                ids[image_id] = key
+            total = len(ids)
+            opts = pycolmap.VocabTreePairingOptions()
+            opts.vocab_tree_path = str(tmp / "tree.bin")
+            opts.num_images = total if total <= conf.max_ranked else 100
+            opts.num_threads = 2
+            kind = "db" if self_query else "q"
+            qids = [i for i, key in ids.items() if key[0] == kind]
+            gen = pycolmap.VocabTreePairGenerator(opts, db, qids)
+            pairs = gen.all_pairs()
+        finally:
+            db.close()
+    logger.debug("vocabulary tree with %d words on %d descriptors", words, len(db_desc))
+    ranking: Ranking = {q: [] for q in q_names}
+    for qid, did in pairs:
+        (qkind, q), (dkind, d) = ids[qid], ids[did]
+        if qkind == kind and dkind == "db" and d != q and d not in ranking[q]:
+            ranking[q].append(d)
+    return ranking
+
+
+# ---- one entry point -----------------------------------------------------------------
+
+
+def rank_images(
+    root: Path,
+    db_names: Sequence[str],
+    q_names: Sequence[str] | None = None,
+    conf: RetrievalConfig = RetrievalConfig(),
+    q_root: Path | None = None,
+    matcher: object | None = None,
+    progress: bool = False,
+) -> Ranking:
+    """For each query (default: each database image) the database names, best first.
+
+    `matcher` (with `.extract(image)`) is needed for ``method="backbone"`` only.
+
+    Raises:
+        DataError: unknown method, no database images, or backbone without matcher.
+    """
+    if conf.method not in METHODS:
+        raise DataError(
+            f"unknown retrieval method {conf.method!r}; use one of {METHODS}"
+        )
+    if not db_names:
+        raise DataError(f"no database images to retrieve from under {root}")
+    if conf.method == "vocab_tree":
+        return rank_vocab_tree(root, db_names, q_names, conf, q_root, progress)
+    describe = None
+    if conf.method == "backbone":
+        if matcher is None:
+            raise DataError("retrieval method 'backbone' needs a Matcher")
+
+        def describe(image: np.ndarray) -> np.ndarray:
+            return backbone_descriptor(matcher.extract(image))
+
+    db_desc = global_descriptors(root, db_names, conf, describe, progress)
+    if q_names is None:
+        q_names, q_desc = list(db_names), db_desc
+    else:
+        q_desc = global_descriptors(Path(q_root or root), q_names, conf, describe)
+    return rank_by_descriptors(db_desc, db_names, q_desc, q_names)
+
+
+def recall_at_k(
+    ranking: Mapping[str, Sequence[str]],
+    relevant: Mapping[str, set[str]],
+    ks: Sequence[int] = (1, 3, 5),
+) -> dict[str, float]:
+    """Mean over queries of |top-k ∩ relevant| / min(k, |relevant|), and mAP.
+
+    Queries without any relevant image are left out (they cannot be scored).
+    """
+    scored = [q for q in ranking if relevant.get(q)]
+    out: dict[str, float] = {"num_queries": float(len(scored))}
+    for k in ks:
+        vals = [
+            len(set(ranking[q][:k]) & relevant[q]) / min(k, len(relevant[q]))
+            for q in scored
+        ]
+        out[f"recall@{k}"] = float(np.mean(vals)) if vals else float("nan")
+    aps = []
+    for q in scored:
+        hits, precisions = 0, []
+        for rank, name in enumerate(ranking[q], 1):
+            if name in relevant[q]:
+                hits += 1
+                precisions.append(hits / rank)
+        aps.append(sum(precisions) / len(relevant[q]))
+    out["mAP"] = float(np.mean(aps)) if aps else float("nan")
+    return out
