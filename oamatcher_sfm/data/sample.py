@@ -1,0 +1,213 @@
+"""The embedded sample: a synthetic scene the package renders itself, offline.
+
+`ensure_sample(dest)` writes
+
+    dest/images/000.jpg ...        the views, 640x480 RGB JPEG
+    dest/sparse_gt/cameras.txt     COLMAP text model of the ground truth: one PINHOLE
+    dest/sparse_gt/images.txt      camera (COLMAP convention, principal point + 0.5),
+    dest/sparse_gt/points3D.txt    world-to-camera qvec / tvec per image, no points
+    dest/sample.json               version, seed, intrinsics, sha256 of every file
+
+sample.json is written last, so its presence with matching hashes means the sample
+is complete; a complete sample is never rewritten. Same seed, same bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import DataError
+from ..io.geometry import to_colmap
+from . import synthetic
+
+SAMPLE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    """How the sample is made. Changing a default changes the bytes: bump
+    SAMPLE_VERSION so that cached copies are not mistaken for the new one."""
+
+    num_images: int = 10
+    seed: int = 0
+    size: tuple[int, int] = (640, 480)  # (width, height)
+    hfov_deg: float = 62.0
+    radius: float = 5.5  # metres from the look-at point, horizontally
+    height: float = 2.2  # camera height above the ground
+    arc_deg: float = 70.0  # the cameras span this arc around the scene
+    jitter: float = 0.15  # metres, random offsets of centres and targets
+    texels_per_m: float = 180.0
+    jpeg_quality: int = 95
+
+
+def default_sample_dir(num_images: int = 10, seed: int = 0) -> Path:
+    """The cache folder the CLI uses: $XDG_CACHE_HOME (or ~/.cache)/oamatcher-sfm."""
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    name = f"sample-v{SAMPLE_VERSION}"
+    if (num_images, seed) != (10, 0):
+        name += f"-n{num_images}-seed{seed}"
+    return root / "oamatcher-sfm" / name
+
+
+def sample_views(
+    conf: SampleConfig = SampleConfig(),
+) -> tuple[synthetic.Scene, list[tuple[np.ndarray, np.ndarray]]]:
+    """The sample's scene and its cameras (K OpenCV style, T_w2c), for tests that
+    want to render more views or the depth of the sample."""
+    scene = synthetic.random_scene(conf.seed, texels_per_m=conf.texels_per_m)
+    cams = synthetic.orbit_cameras(
+        conf.num_images,
+        radius=conf.radius,
+        height=conf.height,
+        arc_deg=conf.arc_deg,
+        jitter=conf.jitter,
+        seed=conf.seed + 1,
+        size=conf.size,
+        hfov_deg=conf.hfov_deg,
+    )
+    return scene, cams
+
+
+def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (COLMAP order)."""
+    m = np.asarray(R, np.float64)
+    tr = np.trace(m)
+    cands = np.array([tr, m[0, 0], m[1, 1], m[2, 2]])
+    i = int(np.argmax(cands))
+    if i == 0:
+        w = np.sqrt(1.0 + tr) / 2
+        q = [w, (m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w)]
+        q.append((m[1, 0] - m[0, 1]) / (4 * w))
+    else:
+        a, j, k = i - 1, i % 3, (i + 1) % 3  # the largest axis, then the others
+        s = np.sqrt(1.0 + 2 * m[a, a] - tr) * 2  # s = 4 * q[a]
+        q = [0.0] * 4
+        q[0] = (m[k, j] - m[j, k]) / s
+        q[1 + a] = s / 4
+        q[1 + j] = (m[j, a] + m[a, j]) / s
+        q[1 + k] = (m[k, a] + m[a, k]) / s
+    q = np.asarray(q)
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{float(v):.17g}" for v in values)
+
+
+def write_colmap_text(
+    path: Path,
+    K: np.ndarray,
+    size: tuple[int, int],
+    poses: list[tuple[str, np.ndarray]],
+) -> None:
+    """A COLMAP text model with one PINHOLE camera, the given world-to-camera poses
+    (name, T_w2c) and no points. K is OpenCV style; COLMAP's is corner-origin."""
+    path.mkdir(parents=True, exist_ok=True)
+    cx, cy = to_colmap(np.array([K[0, 2], K[1, 2]]))
+    cam = f"1 PINHOLE {size[0]} {size[1]} {_fmt([K[0, 0], K[1, 1], cx, cy])}\n"
+    (path / "cameras.txt").write_text("# CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]\n" + cam)
+    lines = ["# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, then POINTS2D[]\n"]
+    for i, (name, T) in enumerate(poses, start=1):
+        qt = [*rotmat_to_qvec(T[:3, :3]), *T[:3, 3]]
+        lines.append(f"{i} {_fmt(qt)} 1 {name}\n\n")
+    (path / "images.txt").write_text("".join(lines))
+    (path / "points3D.txt").write_text("# POINT3D_ID X Y Z R G B ERROR TRACK[]\n")
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _is_complete(dest: Path, conf: SampleConfig) -> bool:
+    try:
+        meta = json.loads((dest / "sample.json").read_text())
+    except (OSError, ValueError):
+        return False
+    if meta.get("version") != SAMPLE_VERSION or meta.get("config") != _jsonable(conf):
+        return False
+    files = meta.get("files", {})
+    return bool(files) and all(
+        (dest / f).is_file() and _sha256(dest / f) == h for f, h in files.items()
+    )
+
+
+def _jsonable(conf: SampleConfig) -> dict:
+    return json.loads(json.dumps(asdict(conf)))
+
+
+def _write(dest: Path, conf: SampleConfig) -> None:
+    scene, cams = sample_views(conf)
+    (dest / "images").mkdir(parents=True)
+    poses = []
+    for i, (K, T) in enumerate(cams):
+        image, _ = synthetic.render(scene, K, T, conf.size)
+        name = f"{i:03d}.jpg"
+        ok, buf = cv2.imencode(
+            ".jpg",
+            cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
+            [cv2.IMWRITE_JPEG_QUALITY, conf.jpeg_quality],
+        )
+        assert ok, "cv2 failed to encode a JPEG"
+        (dest / "images" / name).write_bytes(buf.tobytes())
+        poses.append((name, T))
+    K = cams[0][0]
+    write_colmap_text(dest / "sparse_gt", K, conf.size, poses)
+    files = sorted(
+        p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file()
+    )
+    meta = {
+        "version": SAMPLE_VERSION,
+        "generator": "oamatcher_sfm.data.synthetic",
+        "config": _jsonable(conf),
+        "K_opencv": K.tolist(),
+        "colmap_camera": {
+            "model": "PINHOLE",
+            "width": conf.size[0],
+            "height": conf.size[1],
+            "params": [float(v) for v in (K[0, 0], K[1, 1], *to_colmap(K[:2, 2]))],
+        },
+        "files": {f: _sha256(dest / f) for f in files},
+    }
+    (dest / "sample.json").write_text(json.dumps(meta, indent=1) + "\n")
+
+
+def ensure_sample(
+    dest: Path | None = None, num_images: int = 10, seed: int = 0
+) -> Path:
+    """Make sure the sample exists in `dest` (default: `default_sample_dir`) and
+    return `dest`. A complete sample is left untouched; an incomplete one that this
+    function wrote (other seed, version or a damaged file) is replaced as a whole; a
+    non-empty folder without sample.json is an error. Written into a temporary
+    sibling folder and renamed, so an interrupted run leaves no half sample."""
+    conf = SampleConfig(num_images=num_images, seed=seed)
+    dest = Path(dest) if dest is not None else default_sample_dir(num_images, seed)
+    if _is_complete(dest, conf):
+        return dest
+    if dest.exists() and any(dest.iterdir()) and not (dest / "sample.json").exists():
+        raise DataError(
+            f"{dest} is not empty and holds no sample: pass an empty or new folder"
+        )
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
+    try:
+        tmp.chmod(0o755)  # mkdtemp makes it private; the sample is not secret
+        _write(tmp, conf)
+        if _is_complete(dest, conf):  # another process finished first
+            return dest
+        if dest.exists():
+            shutil.rmtree(dest)
+        tmp.rename(dest)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return dest

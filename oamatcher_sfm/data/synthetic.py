@@ -1,0 +1,350 @@
+"""Procedural synthetic scenes of textured planar quads, rendered with exact depth.
+
+A `Scene` is a tuple of `Quad`s (ground, walls, box faces) with procedural textures
+(`textures.py`) and a smooth sky behind them. `render` draws one view by a per-quad
+plane homography (the inverse map is sampled with cv2.remap from a texture mip
+pyramid, at `supersample` times the resolution, then area-downsampled) and a
+per-pixel z-buffer on the analytic plane depth.
+
+Conventions (DESIGN.md): K is OpenCV style (the centre of the top-left pixel is
+(0, 0)); poses are world-to-camera 4x4 `T_w2c`; depth is the camera z coordinate,
+0 where no surface is seen (sky). The world has z up and the ground at z = 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .textures import procedural_texture
+
+NEAR = 0.05  # metres: surfaces closer than this are clipped
+
+
+@dataclass(frozen=True, eq=False)
+class Quad:
+    """A textured parallelogram: the points origin + a * u + b * v, a, b in [0, 1].
+
+    Texture texel (i, j) (row, column) has its centre at a = (j + 0.5) / W,
+    b = (i + 0.5) / H, so the texture exactly covers the quad. `levels` is the
+    mip pyramid (levels[0] is the texture) and `shade` a constant Lambert factor.
+    """
+
+    origin: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    levels: tuple[np.ndarray, ...]
+    shade: float = 1.0
+
+    @property
+    def texture(self) -> np.ndarray:
+        return self.levels[0]
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """Quads plus the sky colours (RGB) at the horizon and at the zenith."""
+
+    quads: tuple[Quad, ...]
+    sky_horizon: tuple[float, float, float] = (200.0, 215.0, 230.0)
+    sky_zenith: tuple[float, float, float] = (90.0, 130.0, 200.0)
+
+
+def make_quad(
+    origin, u, v, texture: np.ndarray, light: np.ndarray | None = None
+) -> Quad:
+    """A `Quad` with its mip pyramid; `light` (a unit direction) sets its shade."""
+    origin, u, v = (np.asarray(x, np.float64) for x in (origin, u, v))
+    levels = [np.ascontiguousarray(texture, np.uint8)]
+    while min(levels[-1].shape[:2]) >= 8:
+        h, w = levels[-1].shape[:2]
+        levels.append(cv2.resize(levels[-1], (w // 2, h // 2), cv2.INTER_AREA))
+    for lvl in levels:
+        lvl.setflags(write=False)
+    shade = 1.0
+    if light is not None:
+        n = np.cross(u, v)
+        n /= np.linalg.norm(n)
+        shade = 0.6 + 0.4 * abs(float(n @ light))  # two-sided, ambient 0.6
+    return Quad(origin, u, v, tuple(levels), shade)
+
+
+def look_at(center, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """World-to-camera 4x4 of a camera at `center` looking at `target` (x right, y
+    down, z forward), with `up` pointing up in the image."""
+    center, target = np.asarray(center, float), np.asarray(target, float)
+    f = target - center
+    f /= np.linalg.norm(f)
+    r = np.cross(f, np.asarray(up, float))
+    r /= np.linalg.norm(r)
+    R = np.stack([r, np.cross(f, r), f])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, -R @ center
+    return T
+
+
+def intrinsics(size: tuple[int, int], hfov_deg: float = 62.0) -> np.ndarray:
+    """Pinhole K (OpenCV style) with a principal point at the image centre."""
+    w, h = size
+    f = 0.5 * w / np.tan(np.radians(hfov_deg) / 2)
+    return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+
+
+def _pixel_to_plane(quad: Quad, K: np.ndarray, T: np.ndarray) -> np.ndarray | None:
+    """G (3x3) with G @ (x, y, 1) = (a, b, 1) / depth for the quad's plane."""
+    R, t = T[:3, :3], T[:3, 3]
+    M = np.stack([R @ quad.u, R @ quad.v, R @ quad.origin + t], 1)
+    if abs(np.linalg.det(M)) < 1e-9 * np.linalg.norm(M) ** 3:
+        return None  # seen edge-on
+    return np.linalg.inv(M) @ np.linalg.inv(K)
+
+
+def _bbox(quad: Quad, K: np.ndarray, T: np.ndarray, size: tuple[int, int]):
+    """Pixel bounds (x0, y0, x1, y1), exclusive ends, of the quad clipped to z>NEAR."""
+    corners = [quad.origin + a * quad.u + b * quad.v for a, b in ((0, 0), (1, 0))]
+    corners += [quad.origin + a * quad.u + b * quad.v for a, b in ((1, 1), (0, 1))]
+    cam = [T[:3, :3] @ c + T[:3, 3] for c in corners]
+    poly = []  # Sutherland-Hodgman against the near plane
+    for p, q in zip(cam, cam[1:] + cam[:1], strict=True):
+        if p[2] >= NEAR:
+            poly.append(p)
+        if (p[2] >= NEAR) != (q[2] >= NEAR):
+            s = (NEAR - p[2]) / (q[2] - p[2])
+            poly.append(p + s * (q - p))
+    if not poly:
+        return None
+    uv = np.array([K @ (p / p[2]) for p in poly])[:, :2]
+    w, h = size
+    x0, y0 = np.maximum(np.floor(uv.min(0)) - 1, 0).astype(int)
+    x1, y1 = np.minimum(np.ceil(uv.max(0)) + 2, (w, h)).astype(int)
+    if x0 >= x1 or y0 >= y1:
+        return None
+    return x0, y0, x1, y1
+
+
+def _zbuffer(scene: Scene, K: np.ndarray, T: np.ndarray, size, dtype=np.float64):
+    """The nearest surface at each pixel centre: depth (inf = none), quad index
+    (int16, -1 = none) and that quad's plane coordinates a, b there."""
+    w, h = size
+    zbuf = np.full((h, w), np.inf, dtype)
+    ids = np.full((h, w), -1, np.int16)  # int16: numpy sorts it by radix
+    abuf, bbuf = np.zeros((h, w), dtype), np.zeros((h, w), dtype)
+    for k, quad in enumerate(scene.quads):
+        G = _pixel_to_plane(quad, K, T)
+        box = _bbox(quad, K, T, size) if G is not None else None
+        if box is None:
+            continue
+        x0, y0, x1, y1 = box
+        G = G.astype(dtype)
+        xs = np.arange(x0, x1, dtype=dtype)[None, :]
+        ys = np.arange(y0, y1, dtype=dtype)[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = 1.0 / (G[2, 0] * xs + G[2, 1] * ys + G[2, 2])
+            a = (G[0, 0] * xs + G[0, 1] * ys + G[0, 2]) * depth
+            b = (G[1, 0] * xs + G[1, 1] * ys + G[1, 2]) * depth
+        zs = zbuf[y0:y1, x0:x1]
+        win = (depth > NEAR) & (depth < zs) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
+        zs[win] = depth[win]
+        ids[y0:y1, x0:x1][win] = k
+        abuf[y0:y1, x0:x1][win] = a[win]
+        bbuf[y0:y1, x0:x1][win] = b[win]
+    return zbuf, ids, abuf, bbuf
+
+
+def _sample(tex: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Bilinear colours (N, 3) float32 of `tex` at plane coordinates (a, b)."""
+    n, cols = a.size, 4096  # cv2.remap wants both map sides below 32767
+    rows = -(-n // cols)
+    mx = np.zeros(rows * cols, np.float32)
+    my = np.zeros(rows * cols, np.float32)
+    mx[:n] = a * tex.shape[1] - 0.5  # texel centres at (j + 0.5) / W
+    my[:n] = b * tex.shape[0] - 0.5
+    out = cv2.remap(
+        tex,
+        mx.reshape(rows, cols),
+        my.reshape(rows, cols),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT,
+    )
+    return out.reshape(-1, 3)[:n].astype(np.float32)
+
+
+def _shade_quad(quad: Quad, G: np.ndarray, a, b, depth) -> np.ndarray:
+    """Colours (N, 3) float32 of the quad at plane coordinates (a, b), trilinear
+    mip-mapped with the level set by the pixel's texel footprint."""
+    th, tw = quad.texture.shape[:2]
+    G = G.astype(np.float32)
+    # d(a, b)/dx = depth * (G[:2, 0] - (a, b) * G[2, 0]); in level-0 texels.
+    jx = np.hypot((G[0, 0] - a * G[2, 0]) * tw, (G[1, 0] - b * G[2, 0]) * th)
+    jy = np.hypot((G[0, 1] - a * G[2, 1]) * tw, (G[1, 1] - b * G[2, 1]) * th)
+    top = len(quad.levels) - 1
+    lod = np.clip(np.log2(np.maximum(np.maximum(jx, jy) * depth, 1e-6)), 0, top)
+    lo = np.floor(lod).astype(np.int16)
+    frac = (lod - lo)[:, None]
+    out = np.empty((a.size, 3), np.float32)
+    for lvl in range(int(lo.min()), int(lo.max()) + 1):
+        sel = np.nonzero(lo == lvl)[0]
+        if sel.size == 0:
+            continue
+        col = _sample(quad.levels[lvl], a[sel], b[sel])
+        if lvl < top:
+            f = frac[sel]
+            col = (1 - f) * col + f * _sample(quad.levels[lvl + 1], a[sel], b[sel])
+        out[sel] = col
+    return out * quad.shade
+
+
+def _sky(scene: Scene, K: np.ndarray, T: np.ndarray, xs: np.ndarray, ys: np.ndarray):
+    """Smooth sky colours (N, 3): a function of the ray's elevation only."""
+    rays = np.linalg.inv(K) @ np.stack([xs, ys, np.ones_like(xs)])
+    d = T[:3, :3].T @ rays
+    elev = np.clip(d[2] / np.linalg.norm(d, axis=0), -1, 1)[:, None]
+    hor, zen = np.asarray(scene.sky_horizon), np.asarray(scene.sky_zenith)
+    up = np.clip(elev, 0, 1) ** 0.6
+    col = hor + up * (zen - hor)
+    return np.where(elev < 0, 0.7 * hor, col).astype(np.float32)
+
+
+def _scale_K(K: np.ndarray, s: int) -> np.ndarray:
+    """K of the image upsampled by s (x_s = s * (x + 0.5) - 0.5)."""
+    S = np.array([[s, 0, 0.5 * (s - 1)], [0, s, 0.5 * (s - 1)], [0, 0, 1.0]])
+    return S @ K
+
+
+def render(
+    scene: Scene,
+    K: np.ndarray,
+    T_w2c: np.ndarray,
+    size: tuple[int, int],
+    supersample: int = 2,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Render one view.
+
+    Args:
+        scene: the quads and sky.
+        K: (3, 3) intrinsics, OpenCV style (pixel centres at integers).
+        T_w2c: (4, 4) world-to-camera pose.
+        size: (width, height) of the image.
+        supersample: colour is rendered at this factor and area-downsampled.
+    Returns:
+        image (H, W, 3) uint8 RGB and depth (H, W) float32, the camera z of the
+        surface at each pixel centre (exact, not averaged), 0 where there is sky.
+    """
+    K, T = np.asarray(K, float), np.asarray(T_w2c, float)
+    w, h = size
+    s = int(supersample)
+    Ks, sizes = _scale_K(K, s), (w * s, h * s)
+    zbuf, ids, abuf, bbuf = _zbuffer(scene, Ks, T, sizes, np.float32)
+    img = np.empty((h * s, w * s, 3), np.float32)
+    flat, img_flat = ids.ravel(), img.reshape(-1, 3)
+    order = np.argsort(flat, kind="stable")  # pixels grouped by the quad they see
+    keys, starts = np.unique(flat[order], return_index=True)
+    for k, pix in zip(keys, np.split(order, starts[1:]), strict=True):
+        if k < 0:
+            ys, xs = np.divmod(pix, w * s)
+            img_flat[pix] = _sky(scene, Ks, T, xs.astype(float), ys.astype(float))
+        else:
+            quad = scene.quads[k]
+            G = _pixel_to_plane(quad, Ks, T)
+            a, b, z = (buf.ravel()[pix] for buf in (abuf, bbuf, zbuf))
+            img_flat[pix] = _shade_quad(quad, G, a, b, z)
+    if s > 1:
+        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+    image = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    zbuf = _zbuffer(scene, K, T, size)[0]
+    depth = np.where(np.isfinite(zbuf), zbuf, 0).astype(np.float32)
+    return image, depth
+
+
+# --- scenes and cameras ---------------------------------------------------------
+
+
+def _texture_for(rng, u, v, texels_per_m: float) -> np.ndarray:
+    w = int(np.clip(np.ceil(np.linalg.norm(u) * texels_per_m), 16, 2048))
+    h = int(np.clip(np.ceil(np.linalg.norm(v) * texels_per_m), 16, 2048))
+    return procedural_texture(h, w, rng)
+
+
+def _box_faces(rng, center, half, yaw, light, texels_per_m) -> list[Quad]:
+    """The four sides and the top of a box standing on the ground."""
+    ex = np.array([np.cos(yaw), np.sin(yaw), 0.0]) * half[0]
+    ey = np.array([-np.sin(yaw), np.cos(yaw), 0.0]) * half[1]
+    top = np.array([center[0], center[1], 2 * half[2]])
+    down = np.array([0.0, 0.0, -2 * half[2]])
+    ring = [top - ex - ey, top + ex - ey, top + ex + ey, top - ex + ey]
+    faces = []
+    for p, q in zip(ring, ring[1:] + ring[:1], strict=True):
+        tex = _texture_for(rng, q - p, down, texels_per_m)
+        faces.append(make_quad(p, q - p, down, tex, light))
+    u, v = 2 * ex, 2 * ey
+    faces.append(make_quad(ring[0], u, v, _texture_for(rng, u, v, texels_per_m), light))
+    return faces
+
+
+def random_scene(seed: int, texels_per_m: float = 100.0) -> Scene:
+    """A random room-like scene: textured ground, three walls, 4-7 boxes of various
+    sizes near the centre and 1-2 tilted panels. The open side is at y < 0 (that is
+    where `orbit_cameras` puts the cameras by default); the centre is at the origin.
+    """
+    rng = np.random.default_rng(seed)
+    light = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(1, 2)])
+    light /= np.linalg.norm(light)
+    L, H, F = rng.uniform(5.5, 7.0), rng.uniform(3.5, 5.0), 3.0  # F: ground in front
+    dn = np.array([0.0, 0.0, -H])
+
+    def plane(o, u, v):
+        o, u, v = (np.asarray(x, float) for x in (o, u, v))
+        return make_quad(o, u, v, _texture_for(rng, u, v, texels_per_m), light)
+
+    quads = [
+        plane((-L, -L - F, 0), (2 * L, 0, 0), (0, 2 * L + F, 0)),  # ground
+        plane((-L, L, H), (2 * L, 0, 0), dn),  # back wall
+        plane((-L, -L - F, H), (0, 2 * L + F, 0), dn),  # left wall
+        plane((L, L, H), (0, -2 * L - F, 0), dn),  # right wall
+    ]
+    for _ in range(int(rng.integers(4, 8))):
+        r, phi = 3.0 * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
+        center = (r * np.cos(phi), r * np.sin(phi))
+        half = rng.uniform((0.25, 0.25, 0.2), (1.0, 1.0, 1.1))
+        quads += _box_faces(
+            rng, center, half, rng.uniform(0, np.pi), light, texels_per_m
+        )
+    for _ in range(int(rng.integers(1, 3))):  # tilted panels leaning on the ground
+        yaw, tilt = rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 1.1)
+        wdt, hgt = rng.uniform(1.0, 2.5), rng.uniform(1.0, 2.5)
+        foot = rng.uniform(-3.5, 3.5, 2)
+        u = wdt * np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        up = hgt * np.array(
+            [-np.sin(yaw) * np.cos(tilt), np.cos(yaw) * np.cos(tilt), np.sin(tilt)]
+        )
+        o = np.array([foot[0], foot[1], 0.0]) + up - u / 2
+        quads.append(plane(o, u, -up))
+    return Scene(tuple(quads))
+
+
+def orbit_cameras(
+    n: int,
+    radius: float = 5.5,
+    height: float = 2.2,
+    look_at_point=(0.0, 0.0, 0.6),
+    arc_deg: float = 70.0,
+    jitter: float = 0.0,
+    seed: int = 0,
+    size: tuple[int, int] = (640, 480),
+    hfov_deg: float = 62.0,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`n` cameras (K, T_w2c) on an arc of `arc_deg` degrees around the -y axis at
+    `radius` from the look-at point's vertical and `height` above the ground, all
+    looking at `look_at_point`; `jitter` (metres) perturbs centres and targets."""
+    rng = np.random.default_rng(seed)
+    K = intrinsics(size, hfov_deg)
+    target = np.asarray(look_at_point, float)
+    cams = []
+    for az in np.radians(-90.0 + np.linspace(-arc_deg / 2, arc_deg / 2, n)):
+        c = np.array([target[0] + radius * np.cos(az), target[1] + radius * np.sin(az)])
+        center = np.array([c[0], c[1], height]) + jitter * rng.normal(size=3)
+        tgt = target + jitter * rng.normal(size=3)
+        cams.append((K.copy(), look_at(center, tgt)))
+    return cams
