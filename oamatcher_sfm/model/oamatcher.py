@@ -1,0 +1,252 @@
+"""OAMatcher: backbone -> EITM -> OAPM -> OATM -> MPB -> MRB (the paper's Fig. 2).
+
+The output contract is DESIGN.md's "Model contract"; :meth:`OAMatcher.forward`
+lists every key. Training mode (``model.train()``) materialises the dual-softmax
+matrices G and G_oa for the losses; eval mode streams them in chunks.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .backbone import ResNetFPN
+from .coarse import MatchesProposal
+from .config import OAMatcherConfig, paper
+from .overlap import OverlapAreaPrediction, dual_softmax, dual_softmax_maxima, maxima
+from .refinement import MatchRefinement
+from .transformer import InterleavedTransformer
+
+_REFINE_CHUNK = 4096  # coarse matches refined at once at inference (memory bound)
+
+
+def cell_centers(index: torch.Tensor, w8: int) -> torch.Tensor:
+    """Input-frame centres (x, y) of the 1/8 cells ``index`` (M,) -> (M, 2) float32."""
+    row = torch.div(index, w8, rounding_mode="floor")
+    col = index % w8
+    return torch.stack([8.0 * col + 3.5, 8.0 * row + 3.5], dim=-1).float()
+
+
+class OAMatcher(nn.Module):
+    """The network; ``conf`` defaults to the ``paper`` preset."""
+
+    def __init__(self, conf: OAMatcherConfig | None = None):
+        super().__init__()
+        self.conf = conf if conf is not None else paper()
+        c, t = self.conf, self.conf.transformer
+        self.backbone = ResNetFPN(c.backbone)
+        self.eitm = InterleavedTransformer(
+            c.coarse_dim, t.nhead, t.eitm_rounds, t.gamma, t.depthwise_conv
+        )
+        self.oapm = OverlapAreaPrediction(c.overlap)
+        # OATM tokens are a set, not a grid: no depth-wise conv (paper).
+        self.oatm = InterleavedTransformer(
+            c.coarse_dim, t.nhead, t.oatm_rounds, t.gamma, False
+        )
+        self.mpb = MatchesProposal(c.matching)
+        self.mrb = None
+        if c.matching.refine:
+            self.mrb = MatchRefinement(
+                c.fine_dim,
+                t.nhead,
+                t.fine_rounds,
+                t.gamma,
+                t.depthwise_conv,
+                c.matching.window,
+            )
+
+    def extract(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Backbone features of ``image`` (B, 1, H, W), H, W multiples of 8.
+
+        Returns ``coarse`` (B, H/8, W/8, C) channels-last 1/8 features and
+        ``fine`` (B, C_f, H/2, W/2). Computed once per image, reusable in
+        :meth:`match_features` against many partners.
+        """
+        h, w = image.shape[-2:]
+        if h % 8 or w % 8:
+            raise ValueError(f"image size {h}x{w} is not a multiple of 8")
+        dtype = self.backbone.conv1.weight.dtype
+        coarse, fine = self.backbone(image.to(dtype))
+        return {"coarse": coarse.permute(0, 2, 3, 1), "fine": fine}
+
+    def forward(
+        self, data: dict[str, torch.Tensor], return_conf_matrix: bool = False
+    ) -> dict[str, torch.Tensor]:
+        """Match ``data["image0"]`` against ``data["image1"]``; ``data`` is not mutated.
+
+        Input: ``image0``, ``image1`` (B, 1, H, W) float in [0, 1], H and W
+        multiples of 8; optional ``mask0``, ``mask1`` (B, H/8, W/8) bool (valid
+        cells); in training optional ``gt_b_ids``, ``gt_i_ids``, ``gt_j_ids``
+        (M_gt,) long, ground-truth coarse matches added to the refined set.
+        See :meth:`match_features` for the output keys.
+        """
+        im0, im1 = data["image0"], data["image1"]
+        if im0.shape == im1.shape:
+            both = self.extract(torch.cat([im0, im1]))
+            b = im0.shape[0]
+            f0 = {k: v[:b] for k, v in both.items()}
+            f1 = {k: v[b:] for k, v in both.items()}
+        else:
+            f0, f1 = self.extract(im0), self.extract(im1)
+        gt = None
+        if self.training and "gt_b_ids" in data:
+            gt = (data["gt_b_ids"], data["gt_i_ids"], data["gt_j_ids"])
+        return self.match_features(
+            f0, f1, data.get("mask0"), data.get("mask1"), gt, return_conf_matrix
+        )
+
+    def match_features(
+        self,
+        feats0: dict[str, torch.Tensor],
+        feats1: dict[str, torch.Tensor],
+        mask0: torch.Tensor | None = None,
+        mask1: torch.Tensor | None = None,
+        gt: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+        return_conf_matrix: bool = False,
+        threshold: float | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Everything after the backbone, on :meth:`extract` outputs.
+
+        ``threshold`` overrides rho. Output (N0 = h0*w0 cells of the 1/8 grid):
+
+        - ``conf_matrix`` (B, N0, N1) G, and ``conf_matrix_oa`` (B, K0, K1)
+          G_oa (zero where padded): training or ``return_conf_matrix`` only.
+        - ``prob_map0`` (B, h0, w0), ``prob_map1`` (B, h1, w1): PM_A, PM_B.
+        - ``overlap_mask0`` (B, h0, w0), ``overlap_mask1`` bool: CM_A, CM_B.
+        - ``oa_index0`` (B, K0) long, ``oa_valid0`` (B, K0) bool (and ``1``).
+        - ``b_ids``, ``i_ids``, ``j_ids`` (M,) long (i into N0, j into N1).
+        - ``coarse_confidence`` (M,): G_oa at the match (0 for an injected
+          ground-truth match outside the selected cells).
+        - ``keypoints0_coarse``, ``keypoints1_coarse`` (M, 2): cell centres.
+        - ``offset`` (M, 2) theta in input pixels; ``fine_confidence`` (M,).
+        - ``keypoints0`` (M, 2) = coarse0; ``keypoints1`` = coarse1 + offset.
+        - ``confidence`` (M,) = coarse * fine confidence; ``batch_indexes`` (M,).
+        - ``is_gt_match`` (M,) bool (training): entries that came from ``gt``.
+        """
+        c0, c1 = feats0["coarse"], feats1["coarse"]
+        b, h0, w0, dim = c0.shape
+        _, h1, w1, _ = c1.shape
+        valid0 = self._valid(mask0, b, h0, w0, c0.device)
+        valid1 = self._valid(mask1, b, h1, w1, c1.device)
+        v0, v1 = valid0.view(b, -1), valid1.view(b, -1)
+        materialize = self.training or return_conf_matrix
+        x0, x1 = self.eitm(
+            c0.reshape(b, -1, dim), c1.reshape(b, -1, dim), v0, v1, (h0, w0), (h1, w1)
+        )
+        out = {}
+        temp = self.conf.matching.temperature
+        if materialize:
+            g = dual_softmax(x0, x1, v0, v1, temp)
+            max0, _, max1, _ = maxima(g)
+            out["conf_matrix"] = g
+        else:
+            max0, _, max1, _ = dual_softmax_maxima(
+                x0, x1, v0, v1, temp, self.conf.matching.chunk_size
+            )
+        out["prob_map0"] = max0.view(b, h0, w0)
+        out["prob_map1"] = max1.view(b, h1, w1)
+        out.update(self.oapm(out["prob_map0"], out["prob_map1"], valid0, valid1))
+        idx0, idx1 = out["oa_index0"], out["oa_index1"]
+        ok0, ok1 = out["oa_valid0"], out["oa_valid1"]
+        y0 = x0.gather(1, idx0[..., None].expand(-1, -1, dim))
+        y1 = x1.gather(1, idx1[..., None].expand(-1, -1, dim))
+        y0, y1 = self.oatm(y0, y1, ok0, ok1)
+        prop = self.mpb(y0, y1, ok0, ok1, materialize, threshold)
+        if materialize:
+            out["conf_matrix_oa"] = prop["conf_matrix_oa"]
+        mb, mi, mj, mconf = prop["b"], prop["i"], prop["j"], prop["confidence"]
+        i_ids, j_ids = idx0[mb, mi], idx1[mb, mj]
+        is_gt = torch.zeros_like(mb, dtype=torch.bool)
+        if self.training:
+            mb, i_ids, j_ids, mconf = self._cap(mb, i_ids, j_ids, mconf)
+            is_gt = torch.zeros_like(mb, dtype=torch.bool)
+            if gt is not None:
+                mb, i_ids, j_ids, mconf, is_gt = self._inject(
+                    out, mb, i_ids, j_ids, mconf, gt, n0=h0 * w0, n1=h1 * w1
+                )
+        kp0 = cell_centers(i_ids, w0)
+        kp1 = cell_centers(j_ids, w1)
+        if self.mrb is not None:
+            offset, fine_conf = self.mrb(
+                feats0["fine"],
+                feats1["fine"],
+                mb,
+                i_ids,
+                j_ids,
+                w0,
+                w1,
+                chunk=None if self.training else _REFINE_CHUNK,
+            )
+        else:
+            offset = kp1.new_zeros(kp1.shape)
+            fine_conf = kp1.new_ones(kp1.shape[0])
+        out.update(
+            b_ids=mb,
+            i_ids=i_ids,
+            j_ids=j_ids,
+            coarse_confidence=mconf.float(),
+            keypoints0_coarse=kp0,
+            keypoints1_coarse=kp1,
+            offset=offset,
+            fine_confidence=fine_conf,
+            keypoints0=kp0,
+            keypoints1=kp1 + offset,
+            confidence=mconf.float() * fine_conf,
+            batch_indexes=mb,
+        )
+        if self.training:
+            out["is_gt_match"] = is_gt
+        return out
+
+    @staticmethod
+    def _valid(mask, b, h, w, device) -> torch.Tensor:
+        if mask is None:
+            return torch.ones(b, h, w, dtype=torch.bool, device=device)
+        if mask.shape != (b, h, w):
+            raise ValueError(f"mask of shape {tuple(mask.shape)}, expected {(b, h, w)}")
+        return mask.bool()
+
+    def _cap(self, b, i, j, conf):
+        """Keep the ``max_matches_train`` most confident predicted matches."""
+        cap = self.conf.matching.max_matches_train
+        if b.shape[0] <= cap:
+            return b, i, j, conf
+        keep = conf.topk(cap).indices.sort().values
+        return b[keep], i[keep], j[keep], conf[keep]
+
+    def _inject(self, out, b, i, j, conf, gt, n0, n1):
+        """Append the ground-truth matches (evenly subsampled to the cap)."""
+        gb, gi, gj = (t.to(b.device).long() for t in gt)
+        cap = self.conf.matching.max_matches_train
+        if gb.shape[0] > cap:
+            pick = torch.linspace(0, gb.shape[0] - 1, cap, device=b.device).long()
+            gb, gi, gj = gb[pick], gi[pick], gj[pick]
+        bsz = out["oa_index0"].shape[0]
+        pos0 = self._positions(out["oa_index0"], out["oa_valid0"], bsz, n0)
+        pos1 = self._positions(out["oa_index1"], out["oa_valid1"], bsz, n1)
+        p0, p1 = pos0[gb, gi], pos1[gb, gj]
+        inside = (p0 >= 0) & (p1 >= 0)
+        g_oa = out["conf_matrix_oa"][gb, p0.clamp(min=0), p1.clamp(min=0)]
+        gconf = torch.where(inside, g_oa, torch.zeros_like(g_oa))
+        flag = torch.cat(
+            [
+                torch.zeros_like(b, dtype=torch.bool),
+                torch.ones_like(gb, dtype=torch.bool),
+            ]
+        )
+        return (
+            torch.cat([b, gb]),
+            torch.cat([i, gi]),
+            torch.cat([j, gj]),
+            torch.cat([conf, gconf.to(conf.dtype)]),
+            flag,
+        )
+
+    @staticmethod
+    def _positions(index, valid, bsz, n):
+        """(B, N) long: position of each cell in the selection, -1 if not selected."""
+        pos = torch.full((bsz, n), -1, dtype=torch.long, device=index.device)
+        k = torch.arange(index.shape[1], device=index.device).expand(bsz, -1)
+        rows = torch.arange(bsz, device=index.device)[:, None].expand_as(index)
+        pos[rows[valid], index[valid]] = k[valid]
+        return pos

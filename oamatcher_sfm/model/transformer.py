@@ -1,0 +1,153 @@
+"""Transformer Encoder Layer (TEL) and its interleaved stacks (EITM, OATM, MRB).
+
+TEL(U, R) = FFN(U, LAL(U, R)) with the linear attention layer
+LAL: M = phi(Q) (phi(K)^T V), phi = elu + 1 (multi-head, LoFTR's normaliser),
+and the paper's FFN:
+U + MLP_{1/gamma}(GELU(Img2Seq(DW(Seq2Img(MLP_{gamma/2}([U || M])))))).
+
+Two LayerNorms are added as in LoFTR's encoder layer (on the merged message M
+and on the FFN branch before the residual); the paper's equation omits
+normalisation, and without it a stack of 8 layers starts with exploding
+activations.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def _phi(x: torch.Tensor) -> torch.Tensor:
+    return F.elu(x) + 1.0
+
+
+def linear_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    q_mask: torch.Tensor | None = None,
+    kv_mask: torch.Tensor | None = None,
+    eps: float = 1e-6,
+) -> torch.Tensor:
+    """Multi-head linear attention, computed in float32.
+
+    ``q`` (B, L, H, D), ``k`` and ``v`` (B, S, H, D); masks (B, L) / (B, S) bool
+    (True = valid). Padded keys contribute nothing, padded queries give zeros.
+    Returns (B, L, H, D) in float32.
+    """
+    q, k, v = _phi(q.float()), _phi(k.float()), v.float()
+    if q_mask is not None:
+        q = q * q_mask[:, :, None, None]
+    if kv_mask is not None:
+        k = k * kv_mask[:, :, None, None]
+        v = v * kv_mask[:, :, None, None]
+    length = v.shape[1]
+    kv = torch.einsum("bshd,bshv->bhdv", k, v / length)  # / S keeps fp16/bf16 finite
+    z = 1.0 / (torch.einsum("blhd,bhd->blh", q, k.sum(dim=1)) + eps)
+    return torch.einsum("blhd,bhdv,blh->blhv", q, kv, z) * length
+
+
+class TransformerEncoderLayer(nn.Module):
+    """TEL(U, R) = FFN(U, LAL(U, R)); ``depthwise_conv=False`` drops the DW conv.
+
+    The DW conv needs the tokens on a grid: pass ``hw`` = (h, w) with h*w = L.
+    """
+
+    def __init__(
+        self, dim: int, nhead: int, gamma: int = 4, depthwise_conv: bool = True
+    ):
+        super().__init__()
+        if dim % nhead:
+            raise ValueError(f"dim {dim} is not divisible by nhead {nhead}")
+        if (2 * dim * gamma) % 2:
+            raise ValueError(f"gamma {gamma} does not give an integer FFN width")
+        self.nhead = nhead
+        self.q_proj = nn.Linear(dim, dim, bias=False)
+        self.k_proj = nn.Linear(dim, dim, bias=False)
+        self.v_proj = nn.Linear(dim, dim, bias=False)
+        self.merge = nn.Linear(dim, dim, bias=False)
+        hidden = dim * gamma  # [U||M] has 2*dim channels, expanded by gamma/2
+        self.mlp_expand = nn.Linear(2 * dim, hidden, bias=False)  # MLP_{gamma/2}
+        self.dwconv = (
+            nn.Conv2d(hidden, hidden, 3, padding=1, groups=hidden, bias=False)
+            if depthwise_conv
+            else None
+        )
+        self.mlp_reduce = nn.Linear(hidden, dim, bias=False)  # MLP_{1/gamma}
+        self.norm1 = nn.LayerNorm(dim)
+        self.norm2 = nn.LayerNorm(dim)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        source: torch.Tensor,
+        x_mask: torch.Tensor | None = None,
+        source_mask: torch.Tensor | None = None,
+        hw: tuple[int, int] | None = None,
+    ) -> torch.Tensor:
+        """``x`` (B, L, C) = U, ``source`` (B, S, C) = R; masks (B, L), (B, S) bool.
+
+        Returns the updated U, (B, L, C).
+        """
+        b, length, c = x.shape
+        h = self.nhead
+        q = self.q_proj(x).view(b, length, h, c // h)
+        k = self.k_proj(source).view(b, source.shape[1], h, c // h)
+        v = self.v_proj(source).view(b, source.shape[1], h, c // h)
+        msg = linear_attention(q, k, v, x_mask, source_mask).to(x.dtype)
+        msg = self.norm1(self.merge(msg.reshape(b, length, c)))
+        y = self.mlp_expand(torch.cat([x, msg], dim=-1))
+        if self.dwconv is not None:
+            if hw is None or hw[0] * hw[1] != length:
+                raise ValueError(f"depth-wise conv needs hw with h*w = {length}")
+            if x_mask is not None:
+                y = y * x_mask[..., None].to(y.dtype)  # padded cells stay zero
+            y = y.transpose(1, 2).reshape(b, -1, hw[0], hw[1])  # Seq2Img
+            y = self.dwconv(y).flatten(2).transpose(1, 2)  # DW, Img2Seq
+        y = self.mlp_reduce(F.gelu(y))
+        return x + self.norm2(y)
+
+
+class InterleavedTransformer(nn.Module):
+    """``rounds`` of self then cross TEL, weights shared between the two images.
+
+    Used as EITM (grid tokens, DW conv), OATM (selected tokens, no DW conv) and
+    inside the MRB windows. Update order of the paper's EITM equation: A self,
+    B self, A cross (reads B), B cross (reads the already-updated A).
+    """
+
+    def __init__(
+        self, dim: int, nhead: int, rounds: int, gamma: int, depthwise_conv: bool
+    ):
+        super().__init__()
+        self.self_layers = nn.ModuleList(
+            TransformerEncoderLayer(dim, nhead, gamma, depthwise_conv)
+            for _ in range(rounds)
+        )
+        self.cross_layers = nn.ModuleList(
+            TransformerEncoderLayer(dim, nhead, gamma, depthwise_conv)
+            for _ in range(rounds)
+        )
+
+    def forward(
+        self,
+        f0: torch.Tensor,
+        f1: torch.Tensor,
+        mask0: torch.Tensor | None = None,
+        mask1: torch.Tensor | None = None,
+        hw0: tuple[int, int] | None = None,
+        hw1: tuple[int, int] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``f0`` (B, L0, C), ``f1`` (B, L1, C), masks (B, L0), (B, L1) bool.
+
+        Returns the enhanced ``(f0, f1)`` with the same shapes.
+        """
+        for self_layer, cross_layer in zip(
+            self.self_layers, self.cross_layers, strict=True
+        ):
+            f0 = self_layer(f0, f0, mask0, mask0, hw0)
+            f1 = self_layer(f1, f1, mask1, mask1, hw1)
+            f0 = cross_layer(f0, f1, mask0, mask1, hw0)
+            f1 = cross_layer(f1, f0, mask1, mask0, hw1)
+        return f0, f1

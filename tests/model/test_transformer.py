@@ -1,0 +1,63 @@
+"""TEL and the interleaved stacks: shapes, masking, update order, DW switch."""
+
+from __future__ import annotations
+
+import torch
+
+from oamatcher_sfm.model.transformer import (
+    InterleavedTransformer,
+    TransformerEncoderLayer,
+    linear_attention,
+)
+
+
+def test_linear_attention_matches_explicit_formula():
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(1, n, 1, 4, generator=g) for n in (3, 5, 5))
+    out = linear_attention(q, k, v)
+    phi_q = torch.nn.functional.elu(q[0, :, 0]) + 1
+    phi_k = torch.nn.functional.elu(k[0, :, 0]) + 1
+    num = phi_q @ (phi_k.T @ v[0, :, 0])
+    den = phi_q @ phi_k.sum(0)
+    torch.testing.assert_close(out[0, :, 0], num / den[:, None], rtol=1e-4, atol=1e-5)
+
+
+def test_tel_shapes_and_padded_keys_are_ignored():
+    torch.manual_seed(0)
+    tel = TransformerEncoderLayer(16, 4, gamma=4, depthwise_conv=False)
+    x = torch.randn(2, 6, 16)
+    src = torch.randn(2, 5, 16)
+    assert tel(x, src).shape == (2, 6, 16)
+    mask = torch.tensor([[True] * 3 + [False] * 2] * 2)
+    padded = tel(x, src, source_mask=mask)
+    trimmed = tel(x, src[:, :3])
+    torch.testing.assert_close(padded, trimmed, rtol=1e-5, atol=1e-5)
+
+
+def test_dw_switch_and_grid_requirement():
+    with_dw = TransformerEncoderLayer(8, 2, depthwise_conv=True)
+    without = TransformerEncoderLayer(8, 2, depthwise_conv=False)
+    n = sum(p.numel() for p in with_dw.parameters())
+    assert n - sum(p.numel() for p in without.parameters()) == 32 * 9
+    x = torch.randn(1, 6, 8)
+    assert with_dw(x, x, hw=(2, 3)).shape == (1, 6, 8)
+    try:
+        with_dw(x, x)
+    except ValueError:
+        pass
+    else:
+        raise AssertionError("a DW conv without a grid must fail")
+
+
+def test_update_order_b_reads_updated_a():
+    torch.manual_seed(0)
+    net = InterleavedTransformer(8, 2, rounds=1, gamma=4, depthwise_conv=False)
+    a, b = torch.randn(1, 4, 8), torch.randn(1, 5, 8)
+    out_a, out_b = net(a, b)
+    sa, sb = net.self_layers[0](a, a), net.self_layers[0](b, b)
+    ca = net.cross_layers[0](sa, sb)
+    cb = net.cross_layers[0](sb, ca)
+    torch.testing.assert_close(out_a, ca)
+    torch.testing.assert_close(out_b, cb)
+    stale = net.cross_layers[0](sb, sa)
+    assert not torch.allclose(out_b, stale)
