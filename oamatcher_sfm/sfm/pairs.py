@@ -6,10 +6,16 @@ A pair is a tuple `(name0, name1)` of image names relative to the image root, wi
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+import pycolmap
+
 from ..errors import DataError
+from .retrieval import RetrievalConfig, rank_images
 
 Pair = tuple[str, str]
 
@@ -63,3 +69,178 @@ def read_pairs(path: Path) -> list[Pair]:
             )
         pairs.append((parts[0], parts[1]))
     return pairs
+
+
+# ---- pairs from retrieval, a model or known poses (issue 7) --------------------------
+
+
+def dedupe_pairs(pairs: Iterable[Pair]) -> list[Pair]:
+    """Drop self-pairs and repeats of an unordered pair; first occurrence wins."""
+    seen: set[frozenset[str]] = set()
+    out = []
+    for a, b in pairs:
+        key = frozenset((a, b))
+        if a != b and key not in seen:
+            seen.add(key)
+            out.append((a, b))
+    return out
+
+
+def pairs_from_ranking(ranking: Mapping[str, Sequence[str]], k: int) -> list[Pair]:
+    """Each query with its top-`k` retrieved images, `(query, db)`, deduplicated."""
+    if k < 1:
+        raise ValueError(f"retrieval pairs need at least 1 image per query, got {k}")
+    return dedupe_pairs((q, d) for q, ranked in ranking.items() for d in ranked[:k])
+
+
+def pairs_loop_closures(
+    names: Sequence[str], ranking: Mapping[str, Sequence[str]], k: int, window: int
+) -> list[Pair]:
+    """Loop closures for a sequence: each image's top-`k` retrieved images that lie
+    more than `window` frames away (the sequential pairs cover the nearer ones)."""
+    index = {n: i for i, n in enumerate(names)}
+    out = []
+    for q in names:
+        far = [d for d in ranking.get(q, ()) if abs(index[d] - index[q]) > window]
+        out.extend((q, d) for d in far[:k])
+    return dedupe_pairs(out)
+
+
+def pairs_covisibility(
+    reconstruction: pycolmap.Reconstruction, k: int, min_shared: int = 1
+) -> list[Pair]:
+    """Each registered image with the `k` images sharing the most 3D points with it.
+
+    Ties are broken by name so the file is deterministic; pairs with fewer than
+    `min_shared` common points are left out.
+    """
+    rec = reconstruction
+    shared: dict[int, Counter] = {i: Counter() for i in rec.reg_image_ids()}
+    for point in rec.points3D.values():
+        ids = sorted({el.image_id for el in point.track.elements})
+        for a in ids:
+            shared[a].update(b for b in ids if b != a)
+    names = {i: rec.images[i].name for i in shared}
+    out = []
+    for i in sorted(shared, key=names.get):
+        best = sorted(shared[i].items(), key=lambda t: (-t[1], names[t[0]]))
+        out.extend((names[i], names[j]) for j, n in best[:k] if n >= min_shared)
+    return dedupe_pairs(out)
+
+
+def pairs_spatial(
+    centres: Mapping[str, np.ndarray],
+    k: int,
+    max_distance: float | None = None,
+    directions: Mapping[str, np.ndarray] | None = None,
+    max_angle: float | None = None,
+) -> list[Pair]:
+    """Each image with its `k` nearest images by camera centre (known poses).
+
+    `max_distance` (in the poses' unit) and, with viewing `directions`,
+    `max_angle` (degrees between optical axes) drop neighbours that are near
+    but cannot see the same thing.
+    """
+    names = sorted(centres)
+    if not names:
+        return []
+    pos = np.stack([np.asarray(centres[n], np.float64) for n in names])
+    dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    if max_distance is not None:
+        dist[dist > max_distance] = np.inf
+    if directions is not None and max_angle is not None:
+        d = np.stack([np.asarray(directions[n], np.float64) for n in names])
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        cos = np.clip(d @ d.T, -1.0, 1.0)
+        dist[np.degrees(np.arccos(cos)) > max_angle] = np.inf
+    out = []
+    for i, name in enumerate(names):
+        order = np.argsort(dist[i], kind="stable")[:k]
+        out.extend((name, names[j]) for j in order if np.isfinite(dist[i, j]))
+    return dedupe_pairs(out)
+
+
+def poses_of_model(
+    reconstruction: pycolmap.Reconstruction,
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Camera centres and viewing directions (world frame) of the registered images."""
+    rec = reconstruction
+    centres, dirs = {}, {}
+    for i in rec.reg_image_ids():
+        image = rec.images[i]
+        centres[image.name] = np.asarray(image.projection_center())
+        dirs[image.name] = np.asarray(image.viewing_direction())
+    return centres, dirs
+
+
+@dataclass(frozen=True)
+class PairsConfig:
+    """Which pairs to match. `num_pairs` is k for retrieval / covisibility / spatial."""
+
+    method: str = "exhaustive"  # one of PAIR_METHODS
+    num_pairs: int = 10
+    window: int = 5  # sequential
+    loop_closures: int = 0  # sequential: retrieved pairs beyond the window, per image
+    max_distance: float | None = None  # spatial
+    max_angle: float | None = None  # spatial, degrees between optical axes
+    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+
+
+PAIR_METHODS = ("exhaustive", "sequential", "retrieval", "covisibility", "spatial")
+
+
+def make_pairs(
+    conf: PairsConfig,
+    names: Sequence[str],
+    root: Path | None = None,
+    model: pycolmap.Reconstruction | None = None,
+    centres: Mapping[str, np.ndarray] | None = None,
+    matcher: object | None = None,
+    progress: bool = False,
+) -> list[Pair]:
+    """The pairs of `names` by `conf.method`: the one entry point the CLI uses.
+
+    `root` (image folder) is needed for retrieval and loop closures, `model` for
+    covisibility, `model` or `centres` for spatial.
+
+    Raises:
+        DataError: a method without what it needs, or an unknown method.
+    """
+    if conf.method not in PAIR_METHODS:
+        raise DataError(f"unknown pairs method {conf.method!r}; use {PAIR_METHODS}")
+    names = list(names)
+    if conf.method == "exhaustive":
+        return pairs_exhaustive(names)
+    if conf.method in ("retrieval", "sequential") and (
+        conf.method == "retrieval" or conf.loop_closures > 0
+    ):
+        if root is None:
+            raise DataError("retrieval pairs need the image folder (--images)")
+        ranking = rank_images(
+            root, names, conf=conf.retrieval, matcher=matcher, progress=progress
+        )
+        if conf.method == "retrieval":
+            return pairs_from_ranking(ranking, conf.num_pairs)
+        loops = pairs_loop_closures(names, ranking, conf.loop_closures, conf.window)
+        return dedupe_pairs(pairs_sequential(names, conf.window) + loops)
+    if conf.method == "sequential":
+        return pairs_sequential(names, conf.window)
+    if conf.method == "covisibility":
+        if model is None:
+            raise DataError("covisibility pairs need an existing model (--model DIR)")
+        return _keep(pairs_covisibility(model, conf.num_pairs), names)
+    directions = None
+    if centres is None:
+        if model is None:
+            raise DataError("spatial pairs need known poses (--model DIR or --poses)")
+        centres, directions = poses_of_model(model)
+    centres = {n: c for n, c in centres.items() if n in set(names)}
+    return pairs_spatial(
+        centres, conf.num_pairs, conf.max_distance, directions, conf.max_angle
+    )
+
+
+def _keep(pairs: list[Pair], names: Sequence[str]) -> list[Pair]:
+    keep = set(names)
+    return [(a, b) for a, b in pairs if a in keep and b in keep]

@@ -234,7 +234,9 @@ def rank_vocab_tree(
         words = _build_vocab_tree(db_desc, conf, tmp / "tree.bin")
         db = pycolmap.Database.open(str(tmp / "retrieval.db"))
         try:
-            camera = pycolmap.Camera.create(0, pycolmap.CameraModelId.PINHOLE, 1, 1, 1)
+            camera = pycolmap.Camera.create_from_model_id(
+                0, pycolmap.CameraModelId.PINHOLE, 1.0, 1, 1
+            )
             cam_id = db.write_camera(camera)
             ids: dict[int, tuple[str, str]] = {}
             for key, (kps, desc) in feats.items():

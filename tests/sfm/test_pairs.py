@@ -1,0 +1,127 @@
+"""Pair selection on constructed collections whose answers can be checked by hand."""
+
+import numpy as np
+import pycolmap
+import pytest
+
+from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.sfm.pairs import (
+    PairsConfig,
+    dedupe_pairs,
+    make_pairs,
+    pairs_covisibility,
+    pairs_from_ranking,
+    pairs_loop_closures,
+    pairs_spatial,
+    poses_of_model,
+    read_pairs,
+    write_pairs,
+)
+
+NAMES = [f"f{i}.jpg" for i in range(6)]
+
+
+def test_dedupe_drops_self_and_reversed_pairs():
+    pairs = [("a", "b"), ("b", "a"), ("a", "a"), ("c", "a"), ("a", "c")]
+    assert dedupe_pairs(pairs) == [("a", "b"), ("c", "a")]
+
+
+def test_retrieval_top_k_pairs():
+    ranking = {"a": ["b", "c", "d"], "b": ["a", "d", "c"], "c": ["d", "a", "b"]}
+    assert pairs_from_ranking(ranking, 1) == [("a", "b"), ("c", "d")]
+    assert pairs_from_ranking(ranking, 2) == [
+        ("a", "b"),
+        ("a", "c"),
+        ("b", "d"),
+        ("c", "d"),
+    ]
+    with pytest.raises(ValueError):
+        pairs_from_ranking(ranking, 0)
+
+
+def test_loop_closures_only_beyond_the_window():
+    # f0 looks like f5 (the sequence comes back to its start), f1 like f4.
+    ranking = {
+        "f0.jpg": ["f1.jpg", "f5.jpg", "f2.jpg"],
+        "f1.jpg": ["f0.jpg", "f4.jpg"],
+        "f5.jpg": ["f4.jpg", "f0.jpg"],
+    }
+    loops = pairs_loop_closures(NAMES, ranking, k=1, window=2)
+    assert loops == [("f0.jpg", "f5.jpg"), ("f1.jpg", "f4.jpg")]
+
+
+def test_sequential_with_loop_closures_through_make_pairs(monkeypatch, tmp_path):
+    ranking = {n: [] for n in NAMES}
+    ranking["f0.jpg"] = ["f1.jpg", "f5.jpg"]
+    monkeypatch.setattr("oamatcher_sfm.sfm.pairs.rank_images", lambda *a, **k: ranking)
+    conf = PairsConfig(method="sequential", window=1, loop_closures=1)
+    pairs = make_pairs(conf, NAMES, root=tmp_path)
+    expect = [(NAMES[i], NAMES[i + 1]) for i in range(5)] + [("f0.jpg", "f5.jpg")]
+    assert pairs == expect
+    path = write_pairs(tmp_path / "pairs.txt", pairs)
+    assert path.read_text().splitlines()[-1] == "f0.jpg f5.jpg"
+    assert read_pairs(path) == expect
+
+
+def _model() -> pycolmap.Reconstruction:
+    """Images a, b, c on the x axis looking down +z; a-b share 2 points, b-c 1."""
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera.create_from_model_id(
+        1, pycolmap.CameraModelId.PINHOLE, 100.0, 200, 100
+    )
+    rec.add_camera_with_trivial_rig(cam)
+    for i, name in enumerate(["a.jpg", "b.jpg", "c.jpg"], 1):
+        image = pycolmap.Image(
+            name=name, keypoints=np.zeros((4, 2)), camera_id=1, image_id=i
+        )
+        pose = pycolmap.Rigid3d(np.hstack([np.eye(3), [[-float(i)], [0], [0]]]))
+        rec.add_image_with_trivial_frame(image, pose)
+    for elements in ([(1, 0), (2, 0)], [(1, 1), (2, 1)], [(2, 2), (3, 0)]):
+        track = pycolmap.Track()
+        for image_id, idx in elements:
+            track.add_element(image_id, idx)
+        rec.add_point3D(np.array([0.0, 0.0, 5.0]), track)
+    return rec
+
+
+def test_covisibility_top_k_by_shared_points():
+    rec = _model()
+    assert pairs_covisibility(rec, 1) == [("a.jpg", "b.jpg"), ("c.jpg", "b.jpg")]
+    assert pairs_covisibility(rec, 2) == [("a.jpg", "b.jpg"), ("b.jpg", "c.jpg")]
+    assert pairs_covisibility(rec, 2, min_shared=2) == [("a.jpg", "b.jpg")]
+    conf = PairsConfig(method="covisibility", num_pairs=2)
+    assert make_pairs(conf, ["a.jpg", "b.jpg"], model=rec) == [("a.jpg", "b.jpg")]
+    with pytest.raises(DataError, match="model"):
+        make_pairs(conf, ["a.jpg"])
+
+
+def test_spatial_nearest_centres_with_distance_and_angle():
+    centres = {"a": [0, 0, 0], "b": [1, 0, 0], "c": [2.5, 0, 0], "d": [10, 0, 0]}
+    centres = {k: np.array(v, float) for k, v in centres.items()}
+    assert pairs_spatial(centres, 1) == [("a", "b"), ("c", "b"), ("d", "c")]
+    assert pairs_spatial(centres, 1, max_distance=5) == [("a", "b"), ("c", "b")]
+    dirs = {k: np.array([0, 0, 1.0]) for k in centres}
+    dirs["b"] = np.array([1.0, 0, 0])  # b looks sideways: 90 deg from the others
+    assert pairs_spatial(centres, 1, directions=dirs, max_angle=45) == [
+        ("a", "c"),
+        ("d", "c"),
+    ]
+
+
+def test_spatial_from_model_poses():
+    rec = _model()
+    centres, dirs = poses_of_model(rec)
+    np.testing.assert_allclose(centres["b.jpg"], [2.0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(dirs["c.jpg"], [0, 0, 1.0], atol=1e-12)
+    conf = PairsConfig(method="spatial", num_pairs=1)
+    names = ["a.jpg", "b.jpg", "c.jpg"]
+    # b is 1 from both: the stable sort keeps the first name.
+    assert make_pairs(conf, names, model=rec) == [
+        ("a.jpg", "b.jpg"),
+        ("c.jpg", "b.jpg"),
+    ]
+
+
+def test_make_pairs_rejects_unknown_method():
+    with pytest.raises(DataError, match="unknown pairs method"):
+        make_pairs(PairsConfig(method="random"), NAMES)
