@@ -1,0 +1,178 @@
+"""Checkpoints that carry their architecture and load without running pickled code.
+
+File layout (``torch.save`` of a plain dict, read with ``weights_only=True``):
+
+- ``format``: ``"oamatcher"``; ``version``: :data:`FORMAT_VERSION`.
+- ``config``: ``OAMatcherConfig.to_dict()``.
+- ``state_dict``: name -> tensor (float32, or float16 with ``half=True``).
+- ``sha256``: hex digest over the sorted (name, dtype, shape, bytes) of the
+  tensors, so a file edited after saving is refused.
+- ``extra``: user data (numbers, strings, tensors, lists, dicts), e.g. the
+  training step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..errors import CheckpointError
+from .config import OAMatcherConfig
+from .oamatcher import OAMatcher
+
+FORMAT = "oamatcher"
+FORMAT_VERSION = 1
+
+
+def tensor_digest(state_dict: dict[str, torch.Tensor]) -> str:
+    """sha256 hex digest over the names, dtypes, shapes and bytes of the tensors."""
+    h = hashlib.sha256()
+    for name in sorted(state_dict):
+        t = state_dict[name].detach().cpu().contiguous().reshape(-1)
+        h.update(f"{name}|{t.dtype}|{tuple(state_dict[name].shape)}|".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def save_checkpoint(
+    path: str | Path,
+    model: OAMatcher,
+    extra: dict[str, Any] | None = None,
+    half: bool = False,
+) -> Path:
+    """Write ``model`` with its config to ``path`` (atomically); returns the path.
+
+    ``half`` stores the floating tensors in float16 (half the size); loading
+    casts them back to float32.
+    """
+    path = Path(path)
+    state = {}
+    for name, t in model.state_dict().items():
+        t = t.detach().cpu().clone()
+        if half and t.is_floating_point():
+            t = t.half()
+        state[name] = t
+    payload = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "config": model.conf.to_dict(),
+        "state_dict": state,
+        "sha256": tensor_digest(state),
+        "extra": dict(extra or {}),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def _first_difference(a: dict, b: dict, prefix: str = "") -> str | None:
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            found = _first_difference(va, vb, f"{prefix}{key}.")
+            if found:
+                return found
+        elif (list(va) if isinstance(va, tuple | list) else va) != (
+            list(vb) if isinstance(vb, tuple | list) else vb
+        ):
+            return f"{prefix}{key} ({va!r} in the file, {vb!r} expected)"
+    return None
+
+
+def _read(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise CheckpointError(
+            f"checkpoint {path} does not exist; pass the path of a .pt file saved "
+            "by save_checkpoint (or weights='random' for an untrained model)"
+        )
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # zip/pickle errors differ by torch version
+        raise CheckpointError(
+            f"checkpoint {path} is truncated, corrupt or not a torch file "
+            f"({type(exc).__name__}); copy it again or re-save it"
+        ) from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(
+            f"checkpoint {path} is not an OAMatcher checkpoint (no format tag); "
+            "save it with oamatcher_sfm.model.checkpoint.save_checkpoint"
+        )
+    if payload.get("version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"checkpoint {path} has format version {payload.get('version')}, this "
+            f"code reads version {FORMAT_VERSION}; use the matching oamatcher-sfm"
+        )
+    return payload
+
+
+def load_checkpoint(
+    path: str | Path,
+    map_location: str | torch.device = "cpu",
+    expected: OAMatcherConfig | None = None,
+) -> tuple[OAMatcher, dict[str, Any]]:
+    """Build the model stored in ``path`` and load its weights.
+
+    ``expected``: when given, the stored config must equal it. Returns the
+    model (eval mode, float32, on ``map_location``) and ``meta`` with
+    ``config`` (:class:`OAMatcherConfig`), ``version``, ``sha256``, ``extra``.
+    Raises :class:`CheckpointError` naming the file and the offending key.
+    """
+    path = Path(path)
+    payload = _read(path)
+    state = payload.get("state_dict")
+    if not isinstance(state, dict) or tensor_digest(state) != payload.get("sha256"):
+        raise CheckpointError(
+            f"checkpoint {path} fails its sha256 check (the tensors were changed "
+            "after saving); use an untouched copy"
+        )
+    try:
+        conf = OAMatcherConfig.from_dict(payload["config"])
+    except (KeyError, TypeError) as exc:
+        raise CheckpointError(
+            f"checkpoint {path} has a config this code does not know: {exc}; "
+            "use the oamatcher-sfm version that wrote it"
+        ) from exc
+    if expected is not None:
+        diff = _first_difference(payload["config"], dataclasses.asdict(expected))
+        if diff:
+            raise CheckpointError(
+                f"checkpoint {path} was trained with a different config at {diff}; "
+                "pick the matching preset or drop the expected config"
+            )
+    model = OAMatcher(conf)
+    own = model.state_dict()
+    for key in sorted(set(own) | set(state)):
+        if key not in state:
+            problem = "is missing from the file"
+        elif key not in own:
+            problem = "is in the file but not in the model"
+        elif tuple(state[key].shape) != tuple(own[key].shape):
+            problem = (
+                f"has shape {tuple(state[key].shape)} in the file, "
+                f"{tuple(own[key].shape)} in the model"
+            )
+        else:
+            continue
+        raise CheckpointError(
+            f"checkpoint {path} does not fit its config: weight '{key}' {problem}; "
+            "the file was written by a different architecture, re-save it"
+        )
+    cast = {
+        k: v.to(own[k].dtype) if v.is_floating_point() else v for k, v in state.items()
+    }
+    model.load_state_dict(cast, strict=True)
+    model.to(map_location).eval()
+    meta = {
+        "config": conf,
+        "version": payload["version"],
+        "sha256": payload["sha256"],
+        "extra": payload.get("extra", {}),
+    }
+    return model, meta
