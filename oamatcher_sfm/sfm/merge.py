@@ -18,7 +18,7 @@ Method (hloc's cell quantisation with score voting is the floor):
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,8 +28,9 @@ RawPair = tuple[str, str, np.ndarray, np.ndarray, np.ndarray]
 
 @dataclass(frozen=True)
 class MergeConfig:
-    """cell_size: merge radius in stored-image pixels; min_score: raw matches below
-    it are dropped before merging."""
+    """cell_size: merge radius in pixels of the matching resolution (multiplied by
+    each image's stored/matching scale); min_score: raw matches below it are
+    dropped before merging."""
 
     cell_size: float = 2.0
     min_score: float = 0.0
@@ -115,12 +116,18 @@ def _one_to_one(i: np.ndarray, j: np.ndarray, s: np.ndarray):
     return i[first], j[first], s[first]
 
 
-def merge_matches(raw: Iterable[RawPair], conf: MergeConfig = MergeConfig()) -> Merged:
+def merge_matches(
+    raw: Iterable[RawPair],
+    conf: MergeConfig = MergeConfig(),
+    scales: Mapping[str, float] | None = None,
+) -> Merged:
     """Merge raw per-pair dense matches into per-image keypoints and index matches.
 
     `raw` yields `(name0, name1, keypoints0 (M, 2), keypoints1 (M, 2), scores (M,))`
-    in the stored frame. The result depends only on the pairs and their order.
+    in the stored frame; `scales` gives stored pixels per matching pixel of each
+    image (default 1). The result depends only on the pairs and their order.
     """
+    scales = scales or {}
     obs_pts: dict[str, list[np.ndarray]] = {}
     obs_w: dict[str, list[np.ndarray]] = {}
     counts: dict[str, int] = {}
@@ -139,7 +146,8 @@ def merge_matches(raw: Iterable[RawPair], conf: MergeConfig = MergeConfig()) -> 
     labels = {}
     for name in obs_pts:
         pts, w = np.concatenate(obs_pts[name]), np.concatenate(obs_w[name])
-        centres, labels[name] = _cluster(pts, w, conf.cell_size)
+        cell = conf.cell_size * scales.get(name, 1.0)
+        centres, labels[name] = _cluster(pts, w, cell)
         out.keypoints[name] = centres
         out.scores[name] = np.bincount(labels[name], w, minlength=len(centres)).astype(
             np.float32

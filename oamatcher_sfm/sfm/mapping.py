@@ -1,0 +1,118 @@
+"""Geometric verification, mapping and the written models (through pycolmap).
+
+Shared by `reconstruct` (unknown poses) and `triangulate` (known poses). Models are
+written in COLMAP binary, largest first: `sparse/0` is the result, the others are
+kept beside it.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from ..errors import DataError
+
+logger = logging.getLogger(__name__)
+
+MAPPERS = ("incremental", "global")
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    """mapper: `incremental` (COLMAP) or `global` (GLOMAP in pycolmap);
+    min_model_size: smallest model kept; min_num_matches: verified matches for an
+    edge of the view graph; ransac_max_error: verification threshold in pixels;
+    num_threads: -1 = all cores; seed: fixed for repeatable runs."""
+
+    mapper: str = "incremental"
+    min_model_size: int = 3
+    min_num_matches: int = 15
+    ransac_max_error: float = 4.0
+    num_threads: int = -1
+    seed: int = 0
+
+
+def verify(database: Path, pairs_path: Path, conf: MapperConfig) -> int:
+    """Geometric verification of the database matches; returns verified pairs."""
+    options = pycolmap.TwoViewGeometryOptions()
+    options.ransac.max_error = conf.ransac_max_error
+    options.min_num_inliers = conf.min_num_matches
+    pycolmap.verify_matches(str(database), str(pairs_path), options)
+    with pycolmap.Database.open(str(database)) as db:
+        return int(db.num_verified_image_pairs())
+
+
+def run_mapper(
+    database: Path, image_root: Path, conf: MapperConfig, scratch: Path
+) -> list[pycolmap.Reconstruction]:
+    """Map the database; returns the models, most registered images first."""
+    if conf.mapper not in MAPPERS:
+        raise DataError(f"unknown mapper {conf.mapper!r}; use one of {MAPPERS}")
+    scratch.mkdir(parents=True, exist_ok=True)
+    if conf.mapper == "incremental":
+        options = pycolmap.IncrementalPipelineOptions()
+        options.min_model_size = conf.min_model_size
+        options.min_num_matches = conf.min_num_matches
+        options.num_threads = conf.num_threads
+        options.random_seed = conf.seed
+        models = pycolmap.incremental_mapping(
+            str(database), str(image_root), str(scratch), options
+        )
+    else:
+        options = pycolmap.GlobalPipelineOptions()
+        options.min_model_size = conf.min_model_size
+        options.min_num_matches = conf.min_num_matches
+        options.num_threads = conf.num_threads
+        options.random_seed = conf.seed
+        models = pycolmap.global_mapping(
+            str(database), str(image_root), str(scratch), options
+        )
+    shutil.rmtree(scratch, ignore_errors=True)
+    return sorted(
+        models.values(), key=lambda r: (-r.num_reg_images(), -r.num_points3D())
+    )
+
+
+def write_models(
+    models: list[pycolmap.Reconstruction], sparse: Path, ply: Path | None = None
+) -> list[Path]:
+    """Write models to `sparse/0`, `sparse/1`... (binary), model 0's points to `ply`."""
+    paths = []
+    for k, model in enumerate(models):
+        path = Path(sparse) / str(k)
+        path.mkdir(parents=True, exist_ok=True)
+        model.write_binary(str(path))
+        paths.append(path)
+    if models and ply is not None:
+        models[0].export_PLY(str(ply))
+    return paths
+
+
+def model_statistics(model: pycolmap.Reconstruction | None) -> dict:
+    """Registered images, points, track lengths and reprojection error of a model."""
+    if model is None:
+        model = pycolmap.Reconstruction()
+    lengths = np.array([p.track.length() for p in model.points3D.values()], int)
+    hist = dict(zip(*np.unique(lengths, return_counts=True), strict=True))
+    return {
+        "registered": int(model.num_reg_images()),
+        "points3D": int(model.num_points3D()),
+        "mean_track_length": float(lengths.mean()) if len(lengths) else 0.0,
+        "mean_reprojection_error": (
+            float(model.compute_mean_reprojection_error()) if len(lengths) else None
+        ),
+        "track_length_histogram": {int(k): int(v) for k, v in hist.items()},
+    }
+
+
+def unregistered(model: pycolmap.Reconstruction | None, names: list[str]) -> list[str]:
+    """The names not registered in `model` (all of them without a model)."""
+    if model is None:
+        return sorted(names)
+    done = {im.name for im in model.images.values() if im.has_pose}
+    return sorted(set(names) - done)

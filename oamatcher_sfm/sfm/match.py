@@ -1,0 +1,176 @@
+"""Dense matching of a pairs list into the raw cache, resumable and shardable.
+
+Each pair is matched on the upright images (`io.images.read_image`), its keypoints
+mapped into the stored frame (`ImageInfo.to_raw`) and written to `raw_matches.h5`
+at once, so an interrupted run loses at most one pair and a rerun skips the pairs
+already there. A matcher with `extract` / `match_features` has each image's
+backbone features computed once and kept in a small cache while the pairs that
+use it are matched (exhaustive and sequential pairs keep image0 fixed for a run).
+
+Large collections: `--shard i/n` matches the i-th of n contiguous blocks of the
+pairs into `raw_matches.shard-i-of-n.h5`; `merge_shards` copies all shards into
+`raw_matches.h5` in sorted pair order, the same whatever order they finished in.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from ..errors import DataError
+from ..io.images import read_image
+from . import h5
+from .images import ImageInfo
+from .pairs import Pair
+
+logger = logging.getLogger(__name__)
+
+RAW_NAME = "raw_matches.h5"
+
+
+class PairMatcher(Protocol):
+    """What matching needs: `Matcher` (and anything with its `match` signature)."""
+
+    def match(self, image0: Any, image1: Any) -> dict[str, np.ndarray]: ...
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """cache_size: images whose upright pixels / features are kept in memory;
+    min_score: raw matches below this confidence are not stored."""
+
+    cache_size: int = 6
+    min_score: float = 0.0
+
+
+@dataclass(frozen=True)
+class MatchStats:
+    """pairs: in the list (this shard); skipped: already cached; matched: now;
+    missing: naming an unusable image; matches: raw matches written now."""
+
+    pairs: int
+    skipped: int
+    matched: int
+    missing: int
+    matches: int
+
+
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    """`"i/n"` (0 <= i < n) -> (i, n); None stays None.
+
+    Raises:
+        DataError: not of the form i/n.
+    """
+    if text is None:
+        return None
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        i, n = -1, 0
+    if not 0 <= i < n:
+        raise DataError(f"--shard {text!r} must be i/n with 0 <= i < n, e.g. 0/4")
+    return i, n
+
+
+def shard_pairs(pairs: Sequence[Pair], shard: tuple[int, int] | None) -> list[Pair]:
+    """The i-th of n contiguous, near-equal blocks of `pairs` (all without shard)."""
+    if shard is None:
+        return list(pairs)
+    i, n = shard
+    bounds = np.linspace(0, len(pairs), n + 1).round().astype(int)
+    return list(pairs[bounds[i] : bounds[i + 1]])
+
+
+def raw_path(output: Path, shard: tuple[int, int] | None) -> Path:
+    """Where a run (or one shard of it) writes its raw matches."""
+    if shard is None:
+        return Path(output) / RAW_NAME
+    return Path(output) / f"raw_matches.shard-{shard[0]}-of-{shard[1]}.h5"
+
+
+def merge_shards(output: Path, num_shards: int) -> Path:
+    """Merge the n shard caches of `output` into `output/raw_matches.h5`.
+
+    Raises:
+        DataError: a shard file is missing.
+    """
+    shards = [raw_path(output, (i, num_shards)) for i in range(num_shards)]
+    missing = [s.name for s in shards if not s.exists()]
+    if missing:
+        raise DataError(
+            f"shards {', '.join(missing)} are missing in {output}; run "
+            "`oamatcher-sfm match --shard i/n` for each before merging"
+        )
+    return h5.merge_raw_shards(shards, Path(output) / RAW_NAME)
+
+
+class _LRU:
+    """The last few values of an expensive function of an image name."""
+
+    def __init__(self, fn: Callable[[str], Any], size: int):
+        self.fn, self.size, self.items = fn, size, OrderedDict()
+
+    def __call__(self, key: str) -> Any:
+        if key in self.items:
+            self.items.move_to_end(key)
+            return self.items[key]
+        value = self.items[key] = self.fn(key)
+        if len(self.items) > self.size:
+            self.items.popitem(last=False)
+        return value
+
+
+def matcher_signature(matcher: object) -> str:
+    """A string naming the matcher and its settings, stored in the cache."""
+    sig = getattr(matcher, "signature", None)
+    if callable(sig):
+        sig = sig()
+    return str(sig) if sig else type(matcher).__name__
+
+
+def match_pairs(
+    matcher: PairMatcher,
+    images: Mapping[str, ImageInfo],
+    pairs: Sequence[Pair],
+    path: Path,
+    conf: MatchConfig = MatchConfig(),
+    progress: bool = True,
+) -> MatchStats:
+    """Match every pair not yet in the raw cache at `path`; returns counts."""
+    from tqdm import tqdm
+
+    done = h5.raw_done(path)
+    todo, missing = [], 0
+    for a, b in pairs:
+        if a not in images or b not in images:
+            missing += 1
+            logger.info("skipping pair %s %s: an image is not usable", a, b)
+        elif h5.names_to_pair(a, b) not in done:
+            todo.append((a, b))
+    skipped = len(pairs) - missing - len(todo)
+    if skipped:
+        logger.info("%d of %d pairs already matched in %s", skipped, len(pairs), path)
+    upright = _LRU(lambda n: read_image(images[n].path), conf.cache_size)
+    reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
+    if reuse:
+        feats = _LRU(lambda n: matcher.extract(upright(n)), conf.cache_size)
+    total = 0
+    with h5.open_raw(path, matcher_signature(matcher)) as f:
+        for a, b in tqdm(todo, desc="matching pairs", disable=not progress):
+            if reuse:
+                out = matcher.match_features(feats(a), feats(b))
+            else:
+                out = matcher.match(upright(a), upright(b))
+            scores = np.asarray(out["confidence"], np.float32)
+            keep = scores >= conf.min_score
+            k0 = images[a].to_raw(np.asarray(out["keypoints0"], np.float64)[keep])
+            k1 = images[b].to_raw(np.asarray(out["keypoints1"], np.float64)[keep])
+            h5.write_raw(f, a, b, k0, k1, scores[keep])
+            total += int(keep.sum())
+    return MatchStats(len(pairs), skipped, len(todo), missing, total)

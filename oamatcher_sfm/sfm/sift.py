@@ -1,0 +1,59 @@
+"""The SIFT baseline in the same pipeline: pycolmap extraction and matching.
+
+The database is made by `io.colmap_db.create_database` (the same cameras and the
+same stored frame as for OAMatcher); pycolmap then extracts SIFT into it (COLMAP
+reads the stored pixels, so the keypoints are in that frame without mapping) and
+matches the pairs file. Verification is redone by `mapping.verify` as for
+OAMatcher, so both matchers see the same thresholds.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from ..io import colmap_db
+from ..io.colmap_db import CameraConfig
+from .images import ImageInfo
+from .merge import Merged
+
+
+def sift_database(
+    images: Path,
+    infos: list[ImageInfo],
+    pairs_path: Path,
+    database: Path,
+    camera: CameraConfig = CameraConfig(),
+    max_image_size: int | None = None,
+) -> Merged:
+    """SIFT keypoints and matches of `pairs_path` into a new `database`.
+
+    Returns them as a `Merged` (keypoints in the project convention) for the hloc
+    files and the track statistics.
+    """
+    ids = colmap_db.create_database(database, infos, camera)
+    extraction = pycolmap.FeatureExtractionOptions()
+    if max_image_size:
+        extraction.max_image_size = max_image_size
+    pycolmap.extract_features(
+        str(database), str(images), image_names=[i.name for i in infos],
+        extraction_options=extraction,
+    )  # fmt: skip
+    pairing = pycolmap.ImportedPairingOptions(match_list_path=str(pairs_path))
+    pycolmap.match_image_pairs(str(database), pairing_options=pairing)
+    merged = Merged()
+    with pycolmap.Database.open(str(database)) as db:
+        for name, image_id in ids.items():
+            kpts = db.read_keypoints(image_id)[:, :2].astype(np.float64)
+            merged.keypoints[name] = kpts
+            merged.scores[name] = np.ones(len(kpts), np.float32)
+        for a, b in (
+            line.split() for line in Path(pairs_path).read_text().splitlines()
+        ):
+            m = np.asarray(db.read_matches(ids[a], ids[b]), np.int64).reshape(-1, 2)
+            merged.matches[(a, b)] = (m, np.ones(len(m), np.float32))
+    for name, kpts in merged.keypoints.items():
+        merged.keypoints[name] = colmap_db.from_colmap(kpts)
+    return merged

@@ -1,0 +1,89 @@
+"""Merge -> database -> verification -> mapping on pycolmap's synthetic scene.
+
+The dense matcher is replaced by what one returns: exact points in image0 and
+noisy sub-pixel points in image1, plus outliers; the rest is the real pipeline.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from oamatcher_sfm.io.colmap_db import CameraConfig
+from oamatcher_sfm.io.geometry import from_colmap
+from oamatcher_sfm.sfm import mapping
+from oamatcher_sfm.sfm.images import ImageInfo
+from oamatcher_sfm.sfm.mapping import MapperConfig
+from oamatcher_sfm.sfm.merge import merge_matches, track_statistics
+from oamatcher_sfm.sfm.pairs import pairs_exhaustive, write_pairs
+from oamatcher_sfm.sfm.reconstruct import write_database
+
+
+def _synthetic(seed=2):
+    pycolmap.set_random_seed(seed)
+    opts = pycolmap.SyntheticDatasetOptions(
+        num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=7, num_points3D=300
+    )
+    opts.num_points2D_without_point3D = 0
+    return pycolmap.synthesize_dataset(opts)
+
+
+def _dense_raw(gt, names, noise=0.3, outliers=0.1, seed=0):
+    rng = np.random.default_rng(seed)
+    by_name = {im.name: im for im in gt.images.values()}
+    obs = {}
+    for name in names:
+        im = by_name[name]
+        obs[name] = {
+            p.point3D_id: from_colmap(np.asarray(p.xy))
+            for p in im.points2D
+            if p.has_point3D()
+        }
+    for a, b in pairs_exhaustive(names):
+        common = sorted(set(obs[a]) & set(obs[b]))
+        k0 = np.array([obs[a][p] for p in common])
+        k1 = np.array([obs[b][p] for p in common]) + rng.normal(
+            0, noise, (len(common), 2)
+        )
+        n_out = int(outliers * len(common))
+        k1[:n_out] = rng.uniform(0, 700, (n_out, 2))
+        yield a, b, k0, k1, rng.uniform(0.3, 1.0, len(common)).astype(np.float32)
+
+
+def _centre_error(model, gt):
+    sim = pycolmap.align_reconstructions_via_proj_centers(model, gt, 1.0)
+    assert sim is not None
+    model.transform(sim)
+    gt_c = {im.name: im.projection_center() for im in gt.images.values()}
+    err = [
+        np.linalg.norm(im.projection_center() - gt_c[im.name])
+        for im in model.images.values()
+        if im.has_pose
+    ]
+    scene = np.linalg.norm(np.ptp(np.array(list(gt_c.values())), axis=0))
+    return max(err) / scene
+
+
+@pytest.mark.parametrize("mapper", ["incremental", "global"])
+def test_synthetic_reconstruction(tmp_path, mapper):
+    gt = _synthetic()
+    names = sorted(im.name for im in gt.images.values())
+    cam = next(iter(gt.cameras.values()))
+    infos = [ImageInfo(n, Path(n), cam.width, cam.height) for n in names]
+    merged = merge_matches(_dense_raw(gt, names))
+    stats = track_statistics(merged)
+    assert stats["histogram"].get(7, 0) >= 250  # long tracks survive the merge
+    db = tmp_path / "database.db"
+    write_database(merged, infos, db, CameraConfig(mode="single"))
+    pairs = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
+    conf = MapperConfig(mapper=mapper, num_threads=1)
+    assert mapping.verify(db, pairs, conf) == 21
+    models = mapping.run_mapper(db, tmp_path, conf, tmp_path / "scratch")
+    paths = mapping.write_models(models, tmp_path / "sparse", tmp_path / "points.ply")
+    s = mapping.model_statistics(models[0])
+    assert s["registered"] == 7 and s["points3D"] >= 250
+    assert s["mean_track_length"] > 5.0 and s["mean_reprojection_error"] < 1.0
+    assert _centre_error(models[0], gt) < 0.01
+    assert pycolmap.Reconstruction(str(paths[0])).num_reg_images() == 7
+    assert (tmp_path / "points.ply").stat().st_size > 1000

@@ -1,0 +1,101 @@
+"""Retrieval on real photos: overlapping images first, other scenes last."""
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.sfm.retrieval import (
+    RetrievalConfig,
+    backbone_descriptor,
+    gist_descriptor,
+    rank_by_descriptors,
+    rank_images,
+    recall_at_k,
+)
+
+
+@pytest.fixture(scope="module")
+def mixed(shared_data, tmp_path_factory):
+    """Fountain's even frames, all of Herz-Jesus and Sacre-Coeur as the database;
+    fountain's odd frames (never indexed) as queries."""
+    root = tmp_path_factory.mktemp("mixed")
+    sources = {
+        "fountain": shared_data / "strecha/fountain-P11/images",
+        "herz": shared_data / "strecha/Herz-Jesus-P8/images",
+        "sacre": shared_data / "sfm/sacre_coeur/images",
+    }
+    db, queries = [], []
+    for scene, src in sources.items():
+        (root / scene).mkdir()
+        for i, path in enumerate(sorted(src.iterdir())):
+            os.symlink(path, root / scene / path.name)
+            name = f"{scene}/{path.name}"
+            (queries if scene == "fountain" and i % 2 else db).append(name)
+    return root, db, queries
+
+
+def _neighbours(query: str) -> set[str]:
+    i = int(query.split("/")[1][:4])
+    return {f"fountain/{i - 1:04d}.jpg", f"fountain/{i + 1:04d}.jpg"}
+
+
+def test_vocab_tree_ranks_sequence_neighbours_first(mixed):
+    root, db, queries = mixed
+    conf = RetrievalConfig(method="vocab_tree", resize_max=640, max_features=1024)
+    ranking = rank_images(root, db, queries, conf)
+    assert set(ranking) == set(queries)
+    for q in queries:
+        assert len(ranking[q]) == len(db) and q not in ranking[q]
+        # The two frames beside the query (GT angle < 20 deg) come first.
+        assert set(ranking[q][:2]) == _neighbours(q), (q, ranking[q][:3])
+        # No other scene before rank 4 (fountain has 6 database frames).
+        assert all(d.startswith("fountain/") for d in ranking[q][:4]), ranking[q]
+
+
+def test_gist_top1_is_a_neighbour(mixed):
+    root, db, queries = mixed
+    ranking = rank_images(root, db, queries, RetrievalConfig(method="gist"))
+    for q in queries:
+        assert ranking[q][0] in _neighbours(q), (q, ranking[q][:3])
+
+
+def test_rank_by_descriptors_centres_and_excludes_self():
+    # a = (10, 1, 0, 0), b = (10, 0, 1, 0), c = (10, .9, 0, 1); after centring on
+    # the mean, cos(a, b) = -0.59, cos(a, c) = -0.03, cos(b, c) = -0.79.
+    desc = np.array([[10, 1, 0, 0], [10, 0, 1, 0], [10, 0.9, 0, 1]], float)
+    names = ["a", "b", "c"]
+    ranking = rank_by_descriptors(desc, names, desc, names)
+    assert ranking == {"a": ["c", "b"], "b": ["a", "c"], "c": ["a", "b"]}
+
+
+def test_recall_at_k_hand_computed():
+    ranking = {"q1": ["a", "b", "c"], "q2": ["c", "a", "b"], "q3": ["a"]}
+    relevant = {"q1": {"b", "c"}, "q2": {"a"}, "q3": set()}
+    out = recall_at_k(ranking, relevant, ks=(1, 2))
+    assert out["num_queries"] == 2  # q3 has nothing relevant
+    assert out["recall@1"] == pytest.approx((0 + 0) / 2)
+    assert out["recall@2"] == pytest.approx((1 / 2 + 1 / 1) / 2)
+    # AP(q1) = (1/2 + 2/3) / 2, AP(q2) = 1/2
+    assert out["mAP"] == pytest.approx(((1 / 2 + 2 / 3) / 2 + 1 / 2) / 2)
+
+
+def test_global_descriptors_are_unit_vectors():
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (90, 130, 3), dtype=np.uint8)
+    g = gist_descriptor(image)
+    assert g.shape == (8 * 20 + 48,) and np.linalg.norm(g) == pytest.approx(1, 1e-5)
+    feats = {"feat_c": torch.randn(1, 16, 6, 8)}
+    b = backbone_descriptor(feats)
+    assert b.shape == (32,) and np.linalg.norm(b) == pytest.approx(1, 1e-5)
+    with pytest.raises(DataError, match="keys"):
+        backbone_descriptor({"other": torch.zeros(1, 2, 2, 2)})
+
+
+def test_unknown_method_and_empty_database(tmp_path):
+    with pytest.raises(DataError, match="unknown retrieval method"):
+        rank_images(tmp_path, ["a.jpg"], conf=RetrievalConfig(method="netvlad"))
+    with pytest.raises(DataError, match="no database images"):
+        rank_images(tmp_path, [])
