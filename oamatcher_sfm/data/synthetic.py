@@ -14,6 +14,7 @@ Conventions (DESIGN.md): K is OpenCV style (the centre of the top-left pixel is
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -45,11 +46,13 @@ class Quad:
 
 @dataclass(frozen=True, eq=False)
 class Scene:
-    """Quads plus the sky colours (RGB) at the horizon and at the zenith."""
+    """Quads, the sky colours (RGB) at the horizon and at the zenith, and the box
+    (x0, x1, y0, y1, z1) inside which cameras may be placed (None: anywhere)."""
 
     quads: tuple[Quad, ...]
     sky_horizon: tuple[float, float, float] = (200.0, 215.0, 230.0)
     sky_zenith: tuple[float, float, float] = (90.0, 130.0, 200.0)
+    interior: tuple[float, float, float, float, float] | None = None
 
 
 def make_quad(
@@ -321,7 +324,7 @@ def random_scene(seed: int, texels_per_m: float = 100.0) -> Scene:
         )
         o = np.array([foot[0], foot[1], 0.0]) + up - u / 2
         quads.append(plane(o, u, -up))
-    return Scene(tuple(quads))
+    return Scene(tuple(quads), interior=(-L, L, -L - F, L, H))
 
 
 def orbit_cameras(
@@ -348,3 +351,107 @@ def orbit_cameras(
         tgt = target + jitter * rng.normal(size=3)
         cams.append((K.copy(), look_at(center, tgt)))
     return cams
+
+
+class SyntheticPair(NamedTuple):
+    """Two views of one scene with exact depth (0 = sky) and poses (T_w2c)."""
+
+    image0: np.ndarray
+    image1: np.ndarray
+    depth0: np.ndarray
+    depth1: np.ndarray
+    K0: np.ndarray
+    K1: np.ndarray
+    T0: np.ndarray
+    T1: np.ndarray
+
+
+def covisibility(depth0, depth1, K0, K1, T0, T1, rel_tol: float = 0.01) -> float:
+    """Fraction of view 0's surface pixels seen in view 1: reprojected inside it,
+    in front of it, and at the depth view 1 has there (within `rel_tol`)."""
+    h0, w0 = depth0.shape
+    ys, xs = np.nonzero(depth0 > 0)
+    if xs.size == 0:
+        return 0.0
+    z = depth0[ys, xs].astype(np.float64)
+    pts = np.linalg.inv(K0) @ np.stack([xs * z, ys * z, z])
+    T = T1 @ np.linalg.inv(T0)
+    cam1 = T[:3, :3] @ pts + T[:3, 3:]
+    uv = (K1 @ cam1)[:2] / np.maximum(cam1[2], 1e-9)
+    x1, y1 = np.rint(uv).astype(int)
+    h1, w1 = depth1.shape
+    inside = (cam1[2] > NEAR) & (x1 >= 0) & (x1 < w1) & (y1 >= 0) & (y1 < h1)
+    d1 = depth1[y1[inside], x1[inside]]
+    ok = np.abs(d1 - cam1[2][inside]) < rel_tol * cam1[2][inside]
+    return float(ok.sum()) / xs.size
+
+
+def _covered(scene: Scene, center: np.ndarray) -> bool:
+    """Whether a quad lies straight above `center` (inside a box, under a panel)."""
+    for q in scene.quads:
+        A = np.stack([q.u, q.v, -np.array([0.0, 0.0, 1.0])], 1)
+        if abs(np.linalg.det(A)) < 1e-9:
+            continue  # vertical
+        a, b, s = np.linalg.solve(A, center - q.origin)
+        if s > 0 and 0 <= a <= 1 and 0 <= b <= 1:
+            return True
+    return False
+
+
+def _free(scene: Scene, center: np.ndarray, margin: float = 0.3) -> bool:
+    if scene.interior is not None:
+        x0, x1, y0, y1, z1 = scene.interior
+        lo, hi = np.array([x0, y0, 0]) + margin, np.array([x1, y1, z1]) - margin
+        if np.any(center < lo) or np.any(center > hi):
+            return False
+    return not _covered(scene, center)
+
+
+def _roll(T: np.ndarray, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    Rz = np.eye(4)
+    Rz[:2, :2] = [[c, -s], [s, c]]
+    return Rz @ T
+
+
+def random_pair(
+    seed: int,
+    scene: Scene | None = None,
+    size: tuple[int, int] = (640, 480),
+    min_overlap: float = 0.3,
+    max_angle_deg: float = 40.0,
+) -> SyntheticPair:
+    """A random training pair: `scene` (default `random_scene(seed)`, about 1 s to
+    build, so pass one scene for many seeds) seen by two cameras that look at the
+    same region from up to `max_angle_deg` apart in azimuth, with a scale change up
+    to 1.4, rolls up to 15 degrees and focal lengths 0.8-1.2 x the nominal. Retries
+    camera draws until at least `min_overlap` of view 0 is co-visible in view 1."""
+    rng = np.random.default_rng([seed, 1])
+    scene = scene if scene is not None else random_scene(seed)
+    for _ in range(100):
+        target = np.array([*(3.0 * rng.uniform(-1, 1, 2)), rng.uniform(0.2, 1.5)])
+        az0, dist0 = rng.uniform(0, 2 * np.pi), rng.uniform(2.5, 6.0)
+        az1 = az0 + np.radians(rng.uniform(-max_angle_deg, max_angle_deg))
+        dist1 = dist0 * np.exp(rng.uniform(-0.35, 0.35))
+        hgt = rng.uniform(0.8, 3.0, 2)
+        views = []
+        for az, dist, h in ((az0, dist0, hgt[0]), (az1, dist1, hgt[1])):
+            c = np.array([np.cos(az) * dist, np.sin(az) * dist, 0]) + target
+            c[2] = h
+            if not _free(scene, c):
+                break
+            tgt = target + rng.normal(0, 0.3, 3)
+            T = _roll(look_at(c, tgt), np.radians(rng.uniform(-15, 15)))
+            K = intrinsics(size, 62.0)
+            K[0, 0] = K[1, 1] = K[0, 0] * rng.uniform(0.8, 1.2)
+            views.append((K, T))
+        if len(views) < 2:
+            continue
+        (K0, T0), (K1, T1) = views
+        img0, d0 = render(scene, K0, T0, size)
+        if (d0 > 0).mean() < 0.5 or np.median(d0[d0 > 0]) < 1.0:
+            continue
+        img1, d1 = render(scene, K1, T1, size)
+        if covisibility(d0, d1, K0, K1, T0, T1) >= min_overlap:
+            return SyntheticPair(img0, img1, d0, d1, K0, K1, T0, T1)
+    raise RuntimeError(f"no co-visible camera pair found for seed {seed}")
