@@ -1,0 +1,1 @@
+"""Training datasets: self-supervised homography pairs and MegaDepth pairs."""

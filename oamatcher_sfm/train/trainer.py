@@ -1,0 +1,276 @@
+"""The training loop: one step, resumable checkpoints, validation, logs, DDP.
+
+``out_dir`` holds ``last.pt`` (everything needed to resume: model, optimiser,
+schedule, step, config), ``model.pt`` (the model alone, fp32, for release),
+``losses.jsonl`` (one line per ``log_every`` steps: averaged losses, lr, speed)
+and ``val.jsonl`` (one line per validation).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from ..errors import CheckpointError
+from .config import TrainConfig
+from .groundtruth import coarse_gt
+from .losses import total_loss
+from .mlws import label_weights
+from .optim import PrecisionModel, build_optimizer
+from .sampling import StepBatchSampler, collate, to_device
+
+LOG = logging.getLogger(__name__)
+FORMAT = "oamatcher-sfm-train/1"
+
+
+def deadline_from(until: str, max_minutes: float, now: float | None = None) -> float:
+    """Unix time at which to stop: the earlier of ``until`` ("HH:MM" UTC, today;
+    tomorrow if that time has passed) and now + ``max_minutes``; inf if neither."""
+    now = time.time() if now is None else now
+    out = math.inf
+    if max_minutes > 0:
+        out = now + 60.0 * max_minutes
+    if until:
+        hh, mm = (int(x) for x in until.split(":"))
+        t = datetime.fromtimestamp(now, timezone.utc).replace(
+            hour=hh, minute=mm, second=0, microsecond=0
+        )
+        if t.timestamp() <= now:
+            t += timedelta(days=1)
+        out = min(out, t.timestamp())
+    return out
+
+
+class Trainer:
+    """Trains ``model`` (the fp32 master) on ``dataset`` with ``cfg``.
+
+    ``validate`` (optional) is called as ``validate(compute_model, dtype)`` on rank 0
+    and returns a dict of floats. With ``world > 1`` the process group must be
+    initialised (see :mod:`oamatcher_sfm.train.distributed`).
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        cfg: TrainConfig,
+        out_dir: str | Path,
+        dataset: torch.utils.data.Dataset,
+        device: torch.device | str = "cpu",
+        validate: Callable[[nn.Module, torch.dtype], dict] | None = None,
+        rank: int = 0,
+        world: int = 1,
+    ):
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.out_dir = Path(out_dir)
+        self.dataset = dataset
+        self.validate_fn = validate
+        self.rank, self.world = rank, world
+        self.pm = PrecisionModel(model.to(self.device), cfg.trainer.precision)
+        self.pm.master.train()
+        self.pm.compute.train()
+        self.opt, self.sched = build_optimizer(self.pm.master, cfg.optim)
+        self.step = 0
+        self.runner: nn.Module = self.pm.compute
+        if world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.runner = nn.parallel.DistributedDataParallel(
+                self.pm.compute, device_ids=ids, find_unused_parameters=True
+            )
+
+    # ---- one step ------------------------------------------------------------------
+
+    def train_step(self, batch: dict) -> dict[str, float]:
+        """Forward, the four losses, backward, clip, AdamW and schedule step."""
+        cfg = self.cfg
+        batch = to_device(batch, self.device)
+        gt = coarse_gt(batch, cfg.loss.depth_rel_thr)
+        lw = label_weights(gt, cfg.loss.kappa)
+        dtype = self.pm.input_dtype()
+        data = {
+            "image0": batch["image0"].to(dtype),
+            "image1": batch["image1"].to(dtype),
+            "gt_b_ids": gt.b_ids,
+            "gt_i_ids": gt.i_ids,
+            "gt_j_ids": gt.j_ids,
+        }
+        for key in ("mask0", "mask1"):
+            if key in batch:
+                data[key] = batch[key]
+        with self.pm.autocast(self.device):
+            out = self.runner(data)
+        terms = total_loss(batch, out, gt, lw, cfg.loss)
+        self.opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        self.pm.grads_to_master()
+        norm = nn.utils.clip_grad_norm_(
+            self.pm.master.parameters(), cfg.optim.grad_clip
+        )
+        finite = bool(torch.isfinite(terms["loss"])) and bool(torch.isfinite(norm))
+        if finite:  # a non-finite step is skipped, not applied
+            self.opt.step()
+        self.sched.step()
+        self.pm.master_to_compute()
+        self.step += 1
+        logs = {k: float(v.detach()) for k, v in terms.items()}
+        logs.update(grad_norm=float(norm), lr=self.sched.get_last_lr()[0])
+        logs["skipped"] = float(not finite)
+        logs["matches"] = float(out["b_ids"].numel())
+        return logs
+
+    # ---- checkpoints ---------------------------------------------------------------
+
+    def state(self) -> dict:
+        """Everything needed to resume, as a picklable dict."""
+        return {
+            "format": FORMAT,
+            "step": self.step,
+            "model": model_payload(self.pm.master),
+            "optimizer": self.opt.state_dict(),
+            "scheduler": self.sched.state_dict(),
+            "train_config": self.cfg.to_dict(),
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def save(self, path: str | Path | None = None) -> Path:
+        """Write ``last.pt`` and ``model.pt`` atomically (rank 0 only)."""
+        path = Path(path) if path else self.out_dir / "last.pt"
+        if self.rank != 0:
+            return path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_save(self.state(), path)
+        _atomic_save(model_payload(self.pm.master), path.parent / "model.pt")
+        return path
+
+    def load(self, path: str | Path) -> None:
+        """Resume from a ``last.pt`` written by :meth:`save`."""
+        path = Path(path)
+        try:
+            st = torch.load(path, map_location=self.device, weights_only=False)
+        except (OSError, RuntimeError, EOFError) as err:
+            raise CheckpointError(
+                f"cannot read training checkpoint {path} ({err}); delete it to start "
+                "afresh."
+            ) from err
+        if not isinstance(st, dict) or st.get("format") != FORMAT:
+            raise CheckpointError(
+                f"{path} is not a training checkpoint of this trainer (format "
+                f"{st.get('format') if isinstance(st, dict) else None!r})."
+            )
+        load_model_payload(self.pm.master, st["model"], path)
+        self.opt.load_state_dict(st["optimizer"])
+        self.sched.load_state_dict(st["scheduler"])
+        self.step = int(st["step"])
+        torch.set_rng_state(st["torch_rng"])
+        self.pm.buffers_to_compute()
+
+    # ---- the loop ------------------------------------------------------------------
+
+    def fit(self, max_steps: int | None = None) -> int:
+        """Train until ``max_steps`` (default: config) or the deadline; returns the
+        final step. Saves a checkpoint every ``checkpoint_every_s`` and at the end."""
+        tc = self.cfg.trainer
+        max_steps = tc.max_steps if max_steps is None else max_steps
+        deadline = deadline_from(tc.until, tc.max_minutes)
+        loader = torch.utils.data.DataLoader(
+            self.dataset,
+            batch_sampler=StepBatchSampler(
+                self.step, tc.batch_size, self.rank, self.world
+            ),
+            collate_fn=collate,
+            num_workers=self.cfg.data.num_workers,
+        )
+        main = self.rank == 0
+        if main:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        bar = tqdm(
+            initial=self.step, total=max_steps, disable=not main, mininterval=30.0
+        )
+        acc: dict[str, float] = {}
+        n_acc, t_acc, last_ckpt = 0, time.time(), time.time()
+        data_iter = iter(loader)
+        while self.step < max_steps and not self._stop(deadline):
+            logs = self.train_step(next(data_iter))
+            for k, v in logs.items():
+                acc[k] = acc.get(k, 0.0) + v
+            n_acc += 1
+            bar.update(1)
+            if self.step % tc.log_every == 0 and main:
+                line = {k: v / n_acc for k, v in acc.items()}
+                line.update(step=self.step, s_per_step=(time.time() - t_acc) / n_acc)
+                line["time"] = datetime.now(timezone.utc).strftime("%H:%M:%S")
+                _append_jsonl(self.out_dir / "losses.jsonl", line)
+                bar.set_postfix(loss=f"{line['loss']:.3f}", refresh=False)
+                acc, n_acc, t_acc = {}, 0, time.time()
+            if tc.validate_every and self.step % tc.validate_every == 0:
+                self._validate()
+            if time.time() - last_ckpt > tc.checkpoint_every_s:
+                self.save()
+                last_ckpt = time.time()
+        bar.close()
+        self.save()
+        if tc.validate_every:
+            self._validate()
+        return self.step
+
+    def _validate(self) -> None:
+        if self.rank != 0 or self.validate_fn is None:
+            return
+        t = time.time()
+        res = self.validate_fn(self.pm.compute, self.pm.input_dtype())
+        res.update(step=self.step, seconds=time.time() - t)
+        _append_jsonl(self.out_dir / "val.jsonl", res)
+        LOG.info("validation at step %d: %s", self.step, res)
+
+    def _stop(self, deadline: float) -> bool:
+        """Past the deadline (decided on rank 0 and shared, so ranks stop together)."""
+        stop = time.time() >= deadline
+        if self.world > 1:
+            flag = torch.tensor([float(stop)], device=self.device)
+            torch.distributed.broadcast(flag, 0)
+            stop = bool(flag.item())
+        return stop
+
+
+def model_payload(model: nn.Module) -> dict:
+    """The model alone: its architecture config and an fp32 state dict."""
+    sd = {
+        k: v.detach().float().cpu() if v.is_floating_point() else v.cpu()
+        for k, v in model.state_dict().items()
+    }
+    return {
+        "format": "oamatcher-sfm-model/1",
+        "config": model.conf.to_dict(),
+        "state_dict": sd,
+    }
+
+
+def load_model_payload(model: nn.Module, payload: dict, path: Path) -> None:
+    """Load :func:`model_payload` output, checking the architecture config."""
+    if payload.get("config") != model.conf.to_dict():
+        raise CheckpointError(
+            f"{path} was trained with another architecture config; build the model "
+            "with the checkpoint's config or start a fresh run directory."
+        )
+    model.load_state_dict(payload["state_dict"])
+
+
+def _atomic_save(obj, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _append_jsonl(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")

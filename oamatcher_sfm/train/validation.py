@@ -1,0 +1,71 @@
+"""Periodic validation on held-out homography pairs: corner correctness.
+
+For each pair the model's matches (eval mode, as at inference) give a RANSAC
+homography; its corner error against the exact GT gives CCM@{1,3,5} (fraction of
+pairs under the threshold, the metric of the homography benchmark), and the matches
+themselves their precision (reprojection error under 3 px) and count.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from ..eval.metrics import corner_error, proportions_under, warp_points
+
+THRESHOLDS = (1.0, 3.0, 5.0)
+
+
+def homography_from_matches(kp0: np.ndarray, kp1: np.ndarray) -> np.ndarray | None:
+    """RANSAC (3 px) homography of (M, 2) matches; None with fewer than 4."""
+    if len(kp0) < 4:
+        return None
+    H, _ = cv2.findHomography(
+        kp0, kp1, cv2.RANSAC, 3.0, maxIters=2000, confidence=0.999
+    )
+    return H
+
+
+@torch.no_grad()
+def validate_homography(
+    model: nn.Module, pairs: list[dict], device: torch.device, dtype: torch.dtype
+) -> dict[str, float]:
+    """CCM@1/3/5, mean corner error, match precision@3px and matches per pair.
+
+    ``pairs`` are items of :class:`HomographyPairs` (unbatched). ``model`` is put
+    in eval mode and restored to its previous mode.
+    """
+    was_training = model.training
+    model.eval()
+    errors, precisions, counts = [], [], []
+    try:
+        for item in pairs:
+            data = {
+                "image0": item["image0"][None].to(device, dtype),
+                "image1": item["image1"][None].to(device, dtype),
+            }
+            out = model(data)
+            kp0 = out["keypoints0"].float().cpu().numpy().astype(np.float64)
+            kp1 = out["keypoints1"].float().cpu().numpy().astype(np.float64)
+            H_gt = item["H_0to1"].double().numpy()
+            h, w = item["image0"].shape[-2:]
+            H = homography_from_matches(kp0, kp1)
+            errors.append(np.inf if H is None else corner_error(H, H_gt, w, h))
+            if len(kp0):
+                err = np.linalg.norm(warp_points(kp0, H_gt) - kp1, axis=1)
+                precisions.append(float(np.mean(err < 3.0)))
+            else:
+                precisions.append(0.0)
+            counts.append(len(kp0))
+    finally:
+        model.train(was_training)
+    ccm = proportions_under(errors, THRESHOLDS)
+    finite = [e for e in errors if np.isfinite(e)]
+    return {
+        **{f"ccm@{int(t)}": c for t, c in zip(THRESHOLDS, ccm, strict=True)},
+        "corner_err_median": float(np.median(finite)) if finite else float("inf"),
+        "precision@3": float(np.mean(precisions)),
+        "matches": float(np.mean(counts)),
+    }
