@@ -1,0 +1,138 @@
+"""Export-then-evaluate: match each pair once at the protocol's resolution, cache it.
+
+The cache (``matches.h5`` of an eval output folder) is keyed by pair as the raw match
+cache of `sfm/h5.py` (``keypoints0``, ``keypoints1``, ``scores``, in pixels of the
+images as stored) and adds what the benchmarks report: ``time_s`` and the image
+sizes as attributes, the overlap masks when the matcher predicts them. Its
+``matcher`` attribute records the matcher and the resize protocol; a rerun with the
+same settings only recomputes the metrics.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import h5py
+import numpy as np
+
+from ..errors import DataError
+from ..io.geometry import scale_points
+from ..io.images import read_image
+from ..sfm.h5 import names_to_pair, open_raw
+from ..sfm.match import PairMatcher, matcher_signature
+
+
+@dataclass(frozen=True)
+class ResizeConfig:
+    """How a protocol resizes images before matching (LoFTR's test loaders)."""
+
+    max_side: int | None = None  # longer side scaled to this (MegaDepth: 840)
+    size: tuple[int, int] | None = None  # or a fixed (w, h) (ScanNet: 640x480)
+    divisor: int = 1  # sides floored to a multiple of this (LoFTR: 8)
+
+
+def resize_for_protocol(
+    image: np.ndarray, conf: ResizeConfig
+) -> tuple[np.ndarray, tuple[float, float]]:
+    """Resize as LoFTR's loaders do; return the image and (sx, sy) = new / old."""
+    h, w = image.shape[:2]
+    if conf.size is not None:
+        nw, nh = conf.size
+    elif conf.max_side is not None:
+        s = conf.max_side / max(w, h)
+        nw, nh = int(round(w * s)), int(round(h * s))
+    else:
+        nw, nh = w, h
+    d = max(1, conf.divisor)
+    nw, nh = max(d, nw // d * d), max(d, nh // d * d)
+    if (nw, nh) == (w, h):
+        return image, (1.0, 1.0)
+    return cv2.resize(image, (nw, nh)), (nw / w, nh / h)
+
+
+def match_pair(
+    matcher: PairMatcher, path0: Path, path1: Path, resize: ResizeConfig
+) -> dict[str, Any]:
+    """Match two image files at the protocol size; keypoints back in stored pixels."""
+    image0, image1 = read_image(path0), read_image(path1)
+    small0, s0 = resize_for_protocol(image0, resize)
+    small1, s1 = resize_for_protocol(image1, resize)
+    start = time.perf_counter()
+    out = matcher.match(small0, small1)
+    elapsed = time.perf_counter() - start
+    result = {
+        "keypoints0": scale_points(out["keypoints0"], (1 / s0[0], 1 / s0[1])),
+        "keypoints1": scale_points(out["keypoints1"], (1 / s1[0], 1 / s1[1])),
+        "scores": np.asarray(out["confidence"], np.float32),
+        "time_s": elapsed,
+        "size0": (image0.shape[1], image0.shape[0]),
+        "size1": (image1.shape[1], image1.shape[0]),
+    }
+    for key in ("overlap_mask0", "overlap_mask1"):
+        if out.get(key) is not None:
+            result[key] = np.asarray(out[key], bool)
+    return result
+
+
+def pair_key(name0: str, name1: str) -> str:
+    return names_to_pair(name0, name1)
+
+
+class MatchCache:
+    """The h5 match cache of one evaluation run (a context manager)."""
+
+    def __init__(self, path: Path, matcher: object, resize: ResizeConfig):
+        self.path = Path(path)
+        self.signature = f"{matcher_signature(matcher)} | resize {asdict(resize)}"
+        self._file: h5py.File | None = None
+
+    def __enter__(self) -> MatchCache:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open_raw(self.path, self.signature)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    @property
+    def file(self) -> h5py.File:
+        if self._file is None:
+            raise RuntimeError("MatchCache used outside its `with` block")
+        return self._file
+
+    def __contains__(self, key: str) -> bool:
+        group = self.file.get(key)
+        return group is not None and bool(group.attrs.get("complete", False))
+
+    def write(self, key: str, result: dict[str, Any]) -> None:
+        """Write one pair whole, then flag it complete (safe against interruption)."""
+        if key in self.file:
+            del self.file[key]
+        group = self.file.create_group(key)
+        for name in ("keypoints0", "keypoints1"):
+            group.create_dataset(name, data=np.asarray(result[name], np.float32))
+        group.create_dataset("scores", data=np.asarray(result["scores"], np.float32))
+        for name in ("overlap_mask0", "overlap_mask1"):
+            if name in result:
+                group.create_dataset(name, data=result[name])
+        group.attrs["time_s"] = float(result["time_s"])
+        group.attrs["size0"] = np.asarray(result["size0"], np.int64)
+        group.attrs["size1"] = np.asarray(result["size1"], np.int64)
+        group.attrs["complete"] = True
+        self.file.flush()
+
+    def read(self, key: str) -> dict[str, Any]:
+        if key not in self:
+            raise DataError(f"pair {key} is not in the match cache {self.path}.")
+        group = self.file[key]
+        result: dict[str, Any] = {name: group[name][()] for name in group}
+        result["time_s"] = float(group.attrs["time_s"])
+        result["size0"] = tuple(int(v) for v in group.attrs["size0"])
+        result["size1"] = tuple(int(v) for v in group.attrs["size1"])
+        return result

@@ -1,0 +1,261 @@
+"""Pictures of matches, overlap masks and pose-error curves, drawn with OpenCV.
+
+Images passed in and returned are RGB uint8 (the project's `read_image` layout);
+`save_png` converts to BGR for `cv2.imwrite`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..errors import DataError
+from ..io.images import read_image
+from . import metrics
+
+GREEN, RED, BLUE = (40, 200, 40), (230, 40, 40), (40, 90, 230)
+PALETTE = [
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+]
+
+
+def save_png(path: Path, image: np.ndarray) -> Path:
+    """Write an RGB image as PNG, creating the folder; `DataError` if it fails."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
+        raise DataError(f"cannot write {path}; check the folder is writable.")
+    return path
+
+
+def draw_matches(
+    image0: np.ndarray,
+    image1: np.ndarray,
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    correct: np.ndarray | None = None,
+    text: Sequence[str] = (),
+    max_lines: int = 2000,
+) -> np.ndarray:
+    """The two images side by side, matches as lines: green correct, red wrong.
+
+    ``correct`` (M,) bool; None draws every match green. At most ``max_lines``
+    matches are drawn (an even subsample), wrong ones on top.
+    """
+    h = max(image0.shape[0], image1.shape[0])
+    gap = 10
+    canvas = np.full((h, image0.shape[1] + gap + image1.shape[1], 3), 255, np.uint8)
+    canvas[: image0.shape[0], : image0.shape[1]] = image0
+    canvas[: image1.shape[0], image0.shape[1] + gap :] = image1
+    kpts0 = np.asarray(kpts0, np.float64).reshape(-1, 2)
+    kpts1 = np.asarray(kpts1, np.float64).reshape(-1, 2)
+    correct = np.ones(len(kpts0), bool) if correct is None else np.asarray(correct)
+    order = np.argsort(~correct, kind="stable")  # correct first, wrong on top
+    if len(order) > max_lines:
+        order = order[np.linspace(0, len(order) - 1, max_lines).astype(int)]
+    offset = np.array([image0.shape[1] + gap, 0.0])
+    for i in order:
+        colour = GREEN if correct[i] else RED
+        p0 = tuple(np.round(kpts0[i]).astype(int))
+        p1 = tuple(np.round(kpts1[i] + offset).astype(int))
+        cv2.line(canvas, p0, p1, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, p0, 2, colour, -1, cv2.LINE_AA)
+        cv2.circle(canvas, p1, 2, colour, -1, cv2.LINE_AA)
+    return _caption(canvas, text)
+
+
+def draw_overlap(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The predicted overlap mask (h/8, w/8 of the network input) over the image.
+
+    Cells outside the mask are darkened, the mask's border drawn in blue.
+    """
+    h, w = image.shape[:2]
+    full = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+    out = image.astype(np.float32)
+    out[full == 0] *= 0.35
+    out = out.astype(np.uint8)
+    contours, _ = cv2.findContours(full, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(out, contours, -1, BLUE, max(2, w // 300), cv2.LINE_AA)
+    return out
+
+
+def draw_overlap_pair(
+    image0: np.ndarray, image1: np.ndarray, mask0: np.ndarray, mask1: np.ndarray
+) -> np.ndarray:
+    """Both images with their overlap masks, side by side."""
+    return draw_matches(
+        draw_overlap(image0, mask0),
+        draw_overlap(image1, mask1),
+        np.zeros((0, 2)),
+        np.zeros((0, 2)),
+        text=[f"predicted overlap: {mask0.mean():.0%} / {mask1.mean():.0%} of cells"],
+    )
+
+
+def plot_cumulative_errors(
+    curves: Mapping[str, Sequence[float]],
+    max_error: float = 20.0,
+    xlabel: str = "pose error (deg)",
+    size: tuple[int, int] = (640, 480),
+) -> np.ndarray:
+    """Fraction of pairs with error below x, one curve per matcher, AUC in legend."""
+    w, h = size
+    left, right, top, bottom = 60, 20, 20, 50
+    canvas = np.full((h, w, 3), 255, np.uint8)
+    pw, ph = w - left - right, h - top - bottom
+
+    def to_px(x: float, y: float) -> tuple[int, int]:
+        return int(left + x / max_error * pw), int(top + (1 - y) * ph)
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for k in range(6):
+        x = max_error * k / 5
+        cv2.line(canvas, to_px(x, 0), to_px(x, 1), (225, 225, 225), 1)
+        cv2.putText(
+            canvas,
+            f"{x:g}",
+            (to_px(x, 0)[0] - 6, h - bottom + 18),
+            font,
+            0.4,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
+        y = k / 5
+        cv2.line(canvas, to_px(0, y), to_px(max_error, y), (225, 225, 225), 1)
+        cv2.putText(
+            canvas,
+            f"{y:.1f}",
+            (left - 32, to_px(0, y)[1] + 4),
+            font,
+            0.4,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
+    cv2.rectangle(canvas, to_px(0, 1), to_px(max_error, 0), (0, 0, 0), 1)
+    cv2.putText(
+        canvas,
+        xlabel,
+        (left + pw // 2 - 60, h - 12),
+        font,
+        0.5,
+        (0, 0, 0),
+        1,
+        cv2.LINE_AA,
+    )
+    xs = np.linspace(0, max_error, 201)
+    for k, (name, errors) in enumerate(curves.items()):
+        errors = np.asarray(errors, np.float64)
+        ys = [(errors < x).mean() if errors.size else 0.0 for x in xs]
+        pts = np.array([to_px(x, y) for x, y in zip(xs, ys, strict=True)], np.int32)
+        colour = PALETTE[k % len(PALETTE)]
+        cv2.polylines(canvas, [pts], False, colour, 2, cv2.LINE_AA)
+        auc = metrics.pose_auc(errors, [max_error])[0]
+        label = f"{name} (AUC@{max_error:g}: {100 * auc:.1f}, n={errors.size})"
+        cv2.putText(
+            canvas,
+            label,
+            (left + 10, top + 20 + 20 * k),
+            font,
+            0.5,
+            colour,
+            1,
+            cv2.LINE_AA,
+        )
+    return canvas
+
+
+def _caption(image: np.ndarray, lines: Sequence[str]) -> np.ndarray:
+    if not lines:
+        return image
+    bar = np.full((22 * len(lines) + 6, image.shape[1], 3), 255, np.uint8)
+    for k, line in enumerate(lines):
+        cv2.putText(
+            bar,
+            line,
+            (6, 20 + 22 * k),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.55,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
+    return np.concatenate([bar, image], 0)
+
+
+def save_pair_figures(
+    folder: Path,
+    stem: str,
+    path0: Path,
+    path1: Path,
+    matches: dict[str, Any],
+    correct: np.ndarray,
+    text: Sequence[str],
+) -> list[Path]:
+    """matches PNG (and overlap PNG when the matcher predicted masks) of one pair."""
+    image0, image1 = read_image(path0), read_image(path1)
+    k0, k1 = matches["keypoints0"], matches["keypoints1"]
+    out = [
+        save_png(
+            folder / f"{stem}_matches.png",
+            draw_matches(image0, image1, k0, k1, correct, text),
+        )
+    ]
+    if "overlap_mask0" in matches and "overlap_mask1" in matches:
+        pair = draw_overlap_pair(
+            image0, image1, matches["overlap_mask0"], matches["overlap_mask1"]
+        )
+        out.append(save_png(folder / f"{stem}_overlap.png", pair))
+    return out
+
+
+def save_pose_figures(
+    output: Path,
+    matcher_name: str,
+    jobs: list,
+    rows: list[dict[str, Any]],
+    cache: Any,
+    count: int,
+    compare: Sequence[Path],
+) -> list[Path]:
+    """Figures of a pose run: first ``count`` pairs and the cumulative error curve."""
+    from .pose import read_pose_errors
+
+    folder = Path(output) / "figures"
+    written = []
+    step = max(1, len(jobs) // max(1, count))
+    for k in range(0, len(jobs), step)[:count]:
+        scene, pair, root, key = jobs[k]
+        row = rows[k]
+        text = [
+            f"{scene}: {pair.image0} - {pair.image1}",
+            f"{row['num_matches']} matches, {100 * row['precision']:.0f}% under the "
+            f"epipolar threshold, pose error {row['pose_err']:.1f} deg",
+        ]
+        stem = f"{k:04d}_{Path(pair.image0).stem}_{Path(pair.image1).stem}"
+        written += save_pair_figures(
+            folder,
+            stem,
+            root / pair.image0,
+            root / pair.image1,
+            cache.read(key),
+            row["_correct"],
+            text,
+        )
+    curves = {matcher_name: [r["pose_err"] for r in rows]}
+    for run in compare:
+        other, errors = read_pose_errors(run)
+        curves[other if other not in curves else f"{other} ({Path(run).name})"] = errors
+    written.append(
+        save_png(folder / "pose_error_curve.png", plot_cumulative_errors(curves))
+    )
+    return written

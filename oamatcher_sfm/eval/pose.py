@@ -1,0 +1,276 @@
+"""Relative-pose benchmark on LoFTR scene-info files (MegaDepth-1500 / ScanNet-1500).
+
+Protocol (LoFTR's test): images resized as the loaders do (MegaDepth: longer side
+840, sides multiple of 8; ScanNet: 640x480), matched once into a cache, keypoints
+mapped back to the stored images, whose intrinsics are the scene-info ones (as
+LoFTR, which scales its keypoints back to the original resolution). The essential
+matrix is estimated on normalised coordinates with RANSAC at 0.5 px over the mean
+focal length, confidence 0.99999; the recovered pose with the most inliers is kept.
+Error = max(angular rotation error, angular translation error); AUC at 5/10/20
+degrees; precision = fraction of matches with a squared symmetric epipolar distance
+under 1e-4 (MegaDepth) / 5e-4 (ScanNet) in normalised coordinates.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..data.scene_info import SceneInfo, ScenePair
+from ..errors import DataError
+from . import metrics
+from .export import MatchCache, PairMatcher, ResizeConfig, match_pair, pair_key
+
+logger = logging.getLogger(__name__)
+
+ESTIMATORS = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}
+
+
+@dataclass(frozen=True)
+class PoseEvalConfig:
+    """Settings of the pose benchmark; `megadepth()` / `scannet()` are the presets."""
+
+    resize: ResizeConfig = field(
+        default_factory=lambda: ResizeConfig(max_side=840, divisor=8)
+    )
+    ransac_px: float = 0.5  # essential-matrix threshold, pixels / mean focal
+    ransac_conf: float = 0.99999
+    estimator: str = "ransac"  # "ransac" (cv2.RANSAC, LoFTR) or "magsac"
+    epipolar_threshold: float = 1e-4  # LoFTR: 1e-4 MegaDepth, 5e-4 ScanNet
+    auc_thresholds: tuple[float, ...] = (5.0, 10.0, 20.0)
+    min_overlap: float = -math.inf  # keep pairs with overlap > min_overlap
+    max_pairs: int | None = None  # first N pairs of each scene (quick runs)
+    seed: int = 0  # cv2.setRNGSeed before each pair: reproducible RANSAC
+    figures: int = 6  # pairs drawn with --save-figures
+
+
+def megadepth() -> PoseEvalConfig:
+    """LoFTR's MegaDepth-1500 test settings (also used for the Strecha scenes)."""
+    return PoseEvalConfig()
+
+
+def scannet() -> PoseEvalConfig:
+    """LoFTR's ScanNet-1500 test settings (640x480)."""
+    return PoseEvalConfig(
+        resize=ResizeConfig(size=(640, 480), divisor=8), epipolar_threshold=5e-4
+    )
+
+
+PRESETS = {"megadepth": megadepth, "scannet": scannet}
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """A relative pose; ``failure`` says why there is none (then R, t are None)."""
+
+    R: np.ndarray | None
+    t: np.ndarray | None
+    inliers: np.ndarray  # (M,) bool, all False on failure
+    failure: str = ""
+
+
+def estimate_relative_pose(
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    threshold_px: float = 0.5,
+    confidence: float = 0.99999,
+    estimator: str = "ransac",
+) -> PoseEstimate:
+    """Essential matrix + cheirality, LoFTR's `estimate_pose`; never raises on data.
+
+    OpenCV errors (e.g. the 5-point solver's assertion on degenerate samples) and
+    too few matches are returned as failures.
+    """
+    n = len(kpts0)
+    none = np.zeros(n, bool)
+    if n < 5:
+        return PoseEstimate(None, None, none, f"{n} matches (< 5)")
+    f_mean = np.mean([K0[0, 0], K1[1, 1], K0[0, 0], K1[1, 1]])
+    x0 = metrics.normalize_points(kpts0, K0)
+    x1 = metrics.normalize_points(kpts1, K1)
+    try:
+        E, mask = cv2.findEssentialMat(
+            x0,
+            x1,
+            np.eye(3),
+            method=ESTIMATORS[estimator],
+            prob=confidence,
+            threshold=threshold_px / f_mean,
+        )
+        if E is None or mask is None:
+            return PoseEstimate(None, None, none, "no essential matrix")
+        best = (0, None, None, none)
+        for E_k in np.split(E, len(E) // 3):
+            inl, R, t, _ = cv2.recoverPose(
+                E_k, x0, x1, np.eye(3), 1e9, mask=mask.copy()
+            )
+            if inl > best[0]:
+                best = (inl, R, t[:, 0], mask.ravel() > 0)
+    except cv2.error as err:
+        reason = str(err).strip().splitlines()[-1][:120]
+        return PoseEstimate(None, None, none, f"cv2.error: {reason}")
+    if best[1] is None:
+        return PoseEstimate(None, None, none, "no pose in front of both cameras")
+    return PoseEstimate(best[1], best[2], best[3])
+
+
+def evaluate_pair(
+    matches: dict[str, Any], pair: ScenePair, conf: PoseEvalConfig
+) -> dict[str, Any]:
+    """Metrics of one pair from its cached matches (stored pixels, scene-info K)."""
+    k0, k1 = matches["keypoints0"], matches["keypoints1"]
+    E_gt = metrics.essential_from_pose(pair.T_0to1)
+    epi = metrics.symmetric_epipolar_distance(k0, k1, E_gt, pair.K0, pair.K1)
+    cv2.setRNGSeed(conf.seed)
+    est = estimate_relative_pose(
+        k0, k1, pair.K0, pair.K1, conf.ransac_px, conf.ransac_conf, conf.estimator
+    )
+    if est.failure:
+        t_err = R_err = math.inf
+    else:
+        t_err, R_err = metrics.relative_pose_error(pair.T_0to1, est.R, est.t)
+    return {
+        "num_matches": len(k0),
+        "num_inliers": int(est.inliers.sum()),
+        "precision": metrics.epipolar_precision(epi, conf.epipolar_threshold),
+        "R_err": R_err,
+        "t_err": t_err,
+        "pose_err": max(R_err, t_err),
+        "time_s": matches["time_s"],
+        "failure": est.failure,
+        "_inliers": est.inliers,
+        "_correct": epi < conf.epipolar_threshold,
+    }
+
+
+def summarize(rows: list[dict[str, Any]], conf: PoseEvalConfig) -> dict[str, Any]:
+    """AUCs and means over pairs (failures count, with infinite error)."""
+    errors = [r["pose_err"] for r in rows]
+    aucs = metrics.pose_auc(errors, conf.auc_thresholds)
+    n = len(rows)
+
+    def mean(key: str) -> float:
+        return float(np.mean([r[key] for r in rows])) if rows else 0.0
+
+    return {
+        **{f"auc@{t:g}": a for t, a in zip(conf.auc_thresholds, aucs, strict=True)},
+        f"precision@{conf.epipolar_threshold:g}": mean("precision"),
+        "pairs": n,
+        "failures": sum(bool(r["failure"]) for r in rows),
+        "matches_per_pair": mean("num_matches"),
+        "median_matches": float(np.median([r["num_matches"] for r in rows]))
+        if rows
+        else 0.0,
+        "inliers_per_pair": mean("num_inliers"),
+        "time_per_pair_s": mean("time_s"),
+    }
+
+
+def run_pose_eval(
+    scenes: list[SceneInfo],
+    output: Path,
+    matcher: PairMatcher,
+    matcher_name: str,
+    conf: PoseEvalConfig | None = None,
+    images: Path | None = None,
+    save_figures: bool = False,
+    compare: list[Path] | None = None,
+) -> dict[str, Any]:
+    """Match (cached), evaluate and write ``summary.json`` and ``pairs.csv``.
+
+    ``images``: root the scene-info image paths are relative to; by default the
+    folder holding each scene-info file (the staged layout).
+    Returns the summary.
+    """
+    conf = conf or PoseEvalConfig()
+    output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)
+    jobs = _jobs(scenes, conf, images)
+    if not jobs:
+        raise DataError("no pairs to evaluate (check --min-overlap / the scene info).")
+    rows = []
+    with MatchCache(output / "matches.h5", matcher, conf.resize) as cache:
+        for k, (scene, pair, root, key) in enumerate(jobs):
+            if key not in cache:
+                paths = (root / pair.image0, root / pair.image1)
+                cache.write(key, match_pair(matcher, *paths, conf.resize))
+                if (k + 1) % 10 == 0 or k + 1 == len(jobs):
+                    logger.info("matched %d / %d pairs", k + 1, len(jobs))
+            row = evaluate_pair(cache.read(key), pair, conf)
+            rows.append(
+                {
+                    "scene": scene,
+                    "image0": pair.image0,
+                    "image1": pair.image1,
+                    "overlap": pair.overlap,
+                    **row,
+                }
+            )
+        summary = {
+            "matcher": matcher_name,
+            "signature": cache.signature,
+            **summarize(rows, conf),
+            "per_scene": {
+                s: summarize([r for r in rows if r["scene"] == s], conf)
+                for s in dict.fromkeys(r["scene"] for r in rows)
+            },
+            "config": asdict(conf),
+        }
+        _write_csv(output / "pairs.csv", rows)
+        (output / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        if save_figures:
+            from .figures import save_pose_figures
+
+            save_pose_figures(
+                output, matcher_name, jobs, rows, cache, conf.figures, compare or []
+            )
+    return summary
+
+
+def _jobs(
+    scenes: list[SceneInfo], conf: PoseEvalConfig, images: Path | None
+) -> list[tuple[str, ScenePair, Path, str]]:
+    jobs = []
+    for info in scenes:
+        root = Path(images) if images is not None else info.path.parent
+        pairs = info.pairs(min_overlap=conf.min_overlap)[: conf.max_pairs]
+        for pair in pairs:
+            key = pair_key(f"{info.name}/{pair.image0}", f"{info.name}/{pair.image1}")
+            jobs.append((info.name, pair, root, key))
+    return jobs
+
+
+CSV_FIELDS = (
+    "scene image0 image1 overlap num_matches num_inliers precision R_err t_err "
+    "pose_err time_s failure"
+).split()
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, CSV_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def read_pose_errors(run: Path) -> tuple[str, list[float]]:
+    """(matcher name, pose errors) of an earlier run folder, for comparisons."""
+    summary = json.loads((Path(run) / "summary.json").read_text())
+    with open(Path(run) / "pairs.csv", newline="") as f:
+        errors = [float(r["pose_err"]) for r in csv.DictReader(f)]
+    return summary["matcher"], errors
+
+
+def with_overrides(conf: PoseEvalConfig, **kwargs: Any) -> PoseEvalConfig:
+    """A copy of ``conf`` with the non-None keyword values replaced."""
+    return replace(conf, **{k: v for k, v in kwargs.items() if v is not None})
