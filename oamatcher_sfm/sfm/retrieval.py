@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import tempfile
 from collections.abc import Callable, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -139,12 +140,14 @@ def rank_by_descriptors(
     db_names: Sequence[str],
     q_desc: np.ndarray,
     q_names: Sequence[str],
+    exclude_self: bool = True,
 ) -> Ranking:
     """Rank database images by cosine similarity after centring on the db mean.
 
     Centring removes what every image of the collection shares (sky, the same
     facade colour), which otherwise dominates small, homogeneous collections.
-    A query never retrieves itself (same name).
+    With `exclude_self` (queries are database images) a query never retrieves
+    the image of its own name.
     """
     mean = db_desc.mean(axis=0, keepdims=True)
 
@@ -156,11 +159,30 @@ def rank_by_descriptors(
     ranking = {}
     for qi, q in enumerate(q_names):
         order = np.argsort(-sim[qi], kind="stable")
-        ranking[q] = [db_names[j] for j in order if db_names[j] != q]
+        ranking[q] = [
+            db_names[j] for j in order if not (exclude_self and db_names[j] == q)
+        ]
     return ranking
 
 
 # ---- vocabulary tree (pycolmap) ------------------------------------------------------
+
+
+@contextmanager
+def quiet_colmap(level: int = 1):
+    """Raise COLMAP's glog threshold (1 = warnings) inside the block, then restore.
+
+    The pair generator logs one INFO line per image; our own progress bars and
+    log say the same once.
+    """
+    import pycolmap
+
+    old = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = max(old, level)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = old
 
 
 def _sift(images: Mapping[str, np.ndarray], max_features: int) -> dict:
@@ -212,7 +234,6 @@ def rank_vocab_tree(
     unless it returns every image, so up to `conf.max_ranked` images the full
     ranking is requested; beyond it each query gets an unordered top-100 set.
     """
-    import pycolmap
     from tqdm import tqdm
 
     q_root = Path(q_root or root)
@@ -225,12 +246,28 @@ def rank_vocab_tree(
     if not self_query:
         for n in tqdm(q_names, desc="retrieval: queries", disable=not progress):
             images[("q", n)] = _load(q_root, n, conf.resize_max)
-    feats = _sift(images, conf.max_features)
+    with quiet_colmap():
+        feats = _sift(images, conf.max_features)
+        pairs, words, num_desc = _query_tree(feats, conf, self_query)
+    logger.debug("vocabulary tree with %d words on %d descriptors", words, num_desc)
+    kind = "db" if self_query else "q"
+    ranking: Ranking = {q: [] for q in q_names}
+    for (qkind, q), (dkind, d) in pairs:
+        if qkind != kind or dkind != "db" or (self_query and d == q):
+            continue
+        if d not in ranking[q]:
+            ranking[q].append(d)
+    return ranking
+
+
+def _query_tree(feats: dict, conf: RetrievalConfig, self_query: bool):
+    """Build the tree on the database features, index all, query; key pairs out."""
+    import pycolmap
+
+    db_keys = [key for key in feats if key[0] == "db"]
     with tempfile.TemporaryDirectory(prefix="oamatcher_vt_") as tmp:
         tmp = Path(tmp)
-        db_desc = np.concatenate(
-            [feats[("db", n)][1].to_float().data for n in db_names]
-        )
+        db_desc = np.concatenate([feats[key][1].to_float().data for key in db_keys])
         words = _build_vocab_tree(db_desc, conf, tmp / "tree.bin")
         db = pycolmap.Database.open(str(tmp / "retrieval.db"))
         try:
@@ -257,13 +294,7 @@ def rank_vocab_tree(
             pairs = gen.all_pairs()
         finally:
             db.close()
-    logger.debug("vocabulary tree with %d words on %d descriptors", words, len(db_desc))
-    ranking: Ranking = {q: [] for q in q_names}
-    for qid, did in pairs:
-        (qkind, q), (dkind, d) = ids[qid], ids[did]
-        if qkind == kind and dkind == "db" and d != q and d not in ranking[q]:
-            ranking[q].append(d)
-    return ranking
+    return [(ids[a], ids[b]) for a, b in pairs], words, len(db_desc)
 
 
 # ---- one entry point -----------------------------------------------------------------
@@ -303,10 +334,9 @@ def rank_images(
 
     db_desc = global_descriptors(root, db_names, conf, describe, progress)
     if q_names is None:
-        q_names, q_desc = list(db_names), db_desc
-    else:
-        q_desc = global_descriptors(Path(q_root or root), q_names, conf, describe)
-    return rank_by_descriptors(db_desc, db_names, q_desc, q_names)
+        return rank_by_descriptors(db_desc, db_names, db_desc, db_names)
+    q_desc = global_descriptors(Path(q_root or root), q_names, conf, describe)
+    return rank_by_descriptors(db_desc, db_names, q_desc, q_names, exclude_self=False)
 
 
 def recall_at_k(
