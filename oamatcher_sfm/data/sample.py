@@ -58,13 +58,11 @@ def default_sample_dir(num_images: int = 10, seed: int = 0) -> Path:
     return root / "oamatcher-sfm" / name
 
 
-def sample_views(
+def sample_cameras(
     conf: SampleConfig = SampleConfig(),
-) -> tuple[synthetic.Scene, list[tuple[np.ndarray, np.ndarray]]]:
-    """The sample's scene and its cameras (K OpenCV style, T_w2c), for tests that
-    want to render more views or the depth of the sample."""
-    scene = synthetic.random_scene(conf.seed, texels_per_m=conf.texels_per_m)
-    cams = synthetic.orbit_cameras(
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The sample's cameras (K OpenCV style, T_w2c), in image order. Cheap."""
+    return synthetic.orbit_cameras(
         conf.num_images,
         radius=conf.radius,
         height=conf.height,
@@ -74,7 +72,11 @@ def sample_views(
         size=conf.size,
         hfov_deg=conf.hfov_deg,
     )
-    return scene, cams
+
+
+def sample_scene(conf: SampleConfig = SampleConfig()) -> synthetic.Scene:
+    """The sample's scene, e.g. to render its depth maps or more views (~2 s)."""
+    return synthetic.random_scene(conf.seed, texels_per_m=conf.texels_per_m)
 
 
 def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
@@ -146,7 +148,7 @@ def _jsonable(conf: SampleConfig) -> dict:
 
 
 def _write(dest: Path, conf: SampleConfig) -> None:
-    scene, cams = sample_views(conf)
+    scene, cams = sample_scene(conf), sample_cameras(conf)
     (dest / "images").mkdir(parents=True)
     poses = []
     for i, (K, T) in enumerate(cams):

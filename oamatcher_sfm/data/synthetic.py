@@ -297,15 +297,17 @@ def random_scene(seed: int, texels_per_m: float = 100.0) -> Scene:
     L, H, F = rng.uniform(5.5, 7.0), rng.uniform(3.5, 5.0), 3.0  # F: ground in front
     dn = np.array([0.0, 0.0, -H])
 
-    def plane(o, u, v):
+    def plane(o, u, v, density=1.0):
         o, u, v = (np.asarray(x, float) for x in (o, u, v))
-        return make_quad(o, u, v, _texture_for(rng, u, v, texels_per_m), light)
+        tex = _texture_for(rng, u, v, density * texels_per_m)
+        return make_quad(o, u, v, tex, light)
 
     quads = [
         plane((-L, -L - F, 0), (2 * L, 0, 0), (0, 2 * L + F, 0)),  # ground
-        plane((-L, L, H), (2 * L, 0, 0), dn),  # back wall
-        plane((-L, -L - F, H), (0, 2 * L + F, 0), dn),  # left wall
-        plane((L, L, H), (0, -2 * L - F, 0), dn),  # right wall
+        # Walls are seen from afar: fewer texels per metre suffice.
+        plane((-L, L, H), (2 * L, 0, 0), dn, 0.6),  # back wall
+        plane((-L, -L - F, H), (0, 2 * L + F, 0), dn, 0.6),  # left wall
+        plane((L, L, H), (0, -2 * L - F, 0), dn, 0.6),  # right wall
     ]
     for _ in range(int(rng.integers(4, 8))):
         r, phi = 3.0 * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
