@@ -24,9 +24,12 @@ LoFTR key                              this module
 
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from .config import BackboneConfig
 
@@ -110,6 +113,26 @@ class ResNetFPN(nn.Module):
         up2 = F.interpolate(c2, scale_factor=2.0, mode="bilinear", align_corners=True)
         c1 = self.layer1_outconv2(self.layer1_outconv(x1) + up2)
         return c3, c1
+
+    def fused(self) -> ResNetFPN:
+        """A copy for inference with every BatchNorm folded into the conv before it.
+
+        The copy computes the same function as this module in eval mode, with
+        fewer memory passes; its state dict no longer has the BN keys.
+        """
+        out = copy.deepcopy(self).eval()
+        pairs = [(out, "conv1", "bn1")]
+        for layer in (out.layer1, out.layer2, out.layer3):
+            for block in layer:
+                pairs += [(block, "conv1", "bn1"), (block, "conv2", "bn2")]
+                if block.downsample is not None:
+                    pairs.append((block.downsample, "0", "1"))
+        pairs += [(out.layer2_outconv2, "0", "1"), (out.layer1_outconv2, "0", "1")]
+        for parent, conv_name, bn_name in pairs:
+            conv, bn = getattr(parent, conv_name), getattr(parent, bn_name)
+            setattr(parent, conv_name, fuse_conv_bn_eval(conv, bn))
+            setattr(parent, bn_name, nn.Identity())
+        return out
 
 
 def convert_loftr_state_dict(

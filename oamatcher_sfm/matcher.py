@@ -1,0 +1,235 @@
+"""The people-facing matcher: image paths or arrays in, numpy matches out.
+
+>>> m = Matcher(weights="random", conf=MatcherConfig(resize_max=640))
+>>> out = m.match("a.jpg", "b.jpg")
+>>> out["keypoints0"], out["keypoints1"], out["confidence"], out["overlap_mask0"]
+
+Images are resized so the longer side is at most ``resize_max`` (never
+upscaled), padded at the bottom/right to a multiple of 8 and the padded 1/8
+cells masked out. Keypoints come back in the original image's pixels (centre of
+the top-left pixel at (0, 0), DESIGN.md). ``extract`` runs the backbone once
+per image so one image can be matched against many.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .errors import CheckpointError
+from .io.geometry import scale_points
+from .io.images import read_image, resize_max_side, to_gray_float
+from .model.checkpoint import load_checkpoint
+from .model.config import preset
+from .model.oamatcher import OAMatcher
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "oamatcher_default.pt"
+ImageInput = str | Path | np.ndarray
+
+
+@dataclass(frozen=True)
+class MatcherConfig:
+    """How images are prepared and matched; the architecture is the checkpoint's."""
+
+    resize_max: int | None = (
+        840  # longer side after resizing (never upscaled); None: as is
+    )
+    pad_multiple: int = 8  # pad H and W up to a multiple of this (a multiple of 8)
+    precision: str = (
+        "auto"  # fp32 | bf16 | auto (bf16 where the CPU has AMX/AVX512-BF16)
+    )
+    threshold: float | None = None  # overrides the checkpoint's coarse threshold rho
+    device: str = "auto"  # auto (cuda if available, else cpu) | cpu | cuda[:i]
+    preset: str = "paper"  # architecture of weights="random"
+    batch_size: int = 4  # pairs per forward in match_pairs
+
+
+def _pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _bf16_is_fast(device: torch.device) -> bool:
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    amx = getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    return bool(amx())
+
+
+def _valid_cells(h: int, w: int, hp: int, wp: int) -> torch.Tensor:
+    """(hp/8, wp/8) bool: cells whose centre pixel (8i + 3.5) lies in the image."""
+    rows = torch.arange(hp // 8) * 8 + 4 < h
+    cols = torch.arange(wp // 8) * 8 + 4 < w
+    return rows[:, None] & cols[None, :]
+
+
+class Matcher:
+    """OAMatcher for people: ``match``, ``extract`` + ``match_features``, batches.
+
+    ``weights``: None (the shipped default checkpoint), a checkpoint path, or
+    ``"random"`` (untrained ``conf.preset``, for tests and benchmarks);
+    ``model``: an :class:`OAMatcher` to use instead. ``device`` "auto" defers
+    to ``conf.device``.
+    """
+
+    def __init__(
+        self,
+        weights: str | Path | None = None,
+        conf: MatcherConfig | None = None,
+        device: str = "auto",
+        model: OAMatcher | None = None,
+    ):
+        self.conf = conf if conf is not None else MatcherConfig()
+        if self.conf.pad_multiple % 8:
+            raise ValueError(
+                f"pad_multiple {self.conf.pad_multiple} is not a multiple of 8"
+            )
+        if self.conf.precision not in ("fp32", "bf16", "auto"):
+            raise ValueError(
+                f"precision '{self.conf.precision}': use fp32, bf16 or auto"
+            )
+        self.device = _pick_device(device if device != "auto" else self.conf.device)
+        if model is None:
+            model = self._load(weights)
+        else:
+            model = copy.deepcopy(model)
+        precision = self.conf.precision
+        if precision == "auto":
+            precision = "bf16" if _bf16_is_fast(self.device) else "fp32"
+        self.precision = precision
+        self.model = prepare_for_inference(model, self.device, precision)
+
+    def _load(self, weights: str | Path | None) -> OAMatcher:
+        if weights == "random":
+            return OAMatcher(preset(self.conf.preset))
+        path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
+        if weights is None and not path.is_file():
+            raise CheckpointError(
+                f"the default checkpoint {path} is not there yet (the team trains "
+                "it); pass weights='path/to/checkpoint.pt' or weights='random'"
+            )
+        return load_checkpoint(path, "cpu")[0]
+
+    # -- images -> tensors ------------------------------------------------
+    def _prepare(self, image: ImageInput) -> dict[str, Any]:
+        if isinstance(image, str | Path):
+            image = read_image(image)
+        image = np.asarray(image)
+        if image.ndim not in (2, 3) or min(image.shape[:2]) < 8:
+            raise ValueError(
+                f"image of shape {image.shape}: need (H, W[, 3]), H, W >= 8"
+            )
+        gray = to_gray_float(image)
+        h0, w0 = gray.shape
+        gray, scale = resize_max_side(gray, self.conf.resize_max)
+        return {"gray": gray, "size": (w0, h0), "scale": scale}
+
+    def _batch(
+        self, prepared: list[dict[str, Any]]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        m = self.conf.pad_multiple
+        hp = max(-(-p["gray"].shape[0] // m) * m for p in prepared)
+        wp = max(-(-p["gray"].shape[1] // m) * m for p in prepared)
+        images = torch.zeros(len(prepared), 1, hp, wp)
+        masks = torch.zeros(len(prepared), hp // 8, wp // 8, dtype=torch.bool)
+        for k, p in enumerate(prepared):
+            h, w = p["gray"].shape
+            images[k, 0, :h, :w] = torch.from_numpy(np.ascontiguousarray(p["gray"]))
+            masks[k] = _valid_cells(h, w, hp, wp)
+        return images.to(self.device), masks.to(self.device)
+
+    # -- public API -------------------------------------------------------
+    @torch.inference_mode()
+    def extract(self, image: ImageInput) -> dict[str, Any]:
+        """Backbone features of one image, reusable against many partners.
+
+        Returns ``coarse`` (1, h, w, C), ``fine`` (1, C_f, 4h, 4w) tensors,
+        ``mask`` (1, h, w) bool (unpadded cells), ``size`` (W, H) of the
+        original image and ``scale`` (sx, sy) of the resize.
+        """
+        p = self._prepare(image)
+        images, masks = self._batch([p])
+        feats = self.model.extract(images)
+        return {**feats, "mask": masks, "size": p["size"], "scale": p["scale"]}
+
+    @torch.inference_mode()
+    def match_features(
+        self, feats0: dict[str, Any], feats1: dict[str, Any]
+    ) -> dict[str, np.ndarray]:
+        """Match two :meth:`extract` outputs; same keys as :meth:`match`."""
+        out = self.model.match_features(
+            {k: feats0[k] for k in ("coarse", "fine")},
+            {k: feats1[k] for k in ("coarse", "fine")},
+            feats0["mask"],
+            feats1["mask"],
+            threshold=self.conf.threshold,
+        )
+        return self._to_numpy(out, 0, feats0, feats1)
+
+    def match(self, image0: ImageInput, image1: ImageInput) -> dict[str, np.ndarray]:
+        """Match two images (paths or (H, W[, 3]) arrays, uint8 or float in [0, 1]).
+
+        Returns ``keypoints0``, ``keypoints1`` (M, 2) float32 in original
+        pixels, ``confidence`` (M,) float32, ``overlap_mask0`` (h0, w0) and
+        ``overlap_mask1`` bool (the 1/8 grid of the resized, padded image).
+        """
+        return self.match_pairs([(image0, image1)])[0]
+
+    @torch.inference_mode()
+    def match_pairs(
+        self, pairs: list[tuple[ImageInput, ImageInput]]
+    ) -> list[dict[str, np.ndarray]]:
+        """Match many pairs of any sizes, ``conf.batch_size`` pairs per forward."""
+        results = []
+        for start in range(0, len(pairs), self.conf.batch_size):
+            chunk = pairs[start : start + self.conf.batch_size]
+            p0 = [self._prepare(a) for a, _ in chunk]
+            p1 = [self._prepare(b) for _, b in chunk]
+            im0, m0 = self._batch(p0)
+            im1, m1 = self._batch(p1)
+            f0, f1 = self.model.extract(im0), self.model.extract(im1)
+            out = self.model.match_features(
+                f0, f1, m0, m1, threshold=self.conf.threshold
+            )
+            for k in range(len(chunk)):
+                results.append(self._to_numpy(out, k, p0[k], p1[k]))
+        return results
+
+    @staticmethod
+    def _to_numpy(out, k: int, p0: dict[str, Any], p1: dict[str, Any]):
+        sel = out["batch_indexes"] == k
+        res = {}
+        for name, p in (("0", p0), ("1", p1)):
+            kp = out["keypoints" + name][sel].float().cpu().numpy()
+            kp = scale_points(kp, (1.0 / p["scale"][0], 1.0 / p["scale"][1]))
+            w, h = p["size"]
+            kp[:, 0] = kp[:, 0].clip(-0.5, w - 0.5)
+            kp[:, 1] = kp[:, 1].clip(-0.5, h - 0.5)
+            res["keypoints" + name] = kp.astype(np.float32)
+            res["overlap_mask" + name] = out["overlap_mask" + name][k].cpu().numpy()
+        res["confidence"] = out["confidence"][sel].float().cpu().numpy()
+        return res
+
+
+def prepare_for_inference(
+    model: OAMatcher, device: torch.device, precision: str
+) -> OAMatcher:
+    """``model`` in eval mode, batch norms folded into the convs, on ``device``.
+
+    ``bf16``: weights in bfloat16 and the backbone channels-last (AMX kernels);
+    the dual-softmaxes, OAPM thresholds, linear-attention sums and the
+    refinement outputs stay float32 inside the model.
+    """
+    model.eval()
+    model.backbone = model.backbone.fused()
+    model.to(device)
+    if precision == "bf16":
+        model.to(torch.bfloat16)
+        model.backbone.to(memory_format=torch.channels_last)
+    return model

@@ -1,0 +1,94 @@
+"""Matcher: arrays of odd sizes in, original-pixel coordinates out."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from oamatcher_sfm.errors import CheckpointError
+from oamatcher_sfm.matcher import Matcher, MatcherConfig
+from oamatcher_sfm.model.checkpoint import save_checkpoint
+from oamatcher_sfm.model.config import (
+    BackboneConfig,
+    MatchingConfig,
+    OAMatcherConfig,
+    TransformerConfig,
+)
+from oamatcher_sfm.model.oamatcher import OAMatcher
+
+
+def tiny_model(refine: bool = True) -> OAMatcher:
+    torch.manual_seed(0)
+    return OAMatcher(
+        OAMatcherConfig(
+            backbone=BackboneConfig(initial_dim=16, block_dims=(16, 24, 32)),
+            transformer=TransformerConfig(nhead=2),
+            matching=MatchingConfig(refine=refine),
+        )
+    )
+
+
+def _images():
+    rng = np.random.default_rng(0)
+    a = rng.integers(0, 255, (100, 130, 3), dtype=np.uint8)
+    b = rng.random((61, 83)).astype(np.float32)
+    return a, b
+
+
+def test_coordinates_in_original_pixels():
+    conf = MatcherConfig(resize_max=64, threshold=0.0, precision="fp32")
+    m = Matcher(conf=conf, device="cpu", model=tiny_model(refine=False))
+    a, b = _images()
+    out = m.match(a, b)
+    n = len(out["keypoints0"])
+    assert (
+        n > 0 and out["keypoints1"].shape == (n, 2) and out["confidence"].shape == (n,)
+    )
+    assert out["keypoints0"].dtype == np.float32
+    # a: 100x130 -> 49x64 (sx = 64/130, sy = 49/100); cell centres 8j + 3.5
+    sx, sy = 64 / 130, 49 / 100
+    cx = (8 * np.arange(8) + 4.0) / sx - 0.5
+    cy = (8 * np.arange(7) + 4.0) / sy - 0.5
+    kp = out["keypoints0"]
+    assert np.abs(kp[:, :1] - cx[None]).min(1).max() < 1e-3
+    assert np.abs(kp[:, 1:] - cy[None]).min(1).max() < 1e-3
+    # b: 61x83 -> 47x64, padded to 48x64; clipped to the original image
+    assert (out["keypoints1"][:, 0] <= 82.5).all()
+    assert (out["keypoints1"][:, 1] <= 60.5).all()
+    assert out["overlap_mask0"].shape == (7, 8) and out["overlap_mask1"].shape == (6, 8)
+
+
+def test_extract_reuse_and_batches_of_any_size():
+    conf = MatcherConfig(resize_max=64, threshold=0.0, precision="fp32", batch_size=2)
+    m = Matcher(conf=conf, device="cpu", model=tiny_model())
+    a, b = _images()
+    fa, fb = m.extract(a), m.extract(b)
+    direct = m.match(a, b)
+    reused = m.match_features(fa, fb)
+    for key in ("keypoints0", "keypoints1", "confidence"):
+        np.testing.assert_allclose(reused[key], direct[key], rtol=1e-5, atol=1e-4)
+    outs = m.match_pairs([(a, b), (b, a), (a, a)])
+    assert len(outs) == 3
+    for out, (x, y) in zip(outs, [(a, b), (b, a), (a, a)], strict=True):
+        for name, im in (("keypoints0", x), ("keypoints1", y)):
+            kp = out[name]
+            assert (kp >= -0.5).all() and (kp[:, 0] <= im.shape[1] - 0.5).all()
+            assert (kp[:, 1] <= im.shape[0] - 0.5).all()
+
+
+def test_weights_default_missing_and_checkpoint(tmp_path):
+    with pytest.raises(CheckpointError, match="oamatcher_default.pt"):
+        Matcher(device="cpu")
+    path = save_checkpoint(tmp_path / "w.pt", tiny_model())
+    m = Matcher(weights=path, conf=MatcherConfig(precision="fp32"), device="cpu")
+    assert m.model.conf.backbone.initial_dim == 16 and not m.model.training
+
+
+def test_bf16_path_runs():
+    conf = MatcherConfig(resize_max=64, threshold=0.0, precision="bf16")
+    m = Matcher(conf=conf, device="cpu", model=tiny_model())
+    out = m.match(*_images())
+    assert (
+        out["keypoints0"].dtype == np.float32 and out["confidence"].dtype == np.float32
+    )
