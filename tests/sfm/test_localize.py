@@ -1,0 +1,221 @@
+"""Localization on pycolmap's synthetic data: a known pose is recovered."""
+
+import copy
+import json
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.sfm.localize import (
+    LocalizeConfig,
+    best_per_point,
+    lift_matches,
+    localize,
+    read_poses,
+    read_query_list,
+    resolve_model,
+    select_database,
+    write_poses,
+    write_results,
+)
+
+QUERY_ID = 4
+
+
+class GeometricMatcher:
+    """Matches made from the synthetic ground truth, with the Matcher interface.
+
+    `extract` reads the image id painted into pixel (0, 0). For the query and a
+    database image it returns every 3D point the database image observes and the
+    query sees: the query side at its true projection plus 0.3 px noise, the
+    database side 0.8 px off the model keypoint (a dense matcher never lands on
+    a merged keypoint exactly), and 30 % outliers that snap to wrong points.
+    """
+
+    def __init__(self, model, query_pose, query_camera, seed=0):
+        self.model, self.pose, self.camera = model, query_pose, query_camera
+        self.rng = np.random.default_rng(seed)
+
+    def extract(self, image):
+        return int(image[0, 0, 0]) + 256 * int(image[0, 0, 1])
+
+    def match_features(self, query_id, db_id):
+        if query_id != QUERY_ID or db_id not in self.model.images:
+            # an image the ground truth does not know: nothing matches
+            return {k: np.zeros((0, 2)) for k in ("keypoints0", "keypoints1")} | {
+                "confidence": np.zeros(0)
+            }
+        db = self.model.images[db_id]
+        obs = [p for p in db.points2D if p.has_point3D()]
+        xyz = np.array([self.model.points3D[p.point3D_id].xyz for p in obs])
+        cam_pts = self.pose * xyz
+        proj = self.camera.img_from_cam(cam_pts)
+        w, h = self.camera.width, self.camera.height
+        vis = (cam_pts[:, 2] > 0) & (proj[:, 0] >= 0) & (proj[:, 0] < w)
+        vis &= (proj[:, 1] >= 0) & (proj[:, 1] < h)
+        n = int(vis.sum())
+        kq = proj[vis] - 0.5 + self.rng.normal(0, 0.3, (n, 2))
+        angle = self.rng.uniform(0, 2 * np.pi, n)
+        offset = 0.8 * np.stack([np.cos(angle), np.sin(angle)], 1)
+        kd = np.array([p.xy for p in obs])[vis] - 0.5 + offset
+        outliers = int(0.3 * n / 0.7)
+        kq = np.vstack([kq, self.rng.uniform(0, [w, h], (outliers, 2))])
+        kd = np.vstack([kd, kd[self.rng.integers(0, n, outliers)][::-1]])
+        return {
+            "keypoints0": kq,
+            "keypoints1": kd,
+            "confidence": self.rng.uniform(0.5, 1.0, len(kq)),
+        }
+
+
+def _paint(path, image_id, width, height):
+    image = np.full((height, width, 3), 128, np.uint8)
+    image[0, 0] = (image_id % 256, image_id // 256, 0)  # BGR: id in B and G
+    image[0, 0] = image[0, 0, ::-1]  # read back as RGB by read_image
+    cv2.imwrite(str(path), image)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs = 1
+    options.num_cameras_per_rig = 1
+    options.num_frames_per_rig = 8
+    options.num_points3D = 300
+    pycolmap.set_random_seed(0)
+    model = pycolmap.synthesize_dataset(options)
+    query = model.images[QUERY_ID]
+    pose = pycolmap.Rigid3d(query.cam_from_world().matrix())
+    camera = copy.deepcopy(model.cameras[query.camera_id])
+    model.deregister_frame(query.frame_id)  # the model no longer knows the query
+    root = tmp_path_factory.mktemp("synthetic")
+    (root / "db").mkdir()
+    (root / "q").mkdir()
+    for image_id in model.reg_image_ids():
+        image = model.images[image_id]
+        _paint(root / "db" / image.name, image_id, camera.width, camera.height)
+    _paint(root / "q" / "query.png", QUERY_ID, camera.width, camera.height)
+    _paint(root / "q" / "other.png", 999, camera.width, camera.height)
+    (root / "q" / "broken.png").write_bytes(b"not a png")
+    db = {q: sorted(model.images[i].name for i in model.reg_image_ids()) for q in (
+        "query.png", "other.png", "broken.png")}  # fmt: skip
+    return model, pose, camera, root, db
+
+
+def _errors(found: pycolmap.Rigid3d, gt: pycolmap.Rigid3d) -> tuple[float, float]:
+    dr = found.rotation.matrix() @ gt.rotation.matrix().T
+    angle = np.degrees(np.arccos(np.clip((np.trace(dr) - 1) / 2, -1, 1)))
+    c_found = -found.rotation.matrix().T @ found.translation
+    c_gt = -gt.rotation.matrix().T @ gt.translation
+    return float(angle), float(np.linalg.norm(c_found - c_gt))
+
+
+def test_known_intrinsics_recover_the_pose(scene):
+    model, pose, camera, root, db = scene
+    matcher = GeometricMatcher(model, pose, camera)
+    results = localize(
+        model, root / "db", ["query.png"], root / "q", matcher,
+        cameras={"query.png": camera}, db_images=db, progress=False,
+    )  # fmt: skip
+    (res,) = results
+    assert res.pose is not None, res.reason
+    rot, pos = _errors(res.pose, pose)
+    # Cameras ~5 units from points in [-1, 1]^3, 0.3 px noise, 30 % outliers.
+    assert rot < 0.05 and pos < 0.01, (rot, pos)
+    assert res.num_2d3d > 200 and res.num_inliers > 150
+    assert len(res.db_images) == 7 and res.focal_from == "given"
+
+
+def test_prior_focal_is_refined(scene):
+    model, pose, camera, root, db = scene
+    matcher = GeometricMatcher(model, pose, camera, seed=1)
+    (res,) = localize(
+        model, root / "db", ["query.png"], root / "q", matcher, db_images=db,
+        progress=False,
+    )  # fmt: skip
+    assert res.focal_from == "prior" and res.pose is not None, res.reason
+    assert abs(res.camera["params"][0] - 1280) < 0.01 * 1280  # prior was 1228.8
+    rot, pos = _errors(res.pose, pose)
+    assert rot < 0.2 and pos < 0.05, (rot, pos)
+
+
+def test_failures_are_reported_not_dropped(scene, tmp_path):
+    model, pose, camera, root, db = scene
+    matcher = GeometricMatcher(model, pose, camera)
+    names = ["query.png", "other.png", "broken.png"]
+    results = localize(
+        model, root / "db", names, root / "q", matcher, db_images=db,
+        cameras={"query.png": camera}, progress=False,
+    )  # fmt: skip
+    assert [r.name for r in results] == names
+    assert results[0].pose is not None
+    assert results[1].pose is None and "2D-3D" in results[1].reason
+    assert results[2].pose is None and "unreadable" in results[2].reason
+    log = write_results(results, tmp_path / "poses.txt", tmp_path / "log.json", {})
+    assert log["localized"] == 1 and set(log["failed"]) == {"other.png", "broken.png"}
+    saved = json.loads((tmp_path / "log.json").read_text())
+    assert [q["status"] for q in saved["per_query"]] == ["ok", "failed", "failed"]
+    poses = read_poses(tmp_path / "poses.txt")
+    assert list(poses) == ["query.png"]
+    np.testing.assert_allclose(
+        poses["query.png"].matrix(), results[0].pose.matrix(), atol=1e-9
+    )
+
+
+def test_lift_snaps_to_nearest_keypoint_with_a_3d_point():
+    image = pycolmap.Image(
+        name="a", keypoints=np.array([[10.5, 10.5], [20.5, 10.5], [30.5, 10.5]])
+    )
+    image.points2D[0].point3D_id = 7
+    image.points2D[2].point3D_id = 9
+    # Project convention: keypoint 0 is at (10, 10), keypoint 2 at (30, 10);
+    # (19.6, 10) is nearest to keypoint 1, which has no 3D point: dropped.
+    matches = np.array([[10.8, 9.5], [19.6, 10.0], [31.5, 10.0], [27.0, 10.0]])
+    idx, ids, dist = lift_matches(matches, image, radius=2.0)
+    np.testing.assert_array_equal(idx, [0, 2])
+    np.testing.assert_array_equal(ids, [7, 9])
+    np.testing.assert_allclose(dist, [np.hypot(0.8, 0.5), 1.5])
+
+
+def test_best_per_point_keeps_the_most_confident():
+    ids = np.array([5, 3, 5, 3, 8])
+    scores = np.array([0.2, 0.9, 0.7, 0.1, 0.5])
+    assert best_per_point(np.zeros((5, 2)), ids, scores).tolist() == [1, 2, 4]
+
+
+def test_covisibility_selection_grows_from_retrieved_seeds(scene):
+    model = scene[0]
+    names = sorted(model.images[i].name for i in model.reg_image_ids())
+    ranking = {"q": names[::-1]}
+    conf = LocalizeConfig(db_selection="covisibility", covisibility_seeds=1, num_db=3)
+    chosen = select_database(ranking, model, conf)["q"]
+    # The seed first; every synthetic image sees all points: ties broken by name.
+    assert chosen == [names[-1], names[0], names[1]]
+    conf = LocalizeConfig(num_db=2)
+    assert select_database(ranking, model, conf) == {"q": names[::-1][:2]}
+
+
+def test_query_list_poses_and_model_resolution(tmp_path):
+    (tmp_path / "q.txt").write_text("a.jpg\nb.jpg PINHOLE 640 480 500 500 320 240\n")
+    names, cams = read_query_list(tmp_path / "q.txt")
+    assert names == ["a.jpg", "b.jpg"] and list(cams) == ["b.jpg"]
+    assert cams["b.jpg"].params.tolist() == [500, 500, 320, 240]
+    (tmp_path / "bad.txt").write_text("c.jpg PINHOLE 640 480 500\n")
+    with pytest.raises(DataError, match="line 1"):
+        read_query_list(tmp_path / "bad.txt")
+    pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0, 0, 1.0, 1])), [1, 2, 3])
+    write_poses(tmp_path / "p.txt", {"x.jpg": pose})
+    line = (tmp_path / "p.txt").read_text().split()
+    assert line[0] == "x.jpg" and np.allclose(
+        [float(v) for v in line[1:]], [0.7071068, 0, 0, 0.7071068, 1, 2, 3]
+    )
+    with pytest.raises(DataError, match="no COLMAP model"):
+        resolve_model(tmp_path)
+    (tmp_path / "run" / "sparse" / "0").mkdir(parents=True)
+    (tmp_path / "run" / "sparse" / "0" / "cameras.bin").write_bytes(b"")
+    (tmp_path / "run" / "summary.json").write_text('{"images_dir": "/x/images"}')
+    model_dir, images = resolve_model(tmp_path / "run")
+    assert model_dir == tmp_path / "run" / "sparse" / "0" and str(images) == "/x/images"
