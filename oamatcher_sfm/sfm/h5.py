@@ -203,3 +203,22 @@ def read_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.nda
                 pairs = np.stack([idx, m0[idx]], 1)
                 return (pairs[:, ::-1] if rev else pairs), s0[idx]
     raise DataError(f"pair ({name0}, {name1}) is not in {path}")
+
+
+def write_hloc(output: Path, merged, sizes: Mapping[str, tuple[int, int]]) -> None:
+    """`output/features.h5` and `output/matches.h5` from merged keypoints.
+
+    `merged` is a `sfm.merge.Merged`; `sizes` maps names to stored (w, h).
+    """
+    output = Path(output)
+    write_features(
+        output / "features.h5",
+        {n: (k, merged.scores[n], sizes[n]) for n, k in merged.keypoints.items()},
+    )
+    out = {}
+    for (a, b), (m, s) in merged.matches.items():
+        m0 = np.full(len(merged.keypoints[a]), -1, np.int32)
+        s0 = np.zeros(len(m0), np.float32)
+        m0[m[:, 0]], s0[m[:, 0]] = m[:, 1], s
+        out[(a, b)] = (m0, s0)
+    write_matches(output / "matches.h5", out)

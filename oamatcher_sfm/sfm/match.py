@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -131,7 +131,25 @@ def matcher_signature(matcher: object) -> str:
     sig = getattr(matcher, "signature", None)
     if callable(sig):
         sig = sig()
-    return str(sig) if sig else type(matcher).__name__
+    return (
+        str(sig) if sig else f"{type(matcher).__name__} {getattr(matcher, 'conf', '')}"
+    )
+
+
+def oamatcher_signature(weights: str | None, resize_max: int | None) -> str:
+    """The cache signature of `load_matcher(weights, ..., resize_max)`: which weights
+    file (path, size, mtime) and the matching resolution."""
+    from ..matcher import DEFAULT_WEIGHTS
+
+    if weights == "random":
+        ident = "random"
+    else:
+        path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
+        stat = path.stat() if path.exists() else None
+        ident = (
+            f"{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}" if stat else str(path)
+        )
+    return f"oamatcher weights={ident} resize_max={resize_max}"
 
 
 def match_pairs(
@@ -141,8 +159,13 @@ def match_pairs(
     path: Path,
     conf: MatchConfig = MatchConfig(),
     progress: bool = True,
+    signature: str | None = None,
 ) -> MatchStats:
-    """Match every pair not yet in the raw cache at `path`; returns counts."""
+    """Match every pair not yet in the raw cache at `path`; returns counts.
+
+    `signature` names the matcher and its settings (default `matcher_signature`);
+    a cache made with another one is refused.
+    """
     from tqdm import tqdm
 
     done = h5.raw_done(path)
@@ -161,7 +184,7 @@ def match_pairs(
     if reuse:
         feats = _LRU(lambda n: matcher.extract(upright(n)), conf.cache_size)
     total = 0
-    with h5.open_raw(path, matcher_signature(matcher)) as f:
+    with h5.open_raw(path, signature or matcher_signature(matcher)) as f:
         for a, b in tqdm(todo, desc="matching pairs", disable=not progress):
             if reuse:
                 out = matcher.match_features(feats(a), feats(b))
@@ -174,3 +197,97 @@ def match_pairs(
             h5.write_raw(f, a, b, k0, k1, scores[keep])
             total += int(keep.sum())
     return MatchStats(len(pairs), skipped, len(todo), missing, total)
+
+
+def load_matcher(
+    weights: str | None = None, device: str = "auto", resize_max: int | None = None
+) -> PairMatcher:
+    """The OAMatcher `Matcher` (weights: None = shipped, a .pt path, or "random").
+
+    Raises:
+        CheckpointError: the weights file is missing (`Matcher` checks the rest).
+    """
+    from dataclasses import replace
+
+    from ..errors import CheckpointError
+    from ..matcher import Matcher, MatcherConfig
+
+    if weights not in (None, "random") and not Path(weights).is_file():
+        raise CheckpointError(
+            f"weights file {weights} does not exist; pass a checkpoint .pt "
+            "(or --weights random to test the plumbing)"
+        )
+    conf = MatcherConfig()
+    if resize_max is not None:
+        conf = replace(conf, resize_max=resize_max)
+    return Matcher(weights=weights, device=device, conf=conf)
+
+
+@dataclass(frozen=True)
+class MatchRunConfig:
+    """`oamatcher-sfm match`: matcher settings, matching and merging options."""
+
+    weights: str | None = None
+    device: str = "auto"
+    resize_max: int | None = None
+    match: MatchConfig = field(default_factory=MatchConfig)
+    merge_cell_size: float = 2.0
+    progress: bool = True
+
+
+def match_folder(
+    images: Path,
+    pairs_path: Path,
+    output: Path,
+    conf: MatchRunConfig = MatchRunConfig(),
+    shard: tuple[int, int] | None = None,
+    merge_num_shards: int | None = None,
+    matcher: PairMatcher | None = None,
+) -> dict:
+    """Match a pairs file into `output` (raw cache, then hloc features/matches.h5).
+
+    With `shard`, only that block of pairs is matched into its own cache and the
+    merge is left for later; with `merge_num_shards`, the shard caches are merged
+    first. Returns counts.
+    """
+    from .images import scan_images
+    from .merge import MergeConfig, merge_matches, track_statistics
+    from .pairs import read_pairs
+
+    pairs = read_pairs(pairs_path)
+    names = sorted({n for p in pairs for n in p})
+    infos, skipped = scan_images(Path(images), names, progress=conf.progress)
+    by_name = {i.name: i for i in infos}
+    output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)
+    result: dict = {"pairs": len(pairs), "skipped_images": skipped}
+    if merge_num_shards:
+        merge_shards(output, merge_num_shards)
+    else:
+        signature = None
+        if matcher is None:
+            matcher = load_matcher(conf.weights, conf.device, conf.resize_max)
+            resize = getattr(matcher.conf, "resize_max", None)
+            signature = oamatcher_signature(conf.weights, resize)
+        mine = shard_pairs(pairs, shard)
+        stats = match_pairs(
+            matcher, by_name, mine, raw_path(output, shard), conf.match,
+            conf.progress, signature,
+        )  # fmt: skip
+        result["match"] = stats.__dict__
+        if shard is not None:
+            logger.info(
+                "shard %d/%d done; when all are, run `oamatcher-sfm match "
+                "--merge-shards %d` with the same pairs file", *shard, shard[1]
+            )  # fmt: skip
+            return result
+    resize = getattr(getattr(matcher, "conf", None), "resize_max", conf.resize_max)
+    scale = None
+    if resize:
+        scale = {i.name: max(1.0, max(i.width, i.height) / resize) for i in infos}
+    merged = merge_matches(
+        h5.iter_raw(output / RAW_NAME, pairs), MergeConfig(conf.merge_cell_size), scale
+    )
+    h5.write_hloc(output, merged, {i.name: (i.width, i.height) for i in infos})
+    result["tracks"] = track_statistics(merged)
+    return result

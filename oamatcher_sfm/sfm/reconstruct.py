@@ -26,19 +26,25 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from ..errors import DataError
+from ..errors import DataError, OAMatcherError
 from ..io import colmap_db
 from ..io.colmap_db import CameraConfig
 from . import h5, mapping
 from .images import ImageInfo, scan_images
 from .mapping import MapperConfig
-from .match import MatchConfig, match_pairs, raw_path
+from .match import (
+    MatchConfig,
+    PairMatcher,
+    load_matcher,
+    match_pairs,
+    oamatcher_signature,
+    raw_path,
+)
 from .merge import MergeConfig, Merged, merge_matches, track_statistics
-from .pairs import Pair, pairs_exhaustive, pairs_sequential, write_pairs
+from .pairs import PairsConfig, make_pairs, write_pairs
 
 logger = logging.getLogger(__name__)
 
-PAIR_MODES = ("exhaustive", "sequential", "retrieval")
 MATCHERS = ("oamatcher", "sift")
 DERIVED = ("features.h5", "matches.h5", "database.db", "sparse", "points.ply")
 
@@ -50,16 +56,14 @@ class ReconstructConfig:
     matcher: `oamatcher`, or `sift` (pycolmap SIFT into the same pipeline).
     weights: None (the shipped checkpoint), a .pt path, or "random" (plumbing only).
     resize_max: longer side images are matched at (None: the matcher's default).
-    pairs / num_pairs: pair selection; num_pairs is the window (sequential) or the
-      number of retrieved images per image (retrieval).
+    pairs: pair selection (`sfm/pairs.py`).
     """
 
     matcher: str = "oamatcher"
     weights: str | None = None
     device: str = "auto"
     resize_max: int | None = None
-    pairs: str = "exhaustive"
-    num_pairs: int = 10
+    pairs: PairsConfig = field(default_factory=PairsConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
@@ -109,53 +113,11 @@ def prepare_output(output: Path, overwrite: bool) -> None:
 
 
 def _finished(output: Path) -> bool:
-    """A summary.json without an error: a run that got to the end."""
+    """A summary.json of a run that got to the end (not failed or interrupted)."""
     try:
-        return "error" not in json.loads((output / "summary.json").read_text())
-    except (OSError, ValueError):
+        return bool(json.loads((output / "summary.json").read_text())["finished"])
+    except (OSError, ValueError, KeyError, TypeError):
         return False
-
-
-def select_pairs(
-    names: list[str], mode: str, num_pairs: int, root: Path, matcher=None
-) -> list[Pair]:
-    """The pairs to match among `names`."""
-    if mode == "exhaustive":
-        return pairs_exhaustive(names)
-    if mode == "sequential":
-        return pairs_sequential(names, num_pairs)
-    if mode == "retrieval":
-        from .retrieval import rank_images
-
-        ranking = rank_images(root, names, progress=True)
-        seen, pairs = set(), []
-        for q in names:
-            for d in ranking[q][:num_pairs]:
-                key = tuple(sorted((q, d)))
-                if key not in seen:
-                    seen.add(key)
-                    pairs.append(key)
-        return pairs
-    raise DataError(f"unknown --pairs {mode!r}; use one of {', '.join(PAIR_MODES)}")
-
-
-def load_matcher(conf: ReconstructConfig):
-    """The OAMatcher `Matcher` for `conf` (weights checked by `Matcher` itself)."""
-    from dataclasses import replace
-
-    from ..errors import CheckpointError
-    from ..matcher import Matcher, MatcherConfig
-
-    weights = conf.weights
-    if weights not in (None, "random") and not Path(weights).is_file():
-        raise CheckpointError(
-            f"weights file {weights} does not exist; pass a checkpoint .pt "
-            "(or --weights random to test the plumbing)"
-        )
-    mconf = MatcherConfig()
-    if conf.resize_max is not None:
-        mconf = replace(mconf, resize_max=conf.resize_max)
-    return Matcher(weights=weights, device=conf.device, conf=mconf)
 
 
 def merge_scales(infos: list[ImageInfo], resize_max: int | None) -> dict[str, float]:
@@ -163,6 +125,15 @@ def merge_scales(infos: list[ImageInfo], resize_max: int | None) -> dict[str, fl
     if not resize_max:
         return {}
     return {i.name: max(1.0, max(i.width, i.height) / resize_max) for i in infos}
+
+
+def _resize_max(matcher: object) -> int | None:
+    conf = getattr(matcher, "conf", None)
+    return getattr(conf, "resize_max", None)
+
+
+def _sizes(infos: list[ImageInfo]) -> dict[str, tuple[int, int]]:
+    return {i.name: (i.width, i.height) for i in infos}
 
 
 def write_database(
@@ -177,28 +148,17 @@ def write_database(
     return ids
 
 
-def write_hloc(merged: Merged, infos: list[ImageInfo], output: Path) -> None:
-    """features.h5 and matches.h5 in hloc's layout from the merged keypoints."""
-    import numpy as np
-
-    size = {i.name: (i.width, i.height) for i in infos}
-    h5.write_features(
-        output / "features.h5",
-        {n: (k, merged.scores[n], size[n]) for n, k in merged.keypoints.items()},
-    )
-    out = {}
-    for (a, b), (m, s) in merged.matches.items():
-        m0 = np.full(len(merged.keypoints[a]), -1, np.int32)
-        s0 = np.zeros(len(m0), np.float32)
-        m0[m[:, 0]], s0[m[:, 0]] = m[:, 1], s
-        out[(a, b)] = (m0, s0)
-    h5.write_matches(output / "matches.h5", out)
-
-
 def reconstruct(
-    images: Path | None, output: Path, conf: ReconstructConfig = ReconstructConfig()
+    images: Path | None,
+    output: Path,
+    conf: ReconstructConfig = ReconstructConfig(),
+    matcher: PairMatcher | None = None,
 ) -> dict:
     """Run the whole pipeline; returns the summary (also in output/summary.json).
+
+    `images=None` uses the embedded sample. `matcher` replaces the one `conf`
+    names (any object with `Matcher.match`'s signature, e.g. `SiftMatcher`) for the
+    dense-matching path.
 
     Raises:
         DataError: no or one usable image, no overlap, or a previous run in the way.
@@ -211,16 +171,29 @@ def reconstruct(
     log = logging.FileHandler(output / "reconstruct.log", mode="a")
     log.setFormatter(logging.Formatter("[%(asctime)s %(levelname)s] %(message)s"))
     logging.getLogger("oamatcher_sfm").addHandler(log)
+    timer, summary = _Timer(), {"config": asdict(conf)}
     try:
-        return _reconstruct(images, output, conf)
+        _reconstruct(images, output, conf, matcher, summary, timer)
+        summary["finished"] = True
+        return summary
+    except OAMatcherError as err:
+        summary["error"] = str(err)
+        raise
     finally:
+        summary["time_s"] = timer.times
+        _write_summary(output, summary)
         logging.getLogger("oamatcher_sfm").removeHandler(log)
         log.close()
 
 
-def _reconstruct(images: Path | None, output: Path, conf: ReconstructConfig) -> dict:
-    timer = _Timer()
-    summary: dict = {"config": asdict(conf)}
+def _reconstruct(
+    images: Path | None,
+    output: Path,
+    conf: ReconstructConfig,
+    matcher: PairMatcher | None,
+    summary: dict,
+    timer: _Timer,
+) -> None:
     if images is None:
         from ..data.sample import ensure_sample
 
@@ -245,26 +218,35 @@ def _reconstruct(images: Path | None, output: Path, conf: ReconstructConfig) -> 
         )
     names = [i.name for i in infos]
     by_name = {i.name: i for i in infos}
-    matcher = load_matcher(conf) if conf.matcher == "oamatcher" else None
+    dense = matcher is not None or conf.matcher == "oamatcher"
+    signature = None
+    if dense and matcher is None:
+        with timer.stage("load_matcher"):
+            matcher = load_matcher(conf.weights, conf.device, conf.resize_max)
+        signature = oamatcher_signature(conf.weights, _resize_max(matcher))
     with timer.stage("pairs"):
-        pairs = select_pairs(names, conf.pairs, conf.num_pairs, images, matcher)
+        pairs = make_pairs(
+            conf.pairs, names, images, matcher=matcher, progress=conf.progress
+        )
         pairs_path = write_pairs(output / "pairs.txt", pairs)
     summary["pairs"] = len(pairs)
+    if not pairs:
+        raise DataError(f"no pairs to match among the {len(names)} images")
     database = output / "database.db"
-    if conf.matcher == "oamatcher":
+    if dense:
         with timer.stage("match"):
             stats = match_pairs(
                 matcher, by_name, pairs, raw_path(output, None), conf.match,
-                conf.progress,
+                conf.progress, signature,
             )  # fmt: skip
         summary["match"] = asdict(stats)
         with timer.stage("merge"):
             merged = merge_matches(
                 h5.iter_raw(raw_path(output, None), pairs),
                 conf.merge,
-                merge_scales(infos, getattr(matcher.conf, "resize_max", None)),
+                merge_scales(infos, _resize_max(matcher)),
             )
-            write_hloc(merged, infos, output)
+            h5.write_hloc(output, merged, _sizes(infos))
         with timer.stage("database"):
             write_database(merged, infos, database, conf.camera)
     else:
@@ -274,49 +256,40 @@ def _reconstruct(images: Path | None, output: Path, conf: ReconstructConfig) -> 
             merged = sift_database(
                 images, infos, pairs_path, database, conf.camera, conf.resize_max
             )
-            write_hloc(merged, infos, output)
+            h5.write_hloc(output, merged, _sizes(infos))
     summary["merged_tracks"] = track_statistics(merged)
     summary["keypoints_per_image"] = sum(
         len(k) for k in merged.keypoints.values()
     ) / max(1, len(merged.keypoints))
-    try:
-        with timer.stage("verify"):
-            verified = mapping.verify(database, pairs_path, conf.mapper)
-        summary["verified_pairs"] = verified
-        if verified == 0:
-            raise DataError(
-                f"no image pair has {conf.mapper.min_num_matches} geometrically "
-                f"verified matches ({len(pairs)} pairs tried); the images may not "
-                "overlap: add images in between or check --pairs"
-            )
-        with timer.stage("mapping"):
-            models = mapping.run_mapper(
-                database, images, conf.mapper, output / "sparse.tmp"
-            )
-            mapping.write_models(models, output / "sparse", output / "points.ply")
-        summary["models"] = [int(m.num_reg_images()) for m in models]
-        summary.update(mapping.model_statistics(models[0] if models else None))
-        summary["unregistered"] = mapping.unregistered(
-            models[0] if models else None, names
+    with timer.stage("verify"):
+        verified = mapping.verify(database, pairs_path, conf.mapper)
+    summary["verified_pairs"] = verified
+    if verified == 0:
+        raise DataError(
+            f"no image pair has {conf.mapper.min_num_matches} geometrically "
+            f"verified matches ({len(pairs)} pairs tried); the images may not "
+            "overlap: add images in between or check --pairs"
         )
-        if not models:
-            raise DataError(
-                f"the mapper made no model of {conf.mapper.min_model_size} or more "
-                f"images from {verified} verified pairs; the images may not overlap "
-                "enough (or the matcher weights are untrained)"
-            )
-    except DataError as err:
-        summary["error"] = str(err)
-        raise
-    finally:
-        summary["time_s"] = timer.times
-        _write_summary(output, summary)
+    with timer.stage("mapping"):
+        models = mapping.run_mapper(
+            database, images, conf.mapper, output / "sparse.tmp"
+        )
+        mapping.write_models(models, output / "sparse", output / "points.ply")
+    best = models[0] if models else None
+    summary["models"] = [int(m.num_reg_images()) for m in models]
+    summary.update(mapping.model_statistics(best))
+    summary["unregistered"] = mapping.unregistered(best, names)
+    if best is None:
+        raise DataError(
+            f"the mapper made no model of {conf.mapper.min_model_size} or more "
+            f"images from {verified} verified pairs; the images may not overlap "
+            "enough (or the matcher weights are untrained)"
+        )
     logger.info(
         "registered %d of %d images, %d points, mean track length %.2f",
         summary["registered"], len(infos), summary["points3D"],
         summary["mean_track_length"],
     )  # fmt: skip
-    return summary
 
 
 def _write_summary(output: Path, summary: dict) -> None:

@@ -125,3 +125,20 @@ def test_spatial_from_model_poses():
 def test_make_pairs_rejects_unknown_method():
     with pytest.raises(DataError, match="unknown pairs method"):
         make_pairs(PairsConfig(method="random"), NAMES)
+
+
+def test_cli_pairs_writes_the_file(tmp_path, capsys):
+    import cv2
+
+    from oamatcher_sfm.cli import main
+
+    (tmp_path / "img").mkdir()
+    for i in range(4):
+        cv2.imwrite(str(tmp_path / "img" / f"{i}.png"), np.zeros((8, 8, 3), np.uint8))
+    (tmp_path / "img" / "notes.txt").write_text("not an image")
+    out = tmp_path / "pairs.txt"
+    args = ["pairs", "--images", str(tmp_path / "img"), "--output", str(out)]
+    assert main([*args, "--method", "sequential", "--window", "1"]) == 0
+    assert out.read_text() == "0.png 1.png\n1.png 2.png\n2.png 3.png\n"
+    assert main([*args, "--method", "covisibility"]) == 2
+    assert "model" in capsys.readouterr().err
