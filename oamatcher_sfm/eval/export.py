@@ -10,6 +10,7 @@ same settings only recomputes the metrics.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -19,7 +20,7 @@ import cv2
 import h5py
 import numpy as np
 
-from ..errors import DataError
+from ..errors import CheckpointError, DataError
 from ..io.geometry import scale_points
 from ..io.images import read_image
 from ..sfm.h5 import names_to_pair, open_raw
@@ -31,6 +32,7 @@ class ResizeConfig:
     """How a protocol resizes images before matching (LoFTR's test loaders)."""
 
     max_side: int | None = None  # longer side scaled to this (MegaDepth: 840)
+    short_side: int | None = None  # or the shorter side (LoFTR's HPatches: 480)
     size: tuple[int, int] | None = None  # or a fixed (w, h) (ScanNet: 640x480)
     divisor: int = 1  # sides floored to a multiple of this (LoFTR: 8)
 
@@ -42,8 +44,11 @@ def resize_for_protocol(
     h, w = image.shape[:2]
     if conf.size is not None:
         nw, nh = conf.size
-    elif conf.max_side is not None:
-        s = conf.max_side / max(w, h)
+    elif conf.max_side is not None or conf.short_side is not None:
+        if conf.max_side is not None:
+            s = conf.max_side / max(w, h)
+        else:
+            s = conf.short_side / min(w, h)
         nw, nh = int(round(w * s)), int(round(h * s))
     else:
         nw, nh = w, h
@@ -82,12 +87,23 @@ def pair_key(name0: str, name1: str) -> str:
     return names_to_pair(name0, name1)
 
 
-class MatchCache:
-    """The h5 match cache of one evaluation run (a context manager)."""
+def cache_signature(
+    matcher: object, resize: ResizeConfig, signature: str | None = None
+) -> str:
+    """What a cache was made with: the matcher's settings and the resize protocol."""
+    return f"{signature or matcher_signature(matcher)} | resize {asdict(resize)}"
 
-    def __init__(self, path: Path, matcher: object, resize: ResizeConfig):
+
+class MatchCache:
+    """The h5 match cache of one evaluation run (a context manager).
+
+    ``signature`` (`cache_signature`) is stored; reopening with another raises
+    `DataError`.
+    """
+
+    def __init__(self, path: Path, signature: str):
         self.path = Path(path)
-        self.signature = f"{matcher_signature(matcher)} | resize {asdict(resize)}"
+        self.signature = signature
         self._file: h5py.File | None = None
 
     def __enter__(self) -> MatchCache:
@@ -136,3 +152,44 @@ class MatchCache:
         result["size0"] = tuple(int(v) for v in group.attrs["size0"])
         result["size1"] = tuple(int(v) for v in group.attrs["size1"])
         return result
+
+
+def build_matcher(
+    name: str, weights: str | None = None, device: str = "auto"
+) -> tuple[PairMatcher, str]:
+    """(matcher, signature) for `oamatcher` (the `Matcher`) or `sift` (`SiftMatcher`).
+
+    Images reach the matcher already at the protocol's size, so it does not resize
+    them again. The signature names the checkpoint by its content, so a retrained
+    file at the same path does not reuse an old cache.
+    """
+    if name == "sift":
+        from ..baselines import SiftMatcher
+
+        matcher = SiftMatcher()
+        return matcher, matcher.signature()
+    if name != "oamatcher":
+        raise DataError(f"unknown matcher {name!r}; use oamatcher or sift.")
+    from ..matcher import DEFAULT_WEIGHTS, Matcher, MatcherConfig
+
+    if weights not in (None, "random") and not Path(weights).is_file():
+        raise CheckpointError(
+            f"weights file {weights} does not exist; pass a checkpoint .pt "
+            "(or --weights random to test the plumbing)."
+        )
+    conf = MatcherConfig(resize_max=None)
+    matcher = Matcher(weights=weights, conf=conf, device=device)
+    if weights == "random":
+        weights_id = "random (untrained, unseeded)"
+    else:
+        path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
+        weights_id = f"{path.name} sha256:{_sha256(path)[:16]}"
+    return matcher, f"oamatcher {weights_id} {asdict(conf)}"
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

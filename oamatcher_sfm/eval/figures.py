@@ -6,7 +6,10 @@ Images passed in and returned are RGB uint8 (the project's `read_image` layout);
 
 from __future__ import annotations
 
+import csv
+import json
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +19,19 @@ import numpy as np
 from ..errors import DataError
 from ..io.images import read_image
 from . import metrics
+from .export import PairMatcher, ResizeConfig, match_pair, resize_for_protocol
+
+
+@dataclass(frozen=True)
+class ShowMatchesConfig:
+    """`show-matches`: matching size and the RANSAC that splits inliers/outliers."""
+
+    resize: ResizeConfig = field(
+        default_factory=lambda: ResizeConfig(max_side=840, divisor=8)
+    )
+    ransac_px: float = 1.5  # fundamental-matrix threshold, pixels at matching size
+    max_lines: int = 2000
+
 
 GREEN, RED, BLUE = (40, 200, 40), (230, 40, 40), (40, 90, 230)
 PALETTE = [
@@ -228,8 +244,6 @@ def save_pose_figures(
     compare: Sequence[Path],
 ) -> list[Path]:
     """Figures of a pose run: first ``count`` pairs and the cumulative error curve."""
-    from .pose import read_pose_errors
-
     folder = Path(output) / "figures"
     written = []
     step = max(1, len(jobs) // max(1, count))
@@ -253,9 +267,80 @@ def save_pose_figures(
         )
     curves = {matcher_name: [r["pose_err"] for r in rows]}
     for run in compare:
-        other, errors = read_pose_errors(run)
+        other, errors = read_run_errors(run, "pose_err")
         curves[other if other not in curves else f"{other} ({Path(run).name})"] = errors
     written.append(
         save_png(folder / "pose_error_curve.png", plot_cumulative_errors(curves))
     )
     return written
+
+
+def read_run_errors(run: Path, column: str) -> tuple[str, list[float]]:
+    """(matcher name, one error column of pairs.csv) of an earlier eval run folder."""
+    run = Path(run)
+    try:
+        name = json.loads((run / "summary.json").read_text())["matcher"]
+        with open(run / "pairs.csv", newline="") as f:
+            errors = [float(r[column]) for r in csv.DictReader(f)]
+    except (OSError, KeyError, ValueError) as err:
+        raise DataError(
+            f"cannot read the eval run {run} ({err}); --compare takes output "
+            "folders of earlier eval runs of the same kind."
+        ) from err
+    return name, errors
+
+
+def show_matches(
+    path0: Path,
+    path1: Path,
+    output: Path,
+    matcher: PairMatcher,
+    conf: ShowMatchesConfig | None = None,
+) -> list[Path]:
+    """Match two images, draw RANSAC inliers green and outliers red; write PNG(s).
+
+    Without ground truth, "inlier" means consistent with the fundamental matrix
+    that RANSAC finds. Returns the written files (matches, then overlap if any).
+    """
+    conf = conf or ShowMatchesConfig()
+    output = Path(output)
+    result = match_pair(matcher, Path(path0), Path(path1), conf.resize)
+    k0, k1 = result["keypoints0"], result["keypoints1"]
+    inliers = fundamental_inliers(k0, k1, conf.ransac_px / _mean_scale(result, conf))
+    text = [
+        f"{Path(path0).name} - {Path(path1).name}",
+        f"{len(k0)} matches, {int(inliers.sum())} fundamental-matrix inliers "
+        f"({result['time_s']:.2f} s)",
+    ]
+    image0, image1 = read_image(path0), read_image(path1)
+    drawing = draw_matches(image0, image1, k0, k1, inliers, text, conf.max_lines)
+    written = [save_png(output, drawing)]
+    if "overlap_mask0" in result and "overlap_mask1" in result:
+        masks = draw_overlap_pair(
+            image0, image1, result["overlap_mask0"], result["overlap_mask1"]
+        )
+        written.append(save_png(output.with_name(f"{output.stem}_overlap.png"), masks))
+    return written
+
+
+def fundamental_inliers(
+    kpts0: np.ndarray, kpts1: np.ndarray, threshold: float
+) -> np.ndarray:
+    """(M,) bool inliers of a fundamental-matrix RANSAC; all False if it fails."""
+    inliers = np.zeros(len(kpts0), bool)
+    if len(kpts0) < 8:
+        return inliers
+    try:
+        F, mask = cv2.findFundamentalMat(
+            kpts0.astype(np.float64), kpts1.astype(np.float64), cv2.FM_RANSAC,
+            threshold, 0.9999,
+        )  # fmt: skip
+    except cv2.error:
+        return inliers
+    return inliers if F is None or mask is None else mask.ravel() > 0
+
+
+def _mean_scale(result: dict[str, Any], conf: ShowMatchesConfig) -> float:
+    w, h = result["size1"]
+    _, (sx, sy) = resize_for_protocol(np.zeros((h, w, 1), np.uint8), conf.resize)
+    return (sx + sy) / 2

@@ -27,7 +27,14 @@ import numpy as np
 from ..data.scene_info import SceneInfo, ScenePair
 from ..errors import DataError
 from . import metrics
-from .export import MatchCache, PairMatcher, ResizeConfig, match_pair, pair_key
+from .export import (
+    MatchCache,
+    PairMatcher,
+    ResizeConfig,
+    cache_signature,
+    match_pair,
+    pair_key,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -185,6 +192,7 @@ def run_pose_eval(
     images: Path | None = None,
     save_figures: bool = False,
     compare: list[Path] | None = None,
+    signature: str | None = None,
 ) -> dict[str, Any]:
     """Match (cached), evaluate and write ``summary.json`` and ``pairs.csv``.
 
@@ -199,7 +207,8 @@ def run_pose_eval(
     if not jobs:
         raise DataError("no pairs to evaluate (check --min-overlap / the scene info).")
     rows = []
-    with MatchCache(output / "matches.h5", matcher, conf.resize) as cache:
+    signature = cache_signature(matcher, conf.resize, signature)
+    with MatchCache(output / "matches.h5", signature) as cache:
         for k, (scene, pair, root, key) in enumerate(jobs):
             if key not in cache:
                 paths = (root / pair.image0, root / pair.image1)
@@ -261,14 +270,6 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
         writer = csv.DictWriter(f, CSV_FIELDS, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
-
-
-def read_pose_errors(run: Path) -> tuple[str, list[float]]:
-    """(matcher name, pose errors) of an earlier run folder, for comparisons."""
-    summary = json.loads((Path(run) / "summary.json").read_text())
-    with open(Path(run) / "pairs.csv", newline="") as f:
-        errors = [float(r["pose_err"]) for r in csv.DictReader(f)]
-    return summary["matcher"], errors
 
 
 def with_overrides(conf: PoseEvalConfig, **kwargs: Any) -> PoseEvalConfig:

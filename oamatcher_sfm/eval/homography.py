@@ -1,0 +1,278 @@
+"""Homography benchmark (HPatches protocol) on folders of ``imgA imgB H_file`` pairs.
+
+Each folder with a ``pairs.txt`` is a sequence (``--data`` may be one such folder or
+a parent of several). H maps pixels of A to B. Images are resized as LoFTR's
+HPatches test (shorter side 480, sides multiple of 8), matched once into a cache,
+keypoints mapped back to the stored images; ``cv2.findHomography`` with RANSAC at
+``ransac_px`` pixels of the matching resolution (converted to stored pixels of B).
+Errors, in stored pixels of B: the mean distance of A's four corners warped by the
+estimate and by the GT, and the mean distance over a grid of A's points that the GT
+maps inside B (the co-visible part, which matters for partly overlapping pairs).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..errors import DataError
+from . import metrics
+from .export import (
+    MatchCache,
+    PairMatcher,
+    ResizeConfig,
+    cache_signature,
+    match_pair,
+    pair_key,
+    resize_for_protocol,
+)
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class HomographyEvalConfig:
+    """Settings of the homography benchmark."""
+
+    resize: ResizeConfig = field(
+        default_factory=lambda: ResizeConfig(short_side=480, divisor=8)
+    )
+    ransac_px: float = 3.0  # RANSAC threshold, pixels of the matching resolution
+    ransac_conf: float = 0.99999
+    max_iters: int = 10000
+    thresholds: tuple[float, ...] = (1.0, 3.0, 5.0)  # px, proportions under
+    auc_thresholds: tuple[float, ...] = (3.0, 5.0, 10.0)  # px, corner-error AUC
+    grid_step: int = 8  # px of A between the co-visible grid points
+    correct_px: float = 3.0  # a match is drawn green under this GT error (figures)
+    seed: int = 0  # cv2.setRNGSeed before each pair
+    figures: int = 6  # pairs drawn with --save-figures
+
+
+@dataclass(frozen=True)
+class HomographyPair:
+    sequence: str
+    folder: Path
+    image0: str
+    image1: str
+    H: np.ndarray  # (3, 3) A -> B
+
+
+def load_homography_pairs(data: Path) -> list[HomographyPair]:
+    """Pairs of ``data/pairs.txt``, or of every ``data/*/pairs.txt`` (sorted)."""
+    data = Path(data)
+    files = [data / "pairs.txt"] if (data / "pairs.txt").is_file() else []
+    files = files or sorted(data.glob("*/pairs.txt"))
+    if not files:
+        raise DataError(f"no pairs.txt in {data} or its subfolders; check --data.")
+    pairs = []
+    for file in files:
+        for n, line in enumerate(file.read_text().splitlines(), 1):
+            fields = line.split()
+            if not fields or line.startswith("#"):
+                continue
+            if len(fields) != 3:
+                raise DataError(f"{file}:{n}: expected 'imgA imgB H_file'.")
+            try:
+                H = np.loadtxt(file.parent / fields[2], dtype=np.float64)
+            except (OSError, ValueError) as err:
+                raise DataError(
+                    f"{file}:{n}: cannot read {fields[2]} ({err})."
+                ) from err
+            if H.shape != (3, 3):
+                raise DataError(f"{file.parent / fields[2]}: not a 3x3 matrix.")
+            pairs.append(HomographyPair(file.parent.name, file.parent, *fields[:2], H))
+    return pairs
+
+
+def estimate_homography(
+    kpts0: np.ndarray, kpts1: np.ndarray, threshold: float, conf: HomographyEvalConfig
+) -> tuple[np.ndarray | None, np.ndarray, str]:
+    """(H or None, inlier mask, failure reason); never raises on data."""
+    none = np.zeros(len(kpts0), bool)
+    if len(kpts0) < 4:
+        return None, none, f"{len(kpts0)} matches (< 4)"
+    try:
+        H, mask = cv2.findHomography(
+            kpts0.astype(np.float64),
+            kpts1.astype(np.float64),
+            cv2.RANSAC,
+            threshold,
+            maxIters=conf.max_iters,
+            confidence=conf.ransac_conf,
+        )
+    except cv2.error as err:
+        return None, none, f"cv2.error: {str(err).strip().splitlines()[-1][:120]}"
+    if H is None:
+        return None, none, "no homography"
+    return H, mask.ravel() > 0, ""
+
+
+def evaluate_pair(
+    matches: dict[str, Any], pair: HomographyPair, conf: HomographyEvalConfig
+) -> dict[str, Any]:
+    """Errors of one pair from its cached matches."""
+    k0, k1 = matches["keypoints0"], matches["keypoints1"]
+    size0, size1 = matches["size0"], matches["size1"]
+    # RANSAC threshold given at the matching resolution, applied in stored pixels.
+    scale = _protocol_scale(size1, conf.resize)
+    cv2.setRNGSeed(conf.seed)
+    H, inliers, failure = estimate_homography(k0, k1, conf.ransac_px / scale, conf)
+    grid = metrics.covisible_grid(pair.H, size0, size1, conf.grid_step)
+    if H is None:
+        corner = covisible = math.inf
+    else:
+        corner = metrics.corner_error(H, pair.H, *size0)
+        covisible = metrics.covisible_error(H, pair.H, grid)
+    gt_err = np.linalg.norm(metrics.warp_points(k0, pair.H) - k1, axis=1)
+    return {
+        "num_matches": len(k0),
+        "num_inliers": int(inliers.sum()),
+        "match_precision": float(np.mean(gt_err < conf.correct_px)) if len(k0) else 0.0,
+        "corner_err": corner,
+        "covisible_err": covisible,
+        "covisible_points": len(grid),
+        "time_s": matches["time_s"],
+        "failure": failure,
+        "_correct": gt_err < conf.correct_px,
+    }
+
+
+def summarize(rows: list[dict[str, Any]], conf: HomographyEvalConfig) -> dict[str, Any]:
+    corner = [r["corner_err"] for r in rows]
+    covisible = [r["covisible_err"] for r in rows]
+    out: dict[str, Any] = {"pairs": len(rows)}
+    out["failures"] = sum(bool(r["failure"]) for r in rows)
+    for name, errors in (("corner", corner), ("covisible", covisible)):
+        props = metrics.proportions_under(errors, conf.thresholds)
+        for t, p in zip(conf.thresholds, props, strict=True):
+            out[f"{name}<{t:g}px"] = p
+        out[f"{name}_median_px"] = float(np.median(errors)) if errors else math.inf
+    aucs = metrics.pose_auc(corner, conf.auc_thresholds)
+    for t, a in zip(conf.auc_thresholds, aucs, strict=True):
+        out[f"corner_auc@{t:g}px"] = a
+    for key in ("num_matches", "match_precision", "time_s"):
+        out[f"mean_{key}"] = float(np.mean([r[key] for r in rows])) if rows else 0.0
+    return out
+
+
+def run_homography_eval(
+    data: Path,
+    output: Path,
+    matcher: PairMatcher,
+    matcher_name: str,
+    conf: HomographyEvalConfig | None = None,
+    save_figures: bool = False,
+    compare: list[Path] | None = None,
+    signature: str | None = None,
+) -> dict[str, Any]:
+    """Match (cached), evaluate and write ``summary.json`` and ``pairs.csv``.
+
+    ``compare``: earlier run folders whose corner-error curves join the figure.
+    """
+    conf = conf or HomographyEvalConfig()
+    output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)
+    pairs = load_homography_pairs(data)
+    rows = []
+    signature = cache_signature(matcher, conf.resize, signature)
+    with MatchCache(output / "matches.h5", signature) as cache:
+        for k, pair in enumerate(pairs):
+            key = pair_key(
+                f"{pair.sequence}/{pair.image0}", f"{pair.sequence}/{pair.image1}"
+            )
+            if key not in cache:
+                paths = (pair.folder / pair.image0, pair.folder / pair.image1)
+                cache.write(key, match_pair(matcher, *paths, conf.resize))
+                if (k + 1) % 10 == 0 or k + 1 == len(pairs):
+                    logger.info("matched %d / %d pairs", k + 1, len(pairs))
+            row = evaluate_pair(cache.read(key), pair, conf)
+            rows.append(
+                {
+                    "sequence": pair.sequence,
+                    "image0": pair.image0,
+                    "image1": pair.image1,
+                    "_key": key,
+                    **row,
+                }
+            )
+        sequences = dict.fromkeys(r["sequence"] for r in rows)
+        summary = {
+            "matcher": matcher_name,
+            "signature": cache.signature,
+            **summarize(rows, conf),
+            "per_sequence": {
+                s: summarize([r for r in rows if r["sequence"] == s], conf)
+                for s in sequences
+            },
+            "config": asdict(conf),
+        }
+        _write_csv(output / "pairs.csv", rows)
+        (output / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        if save_figures:
+            _save_figures(output, matcher_name, pairs, rows, cache, conf, compare or [])
+    return summary
+
+
+CSV_FIELDS = (
+    "sequence image0 image1 num_matches num_inliers match_precision corner_err "
+    "covisible_err covisible_points time_s failure"
+).split()
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, CSV_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _protocol_scale(size: tuple[int, int], resize: ResizeConfig) -> float:
+    """Mean scale (matching / stored) the protocol applies to an image of ``size``."""
+    w, h = size
+    _, (sx, sy) = resize_for_protocol(np.zeros((h, w, 1), np.uint8), resize)
+    return (sx + sy) / 2
+
+
+def _save_figures(output, matcher_name, pairs, rows, cache, conf, compare) -> None:
+    from .figures import (
+        plot_cumulative_errors,
+        read_run_errors,
+        save_pair_figures,
+        save_png,
+    )
+
+    folder = Path(output) / "figures"
+    step = max(1, len(pairs) // max(1, conf.figures))
+    for k in range(0, len(pairs), step)[: conf.figures]:
+        pair, row = pairs[k], rows[k]
+        text = [
+            f"{pair.sequence}: {pair.image0} - {pair.image1}",
+            f"{row['num_matches']} matches, {100 * row['match_precision']:.0f}% under "
+            f"{conf.correct_px:g} px, corner error {row['corner_err']:.2f} px",
+        ]
+        stem = (
+            f"{k:04d}_{pair.sequence}_{Path(pair.image0).stem}_{Path(pair.image1).stem}"
+        )
+        save_pair_figures(
+            folder,
+            stem,
+            pair.folder / pair.image0,
+            pair.folder / pair.image1,
+            cache.read(row["_key"]),
+            row["_correct"],
+            text,
+        )
+    curves = {matcher_name: [r["corner_err"] for r in rows]}
+    for run in compare:
+        name, errors = read_run_errors(run, "corner_err")
+        curves[name if name not in curves else f"{name} ({Path(run).name})"] = errors
+    curve = plot_cumulative_errors(curves, max_error=10.0, xlabel="corner error (px)")
+    save_png(folder / "corner_error_curve.png", curve)
