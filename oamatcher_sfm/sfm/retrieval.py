@@ -23,6 +23,7 @@ from collections.abc import Callable, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -91,29 +92,30 @@ def gist_descriptor(image: np.ndarray) -> np.ndarray:
 # ---- backbone descriptor -------------------------------------------------------------
 
 
-def backbone_descriptor(features: object, p: float = 3.0) -> np.ndarray:
-    """GeM-pool (power `p`) backbone features into one L2-normalised (C,) vector.
+def backbone_descriptor(features: Mapping[str, Any], p: float = 3.0) -> np.ndarray:
+    """GeM-pool (power `p`) backbone features into one L2-normalised (2C,) vector.
 
-    `features` is what `Matcher.extract` returns: a tensor or array (C, H, W) /
-    (1, C, H, W), or a dict holding one under `feat_c` / `coarse` / `features`.
+    `features` is what `Matcher.extract` returns: `coarse` (1, h, w, C) 1/8
+    features and `mask` (1, h, w), True on the cells of the image (not padding).
     """
-    if isinstance(features, Mapping):
-        for key in ("feat_c", "coarse", "features", "feat_c0"):
-            if key in features:
-                features = features[key]
-                break
-        else:
-            raise DataError(
-                f"backbone features have keys {sorted(features)}; expected one of "
-                "feat_c, coarse, features"
-            )
-    arr = features.detach().cpu().numpy() if hasattr(features, "detach") else features
-    arr = np.asarray(arr, np.float64)
-    arr = arr.reshape(arr.shape[-3], -1)  # (C, H*W)
-    # Backbone activations can be negative (no final ReLU): GeM on |x| keeps the
-    # magnitude statistics, a signed mean keeps the rest.
-    gem = np.mean(np.abs(arr) ** p, axis=1) ** (1.0 / p)
-    desc = np.concatenate([gem, arr.mean(axis=1)])
+    if not isinstance(features, Mapping) or "coarse" not in features:
+        keys = sorted(features) if isinstance(features, Mapping) else type(features)
+        raise DataError(
+            f"backbone features have keys {keys}; expected Matcher.extract's "
+            "`coarse` (1, h, w, C) and `mask`"
+        )
+
+    def numpy(x: Any) -> np.ndarray:
+        return x.detach().float().cpu().numpy() if hasattr(x, "detach") else x
+
+    coarse = np.asarray(numpy(features["coarse"]), np.float64)
+    cells = coarse.reshape(-1, coarse.shape[-1])  # (h*w, C)
+    if features.get("mask") is not None:
+        cells = cells[np.asarray(numpy(features["mask"]), bool).reshape(-1)]
+    # Activations can be negative (no final ReLU): GeM on |x| keeps the
+    # magnitude statistics, the signed mean the rest.
+    gem = np.mean(np.abs(cells) ** p, axis=0) ** (1.0 / p)
+    desc = np.concatenate([gem, cells.mean(axis=0)])
     return (desc / (np.linalg.norm(desc) + 1e-12)).astype(np.float32)
 
 

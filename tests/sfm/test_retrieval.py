@@ -87,9 +87,13 @@ def test_global_descriptors_are_unit_vectors():
     image = rng.integers(0, 255, (90, 130, 3), dtype=np.uint8)
     g = gist_descriptor(image)
     assert g.shape == (8 * 20 + 48,) and np.linalg.norm(g) == pytest.approx(1, 1e-5)
-    feats = {"feat_c": torch.randn(1, 16, 6, 8)}
-    b = backbone_descriptor(feats)
+    coarse = torch.randn(1, 6, 8, 16)  # Matcher.extract: (1, h, w, C)
+    mask = torch.ones(1, 6, 8, dtype=torch.bool)
+    mask[:, :, 6:] = False  # padding columns
+    b = backbone_descriptor({"coarse": coarse, "mask": mask})
     assert b.shape == (32,) and np.linalg.norm(b) == pytest.approx(1, 1e-5)
+    coarse[:, :, 6:] = 100.0  # padding does not count
+    np.testing.assert_allclose(backbone_descriptor({"coarse": coarse, "mask": mask}), b)
     with pytest.raises(DataError, match="keys"):
         backbone_descriptor({"other": torch.zeros(1, 2, 2, 2)})
 
