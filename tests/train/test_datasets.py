@@ -1,0 +1,115 @@
+"""Training datasets: MegaDepth scene-info pairs (real metadata, a tiny fake root)
+and self-supervised homography pairs from the staged photos."""
+
+from __future__ import annotations
+
+import pickle
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.train.datasets.homography import HomographyPairs, list_photos
+from oamatcher_sfm.train.datasets.megadepth import MegaDepthPairs, scale_intrinsics
+from oamatcher_sfm.train.groundtruth import coarse_gt, warp_homography
+from oamatcher_sfm.train.sampling import collate
+
+
+def test_megadepth_real_scene_info_parses_and_names_missing_image(
+    shared_data, tmp_path
+):
+    ds = MegaDepthPairs(shared_data / "megadepth1500_scene_info", root=tmp_path)
+    assert len(ds) == 1500
+    name, pair = ds.pairs[0]
+    assert name == "0015_0.1_0.3" and pair.K0.shape == (3, 3)
+    with pytest.raises(DataError) as err:
+        ds[0]
+    first = ds.pairs[ds.pair_of(0)][1].image0
+    assert str(tmp_path / first) in str(err.value)
+    assert "Undistorted_SfM" in str(err.value)
+
+
+def _fake_megadepth(tmp_path):
+    """Two 200x100 views of a plane at 5 m, camera 1 shifted 0.25 m right."""
+    rng = np.random.default_rng(0)
+    img = (rng.uniform(0, 255, (100, 200, 3))).astype(np.uint8)
+    K = np.array([[100.0, 0, 99.5], [0, 100.0, 49.5], [0, 0, 1]])
+    T1 = np.eye(4)
+    T1[0, 3] = -0.25
+    for k in range(2):
+        (tmp_path / "img").mkdir(exist_ok=True)
+        (tmp_path / "depth").mkdir(exist_ok=True)
+        cv2.imwrite(str(tmp_path / f"img/{k}.png"), img)
+        with h5py.File(tmp_path / f"depth/{k}.h5", "w") as f:
+            f["depth"] = np.full((100, 200), 5.0, np.float32)
+    info = {
+        "image_paths": np.array(["img/0.png", "img/1.png"], dtype=object),
+        "depth_paths": np.array(["depth/0.h5", "depth/1.h5"], dtype=object),
+        "intrinsics": np.array([K, K], dtype=object),
+        "poses": np.array([np.eye(4), T1], dtype=object),
+        "pair_infos": [(np.array([0, 1]), 0.5, np.zeros(4))],
+    }
+    with open(tmp_path / "scene.npz", "wb") as f:
+        pickle.dump(info, f, protocol=4)
+    return K
+
+
+def test_megadepth_fake_root_resize_pad_and_gt(tmp_path):
+    K = _fake_megadepth(tmp_path)
+    ds = MegaDepthPairs(tmp_path / "scene.npz", root=tmp_path, max_side=80)
+    item = ds[0]
+    assert item["image0"].shape == (1, 80, 80) and item["depth0"].shape == (80, 80)
+    assert item["mask0"].shape == (10, 10)
+    assert item["mask0"][:5].all() and not item["mask0"][5:].any()  # 40 rows of 80
+    assert torch.allclose(item["depth0"][:40], torch.tensor(5.0))
+    assert (item["depth0"][40:] == 0).all() and (item["image0"][0, 40:] == 0).all()
+    assert np.allclose(item["K0"].numpy(), scale_intrinsics(K, 0.4, 0.4), atol=1e-5)
+    assert np.isclose(item["K0"][0, 2].item(), (99.5 + 0.5) * 0.4 - 0.5)
+    gt = coarse_gt(collate([item]))
+    # shift = -f' tx / z = -40 * 0.25 / 5 = -2 px: 8j + 3.5 -> 8j + 1.5, cell j
+    assert gt.i_ids.numel() == 50 and torch.equal(gt.i_ids, gt.j_ids)
+    assert (gt.i_ids < 50).all()  # only the 5 unpadded rows
+    assert torch.allclose(gt.w_pt0[0, 0], torch.tensor([1.5, 3.5]), atol=1e-4)
+
+
+def test_megadepth_names_missing_depth(tmp_path):
+    _fake_megadepth(tmp_path)
+    (tmp_path / "depth/1.h5").unlink()
+    ds = MegaDepthPairs(tmp_path / "scene.npz", root=tmp_path, max_side=80)
+    with pytest.raises(DataError, match="depth/1.h5"):
+        ds[0]
+
+
+def test_homography_pairs_exact_gt_and_determinism(shared_data):
+    photos = list_photos(shared_data / "train_photos", exclude="val")
+    assert len(photos) == 400
+    assert len(list_photos(shared_data / "train_photos", only="val")) == 100
+    ds = HomographyPairs(photos, seed=3)
+    a, b = ds[7], HomographyPairs(photos, seed=3)[7]
+    assert torch.equal(a["image1"], b["image1"]) and torch.equal(
+        a["H_0to1"], b["H_0to1"]
+    )
+    assert a["image0"].shape == (1, 240, 320) and a["image0"].dtype == torch.float32
+    assert not torch.equal(ds[8]["image0"], a["image0"])
+    # H_0to1 @ H_1to0 = identity, and points round-trip through both warps
+    prod = a["H_0to1"].double() @ a["H_1to0"].double()
+    assert torch.allclose(
+        prod / prod[2, 2], torch.eye(3, dtype=torch.float64), atol=1e-5
+    )
+    pts = torch.tensor([[100.0, 80.0], [200.5, 150.25]])
+    w, _ = warp_homography(pts, torch.zeros(2).long(), a["H_0to1"][None], (240, 320))
+    back, _ = warp_homography(w, torch.zeros(2).long(), a["H_1to0"][None], (240, 320))
+    assert torch.allclose(back, pts, atol=1e-2)
+    # exactness: image 1 sampled at the warp of image-0 pixels looks like image 0
+    # (up to the photometric changes): high correlation on valid pixels
+    H = a["H_0to1"].double().numpy()
+    warped = cv2.warpPerspective(a["image0"][0].numpy(), H, (320, 240))
+    ok = cv2.warpPerspective(a["valid0"].numpy().astype(np.uint8), H, (320, 240)) > 0
+    ok &= a["valid1"].numpy()
+    corr = np.corrcoef(warped[ok], a["image1"][0].numpy()[ok])[0, 1]
+    assert ok.mean() > 0.2 and corr > 0.6
+    gt = coarse_gt(collate([a]))
+    assert gt.i_ids.numel() > 100
