@@ -1,0 +1,108 @@
+"""The sfm subcommands: help, every bad-input message, resume through the CLI."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from oamatcher_sfm.cli import main
+
+
+@pytest.mark.parametrize("command", ["reconstruct", "match", "triangulate"])
+def test_help(command, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([command, "--help"])
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
+    assert "--images" in out and "--output" in out
+
+
+def _run(capsys, *args):
+    rc = main(["reconstruct", "--no-progress", *map(str, args)])
+    return rc, capsys.readouterr().err
+
+
+def _noise(path, seed, size=(160, 120)):
+    rng = np.random.default_rng(seed)
+    img = rng.uniform(0, 255, (size[1] // 4, size[0] // 4, 3)).astype(np.uint8)
+    cv2.imwrite(str(path), cv2.resize(img, size, interpolation=cv2.INTER_CUBIC))
+
+
+def test_empty_and_single_image(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    rc, err = _run(capsys, "--images", tmp_path / "empty", "--output", tmp_path / "o1")
+    assert rc == 2 and "no usable image" in err and err.count("\n") == 1
+    (tmp_path / "one").mkdir()
+    _noise(tmp_path / "one" / "a.png", 0)
+    rc, err = _run(capsys, "--images", tmp_path / "one", "--output", tmp_path / "o2")
+    assert rc == 2 and "only one usable image (a.png)" in err
+    rc, err = _run(capsys, "--images", tmp_path / "none", "--output", tmp_path / "o3")
+    assert rc == 2 and "does not exist" in err
+
+
+def test_bad_files_skipped_and_no_overlap(tmp_path, capsys):
+    images = tmp_path / "images"
+    images.mkdir()
+    _noise(images / "a.png", 1)
+    _noise(images / "b.png", 2)  # unrelated noise: no overlap with a.png
+    (images / "notes.txt").write_text("not an image")
+    (images / "garbage.jpg").write_bytes(b"\xff\xd8 this is no jpeg \xff\xd9")
+    ok, enc = cv2.imencode(".jpg", np.full((64, 64, 3), 90, np.uint8))
+    (images / "cut.jpg").write_bytes(enc.tobytes()[:300])
+    out = tmp_path / "out"
+    rc, err = _run(capsys, "--images", images, "--output", out, "--matcher", "sift")
+    assert rc == 2 and "may not overlap" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["images_found"] == 5 and summary["images_usable"] == 2
+    assert set(summary["skipped"]) == {"notes.txt", "garbage.jpg", "cut.jpg"}
+    assert "truncated" in summary["skipped"]["cut.jpg"]
+    assert "not an image file" in summary["skipped"]["notes.txt"]
+    assert "skipping cut.jpg" in (out / "reconstruct.log").read_text()
+    assert not summary.get("finished")
+
+
+def test_weights_errors(tmp_path, capsys):
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(2):
+        _noise(images / f"{k}.png", k)
+    missing = tmp_path / "nothing.pt"
+    rc, err = _run(
+        capsys, "--images", images, "--output", tmp_path / "o", "--weights", missing
+    )
+    assert rc == 2 and f"weights file {missing} does not exist" in err
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    rc, err = _run(
+        capsys, "--images", images, "--output", tmp_path / "o", "--weights", bad
+    )
+    assert rc == 2 and "bad.pt" in err and "Traceback" not in err
+
+
+def test_random_weights_plumbing_and_resume(tmp_path, capsys):
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(3):
+        _noise(images / f"{k}.png", 7 + k, (128, 96))
+    out = tmp_path / "out"
+    args = [
+        "--images",
+        images,
+        "--output",
+        out,
+        "--weights",
+        "random",
+        "--resize",
+        "96",
+    ]
+    rc, _ = _run(capsys, *args)  # untrained: matches, but no model
+    first = json.loads((out / "summary.json").read_text())
+    assert first["match"]["matched"] == 3 and first["pairs"] == 3
+    assert (out / "raw_matches.h5").exists() and (out / "features.h5").exists()
+    rc2, _ = _run(capsys, *args)  # an unfinished run is resumed, nothing redone
+    second = json.loads((out / "summary.json").read_text())
+    assert rc == rc2 and second["match"]["skipped"] == 3
+    assert second["match"]["matched"] == 0
+    rc3, err = _run(capsys, *args[:4], "--weights", "random", "--resize", "64")
+    assert rc3 == 2 and "other matcher settings" in err

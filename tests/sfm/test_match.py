@@ -1,0 +1,89 @@
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from oamatcher_sfm.baselines import SiftMatcher
+from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.sfm import h5
+from oamatcher_sfm.sfm.images import scan_images
+from oamatcher_sfm.sfm.match import (
+    match_folder,
+    match_pairs,
+    parse_shard,
+    shard_pairs,
+)
+from oamatcher_sfm.sfm.pairs import pairs_exhaustive, write_pairs
+
+
+class Exploding:
+    """A matcher that must not be called: every pair is already cached."""
+
+    def match(self, image0, image1):
+        raise AssertionError("a cached pair was matched again")
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    root = tmp_path_factory.mktemp("images")
+    rng = np.random.default_rng(0)
+    canvas = cv2.resize(
+        rng.uniform(0, 255, (80, 110, 3)).astype(np.uint8), (440, 320), cv2.INTER_CUBIC
+    )
+    for k in range(4):
+        cv2.imwrite(
+            str(root / f"{k}.png"), canvas[8 * k : 8 * k + 240, 20 * k :][:, :320]
+        )
+    return root
+
+
+def test_resume_skips_finished_pairs(folder, tmp_path):
+    infos, _ = scan_images(folder, progress=False)
+    by_name = {i.name: i for i in infos}
+    pairs = pairs_exhaustive(sorted(by_name))
+    raw = tmp_path / "raw.h5"
+    sift = SiftMatcher()
+    first = match_pairs(sift, by_name, pairs[:3], raw, progress=False)
+    assert (first.matched, first.skipped) == (3, 0)
+    # An interrupted write: a group without the `complete` flag is redone.
+    with h5py.File(raw, "a") as f:
+        f.create_group(h5.names_to_pair(*pairs[3]))
+    again = match_pairs(sift, by_name, pairs, raw, progress=False)
+    assert (again.matched, again.skipped, again.pairs) == (3, 3, 6)
+    last = match_pairs(
+        Exploding(), by_name, pairs, raw, progress=False, signature=sift.signature()
+    )
+    assert (last.matched, last.skipped) == (0, 6)
+    assert [p[:2] for p in h5.iter_raw(raw, pairs)] == pairs
+    with pytest.raises(DataError, match="other matcher settings"):
+        match_pairs(Exploding(), by_name, pairs, raw, progress=False)
+
+
+def test_shards_give_the_same_result(folder, tmp_path):
+    names = sorted(p.name for p in folder.glob("*.png"))
+    pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
+    whole = match_folder(folder, pairs_path, tmp_path / "whole", matcher=SiftMatcher())
+    for i in range(3):
+        match_folder(
+            folder,
+            pairs_path,
+            tmp_path / "sharded",
+            shard=(i, 3),
+            matcher=SiftMatcher(),
+        )
+    merged = match_folder(folder, pairs_path, tmp_path / "sharded", merge_num_shards=3)
+    assert whole["tracks"] == merged["tracks"] and whole["tracks"]["num_tracks"] > 100
+    for name in names:
+        k1, _ = h5.read_features(tmp_path / "whole" / "features.h5", name)
+        k2, _ = h5.read_features(tmp_path / "sharded" / "features.h5", name)
+        np.testing.assert_array_equal(k1, k2)
+
+
+def test_shard_arguments():
+    assert parse_shard("1/4") == (1, 4) and parse_shard(None) is None
+    for bad in ("4/4", "x", "1/0", "-1/2"):
+        with pytest.raises(DataError, match="i/n"):
+            parse_shard(bad)
+    pairs = [(str(k), "x") for k in range(10)]
+    blocks = [shard_pairs(pairs, (i, 3)) for i in range(3)]
+    assert sum(blocks, []) == pairs and [len(b) for b in blocks] == [3, 4, 3]
