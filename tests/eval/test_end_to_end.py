@@ -1,0 +1,197 @@
+"""Small end-to-end eval runs: CLI, cache reuse, figures, the pixel conventions."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from oamatcher_sfm.cli import main
+from oamatcher_sfm.data.scene_info import load_scene_infos
+from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.eval import metrics
+from oamatcher_sfm.eval.export import ResizeConfig
+from oamatcher_sfm.eval.homography import HomographyEvalConfig, run_homography_eval
+from oamatcher_sfm.eval.pose import PoseEvalConfig, run_pose_eval
+
+
+class NoMatching:
+    """A matcher that must not be called (the cache has everything)."""
+
+    def signature(self) -> str:
+        raise AssertionError("unused: the signature is passed in")
+
+    def match(self, image0, image1):
+        raise AssertionError("the cache should have answered")
+
+
+def test_eval_pose_cli_with_sift_then_cache(shared_data, tmp_path, capsys):
+    scene = shared_data / "strecha" / "fountain-P11" / "scene_info.npz"
+    out = tmp_path / "pose"
+    args = ["eval-pose", "--scene-info", str(scene), "--output", str(out)]
+    args += ["--matcher", "sift", "--max-pairs", "2", "--resize", "480"]
+    assert main([*args, "--save-figures"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["pairs"] == 2 and summary["failures"] == 0
+    # Neighbouring fountain views: SIFT gets the pose within a few degrees.
+    assert summary["auc@20"] > 0.7 and summary["auc@5"] > 0.3
+    assert summary["precision@0.0001"] > 0.5 and summary["matches_per_pair"] > 100
+    assert summary["config"]["resize"]["max_side"] == 480
+    rows = list(csv.DictReader(open(out / "pairs.csv")))
+    assert [r["image1"] for r in rows] == ["images/0001.jpg", "images/0002.jpg"]
+    assert float(rows[0]["pose_err"]) < 5.0
+    figures = sorted(p.name for p in (out / "figures").iterdir())
+    assert "pose_error_curve.png" in figures and len(figures) == 3
+    assert cv2.imread(str(out / "figures" / "pose_error_curve.png")) is not None
+    assert '"auc@5"' in capsys.readouterr().out
+
+    # Rerun from the cache, with the same signature: no matching, same numbers.
+    conf = PoseEvalConfig(resize=ResizeConfig(max_side=480, divisor=8), max_pairs=2)
+    again = run_pose_eval(
+        load_scene_infos(scene), out, NoMatching(), "sift", conf,
+        signature=summary["signature"].split(" | resize")[0],
+    )  # fmt: skip
+    assert again["auc@5"] == summary["auc@5"]
+    # Other settings on the same cache are refused with a clear error.
+    assert main([*args[:-1], "640"]) == 2
+    assert "other matcher settings" in capsys.readouterr().err
+
+
+class ExactHomographyMatcher:
+    """Returns matches that are exact under H in the frames it is given.
+
+    It sees the images resized by the protocol; it knows the stored sizes, so it
+    builds H in the resized frames with the pixel-centre convention. The eval
+    must map the keypoints back so that the corner error is ~0.
+    """
+
+    def __init__(self, H: np.ndarray, size0: tuple, size1: tuple):
+        self.H, self.size0, self.size1 = H, size0, size1
+
+    def match(self, image0, image1):
+        def centre_scale(size, image):
+            sx, sy = image.shape[1] / size[0], image.shape[0] / size[1]
+            return np.array([[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2], [0, 0, 1]])
+
+        S0 = centre_scale(self.size0, image0)
+        S1 = centre_scale(self.size1, image1)
+        H_small = S1 @ self.H @ np.linalg.inv(S0)
+        xs, ys = np.meshgrid(np.arange(8, 200, 16.0), np.arange(8, 200, 16.0))
+        k0 = np.stack([xs.ravel(), ys.ravel()], 1)
+        k1 = metrics.warp_points(k0, H_small)
+        return {"keypoints0": k0, "keypoints1": k1, "confidence": np.ones(len(k0))}
+
+
+def test_homography_pipeline_keeps_pixel_conventions(shared_data, tmp_path):
+    graf = shared_data / "homography" / "graf"
+    data = tmp_path / "seq"
+    data.mkdir()
+    (data / "pairs.txt").write_text(
+        f"{graf}/img1.png {graf}/img2.png {graf}/H_img1_img2.txt\n"
+    )
+    H = np.loadtxt(graf / "H_img1_img2.txt")
+    matcher = ExactHomographyMatcher(H, (800, 640), (800, 640))
+    summary = run_homography_eval(
+        data,
+        tmp_path / "out",
+        matcher,
+        "exact",
+        HomographyEvalConfig(),
+        signature="exact",
+    )
+    assert summary["pairs"] == 1 and summary["failures"] == 0
+    assert summary["corner_median_px"] < 1e-3 and summary["covisible_median_px"] < 1e-3
+    assert summary["corner<1px"] == 1.0
+    assert summary["per_sequence"]["seq"]["corner<1px"] == 1.0
+    assert summary["mean_match_precision"] == 1.0
+
+
+def test_eval_homography_cli_sift_and_show_matches(shared_data, tmp_path):
+    graf = shared_data / "homography" / "graf"
+    data = tmp_path / "graf2"
+    data.mkdir()
+    (data / "pairs.txt").write_text(
+        f"{graf}/img1.png {graf}/img2.png {graf}/H_img1_img2.txt\n"
+    )
+    out = tmp_path / "homography"
+    args = [
+        "eval-homography",
+        "--data",
+        str(data),
+        "--output",
+        str(out),
+        "--matcher",
+        "sift",
+    ]
+    assert main([*args, "--save-figures"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    # graf 1 -> 2 is an easy viewpoint change for SIFT.
+    assert summary["corner<3px"] == 1.0 and summary["mean_match_precision"] > 0.8
+    assert (out / "figures" / "corner_error_curve.png").exists()
+    png = tmp_path / "show" / "m.png"
+    assert (
+        main(
+            [
+                "show-matches",
+                str(graf / "img1.png"),
+                str(graf / "img2.png"),
+                "--output",
+                str(png),
+                "--matcher",
+                "sift",
+                "--resize",
+                "400",
+            ]
+        )
+        == 0
+    )
+    image = cv2.imread(str(png))
+    assert image is not None and image.shape[1] > 800  # two images side by side
+
+
+def test_missing_data_is_a_clear_error(tmp_path, capsys):
+    assert (
+        main(
+            [
+                "eval-homography",
+                "--data",
+                str(tmp_path),
+                "--output",
+                str(tmp_path / "o"),
+                "--matcher",
+                "sift",
+            ]
+        )
+        == 2
+    )
+    assert "no pairs.txt" in capsys.readouterr().err
+    with pytest.raises(DataError):
+        load_scene_infos(tmp_path / "none.npz")
+
+
+def test_oamatcher_random_weights_plumbing(shared_data, tmp_path):
+    """The network path: overlap masks reach the cache and the figures."""
+    graf = shared_data / "homography" / "graf"
+    png = tmp_path / "oa.png"
+    code = main(
+        [
+            "show-matches",
+            str(graf / "img1.png"),
+            str(graf / "img2.png"),
+            "--output",
+            str(png),
+            "--matcher",
+            "oamatcher",
+            "--weights",
+            "random",
+            "--device",
+            "cpu",
+            "--resize",
+            "256",
+        ]
+    )
+    assert code == 0
+    assert png.exists() and (tmp_path / "oa_overlap.png").exists()
