@@ -77,6 +77,14 @@ def _add_reconstruct(sub) -> None:
     p.set_defaults(func=_run_reconstruct)
 
 
+def _sfm_quiet_colmap(args) -> None:
+    """COLMAP's INFO lines only with --verbose (the stage log says what runs)."""
+    import pycolmap
+
+    if not getattr(args, "verbose", False):
+        pycolmap.logging.minloglevel = 1
+
+
 def _pairs_conf(args, base):
     from dataclasses import replace
 
@@ -91,6 +99,7 @@ def _run_reconstruct(args) -> int:
 
     from .sfm.reconstruct import ReconstructConfig, reconstruct
 
+    _sfm_quiet_colmap(args)
     base = ReconstructConfig()
     conf = replace(
         base,
@@ -143,6 +152,7 @@ def _run_match(args) -> int:
 
     from .sfm.match import MatchRunConfig, match_folder, parse_shard
 
+    _sfm_quiet_colmap(args)
     conf = replace(
         MatchRunConfig(),
         weights=args.weights,
@@ -184,6 +194,7 @@ def _run_triangulate(args) -> int:
 
     from .sfm.triangulate import TriangulateConfig, triangulate
 
+    _sfm_quiet_colmap(args)
     base = TriangulateConfig()
     conf = replace(
         base,

@@ -1,0 +1,92 @@
+"""SfM benchmark on the Strecha scenes: OAMatcher and SIFT in the same pipeline.
+
+For every scene folder (`images/`, `sparse_gt/`) and matcher, runs `reconstruct`
+(exhaustive pairs, incremental mapper unless told otherwise) and compares
+`sparse/0` to the ground truth after a robust similarity alignment of the camera
+centres (`eval.sfm_accuracy.compare_to_ground_truth`). Writes one JSON:
+
+    {"config": {...}, "scenes": {scene: {matcher: {registered, num_images,
+     points3D, mean_track_length, mean_reprojection_error, center_error_median,
+     center_error_rel_median, rotation_error_median, time_s, error}}}}
+
+    python pipelines/benchmark_sfm.py --weights random --resize 320   # plumbing
+    python pipelines/benchmark_sfm.py                                  # shipped model
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from oamatcher_sfm.errors import OAMatcherError
+from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
+from oamatcher_sfm.sfm.mapping import MAPPERS
+from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = ROOT.parent / "shared" / "data" / "strecha"
+KEYS = ("registered", "points3D", "mean_track_length", "mean_reprojection_error")
+ACC = ("center_error_median", "center_error_rel_median", "rotation_error_median",
+       "registered_fraction")  # fmt: skip
+
+
+def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig) -> dict:
+    """Reconstruct one scene with one matcher; its figures, or the error met."""
+    conf = replace(conf, matcher=matcher)
+    result: dict = {"num_images": len(list((scene / "images").iterdir()))}
+    try:
+        summary = reconstruct(scene / "images", output, conf)
+    except OAMatcherError as err:
+        summary = json.loads((output / "summary.json").read_text())
+        result["error"] = str(err)
+    result.update({k: summary.get(k) for k in KEYS})
+    result["time_s"] = summary.get("time_s")
+    result["merged_tracks"] = summary.get("merged_tracks")
+    if (output / "sparse" / "0").is_dir():
+        acc = compare_to_ground_truth(output / "sparse" / "0", scene / "sparse_gt")
+        result.update({k: acc.get(k) for k in ACC})
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--scenes", nargs="*", help="default: every folder in --data")
+    parser.add_argument("--matchers", nargs="+", default=["oamatcher", "sift"])
+    parser.add_argument("--weights", default=None, help="None: shipped; 'random'")
+    parser.add_argument("--resize", type=int, default=None)
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--mapper", choices=MAPPERS, default="incremental")
+    parser.add_argument("--work", type=Path, default=ROOT / "outputs" / "bench_sfm")
+    parser.add_argument("--output", type=Path, default=None, help="the JSON file")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s] %(message)s")
+    base = ReconstructConfig()
+    conf = replace(
+        base, weights=args.weights, resize_max=args.resize, device=args.device,
+        mapper=replace(base.mapper, mapper=args.mapper), overwrite=True,
+        progress=False,
+    )  # fmt: skip
+    names = args.scenes or sorted(
+        p.name for p in args.data.iterdir() if (p / "sparse_gt").is_dir()
+    )
+    report = {"config": vars(args) | {"work": str(args.work)}, "scenes": {}}
+    for name in names:
+        report["scenes"][name] = {
+            m: run_one(args.data / name, m, args.work / name / m, conf)
+            for m in args.matchers
+        }
+        print(json.dumps({name: report["scenes"][name]}, default=str), flush=True)
+    out = args.output or args.work / "benchmark_sfm.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2, default=str))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
