@@ -46,6 +46,8 @@ class SampleConfig:
     arc_deg: float = 70.0  # the cameras span this arc around the scene
     jitter: float = 0.15  # metres, random offsets of centres and targets
     texels_per_m: float = 180.0
+    gain_jitter: float = 0.08  # per-view exposure / white balance change
+    noise_sigma: float = 2.0  # sensor noise, grey levels
     jpeg_quality: int = 95
 
 
@@ -151,8 +153,12 @@ def _write(dest: Path, conf: SampleConfig) -> None:
     scene, cams = sample_scene(conf), sample_cameras(conf)
     (dest / "images").mkdir(parents=True)
     poses = []
+    rng = np.random.default_rng([conf.seed, 2])
     for i, (K, T) in enumerate(cams):
         image, _ = synthetic.render(scene, K, T, conf.size)
+        image = synthetic.camera_response(
+            image, rng, conf.gain_jitter, conf.noise_sigma
+        )
         name = f"{i:03d}.jpg"
         ok, buf = cv2.imencode(
             ".jpg",

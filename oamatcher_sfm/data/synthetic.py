@@ -149,10 +149,10 @@ def _zbuffer(scene: Scene, K: np.ndarray, T: np.ndarray, size, dtype=np.float64)
             b = (G[1, 0] * xs + G[1, 1] * ys + G[1, 2]) * depth
         zs = zbuf[y0:y1, x0:x1]
         win = (depth > NEAR) & (depth < zs) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
-        zs[win] = depth[win]
-        ids[y0:y1, x0:x1][win] = k
-        abuf[y0:y1, x0:x1][win] = a[win]
-        bbuf[y0:y1, x0:x1][win] = b[win]
+        np.copyto(zs, depth, where=win)
+        np.copyto(ids[y0:y1, x0:x1], k, where=win)
+        np.copyto(abuf[y0:y1, x0:x1], a, where=win)
+        np.copyto(bbuf[y0:y1, x0:x1], b, where=win)
     return zbuf, ids, abuf, bbuf
 
 
@@ -178,25 +178,31 @@ def _shade_quad(quad: Quad, G: np.ndarray, a, b, depth) -> np.ndarray:
     """Colours (N, 3) float32 of the quad at plane coordinates (a, b), trilinear
     mip-mapped with the level set by the pixel's texel footprint."""
     th, tw = quad.texture.shape[:2]
-    G = G.astype(np.float32)
+    # Footprint: the longer column of d(texel)/d(pixel), where
     # d(a, b)/dx = depth * (G[:2, 0] - (a, b) * G[2, 0]); in level-0 texels.
-    jx = np.hypot((G[0, 0] - a * G[2, 0]) * tw, (G[1, 0] - b * G[2, 0]) * th)
-    jy = np.hypot((G[0, 1] - a * G[2, 1]) * tw, (G[1, 1] - b * G[2, 1]) * th)
+    g = (G * np.array([[tw], [th], [1.0]])).astype(np.float32)
+    gx = np.array([tw * G[2, 0], th * G[2, 0]], np.float32)
+    gy = np.array([tw * G[2, 1], th * G[2, 1]], np.float32)
+    ax, bx = g[0, 0] - a * gx[0], g[1, 0] - b * gx[1]
+    ay, by = g[0, 1] - a * gy[0], g[1, 1] - b * gy[1]
+    foot2 = np.maximum(ax * ax + bx * bx, ay * ay + by * by) * (depth * depth)
     top = len(quad.levels) - 1
-    lod = np.clip(np.log2(np.maximum(np.maximum(jx, jy) * depth, 1e-6)), 0, top)
-    lo = np.floor(lod).astype(np.int16)
-    frac = (lod - lo)[:, None]
+    lod = np.clip(0.5 * np.log2(np.maximum(foot2, 1e-12)), 0, top)
+    lo = lod.astype(np.int16)  # floor, as lod >= 0
+    frac = lod - lo
     out = np.empty((a.size, 3), np.float32)
     for lvl in range(int(lo.min()), int(lo.max()) + 1):
         sel = np.nonzero(lo == lvl)[0]
         if sel.size == 0:
             continue
         col = _sample(quad.levels[lvl], a[sel], b[sel])
-        if lvl < top:
-            f = frac[sel]
-            col = (1 - f) * col + f * _sample(quad.levels[lvl + 1], a[sel], b[sel])
+        blend = np.nonzero(frac[sel] > 1e-3)[0] if lvl < top else sel[:0]
+        if blend.size:  # magnified pixels (lod 0) skip the second level
+            f = frac[sel[blend], None]
+            nxt = _sample(quad.levels[lvl + 1], a[sel[blend]], b[sel[blend]])
+            col[blend] = (1 - f) * col[blend] + f * nxt
         out[sel] = col
-    return out * quad.shade
+    return out * np.float32(quad.shade)
 
 
 def _sky(scene: Scene, K: np.ndarray, T: np.ndarray, xs: np.ndarray, ys: np.ndarray):
@@ -243,7 +249,9 @@ def render(
     img = np.empty((h * s, w * s, 3), np.float32)
     flat, img_flat = ids.ravel(), img.reshape(-1, 3)
     order = np.argsort(flat, kind="stable")  # pixels grouped by the quad they see
-    keys, starts = np.unique(flat[order], return_index=True)
+    sorted_ids = flat[order]
+    starts = np.flatnonzero(np.r_[True, sorted_ids[1:] != sorted_ids[:-1]])
+    keys = sorted_ids[starts]
     for k, pix in zip(keys, np.split(order, starts[1:]), strict=True):
         if k < 0:
             ys, xs = np.divmod(pix, w * s)
@@ -259,6 +267,22 @@ def render(
     zbuf = _zbuffer(scene, K, T, size)[0]
     depth = np.where(np.isfinite(zbuf), zbuf, 0).astype(np.float32)
     return image, depth
+
+
+def camera_response(
+    image: np.ndarray,
+    rng: np.random.Generator,
+    gain_jitter: float = 0.08,
+    noise_sigma: float = 2.0,
+) -> np.ndarray:
+    """What a real camera adds to a render: an exposure gain in 1 +- gain_jitter, a
+    white balance within +- gain_jitter / 3 per channel and Gaussian sensor noise
+    of `noise_sigma` grey levels. Returns a new uint8 image."""
+    gain = 1.0 + rng.uniform(-gain_jitter, gain_jitter)
+    gain *= 1.0 + rng.uniform(-gain_jitter / 3, gain_jitter / 3, 3)
+    out = image.astype(np.float32) * gain.astype(np.float32)
+    out += rng.normal(0.0, noise_sigma, image.shape).astype(np.float32)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
 # --- scenes and cameras ---------------------------------------------------------
