@@ -145,6 +145,11 @@ def _is_complete(dest: Path, conf: SampleConfig) -> bool:
     )
 
 
+def _foreign(dest: Path) -> bool:
+    """A non-empty folder that this module did not write."""
+    return any(dest.iterdir()) and not (dest / "sample.json").exists()
+
+
 def _jsonable(conf: SampleConfig) -> dict:
     return json.loads(json.dumps(asdict(conf)))
 
@@ -201,9 +206,9 @@ def ensure_sample(
     dest = Path(dest) if dest is not None else default_sample_dir(num_images, seed)
     if _is_complete(dest, conf):
         return dest
-    if dest.exists() and any(dest.iterdir()) and not (dest / "sample.json").exists():
+    if dest.exists() and (not dest.is_dir() or _foreign(dest)):
         raise DataError(
-            f"{dest} is not empty and holds no sample: pass an empty or new folder"
+            f"{dest} exists and is not a sample folder: pass an empty or new folder"
         )
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
@@ -214,7 +219,11 @@ def ensure_sample(
             return dest
         if dest.exists():
             shutil.rmtree(dest)
-        tmp.rename(dest)
+        try:
+            tmp.rename(dest)
+        except OSError:  # lost a race to another process writing the same sample
+            if not _is_complete(dest, conf):
+                raise
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)

@@ -63,7 +63,9 @@ def make_quad(
     levels = [np.ascontiguousarray(texture, np.uint8)]
     while min(levels[-1].shape[:2]) >= 8:
         h, w = levels[-1].shape[:2]
-        levels.append(cv2.resize(levels[-1], (w // 2, h // 2), cv2.INTER_AREA))
+        levels.append(
+            cv2.resize(levels[-1], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        )
     for lvl in levels:
         lvl.setflags(write=False)
     shade = 1.0

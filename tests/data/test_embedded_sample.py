@@ -63,8 +63,11 @@ def test_idempotent_and_a_damaged_sample_is_regenerated_byte_for_byte(
 
 def test_refuses_a_foreign_folder(tmp_path):
     (tmp_path / "mine.txt").write_text("user data")
-    with pytest.raises(DataError, match="not empty"):
+    with pytest.raises(DataError, match="not a sample folder"):
         smp.ensure_sample(tmp_path)
+    with pytest.raises(DataError, match="mine.txt"):
+        smp.ensure_sample(tmp_path / "mine.txt")
+    assert [p.name for p in tmp_path.iterdir()] == ["mine.txt"]
     assert (tmp_path / "mine.txt").read_text() == "user data"
 
 
