@@ -1,0 +1,320 @@
+"""Localization benchmark on the Strecha scenes: hold out, reconstruct, localize.
+
+For each scene of ``../shared/data/strecha``: every third image (1, 4, 7, ... by
+default) is held out as a query; the rest are reconstructed with
+`sfm.reconstruct` (OAMatcher and SIFT, each with its own model); the model is
+aligned to the ground truth by the robust similarity of
+`eval.sfm_accuracy.compare_to_ground_truth` (computed on the database images
+only); the queries are localized with the same matcher (known GT intrinsics,
+as hloc's benchmarks give them) and their rotation / position errors against the
+ground truth give recall at (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg).
+Strecha's ground truth is metric.
+
+Retrieval is measured beside it, with the GT pairs of `pair_overlaps.txt`:
+recall@k and mAP of each descriptor (vocab_tree, gist, backbone) for queries
+against the database, and over one collection of all scenes plus Sacre-Coeur as
+distractors. Relevant = the data's selected pairs (angle < 60 deg, overlap
+proxy >= 0.3) and, stricter, angle < 20 deg.
+
+    python pipelines/benchmark_localization.py --output outputs/bench_loc.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from oamatcher_sfm.errors import OAMatcherError
+from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
+from oamatcher_sfm.sfm.localize import LocalizeConfig, localize
+from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, load_matcher, reconstruct
+from oamatcher_sfm.sfm.retrieval import RetrievalConfig, rank_images, recall_at_k
+
+logger = logging.getLogger("benchmark_localization")
+ROOT = Path(__file__).resolve().parents[1]
+THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # metres, degrees
+RETRIEVAL = ("vocab_tree", "gist", "backbone")
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What the benchmark runs."""
+
+    data: Path = ROOT.parent / "shared" / "data"
+    scenes: tuple[str, ...] = ("fountain-P11", "Herz-Jesus-P8")
+    holdout_every: int = 3  # images i with i % holdout_every == holdout_offset
+    holdout_offset: int = 1
+    matchers: tuple[str, ...] = ("oamatcher", "sift")
+    weights: str | None = None  # None: the shipped checkpoint, else "random"
+    resize: int = 640  # OAMatcher matching size (CPU)
+    num_db: int = 5
+    retrieval: tuple[str, ...] = RETRIEVAL
+    work: Path = ROOT / "outputs" / "bench_localization"
+
+
+def relevant_pairs(scene: Path, prefix: str = "", max_angle: float | None = None):
+    """{name: set of overlapping names} from pair_overlaps.txt (both directions)."""
+    rel: dict[str, set[str]] = {}
+    for line in (scene / "pair_overlaps.txt").read_text().splitlines():
+        if line.startswith("#") or not line.strip():
+            continue
+        _, _, a, b, angle, overlap, selected = line.split()
+        if max_angle is None:
+            ok = selected == "1"
+        else:
+            ok = float(angle) < max_angle and float(overlap) >= 0.3
+        if ok:
+            rel.setdefault(prefix + a, set()).add(prefix + b)
+            rel.setdefault(prefix + b, set()).add(prefix + a)
+    return rel
+
+
+def _link(names: list[str], src: Path, dest: Path) -> Path:
+    dest.mkdir(parents=True, exist_ok=True)
+    for n in names:
+        if not (dest / n).exists():
+            os.symlink(src / n, dest / n)
+    return dest
+
+
+def _restrict(rel: dict[str, set[str]], keep: set[str]) -> dict[str, set[str]]:
+    return {q: r & keep for q, r in rel.items()}
+
+
+def _recalls(ranking, scene: Path, keep: set[str], prefix: str = "") -> dict:
+    return {
+        "selected": recall_at_k(
+            ranking, _restrict(relevant_pairs(scene, prefix), keep)
+        ),
+        "angle<20": recall_at_k(
+            ranking, _restrict(relevant_pairs(scene, prefix, 20.0), keep)
+        ),
+    }
+
+
+def bench_retrieval(conf: BenchConfig, scene: Path, db, queries, matcher) -> dict:
+    """Queries against the database, per descriptor."""
+    out = {}
+    for method in conf.retrieval:
+        if method == "backbone" and matcher is None:
+            continue
+        start = time.perf_counter()
+        ranking = rank_images(
+            scene / "images", db, queries, RetrievalConfig(method=method),
+            matcher=matcher,
+        )  # fmt: skip
+        out[method] = _recalls(ranking, scene, set(db))
+        out[method]["time_s"] = round(time.perf_counter() - start, 2)
+    return out
+
+
+def bench_collection(conf: BenchConfig, matcher) -> dict:
+    """All scenes and Sacre-Coeur in one collection: every image a query."""
+    root = conf.work / "collection"
+    names, rel_sel, rel_close = [], {}, {}
+    for s in conf.scenes:
+        scene = conf.data / "strecha" / s
+        imgs = sorted(p.name for p in (scene / "images").iterdir())
+        _link(imgs, scene / "images", root / s)
+        names += [f"{s}/{n}" for n in imgs]
+        rel_sel.update(relevant_pairs(scene, f"{s}/"))
+        rel_close.update(relevant_pairs(scene, f"{s}/", 20.0))
+    sacre = conf.data / "sfm" / "sacre_coeur" / "images"
+    if sacre.is_dir():
+        imgs = sorted(p.name for p in sacre.iterdir())
+        _link(imgs, sacre, root / "sacre_coeur")
+        names += [f"sacre_coeur/{n}" for n in imgs]
+    out = {"images": len(names)}
+    for method in conf.retrieval:
+        if method == "backbone" and matcher is None:
+            continue
+        start = time.perf_counter()
+        ranking = rank_images(root, names, None, RetrievalConfig(method=method),
+                              matcher=matcher)  # fmt: skip
+        out[method] = {
+            "selected": recall_at_k(ranking, rel_sel),
+            "angle<20": recall_at_k(ranking, rel_close),
+            "time_s": round(time.perf_counter() - start, 2),
+        }
+    return out
+
+
+def _pose_errors(found: pycolmap.Rigid3d, gt: pycolmap.Rigid3d, align: dict):
+    """Rotation (deg) and position (GT units) errors after the model-to-GT
+    similarity x_gt = s R x + t."""
+    s, R_a = align["scale"], np.asarray(align["rotation"])
+    t_a = np.asarray(align["translation"])
+    R = np.asarray(found.rotation.matrix())
+    centre = -R.T @ np.asarray(found.translation)
+    centre_gt_frame = s * R_a @ centre + t_a
+    R_gt = np.asarray(gt.rotation.matrix())
+    centre_gt = -R_gt.T @ np.asarray(gt.translation)
+    dR = R @ R_a.T @ R_gt.T
+    angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)))
+    return float(angle), float(np.linalg.norm(centre_gt_frame - centre_gt))
+
+
+def recall_table(errors: list[tuple[float, float] | None]) -> dict:
+    """Fraction of queries within each (m, deg) threshold; failures count as out."""
+    n = max(1, len(errors))
+    out = {}
+    for m, deg in THRESHOLDS:
+        ok = sum(1 for e in errors if e is not None and e[1] < m and e[0] < deg)
+        out[f"{m}m,{deg:g}deg"] = ok / n
+    return out
+
+
+def _make_matcher(name: str, conf: BenchConfig):
+    if name == "sift":
+        from oamatcher_sfm.baselines import SiftMatcher
+
+        return SiftMatcher()
+    return load_matcher(ReconstructConfig(weights=conf.weights, resize_max=conf.resize))
+
+
+def bench_matcher(
+    name: str, conf: BenchConfig, scene: Path, db, queries, gt, work: Path
+) -> dict:
+    """Reconstruct the database with one matcher, align, localize the queries."""
+    out: dict = {}
+    matcher = _make_matcher(name, conf)
+    rconf = ReconstructConfig(
+        matcher=name, weights=conf.weights, overwrite=True, progress=False,
+        resize_max=conf.resize if name == "oamatcher" else None,
+    )  # fmt: skip
+    start = time.perf_counter()
+    try:
+        summary = reconstruct(work / "db", work / name, rconf, matcher=None)
+    except OAMatcherError as err:
+        out["sfm"] = {"error": str(err)}
+        out["recall"] = recall_table([None] * len(queries))
+        return out
+    out["sfm"] = {
+        k: summary.get(k)
+        for k in ("registered", "points3D", "mean_track_length",
+                  "mean_reprojection_error", "unregistered")
+    }  # fmt: skip
+    out["sfm"]["time_s"] = round(time.perf_counter() - start, 1)
+    model = pycolmap.Reconstruction(str(work / name / "sparse" / "0"))
+    align = compare_to_ground_truth(model, gt)
+    out["sfm"]["alignment"] = {
+        k: align.get(k)
+        for k in ("aligned", "num_aligned_inliers", "scale", "center_error_median",
+                  "rotation_error_median")
+    }  # fmt: skip
+    if not align.get("aligned"):
+        out["recall"] = recall_table([None] * len(queries))
+        out["error"] = "model could not be aligned to GT (< 3 registered images)"
+        return out
+    gt_images = {im.name: im for im in gt.images.values()}
+    cameras = {q: gt.cameras[gt_images[q].camera_id] for q in queries}
+    start = time.perf_counter()
+    results = localize(
+        model, work / "db", queries, work / "queries", matcher,
+        LocalizeConfig(num_db=conf.num_db), cameras=cameras, progress=False,
+    )  # fmt: skip
+    out["localize_time_s"] = round(time.perf_counter() - start, 1)
+    errors, per_query = [], {}
+    for r in results:
+        e = None
+        if r.pose is not None:
+            e = _pose_errors(r.pose, gt_images[r.name].cam_from_world(), align)
+        errors.append(e)
+        per_query[r.name] = {
+            **{k: v for k, v in r.to_json().items() if k != "camera"},
+            "rotation_error_deg": None if e is None else e[0],
+            "position_error_m": None if e is None else e[1],
+        }
+    out["recall"] = recall_table(errors)
+    out["localized"] = sum(e is not None for e in errors)
+    out["per_query"] = per_query
+    return out
+
+
+def run(conf: BenchConfig) -> dict:
+    """The whole benchmark; returns the JSON-ready result."""
+    report: dict = {"config": {k: str(v) for k, v in asdict(conf).items()}}
+    retrieval_matcher = None
+    if "backbone" in conf.retrieval:
+        try:
+            retrieval_matcher = _make_matcher("oamatcher", conf)
+        except OAMatcherError as err:
+            report["backbone_error"] = str(err)
+    report["weights"] = conf.weights or "shipped default"
+    scenes: dict = {}
+    all_errors: dict[str, list] = {m: [] for m in conf.matchers}
+    for s in conf.scenes:
+        scene = conf.data / "strecha" / s
+        names = sorted(p.name for p in (scene / "images").iterdir())
+        queries = [
+            n for i, n in enumerate(names)
+            if i % conf.holdout_every == conf.holdout_offset
+        ]  # fmt: skip
+        db = [n for n in names if n not in queries]
+        work = conf.work / s
+        _link(db, scene / "images", work / "db")
+        _link(queries, scene / "images", work / "queries")
+        gt = pycolmap.Reconstruction(str(scene / "sparse_gt"))
+        logger.info("%s: %d database images, queries %s", s, len(db), queries)
+        res: dict = {"queries": queries, "database": db}
+        res["retrieval"] = bench_retrieval(conf, scene, db, queries, retrieval_matcher)
+        for m in conf.matchers:
+            logger.info("%s: %s", s, m)
+            res[m] = bench_matcher(m, conf, scene, db, queries, gt, work)
+            per_query = res[m].get("per_query", {})
+            for q in queries:
+                pq = per_query.get(q, {})
+                err = pq.get("position_error_m")
+                all_errors[m].append(
+                    None if err is None else (pq["rotation_error_deg"], err)
+                )
+        scenes[s] = res
+    report["scenes"] = scenes
+    report["collection_retrieval"] = bench_collection(conf, retrieval_matcher)
+    report["summary"] = {
+        m: {"queries": len(e), "localized": sum(x is not None for x in e),
+            "recall": recall_table(e)}
+        for m, e in all_errors.items()
+    }  # fmt: skip
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    base = BenchConfig()
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--data", type=Path, default=base.data)
+    p.add_argument("--scenes", nargs="+", default=list(base.scenes))
+    p.add_argument("--matchers", nargs="+", default=list(base.matchers))
+    p.add_argument("--weights", default=base.weights, help="None: shipped; 'random'")
+    p.add_argument("--resize", type=int, default=base.resize)
+    p.add_argument("--num-db", type=int, default=base.num_db)
+    p.add_argument("--retrieval", nargs="*", default=list(base.retrieval))
+    p.add_argument("--work", type=Path, default=base.work)
+    p.add_argument("--output", type=Path, default=base.work / "results.json")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
+    conf = replace(
+        base, data=args.data, scenes=tuple(args.scenes), matchers=tuple(args.matchers),
+        weights=args.weights, resize=args.resize, num_db=args.num_db,
+        retrieval=tuple(args.retrieval), work=args.work,
+    )  # fmt: skip
+    start = time.perf_counter()
+    report = run(conf)
+    report["time_s"] = round(time.perf_counter() - start, 1)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(report, indent=2, default=str))
+    print(json.dumps(report["summary"], indent=2))
+    print(f"-> {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
