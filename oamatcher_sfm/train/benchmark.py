@@ -3,9 +3,10 @@
     python -m oamatcher_sfm.train.benchmark --preset small --size 240x320 \
         --precision fp32 bf16-weights --threads 1 --steps 5
 
-Prints one line per (preset, size, precision): the minimum and median seconds per
-step over ``--steps`` steps after one warm-up step (the minimum is the better
-estimate on a shared machine), and the loss after the last step.
+Prints one line per (preset, size, precision): the median CPU seconds of the process
+per step (with one thread, the cost of a step on an idle core: the number to compare
+on a shared machine), the minimum and median wall seconds over ``--steps`` steps
+after one warm-up step, and the loss after the last step.
 """
 
 from __future__ import annotations
@@ -44,19 +45,21 @@ def measure(
     )
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(OAMatcher(conf), cfg, tmp, ds)
-        times, logs = [], {}
+        times, cpu, logs = [], [], {}
         for s in range(steps + 1):
             batch = collate([ds[s]])
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             logs = trainer.train_step(batch)
             times.append(time.perf_counter() - t)
-    times = times[1:]
+            cpu.append(time.process_time() - c)
+    times, cpu = times[1:], cpu[1:]
     return {
         "preset": preset,
         "size": f"{size[0]}x{size[1]}",
         "precision": precision,
         "min_s": min(times),
         "median_s": statistics.median(times),
+        "cpu_s": statistics.median(cpu),
         "loss": logs["loss"],
         "matches": logs["matches"],
     }
@@ -82,7 +85,8 @@ def main(argv: list[str] | None = None) -> None:
                 )
                 print(
                     f"{r['preset']:6s} {r['size']:8s} {r['precision']:14s} "
-                    f"min {r['min_s']:.2f} s  median {r['median_s']:.2f} s  "
+                    f"cpu {r['cpu_s']:.2f} s  wall min {r['min_s']:.2f} "
+                    f"median {r['median_s']:.2f} s  "
                     f"loss {r['loss']:.2f}  matches {r['matches']:.0f}",
                     flush=True,
                 )

@@ -73,6 +73,8 @@ class TrainConfig:
     """Everything one training run needs besides the model's own config."""
 
     model_preset: str = "small"
+    max_matches_train: int = 512  # cap of refined predicted (and of GT) matches; 0 =
+    # the preset's. The fine stage dominates a CPU step, so the cap buys speed.
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     data: DataConfig = field(default_factory=DataConfig)
@@ -93,7 +95,7 @@ class TrainConfig:
         kwargs: dict[str, Any] = {}
         for name, value in d.items():
             if name not in parts:
-                if name == "model_preset":
+                if name in ("model_preset", "max_matches_train"):
                     kwargs[name] = value
                     continue
                 raise KeyError(f"unknown train config section '{name}'")

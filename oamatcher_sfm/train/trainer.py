@@ -1,7 +1,8 @@
 """The training loop: one step, resumable checkpoints, validation, logs, DDP.
 
 ``out_dir`` holds ``last.pt`` (everything needed to resume: model, optimiser,
-schedule, step, config), ``model.pt`` (the model alone, fp32, for release),
+schedule, step, config), ``model.pt`` (the model alone, fp32, written by
+:func:`oamatcher_sfm.model.checkpoint.save_checkpoint`: what the Matcher loads),
 ``losses.jsonl`` (one line per ``log_every`` steps: averaged losses, lr, speed)
 and ``val.jsonl`` (one line per validation).
 """
@@ -22,6 +23,7 @@ from torch import nn
 from tqdm import tqdm
 
 from ..errors import CheckpointError
+from ..model.checkpoint import save_checkpoint
 from .config import TrainConfig
 from .groundtruth import coarse_gt
 from .losses import total_loss
@@ -149,7 +151,8 @@ class Trainer:
             return path
         path.parent.mkdir(parents=True, exist_ok=True)
         _atomic_save(self.state(), path)
-        _atomic_save(model_payload(self.pm.master), path.parent / "model.pt")
+        extra = {"step": self.step, "train_config": json.dumps(self.cfg.to_dict())}
+        save_checkpoint(path.parent / "model.pt", self.pm.master, extra=extra)
         return path
 
     def load(self, path: str | Path) -> None:

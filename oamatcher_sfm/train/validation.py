@@ -69,3 +69,50 @@ def validate_homography(
         "precision@3": float(np.mean(precisions)),
         "matches": float(np.mean(counts)),
     }
+
+
+@torch.no_grad()
+def validate_pose(
+    model: nn.Module, pairs: list[dict], device: torch.device, dtype: torch.dtype
+) -> dict[str, float]:
+    """Pose AUC@5/10/20 (degrees) on held-out depth/pose pairs (network frame).
+
+    ``pairs`` are items of :class:`MegaDepthPairs` (unbatched): matches of the
+    network-frame images with the scaled intrinsics, LoFTR's essential-matrix
+    protocol (:func:`oamatcher_sfm.eval.pose.estimate_relative_pose`).
+    """
+    from ..eval.metrics import pose_auc, relative_pose_error
+    from ..eval.pose import estimate_relative_pose
+
+    was_training = model.training
+    model.eval()
+    errors, counts = [], []
+    try:
+        for item in pairs:
+            data = {k: item[k][None].to(device, dtype) for k in ("image0", "image1")}
+            for k in ("mask0", "mask1"):
+                if k in item:
+                    data[k] = item[k][None].to(device)
+            out = model(data)
+            kp0 = out["keypoints0"].float().cpu().numpy().astype(np.float64)
+            kp1 = out["keypoints1"].float().cpu().numpy().astype(np.float64)
+            K0 = item["K0"].double().numpy()
+            K1 = item["K1"].double().numpy()
+            est = estimate_relative_pose(kp0, kp1, K0, K1)
+            if est.R is None:
+                errors.append(np.inf)
+            else:
+                t_err, R_err = relative_pose_error(
+                    item["T_0to1"].double().numpy(), est.R, est.t
+                )
+                errors.append(max(t_err, R_err))
+            counts.append(len(kp0))
+    finally:
+        model.train(was_training)
+    aucs = pose_auc(errors, (5.0, 10.0, 20.0))
+    return {
+        "auc@5": aucs[0],
+        "auc@10": aucs[1],
+        "auc@20": aucs[2],
+        "matches": float(np.mean(counts)) if counts else 0.0,
+    }

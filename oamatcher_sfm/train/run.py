@@ -1,0 +1,136 @@
+"""One call that trains: datasets, model, validation and trainer from a TrainConfig.
+
+Used by ``oamatcher-sfm train`` and ``pipelines/train_*.py``; works in a plain
+process and under ``torchrun`` (one process per GPU or CPU worker). A run resumes
+from ``out_dir/last.pt`` when it exists, otherwise starts from ``init`` weights (a
+model checkpoint) or from random weights.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from pathlib import Path
+
+import torch
+
+from ..errors import DataError
+from .config import TrainConfig
+from .distributed import DistContext, cleanup, setup
+from .trainer import Trainer
+
+LOG = logging.getLogger(__name__)
+VAL_SEED = 1_000_003  # validation pairs never share a seed with training pairs
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``auto``: bf16 autocast on GPUs that support it, else fp32; on CPUs the
+    bf16-weights path when the CPU has native bf16 (AVX512-BF16 / AMX), else fp32."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16-autocast" if torch.cuda.is_bf16_supported() else "fp32"
+    native = getattr(torch.backends.mkldnn, "is_available", lambda: False)()
+    try:
+        native = native and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    except (AttributeError, RuntimeError):
+        native = False
+    return "bf16-weights" if native else "fp32"
+
+
+def build_model_config(cfg: TrainConfig):
+    """The network config of the run: the preset, with the training cap of refined
+    matches replaced when ``cfg.max_matches_train`` > 0."""
+    from ..model.config import preset
+
+    conf = preset(cfg.model_preset)
+    if cfg.max_matches_train > 0:
+        conf = conf.replace(matching__max_matches_train=cfg.max_matches_train)
+    return conf
+
+
+def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dict]]:
+    """(training dataset, held-out validation items) for ``cfg.data``."""
+    d = cfg.data
+    seed = cfg.trainer.seed
+    if d.kind == "homography":
+        from .datasets.homography import HomographyConfig, HomographyPairs, list_photos
+
+        hcfg = HomographyConfig(height=d.height, width=d.width)
+        root = Path(d.root)
+        if d.val_folder and (root / d.val_folder).is_dir():
+            train = list_photos(root, exclude=d.val_folder)
+            val = list_photos(root, only=d.val_folder)
+        else:  # any photo folder: every tenth photo is held out
+            photos = list_photos(root)
+            train = [p for k, p in enumerate(photos) if k % 10]
+            val = [p for k, p in enumerate(photos) if not k % 10] or photos[:1]
+        val_ds = HomographyPairs(val, hcfg, seed=seed + VAL_SEED)
+        items = [val_ds[n] for n in range(d.val_pairs)]
+        return HomographyPairs(train, hcfg, seed=seed), items
+    if d.kind == "megadepth":
+        from .datasets.megadepth import MegaDepthPairs
+
+        if not d.scene_info:
+            raise DataError("MegaDepth training needs --scene-info <npz file/folder>.")
+        ds = MegaDepthPairs(d.scene_info, d.root, d.max_side, seed=seed)
+        # Validation: the last val_pairs pairs in file order, never trained on.
+        n_val = min(d.val_pairs, len(ds) // 10)
+        val_pairs = ds.pairs[len(ds) - n_val :]
+        ds.pairs = ds.pairs[: len(ds) - n_val]
+        val_ds = MegaDepthPairs(d.scene_info, d.root, d.max_side, shuffle=False)
+        val_ds.pairs = val_pairs
+        return ds, [val_ds[n] for n in range(n_val)]
+    raise DataError(f"unknown data kind '{d.kind}'; use homography or megadepth.")
+
+
+def train(
+    cfg: TrainConfig,
+    out_dir: str | Path,
+    init: str | Path | None = None,
+    device: str = "auto",
+) -> Path:
+    """Train (or resume) into ``out_dir``; returns the path of ``model.pt``."""
+    from ..model.checkpoint import load_checkpoint
+    from ..model.oamatcher import OAMatcher
+    from .validation import validate_homography, validate_pose
+
+    ctx: DistContext = setup(device)
+    try:
+        prec = resolve_precision(cfg.trainer.precision, ctx.device)
+        cfg = cfg.replace(trainer__precision=prec)
+        torch.manual_seed(cfg.trainer.seed)
+        conf = build_model_config(cfg)
+        model = OAMatcher(conf)
+        out_dir = Path(out_dir)
+        last = out_dir / "last.pt"
+        if init and not last.exists():
+            init_model, _ = load_checkpoint(init, expected=conf)
+            model.load_state_dict(init_model.state_dict())
+            LOG.info("initialised from %s", init)
+        dataset, val_items = build_datasets(cfg)
+        vfn = validate_homography if cfg.data.kind == "homography" else validate_pose
+        validate = functools.partial(_run_validation, vfn, val_items, ctx.device)
+        trainer = Trainer(
+            model, cfg, out_dir, dataset, ctx.device, validate, ctx.rank, ctx.world
+        )
+        if last.exists():
+            trainer.load(last)
+            LOG.info("resumed %s at step %d", last, trainer.step)
+        LOG.info(
+            "training %s (%s) on %s, precision %s, world %d, from step %d",
+            cfg.model_preset,
+            cfg.data.kind,
+            ctx.device,
+            prec,
+            ctx.world,
+            trainer.step,
+        )
+        trainer.fit()
+        return out_dir / "model.pt"
+    finally:
+        cleanup()
+
+
+def _run_validation(vfn, items, device, model, dtype) -> dict:
+    return vfn(model, items, device, dtype)

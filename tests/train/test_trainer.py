@@ -1,0 +1,99 @@
+"""Trainer: schedule, precision modes, checkpoints that resume to the same state."""
+
+from __future__ import annotations
+
+import json
+import math
+from datetime import datetime, timezone
+
+import pytest
+import torch
+
+from oamatcher_sfm.model.checkpoint import load_checkpoint
+from oamatcher_sfm.model.oamatcher import OAMatcher
+from oamatcher_sfm.train.config import OptimConfig, TrainConfig
+from oamatcher_sfm.train.datasets.homography import (
+    HomographyConfig,
+    HomographyPairs,
+    list_photos,
+)
+from oamatcher_sfm.train.optim import lr_factor
+from oamatcher_sfm.train.run import build_model_config
+from oamatcher_sfm.train.trainer import Trainer, deadline_from
+
+
+def test_lr_schedule_warmup_then_halving():
+    cfg = OptimConfig(warmup_steps=10, warmup_start=0.1, decay_every=5)
+    assert lr_factor(0, cfg) == pytest.approx(0.1)
+    assert lr_factor(5, cfg) == pytest.approx(0.55)
+    assert lr_factor(10, cfg) == 1.0 and lr_factor(14, cfg) == 1.0
+    assert lr_factor(15, cfg) == 0.5 and lr_factor(24, cfg) == 0.25
+
+
+def test_deadline_until_and_max_minutes():
+    now = datetime(2026, 1, 1, 7, 0, tzinfo=timezone.utc).timestamp()
+    assert deadline_from("08:00", 0, now) == now + 3600
+    assert deadline_from("08:00", 30, now) == now + 1800
+    assert deadline_from("06:00", 0, now) == now + 23 * 3600  # tomorrow
+    assert math.isinf(deadline_from("", 0, now))
+
+
+def _tiny(shared_data, precision="fp32"):
+    cfg = TrainConfig(max_matches_train=32).replace(
+        trainer__precision=precision,
+        trainer__validate_every=0,
+        trainer__log_every=1,
+        optim__warmup_steps=2,
+        optim__lr=1e-3,
+    )
+    photos = list_photos(shared_data / "train_photos", only="val")[:8]
+    ds = HomographyPairs(photos, HomographyConfig(height=64, width=96), seed=1)
+    return cfg, ds
+
+
+def _new(cfg, ds, out):
+    torch.manual_seed(0)
+    return Trainer(OAMatcher(build_model_config(cfg)), cfg, out, ds)
+
+
+def test_resume_gives_the_same_state(shared_data, tmp_path):
+    cfg, ds = _tiny(shared_data)
+    straight = _new(cfg, ds, tmp_path / "a")
+    straight.fit(max_steps=4)
+    first = _new(cfg, ds, tmp_path / "b")
+    first.fit(max_steps=2)
+    resumed = _new(cfg, ds, tmp_path / "b")
+    resumed.load(tmp_path / "b" / "last.pt")
+    assert resumed.step == 2
+    resumed.fit(max_steps=4)
+    sa = straight.pm.master.state_dict()
+    sb = resumed.pm.master.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert resumed.sched.last_epoch == straight.sched.last_epoch == 4
+    ea = straight.opt.state_dict()["state"]
+    eb = resumed.opt.state_dict()["state"]
+    assert all(torch.equal(ea[k]["exp_avg"], eb[k]["exp_avg"]) for k in ea)
+    la = (tmp_path / "a" / "losses.jsonl").read_text().splitlines()
+    lb = (tmp_path / "b" / "losses.jsonl").read_text().splitlines()
+    assert [json.loads(x)["loss"] for x in la] == [json.loads(x)["loss"] for x in lb]
+    model, meta = load_checkpoint(tmp_path / "b" / "model.pt")
+    assert meta["extra"]["step"] == 4
+    assert torch.equal(
+        model.state_dict()["backbone.conv1.weight"], sa["backbone.conv1.weight"]
+    )
+
+
+def test_bf16_weights_keeps_fp32_master(shared_data, tmp_path):
+    cfg, ds = _tiny(shared_data, "bf16-weights")
+    tr = _new(cfg, ds, tmp_path)
+    before = tr.pm.master.backbone.conv1.weight.detach().clone()
+    logs = tr.fit(max_steps=2)
+    assert logs == 2
+    w_master = tr.pm.master.backbone.conv1.weight
+    w_compute = tr.pm.compute.backbone.conv1.weight
+    assert w_master.dtype == torch.float32 and w_compute.dtype == torch.bfloat16
+    assert torch.equal(w_compute, w_master.to(torch.bfloat16))
+    # AdamW moved the fp32 master by less than bf16 resolution in places: the
+    # master keeps those updates that the bf16 copy cannot represent
+    assert not torch.equal(w_master, before)
+    assert not torch.equal(w_master, w_compute.float())
