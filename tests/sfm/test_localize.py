@@ -219,3 +219,57 @@ def test_query_list_poses_and_model_resolution(tmp_path):
     (tmp_path / "run" / "summary.json").write_text('{"images_dir": "/x/images"}')
     model_dir, images = resolve_model(tmp_path / "run")
     assert model_dir == tmp_path / "run" / "sparse" / "0" and str(images) == "/x/images"
+
+
+@pytest.mark.slow
+def test_cli_localizes_held_out_sample_images(tmp_path, capsys):
+    """`reconstruct` 8 of the embedded sample's 10 views with SIFT, then
+    `localize` the other 2 through the CLI and compare with the GT poses."""
+    import os
+
+    from oamatcher_sfm.cli import main
+    from oamatcher_sfm.data.sample import ensure_sample
+    from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
+
+    sample = ensure_sample(tmp_path / "sample")
+    gt = pycolmap.Reconstruction(str(sample / "sparse_gt"))
+    names = sorted(p.name for p in (sample / "images").iterdir())
+    queries = [names[3], names[7]]
+    (tmp_path / "db").mkdir()
+    for n in names:
+        if n not in queries:
+            os.symlink(sample / "images" / n, tmp_path / "db" / n)
+    run = tmp_path / "run"
+    args = ["reconstruct", "--images", str(tmp_path / "db"), "--output", str(run)]
+    assert main([*args, "--matcher", "sift", "--no-progress"]) == 0
+    camera = gt.cameras[1]
+    params = " ".join(str(p) for p in camera.params)
+    lines = [f"{q} {camera.model.name} {camera.width} {camera.height} {params}"
+             for q in queries] + ["missing.jpg"]  # fmt: skip
+    (tmp_path / "queries.txt").write_text("\n".join(lines) + "\n")
+    poses = tmp_path / "poses.txt"
+    code = main([
+        "localize", "--model", str(run), "--queries", str(tmp_path / "queries.txt"),
+        "--query-images", str(sample / "images"), "--output", str(poses),
+        "--matcher", "sift", "--num-db", "4", "--no-progress",
+    ])  # fmt: skip
+    assert code == 0
+    assert "not localized: missing.jpg" in capsys.readouterr().out
+    log = json.loads(poses.with_suffix(".txt.json").read_text())
+    assert log["localized"] == 2 and list(log["failed"]) == ["missing.jpg"]
+    align = compare_to_ground_truth(
+        pycolmap.Reconstruction(str(run / "sparse" / "0")), gt
+    )
+    s, R_a = align["scale"], np.array(align["rotation"])
+    t_a = np.array(align["translation"])
+    gt_by_name = {im.name: im for im in gt.images.values()}
+    extent = align["gt_extent"]
+    for name, pose in read_poses(poses).items():
+        R = pose.rotation.matrix()
+        centre = s * R_a @ (-R.T @ pose.translation) + t_a
+        ref = gt_by_name[name].cam_from_world()
+        ref_centre = -ref.rotation.matrix().T @ ref.translation
+        dR = R @ R_a.T @ ref.rotation.matrix().T
+        angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+        assert angle < 0.5, (name, angle)
+        assert np.linalg.norm(centre - ref_centre) < 0.01 * extent, name
