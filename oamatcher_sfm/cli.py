@@ -289,9 +289,9 @@ def _run_pairs(args) -> int:
         raise DataError("no images to pair: pass --images DIR (or --model / --poses)")
     matcher = None
     if conf.retrieval.method == "backbone" and conf.method != "exhaustive":
-        from .sfm.reconstruct import ReconstructConfig, load_matcher
+        from .sfm.match import load_matcher
 
-        matcher = load_matcher(ReconstructConfig(weights=args.weights))
+        matcher = load_matcher(args.weights)
     pairs = make_pairs(conf, names, args.images, model, centres, matcher, True)
     write_pairs(args.output, pairs)
     print(f"{len(pairs)} pairs of {len(names)} images -> {args.output}")
@@ -402,12 +402,9 @@ def _run_localize(args) -> int:
 
         matcher = SiftMatcher(SiftConfig(resize_max=args.resize))
     else:
-        from .sfm.reconstruct import ReconstructConfig, load_matcher
+        from .sfm.match import load_matcher
 
-        rconf = ReconstructConfig(
-            weights=args.weights, device=args.device, resize_max=args.resize
-        )
-        matcher = load_matcher(rconf)
+        matcher = load_matcher(args.weights, args.device, args.resize)
     model = pycolmap.Reconstruction(str(model_dir))
     results = localize(
         model, images, queries, q_root, matcher, conf, cameras, db_images,

@@ -35,7 +35,8 @@ import pycolmap
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.sfm.localize import LocalizeConfig, localize
-from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, load_matcher, reconstruct
+from oamatcher_sfm.sfm.match import load_matcher
+from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
 from oamatcher_sfm.sfm.retrieval import RetrievalConfig, rank_images, recall_at_k
 
 logger = logging.getLogger("benchmark_localization")
@@ -177,7 +178,7 @@ def _make_matcher(name: str, conf: BenchConfig):
         from oamatcher_sfm.baselines import SiftMatcher
 
         return SiftMatcher()
-    return load_matcher(ReconstructConfig(weights=conf.weights, resize_max=conf.resize))
+    return load_matcher(conf.weights, "auto", conf.resize)
 
 
 def bench_matcher(
