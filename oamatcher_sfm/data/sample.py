@@ -9,7 +9,8 @@
     dest/sample.json               version, seed, intrinsics, sha256 of every file
 
 sample.json is written last, so its presence with matching hashes means the sample
-is complete; a complete sample is never rewritten. Same seed, same bytes.
+is complete; a complete sample is never rewritten. Same seed and same generator code
+(its digest is in sample.json), same bytes.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -27,7 +29,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..io.geometry import to_colmap
-from . import synthetic
+from . import synthetic, textures
 
 SAMPLE_VERSION = 1
 
@@ -132,12 +134,22 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def generator_digest() -> str:
+    """sha256 of the code that draws the sample: a cached sample made by other code
+    (an older or newer package) is not taken for this one's."""
+    h = hashlib.sha256()
+    for mod in (synthetic, textures, sys.modules[__name__]):
+        h.update(Path(mod.__file__).read_bytes())
+    return h.hexdigest()
+
+
 def _is_complete(dest: Path, conf: SampleConfig) -> bool:
     try:
         meta = json.loads((dest / "sample.json").read_text())
     except (OSError, ValueError):
         return False
-    if meta.get("version") != SAMPLE_VERSION or meta.get("config") != _jsonable(conf):
+    expected = (SAMPLE_VERSION, _jsonable(conf), generator_digest())
+    if (meta.get("version"), meta.get("config"), meta.get("generator")) != expected:
         return False
     files = meta.get("files", {})
     return bool(files) and all(
@@ -180,7 +192,7 @@ def _write(dest: Path, conf: SampleConfig) -> None:
     )
     meta = {
         "version": SAMPLE_VERSION,
-        "generator": "oamatcher_sfm.data.synthetic",
+        "generator": generator_digest(),
         "config": _jsonable(conf),
         "K_opencv": K.tolist(),
         "colmap_camera": {

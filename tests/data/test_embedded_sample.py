@@ -47,7 +47,7 @@ def test_layout_and_metadata(sample_dir):
     assert sorted(meta["files"]) == sorted(_tree(sample_dir).keys() - {"sample.json"})
 
 
-def test_idempotent_and_a_damaged_sample_is_regenerated_byte_for_byte(
+def test_idempotent_and_a_stale_sample_is_regenerated_byte_for_byte(
     sample_dir, tmp_path
 ):
     dest = tmp_path / "copy"
@@ -55,7 +55,14 @@ def test_idempotent_and_a_damaged_sample_is_regenerated_byte_for_byte(
     stamps = {p: p.stat().st_mtime_ns for p in dest.rglob("*")}
     assert smp.ensure_sample(dest) == dest
     assert {p: p.stat().st_mtime_ns for p in dest.rglob("*")} == stamps  # untouched
-    (dest / "images" / "001.jpg").write_bytes(b"truncated")
+    jpg = dest / "images" / "001.jpg"
+    good = jpg.read_bytes()
+    jpg.write_bytes(b"truncated")
+    assert not smp._is_complete(dest, smp.SampleConfig())  # damaged: would redo
+    jpg.write_bytes(good)
+    meta = json.loads((dest / "sample.json").read_text())
+    meta["generator"] = "0" * 64  # as if an older package had written it
+    (dest / "sample.json").write_text(json.dumps(meta))
     smp.ensure_sample(dest)  # renders it all again: same seed, same bytes
     assert _tree(dest) == _tree(sample_dir)
     assert [p.name for p in tmp_path.iterdir()] == ["copy"]  # no temp folder left
