@@ -30,13 +30,18 @@ class Quad:
 
     Texture texel (i, j) (row, column) has its centre at a = (j + 0.5) / W,
     b = (i + 0.5) / H, so the texture exactly covers the quad. `levels` is the
-    mip pyramid (levels[0] is the texture) and `shade` a constant Lambert factor.
+    mip pyramid (levels[0] is the texture), packed with a replicated border into
+    one `atlas` image where level l's texels start at (rects[l, 0], rects[l, 1])
+    and span rects[l, 2] x rects[l, 3]; `shade` is a constant Lambert factor.
+    Build it with `make_quad`.
     """
 
     origin: np.ndarray
     u: np.ndarray
     v: np.ndarray
     levels: tuple[np.ndarray, ...]
+    atlas: np.ndarray
+    rects: np.ndarray
     shade: float = 1.0
 
     @property
@@ -55,6 +60,28 @@ class Scene:
     interior: tuple[float, float, float, float, float] | None = None
 
 
+_PAD = 2  # texels of replicated border around each level in the atlas
+
+
+def _pack_atlas(levels: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Level 0 on the left, the smaller levels stacked in a column on its right."""
+    h0, w0 = levels[0].shape[:2]
+    rects = [(_PAD, _PAD, w0, h0)]
+    x, y = w0 + 3 * _PAD, _PAD
+    for lvl in levels[1:]:
+        h, w = lvl.shape[:2]
+        rects.append((x, y, w, h))
+        y += h + 2 * _PAD
+    width = x + (levels[1].shape[1] + _PAD if len(levels) > 1 else 0)
+    atlas = np.zeros((max(h0 + _PAD, y - _PAD) + _PAD, width + _PAD, 3), np.uint8)
+    for (ox, oy, w, h), lvl in zip(rects, levels, strict=True):
+        p = _PAD
+        atlas[oy - p : oy + h + p, ox - p : ox + w + p] = cv2.copyMakeBorder(
+            lvl, p, p, p, p, cv2.BORDER_REPLICATE
+        )
+    return atlas, np.array(rects, np.float32)
+
+
 def make_quad(
     origin, u, v, texture: np.ndarray, light: np.ndarray | None = None
 ) -> Quad:
@@ -66,14 +93,15 @@ def make_quad(
         levels.append(
             cv2.resize(levels[-1], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
         )
-    for lvl in levels:
-        lvl.setflags(write=False)
+    atlas, rects = _pack_atlas(levels)
+    for arr in (*levels, atlas, rects):
+        arr.setflags(write=False)
     shade = 1.0
     if light is not None:
         n = np.cross(u, v)
         n /= np.linalg.norm(n)
         shade = 0.6 + 0.4 * abs(float(n @ light))  # two-sided, ambient 0.6
-    return Quad(origin, u, v, tuple(levels), shade)
+    return Quad(origin, u, v, tuple(levels), atlas, rects, shade)
 
 
 def look_at(center, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -129,81 +157,94 @@ def _bbox(quad: Quad, K: np.ndarray, T: np.ndarray, size: tuple[int, int]):
     return x0, y0, x1, y1
 
 
+def _lod_field(quad: Quad, G: np.ndarray, box, cell: int = 8) -> np.ndarray:
+    """Mip level (bh, bw) float32 over the pixel box, >= 0: log2 of the longer
+    column of d(texel)/d(pixel), evaluated every `cell` pixels and interpolated
+    (it is smooth: a plane's footprint varies slowly across the image).
+
+    With (a, b, 1) / depth = G (x, y, 1): d(a, b)/dx = depth (G[:2, 0] - (a, b)
+    G[2, 0]), and likewise for y; texels are a * W, b * H.
+    """
+    x0, y0, x1, y1 = box
+    cw, ch = -(-(x1 - x0) // cell), -(-(y1 - y0) // cell)
+    xs = x0 + cell * np.arange(cw)[None, :] + (cell - 1) / 2
+    ys = y0 + cell * np.arange(ch)[:, None] + (cell - 1) / 2
+    th, tw = quad.texture.shape[:2]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        depth = 1.0 / (G[2, 0] * xs + G[2, 1] * ys + G[2, 2])
+        a = (G[0, 0] * xs + G[0, 1] * ys + G[0, 2]) * depth
+        b = (G[1, 0] * xs + G[1, 1] * ys + G[1, 2]) * depth
+        jx = ((G[0, 0] - a * G[2, 0]) * tw) ** 2 + ((G[1, 0] - b * G[2, 0]) * th) ** 2
+        jy = ((G[0, 1] - a * G[2, 1]) * tw) ** 2 + ((G[1, 1] - b * G[2, 1]) * th) ** 2
+        lod = 0.5 * np.log2(np.maximum(jx, jy) * depth**2)
+    top = len(quad.levels) - 1
+    lod = np.clip(np.nan_to_num(lod, nan=top, posinf=top, neginf=0), 0, top)
+    fine = cv2.resize(
+        lod.astype(np.float32), (cw * cell, ch * cell), interpolation=cv2.INTER_LINEAR
+    )
+    return fine[: y1 - y0, : x1 - x0]
+
+
 def _zbuffer(scene: Scene, K: np.ndarray, T: np.ndarray, size, dtype=np.float64):
     """The nearest surface at each pixel centre: depth (inf = none), quad index
-    (int16, -1 = none) and that quad's plane coordinates a, b there."""
+    (int16, -1 = none), that quad's plane coordinates a, b and mip level there."""
     w, h = size
     zbuf = np.full((h, w), np.inf, dtype)
     ids = np.full((h, w), -1, np.int16)  # int16: numpy sorts it by radix
     abuf, bbuf = np.zeros((h, w), dtype), np.zeros((h, w), dtype)
+    lodbuf = np.zeros((h, w), np.float32)
     for k, quad in enumerate(scene.quads):
         G = _pixel_to_plane(quad, K, T)
         box = _bbox(quad, K, T, size) if G is not None else None
         if box is None:
             continue
         x0, y0, x1, y1 = box
-        G = G.astype(dtype)
+        Gd = G.astype(dtype)
         xs = np.arange(x0, x1, dtype=dtype)[None, :]
         ys = np.arange(y0, y1, dtype=dtype)[:, None]
         with np.errstate(divide="ignore", invalid="ignore"):
-            depth = 1.0 / (G[2, 0] * xs + G[2, 1] * ys + G[2, 2])
-            a = (G[0, 0] * xs + G[0, 1] * ys + G[0, 2]) * depth
-            b = (G[1, 0] * xs + G[1, 1] * ys + G[1, 2]) * depth
+            depth = 1.0 / (Gd[2, 0] * xs + Gd[2, 1] * ys + Gd[2, 2])
+            a = (Gd[0, 0] * xs + Gd[0, 1] * ys + Gd[0, 2]) * depth
+            b = (Gd[1, 0] * xs + Gd[1, 1] * ys + Gd[1, 2]) * depth
         zs = zbuf[y0:y1, x0:x1]
         win = (depth > NEAR) & (depth < zs) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
         np.copyto(zs, depth, where=win)
         np.copyto(ids[y0:y1, x0:x1], k, where=win)
         np.copyto(abuf[y0:y1, x0:x1], a, where=win)
         np.copyto(bbuf[y0:y1, x0:x1], b, where=win)
-    return zbuf, ids, abuf, bbuf
+        np.copyto(lodbuf[y0:y1, x0:x1], _lod_field(quad, G, box), where=win)
+    return zbuf, ids, abuf, bbuf, lodbuf
 
 
-def _sample(tex: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Bilinear colours (N, 3) float32 of `tex` at plane coordinates (a, b)."""
+def _sample(quad: Quad, level: np.ndarray, a: np.ndarray, b: np.ndarray):
+    """Bilinear colours (N, 3) float32 of mip `level` (N,) at plane coords (a, b)."""
     n, cols = a.size, 4096  # cv2.remap wants both map sides below 32767
     rows = -(-n // cols)
     mx = np.zeros(rows * cols, np.float32)
     my = np.zeros(rows * cols, np.float32)
-    mx[:n] = a * tex.shape[1] - 0.5  # texel centres at (j + 0.5) / W
-    my[:n] = b * tex.shape[0] - 0.5
+    r = quad.rects[level]  # (N, 4): x, y, width, height of each pixel's level
+    mx[:n] = r[:, 0] + a * r[:, 2] - 0.5  # texel centres at (j + 0.5) / W
+    my[:n] = r[:, 1] + b * r[:, 3] - 0.5
     out = cv2.remap(
-        tex,
+        quad.atlas,
         mx.reshape(rows, cols),
         my.reshape(rows, cols),
         cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REFLECT,
+        borderMode=cv2.BORDER_REPLICATE,
     )
     return out.reshape(-1, 3)[:n].astype(np.float32)
 
 
-def _shade_quad(quad: Quad, G: np.ndarray, a, b, depth) -> np.ndarray:
+def _shade_quad(quad: Quad, a, b, lod) -> np.ndarray:
     """Colours (N, 3) float32 of the quad at plane coordinates (a, b), trilinear
-    mip-mapped with the level set by the pixel's texel footprint."""
-    th, tw = quad.texture.shape[:2]
-    # Footprint: the longer column of d(texel)/d(pixel), where
-    # d(a, b)/dx = depth * (G[:2, 0] - (a, b) * G[2, 0]); in level-0 texels.
-    g = (G * np.array([[tw], [th], [1.0]])).astype(np.float32)
-    gx = np.array([tw * G[2, 0], th * G[2, 0]], np.float32)
-    gy = np.array([tw * G[2, 1], th * G[2, 1]], np.float32)
-    ax, bx = g[0, 0] - a * gx[0], g[1, 0] - b * gx[1]
-    ay, by = g[0, 1] - a * gy[0], g[1, 1] - b * gy[1]
-    foot2 = np.maximum(ax * ax + bx * bx, ay * ay + by * by) * (depth * depth)
+    mip-mapped at level `lod` (N,)."""
     top = len(quad.levels) - 1
-    lod = np.clip(0.5 * np.log2(np.maximum(foot2, 1e-12)), 0, top)
     lo = lod.astype(np.int16)  # floor, as lod >= 0
+    out = _sample(quad, lo, a, b)
     frac = lod - lo
-    out = np.empty((a.size, 3), np.float32)
-    for lvl in range(int(lo.min()), int(lo.max()) + 1):
-        sel = np.nonzero(lo == lvl)[0]
-        if sel.size == 0:
-            continue
-        col = _sample(quad.levels[lvl], a[sel], b[sel])
-        blend = np.nonzero(frac[sel] > 1e-3)[0] if lvl < top else sel[:0]
-        if blend.size:  # magnified pixels (lod 0) skip the second level
-            f = frac[sel[blend], None]
-            nxt = _sample(quad.levels[lvl + 1], a[sel[blend]], b[sel[blend]])
-            col[blend] = (1 - f) * col[blend] + f * nxt
-        out[sel] = col
+    if frac.max() > 1e-3:  # some pixels are minified: blend with the next level
+        nxt = _sample(quad, np.minimum(lo + 1, top), a, b)
+        out += frac[:, None] * (nxt - out)
     return out * np.float32(quad.shade)
 
 
@@ -247,7 +288,7 @@ def render(
     w, h = size
     s = int(supersample)
     Ks, sizes = _scale_K(K, s), (w * s, h * s)
-    zbuf, ids, abuf, bbuf = _zbuffer(scene, Ks, T, sizes, np.float32)
+    _, ids, abuf, bbuf, lodbuf = _zbuffer(scene, Ks, T, sizes, np.float32)
     img = np.empty((h * s, w * s, 3), np.float32)
     flat, img_flat = ids.ravel(), img.reshape(-1, 3)
     order = np.argsort(flat, kind="stable")  # pixels grouped by the quad they see
@@ -259,10 +300,8 @@ def render(
             ys, xs = np.divmod(pix, w * s)
             img_flat[pix] = _sky(scene, Ks, T, xs.astype(float), ys.astype(float))
         else:
-            quad = scene.quads[k]
-            G = _pixel_to_plane(quad, Ks, T)
-            a, b, z = (buf.ravel()[pix] for buf in (abuf, bbuf, zbuf))
-            img_flat[pix] = _shade_quad(quad, G, a, b, z)
+            a, b, lod = (buf.ravel()[pix] for buf in (abuf, bbuf, lodbuf))
+            img_flat[pix] = _shade_quad(scene.quads[k], a, b, lod)
     if s > 1:
         img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
     image = np.clip(np.rint(img), 0, 255).astype(np.uint8)
