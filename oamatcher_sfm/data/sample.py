@@ -29,7 +29,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..io.geometry import to_colmap
-from . import synthetic, textures
+from . import raster, synthetic, textures
 
 SAMPLE_VERSION = 1
 
@@ -138,7 +138,7 @@ def generator_digest() -> str:
     """sha256 of the code that draws the sample: a cached sample made by other code
     (an older or newer package) is not taken for this one's."""
     h = hashlib.sha256()
-    for mod in (synthetic, textures, sys.modules[__name__]):
+    for mod in (raster, synthetic, textures, sys.modules[__name__]):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()
 
