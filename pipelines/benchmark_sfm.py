@@ -34,9 +34,17 @@ ACC = ("center_error_median", "center_error_rel_median", "rotation_error_median"
        "registered_fraction")  # fmt: skip
 
 
-def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig) -> dict:
+def run_one(
+    scene: Path,
+    matcher: str,
+    output: Path,
+    conf: ReconstructConfig,
+    sift_resize: int | None = None,
+) -> dict:
     """Reconstruct one scene with one matcher; its figures, or the error met."""
     conf = replace(conf, matcher=matcher)
+    if matcher == "sift":
+        conf = replace(conf, resize_max=sift_resize)
     result: dict = {"num_images": len(list((scene / "images").iterdir()))}
     try:
         summary = reconstruct(scene / "images", output, conf)
@@ -58,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenes", nargs="*", help="default: every folder in --data")
     parser.add_argument("--matchers", nargs="+", default=["oamatcher", "sift"])
     parser.add_argument("--weights", default=None, help="None: shipped; 'random'")
-    parser.add_argument("--resize", type=int, default=None)
+    parser.add_argument("--resize", type=int, default=None, help="oamatcher")
+    parser.add_argument("--sift-resize", type=int, default=None, help="None: full")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--mapper", choices=MAPPERS, default="incremental")
     parser.add_argument("--work", type=Path, default=ROOT / "outputs" / "bench_sfm")
@@ -77,7 +86,9 @@ def main(argv: list[str] | None = None) -> int:
     report = {"config": vars(args) | {"work": str(args.work)}, "scenes": {}}
     for name in names:
         report["scenes"][name] = {
-            m: run_one(args.data / name, m, args.work / name / m, conf)
+            m: run_one(
+                args.data / name, m, args.work / name / m, conf, args.sift_resize
+            )
             for m in args.matchers
         }
         print(json.dumps({name: report["scenes"][name]}, default=str), flush=True)

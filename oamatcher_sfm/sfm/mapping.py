@@ -38,13 +38,16 @@ class MapperConfig:
 
 
 def verify(database: Path, pairs_path: Path, conf: MapperConfig) -> int:
-    """Geometric verification of the database matches; returns verified pairs."""
+    """Geometric verification of the database matches; returns the number of pairs
+    with at least `min_num_matches` inliers."""
     options = pycolmap.TwoViewGeometryOptions()
     options.ransac.max_error = conf.ransac_max_error
     options.min_num_inliers = conf.min_num_matches
     pycolmap.verify_matches(str(database), str(pairs_path), options)
     with pycolmap.Database.open(str(database)) as db:
-        return int(db.num_verified_image_pairs())
+        # num_verified_image_pairs() also counts the pairs that failed (0 inliers)
+        _, geometries = db.read_two_view_geometries()
+    return sum(len(g.inlier_matches) >= conf.min_num_matches for g in geometries)
 
 
 def run_mapper(
