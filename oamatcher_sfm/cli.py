@@ -447,7 +447,10 @@ def _add_eval_pose(sub) -> None:
         "(cached in OUTPUT/matches.h5), essential matrix RANSAC, AUC of the pose "
         "error; writes OUTPUT/summary.json and OUTPUT/pairs.csv.",
     )
-    p.add_argument("--scene-info", type=Path, required=True, help="npz or folder")
+    p.add_argument(
+        "--scene-info", type=Path, nargs="+", required=True,
+        help="scene-info npz file(s) or folder(s) of them",
+    )  # fmt: skip
     p.add_argument(
         "--images", type=Path,
         help="root of the image paths (default: the folder of each scene-info file)",
@@ -488,7 +491,7 @@ def _run_eval_pose(args) -> int:
         conf = replace(
             conf, resize=replace(conf.resize, max_side=args.resize, size=None)
         )
-    scenes = load_scene_infos(args.scene_info)
+    scenes = [info for path in args.scene_info for info in load_scene_infos(path)]
     matcher, signature = build_matcher(args.matcher, args.weights, args.device)
     summary = run_pose_eval(
         scenes, args.output, matcher, args.matcher, conf, args.images,

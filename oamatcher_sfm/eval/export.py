@@ -11,6 +11,8 @@ same settings only recomputes the metrics.
 from __future__ import annotations
 
 import hashlib
+import json
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -85,6 +87,21 @@ def match_pair(
 
 def pair_key(name0: str, name1: str) -> str:
     return names_to_pair(name0, name1)
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Strict JSON (no Infinity / NaN tokens): non-finite floats become null."""
+
+    def clean(value: Any) -> Any:
+        if isinstance(value, float) and not math.isfinite(value):
+            return None
+        if isinstance(value, dict):
+            return {k: clean(v) for k, v in value.items()}
+        if isinstance(value, list | tuple):
+            return [clean(v) for v in value]
+        return value
+
+    Path(path).write_text(json.dumps(clean(data), indent=2, allow_nan=False) + "\n")
 
 
 def cache_signature(

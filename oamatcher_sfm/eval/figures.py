@@ -120,11 +120,11 @@ def plot_cumulative_errors(
     curves: Mapping[str, Sequence[float]],
     max_error: float = 20.0,
     xlabel: str = "pose error (deg)",
-    size: tuple[int, int] = (640, 480),
+    size: tuple[int, int] = (900, 480),
 ) -> np.ndarray:
     """Fraction of pairs with error below x, one curve per matcher, AUC in legend."""
     w, h = size
-    left, right, top, bottom = 60, 20, 20, 50
+    left, right, top, bottom = 60, 300, 20, 50  # legend in the right margin
     canvas = np.full((h, w, 3), 255, np.uint8)
     pw, ph = w - left - right, h - top - bottom
 
@@ -176,11 +176,11 @@ def plot_cumulative_errors(
         colour = PALETTE[k % len(PALETTE)]
         cv2.polylines(canvas, [pts], False, colour, 2, cv2.LINE_AA)
         auc = metrics.pose_auc(errors, [max_error])[0]
-        label = f"{name} (AUC@{max_error:g}: {100 * auc:.1f}, n={errors.size})"
+        label = f"{name}: AUC@{max_error:g} {100 * auc:.1f} (n={errors.size})"
         cv2.putText(
             canvas,
             label,
-            (left + 10, top + 20 + 20 * k),
+            (left + pw + 12, top + 20 + 24 * k),
             font,
             0.5,
             colour,
@@ -255,7 +255,7 @@ def save_pose_figures(
             f"{row['num_matches']} matches, {100 * row['precision']:.0f}% under the "
             f"epipolar threshold, pose error {row['pose_err']:.1f} deg",
         ]
-        stem = f"{k:04d}_{Path(pair.image0).stem}_{Path(pair.image1).stem}"
+        stem = f"{k:04d}_{scene}_{Path(pair.image0).stem}_{Path(pair.image1).stem}"
         written += save_pair_figures(
             folder,
             stem,

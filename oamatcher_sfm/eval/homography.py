@@ -13,7 +13,6 @@ maps inside B (the co-visible part, which matters for partly overlapping pairs).
 from __future__ import annotations
 
 import csv
-import json
 import logging
 import math
 from dataclasses import asdict, dataclass, field
@@ -33,6 +32,7 @@ from .export import (
     match_pair,
     pair_key,
     resize_for_protocol,
+    write_json,
 )
 
 logger = logging.getLogger(__name__)
@@ -215,7 +215,7 @@ def run_homography_eval(
             "config": asdict(conf),
         }
         _write_csv(output / "pairs.csv", rows)
-        (output / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        write_json(output / "summary.json", summary)
         if save_figures:
             _save_figures(output, matcher_name, pairs, rows, cache, conf, compare or [])
     return summary

@@ -14,7 +14,6 @@ under 1e-4 (MegaDepth) / 5e-4 (ScanNet) in normalised coordinates.
 from __future__ import annotations
 
 import csv
-import json
 import logging
 import math
 from dataclasses import asdict, dataclass, field, replace
@@ -34,6 +33,7 @@ from .export import (
     cache_signature,
     match_pair,
     pair_key,
+    write_json,
 )
 
 logger = logging.getLogger(__name__)
@@ -53,7 +53,7 @@ class PoseEvalConfig:
     estimator: str = "ransac"  # "ransac" (cv2.RANSAC, LoFTR) or "magsac"
     epipolar_threshold: float = 1e-4  # LoFTR: 1e-4 MegaDepth, 5e-4 ScanNet
     auc_thresholds: tuple[float, ...] = (5.0, 10.0, 20.0)
-    min_overlap: float = -math.inf  # keep pairs with overlap > min_overlap
+    min_overlap: float = 0.0  # keep pairs with overlap > min_overlap (LoFTR)
     max_pairs: int | None = None  # first N pairs of each scene (quick runs)
     seed: int = 0  # cv2.setRNGSeed before each pair: reproducible RANSAC
     figures: int = 6  # pairs drawn with --save-figures
@@ -236,7 +236,7 @@ def run_pose_eval(
             "config": asdict(conf),
         }
         _write_csv(output / "pairs.csv", rows)
-        (output / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        write_json(output / "summary.json", summary)
         if save_figures:
             from .figures import save_pose_figures
 
