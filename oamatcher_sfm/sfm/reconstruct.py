@@ -87,7 +87,8 @@ class _Timer:
 
 
 def prepare_output(output: Path, overwrite: bool) -> None:
-    """Refuse to replace a finished run without `overwrite`; clear derived files.
+    """Refuse to replace a finished run (or foreign files) without `overwrite`;
+    clear the derived files of an interrupted or replaced run.
 
     The raw match cache is kept: a rerun (or an --overwrite with the same matcher
     settings) resumes from it.
@@ -103,6 +104,12 @@ def prepare_output(output: Path, overwrite: bool) -> None:
         )
     if output.exists() and not output.is_dir():
         raise DataError(f"--output {output} is a file; give a folder")
+    ours = any((output / n).exists() for n in ("summary.json", "reconstruct.log"))
+    if output.is_dir() and any(output.iterdir()) and not ours and not overwrite:
+        raise DataError(
+            f"--output {output} is not empty and holds no oamatcher-sfm run; choose "
+            "an empty folder or pass --overwrite to write into it"
+        )
     output.mkdir(parents=True, exist_ok=True)
     for name in (*DERIVED, "summary.json"):
         path = output / name

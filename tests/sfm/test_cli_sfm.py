@@ -106,3 +106,37 @@ def test_random_weights_plumbing_and_resume(tmp_path, capsys):
     assert second["match"]["matched"] == 0
     rc3, err = _run(capsys, *args[:4], "--weights", "random", "--resize", "64")
     assert rc3 == 2 and "other matcher settings" in err
+
+
+def test_foreign_output_folder_is_left_alone(tmp_path, capsys):
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(2):
+        _noise(images / f"{k}.png", k)
+    out = tmp_path / "theirs"
+    out.mkdir()
+    (out / "database.db").write_bytes(b"someone else's database")
+    rc, err = _run(capsys, "--images", images, "--output", out, "--matcher", "sift")
+    assert rc == 2 and "holds no oamatcher-sfm run" in err
+    assert (out / "database.db").read_bytes() == b"someone else's database"
+
+
+def test_match_command_shards(tmp_path, capsys):
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(3):
+        _noise(images / f"{k}.png", 20 + k, (96, 64))
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("0.png 1.png\n0.png 2.png\n1.png 2.png\n")
+    base = ["match", "--images", str(images), "--pairs-file", str(pairs),
+            "--output", str(tmp_path / "m"), "--weights", "random", "--resize", "64",
+            "--no-progress"]  # fmt: skip
+    assert main([*base, "--shard", "0/2"]) == 0
+    assert main([*base, "--shard", "1/2"]) == 0
+    assert not (tmp_path / "m" / "features.h5").exists()
+    assert main([*base, "--merge-shards", "2"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["pairs"] == 3
+    assert (tmp_path / "m" / "features.h5").exists()
+    assert (tmp_path / "m" / "matches.h5").exists()
+    assert main([*base, "--shard", "2/2"]) == 2
