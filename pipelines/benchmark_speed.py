@@ -1,0 +1,282 @@
+"""Speed and memory of OAMatcher presets against kornia's LoFTR, as JSON.
+
+Every configuration runs in its own subprocess, so ``peak_rss_mb`` (the
+process's maximum resident set) is per configuration. Both models get the
+same (1, 1, H, W) float input pair (the Graffiti pair of the staged data,
+resized; random noise if absent) and random weights. Random weights give
+almost no matches above the default thresholds, which would skip the fine
+stage, so both coarse thresholds are set to 0 (every mutual nearest neighbour
+is refined) and, with ``--oa all`` (default), OAPM keeps every cell: with
+random features its masks are arbitrary, and "all cells" is OAMatcher's worst
+case for OATM/MPB cost. The number of refined matches is reported.
+
+    python pipelines/benchmark_speed.py                # the full table (slow)
+    python pipelines/benchmark_speed.py --sizes 640x480 --presets small
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+PAIR = ROOT.parent / "shared" / "data" / "homography" / "graf"
+
+
+def _input_pair(w: int, h: int) -> tuple[torch.Tensor, torch.Tensor]:
+    import cv2
+
+    from oamatcher_sfm.io.images import read_image, to_gray_float
+
+    if (PAIR / "img1.png").is_file():
+        ims = [to_gray_float(read_image(PAIR / f"img{k}.png")) for k in (1, 2)]
+        ims = [cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in ims]
+    else:
+        rng = np.random.default_rng(0)
+        ims = [rng.random((h, w), dtype=np.float32) for _ in range(2)]
+    return tuple(torch.from_numpy(im)[None, None].contiguous() for im in ims)
+
+
+def _oamatcher(spec: dict):
+    from oamatcher_sfm.matcher import prepare_for_inference
+    from oamatcher_sfm.model import OAMatcher, preset
+
+    conf = preset(spec["preset"])
+    if spec["oa"] == "all":
+        conf = conf.replace(overlap__min_keypoints=10**9)
+    torch.manual_seed(0)
+    model = OAMatcher(conf)
+    params = sum(p.numel() for p in model.parameters())
+    model = prepare_for_inference(model, torch.device("cpu"), spec["precision"])
+    if spec.get("naive"):
+        _make_naive()
+
+    def run(x0, x1):
+        out = model.match_features(model.extract(x0), model.extract(x1), threshold=0.0)
+        return out["b_ids"].numel()
+
+    return model, run, params
+
+
+def _make_naive() -> None:
+    """Replace the chunked dual-softmax by the materialised one (memory figure)."""
+    from oamatcher_sfm.model import coarse, oamatcher, overlap
+
+    def full(f0, f1, m0, m1, temperature, chunk_size, cache_elements=0):
+        return overlap.maxima(overlap.dual_softmax(f0, f1, m0, m1, temperature))
+
+    oamatcher.dual_softmax_maxima = full
+    coarse.dual_softmax_maxima = full
+
+
+def _kornia(spec: dict):
+    from kornia.feature.loftr import loftr as kl
+
+    cfg = copy.deepcopy(kl.default_cfg)
+    cfg["match_coarse"]["thr"] = 0.0
+    torch.manual_seed(0)
+    model = kl.LoFTR(pretrained=None, config=cfg).eval()
+    params = sum(p.numel() for p in model.parameters())
+
+    def run(x0, x1):
+        return model({"image0": x0, "image1": x1})["keypoints0"].shape[0]
+
+    return model, run, params
+
+
+def _flops(run, x0, x1) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        run(x0, x1)
+    return counter.get_total_flops() / 1e9
+
+
+def agreement(spec: dict) -> dict:
+    """bf16 vs fp32 on the same input: shared coarse matches, keypoint and mask gaps."""
+    from oamatcher_sfm.matcher import prepare_for_inference
+    from oamatcher_sfm.model import OAMatcher, preset
+
+    conf = preset(spec["preset"])
+    if spec["oa"] == "all":
+        conf = conf.replace(overlap__min_keypoints=10**9)
+    torch.manual_seed(0)
+    base = OAMatcher(conf)
+    x0, x1 = _input_pair(*spec["size"])
+    outs = {}
+    with torch.inference_mode():
+        for prec in ("fp32", "bf16"):
+            model = prepare_for_inference(
+                copy.deepcopy(base), torch.device("cpu"), prec
+            )
+            out = model.match_features(
+                model.extract(x0), model.extract(x1), threshold=spec["threshold"]
+            )
+            outs[prec] = {
+                k: v.float() if v.is_floating_point() else v for k, v in out.items()
+            }
+    a, b = outs["fp32"], outs["bf16"]
+    n1 = int(a["prob_map1"][0].numel())
+    key_a = (a["i_ids"] * n1 + a["j_ids"]).tolist()
+    key_b = (b["i_ids"] * n1 + b["j_ids"]).tolist()
+    common = sorted(set(key_a) & set(key_b))
+    pos_a = {k: n for n, k in enumerate(key_a)}
+    pos_b = {k: n for n, k in enumerate(key_b)}
+    ia = torch.tensor([pos_a[k] for k in common], dtype=torch.long)
+    ib = torch.tensor([pos_b[k] for k in common], dtype=torch.long)
+    gap = (a["keypoints1"][ia] - b["keypoints1"][ib]).norm(dim=1)
+    iou = []
+    for m in ("overlap_mask0", "overlap_mask1"):
+        inter = (a[m] & b[m]).sum().item()
+        union = max((a[m] | b[m]).sum().item(), 1)
+        iou.append(inter / union)
+    prob_gap = (a["prob_map0"] - b["prob_map0"]).abs().max().item()
+    return {
+        "model": "agreement_bf16_vs_fp32",
+        "preset": spec["preset"],
+        "oa": spec["oa"],
+        "size": "{}x{}".format(*spec["size"]),
+        "threshold": spec["threshold"],
+        "matches_fp32": len(key_a),
+        "matches_bf16": len(key_b),
+        "shared_fraction_of_fp32": len(common) / max(len(key_a), 1),
+        "keypoint1_gap_px_median": gap.median().item() if len(common) else None,
+        "keypoint1_gap_px_p90": gap.quantile(0.9).item() if len(common) else None,
+        "overlap_mask_iou": iou,
+        "prob_map0_max_abs_gap": prob_gap,
+    }
+
+
+def worker(spec: dict) -> dict:
+    """Measure one configuration in this process; returns the result row."""
+    if spec.get("threads"):
+        torch.set_num_threads(spec["threads"])
+    if spec["model"] == "agreement":
+        return agreement(spec)
+    w, h = spec["size"]
+    model, run, params = (_kornia if spec["model"] == "kornia_loftr" else _oamatcher)(
+        spec
+    )
+    x0, x1 = _input_pair(w, h)
+    with torch.inference_mode():
+        wx0, wx1 = _input_pair(min(w, 320), min(h, 240))
+        run(wx0, wx1)  # library warm-up on a small pair
+        if spec["repeats"] > 1:
+            run(x0, x1)  # and one at this size
+        times, matches = [], 0
+        for _ in range(spec["repeats"]):
+            t0 = time.perf_counter()
+            matches = run(x0, x1)
+            times.append(time.perf_counter() - t0)
+    row = {
+        **{k: spec[k] for k in ("model", "preset", "precision", "oa")},
+        "size": f"{w}x{h}",
+        "params": params,
+        "seconds_per_pair": min(times),
+        "pairs_per_s": 1.0 / min(times),
+        "refined_matches": matches,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "threads": torch.get_num_threads(),
+    }
+    if spec.get("gflops"):
+        row["gflops"] = _flops(run, x0, x1)
+        row["gflops_note"] = "FlopCounterMode: 2 per multiply-add (GMACs = half)"
+    if spec.get("naive"):
+        row["naive_dual_softmax"] = True
+    return row
+
+
+def _spawn(spec: dict) -> dict:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(spec)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if proc.returncode != 0:
+        return {**spec, "error": proc.stderr.strip().splitlines()[-1:] or ["killed"]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    p.add_argument("--sizes", nargs="+", default=["640x480", "1600x1200"])
+    p.add_argument("--presets", nargs="+", default=["paper", "small"])
+    p.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
+    p.add_argument("--peer-sizes", nargs="*", default=["640x480"])
+    p.add_argument("--naive-size", default="1600x1200", help="'' to skip")
+    p.add_argument("--oa", choices=["all", "model"], default="all")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--agreement-threshold", type=float, default=0.0)
+    p.add_argument("--threads", type=int, default=0, help="0: torch default")
+    p.add_argument("--out", type=Path, help="also write the JSON here")
+    args = p.parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return {}
+
+    def size(s: str) -> list[int]:
+        w, h = s.lower().split("x")
+        return [int(w), int(h)]
+
+    base = {"oa": args.oa, "threads": args.threads}
+    rows = []
+    for s in args.sizes:
+        reps = args.repeats if max(size(s)) <= 1000 else 1
+        for name in args.presets:
+            for prec in args.precisions:
+                spec = {**base, "model": "oamatcher", "preset": name}
+                spec.update(precision=prec, size=size(s), repeats=reps)
+                spec["gflops"] = prec == "fp32" and max(size(s)) <= 1000
+                rows.append(_spawn(spec))
+                print(json.dumps(rows[-1]), file=sys.stderr)
+        if s in args.peer_sizes:
+            spec = {**base, "model": "kornia_loftr", "preset": "outdoor"}
+            spec.update(precision="fp32", size=size(s), repeats=reps, gflops=True)
+            rows.append(_spawn(spec))
+            print(json.dumps(rows[-1]), file=sys.stderr)
+    for s in args.sizes[:1]:
+        for oa in ("all", "model"):
+            spec = {**base, "model": "agreement", "preset": "paper", "oa": oa}
+            spec.update(size=size(s), threshold=args.agreement_threshold)
+            rows.append(_spawn(spec))
+            print(json.dumps(rows[-1]), file=sys.stderr)
+    if args.naive_size:
+        spec = {**base, "model": "oamatcher", "preset": "paper", "naive": True}
+        spec.update(precision="fp32", size=size(args.naive_size), repeats=1)
+        rows.append(_spawn(spec))
+    ratios = []
+    for peer in (
+        r for r in rows if r.get("model") == "kornia_loftr" and "error" not in r
+    ):
+        for r in rows:
+            if r.get("model") == "oamatcher" and r.get("size") == peer["size"]:
+                if "error" in r or r.get("naive_dual_softmax"):
+                    continue
+                ratios.append(
+                    {
+                        "size": r["size"],
+                        "preset": r["preset"],
+                        "precision": r["precision"],
+                        "speedup_vs_kornia_loftr_fp32": r["pairs_per_s"]
+                        / peer["pairs_per_s"],
+                        "oamatcher_matches": r["refined_matches"],
+                        "kornia_matches": peer["refined_matches"],
+                    }
+                )
+    result = {"results": rows, "ratios": ratios}
+    text = json.dumps(result, indent=1)
+    print(text)
+    if args.out:
+        args.out.write_text(text)
+    return result
+
+
+if __name__ == "__main__":
+    main()
