@@ -83,10 +83,11 @@ def _box_faces(rng, center, half, yaw, light, texels_per_m) -> list[Quad]:
 
 
 def random_scene(seed: int, texels_per_m: float = 100.0) -> Scene:
-    """A random room-like scene: textured ground, three walls, 4-7 boxes of various
-    sizes near the centre and 1-2 tilted panels. The open side is at y < 0 (that is
-    where `orbit_cameras` puts the cameras by default); the centre is at the origin.
-    """
+    """A random room-like scene: textured ground, three walls 5.5-7 m from the
+    centre (the origin), 4-7 boxes of various sizes and 1-2 tilted panels, all
+    within 5 m of the centre. The open side is at y < 0 (that is where
+    `orbit_cameras` puts the cameras by default). `texels_per_m` sets texture
+    resolution (and the cost: ~1 s at 100, ~2 s at 180)."""
     rng = np.random.default_rng(seed)
     light = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(1, 2)])
     light /= np.linalg.norm(light)
@@ -114,8 +115,9 @@ def random_scene(seed: int, texels_per_m: float = 100.0) -> Scene:
         )
     for _ in range(int(rng.integers(1, 3))):  # tilted panels leaning on the ground
         yaw, tilt = rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 1.1)
-        wdt, hgt = rng.uniform(1.0, 2.5), rng.uniform(1.0, 2.5)
-        foot = rng.uniform(-3.5, 3.5, 2)
+        wdt, hgt = rng.uniform(1.0, 2.5), rng.uniform(1.0, 2.0)
+        r, phi = 2.5 * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
+        foot = (r * np.cos(phi), r * np.sin(phi))  # all of it within 4.9 m
         u = wdt * np.array([np.cos(yaw), np.sin(yaw), 0.0])
         up = hgt * np.array(
             [-np.sin(yaw) * np.cos(tilt), np.cos(yaw) * np.cos(tilt), np.sin(tilt)]
