@@ -39,26 +39,37 @@ class ResizeConfig:
     divisor: int = 1  # sides floored to a multiple of this (LoFTR: 8)
 
 
+def protocol_size(width: int, height: int, conf: ResizeConfig) -> tuple[int, int]:
+    """(w, h) an image of ``width`` x ``height`` is matched at (LoFTR's loaders)."""
+    if conf.size is not None:
+        nw, nh = conf.size
+    elif conf.max_side is not None or conf.short_side is not None:
+        if conf.max_side is not None:
+            s = conf.max_side / max(width, height)
+        else:
+            s = conf.short_side / min(width, height)
+        nw, nh = int(round(width * s)), int(round(height * s))
+    else:
+        nw, nh = width, height
+    d = max(1, conf.divisor)
+    return max(d, nw // d * d), max(d, nh // d * d)
+
+
 def resize_for_protocol(
     image: np.ndarray, conf: ResizeConfig
 ) -> tuple[np.ndarray, tuple[float, float]]:
     """Resize as LoFTR's loaders do; return the image and (sx, sy) = new / old."""
     h, w = image.shape[:2]
-    if conf.size is not None:
-        nw, nh = conf.size
-    elif conf.max_side is not None or conf.short_side is not None:
-        if conf.max_side is not None:
-            s = conf.max_side / max(w, h)
-        else:
-            s = conf.short_side / min(w, h)
-        nw, nh = int(round(w * s)), int(round(h * s))
-    else:
-        nw, nh = w, h
-    d = max(1, conf.divisor)
-    nw, nh = max(d, nw // d * d), max(d, nh // d * d)
+    nw, nh = protocol_size(w, h, conf)
     if (nw, nh) == (w, h):
         return image, (1.0, 1.0)
     return cv2.resize(image, (nw, nh)), (nw / w, nh / h)
+
+
+def protocol_scale(size: tuple[int, int], conf: ResizeConfig) -> float:
+    """Mean of (sx, sy) = matching / stored size for an image of ``size`` (w, h)."""
+    nw, nh = protocol_size(*size, conf)
+    return (nw / size[0] + nh / size[1]) / 2
 
 
 def match_pair(

@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import DataError
 from ..io.images import read_image
 from . import metrics
-from .export import PairMatcher, ResizeConfig, match_pair, resize_for_protocol
+from .export import PairMatcher, ResizeConfig, match_pair, protocol_scale
 
 
 @dataclass(frozen=True)
@@ -306,7 +306,9 @@ def show_matches(
     output = Path(output)
     result = match_pair(matcher, Path(path0), Path(path1), conf.resize)
     k0, k1 = result["keypoints0"], result["keypoints1"]
-    inliers = fundamental_inliers(k0, k1, conf.ransac_px / _mean_scale(result, conf))
+    inliers = fundamental_inliers(
+        k0, k1, conf.ransac_px / protocol_scale(result["size1"], conf.resize)
+    )
     text = [
         f"{Path(path0).name} - {Path(path1).name}",
         f"{len(k0)} matches, {int(inliers.sum())} fundamental-matrix inliers "
@@ -338,9 +340,3 @@ def fundamental_inliers(
     except cv2.error:
         return inliers
     return inliers if F is None or mask is None else mask.ravel() > 0
-
-
-def _mean_scale(result: dict[str, Any], conf: ShowMatchesConfig) -> float:
-    w, h = result["size1"]
-    _, (sx, sy) = resize_for_protocol(np.zeros((h, w, 1), np.uint8), conf.resize)
-    return (sx + sy) / 2

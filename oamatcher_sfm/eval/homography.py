@@ -31,7 +31,7 @@ from .export import (
     cache_signature,
     match_pair,
     pair_key,
-    resize_for_protocol,
+    protocol_scale,
     write_json,
 )
 
@@ -122,7 +122,7 @@ def evaluate_pair(
     k0, k1 = matches["keypoints0"], matches["keypoints1"]
     size0, size1 = matches["size0"], matches["size1"]
     # RANSAC threshold given at the matching resolution, applied in stored pixels.
-    scale = _protocol_scale(size1, conf.resize)
+    scale = protocol_scale(size1, conf.resize)
     cv2.setRNGSeed(conf.seed)
     H, inliers, failure = estimate_homography(k0, k1, conf.ransac_px / scale, conf)
     grid = metrics.covisible_grid(pair.H, size0, size1, conf.grid_step)
@@ -234,14 +234,15 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
         writer.writerows(rows)
 
 
-def _protocol_scale(size: tuple[int, int], resize: ResizeConfig) -> float:
-    """Mean scale (matching / stored) the protocol applies to an image of ``size``."""
-    w, h = size
-    _, (sx, sy) = resize_for_protocol(np.zeros((h, w, 1), np.uint8), resize)
-    return (sx + sy) / 2
-
-
-def _save_figures(output, matcher_name, pairs, rows, cache, conf, compare) -> None:
+def _save_figures(
+    output: Path,
+    matcher_name: str,
+    pairs: list[HomographyPair],
+    rows: list[dict[str, Any]],
+    cache: MatchCache,
+    conf: HomographyEvalConfig,
+    compare: list[Path],
+) -> None:
     from .figures import (
         plot_cumulative_errors,
         read_run_errors,

@@ -1,0 +1,58 @@
+"""Protocol resizing and the match cache of the eval runs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.eval.export import (
+    MatchCache,
+    ResizeConfig,
+    protocol_size,
+    resize_for_protocol,
+)
+
+
+def test_protocol_sizes():
+    megadepth = ResizeConfig(max_side=840, divisor=8)
+    assert protocol_size(1600, 1200, megadepth) == (840, 624)  # 630 -> 624
+    assert protocol_size(1200, 1600, megadepth) == (624, 840)
+    assert protocol_size(600, 400, megadepth) == (840, 560)  # LoFTR upscales too
+    assert protocol_size(1296, 968, ResizeConfig(size=(640, 480), divisor=8)) == (
+        640,
+        480,
+    )
+    hpatches = ResizeConfig(short_side=480, divisor=8)
+    assert protocol_size(800, 640, hpatches) == (600, 480)
+    assert protocol_size(329, 278, hpatches) == (568, 480)
+    image = np.zeros((640, 800, 3), np.uint8)
+    small, scale = resize_for_protocol(image, hpatches)
+    assert small.shape == (480, 600, 3) and scale == (0.75, 0.75)
+    same, one = resize_for_protocol(image, ResizeConfig())
+    assert same is image and one == (1.0, 1.0)
+
+
+def test_match_cache_round_trip_and_signature(tmp_path):
+    result = {
+        "keypoints0": np.array([[1.5, 2.5]]),
+        "keypoints1": np.array([[3.0, 4.0]]),
+        "scores": np.array([0.9]),
+        "overlap_mask0": np.ones((2, 3), bool),
+        "time_s": 0.25,
+        "size0": (800, 640),
+        "size1": (640, 480),
+    }
+    path = tmp_path / "matches.h5"
+    with MatchCache(path, "sift a") as cache:
+        assert "s/a_s/b" not in cache
+        cache.write("s/a_s/b", result)
+    with MatchCache(path, "sift a") as cache:
+        back = cache.read("s/a_s/b")
+        np.testing.assert_allclose(back["keypoints0"], [[1.5, 2.5]])
+        assert back["overlap_mask0"].shape == (2, 3) and back["time_s"] == 0.25
+        assert back["size1"] == (640, 480) and "overlap_mask1" not in back
+        with pytest.raises(DataError, match="not in the match cache"):
+            cache.read("missing")
+    with pytest.raises(DataError, match="other matcher settings"):
+        MatchCache(path, "sift b").__enter__()
