@@ -52,6 +52,15 @@ def save_png(path: Path, image: np.ndarray) -> Path:
     return path
 
 
+def fresh_figures_folder(output: Path) -> Path:
+    """``output/figures``, emptied of the PNGs of an earlier run."""
+    folder = Path(output) / "figures"
+    folder.mkdir(parents=True, exist_ok=True)
+    for old in folder.glob("*.png"):
+        old.unlink()
+    return folder
+
+
 def draw_matches(
     image0: np.ndarray,
     image1: np.ndarray,
@@ -244,7 +253,7 @@ def save_pose_figures(
     compare: Sequence[Path],
 ) -> list[Path]:
     """Figures of a pose run: first ``count`` pairs and the cumulative error curve."""
-    folder = Path(output) / "figures"
+    folder = fresh_figures_folder(output)
     written = []
     step = max(1, len(jobs) // max(1, count))
     for k in range(0, len(jobs), step)[:count]:

@@ -244,13 +244,14 @@ def _save_figures(
     compare: list[Path],
 ) -> None:
     from .figures import (
+        fresh_figures_folder,
         plot_cumulative_errors,
         read_run_errors,
         save_pair_figures,
         save_png,
     )
 
-    folder = Path(output) / "figures"
+    folder = fresh_figures_folder(output)
     step = max(1, len(pairs) // max(1, conf.figures))
     for k in range(0, len(pairs), step)[: conf.figures]:
         pair, row = pairs[k], rows[k]
