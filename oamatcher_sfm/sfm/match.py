@@ -210,8 +210,13 @@ def load_matcher(
     from dataclasses import replace
 
     from ..errors import CheckpointError
-    from ..matcher import Matcher, MatcherConfig
+    from ..matcher import DEFAULT_WEIGHTS, Matcher, MatcherConfig
 
+    if weights is None and not DEFAULT_WEIGHTS.is_file():
+        raise CheckpointError(
+            f"the default checkpoint {DEFAULT_WEIGHTS} is not shipped yet; pass "
+            "--weights PATH.pt, or --matcher sift for the SIFT baseline"
+        )
     if weights not in (None, "random") and not Path(weights).is_file():
         raise CheckpointError(
             f"weights file {weights} does not exist; pass a checkpoint .pt "

@@ -23,7 +23,7 @@ import logging
 import shutil
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from ..errors import DataError, OAMatcherError
@@ -46,6 +46,7 @@ from .pairs import PairsConfig, make_pairs, write_pairs
 logger = logging.getLogger(__name__)
 
 MATCHERS = ("oamatcher", "sift")
+SAMPLE_PAIRS = PairsConfig(method="sequential", window=3)
 DERIVED = ("features.h5", "matches.h5", "database.db", "sparse", "points.ply")
 
 
@@ -207,6 +208,12 @@ def _reconstruct(
         with timer.stage("sample"):
             images = ensure_sample() / "images"
         logger.info("no --images given: using the embedded sample in %s", images)
+        if conf.pairs == PairsConfig():
+            # The sample is an ordered orbit: neighbours overlap, so sequential
+            # pairs keep it to a few minutes on 2 cores.
+            conf = replace(conf, pairs=SAMPLE_PAIRS)
+            logger.info("embedded sample: sequential pairs, window %d", 3)
+        summary["config"]["pairs"] = asdict(conf.pairs)
     images = Path(images)
     summary["images_dir"] = str(images)
     with timer.stage("read_images"):

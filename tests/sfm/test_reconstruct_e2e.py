@@ -1,6 +1,8 @@
 """`oamatcher-sfm reconstruct` end to end on the embedded sample (SIFT baseline:
 the untrained network cannot reconstruct), and `triangulate` on its GT poses."""
 
+import contextlib
+import io
 import json
 
 import h5py
@@ -27,6 +29,7 @@ def test_reconstruct_sample_outputs_and_accuracy(cache, tmp_path, monkeypatch, c
     assert main(args) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["finished"] and s["images_found"] == 10 and s["registered"] == 10
+    assert s["pairs"] == 24  # the sample's default: sequential, window 3
     assert s["points3D"] > 1000 and s["mean_track_length"] > 3.0
     assert s["mean_reprojection_error"] < 1.0
     assert set(s["time_s"]) >= {"read_images", "match", "verify", "mapping"}
@@ -50,6 +53,19 @@ def test_reconstruct_sample_outputs_and_accuracy(cache, tmp_path, monkeypatch, c
     assert main([*args, "--overwrite", "--mapper", "global"]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["registered"] >= 9 and s["config"]["mapper"]["mapper"] == "global"
+
+
+def test_sample_without_checkpoint_says_what_to_do(cache, tmp_path, monkeypatch):
+    from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
+
+    if DEFAULT_WEIGHTS.exists():
+        pytest.skip("the shipped checkpoint exists: the default run would reconstruct")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(cache))
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc = main(["reconstruct", "--output", str(tmp_path / "o"), "--no-progress"])
+    assert rc == 2 and "default checkpoint" in err.getvalue()
+    assert "--weights PATH.pt" in err.getvalue()
 
 
 @pytest.mark.slow
