@@ -55,6 +55,11 @@ class MatchesProposal(nn.Module):
         """
         rho = self.conf.threshold if threshold is None else threshold
         out = {}
+        if bool(valid0.all()) and bool(valid1.all()):
+            valid0 = valid1 = None  # no padding: skip the masking passes
+            ok0 = torch.ones(f0.shape[:2], dtype=torch.bool, device=f0.device)
+        else:
+            ok0 = valid0
         if materialize:
             g = dual_softmax(f0, f1, valid0, valid1, self.conf.temperature)
             max0, arg0, _, arg1 = maxima(g)
@@ -63,6 +68,6 @@ class MatchesProposal(nn.Module):
             max0, arg0, _, arg1 = dual_softmax_maxima(
                 f0, f1, valid0, valid1, self.conf.temperature, self.conf.chunk_size
             )
-        b, i, j, conf = mutual_matches(max0, arg0, arg1, valid0, rho)
+        b, i, j, conf = mutual_matches(max0, arg0, arg1, ok0, rho)
         out.update(b=b, i=i, j=j, confidence=conf)
         return out

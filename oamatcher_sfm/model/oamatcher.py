@@ -129,19 +129,22 @@ class OAMatcher(nn.Module):
         valid0 = self._valid(mask0, b, h0, w0, c0.device)
         valid1 = self._valid(mask1, b, h1, w1, c1.device)
         v0, v1 = valid0.view(b, -1), valid1.view(b, -1)
+        # all-valid masks are dropped: masking costs passes over the N x N scores
+        m0 = None if mask0 is None or bool(v0.all()) else v0
+        m1 = None if mask1 is None or bool(v1.all()) else v1
         materialize = self.training or return_conf_matrix
         x0, x1 = self.eitm(
-            c0.reshape(b, -1, dim), c1.reshape(b, -1, dim), v0, v1, (h0, w0), (h1, w1)
+            c0.reshape(b, -1, dim), c1.reshape(b, -1, dim), m0, m1, (h0, w0), (h1, w1)
         )
         out = {}
         temp = self.conf.matching.temperature
         if materialize:
-            g = dual_softmax(x0, x1, v0, v1, temp)
+            g = dual_softmax(x0, x1, m0, m1, temp)
             max0, _, max1, _ = maxima(g)
             out["conf_matrix"] = g
         else:
             max0, _, max1, _ = dual_softmax_maxima(
-                x0, x1, v0, v1, temp, self.conf.matching.chunk_size
+                x0, x1, m0, m1, temp, self.conf.matching.chunk_size
             )
         out["prob_map0"] = max0.view(b, h0, w0)
         out["prob_map1"] = max1.view(b, h1, w1)

@@ -7,9 +7,7 @@ the 1/8 grid, keeps the largest connected region with its holes filled, and
 returns the selected cell indices. Everything is batched and respects padded
 (invalid) cells; it runs under ``torch.no_grad`` semantics (no parameters).
 
-The N x N matrix G only exists in training: at inference
-:func:`dual_softmax_maxima` streams S in row chunks, two passes (log-sum-exps,
-then maxima), so memory is O(chunk * N).
+G and its streamed row/column maxima are computed in ``assignment.py``.
 """
 
 from __future__ import annotations
@@ -18,120 +16,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .assignment import (  # noqa: F401  (re-exported: OAPM's G lives there)
+    dual_softmax,
+    dual_softmax_maxima,
+    maxima,
+    score_matrix,
+)
 from .config import OverlapConfig
-
-_MASKED = -1e9  # finite fill for padded scores: an all-padded row stays NaN-free
-
-
-def _fp32(x: torch.Tensor):
-    return torch.autocast(x.device.type, enabled=False)
-
-
-def score_matrix(
-    f0: torch.Tensor, f1: torch.Tensor, temperature: float
-) -> torch.Tensor:
-    """S = <f0, f1> / (C * temperature) in float32.
-
-    ``f0`` (B, N0, C), ``f1`` (B, N1, C) -> (B, N0, N1). The 1/C is LoFTR's
-    scaling of both descriptors by 1/sqrt(C).
-    """
-    with _fp32(f0):
-        s = torch.einsum("bnc,bmc->bnm", f0.float(), f1.float())
-    return s / (f0.shape[-1] * temperature)
-
-
-def _masked_scores(s, mask0, mask1):
-    if mask0 is None and mask1 is None:
-        return s
-    b, n0, n1 = s.shape
-    m0 = mask0 if mask0 is not None else s.new_ones(b, n0, dtype=torch.bool)
-    m1 = mask1 if mask1 is not None else s.new_ones(b, n1, dtype=torch.bool)
-    return s.masked_fill(~(m0[:, :, None] & m1[:, None, :]), _MASKED)
-
-
-def dual_softmax(
-    f0: torch.Tensor,
-    f1: torch.Tensor,
-    mask0: torch.Tensor | None,
-    mask1: torch.Tensor | None,
-    temperature: float,
-) -> torch.Tensor:
-    """G = softmax_row(S) * softmax_col(S), (B, N0, N1) float32, zero where padded."""
-    s = _masked_scores(score_matrix(f0, f1, temperature), mask0, mask1)
-    g = F.softmax(s, dim=1) * F.softmax(s, dim=2)
-    if mask0 is not None:
-        g = g * mask0[:, :, None]
-    if mask1 is not None:
-        g = g * mask1[:, None, :]
-    return g
-
-
-def maxima(
-    g: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Row and column maxima of G (B, N0, N1).
-
-    Returns (max0, arg0) (B, N0) and (max1, arg1) (B, N1).
-    """
-    max0, arg0 = g.max(dim=2)
-    max1, arg1 = g.max(dim=1)
-    return max0, arg0, max1, arg1
-
-
-def dual_softmax_maxima(
-    f0: torch.Tensor,
-    f1: torch.Tensor,
-    mask0: torch.Tensor | None,
-    mask1: torch.Tensor | None,
-    temperature: float,
-    chunk_size: int,
-    cache_elements: int = 1 << 25,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """What :func:`maxima` gives on :func:`dual_softmax`, without holding G.
-
-    log G = 2 S - lse_row - lse_col. Pass 1 computes the row log-sum-exps and
-    accumulates the column ones; pass 2 recomputes S chunk by chunk (or reuses
-    it when all of S fits ``cache_elements``) and reduces the maxima. Ties keep
-    the lowest index, as ``torch.max`` does.
-    """
-    b, n0, _ = f0.shape
-    n1 = f1.shape[1]
-    chunk = max(1, int(chunk_size))
-    cache = b * n0 * n1 <= cache_elements
-    lse_row = f0.new_empty(b, n0, dtype=torch.float32)
-    lse_col = f0.new_full((b, n1), float("-inf"), dtype=torch.float32)
-    kept = []
-    for start in range(0, n0, chunk):
-        rows = slice(start, start + chunk)
-        m0 = mask0[:, rows] if mask0 is not None else None
-        s = _masked_scores(score_matrix(f0[:, rows], f1, temperature), m0, mask1)
-        lse_row[:, rows] = torch.logsumexp(s, dim=2)
-        lse_col = torch.logaddexp(lse_col, torch.logsumexp(s, dim=1))
-        if cache:
-            kept.append(s)
-    max0 = f0.new_empty(b, n0, dtype=torch.float32)
-    arg0 = torch.empty(b, n0, dtype=torch.long, device=f0.device)
-    max1 = f0.new_full((b, n1), float("-inf"), dtype=torch.float32)
-    arg1 = torch.zeros(b, n1, dtype=torch.long, device=f0.device)
-    for k, start in enumerate(range(0, n0, chunk)):
-        rows = slice(start, start + chunk)
-        if cache:
-            s = kept[k]
-        else:
-            m0 = mask0[:, rows] if mask0 is not None else None
-            s = _masked_scores(score_matrix(f0[:, rows], f1, temperature), m0, mask1)
-        log_g = 2.0 * s - lse_row[:, rows, None] - lse_col[:, None, :]
-        max0[:, rows], arg0[:, rows] = log_g.max(dim=2)
-        cmax, carg = log_g.max(dim=1)
-        better = cmax > max1
-        max1 = torch.where(better, cmax, max1)
-        arg1 = torch.where(better, carg + start, arg1)
-    max0, max1 = max0.exp(), max1.exp()
-    if mask0 is not None:
-        max0 = max0 * mask0
-    if mask1 is not None:
-        max1 = max1 * mask1
-    return max0, arg0, max1, arg1
 
 
 def adaptive_threshold(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

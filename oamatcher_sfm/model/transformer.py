@@ -34,18 +34,21 @@ def linear_attention(
 
     ``q`` (B, L, H, D), ``k`` and ``v`` (B, S, H, D); masks (B, L) / (B, S) bool
     (True = valid). Padded keys contribute nothing, padded queries give zeros.
-    Returns (B, L, H, D) in float32.
+    Returns (B, L, H, D) in float32 (the sums over S are kept in float32).
     """
-    q, k, v = _phi(q.float()), _phi(k.float()), v.float()
-    if q_mask is not None:
-        q = q * q_mask[:, :, None, None]
-    if kv_mask is not None:
-        k = k * kv_mask[:, :, None, None]
-        v = v * kv_mask[:, :, None, None]
-    length = v.shape[1]
-    kv = torch.einsum("bshd,bshv->bhdv", k, v / length)  # / S keeps fp16/bf16 finite
-    z = 1.0 / (torch.einsum("blhd,bhd->blh", q, k.sum(dim=1)) + eps)
-    return torch.einsum("blhd,bhdv,blh->blhv", q, kv, z) * length
+    with torch.autocast(q.device.type, enabled=False):
+        q, k, v = _phi(q.float()), _phi(k.float()), v.float()
+        if q_mask is not None:
+            q = q * q_mask[:, :, None, None]
+        if kv_mask is not None:
+            k = k * kv_mask[:, :, None, None]
+            v = v * kv_mask[:, :, None, None]
+        q = q.transpose(1, 2)  # (B, H, L, D)
+        k = k.permute(0, 2, 3, 1)  # (B, H, D, S)
+        v = v.transpose(1, 2)  # (B, H, S, D)
+        kv = k @ v  # (B, H, D, D)
+        den = q @ k.sum(dim=3, keepdim=True)  # (B, H, L, 1)
+        return ((q @ kv) / (den + eps)).transpose(1, 2)
 
 
 class TransformerEncoderLayer(nn.Module):
@@ -103,8 +106,9 @@ class TransformerEncoderLayer(nn.Module):
                 raise ValueError(f"depth-wise conv needs hw with h*w = {length}")
             if x_mask is not None:
                 y = y * x_mask[..., None].to(y.dtype)  # padded cells stay zero
-            y = y.transpose(1, 2).reshape(b, -1, hw[0], hw[1])  # Seq2Img
-            y = self.dwconv(y).flatten(2).transpose(1, 2)  # DW, Img2Seq
+            # Seq2Img / Img2Seq as channels-last views: no copies around the DW conv
+            y = y.view(b, hw[0], hw[1], -1).permute(0, 3, 1, 2)
+            y = self.dwconv(y).permute(0, 2, 3, 1).reshape(b, length, -1)
         y = self.mlp_reduce(F.gelu(y))
         return x + self.norm2(y)
 

@@ -143,3 +143,17 @@ def test_chunked_dual_softmax_equals_full():
         assert torch.equal(chunked[1][m0], full[1][m0])
         assert torch.equal(chunked[3][m1], full[3][m1])
     assert (full[0][~m0] == 0).all()
+
+
+def test_streamed_maxima_exact_fallback_on_extreme_scores():
+    # row maxima spread by more than 80 (w underflows): the exact path is used
+    f0 = torch.tensor([[[30.0, 0.0], [0.0, 0.1], [0.1, 0.0]]])
+    f1 = torch.tensor([[[30.0, 0.0], [0.0, 1.0], [1.0, 1.0], [0.5, 0.0]]])
+    full = maxima(dual_softmax(f0, f1, None, None, 0.1))
+    streamed = dual_softmax_maxima(f0, f1, None, None, 0.1, 2, cache_elements=0)
+    torch.testing.assert_close(streamed[0], full[0])
+    torch.testing.assert_close(streamed[2], full[2])
+    assert torch.equal(streamed[1], full[1])
+    # columns whose G underflows to 0 everywhere have no meaningful argmax
+    live = full[2] > 0
+    assert torch.equal(streamed[3][live], full[3][live]) and live.sum() == 3

@@ -1,0 +1,197 @@
+"""Dual-softmax soft assignment G = softmax_row(S) * softmax_col(S) (paper eq. 6).
+
+Training materialises G (:func:`dual_softmax`). Inference only needs the row
+and column maxima of G (the OAPM probability maps and the MPB mutual nearest
+neighbours); :func:`dual_softmax_maxima` streams S in row chunks so memory is
+O(chunk * N1), never N0 x N1 (a 1600 x 1200 pair has N = 30000 cells: one
+float32 N x N matrix is 3.6 GB).
+
+The streamed path shares one exponential between both softmaxes. With
+E_ij = exp(S_ij - r_i) (r_i the row maximum), w_i = exp(r_i - M) (M the
+largest r_i), row sums R_i = sum_j E_ij and column sums C_j = sum_i E_ij w_i:
+
+    G_ij = E_ij^2 * a_i * b_j,   a_i = w_i / R_i,   b_j = 1 / C_j,
+
+so max_j G_ij = a_i (max_j E_ij sqrt(b_j))^2, and the same for columns. It
+needs two passes over S (C_j is global) and about 9 memory passes instead of
+the ~15 of two log-sum-exps. When row maxima spread by more than 80 (w would
+underflow in float32) it falls back to the exact log-sum-exp path.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+_MASKED = -1e9  # finite fill for padded scores: an all-padded row stays NaN-free
+_SPREAD = 80.0  # exp(-80) ~ 1.8e-35: still a normal float32
+
+
+def _fp32(x: torch.Tensor):
+    return torch.autocast(x.device.type, enabled=False)
+
+
+def score_matrix(
+    f0: torch.Tensor, f1: torch.Tensor, temperature: float
+) -> torch.Tensor:
+    """S = <f0, f1> / (C * temperature) in float32.
+
+    ``f0`` (B, N0, C), ``f1`` (B, N1, C) -> (B, N0, N1). The 1/C is LoFTR's
+    scaling of both descriptors by 1/sqrt(C); it is folded into ``f0``.
+    """
+    with _fp32(f0):
+        scaled = f0.float() * (1.0 / (f0.shape[-1] * temperature))
+        return torch.bmm(scaled, f1.float().transpose(1, 2))
+
+
+def _masked_scores(s, mask0, mask1):
+    if mask0 is None and mask1 is None:
+        return s
+    b, n0, n1 = s.shape
+    m0 = mask0 if mask0 is not None else s.new_ones(b, n0, dtype=torch.bool)
+    m1 = mask1 if mask1 is not None else s.new_ones(b, n1, dtype=torch.bool)
+    return s.masked_fill_(~(m0[:, :, None] & m1[:, None, :]), _MASKED)
+
+
+def dual_softmax(
+    f0: torch.Tensor,
+    f1: torch.Tensor,
+    mask0: torch.Tensor | None,
+    mask1: torch.Tensor | None,
+    temperature: float,
+) -> torch.Tensor:
+    """G (B, N0, N1) float32 from ``f0`` (B, N0, C), ``f1`` (B, N1, C), zero where
+    padded (masks (B, N0), (B, N1) bool, True = valid)."""
+    s = _masked_scores(score_matrix(f0, f1, temperature), mask0, mask1)
+    g = F.softmax(s, dim=1) * F.softmax(s, dim=2)
+    if mask0 is not None:
+        g = g * mask0[:, :, None]
+    if mask1 is not None:
+        g = g * mask1[:, None, :]
+    return g
+
+
+def maxima(
+    g: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Row and column maxima of G (B, N0, N1).
+
+    Returns (max0, arg0) (B, N0) and (max1, arg1) (B, N1).
+    """
+    max0, arg0 = g.max(dim=2)
+    max1, arg1 = g.max(dim=1)
+    return max0, arg0, max1, arg1
+
+
+def dual_softmax_maxima(
+    f0: torch.Tensor,
+    f1: torch.Tensor,
+    mask0: torch.Tensor | None,
+    mask1: torch.Tensor | None,
+    temperature: float,
+    chunk_size: int,
+    cache_elements: int = 1 << 25,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What :func:`maxima` gives on :func:`dual_softmax`, without holding G.
+
+    ``chunk_size`` rows of S are held at once, or all of S when its
+    B * N0 * N1 entries fit ``cache_elements`` (then S is computed once).
+    Returns (max0, arg0) (B, N0) and (max1, arg1) (B, N1); padded entries 0.
+    """
+    b, n0, _ = f0.shape
+    n1 = f1.shape[1]
+    cache = b * n0 * n1 <= cache_elements
+    chunk = n0 if cache else max(1, int(chunk_size))
+    starts = list(range(0, n0, chunk))
+    dev = f0.device
+
+    def exps(start: int) -> tuple[torch.Tensor, torch.Tensor]:
+        rows = slice(start, start + chunk)
+        m0 = mask0[:, rows] if mask0 is not None else None
+        s = _masked_scores(score_matrix(f0[:, rows], f1, temperature), m0, mask1)
+        r = s.amax(dim=2)
+        return s.sub_(r[:, :, None]).exp_(), r
+
+    rmax = torch.empty(b, n0, device=dev)
+    rsum = torch.empty(b, n0, device=dev)
+    top = torch.full((b, 1), float("-inf"), device=dev)  # running M
+    csum = torch.zeros(b, n1, device=dev)
+    valid_rows = mask0 if mask0 is not None else torch.ones(b, n0, dtype=torch.bool)
+    valid_rows = valid_rows.to(dev)
+    kept = None
+    for start in starts:
+        rows = slice(start, start + chunk)
+        e, r = exps(start)
+        rmax[:, rows], rsum[:, rows] = r, e.sum(dim=2)
+        r = torch.where(valid_rows[:, rows], r, float("-inf"))
+        new_top = torch.maximum(top, r.amax(dim=1, keepdim=True))
+        scale = torch.exp(top - new_top).nan_to_num(0.0)  # -inf - -inf -> 0
+        w = torch.exp(r - new_top).nan_to_num(0.0)
+        csum = csum * scale + torch.bmm(w[:, None, :], e)[:, 0]
+        top = new_top
+        kept = e if cache else None
+    spread = torch.where(valid_rows, top - rmax, 0.0)
+    if bool((spread > _SPREAD).any()):
+        return _exact_maxima(f0, f1, mask0, mask1, temperature, chunk_size)
+    w = torch.where(valid_rows, torch.exp(rmax - top), 0.0)
+    sqrt_a = (w / rsum).sqrt()
+    sqrt_b = csum.clamp_min(1e-30).rsqrt()
+    max0 = torch.empty(b, n0, device=dev)
+    arg0 = torch.empty(b, n0, dtype=torch.long, device=dev)
+    max1 = torch.full((b, n1), -1.0, device=dev)
+    arg1 = torch.zeros(b, n1, dtype=torch.long, device=dev)
+    for start in starts:
+        rows = slice(start, start + chunk)
+        e = kept if cache else exps(start)[0]
+        m, arg0[:, rows] = (e * sqrt_b[:, None, :]).max(dim=2)
+        max0[:, rows] = m
+        cm, ca = (e * sqrt_a[:, rows, None]).max(dim=1)
+        better = cm > max1
+        max1 = torch.where(better, cm, max1)
+        arg1 = torch.where(better, ca + start, arg1)
+    max0 = max0.square() * sqrt_a.square()
+    max1 = max1.square() * sqrt_b.square()
+    if mask0 is not None:
+        max0 = max0 * mask0
+    if mask1 is not None:
+        max1 = max1 * mask1
+    return max0, arg0, max1, arg1
+
+
+def _exact_maxima(f0, f1, mask0, mask1, temperature, chunk_size):
+    """Two-pass log-sum-exp version: log G = (2 S - lse_row) - lse_col."""
+    b, n0, _ = f0.shape
+    n1 = f1.shape[1]
+    chunk = max(1, int(chunk_size))
+    dev = f0.device
+
+    def scores(start: int) -> torch.Tensor:
+        rows = slice(start, start + chunk)
+        m0 = mask0[:, rows] if mask0 is not None else None
+        return _masked_scores(score_matrix(f0[:, rows], f1, temperature), m0, mask1)
+
+    lse_row = torch.empty(b, n0, device=dev)
+    lse_col = torch.full((b, n1), float("-inf"), device=dev)
+    max1 = torch.full((b, n1), float("-inf"), device=dev)
+    arg1 = torch.zeros(b, n1, dtype=torch.long, device=dev)
+    for start in range(0, n0, chunk):
+        s = scores(start)
+        lse = torch.logsumexp(s, dim=2)
+        lse_row[:, start : start + chunk] = lse
+        lse_col = torch.logaddexp(lse_col, torch.logsumexp(s, dim=1))
+        cmax, carg = (2.0 * s - lse[:, :, None]).max(dim=1)
+        better = cmax > max1
+        max1 = torch.where(better, cmax, max1)
+        arg1 = torch.where(better, carg + start, arg1)
+    max0 = torch.empty(b, n0, device=dev)
+    arg0 = torch.empty(b, n0, dtype=torch.long, device=dev)
+    for start in range(0, n0, chunk):
+        rows = slice(start, start + chunk)
+        max0[:, rows], arg0[:, rows] = (2.0 * scores(start) - lse_col[:, None]).max(2)
+    max0 = (max0 - lse_row).exp()
+    max1 = (max1 - lse_col).exp()
+    if mask0 is not None:
+        max0 = max0 * mask0
+    if mask1 is not None:
+        max1 = max1 * mask1
+    return max0, arg0, max1, arg1
