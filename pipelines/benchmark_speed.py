@@ -195,6 +195,13 @@ def worker(spec: dict) -> dict:
     return row
 
 
+def _available_mb() -> float:
+    for line in Path("/proc/meminfo").read_text().splitlines():
+        if line.startswith("MemAvailable:"):
+            return int(line.split()[1]) / 1024.0
+    return 0.0
+
+
 def _spawn(spec: dict) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(spec)]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
@@ -248,9 +255,14 @@ def main(argv: list[str] | None = None) -> dict:
             rows.append(_spawn(spec))
             print(json.dumps(rows[-1]), file=sys.stderr)
     if args.naive_size:
+        w, h = size(args.naive_size)
+        need_mb = 4 * ((w // 8) * (h // 8)) ** 2 * 4 / 2**20 + 2048  # ~4 N x N fp32
         spec = {**base, "model": "oamatcher", "preset": "paper", "naive": True}
-        spec.update(precision="fp32", size=size(args.naive_size), repeats=1)
-        rows.append(_spawn(spec))
+        spec.update(precision="fp32", size=[w, h], repeats=1)
+        if _available_mb() > need_mb:
+            rows.append(_spawn(spec))
+        else:
+            rows.append({**spec, "error": f"skipped: needs ~{need_mb:.0f} MB free"})
     ratios = []
     for peer in (
         r for r in rows if r.get("model") == "kornia_loftr" and "error" not in r
