@@ -36,8 +36,10 @@ SAMPLE_VERSION = 1
 
 @dataclass(frozen=True)
 class SampleConfig:
-    """How the sample is made. Changing a default changes the bytes: bump
-    SAMPLE_VERSION so that cached copies are not mistaken for the new one."""
+    """How the sample is made. Changing a default (or the generator code) changes
+    the bytes; sample.json records both, so a cached copy made otherwise is
+    regenerated. SAMPLE_VERSION names the cache folder and changes only when the
+    layout does."""
 
     num_images: int = 10
     seed: int = 0
@@ -182,7 +184,8 @@ def _write(dest: Path, conf: SampleConfig) -> None:
             cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
             [cv2.IMWRITE_JPEG_QUALITY, conf.jpeg_quality],
         )
-        assert ok, "cv2 failed to encode a JPEG"
+        if not ok:
+            raise RuntimeError(f"OpenCV could not encode {name} as JPEG")
         (dest / "images" / name).write_bytes(buf.tobytes())
         poses.append((name, T))
     K = cams[0][0]
