@@ -422,6 +422,33 @@ def _run_localize(args) -> int:
 
 # ---- section: train -----------------------------------------------------------------
 
+
+def _add_train(sub) -> None:
+    from .train.arguments import add_arguments
+
+    p = sub.add_parser(
+        "train",
+        help="train OAMatcher (homography pairs from photos, or MegaDepth)",
+        description="Train or resume (OUT/last.pt) OAMatcher; writes OUT/model.pt, "
+        "OUT/losses.jsonl and OUT/val.jsonl. Under torchrun it runs DDP.",
+    )
+    add_arguments(p)
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args) -> int:
+    import torch
+
+    from .train.arguments import config_from_args
+    from .train.run import train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    path = train(config_from_args(args), args.out, args.init, args.device)
+    print(f"model checkpoint: {path}")
+    return 0
+
+
 # ---- section: eval-pose / eval-homography / show-matches ---------------------------
 
 

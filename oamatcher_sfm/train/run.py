@@ -24,8 +24,11 @@ VAL_SEED = 1_000_003  # validation pairs never share a seed with training pairs
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:
-    """``auto``: bf16 autocast on GPUs that support it, else fp32; on CPUs the
-    bf16-weights path when the CPU has native bf16 (AVX512-BF16 / AMX), else fp32."""
+    """``auto``: bf16 autocast where the device has native bf16 (GPUs that support
+    it; CPUs with AVX512-BF16 / AMX), else fp32. On this project's CPU autocast cost
+    0.7x the CPU time of fp32 and learned as well; pure bf16 weights were a little
+    cheaper still but failed to learn in one of two overfitting runs, so they are
+    opt-in (``bf16-weights``)."""
     if precision != "auto":
         return precision
     if device.type == "cuda":
@@ -35,7 +38,7 @@ def resolve_precision(precision: str, device: torch.device) -> str:
         native = native and torch.ops.mkldnn._is_mkldnn_bf16_supported()
     except (AttributeError, RuntimeError):
         native = False
-    return "bf16-weights" if native else "fp32"
+    return "bf16-autocast" if native else "fp32"
 
 
 def build_model_config(cfg: TrainConfig):

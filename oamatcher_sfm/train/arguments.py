@@ -1,0 +1,81 @@
+"""Command-line arguments of training, shared by ``oamatcher-sfm train`` and the
+``pipelines/train_*.py`` scripts. Every option left out keeps the value of the
+chosen training preset (:mod:`oamatcher_sfm.train.config`), so the CLI cannot
+drift from the dataclasses.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .config import PRESETS, TrainConfig, preset
+
+# option -> (config key, type, help); None default = the preset's value
+_OPTIONS: dict[str, tuple[str, type, str]] = {
+    "--model-preset": ("model_preset", str, "network preset: small or paper"),
+    "--max-matches": ("max_matches_train", int, "cap of refined matches per batch"),
+    "--data": ("data__root", str, "photo folder (homography) or MegaDepth root"),
+    "--scene-info": ("data__scene_info", str, "MegaDepth scene-info npz file/folder"),
+    "--max-side": ("data__max_side", int, "MegaDepth: longer side after resizing"),
+    "--val-pairs": ("data__val_pairs", int, "held-out validation pairs"),
+    "--workers": ("data__num_workers", int, "data-loader worker processes"),
+    "--lr": ("optim__lr", float, "peak learning rate"),
+    "--weight-decay": ("optim__weight_decay", float, "AdamW weight decay"),
+    "--warmup-steps": ("optim__warmup_steps", int, "linear warm-up steps"),
+    "--decay-every": ("optim__decay_every", int, "steps between x0.5 drops"),
+    "--grad-clip": ("optim__grad_clip", float, "max gradient norm"),
+    "--batch-size": ("trainer__batch_size", int, "pairs per process and step"),
+    "--steps": ("trainer__max_steps", int, "total optimiser steps"),
+    "--precision": (
+        "trainer__precision",
+        str,
+        "fp32, bf16-autocast, bf16-weights, auto",
+    ),
+    "--checkpoint-every": ("trainer__checkpoint_every_s", float, "seconds"),
+    "--validate-every": ("trainer__validate_every", int, "steps (0: never)"),
+    "--log-every": ("trainer__log_every", int, "steps between log lines"),
+    "--seed": ("trainer__seed", int, "seed of data and initialisation"),
+    "--until": ("trainer__until", str, "stop at HH:MM UTC with a checkpoint"),
+    "--max-minutes": ("trainer__max_minutes", float, "stop after this many minutes"),
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Declare the training options on ``p``."""
+    base = TrainConfig()
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="homography",
+        help="training preset (data kind, schedule, precision)",
+    )
+    p.add_argument("--out", type=Path, default=Path("runs/train"), help="run folder")
+    p.add_argument("--size", metavar="HxW", help="homography pairs: input size")
+    p.add_argument("--init", type=Path, help="start from these model weights")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--threads", type=int, help="torch CPU threads of this process")
+    for flag, (key, typ, text) in _OPTIONS.items():
+        default = _get(base, key)
+        p.add_argument(flag, type=typ, default=None, help=f"{text} (default {default})")
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The preset of ``args.preset`` with every given option replaced."""
+    cfg = preset(args.preset)
+    overrides = {}
+    for flag, (key, _, _) in _OPTIONS.items():
+        value = getattr(args, flag.lstrip("-").replace("-", "_"))
+        if value is not None:
+            overrides[key] = value
+    if args.size:
+        h, w = (int(x) for x in args.size.lower().split("x"))
+        overrides.update(data__height=h, data__width=w)
+    return cfg.replace(**overrides)
+
+
+def _get(cfg: TrainConfig, key: str):
+    obj = cfg
+    for part in key.split("__"):
+        obj = getattr(obj, part)
+    return obj

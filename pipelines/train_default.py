@@ -1,0 +1,101 @@
+"""The recipe of the shipped default checkpoint (issue 8), runnable and resumable.
+
+Self-supervised homography pairs from ``../shared/data/train_photos`` (BSDS500:
+train + test photos for training, the ``val`` photos held out for validation),
+the ``small`` network at 240x320, batch 1, bf16 autocast on CPUs with native bf16
+(else fp32; on a GPU the same recipe runs with bf16 autocast), AdamW (wd 0.1),
+lr 5e-4 after a 100-step linear warm-up from 5e-5, x0.5 every 600 steps, gradient
+clipping 0.5, the paper's losses and MLWS. Why these numbers: see the measurements
+in ``oamatcher_sfm/train/benchmark.py`` and the note of issue 4 (one CPU core buys
+about one step per 2-4 s, so a small network at a small size gets the most steps).
+
+    nohup python pipelines/train_default.py --until 08:00 \
+        > runs/default/train.log 2>&1 &
+
+Rerunning the same command resumes from ``runs/default/last.pt``; ``--init`` starts
+a new run folder from earlier weights (e.g. the shipped checkpoint).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+import torch
+
+from oamatcher_sfm.errors import OAMatcherError
+from oamatcher_sfm.train.config import (
+    DataConfig,
+    OptimConfig,
+    TrainConfig,
+    TrainerConfig,
+)
+from oamatcher_sfm.train.run import train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def recipe(
+    until: str = "", max_minutes: float = 0.0, steps: int = 100000
+) -> TrainConfig:
+    """The default checkpoint's training configuration."""
+    return TrainConfig(
+        model_preset="small",
+        max_matches_train=512,
+        optim=OptimConfig(lr=5e-4, warmup_steps=100, warmup_start=0.1, decay_every=600),
+        data=DataConfig(
+            kind="homography",
+            root=str(ROOT.parent / "shared" / "data" / "train_photos"),
+            height=240,
+            width=320,
+            val_pairs=16,
+            val_folder="val",
+        ),
+        trainer=TrainerConfig(
+            batch_size=1,
+            max_steps=steps,
+            precision="auto",
+            checkpoint_every_s=300.0,
+            validate_every=250,
+            log_every=10,
+            seed=0,
+            until=until,
+            max_minutes=max_minutes,
+        ),
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=ROOT / "runs" / "default")
+    p.add_argument("--until", default="", help="stop at HH:MM UTC (checkpoint saved)")
+    p.add_argument("--max-minutes", type=float, default=0.0)
+    p.add_argument("--steps", type=int, default=100000)
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--init", type=Path, help="start a new run from these weights")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    args = p.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO,
+        format="[%(asctime)s %(name)s %(levelname)s] %(message)s",
+        datefmt="%H:%M:%S",
+    )
+    torch.set_num_threads(args.threads)
+    try:
+        path = train(
+            recipe(args.until, args.max_minutes, args.steps),
+            args.out,
+            args.init,
+            args.device,
+        )
+    except OAMatcherError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"model checkpoint: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
