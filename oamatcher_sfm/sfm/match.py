@@ -126,6 +126,22 @@ class _LRU:
         return value
 
 
+def cache_friendly_order(pairs: Sequence[Pair]) -> list[Pair]:
+    """The same pairs, grouped by image0 with every other group reversed, so the
+    images last used in one group start the next one (feature cache hits).
+
+    Only the matching order changes; the caches are read in the pairs-file order.
+    """
+    groups: dict[str, list[Pair]] = {}
+    for pair in pairs:
+        groups.setdefault(pair[0], []).append(pair)
+    return [
+        p
+        for k, group in enumerate(groups.values())
+        for p in (group if k % 2 == 0 else group[::-1])
+    ]
+
+
 def matcher_signature(matcher: object) -> str:
     """A string naming the matcher and its settings, stored in the cache."""
     sig = getattr(matcher, "signature", None)
@@ -179,6 +195,7 @@ def match_pairs(
     skipped = len(pairs) - missing - len(todo)
     if skipped:
         logger.info("%d of %d pairs already matched in %s", skipped, len(pairs), path)
+    todo = cache_friendly_order(todo)
     upright = _LRU(lambda n: read_image(images[n].path), conf.cache_size)
     reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
     if reuse:

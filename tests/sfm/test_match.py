@@ -8,6 +8,8 @@ from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.sfm import h5
 from oamatcher_sfm.sfm.images import scan_images
 from oamatcher_sfm.sfm.match import (
+    _LRU,
+    cache_friendly_order,
     match_folder,
     match_pairs,
     parse_shard,
@@ -87,3 +89,19 @@ def test_shard_arguments():
     pairs = [(str(k), "x") for k in range(10)]
     blocks = [shard_pairs(pairs, (i, 3)) for i in range(3)]
     assert sum(blocks, []) == pairs and [len(b) for b in blocks] == [3, 4, 3]
+
+
+def test_cache_friendly_order_saves_feature_extractions():
+    names = [f"{k}" for k in range(11)]
+    pairs = pairs_exhaustive(names)
+    order = cache_friendly_order(pairs)
+    assert sorted(order) == sorted(pairs) and order[:10] == pairs[:10]
+
+    def extractions(seq):
+        calls = []
+        lru = _LRU(calls.append, 6)
+        for a, b in seq:
+            lru(a), lru(b)
+        return len(calls)
+
+    assert (extractions(pairs), extractions(order)) == (50, 29)  # of 11 images
