@@ -155,7 +155,6 @@ def evaluate_pair(
         "pose_err": max(R_err, t_err),
         "time_s": matches["time_s"],
         "failure": est.failure,
-        "_inliers": est.inliers,
         "_correct": epi < conf.epipolar_threshold,
     }
 
