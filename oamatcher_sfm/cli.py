@@ -70,6 +70,10 @@ def _add_reconstruct(sub) -> None:
     )  # fmt: skip
     p.add_argument("--camera-model", default=conf.camera.model)
     p.add_argument(
+        "--camera-params", default=conf.camera.params, metavar="P1,P2,...",
+        help="known intrinsics of --camera-model (COLMAP convention), kept fixed",
+    )  # fmt: skip
+    p.add_argument(
         "--overwrite", action="store_true",
         help="replace a finished run in --output (cached matches are reused)",
     )  # fmt: skip
@@ -108,8 +112,17 @@ def _run_reconstruct(args) -> int:
         device=args.device,
         resize_max=args.resize,
         pairs=_pairs_conf(args, base.pairs),
-        camera=replace(base.camera, mode=args.camera_mode, model=args.camera_model),
-        mapper=replace(base.mapper, mapper=args.mapper),
+        camera=replace(
+            base.camera,
+            mode=args.camera_mode,
+            model=args.camera_model,
+            params=args.camera_params,
+        ),
+        mapper=replace(
+            base.mapper,
+            mapper=args.mapper,
+            refine_intrinsics=args.camera_params is None,
+        ),
         overwrite=args.overwrite,
         progress=not args.no_progress,
     )

@@ -22,6 +22,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import pycolmap
+
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.sfm.mapping import MAPPERS
@@ -40,9 +42,20 @@ def run_one(
     output: Path,
     conf: ReconstructConfig,
     sift_resize: int | None = None,
+    gt_intrinsics: bool = False,
 ) -> dict:
     """Reconstruct one scene with one matcher; its figures, or the error met."""
     conf = replace(conf, matcher=matcher)
+    if gt_intrinsics:
+        cam = next(
+            iter(pycolmap.Reconstruction(str(scene / "sparse_gt")).cameras.values())
+        )
+        params = ",".join(f"{v:.6f}" for v in cam.params)
+        conf = replace(
+            conf,
+            camera=replace(conf.camera, model=cam.model_name, params=params),
+            mapper=replace(conf.mapper, refine_intrinsics=False),
+        )
     if matcher == "sift":
         conf = replace(conf, resize_max=sift_resize)
     result: dict = {"num_images": len(list((scene / "images").iterdir()))}
@@ -70,6 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sift-resize", type=int, default=None, help="None: full")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--mapper", choices=MAPPERS, default="incremental")
+    parser.add_argument(
+        "--gt-intrinsics", action="store_true",
+        help="fix the cameras to the GT intrinsics (pose errors from matching only)",
+    )  # fmt: skip
     parser.add_argument("--work", type=Path, default=ROOT / "outputs" / "bench_sfm")
     parser.add_argument("--output", type=Path, default=None, help="the JSON file")
     args = parser.parse_args(argv)

@@ -30,11 +30,14 @@ class CameraConfig:
       `per_image`, or `auto` (one per folder, size and EXIF focal, as COLMAP's AUTO).
     model: a COLMAP camera model name.
     focal_prior: focal = focal_prior * max(w, h) when EXIF has none (COLMAP's 1.2).
+    params: known intrinsics of `model` in COLMAP's convention (e.g. PINHOLE
+      "fx,fy,cx,cy"), for every camera; None: EXIF or the prior.
     """
 
     mode: str = "auto"
     model: str = "SIMPLE_RADIAL"
     focal_prior: float = 1.2
+    params: str | None = None
 
 
 class ImageRecord(Protocol):
@@ -63,12 +66,28 @@ def _camera_key(image: ImageRecord, mode: str) -> tuple:
 
 
 def make_camera(image: ImageRecord, conf: CameraConfig) -> pycolmap.Camera:
-    """A camera for `image`: EXIF focal length when known, else the prior."""
+    """A camera for `image`: known params, else EXIF focal length, else the prior.
+
+    Raises:
+        DataError: `params` do not fit the camera model.
+    """
     focal = image.focal or conf.focal_prior * max(image.width, image.height)
     camera = pycolmap.Camera.create_from_model_name(
         0, conf.model, focal, image.width, image.height
     )
     camera.has_prior_focal_length = image.focal is not None
+    if conf.params is not None:
+        try:
+            values = [float(v) for v in conf.params.split(",")]
+        except ValueError:
+            values = []
+        if len(values) != len(camera.params):
+            raise DataError(
+                f"--camera-params {conf.params!r} must be {len(camera.params)} "
+                f"comma-separated numbers for {conf.model} ({camera.params_info})"
+            )
+        camera.params = values
+        camera.has_prior_focal_length = True
     return camera
 
 

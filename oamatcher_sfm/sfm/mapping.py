@@ -27,7 +27,8 @@ class MapperConfig:
     """mapper: `incremental` (COLMAP) or `global` (GLOMAP in pycolmap);
     min_model_size: smallest model kept; min_num_matches: verified matches for an
     edge of the view graph; ransac_max_error: verification threshold in pixels;
-    num_threads: -1 = all cores; seed: fixed for repeatable runs."""
+    num_threads: -1 = all cores; seed: fixed for repeatable runs;
+    refine_intrinsics: False keeps the cameras as given (known intrinsics)."""
 
     mapper: str = "incremental"
     min_model_size: int = 3
@@ -35,6 +36,7 @@ class MapperConfig:
     ransac_max_error: float = 4.0
     num_threads: int = -1
     seed: int = 0
+    refine_intrinsics: bool = True
 
 
 def verify(database: Path, pairs_path: Path, conf: MapperConfig) -> int:
@@ -63,6 +65,10 @@ def run_mapper(
         options.min_num_matches = conf.min_num_matches
         options.num_threads = conf.num_threads
         options.random_seed = conf.seed
+        if not conf.refine_intrinsics:
+            options.ba_refine_focal_length = False
+            options.ba_refine_extra_params = False
+            options.ba_refine_principal_point = False
         models = pycolmap.incremental_mapping(
             str(database), str(image_root), str(scratch), options
         )
@@ -72,6 +78,10 @@ def run_mapper(
         options.min_num_matches = conf.min_num_matches
         options.num_threads = conf.num_threads
         options.random_seed = conf.seed
+        if not conf.refine_intrinsics:
+            ba = options.mapper.bundle_adjustment
+            ba.refine_focal_length = ba.refine_extra_params = False
+            ba.refine_principal_point = False
         models = pycolmap.global_mapping(
             str(database), str(image_root), str(scratch), options
         )

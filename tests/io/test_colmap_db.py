@@ -90,3 +90,16 @@ def test_database_from_model_keeps_ids(tmp_path):
     with pycolmap.Database.open(str(tmp_path / "m.db")) as db:
         for cam in db.read_all_cameras():
             np.testing.assert_allclose(cam.params, rec.cameras[cam.camera_id].params)
+
+
+def test_known_camera_params(tmp_path):
+    conf = CameraConfig(mode="single", model="PINHOLE", params="500,501,320.5,240.25")
+    colmap_db.create_database(tmp_path / "k.db", IMAGES[:2], conf)
+    with pycolmap.Database.open(str(tmp_path / "k.db")) as db:
+        (cam,) = db.read_all_cameras()
+    np.testing.assert_allclose(cam.params, [500, 501, 320.5, 240.25])
+    assert cam.has_prior_focal_length
+    with pytest.raises(DataError, match="4 comma-separated numbers for PINHOLE"):
+        colmap_db.create_database(
+            tmp_path / "bad.db", IMAGES[:1], CameraConfig(model="PINHOLE", params="1,2")
+        )
