@@ -18,6 +18,7 @@ from ..io import colmap_db
 from ..io.colmap_db import CameraConfig
 from .images import ImageInfo
 from .merge import Merged
+from .pairs import read_pairs
 
 
 def sift_database(
@@ -49,9 +50,7 @@ def sift_database(
             kpts = db.read_keypoints(image_id)[:, :2].astype(np.float64)
             merged.keypoints[name] = kpts
             merged.scores[name] = np.ones(len(kpts), np.float32)
-        for a, b in (
-            line.split() for line in Path(pairs_path).read_text().splitlines()
-        ):
+        for a, b in read_pairs(pairs_path):
             m = np.asarray(db.read_matches(ids[a], ids[b]), np.int64).reshape(-1, 2)
             merged.matches[(a, b)] = (m, np.ones(len(m), np.float32))
     for name, kpts in merged.keypoints.items():
