@@ -8,6 +8,7 @@ pixels. The database must hold B's camera and keypoints in the stored frame.
 import cv2
 import numpy as np
 import pycolmap
+from exif_jpeg import write_jpeg_with_exif
 
 from oamatcher_sfm.baselines import SiftMatcher
 from oamatcher_sfm.io import colmap_db
@@ -18,7 +19,6 @@ from oamatcher_sfm.sfm.images import scan_images
 from oamatcher_sfm.sfm.match import match_pairs
 from oamatcher_sfm.sfm.merge import merge_matches
 from oamatcher_sfm.sfm.reconstruct import write_database
-from tests.io.exif_jpeg import write_jpeg_with_exif
 
 SHIFT = (24, 16)  # B upright (u, v) shows A at (u + 24, v + 16)
 
