@@ -104,8 +104,13 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         report["scenes"][name] = {
             m: run_one(
-                args.data / name, m, args.work / name / m, conf, args.sift_resize
-            )
+                args.data / name,
+                m,
+                args.work / name / m,
+                conf,
+                args.sift_resize,
+                args.gt_intrinsics,
+            )  # fmt: skip
             for m in args.matchers
         }
         print(json.dumps({name: report["scenes"][name]}, default=str), flush=True)
