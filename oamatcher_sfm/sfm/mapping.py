@@ -69,6 +69,8 @@ def run_mapper(
             options.ba_refine_focal_length = False
             options.ba_refine_extra_params = False
             options.ba_refine_principal_point = False
+            options.mapper.abs_pose_refine_focal_length = False
+            options.mapper.abs_pose_refine_extra_params = False
         models = pycolmap.incremental_mapping(
             str(database), str(image_root), str(scratch), options
         )
