@@ -5,9 +5,11 @@ train + test photos for training, the ``val`` photos held out for validation),
 the ``small`` network at 240x320, batch 1, bf16 autocast on CPUs with native bf16
 (else fp32; on a GPU the same recipe runs with bf16 autocast), AdamW (wd 0.1),
 lr 5e-4 after a 100-step linear warm-up from 5e-5, x0.5 every 600 steps, gradient
-clipping 0.5, the paper's losses and MLWS. Why these numbers: see the measurements
-in ``oamatcher_sfm/train/benchmark.py`` and the note of issue 4 (one CPU core buys
-about one step per 2-4 s, so a small network at a small size gets the most steps).
+clipping 0.5, the paper's losses and MLWS, at most 256 predicted + 256 GT matches
+refined per step (the fine stage costs as much as the backbone). Why these
+numbers: the step timings of ``python -m oamatcher_sfm.train.benchmark`` (issue 4
+note): one CPU core buys one step of the small network at 240x320 per ~1.5 s of CPU
+time (the paper network costs ~4x), so the small network gets the most steps.
 
     nohup python pipelines/train_default.py --until 08:00 \
         > runs/default/train.log 2>&1 &
@@ -43,7 +45,7 @@ def recipe(
     """The default checkpoint's training configuration."""
     return TrainConfig(
         model_preset="small",
-        max_matches_train=512,
+        max_matches_train=256,
         optim=OptimConfig(lr=5e-4, warmup_steps=100, warmup_start=0.1, decay_every=600),
         data=DataConfig(
             kind="homography",

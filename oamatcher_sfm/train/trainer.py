@@ -259,13 +259,23 @@ def model_payload(model: nn.Module) -> dict:
 
 
 def load_model_payload(model: nn.Module, payload: dict, path: Path) -> None:
-    """Load :func:`model_payload` output, checking the architecture config."""
-    if payload.get("config") != model.conf.to_dict():
+    """Load :func:`model_payload` output, checking the architecture config (the
+    training-only cap ``matching.max_matches_train`` may differ)."""
+    if _arch(payload.get("config")) != _arch(model.conf.to_dict()):
         raise CheckpointError(
             f"{path} was trained with another architecture config; build the model "
             "with the checkpoint's config or start a fresh run directory."
         )
     model.load_state_dict(payload["state_dict"])
+
+
+def _arch(conf: dict | None) -> dict | None:
+    """A config dict without the training-only entries."""
+    if conf is None:
+        return None
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in conf.items()}
+    out.get("matching", {}).pop("max_matches_train", None)
+    return out
 
 
 def _atomic_save(obj, path: Path) -> None:
