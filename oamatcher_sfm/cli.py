@@ -153,7 +153,10 @@ def _add_match(sub) -> None:
     p.add_argument("--weights", default=conf.weights)
     p.add_argument("--device", default=conf.device)
     p.add_argument("--resize", type=int, default=conf.resize_max, metavar="PX")
-    p.add_argument("--shard", metavar="I/N", help="match only block I of N")
+    p.add_argument(
+        "--shard", metavar="I/N",
+        help="match only block I of N (default under torchrun: RANK/WORLD_SIZE)",
+    )  # fmt: skip
     p.add_argument("--merge-shards", type=int, metavar="N", help="merge N shards")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_match)
@@ -161,22 +164,29 @@ def _add_match(sub) -> None:
 
 def _run_match(args) -> int:
     import json
+    import os
     from dataclasses import replace
 
-    from .sfm.match import MatchRunConfig, match_folder, parse_shard
+    from .sfm.match import MatchRunConfig, match_folder, parse_shard, shard_from_env
 
     _sfm_quiet_colmap(args)
+    shard = parse_shard(args.shard) or (None if args.merge_shards else shard_from_env())
+    device = args.device
+    if device == "auto" and shard is not None and "LOCAL_RANK" in os.environ:
+        import torch
+
+        if torch.cuda.is_available():
+            device = f"cuda:{os.environ['LOCAL_RANK']}"
     conf = replace(
         MatchRunConfig(),
         weights=args.weights,
-        device=args.device,
+        device=device,
         resize_max=args.resize,
         progress=not args.no_progress,
     )
     result = match_folder(
-        args.images, args.pairs_file, args.output, conf,
-        parse_shard(args.shard), args.merge_shards,
-    )  # fmt: skip
+        args.images, args.pairs_file, args.output, conf, shard, args.merge_shards
+    )
     print(json.dumps(result, default=str))
     return 0
 

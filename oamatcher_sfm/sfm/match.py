@@ -8,7 +8,8 @@ backbone features computed once and kept in a small cache while the pairs that
 use it are matched (exhaustive and sequential pairs keep image0 fixed for a run).
 
 Large collections: `--shard i/n` matches the i-th of n contiguous blocks of the
-pairs into `raw_matches.shard-i-of-n.h5`; `merge_shards` copies all shards into
+pairs into `raw_matches.shard-i-of-n.h5` (under torchrun, RANK/WORLD_SIZE give the
+shard and LOCAL_RANK the GPU); `merge_shards` copies all shards into
 `raw_matches.h5` in sorted pair order, the same whatever order they finished in.
 """
 
@@ -76,6 +77,16 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
     if not 0 <= i < n:
         raise DataError(f"--shard {text!r} must be i/n with 0 <= i < n, e.g. 0/4")
     return i, n
+
+
+def shard_from_env() -> tuple[int, int] | None:
+    """(RANK, WORLD_SIZE) when started by torchrun with more than one process."""
+    import os
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return None
+    return parse_shard(f"{os.environ.get('RANK', '0')}/{world}")
 
 
 def shard_pairs(pairs: Sequence[Pair], shard: tuple[int, int] | None) -> list[Pair]:

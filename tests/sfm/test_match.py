@@ -13,6 +13,7 @@ from oamatcher_sfm.sfm.match import (
     match_folder,
     match_pairs,
     parse_shard,
+    shard_from_env,
     shard_pairs,
 )
 from oamatcher_sfm.sfm.pairs import pairs_exhaustive, write_pairs
@@ -81,7 +82,12 @@ def test_shards_give_the_same_result(folder, tmp_path):
         np.testing.assert_array_equal(k1, k2)
 
 
-def test_shard_arguments():
+def test_shard_arguments(monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "4")
+    monkeypatch.setenv("RANK", "2")
+    assert shard_from_env() == (2, 4)
+    monkeypatch.setenv("WORLD_SIZE", "1")
+    assert shard_from_env() is None
     assert parse_shard("1/4") == (1, 4) and parse_shard(None) is None
     for bad in ("4/4", "x", "1/0", "-1/2"):
         with pytest.raises(DataError, match="i/n"):
