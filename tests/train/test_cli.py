@@ -1,0 +1,46 @@
+"""`oamatcher-sfm train`: options reach the config; a tiny run writes a loadable
+checkpoint and resumes; a bad data folder is one clear sentence."""
+
+from __future__ import annotations
+
+import json
+
+from oamatcher_sfm.cli import build_parser, main
+from oamatcher_sfm.model.checkpoint import load_checkpoint
+from oamatcher_sfm.train.arguments import config_from_args
+
+
+def test_train_options_map_to_config():
+    args = build_parser().parse_args(
+        ["train", "--size", "64x96", "--lr", "0.002", "--until", "08:00",
+         "--model-preset", "paper", "--precision", "fp32"]
+    )  # fmt: skip
+    cfg = config_from_args(args)
+    assert (cfg.data.height, cfg.data.width) == (64, 96)
+    assert cfg.optim.lr == 0.002 and cfg.trainer.until == "08:00"
+    assert cfg.model_preset == "paper" and cfg.trainer.precision == "fp32"
+    assert cfg.optim.weight_decay == 0.1 and cfg.optim.grad_clip == 0.5  # preset
+    md = config_from_args(build_parser().parse_args(["train", "--preset", "megadepth"]))
+    assert md.data.kind == "megadepth" and md.data.max_side == 840
+
+
+def test_train_cli_tiny_run_and_resume(shared_data, tmp_path):
+    argv = ["train", "--data", str(shared_data / "train_photos"), "--out",
+            str(tmp_path), "--size", "64x96", "--steps", "1", "--validate-every", "0",
+            "--max-matches", "32", "--val-pairs", "1", "--log-every", "1",
+            "--precision", "fp32", "--threads", "1"]  # fmt: skip
+    assert main(argv) == 0
+    model, meta = load_checkpoint(tmp_path / "model.pt")
+    assert meta["extra"]["step"] == 1
+    assert json.loads(meta["extra"]["train_config"])["data"]["height"] == 64
+    argv[argv.index("--steps") + 1] = "2"
+    assert main(argv) == 0  # resumes from last.pt: one more step
+    lines = (tmp_path / "losses.jsonl").read_text().splitlines()
+    assert [json.loads(x)["step"] for x in lines] == [1, 2]
+
+
+def test_train_cli_missing_data_is_one_sentence(tmp_path, capsys):
+    code = main(["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "photo folder" in err and "nope" in err and "Traceback" not in err
