@@ -73,7 +73,9 @@ class ReconstructConfig:
     progress: bool = True
 
 
-class _Timer:
+class StageTimer:
+    """Seconds spent in each named stage, for summary.json."""
+
     def __init__(self):
         self.times: dict[str, float] = {}
 
@@ -135,12 +137,14 @@ def merge_scales(infos: list[ImageInfo], resize_max: int | None) -> dict[str, fl
     return {i.name: max(1.0, max(i.width, i.height) / resize_max) for i in infos}
 
 
-def _resize_max(matcher: object) -> int | None:
+def matcher_resize_max(matcher: object) -> int | None:
+    """The longer side a matcher resizes to (None: it does not say)."""
     conf = getattr(matcher, "conf", None)
     return getattr(conf, "resize_max", None)
 
 
-def _sizes(infos: list[ImageInfo]) -> dict[str, tuple[int, int]]:
+def image_sizes(infos: list[ImageInfo]) -> dict[str, tuple[int, int]]:
+    """Stored (w, h) of each image."""
     return {i.name: (i.width, i.height) for i in infos}
 
 
@@ -179,7 +183,7 @@ def reconstruct(
     log = logging.FileHandler(output / "reconstruct.log", mode="a")
     log.setFormatter(logging.Formatter("[%(asctime)s %(levelname)s] %(message)s"))
     logging.getLogger("oamatcher_sfm").addHandler(log)
-    timer, summary = _Timer(), {"config": asdict(conf)}
+    timer, summary = StageTimer(), {"config": asdict(conf)}
     try:
         _reconstruct(images, output, conf, matcher, summary, timer)
         summary["finished"] = True
@@ -189,7 +193,7 @@ def reconstruct(
         raise
     finally:
         summary["time_s"] = timer.times
-        _write_summary(output, summary)
+        write_summary(output, summary)
         logging.getLogger("oamatcher_sfm").removeHandler(log)
         log.close()
 
@@ -200,7 +204,7 @@ def _reconstruct(
     conf: ReconstructConfig,
     matcher: PairMatcher | None,
     summary: dict,
-    timer: _Timer,
+    timer: StageTimer,
 ) -> None:
     if images is None:
         from ..data.sample import ensure_sample
@@ -237,7 +241,7 @@ def _reconstruct(
     if dense and matcher is None:
         with timer.stage("load_matcher"):
             matcher = load_matcher(conf.weights, conf.device, conf.resize_max)
-        signature = oamatcher_signature(conf.weights, _resize_max(matcher))
+        signature = oamatcher_signature(conf.weights, matcher_resize_max(matcher))
     with timer.stage("pairs"):
         pairs = make_pairs(
             conf.pairs, names, images, matcher=matcher, progress=conf.progress
@@ -258,9 +262,9 @@ def _reconstruct(
             merged = merge_matches(
                 h5.iter_raw(raw_path(output, None), pairs),
                 conf.merge,
-                merge_scales(infos, _resize_max(matcher)),
+                merge_scales(infos, matcher_resize_max(matcher)),
             )
-            h5.write_hloc(output, merged, _sizes(infos))
+            h5.write_hloc(output, merged, image_sizes(infos))
         with timer.stage("database"):
             write_database(merged, infos, database, conf.camera)
     else:
@@ -270,7 +274,7 @@ def _reconstruct(
             merged = sift_database(
                 images, infos, pairs_path, database, conf.camera, conf.resize_max
             )
-            h5.write_hloc(output, merged, _sizes(infos))
+            h5.write_hloc(output, merged, image_sizes(infos))
     summary["merged_tracks"] = track_statistics(merged)
     summary["keypoints_per_image"] = sum(
         len(k) for k in merged.keypoints.values()
@@ -306,7 +310,8 @@ def _reconstruct(
     )  # fmt: skip
 
 
-def _write_summary(output: Path, summary: dict) -> None:
+def write_summary(output: Path, summary: dict) -> None:
+    """Write output/summary.json atomically (a reader never sees half a file)."""
     path = output / "summary.json"
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(summary, indent=2, default=str))

@@ -30,12 +30,12 @@ from .match import (
 from .merge import MergeConfig, merge_matches, track_statistics
 from .pairs import PairsConfig, make_pairs, write_pairs
 from .reconstruct import (
-    _resize_max,
-    _sizes,
-    _Timer,
-    _write_summary,
+    StageTimer,
+    image_sizes,
+    matcher_resize_max,
     merge_scales,
     prepare_output,
+    write_summary,
 )
 
 logger = logging.getLogger(__name__)
@@ -101,7 +101,7 @@ def triangulate(
     ref = read_reference(reference)
     output = Path(output)
     prepare_output(output, conf.overwrite)
-    timer, summary = _Timer(), {"config": asdict(conf), "reference": str(reference)}
+    timer, summary = StageTimer(), {"config": asdict(conf), "reference": str(reference)}
     try:
         _triangulate(ref, Path(images), output, conf, matcher, summary, timer)
         summary["finished"] = True
@@ -111,7 +111,7 @@ def triangulate(
         raise
     finally:
         summary["time_s"] = timer.times
-        _write_summary(output, summary)
+        write_summary(output, summary)
 
 
 def _triangulate(ref, images, output, conf, matcher, summary, timer) -> None:
@@ -134,7 +134,7 @@ def _triangulate(ref, images, output, conf, matcher, summary, timer) -> None:
     if matcher is None:
         matcher = _matcher(conf)
         if conf.matcher == "oamatcher":
-            signature = oamatcher_signature(conf.weights, _resize_max(matcher))
+            signature = oamatcher_signature(conf.weights, matcher_resize_max(matcher))
     usable = [i.name for i in infos]
     with timer.stage("pairs"):
         pairs = make_pairs(conf.pairs, usable, images, model=ref, matcher=matcher)
@@ -148,9 +148,9 @@ def _triangulate(ref, images, output, conf, matcher, summary, timer) -> None:
         )  # fmt: skip
     summary["match"] = asdict(stats)
     with timer.stage("merge"):
-        scales = merge_scales(infos, _resize_max(matcher))
+        scales = merge_scales(infos, matcher_resize_max(matcher))
         merged = merge_matches(h5.iter_raw(raw, pairs), conf.merge, scales)
-        h5.write_hloc(output, merged, _sizes(infos))
+        h5.write_hloc(output, merged, image_sizes(infos))
     summary["merged_tracks"] = track_statistics(merged)
     database = output / "database.db"
     with timer.stage("database"):
