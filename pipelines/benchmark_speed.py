@@ -156,12 +156,47 @@ def agreement(spec: dict) -> dict:
     }
 
 
+def interleaved(spec: dict) -> dict:
+    """Speed ratios with the models' runs alternated in one process.
+
+    On a shared machine the load changes between subprocesses; alternating
+    kornia LoFTR and OAMatcher runs round by round (minimum per model) gives
+    ratios measured under the same conditions.
+    """
+    w, h = spec["size"]
+    x0, x1 = _input_pair(w, h)
+    runs = {"kornia_loftr_fp32": _kornia(spec)[1]}
+    for name in spec["presets"]:
+        for prec in spec["precisions"]:
+            sub = {**spec, "preset": name, "precision": prec}
+            runs[f"oamatcher_{name}_{prec}"] = _oamatcher(sub)[1]
+    best = dict.fromkeys(runs, float("inf"))
+    with torch.inference_mode():
+        for run in runs.values():
+            run(x0, x1)  # warm-up
+        for _ in range(spec["repeats"]):
+            for name, run in runs.items():
+                t0 = time.perf_counter()
+                run(x0, x1)
+                best[name] = min(best[name], time.perf_counter() - t0)
+    peer = best["kornia_loftr_fp32"]
+    return {
+        "model": "interleaved",
+        "size": f"{w}x{h}",
+        "seconds_per_pair": best,
+        "speedup_vs_kornia_loftr_fp32": {k: peer / v for k, v in best.items()},
+        "threads": torch.get_num_threads(),
+    }
+
+
 def worker(spec: dict) -> dict:
     """Measure one configuration in this process; returns the result row."""
     if spec.get("threads"):
         torch.set_num_threads(spec["threads"])
     if spec["model"] == "agreement":
         return agreement(spec)
+    if spec["model"] == "interleaved":
+        return interleaved(spec)
     w, h = spec["size"]
     model, run, params = (_kornia if spec["model"] == "kornia_loftr" else _oamatcher)(
         spec
@@ -248,6 +283,11 @@ def main(argv: list[str] | None = None) -> dict:
             spec.update(precision="fp32", size=size(s), repeats=reps, gflops=True)
             rows.append(_spawn(spec))
             print(json.dumps(rows[-1]), file=sys.stderr)
+    for s in args.peer_sizes:
+        spec = {**base, "model": "interleaved", "presets": args.presets}
+        spec.update(precisions=args.precisions, size=size(s), repeats=args.repeats)
+        rows.append(_spawn(spec))
+        print(json.dumps(rows[-1]), file=sys.stderr)
     for s in args.sizes[:1]:
         for oa in ("all", "model"):
             spec = {**base, "model": "agreement", "preset": "paper", "oa": oa}

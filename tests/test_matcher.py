@@ -18,6 +18,15 @@ from oamatcher_sfm.model.config import (
 from oamatcher_sfm.model.oamatcher import OAMatcher
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # tiny tensors: on a shared 2-core machine, OpenMP waits dominate otherwise
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def tiny_model(refine: bool = True) -> OAMatcher:
     torch.manual_seed(0)
     return OAMatcher(

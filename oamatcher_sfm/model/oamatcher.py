@@ -159,10 +159,10 @@ class OAMatcher(nn.Module):
             out["conf_matrix_oa"] = prop["conf_matrix_oa"]
         mb, mi, mj, mconf = prop["b"], prop["i"], prop["j"], prop["confidence"]
         i_ids, j_ids = idx0[mb, mi], idx1[mb, mj]
-        is_gt = torch.zeros_like(mb, dtype=torch.bool)
         if self.training:
             mb, i_ids, j_ids, mconf = self._cap(mb, i_ids, j_ids, mconf)
-            is_gt = torch.zeros_like(mb, dtype=torch.bool)
+        is_gt = torch.zeros_like(mb, dtype=torch.bool)
+        if self.training:
             if gt is not None:
                 mb, i_ids, j_ids, mconf, is_gt = self._inject(
                     out, mb, i_ids, j_ids, mconf, gt, n0=h0 * w0, n1=h1 * w1

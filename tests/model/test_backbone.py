@@ -65,3 +65,18 @@ def test_same_outputs_as_kornia_loftr_backbone():
         c, f = ours(x)
     torch.testing.assert_close(c, c_ref)
     torch.testing.assert_close(f, f_ref)
+
+
+def test_fused_batchnorm_copy_computes_the_same():
+    torch.manual_seed(0)
+    net = ResNetFPN(BackboneConfig(initial_dim=16, block_dims=(16, 24, 32)))
+    net.train()
+    with torch.no_grad():
+        net(torch.rand(2, 1, 32, 48))  # non-trivial running statistics
+    net.eval()
+    fused = net.fused()
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    x = torch.rand(1, 1, 32, 48)
+    with torch.no_grad():
+        for a, b in zip(net(x), fused(x), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
