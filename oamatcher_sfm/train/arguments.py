@@ -16,6 +16,11 @@ _OPTIONS: dict[str, tuple[str, type, str]] = {
     "--model-preset": ("model_preset", str, "network preset: small or paper"),
     "--max-matches": ("max_matches_train", int, "cap of refined matches per batch"),
     "--data": ("data__root", str, "photo folder (homography) or MegaDepth root"),
+    "--kind": (
+        "data__kind",
+        str,
+        "homography, synthetic, homography+synthetic, megadepth",
+    ),
     "--scene-info": ("data__scene_info", str, "MegaDepth scene-info npz file/folder"),
     "--max-side": ("data__max_side", int, "MegaDepth: longer side after resizing"),
     "--val-pairs": ("data__val_pairs", int, "held-out validation pairs"),

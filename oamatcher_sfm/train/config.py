@@ -42,7 +42,9 @@ class OptimConfig:
 class DataConfig:
     """Where pairs come from and at which network input size."""
 
-    kind: str = "homography"  # "homography" (photo folder) or "megadepth"
+    kind: str = (
+        "homography"  # homography | synthetic | homography+synthetic | megadepth
+    )
     root: str = "../shared/data/train_photos"
     height: int = 240  # network input (multiple of 8); homography pairs only
     width: int = 320

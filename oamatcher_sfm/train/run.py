@@ -56,6 +56,16 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
     """(training dataset, held-out validation items) for ``cfg.data``."""
     d = cfg.data
     seed = cfg.trainer.seed
+    if d.kind in ("synthetic", "homography+synthetic"):
+        from .datasets.synthetic import AlternatingPairs, SyntheticDepthPairs
+
+        synth = SyntheticDepthPairs(d.height, d.width, seed=seed)
+        val = SyntheticDepthPairs(d.height, d.width, seed=seed + VAL_SEED)
+        val_items = [val[n] for n in range(d.val_pairs)]
+        if d.kind == "synthetic":
+            return synth, val_items
+        photos, _ = build_datasets(cfg.replace(data__kind="homography"))
+        return AlternatingPairs([photos, synth], cfg.trainer.batch_size), val_items
     if d.kind == "homography":
         from .datasets.homography import HomographyConfig, HomographyPairs, list_photos
 
@@ -84,7 +94,10 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
         val_ds = MegaDepthPairs(d.scene_info, d.root, d.max_side, shuffle=False)
         val_ds.pairs = val_pairs
         return ds, [val_ds[n] for n in range(n_val)]
-    raise DataError(f"unknown data kind '{d.kind}'; use homography or megadepth.")
+    raise DataError(
+        f"unknown data kind '{d.kind}'; use homography, synthetic, "
+        "homography+synthetic or megadepth."
+    )
 
 
 def train(

@@ -113,3 +113,37 @@ def test_homography_pairs_exact_gt_and_determinism(shared_data):
     assert ok.mean() > 0.2 and corr > 0.6
     gt = coarse_gt(collate([a]))
     assert gt.i_ids.numel() > 100
+
+
+def test_synthetic_depth_pairs_gt_is_photo_consistent():
+    from oamatcher_sfm.train.datasets.synthetic import SyntheticDepthPairs
+
+    ds = SyntheticDepthPairs(height=96, width=128, seed=2)
+    item = ds[3]
+    assert item["image0"].shape == (1, 96, 128) and item["depth0"].shape == (96, 128)
+    assert torch.equal(ds[3]["image1"], item["image1"])  # deterministic
+    gt = coarse_gt(collate([item]))
+    assert gt.i_ids.numel() > 20
+    # the GT warp of a cell centre lands on the same surface point: intensities of
+    # image 0 at cell centres and of image 1 at their warps agree
+    from oamatcher_sfm.train.groundtruth import cell_centres
+
+    c = cell_centres(12, 16)[gt.i_ids]
+    w = gt.w_pt0[0, gt.i_ids]
+    img0, img1 = item["image0"][0].numpy(), item["image1"][0].numpy()
+    a = img0[np.rint(c[:, 1]).long(), np.rint(c[:, 0]).long()]
+    b = img1[
+        np.rint(w[:, 1]).long().clamp(0, 95), np.rint(w[:, 0]).long().clamp(0, 127)
+    ]
+    assert np.corrcoef(a, b)[0, 1] > 0.7
+
+
+def test_alternating_pairs_one_kind_per_batch():
+    from oamatcher_sfm.train.datasets.synthetic import AlternatingPairs
+
+    a = [("a", k) for k in range(100)]
+    b = [("b", k) for k in range(100)]
+    mixed = AlternatingPairs([a, b], batch_size=2)
+    got = [mixed[n] for n in range(8)]
+    assert got == [("a", 0), ("a", 1), ("b", 0), ("b", 1),
+                   ("a", 2), ("a", 3), ("b", 2), ("b", 3)]  # fmt: skip
