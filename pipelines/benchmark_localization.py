@@ -293,7 +293,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, default=base.data)
     p.add_argument("--scenes", nargs="+", default=list(base.scenes))
-    p.add_argument("--matchers", nargs="+", default=list(base.matchers))
+    p.add_argument(
+        "--matchers", nargs="*", default=list(base.matchers),
+        help="none: retrieval only",
+    )  # fmt: skip
     p.add_argument("--weights", default=base.weights, help="None: shipped; 'random'")
     p.add_argument("--resize", type=int, default=base.resize)
     p.add_argument("--num-db", type=int, default=base.num_db)

@@ -43,7 +43,10 @@ class RetrievalConfig:
     method: str = "vocab_tree"  # one of METHODS
     resize_max: int = 1024  # longer image side the descriptors are computed at
     max_features: int = 2048  # SIFT features per image (vocab_tree)
-    num_visual_words: int = 4096  # upper bound; small collections get fewer
+    # words = min(num_visual_words, descriptors / descriptors_per_word); measured
+    # on Strecha + Sacre-Coeur (29 images); raise it for thousands of images.
+    num_visual_words: int = 2048
+    descriptors_per_word: int = 10
     num_iterations: int = 10  # k-means iterations of the vocabulary
     max_ranked: int = 1000  # beyond this many images only the top set is ranked
 
@@ -204,9 +207,13 @@ def _sift(images: Mapping[str, np.ndarray], max_features: int) -> dict:
 def _build_vocab_tree(descriptors: np.ndarray, conf: RetrievalConfig, path: Path):
     import pycolmap
 
-    # faiss wants >= 39 training descriptors per centroid; fewer words on small
-    # collections keep the words populated (and the build fast).
-    words = int(max(16, min(conf.num_visual_words, len(descriptors) // 39)))
+    # faiss asks for >= 39 training descriptors per word, but that few words rank
+    # poorly on small collections (Strecha fountain, 7 database images, 4
+    # queries: angle<20 recall@1 0.25 with n/39 words, 1.0 with n/10), and too
+    # many hurt with distractors (29 images: mAP 0.85 with 4096 words, 0.98
+    # with 2048); see `benchmark_localization.py`.
+    per_word = conf.descriptors_per_word
+    words = int(max(16, min(conf.num_visual_words, len(descriptors) // per_word)))
     index = pycolmap.VisualIndex.create(128, 64)
     opts = pycolmap.VisualIndex.BuildOptions()
     opts.num_visual_words = words
