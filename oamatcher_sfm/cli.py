@@ -378,6 +378,7 @@ def _add_localize(sub) -> None:
 
 
 def _run_localize(args) -> int:
+    import time
     from dataclasses import asdict, replace
 
     import pycolmap
@@ -429,12 +430,14 @@ def _run_localize(args) -> int:
 
         matcher = load_matcher(args.weights, args.device, args.resize)
     model = pycolmap.Reconstruction(str(model_dir))
+    start = time.perf_counter()
     results = localize(
         model, images, queries, q_root, matcher, conf, cameras, db_images,
         progress=not args.no_progress,
     )  # fmt: skip
     log_path = args.log or args.output.with_suffix(args.output.suffix + ".json")
     extra = {"model": str(model_dir), "matcher": args.matcher, "config": asdict(conf)}
+    extra["total_time_s"] = round(time.perf_counter() - start, 3)  # with retrieval
     log = write_results(results, args.output, log_path, extra)
     print(f"localized {log['localized']} of {log['queries']} queries -> {args.output}")
     for name, reason in log["failed"].items():

@@ -36,7 +36,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError, OAMatcherError
-from ..io.geometry import from_colmap
+from ..io.geometry import from_colmap, to_colmap
 from .retrieval import RetrievalConfig, rank_images
 
 logger = logging.getLogger(__name__)
@@ -224,7 +224,7 @@ def estimate_pose(
     ref.refine_focal_length = refine_focal
     ref.refine_extra_params = refine_focal
     return pycolmap.estimate_and_refine_absolute_pose(
-        np.asarray(points2d, np.float64) + 0.5,
+        to_colmap(np.asarray(points2d, np.float64)),
         np.asarray(points3d, np.float64),
         camera,
         est,
