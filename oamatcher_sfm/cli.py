@@ -527,11 +527,10 @@ def _add_eval_pose(sub) -> None:
 
 
 def _run_eval_pose(args) -> int:
-    import json
     from dataclasses import replace
 
     from .data.scene_info import load_scene_infos
-    from .eval.export import build_matcher
+    from .eval.export import build_matcher, to_json
     from .eval.pose import PRESETS, run_pose_eval, with_overrides
 
     conf = with_overrides(
@@ -552,7 +551,7 @@ def _run_eval_pose(args) -> int:
     )  # fmt: skip
     keys = [k for k in summary if k.startswith(("auc", "precision"))]
     keys += ["pairs", "failures", "matches_per_pair", "time_per_pair_s"]
-    print(json.dumps({k: summary[k] for k in keys}, indent=2))
+    print(to_json({k: summary[k] for k in keys}))
     return 0
 
 
@@ -586,10 +585,9 @@ def _add_eval_homography(sub) -> None:
 
 
 def _run_eval_homography(args) -> int:
-    import json
     from dataclasses import replace
 
-    from .eval.export import build_matcher
+    from .eval.export import build_matcher, to_json
     from .eval.homography import HomographyEvalConfig, run_homography_eval
 
     base = HomographyEvalConfig()
@@ -605,7 +603,7 @@ def _run_eval_homography(args) -> int:
     )  # fmt: skip
     keys = [k for k in summary if k.startswith(("corner", "covisible"))]
     keys += ["pairs", "failures", "mean_num_matches", "mean_time_s"]
-    print(json.dumps({k: summary[k] for k in keys}, indent=2))
+    print(to_json({k: summary[k] for k in keys}))
     return 0
 
 

@@ -100,7 +100,7 @@ def pair_key(name0: str, name1: str) -> str:
     return names_to_pair(name0, name1)
 
 
-def write_json(path: Path, data: Any) -> None:
+def to_json(data: Any) -> str:
     """Strict JSON (no Infinity / NaN tokens): non-finite floats become null."""
 
     def clean(value: Any) -> Any:
@@ -112,7 +112,11 @@ def write_json(path: Path, data: Any) -> None:
             return [clean(v) for v in value]
         return value
 
-    Path(path).write_text(json.dumps(clean(data), indent=2, allow_nan=False) + "\n")
+    return json.dumps(clean(data), indent=2, allow_nan=False)
+
+
+def write_json(path: Path, data: Any) -> None:
+    Path(path).write_text(to_json(data) + "\n")
 
 
 def cache_signature(
