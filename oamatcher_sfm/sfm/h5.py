@@ -71,6 +71,15 @@ def write_raw(
     f.flush()
 
 
+def raw_signature(path: Path) -> str | None:
+    """The matcher signature a raw cache was made with (None: no cache)."""
+    if not Path(path).exists():
+        return None
+    with _open(path, "r") as f:
+        value = f.attrs.get("matcher")
+    return None if value is None else str(value)
+
+
 def open_raw(path: Path, signature: str | None = None) -> h5py.File:
     """Open (creating) a raw cache for appending; check the matcher signature.
 

@@ -37,6 +37,7 @@ from .match import (
     PairMatcher,
     load_matcher,
     match_pairs,
+    matcher_signature,
     oamatcher_signature,
     raw_path,
 )
@@ -252,6 +253,15 @@ def _reconstruct(
         raise DataError(f"no pairs to match among the {len(names)} images")
     database = output / "database.db"
     if dense:
+        raw = raw_path(output, None)
+        old = h5.raw_signature(raw)
+        if (
+            conf.overwrite
+            and old is not None
+            and old != (signature or matcher_signature(matcher))
+        ):
+            logger.info("--overwrite: the match cache has other settings, removed")
+            raw.unlink()
         with timer.stage("match"):
             stats = match_pairs(
                 matcher, by_name, pairs, raw_path(output, None), conf.match,

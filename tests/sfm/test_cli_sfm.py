@@ -106,6 +106,9 @@ def test_random_weights_plumbing_and_resume(tmp_path, capsys):
     assert second["match"]["matched"] == 0
     rc3, err = _run(capsys, *args[:4], "--weights", "random", "--resize", "64")
     assert rc3 == 2 and "other matcher settings" in err
+    _run(capsys, *args[:4], "--weights", "random", "--resize", "64", "--overwrite")
+    third = json.loads((out / "summary.json").read_text())
+    assert third["match"]["matched"] == 3  # the old cache was replaced
 
 
 def test_foreign_output_folder_is_left_alone(tmp_path, capsys):
