@@ -520,6 +520,10 @@ def _add_eval_pose(sub) -> None:
     p.add_argument("--min-overlap", type=float, help="keep pairs above this overlap")
     p.add_argument("--save-figures", action="store_true", help="PNGs in OUTPUT/figures")
     p.add_argument(
+        "--overwrite", action="store_true",
+        help="rematch: drop OUTPUT/matches.h5 (needed after changing the matcher)",
+    )  # fmt: skip
+    p.add_argument(
         "--compare", type=Path, nargs="*", default=[], metavar="RUN",
         help="earlier eval-pose output folders drawn in the same error curve",
     )  # fmt: skip
@@ -547,7 +551,7 @@ def _run_eval_pose(args) -> int:
     matcher, signature = build_matcher(args.matcher, args.weights, args.device)
     summary = run_pose_eval(
         scenes, args.output, matcher, args.matcher, conf, args.images,
-        args.save_figures, args.compare, signature,
+        args.save_figures, args.compare, signature, args.overwrite,
     )  # fmt: skip
     keys = [k for k in summary if k.startswith(("auc", "precision"))]
     keys += ["pairs", "failures", "matches_per_pair", "time_per_pair_s"]
@@ -578,6 +582,10 @@ def _add_eval_homography(sub) -> None:
     p.add_argument("--ransac-px", type=float, default=conf.ransac_px)
     p.add_argument("--save-figures", action="store_true", help="PNGs in OUTPUT/figures")
     p.add_argument(
+        "--overwrite", action="store_true",
+        help="rematch: drop OUTPUT/matches.h5 (needed after changing the matcher)",
+    )  # fmt: skip
+    p.add_argument(
         "--compare", type=Path, nargs="*", default=[], metavar="RUN",
         help="earlier eval-homography output folders drawn in the same curve",
     )  # fmt: skip
@@ -599,7 +607,7 @@ def _run_eval_homography(args) -> int:
     matcher, signature = build_matcher(args.matcher, args.weights, args.device)
     summary = run_homography_eval(
         args.data, args.output, matcher, args.matcher, conf, args.save_figures,
-        args.compare, signature,
+        args.compare, signature, args.overwrite,
     )  # fmt: skip
     keys = [k for k in summary if k.startswith(("corner", "covisible"))]
     keys += ["pairs", "failures", "mean_num_matches", "mean_time_s"]

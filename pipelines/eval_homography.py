@@ -21,22 +21,36 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "homography"
 
 
-def run(output: Path, matchers: list[str], weights: str | None, device: str) -> int:
+def run_name(matcher: str, weights: str | None) -> str:
+    """Output folder of a matcher: sift, oamatcher (shipped), oamatcher-<weights>."""
+    if matcher != "oamatcher" or weights is None:
+        return matcher
+    if weights == "random":
+        return "oamatcher-random"
+    path = Path(weights)
+    return f"oamatcher-{path.parent.name}-{path.stem}"
+
+
+def run(
+    output: Path, matchers: list[str], weights: str | None, device: str, overwrite: bool
+) -> int:
     rows, runs = [], []
     for matcher in matchers:
-        out = output / "homography" / matcher
+        out = output / "homography" / run_name(matcher, weights)
         args = ["eval-homography", "--data", str(DATA), "--output", str(out)]
         args += ["--matcher", matcher, "--device", device, "--save-figures"]
         args += ["--compare", *map(str, runs)]
-        if matcher == "oamatcher" and weights:
-            args += ["--weights", weights]
+        if matcher == "oamatcher":
+            args += ["--weights", weights] if weights else []
+            args += ["--overwrite"] if overwrite else []
         if cli(args) != 0:
             return 1
         runs.append(out)
         summary = json.loads((out / "summary.json").read_text())
-        rows.append((matcher, "all", summary))
-        rows += [(matcher, seq, s) for seq, s in summary["per_sequence"].items()]
-    lines = [["matcher", "sequence", "pairs", "corner<1/3/5", "covis<1/3/5", "matches"]]
+        name = run_name(matcher, weights)
+        rows.append((name, "all", summary))
+        rows += [(name, seq, s) for seq, s in summary["per_sequence"].items()]
+    lines = [["run", "sequence", "pairs", "corner<1/3/5", "covis<1/3/5", "matches"]]
     for matcher, seq, s in rows:
         corner = "/".join(f"{100 * s[f'corner<{t}px']:.0f}" for t in (1, 3, 5))
         covis = "/".join(f"{100 * s[f'covisible<{t}px']:.0f}" for t in (1, 3, 5))
@@ -44,7 +58,7 @@ def run(output: Path, matchers: list[str], weights: str | None, device: str) -> 
         lines[-1].append(f"{s['mean_num_matches']:.0f}")
     print()
     for cells in lines:
-        print(" ".join(f"{c:>12}" if k > 1 else f"{c:10}" for k, c in enumerate(cells)))
+        print(" ".join(f"{c:>12}" if k > 1 else f"{c:16}" for k, c in enumerate(cells)))
     return 0
 
 
@@ -56,5 +70,8 @@ if __name__ == "__main__":
         "--weights", help="OAMatcher checkpoint (default: the shipped one)"
     )
     parser.add_argument("--device", default="auto")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="rematch OAMatcher (new checkpoint)"
+    )
     args = parser.parse_args()
-    sys.exit(run(args.output, args.matchers, args.weights, args.device))
+    sys.exit(run(args.output, args.matchers, args.weights, args.device, args.overwrite))

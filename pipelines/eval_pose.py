@@ -36,23 +36,36 @@ DATASETS = {
 }
 
 
-def run(output: Path, matchers: list[str], weights: str | None, device: str) -> int:
+def run_name(matcher: str, weights: str | None) -> str:
+    """Output folder of a matcher: sift, oamatcher (shipped), oamatcher-<weights>."""
+    if matcher != "oamatcher" or weights is None:
+        return matcher
+    if weights == "random":
+        return "oamatcher-random"
+    path = Path(weights)
+    return f"oamatcher-{path.parent.name}-{path.stem}"
+
+
+def run(
+    output: Path, matchers: list[str], weights: str | None, device: str, overwrite: bool
+) -> int:
     table = []
     for dataset, (preset, scene_infos) in DATASETS.items():
         runs = []
         for matcher in matchers:
-            out = output / dataset / matcher
+            out = output / dataset / run_name(matcher, weights)
             args = ["eval-pose", "--scene-info", *map(str, scene_infos)]
             args += ["--output", str(out), "--matcher", matcher, "--preset", preset]
             args += ["--device", device, "--save-figures", "--compare", *map(str, runs)]
-            if matcher == "oamatcher" and weights:
-                args += ["--weights", weights]
+            if matcher == "oamatcher":
+                args += ["--weights", weights] if weights else []
+                args += ["--overwrite"] if overwrite else []
             if cli(args) != 0:
                 return 1
             runs.append(out)
             summary = json.loads((out / "summary.json").read_text())
-            table.append((dataset, matcher, summary))
-    header = "dataset matcher AUC@5 AUC@10 AUC@20 prec pairs fail matches s/pair"
+            table.append((dataset, run_name(matcher, weights), summary))
+    header = "dataset run AUC@5 AUC@10 AUC@20 prec pairs fail matches s/pair"
     lines = [header.split()]
     for dataset, matcher, s in table:
         prec = next(v for k, v in s.items() if k.startswith("precision@"))
@@ -73,5 +86,8 @@ if __name__ == "__main__":
         "--weights", help="OAMatcher checkpoint (default: the shipped one)"
     )
     parser.add_argument("--device", default="auto")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="rematch OAMatcher (new checkpoint)"
+    )
     args = parser.parse_args()
-    sys.exit(run(args.output, args.matchers, args.weights, args.device))
+    sys.exit(run(args.output, args.matchers, args.weights, args.device, args.overwrite))

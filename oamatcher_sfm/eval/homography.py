@@ -172,10 +172,12 @@ def run_homography_eval(
     save_figures: bool = False,
     compare: list[Path] | None = None,
     signature: str | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Match (cached), evaluate and write ``summary.json`` and ``pairs.csv``.
 
-    ``compare``: earlier run folders whose corner-error curves join the figure.
+    ``compare``: earlier run folders whose corner-error curves join the figure;
+    ``signature`` and ``overwrite`` as in `run_pose_eval`.
     """
     conf = conf or HomographyEvalConfig()
     output = Path(output)
@@ -183,6 +185,8 @@ def run_homography_eval(
     pairs = load_homography_pairs(data)
     rows = []
     signature = cache_signature(matcher, conf.resize, signature)
+    if overwrite:
+        (output / "matches.h5").unlink(missing_ok=True)
     with MatchCache(output / "matches.h5", signature) as cache:
         for k, pair in enumerate(pairs):
             key = pair_key(

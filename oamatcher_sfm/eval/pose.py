@@ -192,12 +192,15 @@ def run_pose_eval(
     save_figures: bool = False,
     compare: list[Path] | None = None,
     signature: str | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Match (cached), evaluate and write ``summary.json`` and ``pairs.csv``.
 
     ``images``: root the scene-info image paths are relative to; by default the
-    folder holding each scene-info file (the staged layout).
-    Returns the summary.
+    folder holding each scene-info file (the staged layout). ``compare``: earlier
+    run folders drawn in the same error curve. ``signature``: names the matcher's
+    settings in the cache (default: `matcher_signature`); ``overwrite``: drop the
+    cache first (needed when the settings changed). Returns the summary.
     """
     conf = conf or PoseEvalConfig()
     output = Path(output)
@@ -207,6 +210,8 @@ def run_pose_eval(
         raise DataError("no pairs to evaluate (check --min-overlap / the scene info).")
     rows = []
     signature = cache_signature(matcher, conf.resize, signature)
+    if overwrite:
+        (output / "matches.h5").unlink(missing_ok=True)
     with MatchCache(output / "matches.h5", signature) as cache:
         for k, (scene, pair, root, key) in enumerate(jobs):
             if key not in cache:

@@ -58,6 +58,9 @@ def test_eval_pose_cli_with_sift_then_cache(shared_data, tmp_path, capsys):
     # Other settings on the same cache are refused with a clear error.
     assert main([*args[:-1], "640"]) == 2
     assert "other matcher settings" in capsys.readouterr().err
+    # --overwrite drops the cache and rematches with the new settings.
+    assert main([*args[:-1], "400", "--max-pairs", "1", "--overwrite"]) == 0
+    assert json.loads((out / "summary.json").read_text())["pairs"] == 1
 
 
 class ExactHomographyMatcher:
