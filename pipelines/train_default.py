@@ -25,6 +25,7 @@ import logging
 import sys
 from pathlib import Path
 
+import cv2
 import torch
 
 from oamatcher_sfm.errors import OAMatcherError
@@ -85,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         datefmt="%H:%M:%S",
     )
     torch.set_num_threads(args.threads)
+    cv2.setNumThreads(args.threads)  # the pair generator's warps and blurs
     try:
         path = train(
             recipe(args.until, args.max_minutes, args.steps),
