@@ -193,7 +193,7 @@ class Matcher:
             p1 = [self._prepare(b) for _, b in chunk]
             im0, m0 = self._batch(p0)
             im1, m1 = self._batch(p1)
-            f0, f1 = self.model.extract(im0), self.model.extract(im1)
+            f0, f1 = self.model.extract_pair(im0, im1)
             out = self.model.match_features(
                 f0, f1, m0, m1, threshold=self.conf.threshold
             )

@@ -61,7 +61,7 @@ def _oamatcher(spec: dict):
         _make_naive()
 
     def run(x0, x1):
-        out = model.match_features(model.extract(x0), model.extract(x1), threshold=0.0)
+        out = model({"image0": x0, "image1": x1}, threshold=0.0)
         return out["b_ids"].numel()
 
     return model, run, params

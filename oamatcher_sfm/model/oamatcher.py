@@ -69,8 +69,21 @@ class OAMatcher(nn.Module):
         coarse, fine = self.backbone(image.to(dtype))
         return {"coarse": coarse.permute(0, 2, 3, 1), "fine": fine}
 
+    def extract_pair(
+        self, image0: torch.Tensor, image1: torch.Tensor
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """:meth:`extract` of both images, as one backbone batch when same-sized."""
+        if image0.shape != image1.shape:
+            return self.extract(image0), self.extract(image1)
+        both = self.extract(torch.cat([image0, image1]))
+        b = image0.shape[0]
+        return {k: v[:b] for k, v in both.items()}, {k: v[b:] for k, v in both.items()}
+
     def forward(
-        self, data: dict[str, torch.Tensor], return_conf_matrix: bool = False
+        self,
+        data: dict[str, torch.Tensor],
+        return_conf_matrix: bool = False,
+        threshold: float | None = None,
     ) -> dict[str, torch.Tensor]:
         """Match ``data["image0"]`` against ``data["image1"]``; ``data`` is not mutated.
 
@@ -78,21 +91,21 @@ class OAMatcher(nn.Module):
         multiples of 8; optional ``mask0``, ``mask1`` (B, H/8, W/8) bool (valid
         cells); in training optional ``gt_b_ids``, ``gt_i_ids``, ``gt_j_ids``
         (M_gt,) long, ground-truth coarse matches added to the refined set.
-        See :meth:`match_features` for the output keys.
+        ``threshold`` overrides rho. See :meth:`match_features` for the
+        output keys.
         """
-        im0, im1 = data["image0"], data["image1"]
-        if im0.shape == im1.shape:
-            both = self.extract(torch.cat([im0, im1]))
-            b = im0.shape[0]
-            f0 = {k: v[:b] for k, v in both.items()}
-            f1 = {k: v[b:] for k, v in both.items()}
-        else:
-            f0, f1 = self.extract(im0), self.extract(im1)
+        f0, f1 = self.extract_pair(data["image0"], data["image1"])
         gt = None
         if self.training and "gt_b_ids" in data:
             gt = (data["gt_b_ids"], data["gt_i_ids"], data["gt_j_ids"])
         return self.match_features(
-            f0, f1, data.get("mask0"), data.get("mask1"), gt, return_conf_matrix
+            f0,
+            f1,
+            data.get("mask0"),
+            data.get("mask1"),
+            gt,
+            return_conf_matrix,
+            threshold,
         )
 
     def match_features(

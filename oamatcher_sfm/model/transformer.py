@@ -147,11 +147,22 @@ class InterleavedTransformer(nn.Module):
 
         Returns the enhanced ``(f0, f1)`` with the same shapes.
         """
+        # Same-shaped images run their self layers as one batch (fewer, larger ops).
+        joint = (
+            f0.shape == f1.shape and hw0 == hw1 and (mask0 is None) == (mask1 is None)
+        )
+        mask01 = torch.cat([mask0, mask1]) if joint and mask0 is not None else None
+        b = f0.shape[0]
         for self_layer, cross_layer in zip(
             self.self_layers, self.cross_layers, strict=True
         ):
-            f0 = self_layer(f0, f0, mask0, mask0, hw0)
-            f1 = self_layer(f1, f1, mask1, mask1, hw1)
+            if joint:
+                f01 = torch.cat([f0, f1])
+                f01 = self_layer(f01, f01, mask01, mask01, hw0)
+                f0, f1 = f01[:b], f01[b:]
+            else:
+                f0 = self_layer(f0, f0, mask0, mask0, hw0)
+                f1 = self_layer(f1, f1, mask1, mask1, hw1)
             f0 = cross_layer(f0, f1, mask0, mask1, hw0)
             f1 = cross_layer(f1, f0, mask1, mask0, hw1)
         return f0, f1

@@ -61,3 +61,20 @@ def test_update_order_b_reads_updated_a():
     torch.testing.assert_close(out_b, cb)
     stale = net.cross_layers[0](sb, sa)
     assert not torch.allclose(out_b, stale)
+
+
+def test_joint_self_layers_equal_separate_ones():
+    torch.manual_seed(0)
+    net = InterleavedTransformer(8, 2, rounds=2, gamma=4, depthwise_conv=True)
+    a, b = torch.randn(2, 6, 8), torch.randn(2, 6, 8)
+    mask = torch.ones(2, 6, dtype=torch.bool)
+    mask[1, 4:] = False
+    out_a, out_b = net(a, b, mask, mask, (2, 3), (2, 3))
+    sa, sb = a, b
+    for s_layer, c_layer in zip(net.self_layers, net.cross_layers, strict=True):
+        sa = s_layer(sa, sa, mask, mask, (2, 3))
+        sb = s_layer(sb, sb, mask, mask, (2, 3))
+        sa = c_layer(sa, sb, mask, mask, (2, 3))
+        sb = c_layer(sb, sa, mask, mask, (2, 3))
+    torch.testing.assert_close(out_a, sa, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out_b, sb, rtol=1e-5, atol=1e-5)
