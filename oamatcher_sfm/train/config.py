@@ -61,7 +61,7 @@ class TrainerConfig:
 
     batch_size: int = 1  # per process
     max_steps: int = 100000
-    precision: str = "fp32"  # "fp32" | "bf16-autocast" | "bf16-weights"
+    precision: str = "auto"  # auto | fp32 | bf16-autocast | bf16-weights (optim.py)
     checkpoint_every_s: float = 300.0  # wall-clock seconds between checkpoints
     validate_every: int = 500  # steps; 0 disables
     log_every: int = 10  # steps between log-file lines
@@ -139,7 +139,7 @@ def megadepth() -> TrainConfig:
         model_preset="paper",
         optim=OptimConfig(lr=8e-3, warmup_steps=3600, decay_every=4800),
         data=DataConfig(kind="megadepth", root="", max_side=840),
-        trainer=TrainerConfig(max_steps=36000, precision="bf16-autocast"),
+        trainer=TrainerConfig(max_steps=36000),
     )
 
 

@@ -2,6 +2,7 @@
 
 Precision modes (``TrainerConfig.precision``):
 
+- ``auto``: :func:`resolve_precision` picks one of the three for the device.
 - ``fp32``: plain float32.
 - ``bf16-autocast``: ``torch.autocast`` in bfloat16 around the forward pass (the
   usual mixed precision; fast on GPUs, slow on CPUs whose autocast backward casts a
@@ -24,6 +25,24 @@ from torch import nn
 from .config import OptimConfig
 
 PRECISIONS = ("fp32", "bf16-autocast", "bf16-weights")
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``auto``: bf16 autocast where the device has native bf16 (GPUs that support
+    it; CPUs with AVX512-BF16 / AMX), else fp32. Measured on this project's CPU
+    (small preset, 240x320, one thread): fp32 2.41 s, autocast 1.41 s, bf16 weights
+    1.49 s per step; autocast learned as well as fp32, bf16 weights failed to learn
+    in one of three overfitting runs, so they are opt-in (``bf16-weights``)."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16-autocast" if torch.cuda.is_bf16_supported() else "fp32"
+    native = getattr(torch.backends.mkldnn, "is_available", lambda: False)()
+    try:
+        native = native and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    except (AttributeError, RuntimeError):
+        native = False
+    return "bf16-autocast" if native else "fp32"
 
 
 def lr_factor(step: int, cfg: OptimConfig) -> float:
@@ -54,6 +73,7 @@ class PrecisionModel:
     """
 
     def __init__(self, master: nn.Module, precision: str):
+        precision = resolve_precision(precision, next(master.parameters()).device)
         if precision not in PRECISIONS:
             raise ValueError(f"unknown precision '{precision}'; one of {PRECISIONS}")
         self.precision = precision

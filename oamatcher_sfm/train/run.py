@@ -17,28 +17,11 @@ import torch
 from ..errors import DataError
 from .config import TrainConfig
 from .distributed import DistContext, cleanup, setup
+from .optim import resolve_precision
 from .trainer import Trainer
 
 LOG = logging.getLogger(__name__)
 VAL_SEED = 1_000_003  # validation pairs never share a seed with training pairs
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """``auto``: bf16 autocast where the device has native bf16 (GPUs that support
-    it; CPUs with AVX512-BF16 / AMX), else fp32. On this project's CPU autocast cost
-    0.7x the CPU time of fp32 and learned as well; pure bf16 weights were a little
-    cheaper still but failed to learn in one of two overfitting runs, so they are
-    opt-in (``bf16-weights``)."""
-    if precision != "auto":
-        return precision
-    if device.type == "cuda":
-        return "bf16-autocast" if torch.cuda.is_bf16_supported() else "fp32"
-    native = getattr(torch.backends.mkldnn, "is_available", lambda: False)()
-    try:
-        native = native and torch.ops.mkldnn._is_mkldnn_bf16_supported()
-    except (AttributeError, RuntimeError):
-        native = False
-    return "bf16-autocast" if native else "fp32"
 
 
 def build_model_config(cfg: TrainConfig):
@@ -114,7 +97,7 @@ def train(
     ctx: DistContext = setup(device)
     try:
         prec = resolve_precision(cfg.trainer.precision, ctx.device)
-        cfg = cfg.replace(trainer__precision=prec)
+        cfg = cfg.replace(trainer__precision=prec)  # the log and checkpoint say which
         torch.manual_seed(cfg.trainer.seed)
         conf = build_model_config(cfg)
         model = OAMatcher(conf)

@@ -201,6 +201,7 @@ class Trainer:
         )
         acc: dict[str, float] = {}
         n_acc, t_acc, last_ckpt = 0, time.time(), time.time()
+        validated = -1
         data_iter = iter(loader)
         while self.step < max_steps and not self._stop(deadline):
             logs = self.train_step(next(data_iter))
@@ -217,12 +218,13 @@ class Trainer:
                 acc, n_acc, t_acc = {}, 0, time.time()
             if tc.validate_every and self.step % tc.validate_every == 0:
                 self._validate()
+                validated = self.step
             if time.time() - last_ckpt > tc.checkpoint_every_s:
                 self.save()
                 last_ckpt = time.time()
         bar.close()
         self.save()
-        if tc.validate_every:
+        if tc.validate_every and validated != self.step:
             self._validate()
         return self.step
 
