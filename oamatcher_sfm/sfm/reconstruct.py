@@ -207,11 +207,13 @@ def _reconstruct(
     summary: dict,
     timer: StageTimer,
 ) -> None:
+    ground_truth = None
     if images is None:
         from ..data.sample import ensure_sample
 
         with timer.stage("sample"):
-            images = ensure_sample() / "images"
+            sample = ensure_sample()
+        images, ground_truth = sample / "images", sample / "sparse_gt"
         logger.info("no --images given: using the embedded sample in %s", images)
         if conf.pairs == PairsConfig():
             # The sample is an ordered orbit: neighbours overlap, so sequential
@@ -318,6 +320,26 @@ def _reconstruct(
         summary["registered"], len(infos), summary["points3D"],
         summary["mean_track_length"],
     )  # fmt: skip
+    if ground_truth is not None:
+        summary["ground_truth"] = sample_accuracy(best, ground_truth)
+
+
+def sample_accuracy(model, ground_truth: Path) -> dict:
+    """Camera errors of ``model`` against the sample's known cameras (similarity
+    aligned; centre errors in metres and as a fraction of the camera spread)."""
+    from ..eval.sfm_accuracy import compare_to_ground_truth
+
+    acc = compare_to_ground_truth(model, ground_truth)
+    acc.pop("per_image", None)
+    logger.info(
+        "against the sample's ground truth: %d of %d cameras, median centre "
+        "error %.4f m (%.2f %% of the spread), median rotation error %.3f deg",
+        acc["num_registered"], acc["num_gt_images"],
+        acc.get("center_error_median", float("nan")),
+        100 * acc.get("center_error_rel_median", float("nan")),
+        acc.get("rotation_error_median", float("nan")),
+    )  # fmt: skip
+    return acc
 
 
 def write_summary(output: Path, summary: dict) -> None:

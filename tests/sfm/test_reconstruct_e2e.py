@@ -45,6 +45,11 @@ def test_reconstruct_sample_outputs_and_accuracy(cache, tmp_path, monkeypatch, c
     assert (out / "points.ply").stat().st_size > 10_000
     acc = compare_to_ground_truth(model, sample / "sparse_gt")
     assert acc["center_error_rel_median"] < 0.01
+    # The summary of a sample run carries the same comparison.
+    assert s["ground_truth"]["num_registered"] == 10
+    assert s["ground_truth"]["center_error_median"] == pytest.approx(
+        acc["center_error_median"], rel=1e-6
+    )
     assert acc["rotation_error_median"] < 0.5
     # A finished run is never replaced without --overwrite.
     capsys.readouterr()
