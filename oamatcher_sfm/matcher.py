@@ -111,8 +111,8 @@ class Matcher:
         path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
         if weights is None and not path.is_file():
             raise CheckpointError(
-                f"the default checkpoint {path} is not there yet (the team trains "
-                "it); pass weights='path/to/checkpoint.pt' or weights='random'"
+                f"the default checkpoint {path} is missing (reinstall "
+                "oamatcher-sfm); or pass weights='path/to/checkpoint.pt'"
             )
         return load_checkpoint(path, "cpu")[0]
 

@@ -242,8 +242,9 @@ def load_matcher(
 
     if weights is None and not DEFAULT_WEIGHTS.is_file():
         raise CheckpointError(
-            f"the default checkpoint {DEFAULT_WEIGHTS} is not shipped yet; pass "
-            "--weights PATH.pt, or --matcher sift for the SIFT baseline"
+            f"the default checkpoint {DEFAULT_WEIGHTS} is missing (reinstall "
+            "oamatcher-sfm); or pass --weights PATH.pt, or --matcher sift for "
+            "the SIFT baseline"
         )
     if weights not in (None, "random") and not Path(weights).is_file():
         raise CheckpointError(

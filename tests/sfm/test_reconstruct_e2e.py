@@ -61,10 +61,10 @@ def test_reconstruct_sample_outputs_and_accuracy(cache, tmp_path, monkeypatch, c
 
 
 def test_sample_without_checkpoint_says_what_to_do(cache, tmp_path, monkeypatch):
-    from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
+    from oamatcher_sfm import matcher
 
-    if DEFAULT_WEIGHTS.exists():
-        pytest.skip("the shipped checkpoint exists: the default run would reconstruct")
+    # An installation whose shipped checkpoint went missing.
+    monkeypatch.setattr(matcher, "DEFAULT_WEIGHTS", tmp_path / "gone.pt")
     monkeypatch.setenv("XDG_CACHE_HOME", str(cache))
     err = io.StringIO()
     with contextlib.redirect_stderr(err):

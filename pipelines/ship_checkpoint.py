@@ -1,0 +1,72 @@
+"""Ship a trained checkpoint as the package's default model (issue 8).
+
+Reads a run's ``model.pt``, stores it in float16 inside the package
+(``oamatcher_sfm/weights/oamatcher_default.pt``), checks that the half-precision
+copy matches a real pair like the original, and prints JSON with the file's
+sha256, size, training step and the agreement (for ``MODEL_CARD.md``).
+
+    python pipelines/ship_checkpoint.py --run runs/default
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from oamatcher_sfm.matcher import DEFAULT_WEIGHTS, Matcher, MatcherConfig
+from oamatcher_sfm.model.checkpoint import load_checkpoint, save_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+PAIR = ROOT.parent / "shared" / "data" / "homography" / "graf"
+
+
+def agreement(a: dict, b: dict, tol: float = 0.5) -> float:
+    """Fraction of ``a``'s matches that ``b`` also has (both ends within ``tol``)."""
+    if len(a["keypoints0"]) == 0:
+        return float("nan")
+    hits = 0
+    for p0, p1 in zip(a["keypoints0"], a["keypoints1"], strict=True):
+        d = np.abs(b["keypoints0"] - p0).max(1) + np.abs(b["keypoints1"] - p1).max(1)
+        hits += bool(len(d) and d.min() <= 2 * tol)
+    return hits / len(a["keypoints0"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", type=Path, default=ROOT / "runs" / "default")
+    p.add_argument("--dest", type=Path, default=DEFAULT_WEIGHTS)
+    p.add_argument("--fp32", action="store_true", help="store float32, not float16")
+    args = p.parse_args(argv)
+    model, meta = load_checkpoint(args.run / "model.pt", "cpu")
+    extra = dict(meta.get("extra", {}))
+    extra["source_sha256"] = meta["sha256"]
+    save_checkpoint(args.dest, model, extra=extra, half=not args.fp32)
+    conf = MatcherConfig(precision="fp32")
+    images = (PAIR / "img1.png", PAIR / "img2.png")
+    full = Matcher(model=model, conf=conf).match(*images)
+    shipped = Matcher(weights=args.dest, conf=conf).match(*images)
+    data = args.dest.read_bytes()
+    report = {
+        "path": str(args.dest),
+        "bytes": len(data),
+        "file_sha256": hashlib.sha256(data).hexdigest(),
+        "tensor_sha256": load_checkpoint(args.dest, "cpu")[1]["sha256"],
+        "step": extra.get("step"),
+        "params": sum(t.numel() for t in model.parameters()),
+        "matches_fp32": len(full["keypoints0"]),
+        "matches_shipped": len(shipped["keypoints0"]),
+        "agreement_with_fp32": agreement(full, shipped),
+        "torch": torch.__version__,
+    }
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
