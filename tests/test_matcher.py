@@ -86,8 +86,12 @@ def test_extract_reuse_and_batches_of_any_size():
             assert (kp[:, 1] <= im.shape[0] - 0.5).all()
 
 
-def test_weights_default_missing_and_checkpoint(tmp_path):
-    with pytest.raises(CheckpointError, match="oamatcher_default.pt"):
+def test_weights_default_missing_and_checkpoint(tmp_path, monkeypatch):
+    from oamatcher_sfm import matcher
+
+    # An installation that lost its shipped checkpoint says so and what to do.
+    monkeypatch.setattr(matcher, "DEFAULT_WEIGHTS", tmp_path / "oamatcher_default.pt")
+    with pytest.raises(CheckpointError, match="oamatcher_default.pt.*reinstall"):
         Matcher(device="cpu")
     path = save_checkpoint(tmp_path / "w.pt", tiny_model())
     m = Matcher(weights=path, conf=MatcherConfig(precision="fp32"), device="cpu")
