@@ -80,37 +80,42 @@ class OAMatcherConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> OAMatcherConfig:
         """Build from a nested dict; an unknown key raises ``KeyError`` naming it."""
-        parts = {
-            "backbone": BackboneConfig,
-            "transformer": TransformerConfig,
-            "overlap": OverlapConfig,
-            "matching": MatchingConfig,
-        }
-        kwargs = {}
-        for name, value in d.items():
-            if name not in parts:
-                raise KeyError(f"unknown config section '{name}'")
-            sub = parts[name]
-            known = {f.name for f in dataclasses.fields(sub)}
-            for key in value:
-                if key not in known:
-                    raise KeyError(f"unknown config key '{name}.{key}'")
-            value = {
-                k: tuple(v) if isinstance(v, list) else v for k, v in value.items()
-            }
-            kwargs[name] = sub(**value)
-        return cls(**kwargs)
+        return config_from_dict(cls, d)
 
-    def replace(self, **sections: Any) -> OAMatcherConfig:
+    def replace(self, **overrides: Any) -> OAMatcherConfig:
         """Copy with whole sections or ``section__key=value`` overrides replaced."""
-        out = self
-        for key, value in sections.items():
-            if "__" in key:
-                sec, sub = key.split("__", 1)
-                value = dataclasses.replace(getattr(out, sec), **{sub: value})
-                key = sec
-            out = dataclasses.replace(out, **{key: value})
-        return out
+        return config_replace(self, **overrides)
+
+
+def config_from_dict(cls: type, d: dict[str, Any], prefix: str = "") -> Any:
+    """Build the frozen dataclass ``cls`` from a nested dict (inverse of asdict).
+
+    Sections are fields whose default factory is a dataclass; lists become
+    tuples. An unknown key raises ``KeyError`` naming its dotted path.
+    """
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for name, value in d.items():
+        if name not in fields:
+            raise KeyError(f"unknown config key '{prefix}{name}'")
+        sub = fields[name].default_factory
+        if isinstance(value, dict) and dataclasses.is_dataclass(sub):
+            kwargs[name] = config_from_dict(sub, value, f"{prefix}{name}.")
+        else:
+            kwargs[name] = tuple(value) if isinstance(value, list) else value
+    return cls(**kwargs)
+
+
+def config_replace(conf: Any, **overrides: Any) -> Any:
+    """Copy of a frozen config with ``key=value`` or ``section__key=value`` set."""
+    out = conf
+    for key, value in overrides.items():
+        if "__" in key:
+            sec, sub = key.split("__", 1)
+            value = dataclasses.replace(getattr(out, sec), **{sub: value})
+            key = sec
+        out = dataclasses.replace(out, **{key: value})
+    return out
 
 
 def paper() -> OAMatcherConfig:

@@ -12,6 +12,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..model.config import config_from_dict, config_replace
+
 
 @dataclass(frozen=True)
 class LossConfig:
@@ -88,39 +90,11 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         """Inverse of :meth:`to_dict`; an unknown key raises ``KeyError`` naming it."""
-        parts = {
-            "loss": LossConfig,
-            "optim": OptimConfig,
-            "data": DataConfig,
-            "trainer": TrainerConfig,
-        }
-        kwargs: dict[str, Any] = {}
-        for name, value in d.items():
-            if name not in parts:
-                if name in ("model_preset", "max_matches_train"):
-                    kwargs[name] = value
-                    continue
-                raise KeyError(f"unknown train config section '{name}'")
-            known = {f.name for f in dataclasses.fields(parts[name])}
-            for key in value:
-                if key not in known:
-                    raise KeyError(f"unknown train config key '{name}.{key}'")
-            value = {
-                k: tuple(v) if isinstance(v, list) else v for k, v in value.items()
-            }
-            kwargs[name] = parts[name](**value)
-        return cls(**kwargs)
+        return config_from_dict(cls, d)
 
     def replace(self, **overrides: Any) -> TrainConfig:
         """Copy with ``section__key=value`` (or top-level ``key=value``) replaced."""
-        out = self
-        for key, value in overrides.items():
-            if "__" in key:
-                sec, sub = key.split("__", 1)
-                value = dataclasses.replace(getattr(out, sec), **{sub: value})
-                key = sec
-            out = dataclasses.replace(out, **{key: value})
-        return out
+        return config_replace(self, **overrides)
 
 
 def homography() -> TrainConfig:
