@@ -362,17 +362,7 @@ def _add_localize(sub) -> None:
     )  # fmt: skip
     p.add_argument("--min-inliers", type=int, default=conf.min_inliers)
     p.add_argument("--log", type=Path, help="JSON log (default: OUTPUT.json)")
-    rconf = ReconstructConfig()
-    p.add_argument("--matcher", choices=("oamatcher", "sift"), default=rconf.matcher)
-    p.add_argument(
-        "--weights", default=rconf.weights,
-        help="checkpoint .pt (default: the shipped one; 'random' for plumbing only)",
-    )  # fmt: skip
-    p.add_argument("--device", default=rconf.device, help="auto, cpu, cuda, cuda:1")
-    p.add_argument(
-        "--resize", type=int, default=rconf.resize_max, metavar="PX",
-        help="longer side images are matched at (keypoints are scaled back)",
-    )  # fmt: skip
+    _sfm_matcher_args(p, ReconstructConfig())
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_localize)
 
