@@ -8,6 +8,8 @@ frame when they need it.
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -38,23 +40,56 @@ def _check_complete(path: Path, data: bytes) -> None:
 def read_image(path: str | Path) -> np.ndarray:
     """Read an image file as upright (H, W, 3) uint8 RGB.
 
-    Raises `ImageError` naming the file when it is missing, empty, truncated
-    or not an image.
+    Raises `ImageError` naming the file when it is missing, empty, truncated,
+    corrupt or not an image.
     """
     path = Path(path)
     if not path.is_file():
         raise ImageError(path, "no such file; check the path")
-    data = path.read_bytes()
+    return decode_image(path.read_bytes(), path)
+
+
+def decode_image(data: bytes, path: str | Path) -> np.ndarray:
+    """`read_image` of bytes already read from `path` (named in the errors)."""
+    path = Path(path)
     if not data:
         raise ImageError(path, "the file is empty; remove or replace it")
     _check_complete(path, data)
     buf = np.frombuffer(data, dtype=np.uint8)
     # ANYDEPTH keeps 16-bit, ANYCOLOR keeps gray/colour; EXIF orientation is
     # applied because IGNORE_ORIENTATION is not set.
-    image = cv2.imdecode(buf, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    flags = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR
+    if data[:2] == b"\xff\xd8":
+        image, warnings = _with_stderr(lambda: cv2.imdecode(buf, flags))
+        if "Corrupt JPEG data" in warnings:
+            raise ImageError(
+                path, "the JPEG is corrupt (libjpeg: Corrupt JPEG data); re-copy it"
+            )
+        if warnings:
+            os.write(2, warnings.encode())
+    else:
+        image = cv2.imdecode(buf, flags)
     if image is None:
         raise ImageError(path, "not a readable image (corrupt or unknown format)")
     return _to_rgb8(image)
+
+
+def _with_stderr(fn):
+    """`(fn(), what it wrote to file descriptor 2)`.
+
+    libjpeg reports damaged entropy-coded data only as a warning on stderr and
+    still returns an image, grey or garbled below the damage.
+    """
+    with tempfile.TemporaryFile() as sink:
+        saved = os.dup(2)
+        try:
+            os.dup2(sink.fileno(), 2)
+            value = fn()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        sink.seek(0)
+        return value, sink.read().decode("utf-8", "replace")
 
 
 def _to_rgb8(image: np.ndarray) -> np.ndarray:

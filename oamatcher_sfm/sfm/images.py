@@ -10,6 +10,7 @@ stored pixels, see cameras and keypoints that fit the files on disk.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -19,9 +20,11 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError, ImageError
-from ..io.images import exif_orientation, is_image_file, read_image, upright_to_raw
+from ..io.images import decode_image, exif_orientation, is_image_file, upright_to_raw
 
 logger = logging.getLogger(__name__)
+
+MIN_SIDE = 16  # two cells of the matcher's 1/8 grid
 
 
 @dataclass(frozen=True)
@@ -29,7 +32,8 @@ class ImageInfo:
     """One usable image: its name, stored size, EXIF orientation and focal length.
 
     `width`, `height` are of the stored pixels (as COLMAP reads them);
-    `focal` is COLMAP's EXIF focal length in pixels, None without EXIF.
+    `focal` is COLMAP's EXIF focal length in pixels, None without EXIF;
+    `digest` the sha256 of the file's bytes (what cached matches are keyed on).
     """
 
     name: str
@@ -38,6 +42,7 @@ class ImageInfo:
     height: int
     orientation: int = 1
     focal: float | None = None
+    digest: str = ""
 
     @property
     def folder(self) -> str:
@@ -70,14 +75,26 @@ def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
     return names, skipped
 
 
-def inspect_image(root: Path, name: str) -> ImageInfo:
+def inspect_image(root: Path, name: str, min_side: int = MIN_SIDE) -> ImageInfo:
     """Check that both readers open the image and read its stored-frame facts.
 
+    The file is read once: its bytes are hashed and decoded.
+
     Raises:
-        ImageError: our reader or COLMAP's cannot decode it, or they disagree.
+        ImageError: our reader or COLMAP's cannot decode it, they disagree, or a
+            side is shorter than `min_side` pixels.
     """
     path = Path(root) / name
-    upright = read_image(path)  # raises ImageError on corrupt / truncated files
+    if not path.is_file():
+        raise ImageError(path, "no such file; check the path")
+    data = path.read_bytes()
+    upright = decode_image(data, path)  # ImageError on corrupt / truncated files
+    if min(upright.shape[:2]) < min_side:
+        raise ImageError(
+            path,
+            f"it is too small to match ({upright.shape[1]}x{upright.shape[0]}, "
+            f"need {min_side} px or more on each side)",
+        )
     bitmap = pycolmap.Bitmap.read(str(path), False)
     if bitmap is None or bitmap.width <= 0:
         raise ImageError(path, "COLMAP cannot read it; convert it to JPEG or PNG")
@@ -91,7 +108,9 @@ def inspect_image(root: Path, name: str) -> ImageInfo:
             f"the stored size {w}x{h} with EXIF orientation {orientation}; "
             "re-save it without the orientation tag",
         )
-    return ImageInfo(name, path, w, h, orientation, bitmap.exif_focal_length())
+    focal = bitmap.exif_focal_length()
+    digest = hashlib.sha256(data).hexdigest()
+    return ImageInfo(name, path, w, h, orientation, focal, digest)
 
 
 def scan_images(

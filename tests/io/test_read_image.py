@@ -85,3 +85,24 @@ def test_resize_max_side_never_upscales():
     assert out.shape[:2] == (25, 50) and s == (0.25, 0.25)
     out, s = resize_max_side(im, 500)
     assert out is im and s == (1.0, 1.0)
+
+
+def test_jpeg_corrupt_in_the_middle_is_refused(tmp_path):
+    rng = np.random.default_rng(0)
+    noisy = cv2.resize(
+        rng.integers(0, 255, (32, 32, 3), np.uint8), (256, 256), cv2.INTER_CUBIC
+    )
+    ok, enc = cv2.imencode(".jpg", noisy, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    assert ok
+    data = bytearray(enc.tobytes())
+    mid = len(data) // 2
+    for k in range(mid, mid + 64):  # the end marker stays intact
+        data[k] ^= 0x5A
+    assert data[-2:] == b"\xff\xd9"
+    path = tmp_path / "flipped.jpg"
+    path.write_bytes(bytes(data))
+    with pytest.raises(ImageError, match="flipped.jpg.*corrupt"):
+        read_image(path)
+    good = tmp_path / "good.jpg"
+    good.write_bytes(enc.tobytes())
+    assert read_image(good).shape == (256, 256, 3)

@@ -31,3 +31,26 @@ def test_image_kinds_read_alike_by_us_and_colmap(tmp_path):
         assert up.shape == (info.height, info.width, 3) and up.dtype == np.uint8
         assert (bitmap.width, bitmap.height) == (info.width, info.height)
         assert info.orientation == 1 and info.focal is None
+
+
+def test_tiny_images_are_skipped_before_matching(tmp_path):
+    rng = np.random.default_rng(1)
+    cv2.imwrite(str(tmp_path / "ok.png"), rng.integers(0, 255, (40, 60), np.uint8))
+    cv2.imwrite(str(tmp_path / "dot.png"), np.zeros((1, 1), np.uint8))
+    cv2.imwrite(str(tmp_path / "line.png"), np.zeros((4, 300), np.uint8))
+    infos, skipped = scan_images(tmp_path, progress=False)
+    assert [i.name for i in infos] == ["ok.png"]
+    assert sorted(skipped) == ["dot.png", "line.png"]
+    assert "too small" in skipped["dot.png"] and "1x1" in skipped["dot.png"]
+
+
+def test_image_digest_is_of_the_file_content(tmp_path):
+    rng = np.random.default_rng(2)
+    a = rng.integers(0, 255, (40, 60), np.uint8)
+    cv2.imwrite(str(tmp_path / "a.png"), a)
+    cv2.imwrite(str(tmp_path / "b.png"), a)
+    first = {i.name: i.digest for i in scan_images(tmp_path, progress=False)[0]}
+    assert first["a.png"] == first["b.png"] and len(first["a.png"]) == 64
+    cv2.imwrite(str(tmp_path / "b.png"), 255 - a)  # replaced in place, same name
+    second = {i.name: i.digest for i in scan_images(tmp_path, progress=False)[0]}
+    assert second["a.png"] == first["a.png"] and second["b.png"] != first["b.png"]
