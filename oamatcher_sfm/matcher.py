@@ -14,7 +14,7 @@ per image so one image can be matched against many.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +24,7 @@ import torch
 from .errors import CheckpointError
 from .io.geometry import scale_points
 from .io.images import read_image, resize_max_side, to_gray_float
-from .model.checkpoint import load_checkpoint
+from .model.checkpoint import load_checkpoint, tensor_digest
 from .model.config import preset
 from .model.oamatcher import OAMatcher
 
@@ -73,7 +73,7 @@ class Matcher:
     """OAMatcher for people: ``match``, ``extract`` + ``match_features``, batches.
 
     ``weights``: None (the shipped default checkpoint), a checkpoint path, or
-    ``"random"`` (untrained ``conf.preset``, for tests and benchmarks);
+    ``"random"`` (untrained ``conf.preset`` from seed 0, for tests and benchmarks);
     ``model``: an :class:`OAMatcher` to use instead. ``device`` "auto" defers
     to ``conf.device``.
     """
@@ -99,6 +99,7 @@ class Matcher:
             model = self._load(weights)
         else:
             model = copy.deepcopy(model)
+        self.weights_digest = tensor_digest(model.state_dict())
         precision = self.conf.precision
         if precision == "auto":
             precision = "bf16" if _bf16_is_fast(self.device) else "fp32"
@@ -107,7 +108,10 @@ class Matcher:
 
     def _load(self, weights: str | Path | None) -> OAMatcher:
         if weights == "random":
-            return OAMatcher(preset(self.conf.preset))
+            # Seeded, so that two runs with random weights share one identity.
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(0)
+                return OAMatcher(preset(self.conf.preset))
         path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
         if weights is None and not path.is_file():
             raise CheckpointError(
@@ -115,6 +119,16 @@ class Matcher:
                 "oamatcher-sfm); or pass weights='path/to/checkpoint.pt'"
             )
         return load_checkpoint(path, "cpu")[0]
+
+    def signature(self) -> str:
+        """The matcher's identity, stored with every cached pair: the sha256 of
+        its tensors and the settings that change the matches."""
+        conf = self.conf
+        return (
+            f"oamatcher sha256={self.weights_digest} resize_max={conf.resize_max} "
+            f"pad_multiple={conf.pad_multiple} threshold={conf.threshold} "
+            f"precision={self.precision}"
+        )
 
     # -- images -> tensors ------------------------------------------------
     def _prepare(self, image: ImageInput) -> dict[str, Any]:
@@ -233,3 +247,67 @@ def prepare_for_inference(
         model.to(torch.bfloat16)
         model.backbone.to(memory_format=torch.channels_last)
     return model
+
+
+MATCHERS = ("oamatcher", "sift")
+
+
+def make_matcher(
+    kind: str = "oamatcher",
+    weights: str | Path | None = None,
+    device: str = "auto",
+    resize_max: int | None = None,
+    resize: bool = True,
+):
+    """The one factory of the matchers the pipelines run: `Matcher` or `SiftMatcher`.
+
+    weights: None (the shipped checkpoint), a .pt path, or "random" (plumbing only);
+    resize_max: longer side images are matched at (None: the matcher's default);
+    resize=False: images are matched as given (callers that resize them first).
+    Every returned matcher has `signature()`, its identity in match caches.
+
+    Raises:
+        DataError: an unknown `kind`.
+        CheckpointError: the weights file is missing, corrupt or does not fit.
+    """
+    from .errors import DataError
+
+    if kind == "sift":
+        from .baselines import SiftConfig, SiftMatcher
+
+        return SiftMatcher(SiftConfig(resize_max=resize_max if resize else None))
+    if kind != "oamatcher":
+        raise DataError(f"unknown matcher {kind!r}; use one of {', '.join(MATCHERS)}")
+    if weights is None and not DEFAULT_WEIGHTS.is_file():
+        raise CheckpointError(
+            f"the default checkpoint {DEFAULT_WEIGHTS} is missing (reinstall "
+            "oamatcher-sfm); or pass --weights PATH.pt, or --matcher sift for "
+            "the SIFT baseline"
+        )
+    if weights not in (None, "random") and not Path(weights).is_file():
+        raise CheckpointError(
+            f"weights file {weights} does not exist; pass a checkpoint .pt "
+            "(or --weights random to test the plumbing)"
+        )
+    conf = MatcherConfig()
+    if not resize:
+        conf = replace(conf, resize_max=None)
+    elif resize_max is not None:
+        conf = replace(conf, resize_max=resize_max)
+    return Matcher(weights=weights, device=device, conf=conf)
+
+
+def matcher_resize_max(matcher: object, default: int | None = None) -> int | None:
+    """The longer side a matcher resizes to (`default` when it does not say)."""
+    conf = getattr(matcher, "conf", None)
+    return getattr(conf, "resize_max", default)
+
+
+def matching_scales(
+    sizes: dict[str, tuple[int, int]], resize_max: int | None
+) -> dict[str, float]:
+    """Stored pixels per matching pixel of each image, `{name: s >= 1}`, from
+    `{name: (w, h)}` and the longer side it was matched at (None: as stored)."""
+    if not resize_max:
+        return {}
+    return {n: max(1.0, max(w, h) / resize_max) for n, (w, h) in sizes.items()}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -105,3 +107,26 @@ def test_bf16_path_runs():
     assert (
         out["keypoints0"].dtype == np.float32 and out["confidence"].dtype == np.float32
     )
+
+
+def test_signature_names_the_weights_and_the_settings(tmp_path):
+    path = save_checkpoint(tmp_path / "a.pt", tiny_model())
+    a = Matcher(weights=path, device="cpu")
+    assert Matcher(weights=path, device="cpu").signature() == a.signature()
+    # Same file name, other tensors: another identity.
+    other = tiny_model()
+    with torch.no_grad():
+        next(other.parameters()).add_(1.0)
+    save_checkpoint(tmp_path / "a.pt", other)
+    assert Matcher(weights=path, device="cpu").signature() != a.signature()
+    # The shipped checkpoint and random weights differ.
+    shipped = Matcher(device="cpu").signature()
+    assert Matcher(weights="random", device="cpu").signature() != shipped
+    # Settings that change the matches change it; the batch size does not.
+    conf = MatcherConfig()
+    for changed in ({"resize_max": 640}, {"threshold": 0.5}):
+        other = Matcher(conf=replace(conf, **changed), device="cpu")
+        assert other.signature() != shipped
+    same = Matcher(conf=replace(conf, batch_size=1), device="cpu")
+    assert same.signature() == shipped
+    assert "sha256=" in shipped

@@ -5,9 +5,11 @@ Layouts (DESIGN.md):
   `image_size` (2,) int (w, h). Names with `/` become nested groups, as in hloc.
 - `matches.h5[names_to_pair(name0, name1)]`: `matches0` (N0,) int32 (-1 =
   unmatched), `matching_scores0` (N0,) float16.
-- `raw_matches.h5[names_to_pair(name0, name1)]`: `keypoints0`, `keypoints1` (M, 2)
-  float32, `scores` (M,) float32; attributes `name0`, `name1`. A group is written
-  whole and then flagged `complete`, so an interrupted run never trusts half a pair.
+- `raw_matches.h5[raw_key(name0, name1)]`: `keypoints0`, `keypoints1` (M, 2)
+  float32, `scores` (M,) float32; attributes `name0`, `name1`, `hash0`, `hash1`
+  (sha256 of the image files) and `matcher` (the matcher's signature): a pair is
+  reused only while all three are the same. A group is written whole and then
+  flagged `complete`, so an interrupted run never trusts half a pair.
 
 All keypoints are in the OpenCV convention (centre of the top-left pixel at 0, 0)
 of the image as stored on disk (the frame COLMAP reads, see `sfm/images.py`).
@@ -15,8 +17,9 @@ of the image as stored on disk (the frame COLMAP reads, see `sfm/images.py`).
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
+from urllib.parse import quote
 
 import h5py
 import numpy as np
@@ -29,25 +32,60 @@ def names_to_pair(name0: str, name1: str, separator: str = "_") -> str:
     return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
 
 
+def check_pair_keys(pairs: Iterable[tuple[str, str]]) -> None:
+    """Refuse pairs that hloc's `matches.h5` cannot tell apart.
+
+    Raises:
+        DataError: two pairs share a `names_to_pair` key (`x/y.jpg` and `x-y.jpg`).
+    """
+    seen: dict[str, tuple[str, str]] = {}
+    for pair in pairs:
+        key = names_to_pair(*pair)
+        other = seen.setdefault(key, pair)
+        if other != pair:
+            raise DataError(
+                f"the pairs {other[0]} {other[1]} and {pair[0]} {pair[1]} get the "
+                f"same key {key!r} in hloc's matches.h5 ('/' is written '-'); "
+                "rename one of the images"
+            )
+
+
+def raw_key(name0: str, name1: str) -> str:
+    """The raw cache key of a pair: both names percent-encoded, so no two pairs of
+    distinct names share a key."""
+    return f"{quote(name0, safe='')} {quote(name1, safe='')}"
+
+
 def _open(path: Path, mode: str) -> h5py.File:
     try:
         return h5py.File(str(path), mode)
     except OSError as err:
+        if "lock" in str(err).lower():
+            raise DataError(
+                f"the h5 file {path} is open in another process ({err}); wait for "
+                "it to finish or use another --output"
+            ) from err
         raise DataError(
             f"cannot open h5 file {path} ({err}); it may be truncated by an "
-            "interrupted run: delete it or rerun with --overwrite"
+            "interrupted run: delete it and run again"
         ) from err
 
 
 # ---- raw dense matches cache --------------------------------------------------------
 
+Identity = tuple[str, str, str]  # (hash0, hash1, matcher signature)
 
-def raw_done(path: Path) -> set[str]:
-    """Keys of the pairs that are completely written in the raw cache at `path`."""
+
+def _identity(g: h5py.Group) -> Identity:
+    return tuple(str(g.attrs.get(k, "")) for k in ("hash0", "hash1", "matcher"))
+
+
+def raw_done(path: Path) -> dict[str, Identity]:
+    """`{key: (hash0, hash1, matcher)}` of the complete pairs of the raw cache."""
     if not Path(path).exists():
-        return set()
+        return {}
     with _open(path, "r") as f:
-        return {k for k, g in f.items() if g.attrs.get("complete", False)}
+        return {k: _identity(g) for k, g in f.items() if g.attrs.get("complete")}
 
 
 def write_raw(
@@ -57,16 +95,21 @@ def write_raw(
     keypoints0: np.ndarray,
     keypoints1: np.ndarray,
     scores: np.ndarray,
+    identity: Identity = ("", "", ""),
 ) -> None:
-    """Write one pair's dense matches into the open raw cache `f` and flush it."""
-    key = names_to_pair(name0, name1)
+    """Write one pair's dense matches into the open raw cache `f` and flush it.
+
+    `identity`: the two images' sha256 and the matcher's signature.
+    """
+    key = raw_key(name0, name1)
     if key in f:
-        del f[key]  # an incomplete group from an interrupted run
+        del f[key]  # incomplete, or made from other images or another matcher
     g = f.create_group(key)
     g.create_dataset("keypoints0", data=np.asarray(keypoints0, np.float32))
     g.create_dataset("keypoints1", data=np.asarray(keypoints1, np.float32))
     g.create_dataset("scores", data=np.asarray(scores, np.float32))
     g.attrs["name0"], g.attrs["name1"] = name0, name1
+    g.attrs["hash0"], g.attrs["hash1"], g.attrs["matcher"] = identity
     g.attrs["complete"] = True
     f.flush()
 
@@ -101,25 +144,38 @@ def open_raw(path: Path, signature: str | None = None) -> h5py.File:
 
 
 def iter_raw(
-    path: Path, pairs: list[tuple[str, str]] | None = None
+    path: Path,
+    pairs: list[tuple[str, str]] | None = None,
+    digests: Mapping[str, str] | None = None,
+    signature: str | None = None,
 ) -> Iterator[tuple[str, str, np.ndarray, np.ndarray, np.ndarray]]:
     """Yield `(name0, name1, kpts0, kpts1, scores)` of the complete pairs at `path`.
 
     With `pairs`, in that order and only those (missing ones skipped); otherwise in
     sorted key order, so that the result never depends on the writing order.
+    With `digests` (name -> sha256), only pairs made from those image contents;
+    with `signature`, only pairs made by that matcher.
     """
     with _open(path, "r") as f:
         if pairs is None:
             keys = sorted(k for k in f if f[k].attrs.get("complete", False))
         else:
-            keys = [names_to_pair(a, b) for a, b in pairs]
+            keys = [raw_key(a, b) for a, b in pairs]
         for key in keys:
             g = f.get(key)
             if g is None or not g.attrs.get("complete", False):
                 continue
+            hash0, hash1, matcher = _identity(g)
+            name0, name1 = str(g.attrs["name0"]), str(g.attrs["name1"])
+            if digests is not None and (
+                (digests.get(name0), digests.get(name1)) != (hash0, hash1)
+            ):
+                continue
+            if signature is not None and matcher != signature:
+                continue
             yield (
-                str(g.attrs["name0"]),
-                str(g.attrs["name1"]),
+                name0,
+                name1,
                 g["keypoints0"][()],
                 g["keypoints1"][()],
                 g["scores"][()],
@@ -136,13 +192,16 @@ def merge_raw_shards(shards: list[Path], dest: Path) -> Path:
             shards were made with different matcher settings.
     """
     signatures = set()
-    groups: dict[str, Path] = {}
+    groups: dict[str, tuple[Path, Identity]] = {}
     for shard in sorted(shards):
         with _open(shard, "r") as f:
-            signatures.add(f.attrs.get("matcher", ""))
+            if "matcher" in f.attrs:
+                signatures.add(str(f.attrs["matcher"]))
             for key, g in f.items():
                 if g.attrs.get("complete", False):
-                    groups.setdefault(key, shard)
+                    groups.setdefault(key, (shard, _identity(g)))
+                    signatures.add(_identity(g)[2])
+    signatures.discard("")
     if len(signatures) > 1:
         raise DataError(
             f"the shards {[str(s) for s in shards]} were matched with different "
@@ -152,9 +211,15 @@ def merge_raw_shards(shards: list[Path], dest: Path) -> Path:
         if signatures:
             out.attrs["matcher"] = signatures.pop()
         for key in sorted(groups):
-            if key in out and out[key].attrs.get("complete", False):
+            shard, identity = groups[key]
+            old = out.get(key)
+            if (
+                old is not None
+                and old.attrs.get("complete")
+                and (_identity(old) == identity)
+            ):
                 continue
-            with _open(groups[key], "r") as f:
+            with _open(shard, "r") as f:
                 if key in out:
                     del out[key]
                 f.copy(f[key], out, name=key)
@@ -188,7 +253,12 @@ def read_features(path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
 def write_matches(
     path: Path, matches: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray]]
 ) -> Path:
-    """Write `{(name0, name1): (matches0 (N0,), scores0 (N0,))}` to a new matches.h5."""
+    """Write `{(name0, name1): (matches0 (N0,), scores0 (N0,))}` to a new matches.h5.
+
+    Raises:
+        DataError: two pairs share an hloc key (`check_pair_keys`).
+    """
+    check_pair_keys(matches)
     with _open(path, "w") as f:
         for (name0, name1), (m0, s0) in matches.items():
             g = f.create_group(names_to_pair(name0, name1))

@@ -163,22 +163,6 @@ def matcher_signature(matcher: object) -> str:
     )
 
 
-def oamatcher_signature(weights: str | None, resize_max: int | None) -> str:
-    """The cache signature of `load_matcher(weights, ..., resize_max)`: which weights
-    file (path, size, mtime) and the matching resolution."""
-    from ..matcher import DEFAULT_WEIGHTS
-
-    if weights == "random":
-        ident = "random"
-    else:
-        path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
-        stat = path.stat() if path.exists() else None
-        ident = (
-            f"{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}" if stat else str(path)
-        )
-    return f"oamatcher weights={ident} resize_max={resize_max}"
-
-
 def match_pairs(
     matcher: PairMatcher,
     images: Mapping[str, ImageInfo],
@@ -190,29 +174,39 @@ def match_pairs(
 ) -> MatchStats:
     """Match every pair not yet in the raw cache at `path`; returns counts.
 
-    `signature` names the matcher and its settings (default `matcher_signature`);
-    a cache made with another one is refused.
+    `signature` names the matcher and its settings (default `matcher_signature`).
+    A cached pair is reused only when it was made from the same two image files
+    (`ImageInfo.digest`) by the same matcher; the others are matched again.
     """
     from tqdm import tqdm
 
+    signature = signature or matcher_signature(matcher)
     done = h5.raw_done(path)
-    todo, missing = [], 0
+    todo, missing, stale = [], 0, 0
     for a, b in pairs:
         if a not in images or b not in images:
             missing += 1
             logger.info("skipping pair %s %s: an image is not usable", a, b)
-        elif h5.names_to_pair(a, b) not in done:
+            continue
+        old = done.get(h5.raw_key(a, b))
+        if old != (images[a].digest, images[b].digest, signature):
             todo.append((a, b))
+            stale += old is not None
     skipped = len(pairs) - missing - len(todo)
     if skipped:
         logger.info("%d of %d pairs already matched in %s", skipped, len(pairs), path)
+    if stale:
+        logger.info(
+            "%d cached pairs were made from other image files or by another "
+            "matcher: matched again", stale
+        )  # fmt: skip
     todo = cache_friendly_order(todo)
     upright = _LRU(lambda n: read_image(images[n].path), conf.cache_size)
     reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
     if reuse:
         feats = _LRU(lambda n: matcher.extract(upright(n)), conf.cache_size)
     total = 0
-    with h5.open_raw(path, signature or matcher_signature(matcher)) as f:
+    with h5.open_raw(path) as f:
         for a, b in tqdm(todo, desc="matching pairs", disable=not progress):
             if reuse:
                 out = matcher.match_features(feats(a), feats(b))
@@ -222,39 +216,10 @@ def match_pairs(
             keep = scores >= conf.min_score
             k0 = images[a].to_raw(np.asarray(out["keypoints0"], np.float64)[keep])
             k1 = images[b].to_raw(np.asarray(out["keypoints1"], np.float64)[keep])
-            h5.write_raw(f, a, b, k0, k1, scores[keep])
+            identity = (images[a].digest, images[b].digest, signature)
+            h5.write_raw(f, a, b, k0, k1, scores[keep], identity)
             total += int(keep.sum())
     return MatchStats(len(pairs), skipped, len(todo), missing, total)
-
-
-def load_matcher(
-    weights: str | None = None, device: str = "auto", resize_max: int | None = None
-) -> PairMatcher:
-    """The OAMatcher `Matcher` (weights: None = shipped, a .pt path, or "random").
-
-    Raises:
-        CheckpointError: the weights file is missing (`Matcher` checks the rest).
-    """
-    from dataclasses import replace
-
-    from ..errors import CheckpointError
-    from ..matcher import DEFAULT_WEIGHTS, Matcher, MatcherConfig
-
-    if weights is None and not DEFAULT_WEIGHTS.is_file():
-        raise CheckpointError(
-            f"the default checkpoint {DEFAULT_WEIGHTS} is missing (reinstall "
-            "oamatcher-sfm); or pass --weights PATH.pt, or --matcher sift for "
-            "the SIFT baseline"
-        )
-    if weights not in (None, "random") and not Path(weights).is_file():
-        raise CheckpointError(
-            f"weights file {weights} does not exist; pass a checkpoint .pt "
-            "(or --weights random to test the plumbing)"
-        )
-    conf = MatcherConfig()
-    if resize_max is not None:
-        conf = replace(conf, resize_max=resize_max)
-    return Matcher(weights=weights, device=device, conf=conf)
 
 
 @dataclass(frozen=True)
@@ -284,25 +249,31 @@ def match_folder(
     merge is left for later; with `merge_num_shards`, the shard caches are merged
     first. Returns counts.
     """
+    from ..matcher import (
+        MatcherConfig,
+        make_matcher,
+        matcher_resize_max,
+        matching_scales,
+    )
     from .images import scan_images
     from .merge import MergeConfig, merge_matches, track_statistics
     from .pairs import read_pairs
 
     pairs = read_pairs(pairs_path)
+    h5.check_pair_keys(pairs)
+    if matcher is None and not merge_num_shards:
+        matcher = make_matcher("oamatcher", conf.weights, conf.device, conf.resize_max)
     names = sorted({n for p in pairs for n in p})
     infos, skipped = scan_images(Path(images), names, progress=conf.progress)
     by_name = {i.name: i for i in infos}
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
     result: dict = {"pairs": len(pairs), "skipped_images": skipped}
+    signature = None
     if merge_num_shards:
         merge_shards(output, merge_num_shards)
     else:
-        signature = None
-        if matcher is None:
-            matcher = load_matcher(conf.weights, conf.device, conf.resize_max)
-            resize = getattr(matcher.conf, "resize_max", None)
-            signature = oamatcher_signature(conf.weights, resize)
+        signature = matcher_signature(matcher)
         mine = shard_pairs(pairs, shard)
         stats = match_pairs(
             matcher, by_name, mine, raw_path(output, shard), conf.match,
@@ -315,13 +286,20 @@ def match_folder(
                 "--merge-shards %d` with the same pairs file", *shard, shard[1]
             )  # fmt: skip
             return result
-    resize = getattr(getattr(matcher, "conf", None), "resize_max", conf.resize_max)
-    scale = None
-    if resize:
-        scale = {i.name: max(1.0, max(i.width, i.height) / resize) for i in infos}
-    merged = merge_matches(
-        h5.iter_raw(output / RAW_NAME, pairs), MergeConfig(conf.merge_cell_size), scale
-    )
-    h5.write_hloc(output, merged, {i.name: (i.width, i.height) for i in infos})
+    # The merge radius follows the resolution the pairs were matched at: the
+    # matcher's, or for merged shards the one `make_matcher` gives these options.
+    if matcher is None:
+        resize = conf.resize_max or MatcherConfig().resize_max
+    else:
+        resize = matcher_resize_max(matcher)
+    scales = matching_scales(_sizes(infos), resize)
+    digests = {i.name: i.digest for i in infos}
+    raw = h5.iter_raw(output / RAW_NAME, pairs, digests, signature)
+    merged = merge_matches(raw, MergeConfig(conf.merge_cell_size), scales)
+    h5.write_hloc(output, merged, _sizes(infos))
     result["tracks"] = track_statistics(merged)
     return result
+
+
+def _sizes(infos: Sequence[ImageInfo]) -> dict[str, tuple[int, int]]:
+    return {i.name: (i.width, i.height) for i in infos}

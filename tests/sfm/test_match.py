@@ -58,8 +58,76 @@ def test_resume_skips_finished_pairs(folder, tmp_path):
     )
     assert (last.matched, last.skipped) == (0, 6)
     assert [p[:2] for p in h5.iter_raw(raw, pairs)] == pairs
-    with pytest.raises(DataError, match="other matcher settings"):
-        match_pairs(Exploding(), by_name, pairs, raw, progress=False)
+    # Another matcher (another signature): every pair is matched again.
+    other = Counting(sift)
+    again = match_pairs(other, by_name, pairs, raw, progress=False)
+    assert (again.matched, again.skipped, other.calls) == (6, 0, 6)
+
+
+class Counting:
+    """SIFT under another identity, counting the pairs it matches."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, 0
+
+    def signature(self) -> str:
+        return "counting " + self.inner.signature()
+
+    def match(self, image0, image1):
+        self.calls += 1
+        return self.inner.match(image0, image1)
+
+
+def test_a_photo_replaced_in_place_rematches_only_its_pairs(folder, tmp_path):
+    import shutil
+
+    root = tmp_path / "images"
+    shutil.copytree(folder, root)
+    infos, _ = scan_images(root, progress=False)
+    pairs = pairs_exhaustive(sorted(i.name for i in infos))
+    raw, sift = tmp_path / "raw.h5", SiftMatcher()
+    match_pairs(sift, {i.name: i for i in infos}, pairs, raw, progress=False)
+    before = {p[:2]: p[2] for p in h5.iter_raw(raw, pairs)}
+    # 1.png becomes another photo under the same name.
+    image = cv2.imread(str(root / "1.png"))
+    cv2.imwrite(str(root / "1.png"), np.ascontiguousarray(image[::-1, ::-1]))
+    infos, _ = scan_images(root, progress=False)
+    by_name = {i.name: i for i in infos}
+    counting = Counting(sift)
+    counting.signature = sift.signature  # the same matcher identity
+    stats = match_pairs(counting, by_name, pairs, raw, progress=False)
+    assert (stats.matched, stats.skipped, counting.calls) == (3, 3, 3)
+    digests = {i.name: i.digest for i in infos}
+    after = {p[:2]: p[2] for p in h5.iter_raw(raw, pairs, digests)}
+    assert sorted(after) == sorted(pairs)
+    for a, b in pairs:
+        changed = "1.png" in (a, b)
+        assert changed != np.array_equal(before[(a, b)], after[(a, b)]), (a, b)
+    # A folder of other photos with the same names: nothing old is used.
+    for name in ("0.png", "2.png", "3.png"):
+        image = cv2.imread(str(root / name))
+        cv2.imwrite(str(root / name), np.ascontiguousarray(image[:, ::-1]))
+    fresh = {i.name: i.digest for i in scan_images(root, progress=False)[0]}
+    assert list(h5.iter_raw(raw, pairs, fresh)) == []
+
+
+def test_pair_keys_do_not_collide(tmp_path):
+    rng = np.random.default_rng(3)
+    (tmp_path / "x").mkdir()
+    for name in ("x/y.png", "x-y.png", "z.png"):
+        cv2.imwrite(str(tmp_path / name), rng.integers(0, 255, (40, 60), np.uint8))
+    pairs = [("x/y.png", "z.png"), ("x-y.png", "z.png")]
+    raw = tmp_path / "raw.h5"
+    with h5.open_raw(raw) as f:
+        for k, (a, b) in enumerate(pairs):
+            pts = np.full((k + 1, 2), float(k))
+            h5.write_raw(f, a, b, pts, pts, np.ones(k + 1))
+    got = {p[:2]: len(p[2]) for p in h5.iter_raw(raw, pairs)}
+    assert got == {pairs[0]: 1, pairs[1]: 2}
+    # hloc's matches.h5 cannot tell these two pairs apart: refused, naming both.
+    with pytest.raises(DataError, match="x/y.png.*x-y.png"):
+        h5.check_pair_keys(pairs)
+    h5.check_pair_keys([("x/y.png", "z.png"), ("a b.png", "z.png")])
 
 
 def test_shards_give_the_same_result(folder, tmp_path):
@@ -111,3 +179,58 @@ def test_cache_friendly_order_saves_feature_extractions():
         return len(calls)
 
     assert (extractions(pairs), extractions(order)) == (50, 29)  # of 11 images
+
+
+class FixedMatcher:
+    """Keypoints a pixel or two apart from one pair to the next (the images' grey
+    levels seed the jitter), from a matcher that resizes to 840."""
+
+    class conf:  # noqa: N801 - stands in for a MatcherConfig
+        resize_max = 840
+
+    def signature(self) -> str:
+        return "fixed"
+
+    def match(self, image0, image1):
+        rng = np.random.default_rng(0)
+        h, w = image0.shape[:2]
+        base = rng.uniform(5, [w - 5, h - 5], (3000, 2))
+        jitter = np.random.default_rng([int(image0.mean()), int(image1.mean())])
+        k0 = base + jitter.uniform(-1.2, 1.2, base.shape)
+        k1 = base + jitter.uniform(-1.2, 1.2, base.shape)
+        return {"keypoints0": k0, "keypoints1": k1, "confidence": np.ones(3000)}
+
+
+def test_merged_shards_use_the_matching_scale_of_a_single_run(tmp_path):
+    root = tmp_path / "images"
+    root.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(root / f"{k}.png"), np.full((900, 1200), 40 * k, np.uint8))
+    pairs_path = write_pairs(
+        tmp_path / "pairs.txt", pairs_exhaustive(["0.png", "1.png", "2.png"])
+    )
+    whole = match_folder(root, pairs_path, tmp_path / "whole", matcher=FixedMatcher())
+    for i in range(2):
+        match_folder(
+            root, pairs_path, tmp_path / "sharded", shard=(i, 2), matcher=FixedMatcher()
+        )
+    merged = match_folder(root, pairs_path, tmp_path / "sharded", merge_num_shards=2)
+    # A merge radius of 2 px instead of 2 * 1200 / 840 px gives other tracks.
+    unscaled = match_folder(
+        root, pairs_path, tmp_path / "unscaled", matcher=SiftLike(FixedMatcher())
+    )
+    assert whole["tracks"] == merged["tracks"]
+    assert whole["tracks"] != unscaled["tracks"]
+
+
+class SiftLike:
+    """The same matches from a matcher that does not resize."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def signature(self) -> str:
+        return "fixed unscaled"
+
+    def match(self, image0, image1):
+        return self.inner.match(image0, image1)

@@ -63,6 +63,20 @@ def test_shards_merge_deterministically(tmp_path):
     assert [x[:2] for x in r1] == sorted(data) == [x[:2] for x in r2]
     for x in r1:
         np.testing.assert_allclose(x[2], data[x[:2]].astype(np.float32))
-    assert h5.raw_done(out1) == {h5.names_to_pair(a, b) for a, b in data}
+    assert set(h5.raw_done(out1)) == {h5.raw_key(a, b) for a, b in data}
     with pytest.raises(DataError, match="other matcher settings"):
         h5.open_raw(out1, "other")
+
+
+def test_names_with_spaces_hash_and_unicode_round_trip(tmp_path):
+    names = ["a b.jpg", "#1.jpg", "x#y.jpg", "dir one/é ü.png", "it's.jpg", "plain.jpg"]
+    pairs = pairs_exhaustive(names)
+    path = write_pairs(tmp_path / "pairs.txt", pairs)
+    assert read_pairs(path) == pairs
+    # Plain names stay in hloc's format, readable by any hloc tool.
+    assert "plain.jpg" in path.read_text().splitlines()[-1].split()
+    (tmp_path / "hloc.txt").write_text("a.jpg b.jpg  # a comment\n\n# c.jpg d.jpg\n")
+    assert read_pairs(tmp_path / "hloc.txt") == [("a.jpg", "b.jpg")]
+    (tmp_path / "bad.txt").write_text('"a b.jpg c.jpg\n')
+    with pytest.raises(DataError, match="line 1"):
+        read_pairs(tmp_path / "bad.txt")
