@@ -312,9 +312,9 @@ def _run_pairs(args) -> int:
         raise DataError("no images to pair: pass --images DIR (or --model / --poses)")
     matcher = None
     if conf.retrieval.method == "backbone" and conf.method != "exhaustive":
-        from .sfm.match import load_matcher
+        from .matcher import make_matcher
 
-        matcher = load_matcher(args.weights)
+        matcher = make_matcher("oamatcher", args.weights)
     pairs = make_pairs(conf, names, args.images, model, centres, matcher, True)
     write_pairs(args.output, pairs)
     print(f"{len(pairs)} pairs of {len(names)} images -> {args.output}")
@@ -411,14 +411,9 @@ def _run_localize(args) -> int:
         db_images = {}
         for q, d in read_pairs(args.db_pairs):
             db_images.setdefault(q, []).append(d)
-    if args.matcher == "sift":
-        from .baselines import SiftConfig, SiftMatcher
+    from .matcher import make_matcher
 
-        matcher = SiftMatcher(SiftConfig(resize_max=args.resize))
-    else:
-        from .sfm.match import load_matcher
-
-        matcher = load_matcher(args.weights, args.device, args.resize)
+    matcher = make_matcher(args.matcher, args.weights, args.device, args.resize)
     model = pycolmap.Reconstruction(str(model_dir))
     start = time.perf_counter()
     results = localize(
@@ -524,8 +519,9 @@ def _run_eval_pose(args) -> int:
     from dataclasses import replace
 
     from .data.scene_info import load_scene_infos
-    from .eval.export import build_matcher, to_json
+    from .eval.export import to_json
     from .eval.pose import PRESETS, run_pose_eval, with_overrides
+    from .matcher import make_matcher
 
     conf = with_overrides(
         PRESETS[args.preset](),
@@ -538,7 +534,8 @@ def _run_eval_pose(args) -> int:
             conf, resize=replace(conf.resize, max_side=args.resize, size=None)
         )
     scenes = [info for path in args.scene_info for info in load_scene_infos(path)]
-    matcher, signature = build_matcher(args.matcher, args.weights, args.device)
+    matcher = make_matcher(args.matcher, args.weights, args.device, resize=False)
+    signature = matcher.signature()
     summary = run_pose_eval(
         scenes, args.output, matcher, args.matcher, conf, args.images,
         args.save_figures, args.compare, signature, args.overwrite,
@@ -585,8 +582,9 @@ def _add_eval_homography(sub) -> None:
 def _run_eval_homography(args) -> int:
     from dataclasses import replace
 
-    from .eval.export import build_matcher, to_json
+    from .eval.export import to_json
     from .eval.homography import HomographyEvalConfig, run_homography_eval
+    from .matcher import make_matcher
 
     base = HomographyEvalConfig()
     conf = replace(
@@ -594,7 +592,8 @@ def _run_eval_homography(args) -> int:
         resize=replace(base.resize, short_side=args.short_side),
         ransac_px=args.ransac_px,
     )
-    matcher, signature = build_matcher(args.matcher, args.weights, args.device)
+    matcher = make_matcher(args.matcher, args.weights, args.device, resize=False)
+    signature = matcher.signature()
     summary = run_homography_eval(
         args.data, args.output, matcher, args.matcher, conf, args.save_figures,
         args.compare, signature, args.overwrite,
@@ -630,8 +629,8 @@ def _add_show_matches(sub) -> None:
 def _run_show_matches(args) -> int:
     from dataclasses import replace
 
-    from .eval.export import build_matcher
     from .eval.figures import ShowMatchesConfig, show_matches
+    from .matcher import make_matcher
 
     base = ShowMatchesConfig()
     conf = replace(
@@ -639,7 +638,7 @@ def _run_show_matches(args) -> int:
         resize=replace(base.resize, max_side=args.resize),
         ransac_px=args.ransac_px,
     )
-    matcher, _ = build_matcher(args.matcher, args.weights, args.device)
+    matcher = make_matcher(args.matcher, args.weights, args.device, resize=False)
     for path in show_matches(args.image0, args.image1, args.output, matcher, conf):
         print(path)
     return 0

@@ -34,8 +34,8 @@ import pycolmap
 
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
+from oamatcher_sfm.matcher import make_matcher
 from oamatcher_sfm.sfm.localize import LocalizeConfig, localize
-from oamatcher_sfm.sfm.match import load_matcher
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
 from oamatcher_sfm.sfm.retrieval import RetrievalConfig, rank_images, recall_at_k
 
@@ -175,10 +175,8 @@ def recall_table(errors: list[tuple[float, float] | None]) -> dict:
 
 def _make_matcher(name: str, conf: BenchConfig):
     if name == "sift":
-        from oamatcher_sfm.baselines import SiftMatcher
-
-        return SiftMatcher()
-    return load_matcher(conf.weights, "auto", conf.resize)
+        return make_matcher("sift")
+    return make_matcher("oamatcher", conf.weights, "auto", conf.resize)
 
 
 def bench_matcher(

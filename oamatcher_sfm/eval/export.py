@@ -10,7 +10,6 @@ same settings only recomputes the metrics.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import time
@@ -22,7 +21,7 @@ import cv2
 import h5py
 import numpy as np
 
-from ..errors import CheckpointError, DataError
+from ..errors import DataError
 from ..io.geometry import scale_points
 from ..io.images import read_image
 from ..sfm.h5 import names_to_pair, open_raw
@@ -184,44 +183,3 @@ class MatchCache:
         result["size0"] = tuple(int(v) for v in group.attrs["size0"])
         result["size1"] = tuple(int(v) for v in group.attrs["size1"])
         return result
-
-
-def build_matcher(
-    name: str, weights: str | None = None, device: str = "auto"
-) -> tuple[PairMatcher, str]:
-    """(matcher, signature) for `oamatcher` (the `Matcher`) or `sift` (`SiftMatcher`).
-
-    Images reach the matcher already at the protocol's size, so it does not resize
-    them again. The signature names the checkpoint by its content, so a retrained
-    file at the same path does not reuse an old cache.
-    """
-    if name == "sift":
-        from ..baselines import SiftMatcher
-
-        matcher = SiftMatcher()
-        return matcher, matcher.signature()
-    if name != "oamatcher":
-        raise DataError(f"unknown matcher {name!r}; use oamatcher or sift.")
-    from ..matcher import DEFAULT_WEIGHTS, Matcher, MatcherConfig
-
-    if weights not in (None, "random") and not Path(weights).is_file():
-        raise CheckpointError(
-            f"weights file {weights} does not exist; pass a checkpoint .pt "
-            "(or --weights random to test the plumbing)."
-        )
-    conf = MatcherConfig(resize_max=None)
-    matcher = Matcher(weights=weights, conf=conf, device=device)
-    if weights == "random":
-        weights_id = "random (untrained, unseeded)"
-    else:
-        path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
-        weights_id = f"{path.name} sha256:{_sha256(path)[:16]}"
-    return matcher, f"oamatcher {weights_id} {asdict(conf)}"
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()

@@ -20,6 +20,9 @@ from ..errors import DataError
 from .geometry import from_colmap, to_colmap
 
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
+CAMERA_MODELS = tuple(
+    n for n in dir(pycolmap.CameraModelId) if n.isupper() and n != "INVALID"
+)
 
 
 @dataclass(frozen=True)
@@ -63,6 +66,31 @@ def _camera_key(image: ImageRecord, mode: str) -> tuple:
         return (image.folder, image.width, image.height, image.focal)
     choices = ", ".join(CAMERA_MODES)
     raise DataError(f"unknown camera mode {mode!r}; use one of {choices}")
+
+
+def check_camera_config(conf: CameraConfig) -> None:
+    """Check the mode, model and known params before any work is done.
+
+    Raises:
+        DataError: an unknown mode or model, or params that do not fit the model.
+    """
+    if conf.mode not in CAMERA_MODES:
+        choices = ", ".join(CAMERA_MODES)
+        raise DataError(f"unknown camera mode {conf.mode!r}; use one of {choices}")
+    if conf.model not in CAMERA_MODELS:
+        models = ", ".join(CAMERA_MODELS)
+        raise DataError(f"unknown camera model {conf.model!r}; use one of {models}")
+    probe = _Probe("probe", 100, 100, None, "")
+    make_camera(probe, conf)
+
+
+@dataclass(frozen=True)
+class _Probe:
+    name: str
+    width: int
+    height: int
+    focal: float | None
+    folder: str
 
 
 def make_camera(image: ImageRecord, conf: CameraConfig) -> pycolmap.Camera:

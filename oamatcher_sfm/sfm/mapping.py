@@ -25,13 +25,14 @@ MAPPERS = ("incremental", "global")
 @dataclass(frozen=True)
 class MapperConfig:
     """mapper: `incremental` (COLMAP) or `global` (GLOMAP in pycolmap);
-    min_model_size: smallest model kept; min_num_matches: verified matches for an
-    edge of the view graph; ransac_max_error: verification threshold in pixels;
-    num_threads: -1 = all cores; seed: fixed for repeatable runs;
+    min_model_size: smallest model kept (None: 3, or 2 with two usable images);
+    min_num_matches: verified matches for an edge of the view graph;
+    ransac_max_error: verification threshold in pixels; num_threads: -1 = all
+    cores; seed: fixed for repeatable runs (verification and mapping);
     refine_intrinsics: False keeps the cameras as given (known intrinsics)."""
 
     mapper: str = "incremental"
-    min_model_size: int = 3
+    min_model_size: int | None = None
     min_num_matches: int = 15
     ransac_max_error: float = 4.0
     num_threads: int = -1
@@ -39,13 +40,32 @@ class MapperConfig:
     refine_intrinsics: bool = True
 
 
-def verify(database: Path, pairs_path: Path, conf: MapperConfig) -> int:
-    """Geometric verification of the database matches; returns the number of pairs
-    with at least `min_num_matches` inliers."""
+def min_model_size(conf: MapperConfig, num_images: int) -> int:
+    """The smallest model kept: the configured one, else 3 (COLMAP's) capped by
+    the number of usable images, so two overlapping photos make a model."""
+    if conf.min_model_size is not None:
+        return conf.min_model_size
+    return max(2, min(3, num_images))
+
+
+def verify(database: Path, conf: MapperConfig) -> int:
+    """Geometric verification of every matched pair of the database (earlier
+    results are replaced); returns the pairs with `min_num_matches` inliers.
+
+    The pairs come from the database, not from a pairs file: COLMAP's reader
+    splits lines at spaces, which image names may contain.
+    """
     options = pycolmap.TwoViewGeometryOptions()
     options.ransac.max_error = conf.ransac_max_error
+    options.ransac.random_seed = conf.seed
     options.min_num_inliers = conf.min_num_matches
-    pycolmap.verify_matches(str(database), str(pairs_path), options)
+    verifier = pycolmap.GeometricVerifierOptions()
+    verifier.num_threads = conf.num_threads
+    with pycolmap.Database.open(str(database)) as db:
+        db.clear_two_view_geometries()
+    pycolmap.geometric_verification(
+        str(database), verifier, pycolmap.ExistingMatchedPairingOptions(), options
+    )
     with pycolmap.Database.open(str(database)) as db:
         # num_verified_image_pairs() also counts the pairs that failed (0 inliers)
         _, geometries = db.read_two_view_geometries()
@@ -58,10 +78,12 @@ def run_mapper(
     """Map the database; returns the models, most registered images first."""
     if conf.mapper not in MAPPERS:
         raise DataError(f"unknown mapper {conf.mapper!r}; use one of {MAPPERS}")
+    with pycolmap.Database.open(str(database)) as db:
+        smallest = min_model_size(conf, db.num_images())
     scratch.mkdir(parents=True, exist_ok=True)
     if conf.mapper == "incremental":
         options = pycolmap.IncrementalPipelineOptions()
-        options.min_model_size = conf.min_model_size
+        options.min_model_size = smallest
         options.min_num_matches = conf.min_num_matches
         options.num_threads = conf.num_threads
         options.random_seed = conf.seed
@@ -76,7 +98,7 @@ def run_mapper(
         )
     else:
         options = pycolmap.GlobalPipelineOptions()
-        options.min_model_size = conf.min_model_size
+        options.min_model_size = smallest
         options.min_num_matches = conf.min_num_matches
         options.num_threads = conf.num_threads
         options.random_seed = conf.seed

@@ -1,11 +1,14 @@
 """Image pairs to match: selection strategies and the hloc pairs-file format.
 
 A pair is a tuple `(name0, name1)` of image names relative to the image root, with
-`/` as separator. Files hold one pair per line, `name0 name1`, as hloc writes them.
+`/` as separator. Files hold one pair per line, `name0 name1`, as hloc writes them;
+a name with a space, `#`, a quote or a backslash is written in shell quotes
+(`'a b.jpg' c.jpg`), so every name survives the round trip.
 """
 
 from __future__ import annotations
 
+import shlex
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -40,8 +43,13 @@ def write_pairs(path: Path, pairs: Sequence[Pair]) -> Path:
     """Write `pairs` to `path`, one `name0 name1` line each."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    path.write_text("".join(f"{_quote(a)} {_quote(b)}\n" for a, b in pairs))
     return path
+
+
+def _quote(name: str) -> str:
+    plain = name and not any(c.isspace() or c in "#'\"\\" for c in name)
+    return name if plain else shlex.quote(name)
 
 
 def read_pairs(path: Path) -> list[Pair]:
@@ -58,10 +66,15 @@ def read_pairs(path: Path) -> list[Pair]:
         )
     pairs = []
     for num, line in enumerate(path.read_text().splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
+        try:
+            parts = shlex.split(line, comments=True)
+        except ValueError as err:  # an unclosed quote
+            raise DataError(
+                f"line {num} of pairs file {path} cannot be read ({err}); quote "
+                "names with spaces as 'a b.jpg'"
+            ) from err
+        if not parts:
             continue
-        parts = line.split()
         if len(parts) != 2:
             raise DataError(
                 f"line {num} of pairs file {path} has {len(parts)} "

@@ -12,15 +12,17 @@
     summary.json         counts, track lengths, errors, time of each stage, skips
     reconstruct.log      what was done and skipped, and why
 
+Everything is checked (options, weights, images) before the folder is touched; the
+derived files are written beside the old ones (`sfm/output.py`) and replace them
+at the end, and the folder is locked while a run writes there.
+
 All keypoints, cameras and models are in the stored pixel frame of the images (the
 one COLMAP reads); see `sfm/images.py` for why.
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import shutil
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
@@ -29,26 +31,27 @@ from pathlib import Path
 from ..errors import DataError, OAMatcherError
 from ..io import colmap_db
 from ..io.colmap_db import CameraConfig
+from ..matcher import MATCHERS, make_matcher, matcher_resize_max, matching_scales
 from . import h5, mapping
 from .images import ImageInfo, scan_images
-from .mapping import MapperConfig
-from .match import (
-    MatchConfig,
-    PairMatcher,
-    load_matcher,
-    match_pairs,
-    matcher_signature,
-    oamatcher_signature,
-    raw_path,
-)
+from .mapping import MAPPERS, MapperConfig
+from .match import MatchConfig, MatchStats, PairMatcher, match_pairs, raw_path
 from .merge import MergeConfig, Merged, merge_matches, track_statistics
+from .output import (
+    OutputLock,
+    Staging,
+    check_output,
+    finished,
+    run_log,
+    write_summary,
+)
 from .pairs import PairsConfig, make_pairs, write_pairs
 
 logger = logging.getLogger(__name__)
 
-MATCHERS = ("oamatcher", "sift")
 SAMPLE_PAIRS = PairsConfig(method="sequential", window=3)
-DERIVED = ("features.h5", "matches.h5", "database.db", "sparse", "points.ply")
+PAIR_METHODS = ("exhaustive", "sequential", "retrieval")  # without a model
+MIN_RESIZE = 64
 
 
 @dataclass(frozen=True)
@@ -58,7 +61,7 @@ class ReconstructConfig:
     matcher: `oamatcher`, or `sift` (pycolmap SIFT into the same pipeline).
     weights: None (the shipped checkpoint), a .pt path, or "random" (plumbing only).
     resize_max: longer side images are matched at (None: the matcher's default).
-    pairs: pair selection (`sfm/pairs.py`).
+    pairs: pair selection (`sfm/pairs.py`; one of `PAIR_METHODS`).
     """
 
     matcher: str = "oamatcher"
@@ -90,58 +93,50 @@ class StageTimer:
             self.times[name] = round(time.perf_counter() - start, 3)
 
 
-def prepare_output(output: Path, overwrite: bool) -> None:
-    """Refuse to replace a finished run (or foreign files) without `overwrite`;
-    clear the derived files of an interrupted or replaced run.
-
-    The raw match cache is kept: a rerun (or an --overwrite with the same matcher
-    settings) resumes from it.
+def check_config(conf: ReconstructConfig) -> None:
+    """Every option checked before anything is read or written.
 
     Raises:
-        DataError: `output` holds a finished run and `overwrite` is False.
+        DataError: the first option that cannot work, in one sentence.
     """
-    output = Path(output)
-    if _finished(output) and not overwrite:
+    if conf.matcher not in MATCHERS:
+        raise DataError(f"unknown --matcher {conf.matcher!r}; use one of {MATCHERS}")
+    if conf.pairs.method not in PAIR_METHODS:
         raise DataError(
-            f"{output} already holds a finished run (summary.json); pass --overwrite "
-            "to replace it (cached matches are reused) or choose another --output"
+            f"--pairs {conf.pairs.method} needs an existing model, which reconstruct "
+            f"does not take; use one of {', '.join(PAIR_METHODS)} (or `oamatcher-sfm "
+            "pairs --model` and `match`)"
         )
-    if output.exists() and not output.is_dir():
-        raise DataError(f"--output {output} is a file; give a folder")
-    ours = any((output / n).exists() for n in ("summary.json", "reconstruct.log"))
-    if output.is_dir() and any(output.iterdir()) and not ours and not overwrite:
+    for name, value in (
+        ("--num-pairs", conf.pairs.num_pairs),
+        ("--window", conf.pairs.window),
+    ):
+        if value < 1:
+            raise DataError(f"{name} must be 1 or more, got {value}")
+    if conf.resize_max is not None and conf.resize_max < MIN_RESIZE:
         raise DataError(
-            f"--output {output} is not empty and holds no oamatcher-sfm run; choose "
-            "an empty folder or pass --overwrite to write into it"
+            f"--resize {conf.resize_max} is too small to match; give {MIN_RESIZE} "
+            "px or more (the longer side images are matched at)"
         )
-    output.mkdir(parents=True, exist_ok=True)
-    for name in (*DERIVED, "summary.json"):
-        path = output / name
-        if path.is_dir():
-            shutil.rmtree(path)
-        elif path.exists():
-            path.unlink()
+    if conf.mapper.mapper not in MAPPERS:
+        raise DataError(
+            f"unknown --mapper {conf.mapper.mapper!r}; use one of {MAPPERS}"
+        )
+    if conf.mapper.min_model_size is not None and conf.mapper.min_model_size < 2:
+        raise DataError(
+            f"--min-model-size must be 2 or more, got {conf.mapper.min_model_size}"
+        )
+    colmap_db.check_camera_config(conf.camera)
 
 
-def _finished(output: Path) -> bool:
-    """A summary.json of a run that got to the end (not failed or interrupted)."""
-    try:
-        return bool(json.loads((output / "summary.json").read_text())["finished"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return False
+def prepare_output(output: Path, overwrite: bool) -> None:
+    """`check_output` (kept for callers of the earlier name): writes nothing."""
+    check_output(output, overwrite)
 
 
 def merge_scales(infos: list[ImageInfo], resize_max: int | None) -> dict[str, float]:
     """Stored pixels per matching pixel of each image (the merge radius scale)."""
-    if not resize_max:
-        return {}
-    return {i.name: max(1.0, max(i.width, i.height) / resize_max) for i in infos}
-
-
-def matcher_resize_max(matcher: object) -> int | None:
-    """The longer side a matcher resizes to (None: it does not say)."""
-    conf = getattr(matcher, "conf", None)
-    return getattr(conf, "resize_max", None)
+    return matching_scales(image_sizes(infos), resize_max)
 
 
 def image_sizes(infos: list[ImageInfo]) -> dict[str, tuple[int, int]]:
@@ -173,60 +168,125 @@ def reconstruct(
     names (any object with `Matcher.match`'s signature, e.g. `SiftMatcher`) for the
     dense-matching path.
 
+    A run that fails keeps a finished run it was to replace (its summary goes to
+    `summary.failed.json`); in a new folder it leaves what it got to.
+
     Raises:
-        DataError: no or one usable image, no overlap, or a previous run in the way.
+        DataError: bad options, no or one usable image, no overlap, the folder in
+            use by another run, or a previous run in the way.
         CheckpointError: missing or mismatched weights.
     """
-    if conf.matcher not in MATCHERS:
-        raise DataError(f"unknown --matcher {conf.matcher!r}; use one of {MATCHERS}")
+    check_config(conf)
     output = Path(output)
-    prepare_output(output, conf.overwrite)
-    log = logging.FileHandler(output / "reconstruct.log", mode="a")
-    log.setFormatter(logging.Formatter("[%(asctime)s %(levelname)s] %(message)s"))
-    logging.getLogger("oamatcher_sfm").addHandler(log)
-    timer, summary = StageTimer(), {"config": asdict(conf)}
-    try:
-        _reconstruct(images, output, conf, matcher, summary, timer)
-        summary["finished"] = True
-        return summary
-    except OAMatcherError as err:
-        summary["error"] = str(err)
-        raise
-    finally:
-        summary["time_s"] = timer.times
-        write_summary(output, summary)
-        logging.getLogger("oamatcher_sfm").removeHandler(log)
-        log.close()
+    check_output(output, conf.overwrite)
+    with OutputLock(output), run_log(output):
+        replacing = finished(output)
+        timer, summary = StageTimer(), {"config": asdict(conf)}
+        staging: list[Staging] = []
+        try:
+            _pipeline(images, output, conf, matcher, summary, timer, staging)
+            summary["finished"] = True
+            return summary
+        except OAMatcherError as err:
+            summary["error"] = str(err)
+            raise
+        finally:
+            summary["time_s"] = timer.times
+            _finish(output, summary, staging, replacing)
 
 
-def _reconstruct(
-    images: Path | None,
-    output: Path,
-    conf: ReconstructConfig,
-    matcher: PairMatcher | None,
-    summary: dict,
-    timer: StageTimer,
+def _finish(
+    output: Path, summary: dict, staging: list[Staging], replacing: bool
 ) -> None:
-    ground_truth = None
-    if images is None:
-        from ..data.sample import ensure_sample
+    """Swap the staged files in (a finished run, or nothing to protect)."""
+    done = bool(summary.get("finished"))
+    if staging and (done or not replacing):
+        staging[0].commit()
+    elif staging:
+        staging[0].discard()
+    name = "summary.json" if done or not replacing else "summary.failed.json"
+    if not done and replacing:
+        logger.warning("the previous run in %s is kept (see %s)", output, name)
+    write_summary(output, summary, name)
 
-        with timer.stage("sample"):
-            sample = ensure_sample()
-        images, ground_truth = sample / "images", sample / "sparse_gt"
-        logger.info("no --images given: using the embedded sample in %s", images)
-        if conf.pairs == PairsConfig():
-            # The sample is an ordered orbit: neighbours overlap, so sequential
-            # pairs keep it to a few minutes on 2 cores.
-            conf = replace(conf, pairs=SAMPLE_PAIRS)
-            logger.info("embedded sample: sequential pairs, window %d", 3)
-        summary["config"]["pairs"] = asdict(conf.pairs)
-    images = Path(images)
+
+def _pipeline(images, output, conf, matcher, summary, timer, staging) -> None:
+    images, ground_truth, conf = use_sample(images, conf, timer)
+    summary["config"]["pairs"] = asdict(conf.pairs)
     summary["images_dir"] = str(images)
+    dense = matcher is not None or conf.matcher == "oamatcher"
+    if dense and matcher is None:
+        with timer.stage("load_matcher"):
+            matcher = make_matcher(
+                "oamatcher", conf.weights, conf.device, conf.resize_max
+            )
     with timer.stage("read_images"):
         infos, skipped = scan_images(images, progress=conf.progress)
     summary.update(images_found=len(infos) + len(skipped), images_usable=len(infos))
     summary["skipped"] = skipped
+    check_usable(infos, skipped, images)
+    with timer.stage("pairs"):
+        pairs = select_pairs(conf.pairs, infos, images, matcher, conf.progress)
+    summary["pairs"] = len(pairs)
+    staging.append(Staging(output))
+    stage = staging[0]
+    write_pairs(stage / "pairs.txt", pairs)
+    database = stage / "database.db"
+    if dense:
+        stats, merged = dense_matches(
+            matcher, infos, pairs, raw_path(output, None), conf, timer
+        )
+        summary["match"] = asdict(stats)
+        with timer.stage("database"):
+            write_database(merged, infos, database, conf.camera)
+    else:
+        from .sift import sift_database
+
+        with timer.stage("match"):
+            merged = sift_database(
+                images, infos, pairs, database, conf.camera, conf.resize_max
+            )
+    h5.write_hloc(stage.dir, merged, image_sizes(infos))
+    summary.update(merged_statistics(merged))
+    with timer.stage("verify"):
+        summary["verified_pairs"] = verify(database, conf.mapper, len(pairs))
+    with timer.stage("mapping"):
+        models = map_images(database, images, conf.mapper, stage, len(infos))
+    best = models[0]
+    summary["models"] = [int(m.num_reg_images()) for m in models]
+    summary.update(mapping.model_statistics(best))
+    summary["unregistered"] = mapping.unregistered(best, [i.name for i in infos])
+    logger.info(
+        "registered %d of %d images, %d points, mean track length %.2f",
+        summary["registered"], len(infos), summary["points3D"],
+        summary["mean_track_length"],
+    )  # fmt: skip
+    if ground_truth is not None:
+        summary["ground_truth"] = sample_accuracy(best, ground_truth)
+
+
+def use_sample(
+    images: Path | None, conf: ReconstructConfig, timer: StageTimer
+) -> tuple[Path, Path | None, ReconstructConfig]:
+    """`(image folder, ground-truth model or None, conf)`: the embedded sample (with
+    its sequential pairs, unless pairs were chosen) when `images` is None."""
+    if images is not None:
+        return Path(images), None, conf
+    from ..data.sample import ensure_sample
+
+    with timer.stage("sample"):
+        sample = ensure_sample()
+    logger.info("no --images given: using the embedded sample in %s", sample)
+    if conf.pairs == PairsConfig():
+        # The sample is an ordered orbit: neighbours overlap, so sequential
+        # pairs keep it to a few minutes on 2 cores.
+        conf = replace(conf, pairs=SAMPLE_PAIRS)
+        logger.info("embedded sample: sequential pairs, window %d", SAMPLE_PAIRS.window)
+    return sample / "images", sample / "sparse_gt", conf
+
+
+def check_usable(infos: list[ImageInfo], skipped: dict, images: Path) -> None:
+    """Raises DataError unless two images or more are usable."""
     if not infos:
         raise DataError(
             f"no usable image in {images} ({len(skipped)} files skipped, see the "
@@ -237,91 +297,85 @@ def _reconstruct(
             f"only one usable image ({infos[0].name}) in {images}; SfM needs at "
             "least two overlapping images"
         )
+
+
+def select_pairs(
+    conf: PairsConfig, infos: list[ImageInfo], images: Path, matcher, progress: bool
+) -> list[tuple[str, str]]:
+    """The pairs to match; raises DataError when there are none or two of them
+    cannot be told apart in hloc's matches.h5."""
     names = [i.name for i in infos]
-    by_name = {i.name: i for i in infos}
-    dense = matcher is not None or conf.matcher == "oamatcher"
-    signature = None
-    if dense and matcher is None:
-        with timer.stage("load_matcher"):
-            matcher = load_matcher(conf.weights, conf.device, conf.resize_max)
-        signature = oamatcher_signature(conf.weights, matcher_resize_max(matcher))
-    with timer.stage("pairs"):
-        pairs = make_pairs(
-            conf.pairs, names, images, matcher=matcher, progress=conf.progress
-        )
-        pairs_path = write_pairs(output / "pairs.txt", pairs)
-    summary["pairs"] = len(pairs)
+    pairs = make_pairs(conf, names, images, matcher=matcher, progress=progress)
     if not pairs:
         raise DataError(f"no pairs to match among the {len(names)} images")
-    database = output / "database.db"
-    if dense:
-        raw = raw_path(output, None)
-        old = h5.raw_signature(raw)
-        if (
-            conf.overwrite
-            and old is not None
-            and old != (signature or matcher_signature(matcher))
-        ):
-            logger.info("--overwrite: the match cache has other settings, removed")
-            raw.unlink()
-        with timer.stage("match"):
-            stats = match_pairs(
-                matcher, by_name, pairs, raw_path(output, None), conf.match,
-                conf.progress, signature,
-            )  # fmt: skip
-        summary["match"] = asdict(stats)
-        with timer.stage("merge"):
-            merged = merge_matches(
-                h5.iter_raw(raw_path(output, None), pairs),
-                conf.merge,
-                merge_scales(infos, matcher_resize_max(matcher)),
-            )
-            h5.write_hloc(output, merged, image_sizes(infos))
-        with timer.stage("database"):
-            write_database(merged, infos, database, conf.camera)
-    else:
-        from .sift import sift_database
+    h5.check_pair_keys(pairs)
+    return pairs
 
-        with timer.stage("match"):
-            merged = sift_database(
-                images, infos, pairs_path, database, conf.camera, conf.resize_max
-            )
-            h5.write_hloc(output, merged, image_sizes(infos))
-    summary["merged_tracks"] = track_statistics(merged)
-    summary["keypoints_per_image"] = sum(
-        len(k) for k in merged.keypoints.values()
-    ) / max(1, len(merged.keypoints))
-    with timer.stage("verify"):
-        verified = mapping.verify(database, pairs_path, conf.mapper)
-    summary["verified_pairs"] = verified
+
+def dense_matches(
+    matcher: PairMatcher,
+    infos: list[ImageInfo],
+    pairs: list[tuple[str, str]],
+    raw: Path,
+    conf: ReconstructConfig,
+    timer: StageTimer,
+) -> tuple[MatchStats, Merged]:
+    """Match the pairs not yet cached (for these image files and this matcher) and
+    merge the raw matches into one keypoint set per image."""
+    from .match import matcher_signature
+
+    signature = matcher_signature(matcher)
+    with timer.stage("match"):
+        stats = match_pairs(
+            matcher, {i.name: i for i in infos}, pairs, raw, conf.match,
+            conf.progress, signature,
+        )  # fmt: skip
+    digests = {i.name: i.digest for i in infos}
+    with timer.stage("merge"):
+        merged = merge_matches(
+            h5.iter_raw(raw, pairs, digests, signature),
+            conf.merge,
+            merge_scales(infos, matcher_resize_max(matcher)),
+        )
+    return stats, merged
+
+
+def merged_statistics(merged: Merged) -> dict:
+    """Track statistics and keypoints per image of the merged keypoints."""
+    count = sum(len(k) for k in merged.keypoints.values())
+    return {
+        "merged_tracks": track_statistics(merged),
+        "keypoints_per_image": count / max(1, len(merged.keypoints)),
+    }
+
+
+def verify(database: Path, conf: MapperConfig, num_pairs: int) -> int:
+    """Geometric verification; raises DataError when no pair passes."""
+    verified = mapping.verify(database, conf)
     if verified == 0:
         raise DataError(
-            f"no image pair has {conf.mapper.min_num_matches} geometrically "
-            f"verified matches ({len(pairs)} pairs tried); the images may not "
+            f"no image pair has {conf.min_num_matches} geometrically "
+            f"verified matches ({num_pairs} pairs tried); the images may not "
             "overlap: add images in between or check --pairs"
         )
-    with timer.stage("mapping"):
-        models = mapping.run_mapper(
-            database, images, conf.mapper, output / "sparse.tmp"
-        )
-        mapping.write_models(models, output / "sparse", output / "points.ply")
-    best = models[0] if models else None
-    summary["models"] = [int(m.num_reg_images()) for m in models]
-    summary.update(mapping.model_statistics(best))
-    summary["unregistered"] = mapping.unregistered(best, names)
-    if best is None:
+    return verified
+
+
+def map_images(
+    database: Path, images: Path, conf: MapperConfig, stage: Staging, num_images: int
+):
+    """The models, largest first, written into the staging folder; raises DataError
+    when the mapper makes none."""
+    models = mapping.run_mapper(database, images, conf, stage / "sparse.tmp")
+    if not models:
+        smallest = mapping.min_model_size(conf, num_images)
         raise DataError(
-            f"the mapper made no model of {conf.mapper.min_model_size} or more "
-            f"images from {verified} verified pairs; the images may not overlap "
-            "enough (or the matcher weights are untrained)"
+            f"the mapper made no model of {smallest} or more images; the images "
+            "may not overlap enough (or the matcher weights are untrained); "
+            "--min-model-size sets the smallest model kept"
         )
-    logger.info(
-        "registered %d of %d images, %d points, mean track length %.2f",
-        summary["registered"], len(infos), summary["points3D"],
-        summary["mean_track_length"],
-    )  # fmt: skip
-    if ground_truth is not None:
-        summary["ground_truth"] = sample_accuracy(best, ground_truth)
+    mapping.write_models(models, stage / "sparse", stage / "points.ply")
+    return models
 
 
 def sample_accuracy(model, ground_truth: Path) -> dict:
@@ -340,11 +394,3 @@ def sample_accuracy(model, ground_truth: Path) -> dict:
         acc.get("rotation_error_median", float("nan")),
     )  # fmt: skip
     return acc
-
-
-def write_summary(output: Path, summary: dict) -> None:
-    """Write output/summary.json atomically (a reader never sees half a file)."""
-    path = output / "summary.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(summary, indent=2, default=str))
-    tmp.replace(path)

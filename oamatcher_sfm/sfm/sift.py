@@ -3,12 +3,17 @@
 The database is made by `io.colmap_db.create_database` (the same cameras and the
 same stored frame as for OAMatcher); pycolmap then extracts SIFT into it (COLMAP
 reads the stored pixels, so the keypoints are in that frame without mapping) and
-matches the pairs file. Verification is redone by `mapping.verify` as for
-OAMatcher, so both matchers see the same thresholds.
+matches the pairs. Verification is left to `mapping.verify`, as for OAMatcher,
+so both matchers see the same thresholds.
+
+COLMAP's pairs-file reader splits lines at spaces, so the images get plain
+aliases (their ids) in the database while it matches, and their names back after.
 """
 
 from __future__ import annotations
 
+import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -18,18 +23,18 @@ from ..io import colmap_db
 from ..io.colmap_db import CameraConfig
 from .images import ImageInfo
 from .merge import Merged
-from .pairs import read_pairs
+from .pairs import Pair
 
 
 def sift_database(
     images: Path,
     infos: list[ImageInfo],
-    pairs_path: Path,
+    pairs: Sequence[Pair],
     database: Path,
     camera: CameraConfig = CameraConfig(),
     max_image_size: int | None = None,
 ) -> Merged:
-    """SIFT keypoints and matches of `pairs_path` into a new `database`.
+    """SIFT keypoints and matches of `pairs` into a new `database`.
 
     Returns them as a `Merged` (keypoints in the project convention) for the hloc
     files and the track statistics.
@@ -42,17 +47,43 @@ def sift_database(
         str(database), str(images), image_names=[i.name for i in infos],
         extraction_options=extraction,
     )  # fmt: skip
-    pairing = pycolmap.ImportedPairingOptions(match_list_path=str(pairs_path))
-    pycolmap.match_image_pairs(str(database), pairing_options=pairing)
+    _match_pairs(database, ids, pairs)
     merged = Merged()
     with pycolmap.Database.open(str(database)) as db:
         for name, image_id in ids.items():
             kpts = db.read_keypoints(image_id)[:, :2].astype(np.float64)
             merged.keypoints[name] = kpts
             merged.scores[name] = np.ones(len(kpts), np.float32)
-        for a, b in read_pairs(pairs_path):
+        for a, b in pairs:
             m = np.asarray(db.read_matches(ids[a], ids[b]), np.int64).reshape(-1, 2)
             merged.matches[(a, b)] = (m, np.ones(len(m), np.float32))
     for name, kpts in merged.keypoints.items():
         merged.keypoints[name] = colmap_db.from_colmap(kpts)
     return merged
+
+
+def _match_pairs(database: Path, ids: dict[str, int], pairs: Sequence[Pair]) -> None:
+    """COLMAP's SIFT matching of `pairs`, through aliases COLMAP's reader parses."""
+    _rename(database, {i: f"{i}.alias" for i in ids.values()})
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            listing = Path(tmp) / "pairs.txt"
+            listing.write_text(
+                "".join(f"{ids[a]}.alias {ids[b]}.alias\n" for a, b in pairs)
+            )
+            matching = pycolmap.FeatureMatchingOptions()
+            matching.skip_geometric_verification = True
+            pairing = pycolmap.ImportedPairingOptions(match_list_path=str(listing))
+            pycolmap.match_image_pairs(
+                str(database), matching_options=matching, pairing_options=pairing
+            )
+    finally:
+        _rename(database, {i: name for name, i in ids.items()})
+
+
+def _rename(database: Path, names: dict[int, str]) -> None:
+    with pycolmap.Database.open(str(database)) as db:
+        for image_id, name in names.items():
+            image = db.read_image(image_id)
+            image.name = name
+            db.update_image(image)

@@ -16,27 +16,15 @@ import pycolmap
 
 from ..errors import DataError, OAMatcherError
 from ..io import colmap_db
+from ..matcher import make_matcher, matcher_resize_max
 from . import h5, mapping
 from .images import scan_images
 from .mapping import MapperConfig
-from .match import (
-    MatchConfig,
-    PairMatcher,
-    load_matcher,
-    match_pairs,
-    oamatcher_signature,
-    raw_path,
-)
+from .match import MatchConfig, PairMatcher, match_pairs, matcher_signature, raw_path
 from .merge import MergeConfig, merge_matches, track_statistics
+from .output import OutputLock, Staging, check_output, finished, write_summary
 from .pairs import PairsConfig, make_pairs, write_pairs
-from .reconstruct import (
-    StageTimer,
-    image_sizes,
-    matcher_resize_max,
-    merge_scales,
-    prepare_output,
-    write_summary,
-)
+from .reconstruct import StageTimer, image_sizes, merge_scales
 
 logger = logging.getLogger(__name__)
 
@@ -74,16 +62,6 @@ def read_reference(path: Path) -> pycolmap.Reconstruction:
         raise DataError(f"cannot read the COLMAP model {path}: {err}") from err
 
 
-def _matcher(conf: TriangulateConfig) -> PairMatcher:
-    if conf.matcher == "sift":
-        from ..baselines import SiftConfig, SiftMatcher
-
-        return SiftMatcher(SiftConfig(resize_max=conf.resize_max))
-    if conf.matcher != "oamatcher":
-        raise DataError(f"unknown --matcher {conf.matcher!r}; use oamatcher or sift")
-    return load_matcher(conf.weights, conf.device, conf.resize_max)
-
-
 def triangulate(
     reference: Path,
     images: Path,
@@ -100,21 +78,36 @@ def triangulate(
     """
     ref = read_reference(reference)
     output = Path(output)
-    prepare_output(output, conf.overwrite)
-    timer, summary = StageTimer(), {"config": asdict(conf), "reference": str(reference)}
-    try:
-        _triangulate(ref, Path(images), output, conf, matcher, summary, timer)
-        summary["finished"] = True
-        return summary
-    except OAMatcherError as err:
-        summary["error"] = str(err)
-        raise
-    finally:
-        summary["time_s"] = timer.times
-        write_summary(output, summary)
+    check_output(output, conf.overwrite)
+    if matcher is None:
+        matcher = make_matcher(conf.matcher, conf.weights, conf.device, conf.resize_max)
+    with OutputLock(output):
+        replacing = finished(output)
+        timer = StageTimer()
+        summary = {"config": asdict(conf), "reference": str(reference)}
+        stage = Staging(output)
+        try:
+            _triangulate(
+                ref, Path(images), output, conf, matcher, summary, timer, stage
+            )
+            summary["finished"] = True
+            return summary
+        except OAMatcherError as err:
+            summary["error"] = str(err)
+            raise
+        finally:
+            summary["time_s"] = timer.times
+            keep = summary.get("finished") or not replacing
+            if keep:
+                stage.commit()
+            else:
+                stage.discard()
+            write_summary(
+                output, summary, "summary.json" if keep else "summary.failed.json"
+            )
 
 
-def _triangulate(ref, images, output, conf, matcher, summary, timer) -> None:
+def _triangulate(ref, images, output, conf, matcher, summary, timer, stage) -> None:
     names = sorted(im.name for im in ref.images.values() if im.has_pose)
     with timer.stage("read_images"):
         infos, skipped = scan_images(images, names, progress=conf.progress)
@@ -130,15 +123,12 @@ def _triangulate(ref, images, output, conf, matcher, summary, timer) -> None:
             )
     if len(infos) < 2:
         raise DataError(f"fewer than two images of the reference found in {images}")
-    signature = None
-    if matcher is None:
-        matcher = _matcher(conf)
-        if conf.matcher == "oamatcher":
-            signature = oamatcher_signature(conf.weights, matcher_resize_max(matcher))
+    signature = matcher_signature(matcher)
     usable = [i.name for i in infos]
     with timer.stage("pairs"):
         pairs = make_pairs(conf.pairs, usable, images, model=ref, matcher=matcher)
-        pairs_path = write_pairs(output / "pairs.txt", pairs)
+        h5.check_pair_keys(pairs)
+        write_pairs(stage / "pairs.txt", pairs)
     summary["pairs"] = len(pairs)
     raw = raw_path(output, None)
     with timer.stage("match"):
@@ -149,10 +139,13 @@ def _triangulate(ref, images, output, conf, matcher, summary, timer) -> None:
     summary["match"] = asdict(stats)
     with timer.stage("merge"):
         scales = merge_scales(infos, matcher_resize_max(matcher))
-        merged = merge_matches(h5.iter_raw(raw, pairs), conf.merge, scales)
-        h5.write_hloc(output, merged, image_sizes(infos))
+        digests = {i.name: i.digest for i in infos}
+        merged = merge_matches(
+            h5.iter_raw(raw, pairs, digests, signature), conf.merge, scales
+        )
+        h5.write_hloc(stage.dir, merged, image_sizes(infos))
     summary["merged_tracks"] = track_statistics(merged)
-    database = output / "database.db"
+    database = stage / "database.db"
     with timer.stage("database"):
         ids = colmap_db.create_database_from_model(database, ref)
         colmap_db.write_keypoints(database, ids, merged.keypoints)
@@ -160,21 +153,21 @@ def _triangulate(ref, images, output, conf, matcher, summary, timer) -> None:
             database, ids, ((a, b, m) for (a, b), (m, _) in merged.matches.items())
         )
     with timer.stage("verify"):
-        summary["verified_pairs"] = mapping.verify(database, pairs_path, conf.mapper)
+        summary["verified_pairs"] = mapping.verify(database, conf.mapper)
     if summary["verified_pairs"] == 0:
         raise DataError(
             f"no pair of the {len(infos)} images has verified matches; nothing to "
             "triangulate (do the images overlap?)"
         )
     with timer.stage("triangulate"):
-        scratch = output / "sparse" / "0"
+        scratch = stage / "sparse" / "0"
         scratch.mkdir(parents=True, exist_ok=True)
         options = pycolmap.IncrementalPipelineOptions()
         options.num_threads = conf.mapper.num_threads
         model = pycolmap.triangulate_points(
             ref, str(database), str(images), str(scratch), options=options
         )
-        mapping.write_models([model], output / "sparse", output / "points.ply")
+        mapping.write_models([model], stage / "sparse", stage / "points.ply")
     summary.update(mapping.model_statistics(model))
     logger.info(
         "triangulated %d points from %d images (poses fixed)",

@@ -104,11 +104,10 @@ def test_random_weights_plumbing_and_resume(tmp_path, capsys):
     second = json.loads((out / "summary.json").read_text())
     assert rc == rc2 and second["match"]["skipped"] == 3
     assert second["match"]["matched"] == 0
-    rc3, err = _run(capsys, *args[:4], "--weights", "random", "--resize", "64")
-    assert rc3 == 2 and "other matcher settings" in err
-    _run(capsys, *args[:4], "--weights", "random", "--resize", "64", "--overwrite")
+    # Other matcher settings: every cached pair is matched again, none reused.
+    _run(capsys, *args[:4], "--weights", "random", "--resize", "64")
     third = json.loads((out / "summary.json").read_text())
-    assert third["match"]["matched"] == 3  # the old cache was replaced
+    assert third["match"]["matched"] == 3 and third["match"]["skipped"] == 0
 
 
 def test_foreign_output_folder_is_left_alone(tmp_path, capsys):

@@ -16,7 +16,7 @@ from oamatcher_sfm.sfm import mapping
 from oamatcher_sfm.sfm.images import ImageInfo
 from oamatcher_sfm.sfm.mapping import MapperConfig
 from oamatcher_sfm.sfm.merge import merge_matches, track_statistics
-from oamatcher_sfm.sfm.pairs import pairs_exhaustive, write_pairs
+from oamatcher_sfm.sfm.pairs import pairs_exhaustive
 from oamatcher_sfm.sfm.reconstruct import write_database
 
 
@@ -76,9 +76,8 @@ def test_synthetic_reconstruction(tmp_path, mapper):
     assert stats["histogram"].get(7, 0) >= 250  # long tracks survive the merge
     db = tmp_path / "database.db"
     write_database(merged, infos, db, CameraConfig(mode="single"))
-    pairs = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
     conf = MapperConfig(mapper=mapper, num_threads=1)
-    assert mapping.verify(db, pairs, conf) == 21
+    assert mapping.verify(db, conf) == 21
     models = mapping.run_mapper(db, tmp_path, conf, tmp_path / "scratch")
     paths = mapping.write_models(models, tmp_path / "sparse", tmp_path / "points.ply")
     s = mapping.model_statistics(models[0])
@@ -87,3 +86,52 @@ def test_synthetic_reconstruction(tmp_path, mapper):
     assert _centre_error(models[0], gt) < 0.01
     assert pycolmap.Reconstruction(str(paths[0])).num_reg_images() == 7
     assert (tmp_path / "points.ply").stat().st_size > 1000
+
+
+def _odd_database(tmp_path, noise=0.3, outliers=0.1):
+    """The synthetic scene under names with spaces, `#` and accents."""
+    gt = _synthetic()
+    names = sorted(im.name for im in gt.images.values())
+    odd = {n: f"dir {k % 2}/a b #{k} é.jpg" for k, n in enumerate(names)}
+    cam = next(iter(gt.cameras.values()))
+    infos = [ImageInfo(odd[n], Path(n), cam.width, cam.height) for n in names]
+    raw = [
+        (odd[a], odd[b], k0, k1, s)
+        for a, b, k0, k1, s in _dense_raw(gt, names, noise, outliers)
+    ]
+    db = tmp_path / "database.db"
+    write_database(merge_matches(iter(raw)), infos, db, CameraConfig(mode="single"))
+    return db, sorted(odd.values())
+
+
+def test_names_with_spaces_reach_a_model(tmp_path):
+    db, names = _odd_database(tmp_path)
+    conf = MapperConfig(num_threads=1)
+    assert mapping.verify(db, conf) == 21
+    models = mapping.run_mapper(db, tmp_path, conf, tmp_path / "scratch")
+    assert sorted(im.name for im in models[0].images.values()) == names
+    assert models[0].num_reg_images() == 7
+
+
+def _inliers(db):
+    with pycolmap.Database.open(str(db)) as d:
+        _, geometries = d.read_two_view_geometries()
+    return [np.asarray(g.inlier_matches).copy() for g in geometries]
+
+
+def test_verification_repeats_with_the_seed(tmp_path):
+    db, _ = _odd_database(tmp_path, noise=3.0, outliers=0.6)
+    conf = MapperConfig(num_threads=1, seed=0)
+    mapping.verify(db, conf)
+    first = _inliers(db)
+    mapping.verify(db, conf)  # earlier results are replaced, not kept
+    second = _inliers(db)
+    assert len(first) == 21
+    assert all(np.array_equal(a, b) for a, b in zip(first, second, strict=True))
+
+
+def test_the_smallest_model_follows_the_number_of_images():
+    conf = MapperConfig(num_threads=1)
+    assert mapping.min_model_size(conf, 2) == 2
+    assert mapping.min_model_size(conf, 10) == 3
+    assert mapping.min_model_size(MapperConfig(min_model_size=5), 2) == 5

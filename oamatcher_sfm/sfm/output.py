@@ -1,0 +1,221 @@
+"""The output folder of a run: one run at a time, old results replaced at the end.
+
+- `OutputLock`: `output/.oamatcher-sfm.lock` holds the process id, host, start time
+  and command of the run that writes there; a second run is refused with those
+  facts, and the lock of a process that is gone (same host) is taken over.
+- `check_output`: a finished run is replaced only with `overwrite`, a folder of
+  someone else's files never; nothing is written or deleted.
+- `Staging`: a run writes its derived files into `output/.staging` and moves them
+  into place at the end (`commit`), so a run that fails before (bad weights,
+  no overlap) leaves the previous results as they were.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import socket
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from ..errors import DataError
+
+logger = logging.getLogger(__name__)
+
+LOCK_NAME = ".oamatcher-sfm.lock"
+STAGING_NAME = ".staging"
+DERIVED = (
+    "pairs.txt",
+    "features.h5",
+    "matches.h5",
+    "database.db",
+    "sparse",
+    "points.ply",
+)
+_UNREADABLE_LOCK_AGE_S = 60.0  # a lock being written is read back in well under this
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _read_lock(path: Path) -> dict | None:
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return info if isinstance(info, dict) else None
+
+
+class OutputLock:
+    """Exclusive use of an output folder by this process (a context manager).
+
+    Raises:
+        DataError: another live run holds the folder, or it cannot be written.
+    """
+
+    def __init__(self, output: Path):
+        self.output = Path(output)
+        self.path = self.output / LOCK_NAME
+        self.info = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "command": " ".join(sys.argv),
+        }
+
+    def __enter__(self) -> OutputLock:
+        try:
+            self.output.mkdir(parents=True, exist_ok=True)
+            self._acquire()
+        except PermissionError as err:
+            raise DataError(
+                f"cannot write to --output {self.output} ({err.strerror}); choose "
+                "a folder you can write to"
+            ) from err
+        return self
+
+    def _acquire(self) -> None:
+        for _ in range(3):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                self._take_over_if_stale()
+                continue
+            with os.fdopen(fd, "w") as f:
+                json.dump(self.info, f)
+            return
+        raise DataError(f"cannot take the lock {self.path}; remove it and run again")
+
+    def _take_over_if_stale(self) -> None:
+        other = _read_lock(self.path)
+        if other is None:
+            try:
+                age = time.time() - self.path.stat().st_mtime
+            except FileNotFoundError:
+                return
+            if age < _UNREADABLE_LOCK_AGE_S:
+                raise DataError(
+                    f"--output {self.output} is being locked by another run "
+                    f"({self.path}); wait for it or choose another --output"
+                )
+        elif other.get("host") != self.info["host"] or _alive(int(other["pid"])):
+            raise DataError(
+                f"--output {self.output} is in use by another run (pid "
+                f"{other.get('pid')} on {other.get('host')}, started "
+                f"{other.get('started')}: {other.get('command')}); wait for it to "
+                f"finish or choose another --output (if it is gone, delete {self.path})"
+            )
+        logger.warning(
+            "taking over the lock %s of a run that is gone (%s)",
+            self.path, "unreadable" if other is None else f"pid {other.get('pid')}",
+        )  # fmt: skip
+        self.path.unlink(missing_ok=True)
+
+    def __exit__(self, *exc) -> None:
+        if _read_lock(self.path) == self.info:
+            self.path.unlink(missing_ok=True)
+
+
+def finished(output: Path) -> bool:
+    """A summary.json of a run that got to the end (not failed or interrupted)."""
+    try:
+        return bool(json.loads((Path(output) / "summary.json").read_text())["finished"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def check_output(output: Path, overwrite: bool) -> None:
+    """Refuse a finished run without `overwrite`, a file, or a folder of foreign
+    files; writes nothing.
+
+    Raises:
+        DataError: one of these.
+    """
+    output = Path(output)
+    if output.exists() and not output.is_dir():
+        raise DataError(f"--output {output} is a file; give a folder")
+    if finished(output) and not overwrite:
+        raise DataError(
+            f"{output} already holds a finished run (summary.json); pass --overwrite "
+            "to replace it (cached matches are reused) or choose another --output"
+        )
+    ours = any((output / n).exists() for n in ("summary.json", "reconstruct.log"))
+    if output.is_dir() and _foreign_files(output) and not ours and not overwrite:
+        raise DataError(
+            f"--output {output} is not empty and holds no oamatcher-sfm run; choose "
+            "an empty folder or pass --overwrite to write into it"
+        )
+
+
+def _foreign_files(output: Path) -> bool:
+    return any(p.name not in (LOCK_NAME, STAGING_NAME) for p in output.iterdir())
+
+
+class Staging:
+    """Derived files of a run, written beside the old ones and swapped in at the end."""
+
+    def __init__(self, output: Path):
+        self.output = Path(output)
+        self.dir = self.output / STAGING_NAME
+        if self.dir.exists():
+            shutil.rmtree(self.dir)  # left by a run that was killed
+        self.dir.mkdir(parents=True)
+
+    def __truediv__(self, name: str) -> Path:
+        return self.dir / name
+
+    def commit(self) -> None:
+        """Replace the derived files of `output` with the staged ones."""
+        for name in DERIVED:
+            _remove(self.output / name)
+            if (self.dir / name).exists():
+                (self.dir / name).replace(self.output / name)
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+    def discard(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir():
+        shutil.rmtree(path)
+    elif path.exists():
+        path.unlink()
+
+
+def write_summary(output: Path, summary: dict, name: str = "summary.json") -> None:
+    """Write output/summary.json atomically (a reader never sees half a file)."""
+    path = Path(output) / name
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(summary, indent=2, default=str))
+    tmp.replace(path)
+
+
+@contextmanager
+def run_log(output: Path, name: str = "reconstruct.log"):
+    """Every INFO and higher record of the package appended to `output/name`."""
+    handler = logging.FileHandler(Path(output) / name, mode="a", encoding="utf-8")
+    handler.setLevel(logging.INFO)
+    handler.setFormatter(logging.Formatter("[%(asctime)s %(levelname)s] %(message)s"))
+    package = logging.getLogger("oamatcher_sfm")
+    level = package.level
+    if package.getEffectiveLevel() > logging.INFO:
+        package.setLevel(logging.INFO)
+    package.addHandler(handler)
+    try:
+        yield handler
+    finally:
+        package.removeHandler(handler)
+        package.setLevel(level)
+        handler.close()
