@@ -60,6 +60,9 @@ def _read_lock(path: Path) -> dict | None:
 class OutputLock:
     """Exclusive use of an output folder by this process (a context manager).
 
+    `taken_over` says whose stale lock was replaced (None: there was none), for
+    the run's log, which is opened only once the folder is ours.
+
     Raises:
         DataError: another live run holds the folder, or it cannot be written.
     """
@@ -73,6 +76,7 @@ class OutputLock:
             "started": time.strftime("%Y-%m-%d %H:%M:%S"),
             "command": " ".join(sys.argv),
         }
+        self.taken_over: str | None = None
 
     def __enter__(self) -> OutputLock:
         try:
@@ -116,10 +120,10 @@ class OutputLock:
                 f"{other.get('started')}: {other.get('command')}); wait for it to "
                 f"finish or choose another --output (if it is gone, delete {self.path})"
             )
-        logger.warning(
-            "taking over the lock %s of a run that is gone (%s)",
-            self.path, "unreadable" if other is None else f"pid {other.get('pid')}",
-        )  # fmt: skip
+        whose = "unreadable" if other is None else f"pid {other.get('pid')}"
+        self.taken_over = (
+            f"taking over the lock {self.path} of a run that is gone ({whose})"
+        )
         self.path.unlink(missing_ok=True)
 
     def __exit__(self, *exc) -> None:
@@ -203,8 +207,11 @@ def write_summary(output: Path, summary: dict, name: str = "summary.json") -> No
 
 
 @contextmanager
-def run_log(output: Path, name: str = "reconstruct.log"):
-    """Every INFO and higher record of the package appended to `output/name`."""
+def run_log(
+    output: Path, lock: OutputLock | None = None, name: str = "reconstruct.log"
+):
+    """Every INFO and higher record of the package appended to `output/name`
+    (first, that `lock` took over a stale lock, if it did)."""
     handler = logging.FileHandler(Path(output) / name, mode="a", encoding="utf-8")
     handler.setLevel(logging.INFO)
     handler.setFormatter(logging.Formatter("[%(asctime)s %(levelname)s] %(message)s"))
@@ -213,6 +220,8 @@ def run_log(output: Path, name: str = "reconstruct.log"):
     if package.getEffectiveLevel() > logging.INFO:
         package.setLevel(logging.INFO)
     package.addHandler(handler)
+    if lock is not None and lock.taken_over:
+        logger.warning(lock.taken_over)
     try:
         yield handler
     finally:

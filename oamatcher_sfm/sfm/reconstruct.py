@@ -179,7 +179,7 @@ def reconstruct(
     check_config(conf)
     output = Path(output)
     check_output(output, conf.overwrite)
-    with OutputLock(output), run_log(output):
+    with OutputLock(output) as lock, run_log(output, lock):
         replacing = finished(output)
         timer, summary = StageTimer(), {"config": asdict(conf)}
         staging: list[Staging] = []

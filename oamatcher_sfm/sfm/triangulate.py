@@ -81,7 +81,9 @@ def triangulate(
     check_output(output, conf.overwrite)
     if matcher is None:
         matcher = make_matcher(conf.matcher, conf.weights, conf.device, conf.resize_max)
-    with OutputLock(output):
+    with OutputLock(output) as lock:
+        if lock.taken_over:
+            logger.warning(lock.taken_over)
         replacing = finished(output)
         timer = StageTimer()
         summary = {"config": asdict(conf), "reference": str(reference)}

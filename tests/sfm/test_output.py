@@ -1,0 +1,128 @@
+"""The output folder: one run at a time, old results kept until the new ones exist."""
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+
+import cv2
+import pytest
+
+from oamatcher_sfm.cli import main
+from oamatcher_sfm.data.sample import ensure_sample
+
+LOCK = ".oamatcher-sfm.lock"
+
+
+def _copy_sample(tmp_path_factory, names):
+    cache = tmp_path_factory.mktemp("cache")
+    sample = ensure_sample(cache / "oamatcher-sfm" / "sample-v1")
+    root = tmp_path_factory.mktemp("photos")
+    for k, name in enumerate(names):
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(sample / "images" / f"00{k}.jpg", root / name)
+    return root
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory):
+    """Three overlapping photos of the embedded sample, named as people name them."""
+    names = ["my photo 1.jpg", "#2 façade.jpg", "été/3 (copy).jpg"]
+    return _copy_sample(tmp_path_factory, names)
+
+
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory):
+    """The same photos under plain names."""
+    return _copy_sample(tmp_path_factory, ["0.jpg", "1.jpg", "2.jpg"])
+
+
+def _reconstruct(capsys, images, out, *extra):
+    args = ["reconstruct", "--images", str(images), "--output", str(out)]
+    rc = main([*args, "--matcher", "sift", "--no-progress", *map(str, extra)])
+    return rc, capsys.readouterr().err
+
+
+def _dead_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_names_with_spaces_hash_and_accents_end_to_end(photos, tmp_path, capsys):
+    out = tmp_path / "run"
+    rc, err = _reconstruct(capsys, photos, out)
+    assert rc == 0, err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["registered"] == 3 and s["verified_pairs"] == 3
+    assert s["unregistered"] == []
+    assert not (out / LOCK).exists() and not (out / ".staging").exists()
+
+
+def test_a_second_run_on_a_locked_folder_is_refused(plain, tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    other = {
+        "pid": os.getppid(),
+        "host": socket.gethostname(),
+        "started": "2026-12-15 07:00:00",
+        "command": "oamatcher-sfm reconstruct",
+    }
+    (out / LOCK).write_text(json.dumps(other))
+    rc, err = _reconstruct(capsys, plain, out)
+    assert rc == 2 and err.count("\n") == 1
+    assert f"in use by another run (pid {os.getppid()} on" in err
+    assert sorted(p.name for p in out.iterdir()) == [LOCK]  # nothing touched
+    # The lock of a process that is gone is taken over, and the log says so.
+    other["pid"] = _dead_pid()
+    (out / LOCK).write_text(json.dumps(other))
+    rc, err = _reconstruct(capsys, plain, out)
+    assert rc == 0, err
+    assert "taking over the lock" in (out / "reconstruct.log").read_text()
+    assert not (out / LOCK).exists()
+
+
+def test_overwrite_keeps_the_old_model_until_the_new_one_exists(
+    plain, tmp_path, capsys
+):
+    out = tmp_path / "run"
+    assert _reconstruct(capsys, plain, out)[0] == 0
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "sparse" / "0").iterdir()}
+    summary = (out / "summary.json").read_text()
+    rc, err = _reconstruct(
+        capsys, plain, out, "--overwrite", "--matcher", "oamatcher", "--weights",
+        tmp_path / "missing.pt",
+    )  # fmt: skip
+    assert rc == 2 and "missing.pt does not exist" in err
+    after = {p.name: p.stat().st_mtime_ns for p in (out / "sparse" / "0").iterdir()}
+    assert after == before and (out / "summary.json").read_text() == summary
+    assert (out / "database.db").exists() and (out / "features.h5").exists()
+    # A run that fails later (no verified pair) keeps the old model too.
+    rc, err = _reconstruct(capsys, plain, out, "--overwrite", "--camera-mode",
+                           "single", "--camera-params", "1,2,3,4")  # fmt: skip
+    assert rc == 2, err
+    assert (out / "summary.json").read_text() == summary
+    assert json.loads((out / "summary.failed.json").read_text())["error"]
+    after = {p.name: p.stat().st_mtime_ns for p in (out / "sparse" / "0").iterdir()}
+    assert after == before
+
+
+def test_tiny_and_corrupt_images_are_skipped_without_a_traceback(
+    plain, tmp_path, capsys
+):
+    images = tmp_path / "images"
+    shutil.copytree(plain, images)
+    cv2.imwrite(str(images / "dot.png"), cv2.UMat(1, 1, cv2.CV_8UC3).get())
+    data = bytearray((images / "0.jpg").read_bytes())
+    for k in range(len(data) // 2, len(data) // 2 + 64):
+        data[k] ^= 0x5A
+    (images / "flipped.jpg").write_bytes(bytes(data))
+    out = tmp_path / "run"
+    rc, err = _reconstruct(capsys, images, out)
+    assert rc == 0 and "Traceback" not in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["images_found"] == 5 and s["registered"] == 3
+    assert "too small" in s["skipped"]["dot.png"]
+    assert "corrupt" in s["skipped"]["flipped.jpg"]
