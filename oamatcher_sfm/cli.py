@@ -13,6 +13,64 @@ import sys
 from . import __version__
 from .errors import OAMatcherError
 
+# ---- argument types: checked at parse time, one sentence each ------------------------
+
+
+def _at_least(low: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not a whole number"
+            ) from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be {low} or more, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+_positive = _at_least(1)
+_pixels = _at_least(64)  # a longer side to match at; the 1/8 grid needs cells
+
+
+def _device(text: str) -> str:
+    """auto, cpu, cuda or cuda:N, with CUDA present for the last two."""
+    kind, _, index = text.partition(":")
+    if text in ("auto", "cpu"):
+        return text
+    if kind != "cuda" or (index and not index.isdigit()):
+        raise argparse.ArgumentTypeError(f"{text!r}: use auto, cpu, cuda or cuda:N")
+    import torch
+
+    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if count == 0:
+        raise argparse.ArgumentTypeError(
+            f"{text}: no CUDA device on this machine; use --device cpu (or auto)"
+        )
+    if index and int(index) >= count:
+        raise argparse.ArgumentTypeError(
+            f"{text}: this machine has CUDA devices cuda:0 to cuda:{count - 1}"
+        )
+    return text
+
+
+def _image_output(text: str):
+    """A PNG / JPEG file to write (not a folder)."""
+    from pathlib import Path
+
+    path = Path(text)
+    if text.endswith(("/", "\\")) or path.is_dir():
+        raise argparse.ArgumentTypeError(
+            f"{text} is a folder; give a file name such as {path / 'matches.png'}"
+        )
+    if path.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise argparse.ArgumentTypeError(f"{text}: give a .png or .jpg file name")
+    return path
+
+
 # ---- section: reconstruct / match / triangulate (sfm) -------------------------------
 
 
@@ -26,32 +84,34 @@ def _sfm_matcher_args(p: argparse.ArgumentParser, conf) -> None:
         "--weights", default=conf.weights,
         help="checkpoint .pt (default: the shipped one; 'random' for plumbing only)",
     )  # fmt: skip
-    p.add_argument("--device", default=conf.device, help="auto, cpu, cuda, cuda:1")
     p.add_argument(
-        "--resize", type=int, default=conf.resize_max, metavar="PX",
+        "--device", type=_device, default=conf.device, help="auto, cpu, cuda, cuda:1"
+    )
+    p.add_argument(
+        "--resize", type=_pixels, default=conf.resize_max, metavar="PX",
         help="longer side images are matched at (keypoints are scaled back)",
     )  # fmt: skip
 
 
-def _sfm_pairs_args(p: argparse.ArgumentParser, conf) -> None:
+def _sfm_pairs_args(p: argparse.ArgumentParser, conf, methods=None) -> None:
     from .sfm.pairs import PAIR_METHODS
 
-    p.add_argument("--pairs", choices=PAIR_METHODS, default=conf.method)
+    p.add_argument("--pairs", choices=methods or PAIR_METHODS, default=conf.method)
     p.add_argument(
-        "--num-pairs", type=int, default=conf.num_pairs, metavar="K",
+        "--num-pairs", type=_positive, default=conf.num_pairs, metavar="K",
         help="pairs per image for retrieval / covisibility / spatial",
     )  # fmt: skip
     p.add_argument(
-        "--window", type=int, default=conf.window, help="sequential: next N images"
+        "--window", type=_positive, default=conf.window, help="sequential: next N"
     )
 
 
 def _add_reconstruct(sub) -> None:
     from pathlib import Path
 
-    from .io.colmap_db import CAMERA_MODES
+    from .io.colmap_db import CAMERA_MODELS, CAMERA_MODES
     from .sfm.mapping import MAPPERS
-    from .sfm.reconstruct import ReconstructConfig
+    from .sfm.reconstruct import PAIR_METHODS, ReconstructConfig
 
     conf = ReconstructConfig()
     p = sub.add_parser(
@@ -62,13 +122,20 @@ def _add_reconstruct(sub) -> None:
     p.add_argument("--images", type=Path, help="image folder (default: the sample)")
     p.add_argument("--output", type=Path, default=Path("outputs/reconstruct"))
     _sfm_matcher_args(p, conf)
-    _sfm_pairs_args(p, conf.pairs)
+    _sfm_pairs_args(p, conf.pairs, PAIR_METHODS)
     p.add_argument("--mapper", choices=MAPPERS, default=conf.mapper.mapper)
+    p.add_argument(
+        "--min-model-size", type=_at_least(2), default=conf.mapper.min_model_size,
+        metavar="N", help="smallest model kept (default: 3, or 2 with two images)",
+    )  # fmt: skip
     p.add_argument(
         "--camera-mode", choices=CAMERA_MODES, default=conf.camera.mode,
         help="one camera for all, per folder, per image, or auto (size + EXIF)",
     )  # fmt: skip
-    p.add_argument("--camera-model", default=conf.camera.model)
+    p.add_argument(
+        "--camera-model", choices=CAMERA_MODELS, default=conf.camera.model,
+        metavar="MODEL", help=f"a COLMAP camera model: {', '.join(CAMERA_MODELS)}",
+    )  # fmt: skip
     p.add_argument(
         "--camera-params", default=conf.camera.params, metavar="P1,P2,...",
         help="known intrinsics of --camera-model (COLMAP convention), kept fixed",
@@ -121,6 +188,7 @@ def _run_reconstruct(args) -> int:
         mapper=replace(
             base.mapper,
             mapper=args.mapper,
+            min_model_size=args.min_model_size,
             refine_intrinsics=args.camera_params is None,
         ),
         overwrite=args.overwrite,
@@ -151,13 +219,13 @@ def _add_match(sub) -> None:
     p.add_argument("--pairs-file", type=Path, required=True, help="name0 name1 lines")
     p.add_argument("--output", type=Path, required=True)
     p.add_argument("--weights", default=conf.weights)
-    p.add_argument("--device", default=conf.device)
-    p.add_argument("--resize", type=int, default=conf.resize_max, metavar="PX")
+    p.add_argument("--device", type=_device, default=conf.device)
+    p.add_argument("--resize", type=_pixels, default=conf.resize_max, metavar="PX")
     p.add_argument(
         "--shard", metavar="I/N",
         help="match only block I of N (default under torchrun: RANK/WORLD_SIZE)",
     )  # fmt: skip
-    p.add_argument("--merge-shards", type=int, metavar="N", help="merge N shards")
+    p.add_argument("--merge-shards", type=_positive, metavar="N", help="merge N shards")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_match)
 
@@ -254,12 +322,14 @@ def _add_pairs(sub) -> None:
     p.add_argument("--output", type=Path, required=True, help="pairs file to write")
     p.add_argument("--method", choices=PAIR_METHODS, default=conf.method)
     p.add_argument(
-        "--num-pairs", type=int, default=conf.num_pairs, metavar="K",
+        "--num-pairs", type=_positive, default=conf.num_pairs, metavar="K",
         help="retrieval / covisibility / spatial: pairs per image",
     )  # fmt: skip
-    p.add_argument("--window", type=int, default=conf.window, help="sequential: N")
     p.add_argument(
-        "--loop-closures", type=int, default=conf.loop_closures, metavar="K",
+        "--window", type=_positive, default=conf.window, help="sequential: N"
+    )
+    p.add_argument(
+        "--loop-closures", type=_at_least(0), default=conf.loop_closures, metavar="K",
         help="sequential: add each image's top-K retrieved images beyond the window",
     )  # fmt: skip
     p.add_argument("--retrieval", choices=METHODS, default=conf.retrieval.method)
@@ -353,7 +423,7 @@ def _add_localize(sub) -> None:
         "--db-pairs", type=Path,
         help="pairs file `query db` to use instead of retrieval",
     )  # fmt: skip
-    p.add_argument("--num-db", type=int, default=conf.num_db, metavar="K")
+    p.add_argument("--num-db", type=_positive, default=conf.num_db, metavar="K")
     p.add_argument("--db-selection", choices=DB_SELECTIONS, default=conf.db_selection)
     p.add_argument("--retrieval", choices=METHODS, default=conf.retrieval.method)
     p.add_argument(
@@ -469,7 +539,9 @@ def _eval_matcher_args(p: argparse.ArgumentParser) -> None:
         "--weights", default=None,
         help="checkpoint .pt (default: the shipped one; 'random' for plumbing only)",
     )  # fmt: skip
-    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1")
+    p.add_argument(
+        "--device", type=_device, default="auto", help="auto, cpu, cuda, cuda:1"
+    )
 
 
 def _add_eval_pose(sub) -> None:
@@ -619,7 +691,7 @@ def _add_show_matches(sub) -> None:
     )
     p.add_argument("image0", type=Path)
     p.add_argument("image1", type=Path)
-    p.add_argument("--output", type=Path, required=True, help="PNG file")
+    p.add_argument("--output", type=_image_output, required=True, help="PNG file")
     _eval_matcher_args(p)
     p.add_argument("--resize", type=int, default=conf.resize.max_side, metavar="PX")
     p.add_argument("--ransac-px", type=float, default=conf.ransac_px)
@@ -673,6 +745,13 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except OAMatcherError as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except PermissionError as err:
+        print(
+            f"error: permission denied: {err.filename}; choose a folder you can "
+            "write to (or fix its permissions)",
+            file=sys.stderr,
+        )
         return 2
     except KeyboardInterrupt:
         print("interrupted; rerun the same command to resume", file=sys.stderr)

@@ -60,7 +60,7 @@ def _open(path: Path, mode: str) -> h5py.File:
     try:
         return h5py.File(str(path), mode)
     except OSError as err:
-        if "lock" in str(err).lower():
+        if "unable to lock file" in str(err).lower():
             raise DataError(
                 f"the h5 file {path} is open in another process ({err}); wait for "
                 "it to finish or use another --output"

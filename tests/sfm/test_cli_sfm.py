@@ -142,3 +142,113 @@ def test_match_command_shards(tmp_path, capsys):
     assert (tmp_path / "m" / "features.h5").exists()
     assert (tmp_path / "m" / "matches.h5").exists()
     assert main([*base, "--shard", "2/2"]) == 2
+
+
+BAD_ARGUMENTS = [
+    (["reconstruct", "--num-pairs", "0"], "--num-pairs: must be 1 or more, got 0"),
+    (["reconstruct", "--window", "0"], "--window: must be 1 or more, got 0"),
+    (["reconstruct", "--resize", "0"], "--resize: must be 64 or more, got 0"),
+    (["reconstruct", "--resize", "-5"], "--resize: must be 64 or more, got -5"),
+    (["reconstruct", "--resize", "4"], "--resize: must be 64 or more, got 4"),
+    (["reconstruct", "--camera-model", "FOO"], "--camera-model: invalid choice"),
+    (["reconstruct", "--pairs", "covisibility"], "--pairs: invalid choice"),
+    (["reconstruct", "--pairs", "spatial"], "--pairs: invalid choice"),
+    (["reconstruct", "--device", "gpu"], "use auto, cpu, cuda or cuda:N"),
+    (["reconstruct", "--min-model-size", "1"], "must be 2 or more, got 1"),
+    (
+        [
+            "match",
+            "--images",
+            "x",
+            "--pairs-file",
+            "p",
+            "--output",
+            "o",
+            "--resize",
+            "4",
+        ],
+        "must be 64 or more",
+    ),  # fmt: skip
+    (["pairs", "--output", "p.txt", "--window", "0"], "must be 1 or more"),
+]
+
+
+@pytest.mark.parametrize(("argv", "message"), BAD_ARGUMENTS)
+def test_bad_arguments_fail_at_parse_time(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err and "Traceback" not in err
+
+
+def test_cuda_without_cuda_fails_at_parse_time(capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    with pytest.raises(SystemExit):
+        main(["reconstruct", "--device", "cuda"])
+    assert "no CUDA device on this machine" in capsys.readouterr().err
+
+
+def test_show_matches_output_folder_fails_before_matching(tmp_path, capsys):
+    _noise(tmp_path / "a.png", 0)
+    with pytest.raises(SystemExit):
+        main(["show-matches", str(tmp_path / "a.png"), str(tmp_path / "a.png"),
+              "--output", f"{tmp_path}/", "--matcher", "sift"])  # fmt: skip
+    assert "is a folder; give a file name" in capsys.readouterr().err
+
+
+def test_unwritable_output_is_one_sentence(tmp_path, capsys, monkeypatch):
+    import oamatcher_sfm.sfm.output as output
+
+    def refuse(path, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(output.os, "open", refuse)
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(2):
+        _noise(images / f"{k}.png", k)
+    rc, err = _run(capsys, "--images", images, "--output", tmp_path / "o",
+                   "--matcher", "sift")  # fmt: skip
+    assert rc == 2 and "cannot write to --output" in err and err.count("\n") == 1
+
+
+def test_truncated_cache_message_says_what_fixes_it(tmp_path):
+    from oamatcher_sfm.errors import DataError
+    from oamatcher_sfm.sfm import h5
+
+    path = tmp_path / "raw_matches.h5"
+    with h5.open_raw(path) as f:
+        h5.write_raw(f, "a.png", "b.png", np.zeros((3, 2)), np.zeros((3, 2)), [1, 1, 1])
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(DataError, match="delete it") as err:
+        list(h5.iter_raw(path))
+    assert "--overwrite" not in str(err.value)
+
+
+def test_held_cache_message_says_what_fixes_it(tmp_path):
+    import subprocess
+    import sys
+
+    from oamatcher_sfm.errors import DataError
+    from oamatcher_sfm.sfm import h5
+
+    path = tmp_path / "raw_matches.h5"
+    h5.open_raw(path).close()
+    hold = (
+        "import h5py, sys, time; f = h5py.File(sys.argv[1], 'a'); "
+        "print('open', flush=True); time.sleep(30)"
+    )
+    child = subprocess.Popen(
+        [sys.executable, "-c", hold, str(path)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert child.stdout.readline().strip() == "open"
+        with pytest.raises(DataError, match="open in another process") as err:
+            h5.raw_done(path)
+        assert "--overwrite" not in str(err.value)
+    finally:
+        child.kill()
+        child.wait()
