@@ -1,8 +1,9 @@
-"""COLMAP database writing and reading: the one place of the +0.5 pixel shift.
+"""COLMAP database writing and reading.
 
 Keypoints enter as project-convention points (OpenCV: the centre of the top-left
 pixel is 0, 0) and are stored as COLMAP points (the corner is 0, 0) through
-`io.geometry.to_colmap`; `read_keypoints` undoes it. Each image gets a trivial rig
+`io.geometry.to_colmap`, where the half-pixel shift is defined; `read_keypoints`
+undoes it. Each image gets a trivial rig
 and frame, as COLMAP >= 3.12 expects.
 """
 

@@ -54,7 +54,11 @@ def test_pose_failures_are_reported_not_raised(monkeypatch):
     # Zero motion (x1 == x0): OpenCV 5.1's 5-point solver asserts in solvePoly
     # (cv2.error) with cv2.RANSAC; whatever the version, no exception escapes.
     static = estimate_relative_pose(k0, k0, K0, K0)
-    assert static.failure or static.R is not None
+    assert static.inliers.shape == (len(k0),)
+    if static.R is None:
+        assert static.failure and not static.inliers.any()
+    else:
+        np.testing.assert_allclose(static.R @ static.R.T, np.eye(3), atol=1e-6)
     if cv2.__version__.startswith("5.1"):
         assert static.failure.startswith("cv2.error")
 

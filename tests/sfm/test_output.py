@@ -126,3 +126,18 @@ def test_tiny_and_corrupt_images_are_skipped_without_a_traceback(
     assert s["images_found"] == 5 and s["registered"] == 3
     assert "too small" in s["skipped"]["dot.png"]
     assert "corrupt" in s["skipped"]["flipped.jpg"]
+
+
+def test_python_api_run_log_has_the_info_lines(plain, tmp_path, monkeypatch):
+    import logging
+
+    from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
+
+    root = logging.getLogger()
+    monkeypatch.setattr(root, "level", logging.WARNING)  # a fresh interpreter's
+    out = tmp_path / "api"
+    conf = ReconstructConfig(matcher="sift", progress=False)
+    assert reconstruct(plain, out, conf)["registered"] == 3
+    log = (out / "reconstruct.log").read_text()
+    assert "INFO] stage read_images" in log and "registered 3 of 3 images" in log
+    assert logging.getLogger("oamatcher_sfm").level == logging.NOTSET  # restored
