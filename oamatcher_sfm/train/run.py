@@ -35,6 +35,21 @@ def build_model_config(cfg: TrainConfig):
     return conf
 
 
+def load_init(model: torch.nn.Module, init: Path) -> None:
+    """The weights of checkpoint `init` into `model`: the architecture must be the
+    same, the training-only cap of refined matches may differ (a shipped
+    checkpoint keeps the one it was trained with)."""
+    from ..model.checkpoint import load_checkpoint
+    from .trainer import load_model_payload
+
+    init_model, _ = load_checkpoint(init)
+    payload = {
+        "config": init_model.conf.to_dict(),
+        "state_dict": init_model.state_dict(),
+    }
+    load_model_payload(model, payload, init)
+
+
 def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dict]]:
     """(training dataset, held-out validation items) for ``cfg.data``."""
     d = cfg.data
@@ -90,7 +105,6 @@ def train(
     device: str = "auto",
 ) -> Path:
     """Train (or resume) into ``out_dir``; returns the path of ``model.pt``."""
-    from ..model.checkpoint import load_checkpoint
     from ..model.oamatcher import OAMatcher
     from .validation import validate_homography, validate_pose
 
@@ -104,8 +118,7 @@ def train(
         out_dir = Path(out_dir)
         last = out_dir / "last.pt"
         if init and not last.exists():
-            init_model, _ = load_checkpoint(init, expected=conf)
-            model.load_state_dict(init_model.state_dict())
+            load_init(model, Path(init))
             LOG.info("initialised from %s", init)
         dataset, val_items = build_datasets(cfg)
         vfn = validate_homography if cfg.data.kind == "homography" else validate_pose

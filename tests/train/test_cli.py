@@ -44,3 +44,20 @@ def test_train_cli_missing_data_is_one_sentence(tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert "photo folder" in err and "nope" in err and "Traceback" not in err
+
+
+def test_train_from_the_shipped_checkpoint(shared_data, tmp_path):
+    from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
+
+    shipped, _ = load_checkpoint(DEFAULT_WEIGHTS)
+    argv = ["train", "--data", str(shared_data / "train_photos"), "--out",
+            str(tmp_path), "--size", "64x96", "--steps", "1", "--validate-every", "0",
+            "--max-matches", "32", "--val-pairs", "1", "--model-preset", "small",
+            "--precision", "fp32", "--threads", "1", "--lr", "0",
+            "--init", str(DEFAULT_WEIGHTS)]  # fmt: skip
+    assert main(argv) == 0
+    model, _ = load_checkpoint(tmp_path / "model.pt")
+    name = "backbone.conv1.weight"
+    ref = shipped.state_dict()
+    same = [k for k, v in model.state_dict().items() if v.equal(ref[k])]
+    assert name in ref and len(same) > 0.5 * len(ref)  # started from its weights
