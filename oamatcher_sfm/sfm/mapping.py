@@ -75,11 +75,13 @@ def verify(database: Path, conf: MapperConfig) -> int:
 def run_mapper(
     database: Path, image_root: Path, conf: MapperConfig, scratch: Path
 ) -> list[pycolmap.Reconstruction]:
-    """Map the database; returns the models, most registered images first."""
+    """Map the database; returns the models of `min_model_size` images or more,
+    most registered images first."""
     if conf.mapper not in MAPPERS:
         raise DataError(f"unknown mapper {conf.mapper!r}; use one of {MAPPERS}")
     with pycolmap.Database.open(str(database)) as db:
-        smallest = min_model_size(conf, db.num_images())
+        num_images = db.num_images()
+    smallest = min_model_size(conf, num_images)
     scratch.mkdir(parents=True, exist_ok=True)
     if conf.mapper == "incremental":
         options = pycolmap.IncrementalPipelineOptions()
@@ -87,6 +89,8 @@ def run_mapper(
         options.min_num_matches = conf.min_num_matches
         options.num_threads = conf.num_threads
         options.random_seed = conf.seed
+        # Two images have only two-view tracks, which COLMAP skips by default.
+        options.triangulation.ignore_two_view_tracks = num_images > 2
         if not conf.refine_intrinsics:
             options.ba_refine_focal_length = False
             options.ba_refine_extra_params = False
@@ -110,9 +114,9 @@ def run_mapper(
             str(database), str(image_root), str(scratch), options
         )
     shutil.rmtree(scratch, ignore_errors=True)
-    return sorted(
-        models.values(), key=lambda r: (-r.num_reg_images(), -r.num_points3D())
-    )
+    # COLMAP keeps its first model whatever its size; the smallest size is ours.
+    kept = [m for m in models.values() if m.num_reg_images() >= smallest]
+    return sorted(kept, key=lambda r: (-r.num_reg_images(), -r.num_points3D()))
 
 
 def write_models(

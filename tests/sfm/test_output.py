@@ -141,3 +141,20 @@ def test_python_api_run_log_has_the_info_lines(plain, tmp_path, monkeypatch):
     log = (out / "reconstruct.log").read_text()
     assert "INFO] stage read_images" in log and "registered 3 of 3 images" in log
     assert logging.getLogger("oamatcher_sfm").level == logging.NOTSET  # restored
+
+
+def test_two_overlapping_photos_make_a_model_without_options(
+    tmp_path_factory, tmp_path, capsys
+):
+    cache = tmp_path_factory.mktemp("cache")
+    sample = ensure_sample(cache / "oamatcher-sfm" / "sample-v1")
+    images = tmp_path / "two"
+    images.mkdir()
+    for name in ("000.jpg", "002.jpg"):
+        shutil.copy(sample / "images" / name, images / name)
+    rc, err = _reconstruct(capsys, images, tmp_path / "run")
+    assert rc == 0, err
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["registered"] == 2 and s["points3D"] > 100
+    rc, err = _reconstruct(capsys, images, tmp_path / "strict", "--min-model-size", 3)
+    assert rc == 2 and "no model of 3 or more images" in err
