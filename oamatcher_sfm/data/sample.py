@@ -3,9 +3,10 @@
 `ensure_sample(dest)` writes
 
     dest/images/000.jpg ...        the views, 640x480 RGB JPEG
-    dest/sparse_gt/cameras.txt     COLMAP text model of the ground truth: one PINHOLE
-    dest/sparse_gt/images.txt      camera (COLMAP convention, principal point + 0.5),
-    dest/sparse_gt/points3D.txt    world-to-camera qvec / tvec per image, no points
+    dest/sparse_gt/*.txt           COLMAP text model of the ground truth (pycolmap's
+                                   writer): one PINHOLE camera (COLMAP convention,
+                                   principal point + 0.5), world-to-camera poses,
+                                   no points
     dest/sample.json               version, seed, intrinsics, sha256 of every file
 
 sample.json is written last, so its presence with matching hashes means the sample
@@ -26,6 +27,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pycolmap
 
 from ..errors import DataError
 from ..io.geometry import to_colmap
@@ -85,51 +87,28 @@ def sample_scene(conf: SampleConfig = SampleConfig()) -> synthetic.Scene:
     return synthetic.random_scene(conf.seed, texels_per_m=conf.texels_per_m)
 
 
-def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (COLMAP order)."""
-    m = np.asarray(R, np.float64)
-    tr = np.trace(m)
-    cands = np.array([tr, m[0, 0], m[1, 1], m[2, 2]])
-    i = int(np.argmax(cands))
-    if i == 0:
-        w = np.sqrt(1.0 + tr) / 2
-        q = [w, (m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w)]
-        q.append((m[1, 0] - m[0, 1]) / (4 * w))
-    else:
-        a, j, k = i - 1, i % 3, (i + 1) % 3  # the largest axis, then the others
-        s = np.sqrt(1.0 + 2 * m[a, a] - tr) * 2  # s = 4 * q[a]
-        q = [0.0] * 4
-        q[0] = (m[k, j] - m[j, k]) / s
-        q[1 + a] = s / 4
-        q[1 + j] = (m[j, a] + m[a, j]) / s
-        q[1 + k] = (m[k, a] + m[a, k]) / s
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
-
-
-def _fmt(values) -> str:
-    return " ".join(f"{float(v):.17g}" for v in values)
-
-
-def write_colmap_text(
+def write_model(
     path: Path,
     K: np.ndarray,
     size: tuple[int, int],
     poses: list[tuple[str, np.ndarray]],
 ) -> None:
-    """A COLMAP text model with one PINHOLE camera, the given world-to-camera poses
-    (name, T_w2c) and no points. K is OpenCV style; COLMAP's is corner-origin."""
-    path.mkdir(parents=True, exist_ok=True)
+    """A COLMAP text model (pycolmap's writer) with one PINHOLE camera, the given
+    world-to-camera poses (name, T_w2c) and no points. K is OpenCV style; COLMAP's
+    is corner-origin."""
     cx, cy = to_colmap(np.array([K[0, 2], K[1, 2]]))
-    cam = f"1 PINHOLE {size[0]} {size[1]} {_fmt([K[0, 0], K[1, 1], cx, cy])}\n"
-    (path / "cameras.txt").write_text("# CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]\n" + cam)
-    lines = ["# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, then POINTS2D[]\n"]
+    camera = pycolmap.Camera(
+        model="PINHOLE", width=size[0], height=size[1],
+        params=[K[0, 0], K[1, 1], cx, cy], camera_id=1,
+    )  # fmt: skip
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(camera)
     for i, (name, T) in enumerate(poses, start=1):
-        qt = [*rotmat_to_qvec(T[:3, :3]), *T[:3, 3]]
-        lines.append(f"{i} {_fmt(qt)} 1 {name}\n\n")
-    (path / "images.txt").write_text("".join(lines))
-    (path / "points3D.txt").write_text("# POINT3D_ID X Y Z R G B ERROR TRACK[]\n")
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3])
+        image = pycolmap.Image(name=name, camera_id=1, image_id=i)
+        rec.add_image_with_trivial_frame(image, pose)
+    path.mkdir(parents=True, exist_ok=True)
+    rec.write_text(str(path))
 
 
 def _sha256(path: Path) -> str:
@@ -189,7 +168,7 @@ def _write(dest: Path, conf: SampleConfig) -> None:
         (dest / "images" / name).write_bytes(buf.tobytes())
         poses.append((name, T))
     K = cams[0][0]
-    write_colmap_text(dest / "sparse_gt", K, conf.size, poses)
+    write_model(dest / "sparse_gt", K, conf.size, poses)
     files = sorted(
         p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file()
     )

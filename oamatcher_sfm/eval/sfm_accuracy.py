@@ -1,10 +1,10 @@
 """Accuracy of a reconstruction against a ground-truth model (e.g. Strecha's).
 
 Images are paired by name (by file name when the full names share nothing). The
-reconstruction is brought into the GT frame by the similarity (Umeyama) that best
-maps its camera centres onto the GT ones, found robustly: every 3-centre sample (or
-``max_samples`` random ones) proposes a similarity, the one with the most centres
-within ``inlier_fraction`` of the GT extent wins, and it is refitted on those.
+reconstruction is brought into the GT frame by the similarity that best maps its
+camera centres onto the GT ones, found robustly by pycolmap's LO-RANSAC
+(`pycolmap.estimate_sim3d_robust`): a centre is an inlier within ``inlier_fraction``
+of the GT extent.
 Then, per image: camera-centre error (GT units, and relative to the GT extent) and
 rotation error (degrees). Registered fraction: GT images with a pose in ``rec``.
 
@@ -16,7 +16,6 @@ Script: ``python -m oamatcher_sfm.eval.sfm_accuracy REC GT [--output FILE.json]`
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import sys
 from dataclasses import dataclass
@@ -35,7 +34,7 @@ class SfmAccuracyConfig:
     """Robust alignment and report thresholds."""
 
     inlier_fraction: float = 0.05  # alignment inlier: centre error < this x extent
-    max_samples: int = 2000  # random 3-centre samples when there are more triplets
+    max_samples: int = 2000  # most RANSAC trials of the alignment
     seed: int = 0
     center_thresholds: tuple[float, ...] = (0.01, 0.02, 0.05)  # x GT extent
     rotation_thresholds: tuple[float, ...] = (1.0, 2.0, 5.0)  # degrees
@@ -54,43 +53,22 @@ def camera_poses(
     return poses
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Similarity (s, R, t) minimising sum |dst - (s R src + t)|^2 (Umeyama 1991)."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    xs, xd = src - mu_s, dst - mu_d
-    cov = xd.T @ xs / len(src)
-    U, D, Vt = np.linalg.svd(cov)
-    S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2, 2] = -1
-    R = U @ S @ Vt
-    var = (xs**2).sum() / len(src)
-    s = float(np.trace(np.diag(D) @ S) / var) if var > 0 else 1.0
-    return s, R, mu_d - s * R @ mu_s
-
-
-def robust_umeyama(
+def align_centres(
     src: np.ndarray, dst: np.ndarray, threshold: float, conf: SfmAccuracyConfig
-) -> tuple[tuple[float, np.ndarray, np.ndarray], np.ndarray]:
-    """Best similarity over 3-point samples, refitted on its inliers; and the mask."""
-    n = len(src)
-    triplets = itertools.combinations(range(n), 3)
-    if n * (n - 1) * (n - 2) / 6 > conf.max_samples:
-        rng = np.random.default_rng(conf.seed)
-        triplets = (rng.choice(n, 3, replace=False) for _ in range(conf.max_samples))
-    best = np.zeros(n, bool)
-    best_err = np.inf
-    for idx in triplets:
-        idx = list(idx)
-        s, R, t = umeyama(src[idx], dst[idx])
-        err = np.linalg.norm(dst - (s * src @ R.T + t), axis=1)
-        inliers = err < threshold
-        score = (inliers.sum(), -err[inliers].sum())
-        if score > (best.sum(), -best_err):
-            best, best_err = inliers, err[inliers].sum()
-    if best.sum() < 3:
-        best = np.ones(n, bool)  # no consensus: plain least squares on everything
-    return umeyama(src[best], dst[best]), best
+) -> tuple[pycolmap.Sim3d, np.ndarray]:
+    """`(dst_from_src, inlier mask)`: pycolmap's robust similarity of the centres,
+    or the least-squares one on all of them when there is no consensus."""
+    options = pycolmap.RANSACOptions()
+    options.max_error = threshold
+    options.random_seed = conf.seed
+    options.max_num_trials = conf.max_samples
+    found = pycolmap.estimate_sim3d_robust(src, dst, options)
+    if found is not None and int(found["num_inliers"]) >= 3:
+        return found["tgt_from_src"], np.asarray(found["inlier_mask"], bool)
+    sim = pycolmap.estimate_sim3d(src, dst)
+    if sim is None:
+        raise DataError("the camera centres are degenerate (collinear); cannot align")
+    return sim, np.ones(len(src), bool)
 
 
 def compare_to_ground_truth(
@@ -129,9 +107,10 @@ def compare_to_ground_truth(
     rec_names = list(names)
     src = np.stack([rec_poses[n][1] for n in rec_names])
     dst = np.stack([gt_poses[names[n]][1] for n in rec_names])
-    (s, R_a, t_a), inliers = robust_umeyama(
-        src, dst, conf.inlier_fraction * extent, conf
-    )
+    sim, inliers = align_centres(src, dst, conf.inlier_fraction * extent, conf)
+    s = float(sim.scale)
+    R_a = np.asarray(sim.rotation.matrix())
+    t_a = np.asarray(sim.translation)
     center_err = np.linalg.norm(dst - (s * src @ R_a.T + t_a), axis=1)
     # cam_from_gt_world = cam_from_rec_world @ rec_world_from_gt_world (rotation R_a^T)
     rot_err = np.array(

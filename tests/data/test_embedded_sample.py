@@ -34,8 +34,10 @@ def test_layout_and_metadata(sample_dir):
     assert names == [f"{i:03d}.jpg" for i in range(10)]
     assert sorted(p.name for p in (sample_dir / "sparse_gt").iterdir()) == [
         "cameras.txt",
+        "frames.txt",
         "images.txt",
         "points3D.txt",
+        "rigs.txt",
     ]
     meta = json.loads((sample_dir / "sample.json").read_text())
     assert meta["version"] == smp.SAMPLE_VERSION and meta["config"]["seed"] == 0
@@ -106,29 +108,6 @@ def test_gt_model_reads_in_pycolmap_with_the_rendered_cameras(sample_dir):
     assert np.allclose(colmap_xy, x[:2] / x[2] + 0.5)
 
 
-def test_rotmat_to_qvec_matches_pycolmap_on_all_branches():
-    rng = np.random.default_rng(0)
-    mats = [np.diag(d) for d in ([1, -1, -1], [-1, 1, -1], [-1, -1, 1], [1, 1, 1])]
-    for _ in range(50):
-        q = rng.normal(size=4)
-        mats.append(pycolmap.Rotation3d(q / np.linalg.norm(q)).matrix())
-    for R in mats:
-        w, x, y, z = smp.rotmat_to_qvec(R)
-        assert np.allclose(pycolmap.Rotation3d([x, y, z, w]).matrix(), R, atol=1e-12)
-
-
-def _umeyama(src: np.ndarray, dst: np.ndarray):
-    """Similarity (s, R, t) minimising |s R src + t - dst|^2."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    xs, xd = src - mu_s, dst - mu_d
-    U, S, Vt = np.linalg.svd(xd.T @ xs / len(src))
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    R = U @ D @ Vt
-    s = np.trace(np.diag(S) @ D) / xs.var(0).sum()
-    return s, R, mu_d - s * R @ mu_s
-
-
 @pytest.mark.slow
 def test_sift_reconstructs_the_sample_with_the_gt_cameras(sample_dir, tmp_path):
     db = tmp_path / "database.db"
@@ -154,8 +133,10 @@ def test_sift_reconstructs_the_sample_with_the_gt_cameras(sample_dir, tmp_path):
     names = [im.name for im in rec.images.values()]
     src = np.array([im.projection_center() for im in rec.images.values()])
     dst = np.array([gt_centres[n] for n in names])
-    s, R, t = _umeyama(src, dst)
-    err = np.linalg.norm(s * src @ R.T + t - dst, axis=1)
+    sim = pycolmap.estimate_sim3d(src, dst)
+    err = np.linalg.norm(
+        (sim.matrix() @ np.c_[src, np.ones(len(src))].T).T - dst, axis=1
+    )
     span = np.linalg.norm(dst - dst.mean(0), axis=1).max()
     assert span > 3.0 and err.max() < 0.01  # metres: under 0.3 % of the rig span
     focal = rec.cameras[next(iter(rec.cameras))].params[0]

@@ -7,20 +7,27 @@ import pycolmap
 import pytest
 
 from oamatcher_sfm.errors import DataError
-from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth, main, umeyama
+from oamatcher_sfm.eval.sfm_accuracy import (
+    SfmAccuracyConfig,
+    align_centres,
+    compare_to_ground_truth,
+    main,
+)
 
 
-def test_umeyama_recovers_a_similarity():
+def test_pycolmap_alignment_recovers_a_similarity_despite_an_outlier():
     rng = np.random.default_rng(0)
     src = rng.normal(size=(10, 3))
     R = pycolmap.Rotation3d(
         np.array([0.2, -0.1, 0.3, 0.9]) / np.linalg.norm([0.2, -0.1, 0.3, 0.9])
     ).matrix()
     dst = 3.0 * src @ R.T + np.array([1.0, -2.0, 0.5])
-    s, R_est, t = umeyama(src, dst)
-    assert s == pytest.approx(3.0)
-    np.testing.assert_allclose(R_est, R, atol=1e-9)
-    np.testing.assert_allclose(t, [1.0, -2.0, 0.5], atol=1e-9)
+    dst[4] += 10.0
+    sim, inliers = align_centres(src, dst, 0.01, SfmAccuracyConfig())
+    assert sim.scale == pytest.approx(3.0)
+    np.testing.assert_allclose(sim.rotation.matrix(), R, atol=1e-9)
+    np.testing.assert_allclose(sim.translation, [1.0, -2.0, 0.5], atol=1e-9)
+    assert inliers.tolist() == [k != 4 for k in range(10)]
 
 
 def perturbed_copy(gt_path):
