@@ -1,9 +1,9 @@
 """Reading images the one way used for matching and for the COLMAP database.
 
 `read_image` returns the *upright* image: EXIF orientation applied, 16-bit
-scaled to 8-bit, grayscale expanded to RGB, alpha dropped. `exif_orientation`
-and `upright_to_raw` let callers move keypoints into the stored (raw) pixel
-frame when they need it.
+scaled to 8-bit, grayscale expanded to RGB, alpha dropped. With the EXIF
+orientation (`pycolmap.Bitmap.exif_orientation`), `upright_to_raw` moves keypoints
+into the stored (raw) pixel frame when callers need it.
 """
 
 from __future__ import annotations
@@ -129,33 +129,6 @@ def resize_max_side(
     nw, nh = max(1, round(w * s)), max(1, round(h * s))
     out = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
     return out, (nw / w, nh / h)
-
-
-def exif_orientation(path: str | Path) -> int:
-    """The EXIF orientation tag (1..8) of a JPEG/TIFF, 1 when absent."""
-    data = Path(path).read_bytes()[: 1 << 17]
-    start = data.find(b"Exif\x00\x00")
-    if start < 0:
-        return 1
-    tiff = data[start + 6 :]
-    if len(tiff) < 8 or tiff[:2] not in (b"II", b"MM"):
-        return 1
-    order = "little" if tiff[:2] == b"II" else "big"
-
-    def u16(off: int) -> int:
-        return int.from_bytes(tiff[off : off + 2], order)
-
-    ifd = int.from_bytes(tiff[4:8], order)
-    if ifd + 2 > len(tiff):
-        return 1
-    for k in range(u16(ifd)):
-        entry = ifd + 2 + 12 * k
-        if entry + 12 > len(tiff):
-            break
-        if u16(entry) == 0x0112:
-            value = u16(entry + 8)
-            return value if 1 <= value <= 8 else 1
-    return 1
 
 
 def upright_to_raw(

@@ -20,7 +20,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError, ImageError
-from ..io.images import decode_image, exif_orientation, is_image_file, upright_to_raw
+from ..io.images import decode_image, is_image_file, upright_to_raw
 
 logger = logging.getLogger(__name__)
 
@@ -98,7 +98,8 @@ def inspect_image(root: Path, name: str, min_side: int = MIN_SIDE) -> ImageInfo:
     bitmap = pycolmap.Bitmap.read(str(path), False)
     if bitmap is None or bitmap.width <= 0:
         raise ImageError(path, "COLMAP cannot read it; convert it to JPEG or PNG")
-    orientation = exif_orientation(path)
+    orientation = bitmap.exif_orientation() or 1  # None without the tag
+    orientation = orientation if 1 <= orientation <= 8 else 1
     w, h = bitmap.width, bitmap.height
     expect = (w, h) if orientation <= 4 else (h, w)
     if (upright.shape[1], upright.shape[0]) != expect:

@@ -2,12 +2,12 @@ import struct
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 
 from oamatcher_sfm.errors import ImageError
 from oamatcher_sfm.io.geometry import from_colmap, scale_points, to_colmap
 from oamatcher_sfm.io.images import (
-    exif_orientation,
     read_image,
     resize_max_side,
     to_gray_float,
@@ -33,7 +33,7 @@ def test_exif_orientation_applied_and_mapped_back(tmp_path, orientation):
     raw[5:9, 10:14] = 255  # a white square whose centre is raw (11.5, 6.5)
     path = tmp_path / "rot.jpg"
     path.write_bytes(jpeg_with_orientation(raw, orientation))
-    assert exif_orientation(path) == orientation
+    assert pycolmap.Bitmap.read(str(path), False).exif_orientation() == orientation
     up = read_image(path)
     assert up.shape[:2] == ((64, 40) if orientation in (6, 8) else (40, 64))
     ys, xs = np.nonzero(to_gray_float(up) > 0.5)
