@@ -303,11 +303,16 @@ def matcher_resize_max(matcher: object, default: int | None = None) -> int | Non
     return getattr(conf, "resize_max", default)
 
 
+def matching_scale(size: tuple[int, int], resize_max: int | None) -> float:
+    """Stored pixels per matching pixel (>= 1) of an image of stored `size` (w, h)
+    matched with its longer side at most `resize_max` (None: as stored)."""
+    return max(1.0, max(size) / resize_max) if resize_max else 1.0
+
+
 def matching_scales(
     sizes: dict[str, tuple[int, int]], resize_max: int | None
 ) -> dict[str, float]:
-    """Stored pixels per matching pixel of each image, `{name: s >= 1}`, from
-    `{name: (w, h)}` and the longer side it was matched at (None: as stored)."""
+    """`matching_scale` of each image, `{name: s}` (empty when not resized)."""
     if not resize_max:
         return {}
-    return {n: max(1.0, max(w, h) / resize_max) for n, (w, h) in sizes.items()}
+    return {n: matching_scale(size, resize_max) for n, size in sizes.items()}

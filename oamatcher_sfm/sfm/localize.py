@@ -26,7 +26,7 @@ import copy
 import json
 import logging
 import time
-from collections import Counter, OrderedDict
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -37,6 +37,8 @@ import pycolmap
 
 from ..errors import DataError, OAMatcherError
 from ..io.geometry import from_colmap, to_colmap
+from ..matcher import matcher_resize_max, matching_scale
+from .match import LRU
 from .retrieval import RetrievalConfig, rank_images
 
 logger = logging.getLogger(__name__)
@@ -292,19 +294,14 @@ class _Features:
     """Matcher features of images, computed once and kept while they are reused."""
 
     def __init__(self, matcher: Any, size: int):
-        self.matcher, self.size, self.items = matcher, size, OrderedDict()
+        self.matcher, self.cache = matcher, LRU(size)
         self.reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
 
     def get(self, key: tuple, load: Callable[[], np.ndarray]) -> Any:
-        if key in self.items:
-            self.items.move_to_end(key)
-            return self.items[key]
-        image = load()
-        value = self.matcher.extract(image) if self.reuse else image
-        self.items[key] = value
-        if len(self.items) > self.size:
-            self.items.popitem(last=False)
-        return value
+        return self.cache.get(key, lambda: self._features(load()))
+
+    def _features(self, image: np.ndarray) -> Any:
+        return self.matcher.extract(image) if self.reuse else image
 
     def match(self, a: Any, b: Any) -> dict:
         if self.reuse:
@@ -313,9 +310,7 @@ class _Features:
 
 
 def _radius_scale(matcher: Any, info: Any) -> float:
-    conf = getattr(matcher, "conf", None)
-    resize = getattr(conf, "resize_max", None)
-    return max(1.0, max(info.width, info.height) / resize) if resize else 1.0
+    return matching_scale((info.width, info.height), matcher_resize_max(matcher))
 
 
 def localize(

@@ -121,20 +121,24 @@ def merge_shards(output: Path, num_shards: int) -> Path:
     return h5.merge_raw_shards(shards, Path(output) / RAW_NAME)
 
 
-class _LRU:
-    """The last few values of an expensive function of an image name."""
+class LRU:
+    """The last `size` values of an expensive computation, by key: `get(key,
+    compute)`, or `lru(key)` for the function `fn` given at construction."""
 
-    def __init__(self, fn: Callable[[str], Any], size: int):
+    def __init__(self, size: int, fn: Callable[[Any], Any] | None = None):
         self.fn, self.size, self.items = fn, size, OrderedDict()
 
-    def __call__(self, key: str) -> Any:
+    def get(self, key: Any, compute: Callable[[], Any]) -> Any:
         if key in self.items:
             self.items.move_to_end(key)
             return self.items[key]
-        value = self.items[key] = self.fn(key)
+        value = self.items[key] = compute()
         if len(self.items) > self.size:
             self.items.popitem(last=False)
         return value
+
+    def __call__(self, key: Any) -> Any:
+        return self.get(key, lambda: self.fn(key))
 
 
 def cache_friendly_order(pairs: Sequence[Pair]) -> list[Pair]:
@@ -201,10 +205,10 @@ def match_pairs(
             "matcher: matched again", stale
         )  # fmt: skip
     todo = cache_friendly_order(todo)
-    upright = _LRU(lambda n: read_image(images[n].path), conf.cache_size)
+    upright = LRU(conf.cache_size, lambda n: read_image(images[n].path))
     reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
     if reuse:
-        feats = _LRU(lambda n: matcher.extract(upright(n)), conf.cache_size)
+        feats = LRU(conf.cache_size, lambda n: matcher.extract(upright(n)))
     total = 0
     with h5.open_raw(path) as f:
         for a, b in tqdm(todo, desc="matching pairs", disable=not progress):

@@ -8,7 +8,7 @@ from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.sfm import h5
 from oamatcher_sfm.sfm.images import scan_images
 from oamatcher_sfm.sfm.match import (
-    _LRU,
+    LRU,
     cache_friendly_order,
     match_folder,
     match_pairs,
@@ -173,7 +173,7 @@ def test_cache_friendly_order_saves_feature_extractions():
 
     def extractions(seq):
         calls = []
-        lru = _LRU(calls.append, 6)
+        lru = LRU(6, calls.append)
         for a, b in seq:
             lru(a), lru(b)
         return len(calls)
