@@ -23,8 +23,8 @@ import numpy as np
 
 from ..errors import DataError
 from ..io.geometry import scale_points
+from ..io.h5 import names_to_pair, open_raw
 from ..io.images import read_image
-from ..sfm.h5 import names_to_pair, open_raw
 from ..sfm.match import PairMatcher, matcher_signature
 
 

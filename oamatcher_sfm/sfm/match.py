@@ -25,8 +25,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..errors import DataError
+from ..io import h5
 from ..io.images import read_image
-from . import h5
 from .images import ImageInfo
 from .pairs import Pair
 

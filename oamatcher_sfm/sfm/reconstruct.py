@@ -29,10 +29,10 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from ..errors import DataError, OAMatcherError
-from ..io import colmap_db
+from ..io import colmap_db, h5
 from ..io.colmap_db import CameraConfig
 from ..matcher import MATCHERS, make_matcher, matcher_resize_max, matching_scales
-from . import h5, mapping
+from . import mapping
 from .images import ImageInfo, scan_images
 from .mapping import MAPPERS, MapperConfig
 from .match import MatchConfig, MatchStats, PairMatcher, match_pairs, raw_path

@@ -15,9 +15,9 @@ from pathlib import Path
 import pycolmap
 
 from ..errors import DataError, OAMatcherError
-from ..io import colmap_db
+from ..io import colmap_db, h5
 from ..matcher import make_matcher, matcher_resize_max
-from . import h5, mapping
+from . import mapping
 from .images import scan_images
 from .mapping import MapperConfig
 from .match import MatchConfig, PairMatcher, match_pairs, matcher_signature, raw_path

@@ -217,7 +217,7 @@ def test_unwritable_output_is_one_sentence(tmp_path, capsys, monkeypatch):
 
 def test_truncated_cache_message_says_what_fixes_it(tmp_path):
     from oamatcher_sfm.errors import DataError
-    from oamatcher_sfm.sfm import h5
+    from oamatcher_sfm.io import h5
 
     path = tmp_path / "raw_matches.h5"
     with h5.open_raw(path) as f:
@@ -233,7 +233,7 @@ def test_held_cache_message_says_what_fixes_it(tmp_path):
     import sys
 
     from oamatcher_sfm.errors import DataError
-    from oamatcher_sfm.sfm import h5
+    from oamatcher_sfm.io import h5
 
     path = tmp_path / "raw_matches.h5"
     h5.open_raw(path).close()

@@ -11,10 +11,9 @@ import pycolmap
 from exif_jpeg import write_jpeg_with_exif
 
 from oamatcher_sfm.baselines import SiftMatcher
-from oamatcher_sfm.io import colmap_db
+from oamatcher_sfm.io import colmap_db, h5
 from oamatcher_sfm.io.colmap_db import CameraConfig
 from oamatcher_sfm.io.images import read_image
-from oamatcher_sfm.sfm import h5
 from oamatcher_sfm.sfm.images import scan_images
 from oamatcher_sfm.sfm.match import match_pairs
 from oamatcher_sfm.sfm.merge import merge_matches

@@ -5,7 +5,7 @@ import pytest
 
 from oamatcher_sfm.baselines import SiftMatcher
 from oamatcher_sfm.errors import DataError
-from oamatcher_sfm.sfm import h5
+from oamatcher_sfm.io import h5
 from oamatcher_sfm.sfm.images import scan_images
 from oamatcher_sfm.sfm.match import (
     LRU,

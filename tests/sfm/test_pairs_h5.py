@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from oamatcher_sfm.errors import DataError
-from oamatcher_sfm.sfm import h5
+from oamatcher_sfm.io import h5
 from oamatcher_sfm.sfm.pairs import (
     pairs_exhaustive,
     pairs_sequential,

@@ -1,0 +1,303 @@
+"""The h5 files of a run: hloc's `features.h5` / `matches.h5` and the raw cache.
+
+Layouts (DESIGN.md):
+- `features.h5[name]`: `keypoints` (N, 2) float32, `scores` (N,) float32,
+  `image_size` (2,) int (w, h). Names with `/` become nested groups, as in hloc.
+- `matches.h5[names_to_pair(name0, name1)]`: `matches0` (N0,) int32 (-1 =
+  unmatched), `matching_scores0` (N0,) float16.
+- `raw_matches.h5[raw_key(name0, name1)]`: `keypoints0`, `keypoints1` (M, 2)
+  float32, `scores` (M,) float32; attributes `name0`, `name1`, `hash0`, `hash1`
+  (sha256 of the image files) and `matcher` (the matcher's signature): a pair is
+  reused only while all three are the same. A group is written whole and then
+  flagged `complete`, so an interrupted run never trusts half a pair.
+
+All keypoints are in the OpenCV convention (centre of the top-left pixel at 0, 0)
+of the image as stored on disk (the frame COLMAP reads, see `sfm/images.py`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
+from urllib.parse import quote
+
+import h5py
+import numpy as np
+
+from ..errors import DataError
+
+
+def names_to_pair(name0: str, name1: str, separator: str = "_") -> str:
+    """The h5 key of a pair, as hloc names it (`/` in names replaced by `-`)."""
+    return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
+
+
+def check_pair_keys(pairs: Iterable[tuple[str, str]]) -> None:
+    """Refuse pairs that hloc's `matches.h5` cannot tell apart.
+
+    Raises:
+        DataError: two pairs share a `names_to_pair` key (`x/y.jpg` and `x-y.jpg`).
+    """
+    seen: dict[str, tuple[str, str]] = {}
+    for pair in pairs:
+        key = names_to_pair(*pair)
+        other = seen.setdefault(key, pair)
+        if other != pair:
+            raise DataError(
+                f"the pairs {other[0]} {other[1]} and {pair[0]} {pair[1]} get the "
+                f"same key {key!r} in hloc's matches.h5 ('/' is written '-'); "
+                "rename one of the images"
+            )
+
+
+def raw_key(name0: str, name1: str) -> str:
+    """The raw cache key of a pair: both names percent-encoded, so no two pairs of
+    distinct names share a key."""
+    return f"{quote(name0, safe='')} {quote(name1, safe='')}"
+
+
+def _open(path: Path, mode: str) -> h5py.File:
+    try:
+        return h5py.File(str(path), mode)
+    except OSError as err:
+        if "unable to lock file" in str(err).lower():
+            raise DataError(
+                f"the h5 file {path} is open in another process ({err}); wait for "
+                "it to finish or use another --output"
+            ) from err
+        raise DataError(
+            f"cannot open h5 file {path} ({err}); it may be truncated by an "
+            "interrupted run: delete it and run again"
+        ) from err
+
+
+# ---- raw dense matches cache --------------------------------------------------------
+
+Identity = tuple[str, str, str]  # (hash0, hash1, matcher signature)
+
+
+def _identity(g: h5py.Group) -> Identity:
+    return tuple(str(g.attrs.get(k, "")) for k in ("hash0", "hash1", "matcher"))
+
+
+def raw_done(path: Path) -> dict[str, Identity]:
+    """`{key: (hash0, hash1, matcher)}` of the complete pairs of the raw cache."""
+    if not Path(path).exists():
+        return {}
+    with _open(path, "r") as f:
+        return {k: _identity(g) for k, g in f.items() if g.attrs.get("complete")}
+
+
+def write_raw(
+    f: h5py.File,
+    name0: str,
+    name1: str,
+    keypoints0: np.ndarray,
+    keypoints1: np.ndarray,
+    scores: np.ndarray,
+    identity: Identity = ("", "", ""),
+) -> None:
+    """Write one pair's dense matches into the open raw cache `f` and flush it.
+
+    `identity`: the two images' sha256 and the matcher's signature.
+    """
+    key = raw_key(name0, name1)
+    if key in f:
+        del f[key]  # incomplete, or made from other images or another matcher
+    g = f.create_group(key)
+    g.create_dataset("keypoints0", data=np.asarray(keypoints0, np.float32))
+    g.create_dataset("keypoints1", data=np.asarray(keypoints1, np.float32))
+    g.create_dataset("scores", data=np.asarray(scores, np.float32))
+    g.attrs["name0"], g.attrs["name1"] = name0, name1
+    g.attrs["hash0"], g.attrs["hash1"], g.attrs["matcher"] = identity
+    g.attrs["complete"] = True
+    f.flush()
+
+
+def raw_signature(path: Path) -> str | None:
+    """The matcher signature a raw cache was made with (None: no cache)."""
+    if not Path(path).exists():
+        return None
+    with _open(path, "r") as f:
+        value = f.attrs.get("matcher")
+    return None if value is None else str(value)
+
+
+def open_raw(path: Path, signature: str | None = None) -> h5py.File:
+    """Open (creating) a raw cache for appending; check the matcher signature.
+
+    Raises:
+        DataError: the cache was made by a matcher with other settings.
+    """
+    f = _open(path, "a")
+    if signature is not None:
+        old = f.attrs.get("matcher")
+        if old is None:
+            f.attrs["matcher"] = signature
+        elif old != signature:
+            f.close()
+            raise DataError(
+                f"the match cache {path} was made with other matcher settings "
+                f"({old}, now {signature}); use another --output or --overwrite"
+            )
+    return f
+
+
+def iter_raw(
+    path: Path,
+    pairs: list[tuple[str, str]] | None = None,
+    digests: Mapping[str, str] | None = None,
+    signature: str | None = None,
+) -> Iterator[tuple[str, str, np.ndarray, np.ndarray, np.ndarray]]:
+    """Yield `(name0, name1, kpts0, kpts1, scores)` of the complete pairs at `path`.
+
+    With `pairs`, in that order and only those (missing ones skipped); otherwise in
+    sorted key order, so that the result never depends on the writing order.
+    With `digests` (name -> sha256), only pairs made from those image contents;
+    with `signature`, only pairs made by that matcher.
+    """
+    with _open(path, "r") as f:
+        if pairs is None:
+            keys = sorted(k for k in f if f[k].attrs.get("complete", False))
+        else:
+            keys = [raw_key(a, b) for a, b in pairs]
+        for key in keys:
+            g = f.get(key)
+            if g is None or not g.attrs.get("complete", False):
+                continue
+            hash0, hash1, matcher = _identity(g)
+            name0, name1 = str(g.attrs["name0"]), str(g.attrs["name1"])
+            if digests is not None and (
+                (digests.get(name0), digests.get(name1)) != (hash0, hash1)
+            ):
+                continue
+            if signature is not None and matcher != signature:
+                continue
+            yield (
+                name0,
+                name1,
+                g["keypoints0"][()],
+                g["keypoints1"][()],
+                g["scores"][()],
+            )
+
+
+def merge_raw_shards(shards: list[Path], dest: Path) -> Path:
+    """Copy the complete pairs of shard caches into `dest`, in sorted key order.
+
+    The same shards give the same file whatever order they finished in.
+
+    Raises:
+        DataError: two shards hold the same pair with different matches, or the
+            shards were made with different matcher settings.
+    """
+    signatures = set()
+    groups: dict[str, tuple[Path, Identity]] = {}
+    for shard in sorted(shards):
+        with _open(shard, "r") as f:
+            if "matcher" in f.attrs:
+                signatures.add(str(f.attrs["matcher"]))
+            for key, g in f.items():
+                if g.attrs.get("complete", False):
+                    groups.setdefault(key, (shard, _identity(g)))
+                    signatures.add(_identity(g)[2])
+    signatures.discard("")
+    if len(signatures) > 1:
+        raise DataError(
+            f"the shards {[str(s) for s in shards]} were matched with different "
+            "matcher settings; rerun them with the same options"
+        )
+    with _open(dest, "a") as out:
+        if signatures:
+            out.attrs["matcher"] = signatures.pop()
+        for key in sorted(groups):
+            shard, identity = groups[key]
+            old = out.get(key)
+            if (
+                old is not None
+                and old.attrs.get("complete")
+                and (_identity(old) == identity)
+            ):
+                continue
+            with _open(shard, "r") as f:
+                if key in out:
+                    del out[key]
+                f.copy(f[key], out, name=key)
+    return dest
+
+
+# ---- hloc features.h5 / matches.h5 ---------------------------------------------------
+
+
+def write_features(
+    path: Path, features: Mapping[str, tuple[np.ndarray, np.ndarray, tuple[int, int]]]
+) -> Path:
+    """Write `{name: (keypoints (N, 2), scores (N,), (w, h))}` to a new features.h5."""
+    with _open(path, "w") as f:
+        for name, (kpts, scores, size) in features.items():
+            g = f.create_group(name)
+            g.create_dataset("keypoints", data=np.asarray(kpts, np.float32))
+            g.create_dataset("scores", data=np.asarray(scores, np.float32))
+            g.create_dataset("image_size", data=np.asarray(size, np.int64))
+    return Path(path)
+
+
+def read_features(path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """`(keypoints (N, 2), scores (N,))` of image `name` in features.h5."""
+    with _open(path, "r") as f:
+        if name not in f:
+            raise DataError(f"image {name} has no keypoints in {path}")
+        return f[name]["keypoints"][()], f[name]["scores"][()]
+
+
+def write_matches(
+    path: Path, matches: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray]]
+) -> Path:
+    """Write `{(name0, name1): (matches0 (N0,), scores0 (N0,))}` to a new matches.h5.
+
+    Raises:
+        DataError: two pairs share an hloc key (`check_pair_keys`).
+    """
+    check_pair_keys(matches)
+    with _open(path, "w") as f:
+        for (name0, name1), (m0, s0) in matches.items():
+            g = f.create_group(names_to_pair(name0, name1))
+            g.create_dataset("matches0", data=np.asarray(m0, np.int32))
+            g.create_dataset("matching_scores0", data=np.asarray(s0, np.float16))
+    return Path(path)
+
+
+def read_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (K, 2) into the keypoints of name0 / name1, and their scores (K,).
+
+    Finds the pair in either order, as hloc's `find_pair` does.
+    """
+    with _open(path, "r") as f:
+        for a, b, rev in ((name0, name1, False), (name1, name0, True)):
+            key = names_to_pair(a, b)
+            if key in f:
+                m0 = f[key]["matches0"][()]
+                s0 = f[key]["matching_scores0"][()].astype(np.float32)
+                idx = np.flatnonzero(m0 >= 0)
+                pairs = np.stack([idx, m0[idx]], 1)
+                return (pairs[:, ::-1] if rev else pairs), s0[idx]
+    raise DataError(f"pair ({name0}, {name1}) is not in {path}")
+
+
+def write_hloc(output: Path, merged, sizes: Mapping[str, tuple[int, int]]) -> None:
+    """`output/features.h5` and `output/matches.h5` from merged keypoints.
+
+    `merged` is a `sfm.merge.Merged`; `sizes` maps names to stored (w, h).
+    """
+    output = Path(output)
+    write_features(
+        output / "features.h5",
+        {n: (k, merged.scores[n], sizes[n]) for n, k in merged.keypoints.items()},
+    )
+    out = {}
+    for (a, b), (m, s) in merged.matches.items():
+        m0 = np.full(len(merged.keypoints[a]), -1, np.int32)
+        s0 = np.zeros(len(m0), np.float32)
+        m0[m[:, 0]], s0[m[:, 0]] = m[:, 1], s
+        out[(a, b)] = (m0, s0)
+    write_matches(output / "matches.h5", out)
