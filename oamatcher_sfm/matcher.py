@@ -16,7 +16,7 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -250,6 +250,23 @@ def prepare_for_inference(
 
 
 MATCHERS = ("oamatcher", "sift")
+
+
+class PairMatcher(Protocol):
+    """What matching needs: `Matcher` (and anything with its `match` signature)."""
+
+    def match(self, image0: Any, image1: Any) -> dict[str, np.ndarray]: ...
+
+
+def matcher_signature(matcher: object) -> str:
+    """The identity a matcher's outputs are cached under: its `signature()`, else
+    its type and settings."""
+    sig = getattr(matcher, "signature", None)
+    if callable(sig):
+        sig = sig()
+    return (
+        str(sig) if sig else f"{type(matcher).__name__} {getattr(matcher, 'conf', '')}"
+    )
 
 
 def make_matcher(

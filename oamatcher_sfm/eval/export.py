@@ -25,7 +25,7 @@ from ..errors import DataError
 from ..io.geometry import scale_points
 from ..io.h5 import names_to_pair, open_raw
 from ..io.images import read_image
-from ..sfm.match import PairMatcher, matcher_signature
+from ..matcher import PairMatcher, matcher_signature
 
 
 @dataclass(frozen=True)

@@ -20,25 +20,20 @@ from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from ..errors import DataError
 from ..io import h5
 from ..io.images import read_image
+from ..matcher import PairMatcher, matcher_signature
 from .images import ImageInfo
 from .pairs import Pair
 
 logger = logging.getLogger(__name__)
 
 RAW_NAME = "raw_matches.h5"
-
-
-class PairMatcher(Protocol):
-    """What matching needs: `Matcher` (and anything with its `match` signature)."""
-
-    def match(self, image0: Any, image1: Any) -> dict[str, np.ndarray]: ...
 
 
 @dataclass(frozen=True)
@@ -155,16 +150,6 @@ def cache_friendly_order(pairs: Sequence[Pair]) -> list[Pair]:
         for k, group in enumerate(groups.values())
         for p in (group if k % 2 == 0 else group[::-1])
     ]
-
-
-def matcher_signature(matcher: object) -> str:
-    """A string naming the matcher and its settings, stored in the cache."""
-    sig = getattr(matcher, "signature", None)
-    if callable(sig):
-        sig = sig()
-    return (
-        str(sig) if sig else f"{type(matcher).__name__} {getattr(matcher, 'conf', '')}"
-    )
 
 
 def match_pairs(

@@ -31,7 +31,13 @@ from pathlib import Path
 from ..errors import DataError, OAMatcherError
 from ..io import colmap_db, h5
 from ..io.colmap_db import CameraConfig
-from ..matcher import MATCHERS, make_matcher, matcher_resize_max, matching_scales
+from ..matcher import (
+    MATCHERS,
+    make_matcher,
+    matcher_resize_max,
+    matcher_signature,
+    matching_scales,
+)
 from . import mapping
 from .images import ImageInfo, scan_images
 from .mapping import MAPPERS, MapperConfig
@@ -322,8 +328,6 @@ def dense_matches(
 ) -> tuple[MatchStats, Merged]:
     """Match the pairs not yet cached (for these image files and this matcher) and
     merge the raw matches into one keypoint set per image."""
-    from .match import matcher_signature
-
     signature = matcher_signature(matcher)
     with timer.stage("match"):
         stats = match_pairs(
