@@ -218,7 +218,7 @@ def bench_matcher(
     start = time.perf_counter()
     results = localize(
         model, work / "db", queries, work / "queries", matcher,
-        LocalizeConfig(num_db=conf.num_db), cameras=cameras, progress=False,
+        LocalizeConfig(num_db=conf.num_db, progress=False), cameras=cameras,
     )  # fmt: skip
     out["localize_time_s"] = round(time.perf_counter() - start, 1)
     errors, per_query = [], {}

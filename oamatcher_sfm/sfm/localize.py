@@ -60,6 +60,7 @@ class LocalizeConfig:
     camera_model: str = "SIMPLE_RADIAL"  # for EXIF / prior cameras
     cache_size: int = 12  # database images whose features stay in memory
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+    progress: bool = True  # a progress bar over the queries
 
 
 # ---- model and files -----------------------------------------------------------------
@@ -322,7 +323,6 @@ def localize(
     conf: LocalizeConfig = LocalizeConfig(),
     cameras: Mapping[str, pycolmap.Camera] | None = None,
     db_images: Mapping[str, Sequence[str]] | None = None,
-    progress: bool = True,
 ) -> list[QueryResult]:
     """Localize every query; failures are in the results, never left out.
 
@@ -335,7 +335,6 @@ def localize(
     """
     from tqdm import tqdm
 
-    from ..io.images import read_image
     from .images import inspect_image
 
     cameras = cameras or {}
@@ -357,16 +356,13 @@ def localize(
             else {}
         )
         db_images = select_database(ranking, model, conf)
-    db_infos: dict[str, Any] = {}
-    feats = _Features(matcher, conf.cache_size)
-    for q in tqdm(list(q_infos), desc="localizing", disable=not progress):
+    db = _Database(model, reg, db_root, _Features(matcher, conf.cache_size), conf)
+    for q in tqdm(list(q_infos), desc="localizing", disable=not conf.progress):
         start = time.perf_counter()
         res = results[q]
         try:
-            _localize_one(
-                res, q_infos[q], list(db_images.get(q, [])), reg, db_root,
-                db_infos, feats, model, conf, cameras.get(q), read_image,
-            )  # fmt: skip
+            db_list = list(db_images.get(q, []))
+            _localize_one(res, q_infos[q], db_list, db, cameras.get(q))
         except OAMatcherError as err:
             res.reason = str(err)
         res.time_s = round(time.perf_counter() - start, 3)
@@ -375,44 +371,65 @@ def localize(
     return [results[q] for q in queries]
 
 
-def _localize_one(
-    res: QueryResult,
-    info: Any,
-    db_list: list[str],
-    reg: Mapping[str, pycolmap.Image],
-    db_root: Path,
-    db_infos: dict,
-    feats: _Features,
-    model: pycolmap.Reconstruction,
-    conf: LocalizeConfig,
-    camera: pycolmap.Camera | None,
-    read_image: Callable,
-) -> None:
-    from .images import inspect_image
+@dataclass
+class _Database:
+    """What every query is localized against: the model, its registered images
+    (by name), their folder, their features and facts as they are needed."""
 
-    res.db_images = [d for d in db_list if d in reg]
-    if not res.db_images:
-        res.reason = "no database image selected (retrieval returned none)"
-        return
-    fq = feats.get(("q", res.name), lambda: read_image(info.path))
+    model: pycolmap.Reconstruction
+    reg: Mapping[str, pycolmap.Image]
+    root: Path
+    feats: _Features
+    conf: LocalizeConfig
+    infos: dict[str, Any] = field(default_factory=dict)
+
+    def info(self, name: str) -> Any:
+        from .images import inspect_image
+
+        if name not in self.infos:
+            self.infos[name] = inspect_image(self.root, name)
+        return self.infos[name]
+
+
+def _correspondences(
+    res: QueryResult, info: Any, db: _Database
+) -> tuple[np.ndarray, np.ndarray]:
+    """2D points of the query and the ids of their 3D points, the best match per
+    3D point, through the matches with each selected database image."""
+    from ..io.images import read_image
+
+    fq = db.feats.get(("q", res.name), lambda: read_image(info.path))
     pts2d, pids, scores = [], [], []
     for d in res.db_images:
-        if d not in db_infos:
-            db_infos[d] = inspect_image(db_root, d)
-        dinfo = db_infos[d]
-        fd = feats.get(("db", d), lambda dinfo=dinfo: read_image(dinfo.path))
-        out = feats.match(fq, fd)
+        dinfo = db.info(d)
+        fd = db.feats.get(("db", d), lambda dinfo=dinfo: read_image(dinfo.path))
+        out = db.feats.match(fq, fd)
         kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
         kd = dinfo.to_raw(np.asarray(out["keypoints1"], np.float64))
         res.num_matches += len(kq)
-        radius = conf.radius * _radius_scale(feats.matcher, dinfo)
-        idx, ids, _ = lift_matches(kd, reg[d], radius)
+        radius = db.conf.radius * _radius_scale(db.feats.matcher, dinfo)
+        idx, ids, _ = lift_matches(kd, db.reg[d], radius)
         pts2d.append(kq[idx])
         pids.append(ids)
         scores.append(np.asarray(out["confidence"], np.float64)[idx])
     p2d, pid, sc = (np.concatenate(x) for x in (pts2d, pids, scores))
     keep = best_per_point(p2d, pid, sc)
-    p2d, pid = p2d[keep], pid[keep]
+    return p2d[keep], pid[keep]
+
+
+def _localize_one(
+    res: QueryResult,
+    info: Any,
+    db_list: list[str],
+    db: _Database,
+    camera: pycolmap.Camera | None,
+) -> None:
+    res.db_images = [d for d in db_list if d in db.reg]
+    if not res.db_images:
+        res.reason = "no database image selected (retrieval returned none)"
+        return
+    p2d, pid = _correspondences(res, info, db)
+    model, conf = db.model, db.conf
     res.num_2d3d = len(pid)
     if camera is None:
         camera, prior = query_camera(info, conf)

@@ -225,20 +225,37 @@ def make_pairs(
     names = list(names)
     if conf.method == "exhaustive":
         return pairs_exhaustive(names)
-    if conf.method in ("retrieval", "sequential") and (
-        conf.method == "retrieval" or conf.loop_closures > 0
+    if conf.method == "retrieval" or (
+        conf.method == "sequential" and conf.loop_closures > 0
     ):
-        if root is None:
-            raise DataError("retrieval pairs need the image folder (--images)")
-        ranking = rank_images(
-            root, names, conf=conf.retrieval, matcher=matcher, progress=progress
-        )
-        if conf.method == "retrieval":
-            return pairs_from_ranking(ranking, conf.num_pairs)
-        loops = pairs_loop_closures(names, ranking, conf.loop_closures, conf.window)
-        return dedupe_pairs(pairs_sequential(names, conf.window) + loops)
+        return _retrieved_pairs(conf, names, root, matcher, progress)
     if conf.method == "sequential":
         return pairs_sequential(names, conf.window)
+    return _pairs_from_poses(conf, names, model, centres)
+
+
+def _retrieved_pairs(
+    conf: PairsConfig, names: list[str], root: Path | None, matcher, progress: bool
+) -> list[Pair]:
+    """Retrieval pairs, or sequential pairs with retrieved loop closures."""
+    if root is None:
+        raise DataError("retrieval pairs need the image folder (--images)")
+    ranking = rank_images(
+        root, names, conf=conf.retrieval, matcher=matcher, progress=progress
+    )
+    if conf.method == "retrieval":
+        return pairs_from_ranking(ranking, conf.num_pairs)
+    loops = pairs_loop_closures(names, ranking, conf.loop_closures, conf.window)
+    return dedupe_pairs(pairs_sequential(names, conf.window) + loops)
+
+
+def _pairs_from_poses(
+    conf: PairsConfig,
+    names: list[str],
+    model: pycolmap.Reconstruction | None,
+    centres: Mapping[str, np.ndarray] | None,
+) -> list[Pair]:
+    """Covisibility pairs of a model, or spatial pairs of a model or known centres."""
     if conf.method == "covisibility":
         if model is None:
             raise DataError("covisibility pairs need an existing model (--model DIR)")

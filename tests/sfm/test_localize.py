@@ -113,12 +113,15 @@ def _errors(found: pycolmap.Rigid3d, gt: pycolmap.Rigid3d) -> tuple[float, float
     return float(angle), float(np.linalg.norm(c_found - c_gt))
 
 
+QUIET = LocalizeConfig(progress=False)
+
+
 def test_known_intrinsics_recover_the_pose(scene):
     model, pose, camera, root, db = scene
     matcher = GeometricMatcher(model, pose, camera)
     results = localize(
-        model, root / "db", ["query.png"], root / "q", matcher,
-        cameras={"query.png": camera}, db_images=db, progress=False,
+        model, root / "db", ["query.png"], root / "q", matcher, QUIET,
+        cameras={"query.png": camera}, db_images=db,
     )  # fmt: skip
     (res,) = results
     assert res.pose is not None, res.reason
@@ -133,8 +136,8 @@ def test_prior_focal_is_refined(scene):
     model, pose, camera, root, db = scene
     matcher = GeometricMatcher(model, pose, camera, seed=1)
     (res,) = localize(
-        model, root / "db", ["query.png"], root / "q", matcher, db_images=db,
-        progress=False,
+        model, root / "db", ["query.png"], root / "q", matcher, QUIET,
+        db_images=db,
     )  # fmt: skip
     assert res.focal_from == "prior" and res.pose is not None, res.reason
     assert abs(res.camera["params"][0] - 1280) < 0.01 * 1280  # prior was 1228.8
@@ -147,8 +150,8 @@ def test_failures_are_reported_not_dropped(scene, tmp_path):
     matcher = GeometricMatcher(model, pose, camera)
     names = ["query.png", "other.png", "broken.png"]
     results = localize(
-        model, root / "db", names, root / "q", matcher, db_images=db,
-        cameras={"query.png": camera}, progress=False,
+        model, root / "db", names, root / "q", matcher, QUIET, db_images=db,
+        cameras={"query.png": camera},
     )  # fmt: skip
     assert [r.name for r in results] == names
     assert results[0].pose is not None
