@@ -47,6 +47,7 @@ class MatcherConfig:
     device: str = "auto"  # auto (cuda if available, else cpu) | cpu | cuda[:i]
     preset: str = "paper"  # architecture of weights="random"
     batch_size: int = 4  # pairs per forward in match_pairs
+    refine: bool = True  # run the refinement block (MRB); False: coarse matches
 
 
 def _pick_device(name: str) -> torch.device:
@@ -169,6 +170,7 @@ class Matcher:
             feats0["mask"],
             feats1["mask"],
             threshold=self.conf.threshold,
+            refine=self.conf.refine,
         )
         return self._to_numpy(out, 0, feats0, feats1)
 
@@ -195,7 +197,7 @@ class Matcher:
             im1, m1 = self._batch(p1)
             f0, f1 = self.model.extract_pair(im0, im1)
             out = self.model.match_features(
-                f0, f1, m0, m1, threshold=self.conf.threshold
+                f0, f1, m0, m1, threshold=self.conf.threshold, refine=self.conf.refine
             )
             for k in range(len(chunk)):
                 results.append(self._to_numpy(out, k, p0[k], p1[k]))

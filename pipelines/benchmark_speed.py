@@ -12,6 +12,11 @@ case for OATM/MPB cost. The number of refined matches is reported.
 
     python pipelines/benchmark_speed.py                # the full table (slow)
     python pipelines/benchmark_speed.py --sizes 640x480 --presets small
+    python pipelines/benchmark_speed.py --real-only     # real pair, real weights
+
+The real-pair rows ("model": "real") time the shipped checkpoint on a Strecha
+pair as the `Matcher` runs it, and make every random-weight model refine the
+same number of matches it finds, so the fine stages do the work of a real pair.
 """
 
 from __future__ import annotations
@@ -189,6 +194,152 @@ def interleaved(spec: dict) -> dict:
     }
 
 
+# -- real pairs ---------------------------------------------------------------
+REAL_PAIR = ROOT.parent / "shared" / "data" / "strecha" / "fountain-P11" / "images"
+
+
+def _real_pair(w: int, h: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """fountain-P11 0003/0004 (real photos) resized to w x h, gray in [0, 1]."""
+    import cv2
+
+    from oamatcher_sfm.io.images import read_image, to_gray_float
+
+    ims = [to_gray_float(read_image(REAL_PAIR / f"000{k}.jpg")) for k in (3, 4)]
+    ims = [cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in ims]
+    return tuple(torch.from_numpy(im)[None, None].contiguous() for im in ims)
+
+
+def _distinct_pairs(n0: int, n1: int, m: int, gen: torch.Generator):
+    """``m`` (i, j) cell pairs with distinct i and distinct j (a partial matching)."""
+    m = min(m, n0, n1)
+    i = torch.randperm(n0, generator=gen)[:m]
+    j = torch.randperm(n1, generator=gen)[:m]
+    return i, j
+
+
+def _force_oamatcher(model, m: int) -> None:
+    """Make MPB return ``m`` matches among the selected cells (random weights find
+    few mutual neighbours, so the refinement block would be timed on almost none)."""
+    orig = model.mpb.forward
+
+    def forced(f0, f1, valid0, valid1, materialize, threshold=None):
+        out = orig(f0, f1, valid0, valid1, materialize, threshold)
+        gen = torch.Generator().manual_seed(0)
+        i, j = _distinct_pairs(f0.shape[1], f1.shape[1], m, gen)
+        zero = torch.zeros_like(i)
+        return {**out, "b": zero, "i": i, "j": j, "confidence": torch.ones(len(i))}
+
+    model.mpb.forward = forced
+
+
+def _force_kornia(model, m: int) -> None:
+    """Make kornia LoFTR's coarse matching keep ``m`` off-border matches."""
+    cm = model.coarse_matching
+    orig = cm.get_coarse_match
+
+    def forced(conf_matrix, data):
+        h0, w0 = data["hw0_c"]
+        h1, w1 = data["hw1_c"]
+        gen = torch.Generator().manual_seed(0)
+
+        def inner(h, w):
+            r = cm.border_rm
+            rows, cols = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+            ok = (rows >= r) & (rows < h - r) & (cols >= r) & (cols < w - r)
+            return ok.flatten().nonzero()[:, 0]
+
+        c0, c1 = inner(h0, w0), inner(h1, w1)
+        i, j = _distinct_pairs(len(c0), len(c1), m, gen)
+        fake = torch.zeros_like(conf_matrix)
+        fake[0, c0[i], c1[j]] = 1.0
+        return orig(fake, data)
+
+    cm.get_coarse_match = forced
+
+
+def _shipped_run(spec: dict):
+    """The shipped checkpoint as `Matcher` prepares it (default precision)."""
+    from oamatcher_sfm.matcher import Matcher, MatcherConfig
+
+    conf = MatcherConfig(device="cpu", precision=spec.get("precision", "auto"))
+    matcher = Matcher(conf=conf)
+    model = matcher.model
+
+    def run(x0, x1):
+        f0, f1 = model.extract_pair(x0, x1)
+        out = model.match_features(f0, f1, refine=conf.refine)
+        return out["b_ids"].numel()
+
+    return matcher, run
+
+
+STAGES = ("extract", "eitm", "oapm", "oatm", "mpb", "mrb")
+
+
+def _timed_stages(model) -> dict[str, float]:
+    """Wrap the model's stages with timers; returns the dict they add to."""
+    times = dict.fromkeys(STAGES, 0.0)
+    owners = {"extract": model, **{s: getattr(model, s) for s in STAGES[1:]}}
+    for name, owner in owners.items():
+        if owner is None:
+            continue
+        attr = "extract" if name == "extract" else "forward"
+        fn = getattr(owner, attr)
+
+        def timed(*a, _fn=fn, _name=name, **k):
+            t0 = time.perf_counter()
+            try:
+                return _fn(*a, **k)
+            finally:
+                times[_name] += time.perf_counter() - t0
+
+        setattr(owner, attr, timed)
+    return times
+
+
+def real(spec: dict) -> dict:
+    """Real pair, real weights: the shipped model's match count M on the pair sets
+    the workload of the random-weight models (forced to refine M matches too);
+    all runs alternate round by round in this process (minimum per model)."""
+    w, h = spec["size"]
+    x0, x1 = _real_pair(w, h)
+    matcher, shipped = _shipped_run(spec)
+    with torch.inference_mode():
+        m = shipped(x0, x1)
+    runs = {f"shipped_{matcher.precision}": shipped}
+    for prec in spec["precisions"]:
+        model, run, _ = _oamatcher({**spec, "preset": "paper", "precision": prec})
+        _force_oamatcher(model, m)
+        runs[f"paper_random_{prec}"] = run
+    kmodel, krun, _ = _kornia(spec)
+    _force_kornia(kmodel, m)
+    runs["kornia_loftr_fp32"] = krun
+    best = dict.fromkeys(runs, float("inf"))
+    counts = {}
+    with torch.inference_mode():
+        for name, run in runs.items():
+            counts[name] = run(x0, x1)  # warm-up
+        for _ in range(spec["repeats"]):
+            for name, run in runs.items():
+                t0 = time.perf_counter()
+                run(x0, x1)
+                best[name] = min(best[name], time.perf_counter() - t0)
+        stages = _timed_stages(matcher.model)
+        shipped(x0, x1)
+    peer = best["kornia_loftr_fp32"]
+    return {
+        "model": "real",
+        "pair": "fountain-P11 0003-0004",
+        "size": f"{w}x{h}",
+        "threads": torch.get_num_threads(),
+        "shipped_matches": m,
+        "refined_matches": counts,
+        "seconds_per_pair": best,
+        "speedup_vs_kornia_loftr_fp32": {k: peer / v for k, v in best.items()},
+        "shipped_stage_seconds": {k: round(v, 4) for k, v in stages.items()},
+    }
+
+
 def worker(spec: dict) -> dict:
     """Measure one configuration in this process; returns the result row."""
     if spec.get("threads"):
@@ -197,6 +348,8 @@ def worker(spec: dict) -> dict:
         return agreement(spec)
     if spec["model"] == "interleaved":
         return interleaved(spec)
+    if spec["model"] == "real":
+        return real(spec)
     w, h = spec["size"]
     model, run, params = (_kornia if spec["model"] == "kornia_loftr" else _oamatcher)(
         spec
@@ -258,6 +411,10 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--agreement-threshold", type=float, default=0.0)
     p.add_argument("--threads", type=int, default=0, help="0: torch default")
     p.add_argument("--out", type=Path, help="also write the JSON here")
+    p.add_argument(
+        "--real-only", action="store_true", help="only the real-pair rows (fast)"
+    )
+    p.add_argument("--real-threads", nargs="+", type=int, default=[1, 2])
     args = p.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
@@ -269,6 +426,18 @@ def main(argv: list[str] | None = None) -> dict:
 
     base = {"oa": args.oa, "threads": args.threads}
     rows = []
+    for s in args.peer_sizes:
+        for threads in args.real_threads:
+            spec = {**base, "model": "real", "threads": threads, "size": size(s)}
+            spec.update(precisions=args.precisions, repeats=args.repeats)
+            rows.append(_spawn(spec))
+            print(json.dumps(rows[-1]), file=sys.stderr)
+    if args.real_only:
+        text = json.dumps({"results": rows}, indent=1)
+        print(text)
+        if args.out:
+            args.out.write_text(text)
+        return {"results": rows}
     for s in args.sizes:
         reps = args.repeats if max(size(s)) <= 1000 else 1
         for name in args.presets:

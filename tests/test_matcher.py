@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -105,3 +107,18 @@ def test_bf16_path_runs():
     assert (
         out["keypoints0"].dtype == np.float32 and out["confidence"].dtype == np.float32
     )
+
+
+def test_refine_false_keeps_the_coarse_matches_at_cell_centres():
+    img0, img1 = _images()
+    conf = MatcherConfig(resize_max=None, threshold=0.0, precision="fp32")
+    fine = Matcher(model=tiny_model(), conf=conf, device="cpu")
+    coarse = Matcher(model=tiny_model(), conf=replace(conf, refine=False), device="cpu")
+    a, b = fine.match(img0, img1), coarse.match(img0, img1)
+    assert len(b["keypoints0"]) == len(a["keypoints0"]) > 0
+    np.testing.assert_array_equal(a["keypoints0"], b["keypoints0"])
+    # unresized input: the keypoints of image 1 are cell centres 8 j + 3.5
+    np.testing.assert_array_equal((b["keypoints1"] - 3.5) % 8, 0.0)
+    assert not np.array_equal(a["keypoints1"], b["keypoints1"])
+    # fine confidence 1: the coarse confidence alone, at least the refined one
+    assert np.all(b["confidence"] >= a["confidence"] - 1e-6)

@@ -117,10 +117,13 @@ class OAMatcher(nn.Module):
         gt: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
         return_conf_matrix: bool = False,
         threshold: float | None = None,
+        refine: bool = True,
     ) -> dict[str, torch.Tensor]:
         """Everything after the backbone, on :meth:`extract` outputs.
 
-        ``threshold`` overrides rho. Output (N0 = h0*w0 cells of the 1/8 grid):
+        ``threshold`` overrides rho; ``refine=False`` skips MRB at inference
+        (offset 0, fine confidence 1: the coarse matches are final, for callers
+        that refine them in the photos). Output (N0 = h0*w0 cells of the 1/8 grid):
 
         - ``conf_matrix`` (B, N0, N1) G, and ``conf_matrix_oa`` (B, K0, K1)
           G_oa (zero where padded): training or ``return_conf_matrix`` only.
@@ -182,7 +185,7 @@ class OAMatcher(nn.Module):
                 )
         kp0 = cell_centers(i_ids, w0)
         kp1 = cell_centers(j_ids, w1)
-        if self.mrb is not None:
+        if self.mrb is not None and (refine or self.training):
             offset, fine_conf = self.mrb(
                 feats0["fine"],
                 feats1["fine"],
