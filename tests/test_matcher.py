@@ -124,9 +124,24 @@ def test_signature_names_the_weights_and_the_settings(tmp_path):
     assert Matcher(weights="random", device="cpu").signature() != shipped
     # Settings that change the matches change it; the batch size does not.
     conf = MatcherConfig()
-    for changed in ({"resize_max": 640}, {"threshold": 0.5}):
+    for changed in ({"resize_max": 640}, {"threshold": 0.5}, {"refine": False}):
         other = Matcher(conf=replace(conf, **changed), device="cpu")
         assert other.signature() != shipped
     same = Matcher(conf=replace(conf, batch_size=1), device="cpu")
     assert same.signature() == shipped
     assert "sha256=" in shipped
+
+
+def test_refine_false_keeps_the_coarse_matches_at_cell_centres():
+    img0, img1 = _images()
+    conf = MatcherConfig(resize_max=None, threshold=0.0, precision="fp32")
+    fine = Matcher(model=tiny_model(), conf=conf, device="cpu")
+    coarse = Matcher(model=tiny_model(), conf=replace(conf, refine=False), device="cpu")
+    a, b = fine.match(img0, img1), coarse.match(img0, img1)
+    assert len(b["keypoints0"]) == len(a["keypoints0"]) > 0
+    np.testing.assert_array_equal(a["keypoints0"], b["keypoints0"])
+    # unresized input: the keypoints of image 1 are cell centres 8 j + 3.5
+    np.testing.assert_array_equal((b["keypoints1"] - 3.5) % 8, 0.0)
+    assert not np.array_equal(a["keypoints1"], b["keypoints1"])
+    # fine confidence 1: the coarse confidence alone, at least the refined one
+    assert np.all(b["confidence"] >= a["confidence"] - 1e-6)
