@@ -139,7 +139,27 @@ class OAMatcher(nn.Module):
         - ``confidence`` (M,) = coarse * fine confidence; ``batch_indexes`` (M,).
         - ``is_gt_match`` (M,) bool (training): entries that came from ``gt``.
         """
-        c0, c1 = feats0["coarse"], feats1["coarse"]
+        materialize = self.training or return_conf_matrix
+        out, x0, x1, valid0, valid1 = self._coarse(
+            feats0["coarse"], feats1["coarse"], mask0, mask1, materialize
+        )
+        out.update(self.oapm(out["prob_map0"], out["prob_map1"], valid0, valid1))
+        matches = self._overlap(out, x0, x1, materialize, threshold)
+        if self.training:
+            matches = self._cap(*matches)
+        is_gt = torch.zeros_like(matches[0], dtype=torch.bool)
+        if self.training and gt is not None:
+            n0, n1 = valid0[0].numel(), valid1[0].numel()
+            *matches, is_gt = self._inject(out, *matches, gt, n0=n0, n1=n1)
+        out.update(self._fine(feats0, feats1, matches, refine))
+        if self.training:
+            out["is_gt_match"] = is_gt
+        return out
+
+    def _coarse(self, c0, c1, mask0, mask1, materialize: bool):
+        """EITM on the 1/8 features and the dual-softmax G (materialised, or only
+        its maxima): `({prob_map0, prob_map1[, conf_matrix]}, x0, x1, valid0,
+        valid1)` with the transformed features (B, N, C) and valid cells."""
         b, h0, w0, dim = c0.shape
         _, h1, w1, _ = c1.shape
         valid0 = self._valid(mask0, b, h0, w0, c0.device)
@@ -148,7 +168,6 @@ class OAMatcher(nn.Module):
         # all-valid masks are dropped: masking costs passes over the N x N scores
         m0 = None if mask0 is None or bool(v0.all()) else v0
         m1 = None if mask1 is None or bool(v1.all()) else v1
-        materialize = self.training or return_conf_matrix
         x0, x1 = self.eitm(
             c0.reshape(b, -1, dim), c1.reshape(b, -1, dim), m0, m1, (h0, w0), (h1, w1)
         )
@@ -164,7 +183,13 @@ class OAMatcher(nn.Module):
             )
         out["prob_map0"] = max0.view(b, h0, w0)
         out["prob_map1"] = max1.view(b, h1, w1)
-        out.update(self.oapm(out["prob_map0"], out["prob_map1"], valid0, valid1))
+        return out, x0, x1, valid0, valid1
+
+    def _overlap(self, out, x0, x1, materialize: bool, threshold: float | None):
+        """OATM on the co-visible cells OAPM selected (`out["oa_index*"]`) and the
+        MPB matches: `(b, i, j, confidence)`, i into N0 and j into N1; G_oa goes
+        into `out` when materialised."""
+        dim = x0.shape[-1]
         idx0, idx1 = out["oa_index0"], out["oa_index1"]
         ok0, ok1 = out["oa_valid0"], out["oa_valid1"]
         y0 = x0.gather(1, idx0[..., None].expand(-1, -1, dim))
@@ -173,16 +198,14 @@ class OAMatcher(nn.Module):
         prop = self.mpb(y0, y1, ok0, ok1, materialize, threshold)
         if materialize:
             out["conf_matrix_oa"] = prop["conf_matrix_oa"]
-        mb, mi, mj, mconf = prop["b"], prop["i"], prop["j"], prop["confidence"]
-        i_ids, j_ids = idx0[mb, mi], idx1[mb, mj]
-        if self.training:
-            mb, i_ids, j_ids, mconf = self._cap(mb, i_ids, j_ids, mconf)
-        is_gt = torch.zeros_like(mb, dtype=torch.bool)
-        if self.training:
-            if gt is not None:
-                mb, i_ids, j_ids, mconf, is_gt = self._inject(
-                    out, mb, i_ids, j_ids, mconf, gt, n0=h0 * w0, n1=h1 * w1
-                )
+        mb, mi, mj = prop["b"], prop["i"], prop["j"]
+        return mb, idx0[mb, mi], idx1[mb, mj], prop["confidence"]
+
+    def _fine(self, feats0, feats1, matches, refine: bool) -> dict[str, torch.Tensor]:
+        """MRB on the matched cells (skipped with `refine=False` at inference):
+        the output keys from `b_ids` to `batch_indexes`."""
+        mb, i_ids, j_ids, mconf = matches
+        w0, w1 = feats0["coarse"].shape[2], feats1["coarse"].shape[2]
         kp0 = cell_centers(i_ids, w0)
         kp1 = cell_centers(j_ids, w1)
         if self.mrb is not None and (refine or self.training):
@@ -199,23 +222,20 @@ class OAMatcher(nn.Module):
         else:
             offset = kp1.new_zeros(kp1.shape)
             fine_conf = kp1.new_ones(kp1.shape[0])
-        out.update(
-            b_ids=mb,
-            i_ids=i_ids,
-            j_ids=j_ids,
-            coarse_confidence=mconf.float(),
-            keypoints0_coarse=kp0,
-            keypoints1_coarse=kp1,
-            offset=offset,
-            fine_confidence=fine_conf,
-            keypoints0=kp0,
-            keypoints1=kp1 + offset,
-            confidence=mconf.float() * fine_conf,
-            batch_indexes=mb,
-        )
-        if self.training:
-            out["is_gt_match"] = is_gt
-        return out
+        return {
+            "b_ids": mb,
+            "i_ids": i_ids,
+            "j_ids": j_ids,
+            "coarse_confidence": mconf.float(),
+            "keypoints0_coarse": kp0,
+            "keypoints1_coarse": kp1,
+            "offset": offset,
+            "fine_confidence": fine_conf,
+            "keypoints0": kp0,
+            "keypoints1": kp1 + offset,
+            "confidence": mconf.float() * fine_conf,
+            "batch_indexes": mb,
+        }
 
     @staticmethod
     def _valid(mask, b, h, w, device) -> torch.Tensor:

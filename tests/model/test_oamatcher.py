@@ -141,3 +141,37 @@ def test_ablations_run(overrides):
         assert not any(
             isinstance(m, torch.nn.Conv2d) and m.groups > 1 for m in net.modules()
         )
+
+
+# Sums of the outputs of a seeded tiny network, recorded before `match_features`
+# was split into its coarse / overlap / fine steps: (matches, sum i, sum j,
+# sum confidence, sum keypoints1).
+REFERENCE = {
+    "eval": (97, 4296, 4439, 10.6411374, 7685.63078),
+    "coarse": (97, 4296, 4439, 23.4093684, 7679.0),
+    "train": (87, 4404, 4491, 38.0184081, 7503.43880),
+}
+
+
+def test_match_features_steps_give_the_reference_outputs():
+    torch.manual_seed(0)
+    net = OAMatcher(tiny()).eval()
+    data = _data(2)
+    with torch.inference_mode():
+        f0, f1 = net.extract_pair(data["image0"], data["image1"])
+        runs = {
+            "eval": net.match_features(f0, f1, threshold=0.0),
+            "coarse": net.match_features(f0, f1, threshold=0.0, refine=False),
+        }
+    net.train()
+    gt = {"gt_b_ids": [0, 1, 1], "gt_i_ids": [5, 17, 40], "gt_j_ids": [6, 18, 41]}
+    torch.manual_seed(1)
+    runs["train"] = net({**data, **{k: torch.tensor(v) for k, v in gt.items()}})
+    for name, out in runs.items():
+        m, i, j, conf, kp1 = REFERENCE[name]
+        assert out["i_ids"].shape == (m,), name
+        assert (int(out["i_ids"].sum()), int(out["j_ids"].sum())) == (i, j), name
+        got = float(out["confidence"].detach().double().sum())
+        assert got == pytest.approx(conf, rel=1e-5), name
+        got = float(out["keypoints1"].detach().double().sum())
+        assert got == pytest.approx(kp1, rel=1e-6), name
