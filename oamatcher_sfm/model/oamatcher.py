@@ -13,7 +13,13 @@ from torch import nn
 from .backbone import ResNetFPN
 from .coarse import MatchesProposal
 from .config import OAMatcherConfig, paper
-from .overlap import OverlapAreaPrediction, dual_softmax, dual_softmax_maxima, maxima
+from .overlap import (
+    OverlapAreaPrediction,
+    dual_softmax,
+    dual_softmax_maxima,
+    maxima,
+    selection_positions,
+)
 from .refinement import MatchRefinement
 from .transformer import InterleavedTransformer
 
@@ -260,9 +266,8 @@ class OAMatcher(nn.Module):
         if gb.shape[0] > cap:
             pick = torch.linspace(0, gb.shape[0] - 1, cap, device=b.device).long()
             gb, gi, gj = gb[pick], gi[pick], gj[pick]
-        bsz = out["oa_index0"].shape[0]
-        pos0 = self._positions(out["oa_index0"], out["oa_valid0"], bsz, n0)
-        pos1 = self._positions(out["oa_index1"], out["oa_valid1"], bsz, n1)
+        pos0 = selection_positions(out["oa_index0"], out["oa_valid0"], n0)
+        pos1 = selection_positions(out["oa_index1"], out["oa_valid1"], n1)
         p0, p1 = pos0[gb, gi], pos1[gb, gj]
         inside = (p0 >= 0) & (p1 >= 0)
         g_oa = out["conf_matrix_oa"][gb, p0.clamp(min=0), p1.clamp(min=0)]
@@ -280,12 +285,3 @@ class OAMatcher(nn.Module):
             torch.cat([conf, gconf.to(conf.dtype)]),
             flag,
         )
-
-    @staticmethod
-    def _positions(index, valid, bsz, n):
-        """(B, N) long: position of each cell in the selection, -1 if not selected."""
-        pos = torch.full((bsz, n), -1, dtype=torch.long, device=index.device)
-        k = torch.arange(index.shape[1], device=index.device).expand(bsz, -1)
-        rows = torch.arange(bsz, device=index.device)[:, None].expand_as(index)
-        pos[rows[valid], index[valid]] = k[valid]
-        return pos

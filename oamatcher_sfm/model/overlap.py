@@ -25,6 +25,19 @@ from .assignment import (  # noqa: F401  (re-exported: OAPM's G lives there)
 from .config import OverlapConfig
 
 
+def selection_positions(
+    index: torch.Tensor, valid: torch.Tensor, n: int
+) -> torch.Tensor:
+    """(B, n) long: the position k of each of the n cells in the selection
+    ``index`` (B, K) (valid where ``valid``), -1 for a cell not selected."""
+    b, k = index.shape
+    pos = torch.full((b, n), -1, dtype=torch.long, device=index.device)
+    rows = torch.arange(b, device=index.device)[:, None].expand(b, k)
+    ks = torch.arange(k, device=index.device)[None].expand(b, k)
+    pos[rows[valid], index[valid]] = ks[valid]
+    return pos
+
+
 def adaptive_threshold(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """lambda: trapezoidal area under (k/n, v_(k)), k = 0..n-1, over the valid values.
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import torch
 
+from ..model.overlap import selection_positions
 from .config import LossConfig
 from .groundtruth import CoarseGT, warp
 from .mlws import LabelWeights
@@ -98,16 +99,6 @@ def entire_image_loss(
     return weighted_match_loss(conf_matrix, v0.bool(), v1.bool(), pos, lc, w, eps)
 
 
-def _inverse_index(index: torch.Tensor, valid: torch.Tensor, n: int) -> torch.Tensor:
-    """(B, n) long: position k of cell c in ``index`` (B, K), -1 if not selected."""
-    B, K = index.shape
-    inv = torch.full((B, n), -1, dtype=torch.long, device=index.device)
-    bb = torch.arange(B, device=index.device)[:, None].expand(B, K)
-    ks = torch.arange(K, device=index.device)[None].expand(B, K)
-    inv[bb[valid], index[valid]] = ks[valid]
-    return inv
-
-
 def overlap_area_loss(
     conf_oa: torch.Tensor,
     oa_index0: torch.Tensor,
@@ -120,8 +111,8 @@ def overlap_area_loss(
 ) -> torch.Tensor:
     """L_a on G_oa (B, K0, K1): G_gt_oa and G_lc_oa are G_gt and G_lc at
     (oa_index0[k], oa_index1[l]); GT matches of unselected cells drop out."""
-    inv0 = _inverse_index(oa_index0, oa_valid0, lw.n0)
-    inv1 = _inverse_index(oa_index1, oa_valid1, lw.n1)
+    inv0 = selection_positions(oa_index0, oa_valid0, lw.n0)
+    inv1 = selection_positions(oa_index1, oa_valid1, lw.n1)
     b, k, m = gt.b_ids, inv0[gt.b_ids, gt.i_ids], inv1[gt.b_ids, gt.j_ids]
     sel = (k >= 0) & (m >= 0)
     pos_key = (gt.b_ids * lw.n0 + gt.i_ids) * lw.n1 + gt.j_ids
