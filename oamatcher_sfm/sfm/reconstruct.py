@@ -217,6 +217,8 @@ def _finish(
 
 
 def _pipeline(images, output, conf, matcher, summary, timer, staging) -> None:
+    if conf.camera.params is not None:  # known intrinsics are kept as given
+        conf = replace(conf, mapper=replace(conf.mapper, refine_intrinsics=False))
     images, ground_truth, conf = use_sample(images, conf, timer)
     summary["config"]["pairs"] = asdict(conf.pairs)
     summary["images_dir"] = str(images)

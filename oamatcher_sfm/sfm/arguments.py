@@ -1,0 +1,212 @@
+"""Command-line options of the SfM commands, declared once: flag -> config field.
+
+Each table maps a flag to the field of its command's config dataclass that it sets
+(`section__field` for a nested one) and to its argparse settings. Defaults are read
+from the dataclass, so the CLI cannot drift from the Python API, and the values
+are checked when they are parsed (one sentence each, no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+Option = tuple[str, dict[str, Any]]  # (config key, argparse keyword arguments)
+
+
+# ---- argument types: checked at parse time -------------------------------------------
+
+
+def at_least(low: int):
+    """An argparse type: a whole number `low` or more."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not a whole number"
+            ) from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be {low} or more, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+positive = at_least(1)
+pixels = at_least(64)  # a longer side to match at; the 1/8 grid needs cells
+
+
+def device(text: str) -> str:
+    """An argparse type: auto, cpu, cuda or cuda:N, with CUDA present for the last
+    two."""
+    kind, _, index = text.partition(":")
+    if text in ("auto", "cpu"):
+        return text
+    if kind != "cuda" or (index and not index.isdigit()):
+        raise argparse.ArgumentTypeError(f"{text!r}: use auto, cpu, cuda or cuda:N")
+    import torch
+
+    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if count == 0:
+        raise argparse.ArgumentTypeError(
+            f"{text}: no CUDA device on this machine; use --device cpu (or auto)"
+        )
+    if index and int(index) >= count:
+        raise argparse.ArgumentTypeError(
+            f"{text}: this machine has CUDA devices cuda:0 to cuda:{count - 1}"
+        )
+    return text
+
+
+# ---- the tables ------------------------------------------------------------------
+
+
+def matcher_options(kinds: bool = True) -> dict[str, Option]:
+    """--matcher (with `kinds`), --weights, --device, --resize."""
+    from ..matcher import MATCHERS
+
+    table: dict[str, Option] = {}
+    if kinds:
+        table["--matcher"] = (
+            "matcher",
+            {
+                "choices": MATCHERS,
+                "help": "oamatcher, or sift (pycolmap SIFT through the same pipeline)",
+            },
+        )
+    table["--weights"] = (
+        "weights",
+        {
+            "help": "checkpoint .pt (default: the shipped one; 'random' for plumbing)",
+        },
+    )
+    table["--device"] = ("device", {"type": device, "help": "auto, cpu, cuda, cuda:1"})
+    table["--resize"] = (
+        "resize_max",
+        {
+            "type": pixels,
+            "metavar": "PX",
+            "help": "longer side images are matched at (keypoints are scaled back)",
+        },
+    )
+    return table
+
+
+def pairs_options(methods: tuple[str, ...] | None = None) -> dict[str, Option]:
+    """--pairs, --num-pairs, --window: the `pairs` section."""
+    from .pairs import PAIR_METHODS
+
+    return {
+        "--pairs": ("pairs__method", {"choices": methods or PAIR_METHODS}),
+        "--num-pairs": (
+            "pairs__num_pairs",
+            {
+                "type": positive,
+                "metavar": "K",
+                "help": "pairs per image for retrieval / covisibility / spatial",
+            },
+        ),
+        "--window": ("pairs__window", {"type": positive, "help": "sequential: next N"}),
+    }
+
+
+RUN_OPTIONS: dict[str, Option] = {
+    "--overwrite": (
+        "overwrite",
+        {
+            "action": "store_true",
+            "help": "replace a finished run in --output (cached matches are reused)",
+        },
+    ),
+    "--no-progress": (
+        "progress",
+        {"action": "store_false", "help": "no progress bars"},
+    ),
+}
+
+
+def reconstruct_options() -> dict[str, Option]:
+    """Every option of `oamatcher-sfm reconstruct` (`ReconstructConfig`)."""
+    from ..io.colmap_db import CAMERA_MODELS, CAMERA_MODES
+    from .mapping import MAPPERS
+    from .reconstruct import PAIR_METHODS
+
+    return {
+        **matcher_options(),
+        **pairs_options(PAIR_METHODS),
+        "--mapper": ("mapper__mapper", {"choices": MAPPERS}),
+        "--min-model-size": (
+            "mapper__min_model_size",
+            {
+                "type": at_least(2),
+                "metavar": "N",
+                "help": "smallest model kept (default: 3, or 2 with two images)",
+            },
+        ),
+        "--camera-mode": (
+            "camera__mode",
+            {
+                "choices": CAMERA_MODES,
+                "help": "one camera, per folder, per image, or auto (size and EXIF)",
+            },
+        ),
+        "--camera-model": (
+            "camera__model",
+            {
+                "choices": CAMERA_MODELS,
+                "metavar": "MODEL",
+                "help": f"a COLMAP camera model: {', '.join(CAMERA_MODELS)}",
+            },
+        ),
+        "--camera-params": (
+            "camera__params",
+            {
+                "metavar": "P1,P2,...",
+                "help": "known intrinsics of --camera-model (COLMAP order), kept fixed",
+            },
+        ),
+        **RUN_OPTIONS,
+    }
+
+
+def match_options() -> dict[str, Option]:
+    """The matcher options of `oamatcher-sfm match` (`MatchRunConfig`)."""
+    return {
+        **matcher_options(kinds=False),
+        "--no-progress": RUN_OPTIONS["--no-progress"],
+    }
+
+
+def triangulate_options() -> dict[str, Option]:
+    """Every option of `oamatcher-sfm triangulate` (`TriangulateConfig`)."""
+    return {**matcher_options(), **pairs_options(), **RUN_OPTIONS}
+
+
+# ---- table -> argparse -> config ---------------------------------------------------
+
+
+def add_options(p: argparse.ArgumentParser, table: dict[str, Option], conf) -> None:
+    """Declare the flags of `table` on `p`, defaults from the config `conf`."""
+    for flag, (key, kwargs) in table.items():
+        kwargs = dict(kwargs)
+        if kwargs.get("action") not in ("store_true", "store_false"):
+            kwargs.setdefault("default", _get(conf, key))
+        p.add_argument(flag, dest=key, **kwargs)
+
+
+def config_from_args(args: argparse.Namespace, table: dict[str, Option], conf):
+    """`conf` with every field of `table` set from the parsed `args`."""
+    from ..model.config import config_replace
+
+    return config_replace(
+        conf, **{key: getattr(args, key) for key, _ in table.values()}
+    )
+
+
+def _get(conf, key: str):
+    for part in key.split("__"):
+        conf = getattr(conf, part)
+    return conf

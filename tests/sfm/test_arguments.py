@@ -1,0 +1,49 @@
+"""The SfM option tables: every flag sets one config field, defaults from it."""
+
+import argparse
+
+import pytest
+
+from oamatcher_sfm.sfm import arguments as A
+from oamatcher_sfm.sfm.match import MatchRunConfig
+from oamatcher_sfm.sfm.reconstruct import ReconstructConfig
+from oamatcher_sfm.sfm.triangulate import TriangulateConfig
+
+TABLES = [
+    (A.reconstruct_options, ReconstructConfig),
+    (A.match_options, MatchRunConfig),
+    (A.triangulate_options, TriangulateConfig),
+]
+
+
+@pytest.mark.parametrize(("table", "config"), TABLES)
+def test_no_flags_give_the_config_defaults(table, config):
+    p = argparse.ArgumentParser()
+    A.add_options(p, table(), config())
+    assert A.config_from_args(p.parse_args([]), table(), config()) == config()
+
+
+def test_flags_set_their_fields():
+    p = argparse.ArgumentParser()
+    table = A.reconstruct_options()
+    A.add_options(p, table, ReconstructConfig())
+    argv = ["--matcher", "sift", "--resize", "640", "--pairs", "sequential",
+            "--window", "3", "--min-model-size", "2", "--camera-model", "PINHOLE",
+            "--camera-params", "1,2,3,4", "--overwrite", "--no-progress"]  # fmt: skip
+    conf = A.config_from_args(p.parse_args(argv), table, ReconstructConfig())
+    assert (conf.matcher, conf.resize_max, conf.overwrite, conf.progress) == (
+        "sift", 640, True, False,
+    )  # fmt: skip
+    assert (conf.pairs.method, conf.pairs.window) == ("sequential", 3)
+    assert conf.mapper.min_model_size == 2 and conf.camera.model == "PINHOLE"
+    assert conf.camera.params == "1,2,3,4"
+    assert conf.pairs.num_pairs == ReconstructConfig().pairs.num_pairs
+
+
+def test_every_key_is_a_config_field():
+    for table, config in TABLES:
+        for flag, (key, _) in table().items():
+            obj = config()
+            for part in key.split("__"):
+                assert hasattr(obj, part), (flag, key)
+                obj = getattr(obj, part)
