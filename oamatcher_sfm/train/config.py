@@ -44,17 +44,16 @@ class OptimConfig:
 class DataConfig:
     """Where pairs come from and at which network input size."""
 
-    kind: str = (
-        "homography"  # homography | synthetic | homography+synthetic | megadepth
-    )
+    kind: str = "homography"  # homography | synthetic | homography+synthetic |
+    # megadepth | colmap (images/ + a sparse model, or a folder of such scenes)
     root: str = "../shared/data/train_photos"
     height: int = 240  # network input (multiple of 8); homography pairs only
     width: int = 320
-    max_side: int = 840  # MegaDepth: resize the longer side to this, then pad
+    max_side: int = 840  # MegaDepth, COLMAP: resize the longer side to this, pad
     val_pairs: int = 32  # held-out pairs for validation
     val_folder: str = "val"  # photo sub-folder held out (homography)
     scene_info: str = ""  # MegaDepth: folder of scene-info npz files
-    num_workers: int = 0
+    num_workers: int = 1  # data preparation off the training process's critical path
 
 
 @dataclass(frozen=True)
@@ -64,6 +63,7 @@ class TrainerConfig:
     batch_size: int = 1  # per process
     max_steps: int = 100000
     precision: str = "auto"  # auto | fp32 | bf16-autocast | bf16-weights (optim.py)
+    channels_last: bool = True  # convolutions in NHWC: oneDNN's fast layout
     checkpoint_every_s: float = 300.0  # wall-clock seconds between checkpoints
     validate_every: int = 500  # steps; 0 disables
     log_every: int = 10  # steps between log-file lines
@@ -117,7 +117,17 @@ def megadepth() -> TrainConfig:
     )
 
 
-PRESETS = {"homography": homography, "megadepth": megadepth}
+def colmap() -> TrainConfig:
+    """Depth supervision from COLMAP reconstructions (``--data`` a scene with
+    ``images/`` and a sparse model, or a folder of them). 480 px keeps a CPU step
+    affordable; the final phase of a campaign raises ``max_side`` to 840."""
+    return TrainConfig(
+        optim=OptimConfig(lr=1e-3, warmup_steps=200, decay_every=4000),
+        data=DataConfig(kind="colmap", root="", max_side=480),
+    )
+
+
+PRESETS = {"homography": homography, "megadepth": megadepth, "colmap": colmap}
 
 
 def preset(name: str) -> TrainConfig:

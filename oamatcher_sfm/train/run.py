@@ -77,10 +77,35 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
         val_ds = MegaDepthPairs(d.scene_info, d.root, d.max_side, shuffle=False)
         val_ds.pairs = val_pairs
         return ds, [val_ds[n] for n in range(n_val)]
+    if d.kind == "colmap":
+        return colmap_datasets(cfg)
     raise DataError(
         f"unknown data kind '{d.kind}'; use homography, synthetic, "
-        "homography+synthetic or megadepth."
+        "homography+synthetic, megadepth or colmap."
     )
+
+
+def colmap_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dict]]:
+    """Pairs of the COLMAP scenes under ``cfg.data.root``; every tenth pair is held
+    out for validation (at most ``val_pairs``)."""
+    from .datasets.colmap import (
+        ColmapDataConfig,
+        ColmapPairs,
+        ColmapScenes,
+        split_pairs,
+    )
+
+    if not cfg.data.root:
+        raise DataError(
+            "COLMAP training needs --data <scene folder or folder of them>."
+        )
+    scenes = ColmapScenes(cfg.data.root, ColmapDataConfig(max_side=cfg.data.max_side))
+    train_ids, val_ids = split_pairs(len(scenes.pairs), cfg.data.val_pairs)
+    n_views, n_pairs = len(scenes.views), len(scenes.pairs)
+    LOG.info("COLMAP data: %d views, %d pairs", n_views, n_pairs)
+    val = ColmapPairs(scenes, val_ids, seed=cfg.trainer.seed)
+    val_items = [val[n] for n in range(len(val_ids))]
+    return ColmapPairs(scenes, train_ids, seed=cfg.trainer.seed), val_items
 
 
 def train(

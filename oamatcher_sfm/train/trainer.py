@@ -78,7 +78,10 @@ class Trainer:
         self.dataset = dataset
         self.validate_fn = validate
         self.rank, self.world = rank, world
-        self.pm = PrecisionModel(model.to(self.device), cfg.trainer.precision)
+        model = model.to(self.device)
+        if cfg.trainer.channels_last:
+            model = model.to(memory_format=torch.channels_last)
+        self.pm = PrecisionModel(model, cfg.trainer.precision)
         self.pm.master.train()
         self.pm.compute.train()
         self.opt, self.sched = build_optimizer(self.pm.master, cfg.optim)

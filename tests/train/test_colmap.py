@@ -1,0 +1,145 @@
+"""COLMAP reconstructions as training data: the embedded sample is reconstructed
+with SIFT inside the test, and its depth maps and ground-truth correspondences are
+checked against the sample's rendered depth and true cameras."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from oamatcher_sfm.cli import main
+from oamatcher_sfm.data import synthetic
+from oamatcher_sfm.data.sample import ensure_sample, sample_cameras, sample_scene
+from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.sfm.reconstruct import SAMPLE_PAIRS, ReconstructConfig, reconstruct
+from oamatcher_sfm.train.datasets.colmap import (
+    ColmapDataConfig,
+    ColmapPairs,
+    ColmapScenes,
+    densify,
+    split_pairs,
+)
+from oamatcher_sfm.train.datasets.megadepth import scale_intrinsics
+from oamatcher_sfm.train.groundtruth import cell_centres, coarse_gt, warp_depth
+from oamatcher_sfm.train.sampling import collate
+
+pytestmark = pytest.mark.slow
+SIDE = 320
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """A scene folder: the sample's images/ and its SIFT reconstruction."""
+    root = tmp_path_factory.mktemp("colmap")
+    sample = ensure_sample(root / "sample")
+    rec = root / "scene"
+    conf = ReconstructConfig(matcher="sift", pairs=SAMPLE_PAIRS, progress=False)
+    summary = reconstruct(sample / "images", rec, conf)
+    assert summary["registered"] == 10
+    (rec / "images").symlink_to(sample / "images")
+    return rec
+
+
+@pytest.fixture(scope="module")
+def scenes(scene):
+    return ColmapScenes(scene, ColmapDataConfig(max_side=SIDE))
+
+
+@pytest.fixture(scope="module")
+def truth():
+    return sample_scene(), sample_cameras()
+
+
+def _true_depth(truth, view) -> np.ndarray:
+    scene, cams = truth
+    K, T = cams[int(view.name[:3])]
+    h, w = view.size
+    _, depth = synthetic.render(scene, scale_intrinsics(K, *view.scale), T, (w, h))
+    return depth
+
+
+def test_depth_maps_agree_with_the_rendered_depth(scenes, truth):
+    assert len(scenes.views) == 10 and len(scenes.pairs) >= 20
+    ratios = []
+    for view in scenes.views:
+        true = _true_depth(truth, view)
+        kept = (view.depth > 0) & (true > 0)
+        assert kept.mean() > 0.4, view.name  # much of the image is supervised
+        r = true[kept] / view.depth[kept]
+        ratios.append(np.median(r))
+        dev = np.abs(r / np.median(r) - 1)
+        assert np.percentile(dev, 90) < 0.04, view.name
+    # One similarity for the whole model: the same scale in every view.
+    assert np.ptp(ratios) / np.median(ratios) < 0.01
+
+
+def test_correspondences_agree_with_the_true_geometry(scenes, truth):
+    ds = ColmapPairs(scenes, list(range(len(scenes.pairs))))
+    _, cams = truth
+    errors = []
+    for n in range(4):
+        item = ds[n]
+        batch = collate([item])
+        gt = coarse_gt(batch)
+        assert gt.b_ids.numel() > 100
+        a, b, _ = scenes.pairs[ds.pair_of(n)]
+        va, vb = scenes.views[a], scenes.views[b]
+        (Ka, Ta), (Kb, Tb) = cams[int(va.name[:3])], cams[int(vb.name[:3])]
+        depths = []
+        for v in (va, vb):
+            d = torch.zeros(SIDE, SIDE)
+            h, w = v.size
+            d[:h, :w] = torch.from_numpy(_true_depth(truth, v))
+            depths.append(d[None])
+        pts = cell_centres(SIDE // 8, SIDE // 8)
+        true_pts, true_ok = warp_depth(
+            pts,
+            torch.zeros(len(pts), dtype=torch.long),
+            depths[0],
+            depths[1],
+            torch.from_numpy(scale_intrinsics(Ka, *va.scale)).float()[None],
+            torch.from_numpy(scale_intrinsics(Kb, *vb.scale)).float()[None],
+            torch.from_numpy(Tb @ np.linalg.inv(Ta)).float()[None],
+        )
+        ok = gt.w_valid0[0] & true_ok
+        assert ok.sum() > 100
+        errors.append((gt.w_pt0[0][ok] - true_pts[ok]).norm(dim=1))
+    err = torch.cat(errors)
+    assert err.median() < 0.5 and torch.quantile(err, 0.9) < 2.5
+
+
+def test_densify_fills_between_points_and_stops_at_edges():
+    sparse = np.zeros((64, 64), np.float32)
+    sparse[::4, :32:4] = 2.0  # a plane at 2 m on the left half
+    sparse[::4, 32::4] = 8.0  # another at 8 m on the right half
+    dense = densify(sparse, ColmapDataConfig(sigma=3.0 / 64))
+    assert np.allclose(dense[:, :20], 2.0, rtol=1e-3)  # filled between points
+    assert np.allclose(dense[:, 41:], 8.0, rtol=1e-3)
+    assert (dense[:, 22:38] == 0).all()  # around the depth edge: unknown
+
+
+def test_split_pairs_holds_out_every_tenth():
+    train, val = split_pairs(25, 2)
+    assert val == [0, 10] and len(train) == 23 and not set(train) & set(val)
+
+
+def test_train_cli_on_a_reconstruction(scene, tmp_path):
+    out = tmp_path / "run"
+    argv = ["train", "--preset", "colmap", "--data", str(scene), "--out", str(out),
+            "--max-side", "160", "--steps", "2", "--max-matches", "32",
+            "--val-pairs", "2", "--validate-every", "2", "--precision", "fp32",
+            "--threads", "1", "--workers", "0", "--log-every", "1"]  # fmt: skip
+    assert main(argv) == 0
+    val = [json.loads(x) for x in (out / "val.jsonl").read_text().splitlines()]
+    assert val[-1]["step"] == 2 and "auc@5" in val[-1]
+    losses = [json.loads(x) for x in (out / "losses.jsonl").read_text().splitlines()]
+    assert np.isfinite(losses[-1]["loss"])
+
+
+def test_scene_without_a_model_is_one_sentence(tmp_path):
+    (tmp_path / "images").mkdir()
+    with pytest.raises(DataError, match="no COLMAP model"):
+        ColmapScenes(tmp_path)
