@@ -19,8 +19,11 @@ _OPTIONS: dict[str, tuple[str, type, str]] = {
     "--kind": (
         "data__kind",
         str,
-        "homography, synthetic, homography+synthetic, megadepth",
+        "homography, synthetic, megadepth, colmap or several joined by +",
     ),
+    "--scenes": ("data__scenes", str, "COLMAP scene folder(s) of a mixed kind"),
+    "--rotation": ("data__rotation", float, "homography: max rotation, degrees"),
+    "--perspective": ("data__perspective", float, "homography: corner jitter"),
     "--scene-info": ("data__scene_info", str, "MegaDepth scene-info npz file/folder"),
     "--max-side": ("data__max_side", int, "MegaDepth: longer side after resizing"),
     "--val-pairs": ("data__val_pairs", int, "held-out validation pairs"),

@@ -44,11 +44,15 @@ class OptimConfig:
 class DataConfig:
     """Where pairs come from and at which network input size."""
 
-    kind: str = "homography"  # homography | synthetic | homography+synthetic |
-    # megadepth | colmap (images/ + a sparse model, or a folder of such scenes)
+    kind: str = "homography"  # homography | synthetic | megadepth | colmap, or
+    # several joined by "+" (alternating batches), e.g. homography+synthetic
     root: str = "../shared/data/train_photos"
+    scenes: str = ""  # COLMAP scene folder(s) of a mixed kind (colmap alone: root)
     height: int = 240  # network input (multiple of 8); homography pairs only
     width: int = 320
+    rotation: float = 30.0  # homography: max in-plane rotation, degrees
+    scale: tuple[float, float] = (0.7, 1.4)  # homography: zoom of image 1
+    perspective: float = 0.15  # homography: corner jitter, fraction of the crop
     max_side: int = 840  # MegaDepth, COLMAP: resize the longer side to this, pad
     val_pairs: int = 32  # held-out pairs for validation
     val_folder: str = "val"  # photo sub-folder held out (homography)

@@ -39,20 +39,24 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
     """(training dataset, held-out validation items) for ``cfg.data``."""
     d = cfg.data
     seed = cfg.trainer.seed
-    if d.kind in ("synthetic", "homography+synthetic"):
-        from .datasets.synthetic import AlternatingPairs, SyntheticDepthPairs
+    if "+" in d.kind:
+        return mixed_datasets(cfg)
+    if d.kind == "synthetic":
+        from .datasets.synthetic import SyntheticDepthPairs
 
         synth = SyntheticDepthPairs(d.height, d.width, seed=seed)
         val = SyntheticDepthPairs(d.height, d.width, seed=seed + VAL_SEED)
-        val_items = [val[n] for n in range(d.val_pairs)]
-        if d.kind == "synthetic":
-            return synth, val_items
-        photos, _ = build_datasets(cfg.replace(data__kind="homography"))
-        return AlternatingPairs([photos, synth], cfg.trainer.batch_size), val_items
+        return synth, [val[n] for n in range(d.val_pairs)]
     if d.kind == "homography":
         from .datasets.homography import HomographyConfig, HomographyPairs, list_photos
 
-        hcfg = HomographyConfig(height=d.height, width=d.width)
+        hcfg = HomographyConfig(
+            height=d.height,
+            width=d.width,
+            max_rotation=d.rotation,
+            scale=d.scale,
+            perspective=d.perspective,
+        )
         root = Path(d.root)
         if d.val_folder and (root / d.val_folder).is_dir():
             train = list_photos(root, exclude=d.val_folder)
@@ -80,14 +84,27 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
     if d.kind == "colmap":
         return colmap_datasets(cfg)
     raise DataError(
-        f"unknown data kind '{d.kind}'; use homography, synthetic, "
-        "homography+synthetic, megadepth or colmap."
+        f"unknown data kind '{d.kind}'; use homography, synthetic, megadepth or "
+        "colmap, or several joined by '+' (e.g. homography+synthetic)."
     )
 
 
+def mixed_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dict]]:
+    """Kinds joined by '+' alternate batch by batch; validation uses the last
+    kind with depth and poses (pose AUC), or the homography pairs if none has."""
+    from .datasets.synthetic import AlternatingPairs
+
+    kinds = cfg.data.kind.split("+")
+    parts = [build_datasets(cfg.replace(data__kind=k)) for k in kinds]
+    depth = [p for k, p in zip(kinds, parts, strict=True) if k != "homography"]
+    val_items = (depth or parts)[-1][1]
+    datasets = [p[0] for p in parts]
+    return AlternatingPairs(datasets, cfg.trainer.batch_size), val_items
+
+
 def colmap_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dict]]:
-    """Pairs of the COLMAP scenes under ``cfg.data.root``; every tenth pair is held
-    out for validation (at most ``val_pairs``)."""
+    """Pairs of the COLMAP scenes under ``cfg.data.scenes`` (else ``root``); every
+    tenth pair is held out for validation (at most ``val_pairs``)."""
     from .datasets.colmap import (
         ColmapDataConfig,
         ColmapPairs,
@@ -117,7 +134,6 @@ def train(
     """Train (or resume) into ``out_dir``; returns the path of ``model.pt``."""
     from ..model.checkpoint import load_checkpoint
     from ..model.oamatcher import OAMatcher
-    from .validation import validate_homography, validate_pose
 
     ctx: DistContext = setup(device)
     try:
@@ -133,8 +149,7 @@ def train(
             model.load_state_dict(init_model.state_dict())
             LOG.info("initialised from %s", init)
         dataset, val_items = build_datasets(cfg)
-        vfn = validate_homography if cfg.data.kind == "homography" else validate_pose
-        validate = functools.partial(_run_validation, vfn, val_items, ctx.device)
+        validate = make_validation(cfg, val_items, ctx.device)
         trainer = Trainer(
             model, cfg, out_dir, dataset, ctx.device, validate, ctx.rank, ctx.world
         )
@@ -154,6 +169,15 @@ def train(
         return out_dir / "model.pt"
     finally:
         cleanup()
+
+
+def make_validation(cfg: TrainConfig, items: list[dict], device: torch.device):
+    """``validate(model, dtype) -> dict`` of the trainer: corner accuracy on
+    homography pairs, pose AUC on pairs with depth and poses."""
+    from .validation import validate_homography, validate_pose
+
+    vfn = validate_homography if cfg.data.kind == "homography" else validate_pose
+    return functools.partial(_run_validation, vfn, items, device)
 
 
 def _run_validation(vfn, items, device, model, dtype) -> dict:

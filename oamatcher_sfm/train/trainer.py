@@ -168,16 +168,27 @@ class Trainer:
                 f"cannot read training checkpoint {path} ({err}); delete it to start "
                 "afresh."
             ) from err
+        self.load_state(st, path)
+
+    def load_state(self, st: dict, path: Path, resume: bool = True) -> None:
+        """Load a :meth:`state` dict read from ``path``: everything (``resume``), or
+        only the weights and the optimiser's moments (a new schedule from step 0)."""
         if not isinstance(st, dict) or st.get("format") != FORMAT:
             raise CheckpointError(
                 f"{path} is not a training checkpoint of this trainer (format "
                 f"{st.get('format') if isinstance(st, dict) else None!r})."
             )
         load_model_payload(self.pm.master, st["model"], path)
-        self.opt.load_state_dict(st["optimizer"])
-        self.sched.load_state_dict(st["scheduler"])
-        self.step = int(st["step"])
-        torch.set_rng_state(st["torch_rng"])
+        if resume:
+            self.opt.load_state_dict(st["optimizer"])
+            self.sched.load_state_dict(st["scheduler"])
+            self.step = int(st["step"])
+            torch.set_rng_state(st["torch_rng"])
+        else:  # keep this schedule's learning rates, carry the moments
+            groups = self.opt.state_dict()["param_groups"]
+            self.opt.load_state_dict(
+                {"state": st["optimizer"]["state"], "param_groups": groups}
+            )
         self.pm.buffers_to_compute()
 
     # ---- the loop ------------------------------------------------------------------
@@ -231,14 +242,15 @@ class Trainer:
             self._validate()
         return self.step
 
-    def _validate(self) -> None:
+    def _validate(self) -> dict | None:
         if self.rank != 0 or self.validate_fn is None:
-            return
+            return None
         t = time.time()
         res = self.validate_fn(self.pm.compute, self.pm.input_dtype())
         res.update(step=self.step, seconds=time.time() - t)
         _append_jsonl(self.out_dir / "val.jsonl", res)
         LOG.info("validation at step %d: %s", self.step, res)
+        return res
 
     def _stop(self, deadline: float) -> bool:
         """Past the deadline (decided on rank 0 and shared, so ranks stop together)."""
@@ -253,7 +265,7 @@ class Trainer:
 def model_payload(model: nn.Module) -> dict:
     """The model alone: its architecture config and an fp32 state dict."""
     sd = {
-        k: v.detach().float().cpu() if v.is_floating_point() else v.cpu()
+        k: v.detach().float().cpu().contiguous() if v.is_floating_point() else v.cpu()
         for k, v in model.state_dict().items()
     }
     return {

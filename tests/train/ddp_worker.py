@@ -35,6 +35,7 @@ def main(photos: str, out: str) -> None:
     cfg = TrainConfig(max_matches_train=32).replace(
         trainer__validate_every=0,
         trainer__log_every=1,
+        data__num_workers=0,  # the samples are recorded in this process
         optim__warmup_steps=2,
         optim__lr=1e-3,
     )

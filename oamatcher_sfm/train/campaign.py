@@ -1,0 +1,273 @@
+"""A training campaign: phases run one after another, resumable from ONE state file.
+
+The state file holds everything a resume needs: the fp32 weights, AdamW's moments
+(stored in bfloat16: half the bytes, far below the noise of a step), the schedule,
+the phase and its step (the data position: datasets are indexed by the step, see
+:mod:`.sampling`), the RNG, the validation history and the CPU time spent. It is
+rewritten in place (atomically) at every trainer checkpoint and at the end, so a
+campaign interrupted anywhere loses at most ``checkpoint_every_s``, and the file
+can be committed to carry the campaign from one machine or session to the next.
+
+Shipping is a separate decision (:func:`should_ship`): a generation replaces the
+package's weights only when it beats the shipped one on the dev benchmarks.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..errors import CheckpointError
+from .config import DataConfig, OptimConfig, TrainConfig, TrainerConfig
+from .trainer import FORMAT as TRAINER_FORMAT
+from .trainer import Trainer
+
+LOG = logging.getLogger(__name__)
+FORMAT = "oamatcher-sfm-campaign/1"
+WIDE = {  # augmentations covering the homography sets' viewpoint and scale changes
+    "data__rotation": 90.0,
+    "data__scale": (0.25, 4.0),
+    "data__perspective": 0.3,
+}
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One stage of a campaign: ``steps`` optimiser steps of the base config with
+    ``overrides`` (``TrainConfig.replace`` keys) applied."""
+
+    name: str
+    steps: int
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    def config(self, base: TrainConfig) -> TrainConfig:
+        return base.replace(**dict(self.overrides))
+
+
+def base_config() -> TrainConfig:
+    """What every phase of the next generation shares: the small network, batch 1,
+    the shipped generation's optimiser settings with a longer decay."""
+    return TrainConfig(
+        optim=OptimConfig(lr=5e-4, warmup_steps=100, decay_every=3000),
+        data=DataConfig(val_pairs=16),
+        trainer=TrainerConfig(validate_every=500, checkpoint_every_s=600.0),
+    )
+
+
+def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
+    """The recipe of the next generation: wide homographies with synthetic depth,
+    then the reconstructed real scenes joined in, then a final phase at the
+    resolution the Matcher uses (longer side 840)."""
+    wide = tuple(WIDE.items())
+    return (
+        Phase("wide", 4000, (("data__kind", "homography+synthetic"), *wide)),
+        Phase(
+            "scenes",
+            4000,
+            (
+                ("data__kind", "homography+synthetic+colmap"),
+                ("data__scenes", scenes),
+                ("data__max_side", 480),
+                *wide,
+            ),
+        ),
+        Phase(
+            "final-840",
+            1000,
+            (
+                ("data__kind", "homography+colmap"),
+                ("data__scenes", scenes),
+                ("data__height", 632),
+                ("data__width", 840),
+                ("data__max_side", 840),
+                ("optim__lr", 2.5e-4),
+                *wide,
+            ),
+        ),
+    )
+
+
+# ---- the state file ------------------------------------------------------------------
+
+
+def _compact(optimizer_state: dict) -> dict:
+    """AdamW's moments in bfloat16 (the rest as is)."""
+    out = {"param_groups": optimizer_state["param_groups"], "state": {}}
+    for k, st in optimizer_state["state"].items():
+        out["state"][k] = {
+            n: v.to(torch.bfloat16) if n.startswith("exp_avg") else v
+            for n, v in st.items()
+        }
+    return out
+
+
+def _expand(optimizer_state: dict) -> dict:
+    out = {"param_groups": optimizer_state["param_groups"], "state": {}}
+    for k, st in optimizer_state["state"].items():
+        out["state"][k] = {
+            n: v.float() if n.startswith("exp_avg") else v for n, v in st.items()
+        }
+    return out
+
+
+def write_state(path: Path, trainer_state: dict, info: dict) -> None:
+    """Replace ``path`` atomically by the campaign state."""
+    st = dict(trainer_state)
+    st["optimizer"] = _compact(st["optimizer"])
+    payload = {"format": FORMAT, "trainer": st, **info}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def read_state(path: Path) -> dict:
+    """The campaign state of ``path`` (moments back in fp32)."""
+    try:
+        st = torch.load(path, map_location="cpu", weights_only=False)
+    except (OSError, RuntimeError, EOFError) as err:
+        raise CheckpointError(
+            f"cannot read campaign state {path} ({err}); restore it from git or "
+            "delete it to start the campaign afresh."
+        ) from err
+    if not isinstance(st, dict) or st.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a campaign state ({FORMAT}).")
+    st["trainer"]["optimizer"] = _expand(st["trainer"]["optimizer"])
+    if st["trainer"].get("format") != TRAINER_FORMAT:
+        raise CheckpointError(f"{path} holds a trainer state of another format.")
+    return st
+
+
+class CampaignTrainer(Trainer):
+    """A Trainer whose every checkpoint also rewrites the campaign state file;
+    ``info`` carries the phase, CPU hours and validation history."""
+
+    def __init__(self, *args, state_path: Path, info: dict, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.state_path = Path(state_path)
+        self.info = dict(info, history=list(info["history"]))
+        self._cpu0, self._hours0 = time.process_time(), info["cpu_hours"]
+
+    def _validate(self) -> dict | None:
+        res = super()._validate()
+        if res is not None:
+            self.info["history"].append({**res, "phase": self.info["phase_name"]})
+        return res
+
+    def current_info(self, **changes: Any) -> dict:
+        hours = self._hours0 + (time.process_time() - self._cpu0) / 3600
+        return {**self.info, "cpu_hours": hours, **changes}
+
+    def save(self, path: str | Path | None = None) -> Path:
+        out = super().save(path)
+        if self.rank == 0:
+            write_state(self.state_path, self.state(), self.current_info())
+        return out
+
+
+# ---- running ---------------------------------------------------------------------
+
+
+def fresh_info(phases: tuple[Phase, ...]) -> dict:
+    """The info of a campaign that has not started."""
+    return {
+        "phase": 0,
+        "phase_name": phases[0].name,
+        "carry": False,  # True: the trainer state ends the previous phase
+        "cpu_hours": 0.0,
+        "history": [],
+        "schedule": [(p.name, p.steps) for p in phases],
+    }
+
+
+def run_campaign(
+    phases: tuple[Phase, ...],
+    state_path: Path,
+    runs: Path,
+    base: TrainConfig | None = None,
+    init: Path | None = None,
+    max_minutes: float = 0.0,
+    device: str = "auto",
+) -> dict:
+    """Run (or resume from ``state_path``) ``phases`` until they are done or
+    ``max_minutes`` have passed; returns the state's info. ``runs`` (git-ignored)
+    receives each phase's logs and ``model.pt``; ``init`` seeds a new campaign."""
+    from ..model.oamatcher import OAMatcher
+    from .distributed import setup
+    from .run import build_datasets, build_model_config, make_validation
+
+    base = base or base_config()
+    deadline = time.time() + 60 * max_minutes if max_minutes > 0 else math.inf
+    st = read_state(state_path) if state_path.is_file() else None
+    info = (
+        {k: v for k, v in st.items() if k not in ("format", "trainer")}
+        if st
+        else fresh_info(phases)
+    )
+    dev = setup(device).device
+    while info["phase"] < len(phases) and time.time() < deadline:
+        phase = phases[info["phase"]]
+        left = (deadline - time.time()) / 60 if math.isfinite(deadline) else 0.0
+        cfg = phase.config(base).replace(trainer__max_minutes=left)
+        torch.manual_seed(cfg.trainer.seed)
+        model = OAMatcher(build_model_config(cfg))
+        dataset, val_items = build_datasets(cfg)
+        trainer = CampaignTrainer(
+            model,
+            cfg,
+            runs / phase.name,
+            dataset,
+            dev,
+            make_validation(cfg, val_items, dev),
+            state_path=state_path,
+            info={**info, "phase_name": phase.name, "carry": False},
+        )
+        if st is not None:
+            trainer.load_state(st["trainer"], state_path, resume=not info["carry"])
+        elif init is not None:
+            _load_init(trainer, init)
+        LOG.info("campaign phase %s from step %d", phase.name, trainer.step)
+        trainer.fit(max_steps=phase.steps)
+        if trainer.step < phase.steps:  # stopped by the deadline
+            info = trainer.current_info()
+            write_state(state_path, trainer.state(), info)  # with the last validation
+            return info
+        info = trainer.current_info(phase=info["phase"] + 1, carry=True)
+        st = {"trainer": trainer.state()}
+        write_state(state_path, st["trainer"], info)
+    return info
+
+
+def _load_init(trainer: Trainer, init: Path) -> None:
+    from ..model.checkpoint import load_checkpoint
+
+    model, _ = load_checkpoint(init, expected=trainer.pm.master.conf)
+    trainer.pm.master.load_state_dict(model.state_dict())
+    trainer.pm.buffers_to_compute()
+    LOG.info("campaign initialised from %s", init)
+
+
+# ---- shipping --------------------------------------------------------------------
+
+SHIP_METRICS = (  # dev benchmark figures, higher is better
+    "homography_corner<3px",
+    "strecha_auc@5",
+    "scannet_auc@20",
+)
+
+
+def should_ship(candidate: dict[str, float], shipped: dict[str, float]) -> bool:
+    """A generation ships only when it is at least as good as the shipped one on
+    every dev figure of :data:`SHIP_METRICS` and better on one of them."""
+    missing = [m for m in SHIP_METRICS if m not in candidate or m not in shipped]
+    if missing:
+        raise KeyError(f"dev figures missing: {missing}")
+    diff = [candidate[m] - shipped[m] for m in SHIP_METRICS]
+    return all(d >= 0 for d in diff) and any(d > 0 for d in diff)

@@ -1,0 +1,161 @@
+"""The next generation's training campaign: resumes from its one committed state file.
+
+    nice -n 19 python pipelines/train_campaign.py --threads 1 --until 12:00 \\
+        > runs/campaign/train.log 2>&1 &
+    python pipelines/train_campaign.py --status          # phase, step, validation
+    python pipelines/train_campaign.py --ship             # evaluate, ship if better
+
+The schedule is :func:`oamatcher_sfm.train.campaign.next_generation` (wide
+homographies + synthetic depth, then the reconstructed ``train_scenes`` joined in
+(``pipelines/train_scenes.py --reconstruct-only`` makes them), then a final phase at
+840 px). Every run continues where the state file ``pipelines/train_campaign/
+state.pt`` stopped (weights, optimiser, schedule, phase, step = data position); it
+is rewritten in place at every checkpoint, so committing that one file carries the
+campaign on. A new campaign starts from the shipped weights.
+
+``--ship`` runs the dev benchmarks (``pipelines/eval_homography.py``,
+``pipelines/eval_pose.py``) for the campaign's current weights and the shipped
+ones, and replaces ``oamatcher_sfm/weights/`` (``pipelines/ship_checkpoint.py``)
+only when :func:`~oamatcher_sfm.train.campaign.should_ship` says the campaign is
+better; then add its row to ``MODEL_CARD.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
+from oamatcher_sfm.train.campaign import (
+    next_generation,
+    read_state,
+    run_campaign,
+    should_ship,
+)
+from oamatcher_sfm.train.trainer import deadline_from
+
+ROOT = Path(__file__).resolve().parents[1]
+STATE = ROOT / "pipelines" / "train_campaign" / "state.pt"
+RUNS = ROOT / "runs" / "campaign"
+
+
+def status(state: Path) -> dict:
+    """Phase, step, CPU hours and the last validation of the state file."""
+    st = read_state(state)
+    return {
+        "phase": st["phase_name"],
+        "phase_index": st["phase"],
+        "step": st["trainer"]["step"],
+        "carry": st["carry"],
+        "cpu_hours": round(st["cpu_hours"], 3),
+        "schedule": st["schedule"],
+        "last_validation": st["history"][-1] if st["history"] else None,
+    }
+
+
+def export_model(state: Path, dest: Path) -> Path:
+    """The state's weights as a model checkpoint (what eval and shipping read)."""
+    from oamatcher_sfm.model.checkpoint import save_checkpoint
+    from oamatcher_sfm.model.config import OAMatcherConfig
+    from oamatcher_sfm.model.oamatcher import OAMatcher
+
+    st = read_state(state)
+    payload = st["trainer"]["model"]
+    model = OAMatcher(OAMatcherConfig.from_dict(payload["config"]))
+    model.load_state_dict(payload["state_dict"])
+    extra = {"step": st["trainer"]["step"], "phase": st["phase_name"]}
+    extra["cpu_hours"] = st["cpu_hours"]
+    return save_checkpoint(dest, model, extra=extra)
+
+
+def dev_figures(weights: str | None, output: Path) -> dict[str, float]:
+    """The dev figures of :data:`SHIP_METRICS` for ``weights`` (None: shipped)."""
+    sys.path.insert(0, str(ROOT / "pipelines"))
+    import eval_homography
+    import eval_pose
+
+    if eval_homography.run(output, ["oamatcher"], weights, "auto", True) != 0:
+        raise SystemExit("eval_homography failed")
+    if eval_pose.run(output, ["oamatcher"], weights, "auto", True) != 0:
+        raise SystemExit("eval_pose failed")
+    name = eval_pose.run_name("oamatcher", weights)
+
+    def summary(*parts: str) -> dict:
+        return json.loads((output.joinpath(*parts) / name / "summary.json").read_text())
+
+    return {
+        "homography_corner<3px": summary("homography")["corner<3px"],
+        "strecha_auc@5": summary("strecha")["auc@5"],
+        "scannet_auc@20": summary("scannet_sample")["auc@20"],
+    }
+
+
+def ship(state: Path, output: Path) -> int:
+    candidate = export_model(state, RUNS / "candidate" / "model.pt")
+    new = dev_figures(str(candidate), output)
+    old = dev_figures(None, output)
+    verdict = should_ship(new, old)
+    print(json.dumps({"candidate": new, "shipped": old, "ship": verdict}, indent=1))
+    if not verdict:
+        return 0
+    sys.path.insert(0, str(ROOT / "pipelines"))
+    import ship_checkpoint
+
+    return ship_checkpoint.main(
+        ["--run", str(candidate.parent), "--dest", str(DEFAULT_WEIGHTS)]
+    )
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--state", type=Path, default=STATE, help="the campaign state file")
+    p.add_argument(
+        "--runs", type=Path, default=RUNS, help="logs and model.pt per phase"
+    )
+    p.add_argument("--scenes", default=str(ROOT / "outputs" / "train_scenes"))
+    p.add_argument(
+        "--init", type=Path, default=DEFAULT_WEIGHTS, help="a new campaign's weights"
+    )
+    p.add_argument("--until", default="", help="stop at HH:MM UTC (state written)")
+    p.add_argument("--max-minutes", type=float, default=0.0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--status", action="store_true", help="print the state and exit")
+    p.add_argument("--ship", action="store_true", help="evaluate; ship if better")
+    p.add_argument(
+        "--eval-output", type=Path, default=ROOT / "outputs" / "campaign_eval"
+    )
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s] %(message)s")
+    args = parse(argv)
+    if args.status:
+        print(json.dumps(status(args.state), indent=1))
+        return 0
+    if args.ship:
+        return ship(args.state, args.eval_output)
+    torch.set_num_threads(args.threads)
+    deadline = deadline_from(args.until, args.max_minutes)
+    minutes = (deadline - time.time()) / 60 if deadline != float("inf") else 0.0
+    info = run_campaign(
+        next_generation(args.scenes),
+        args.state,
+        args.runs,
+        init=args.init,
+        max_minutes=max(minutes, 0.0) if minutes else 0.0,
+        device=args.device,
+    )
+    print(json.dumps({k: v for k, v in info.items() if k != "history"}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

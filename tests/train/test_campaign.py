@@ -1,0 +1,96 @@
+"""The campaign: one state file, rewritten in place, from which a run resumes
+mid-phase or at the next phase with nothing else on disk; and the ship rule."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+
+from oamatcher_sfm.train import campaign
+from oamatcher_sfm.train.campaign import Phase, read_state, run_campaign, should_ship
+from oamatcher_sfm.train.config import TrainConfig
+from oamatcher_sfm.train.trainer import Trainer
+
+
+def _base(photos) -> TrainConfig:
+    return TrainConfig(max_matches_train=32).replace(
+        data__root=str(photos),
+        data__height=64,
+        data__width=96,
+        data__val_pairs=1,
+        data__num_workers=0,
+        optim__lr=1e-3,
+        optim__warmup_steps=2,
+        trainer__precision="fp32",
+        trainer__validate_every=2,
+        trainer__log_every=1,
+    )
+
+
+def _steps(run_dir) -> list[int]:
+    lines = (run_dir / "losses.jsonl").read_text().splitlines()
+    return [json.loads(x)["step"] for x in lines]
+
+
+def test_campaign_resumes_from_the_state_file_alone(shared_data, tmp_path, monkeypatch):
+    base = _base(shared_data / "train_photos")
+    a = Phase("a", 2)
+    b = Phase("b", 3, (("data__rotation", 90.0), ("data__scale", (0.5, 2.0))))
+    state, runs = tmp_path / "state.pt", tmp_path / "runs"
+    info = run_campaign((a,), state, runs, base, device="cpu")
+    assert info["phase"] == 1 and info["carry"]
+    st = read_state(state)
+    assert st["trainer"]["step"] == 2 and [h["phase"] for h in st["history"]] == ["a"]
+    moments = st["trainer"]["optimizer"]["state"][0]
+    assert moments["exp_avg"].dtype == torch.float32  # stored bf16, read back fp32
+    raw = torch.load(state, weights_only=False)["trainer"]["optimizer"]["state"][0]
+    assert raw["exp_avg_sq"].dtype == torch.bfloat16
+    weights_a = st["trainer"]["model"]["state_dict"]
+
+    # Phase b stops after one step (an interrupted run): the state says so.
+    real_fit = Trainer.fit
+    monkeypatch.setattr(
+        campaign.CampaignTrainer, "fit", lambda s, max_steps: real_fit(s, 1)
+    )
+    info = run_campaign((a, b), state, runs, base, device="cpu")
+    assert info["phase"] == 1 and not info["carry"]
+    st = read_state(state)
+    assert st["trainer"]["step"] == 1 and st["phase_name"] == "b"
+    assert st["trainer"]["train_config"]["data"]["rotation"] == 90.0
+    changed = st["trainer"]["model"]["state_dict"]["backbone.conv1.weight"]
+    assert not torch.equal(changed, weights_a["backbone.conv1.weight"])
+
+    # Resume on a "new machine": only the state file exists.
+    monkeypatch.undo()
+    shutil.rmtree(runs)
+    info = run_campaign((a, b), state, runs, base, device="cpu")
+    assert info["phase"] == 2 and _steps(runs / "b") == [2, 3]
+    st = read_state(state)
+    assert st["trainer"]["step"] == 3
+    steps = [(h["phase"], h["step"]) for h in st["history"]]
+    assert steps == [("a", 2), ("b", 1), ("b", 2), ("b", 3)]
+    assert st["cpu_hours"] > 0
+    assert len(list(tmp_path.glob("state*"))) == 1  # replaced in place
+
+
+def test_ship_rule_needs_no_loss_and_one_gain():
+    old = {m: 0.5 for m in campaign.SHIP_METRICS}
+    assert not should_ship(dict(old), old)
+    better = dict(old, **{"strecha_auc@5": 0.6})
+    assert should_ship(better, old)
+    mixed = dict(better, **{"scannet_auc@20": 0.4})
+    assert not should_ship(mixed, old)
+    with pytest.raises(KeyError, match="scannet"):
+        should_ship({"homography_corner<3px": 1.0, "strecha_auc@5": 1.0}, old)
+
+
+def test_next_generation_covers_the_recipe():
+    phases = campaign.next_generation("scenes_dir")
+    cfgs = [p.config(campaign.base_config()) for p in phases]
+    assert cfgs[0].data.kind == "homography+synthetic" and cfgs[0].data.scale[1] == 4.0
+    assert "colmap" in cfgs[1].data.kind and cfgs[1].data.scenes == "scenes_dir"
+    assert cfgs[-1].data.max_side == 840 and cfgs[-1].data.width == 840
+    assert all(c.data.rotation >= 90 and c.data.perspective >= 0.3 for c in cfgs)
