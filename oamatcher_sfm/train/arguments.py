@@ -60,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", type=Path, default=Path("runs/train"), help="run folder")
     p.add_argument("--size", metavar="HxW", help="homography pairs: input size")
+    p.add_argument(
+        "--zoom", type=float, help="homography: image-1 zoom within [1/zoom, zoom]"
+    )
     p.add_argument("--init", type=Path, help="start from these model weights")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, help="torch CPU threads of this process")
@@ -79,6 +82,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if args.size:
         h, w = (int(x) for x in args.size.lower().split("x"))
         overrides.update(data__height=h, data__width=w)
+    if args.zoom:
+        overrides["data__scale"] = (1.0 / args.zoom, args.zoom)
     return cfg.replace(**overrides)
 
 

@@ -27,7 +27,7 @@ import torch
 from ..errors import CheckpointError
 from .config import DataConfig, OptimConfig, TrainConfig, TrainerConfig
 from .trainer import FORMAT as TRAINER_FORMAT
-from .trainer import Trainer
+from .trainer import Trainer, load_init_weights
 
 LOG = logging.getLogger(__name__)
 FORMAT = "oamatcher-sfm-campaign/1"
@@ -246,10 +246,7 @@ def run_campaign(
 
 
 def _load_init(trainer: Trainer, init: Path) -> None:
-    from ..model.checkpoint import load_checkpoint
-
-    model, _ = load_checkpoint(init, expected=trainer.pm.master.conf)
-    trainer.pm.master.load_state_dict(model.state_dict())
+    load_init_weights(trainer.pm.master, init)
     trainer.pm.buffers_to_compute()
     LOG.info("campaign initialised from %s", init)
 

@@ -132,8 +132,8 @@ def train(
     device: str = "auto",
 ) -> Path:
     """Train (or resume) into ``out_dir``; returns the path of ``model.pt``."""
-    from ..model.checkpoint import load_checkpoint
     from ..model.oamatcher import OAMatcher
+    from .trainer import load_init_weights
 
     ctx: DistContext = setup(device)
     try:
@@ -145,8 +145,7 @@ def train(
         out_dir = Path(out_dir)
         last = out_dir / "last.pt"
         if init and not last.exists():
-            init_model, _ = load_checkpoint(init, expected=conf)
-            model.load_state_dict(init_model.state_dict())
+            load_init_weights(model, init)
             LOG.info("initialised from %s", init)
         dataset, val_items = build_datasets(cfg)
         validate = make_validation(cfg, val_items, ctx.device)

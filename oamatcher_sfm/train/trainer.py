@@ -286,6 +286,21 @@ def load_model_payload(model: nn.Module, payload: dict, path: Path) -> None:
     model.load_state_dict(payload["state_dict"])
 
 
+def load_init_weights(model: nn.Module, path: str | Path) -> None:
+    """Start ``model`` from the weights of a model checkpoint (e.g. the shipped
+    one) trained with the same architecture; the training-only cap of refined
+    matches may differ."""
+    from ..model.checkpoint import load_checkpoint
+
+    init, _ = load_checkpoint(path)
+    if _arch(init.conf.to_dict()) != _arch(model.conf.to_dict()):
+        raise CheckpointError(
+            f"{path} has another architecture than this run's network; pick the "
+            "matching --model-preset or start from random weights."
+        )
+    model.load_state_dict(init.state_dict())
+
+
 def _arch(conf: dict | None) -> dict | None:
     """A config dict without the training-only entries."""
     if conf is None:

@@ -13,3 +13,24 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def colmap_scene(tmp_path_factory):
+    """A COLMAP scene folder: the embedded sample's images/ and its SIFT
+    reconstruction (sparse/0), made here (about half a minute)."""
+    from oamatcher_sfm.data.sample import ensure_sample
+    from oamatcher_sfm.sfm.reconstruct import (
+        SAMPLE_PAIRS,
+        ReconstructConfig,
+        reconstruct,
+    )
+
+    root = tmp_path_factory.mktemp("colmap")
+    sample = ensure_sample(root / "sample")
+    rec = root / "scene"
+    conf = ReconstructConfig(matcher="sift", pairs=SAMPLE_PAIRS, progress=False)
+    summary = reconstruct(sample / "images", rec, conf)
+    assert summary["registered"] == 10
+    (rec / "images").symlink_to(sample / "images")
+    return rec

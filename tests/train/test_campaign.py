@@ -94,3 +94,17 @@ def test_next_generation_covers_the_recipe():
     assert "colmap" in cfgs[1].data.kind and cfgs[1].data.scenes == "scenes_dir"
     assert cfgs[-1].data.max_side == 840 and cfgs[-1].data.width == 840
     assert all(c.data.rotation >= 90 and c.data.perspective >= 0.3 for c in cfgs)
+
+
+def test_campaign_starts_from_the_shipped_weights(shared_data, tmp_path):
+    from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
+    from oamatcher_sfm.model.checkpoint import load_checkpoint
+
+    base = _base(shared_data / "train_photos")  # refines 32 matches, shipped 256
+    state = tmp_path / "state.pt"
+    run_campaign((Phase("a", 1),), state, tmp_path / "runs", base, DEFAULT_WEIGHTS)
+    shipped, _ = load_checkpoint(DEFAULT_WEIGHTS)
+    got = read_state(state)["trainer"]["model"]["state_dict"]
+    w0 = shipped.state_dict()["backbone.conv1.weight"]
+    step = (got["backbone.conv1.weight"] - w0).abs().max()
+    assert 0 < step < 1e-2  # one small step away from the shipped weights

@@ -12,9 +12,8 @@ import torch
 
 from oamatcher_sfm.cli import main
 from oamatcher_sfm.data import synthetic
-from oamatcher_sfm.data.sample import ensure_sample, sample_cameras, sample_scene
+from oamatcher_sfm.data.sample import sample_cameras, sample_scene
 from oamatcher_sfm.errors import DataError
-from oamatcher_sfm.sfm.reconstruct import SAMPLE_PAIRS, ReconstructConfig, reconstruct
 from oamatcher_sfm.train.datasets.colmap import (
     ColmapDataConfig,
     ColmapPairs,
@@ -31,21 +30,8 @@ SIDE = 320
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    """A scene folder: the sample's images/ and its SIFT reconstruction."""
-    root = tmp_path_factory.mktemp("colmap")
-    sample = ensure_sample(root / "sample")
-    rec = root / "scene"
-    conf = ReconstructConfig(matcher="sift", pairs=SAMPLE_PAIRS, progress=False)
-    summary = reconstruct(sample / "images", rec, conf)
-    assert summary["registered"] == 10
-    (rec / "images").symlink_to(sample / "images")
-    return rec
-
-
-@pytest.fixture(scope="module")
-def scenes(scene):
-    return ColmapScenes(scene, ColmapDataConfig(max_side=SIDE))
+def scenes(colmap_scene):
+    return ColmapScenes(colmap_scene, ColmapDataConfig(max_side=SIDE))
 
 
 @pytest.fixture(scope="module")
@@ -126,10 +112,11 @@ def test_split_pairs_holds_out_every_tenth():
     assert val == [0, 10] and len(train) == 23 and not set(train) & set(val)
 
 
-def test_train_cli_on_a_reconstruction(scene, tmp_path):
+def test_train_cli_on_a_reconstruction(colmap_scene, tmp_path):
     out = tmp_path / "run"
-    argv = ["train", "--preset", "colmap", "--data", str(scene), "--out", str(out),
-            "--max-side", "160", "--steps", "2", "--max-matches", "32",
+    argv = ["train", "--preset", "colmap", "--data", str(colmap_scene),
+            "--out", str(out), "--max-side", "160", "--steps", "2",
+            "--max-matches", "32",
             "--val-pairs", "2", "--validate-every", "2", "--precision", "fp32",
             "--threads", "1", "--workers", "0", "--log-every", "1"]  # fmt: skip
     assert main(argv) == 0
