@@ -112,11 +112,10 @@ def colmap_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[di
         split_pairs,
     )
 
-    if not cfg.data.root:
-        raise DataError(
-            "COLMAP training needs --data <scene folder or folder of them>."
-        )
-    scenes = ColmapScenes(cfg.data.root, ColmapDataConfig(max_side=cfg.data.max_side))
+    root = cfg.data.scenes or cfg.data.root
+    if not root:
+        raise DataError("COLMAP training needs --data (or --scenes) <scene folder>.")
+    scenes = ColmapScenes(root, ColmapDataConfig(max_side=cfg.data.max_side))
     train_ids, val_ids = split_pairs(len(scenes.pairs), cfg.data.val_pairs)
     n_views, n_pairs = len(scenes.views), len(scenes.pairs)
     LOG.info("COLMAP data: %d views, %d pairs", n_views, n_pairs)
