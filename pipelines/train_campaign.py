@@ -8,10 +8,12 @@
 The schedule is :func:`oamatcher_sfm.train.campaign.next_generation` (wide
 homographies + synthetic depth, then the reconstructed ``train_scenes`` joined in
 (``pipelines/train_scenes.py --reconstruct-only`` makes them), then a final phase at
-840 px). Every run continues where the state file ``pipelines/train_campaign/
-state.pt`` stopped (weights, optimiser, schedule, phase, step = data position); it
-is rewritten in place at every checkpoint, so committing that one file carries the
-campaign on. A new campaign starts from the shipped weights.
+840 px). Every run continues where the state file
+``pipelines/train_campaign_state.pt`` stopped (weights, optimiser, schedule, phase,
+step = data position); it is rewritten in place at every checkpoint, so committing
+that one file carries the campaign on. A new campaign starts from the shipped
+weights. The scenes are git-ignored outputs: on a fresh checkout, rerun
+``pipelines/train_scenes.py --reconstruct-only`` before the ``scenes`` phase.
 
 ``--ship`` runs the dev benchmarks (``pipelines/eval_homography.py``,
 ``pipelines/eval_pose.py``) for the campaign's current weights and the shipped
@@ -41,7 +43,7 @@ from oamatcher_sfm.train.campaign import (
 from oamatcher_sfm.train.trainer import deadline_from
 
 ROOT = Path(__file__).resolve().parents[1]
-STATE = ROOT / "pipelines" / "train_campaign" / "state.pt"
+STATE = ROOT / "pipelines" / "train_campaign_state.pt"
 RUNS = ROOT / "runs" / "campaign"
 
 
