@@ -108,3 +108,26 @@ def test_campaign_starts_from_the_shipped_weights(shared_data, tmp_path):
     w0 = shipped.state_dict()["backbone.conv1.weight"]
     step = (got["backbone.conv1.weight"] - w0).abs().max()
     assert 0 < step < 1e-2  # one small step away from the shipped weights
+
+
+def test_campaign_script_status_and_export(shared_data, tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    from oamatcher_sfm.model.checkpoint import load_checkpoint
+
+    path = Path(__file__).resolve().parents[2] / "pipelines" / "train_campaign.py"
+    spec = importlib.util.spec_from_file_location("train_campaign", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    base = _base(shared_data / "train_photos")
+    state = tmp_path / "state.pt"
+    run_campaign((Phase("a", 2), Phase("b", 2)), state, tmp_path / "runs", base)
+    st = script.status(state)
+    assert st["phase_index"] == 2 and st["step"] == 2 and st["last_validation"]
+    model_pt = script.export_model(state, tmp_path / "model.pt")
+    model, meta = load_checkpoint(model_pt)
+    assert meta["extra"]["phase"] == "b" and meta["extra"]["step"] == 2
+    saved = read_state(state)["trainer"]["model"]["state_dict"]
+    key = "backbone.conv1.weight"
+    assert torch.equal(model.state_dict()[key], saved[key])
