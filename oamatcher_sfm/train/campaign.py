@@ -57,7 +57,7 @@ def base_config() -> TrainConfig:
     return TrainConfig(
         optim=OptimConfig(lr=5e-4, warmup_steps=100, decay_every=3000),
         data=DataConfig(val_pairs=16),
-        trainer=TrainerConfig(validate_every=500, checkpoint_every_s=600.0),
+        trainer=TrainerConfig(validate_every=1000, checkpoint_every_s=600.0),
     )
 
 
