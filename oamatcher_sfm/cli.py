@@ -645,6 +645,47 @@ def _run_show_matches(args) -> int:
     return 0
 
 
+# ---- section: export ---------------------------------------------------------------
+
+
+def _add_export(sub) -> None:
+    from pathlib import Path
+
+    from .sfm.export import EXPORT_FORMATS, ExportConfig
+
+    conf = ExportConfig()
+    p = sub.add_parser(
+        "export",
+        help="a model as COLMAP text/binary, PLY, nerfstudio, or undistorted for MVS",
+        description="Write a COLMAP model (or a `reconstruct` output) in another "
+        "format: colmap-text, colmap-bin, ply, nerfstudio (transforms.json), or "
+        "undistorted (images + PINHOLE model for COLMAP MVS and Gaussian splatting).",
+    )
+    p.add_argument("--model", type=Path, required=True, help="model or run folder")
+    p.add_argument("--output", type=Path, required=True, help="folder to write")
+    p.add_argument("--format", choices=EXPORT_FORMATS, default=conf.format)
+    p.add_argument("--images", type=Path, help="image folder (default: the run's)")
+    p.add_argument(
+        "--max-image-size", type=int, default=conf.max_image_size, metavar="PX",
+        help="undistorted: longer side at most PX (-1: as is)",
+    )  # fmt: skip
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty one")
+    p.set_defaults(func=_run_export)
+
+
+def _run_export(args) -> int:
+    from .sfm.export import ExportConfig, export_model
+
+    conf = ExportConfig(
+        format=args.format,
+        overwrite=args.overwrite,
+        max_image_size=args.max_image_size,
+    )
+    for path in export_model(args.model, args.output, conf, args.images):
+        print(path)
+    return 0
+
+
 # ---- end of sections ----------------------------------------------------------------
 
 

@@ -1,0 +1,204 @@
+"""Exports of a model for what people do next: COLMAP, PLY, nerfstudio, MVS / 3DGS.
+
+`export_model(model, output, conf, images)` writes one format into `output`:
+
+    colmap-text   cameras.txt, images.txt, points3D.txt (+ rigs.txt, frames.txt)
+    colmap-bin    the same in COLMAP's binary format
+    ply           points.ply (xyz + rgb of every 3D point)
+    nerfstudio    transforms.json (+ sparse_pc.ply, the points to start splats from)
+    undistorted   images/, sparse/ (PINHOLE cameras), stereo/: COLMAP's undistorter,
+                  the input of COLMAP MVS and of Gaussian-splatting trainers
+
+nerfstudio frames: `transform_matrix` is camera-to-world in nerfstudio's camera
+axes (x right, y up, z backwards: OpenCV's y and z negated); the world frame is the
+model's own (`applied_transform` is the identity), so `sparse_pc.ply` fits it as is.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from ..errors import DataError
+
+EXPORT_FORMATS = ("colmap-text", "colmap-bin", "ply", "nerfstudio", "undistorted")
+
+# COLMAP camera model -> (nerfstudio camera_model, names of its distortion params)
+_NERFSTUDIO_MODELS = {
+    "SIMPLE_PINHOLE": ("OPENCV", ()),
+    "PINHOLE": ("OPENCV", ()),
+    "SIMPLE_RADIAL": ("OPENCV", ("k1",)),
+    "RADIAL": ("OPENCV", ("k1", "k2")),
+    "OPENCV": ("OPENCV", ("k1", "k2", "p1", "p2")),
+    "OPENCV_FISHEYE": ("OPENCV_FISHEYE", ("k1", "k2", "k3", "k4")),
+}
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """format: one of EXPORT_FORMATS; overwrite: write into a non-empty folder;
+    max_image_size: undistorted images' longer side at most this (-1: as is);
+    copy: how undistorted images are placed (copy, softlink, hardlink)."""
+
+    format: str = "colmap-text"
+    overwrite: bool = False
+    max_image_size: int = -1
+    copy: str = "copy"
+
+
+def prepare_export_folder(output: Path, overwrite: bool) -> Path:
+    """Create `output`; a non-empty one is emptied only with `overwrite`.
+
+    Raises:
+        DataError: `output` is a file, or not empty and `overwrite` is False.
+    """
+    output = Path(output)
+    if output.exists() and not output.is_dir():
+        raise DataError(f"--output {output} is a file; give a folder")
+    if output.is_dir() and any(output.iterdir()):
+        if not overwrite:
+            raise DataError(
+                f"--output {output} is not empty; pass --overwrite to replace its "
+                "contents or choose another folder"
+            )
+        shutil.rmtree(output)
+    output.mkdir(parents=True, exist_ok=True)
+    return output
+
+
+def nerfstudio_intrinsics(camera: pycolmap.Camera) -> dict:
+    """nerfstudio's intrinsics keys (fl_x, fl_y, cx, cy, w, h, camera_model, k...).
+
+    Raises:
+        DataError: a camera model nerfstudio has no equivalent for.
+    """
+    name = camera.model.name
+    if name not in _NERFSTUDIO_MODELS:
+        raise DataError(
+            f"camera {camera.camera_id} is {name}, which nerfstudio cannot read; "
+            "export --format undistorted first and convert that model"
+        )
+    model, dist_names = _NERFSTUDIO_MODELS[name]
+    k = camera.calibration_matrix()
+    out = {
+        "camera_model": model,
+        "fl_x": float(k[0, 0]),
+        "fl_y": float(k[1, 1]),
+        "cx": float(k[0, 2]),
+        "cy": float(k[1, 2]),
+        "w": int(camera.width),
+        "h": int(camera.height),
+    }
+    extra = np.asarray(camera.params)[list(camera.extra_params_idxs())]
+    out.update({n: float(v) for n, v in zip(dist_names, extra, strict=True)})
+    if model == "OPENCV":
+        out.update({n: out.get(n, 0.0) for n in ("k1", "k2", "p1", "p2")})
+    return out
+
+
+def nerfstudio_transform(cam_from_world: pycolmap.Rigid3d) -> np.ndarray:
+    """4x4 camera-to-world with nerfstudio's camera axes (OpenCV's y, z negated)."""
+    c2w = np.eye(4)
+    c2w[:3] = cam_from_world.inverse().matrix()
+    c2w[:3, 1:3] *= -1
+    return c2w
+
+
+def nerfstudio_frames(
+    model: pycolmap.Reconstruction, output: Path, images: Path | None
+) -> dict:
+    """The transforms.json dict: shared intrinsics on top when there is one camera,
+    else per frame; `file_path` relative to `output` (absolute names without
+    `images`)."""
+    ids = sorted(model.reg_image_ids(), key=lambda i: model.images[i].name)
+    cameras = {model.images[i].camera_id for i in ids}
+    shared = len(cameras) == 1
+    frames = []
+    for i in ids:
+        image = model.images[i]
+        path = image.name
+        if images is not None:
+            path = os.path.relpath(
+                Path(images).resolve() / image.name, output.resolve()
+            )
+        frame = {
+            "file_path": Path(path).as_posix(),
+            "transform_matrix": nerfstudio_transform(image.cam_from_world()).tolist(),
+            "colmap_im_id": int(i),
+        }
+        if not shared:
+            frame.update(nerfstudio_intrinsics(model.cameras[image.camera_id]))
+        frames.append(frame)
+    out = nerfstudio_intrinsics(model.cameras[cameras.pop()]) if shared else {}
+    out["frames"] = frames
+    out["applied_transform"] = np.eye(4)[:3].tolist()
+    out["ply_file_path"] = "sparse_pc.ply"
+    return out
+
+
+def undistort(model_dir: Path, output: Path, images: Path, conf: ExportConfig) -> None:
+    """COLMAP's undistorter: output/images, output/sparse, output/stereo."""
+    options = pycolmap.UndistortCameraOptions()
+    options.max_image_size = conf.max_image_size
+    pycolmap.undistort_images(
+        str(output),
+        str(model_dir),
+        str(images),
+        output_type="COLMAP",
+        copy_policy=getattr(pycolmap.FileCopyType, conf.copy),
+        undistort_options=options,
+    )
+
+
+def export_model(
+    model: Path,
+    output: Path,
+    conf: ExportConfig = ExportConfig(),
+    images: Path | None = None,
+) -> list[Path]:
+    """Write the model (a COLMAP model folder, or a `reconstruct` output, whose
+    image folder is then the default `images`) to `output` in `conf.format`;
+    returns the files (or folders) written.
+
+    Raises:
+        DataError: unknown format, a non-empty output without overwrite, images
+            missing where the format needs them, or a model nerfstudio cannot read.
+    """
+    from .localize import resolve_model
+
+    if conf.format not in EXPORT_FORMATS:
+        raise DataError(
+            f"unknown --format {conf.format!r}; use one of {EXPORT_FORMATS}"
+        )
+    model_dir, found = resolve_model(model)
+    images = images if images is not None else found
+    if conf.format == "undistorted" and (images is None or not Path(images).is_dir()):
+        raise DataError(
+            f"--format undistorted reads the images: pass --images DIR (got {images})"
+        )
+    rec = pycolmap.Reconstruction(str(model_dir))
+    if rec.num_reg_images() == 0:
+        raise DataError(f"the model in {model_dir} has no registered image to export")
+    output = prepare_export_folder(output, conf.overwrite)
+    if conf.format == "colmap-text":
+        rec.write_text(str(output))
+        return sorted(output.iterdir())
+    if conf.format == "colmap-bin":
+        rec.write_binary(str(output))
+        return sorted(output.iterdir())
+    if conf.format == "ply":
+        rec.export_PLY(str(output / "points.ply"))
+        return [output / "points.ply"]
+    if conf.format == "nerfstudio":
+        path = output / "transforms.json"
+        path.write_text(json.dumps(nerfstudio_frames(rec, output, images), indent=2))
+        rec.export_PLY(str(output / "sparse_pc.ply"))
+        return [path, output / "sparse_pc.ply"]
+    undistort(model_dir, output, Path(images), conf)
+    return [output / "images", output / "sparse"]

@@ -1,0 +1,115 @@
+"""`oamatcher-sfm export`: every format is loaded back and checked against the model."""
+
+import json
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from oamatcher_sfm.cli import main
+from oamatcher_sfm.sfm.export import nerfstudio_transform
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """A synthetic model (2 SIMPLE_RADIAL cameras, 6 images, 60 points) and images."""
+    root = tmp_path_factory.mktemp("scene")
+    pycolmap.set_random_seed(3)
+    opts = pycolmap.SyntheticDatasetOptions(
+        num_rigs=2, num_cameras_per_rig=1, num_frames_per_rig=3, num_points3D=60
+    )
+    opts.camera_width, opts.camera_height = 160, 120
+    opts.camera_params = [200.0, 80.0, 60.0, 0.05]
+    rec = pycolmap.synthesize_dataset(opts)
+    (root / "model").mkdir()
+    rec.write_binary(str(root / "model"))
+    (root / "images").mkdir()
+    rng = np.random.default_rng(0)
+    for image in rec.images.values():
+        pixels = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+        cv2.imwrite(str(root / "images" / image.name), pixels)
+    return root, rec
+
+
+def _export(capsys, root, out, fmt, *extra):
+    args = ["export", "--model", root / "model", "--output", out, "--format", fmt]
+    rc = main([str(a) for a in (*args, *extra)])
+    return rc, capsys.readouterr()
+
+
+@pytest.mark.parametrize("fmt", ["colmap-text", "colmap-bin"])
+def test_colmap_exports_load_back(scene, tmp_path, capsys, fmt):
+    root, rec = scene
+    rc, _ = _export(capsys, root, tmp_path / fmt, fmt)
+    assert rc == 0
+    suffix = ".txt" if fmt == "colmap-text" else ".bin"
+    assert (tmp_path / fmt / f"images{suffix}").is_file()
+    back = pycolmap.Reconstruction(str(tmp_path / fmt))
+    assert back.num_reg_images() == rec.num_reg_images() == 6
+    assert back.num_points3D() == rec.num_points3D() == 60
+    for i, image in rec.images.items():
+        pose = back.images[i].cam_from_world()
+        assert np.allclose(pose.matrix(), image.cam_from_world().matrix(), atol=1e-6)
+
+
+def test_ply_has_every_point(scene, tmp_path, capsys):
+    root, rec = scene
+    assert _export(capsys, root, tmp_path / "ply", "ply")[0] == 0
+    header = (tmp_path / "ply" / "points.ply").read_bytes().split(b"end_header")[0]
+    assert b"element vertex 60" in header
+
+
+def test_nerfstudio_transforms(scene, tmp_path, capsys):
+    root, rec = scene
+    out = tmp_path / "ns"
+    rc, _ = _export(capsys, root, out, "nerfstudio", "--images", root / "images")
+    assert rc == 0
+    data = json.loads((out / "transforms.json").read_text())
+    assert len(data["frames"]) == 6 and (out / "sparse_pc.ply").is_file()
+    by_id = {f["colmap_im_id"]: f for f in data["frames"]}
+    for i, image in rec.images.items():
+        frame = by_id[i]
+        assert (out / frame["file_path"]).resolve() == (root / "images" / image.name)
+        assert frame["camera_model"] == "OPENCV" and frame["w"] == 160  # 2 cameras
+        cam = rec.cameras[image.camera_id]
+        assert frame["fl_x"] == cam.params[0] and frame["k1"] == cam.params[3]
+        assert frame["k2"] == frame["p1"] == frame["p2"] == 0.0
+        c2w = np.array(frame["transform_matrix"])
+        # The camera centre, and the optical axis is -z in nerfstudio's frame.
+        assert np.allclose(c2w[:3, 3], image.projection_center(), atol=1e-9)
+        assert np.allclose(-c2w[:3, 2], image.viewing_direction(), atol=1e-9)
+
+
+def test_nerfstudio_axes_on_a_known_pose():
+    # Identity pose: the camera looks down +z of the world, y down (OpenCV).
+    c2w = nerfstudio_transform(pycolmap.Rigid3d())
+    assert np.allclose(c2w, np.diag([1.0, -1.0, -1.0, 1.0]))
+
+
+def test_undistorted_model_and_images(scene, tmp_path, capsys):
+    root, rec = scene
+    out = tmp_path / "mvs"
+    rc, _ = _export(capsys, root, out, "undistorted", "--images", root / "images")
+    assert rc == 0
+    back = pycolmap.Reconstruction(str(out / "sparse"))
+    assert back.num_reg_images() == 6
+    assert {c.model.name for c in back.cameras.values()} == {"PINHOLE"}
+    for image in back.images.values():
+        assert cv2.imread(str(out / "images" / image.name)) is not None
+
+
+def test_bad_inputs_are_one_line(scene, tmp_path, capsys):
+    root, _ = scene
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    rc, cap = _export(capsys, root, out, "ply")
+    assert rc == 2 and "not empty; pass --overwrite" in cap.err
+    assert cap.err.count("\n") == 1 and (out / "keep.txt").exists()
+    rc, _ = _export(capsys, root, out, "ply", "--overwrite")
+    assert rc == 0 and not (out / "keep.txt").exists()
+    rc, cap = _export(capsys, root, tmp_path / "u", "undistorted")
+    assert rc == 2 and "pass --images DIR" in cap.err
+    rc = main(["export", "--model", str(tmp_path), "--output", str(tmp_path / "x")])
+    assert rc == 2 and "no COLMAP model" in capsys.readouterr().err
