@@ -9,6 +9,7 @@
     database.db          COLMAP database (cameras, keypoints, matches, verification)
     sparse/0, sparse/1   models in COLMAP binary, most registered images first
     points.ply           the points of sparse/0
+    model.png, pairs.png the model from above and the side; the pairs matrix
     summary.json         counts, track lengths, errors, time of each stage, skips
     reconstruct.log      what was done and skipped, and why
 
@@ -43,12 +44,21 @@ from .match import (
 )
 from .merge import MergeConfig, Merged, merge_matches, track_statistics
 from .pairs import PairsConfig, make_pairs, write_pairs
+from .plots import write_pictures
 
 logger = logging.getLogger(__name__)
 
 MATCHERS = ("oamatcher", "sift")
 SAMPLE_PAIRS = PairsConfig(method="sequential", window=3)
-DERIVED = ("features.h5", "matches.h5", "database.db", "sparse", "points.ply")
+DERIVED = (
+    "features.h5",
+    "matches.h5",
+    "database.db",
+    "sparse",
+    "points.ply",
+    "model.png",
+    "pairs.png",
+)
 
 
 @dataclass(frozen=True)
@@ -306,6 +316,8 @@ def _reconstruct(
         )
         mapping.write_models(models, output / "sparse", output / "points.ply")
     best = models[0] if models else None
+    with timer.stage("pictures"):
+        write_pictures(output, best, database, names)
     summary["models"] = [int(m.num_reg_images()) for m in models]
     summary.update(mapping.model_statistics(best))
     summary["unregistered"] = mapping.unregistered(best, names)
