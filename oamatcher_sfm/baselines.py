@@ -53,8 +53,11 @@ class SiftMatcher:
         """Names the matcher and its settings (stored in match caches)."""
         return f"sift {asdict(self.conf)}"
 
-    def extract(self, image: str | Path | np.ndarray) -> SiftFeatures:
-        """SIFT of one image (a path or an (H, W, 3) uint8 / (H, W) array)."""
+    def extract(
+        self, image: str | Path | np.ndarray, mask: np.ndarray | None = None
+    ) -> SiftFeatures:
+        """SIFT of one image (a path or an (H, W, 3) uint8 / (H, W) array);
+        keypoints on a True pixel of `mask` (H, W) are dropped."""
         if self._extractor is None:
             options = pycolmap.FeatureExtractionOptions()
             options.sift.max_num_features = self.conf.max_num_features
@@ -71,6 +74,10 @@ class SiftMatcher:
         xy = scale_points(from_colmap(xy), (1.0 / scale[0], 1.0 / scale[1]))
         d = np.array(desc.to_float().data, dtype=np.float32).reshape(-1, 128)
         d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        if mask is not None:
+            px = np.clip(np.round(xy).astype(int), 0, [w - 1, h - 1])
+            keep = ~np.asarray(mask, bool)[px[:, 1], px[:, 0]]
+            xy, d = xy[keep], d[keep]
         return SiftFeatures(xy.astype(np.float32), d, (w, h))
 
     def match_features(
@@ -87,10 +94,15 @@ class SiftMatcher:
         }
 
     def match(
-        self, image0: str | Path | np.ndarray, image1: str | Path | np.ndarray
+        self,
+        image0: str | Path | np.ndarray,
+        image1: str | Path | np.ndarray,
+        mask0: np.ndarray | None = None,
+        mask1: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
         """Match two images: ``keypoints0``, ``keypoints1`` (M, 2), ``confidence``."""
-        return self.match_features(self.extract(image0), self.extract(image1))
+        f0, f1 = self.extract(image0, mask0), self.extract(image1, mask1)
+        return self.match_features(f0, f1)
 
 
 def mutual_nn_ratio(

@@ -44,6 +44,30 @@ def _sfm_pairs_args(p: argparse.ArgumentParser, conf) -> None:
     p.add_argument(
         "--window", type=int, default=conf.window, help="sequential: next N images"
     )
+    _sfm_pairs_extra_args(p, conf)
+
+
+def _sfm_pairs_extra_args(p: argparse.ArgumentParser, conf) -> None:
+    """Loop closures, retrieval and spatial limits, defaults from PairsConfig."""
+    from .sfm.retrieval import METHODS
+
+    p.add_argument(
+        "--loop-closures", type=int, default=conf.loop_closures, metavar="K",
+        help="sequential: add each image's top-K retrieved images beyond the window",
+    )  # fmt: skip
+    p.add_argument("--retrieval", choices=METHODS, default=conf.retrieval.method)
+    p.add_argument(
+        "--retrieval-resize", type=int, default=conf.retrieval.resize_max,
+        metavar="PX", help="longer side the retrieval descriptors are computed at",
+    )  # fmt: skip
+    p.add_argument(
+        "--max-distance", type=float, default=conf.max_distance,
+        help="spatial: farthest neighbour, in the poses' unit",
+    )  # fmt: skip
+    p.add_argument(
+        "--max-angle", type=float, default=conf.max_angle,
+        help="spatial: degrees between optical axes",
+    )  # fmt: skip
 
 
 def _add_reconstruct(sub) -> None:
@@ -77,8 +101,27 @@ def _add_reconstruct(sub) -> None:
         "--overwrite", action="store_true",
         help="replace a finished run in --output (cached matches are reused)",
     )  # fmt: skip
+    _masks_arg(p)
+    p.add_argument(
+        "--image-list", type=Path, metavar="FILE",
+        help="reconstruct only these images: one name per line, relative to --images",
+    )  # fmt: skip
+    p.add_argument(
+        "--reference", type=Path, metavar="MODEL",
+        help="prior model (or run) for --pairs covisibility / spatial",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_reconstruct)
+
+
+def _masks_arg(p: argparse.ArgumentParser, flag: str = "--masks") -> None:
+    from pathlib import Path
+
+    p.add_argument(
+        flag, type=Path, metavar="DIR",
+        help="one PNG per image, named like it + .png (a.jpg -> DIR/a.jpg.png), "
+        "nonzero = ignore: no match starts there",
+    )  # fmt: skip
 
 
 def _sfm_quiet_colmap(args) -> None:
@@ -93,8 +136,13 @@ def _pairs_conf(args, base):
     from dataclasses import replace
 
     return replace(
-        base, method=args.pairs, num_pairs=args.num_pairs, window=args.window
-    )
+        base, method=args.pairs, num_pairs=args.num_pairs, window=args.window,
+        loop_closures=args.loop_closures, max_distance=args.max_distance,
+        max_angle=args.max_angle,
+        retrieval=replace(
+            base.retrieval, method=args.retrieval, resize_max=args.retrieval_resize
+        ),
+    )  # fmt: skip
 
 
 def _run_reconstruct(args) -> int:
@@ -125,6 +173,9 @@ def _run_reconstruct(args) -> int:
         ),
         overwrite=args.overwrite,
         progress=not args.no_progress,
+        match=replace(base.match, masks=args.masks),
+        image_list=args.image_list,
+        reference=args.reference,
     )
     s = reconstruct(args.images, args.output, conf)
     keys = ("images_found", "images_usable", "registered", "points3D",
@@ -158,6 +209,7 @@ def _add_match(sub) -> None:
         help="match only block I of N (default under torchrun: RANK/WORLD_SIZE)",
     )  # fmt: skip
     p.add_argument("--merge-shards", type=int, metavar="N", help="merge N shards")
+    _masks_arg(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_match)
 
@@ -183,6 +235,7 @@ def _run_match(args) -> int:
         device=device,
         resize_max=args.resize,
         progress=not args.no_progress,
+        match=replace(MatchRunConfig().match, masks=args.masks),
     )
     result = match_folder(
         args.images, args.pairs_file, args.output, conf, shard, args.merge_shards
@@ -362,6 +415,8 @@ def _add_localize(sub) -> None:
     )  # fmt: skip
     p.add_argument("--min-inliers", type=int, default=conf.min_inliers)
     p.add_argument("--log", type=Path, help="JSON log (default: OUTPUT.json)")
+    _masks_arg(p)
+    _masks_arg(p, "--query-masks")
     _sfm_matcher_args(p, ReconstructConfig())
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_localize)
@@ -405,6 +460,7 @@ def _run_localize(args) -> int:
         base, num_db=args.num_db, db_selection=args.db_selection,
         radius=args.radius, min_inliers=args.min_inliers,
         retrieval=replace(base.retrieval, method=args.retrieval),
+        masks=args.masks, query_masks=args.query_masks,
     )  # fmt: skip
     db_images = None
     if args.db_pairs is not None:

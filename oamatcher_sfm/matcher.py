@@ -24,6 +24,7 @@ import torch
 from .errors import CheckpointError
 from .io.geometry import scale_points
 from .io.images import read_image, resize_max_side, to_gray_float
+from .io.masks import ignored_cells
 from .model.checkpoint import load_checkpoint
 from .model.config import preset
 from .model.oamatcher import OAMatcher
@@ -117,7 +118,9 @@ class Matcher:
         return load_checkpoint(path, "cpu")[0]
 
     # -- images -> tensors ------------------------------------------------
-    def _prepare(self, image: ImageInput) -> dict[str, Any]:
+    def _prepare(
+        self, image: ImageInput, mask: np.ndarray | None = None
+    ) -> dict[str, Any]:
         if isinstance(image, str | Path):
             image = read_image(image)
         image = np.asarray(image)
@@ -128,7 +131,9 @@ class Matcher:
         gray = to_gray_float(image)
         h0, w0 = gray.shape
         gray, scale = resize_max_side(gray, self.conf.resize_max)
-        return {"gray": gray, "size": (w0, h0), "scale": scale}
+        if mask is not None and np.shape(mask) != (h0, w0):
+            raise ValueError(f"mask of shape {np.shape(mask)} for an image {h0}x{w0}")
+        return {"gray": gray, "size": (w0, h0), "scale": scale, "ignore": mask}
 
     def _batch(
         self, prepared: list[dict[str, Any]]
@@ -142,18 +147,26 @@ class Matcher:
             h, w = p["gray"].shape
             images[k, 0, :h, :w] = torch.from_numpy(np.ascontiguousarray(p["gray"]))
             masks[k] = _valid_cells(h, w, hp, wp)
+            if p.get("ignore") is not None:
+                cells = ignored_cells(p["ignore"], (h, w), (hp // 8, wp // 8))
+                masks[k] &= ~torch.from_numpy(cells)
         return images.to(self.device), masks.to(self.device)
 
     # -- public API -------------------------------------------------------
     @torch.inference_mode()
-    def extract(self, image: ImageInput) -> dict[str, Any]:
+    def extract(
+        self, image: ImageInput, mask: np.ndarray | None = None
+    ) -> dict[str, Any]:
         """Backbone features of one image, reusable against many partners.
+
+        ``mask`` (H, W) bool of the image, True = ignore (``io/masks.py``): its
+        1/8 cells are left out of matching.
 
         Returns ``coarse`` (1, h, w, C), ``fine`` (1, C_f, 4h, 4w) tensors,
         ``mask`` (1, h, w) bool (unpadded cells), ``size`` (W, H) of the
         original image and ``scale`` (sx, sy) of the resize.
         """
-        p = self._prepare(image)
+        p = self._prepare(image, mask)
         images, masks = self._batch([p])
         feats = self.model.extract(images)
         return {**feats, "mask": masks, "size": p["size"], "scale": p["scale"]}
@@ -172,25 +185,38 @@ class Matcher:
         )
         return self._to_numpy(out, 0, feats0, feats1)
 
-    def match(self, image0: ImageInput, image1: ImageInput) -> dict[str, np.ndarray]:
-        """Match two images (paths or (H, W[, 3]) arrays, uint8 or float in [0, 1]).
+    def match(
+        self,
+        image0: ImageInput,
+        image1: ImageInput,
+        mask0: np.ndarray | None = None,
+        mask1: np.ndarray | None = None,
+    ) -> dict[str, np.ndarray]:
+        """Match two images (paths or (H, W[, 3]) arrays, uint8 or float in [0, 1]);
+        ``mask0``, ``mask1`` as in :meth:`extract`.
 
         Returns ``keypoints0``, ``keypoints1`` (M, 2) float32 in original
         pixels, ``confidence`` (M,) float32, ``overlap_mask0`` (h0, w0) and
         ``overlap_mask1`` bool (the 1/8 grid of the resized, padded image).
         """
-        return self.match_pairs([(image0, image1)])[0]
+        return self.match_pairs([(image0, image1)], [(mask0, mask1)])[0]
 
     @torch.inference_mode()
     def match_pairs(
-        self, pairs: list[tuple[ImageInput, ImageInput]]
+        self,
+        pairs: list[tuple[ImageInput, ImageInput]],
+        masks: list[tuple[np.ndarray | None, np.ndarray | None]] | None = None,
     ) -> list[dict[str, np.ndarray]]:
-        """Match many pairs of any sizes, ``conf.batch_size`` pairs per forward."""
+        """Match many pairs of any sizes, ``conf.batch_size`` pairs per forward;
+        ``masks``: per pair, the two images' masks (or None), as in :meth:`extract`.
+        """
         results = []
+        masks = masks if masks is not None else [(None, None)] * len(pairs)
+        both = list(zip(pairs, masks, strict=True))
         for start in range(0, len(pairs), self.conf.batch_size):
-            chunk = pairs[start : start + self.conf.batch_size]
-            p0 = [self._prepare(a) for a, _ in chunk]
-            p1 = [self._prepare(b) for _, b in chunk]
+            chunk = both[start : start + self.conf.batch_size]
+            p0 = [self._prepare(a, m) for (a, _), (m, _) in chunk]
+            p1 = [self._prepare(b, m) for (_, b), (_, m) in chunk]
             im0, m0 = self._batch(p0)
             im1, m1 = self._batch(p1)
             f0, f1 = self.model.extract_pair(im0, im1)

@@ -70,6 +70,33 @@ def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
     return names, skipped
 
 
+def read_image_list(path: Path, root: Path) -> list[str]:
+    """Image names from a list file (one per line, relative to `root`; blank lines
+    and `#` comments skipped), in the file's order, repeats dropped.
+
+    Raises:
+        DataError: the list is missing or empty, or names files not under `root`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"image list {path} does not exist; one name per line")
+    names = []
+    for line in path.read_text().splitlines():
+        name = line.split("#", 1)[0].strip()
+        if name and name not in names:
+            names.append(name)
+    if not names:
+        raise DataError(f"image list {path} names no image; one name per line")
+    missing = [n for n in names if not (Path(root) / n).is_file()]
+    if missing:
+        more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+        raise DataError(
+            f"image list {path} names {len(missing)} files missing from {root}: "
+            f"{', '.join(missing[:3])}{more}; names are relative to --images"
+        )
+    return names
+
+
 def inspect_image(root: Path, name: str) -> ImageInfo:
     """Check that both readers open the image and read its stored-frame facts.
 

@@ -58,6 +58,8 @@ class LocalizeConfig:
     camera_model: str = "SIMPLE_RADIAL"  # for EXIF / prior cameras
     cache_size: int = 12  # database images whose features stay in memory
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+    masks: Path | None = None  # masks of the model's images (io/masks.py)
+    query_masks: Path | None = None  # masks of the queries
 
 
 # ---- model and files -----------------------------------------------------------------
@@ -295,12 +297,18 @@ class _Features:
         self.matcher, self.size, self.items = matcher, size, OrderedDict()
         self.reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
 
-    def get(self, key: tuple, load: Callable[[], np.ndarray]) -> Any:
+    def get(
+        self,
+        key: tuple,
+        load: Callable[[], np.ndarray],
+        mask: Callable[[], np.ndarray] | None = None,
+    ) -> Any:
         if key in self.items:
             self.items.move_to_end(key)
             return self.items[key]
         image = load()
-        value = self.matcher.extract(image) if self.reuse else image
+        kw = {} if mask is None else {"mask": mask()}
+        value = self.matcher.extract(image, **kw) if self.reuse else (image, kw)
         self.items[key] = value
         if len(self.items) > self.size:
             self.items.popitem(last=False)
@@ -309,7 +317,18 @@ class _Features:
     def match(self, a: Any, b: Any) -> dict:
         if self.reuse:
             return self.matcher.match_features(a, b)
-        return self.matcher.match(a, b)
+        kw = {f"mask{k}": x["mask"] for k, x in ((0, a[1]), (1, b[1])) if x}
+        return self.matcher.match(a[0], b[0], **kw)
+
+
+def _mask_of(masks: Path | None, info: Any) -> Callable[[], np.ndarray] | None:
+    """None without masks, else a loader of the image's upright mask."""
+    if masks is None:
+        return None
+    from ..io.masks import read_upright_mask
+
+    size = (info.width, info.height)
+    return lambda: read_upright_mask(masks, info.name, size, info.orientation)
 
 
 def _radius_scale(matcher: Any, info: Any) -> float:
@@ -399,13 +418,19 @@ def _localize_one(
     if not res.db_images:
         res.reason = "no database image selected (retrieval returned none)"
         return
-    fq = feats.get(("q", res.name), lambda: read_image(info.path))
+    fq = feats.get(
+        ("q", res.name), lambda: read_image(info.path), _mask_of(conf.query_masks, info)
+    )
     pts2d, pids, scores = [], [], []
     for d in res.db_images:
         if d not in db_infos:
             db_infos[d] = inspect_image(db_root, d)
         dinfo = db_infos[d]
-        fd = feats.get(("db", d), lambda dinfo=dinfo: read_image(dinfo.path))
+        fd = feats.get(
+            ("db", d),
+            lambda dinfo=dinfo: read_image(dinfo.path),
+            _mask_of(conf.masks, dinfo),
+        )
         out = feats.match(fq, fd)
         kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
         kd = dinfo.to_raw(np.asarray(out["keypoints1"], np.float64))

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..io.images import read_image
+from ..io.masks import masks_signature, read_mask, read_upright_mask
 from . import h5
 from .images import ImageInfo
 from .pairs import Pair
@@ -44,10 +45,12 @@ class PairMatcher(Protocol):
 @dataclass(frozen=True)
 class MatchConfig:
     """cache_size: images whose upright pixels / features are kept in memory;
-    min_score: raw matches below this confidence are not stored."""
+    min_score: raw matches below this confidence are not stored;
+    masks: folder of per-image masks, nonzero = ignore (`io/masks.py`)."""
 
     cache_size: int = 6
     min_score: float = 0.0
+    masks: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -179,6 +182,30 @@ def oamatcher_signature(weights: str | None, resize_max: int | None) -> str:
     return f"oamatcher weights={ident} resize_max={resize_max}"
 
 
+def cache_signature(
+    matcher: object, signature: str | None, conf: MatchConfig, names: Sequence[str]
+) -> str:
+    """What the raw cache is keyed on: the matcher's signature and the masks."""
+    sig = signature or matcher_signature(matcher)
+    return sig + masks_signature(conf.masks, list(names))
+
+
+def _mask_loader(conf: MatchConfig, images: Mapping[str, ImageInfo], names) -> Any:
+    """None without masks; else checks every mask of `names` now (one clear error
+    before any matching) and returns name -> upright mask, cached."""
+    if conf.masks is None:
+        return None
+
+    def load(n: str) -> np.ndarray:
+        info = images[n]
+        size = (info.width, info.height)
+        return read_upright_mask(conf.masks, n, size, info.orientation)
+
+    for n in sorted(set(names)):
+        read_mask(conf.masks, n, (images[n].width, images[n].height))
+    return _LRU(load, conf.cache_size)
+
+
 def match_pairs(
     matcher: PairMatcher,
     images: Mapping[str, ImageInfo],
@@ -208,16 +235,25 @@ def match_pairs(
         logger.info("%d of %d pairs already matched in %s", skipped, len(pairs), path)
     todo = cache_friendly_order(todo)
     upright = _LRU(lambda n: read_image(images[n].path), conf.cache_size)
+    mask = _mask_loader(conf, images, [n for p in todo for n in p])
+
+    def extra(n: str, key: str) -> dict:
+        return {} if mask is None else {key: mask(n)}
+
     reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
     if reuse:
-        feats = _LRU(lambda n: matcher.extract(upright(n)), conf.cache_size)
+        feats = _LRU(
+            lambda n: matcher.extract(upright(n), **extra(n, "mask")), conf.cache_size
+        )
     total = 0
-    with h5.open_raw(path, signature or matcher_signature(matcher)) as f:
+    sig = cache_signature(matcher, signature, conf, list(images))
+    with h5.open_raw(path, sig) as f:
         for a, b in tqdm(todo, desc="matching pairs", disable=not progress):
             if reuse:
                 out = matcher.match_features(feats(a), feats(b))
             else:
-                out = matcher.match(upright(a), upright(b))
+                kw = {**extra(a, "mask0"), **extra(b, "mask1")}
+                out = matcher.match(upright(a), upright(b), **kw)
             scores = np.asarray(out["confidence"], np.float32)
             keep = scores >= conf.min_score
             k0 = images[a].to_raw(np.asarray(out["keypoints0"], np.float64)[keep])

@@ -228,17 +228,36 @@ def make_pairs(
         return pairs_sequential(names, conf.window)
     if conf.method == "covisibility":
         if model is None:
-            raise DataError("covisibility pairs need an existing model (--model DIR)")
+            raise DataError(
+                "covisibility pairs need an existing model (--model DIR for "
+                "`pairs`, --reference MODEL for `reconstruct`)"
+            )
         return _keep(pairs_covisibility(model, conf.num_pairs), names)
     directions = None
     if centres is None:
         if model is None:
-            raise DataError("spatial pairs need known poses (--model DIR or --poses)")
+            raise DataError(
+                "spatial pairs need known poses (--model DIR or --poses for "
+                "`pairs`, --reference MODEL for `reconstruct`)"
+            )
         centres, directions = poses_of_model(model)
     centres = {n: c for n, c in centres.items() if n in set(names)}
     return pairs_spatial(
         centres, conf.num_pairs, conf.max_distance, directions, conf.max_angle
     )
+
+
+def reference_model(path: Path | None) -> pycolmap.Reconstruction | None:
+    """The prior model at `path` (a model folder or a `reconstruct` run), or None.
+
+    Raises:
+        DataError: no model there.
+    """
+    if path is None:
+        return None
+    from .localize import resolve_model
+
+    return pycolmap.Reconstruction(str(resolve_model(path)[0]))
 
 
 def _keep(pairs: list[Pair], names: Sequence[str]) -> list[Pair]:

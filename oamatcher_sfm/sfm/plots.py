@@ -218,8 +218,19 @@ def _names(pair_id: int, names: dict[int, str]) -> tuple[str, str]:
     return names[a], names[b]
 
 
-def _colour(count: int, top: int) -> tuple[int, int, int]:
-    level = int(255 * np.log1p(count) / np.log1p(max(top, 1)))
+def count_scale(counts: list[int]) -> tuple[int, int]:
+    """(lo, top) of the colour scale: the smallest and largest nonzero count,
+    spread over one decade at least (similar counts stay similar colours)."""
+    counts = [c for c in counts if c > 0]
+    top = max(counts, default=1)
+    return min(min(counts, default=1), max(1, top // 10)), top
+
+
+def _colour(count: int, lo: int, top: int) -> tuple[int, int, int]:
+    """Viridis on a log scale from the smallest (`lo`) to the largest count."""
+    span = np.log(max(top, 1)) - np.log(max(lo, 1))
+    level = np.log(max(count, 1) / max(lo, 1)) / span if span > 0 else 1.0
+    level = int(round(255 * float(np.clip(level, 0.0, 1.0))))
     lut = cv2.applyColorMap(np.array([[level]], np.uint8), cv2.COLORMAP_VIRIDIS)
     return tuple(int(v) for v in lut[0, 0])
 
@@ -239,7 +250,7 @@ def draw_pairs(
     width = pad + side + 20 + max(260, 8 * max((len(s) for s in names), default=0))
     height = pad + max(side, 14 * n) + 70
     canvas = np.full((height, width, 3), BACKGROUND, np.uint8)
-    top = max([*tentative.values(), *verified.values(), 1])
+    lo, top = count_scale([*tentative.values(), *verified.values()])
     cv2.rectangle(canvas, (pad, pad), (pad + side - 1, pad + side - 1), UNMATCHED, -1)
     cells = {}
     for (a, b), count in tentative.items():
@@ -253,7 +264,7 @@ def draw_pairs(
         cells.setdefault((i, j), 0)
     for (r, c), count in cells.items():
         x, y = pad + c * cell, pad + r * cell
-        colour = _colour(count, top) if count else (0, 0, 0)
+        colour = _colour(count, lo, top) if count else (0, 0, 0)
         cv2.rectangle(canvas, (x, y), (x + cell - 2, y + cell - 2), colour, -1)
         if cell >= 30:
             ink = (0, 0, 0) if np.mean(colour) > 110 else TEXT
@@ -269,7 +280,7 @@ def draw_pairs(
             cv2.putText(canvas, str(k), (6, mid + 4), FONT, 0.35, TEXT, 1)
         line = f"{k} {name}" + ("" if ok else "  (not registered)")
         _text(canvas, line, (pad + side + 20, pad + 12 + 14 * k), 0.4, colour)
-    _legend(canvas, pad, pad + max(side, 14 * n) + 18, top, len(registered), n)
+    _legend(canvas, pad, pad + max(side, 14 * n) + 18, (lo, top), len(registered), n)
     return canvas
 
 
@@ -278,11 +289,12 @@ def _text(canvas, text: str, at, scale: float, colour=TEXT) -> None:
     cv2.putText(canvas, text, at, FONT, scale, colour, 1, cv2.LINE_AA)
 
 
-def _legend(canvas, x: int, y: int, top: int, registered: int, n: int) -> None:
-    for k in range(200):
-        colour = _colour(int(round(np.expm1(k / 199 * np.log1p(top)))), top)
+def _legend(canvas, x: int, y: int, scale, registered: int, n: int) -> None:
+    lo, top = scale
+    for k, count in enumerate(np.geomspace(max(lo, 1), max(top, 1), 200)):
+        colour = _colour(int(round(count)), lo, top)
         cv2.line(canvas, (x + k, y), (x + k, y + 12), colour, 1)
-    _text(canvas, f"1 .. {top} matches (log)", (x + 210, y + 11), 0.4)
+    _text(canvas, f"{lo} .. {top} matches (log)", (x + 210, y + 11), 0.4)
     text = (
         f"{registered} of {n} images registered (diagonal light; red: not); above "
         "it verified inliers, below tentative matches; grey: not matched, black: 0"

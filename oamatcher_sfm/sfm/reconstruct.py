@@ -31,19 +31,19 @@ from ..errors import DataError, OAMatcherError
 from ..io import colmap_db
 from ..io.colmap_db import CameraConfig
 from . import h5, mapping
-from .images import ImageInfo, scan_images
+from .images import ImageInfo, read_image_list, scan_images
 from .mapping import MapperConfig
 from .match import (
     MatchConfig,
     PairMatcher,
+    cache_signature,
     load_matcher,
     match_pairs,
-    matcher_signature,
     oamatcher_signature,
     raw_path,
 )
 from .merge import MergeConfig, Merged, merge_matches, track_statistics
-from .pairs import PairsConfig, make_pairs, write_pairs
+from .pairs import PairsConfig, make_pairs, reference_model, write_pairs
 from .plots import write_pictures
 
 logger = logging.getLogger(__name__)
@@ -69,6 +69,8 @@ class ReconstructConfig:
     weights: None (the shipped checkpoint), a .pt path, or "random" (plumbing only).
     resize_max: longer side images are matched at (None: the matcher's default).
     pairs: pair selection (`sfm/pairs.py`).
+    image_list: a file of image names (relative to the image folder): only these.
+    reference: a prior model (folder or run) for covisibility / spatial pairs.
     """
 
     matcher: str = "oamatcher"
@@ -82,6 +84,8 @@ class ReconstructConfig:
     mapper: MapperConfig = field(default_factory=MapperConfig)
     overwrite: bool = False
     progress: bool = True
+    image_list: Path | None = None
+    reference: Path | None = None
 
 
 class StageTimer:
@@ -234,7 +238,8 @@ def _reconstruct(
     images = Path(images)
     summary["images_dir"] = str(images)
     with timer.stage("read_images"):
-        infos, skipped = scan_images(images, progress=conf.progress)
+        listed = read_image_list(conf.image_list, images) if conf.image_list else None
+        infos, skipped = scan_images(images, listed, progress=conf.progress)
     summary.update(images_found=len(infos) + len(skipped), images_usable=len(infos))
     summary["skipped"] = skipped
     if not infos:
@@ -257,8 +262,9 @@ def _reconstruct(
         signature = oamatcher_signature(conf.weights, matcher_resize_max(matcher))
     with timer.stage("pairs"):
         pairs = make_pairs(
-            conf.pairs, names, images, matcher=matcher, progress=conf.progress
-        )
+            conf.pairs, names, images, reference_model(conf.reference),
+            matcher=matcher, progress=conf.progress,
+        )  # fmt: skip
         pairs_path = write_pairs(output / "pairs.txt", pairs)
     summary["pairs"] = len(pairs)
     if not pairs:
@@ -270,7 +276,7 @@ def _reconstruct(
         if (
             conf.overwrite
             and old is not None
-            and old != (signature or matcher_signature(matcher))
+            and old != cache_signature(matcher, signature, conf.match, by_name)
         ):
             logger.info("--overwrite: the match cache has other settings, removed")
             raw.unlink()
@@ -294,8 +300,9 @@ def _reconstruct(
 
         with timer.stage("match"):
             merged = sift_database(
-                images, infos, pairs_path, database, conf.camera, conf.resize_max
-            )
+                images, infos, pairs_path, database, conf.camera, conf.resize_max,
+                conf.match.masks,
+            )  # fmt: skip
             h5.write_hloc(output, merged, image_sizes(infos))
     summary["merged_tracks"] = track_statistics(merged)
     summary["keypoints_per_image"] = sum(

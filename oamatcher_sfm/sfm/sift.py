@@ -16,6 +16,7 @@ import pycolmap
 
 from ..io import colmap_db
 from ..io.colmap_db import CameraConfig
+from ..io.masks import colmap_masks
 from .images import ImageInfo
 from .merge import Merged
 from .pairs import read_pairs
@@ -28,8 +29,11 @@ def sift_database(
     database: Path,
     camera: CameraConfig = CameraConfig(),
     max_image_size: int | None = None,
+    masks: Path | None = None,
 ) -> Merged:
-    """SIFT keypoints and matches of `pairs_path` into a new `database`.
+    """SIFT keypoints and matches of `pairs_path` into a new `database`; with
+    `masks` (nonzero = ignore), COLMAP-convention copies are written beside the
+    database and given to the extractor.
 
     Returns them as a `Merged` (keypoints in the project convention) for the hloc
     files and the track statistics.
@@ -38,9 +42,14 @@ def sift_database(
     extraction = pycolmap.FeatureExtractionOptions()
     if max_image_size:
         extraction.max_image_size = max_image_size
+    reader = pycolmap.ImageReaderOptions()
+    if masks is not None:
+        sizes = {i.name: (i.width, i.height) for i in infos}
+        out = Path(database).parent / "colmap_masks"
+        reader.mask_path = str(colmap_masks(masks, list(sizes), sizes, out))
     pycolmap.extract_features(
         str(database), str(images), image_names=[i.name for i in infos],
-        extraction_options=extraction,
+        reader_options=reader, extraction_options=extraction,
     )  # fmt: skip
     pairing = pycolmap.ImportedPairingOptions(match_list_path=str(pairs_path))
     pycolmap.match_image_pairs(str(database), pairing_options=pairing)

@@ -16,6 +16,7 @@ def scene(tmp_path):
     opts = pycolmap.SyntheticDatasetOptions(
         num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=6, num_points3D=200
     )
+    opts.inlier_match_ratio = 0.7  # tentative matches outnumber the inliers
     db_path = tmp_path / "database.db"
     with pycolmap.Database.open(str(db_path)) as db:
         rec = pycolmap.synthesize_dataset(opts, db)
@@ -73,7 +74,7 @@ def test_pairs_png_marks_inliers_and_unregistered(scene, tmp_path):
     rec.deregister_frame(rec.images[_id(rec, missing)].frame_id)
     tentative, verified = plots.pair_counts(db_path)
     assert len(tentative) == len(verified) == 15
-    assert all(verified[p] <= tentative[p] for p in verified)
+    assert all(verified[p] < tentative[p] for p in verified)
     plots.write_pictures(tmp_path, rec, db_path, names)
     img = cv2.imread(str(tmp_path / "pairs.png"))
     cell, pad = 640 // 6 if 640 // 6 < 44 else 44, 40
@@ -82,10 +83,11 @@ def test_pairs_png_marks_inliers_and_unregistered(scene, tmp_path):
         return tuple(int(v) for v in img[pad + r * cell + 5, pad + c * cell + 5])
 
     assert colour(2, 2) == plots.NOT_REGISTERED and colour(0, 0) == plots.REGISTERED
-    top = max([*tentative.values(), *verified.values()])
+    lo, top = plots.count_scale([*tentative.values(), *verified.values()])
+    assert (lo, top) == (26, 260)  # a decade below the largest count
     count = verified[(names[0], names[1])]
-    assert colour(0, 1) == plots._colour(count, top)  # above: verified inliers
-    assert colour(1, 0) == plots._colour(tentative[(names[0], names[1])], top)
+    assert colour(0, 1) == plots._colour(count, lo, top)  # above: verified inliers
+    assert colour(1, 0) == plots._colour(tentative[(names[0], names[1])], lo, top)
 
 
 def test_no_model_still_draws_the_pairs(scene, tmp_path):
