@@ -102,6 +102,7 @@ def _add_reconstruct(sub) -> None:
         help="replace a finished run in --output (cached matches are reused)",
     )  # fmt: skip
     _masks_arg(p)
+    _upright_args(p)
     p.add_argument(
         "--image-list", type=Path, metavar="FILE",
         help="reconstruct only these images: one name per line, relative to --images",
@@ -112,6 +113,27 @@ def _add_reconstruct(sub) -> None:
     )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_reconstruct)
+
+
+def _upright_args(p: argparse.ArgumentParser) -> None:
+    from .sfm.upright import UPRIGHT_MODES, UprightConfig
+
+    conf = UprightConfig()
+    p.add_argument(
+        "--upright", choices=UPRIGHT_MODES, default=conf.mode,
+        help="exif: match EXIF-upright images; none: as stored; search: also retry "
+        "a pair with few verified matches with image 2 turned 90/180/270 degrees",
+    )  # fmt: skip
+    p.add_argument(
+        "--upright-min-inliers", type=int, default=conf.min_inliers, metavar="N",
+        help="search: retry pairs with fewer F-RANSAC inliers than N",
+    )  # fmt: skip
+
+
+def _upright_conf(args):
+    from .sfm.upright import UprightConfig
+
+    return UprightConfig(mode=args.upright, min_inliers=args.upright_min_inliers)
 
 
 def _masks_arg(p: argparse.ArgumentParser, flag: str = "--masks") -> None:
@@ -173,7 +195,7 @@ def _run_reconstruct(args) -> int:
         ),
         overwrite=args.overwrite,
         progress=not args.no_progress,
-        match=replace(base.match, masks=args.masks),
+        match=replace(base.match, masks=args.masks, upright=_upright_conf(args)),
         image_list=args.image_list,
         reference=args.reference,
     )
@@ -210,6 +232,7 @@ def _add_match(sub) -> None:
     )  # fmt: skip
     p.add_argument("--merge-shards", type=int, metavar="N", help="merge N shards")
     _masks_arg(p)
+    _upright_args(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_match)
 
@@ -235,7 +258,9 @@ def _run_match(args) -> int:
         device=device,
         resize_max=args.resize,
         progress=not args.no_progress,
-        match=replace(MatchRunConfig().match, masks=args.masks),
+        match=replace(
+            MatchRunConfig().match, masks=args.masks, upright=_upright_conf(args)
+        ),
     )
     result = match_folder(
         args.images, args.pairs_file, args.output, conf, shard, args.merge_shards
@@ -417,6 +442,7 @@ def _add_localize(sub) -> None:
     p.add_argument("--log", type=Path, help="JSON log (default: OUTPUT.json)")
     _masks_arg(p)
     _masks_arg(p, "--query-masks")
+    _upright_args(p)
     _sfm_matcher_args(p, ReconstructConfig())
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_localize)
@@ -461,6 +487,7 @@ def _run_localize(args) -> int:
         radius=args.radius, min_inliers=args.min_inliers,
         retrieval=replace(base.retrieval, method=args.retrieval),
         masks=args.masks, query_masks=args.query_masks,
+        upright=_upright_conf(args),
     )  # fmt: skip
     db_images = None
     if args.db_pairs is not None:

@@ -38,6 +38,7 @@ import pycolmap
 from ..errors import DataError, OAMatcherError
 from ..io.geometry import from_colmap, to_colmap
 from .retrieval import RetrievalConfig, rank_images
+from .upright import UprightConfig, image_reader, matching_infos, search_turns, turn
 
 logger = logging.getLogger(__name__)
 
@@ -60,6 +61,7 @@ class LocalizeConfig:
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
     masks: Path | None = None  # masks of the model's images (io/masks.py)
     query_masks: Path | None = None  # masks of the queries
+    upright: UprightConfig = field(default_factory=UprightConfig)  # sfm/upright.py
 
 
 # ---- model and files -----------------------------------------------------------------
@@ -359,9 +361,9 @@ def localize(
     """
     from tqdm import tqdm
 
-    from ..io.images import read_image
     from .images import inspect_image
 
+    read_image = image_reader(conf.upright.mode)
     cameras = cameras or {}
     reg = {model.images[i].name: model.images[i] for i in model.reg_image_ids()}
     if not reg:
@@ -373,6 +375,7 @@ def localize(
             q_infos[q] = inspect_image(q_root, q)
         except OAMatcherError as err:
             results[q].reason = f"unreadable query: {err}"
+    q_infos = matching_infos(q_infos, conf.upright.mode)
     if db_images is None:
         ok = [q for q in queries if q in q_infos]
         ranking = (
@@ -419,19 +422,15 @@ def _localize_one(
         res.reason = "no database image selected (retrieval returned none)"
         return
     fq = feats.get(
-        ("q", res.name), lambda: read_image(info.path), _mask_of(conf.query_masks, info)
+        ("q", res.name), lambda: read_image(info), _mask_of(conf.query_masks, info)
     )
     pts2d, pids, scores = [], [], []
     for d in res.db_images:
         if d not in db_infos:
-            db_infos[d] = inspect_image(db_root, d)
+            found = {d: inspect_image(db_root, d)}
+            db_infos[d] = matching_infos(found, conf.upright.mode)[d]
         dinfo = db_infos[d]
-        fd = feats.get(
-            ("db", d),
-            lambda dinfo=dinfo: read_image(dinfo.path),
-            _mask_of(conf.masks, dinfo),
-        )
-        out = feats.match(fq, fd)
+        out = _match_db(feats, fq, dinfo, conf, read_image)
         kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
         kd = dinfo.to_raw(np.asarray(out["keypoints1"], np.float64))
         res.num_matches += len(kq)
@@ -469,6 +468,27 @@ def _localize_one(
         res.reason = f"only {res.num_inliers} PnP inliers (< {conf.min_inliers})"
         return
     res.pose = found["cam_from_world"]
+
+
+def _match_db(
+    feats: _Features, fq: Any, dinfo: Any, conf: LocalizeConfig, read: Callable
+) -> dict:
+    """Query against one database image; with `--upright search`, the database
+    image turned when too few matches verify (`sfm/upright.py`)."""
+    mask = _mask_of(conf.masks, dinfo)
+
+    def turned(k: int) -> dict:
+        m = None if mask is None else (lambda: turn(mask(), k))
+        fd = feats.get(("db", dinfo.name, k), lambda: turn(read(dinfo), k), m)
+        return feats.match(fq, fd)
+
+    out = turned(0)
+    if conf.upright.mode != "search":
+        return out
+    w, h = (dinfo.width, dinfo.height)
+    size = (w, h) if dinfo.orientation <= 4 else (h, w)
+    scale = _radius_scale(feats.matcher, dinfo)
+    return search_turns(out, turned, size, conf.upright, scale).matches
 
 
 def _camera_json(camera: pycolmap.Camera) -> dict:

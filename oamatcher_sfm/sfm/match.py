@@ -25,11 +25,18 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..errors import DataError
-from ..io.images import read_image
 from ..io.masks import masks_signature, read_mask, read_upright_mask
 from . import h5
 from .images import ImageInfo
 from .pairs import Pair
+from .upright import (
+    UprightConfig,
+    check_mode,
+    image_reader,
+    matching_infos,
+    search_turns,
+    turn,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -46,23 +53,27 @@ class PairMatcher(Protocol):
 class MatchConfig:
     """cache_size: images whose upright pixels / features are kept in memory;
     min_score: raw matches below this confidence are not stored;
-    masks: folder of per-image masks, nonzero = ignore (`io/masks.py`)."""
+    masks: folder of per-image masks, nonzero = ignore (`io/masks.py`);
+    upright: which way up images are matched (`sfm/upright.py`)."""
 
     cache_size: int = 6
     min_score: float = 0.0
     masks: Path | None = None
+    upright: UprightConfig = field(default_factory=UprightConfig)
 
 
 @dataclass(frozen=True)
 class MatchStats:
     """pairs: in the list (this shard); skipped: already cached; matched: now;
-    missing: naming an unusable image; matches: raw matches written now."""
+    missing: naming an unusable image; matches: raw matches written now;
+    turned: pairs kept with image 1 turned (`--upright search`)."""
 
     pairs: int
     skipped: int
     matched: int
     missing: int
     matches: int
+    turned: int = 0
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -187,6 +198,8 @@ def cache_signature(
 ) -> str:
     """What the raw cache is keyed on: the matcher's signature and the masks."""
     sig = signature or matcher_signature(matcher)
+    if conf.upright != UprightConfig():
+        sig += f" upright={conf.upright}"
     return sig + masks_signature(conf.masks, list(names))
 
 
@@ -204,6 +217,49 @@ def _mask_loader(conf: MatchConfig, images: Mapping[str, ImageInfo], names) -> A
     for n in sorted(set(names)):
         read_mask(conf.masks, n, (images[n].width, images[n].height))
     return _LRU(load, conf.cache_size)
+
+
+class _PairRun:
+    """Matches a pair from cached upright pixels, masks and features, with image 1
+    turned by k quarter turns on request (`sfm/upright.py`)."""
+
+    def __init__(self, matcher, images, conf: MatchConfig, names):
+        check_mode(conf.upright)
+        self.matcher, self.images, self.conf = matcher, images, conf
+        read = image_reader(conf.upright.mode)
+        self.pixels = _LRU(lambda n: read(images[n]), conf.cache_size)
+        self.mask = _mask_loader(conf, images, names)
+        self.reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
+        self.feats = _LRU(lambda n: self.extract(n, 0), conf.cache_size)
+
+    def _turned(self, n: str, k: int) -> tuple[np.ndarray, np.ndarray | None]:
+        mask = None if self.mask is None else turn(self.mask(n), k)
+        return turn(self.pixels(n), k), mask
+
+    def extract(self, n: str, k: int) -> Any:
+        image, mask = self._turned(n, k)
+        return self.matcher.extract(image, **({} if mask is None else {"mask": mask}))
+
+    def __call__(self, a: str, b: str, k: int = 0) -> dict:
+        if self.reuse:
+            fb = self.feats(b) if k == 0 else self.extract(b, k)
+            return self.matcher.match_features(self.feats(a), fb)
+        (ia, ma), (ib, mb) = self._turned(a, 0), self._turned(b, k)
+        kw = {} if ma is None else {"mask0": ma, "mask1": mb}
+        return self.matcher.match(ia, ib, **kw)
+
+    def search(self, a: str, b: str) -> tuple[dict, int]:
+        """The matches of (a, b) and the turn of b they were made with."""
+        out = self(a, b)
+        if self.conf.upright.mode != "search":
+            return out, 0
+        h, w = self.pixels(b).shape[:2]
+        resize = getattr(getattr(self.matcher, "conf", None), "resize_max", None)
+        scale = max(1.0, max(w, h) / resize) if resize else 1.0
+        found = search_turns(
+            out, lambda k: self(a, b, k), (w, h), self.conf.upright, scale
+        )
+        return found.matches, found.turn
 
 
 def match_pairs(
@@ -234,33 +290,25 @@ def match_pairs(
     if skipped:
         logger.info("%d of %d pairs already matched in %s", skipped, len(pairs), path)
     todo = cache_friendly_order(todo)
-    upright = _LRU(lambda n: read_image(images[n].path), conf.cache_size)
-    mask = _mask_loader(conf, images, [n for p in todo for n in p])
-
-    def extra(n: str, key: str) -> dict:
-        return {} if mask is None else {key: mask(n)}
-
-    reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
-    if reuse:
-        feats = _LRU(
-            lambda n: matcher.extract(upright(n), **extra(n, "mask")), conf.cache_size
-        )
-    total = 0
+    images = matching_infos(images, conf.upright.mode)
+    run = _PairRun(matcher, images, conf, [n for p in todo for n in p])
+    total = turned = 0
     sig = cache_signature(matcher, signature, conf, list(images))
     with h5.open_raw(path, sig) as f:
         for a, b in tqdm(todo, desc="matching pairs", disable=not progress):
-            if reuse:
-                out = matcher.match_features(feats(a), feats(b))
-            else:
-                kw = {**extra(a, "mask0"), **extra(b, "mask1")}
-                out = matcher.match(upright(a), upright(b), **kw)
+            out, k = run.search(a, b)
+            turned += k > 0
             scores = np.asarray(out["confidence"], np.float32)
             keep = scores >= conf.min_score
             k0 = images[a].to_raw(np.asarray(out["keypoints0"], np.float64)[keep])
             k1 = images[b].to_raw(np.asarray(out["keypoints1"], np.float64)[keep])
             h5.write_raw(f, a, b, k0, k1, scores[keep])
             total += int(keep.sum())
-    return MatchStats(len(pairs), skipped, len(todo), missing, total)
+    if turned:
+        logger.info(
+            "--upright search: %d of %d pairs matched turned", turned, len(todo)
+        )
+    return MatchStats(len(pairs), skipped, len(todo), missing, total, turned)
 
 
 def load_matcher(

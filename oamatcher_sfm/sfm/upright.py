@@ -1,0 +1,143 @@
+"""Which way up images are matched: `--upright exif|none|search`.
+
+The network, like LoFTR, is not rotation invariant, so the frame images are
+matched in matters:
+
+- `exif` (default): the upright image, EXIF orientation applied (`read_image`);
+- `none`: the stored pixels as they are, EXIF ignored;
+- `search`: as `exif`, and a pair with few matches is matched again with the
+  second image turned by 90, 180 and 270 degrees. Rule: a pair is retried when a
+  quick fundamental-matrix RANSAC (threshold `ransac_px` matching-frame pixels)
+  keeps fewer than `min_inliers` of its matches; the turn with the most RANSAC
+  inliers is kept (the unturned one on ties) and its second keypoints are mapped
+  back into the unturned frame, so the rest of the pipeline never sees the turn.
+
+Turns are clockwise quarter turns `k` (1, 2, 3), made by `np.rot90(image, -k)`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..errors import DataError
+from ..io.images import read_image, upright_to_raw
+
+UPRIGHT_MODES = ("exif", "none", "search")
+
+
+@dataclass(frozen=True)
+class UprightConfig:
+    """mode: one of UPRIGHT_MODES; search: retry a pair with fewer than
+    `min_inliers` F-RANSAC inliers (threshold `ransac_px` in matching pixels)."""
+
+    mode: str = "exif"
+    min_inliers: int = 50
+    ransac_px: float = 2.0
+
+
+def check_mode(conf: UprightConfig) -> None:
+    """Raises DataError for an unknown mode."""
+    if conf.mode not in UPRIGHT_MODES:
+        raise DataError(f"unknown --upright {conf.mode!r}; use one of {UPRIGHT_MODES}")
+
+
+def stored_pixels(image: np.ndarray, orientation: int, raw_size) -> np.ndarray:
+    """The stored-frame pixels of an upright image (EXIF orientation undone)."""
+    if orientation == 1:
+        return image
+    uh, uw = image.shape[:2]
+    ys, xs = np.mgrid[0:uh, 0:uw]
+    up = np.stack([xs.ravel(), ys.ravel()], 1)
+    raw = upright_to_raw(up, orientation, raw_size).astype(np.int64)
+    out = np.empty((raw_size[1], raw_size[0], *image.shape[2:]), image.dtype)
+    out[raw[:, 1], raw[:, 0]] = image[ys.ravel(), xs.ravel()]
+    return out
+
+
+def image_reader(mode: str) -> Callable[[Any], np.ndarray]:
+    """info -> pixels in the frame `mode` matches (an `ImageInfo`-like object)."""
+    if mode == "none":
+        return lambda info: stored_pixels(
+            read_image(info.path), info.orientation, (info.width, info.height)
+        )
+    return lambda info: read_image(info.path)
+
+
+def matching_infos(images: dict, mode: str) -> dict:
+    """With `none`, the infos with orientation 1: keypoints are already stored-frame."""
+    if mode != "none":
+        return images
+    return {n: replace(i, orientation=1) for n, i in images.items()}
+
+
+def turn(image: np.ndarray, k: int) -> np.ndarray:
+    """`image` turned clockwise by k quarter turns."""
+    return np.ascontiguousarray(np.rot90(image, -k))
+
+
+def unturn_points(points: np.ndarray, k: int, size: tuple[int, int]) -> np.ndarray:
+    """(N, 2) points of `turn(image, k)` in the frame of `image`, whose (w, h) is
+    `size`; pixel centres at integer coordinates (DESIGN.md)."""
+    w, h = size
+    x, y = points[:, 0], points[:, 1]
+    k %= 4
+    if k == 0:
+        return points.copy()
+    if k == 1:  # clockwise: (x, y) -> (h - 1 - y, x)
+        back = (y, h - 1 - x)
+    elif k == 2:
+        back = (w - 1 - x, h - 1 - y)
+    else:  # counter-clockwise: (x, y) -> (y, w - 1 - x)
+        back = (w - 1 - y, x)
+    return np.stack(back, axis=1).astype(points.dtype, copy=False)
+
+
+def f_inliers(k0: np.ndarray, k1: np.ndarray, threshold: float) -> int:
+    """Inliers of a fundamental-matrix RANSAC (0 with fewer than 8 matches)."""
+    if len(k0) < 8:
+        return 0
+    cv2.setRNGSeed(0)
+    _, mask = cv2.findFundamentalMat(
+        np.asarray(k0, np.float64), np.asarray(k1, np.float64),
+        cv2.FM_RANSAC, threshold, 0.999, 2000,
+    )  # fmt: skip
+    return 0 if mask is None else int(mask.sum())
+
+
+@dataclass(frozen=True)
+class TurnResult:
+    """The kept matches, their turn k of image 1 and the inliers of each try."""
+
+    matches: dict
+    turn: int
+    inliers: tuple[int, ...]
+
+
+def search_turns(
+    first: dict,
+    match_turned: Callable[[int], dict],
+    size1: tuple[int, int],
+    conf: UprightConfig,
+    scale: float = 1.0,
+) -> TurnResult:
+    """`first` (image 1 unturned) or, when it has too few inliers, the best of the
+    matches `match_turned(k)` (image 1 turned by k, keypoints1 in that frame)
+    with keypoints1 mapped back. `scale`: stored pixels per matching pixel."""
+    threshold = conf.ransac_px * scale
+    best = f_inliers(first["keypoints0"], first["keypoints1"], threshold)
+    tries, kept, k_best = [best], first, 0
+    if best >= conf.min_inliers:
+        return TurnResult(first, 0, tuple(tries))
+    for k in (1, 2, 3):
+        out = dict(match_turned(k))
+        out["keypoints1"] = unturn_points(np.asarray(out["keypoints1"]), k, size1)
+        n = f_inliers(out["keypoints0"], out["keypoints1"], threshold)
+        tries.append(n)
+        if n > best:
+            best, kept, k_best = n, out, k
+    return TurnResult(kept, k_best, tuple(tries))

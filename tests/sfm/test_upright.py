@@ -1,0 +1,98 @@
+"""--upright: turning and mapping back exactly, the retry rule, and the shipped
+model finding the turn of a rotated copy."""
+
+import cv2
+import numpy as np
+import pytest
+from exif_jpeg import write_jpeg_with_exif
+
+from oamatcher_sfm.io.images import read_image
+from oamatcher_sfm.sfm import h5
+from oamatcher_sfm.sfm.images import inspect_image
+from oamatcher_sfm.sfm.match import MatchConfig, load_matcher, match_pairs
+from oamatcher_sfm.sfm.upright import (
+    UprightConfig,
+    image_reader,
+    search_turns,
+    stored_pixels,
+    turn,
+    unturn_points,
+)
+
+
+@pytest.mark.parametrize("k", [0, 1, 2, 3])
+def test_unturn_maps_every_pixel_back_exactly(k):
+    image = np.arange(5 * 7 * 3).reshape(5, 7, 3)
+    turned = turn(image, k)
+    h, w = turned.shape[:2]
+    ys, xs = np.mgrid[0:h, 0:w]
+    pts = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    back = unturn_points(pts, k, (7, 5)).astype(int)
+    assert (image[back[:, 1], back[:, 0]] == turned[ys.ravel(), xs.ravel()]).all()
+    # Sub-pixel points move with the same affine map.
+    mid = unturn_points(pts[:1] + 0.25, k, (7, 5))
+    assert np.allclose(mid, unturn_points(pts[:1], k, (7, 5)) + _step(k) * 0.25)
+
+
+def _step(k):
+    # d(original)/d(turned) of a +0.25 shift along both axes, per turn
+    return np.array({0: [1, 1], 1: [1, -1], 2: [-1, -1], 3: [-1, 1]}[k])
+
+
+@pytest.mark.parametrize("orientation", [1, 3, 6, 8])
+def test_none_mode_reads_the_stored_pixels(tmp_path, orientation):
+    rng = np.random.default_rng(orientation)
+    raw = cv2.resize(rng.integers(0, 255, (6, 8, 3), dtype=np.uint8), (64, 48))
+    path = write_jpeg_with_exif(tmp_path / "a.jpg", raw, orientation)
+    stored = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    info = inspect_image(tmp_path, "a.jpg")
+    got = image_reader("none")(info)
+    assert got.shape == (48, 64, 3) and (got == stored[..., ::-1]).all()
+    assert (stored_pixels(read_image(path), orientation, (64, 48)) == got).all()
+
+
+def _matches(k0, k1):
+    return {"keypoints0": k0, "keypoints1": k1, "confidence": np.ones(len(k0))}
+
+
+def test_search_keeps_the_turn_with_most_inliers_and_maps_it_back():
+    rng = np.random.default_rng(0)
+    size1 = (120, 80)  # (w, h) of image 1 as stored
+    k0 = rng.uniform(0, 80, (60, 2))
+    k1 = k0 * 1.2 + [5.0, 3.0]  # a consistent geometry in image 1's own frame
+    garbage = rng.uniform(0, 80, (60, 2))
+
+    def match_turned(k):
+        if k != 2:
+            return _matches(k0, garbage)
+        # image 1 turned by 180 degrees: where its points land there
+        return _matches(k0, np.stack([119 - k1[:, 0], 79 - k1[:, 1]], 1))
+
+    conf = UprightConfig(mode="search", min_inliers=50, ransac_px=1.0)
+    found = search_turns(_matches(k0, garbage), match_turned, size1, conf)
+    assert found.turn == 2 and found.inliers[2] == 60 and max(found.inliers[1::2]) < 50
+    assert np.allclose(found.matches["keypoints1"], k1)
+    # Enough inliers: never retried.
+    good = search_turns(_matches(k0, k1), lambda k: pytest.fail("retried"), size1, conf)
+    assert good.turn == 0 and good.inliers == (60,)
+
+
+def test_shipped_model_finds_the_turn_of_a_rotated_copy(shared_data, tmp_path):
+    img = read_image(shared_data / "homography" / "graf" / "img1.png")
+    img = cv2.resize(img, (320, 256))
+    (tmp_path / "im").mkdir()
+    cv2.imwrite(str(tmp_path / "im" / "a.png"), img[..., ::-1])
+    cv2.imwrite(str(tmp_path / "im" / "b.png"), turn(img, 1)[..., ::-1])  # clockwise
+    infos = {n: inspect_image(tmp_path / "im", n) for n in ("a.png", "b.png")}
+    matcher = load_matcher(None, "cpu", 320)
+    pair = [("a.png", "b.png")]
+    stats = {}
+    for mode in ("exif", "search"):
+        conf = MatchConfig(upright=UprightConfig(mode=mode))
+        raw = tmp_path / f"{mode}.h5"
+        stats[mode] = match_pairs(matcher, infos, pair, raw, conf, False)
+        _, _, k0, k1, _ = next(iter(h5.iter_raw(raw, pair)))
+        truth = np.stack([255 - k0[:, 1], k0[:, 0]], 1)  # clockwise: (h-1-y, x)
+        stats[mode + "_ok"] = int((np.linalg.norm(k1 - truth, axis=1) < 4).sum())
+    assert stats["exif"].turned == 0 and stats["search"].turned == 1
+    assert stats["search_ok"] > 100 and stats["search_ok"] > 5 * stats["exif_ok"]
