@@ -1,0 +1,97 @@
+"""`--upright search` on rotated copies of Strecha pairs: matches, pose AUC, time.
+
+For each pair of the scene-info files, image 1 is turned clockwise by 90, 180 or
+270 degrees (cycling over the pairs) and matched against image 0 three ways:
+`upright` (the unturned pair: the ceiling), `exif` (the turned copy as it is, what
+a run without search does) and `search` (`sfm/upright.py`). Keypoints of image 1
+are mapped back into its unturned frame, then the pose protocol of `eval-pose`
+(MegaDepth settings) scores them. Prints JSON.
+
+    python pipelines/benchmark_upright.py --max-pairs 12 --resize 640
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from oamatcher_sfm.data.scene_info import load_scene_infos
+from oamatcher_sfm.eval.pose import evaluate_pair, megadepth, summarize
+from oamatcher_sfm.io.images import read_image
+from oamatcher_sfm.sfm.match import load_matcher
+from oamatcher_sfm.sfm.upright import UprightConfig, search_turns, turn, unturn_points
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "strecha"
+SCENES = [DATA / s / "scene_info.npz" for s in ("fountain-P11", "Herz-Jesus-P8")]
+
+
+def match_three_ways(matcher, image0, image1, k: int, conf: UprightConfig) -> dict:
+    """{variant: (matches with keypoints1 in image 1's unturned frame, seconds)}."""
+    h, w = image1.shape[:2]
+    turned = turn(image1, k)
+    tw, th = turned.shape[1], turned.shape[0]
+    scale = max(1.0, max(w, h) / matcher.conf.resize_max)
+    out = {}
+    start = time.perf_counter()
+    out["upright"] = (matcher.match(image0, image1), time.perf_counter() - start)
+    start = time.perf_counter()
+    plain = matcher.match(image0, turned)
+    elapsed = time.perf_counter() - start
+    back = dict(plain, keypoints1=unturn_points(plain["keypoints1"], k, (w, h)))
+    out["exif"] = (back, elapsed)
+
+    def match_turned(j: int) -> dict:  # image 1 turned by j from `turned`
+        return matcher.match(image0, turn(turned, j))
+
+    start = time.perf_counter()
+    found = search_turns(plain, match_turned, (tw, th), conf, scale)
+    kp1 = unturn_points(found.matches["keypoints1"], k, (w, h))
+    out["search"] = (
+        dict(found.matches, keypoints1=kp1),
+        elapsed + time.perf_counter() - start,
+    )
+    out["turn_found"] = found.turn
+    return out
+
+
+def run(args) -> dict:
+    matcher = load_matcher(args.weights, args.device, args.resize)
+    conf = UprightConfig(mode="search", min_inliers=args.min_inliers)
+    protocol = megadepth()
+    rows: dict[str, list] = {"upright": [], "exif": [], "search": []}
+    found, n = [], 0
+    for info in (s for path in SCENES for s in load_scene_infos(path)):
+        for pair in info.pairs()[: args.max_pairs]:
+            k = 1 + n % 3
+            n += 1
+            root = info.path.parent
+            image0 = read_image(root / pair.image0)
+            image1 = read_image(root / pair.image1)
+            res = match_three_ways(matcher, image0, image1, k, conf)
+            found.append(int((res.pop("turn_found") + k) % 4 == 0))
+            for name, (m, seconds) in res.items():
+                row = evaluate_pair({**m, "time_s": seconds}, pair, protocol)
+                rows[name].append({key: v for key, v in row.items() if key[0] != "_"})
+    out = {name: summarize(r, protocol) for name, r in rows.items()}
+    out["turn_recovered"] = f"{sum(found)} of {len(found)}"
+    out["command"] = "python pipelines/benchmark_upright.py " + " ".join(
+        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None
+    )
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--weights", help="checkpoint (default: the shipped one)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--resize", type=int, default=640)
+    p.add_argument("--max-pairs", type=int, default=6, help="first N pairs per scene")
+    p.add_argument("--min-inliers", type=int, default=UprightConfig().min_inliers)
+    print(json.dumps(run(p.parse_args()), indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,102 @@
+"""localize --upright search: a matcher that only works with the database images
+turned by 180 degrees still localizes the query, through the turn and back."""
+
+import numpy as np
+from test_localize import GeometricMatcher, _errors, scene  # noqa: F401
+
+from oamatcher_sfm.sfm.localize import LocalizeConfig, localize
+from oamatcher_sfm.sfm.upright import UprightConfig
+
+
+class UpsideDownMatcher:
+    """GeometricMatcher's matches only when the database image is turned by 180
+    degrees (keypoints1 then in the turned frame); random matches otherwise.
+
+    `extract` reads the image id painted at the top-left pixel of the unturned
+    image and the turn from the corner it has moved to."""
+
+    def __init__(self, geometric, size):
+        self.geo, (self.w, self.h) = geometric, size
+        self.rng = np.random.default_rng(0)
+        self.turns_seen = []
+
+    def extract(self, image):
+        h, w = image.shape[:2]
+        corners = [image[0, 0], image[0, w - 1], image[h - 1, w - 1], image[h - 1, 0]]
+        k = next(i for i, c in enumerate(corners) if tuple(c) != (128, 128, 128))
+        c = corners[k]
+        return int(c[0]) + 256 * int(c[1]), k
+
+    def match_features(self, query, db):
+        self.turns_seen.append(db[1])
+        if db[1] != 2:
+            n = 120
+            return {
+                "keypoints0": self.rng.uniform(0, [self.w, self.h], (n, 2)),
+                "keypoints1": self.rng.uniform(0, [self.w, self.h], (n, 2)),
+                "confidence": np.ones(n),
+            }
+        out = dict(self.geo.match_features(query[0], db[0]))
+        kd = np.asarray(out["keypoints1"])
+        out["keypoints1"] = np.stack([self.w - 1 - kd[:, 0], self.h - 1 - kd[:, 1]], 1)
+        return out
+
+
+def _localize(fixture, mode):
+    model, pose, camera, root, db = fixture
+    matcher = UpsideDownMatcher(
+        GeometricMatcher(model, pose, camera), (camera.width, camera.height)
+    )
+    conf = LocalizeConfig(upright=UprightConfig(mode=mode, min_inliers=50))
+    (res,) = localize(
+        model, root / "db", ["query.png"], root / "q", matcher, conf,
+        cameras={"query.png": camera}, db_images=db, progress=False,
+    )  # fmt: skip
+    return res, matcher, pose
+
+
+def test_search_localizes_through_the_turn(scene):  # noqa: F811
+    res, matcher, pose = _localize(scene, "search")
+    assert res.pose is not None, res.reason
+    rot, pos = _errors(res.pose, pose)
+    assert rot < 0.1 and pos < 0.02, (rot, pos)
+    assert set(matcher.turns_seen) == {0, 1, 2, 3}
+    plain, matcher, _ = _localize(scene, "exif")
+    assert plain.pose is None and set(matcher.turns_seen) == {0}
+
+
+class RecordingMatcher(GeometricMatcher):
+    """GeometricMatcher that records the masks `extract` is given."""
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        self.masks = {}
+
+    def extract(self, image, mask=None):
+        image_id = super().extract(image)
+        self.masks[image_id] = None if mask is None else mask.copy()
+        return image_id
+
+
+def test_masks_reach_the_matcher(scene, tmp_path):  # noqa: F811
+    import cv2
+
+    model, pose, camera, root, db = scene
+    w, h = camera.width, camera.height
+    top = np.zeros((h, w), np.uint8)
+    top[: h // 2] = 255
+    for name in db["query.png"]:
+        cv2.imwrite(str(tmp_path / f"{name}.png"), top)
+    (tmp_path / "q").mkdir()
+    cv2.imwrite(str(tmp_path / "q" / "query.png.png"), top[::-1])
+    matcher = RecordingMatcher(model, pose, camera)
+    conf = LocalizeConfig(masks=tmp_path, query_masks=tmp_path / "q")
+    (res,) = localize(
+        model, root / "db", ["query.png"], root / "q", matcher, conf,
+        cameras={"query.png": camera}, db_images=db, progress=False,
+    )  # fmt: skip
+    assert res.pose is not None
+    query_mask = matcher.masks.pop(4)
+    assert query_mask[h - 1].all() and not query_mask[0].any()
+    assert len(matcher.masks) == 7
+    assert all(m[0].all() and not m[h - 1].any() for m in matcher.masks.values())
