@@ -759,6 +759,7 @@ def _add_export(sub) -> None:
 def _run_export(args) -> int:
     from .sfm.export import ExportConfig, export_model
 
+    _sfm_quiet_colmap(args)
     conf = ExportConfig(
         format=args.format,
         overwrite=args.overwrite,

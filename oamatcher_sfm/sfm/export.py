@@ -40,6 +40,19 @@ _NERFSTUDIO_MODELS = {
 }
 
 
+# What each format writes: the only entries --overwrite removes.
+_WRITTEN = {
+    "colmap-text": tuple(f"{n}.txt" for n in ("cameras", "images", "points3D")),
+    "colmap-bin": tuple(f"{n}.bin" for n in ("cameras", "images", "points3D")),
+    "ply": ("points.ply",),
+    "nerfstudio": ("transforms.json", "sparse_pc.ply"),
+    "undistorted": ("images", "sparse", "stereo"),
+}
+_WRITTEN["colmap-text"] += ("rigs.txt", "frames.txt")
+_WRITTEN["colmap-bin"] += ("rigs.bin", "frames.bin")
+_WRITTEN["undistorted"] += ("run-colmap-geometric.sh", "run-colmap-photometric.sh")
+
+
 @dataclass(frozen=True)
 class ExportConfig:
     """format: one of EXPORT_FORMATS; overwrite: write into a non-empty folder;
@@ -52,8 +65,9 @@ class ExportConfig:
     copy: str = "copy"
 
 
-def prepare_export_folder(output: Path, overwrite: bool) -> Path:
-    """Create `output`; a non-empty one is emptied only with `overwrite`.
+def prepare_export_folder(output: Path, fmt: str, overwrite: bool) -> Path:
+    """Create `output`. A non-empty one is written into only with `overwrite`,
+    which removes what format `fmt` writes there (and nothing else).
 
     Raises:
         DataError: `output` is a file, or not empty and `overwrite` is False.
@@ -64,10 +78,15 @@ def prepare_export_folder(output: Path, overwrite: bool) -> Path:
     if output.is_dir() and any(output.iterdir()):
         if not overwrite:
             raise DataError(
-                f"--output {output} is not empty; pass --overwrite to replace its "
-                "contents or choose another folder"
+                f"--output {output} is not empty; pass --overwrite to write into it "
+                "(replacing an earlier export) or choose another folder"
             )
-        shutil.rmtree(output)
+        for name in _WRITTEN[fmt]:
+            path = output / name
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            elif path.exists() or path.is_symlink():
+                path.unlink()
     output.mkdir(parents=True, exist_ok=True)
     return output
 
@@ -185,13 +204,13 @@ def export_model(
     rec = pycolmap.Reconstruction(str(model_dir))
     if rec.num_reg_images() == 0:
         raise DataError(f"the model in {model_dir} has no registered image to export")
-    output = prepare_export_folder(output, conf.overwrite)
+    output = prepare_export_folder(output, conf.format, conf.overwrite)
     if conf.format == "colmap-text":
         rec.write_text(str(output))
-        return sorted(output.iterdir())
+        return _present(output, conf.format)
     if conf.format == "colmap-bin":
         rec.write_binary(str(output))
-        return sorted(output.iterdir())
+        return _present(output, conf.format)
     if conf.format == "ply":
         rec.export_PLY(str(output / "points.ply"))
         return [output / "points.ply"]
@@ -202,3 +221,7 @@ def export_model(
         return [path, output / "sparse_pc.ply"]
     undistort(model_dir, output, Path(images), conf)
     return [output / "images", output / "sparse"]
+
+
+def _present(output: Path, fmt: str) -> list[Path]:
+    return [output / n for n in _WRITTEN[fmt] if (output / n).exists()]

@@ -107,8 +107,10 @@ def test_bad_inputs_are_one_line(scene, tmp_path, capsys):
     rc, cap = _export(capsys, root, out, "ply")
     assert rc == 2 and "not empty; pass --overwrite" in cap.err
     assert cap.err.count("\n") == 1 and (out / "keep.txt").exists()
+    (out / "points.ply").write_text("an earlier export")
     rc, _ = _export(capsys, root, out, "ply", "--overwrite")
-    assert rc == 0 and not (out / "keep.txt").exists()
+    assert rc == 0 and (out / "keep.txt").read_text() == "x"  # not ours: kept
+    assert b"element vertex 60" in (out / "points.ply").read_bytes()
     rc, cap = _export(capsys, root, tmp_path / "u", "undistorted")
     assert rc == 2 and "pass --images DIR" in cap.err
     rc = main(["export", "--model", str(tmp_path), "--output", str(tmp_path / "x")])
