@@ -184,7 +184,8 @@ def draw_model(
     side = draw_view(model, np.stack([right, up]), conf, "from the side", labels)
     header = np.full((40, 2 * conf.view_size + 2, 3), BACKGROUND, np.uint8)
     text = (
-        f"{model.num_reg_images()} cameras registered, {model.num_points3D()} "
+        f"{model.num_reg_images()} of {max(len(labels), model.num_reg_images())} "
+        f"images registered, {model.num_points3D()} "
         f"points, mean reprojection error "
         f"{model.compute_mean_reprojection_error():.2f} px"
     )
