@@ -95,3 +95,19 @@ def test_reconstruct_pair_options_reach_the_config():
     conf = _pairs_conf(args, PairsConfig())
     assert (conf.method, conf.window, conf.loop_closures) == ("sequential", 4, 3)
     assert conf.retrieval.method == "gist" and conf.retrieval.resize_max == 512
+
+
+def test_loop_closures_reach_the_pairs_file(prior, capsys):
+    tmp_path, _, names = prior
+    out = tmp_path / "loops"
+    _reconstruct(
+        tmp_path, out, "--pairs", "sequential", "--window", 1,
+        "--loop-closures", 1, "--retrieval", "gist",
+    )  # fmt: skip
+    capsys.readouterr()
+    pairs = read_pairs(out / "pairs.txt")
+    sequential = list(zip(names, names[1:], strict=False))
+    assert pairs[: len(sequential)] == sequential
+    far = pairs[len(sequential) :]  # one retrieved image per image, > 1 frame away
+    index = {n: i for i, n in enumerate(names)}
+    assert far and all(abs(index[a] - index[b]) > 1 for a, b in far)
