@@ -17,11 +17,19 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
 from oamatcher_sfm.data.scene_info import load_scene_infos
 from oamatcher_sfm.eval.pose import evaluate_pair, megadepth, summarize
 from oamatcher_sfm.io.images import read_image
 from oamatcher_sfm.sfm.match import load_matcher
-from oamatcher_sfm.sfm.upright import UprightConfig, search_turns, turn, unturn_points
+from oamatcher_sfm.sfm.upright import (
+    UprightConfig,
+    f_inliers,
+    search_turns,
+    turn,
+    unturn_points,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "strecha"
@@ -54,6 +62,10 @@ def match_three_ways(matcher, image0, image1, k: int, conf: UprightConfig) -> di
         elapsed + time.perf_counter() - start,
     )
     out["turn_found"] = found.turn
+    start = time.perf_counter()
+    m = out["upright"][0]
+    check = f_inliers(m["keypoints0"], m["keypoints1"], conf.ransac_px * scale)
+    out["upright_check"] = (check, time.perf_counter() - start)
     return out
 
 
@@ -62,7 +74,7 @@ def run(args) -> dict:
     conf = UprightConfig(mode="search", min_inliers=args.min_inliers)
     protocol = megadepth()
     rows: dict[str, list] = {"upright": [], "exif": [], "search": []}
-    found, n = [], 0
+    found, checks, n = [], [], 0
     for info in (s for path in SCENES for s in load_scene_infos(path)):
         for pair in info.pairs()[: args.max_pairs]:
             k = 1 + n % 3
@@ -72,11 +84,17 @@ def run(args) -> dict:
             image1 = read_image(root / pair.image1)
             res = match_three_ways(matcher, image0, image1, k, conf)
             found.append(int((res.pop("turn_found") + k) % 4 == 0))
+            checks.append(res.pop("upright_check"))
             for name, (m, seconds) in res.items():
                 row = evaluate_pair({**m, "time_s": seconds}, pair, protocol)
                 rows[name].append({key: v for key, v in row.items() if key[0] != "_"})
     out = {name: summarize(r, protocol) for name, r in rows.items()}
     out["turn_recovered"] = f"{sum(found)} of {len(found)}"
+    # On the unturned pairs: how many search would retry, and what the check costs.
+    retried = sum(c < conf.min_inliers for c, _ in checks)
+    out["upright_pairs_retried"] = f"{retried} of {len(checks)}"
+    out["upright_min_f_inliers"] = min(c for c, _ in checks)
+    out["check_time_ms"] = 1000 * float(np.mean([t for _, t in checks]))
     out["command"] = "python pipelines/benchmark_upright.py " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None
     )

@@ -37,8 +37,9 @@ import pycolmap
 
 from ..errors import DataError, OAMatcherError
 from ..io.geometry import from_colmap, to_colmap
+from .pair_run import mask_of, match_db
 from .retrieval import RetrievalConfig, rank_images
-from .upright import UprightConfig, image_reader, matching_infos, search_turns, turn
+from .upright import UprightConfig, image_reader, matching_infos
 
 logger = logging.getLogger(__name__)
 
@@ -323,16 +324,6 @@ class _Features:
         return self.matcher.match(a[0], b[0], **kw)
 
 
-def _mask_of(masks: Path | None, info: Any) -> Callable[[], np.ndarray] | None:
-    """None without masks, else a loader of the image's upright mask."""
-    if masks is None:
-        return None
-    from ..io.masks import read_upright_mask
-
-    size = (info.width, info.height)
-    return lambda: read_upright_mask(masks, info.name, size, info.orientation)
-
-
 def _radius_scale(matcher: Any, info: Any) -> float:
     conf = getattr(matcher, "conf", None)
     resize = getattr(conf, "resize_max", None)
@@ -422,7 +413,7 @@ def _localize_one(
         res.reason = "no database image selected (retrieval returned none)"
         return
     fq = feats.get(
-        ("q", res.name), lambda: read_image(info), _mask_of(conf.query_masks, info)
+        ("q", res.name), lambda: read_image(info), mask_of(conf.query_masks, info)
     )
     pts2d, pids, scores = [], [], []
     for d in res.db_images:
@@ -430,7 +421,8 @@ def _localize_one(
             found = {d: inspect_image(db_root, d)}
             db_infos[d] = matching_infos(found, conf.upright.mode)[d]
         dinfo = db_infos[d]
-        out = _match_db(feats, fq, dinfo, conf, read_image)
+        scale = _radius_scale(feats.matcher, dinfo)
+        out = match_db(feats, fq, dinfo, (conf.masks, conf.upright), read_image, scale)
         kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
         kd = dinfo.to_raw(np.asarray(out["keypoints1"], np.float64))
         res.num_matches += len(kq)
@@ -468,27 +460,6 @@ def _localize_one(
         res.reason = f"only {res.num_inliers} PnP inliers (< {conf.min_inliers})"
         return
     res.pose = found["cam_from_world"]
-
-
-def _match_db(
-    feats: _Features, fq: Any, dinfo: Any, conf: LocalizeConfig, read: Callable
-) -> dict:
-    """Query against one database image; with `--upright search`, the database
-    image turned when too few matches verify (`sfm/upright.py`)."""
-    mask = _mask_of(conf.masks, dinfo)
-
-    def turned(k: int) -> dict:
-        m = None if mask is None else (lambda: turn(mask(), k))
-        fd = feats.get(("db", dinfo.name, k), lambda: turn(read(dinfo), k), m)
-        return feats.match(fq, fd)
-
-    out = turned(0)
-    if conf.upright.mode != "search":
-        return out
-    w, h = (dinfo.width, dinfo.height)
-    size = (w, h) if dinfo.orientation <= 4 else (h, w)
-    scale = _radius_scale(feats.matcher, dinfo)
-    return search_turns(out, turned, size, conf.upright, scale).matches
 
 
 def _camera_json(camera: pycolmap.Camera) -> dict:

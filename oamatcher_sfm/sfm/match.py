@@ -16,8 +16,7 @@ shard and LOCAL_RANK the GPU); `merge_shards` copies all shards into
 from __future__ import annotations
 
 import logging
-from collections import OrderedDict
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -25,18 +24,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..errors import DataError
-from ..io.masks import masks_signature, read_mask, read_upright_mask
+from ..io.masks import masks_signature
 from . import h5
 from .images import ImageInfo
+from .pair_run import LRU as _LRU  # noqa: F401 (tests use the name)
+from .pair_run import PairRun
 from .pairs import Pair
-from .upright import (
-    UprightConfig,
-    check_mode,
-    image_reader,
-    matching_infos,
-    search_turns,
-    turn,
-)
+from .upright import UprightConfig, matching_infos
 
 logger = logging.getLogger(__name__)
 
@@ -135,22 +129,6 @@ def merge_shards(output: Path, num_shards: int) -> Path:
     return h5.merge_raw_shards(shards, Path(output) / RAW_NAME)
 
 
-class _LRU:
-    """The last few values of an expensive function of an image name."""
-
-    def __init__(self, fn: Callable[[str], Any], size: int):
-        self.fn, self.size, self.items = fn, size, OrderedDict()
-
-    def __call__(self, key: str) -> Any:
-        if key in self.items:
-            self.items.move_to_end(key)
-            return self.items[key]
-        value = self.items[key] = self.fn(key)
-        if len(self.items) > self.size:
-            self.items.popitem(last=False)
-        return value
-
-
 def cache_friendly_order(pairs: Sequence[Pair]) -> list[Pair]:
     """The same pairs, grouped by image0 with every other group reversed, so the
     images last used in one group start the next one (feature cache hits).
@@ -203,65 +181,6 @@ def cache_signature(
     return sig + masks_signature(conf.masks, list(names))
 
 
-def _mask_loader(conf: MatchConfig, images: Mapping[str, ImageInfo], names) -> Any:
-    """None without masks; else checks every mask of `names` now (one clear error
-    before any matching) and returns name -> upright mask, cached."""
-    if conf.masks is None:
-        return None
-
-    def load(n: str) -> np.ndarray:
-        info = images[n]
-        size = (info.width, info.height)
-        return read_upright_mask(conf.masks, n, size, info.orientation)
-
-    for n in sorted(set(names)):
-        read_mask(conf.masks, n, (images[n].width, images[n].height))
-    return _LRU(load, conf.cache_size)
-
-
-class _PairRun:
-    """Matches a pair from cached upright pixels, masks and features, with image 1
-    turned by k quarter turns on request (`sfm/upright.py`)."""
-
-    def __init__(self, matcher, images, conf: MatchConfig, names):
-        check_mode(conf.upright)
-        self.matcher, self.images, self.conf = matcher, images, conf
-        read = image_reader(conf.upright.mode)
-        self.pixels = _LRU(lambda n: read(images[n]), conf.cache_size)
-        self.mask = _mask_loader(conf, images, names)
-        self.reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
-        self.feats = _LRU(lambda n: self.extract(n, 0), conf.cache_size)
-
-    def _turned(self, n: str, k: int) -> tuple[np.ndarray, np.ndarray | None]:
-        mask = None if self.mask is None else turn(self.mask(n), k)
-        return turn(self.pixels(n), k), mask
-
-    def extract(self, n: str, k: int) -> Any:
-        image, mask = self._turned(n, k)
-        return self.matcher.extract(image, **({} if mask is None else {"mask": mask}))
-
-    def __call__(self, a: str, b: str, k: int = 0) -> dict:
-        if self.reuse:
-            fb = self.feats(b) if k == 0 else self.extract(b, k)
-            return self.matcher.match_features(self.feats(a), fb)
-        (ia, ma), (ib, mb) = self._turned(a, 0), self._turned(b, k)
-        kw = {} if ma is None else {"mask0": ma, "mask1": mb}
-        return self.matcher.match(ia, ib, **kw)
-
-    def search(self, a: str, b: str) -> tuple[dict, int]:
-        """The matches of (a, b) and the turn of b they were made with."""
-        out = self(a, b)
-        if self.conf.upright.mode != "search":
-            return out, 0
-        h, w = self.pixels(b).shape[:2]
-        resize = getattr(getattr(self.matcher, "conf", None), "resize_max", None)
-        scale = max(1.0, max(w, h) / resize) if resize else 1.0
-        found = search_turns(
-            out, lambda k: self(a, b, k), (w, h), self.conf.upright, scale
-        )
-        return found.matches, found.turn
-
-
 def match_pairs(
     matcher: PairMatcher,
     images: Mapping[str, ImageInfo],
@@ -291,7 +210,7 @@ def match_pairs(
         logger.info("%d of %d pairs already matched in %s", skipped, len(pairs), path)
     todo = cache_friendly_order(todo)
     images = matching_infos(images, conf.upright.mode)
-    run = _PairRun(matcher, images, conf, [n for p in todo for n in p])
+    run = PairRun(matcher, images, conf, [n for p in todo for n in p])
     total = turned = 0
     sig = cache_signature(matcher, signature, conf, list(images))
     with h5.open_raw(path, sig) as f:

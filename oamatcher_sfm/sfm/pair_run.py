@@ -1,0 +1,135 @@
+"""Matching one pair the way `--masks` and `--upright` ask, for `match_pairs` and
+`localize`: pixels in the frame the mode matches, the images' masks, backbone
+features computed once per image, and image 1 turned by k quarter turns when the
+turn search (`sfm/upright.py`) asks for it.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..io.masks import read_mask, read_upright_mask
+from .upright import UprightConfig, check_mode, image_reader, search_turns, turn
+
+
+class LRU:
+    """The last few values of an expensive function of an image name."""
+
+    def __init__(self, fn: Callable[[str], Any], size: int):
+        self.fn, self.size, self.items = fn, size, OrderedDict()
+
+    def __call__(self, key: str) -> Any:
+        if key in self.items:
+            self.items.move_to_end(key)
+            return self.items[key]
+        value = self.items[key] = self.fn(key)
+        if len(self.items) > self.size:
+            self.items.popitem(last=False)
+        return value
+
+
+def mask_of(masks: Path | None, info: Any) -> Callable[[], np.ndarray] | None:
+    """None without masks, else a loader of the image's mask in its matching frame."""
+    if masks is None:
+        return None
+    size = (info.width, info.height)
+    return lambda: read_upright_mask(masks, info.name, size, info.orientation)
+
+
+def mask_loader(
+    masks: Path | None, images: Mapping[str, Any], names: Sequence[str], size: int
+) -> Callable[[str], np.ndarray] | None:
+    """None without masks; else checks the mask of every name now (one clear error
+    before any matching) and returns name -> mask, the last `size` cached."""
+    if masks is None:
+        return None
+    for n in sorted(set(names)):
+        read_mask(masks, n, (images[n].width, images[n].height))
+    return LRU(lambda n: mask_of(masks, images[n])(), size)
+
+
+def _scale(matcher: Any, w: int, h: int) -> float:
+    """Stored pixels per matching pixel (the matcher's `conf.resize_max`)."""
+    resize = getattr(getattr(matcher, "conf", None), "resize_max", None)
+    return max(1.0, max(w, h) / resize) if resize else 1.0
+
+
+class PairRun:
+    """Matches pairs of `images` (name -> ImageInfo, already in the matching
+    frame) with `conf` (a `MatchConfig`: masks, upright, cache_size)."""
+
+    def __init__(self, matcher: Any, images: Mapping, conf: Any, names: Sequence):
+        check_mode(conf.upright)
+        self.matcher, self.upright = matcher, conf.upright
+        read = image_reader(conf.upright.mode)
+        size = conf.cache_size
+        self.pixels = LRU(lambda n: read(images[n]), size)
+        self.mask = mask_loader(conf.masks, images, names, size)
+        self.reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
+        self.feats = LRU(lambda n: self.extract(n, 0), size)
+
+    def _turned(self, n: str, k: int) -> tuple[np.ndarray, np.ndarray | None]:
+        mask = None if self.mask is None else turn(self.mask(n), k)
+        return turn(self.pixels(n), k), mask
+
+    def extract(self, n: str, k: int) -> Any:
+        image, mask = self._turned(n, k)
+        return self.matcher.extract(image, **({} if mask is None else {"mask": mask}))
+
+    def __call__(self, a: str, b: str, k: int = 0) -> dict:
+        """Matches of a and b turned by k (keypoints1 in the turned frame)."""
+        if self.reuse:
+            fb = self.feats(b) if k == 0 else self.extract(b, k)
+            return self.matcher.match_features(self.feats(a), fb)
+        (ia, ma), (ib, mb) = self._turned(a, 0), self._turned(b, k)
+        kw = {} if ma is None else {"mask0": ma, "mask1": mb}
+        return self.matcher.match(ia, ib, **kw)
+
+    def search(self, a: str, b: str) -> tuple[dict, int]:
+        """The matches of (a, b), keypoints in the unturned frames, and the turn of
+        b they were made with (0 unless `--upright search` found a better one)."""
+        out = self(a, b)
+        if self.upright.mode != "search":
+            return out, 0
+        h, w = self.pixels(b).shape[:2]
+        found = search_turns(
+            out,
+            lambda k: self(a, b, k),
+            (w, h),
+            self.upright,
+            _scale(self.matcher, w, h),
+        )
+        return found.matches, found.turn
+
+
+def match_db(
+    feats: Any,
+    fq: Any,
+    dinfo: Any,
+    options: tuple[Path | None, UprightConfig],
+    read: Callable,
+    scale: float,
+) -> dict:
+    """Localization: the query's features `fq` against database image `dinfo`
+    through `feats` (localize's feature cache), with the database masks and, for
+    `--upright search`, the database image turned when too few matches verify.
+    `options` = (database masks folder, upright config)."""
+    masks, upright = options
+    mask = mask_of(masks, dinfo)
+
+    def turned(k: int) -> dict:
+        m = None if mask is None else (lambda: turn(mask(), k))
+        fd = feats.get(("db", dinfo.name, k), lambda: turn(read(dinfo), k), m)
+        return feats.match(fq, fd)
+
+    out = turned(0)
+    if upright.mode != "search":
+        return out
+    w, h = dinfo.width, dinfo.height
+    size = (w, h) if dinfo.orientation <= 4 else (h, w)
+    return search_turns(out, turned, size, upright, scale).matches
