@@ -61,11 +61,9 @@ def write_png(path: Path, bgr: np.ndarray) -> Path:
 
 
 def scene_axes(model: pycolmap.Reconstruction) -> np.ndarray:
-    """3x3 rows (right, forward, up) of the world: up against the mean camera y
-    axis, right and forward the principal directions of the points around it."""
-    images = [model.images[i] for i in model.reg_image_ids()]
-    ys = [im.cam_from_world().rotation.matrix()[1] for im in images]
-    up = -np.mean(ys, axis=0)
+    """3x3 rows (right, forward, up) of the world: up from the cameras' image axes,
+    right and forward the principal directions of the points around it."""
+    up = camera_up(model)
     xyz = np.vstack([_points(model)[0], _centres(model)])
     if np.linalg.norm(up) < 1e-3:  # cameras disagree: the points' flattest axis
         up = np.linalg.svd(xyz - xyz.mean(0), full_matrices=False)[2][2]
@@ -74,7 +72,30 @@ def scene_axes(model: pycolmap.Reconstruction) -> np.ndarray:
     right = np.linalg.svd(flat - flat.mean(0), full_matrices=False)[2][0]
     right -= (right @ up) * up
     right /= np.linalg.norm(right)
+    pts = _points(model)[0]
+    if len(pts) and (_centres(model).mean(0) - pts.mean(0)) @ np.cross(up, right) > 0:
+        right = -right  # the cameras below the points in the top view, as if behind
     return np.stack([right, np.cross(up, right), up])
+
+
+def camera_up(model: pycolmap.Reconstruction, rounds: int = 3) -> np.ndarray:
+    """The world direction most cameras' image "up" (-y) points along.
+
+    A photo stored turned by a quarter or half turn votes with the one of its four
+    image axes (-y, x, y, -x) nearest the current estimate, so a few turned photos
+    do not tilt the picture. Zero when the cameras disagree completely.
+    """
+    rots = [
+        model.images[i].cam_from_world().rotation.matrix()
+        for i in model.reg_image_ids()
+    ]
+    up = -np.mean([r[1] for r in rots], axis=0)
+    for _ in range(rounds):
+        if np.linalg.norm(up) < 1e-3:
+            break
+        picks = [max((-r[1], r[0], r[1], -r[0]), key=lambda a: a @ up) for r in rots]
+        up = np.mean(picks, axis=0)
+    return up
 
 
 def frustum_lines(
@@ -236,6 +257,21 @@ def _colour(count: int, lo: int, top: int) -> tuple[int, int, int]:
     return tuple(int(v) for v in lut[0, 0])
 
 
+def pair_cells(index: dict[str, int], tentative: dict, verified: dict) -> dict:
+    """{(row, col): count}: verified inliers above the diagonal (0 for a pair tried
+    but not verified), tentative matches below; pairs of names not in `index`
+    are left out."""
+    cells = {}
+    for counts, upper in ((tentative, False), (verified, True)):
+        for (a, b), count in counts.items():
+            if a in index and b in index:
+                i, j = sorted((index[a], index[b]))
+                cells[(i, j) if upper else (j, i)] = count
+                if not upper:
+                    cells.setdefault((i, j), 0)
+    return cells
+
+
 def draw_pairs(
     names: list[str],
     tentative: dict,
@@ -253,17 +289,7 @@ def draw_pairs(
     canvas = np.full((height, width, 3), BACKGROUND, np.uint8)
     lo, top = count_scale([*tentative.values(), *verified.values()])
     cv2.rectangle(canvas, (pad, pad), (pad + side - 1, pad + side - 1), UNMATCHED, -1)
-    cells = {}
-    for (a, b), count in tentative.items():
-        i, j = sorted((index[a], index[b]))
-        cells[(j, i)] = count
-    for (a, b), count in verified.items():
-        i, j = sorted((index[a], index[b]))
-        cells[(i, j)] = count
-    for a, b in tentative:  # tried but not verified: 0 inliers above
-        i, j = sorted((index[a], index[b]))
-        cells.setdefault((i, j), 0)
-    for (r, c), count in cells.items():
+    for (r, c), count in pair_cells(index, tentative, verified).items():
         x, y = pad + c * cell, pad + r * cell
         colour = _colour(count, lo, top) if count else (0, 0, 0)
         cv2.rectangle(canvas, (x, y), (x + cell - 2, y + cell - 2), colour, -1)

@@ -32,14 +32,9 @@ def test_scene_axes_follow_a_rotation_of_the_world(scene):
     rec, _, _ = scene
     axes = plots.scene_axes(rec)
     assert np.allclose(axes @ axes.T, np.eye(3), atol=1e-9)
-    up = -np.mean(
-        [
-            rec.images[i].cam_from_world().rotation.matrix()[1]
-            for i in rec.reg_image_ids()
-        ],
-        axis=0,
-    )
-    assert axes[2] @ up / np.linalg.norm(up) > 0.999
+    ups = [-rec.images[i].cam_from_world().rotation.matrix()[1] for i in rec.images]
+    # Most cameras' image "up" lies within 60 degrees of the picture's up.
+    assert sum(u @ axes[2] > np.cos(np.pi / 3) for u in ups) >= 4
     rot = pycolmap.Rotation3d(
         np.array([0.3, -0.2, 0.5, 0.8]) / np.linalg.norm([0.3, -0.2, 0.5, 0.8])
     )
@@ -99,3 +94,41 @@ def test_no_model_still_draws_the_pairs(scene, tmp_path):
 
 def _id(rec, name):
     return next(i for i, im in rec.images.items() if im.name == name)
+
+
+def _ring(rec):
+    """Every camera on a ring around the origin, looking at it, upright (+z up)."""
+    for k, image_id in enumerate(sorted(rec.reg_image_ids())):
+        a = 2 * np.pi * k / rec.num_reg_images()
+        centre = 5.0 * np.array([np.cos(a), np.sin(a), 0.2])
+        z = -centre / np.linalg.norm(centre)
+        x = np.cross([0.0, 0.0, -1.0], z)
+        x /= np.linalg.norm(x)
+        rot = np.stack([x, np.cross(z, x), z])  # rows: camera x, y (down), z
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(rot), -rot @ centre)
+        image = rec.images[image_id]
+        rec.frames[image.frame_id].set_cam_from_world(image.camera_id, pose)
+
+
+def test_up_ignores_photos_stored_turned(scene):
+    rec, _, _ = scene
+    _ring(rec)
+    before = plots.scene_axes(rec)
+    assert np.allclose(before[2], [0, 0, 1], atol=1e-9)
+    ids = sorted(rec.reg_image_ids())
+    for image_id, quarter in ((ids[1], 1), (ids[3], 2)):
+        image = rec.images[image_id]
+        c, s = np.cos(quarter * np.pi / 2), np.sin(quarter * np.pi / 2)
+        rz = pycolmap.Rigid3d(
+            pycolmap.Rotation3d(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])),
+            np.zeros(3),
+        )  # the image turned about the optical axis
+        pose = rz * image.cam_from_world()
+        rec.frames[image.frame_id].set_cam_from_world(image.camera_id, pose)
+    after = plots.scene_axes(rec)
+    assert np.allclose(after[2], before[2], atol=1e-9)
+    naive = -np.mean(
+        [rec.images[i].cam_from_world().rotation.matrix()[1] for i in ids], axis=0
+    )
+    tilt = np.degrees(np.arccos(naive @ before[2] / np.linalg.norm(naive)))
+    assert tilt > 10  # what the plain mean of the image axes would have drawn
