@@ -44,6 +44,30 @@ def _sfm_pairs_args(p: argparse.ArgumentParser, conf) -> None:
     p.add_argument(
         "--window", type=int, default=conf.window, help="sequential: next N images"
     )
+    _sfm_pairs_extra_args(p, conf)
+
+
+def _sfm_pairs_extra_args(p: argparse.ArgumentParser, conf) -> None:
+    """Loop closures, retrieval and spatial limits, defaults from PairsConfig."""
+    from .sfm.retrieval import METHODS
+
+    p.add_argument(
+        "--loop-closures", type=int, default=conf.loop_closures, metavar="K",
+        help="sequential: add each image's top-K retrieved images beyond the window",
+    )  # fmt: skip
+    p.add_argument("--retrieval", choices=METHODS, default=conf.retrieval.method)
+    p.add_argument(
+        "--retrieval-resize", type=int, default=conf.retrieval.resize_max,
+        metavar="PX", help="longer side the retrieval descriptors are computed at",
+    )  # fmt: skip
+    p.add_argument(
+        "--max-distance", type=float, default=conf.max_distance,
+        help="spatial: farthest neighbour, in the poses' unit",
+    )  # fmt: skip
+    p.add_argument(
+        "--max-angle", type=float, default=conf.max_angle,
+        help="spatial: degrees between optical axes",
+    )  # fmt: skip
 
 
 def _add_reconstruct(sub) -> None:
@@ -77,8 +101,49 @@ def _add_reconstruct(sub) -> None:
         "--overwrite", action="store_true",
         help="replace a finished run in --output (cached matches are reused)",
     )  # fmt: skip
+    _masks_arg(p)
+    _upright_args(p)
+    p.add_argument(
+        "--image-list", type=Path, metavar="FILE",
+        help="reconstruct only these images: one name per line, relative to --images",
+    )  # fmt: skip
+    p.add_argument(
+        "--reference", type=Path, metavar="MODEL",
+        help="prior model (or run) for --pairs covisibility / spatial",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_reconstruct)
+
+
+def _upright_args(p: argparse.ArgumentParser) -> None:
+    from .sfm.upright import UPRIGHT_MODES, UprightConfig
+
+    conf = UprightConfig()
+    p.add_argument(
+        "--upright", choices=UPRIGHT_MODES, default=conf.mode,
+        help="exif: match EXIF-upright images; none: as stored; search: also retry "
+        "a pair with few verified matches with image 2 turned 90/180/270 degrees",
+    )  # fmt: skip
+    p.add_argument(
+        "--upright-min-inliers", type=int, default=conf.min_inliers, metavar="N",
+        help="search: retry pairs with fewer F-RANSAC inliers than N",
+    )  # fmt: skip
+
+
+def _upright_conf(args):
+    from .sfm.upright import UprightConfig
+
+    return UprightConfig(mode=args.upright, min_inliers=args.upright_min_inliers)
+
+
+def _masks_arg(p: argparse.ArgumentParser, flag: str = "--masks") -> None:
+    from pathlib import Path
+
+    p.add_argument(
+        flag, type=Path, metavar="DIR",
+        help="one PNG per image, named like it + .png (a.jpg -> DIR/a.jpg.png), "
+        "nonzero = ignore: no match starts there",
+    )  # fmt: skip
 
 
 def _sfm_quiet_colmap(args) -> None:
@@ -93,8 +158,13 @@ def _pairs_conf(args, base):
     from dataclasses import replace
 
     return replace(
-        base, method=args.pairs, num_pairs=args.num_pairs, window=args.window
-    )
+        base, method=args.pairs, num_pairs=args.num_pairs, window=args.window,
+        loop_closures=args.loop_closures, max_distance=args.max_distance,
+        max_angle=args.max_angle,
+        retrieval=replace(
+            base.retrieval, method=args.retrieval, resize_max=args.retrieval_resize
+        ),
+    )  # fmt: skip
 
 
 def _run_reconstruct(args) -> int:
@@ -125,6 +195,9 @@ def _run_reconstruct(args) -> int:
         ),
         overwrite=args.overwrite,
         progress=not args.no_progress,
+        match=replace(base.match, masks=args.masks, upright=_upright_conf(args)),
+        image_list=args.image_list,
+        reference=args.reference,
     )
     s = reconstruct(args.images, args.output, conf)
     keys = ("images_found", "images_usable", "registered", "points3D",
@@ -158,6 +231,8 @@ def _add_match(sub) -> None:
         help="match only block I of N (default under torchrun: RANK/WORLD_SIZE)",
     )  # fmt: skip
     p.add_argument("--merge-shards", type=int, metavar="N", help="merge N shards")
+    _masks_arg(p)
+    _upright_args(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_match)
 
@@ -183,6 +258,9 @@ def _run_match(args) -> int:
         device=device,
         resize_max=args.resize,
         progress=not args.no_progress,
+        match=replace(
+            MatchRunConfig().match, masks=args.masks, upright=_upright_conf(args)
+        ),
     )
     result = match_folder(
         args.images, args.pairs_file, args.output, conf, shard, args.merge_shards
@@ -362,6 +440,9 @@ def _add_localize(sub) -> None:
     )  # fmt: skip
     p.add_argument("--min-inliers", type=int, default=conf.min_inliers)
     p.add_argument("--log", type=Path, help="JSON log (default: OUTPUT.json)")
+    _masks_arg(p)
+    _masks_arg(p, "--query-masks")
+    _upright_args(p)
     _sfm_matcher_args(p, ReconstructConfig())
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_localize)
@@ -405,6 +486,8 @@ def _run_localize(args) -> int:
         base, num_db=args.num_db, db_selection=args.db_selection,
         radius=args.radius, min_inliers=args.min_inliers,
         retrieval=replace(base.retrieval, method=args.retrieval),
+        masks=args.masks, query_masks=args.query_masks,
+        upright=_upright_conf(args),
     )  # fmt: skip
     db_images = None
     if args.db_pairs is not None:
@@ -641,6 +724,48 @@ def _run_show_matches(args) -> int:
     )
     matcher, _ = build_matcher(args.matcher, args.weights, args.device)
     for path in show_matches(args.image0, args.image1, args.output, matcher, conf):
+        print(path)
+    return 0
+
+
+# ---- section: export ---------------------------------------------------------------
+
+
+def _add_export(sub) -> None:
+    from pathlib import Path
+
+    from .sfm.export import EXPORT_FORMATS, ExportConfig
+
+    conf = ExportConfig()
+    p = sub.add_parser(
+        "export",
+        help="a model as COLMAP text/binary, PLY, nerfstudio, or undistorted for MVS",
+        description="Write a COLMAP model (or a `reconstruct` output) in another "
+        "format: colmap-text, colmap-bin, ply, nerfstudio (transforms.json), or "
+        "undistorted (images + PINHOLE model for COLMAP MVS and Gaussian splatting).",
+    )
+    p.add_argument("--model", type=Path, required=True, help="model or run folder")
+    p.add_argument("--output", type=Path, required=True, help="folder to write")
+    p.add_argument("--format", choices=EXPORT_FORMATS, default=conf.format)
+    p.add_argument("--images", type=Path, help="image folder (default: the run's)")
+    p.add_argument(
+        "--max-image-size", type=int, default=conf.max_image_size, metavar="PX",
+        help="undistorted: longer side at most PX (-1: as is)",
+    )  # fmt: skip
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty one")
+    p.set_defaults(func=_run_export)
+
+
+def _run_export(args) -> int:
+    from .sfm.export import ExportConfig, export_model
+
+    _sfm_quiet_colmap(args)
+    conf = ExportConfig(
+        format=args.format,
+        overwrite=args.overwrite,
+        max_image_size=args.max_image_size,
+    )
+    for path in export_model(args.model, args.output, conf, args.images):
         print(path)
     return 0
 

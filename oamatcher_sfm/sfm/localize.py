@@ -37,7 +37,9 @@ import pycolmap
 
 from ..errors import DataError, OAMatcherError
 from ..io.geometry import from_colmap, to_colmap
+from .pair_run import mask_of, match_db
 from .retrieval import RetrievalConfig, rank_images
+from .upright import UprightConfig, image_reader, matching_infos
 
 logger = logging.getLogger(__name__)
 
@@ -58,6 +60,9 @@ class LocalizeConfig:
     camera_model: str = "SIMPLE_RADIAL"  # for EXIF / prior cameras
     cache_size: int = 12  # database images whose features stay in memory
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+    masks: Path | None = None  # masks of the model's images (io/masks.py)
+    query_masks: Path | None = None  # masks of the queries
+    upright: UprightConfig = field(default_factory=UprightConfig)  # sfm/upright.py
 
 
 # ---- model and files -----------------------------------------------------------------
@@ -295,12 +300,18 @@ class _Features:
         self.matcher, self.size, self.items = matcher, size, OrderedDict()
         self.reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
 
-    def get(self, key: tuple, load: Callable[[], np.ndarray]) -> Any:
+    def get(
+        self,
+        key: tuple,
+        load: Callable[[], np.ndarray],
+        mask: Callable[[], np.ndarray] | None = None,
+    ) -> Any:
         if key in self.items:
             self.items.move_to_end(key)
             return self.items[key]
         image = load()
-        value = self.matcher.extract(image) if self.reuse else image
+        kw = {} if mask is None else {"mask": mask()}
+        value = self.matcher.extract(image, **kw) if self.reuse else (image, kw)
         self.items[key] = value
         if len(self.items) > self.size:
             self.items.popitem(last=False)
@@ -309,7 +320,8 @@ class _Features:
     def match(self, a: Any, b: Any) -> dict:
         if self.reuse:
             return self.matcher.match_features(a, b)
-        return self.matcher.match(a, b)
+        kw = {f"mask{k}": x["mask"] for k, x in ((0, a[1]), (1, b[1])) if x}
+        return self.matcher.match(a[0], b[0], **kw)
 
 
 def _radius_scale(matcher: Any, info: Any) -> float:
@@ -340,9 +352,9 @@ def localize(
     """
     from tqdm import tqdm
 
-    from ..io.images import read_image
     from .images import inspect_image
 
+    read_image = image_reader(conf.upright.mode)
     cameras = cameras or {}
     reg = {model.images[i].name: model.images[i] for i in model.reg_image_ids()}
     if not reg:
@@ -354,6 +366,7 @@ def localize(
             q_infos[q] = inspect_image(q_root, q)
         except OAMatcherError as err:
             results[q].reason = f"unreadable query: {err}"
+    q_infos = matching_infos(q_infos, conf.upright.mode)
     if db_images is None:
         ok = [q for q in queries if q in q_infos]
         ranking = (
@@ -399,14 +412,17 @@ def _localize_one(
     if not res.db_images:
         res.reason = "no database image selected (retrieval returned none)"
         return
-    fq = feats.get(("q", res.name), lambda: read_image(info.path))
+    fq = feats.get(
+        ("q", res.name), lambda: read_image(info), mask_of(conf.query_masks, info)
+    )
     pts2d, pids, scores = [], [], []
     for d in res.db_images:
         if d not in db_infos:
-            db_infos[d] = inspect_image(db_root, d)
+            found = {d: inspect_image(db_root, d)}
+            db_infos[d] = matching_infos(found, conf.upright.mode)[d]
         dinfo = db_infos[d]
-        fd = feats.get(("db", d), lambda dinfo=dinfo: read_image(dinfo.path))
-        out = feats.match(fq, fd)
+        scale = _radius_scale(feats.matcher, dinfo)
+        out = match_db(feats, fq, dinfo, (conf.masks, conf.upright), read_image, scale)
         kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
         kd = dinfo.to_raw(np.asarray(out["keypoints1"], np.float64))
         res.num_matches += len(kq)

@@ -16,8 +16,7 @@ shard and LOCAL_RANK the GPU); `merge_shards` copies all shards into
 from __future__ import annotations
 
 import logging
-from collections import OrderedDict
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -25,10 +24,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..errors import DataError
-from ..io.images import read_image
+from ..io.masks import masks_signature
 from . import h5
 from .images import ImageInfo
+from .pair_run import LRU as _LRU  # noqa: F401 (tests use the name)
+from .pair_run import PairRun
 from .pairs import Pair
+from .upright import UprightConfig, matching_infos
 
 logger = logging.getLogger(__name__)
 
@@ -44,22 +46,28 @@ class PairMatcher(Protocol):
 @dataclass(frozen=True)
 class MatchConfig:
     """cache_size: images whose upright pixels / features are kept in memory;
-    min_score: raw matches below this confidence are not stored."""
+    min_score: raw matches below this confidence are not stored;
+    masks: folder of per-image masks, nonzero = ignore (`io/masks.py`);
+    upright: which way up images are matched (`sfm/upright.py`)."""
 
     cache_size: int = 6
     min_score: float = 0.0
+    masks: Path | None = None
+    upright: UprightConfig = field(default_factory=UprightConfig)
 
 
 @dataclass(frozen=True)
 class MatchStats:
     """pairs: in the list (this shard); skipped: already cached; matched: now;
-    missing: naming an unusable image; matches: raw matches written now."""
+    missing: naming an unusable image; matches: raw matches written now;
+    turned: pairs kept with image 1 turned (`--upright search`)."""
 
     pairs: int
     skipped: int
     matched: int
     missing: int
     matches: int
+    turned: int = 0
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -121,22 +129,6 @@ def merge_shards(output: Path, num_shards: int) -> Path:
     return h5.merge_raw_shards(shards, Path(output) / RAW_NAME)
 
 
-class _LRU:
-    """The last few values of an expensive function of an image name."""
-
-    def __init__(self, fn: Callable[[str], Any], size: int):
-        self.fn, self.size, self.items = fn, size, OrderedDict()
-
-    def __call__(self, key: str) -> Any:
-        if key in self.items:
-            self.items.move_to_end(key)
-            return self.items[key]
-        value = self.items[key] = self.fn(key)
-        if len(self.items) > self.size:
-            self.items.popitem(last=False)
-        return value
-
-
 def cache_friendly_order(pairs: Sequence[Pair]) -> list[Pair]:
     """The same pairs, grouped by image0 with every other group reversed, so the
     images last used in one group start the next one (feature cache hits).
@@ -179,6 +171,16 @@ def oamatcher_signature(weights: str | None, resize_max: int | None) -> str:
     return f"oamatcher weights={ident} resize_max={resize_max}"
 
 
+def cache_signature(
+    matcher: object, signature: str | None, conf: MatchConfig, names: Sequence[str]
+) -> str:
+    """What the raw cache is keyed on: the matcher's signature and the masks."""
+    sig = signature or matcher_signature(matcher)
+    if conf.upright != UprightConfig():
+        sig += f" upright={conf.upright}"
+    return sig + masks_signature(conf.masks, list(names))
+
+
 def match_pairs(
     matcher: PairMatcher,
     images: Mapping[str, ImageInfo],
@@ -207,24 +209,25 @@ def match_pairs(
     if skipped:
         logger.info("%d of %d pairs already matched in %s", skipped, len(pairs), path)
     todo = cache_friendly_order(todo)
-    upright = _LRU(lambda n: read_image(images[n].path), conf.cache_size)
-    reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
-    if reuse:
-        feats = _LRU(lambda n: matcher.extract(upright(n)), conf.cache_size)
-    total = 0
-    with h5.open_raw(path, signature or matcher_signature(matcher)) as f:
+    images = matching_infos(images, conf.upright.mode)
+    run = PairRun(matcher, images, conf, [n for p in todo for n in p])
+    total = turned = 0
+    sig = cache_signature(matcher, signature, conf, list(images))
+    with h5.open_raw(path, sig) as f:
         for a, b in tqdm(todo, desc="matching pairs", disable=not progress):
-            if reuse:
-                out = matcher.match_features(feats(a), feats(b))
-            else:
-                out = matcher.match(upright(a), upright(b))
+            out, k = run.search(a, b)
+            turned += k > 0
             scores = np.asarray(out["confidence"], np.float32)
             keep = scores >= conf.min_score
             k0 = images[a].to_raw(np.asarray(out["keypoints0"], np.float64)[keep])
             k1 = images[b].to_raw(np.asarray(out["keypoints1"], np.float64)[keep])
             h5.write_raw(f, a, b, k0, k1, scores[keep])
             total += int(keep.sum())
-    return MatchStats(len(pairs), skipped, len(todo), missing, total)
+    if turned:
+        logger.info(
+            "--upright search: %d of %d pairs matched turned", turned, len(todo)
+        )
+    return MatchStats(len(pairs), skipped, len(todo), missing, total, turned)
 
 
 def load_matcher(
