@@ -1,0 +1,130 @@
+"""Pair refinement on real photos warped by known maps (true correspondences)."""
+
+import cv2
+import numpy as np
+import pytest
+
+from oamatcher_sfm.sfm.refine import (
+    Pyramid,
+    RefineConfig,
+    align_patches,
+    knn,
+    local_affines,
+    read_gray,
+    refine_pair,
+    refine_pairs,
+)
+
+PHOTO = "strecha/fountain-P11/images/0003.jpg"
+
+
+def _warped_pair(shared_data, angle=25.0, scale=0.8, size=(520, 400)):
+    """A crop of a real photo and its rotated, scaled copy; the true 2x3 map."""
+    gray = read_gray(shared_data / PHOTO)[300 : 300 + size[1], 500 : 500 + size[0]]
+    w, h = size
+    affine = cv2.getRotationMatrix2D((w / 2, h / 2), angle, scale)
+    affine[:, 2] += [7.3, -4.6]
+    return gray, cv2.warpAffine(gray, affine, (w, h), flags=cv2.INTER_CUBIC), affine
+
+
+def _grid_matches(affine, size, step=12.0, noise=1.5, seed=0):
+    w, h = size
+    xs, ys = np.meshgrid(np.arange(30, w - 30, step), np.arange(30, h - 30, step))
+    k0 = np.stack([xs.ravel(), ys.ravel()], 1)
+    truth = k0 @ affine[:, :2].T + affine[:, 2]
+    inside = ((truth > 30) & (truth < np.array(size) - 30)).all(1)
+    k0, truth = k0[inside], truth[inside]
+    noisy = truth + np.random.default_rng(seed).normal(0, noise, truth.shape)
+    return k0, truth, noisy
+
+
+def test_refinement_recovers_a_rotated_scaled_view(shared_data):
+    img0, img1, affine = _warped_pair(shared_data)
+    k0, truth, k1 = _grid_matches(affine, (520, 400))
+    conf = RefineConfig()
+    pyr0, pyr1 = (Pyramid(i, conf.levels, conf.blur_sigma) for i in (img0, img1))
+    align, maps = refine_pair(pyr0, pyr1, k0, k1, conf)
+    before = np.linalg.norm(k1 - truth, axis=1)
+    after = np.linalg.norm(align.points - truth, axis=1)
+    assert np.median(before) > 1.5
+    # local affine maps fitted to noisy neighbours, yet close to the true one
+    assert np.median(np.abs(maps - affine[:, :2]).max((1, 2))) < 0.08
+    assert align.accepted.mean() > 0.8
+    assert np.median(after[align.accepted]) < 0.2
+    # the matches not accepted keep their positions exactly
+    np.testing.assert_array_equal(align.points[~align.accepted], k1[~align.accepted])
+
+
+def test_refinement_with_the_true_affine_is_sharper(shared_data):
+    img0, img1, affine = _warped_pair(shared_data, angle=-40.0, scale=1.25)
+    k0, truth, k1 = _grid_matches(affine, (520, 400), step=20.0, noise=1.0, seed=2)
+    conf = RefineConfig()
+    pyr0, pyr1 = (Pyramid(i, conf.levels, conf.blur_sigma) for i in (img0, img1))
+    maps = np.broadcast_to(affine[:, :2], (len(k0), 2, 2))
+    align = align_patches(pyr0, k0, pyr1, k1, maps, conf, 8.0)
+    after = np.linalg.norm(align.points - truth, axis=1)
+    assert align.accepted.mean() > 0.8
+    assert np.median(after[align.accepted]) < 0.1
+
+
+def test_refinement_on_a_homography_pair(shared_data):
+    root = shared_data / "homography/graf"
+    img0, img1 = read_gray(root / "img1.png"), read_gray(root / "img2.png")
+    hom = np.loadtxt(root / "H_img1_img2.txt")
+    xs, ys = np.meshgrid(np.arange(40, 760, 14.0), np.arange(40, 600, 14.0))
+    k0 = np.stack([xs.ravel(), ys.ravel()], 1)
+    t = np.c_[k0, np.ones(len(k0))] @ hom.T
+    truth = t[:, :2] / t[:, 2:]
+    ok = ((truth > 40) & (truth < [760, 600])).all(1)
+    k0, truth = k0[ok], truth[ok]
+    k1 = truth + np.random.default_rng(1).normal(0, 1.5, truth.shape)
+    conf = RefineConfig()
+    pyr0, pyr1 = (Pyramid(i, conf.levels, conf.blur_sigma) for i in (img0, img1))
+    align, _ = refine_pair(pyr0, pyr1, k0, k1, conf)
+    before = np.linalg.norm(k1 - truth, axis=1)
+    after = np.linalg.norm(align.points - truth, axis=1)
+    # The published homography is itself good to a few tenths of a pixel.
+    assert np.median(before) > 1.5
+    assert np.median(after) < 0.6 * np.median(before)
+    assert np.median(after[align.accepted]) < 0.6
+
+
+def test_flat_patches_are_left_unrefined():
+    flat = np.full((120, 160), 128, np.uint8)
+    conf = RefineConfig()
+    pyr = Pyramid(flat, conf.levels, conf.blur_sigma)
+    k = np.array([[60.0, 60.0], [80.5, 40.2]])
+    align, _ = refine_pair(pyr, pyr, k, k + 0.7, conf)
+    assert not align.accepted.any()
+    np.testing.assert_array_equal(align.points, k + 0.7)
+
+
+def test_unreadable_photo_passes_the_pair_unrefined(tmp_path, caplog):
+    bad = tmp_path / "bad.jpg"
+    bad.write_bytes(b"not a jpeg")
+    k = np.array([[10.0, 10.0], [20.0, 20.0]])
+    out = list(refine_pairs([("a", "b", k, k + 1, np.ones(2))], {"a": bad, "b": bad}))
+    assert len(out) == 1
+    np.testing.assert_array_equal(out[0][3], k + 1)
+    assert "unrefined" in caplog.text
+
+
+def test_knn_finds_the_nearest_points():
+    pts = np.random.default_rng(3).uniform(0, 500, (3000, 2))
+    nn = knn(pts, 8)
+    dist = np.sqrt(((pts[:, None] - pts[None]) ** 2).sum(-1))
+    exact = np.sort(dist, axis=1)[:, :8]
+    found = np.take_along_axis(dist, np.maximum(nn, 0), 1)
+    assert (nn[:, 0] == np.arange(len(pts))).all()
+    # a neighbour found is as near as the exact k-th nearest, nearly always
+    assert np.mean(np.isclose(found, exact)) > 0.95
+    assert np.mean(found <= exact[:, -1:] + 1e-9) > 0.97
+
+
+@pytest.mark.parametrize("angle", [0.0, 90.0])
+def test_local_affines_of_an_exact_map(angle):
+    a = cv2.getRotationMatrix2D((0, 0), angle, 0.5)
+    xs, ys = np.meshgrid(np.arange(0, 200, 8.0), np.arange(0, 160, 8.0))
+    k0 = np.stack([xs.ravel(), ys.ravel()], 1)
+    maps = local_affines(k0, k0 @ a[:, :2].T + a[:, 2], 9)
+    np.testing.assert_allclose(maps, np.broadcast_to(a[:, :2], maps.shape), atol=1e-6)
