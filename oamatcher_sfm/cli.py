@@ -46,6 +46,38 @@ def _sfm_pairs_args(p: argparse.ArgumentParser, conf) -> None:
     )
 
 
+def _sfm_subpixel_args(p: argparse.ArgumentParser, conf) -> None:
+    """Sub-pixel stages (pair refinement, merge, track adjustment) of a config
+    with `refine`, `merge` and `tracks` fields."""
+    from .sfm.merge import METHODS
+
+    on = argparse.BooleanOptionalAction
+    p.add_argument(
+        "--refine", action=on, default=conf.refine.enabled,
+        help="refine every match in the full-resolution photos (patch alignment)",
+    )  # fmt: skip
+    p.add_argument(
+        "--track-adjust", action=on, default=conf.tracks.enabled,
+        help="align the observations of each track to its reference observation",
+    )  # fmt: skip
+    p.add_argument("--merge", choices=METHODS, default=conf.merge.method)
+    p.add_argument(
+        "--merge-radius", type=float, default=conf.merge.radius, metavar="PX",
+        help="join keypoints closer than this (matching-resolution pixels)",
+    )  # fmt: skip
+
+
+def _subpixel_conf(args, base) -> dict:
+    """The `refine`, `merge` and `tracks` fields of `base` as the flags say."""
+    from dataclasses import replace
+
+    return {
+        "refine": replace(base.refine, enabled=args.refine),
+        "merge": replace(base.merge, method=args.merge, radius=args.merge_radius),
+        "tracks": replace(base.tracks, enabled=args.track_adjust),
+    }
+
+
 def _add_reconstruct(sub) -> None:
     from pathlib import Path
 
@@ -63,6 +95,7 @@ def _add_reconstruct(sub) -> None:
     p.add_argument("--output", type=Path, default=Path("outputs/reconstruct"))
     _sfm_matcher_args(p, conf)
     _sfm_pairs_args(p, conf.pairs)
+    _sfm_subpixel_args(p, conf)
     p.add_argument("--mapper", choices=MAPPERS, default=conf.mapper.mapper)
     p.add_argument(
         "--camera-mode", choices=CAMERA_MODES, default=conf.camera.mode,
@@ -125,6 +158,7 @@ def _run_reconstruct(args) -> int:
         ),
         overwrite=args.overwrite,
         progress=not args.no_progress,
+        **_subpixel_conf(args, base),
     )
     s = reconstruct(args.images, args.output, conf)
     keys = ("images_found", "images_usable", "registered", "points3D",
@@ -158,6 +192,7 @@ def _add_match(sub) -> None:
         help="match only block I of N (default under torchrun: RANK/WORLD_SIZE)",
     )  # fmt: skip
     p.add_argument("--merge-shards", type=int, metavar="N", help="merge N shards")
+    _sfm_subpixel_args(p, conf)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_match)
 
@@ -177,12 +212,14 @@ def _run_match(args) -> int:
 
         if torch.cuda.is_available():
             device = f"cuda:{os.environ['LOCAL_RANK']}"
+    base = MatchRunConfig()
     conf = replace(
-        MatchRunConfig(),
+        base,
         weights=args.weights,
         device=device,
         resize_max=args.resize,
         progress=not args.no_progress,
+        **_subpixel_conf(args, base),
     )
     result = match_folder(
         args.images, args.pairs_file, args.output, conf, shard, args.merge_shards
@@ -506,6 +543,11 @@ def _add_eval_pose(sub) -> None:
     )  # fmt: skip
     p.add_argument("--resize", type=int, metavar="PX", help="longer side override")
     p.add_argument("--estimator", choices=sorted(ESTIMATORS), default=conf.estimator)
+    p.add_argument(
+        "--refine", action=argparse.BooleanOptionalAction,
+        default=conf.refine.enabled,
+        help="refine the matches in the full-resolution photos before the pose",
+    )  # fmt: skip
     p.add_argument("--max-pairs", type=int, help="first N pairs of each scene")
     p.add_argument("--min-overlap", type=float, help="keep pairs above this overlap")
     p.add_argument("--save-figures", action="store_true", help="PNGs in OUTPUT/figures")
@@ -533,6 +575,7 @@ def _run_eval_pose(args) -> int:
         max_pairs=args.max_pairs,
         min_overlap=args.min_overlap,
     )
+    conf = replace(conf, refine=replace(conf.refine, enabled=args.refine))
     if args.resize is not None:
         conf = replace(
             conf, resize=replace(conf.resize, max_side=args.resize, size=None)

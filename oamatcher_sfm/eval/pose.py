@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,8 @@ import numpy as np
 
 from ..data.scene_info import SceneInfo, ScenePair
 from ..errors import DataError
+from ..io.images import read_image, to_gray_float
+from ..sfm.refine import RefineConfig, refine_images
 from . import metrics
 from .export import (
     MatchCache,
@@ -33,6 +36,7 @@ from .export import (
     cache_signature,
     match_pair,
     pair_key,
+    protocol_scale,
     write_json,
 )
 
@@ -57,6 +61,8 @@ class PoseEvalConfig:
     max_pairs: int | None = None  # first N pairs of each scene (quick runs)
     seed: int = 0  # cv2.setRNGSeed before each pair: reproducible RANSAC
     figures: int = 6  # pairs drawn with --save-figures
+    # matches refined in the stored photos before the pose (sfm/refine.py)
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
 
 def megadepth() -> PoseEvalConfig:
@@ -159,6 +165,25 @@ def evaluate_pair(
     }
 
 
+def refined(
+    matches: dict[str, Any], path0: Path, path1: Path, conf: PoseEvalConfig
+) -> dict[str, Any]:
+    """The cached matches with keypoints1 refined in the photos (`sfm/refine.py`);
+    the refinement's seconds are added to `time_s`."""
+    start = time.perf_counter()
+    gray0, gray1 = (to_gray_float(read_image(p)) for p in (path0, path1))
+    scale = 1.0 / protocol_scale((gray1.shape[1], gray1.shape[0]), conf.resize)
+    align = refine_images(
+        gray0, gray1, matches["keypoints0"], matches["keypoints1"], conf.refine, scale
+    )
+    elapsed = time.perf_counter() - start
+    return {
+        **matches,
+        "keypoints1": align.points,
+        "time_s": matches["time_s"] + elapsed,
+    }
+
+
 def summarize(rows: list[dict[str, Any]], conf: PoseEvalConfig) -> dict[str, Any]:
     """AUCs and means over pairs (failures count, with infinite error)."""
     errors = [r["pose_err"] for r in rows]
@@ -219,7 +244,10 @@ def run_pose_eval(
                 cache.write(key, match_pair(matcher, *paths, conf.resize))
                 if (k + 1) % 10 == 0 or k + 1 == len(jobs):
                     logger.info("matched %d / %d pairs", k + 1, len(jobs))
-            row = evaluate_pair(cache.read(key), pair, conf)
+            matches = cache.read(key)
+            if conf.refine.enabled:
+                matches = refined(matches, root / pair.image0, root / pair.image1, conf)
+            row = evaluate_pair(matches, pair, conf)
             rows.append(
                 {
                     "scene": scene,

@@ -28,7 +28,10 @@ from ..errors import DataError
 from ..io.images import read_image
 from . import h5
 from .images import ImageInfo
+from .merge import MergeConfig
 from .pairs import Pair
+from .refine import RefineConfig
+from .tracks import TrackConfig
 
 logger = logging.getLogger(__name__)
 
@@ -259,13 +262,16 @@ def load_matcher(
 
 @dataclass(frozen=True)
 class MatchRunConfig:
-    """`oamatcher-sfm match`: matcher settings, matching and merging options."""
+    """`oamatcher-sfm match`: matcher settings, matching, sub-pixel refinement
+    (`sfm/refine.py`), merging and track adjustment (`sfm/tracks.py`) options."""
 
     weights: str | None = None
     device: str = "auto"
     resize_max: int | None = None
     match: MatchConfig = field(default_factory=MatchConfig)
-    merge_cell_size: float = 2.0
+    merge: MergeConfig = field(default_factory=MergeConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    tracks: TrackConfig = field(default_factory=TrackConfig)
     progress: bool = True
 
 
@@ -285,8 +291,9 @@ def match_folder(
     first. Returns counts.
     """
     from .images import scan_images
-    from .merge import MergeConfig, merge_matches, track_statistics
+    from .merge import track_statistics
     from .pairs import read_pairs
+    from .tracks import merge_refined
 
     pairs = read_pairs(pairs_path)
     names = sorted({n for p in pairs for n in p})
@@ -319,9 +326,10 @@ def match_folder(
     scale = None
     if resize:
         scale = {i.name: max(1.0, max(i.width, i.height) / resize) for i in infos}
-    merged = merge_matches(
-        h5.iter_raw(output / RAW_NAME, pairs), MergeConfig(conf.merge_cell_size), scale
-    )
+    merged, result["subpixel"] = merge_refined(
+        h5.iter_raw(output / RAW_NAME, pairs), {i.name: i.path for i in infos},
+        conf.merge, conf.refine, conf.tracks, scale,
+    )  # fmt: skip
     h5.write_hloc(output, merged, {i.name: (i.width, i.height) for i in infos})
     result["tracks"] = track_statistics(merged)
     return result

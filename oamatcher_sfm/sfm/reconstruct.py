@@ -41,8 +41,10 @@ from .match import (
     oamatcher_signature,
     raw_path,
 )
-from .merge import MergeConfig, Merged, merge_matches, track_statistics
+from .merge import MergeConfig, Merged, track_statistics
 from .pairs import PairsConfig, make_pairs, write_pairs
+from .refine import RefineConfig
+from .tracks import TrackConfig, merge_refined
 
 logger = logging.getLogger(__name__)
 
@@ -69,6 +71,8 @@ class ReconstructConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    tracks: TrackConfig = field(default_factory=TrackConfig)
     mapper: MapperConfig = field(default_factory=MapperConfig)
     overwrite: bool = False
     progress: bool = True
@@ -271,11 +275,12 @@ def _reconstruct(
             )  # fmt: skip
         summary["match"] = asdict(stats)
         with timer.stage("merge"):
-            merged = merge_matches(
+            merged, summary["subpixel"] = merge_refined(
                 h5.iter_raw(raw_path(output, None), pairs),
-                conf.merge,
+                {i.name: i.path for i in infos},
+                conf.merge, conf.refine, conf.tracks,
                 merge_scales(infos, matcher_resize_max(matcher)),
-            )
+            )  # fmt: skip
             h5.write_hloc(output, merged, image_sizes(infos))
         with timer.stage("database"):
             write_database(merged, infos, database, conf.camera)

@@ -52,7 +52,8 @@ class RefineConfig:
     over larger eigenvalue of the template's gradient matrix; max_shift: largest
     move in pixels of the matching resolution; neighbours: matches the local affine
     is fitted to; blur_sigma: Gaussian smoothing of the photos; cache_size: photos
-    kept in memory.
+    kept in memory; keep_unrefined: keep the matches whose alignment was not
+    accepted (at their unrefined positions) or drop them.
     """
 
     enabled: bool = True
@@ -66,6 +67,7 @@ class RefineConfig:
     neighbours: int = 12
     blur_sigma: float = 1.0
     cache_size: int = 8
+    keep_unrefined: bool = True
 
 
 @dataclass(frozen=True)
@@ -254,6 +256,27 @@ class _Template:
         return (self.std > 2e-3) & (ratio >= min_eig_ratio)
 
 
+def cell_candidates(points: np.ndarray, cell: float, cap: int) -> np.ndarray:
+    """For each of `points` (M, 2), the indices (M, 9 cap) of the points in the 3x3
+    square cells of side `cell` around it (at most `cap` a cell; -1 pads)."""
+    m = len(points)
+    ij = np.floor((points - points.min(0)) / cell).astype(np.int64)
+    ncol = int(ij[:, 1].max()) + 3
+    keys = (ij[:, 0] + 1) * ncol + ij[:, 1] + 1
+    order = np.argsort(keys, kind="stable")
+    uniq, first, count = np.unique(keys[order], return_index=True, return_counts=True)
+    slots = np.arange(min(cap, int(count.max())))
+    cand = []
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            q = keys + dx * ncol + dy
+            pos = np.clip(np.searchsorted(uniq, q), 0, len(uniq) - 1)
+            n = np.where(uniq[pos] == q, count[pos], 0)
+            idx = np.minimum(first[pos, None] + slots, m - 1)
+            cand.append(np.where(slots < n[:, None], order[idx], -1))
+    return np.concatenate(cand, 1)
+
+
 def knn(points: np.ndarray, k: int, max_per_cell: int = 12) -> np.ndarray:
     """Indices (M, k) of (about) the k nearest of `points` (M, 2) to each, itself
     first; -1 where fewer than k lie in the 3x3 cells around a point.
@@ -266,22 +289,7 @@ def knn(points: np.ndarray, k: int, max_per_cell: int = 12) -> np.ndarray:
     k = min(k, m)
     span = np.ptp(points, axis=0).clip(1.0)
     cell = float(np.sqrt(span.prod() * k / 4 / m)) + 1e-6
-    ij = np.floor((points - points.min(0)) / cell).astype(np.int64)
-    ncol = int(ij[:, 1].max()) + 3
-    keys = (ij[:, 0] + 1) * ncol + ij[:, 1] + 1
-    order = np.argsort(keys, kind="stable")
-    uniq, first, count = np.unique(keys[order], return_index=True, return_counts=True)
-    slots = np.arange(min(max_per_cell, int(count.max())))
-    cand = []
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            q = keys + dx * ncol + dy
-            pos = np.clip(np.searchsorted(uniq, q), 0, len(uniq) - 1)
-            hit = uniq[pos] == q
-            n = np.where(hit, count[pos], 0)
-            idx = np.minimum(first[pos, None] + slots, m - 1)
-            cand.append(np.where(slots < n[:, None], order[idx], -1))
-    cand = np.concatenate(cand, 1)
+    cand = cell_candidates(points, cell, max_per_cell)
     d = ((points[np.maximum(cand, 0)] - points[:, None]) ** 2).sum(-1)
     d = np.where(cand >= 0, d, np.inf)
     d[cand == np.arange(m)[:, None]] = -1.0  # itself first
@@ -290,6 +298,18 @@ def knn(points: np.ndarray, k: int, max_per_cell: int = 12) -> np.ndarray:
     part = np.take_along_axis(part, np.argsort(sel, axis=1, kind="stable"), 1)
     out = np.take_along_axis(cand, part, 1)
     return np.where(np.isfinite(np.take_along_axis(d, part, 1)), out, -1)
+
+
+def pairs_within(points: np.ndarray, radius: float, cap: int = 8) -> np.ndarray:
+    """Index pairs (E, 2), i < j, of the points closer than `radius`."""
+    if len(points) < 2:
+        return np.zeros((0, 2), np.int64)
+    cand = cell_candidates(points, radius, cap)
+    src = np.broadcast_to(np.arange(len(points))[:, None], cand.shape)
+    keep = cand > src
+    src, dst = src[keep], cand[keep]
+    near = ((points[src] - points[dst]) ** 2).sum(1) < radius**2
+    return np.stack([src[near], dst[near]], 1)
 
 
 def local_affines(
@@ -357,6 +377,21 @@ def refine_pair(
     return align_patches(ref, k0, tgt, k1, affine, conf, conf.max_shift * scale), affine
 
 
+def refine_images(
+    gray0: np.ndarray,
+    gray1: np.ndarray,
+    k0: np.ndarray,
+    k1: np.ndarray,
+    conf: RefineConfig = RefineConfig(),
+    scale: float = 1.0,
+) -> Alignment:
+    """Refine the matches k0 <-> k1 of two gray photos (H, W) in their pixels;
+    `scale`: photo pixels per matching pixel."""
+    pyr0 = Pyramid(gray0, conf.levels, conf.blur_sigma)
+    pyr1 = Pyramid(gray1, conf.levels, conf.blur_sigma)
+    return refine_pair(pyr0, pyr1, k0, k1, conf, scale)[0]
+
+
 def refine_pairs(
     raw: Iterable[RawPair],
     paths: Mapping[str, Path],
@@ -395,6 +430,10 @@ def refine_pairs(
         stats.refined += int(align.accepted.sum())
         shifts.append(np.linalg.norm(align.points - k1, axis=1)[align.accepted])
         stats.time_s += time.perf_counter() - start
-        yield name0, name1, k0, align.points, s, affine
+        if conf.keep_unrefined:
+            yield name0, name1, k0, align.points, s, affine
+        else:
+            ok = align.accepted
+            yield name0, name1, k0[ok], align.points[ok], s[ok], affine[ok]
     if shifts:
         stats.shift_median = float(np.median(np.concatenate(shifts)))

@@ -80,6 +80,32 @@ def test_inconsistent_track_is_counted():
         ("b", "c", np.array([[30.0, 30.0]]), np.array([[50.0, 50.0]]), np.ones(1)),
         ("a", "c", a, np.array([[80.0, 80.0]]), np.ones(1, np.float32)),
     ]
-    stats = track_statistics(merge_matches(raw))
+    stats = track_statistics(merge_matches(raw, MergeConfig(split_inconsistent=False)))
     assert stats["num_tracks"] == 1 and stats["inconsistent"] == 1
     assert stats["histogram"] == {3: 1}
+
+
+def test_inconsistent_track_is_split_keeping_the_strongest_keypoint():
+    a = np.array([[5.0, 5.0]])
+    raw = [
+        ("a", "b", a, np.array([[30.0, 30.0]]), np.ones(1, np.float32)),
+        ("b", "c", np.array([[30.0, 30.0]]), np.array([[50.0, 50.0]]), np.ones(1)),
+        ("a", "c", a, np.array([[80.0, 80.0]]), np.full(1, 0.5, np.float32)),
+    ]
+    merged = merge_matches(raw)
+    stats = track_statistics(merged)
+    assert stats["inconsistent"] == 0 and stats["histogram"] == {3: 1}
+    # the weaker keypoint of c (80, 80) lost its match; (50, 50) stays in the track
+    assert len(merged.matches[("a", "c")][0]) == 0
+    assert len(merged.matches[("b", "c")][0]) == 1
+
+
+def test_radius_merge_has_no_cell_border():
+    # Two observations 0.4 px apart astride the x = 4 border of a 2 px grid cell
+    # (scale 2): the grid keeps them apart only if the join step misses them, the
+    # radius merge always joins them; a point 3 px away stays separate.
+    k0 = np.array([[3.8, 10.0], [4.2, 10.0], [7.2, 10.0]])
+    k1 = np.array([[20.0, 20.0], [40.0, 40.0], [60.0, 60.0]])
+    s = np.ones(3, np.float32)
+    merged = merge_matches([("a", "b", k0, k1, s)], MergeConfig(radius=1.0))
+    np.testing.assert_allclose(merged.keypoints["a"], [[4.0, 10.0], [7.2, 10.0]])
