@@ -93,24 +93,20 @@ class RefineStats:
 
 
 class Pyramid:
-    """Gray photo (float32, [0, 1]) blurred, with its gradients, at `levels` levels."""
+    """Gray photo (float32, [0, 1]) blurred, at `levels` levels (finest first)."""
 
     def __init__(self, gray: np.ndarray, levels: int, sigma: float):
         img = gray.astype(np.float32) / (255.0 if gray.dtype == np.uint8 else 1.0)
         if sigma > 0:
             img = cv2.GaussianBlur(img, (0, 0), sigma)
-        self.levels = []
-        for level in range(levels):
-            if level:
-                img = cv2.pyrDown(img)
-            gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
-            gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
-            self.levels.append((img, gx, gy))
+        self.levels = [img]
+        for _ in range(1, levels):
+            self.levels.append(cv2.pyrDown(self.levels[-1]))
 
     @property
     def size(self) -> tuple[int, int]:
         """(w, h) of the finest level."""
-        h, w = self.levels[0][0].shape
+        h, w = self.levels[0].shape
         return w, h
 
 
@@ -201,18 +197,16 @@ def align_patches(
     offs, w = patch_offsets(conf.patch_radius)
     woffs = np.matmul(offs[None], affine.transpose(0, 2, 1))  # (M, P, 2)
     x = start.astype(np.float32)
-    converged = textured = np.ones(len(x), bool)
+    converged = np.ones(len(x), bool)
     for level in reversed(range(len(ref.levels))):
-        tmpl = _Template(ref.levels[level], to_level(x_ref, level), offs, w, affine)
-        if level == 0:
-            textured = tmpl.textured(conf.min_eig_ratio)
+        tmpl = _Template(ref.levels[level], to_level(x_ref, level), conf, w, affine)
         xt = to_level(x, level)
         moving = np.ones(len(x), bool)
         for _ in range(conf.max_iterations):
             idx = np.flatnonzero(moving)
             if len(idx) == 0:
                 break
-            values = sample(tgt.levels[level][0], xt[idx, None, :] + woffs[idx])
+            values = sample(tgt.levels[level], xt[idx, None, :] + woffs[idx])
             resid = _normalise(values, w)[0] - tmpl.values[idx]
             step = np.matmul(tmpl.jac[idx], resid[..., None])[..., 0]
             step = np.where(np.isfinite(step), step, 0.0)
@@ -220,9 +214,9 @@ def align_patches(
             moving[idx] = np.linalg.norm(step, axis=1) >= conf.tolerance
         converged = ~moving
         x = xt * 2.0**level
-    tmpl = _Template(ref.levels[0], x_ref, offs, w, affine)
+    textured = tmpl.textured(conf.min_eig_ratio)
     warped = x[:, None, :] + woffs
-    ncc = (_normalise(sample(tgt.levels[0][0], warped), w)[0] * tmpl.values) @ w
+    ncc = (_normalise(sample(tgt.levels[0], warped), w)[0] * tmpl.values) @ w
     tw, th = tgt.size
     inside = (warped >= 0).all((1, 2)) & (warped[..., 0] <= tw - 1).all(1)
     inside &= (warped[..., 1] <= th - 1).all(1)
@@ -238,12 +232,18 @@ class _Template:
     matrix of their gradients (hess (M, 2, 2)), and `jac` (M, 2, P): the map of a
     residual to the inverse-compositional update in target pixels."""
 
-    def __init__(self, level, x_ref, offs, w, affine):
-        img, gx, gy = level
-        pts = x_ref[:, None, :] + offs[None]
-        self.values, self.std = _normalise(sample(img, pts), w)
-        grad = np.stack([sample(gx, pts), sample(gy, pts)], 1)  # (M, 2, P)
-        grad /= self.std[:, None, None]
+    def __init__(self, img, x_ref, conf: RefineConfig, w, affine):
+        r = conf.patch_radius
+        # One patch a pixel wider on each side gives the central differences.
+        wide, _ = patch_offsets(r + 1)
+        n = 2 * r + 3
+        vals = sample(img, x_ref[:, None, :] + wide[None]).reshape(-1, n, n)
+        gx = 0.5 * (vals[:, 1:-1, 2:] - vals[:, 1:-1, :-2]).reshape(len(vals), -1)
+        gy = 0.5 * (vals[:, 2:, 1:-1] - vals[:, :-2, 1:-1]).reshape(len(vals), -1)
+        self.values, self.std = _normalise(
+            vals[:, 1:-1, 1:-1].reshape(len(vals), -1), w
+        )
+        grad = np.stack([gx, gy], 1) / self.std[:, None, None]  # (M, 2, P)
         gw = grad * w
         self.hess = np.matmul(gw, grad.transpose(0, 2, 1)).astype(np.float64)
         hinv = np.linalg.inv(self.hess + 1e-9 * np.eye(2)).astype(np.float32)

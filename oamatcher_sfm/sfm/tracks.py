@@ -40,11 +40,14 @@ logger = logging.getLogger(__name__)
 class TrackConfig:
     """enabled: adjust the tracks before mapping; max_depth: matches between the
     reference and the farthest observation adjusted; max_shift: largest move in
-    pixels of the matching resolution."""
+    pixels of the matching resolution; min_length: shortest track adjusted (a
+    two-view track is one refined match already when the pairs were refined, and
+    `merge_refined` lowers it to 2 when they were not)."""
 
     enabled: bool = True
     max_depth: int = 3
     max_shift: float = 2.0
+    min_length: int = 3
 
 
 @dataclass
@@ -131,7 +134,8 @@ def adjust_tracks(
     )
     points = np.concatenate([merged.keypoints[name] for name in names])
     new = points.copy()
-    todo = np.flatnonzero(level > 0)
+    size = np.bincount(ref[ref >= 0], minlength=n)
+    todo = np.flatnonzero((level > 0) & (size[np.maximum(ref, 0)] >= conf.min_length))
     stats.tracks = int(np.sum(level == 0))
     stats.observations = int(len(todo))
     cache = PyramidCache(paths, replace(refine, cache_size=max(refine.cache_size, 4)))
@@ -198,6 +202,8 @@ def merge_refined(
     report["merge"] = {"time_s": time.perf_counter() - start}
     if tracks.enabled:
         tstats = TrackStats()
+        if not refine.enabled:
+            tracks = replace(tracks, min_length=min(tracks.min_length, 2))
         merged = adjust_tracks(merged, paths, tracks, refine, scales, tstats)
         report["tracks"] = asdict(tstats)
         logger.info(

@@ -111,3 +111,62 @@ def test_cache_friendly_order_saves_feature_extractions():
         return len(calls)
 
     assert (extractions(pairs), extractions(order)) == (50, 29)  # of 11 images
+
+
+class NoisyTruth:
+    """A dense matcher whose matches are the true ones (the crops' offsets are
+    known) plus about a pixel of noise in image 1, as a coarse-to-fine model's."""
+
+    def __init__(self, offsets):
+        self.offsets = offsets  # {image bytes: (x, y) of the crop in the canvas}
+        self.rng = np.random.default_rng(5)
+
+    def match(self, image0, image1):
+        o0, o1 = (np.array(self.offsets[i.tobytes()]) for i in (image0, image1))
+        xs, ys = np.meshgrid(np.arange(20, 300, 8.0) + 3.5, np.arange(20, 220, 8.0))
+        k0 = np.stack([xs.ravel(), ys.ravel()], 1)
+        k1 = k0 + o0 - o1
+        ok = ((k1 > 20) & (k1 < [300, 220])).all(1)
+        k0, k1 = k0[ok], k1[ok] + self.rng.normal(0, 0.8, (ok.sum(), 2))
+        return {"keypoints0": k0, "keypoints1": k1, "confidence": np.ones(len(k0))}
+
+
+def test_match_writes_refined_keypoints(folder, tmp_path):
+    from dataclasses import replace
+
+    from oamatcher_sfm.io.images import read_image
+    from oamatcher_sfm.sfm.match import MatchRunConfig
+
+    names = sorted(p.name for p in folder.glob("*.png"))
+    offsets = {
+        read_image(folder / n).tobytes(): (20 * k, 8 * k) for k, n in enumerate(names)
+    }
+    pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
+    base = replace(MatchRunConfig(), progress=False)
+    errors = {}
+    for on in (False, True):
+        conf = replace(
+            base,
+            refine=replace(base.refine, enabled=on),
+            tracks=replace(base.tracks, enabled=on),
+        )
+        out = tmp_path / str(on)
+        match_folder(folder, pairs_path, out, conf, matcher=NoisyTruth(offsets))
+        err = []
+        for a, b in pairs_exhaustive(names):
+            m, _ = h5.read_matches(out / "matches.h5", a, b)
+            ka, _ = h5.read_features(out / "features.h5", a)
+            kb, _ = h5.read_features(out / "features.h5", b)
+            shift = np.subtract(
+                offsets_of(offsets, folder, a), offsets_of(offsets, folder, b)
+            )
+            err.append(np.linalg.norm(ka[m[:, 0]] + shift - kb[m[:, 1]], axis=1))
+        errors[on] = float(np.median(np.concatenate(err)))
+    assert errors[False] > 0.5
+    assert errors[True] < 0.15
+
+
+def offsets_of(offsets, folder, name):
+    from oamatcher_sfm.io.images import read_image
+
+    return np.array(offsets[read_image(folder / name).tobytes()])

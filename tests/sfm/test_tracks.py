@@ -74,7 +74,9 @@ def test_track_adjustment_makes_observations_agree(shared_data, tmp_path):
     assert track_statistics(merged)["histogram"].get(3, 0) > 100
     before = _disagreement(merged, maps)
     stats = TrackStats()
-    adjusted = adjust_tracks(merged, paths, TrackConfig(), RefineConfig(), None, stats)
+    adjusted = adjust_tracks(
+        merged, paths, TrackConfig(min_length=2), RefineConfig(), None, stats
+    )
     after = _disagreement(adjusted, maps)
     assert before > 0.8
     assert after < 0.15
