@@ -96,6 +96,12 @@ def _add_reconstruct(sub) -> None:
     _sfm_matcher_args(p, conf)
     _sfm_pairs_args(p, conf.pairs)
     _sfm_subpixel_args(p, conf)
+    p.add_argument(
+        "--post-refine", action=argparse.BooleanOptionalAction,
+        default=conf.postmap.enabled,
+        help="after mapping, re-align observations to a reference view and rerun "
+        "bundle adjustment",
+    )  # fmt: skip
     p.add_argument("--mapper", choices=MAPPERS, default=conf.mapper.mapper)
     p.add_argument(
         "--camera-mode", choices=CAMERA_MODES, default=conf.camera.mode,
@@ -158,6 +164,7 @@ def _run_reconstruct(args) -> int:
         ),
         overwrite=args.overwrite,
         progress=not args.no_progress,
+        postmap=replace(base.postmap, enabled=args.post_refine),
         **_subpixel_conf(args, base),
     )
     s = reconstruct(args.images, args.output, conf)

@@ -43,6 +43,7 @@ from .match import (
 )
 from .merge import MergeConfig, Merged, track_statistics
 from .pairs import PairsConfig, make_pairs, write_pairs
+from .postmap import PostMapConfig, refine_model
 from .refine import RefineConfig
 from .tracks import TrackConfig, merge_refined
 
@@ -73,6 +74,7 @@ class ReconstructConfig:
     merge: MergeConfig = field(default_factory=MergeConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     tracks: TrackConfig = field(default_factory=TrackConfig)
+    postmap: PostMapConfig = field(default_factory=PostMapConfig)
     mapper: MapperConfig = field(default_factory=MapperConfig)
     overwrite: bool = False
     progress: bool = True
@@ -309,7 +311,12 @@ def _reconstruct(
         models = mapping.run_mapper(
             database, images, conf.mapper, output / "sparse.tmp"
         )
-        mapping.write_models(models, output / "sparse", output / "points.ply")
+    if conf.postmap.enabled and models:
+        with timer.stage("post_mapping"):
+            summary["post_mapping"] = refine_model(
+                models[0], {i.name: i.path for i in infos}, conf.refine, conf.postmap
+            )
+    mapping.write_models(models, output / "sparse", output / "points.ply")
     best = models[0] if models else None
     summary["models"] = [int(m.num_reg_images()) for m in models]
     summary.update(mapping.model_statistics(best))

@@ -1,0 +1,50 @@
+"""Post-mapping helpers on a synthetic pycolmap model (exact projections)."""
+
+import numpy as np
+import pycolmap
+
+from oamatcher_sfm.sfm.postmap import observations, predicted_affines, project
+
+
+def _model():
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs = 1
+    options.num_cameras_per_rig = 1
+    options.num_frames_per_rig = 4
+    options.num_points3D = 60
+    options.num_points2D_without_point3D = 0
+    pycolmap.set_random_seed(0)
+    return pycolmap.synthesize_dataset(options)
+
+
+def test_observations_of_a_synthetic_model_reproject_exactly():
+    model = _model()
+    obs = observations(model)
+    assert len(obs["point"]) == sum(p.track.length() for p in model.points3D.values())
+    assert np.median(obs["error"]) < 1e-3
+
+
+def test_predicted_affines_map_offsets_on_the_plane_facing_the_reference():
+    model = _model()
+    obs = observations(model)
+    ref = np.zeros(len(obs["point"]), np.int64)
+    first = {}
+    for k, p in enumerate(obs["point"].tolist()):
+        ref[k] = first.setdefault(p, k)
+    affine = predicted_affines(model, obs, ref)
+    np.testing.assert_allclose(
+        affine[ref], np.broadcast_to(np.eye(2), affine.shape), atol=1e-9
+    )
+    # A point a little to the side on the plane through X facing the reference
+    # camera: its offsets in both views are related by the predicted map.
+    rot = model.images[int(obs["image"][ref[0]])].cam_from_world().rotation.matrix()
+    other = np.flatnonzero(
+        (obs["point"] == obs["point"][0]) & (ref != np.arange(len(ref)))
+    )
+    k = other[0]
+    centre = model.images[int(obs["image"][0])].projection_center()
+    step = 2e-3 * np.linalg.norm(obs["xyz"][0] - centre) * (rot[0] + 0.5 * rot[1])
+    x = np.stack([obs["xyz"][0], obs["xyz"][0] + step])
+    d_ref = np.diff(project(model, np.repeat(obs["image"][0], 2), x), axis=0)[0]
+    d_k = np.diff(project(model, np.repeat(obs["image"][k], 2), x), axis=0)[0]
+    np.testing.assert_allclose(affine[k] @ d_ref, d_k, rtol=0.02, atol=0.02)
