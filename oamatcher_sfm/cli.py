@@ -70,6 +70,38 @@ def _sfm_pairs_extra_args(p: argparse.ArgumentParser, conf) -> None:
     )  # fmt: skip
 
 
+def _sfm_subpixel_args(p: argparse.ArgumentParser, conf) -> None:
+    """Sub-pixel stages (pair refinement, merge, track adjustment) of a config
+    with `refine`, `merge` and `tracks` fields."""
+    from .sfm.merge import METHODS
+
+    on = argparse.BooleanOptionalAction
+    p.add_argument(
+        "--refine", action=on, default=conf.refine.enabled,
+        help="refine every match in the full-resolution photos (patch alignment)",
+    )  # fmt: skip
+    p.add_argument(
+        "--track-adjust", action=on, default=conf.tracks.enabled,
+        help="align the observations of each track to its reference observation",
+    )  # fmt: skip
+    p.add_argument("--merge", choices=METHODS, default=conf.merge.method)
+    p.add_argument(
+        "--merge-radius", type=float, default=conf.merge.radius, metavar="PX",
+        help="join keypoints closer than this (matching-resolution pixels)",
+    )  # fmt: skip
+
+
+def _subpixel_conf(args, base) -> dict:
+    """The `refine`, `merge` and `tracks` fields of `base` as the flags say."""
+    from dataclasses import replace
+
+    return {
+        "refine": replace(base.refine, enabled=args.refine),
+        "merge": replace(base.merge, method=args.merge, radius=args.merge_radius),
+        "tracks": replace(base.tracks, enabled=args.track_adjust),
+    }
+
+
 def _add_reconstruct(sub) -> None:
     from pathlib import Path
 
@@ -87,6 +119,13 @@ def _add_reconstruct(sub) -> None:
     p.add_argument("--output", type=Path, default=Path("outputs/reconstruct"))
     _sfm_matcher_args(p, conf)
     _sfm_pairs_args(p, conf.pairs)
+    _sfm_subpixel_args(p, conf)
+    p.add_argument(
+        "--post-refine", action=argparse.BooleanOptionalAction,
+        default=conf.postmap.enabled,
+        help="after mapping, re-align observations to a reference view and rerun "
+        "bundle adjustment",
+    )  # fmt: skip
     p.add_argument("--mapper", choices=MAPPERS, default=conf.mapper.mapper)
     p.add_argument(
         "--camera-mode", choices=CAMERA_MODES, default=conf.camera.mode,
@@ -198,6 +237,8 @@ def _run_reconstruct(args) -> int:
         match=replace(base.match, masks=args.masks, upright=_upright_conf(args)),
         image_list=args.image_list,
         reference=args.reference,
+        postmap=replace(base.postmap, enabled=args.post_refine),
+        **_subpixel_conf(args, base),
     )
     s = reconstruct(args.images, args.output, conf)
     keys = ("images_found", "images_usable", "registered", "points3D",
@@ -233,6 +274,7 @@ def _add_match(sub) -> None:
     p.add_argument("--merge-shards", type=int, metavar="N", help="merge N shards")
     _masks_arg(p)
     _upright_args(p)
+    _sfm_subpixel_args(p, conf)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_match)
 
@@ -252,8 +294,9 @@ def _run_match(args) -> int:
 
         if torch.cuda.is_available():
             device = f"cuda:{os.environ['LOCAL_RANK']}"
+    base = MatchRunConfig()
     conf = replace(
-        MatchRunConfig(),
+        base,
         weights=args.weights,
         device=device,
         resize_max=args.resize,
@@ -261,6 +304,7 @@ def _run_match(args) -> int:
         match=replace(
             MatchRunConfig().match, masks=args.masks, upright=_upright_conf(args)
         ),
+        **_subpixel_conf(args, base),
     )
     result = match_folder(
         args.images, args.pairs_file, args.output, conf, shard, args.merge_shards
@@ -589,6 +633,11 @@ def _add_eval_pose(sub) -> None:
     )  # fmt: skip
     p.add_argument("--resize", type=int, metavar="PX", help="longer side override")
     p.add_argument("--estimator", choices=sorted(ESTIMATORS), default=conf.estimator)
+    p.add_argument(
+        "--refine", action=argparse.BooleanOptionalAction,
+        default=conf.refine.enabled,
+        help="refine the matches in the full-resolution photos before the pose",
+    )  # fmt: skip
     p.add_argument("--max-pairs", type=int, help="first N pairs of each scene")
     p.add_argument("--min-overlap", type=float, help="keep pairs above this overlap")
     p.add_argument("--save-figures", action="store_true", help="PNGs in OUTPUT/figures")
@@ -616,6 +665,7 @@ def _run_eval_pose(args) -> int:
         max_pairs=args.max_pairs,
         min_overlap=args.min_overlap,
     )
+    conf = replace(conf, refine=replace(conf.refine, enabled=args.refine))
     if args.resize is not None:
         conf = replace(
             conf, resize=replace(conf.resize, max_side=args.resize, size=None)

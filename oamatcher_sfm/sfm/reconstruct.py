@@ -42,9 +42,12 @@ from .match import (
     oamatcher_signature,
     raw_path,
 )
-from .merge import MergeConfig, Merged, merge_matches, track_statistics
+from .merge import MergeConfig, Merged, track_statistics
 from .pairs import PairsConfig, make_pairs, reference_model, write_pairs
 from .plots import write_pictures
+from .postmap import PostMapConfig, refine_model
+from .refine import RefineConfig
+from .tracks import TrackConfig, merge_refined
 
 logger = logging.getLogger(__name__)
 
@@ -81,6 +84,9 @@ class ReconstructConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    tracks: TrackConfig = field(default_factory=TrackConfig)
+    postmap: PostMapConfig = field(default_factory=PostMapConfig)
     mapper: MapperConfig = field(default_factory=MapperConfig)
     overwrite: bool = False
     progress: bool = True
@@ -287,11 +293,12 @@ def _reconstruct(
             )  # fmt: skip
         summary["match"] = asdict(stats)
         with timer.stage("merge"):
-            merged = merge_matches(
+            merged, summary["subpixel"] = merge_refined(
                 h5.iter_raw(raw_path(output, None), pairs),
-                conf.merge,
+                {i.name: i.path for i in infos},
+                conf.merge, conf.refine, conf.tracks,
                 merge_scales(infos, matcher_resize_max(matcher)),
-            )
+            )  # fmt: skip
             h5.write_hloc(output, merged, image_sizes(infos))
         with timer.stage("database"):
             write_database(merged, infos, database, conf.camera)
@@ -321,7 +328,12 @@ def _reconstruct(
         models = mapping.run_mapper(
             database, images, conf.mapper, output / "sparse.tmp"
         )
-        mapping.write_models(models, output / "sparse", output / "points.ply")
+    if conf.postmap.enabled and models:
+        with timer.stage("post_mapping"):
+            summary["post_mapping"] = refine_model(
+                models[0], {i.name: i.path for i in infos}, conf.refine, conf.postmap
+            )
+    mapping.write_models(models, output / "sparse", output / "points.ply")
     best = models[0] if models else None
     with timer.stage("pictures"):
         write_pictures(output, best, database, names)
