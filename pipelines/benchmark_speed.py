@@ -306,7 +306,9 @@ def real(spec: dict) -> dict:
     matcher, shipped = _shipped_run(spec)
     with torch.inference_mode():
         m = shipped(x0, x1)
-    runs = {f"shipped_{matcher.precision}": shipped}
+    runs = {f"shipped_default_{matcher.precision}": shipped}
+    for prec in spec["precisions"]:
+        runs[f"shipped_{prec}"] = _shipped_run({**spec, "precision": prec})[1]
     for prec in spec["precisions"]:
         model, run, _ = _oamatcher({**spec, "preset": "paper", "precision": prec})
         _force_oamatcher(model, m)
