@@ -1,7 +1,9 @@
 """The `oamatcher-sfm` command line. Defaults come from the config dataclasses.
 
 Each subcommand has one `_add_<name>(sub)` that declares its arguments and one
-`_run_<name>(args)` that calls the Python API; nothing else lives here.
+`_run_<name>(args)` that calls the Python API; nothing else lives here. The SfM
+commands (reconstruct, match, triangulate) are declared by the tables of
+`sfm/arguments.py`: one flag, one config field.
 """
 
 from __future__ import annotations
@@ -12,49 +14,11 @@ import sys
 
 from . import __version__
 from .errors import OAMatcherError
+from .sfm.arguments import at_least as _at_least
+from .sfm.arguments import device as _device
+from .sfm.arguments import positive as _positive
 
 # ---- argument types: checked at parse time, one sentence each ------------------------
-
-
-def _at_least(low: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{text!r} is not a whole number"
-            ) from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be {low} or more, got {value}")
-        return value
-
-    parse.__name__ = f"integer >= {low}"
-    return parse
-
-
-_positive = _at_least(1)
-_pixels = _at_least(64)  # a longer side to match at; the 1/8 grid needs cells
-
-
-def _device(text: str) -> str:
-    """auto, cpu, cuda or cuda:N, with CUDA present for the last two."""
-    kind, _, index = text.partition(":")
-    if text in ("auto", "cpu"):
-        return text
-    if kind != "cuda" or (index and not index.isdigit()):
-        raise argparse.ArgumentTypeError(f"{text!r}: use auto, cpu, cuda or cuda:N")
-    import torch
-
-    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-    if count == 0:
-        raise argparse.ArgumentTypeError(
-            f"{text}: no CUDA device on this machine; use --device cpu (or auto)"
-        )
-    if index and int(index) >= count:
-        raise argparse.ArgumentTypeError(
-            f"{text}: this machine has CUDA devices cuda:0 to cuda:{count - 1}"
-        )
-    return text
 
 
 def _image_output(text: str):
@@ -75,45 +39,20 @@ def _image_output(text: str):
 
 
 def _sfm_matcher_args(p: argparse.ArgumentParser, conf) -> None:
-    """--matcher/--weights/--device/--resize, defaults from a config dataclass."""
-    p.add_argument(
-        "--matcher", choices=("oamatcher", "sift"), default=conf.matcher,
-        help="oamatcher, or sift (pycolmap SIFT through the same pipeline)",
-    )  # fmt: skip
-    p.add_argument(
-        "--weights", default=conf.weights,
-        help="checkpoint .pt (default: the shipped one; 'random' for plumbing only)",
-    )  # fmt: skip
-    p.add_argument(
-        "--device", type=_device, default=conf.device, help="auto, cpu, cuda, cuda:1"
-    )
-    p.add_argument(
-        "--resize", type=_pixels, default=conf.resize_max, metavar="PX",
-        help="longer side images are matched at (keypoints are scaled back)",
-    )  # fmt: skip
+    """--matcher/--weights/--device/--resize of `sfm.arguments.matcher_options`,
+    defaults from a config with those fields (args named after the flags)."""
+    from .sfm.arguments import matcher_options
 
-
-def _sfm_pairs_args(p: argparse.ArgumentParser, conf, methods=None) -> None:
-    from .sfm.pairs import PAIR_METHODS
-
-    p.add_argument("--pairs", choices=methods or PAIR_METHODS, default=conf.method)
-    p.add_argument(
-        "--num-pairs", type=_positive, default=conf.num_pairs, metavar="K",
-        help="pairs per image for retrieval / covisibility / spatial",
-    )  # fmt: skip
-    p.add_argument(
-        "--window", type=_positive, default=conf.window, help="sequential: next N"
-    )
+    for flag, (key, kwargs) in matcher_options().items():
+        p.add_argument(flag, default=getattr(conf, key), **kwargs)
 
 
 def _add_reconstruct(sub) -> None:
     from pathlib import Path
 
-    from .io.colmap_db import CAMERA_MODELS, CAMERA_MODES
-    from .sfm.mapping import MAPPERS
-    from .sfm.reconstruct import PAIR_METHODS, ReconstructConfig
+    from .sfm.arguments import add_options, reconstruct_options
+    from .sfm.reconstruct import ReconstructConfig
 
-    conf = ReconstructConfig()
     p = sub.add_parser(
         "reconstruct",
         help="photos -> matches -> COLMAP database -> sparse model",
@@ -121,31 +60,39 @@ def _add_reconstruct(sub) -> None:
     )
     p.add_argument("--images", type=Path, help="image folder (default: the sample)")
     p.add_argument("--output", type=Path, default=Path("outputs/reconstruct"))
-    _sfm_matcher_args(p, conf)
-    _sfm_pairs_args(p, conf.pairs, PAIR_METHODS)
-    p.add_argument("--mapper", choices=MAPPERS, default=conf.mapper.mapper)
-    p.add_argument(
-        "--min-model-size", type=_at_least(2), default=conf.mapper.min_model_size,
-        metavar="N", help="smallest model kept (default: 3, or 2 with two images)",
-    )  # fmt: skip
-    p.add_argument(
-        "--camera-mode", choices=CAMERA_MODES, default=conf.camera.mode,
-        help="one camera for all, per folder, per image, or auto (size + EXIF)",
-    )  # fmt: skip
-    p.add_argument(
-        "--camera-model", choices=CAMERA_MODELS, default=conf.camera.model,
-        metavar="MODEL", help=f"a COLMAP camera model: {', '.join(CAMERA_MODELS)}",
-    )  # fmt: skip
-    p.add_argument(
-        "--camera-params", default=conf.camera.params, metavar="P1,P2,...",
-        help="known intrinsics of --camera-model (COLMAP convention), kept fixed",
-    )  # fmt: skip
-    p.add_argument(
-        "--overwrite", action="store_true",
-        help="replace a finished run in --output (cached matches are reused)",
-    )  # fmt: skip
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_options(p, reconstruct_options(), ReconstructConfig())
     p.set_defaults(func=_run_reconstruct)
+
+
+def _upright_args(p: argparse.ArgumentParser) -> None:
+    from .sfm.upright import UPRIGHT_MODES, UprightConfig
+
+    conf = UprightConfig()
+    p.add_argument(
+        "--upright", choices=UPRIGHT_MODES, default=conf.mode,
+        help="exif: match EXIF-upright images; none: as stored; search: also retry "
+        "a pair with few verified matches with image 2 turned 90/180/270 degrees",
+    )  # fmt: skip
+    p.add_argument(
+        "--upright-min-inliers", type=int, default=conf.min_inliers, metavar="N",
+        help="search: retry pairs with fewer F-RANSAC inliers than N",
+    )  # fmt: skip
+
+
+def _upright_conf(args):
+    from .sfm.upright import UprightConfig
+
+    return UprightConfig(mode=args.upright, min_inliers=args.upright_min_inliers)
+
+
+def _masks_arg(p: argparse.ArgumentParser, flag: str = "--masks") -> None:
+    from pathlib import Path
+
+    p.add_argument(
+        flag, type=Path, metavar="DIR",
+        help="one PNG per image, named like it + .png (a.jpg -> DIR/a.jpg.png), "
+        "nonzero = ignore: no match starts there",
+    )  # fmt: skip
 
 
 def _sfm_quiet_colmap(args) -> None:
@@ -156,44 +103,14 @@ def _sfm_quiet_colmap(args) -> None:
         pycolmap.logging.minloglevel = 1
 
 
-def _pairs_conf(args, base):
-    from dataclasses import replace
-
-    return replace(
-        base, method=args.pairs, num_pairs=args.num_pairs, window=args.window
-    )
-
-
 def _run_reconstruct(args) -> int:
     import json
-    from dataclasses import replace
 
+    from .sfm.arguments import config_from_args, reconstruct_options
     from .sfm.reconstruct import ReconstructConfig, reconstruct
 
     _sfm_quiet_colmap(args)
-    base = ReconstructConfig()
-    conf = replace(
-        base,
-        matcher=args.matcher,
-        weights=args.weights,
-        device=args.device,
-        resize_max=args.resize,
-        pairs=_pairs_conf(args, base.pairs),
-        camera=replace(
-            base.camera,
-            mode=args.camera_mode,
-            model=args.camera_model,
-            params=args.camera_params,
-        ),
-        mapper=replace(
-            base.mapper,
-            mapper=args.mapper,
-            min_model_size=args.min_model_size,
-            refine_intrinsics=args.camera_params is None,
-        ),
-        overwrite=args.overwrite,
-        progress=not args.no_progress,
-    )
+    conf = config_from_args(args, reconstruct_options(), ReconstructConfig())
     s = reconstruct(args.images, args.output, conf)
     keys = ("images_found", "images_usable", "registered", "points3D",
             "mean_track_length", "mean_reprojection_error")  # fmt: skip
@@ -206,9 +123,9 @@ def _run_reconstruct(args) -> int:
 def _add_match(sub) -> None:
     from pathlib import Path
 
+    from .sfm.arguments import add_options, match_options
     from .sfm.match import MatchRunConfig
 
-    conf = MatchRunConfig()
     p = sub.add_parser(
         "match",
         help="match a pairs file into hloc features.h5 / matches.h5",
@@ -218,40 +135,24 @@ def _add_match(sub) -> None:
     p.add_argument("--images", type=Path, required=True)
     p.add_argument("--pairs-file", type=Path, required=True, help="name0 name1 lines")
     p.add_argument("--output", type=Path, required=True)
-    p.add_argument("--weights", default=conf.weights)
-    p.add_argument("--device", type=_device, default=conf.device)
-    p.add_argument("--resize", type=_pixels, default=conf.resize_max, metavar="PX")
     p.add_argument(
         "--shard", metavar="I/N",
         help="match only block I of N (default under torchrun: RANK/WORLD_SIZE)",
     )  # fmt: skip
     p.add_argument("--merge-shards", type=_positive, metavar="N", help="merge N shards")
-    p.add_argument("--no-progress", action="store_true")
+    add_options(p, match_options(), MatchRunConfig())
     p.set_defaults(func=_run_match)
 
 
 def _run_match(args) -> int:
     import json
-    import os
-    from dataclasses import replace
 
-    from .sfm.match import MatchRunConfig, match_folder, parse_shard, shard_from_env
+    from .sfm.arguments import config_from_args, match_options
+    from .sfm.match import MatchRunConfig, match_folder, run_shard
 
     _sfm_quiet_colmap(args)
-    shard = parse_shard(args.shard) or (None if args.merge_shards else shard_from_env())
-    device = args.device
-    if device == "auto" and shard is not None and "LOCAL_RANK" in os.environ:
-        import torch
-
-        if torch.cuda.is_available():
-            device = f"cuda:{os.environ['LOCAL_RANK']}"
-    conf = replace(
-        MatchRunConfig(),
-        weights=args.weights,
-        device=device,
-        resize_max=args.resize,
-        progress=not args.no_progress,
-    )
+    conf = config_from_args(args, match_options(), MatchRunConfig())
+    shard, conf = run_shard(args.shard, args.merge_shards, conf)
     result = match_folder(
         args.images, args.pairs_file, args.output, conf, shard, args.merge_shards
     )
@@ -262,9 +163,9 @@ def _run_match(args) -> int:
 def _add_triangulate(sub) -> None:
     from pathlib import Path
 
+    from .sfm.arguments import add_options, triangulate_options
     from .sfm.triangulate import TriangulateConfig
 
-    conf = TriangulateConfig()
     p = sub.add_parser(
         "triangulate",
         help="known poses (--reference MODEL), new points from the matches",
@@ -272,31 +173,18 @@ def _add_triangulate(sub) -> None:
     p.add_argument("--reference", type=Path, required=True, help="COLMAP model dir")
     p.add_argument("--images", type=Path, required=True)
     p.add_argument("--output", type=Path, required=True)
-    _sfm_matcher_args(p, conf)
-    _sfm_pairs_args(p, conf.pairs)
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--no-progress", action="store_true")
+    add_options(p, triangulate_options(), TriangulateConfig())
     p.set_defaults(func=_run_triangulate)
 
 
 def _run_triangulate(args) -> int:
     import json
-    from dataclasses import replace
 
+    from .sfm.arguments import config_from_args, triangulate_options
     from .sfm.triangulate import TriangulateConfig, triangulate
 
     _sfm_quiet_colmap(args)
-    base = TriangulateConfig()
-    conf = replace(
-        base,
-        matcher=args.matcher,
-        weights=args.weights,
-        device=args.device,
-        resize_max=args.resize,
-        pairs=_pairs_conf(args, base.pairs),
-        overwrite=args.overwrite,
-        progress=not args.no_progress,
-    )
+    conf = config_from_args(args, triangulate_options(), TriangulateConfig())
     s = triangulate(args.reference, args.images, args.output, conf)
     keys = ("registered", "points3D", "mean_track_length", "mean_reprojection_error")
     print(json.dumps({k: s.get(k) for k in keys}))
@@ -432,6 +320,9 @@ def _add_localize(sub) -> None:
     )  # fmt: skip
     p.add_argument("--min-inliers", type=int, default=conf.min_inliers)
     p.add_argument("--log", type=Path, help="JSON log (default: OUTPUT.json)")
+    _masks_arg(p)
+    _masks_arg(p, "--query-masks")
+    _upright_args(p)
     _sfm_matcher_args(p, ReconstructConfig())
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_localize)
@@ -475,6 +366,8 @@ def _run_localize(args) -> int:
         base, num_db=args.num_db, db_selection=args.db_selection,
         radius=args.radius, min_inliers=args.min_inliers,
         retrieval=replace(base.retrieval, method=args.retrieval),
+        masks=args.masks, query_masks=args.query_masks,
+        upright=_upright_conf(args),
     )  # fmt: skip
     db_images = None
     if args.db_pairs is not None:
@@ -573,6 +466,11 @@ def _add_eval_pose(sub) -> None:
     )  # fmt: skip
     p.add_argument("--resize", type=int, metavar="PX", help="longer side override")
     p.add_argument("--estimator", choices=sorted(ESTIMATORS), default=conf.estimator)
+    p.add_argument(
+        "--refine", action=argparse.BooleanOptionalAction,
+        default=conf.refine.enabled,
+        help="refine the matches in the full-resolution photos before the pose",
+    )  # fmt: skip
     p.add_argument("--max-pairs", type=int, help="first N pairs of each scene")
     p.add_argument("--min-overlap", type=float, help="keep pairs above this overlap")
     p.add_argument("--save-figures", action="store_true", help="PNGs in OUTPUT/figures")
@@ -601,6 +499,7 @@ def _run_eval_pose(args) -> int:
         max_pairs=args.max_pairs,
         min_overlap=args.min_overlap,
     )
+    conf = replace(conf, refine=replace(conf.refine, enabled=args.refine))
     if args.resize is not None:
         conf = replace(
             conf, resize=replace(conf.resize, max_side=args.resize, size=None)
@@ -712,6 +611,48 @@ def _run_show_matches(args) -> int:
     )
     matcher = make_matcher(args.matcher, args.weights, args.device, resize=False)
     for path in show_matches(args.image0, args.image1, args.output, matcher, conf):
+        print(path)
+    return 0
+
+
+# ---- section: export ---------------------------------------------------------------
+
+
+def _add_export(sub) -> None:
+    from pathlib import Path
+
+    from .sfm.export import EXPORT_FORMATS, ExportConfig
+
+    conf = ExportConfig()
+    p = sub.add_parser(
+        "export",
+        help="a model as COLMAP text/binary, PLY, nerfstudio, or undistorted for MVS",
+        description="Write a COLMAP model (or a `reconstruct` output) in another "
+        "format: colmap-text, colmap-bin, ply, nerfstudio (transforms.json), or "
+        "undistorted (images + PINHOLE model for COLMAP MVS and Gaussian splatting).",
+    )
+    p.add_argument("--model", type=Path, required=True, help="model or run folder")
+    p.add_argument("--output", type=Path, required=True, help="folder to write")
+    p.add_argument("--format", choices=EXPORT_FORMATS, default=conf.format)
+    p.add_argument("--images", type=Path, help="image folder (default: the run's)")
+    p.add_argument(
+        "--max-image-size", type=int, default=conf.max_image_size, metavar="PX",
+        help="undistorted: longer side at most PX (-1: as is)",
+    )  # fmt: skip
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty one")
+    p.set_defaults(func=_run_export)
+
+
+def _run_export(args) -> int:
+    from .sfm.export import ExportConfig, export_model
+
+    _sfm_quiet_colmap(args)
+    conf = ExportConfig(
+        format=args.format,
+        overwrite=args.overwrite,
+        max_image_size=args.max_image_size,
+    )
+    for path in export_model(args.model, args.output, conf, args.images):
         print(path)
     return 0
 

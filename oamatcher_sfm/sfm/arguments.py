@@ -9,6 +9,7 @@ are checked when they are parsed (one sentence each, no traceback).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from typing import Any
 
 Option = tuple[str, dict[str, Any]]  # (config key, argparse keyword arguments)
@@ -96,8 +97,9 @@ def matcher_options(kinds: bool = True) -> dict[str, Option]:
 
 
 def pairs_options(methods: tuple[str, ...] | None = None) -> dict[str, Option]:
-    """--pairs, --num-pairs, --window: the `pairs` section."""
+    """The `pairs` section: method, counts, loop closures, retrieval, spatial."""
     from .pairs import PAIR_METHODS
+    from .retrieval import METHODS
 
     return {
         "--pairs": ("pairs__method", {"choices": methods or PAIR_METHODS}),
@@ -110,6 +112,106 @@ def pairs_options(methods: tuple[str, ...] | None = None) -> dict[str, Option]:
             },
         ),
         "--window": ("pairs__window", {"type": positive, "help": "sequential: next N"}),
+        "--loop-closures": (
+            "pairs__loop_closures",
+            {
+                "type": at_least(0),
+                "metavar": "K",
+                "help": "sequential: add each image's top-K retrieved images beyond "
+                "the window",
+            },
+        ),
+        "--retrieval": ("pairs__retrieval__method", {"choices": METHODS}),
+        "--retrieval-resize": (
+            "pairs__retrieval__resize_max",
+            {
+                "type": pixels,
+                "metavar": "PX",
+                "help": "longer side the retrieval descriptors are computed at",
+            },
+        ),
+        "--max-distance": (
+            "pairs__max_distance",
+            {
+                "type": float,
+                "help": "spatial: farthest neighbour, in the poses' unit",
+            },
+        ),
+        "--max-angle": (
+            "pairs__max_angle",
+            {
+                "type": float,
+                "help": "spatial: degrees between optical axes",
+            },
+        ),
+    }
+
+
+def subpixel_options() -> dict[str, Option]:
+    """Pair refinement, merge and track adjustment (`refine`, `merge`, `tracks`)."""
+    from .merge import METHODS
+
+    on = argparse.BooleanOptionalAction
+    return {
+        "--refine": (
+            "refine__enabled",
+            {
+                "action": on,
+                "help": "refine every match in the full-resolution photos (patches)",
+            },
+        ),
+        "--track-adjust": (
+            "tracks__enabled",
+            {
+                "action": on,
+                "help": "align the observations of each track to its reference one",
+            },
+        ),
+        "--merge": ("merge__method", {"choices": METHODS}),
+        "--merge-radius": (
+            "merge__radius",
+            {
+                "type": float,
+                "metavar": "PX",
+                "help": "join keypoints closer than this (matching-resolution pixels)",
+            },
+        ),
+    }
+
+
+def image_options() -> dict[str, Option]:
+    """Masks and which way up images are matched (the `match` section)."""
+    from pathlib import Path
+
+    from .upright import UPRIGHT_MODES
+
+    return {
+        "--masks": (
+            "match__masks",
+            {
+                "type": Path,
+                "metavar": "DIR",
+                "help": "one PNG per image, named like it + .png (a.jpg -> "
+                "DIR/a.jpg.png), nonzero = ignore: no match starts there",
+            },
+        ),
+        "--upright": (
+            "match__upright__mode",
+            {
+                "choices": UPRIGHT_MODES,
+                "help": "exif: match EXIF-upright images; none: as stored; search: "
+                "also retry a pair with few verified matches with image 2 turned "
+                "90/180/270",
+            },
+        ),
+        "--upright-min-inliers": (
+            "match__upright__min_inliers",
+            {
+                "type": at_least(0),
+                "metavar": "N",
+                "help": "search: retry pairs with fewer F-RANSAC inliers than N",
+            },
+        ),
     }
 
 
@@ -130,13 +232,23 @@ RUN_OPTIONS: dict[str, Option] = {
 
 def reconstruct_options() -> dict[str, Option]:
     """Every option of `oamatcher-sfm reconstruct` (`ReconstructConfig`)."""
+    from pathlib import Path
+
     from ..io.colmap_db import CAMERA_MODELS, CAMERA_MODES
     from .mapping import MAPPERS
-    from .reconstruct import PAIR_METHODS
 
     return {
         **matcher_options(),
-        **pairs_options(PAIR_METHODS),
+        **pairs_options(),
+        **subpixel_options(),
+        "--post-refine": (
+            "postmap__enabled",
+            {
+                "action": argparse.BooleanOptionalAction,
+                "help": "after mapping, re-align observations to a reference view and "
+                "rerun bundle adjustment",
+            },
+        ),
         "--mapper": ("mapper__mapper", {"choices": MAPPERS}),
         "--min-model-size": (
             "mapper__min_model_size",
@@ -168,14 +280,33 @@ def reconstruct_options() -> dict[str, Option]:
                 "help": "known intrinsics of --camera-model (COLMAP order), kept fixed",
             },
         ),
+        **image_options(),
+        "--image-list": (
+            "image_list",
+            {
+                "type": Path,
+                "metavar": "FILE",
+                "help": "only these images: one name per line, relative to --images",
+            },
+        ),
+        "--reference": (
+            "reference",
+            {
+                "type": Path,
+                "metavar": "MODEL",
+                "help": "prior model (or run) for --pairs covisibility / spatial",
+            },
+        ),
         **RUN_OPTIONS,
     }
 
 
 def match_options() -> dict[str, Option]:
-    """The matcher options of `oamatcher-sfm match` (`MatchRunConfig`)."""
+    """The options of `oamatcher-sfm match` (`MatchRunConfig`)."""
     return {
         **matcher_options(kinds=False),
+        **image_options(),
+        **subpixel_options(),
         "--no-progress": RUN_OPTIONS["--no-progress"],
     }
 
@@ -199,11 +330,17 @@ def add_options(p: argparse.ArgumentParser, table: dict[str, Option], conf) -> N
 
 def config_from_args(args: argparse.Namespace, table: dict[str, Option], conf):
     """`conf` with every field of `table` set from the parsed `args`."""
-    from ..model.config import config_replace
+    for key, _ in table.values():
+        conf = _set(conf, key.split("__"), getattr(args, key))
+    return conf
 
-    return config_replace(
-        conf, **{key: getattr(args, key) for key, _ in table.values()}
-    )
+
+def _set(conf, path: list[str], value):
+    """Copy of the frozen dataclass `conf` with the nested field `path` set."""
+    head, *rest = path
+    if rest:
+        value = _set(getattr(conf, head), rest, value)
+    return dataclasses.replace(conf, **{head: value})
 
 
 def _get(conf, key: str):

@@ -26,7 +26,7 @@ import copy
 import json
 import logging
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -37,9 +37,9 @@ import pycolmap
 
 from ..errors import DataError, OAMatcherError
 from ..io.geometry import from_colmap, to_colmap
-from ..matcher import matcher_resize_max, matching_scale
-from .match import LRU
+from .pair_run import mask_of, match_db
 from .retrieval import RetrievalConfig, rank_images
+from .upright import UprightConfig, image_reader, matching_infos
 
 logger = logging.getLogger(__name__)
 
@@ -60,7 +60,9 @@ class LocalizeConfig:
     camera_model: str = "SIMPLE_RADIAL"  # for EXIF / prior cameras
     cache_size: int = 12  # database images whose features stay in memory
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
-    progress: bool = True  # a progress bar over the queries
+    masks: Path | None = None  # masks of the model's images (io/masks.py)
+    query_masks: Path | None = None  # masks of the queries
+    upright: UprightConfig = field(default_factory=UprightConfig)  # sfm/upright.py
 
 
 # ---- model and files -----------------------------------------------------------------
@@ -295,22 +297,36 @@ class _Features:
     """Matcher features of images, computed once and kept while they are reused."""
 
     def __init__(self, matcher: Any, size: int):
-        self.matcher, self.cache = matcher, LRU(size)
+        self.matcher, self.size, self.items = matcher, size, OrderedDict()
         self.reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
 
-    def get(self, key: tuple, load: Callable[[], np.ndarray]) -> Any:
-        return self.cache.get(key, lambda: self._features(load()))
-
-    def _features(self, image: np.ndarray) -> Any:
-        return self.matcher.extract(image) if self.reuse else image
+    def get(
+        self,
+        key: tuple,
+        load: Callable[[], np.ndarray],
+        mask: Callable[[], np.ndarray] | None = None,
+    ) -> Any:
+        if key in self.items:
+            self.items.move_to_end(key)
+            return self.items[key]
+        image = load()
+        kw = {} if mask is None else {"mask": mask()}
+        value = self.matcher.extract(image, **kw) if self.reuse else (image, kw)
+        self.items[key] = value
+        if len(self.items) > self.size:
+            self.items.popitem(last=False)
+        return value
 
     def match(self, a: Any, b: Any) -> dict:
         if self.reuse:
             return self.matcher.match_features(a, b)
-        return self.matcher.match(a, b)
+        kw = {f"mask{k}": x["mask"] for k, x in ((0, a[1]), (1, b[1])) if x}
+        return self.matcher.match(a[0], b[0], **kw)
 
 
 def _radius_scale(matcher: Any, info: Any) -> float:
+    from ..matcher import matcher_resize_max, matching_scale
+
     return matching_scale((info.width, info.height), matcher_resize_max(matcher))
 
 
@@ -323,6 +339,7 @@ def localize(
     conf: LocalizeConfig = LocalizeConfig(),
     cameras: Mapping[str, pycolmap.Camera] | None = None,
     db_images: Mapping[str, Sequence[str]] | None = None,
+    progress: bool = True,
 ) -> list[QueryResult]:
     """Localize every query; failures are in the results, never left out.
 
@@ -337,6 +354,7 @@ def localize(
 
     from .images import inspect_image
 
+    read_image = image_reader(conf.upright.mode)
     cameras = cameras or {}
     reg = {model.images[i].name: model.images[i] for i in model.reg_image_ids()}
     if not reg:
@@ -348,6 +366,7 @@ def localize(
             q_infos[q] = inspect_image(q_root, q)
         except OAMatcherError as err:
             results[q].reason = f"unreadable query: {err}"
+    q_infos = matching_infos(q_infos, conf.upright.mode)
     if db_images is None:
         ok = [q for q in queries if q in q_infos]
         ranking = (
@@ -356,13 +375,16 @@ def localize(
             else {}
         )
         db_images = select_database(ranking, model, conf)
-    db = _Database(model, reg, db_root, _Features(matcher, conf.cache_size), conf)
-    for q in tqdm(list(q_infos), desc="localizing", disable=not conf.progress):
+    db_infos: dict[str, Any] = {}
+    feats = _Features(matcher, conf.cache_size)
+    for q in tqdm(list(q_infos), desc="localizing", disable=not progress):
         start = time.perf_counter()
         res = results[q]
         try:
-            db_list = list(db_images.get(q, []))
-            _localize_one(res, q_infos[q], db_list, db, cameras.get(q))
+            _localize_one(
+                res, q_infos[q], list(db_images.get(q, [])), reg, db_root,
+                db_infos, feats, model, conf, cameras.get(q), read_image,
+            )  # fmt: skip
         except OAMatcherError as err:
             res.reason = str(err)
         res.time_s = round(time.perf_counter() - start, 3)
@@ -371,65 +393,47 @@ def localize(
     return [results[q] for q in queries]
 
 
-@dataclass
-class _Database:
-    """What every query is localized against: the model, its registered images
-    (by name), their folder, their features and facts as they are needed."""
+def _localize_one(
+    res: QueryResult,
+    info: Any,
+    db_list: list[str],
+    reg: Mapping[str, pycolmap.Image],
+    db_root: Path,
+    db_infos: dict,
+    feats: _Features,
+    model: pycolmap.Reconstruction,
+    conf: LocalizeConfig,
+    camera: pycolmap.Camera | None,
+    read_image: Callable,
+) -> None:
+    from .images import inspect_image
 
-    model: pycolmap.Reconstruction
-    reg: Mapping[str, pycolmap.Image]
-    root: Path
-    feats: _Features
-    conf: LocalizeConfig
-    infos: dict[str, Any] = field(default_factory=dict)
-
-    def info(self, name: str) -> Any:
-        from .images import inspect_image
-
-        if name not in self.infos:
-            self.infos[name] = inspect_image(self.root, name)
-        return self.infos[name]
-
-
-def _correspondences(
-    res: QueryResult, info: Any, db: _Database
-) -> tuple[np.ndarray, np.ndarray]:
-    """2D points of the query and the ids of their 3D points, the best match per
-    3D point, through the matches with each selected database image."""
-    from ..io.images import read_image
-
-    fq = db.feats.get(("q", res.name), lambda: read_image(info.path))
+    res.db_images = [d for d in db_list if d in reg]
+    if not res.db_images:
+        res.reason = "no database image selected (retrieval returned none)"
+        return
+    fq = feats.get(
+        ("q", res.name), lambda: read_image(info), mask_of(conf.query_masks, info)
+    )
     pts2d, pids, scores = [], [], []
     for d in res.db_images:
-        dinfo = db.info(d)
-        fd = db.feats.get(("db", d), lambda dinfo=dinfo: read_image(dinfo.path))
-        out = db.feats.match(fq, fd)
+        if d not in db_infos:
+            found = {d: inspect_image(db_root, d)}
+            db_infos[d] = matching_infos(found, conf.upright.mode)[d]
+        dinfo = db_infos[d]
+        scale = _radius_scale(feats.matcher, dinfo)
+        out = match_db(feats, fq, dinfo, (conf.masks, conf.upright), read_image, scale)
         kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
         kd = dinfo.to_raw(np.asarray(out["keypoints1"], np.float64))
         res.num_matches += len(kq)
-        radius = db.conf.radius * _radius_scale(db.feats.matcher, dinfo)
-        idx, ids, _ = lift_matches(kd, db.reg[d], radius)
+        radius = conf.radius * _radius_scale(feats.matcher, dinfo)
+        idx, ids, _ = lift_matches(kd, reg[d], radius)
         pts2d.append(kq[idx])
         pids.append(ids)
         scores.append(np.asarray(out["confidence"], np.float64)[idx])
     p2d, pid, sc = (np.concatenate(x) for x in (pts2d, pids, scores))
     keep = best_per_point(p2d, pid, sc)
-    return p2d[keep], pid[keep]
-
-
-def _localize_one(
-    res: QueryResult,
-    info: Any,
-    db_list: list[str],
-    db: _Database,
-    camera: pycolmap.Camera | None,
-) -> None:
-    res.db_images = [d for d in db_list if d in db.reg]
-    if not res.db_images:
-        res.reason = "no database image selected (retrieval returned none)"
-        return
-    p2d, pid = _correspondences(res, info, db)
-    model, conf = db.model, db.conf
+    p2d, pid = p2d[keep], pid[keep]
     res.num_2d3d = len(pid)
     if camera is None:
         camera, prior = query_camera(info, conf)

@@ -16,20 +16,24 @@ shard and LOCAL_RANK the GPU); `merge_shards` copies all shards into
 from __future__ import annotations
 
 import logging
-from collections import OrderedDict
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from ..errors import DataError
 from ..io import h5
-from ..io.images import read_image
+from ..io.masks import masks_signature
 from ..matcher import PairMatcher, matcher_signature
 from .images import ImageInfo
+from .merge import MergeConfig
+from .pair_run import LRU as _LRU  # noqa: F401 (tests use the name)
+from .pair_run import PairRun
 from .pairs import Pair
+from .refine import RefineConfig
+from .tracks import TrackConfig
+from .upright import UprightConfig, matching_infos
 
 logger = logging.getLogger(__name__)
 
@@ -39,22 +43,28 @@ RAW_NAME = "raw_matches.h5"
 @dataclass(frozen=True)
 class MatchConfig:
     """cache_size: images whose upright pixels / features are kept in memory;
-    min_score: raw matches below this confidence are not stored."""
+    min_score: raw matches below this confidence are not stored;
+    masks: folder of per-image masks, nonzero = ignore (`io/masks.py`);
+    upright: which way up images are matched (`sfm/upright.py`)."""
 
     cache_size: int = 6
     min_score: float = 0.0
+    masks: Path | None = None
+    upright: UprightConfig = field(default_factory=UprightConfig)
 
 
 @dataclass(frozen=True)
 class MatchStats:
     """pairs: in the list (this shard); skipped: already cached; matched: now;
-    missing: naming an unusable image; matches: raw matches written now."""
+    missing: naming an unusable image; matches: raw matches written now;
+    turned: pairs kept with image 1 turned (`--upright search`)."""
 
     pairs: int
     skipped: int
     matched: int
     missing: int
     matches: int
+    turned: int = 0
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -82,6 +92,24 @@ def shard_from_env() -> tuple[int, int] | None:
     if world <= 1:
         return None
     return parse_shard(f"{os.environ.get('RANK', '0')}/{world}")
+
+
+def run_shard(
+    text: str | None, merge_num_shards: int | None, conf: MatchRunConfig
+) -> tuple[tuple[int, int] | None, MatchRunConfig]:
+    """This process's shard (`--shard i/n`, else torchrun's RANK / WORLD_SIZE unless
+    shards are being merged) and `conf` with its GPU (LOCAL_RANK) when the device
+    is auto."""
+    import os
+    from dataclasses import replace
+
+    shard = parse_shard(text) or (None if merge_num_shards else shard_from_env())
+    if conf.device == "auto" and shard is not None and "LOCAL_RANK" in os.environ:
+        import torch
+
+        if torch.cuda.is_available():
+            conf = replace(conf, device=f"cuda:{os.environ['LOCAL_RANK']}")
+    return shard, conf
 
 
 def shard_pairs(pairs: Sequence[Pair], shard: tuple[int, int] | None) -> list[Pair]:
@@ -116,26 +144,6 @@ def merge_shards(output: Path, num_shards: int) -> Path:
     return h5.merge_raw_shards(shards, Path(output) / RAW_NAME)
 
 
-class LRU:
-    """The last `size` values of an expensive computation, by key: `get(key,
-    compute)`, or `lru(key)` for the function `fn` given at construction."""
-
-    def __init__(self, size: int, fn: Callable[[Any], Any] | None = None):
-        self.fn, self.size, self.items = fn, size, OrderedDict()
-
-    def get(self, key: Any, compute: Callable[[], Any]) -> Any:
-        if key in self.items:
-            self.items.move_to_end(key)
-            return self.items[key]
-        value = self.items[key] = compute()
-        if len(self.items) > self.size:
-            self.items.popitem(last=False)
-        return value
-
-    def __call__(self, key: Any) -> Any:
-        return self.get(key, lambda: self.fn(key))
-
-
 def cache_friendly_order(pairs: Sequence[Pair]) -> list[Pair]:
     """The same pairs, grouped by image0 with every other group reversed, so the
     images last used in one group start the next one (feature cache hits).
@@ -152,6 +160,16 @@ def cache_friendly_order(pairs: Sequence[Pair]) -> list[Pair]:
     ]
 
 
+def cache_signature(
+    matcher: object, signature: str | None, conf: MatchConfig, names: Sequence[str]
+) -> str:
+    """What the raw cache is keyed on: the matcher's signature and the masks."""
+    sig = signature or matcher_signature(matcher)
+    if conf.upright != UprightConfig():
+        sig += f" upright={conf.upright}"
+    return sig + masks_signature(conf.masks, list(names))
+
+
 def match_pairs(
     matcher: PairMatcher,
     images: Mapping[str, ImageInfo],
@@ -163,13 +181,14 @@ def match_pairs(
 ) -> MatchStats:
     """Match every pair not yet in the raw cache at `path`; returns counts.
 
-    `signature` names the matcher and its settings (default `matcher_signature`).
-    A cached pair is reused only when it was made from the same two image files
-    (`ImageInfo.digest`) by the same matcher; the others are matched again.
+    `signature` names the matcher and its settings (default `matcher_signature`;
+    the upright search and the masks are added, `cache_signature`). A cached pair
+    is reused only when it was made from the same two image files
+    (`ImageInfo.digest`) with the same signature; the others are matched again.
     """
     from tqdm import tqdm
 
-    signature = signature or matcher_signature(matcher)
+    sig = cache_signature(matcher, signature, conf, list(images))
     done = h5.raw_done(path)
     todo, missing, stale = [], 0, 0
     for a, b in pairs:
@@ -178,7 +197,7 @@ def match_pairs(
             logger.info("skipping pair %s %s: an image is not usable", a, b)
             continue
         old = done.get(h5.raw_key(a, b))
-        if old != (images[a].digest, images[b].digest, signature):
+        if old != (images[a].digest, images[b].digest, sig):
             todo.append((a, b))
             stale += old is not None
     skipped = len(pairs) - missing - len(todo)
@@ -190,36 +209,39 @@ def match_pairs(
             "matcher: matched again", stale
         )  # fmt: skip
     todo = cache_friendly_order(todo)
-    upright = LRU(conf.cache_size, lambda n: read_image(images[n].path))
-    reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
-    if reuse:
-        feats = LRU(conf.cache_size, lambda n: matcher.extract(upright(n)))
-    total = 0
+    images = matching_infos(images, conf.upright.mode)
+    run = PairRun(matcher, images, conf, [n for p in todo for n in p])
+    total = turned = 0
     with h5.open_raw(path) as f:
         for a, b in tqdm(todo, desc="matching pairs", disable=not progress):
-            if reuse:
-                out = matcher.match_features(feats(a), feats(b))
-            else:
-                out = matcher.match(upright(a), upright(b))
+            out, k = run.search(a, b)
+            turned += k > 0
             scores = np.asarray(out["confidence"], np.float32)
             keep = scores >= conf.min_score
             k0 = images[a].to_raw(np.asarray(out["keypoints0"], np.float64)[keep])
             k1 = images[b].to_raw(np.asarray(out["keypoints1"], np.float64)[keep])
-            identity = (images[a].digest, images[b].digest, signature)
+            identity = (images[a].digest, images[b].digest, sig)
             h5.write_raw(f, a, b, k0, k1, scores[keep], identity)
             total += int(keep.sum())
-    return MatchStats(len(pairs), skipped, len(todo), missing, total)
+    if turned:
+        logger.info(
+            "--upright search: %d of %d pairs matched turned", turned, len(todo)
+        )
+    return MatchStats(len(pairs), skipped, len(todo), missing, total, turned)
 
 
 @dataclass(frozen=True)
 class MatchRunConfig:
-    """`oamatcher-sfm match`: matcher settings, matching and merging options."""
+    """`oamatcher-sfm match`: matcher settings, matching, sub-pixel refinement
+    (`sfm/refine.py`), merging and track adjustment (`sfm/tracks.py`) options."""
 
     weights: str | None = None
     device: str = "auto"
     resize_max: int | None = None
     match: MatchConfig = field(default_factory=MatchConfig)
-    merge_cell_size: float = 2.0
+    merge: MergeConfig = field(default_factory=MergeConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    tracks: TrackConfig = field(default_factory=TrackConfig)
     progress: bool = True
 
 
@@ -245,8 +267,9 @@ def match_folder(
         matching_scales,
     )
     from .images import scan_images
-    from .merge import MergeConfig, merge_matches, track_statistics
+    from .merge import track_statistics
     from .pairs import read_pairs
+    from .tracks import merge_refined
 
     pairs = read_pairs(pairs_path)
     h5.check_pair_keys(pairs)
@@ -262,12 +285,11 @@ def match_folder(
     if merge_num_shards:
         merge_shards(output, merge_num_shards)
     else:
-        signature = matcher_signature(matcher)
+        signature = cache_signature(matcher, None, conf.match, list(by_name))
         mine = shard_pairs(pairs, shard)
         stats = match_pairs(
-            matcher, by_name, mine, raw_path(output, shard), conf.match,
-            conf.progress, signature,
-        )  # fmt: skip
+            matcher, by_name, mine, raw_path(output, shard), conf.match, conf.progress
+        )
         result["match"] = stats.__dict__
         if shard is not None:
             logger.info(
@@ -281,14 +303,13 @@ def match_folder(
         resize = conf.resize_max or MatcherConfig().resize_max
     else:
         resize = matcher_resize_max(matcher)
-    scales = matching_scales(_sizes(infos), resize)
+    scale = matching_scales({i.name: (i.width, i.height) for i in infos}, resize)
     digests = {i.name: i.digest for i in infos}
     raw = h5.iter_raw(output / RAW_NAME, pairs, digests, signature)
-    merged = merge_matches(raw, MergeConfig(conf.merge_cell_size), scales)
-    h5.write_hloc(output, merged, _sizes(infos))
+    merged, result["subpixel"] = merge_refined(
+        raw, {i.name: i.path for i in infos}, conf.merge, conf.refine, conf.tracks,
+        scale or None,
+    )  # fmt: skip
+    h5.write_hloc(output, merged, {i.name: (i.width, i.height) for i in infos})
     result["tracks"] = track_statistics(merged)
     return result
-
-
-def _sizes(infos: Sequence[ImageInfo]) -> dict[str, tuple[int, int]]:
-    return {i.name: (i.width, i.height) for i in infos}

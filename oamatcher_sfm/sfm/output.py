@@ -35,6 +35,8 @@ DERIVED = (
     "database.db",
     "sparse",
     "points.ply",
+    "model.png",
+    "pairs.png",
 )
 _UNREADABLE_LOCK_AGE_S = 60.0  # a lock being written is read back in well under this
 

@@ -9,6 +9,7 @@
     database.db          COLMAP database (cameras, keypoints, matches, verification)
     sparse/0, sparse/1   models in COLMAP binary, most registered images first
     points.ply           the points of sparse/0
+    model.png, pairs.png the model from above and the side; the pairs matrix
     summary.json         counts, track lengths, errors, time of each stage, skips
     reconstruct.log      what was done and skipped, and why
 
@@ -35,14 +36,20 @@ from ..matcher import (
     MATCHERS,
     make_matcher,
     matcher_resize_max,
-    matcher_signature,
     matching_scales,
 )
 from . import mapping
-from .images import ImageInfo, scan_images
+from .images import ImageInfo, read_image_list, scan_images
 from .mapping import MAPPERS, MapperConfig
-from .match import MatchConfig, MatchStats, PairMatcher, match_pairs, raw_path
-from .merge import MergeConfig, Merged, merge_matches, track_statistics
+from .match import (
+    MatchConfig,
+    MatchStats,
+    PairMatcher,
+    cache_signature,
+    match_pairs,
+    raw_path,
+)
+from .merge import MergeConfig, Merged, track_statistics
 from .output import (
     OutputLock,
     Staging,
@@ -51,12 +58,16 @@ from .output import (
     run_log,
     write_summary,
 )
-from .pairs import PairsConfig, make_pairs, write_pairs
+from .pairs import PairsConfig, make_pairs, reference_model, write_pairs
+from .plots import write_pictures
+from .postmap import PostMapConfig, refine_model
+from .refine import RefineConfig
+from .tracks import TrackConfig, merge_refined
 
 logger = logging.getLogger(__name__)
 
 SAMPLE_PAIRS = PairsConfig(method="sequential", window=3)
-PAIR_METHODS = ("exhaustive", "sequential", "retrieval")  # without a model
+MODEL_PAIRS = ("covisibility", "spatial")  # need a prior model (--reference)
 MIN_RESIZE = 64
 
 
@@ -67,7 +78,10 @@ class ReconstructConfig:
     matcher: `oamatcher`, or `sift` (pycolmap SIFT into the same pipeline).
     weights: None (the shipped checkpoint), a .pt path, or "random" (plumbing only).
     resize_max: longer side images are matched at (None: the matcher's default).
-    pairs: pair selection (`sfm/pairs.py`; one of `PAIR_METHODS`).
+    pairs: pair selection (`sfm/pairs.py`; covisibility and spatial need a
+      `reference`).
+    image_list: a file of image names (relative to the image folder): only these.
+    reference: a prior model (folder or run) for covisibility / spatial pairs.
     """
 
     matcher: str = "oamatcher"
@@ -78,9 +92,14 @@ class ReconstructConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    tracks: TrackConfig = field(default_factory=TrackConfig)
+    postmap: PostMapConfig = field(default_factory=PostMapConfig)
     mapper: MapperConfig = field(default_factory=MapperConfig)
     overwrite: bool = False
     progress: bool = True
+    image_list: Path | None = None
+    reference: Path | None = None
 
 
 class StageTimer:
@@ -107,11 +126,10 @@ def check_config(conf: ReconstructConfig) -> None:
     """
     if conf.matcher not in MATCHERS:
         raise DataError(f"unknown --matcher {conf.matcher!r}; use one of {MATCHERS}")
-    if conf.pairs.method not in PAIR_METHODS:
+    if conf.pairs.method in MODEL_PAIRS and conf.reference is None:
         raise DataError(
-            f"--pairs {conf.pairs.method} needs an existing model, which reconstruct "
-            f"does not take; use one of {', '.join(PAIR_METHODS)} (or `oamatcher-sfm "
-            "pairs --model` and `match`)"
+            f"--pairs {conf.pairs.method} needs a prior model: pass --reference "
+            "MODEL (a COLMAP model folder or an earlier run)"
         )
     for name, value in (
         ("--num-pairs", conf.pairs.num_pairs),
@@ -229,19 +247,20 @@ def _pipeline(images, output, conf, matcher, summary, timer, staging) -> None:
                 "oamatcher", conf.weights, conf.device, conf.resize_max
             )
     with timer.stage("read_images"):
-        infos, skipped = scan_images(images, progress=conf.progress)
+        listed = read_image_list(conf.image_list, images) if conf.image_list else None
+        infos, skipped = scan_images(images, listed, progress=conf.progress)
     summary.update(images_found=len(infos) + len(skipped), images_usable=len(infos))
     summary["skipped"] = skipped
     check_usable(infos, skipped, images)
     with timer.stage("pairs"):
-        pairs = select_pairs(conf.pairs, infos, images, matcher, conf.progress)
+        pairs = select_pairs(conf, infos, images, matcher)
     summary["pairs"] = len(pairs)
     staging.append(Staging(output))
     stage = staging[0]
     write_pairs(stage / "pairs.txt", pairs)
     database = stage / "database.db"
     if dense:
-        stats, merged = dense_matches(
+        stats, merged, summary["subpixel"] = dense_matches(
             matcher, infos, pairs, raw_path(output, None), conf, timer
         )
         summary["match"] = asdict(stats)
@@ -252,15 +271,24 @@ def _pipeline(images, output, conf, matcher, summary, timer, staging) -> None:
 
         with timer.stage("match"):
             merged = sift_database(
-                images, infos, pairs, database, conf.camera, conf.resize_max
-            )
+                images, infos, pairs, database, conf.camera, conf.resize_max,
+                conf.match.masks,
+            )  # fmt: skip
     h5.write_hloc(stage.dir, merged, image_sizes(infos))
     summary.update(merged_statistics(merged))
     with timer.stage("verify"):
         summary["verified_pairs"] = verify(database, conf.mapper, len(pairs))
     with timer.stage("mapping"):
         models = map_images(database, images, conf.mapper, stage, len(infos))
+    if conf.postmap.enabled:
+        with timer.stage("post_mapping"):
+            summary["post_mapping"] = refine_model(
+                models[0], {i.name: i.path for i in infos}, conf.refine, conf.postmap
+            )
+    mapping.write_models(models, stage / "sparse", stage / "points.ply")
     best = models[0]
+    with timer.stage("pictures"):
+        write_pictures(stage.dir, best, database, [i.name for i in infos])
     summary["models"] = [int(m.num_reg_images()) for m in models]
     summary.update(mapping.model_statistics(best))
     summary["unregistered"] = mapping.unregistered(best, [i.name for i in infos])
@@ -308,12 +336,15 @@ def check_usable(infos: list[ImageInfo], skipped: dict, images: Path) -> None:
 
 
 def select_pairs(
-    conf: PairsConfig, infos: list[ImageInfo], images: Path, matcher, progress: bool
+    conf: ReconstructConfig, infos: list[ImageInfo], images: Path, matcher
 ) -> list[tuple[str, str]]:
     """The pairs to match; raises DataError when there are none or two of them
     cannot be told apart in hloc's matches.h5."""
     names = [i.name for i in infos]
-    pairs = make_pairs(conf, names, images, matcher=matcher, progress=progress)
+    pairs = make_pairs(
+        conf.pairs, names, images, reference_model(conf.reference),
+        matcher=matcher, progress=conf.progress,
+    )  # fmt: skip
     if not pairs:
         raise DataError(f"no pairs to match among the {len(names)} images")
     h5.check_pair_keys(pairs)
@@ -327,23 +358,23 @@ def dense_matches(
     raw: Path,
     conf: ReconstructConfig,
     timer: StageTimer,
-) -> tuple[MatchStats, Merged]:
-    """Match the pairs not yet cached (for these image files and this matcher) and
-    merge the raw matches into one keypoint set per image."""
-    signature = matcher_signature(matcher)
+) -> tuple[MatchStats, Merged, dict]:
+    """Match the pairs not yet cached (for these image files and this matcher),
+    then refine and merge the raw matches into one keypoint set per image:
+    `(match counts, merged keypoints, the refinement report)`."""
+    by_name = {i.name: i for i in infos}
     with timer.stage("match"):
-        stats = match_pairs(
-            matcher, {i.name: i for i in infos}, pairs, raw, conf.match,
-            conf.progress, signature,
-        )  # fmt: skip
+        stats = match_pairs(matcher, by_name, pairs, raw, conf.match, conf.progress)
+    signature = cache_signature(matcher, None, conf.match, list(by_name))
     digests = {i.name: i.digest for i in infos}
     with timer.stage("merge"):
-        merged = merge_matches(
+        merged, report = merge_refined(
             h5.iter_raw(raw, pairs, digests, signature),
-            conf.merge,
+            {i.name: i.path for i in infos},
+            conf.merge, conf.refine, conf.tracks,
             merge_scales(infos, matcher_resize_max(matcher)),
-        )
-    return stats, merged
+        )  # fmt: skip
+    return stats, merged, report
 
 
 def merged_statistics(merged: Merged) -> dict:
@@ -370,8 +401,8 @@ def verify(database: Path, conf: MapperConfig, num_pairs: int) -> int:
 def map_images(
     database: Path, images: Path, conf: MapperConfig, stage: Staging, num_images: int
 ):
-    """The models, largest first, written into the staging folder; raises DataError
-    when the mapper makes none."""
+    """The models, largest first (their scratch in the staging folder); raises
+    DataError when the mapper makes none."""
     models = mapping.run_mapper(database, images, conf, stage / "sparse.tmp")
     if not models:
         smallest = mapping.min_model_size(conf, num_images)
@@ -380,7 +411,6 @@ def map_images(
             "may not overlap enough (or the matcher weights are untrained); "
             "--min-model-size sets the smallest model kept"
         )
-    mapping.write_models(models, stage / "sparse", stage / "points.ply")
     return models
 
 

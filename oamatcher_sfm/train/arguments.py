@@ -19,8 +19,11 @@ _OPTIONS: dict[str, tuple[str, type, str]] = {
     "--kind": (
         "data__kind",
         str,
-        "homography, synthetic, homography+synthetic, megadepth",
+        "homography, synthetic, megadepth, colmap or several joined by +",
     ),
+    "--scenes": ("data__scenes", str, "COLMAP scene folder(s) of a mixed kind"),
+    "--rotation": ("data__rotation", float, "homography: max rotation, degrees"),
+    "--perspective": ("data__perspective", float, "homography: corner jitter"),
     "--scene-info": ("data__scene_info", str, "MegaDepth scene-info npz file/folder"),
     "--max-side": ("data__max_side", int, "MegaDepth: longer side after resizing"),
     "--val-pairs": ("data__val_pairs", int, "held-out validation pairs"),
@@ -57,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", type=Path, default=Path("runs/train"), help="run folder")
     p.add_argument("--size", metavar="HxW", help="homography pairs: input size")
+    p.add_argument(
+        "--zoom", type=float, help="homography: image-1 zoom within [1/zoom, zoom]"
+    )
     p.add_argument("--init", type=Path, help="start from these model weights")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, help="torch CPU threads of this process")
@@ -76,6 +82,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if args.size:
         h, w = (int(x) for x in args.size.lower().split("x"))
         overrides.update(data__height=h, data__width=w)
+    if args.zoom:
+        overrides["data__scale"] = (1.0 / args.zoom, args.zoom)
     return cfg.replace(**overrides)
 
 

@@ -35,39 +35,28 @@ def build_model_config(cfg: TrainConfig):
     return conf
 
 
-def load_init(model: torch.nn.Module, init: Path) -> None:
-    """The weights of checkpoint `init` into `model`: the architecture must be the
-    same, the training-only cap of refined matches may differ (a shipped
-    checkpoint keeps the one it was trained with)."""
-    from ..model.checkpoint import load_checkpoint
-    from .trainer import load_model_payload
-
-    init_model, _ = load_checkpoint(init)
-    payload = {
-        "config": init_model.conf.to_dict(),
-        "state_dict": init_model.state_dict(),
-    }
-    load_model_payload(model, payload, init)
-
-
 def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dict]]:
     """(training dataset, held-out validation items) for ``cfg.data``."""
     d = cfg.data
     seed = cfg.trainer.seed
-    if d.kind in ("synthetic", "homography+synthetic"):
-        from .datasets.synthetic import AlternatingPairs, SyntheticDepthPairs
+    if "+" in d.kind:
+        return mixed_datasets(cfg)
+    if d.kind == "synthetic":
+        from .datasets.synthetic import SyntheticDepthPairs
 
         synth = SyntheticDepthPairs(d.height, d.width, seed=seed)
         val = SyntheticDepthPairs(d.height, d.width, seed=seed + VAL_SEED)
-        val_items = [val[n] for n in range(d.val_pairs)]
-        if d.kind == "synthetic":
-            return synth, val_items
-        photos, _ = build_datasets(cfg.replace(data__kind="homography"))
-        return AlternatingPairs([photos, synth], cfg.trainer.batch_size), val_items
+        return synth, [val[n] for n in range(d.val_pairs)]
     if d.kind == "homography":
         from .datasets.homography import HomographyConfig, HomographyPairs, list_photos
 
-        hcfg = HomographyConfig(height=d.height, width=d.width)
+        hcfg = HomographyConfig(
+            height=d.height,
+            width=d.width,
+            max_rotation=d.rotation,
+            scale=d.scale,
+            perspective=d.perspective,
+        )
         root = Path(d.root)
         if d.val_folder and (root / d.val_folder).is_dir():
             train = list_photos(root, exclude=d.val_folder)
@@ -92,10 +81,47 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
         val_ds = MegaDepthPairs(d.scene_info, d.root, d.max_side, shuffle=False)
         val_ds.pairs = val_pairs
         return ds, [val_ds[n] for n in range(n_val)]
+    if d.kind == "colmap":
+        return colmap_datasets(cfg)
     raise DataError(
-        f"unknown data kind '{d.kind}'; use homography, synthetic, "
-        "homography+synthetic or megadepth."
+        f"unknown data kind '{d.kind}'; use homography, synthetic, megadepth or "
+        "colmap, or several joined by '+' (e.g. homography+synthetic)."
     )
+
+
+def mixed_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dict]]:
+    """Kinds joined by '+' alternate batch by batch; validation uses the last
+    kind with depth and poses (pose AUC), or the homography pairs if none has."""
+    from .datasets.synthetic import AlternatingPairs
+
+    kinds = cfg.data.kind.split("+")
+    parts = [build_datasets(cfg.replace(data__kind=k)) for k in kinds]
+    depth = [p for k, p in zip(kinds, parts, strict=True) if k != "homography"]
+    val_items = (depth or parts)[-1][1]
+    datasets = [p[0] for p in parts]
+    return AlternatingPairs(datasets, cfg.trainer.batch_size), val_items
+
+
+def colmap_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dict]]:
+    """Pairs of the COLMAP scenes under ``cfg.data.scenes`` (else ``root``); every
+    tenth pair is held out for validation (at most ``val_pairs``)."""
+    from .datasets.colmap import (
+        ColmapDataConfig,
+        ColmapPairs,
+        ColmapScenes,
+        split_pairs,
+    )
+
+    root = cfg.data.scenes or cfg.data.root
+    if not root:
+        raise DataError("COLMAP training needs --data (or --scenes) <scene folder>.")
+    scenes = ColmapScenes(root, ColmapDataConfig(max_side=cfg.data.max_side))
+    train_ids, val_ids = split_pairs(len(scenes.pairs), cfg.data.val_pairs)
+    n_views, n_pairs = len(scenes.views), len(scenes.pairs)
+    LOG.info("COLMAP data: %d views, %d pairs", n_views, n_pairs)
+    val = ColmapPairs(scenes, val_ids, seed=cfg.trainer.seed)
+    val_items = [val[n] for n in range(len(val_ids))]
+    return ColmapPairs(scenes, train_ids, seed=cfg.trainer.seed), val_items
 
 
 def train(
@@ -106,7 +132,7 @@ def train(
 ) -> Path:
     """Train (or resume) into ``out_dir``; returns the path of ``model.pt``."""
     from ..model.oamatcher import OAMatcher
-    from .validation import validate_homography, validate_pose
+    from .trainer import load_init_weights
 
     ctx: DistContext = setup(device)
     try:
@@ -118,11 +144,10 @@ def train(
         out_dir = Path(out_dir)
         last = out_dir / "last.pt"
         if init and not last.exists():
-            load_init(model, Path(init))
+            load_init_weights(model, init)
             LOG.info("initialised from %s", init)
         dataset, val_items = build_datasets(cfg)
-        vfn = validate_homography if cfg.data.kind == "homography" else validate_pose
-        validate = functools.partial(_run_validation, vfn, val_items, ctx.device)
+        validate = make_validation(cfg, val_items, ctx.device)
         trainer = Trainer(
             model, cfg, out_dir, dataset, ctx.device, validate, ctx.rank, ctx.world
         )
@@ -142,6 +167,15 @@ def train(
         return out_dir / "model.pt"
     finally:
         cleanup()
+
+
+def make_validation(cfg: TrainConfig, items: list[dict], device: torch.device):
+    """``validate(model, dtype) -> dict`` of the trainer: corner accuracy on
+    homography pairs, pose AUC on pairs with depth and poses."""
+    from .validation import validate_homography, validate_pose
+
+    vfn = validate_homography if cfg.data.kind == "homography" else validate_pose
+    return functools.partial(_run_validation, vfn, items, device)
 
 
 def _run_validation(vfn, items, device, model, dtype) -> dict:

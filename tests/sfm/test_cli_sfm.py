@@ -151,8 +151,7 @@ BAD_ARGUMENTS = [
     (["reconstruct", "--resize", "-5"], "--resize: must be 64 or more, got -5"),
     (["reconstruct", "--resize", "4"], "--resize: must be 64 or more, got 4"),
     (["reconstruct", "--camera-model", "FOO"], "--camera-model: invalid choice"),
-    (["reconstruct", "--pairs", "covisibility"], "--pairs: invalid choice"),
-    (["reconstruct", "--pairs", "spatial"], "--pairs: invalid choice"),
+    (["reconstruct", "--pairs", "nearest"], "--pairs: invalid choice"),
     (["reconstruct", "--device", "gpu"], "use auto, cpu, cuda or cuda:N"),
     (["reconstruct", "--min-model-size", "1"], "must be 2 or more, got 1"),
     (
@@ -252,3 +251,12 @@ def test_held_cache_message_says_what_fixes_it(tmp_path):
     finally:
         child.kill()
         child.wait()
+
+
+@pytest.mark.parametrize("method", ["covisibility", "spatial"])
+def test_model_pairs_without_a_reference_say_which_option(method, tmp_path, capsys):
+    _noise(tmp_path / "a.png", 0)
+    out = tmp_path / "out"
+    rc, err = _run(capsys, "--images", tmp_path, "--output", out, "--pairs", method)
+    assert rc == 2 and "pass --reference MODEL" in err and err.count("\n") == 1
+    assert not out.exists()
