@@ -36,8 +36,15 @@ def test_sfm_and_eval_do_not_import_each_other():
             if m.startswith("oamatcher_sfm.eval.") or m == "oamatcher_sfm.eval"
         }
         assert into_eval <= metrics, (name, into_eval)
+    # eval may use an sfm module only if that module does not use eval (no cycle)
+    sfm = _imports("sfm")
     for name, modules in _imports("eval").items():
-        assert not {m for m in modules if m.startswith("oamatcher_sfm.sfm")}, name
+        for module in {m for m in modules if m.startswith("oamatcher_sfm.sfm.")}:
+            used = sfm.get(module.rsplit(".", 1)[1] + ".py", set())
+            assert not {m for m in used if m.startswith("oamatcher_sfm.eval")}, (
+                name,
+                module,
+            )
 
 
 def test_io_imports_nothing_above_it():

@@ -6,16 +6,17 @@ import numpy as np
 import pycolmap
 import pytest
 
-from oamatcher_sfm.cli import _pairs_conf, build_parser, main
+from oamatcher_sfm.cli import build_parser, main
 from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.sfm.arguments import config_from_args, reconstruct_options
 from oamatcher_sfm.sfm.images import read_image_list
 from oamatcher_sfm.sfm.pairs import (
-    PairsConfig,
     pairs_covisibility,
     pairs_spatial,
     poses_of_model,
     read_pairs,
 )
+from oamatcher_sfm.sfm.reconstruct import ReconstructConfig
 
 
 @pytest.fixture()
@@ -92,7 +93,7 @@ def test_reconstruct_pair_options_reach_the_config():
         "--loop-closures", "3", "--retrieval", "gist", "--retrieval-resize", "512",
     ]  # fmt: skip
     args = build_parser().parse_args(argv)
-    conf = _pairs_conf(args, PairsConfig())
+    conf = config_from_args(args, reconstruct_options(), ReconstructConfig()).pairs
     assert (conf.method, conf.window, conf.loop_closures) == ("sequential", 4, 3)
     assert conf.retrieval.method == "gist" and conf.retrieval.resize_max == 512
 

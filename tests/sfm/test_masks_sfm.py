@@ -7,7 +7,6 @@ import pytest
 from exif_jpeg import write_jpeg_with_exif
 
 from oamatcher_sfm.cli import main
-from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.matcher import Matcher, MatcherConfig
 from oamatcher_sfm.model.config import (
     BackboneConfig,
@@ -72,9 +71,11 @@ def test_no_match_on_masked_stored_pixels(folder, tmp_path):
     match_pairs(matcher, by_name, [("a.jpg", "b.png")], raw, conf, False)
     k0 = next(iter(h5.iter_raw(raw, [("a.jpg", "b.png")])))[2]
     assert len(k0) >= 2 and (k0[:, 1] > 64 - 4).all()
-    # The cache is keyed on the masks: the unmasked one is refused for this run.
-    with pytest.raises(DataError):
-        match_pairs(matcher, by_name, [("a.jpg", "b.png")], free, conf, False)
+    # The cache is keyed on the masks: the unmasked pair is matched again.
+    again = match_pairs(matcher, by_name, [("a.jpg", "b.png")], free, conf, False)
+    assert (again.matched, again.skipped) == (1, 0)
+    k0 = next(iter(h5.iter_raw(free, [("a.jpg", "b.png")])))[2]
+    assert (k0[:, 1] > 64 - 4).all()
 
 
 def test_missing_mask_is_one_line_naming_the_image(folder, tmp_path, capsys):
