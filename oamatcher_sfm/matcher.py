@@ -49,6 +49,7 @@ class MatcherConfig:
     preset: str = "paper"  # architecture of weights="random"
     batch_size: int = 4  # pairs per forward in match_pairs
     refine: bool = True  # run the refinement block (MRB); False: coarse matches
+    max_matches: int | None = None  # most confident coarse matches kept per pair
 
 
 def _pick_device(name: str) -> torch.device:
@@ -92,6 +93,10 @@ class Matcher:
             raise ValueError(
                 f"pad_multiple {self.conf.pad_multiple} is not a multiple of 8"
             )
+        if self.conf.max_matches is not None and self.conf.max_matches < 1:
+            raise ValueError(
+                f"max_matches {self.conf.max_matches}: give None or at least 1"
+            )
         if self.conf.precision not in ("fp32", "bf16", "auto"):
             raise ValueError(
                 f"precision '{self.conf.precision}': use fp32, bf16 or auto"
@@ -129,8 +134,18 @@ class Matcher:
         return (
             f"oamatcher sha256={self.weights_digest} resize_max={conf.resize_max} "
             f"pad_multiple={conf.pad_multiple} threshold={conf.threshold} "
-            f"refine={conf.refine} precision={self.precision}"
+            f"refine={conf.refine} max_matches={conf.max_matches} "
+            f"precision={self.precision}"
         )
+
+    def _options(self) -> dict[str, Any]:
+        """The keyword arguments of `OAMatcher.match_features` from `conf`."""
+        conf = self.conf
+        return {
+            "threshold": conf.threshold,
+            "refine": conf.refine,
+            "max_matches": conf.max_matches,
+        }
 
     # -- images -> tensors ------------------------------------------------
     def _prepare(
@@ -196,8 +211,7 @@ class Matcher:
             {k: feats1[k] for k in ("coarse", "fine")},
             feats0["mask"],
             feats1["mask"],
-            threshold=self.conf.threshold,
-            refine=self.conf.refine,
+            **self._options(),
         )
         return self._to_numpy(out, 0, feats0, feats1)
 
@@ -236,9 +250,7 @@ class Matcher:
             im0, m0 = self._batch(p0)
             im1, m1 = self._batch(p1)
             f0, f1 = self.model.extract_pair(im0, im1)
-            out = self.model.match_features(
-                f0, f1, m0, m1, threshold=self.conf.threshold, refine=self.conf.refine
-            )
+            out = self.model.match_features(f0, f1, m0, m1, **self._options())
             for k in range(len(chunk)):
                 results.append(self._to_numpy(out, k, p0[k], p1[k]))
         return results
@@ -303,12 +315,14 @@ def make_matcher(
     device: str = "auto",
     resize_max: int | None = None,
     resize: bool = True,
+    max_matches: int | None = None,
 ):
     """The one factory of the matchers the pipelines run: `Matcher` or `SiftMatcher`.
 
     weights: None (the shipped checkpoint), a .pt path, or "random" (plumbing only);
     resize_max: longer side images are matched at (None: the matcher's default);
-    resize=False: images are matched as given (callers that resize them first).
+    resize=False: images are matched as given (callers that resize them first);
+    max_matches: most confident coarse matches kept per pair (None: all).
     Every returned matcher has `signature()`, its identity in match caches.
 
     Raises:
@@ -339,6 +353,7 @@ def make_matcher(
         conf = replace(conf, resize_max=None)
     elif resize_max is not None:
         conf = replace(conf, resize_max=resize_max)
+    conf = replace(conf, max_matches=max_matches)
     return Matcher(weights=weights, device=device, conf=conf)
 
 

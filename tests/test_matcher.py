@@ -145,3 +145,18 @@ def test_refine_false_keeps_the_coarse_matches_at_cell_centres():
     assert not np.array_equal(a["keypoints1"], b["keypoints1"])
     # fine confidence 1: the coarse confidence alone, at least the refined one
     assert np.all(b["confidence"] >= a["confidence"] - 1e-6)
+
+
+def test_max_matches_keeps_the_most_confident_coarse_matches():
+    img0, img1 = _images()
+    conf = MatcherConfig(resize_max=None, threshold=0.0, precision="fp32")
+    full = Matcher(model=tiny_model(), conf=conf, device="cpu").match(img0, img1)
+    capped = Matcher(
+        model=tiny_model(), conf=replace(conf, max_matches=3), device="cpu"
+    ).match(img0, img1)
+    assert len(full["keypoints0"]) > 3 and len(capped["keypoints0"]) == 3
+    # the kept keypoints are matches of the full run (same coarse cells)
+    full0 = {tuple(k) for k in full["keypoints0"].tolist()}
+    assert {tuple(k) for k in capped["keypoints0"].tolist()} <= full0
+    with pytest.raises(ValueError, match="max_matches"):
+        Matcher(model=tiny_model(), conf=replace(conf, max_matches=0))

@@ -33,6 +33,22 @@ def cell_centers(index: torch.Tensor, w8: int) -> torch.Tensor:
     return torch.stack([8.0 * col + 3.5, 8.0 * row + 3.5], dim=-1).float()
 
 
+def top_matches_per_pair(
+    b: torch.Tensor, i: torch.Tensor, j: torch.Tensor, conf: torch.Tensor, k: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The ``k`` most confident of the matches ``(b, i, j, conf)`` (M,) of each
+    batch element ``b``, in their original order."""
+    if b.numel() == 0:
+        return b, i, j, conf
+    order = torch.argsort(conf, descending=True, stable=True)
+    order = order[torch.argsort(b[order], stable=True)]  # by pair, then confidence
+    counts = torch.bincount(b[order])
+    first = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(order.numel(), device=b.device) - first[b[order]]
+    keep = order[rank < k].sort().values
+    return b[keep], i[keep], j[keep], conf[keep]
+
+
 class OAMatcher(nn.Module):
     """The network; ``conf`` defaults to the ``paper`` preset."""
 
@@ -124,12 +140,15 @@ class OAMatcher(nn.Module):
         return_conf_matrix: bool = False,
         threshold: float | None = None,
         refine: bool = True,
+        max_matches: int | None = None,
     ) -> dict[str, torch.Tensor]:
         """Everything after the backbone, on :meth:`extract` outputs.
 
         ``threshold`` overrides rho; ``refine=False`` skips MRB at inference
         (offset 0, fine confidence 1: the coarse matches are final, for callers
-        that refine them in the photos). Output (N0 = h0*w0 cells of the 1/8 grid):
+        that refine them in the photos); ``max_matches`` keeps, at inference,
+        the most confident coarse matches of each pair before MRB.
+        Output (N0 = h0*w0 cells of the 1/8 grid):
 
         - ``conf_matrix`` (B, N0, N1) G, and ``conf_matrix_oa`` (B, K0, K1)
           G_oa (zero where padded): training or ``return_conf_matrix`` only.
@@ -153,6 +172,8 @@ class OAMatcher(nn.Module):
         matches = self._overlap(out, x0, x1, materialize, threshold)
         if self.training:
             matches = self._cap(*matches)
+        elif max_matches is not None:
+            matches = top_matches_per_pair(*matches, max_matches)
         is_gt = torch.zeros_like(matches[0], dtype=torch.bool)
         if self.training and gt is not None:
             n0, n1 = valid0[0].numel(), valid1[0].numel()

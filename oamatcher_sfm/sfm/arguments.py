@@ -37,6 +37,13 @@ def at_least(low: int):
 
 
 positive = at_least(1)
+
+
+def positive_or_all(text: str) -> int | None:
+    """An argparse type: a whole number 1 or more, or `all` (None: no limit)."""
+    return None if text == "all" else positive(text)
+
+
 pixels = at_least(64)  # a longer side to match at; the 1/8 grid needs cells
 
 
@@ -66,7 +73,7 @@ def device(text: str) -> str:
 
 
 def matcher_options(kinds: bool = True) -> dict[str, Option]:
-    """--matcher (with `kinds`), --weights, --device, --resize."""
+    """--matcher (with `kinds`), --weights, --device, --resize, --max-matches."""
     from ..matcher import MATCHERS
 
     table: dict[str, Option] = {}
@@ -91,6 +98,14 @@ def matcher_options(kinds: bool = True) -> dict[str, Option]:
             "type": pixels,
             "metavar": "PX",
             "help": "longer side images are matched at (keypoints are scaled back)",
+        },
+    )
+    table["--max-matches"] = (
+        "max_matches",
+        {
+            "type": positive_or_all,
+            "metavar": "N",
+            "help": "most confident network matches refined per pair, or 'all'",
         },
     )
     return table

@@ -230,6 +230,12 @@ def match_pairs(
     return MatchStats(len(pairs), skipped, len(todo), missing, total, turned)
 
 
+# Network matches refined per pair in the SfM commands: the most confident ones.
+# Dense pairs give 3,000 to 6,000 at 840 px; the refinement stages cost time in
+# proportion, while the cameras need far fewer (MODEL_CARD.md has the figures).
+SFM_MAX_MATCHES = 2048
+
+
 @dataclass(frozen=True)
 class MatchRunConfig:
     """`oamatcher-sfm match`: matcher settings, matching, sub-pixel refinement
@@ -238,6 +244,7 @@ class MatchRunConfig:
     weights: str | None = None
     device: str = "auto"
     resize_max: int | None = None
+    max_matches: int | None = SFM_MAX_MATCHES
     match: MatchConfig = field(default_factory=MatchConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -274,7 +281,13 @@ def match_folder(
     pairs = read_pairs(pairs_path)
     h5.check_pair_keys(pairs)
     if matcher is None and not merge_num_shards:
-        matcher = make_matcher("oamatcher", conf.weights, conf.device, conf.resize_max)
+        matcher = make_matcher(
+            "oamatcher",
+            conf.weights,
+            conf.device,
+            conf.resize_max,
+            max_matches=conf.max_matches,
+        )
     names = sorted({n for p in pairs for n in p})
     infos, skipped = scan_images(Path(images), names, progress=conf.progress)
     by_name = {i.name: i for i in infos}

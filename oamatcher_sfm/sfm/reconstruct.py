@@ -42,6 +42,7 @@ from . import mapping
 from .images import ImageInfo, read_image_list, scan_images
 from .mapping import MAPPERS, MapperConfig
 from .match import (
+    SFM_MAX_MATCHES,
     MatchConfig,
     MatchStats,
     PairMatcher,
@@ -78,6 +79,7 @@ class ReconstructConfig:
     matcher: `oamatcher`, or `sift` (pycolmap SIFT into the same pipeline).
     weights: None (the shipped checkpoint), a .pt path, or "random" (plumbing only).
     resize_max: longer side images are matched at (None: the matcher's default).
+    max_matches: the most confident network matches refined per pair (None: all).
     pairs: pair selection (`sfm/pairs.py`; covisibility and spatial need a
       `reference`).
     image_list: a file of image names (relative to the image folder): only these.
@@ -88,6 +90,7 @@ class ReconstructConfig:
     weights: str | None = None
     device: str = "auto"
     resize_max: int | None = None
+    max_matches: int | None = SFM_MAX_MATCHES
     pairs: PairsConfig = field(default_factory=PairsConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
@@ -244,7 +247,11 @@ def _pipeline(images, output, conf, matcher, summary, timer, staging) -> None:
     if dense and matcher is None:
         with timer.stage("load_matcher"):
             matcher = make_matcher(
-                "oamatcher", conf.weights, conf.device, conf.resize_max
+                "oamatcher",
+                conf.weights,
+                conf.device,
+                conf.resize_max,
+                max_matches=conf.max_matches,
             )
     with timer.stage("read_images"):
         listed = read_image_list(conf.image_list, images) if conf.image_list else None

@@ -20,7 +20,14 @@ from ..matcher import make_matcher, matcher_resize_max
 from . import mapping
 from .images import scan_images
 from .mapping import MapperConfig
-from .match import MatchConfig, PairMatcher, match_pairs, matcher_signature, raw_path
+from .match import (
+    SFM_MAX_MATCHES,
+    MatchConfig,
+    PairMatcher,
+    match_pairs,
+    matcher_signature,
+    raw_path,
+)
 from .merge import MergeConfig, merge_matches, track_statistics
 from .output import OutputLock, Staging, check_output, finished, write_summary
 from .pairs import PairsConfig, make_pairs, write_pairs
@@ -37,6 +44,7 @@ class TriangulateConfig:
     weights: str | None = None
     device: str = "auto"
     resize_max: int | None = None
+    max_matches: int | None = SFM_MAX_MATCHES
     pairs: PairsConfig = field(default_factory=PairsConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
@@ -80,7 +88,13 @@ def triangulate(
     output = Path(output)
     check_output(output, conf.overwrite)
     if matcher is None:
-        matcher = make_matcher(conf.matcher, conf.weights, conf.device, conf.resize_max)
+        matcher = make_matcher(
+            conf.matcher,
+            conf.weights,
+            conf.device,
+            conf.resize_max,
+            max_matches=conf.max_matches,
+        )
     with OutputLock(output) as lock:
         if lock.taken_over:
             logger.warning(lock.taken_over)

@@ -37,6 +37,10 @@ def test_flags_set_their_fields():
     assert (conf.pairs.method, conf.pairs.window) == ("sequential", 3)
     assert conf.mapper.min_model_size == 2 and conf.camera.model == "PINHOLE"
     assert conf.camera.params == "1,2,3,4"
+    assert conf.max_matches == ReconstructConfig().max_matches
+    for flag, value in (("500", 500), ("all", None)):
+        args = p.parse_args(["--max-matches", flag])
+        assert A.config_from_args(args, table, ReconstructConfig()).max_matches == value
     assert conf.pairs.num_pairs == ReconstructConfig().pairs.num_pairs
 
 
