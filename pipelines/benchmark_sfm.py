@@ -80,6 +80,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--matchers", nargs="+", default=["oamatcher", "sift"])
     parser.add_argument("--weights", default=None, help="None: shipped; 'random'")
     parser.add_argument("--resize", type=int, default=None, help="oamatcher")
+    parser.add_argument(
+        "--max-matches",
+        default=str(ReconstructConfig().max_matches),
+        help="oamatcher: matches refined per pair, or 'all'",
+    )
     parser.add_argument("--sift-resize", type=int, default=None, help="None: full")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--mapper", choices=MAPPERS, default="incremental")
@@ -94,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     base = ReconstructConfig()
     conf = replace(
         base, weights=args.weights, resize_max=args.resize, device=args.device,
+        max_matches=None if args.max_matches == "all" else int(args.max_matches),
         mapper=replace(base.mapper, mapper=args.mapper), overwrite=True,
         progress=False,
     )  # fmt: skip
