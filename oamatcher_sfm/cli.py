@@ -379,10 +379,10 @@ def _run_localize(args) -> int:
     matcher = make_matcher(args.matcher, args.weights, args.device, args.resize)
     model = pycolmap.Reconstruction(str(model_dir))
     start = time.perf_counter()
-    conf = replace(conf, progress=not args.no_progress)
     results = localize(
-        model, images, queries, q_root, matcher, conf, cameras, db_images
-    )
+        model, images, queries, q_root, matcher, conf, cameras, db_images,
+        progress=not args.no_progress,
+    )  # fmt: skip
     log_path = args.log or args.output.with_suffix(args.output.suffix + ".json")
     extra = {"model": str(model_dir), "matcher": args.matcher, "config": asdict(conf)}
     extra["total_time_s"] = round(time.perf_counter() - start, 3)  # with retrieval
