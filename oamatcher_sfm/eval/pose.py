@@ -168,20 +168,20 @@ def evaluate_pair(
 def refined(
     matches: dict[str, Any], path0: Path, path1: Path, conf: PoseEvalConfig
 ) -> dict[str, Any]:
-    """The cached matches with keypoints1 refined in the photos (`sfm/refine.py`);
-    the refinement's seconds are added to `time_s`."""
+    """The cached matches with keypoints1 refined in the photos (`sfm/refine.py`),
+    those not refined dropped unless `keep_unrefined`; the refinement's seconds
+    are added to `time_s`."""
     start = time.perf_counter()
     gray0, gray1 = (to_gray_float(read_image(p)) for p in (path0, path1))
     scale = 1.0 / protocol_scale((gray1.shape[1], gray1.shape[0]), conf.resize)
     align = refine_images(
         gray0, gray1, matches["keypoints0"], matches["keypoints1"], conf.refine, scale
     )
-    elapsed = time.perf_counter() - start
-    return {
-        **matches,
-        "keypoints1": align.points,
-        "time_s": matches["time_s"] + elapsed,
-    }
+    keep = align.accepted | conf.refine.keep_unrefined
+    out = {**matches, "keypoints1": align.points[keep]}
+    out.update(keypoints0=matches["keypoints0"][keep], scores=matches["scores"][keep])
+    out["time_s"] = matches["time_s"] + time.perf_counter() - start
+    return out
 
 
 def summarize(rows: list[dict[str, Any]], conf: PoseEvalConfig) -> dict[str, Any]:

@@ -128,3 +128,22 @@ def test_local_affines_of_an_exact_map(angle):
     k0 = np.stack([xs.ravel(), ys.ravel()], 1)
     maps = local_affines(k0, k0 @ a[:, :2].T + a[:, 2], 9)
     np.testing.assert_allclose(maps, np.broadcast_to(a[:, :2], maps.shape), atol=1e-6)
+
+
+def test_unrefined_matches_kept_or_dropped_by_the_stated_rule(shared_data, tmp_path):
+    img0, img1, affine = _warped_pair(shared_data)
+    img1[:, 260:] = 128  # the right half flat: nothing to align there
+    paths = {"a": tmp_path / "a.png", "b": tmp_path / "b.png"}
+    cv2.imwrite(str(paths["a"]), img0)
+    cv2.imwrite(str(paths["b"]), img1)
+    k0, truth, k1 = _grid_matches(affine, (520, 400), seed=4)
+    raw = [("a", "b", k0, k1, np.linspace(0.1, 1, len(k0)).astype(np.float32))]
+    kept = list(refine_pairs(raw, paths, RefineConfig()))[0]
+    dropped = list(refine_pairs(raw, paths, RefineConfig(keep_unrefined=False)))[0]
+    flat = truth[:, 0] > 270
+    assert len(kept[2]) == len(k0) and flat.sum() > 100
+    # Only the textured half survives the dropping rule, with its scores carried.
+    assert len(dropped[2]) < (~flat).sum() + 10
+    assert len(dropped[2]) > 0.8 * (~flat).sum()
+    np.testing.assert_array_equal(np.isin(dropped[4], raw[0][4]), True)
+    assert (dropped[3][:, 0] < 275).all()
