@@ -53,7 +53,9 @@ class RefineConfig:
     move in pixels of the matching resolution; neighbours: matches the local affine
     is fitted to; blur_sigma: Gaussian smoothing of the photos; cache_size: photos
     kept in memory; keep_unrefined: keep the matches whose alignment was not
-    accepted (at their unrefined positions) or drop them.
+    accepted (at their unrefined positions) or drop them; min_refined: a pair with
+    fewer refined matches than this keeps all its matches unrefined (logged), so
+    that dropping never loses a whole pair.
     """
 
     enabled: bool = True
@@ -67,7 +69,8 @@ class RefineConfig:
     neighbours: int = 12
     blur_sigma: float = 1.0
     cache_size: int = 8
-    keep_unrefined: bool = True
+    keep_unrefined: bool = False
+    min_refined: int = 30
 
 
 @dataclass(frozen=True)
@@ -82,7 +85,9 @@ class Alignment:
 
 @dataclass
 class RefineStats:
-    """pairs / matches seen, matches refined, median shift (px), seconds."""
+    """pairs / matches seen, matches refined, median shift (px), seconds, pairs
+    that failed (passed unrefined), matches dropped (not refined), pairs kept
+    unrefined for having fewer than `min_refined` refined matches."""
 
     pairs: int = 0
     matches: int = 0
@@ -90,6 +95,8 @@ class RefineStats:
     shift_median: float = 0.0
     time_s: float = 0.0
     failed_pairs: int = 0
+    dropped: int = 0
+    unrefined_pairs: int = 0
 
 
 class Pyramid:
@@ -402,9 +409,10 @@ def refine_pairs(
     """Refine raw pairs in the stored photos `paths[name]`.
 
     Yields `(name0, name1, k0, k1, scores, affine)` with k1 refined where the
-    alignment was accepted (the others as given) and the local affine maps; a pair
-    whose photos cannot be read, or that fails otherwise, passes unrefined with a
-    warning. `stats`, when given, is filled in.
+    alignment was accepted, the others dropped (or kept as given with
+    `keep_unrefined`), and the local affine maps; a pair whose photos cannot be
+    read, or that fails otherwise, or that has fewer than `min_refined` refined
+    matches, passes unrefined with a log line. `stats`, when given, is filled in.
     """
     scales = scales or {}
     stats = stats if stats is not None else RefineStats()
@@ -430,10 +438,18 @@ def refine_pairs(
         stats.refined += int(align.accepted.sum())
         shifts.append(np.linalg.norm(align.points - k1, axis=1)[align.accepted])
         stats.time_s += time.perf_counter() - start
+        ok = align.accepted
         if conf.keep_unrefined:
             yield name0, name1, k0, align.points, s, affine
+        elif ok.sum() < min(conf.min_refined, len(k0)):
+            logger.info(
+                "%s %s: only %d of %d matches refined, all kept unrefined",
+                name0, name1, ok.sum(), len(k0),
+            )  # fmt: skip
+            stats.unrefined_pairs += 1
+            yield name0, name1, k0, k1, s, affine
         else:
-            ok = align.accepted
+            stats.dropped += int((~ok).sum())
             yield name0, name1, k0[ok], align.points[ok], s[ok], affine[ok]
     if shifts:
         stats.shift_median = float(np.median(np.concatenate(shifts)))

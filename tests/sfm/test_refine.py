@@ -138,8 +138,8 @@ def test_unrefined_matches_kept_or_dropped_by_the_stated_rule(shared_data, tmp_p
     cv2.imwrite(str(paths["b"]), img1)
     k0, truth, k1 = _grid_matches(affine, (520, 400), seed=4)
     raw = [("a", "b", k0, k1, np.linspace(0.1, 1, len(k0)).astype(np.float32))]
-    kept = list(refine_pairs(raw, paths, RefineConfig()))[0]
-    dropped = list(refine_pairs(raw, paths, RefineConfig(keep_unrefined=False)))[0]
+    kept = list(refine_pairs(raw, paths, RefineConfig(keep_unrefined=True)))[0]
+    dropped = list(refine_pairs(raw, paths, RefineConfig()))[0]
     flat = truth[:, 0] > 270
     assert len(kept[2]) == len(k0) and flat.sum() > 100
     # Only the textured half survives the dropping rule, with its scores carried.
@@ -147,3 +147,7 @@ def test_unrefined_matches_kept_or_dropped_by_the_stated_rule(shared_data, tmp_p
     assert len(dropped[2]) > 0.8 * (~flat).sum()
     np.testing.assert_array_equal(np.isin(dropped[4], raw[0][4]), True)
     assert (dropped[3][:, 0] < 275).all()
+    # A pair with too few refined matches keeps them all, unrefined.
+    few = RefineConfig(min_refined=len(k0))
+    whole = list(refine_pairs(raw, paths, few))[0]
+    np.testing.assert_array_equal(whole[3], k1)
