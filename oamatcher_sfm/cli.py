@@ -60,7 +60,15 @@ def _sfm_subpixel_args(p: argparse.ArgumentParser, conf) -> None:
         "--track-adjust", action=on, default=conf.tracks.enabled,
         help="align the observations of each track to its reference observation",
     )  # fmt: skip
+    p.add_argument(
+        "--keep-unrefined", action=on, default=conf.refine.keep_unrefined,
+        help="keep the matches the refinement did not accept (default: dropped)",
+    )  # fmt: skip
     p.add_argument("--merge", choices=METHODS, default=conf.merge.method)
+    p.add_argument(
+        "--split-tracks", action=on, default=conf.merge.split_inconsistent,
+        help="split tracks that hold two keypoints of one image",
+    )  # fmt: skip
     p.add_argument(
         "--merge-radius", type=float, default=conf.merge.radius, metavar="PX",
         help="join keypoints closer than this (matching-resolution pixels)",
@@ -72,8 +80,15 @@ def _subpixel_conf(args, base) -> dict:
     from dataclasses import replace
 
     return {
-        "refine": replace(base.refine, enabled=args.refine),
-        "merge": replace(base.merge, method=args.merge, radius=args.merge_radius),
+        "refine": replace(
+            base.refine, enabled=args.refine, keep_unrefined=args.keep_unrefined
+        ),
+        "merge": replace(
+            base.merge,
+            method=args.merge,
+            radius=args.merge_radius,
+            split_inconsistent=args.split_tracks,
+        ),
         "tracks": replace(base.tracks, enabled=args.track_adjust),
     }
 
