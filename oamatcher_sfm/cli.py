@@ -265,6 +265,7 @@ def _add_triangulate(sub) -> None:
     p.add_argument("--output", type=Path, required=True)
     _sfm_matcher_args(p, conf)
     _sfm_pairs_args(p, conf.pairs)
+    _sfm_subpixel_args(p, conf)
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_triangulate)
@@ -287,6 +288,7 @@ def _run_triangulate(args) -> int:
         pairs=_pairs_conf(args, base.pairs),
         overwrite=args.overwrite,
         progress=not args.no_progress,
+        **_subpixel_conf(args, base),
     )
     s = triangulate(args.reference, args.images, args.output, conf)
     keys = ("registered", "points3D", "mean_track_length", "mean_reprojection_error")

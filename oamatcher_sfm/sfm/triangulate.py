@@ -27,7 +27,7 @@ from .match import (
     oamatcher_signature,
     raw_path,
 )
-from .merge import MergeConfig, merge_matches, track_statistics
+from .merge import MergeConfig, track_statistics
 from .pairs import PairsConfig, make_pairs, write_pairs
 from .reconstruct import (
     StageTimer,
@@ -37,6 +37,8 @@ from .reconstruct import (
     prepare_output,
     write_summary,
 )
+from .refine import RefineConfig
+from .tracks import TrackConfig, merge_refined
 
 logger = logging.getLogger(__name__)
 
@@ -52,6 +54,8 @@ class TriangulateConfig:
     pairs: PairsConfig = field(default_factory=PairsConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    tracks: TrackConfig = field(default_factory=TrackConfig)
     mapper: MapperConfig = field(default_factory=MapperConfig)
     overwrite: bool = False
     progress: bool = True
@@ -149,7 +153,10 @@ def _triangulate(ref, images, output, conf, matcher, summary, timer) -> None:
     summary["match"] = asdict(stats)
     with timer.stage("merge"):
         scales = merge_scales(infos, matcher_resize_max(matcher))
-        merged = merge_matches(h5.iter_raw(raw, pairs), conf.merge, scales)
+        merged, summary["subpixel"] = merge_refined(
+            h5.iter_raw(raw, pairs), {i.name: i.path for i in infos},
+            conf.merge, conf.refine, conf.tracks, scales,
+        )  # fmt: skip
         h5.write_hloc(output, merged, image_sizes(infos))
     summary["merged_tracks"] = track_statistics(merged)
     database = output / "database.db"
