@@ -94,13 +94,13 @@ def _cluster(points: np.ndarray, weights: np.ndarray, cell: float):
         hit = keys[pos] == k
         near = hit & (np.linalg.norm(centres - centres[pos], axis=1) < cell)
         edges.append(np.stack([np.flatnonzero(near), pos[near]], 1))
-    comp = _components(len(uniq), np.concatenate(edges))
+    comp = connected_components(len(uniq), np.concatenate(edges))
     _, comp = np.unique(comp, return_inverse=True)
     labels = comp.reshape(-1)[labels]
     return _weighted_means(points, w, labels, int(labels.max()) + 1), labels
 
 
-def _components(n: int, edges: np.ndarray) -> np.ndarray:
+def connected_components(n: int, edges: np.ndarray) -> np.ndarray:
     """Smallest node index of the connected component of each of n nodes."""
     label = np.arange(n)
     if len(edges) == 0:
@@ -147,7 +147,7 @@ def _cluster_radius(points: np.ndarray, weights: np.ndarray, radius: float):
     uniq, inverse = np.unique(flat, return_inverse=True)
     uniq = np.stack([uniq.real, uniq.imag], 1)
     inverse = inverse.reshape(-1)
-    comp = _components(len(uniq), pairs_within(uniq, radius))
+    comp = connected_components(len(uniq), pairs_within(uniq, radius))
     _, comp = np.unique(comp, return_inverse=True)
     labels = comp.reshape(-1)[inverse]
     return _weighted_means(points, w, labels, int(labels.max()) + 1), labels
@@ -208,7 +208,7 @@ def merge_matches(
     return out
 
 
-def _graph(merged: Merged):
+def match_graph(merged: Merged):
     """Global node ids of the keypoints: (names, offset per name, image of each
     node, edges (E, 2), edge scores (E,), (pair, row) of each edge)."""
     names = sorted(merged.keypoints)
@@ -234,11 +234,11 @@ def _graph(merged: Merged):
 def split_inconsistent(merged: Merged, max_rounds: int = 5) -> int:
     """Split, in place, the tracks holding two keypoints of one image; returns the
     number of matches removed (see step 3 of the module docstring)."""
-    names, _, image_of, e, s, owner = _graph(merged)
+    names, _, image_of, e, s, owner = match_graph(merged)
     n = len(image_of)
     alive = np.ones(len(e), bool)
     for _ in range(max_rounds):
-        label = _components(n, e[alive])
+        label = connected_components(n, e[alive])
         key = label * len(names) + image_of
         _, inv, count = np.unique(key, return_inverse=True, return_counts=True)
         inv = inv.reshape(-1)
@@ -268,7 +268,7 @@ def split_inconsistent(merged: Merged, max_rounds: int = 5) -> int:
 
 def _clashing_nodes(e, alive, image_of, num_images) -> np.ndarray:
     """Nodes in a track that holds another keypoint of their image."""
-    label = _components(len(image_of), e[alive])
+    label = connected_components(len(image_of), e[alive])
     _, inv, count = np.unique(
         label * num_images + image_of, return_inverse=True, return_counts=True
     )
@@ -282,11 +282,11 @@ def track_statistics(merged: Merged) -> dict:
     number of images in the track) and `inconsistent` (tracks holding two keypoints
     of one image, which COLMAP has to split).
     """
-    _, _, image_of, e, _, _ = _graph(merged)
+    _, _, image_of, e, _, _ = match_graph(merged)
     start = len(image_of)
     if not len(e):
         return {"num_tracks": 0, "mean_length": 0.0, "histogram": {}, "inconsistent": 0}
-    label = _components(start, e)
+    label = connected_components(start, e)
     in_track = np.zeros(start, bool)
     in_track[e.ravel()] = True
     comp, size = np.unique(label[in_track], return_counts=True)

@@ -23,7 +23,14 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import OAMatcherError
-from .merge import MergeConfig, Merged, RawPair, _components, _graph, merge_matches
+from .merge import (
+    MergeConfig,
+    Merged,
+    RawPair,
+    connected_components,
+    match_graph,
+    merge_matches,
+)
 from .refine import (
     PyramidCache,
     RefineConfig,
@@ -63,7 +70,7 @@ class TrackStats:
 
 
 def edge_affines(merged: Merged) -> np.ndarray:
-    """The affine map (E, 2, 2) of every match, in `_graph`'s edge order; pairs
+    """The affine map (E, 2, 2) of every match, in `match_graph`'s edge order; pairs
     without stored maps get them fitted to their merged matches."""
     out = []
     for key, (m, _) in merged.matches.items():
@@ -81,7 +88,7 @@ def reference_tree(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For n nodes: the reference node of each one's track, the affine map (n, 2, 2)
     from the reference's offsets to the node's, and the depth (-1: not reached)."""
-    label = _components(n, edges)
+    label = connected_components(n, edges)
     strength = np.bincount(edges.ravel(), np.repeat(scores, 2), minlength=n)
     order = np.lexsort((np.arange(n), -strength, label))
     first = order[np.r_[True, label[order][1:] != label[order][:-1]]]
@@ -125,7 +132,7 @@ def adjust_tracks(
     start = time.perf_counter()
     scales = scales or {}
     stats = stats if stats is not None else TrackStats()
-    names, offset, image_of, edges, scores, _ = _graph(merged)
+    names, offset, image_of, edges, scores, _ = match_graph(merged)
     n = len(image_of)
     if not len(edges):
         return merged
