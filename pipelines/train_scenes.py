@@ -20,6 +20,7 @@ import argparse
 import json
 import logging
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from oamatcher_sfm.cli import main as cli_main
@@ -28,22 +29,29 @@ from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
 LOG = logging.getLogger("train_scenes")
 
 
-def reconstruct_scene(images: Path, out: Path, conf: ReconstructConfig) -> dict:
-    """Summary of ``out``'s reconstruction, made now unless it is finished."""
+def reconstruct_scene(
+    images: Path, out: Path, conf: ReconstructConfig, retry: bool = False
+) -> dict:
+    """Summary of ``out``'s reconstruction, made now unless it is finished (or
+    failed before, unless ``retry``)."""
     summary_path = out / "summary.json"
     if summary_path.is_file():
         summary = json.loads(summary_path.read_text())
         if summary.get("finished"):
             LOG.info("%s: reconstructed before, kept", out)
             return summary
-    summary = reconstruct(images, out, conf)
+        if summary.get("error") and not retry:
+            raise RuntimeError(f"failed before: {summary['error']} (--retry-failed)")
+    summary = reconstruct(images, out, replace(conf, overwrite=True))
     link = out / "images"
     if not link.exists():
         link.symlink_to(images.resolve(), target_is_directory=True)
     return summary
 
 
-def reconstruct_all(scenes: Path, work: Path, conf: ReconstructConfig) -> dict:
+def reconstruct_all(
+    scenes: Path, work: Path, conf: ReconstructConfig, retry: bool = False
+) -> dict:
     """Reconstruct every scene of ``scenes``; returns (and writes) the counts."""
     folders = sorted(p for p in scenes.iterdir() if (p / "images").is_dir())
     if not folders:
@@ -51,7 +59,7 @@ def reconstruct_all(scenes: Path, work: Path, conf: ReconstructConfig) -> dict:
     counts = {}
     for folder in folders:
         try:
-            s = reconstruct_scene(folder / "images", work / folder.name, conf)
+            s = reconstruct_scene(folder / "images", work / folder.name, conf, retry)
         except Exception as err:  # one failed scene must not stop the others
             LOG.error("%s: reconstruction failed (%s)", folder.name, err)
             counts[folder.name] = {"error": str(err)}
@@ -75,6 +83,7 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     p.add_argument("--matcher", default="sift", choices=["sift", "oamatcher"])
     p.add_argument("--weights", help="oamatcher weights (default: the shipped ones)")
     p.add_argument("--reconstruct-only", action="store_true")
+    p.add_argument("--retry-failed", action="store_true", help="rerun failed scenes")
     return p.parse_known_args(argv)
 
 
@@ -83,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     args, train_args = parse(sys.argv[1:] if argv is None else argv)
     args.work.mkdir(parents=True, exist_ok=True)
     conf = ReconstructConfig(matcher=args.matcher, weights=args.weights, progress=False)
-    counts = reconstruct_all(args.scenes, args.work, conf)
+    counts = reconstruct_all(args.scenes, args.work, conf, args.retry_failed)
     print(json.dumps(counts, indent=1))
     if args.reconstruct_only:
         return 0
