@@ -146,13 +146,15 @@ def main(argv: list[str] | None = None) -> int:
         return ship(args.state, args.eval_output)
     torch.set_num_threads(args.threads)
     deadline = deadline_from(args.until, args.max_minutes)
-    minutes = (deadline - time.time()) / 60 if deadline != float("inf") else 0.0
+    minutes = 0.0  # no limit
+    if deadline != float("inf"):
+        minutes = max((deadline - time.time()) / 60, 1e-3)
     info = run_campaign(
         next_generation(args.scenes),
         args.state,
         args.runs,
         init=args.init,
-        max_minutes=max(minutes, 0.0) if minutes else 0.0,
+        max_minutes=minutes,
         device=args.device,
     )
     print(json.dumps({k: v for k, v in info.items() if k != "history"}, indent=1))

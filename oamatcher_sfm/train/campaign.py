@@ -214,7 +214,10 @@ def run_campaign(
     dev = setup(device).device
     while info["phase"] < len(phases) and time.time() < deadline:
         phase = phases[info["phase"]]
-        left = (deadline - time.time()) / 60 if math.isfinite(deadline) else 0.0
+        # max_minutes 0 means "no limit": a finite deadline keeps a positive one
+        left = (
+            max((deadline - time.time()) / 60, 1e-3) if math.isfinite(deadline) else 0.0
+        )
         cfg = phase.config(base).replace(trainer__max_minutes=left)
         torch.manual_seed(cfg.trainer.seed)
         model = OAMatcher(build_model_config(cfg))
