@@ -131,3 +131,11 @@ def test_campaign_script_status_and_export(shared_data, tmp_path):
     saved = read_state(state)["trainer"]["model"]["state_dict"]
     key = "backbone.conv1.weight"
     assert torch.equal(model.state_dict()[key], saved[key])
+
+
+def test_campaign_stops_at_its_deadline(shared_data, tmp_path):
+    base = _base(shared_data / "train_photos")
+    state = tmp_path / "state.pt"
+    # The deadline passes while the datasets are built: at most one step follows.
+    info = run_campaign((Phase("a", 50),), state, tmp_path / "runs", base, None, 1e-4)
+    assert info["phase"] == 0 and read_state(state)["trainer"]["step"] <= 1
