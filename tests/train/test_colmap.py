@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -130,3 +131,31 @@ def test_scene_without_a_model_is_one_sentence(tmp_path):
     (tmp_path / "images").mkdir()
     with pytest.raises(DataError, match="no COLMAP model"):
         ColmapScenes(tmp_path)
+
+
+def test_undistort_moves_a_point_to_its_pinhole_position():
+    import pycolmap
+
+    from oamatcher_sfm.train.datasets.colmap import View, _intrinsics, undistort
+
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 300.0, 320, 240)
+    cam.params = [300.0, 160.0, 120.0, 0.2]
+    K = _intrinsics(cam)
+    p = np.array([250.0, 200.0])  # pinhole pixel, stored frame (pixel centres)
+    d = np.asarray(cam.img_from_cam(np.linalg.inv(K) @ [*p, 1.0])) - 0.5
+    ys, xs = np.mgrid[0:240, 0:320]
+    blob = np.exp(-((xs - d[0]) ** 2 + (ys - d[1]) ** 2) / (2 * 2.0**2))
+    view = View("a", None, K, np.eye(4), (120, 160), (0.5, 0.5), cam, np.zeros(0))
+    small = cv2.resize(
+        blob.astype(np.float32), (160, 120), interpolation=cv2.INTER_AREA
+    )
+
+    def centroid(img):
+        w = np.clip(img - 0.2 * img.max(), 0, None)
+        return np.array(
+            [(w * np.mgrid[0:120, 0:160][k]).sum() / w.sum() for k in (1, 0)]
+        )
+
+    expected = (p + 0.5) * 0.5 - 0.5
+    assert np.abs(centroid(undistort(small, view)) - expected).max() < 0.3
+    assert np.abs(centroid(small) - expected).max() > 1  # what distortion moved

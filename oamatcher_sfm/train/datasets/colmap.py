@@ -260,19 +260,21 @@ def build_depths(
         v.depth = d
 
 
-def undistort(gray: np.ndarray, view: View) -> np.ndarray:
-    """``gray`` (stored image) resampled into the pinhole camera of the same K."""
+def undistort(small: np.ndarray, view: View) -> np.ndarray:
+    """``small`` (the stored image resized to the network frame) resampled into
+    the pinhole camera of the same K; the maps are computed at the small size."""
     cam = view.camera
     if cam.model_name in ("SIMPLE_PINHOLE", "PINHOLE"):
-        return gray
-    h, w = gray.shape
+        return small
+    h, w = small.shape
+    sx, sy = view.scale
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    pix = np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)], 1)
-    rays = pix @ np.linalg.inv(view.K).T
-    src = np.asarray(cam.img_from_cam(rays, check_cheirality=False)) - 0.5
-    mx = src[:, 0].reshape(h, w).astype(np.float32)
-    my = src[:, 1].reshape(h, w).astype(np.float32)
-    return cv2.remap(gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    stored = np.stack([(xs.ravel() + 0.5) / sx - 0.5, (ys.ravel() + 0.5) / sy - 0.5])
+    rays = np.linalg.inv(view.K) @ np.vstack([stored, np.ones(h * w)])
+    src = np.asarray(cam.img_from_cam(rays.T, check_cheirality=False))  # corner conv.
+    mx = (src[:, 0] * sx - 0.5).reshape(h, w).astype(np.float32)
+    my = (src[:, 1] * sy - 0.5).reshape(h, w).astype(np.float32)
+    return cv2.remap(small, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 
 class ColmapScenes:
@@ -300,10 +302,11 @@ class ColmapScenes:
     def view_item(self, k: int) -> dict[str, torch.Tensor]:
         """One view padded to the square network input, MegaDepth keys."""
         v, s = self.views[k], self.cfg.max_side
-        gray = undistort(to_gray_float(read_image(v.path)), v)
         h, w = v.size
+        gray = to_gray_float(read_image(v.path))
+        small = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
         img = np.zeros((s, s), np.float32)
-        img[:h, :w] = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
+        img[:h, :w] = undistort(small, v)
         depth = np.zeros((s, s), np.float32)
         depth[:h, :w] = v.depth
         mask = np.zeros((s // 8, s // 8), bool)
