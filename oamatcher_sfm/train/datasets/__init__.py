@@ -1,1 +1,1 @@
-"""Training datasets: self-supervised homography pairs and MegaDepth pairs."""
+"""Training datasets: homography pairs, MegaDepth, synthetic and COLMAP pairs."""
