@@ -182,7 +182,21 @@ def subpixel_options() -> dict[str, Option]:
                 "help": "align the observations of each track to its reference one",
             },
         ),
+        "--keep-unrefined": (
+            "refine__keep_unrefined",
+            {
+                "action": on,
+                "help": "keep the matches the refinement did not accept",
+            },
+        ),
         "--merge": ("merge__method", {"choices": METHODS}),
+        "--split-tracks": (
+            "merge__split_inconsistent",
+            {
+                "action": on,
+                "help": "split tracks that hold two keypoints of one image",
+            },
+        ),
         "--merge-radius": (
             "merge__radius",
             {
@@ -328,7 +342,12 @@ def match_options() -> dict[str, Option]:
 
 def triangulate_options() -> dict[str, Option]:
     """Every option of `oamatcher-sfm triangulate` (`TriangulateConfig`)."""
-    return {**matcher_options(), **pairs_options(), **RUN_OPTIONS}
+    return {
+        **matcher_options(),
+        **pairs_options(),
+        **subpixel_options(),
+        **RUN_OPTIONS,
+    }
 
 
 # ---- table -> argparse -> config ---------------------------------------------------

@@ -28,10 +28,12 @@ from .match import (
     matcher_signature,
     raw_path,
 )
-from .merge import MergeConfig, merge_matches, track_statistics
+from .merge import MergeConfig, track_statistics
 from .output import OutputLock, Staging, check_output, finished, write_summary
 from .pairs import PairsConfig, make_pairs, write_pairs
 from .reconstruct import StageTimer, image_sizes, merge_scales
+from .refine import RefineConfig
+from .tracks import TrackConfig, merge_refined
 
 logger = logging.getLogger(__name__)
 
@@ -48,6 +50,8 @@ class TriangulateConfig:
     pairs: PairsConfig = field(default_factory=PairsConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    tracks: TrackConfig = field(default_factory=TrackConfig)
     mapper: MapperConfig = field(default_factory=MapperConfig)
     overwrite: bool = False
     progress: bool = True
@@ -156,8 +160,13 @@ def _triangulate(ref, images, output, conf, matcher, summary, timer, stage) -> N
     with timer.stage("merge"):
         scales = merge_scales(infos, matcher_resize_max(matcher))
         digests = {i.name: i.digest for i in infos}
-        merged = merge_matches(
-            h5.iter_raw(raw, pairs, digests, signature), conf.merge, scales
+        merged, summary["subpixel"] = merge_refined(
+            h5.iter_raw(raw, pairs, digests, signature),
+            {i.name: i.path for i in infos},
+            conf.merge,
+            conf.refine,
+            conf.tracks,
+            scales,
         )
         h5.write_hloc(stage.dir, merged, image_sizes(infos))
     summary["merged_tracks"] = track_statistics(merged)
