@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import time
+import zlib  # noqa: F401  (before pycolmap: see oamatcher_sfm.ZLIB_SAFE)
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 

@@ -19,6 +19,7 @@ import argparse
 import json
 import logging
 import sys
+import zlib  # noqa: F401  (before pycolmap: see oamatcher_sfm.ZLIB_SAFE)
 from dataclasses import replace
 from pathlib import Path
 

@@ -17,6 +17,7 @@ Drawn with OpenCV; images are BGR uint8.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +34,8 @@ REGISTERED = (215, 215, 215)
 NOT_REGISTERED = (60, 60, 230)
 TEXT = (235, 235, 235)
 FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -336,7 +339,17 @@ def write_pictures(
     names: list[str],
     conf: PlotConfig = PlotConfig(),
 ) -> list[Path]:
-    """`output/pairs.png` always, `output/model.png` when there is a model."""
+    """`output/pairs.png` always, `output/model.png` when there is a model; none
+    (with a warning) when pycolmap was imported before this package."""
+    from .. import ZLIB_SAFE
+
+    if not ZLIB_SAFE:
+        logger.warning(
+            "model.png and pairs.png not written: pycolmap was imported before "
+            "oamatcher_sfm, and its libz would crash PNG writing; import "
+            "oamatcher_sfm (or cv2) before pycolmap"
+        )
+        return []
     output = Path(output)
     registered = set()
     if model is not None:

@@ -1,5 +1,8 @@
 """model.png and pairs.png on pycolmap's synthetic scene: what is drawn where."""
 
+import subprocess
+import sys
+
 import cv2
 import numpy as np
 import pycolmap
@@ -132,3 +135,32 @@ def test_up_ignores_photos_stored_turned(scene):
     )
     tilt = np.degrees(np.arccos(naive @ before[2] / np.linalg.norm(naive)))
     assert tilt > 10  # what the plain mean of the image axes would have drawn
+
+
+_PICTURES = """
+import sys
+{first}
+import numpy as np
+from oamatcher_sfm.sfm.plots import write_pictures
+import pycolmap
+out = sys.argv[1]
+db = out + "/database.db"
+with pycolmap.Database.open(db):
+    pass
+print(len(write_pictures(out, None, db, ["a.jpg", "b.jpg"])))
+"""
+
+
+@pytest.mark.parametrize(
+    ("first", "written"), [("import oamatcher_sfm", 1), ("import pycolmap", 0)]
+)
+def test_pictures_survive_pycolmap_imported_first(tmp_path, first, written):
+    # pycolmap's libz crashes PNG writing when it is loaded before zlib / cv2:
+    # the pictures are then skipped with a warning, the process lives on.
+    code = _PICTURES.format(first=first)
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split()[-1] == str(written)
+    assert (tmp_path / "pairs.png").exists() == bool(written)
