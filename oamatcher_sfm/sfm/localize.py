@@ -26,7 +26,7 @@ import copy
 import json
 import logging
 import time
-from collections import Counter, OrderedDict
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -297,7 +297,9 @@ class _Features:
     """Matcher features of images, computed once and kept while they are reused."""
 
     def __init__(self, matcher: Any, size: int):
-        self.matcher, self.size, self.items = matcher, size, OrderedDict()
+        from .lru import LRU
+
+        self.matcher, self.cache = matcher, LRU(None, size)
         self.reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
 
     def get(
@@ -306,16 +308,12 @@ class _Features:
         load: Callable[[], np.ndarray],
         mask: Callable[[], np.ndarray] | None = None,
     ) -> Any:
-        if key in self.items:
-            self.items.move_to_end(key)
-            return self.items[key]
-        image = load()
-        kw = {} if mask is None else {"mask": mask()}
-        value = self.matcher.extract(image, **kw) if self.reuse else (image, kw)
-        self.items[key] = value
-        if len(self.items) > self.size:
-            self.items.popitem(last=False)
-        return value
+        def make() -> Any:
+            image = load()
+            kw = {} if mask is None else {"mask": mask()}
+            return self.matcher.extract(image, **kw) if self.reuse else (image, kw)
+
+        return self.cache.get(key, make)
 
     def match(self, a: Any, b: Any) -> dict:
         if self.reuse:

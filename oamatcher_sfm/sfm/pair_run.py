@@ -6,7 +6,6 @@ turn search (`sfm/upright.py`) asks for it.
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -14,23 +13,8 @@ from typing import Any
 import numpy as np
 
 from ..io.masks import read_mask, read_upright_mask
+from .lru import LRU
 from .upright import UprightConfig, check_mode, image_reader, search_turns, turn
-
-
-class LRU:
-    """The last few values of an expensive function of an image name."""
-
-    def __init__(self, fn: Callable[[str], Any], size: int):
-        self.fn, self.size, self.items = fn, size, OrderedDict()
-
-    def __call__(self, key: str) -> Any:
-        if key in self.items:
-            self.items.move_to_end(key)
-            return self.items[key]
-        value = self.items[key] = self.fn(key)
-        if len(self.items) > self.size:
-            self.items.popitem(last=False)
-        return value
 
 
 def mask_of(masks: Path | None, info: Any) -> Callable[[], np.ndarray] | None:

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import OrderedDict
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -133,19 +132,16 @@ class PyramidCache:
     """The last `size` pyramids, built on demand from image paths."""
 
     def __init__(self, paths: Mapping[str, Path], conf: RefineConfig):
-        self.paths, self.conf = paths, conf
-        self.items: OrderedDict[str, Pyramid] = OrderedDict()
+        from .lru import LRU
+
+        def build(name: str) -> Pyramid:
+            gray = read_gray(paths[name])
+            return Pyramid(gray, conf.levels, conf.blur_sigma)
+
+        self.cache = LRU(build, max(2, conf.cache_size))
 
     def __getitem__(self, name: str) -> Pyramid:
-        if name in self.items:
-            self.items.move_to_end(name)
-            return self.items[name]
-        gray = read_gray(self.paths[name])
-        pyr = Pyramid(gray, self.conf.levels, self.conf.blur_sigma)
-        self.items[name] = pyr
-        while len(self.items) > max(2, self.conf.cache_size):
-            self.items.popitem(last=False)
-        return pyr
+        return self.cache(name)
 
 
 def sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
