@@ -265,8 +265,36 @@ def match_folder(
 
     With `shard`, only that block of pairs is matched into its own cache and the
     merge is left for later; with `merge_num_shards`, the shard caches are merged
-    first. Returns counts.
+    first. The folder is locked for the run (a shard locks only its own block, so
+    the shards of one pairs file run side by side). Returns counts.
+
+    Raises:
+        DataError: another live run holds the folder (or this shard of it).
     """
+    from .output import LOCK_NAME, OutputLock
+
+    name = (
+        LOCK_NAME
+        if shard is None
+        else f".oamatcher-sfm.shard{shard[0]}of{shard[1]}.lock"
+    )
+    with OutputLock(Path(output), name) as lock:
+        if lock.taken_over:
+            logger.warning(lock.taken_over)
+        return _match_folder(
+            images, pairs_path, output, conf, shard, merge_num_shards, matcher
+        )
+
+
+def _match_folder(
+    images: Path,
+    pairs_path: Path,
+    output: Path,
+    conf: MatchRunConfig,
+    shard: tuple[int, int] | None,
+    merge_num_shards: int | None,
+    matcher: PairMatcher | None,
+) -> dict:
     from ..matcher import (
         MatcherConfig,
         make_matcher,

@@ -69,9 +69,9 @@ class OutputLock:
         DataError: another live run holds the folder, or it cannot be written.
     """
 
-    def __init__(self, output: Path):
+    def __init__(self, output: Path, name: str = LOCK_NAME):
         self.output = Path(output)
-        self.path = self.output / LOCK_NAME
+        self.path = self.output / name
         self.info = {
             "pid": os.getpid(),
             "host": socket.gethostname(),

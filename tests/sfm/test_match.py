@@ -293,3 +293,22 @@ def offsets_of(offsets, folder, name):
     from oamatcher_sfm.io.images import read_image
 
     return np.array(offsets[read_image(folder / name).tobytes()])
+
+
+def test_match_refuses_a_folder_another_run_holds(tmp_path):
+    from oamatcher_sfm.errors import DataError
+    from oamatcher_sfm.sfm.match import match_folder
+    from oamatcher_sfm.sfm.output import OutputLock
+
+    out = tmp_path / "out"
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("a.jpg b.jpg\n")
+    with OutputLock(out), pytest.raises(DataError, match="in use by another run"):
+        match_folder(tmp_path, pairs, out, matcher=object())
+    # a shard takes only its own lock, so shards of one folder run side by side
+    with OutputLock(out, ".oamatcher-sfm.shard0of2.lock"):
+        with pytest.raises(DataError, match="in use by another run"):
+            match_folder(tmp_path, pairs, out, shard=(0, 2), matcher=object())
+        other = match_folder(tmp_path, pairs, out, shard=(1, 2), matcher=object())
+        assert other["pairs"] == 1  # ran (its images are missing: nothing matched)
+    assert not list(out.glob("*.lock"))
