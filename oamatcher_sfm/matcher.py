@@ -357,6 +357,18 @@ def make_matcher(
     return Matcher(weights=weights, device=device, conf=conf)
 
 
+def make_matcher_for(conf: Any):
+    """`make_matcher` from the matcher fields of an SfM config (`matcher` if it has
+    one, else oamatcher; `weights`, `device`, `resize_max`, `max_matches`)."""
+    return make_matcher(
+        getattr(conf, "matcher", "oamatcher"),
+        conf.weights,
+        conf.device,
+        conf.resize_max,
+        max_matches=conf.max_matches,
+    )
+
+
 def matcher_resize_max(matcher: object, default: int | None = None) -> int | None:
     """The longer side a matcher resizes to (`default` when it does not say)."""
     conf = getattr(matcher, "conf", None)

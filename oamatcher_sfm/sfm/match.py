@@ -297,7 +297,7 @@ def _match_folder(
 ) -> dict:
     from ..matcher import (
         MatcherConfig,
-        make_matcher,
+        make_matcher_for,
         matcher_resize_max,
         matching_scales,
     )
@@ -309,13 +309,7 @@ def _match_folder(
     pairs = read_pairs(pairs_path)
     h5.check_pair_keys(pairs)
     if matcher is None and not merge_num_shards:
-        matcher = make_matcher(
-            "oamatcher",
-            conf.weights,
-            conf.device,
-            conf.resize_max,
-            max_matches=conf.max_matches,
-        )
+        matcher = make_matcher_for(conf)
     names = sorted({n for p in pairs for n in p})
     infos, skipped = scan_images(Path(images), names, progress=conf.progress)
     by_name = {i.name: i for i in infos}

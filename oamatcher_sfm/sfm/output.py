@@ -230,3 +230,20 @@ def run_log(
         package.removeHandler(handler)
         package.setLevel(level)
         handler.close()
+
+
+def finish_run(
+    output: Path, summary: dict, staging: Staging | None, replacing: bool
+) -> None:
+    """Swap the staged files in (a finished run, or nothing to protect), else drop
+    them and keep the previous run; then write the summary beside it."""
+    done = bool(summary.get("finished"))
+    keep = done or not replacing
+    if staging is not None and keep:
+        staging.commit()
+    elif staging is not None:
+        staging.discard()
+    name = "summary.json" if keep else "summary.failed.json"
+    if not keep:
+        logger.warning("the previous run in %s is kept (see %s)", output, name)
+    write_summary(output, summary, name)

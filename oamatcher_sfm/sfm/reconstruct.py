@@ -34,7 +34,7 @@ from ..io import colmap_db, h5
 from ..io.colmap_db import CameraConfig
 from ..matcher import (
     MATCHERS,
-    make_matcher,
+    make_matcher_for,
     matcher_resize_max,
     matching_scales,
 )
@@ -55,9 +55,9 @@ from .output import (
     OutputLock,
     Staging,
     check_output,
+    finish_run,
     finished,
     run_log,
-    write_summary,
 )
 from .pairs import PairsConfig, make_pairs, reference_model, write_pairs
 from .plots import write_pictures
@@ -219,22 +219,7 @@ def reconstruct(
             raise
         finally:
             summary["time_s"] = timer.times
-            _finish(output, summary, staging, replacing)
-
-
-def _finish(
-    output: Path, summary: dict, staging: list[Staging], replacing: bool
-) -> None:
-    """Swap the staged files in (a finished run, or nothing to protect)."""
-    done = bool(summary.get("finished"))
-    if staging and (done or not replacing):
-        staging[0].commit()
-    elif staging:
-        staging[0].discard()
-    name = "summary.json" if done or not replacing else "summary.failed.json"
-    if not done and replacing:
-        logger.warning("the previous run in %s is kept (see %s)", output, name)
-    write_summary(output, summary, name)
+            finish_run(output, summary, staging[0] if staging else None, replacing)
 
 
 def _pipeline(images, output, conf, matcher, summary, timer, staging) -> None:
@@ -246,13 +231,7 @@ def _pipeline(images, output, conf, matcher, summary, timer, staging) -> None:
     dense = matcher is not None or conf.matcher == "oamatcher"
     if dense and matcher is None:
         with timer.stage("load_matcher"):
-            matcher = make_matcher(
-                "oamatcher",
-                conf.weights,
-                conf.device,
-                conf.resize_max,
-                max_matches=conf.max_matches,
-            )
+            matcher = make_matcher_for(conf)
     with timer.stage("read_images"):
         listed = read_image_list(conf.image_list, images) if conf.image_list else None
         infos, skipped = scan_images(images, listed, progress=conf.progress)

@@ -16,7 +16,7 @@ import pycolmap
 
 from ..errors import DataError, OAMatcherError
 from ..io import colmap_db, h5
-from ..matcher import make_matcher, matcher_resize_max
+from ..matcher import make_matcher_for, matcher_resize_max
 from . import mapping
 from .images import scan_images
 from .mapping import MapperConfig
@@ -29,7 +29,7 @@ from .match import (
     raw_path,
 )
 from .merge import MergeConfig, track_statistics
-from .output import OutputLock, Staging, check_output, finished, write_summary
+from .output import OutputLock, Staging, check_output, finish_run, finished
 from .pairs import PairsConfig, make_pairs, write_pairs
 from .reconstruct import StageTimer, image_sizes, merge_scales
 from .refine import RefineConfig
@@ -92,13 +92,7 @@ def triangulate(
     output = Path(output)
     check_output(output, conf.overwrite)
     if matcher is None:
-        matcher = make_matcher(
-            conf.matcher,
-            conf.weights,
-            conf.device,
-            conf.resize_max,
-            max_matches=conf.max_matches,
-        )
+        matcher = make_matcher_for(conf)
     with OutputLock(output) as lock:
         if lock.taken_over:
             logger.warning(lock.taken_over)
@@ -117,14 +111,7 @@ def triangulate(
             raise
         finally:
             summary["time_s"] = timer.times
-            keep = summary.get("finished") or not replacing
-            if keep:
-                stage.commit()
-            else:
-                stage.discard()
-            write_summary(
-                output, summary, "summary.json" if keep else "summary.failed.json"
-            )
+            finish_run(output, summary, stage, replacing)
 
 
 def _triangulate(ref, images, output, conf, matcher, summary, timer, stage) -> None:
