@@ -276,15 +276,16 @@ def prepare_for_inference(
 ) -> OAMatcher:
     """``model`` in eval mode, batch norms folded into the convs, on ``device``.
 
-    ``bf16``: weights in bfloat16 and the backbone channels-last (AMX kernels);
-    the dual-softmaxes, OAPM thresholds, linear-attention sums and the
-    refinement outputs stay float32 inside the model.
+    The backbone runs channels-last on CPUs and with bf16 (the oneDNN kernels'
+    layout); ``bf16``: weights in bfloat16; the dual-softmaxes, OAPM thresholds,
+    linear-attention sums and the refinement outputs stay float32 inside the model.
     """
     model.eval()
     model.backbone = model.backbone.fused()
     model.to(device)
     if precision == "bf16":
         model.to(torch.bfloat16)
+    if precision == "bf16" or device.type == "cpu":
         model.backbone.to(memory_format=torch.channels_last)
     return model
 

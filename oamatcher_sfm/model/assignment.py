@@ -25,6 +25,7 @@ import torch.nn.functional as F
 
 _MASKED = -1e9  # finite fill for padded scores: an all-padded row stays NaN-free
 _SPREAD = 80.0  # exp(-80) ~ 1.8e-35: still a normal float32
+_CHUNK_ELEMENTS = 1 << 21  # entries of S held at once by the streamed path (8 MB)
 
 
 def _fp32(x: torch.Tensor):
@@ -90,18 +91,21 @@ def dual_softmax_maxima(
     mask1: torch.Tensor | None,
     temperature: float,
     chunk_size: int,
-    cache_elements: int = 1 << 25,
+    cache_elements: int = _CHUNK_ELEMENTS,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """What :func:`maxima` gives on :func:`dual_softmax`, without holding G.
 
-    ``chunk_size`` rows of S are held at once, or all of S when its
-    B * N0 * N1 entries fit ``cache_elements`` (then S is computed once).
+    At most ``chunk_size`` rows of S are held at once (fewer when a chunk would
+    not fit the CPU caches), or all of S when its B * N0 * N1 entries fit
+    ``cache_elements`` (then S is computed once).
     Returns (max0, arg0) (B, N0) and (max1, arg1) (B, N1); padded entries 0.
     """
     b, n0, _ = f0.shape
     n1 = f1.shape[1]
     cache = b * n0 * n1 <= cache_elements
-    chunk = n0 if cache else max(1, int(chunk_size))
+    # rows small enough that a chunk of S stays in the CPU caches between passes
+    fit = min(int(chunk_size), _CHUNK_ELEMENTS // max(1, b * n1))
+    chunk = n0 if cache else max(1, fit)
     starts = list(range(0, n0, chunk))
     dev = f0.device
 

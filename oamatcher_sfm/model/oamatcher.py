@@ -23,7 +23,7 @@ from .overlap import (
 from .refinement import MatchRefinement
 from .transformer import InterleavedTransformer
 
-_REFINE_CHUNK = 4096  # coarse matches refined at once at inference (memory bound)
+_REFINE_CHUNK = 256  # matches refined at once at inference: windows stay in cache
 
 
 def cell_centers(index: torch.Tensor, w8: int) -> torch.Tensor:

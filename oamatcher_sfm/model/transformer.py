@@ -17,6 +17,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+_SLAB_TOKENS = 4096  # tokens of the FFN's widest tensors processed at once
+_MIN_SLAB_ROWS = 4  # fewer rows per slab: the halo rows would cost more than it saves
+
 
 def _phi(x: torch.Tensor) -> torch.Tensor:
     return F.elu(x) + 1.0
@@ -106,11 +109,35 @@ class TransformerEncoderLayer(nn.Module):
                 raise ValueError(f"depth-wise conv needs hw with h*w = {length}")
             if x_mask is not None:
                 y = y * x_mask[..., None].to(y.dtype)  # padded cells stay zero
+        return x + self._ffn_rest(y, hw)
+
+    def _ffn_rest(self, y: torch.Tensor, hw: tuple[int, int] | None) -> torch.Tensor:
+        """norm2(MLP_{1/gamma}(GELU(DW(y)))) of the expanded ``y`` (B, L, hidden).
+
+        At inference it runs on slabs of rows (one halo row each side for the DW
+        conv) so that the widest tensors stay in the CPU caches; the result is
+        the same as in one piece.
+        """
+        rows, width = hw if self.dwconv is not None else (y.shape[1], 1)
+        step = _SLAB_TOKENS // (y.shape[0] * width)
+        if torch.is_grad_enabled() or step >= rows or step < _MIN_SLAB_ROWS:
+            return self._ffn_slab(y, (rows, width))
+        halo = 0 if self.dwconv is None else 1
+        parts = []
+        for r0 in range(0, rows, step):
+            r1 = min(rows, r0 + step)
+            a, z = max(0, r0 - halo), min(rows, r1 + halo)
+            part = self._ffn_slab(y[:, a * width : z * width], (z - a, width))
+            parts.append(part[:, (r0 - a) * width : (r1 - a) * width])
+        return torch.cat(parts, dim=1)
+
+    def _ffn_slab(self, y: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+        b, length, hidden = y.shape
+        if self.dwconv is not None:
             # Seq2Img / Img2Seq as channels-last views: no copies around the DW conv
-            y = y.view(b, hw[0], hw[1], -1).permute(0, 3, 1, 2)
-            y = self.dwconv(y).permute(0, 2, 3, 1).reshape(b, length, -1)
-        y = self.mlp_reduce(F.gelu(y))
-        return x + self.norm2(y)
+            y = y.view(b, hw[0], hw[1], hidden).permute(0, 3, 1, 2)
+            y = self.dwconv(y).permute(0, 2, 3, 1).reshape(b, length, hidden)
+        return self.norm2(self.mlp_reduce(F.gelu(y)))
 
 
 class InterleavedTransformer(nn.Module):

@@ -78,3 +78,25 @@ def test_joint_self_layers_equal_separate_ones():
         sb = c_layer(sb, sa, mask, mask, (2, 3))
     torch.testing.assert_close(out_a, sa, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(out_b, sb, rtol=1e-5, atol=1e-5)
+
+
+def test_inference_slabs_equal_one_piece():
+    """At inference the FFN runs on slabs of rows (halo rows for the DW conv); the
+    output must equal the one-piece FFN that training runs, rows at the slab
+    borders included."""
+    from oamatcher_sfm.model import transformer
+
+    torch.manual_seed(0)
+    for dw, hw in ((True, (37, 16)), (False, None)):
+        tel = TransformerEncoderLayer(8, 2, depthwise_conv=dw).eval()
+        x = torch.randn(1, 37 * 16, 8)
+        with torch.enable_grad():
+            whole = tel(x, x, hw=hw).detach()
+        old = transformer._SLAB_TOKENS
+        transformer._SLAB_TOKENS = 5 * 16  # slabs of 5 rows: 8 slabs, 7 borders
+        try:
+            with torch.no_grad():
+                slabs = tel(x, x, hw=hw)
+        finally:
+            transformer._SLAB_TOKENS = old
+        torch.testing.assert_close(slabs, whole, rtol=1e-5, atol=1e-6)
