@@ -16,8 +16,10 @@ shard and LOCAL_RANK the GPU); `merge_shards` copies all shards into
 from __future__ import annotations
 
 import logging
+from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -42,12 +44,14 @@ RAW_NAME = "raw_matches.h5"
 
 @dataclass(frozen=True)
 class MatchConfig:
-    """cache_size: images whose upright pixels / features are kept in memory;
+    """cache_size: images whose features (or pixels, for matchers without
+    `extract`) are kept in memory, at most `cache_mb` megabytes of them;
     min_score: raw matches below this confidence are not stored;
     masks: folder of per-image masks, nonzero = ignore (`io/masks.py`);
     upright: which way up images are matched (`sfm/upright.py`)."""
 
-    cache_size: int = 6
+    cache_size: int = 32
+    cache_mb: int = 1024
     min_score: float = 0.0
     masks: Path | None = None
     upright: UprightConfig = field(default_factory=UprightConfig)
@@ -144,20 +148,73 @@ def merge_shards(output: Path, num_shards: int) -> Path:
     return h5.merge_raw_shards(shards, Path(output) / RAW_NAME)
 
 
-def cache_friendly_order(pairs: Sequence[Pair]) -> list[Pair]:
-    """The same pairs, grouped by image0 with every other group reversed, so the
-    images last used in one group start the next one (feature cache hits).
+def cache_friendly_order(pairs: Sequence[Pair], size: int) -> list[Pair]:
+    """The same pairs in an order that extracts few images twice with a cache of
+    the `size` most recently used images: next a pair whose two images are both
+    cached, else one with the most recently used image that has pairs left (its
+    partner: the image with the most pairs left to the cached ones, the first
+    in the list on a tie, among its first 256), else the next one in the list.
 
     Only the matching order changes; the caches are read in the pairs-file order.
     """
-    groups: dict[str, list[Pair]] = {}
-    for pair in pairs:
-        groups.setdefault(pair[0], []).append(pair)
-    return [
-        p
-        for k, group in enumerate(groups.values())
-        for p in (group if k % 2 == 0 else group[::-1])
-    ]
+    plan = _CacheOrder(pairs, max(2, size))
+    return [plan.take(plan.pick()) for _ in pairs]
+
+
+class _CacheOrder:
+    """The state of `cache_friendly_order`: pairs left, the simulated cache."""
+
+    def __init__(self, pairs: Sequence[Pair], size: int):
+        self.pairs, self.size = pairs, size
+        self.partners: dict[str, dict[int, str]] = {}
+        self.index: dict[tuple[str, str], int] = {}
+        for k, (a, b) in enumerate(pairs):
+            self.partners.setdefault(a, {})[k] = b
+            self.partners.setdefault(b, {})[k] = a
+            self.index[a, b] = self.index[b, a] = k
+        self.left = [True] * len(pairs)
+        self.cache: OrderedDict[str, None] = OrderedDict()
+        self.ready: list[int] = []  # pairs whose images were both cached when pushed
+        self.first = 0
+
+    def readied(self, name: str) -> int:
+        """Pairs left between `name` and the cached images."""
+        index, left = self.index, self.left
+        return sum(left[index[name, c]] for c in self.cache if (name, c) in index)
+
+    def pick(self) -> int:
+        while self.ready:
+            k = self.ready.pop()
+            a, b = self.pairs[k]
+            if self.left[k] and a in self.cache and b in self.cache:
+                return k
+        for name in reversed(self.cache):
+            ks = self.partners[name]
+            if ks:
+                first_few = islice(ks, 256)  # bounds the cost on huge lists
+                return max(first_few, key=lambda k: (self.readied(ks[k]), -k))
+        while not self.left[self.first]:
+            self.first += 1
+        return self.first
+
+    def take(self, k: int) -> Pair:
+        a, b = self.pairs[k]
+        self.left[k] = False
+        self.partners[a].pop(k, None)
+        self.partners[b].pop(k, None)
+        self.use(a)
+        self.use(b)
+        return self.pairs[k]
+
+    def use(self, name: str) -> None:
+        cache = self.cache
+        if name in cache:
+            cache.move_to_end(name)
+            return
+        cache[name] = None
+        self.ready.extend(k for k, o in self.partners[name].items() if o in cache)
+        while len(cache) > self.size:
+            cache.popitem(last=False)
 
 
 def cache_signature(
@@ -208,7 +265,7 @@ def match_pairs(
             "%d cached pairs were made from other image files or by another "
             "matcher: matched again", stale
         )  # fmt: skip
-    todo = cache_friendly_order(todo)
+    todo = cache_friendly_order(todo, conf.cache_size)
     images = matching_infos(images, conf.upright.mode)
     run = PairRun(matcher, images, conf, [n for p in todo for n in p])
     total = turned = 0

@@ -51,11 +51,13 @@ class PairRun:
         check_mode(conf.upright)
         self.matcher, self.upright = matcher, conf.upright
         read = image_reader(conf.upright.mode)
-        size = conf.cache_size
-        self.pixels = LRU(lambda n: read(images[n]), size)
-        self.mask = mask_loader(conf.masks, images, names, size)
         self.reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
-        self.feats = LRU(lambda n: self.extract(n, 0), size)
+        # with feature reuse the pixels are read once per extraction: keep two
+        size, limit = conf.cache_size, conf.cache_mb << 20
+        pixels = 2 if self.reuse else size
+        self.pixels = LRU(lambda n: read(images[n]), pixels, limit)
+        self.mask = mask_loader(conf.masks, images, names, pixels)
+        self.feats = LRU(lambda n: self.extract(n, 0), size, limit)
 
     def _turned(self, n: str, k: int) -> tuple[np.ndarray, np.ndarray | None]:
         mask = None if self.mask is None else turn(self.mask(n), k)

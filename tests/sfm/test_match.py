@@ -165,20 +165,35 @@ def test_shard_arguments(monkeypatch):
     assert sum(blocks, []) == pairs and [len(b) for b in blocks] == [3, 4, 3]
 
 
+def _extractions(seq, size):
+    calls = []
+    lru = _LRU(calls.append, size)
+    for a, b in seq:
+        lru(a), lru(b)
+    return len(calls)
+
+
 def test_cache_friendly_order_saves_feature_extractions():
-    names = [f"{k}" for k in range(11)]
+    names = [f"{k:02d}" for k in range(30)]
     pairs = pairs_exhaustive(names)
-    order = cache_friendly_order(pairs)
-    assert sorted(order) == sorted(pairs) and order[:10] == pairs[:10]
+    order = cache_friendly_order(pairs, 6)
+    assert sorted(order) == sorted(pairs) and len(order) == len(pairs)
+    # 30 images, 435 pairs, 6 cached: the list order extracts 449 times, this
+    # one 119 (each image at least once: 30)
+    assert (_extractions(pairs, 6), _extractions(order, 6)) == (449, 119)
+    assert _extractions(cache_friendly_order(pairs, 30), 30) == 30
+    # a sequential list is already cache friendly and stays so
+    seq = [(a, b) for i, a in enumerate(names) for b in names[i + 1 : i + 4]]
+    assert _extractions(cache_friendly_order(seq, 6), 6) == 30
 
-    def extractions(seq):
-        calls = []
-        lru = _LRU(calls.append, 6)
-        for a, b in seq:
-            lru(a), lru(b)
-        return len(calls)
 
-    assert (extractions(pairs), extractions(order)) == (50, 29)  # of 11 images
+def test_lru_bounds_bytes_and_keeps_the_newest():
+    lru = _LRU(lambda k: {"a": np.zeros(k, np.uint8)}, 10, max_bytes=100)
+    for k in (40, 50, 30):
+        lru(k)
+    assert list(lru.items) == [50, 30]  # 120 bytes > 100: 40 dropped
+    lru(500)  # larger than the bound alone: kept, every other dropped
+    assert list(lru.items) == [500]
 
 
 class FixedMatcher:
