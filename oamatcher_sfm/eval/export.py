@@ -28,6 +28,22 @@ from ..io.images import read_image
 from ..matcher import PairMatcher, matcher_signature
 
 
+@dataclass(frozen=True, kw_only=True)
+class EvalJob:
+    """What an eval command evaluates and where it writes: the matcher (its kind,
+    weights and device, as `make_matcher` takes them) and the output folder, with
+    the figures, the error curves of earlier runs, and whether the match cache is
+    dropped first (needed after changing the matcher)."""
+
+    output: Path
+    matcher: str = "oamatcher"
+    weights: str | None = None
+    device: str = "auto"
+    save_figures: bool = False
+    compare: tuple[Path, ...] = ()
+    overwrite: bool = False
+
+
 @dataclass(frozen=True)
 class ResizeConfig:
     """How a protocol resizes images before matching (LoFTR's test loaders)."""

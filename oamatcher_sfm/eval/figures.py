@@ -1,7 +1,7 @@
 """Pictures of matches, overlap masks and pose-error curves, drawn with OpenCV.
 
 Images passed in and returned are RGB uint8 (the project's `read_image` layout);
-`save_png` converts to BGR for `cv2.imwrite`.
+`save_png` converts to BGR for `cv2.imwrite`. `main` is `oamatcher-sfm show-matches`.
 """
 
 from __future__ import annotations
@@ -349,3 +349,26 @@ def fundamental_inliers(
     except cv2.error:
         return inliers
     return inliers if F is None or mask is None else mask.ravel() > 0
+
+
+@dataclass(frozen=True)
+class ShowMatchesJob:
+    """What `oamatcher-sfm show-matches` draws: two images, the matcher (as
+    `make_matcher` takes it) and the PNG / JPEG file to write."""
+
+    image0: Path
+    image1: Path
+    output: Path
+    matcher: str = "oamatcher"
+    weights: str | None = None
+    device: str = "auto"
+
+
+def main(conf: ShowMatchesConfig, job: ShowMatchesJob) -> int:
+    """Draw the matches of the two images of `job`; list the files written."""
+    from ..matcher import make_matcher
+
+    matcher = make_matcher(job.matcher, job.weights, job.device, resize=False)
+    for path in show_matches(job.image0, job.image1, job.output, matcher, conf):
+        print(path)
+    return 0

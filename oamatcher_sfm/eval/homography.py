@@ -8,6 +8,7 @@ keypoints mapped back to the stored images; ``cv2.findHomography`` with RANSAC a
 Errors, in stored pixels of B: the mean distance of A's four corners warped by the
 estimate and by the GT, and the mean distance over a grid of A's points that the GT
 maps inside B (the co-visible part, which matters for partly overlapping pairs).
+`main` is `oamatcher-sfm eval-homography`.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import numpy as np
 from ..errors import DataError
 from . import metrics
 from .export import (
+    EvalJob,
     MatchCache,
     PairMatcher,
     ResizeConfig,
@@ -32,6 +34,7 @@ from .export import (
     match_pair,
     pair_key,
     protocol_scale,
+    to_json,
     write_json,
 )
 
@@ -282,3 +285,36 @@ def _save_figures(
         curves[name if name not in curves else f"{name} ({Path(run).name})"] = errors
     curve = plot_cumulative_errors(curves, max_error=10.0, xlabel="corner error (px)")
     save_png(folder / "corner_error_curve.png", curve)
+
+
+# ---- the command ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class HomographyEvalJob(EvalJob):
+    """What `oamatcher-sfm eval-homography` evaluates: a folder with a pairs.txt,
+    or a parent of several."""
+
+    data: Path
+
+
+def main(conf: HomographyEvalConfig, job: HomographyEvalJob) -> int:
+    """Evaluate the matcher of `job` on its pairs; print the errors and counts."""
+    from ..matcher import make_matcher
+
+    matcher = make_matcher(job.matcher, job.weights, job.device, resize=False)
+    summary = run_homography_eval(
+        job.data,
+        job.output,
+        matcher,
+        job.matcher,
+        conf,
+        job.save_figures,
+        list(job.compare),
+        matcher.signature(),
+        job.overwrite,
+    )
+    keys = [k for k in summary if k.startswith(("corner", "covisible"))]
+    keys += ["pairs", "failures", "mean_num_matches", "mean_time_s"]
+    print(to_json({k: summary[k] for k in keys}))
+    return 0

@@ -8,7 +8,8 @@ matrix is estimated on normalised coordinates with RANSAC at 0.5 px over the mea
 focal length, confidence 0.99999; the recovered pose with the most inliers is kept.
 Error = max(angular rotation error, angular translation error); AUC at 5/10/20
 degrees; precision = fraction of matches with a squared symmetric epipolar distance
-under 1e-4 (MegaDepth) / 5e-4 (ScanNet) in normalised coordinates.
+under 1e-4 (MegaDepth) / 5e-4 (ScanNet) in normalised coordinates. `main` is
+`oamatcher-sfm eval-pose`.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from ..io.images import read_image, to_gray_float
 from ..sfm.refine import RefineConfig, refine_images
 from . import metrics
 from .export import (
+    EvalJob,
     MatchCache,
     PairMatcher,
     ResizeConfig,
@@ -37,6 +39,7 @@ from .export import (
     match_pair,
     pair_key,
     protocol_scale,
+    to_json,
     write_json,
 )
 
@@ -307,3 +310,45 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
 def with_overrides(conf: PoseEvalConfig, **kwargs: Any) -> PoseEvalConfig:
     """A copy of ``conf`` with the non-None keyword values replaced."""
     return replace(conf, **{k: v for k, v in kwargs.items() if v is not None})
+
+
+# ---- the command ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class PoseEvalJob(EvalJob):
+    """What `oamatcher-sfm eval-pose` evaluates: scene-info files (or folders of
+    them), their image root (default: the folder of each file) and a longer side
+    that replaces the preset's resizing."""
+
+    scene_info: tuple[Path, ...]
+    images: Path | None = None
+    resize: int | None = None
+
+
+def main(conf: PoseEvalConfig, job: PoseEvalJob) -> int:
+    """Evaluate the matcher of `job` on its scenes; print the AUCs and counts."""
+    from ..data.scene_info import load_scene_infos
+    from ..matcher import make_matcher
+
+    if job.resize is not None:
+        resize = replace(conf.resize, max_side=job.resize, size=None)
+        conf = replace(conf, resize=resize)
+    scenes = [info for path in job.scene_info for info in load_scene_infos(path)]
+    matcher = make_matcher(job.matcher, job.weights, job.device, resize=False)
+    summary = run_pose_eval(
+        scenes,
+        job.output,
+        matcher,
+        job.matcher,
+        conf,
+        job.images,
+        job.save_figures,
+        list(job.compare),
+        matcher.signature(),
+        job.overwrite,
+    )
+    keys = [k for k in summary if k.startswith(("auc", "precision"))]
+    keys += ["pairs", "failures", "matches_per_pair", "time_per_pair_s"]
+    print(to_json({k: summary[k] for k in keys}))
+    return 0

@@ -1,72 +1,26 @@
-"""Command-line options of the SfM commands, declared once: flag -> config field.
+"""Option tables of the SfM commands, declared once: flag -> config field.
 
 Each table maps a flag to the field of its command's config dataclass that it sets
-(`section__field` for a nested one) and to its argparse settings. Defaults are read
-from the dataclass, so the CLI cannot drift from the Python API, and the values
-are checked when they are parsed (one sentence each, no traceback).
+(`section__field` for a nested one) and to its argparse settings; `options.py`
+turns them into flags whose defaults are read from the dataclass, so the CLI
+cannot drift from the Python API. The commands are declared in `sfm/commands.py`.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-from typing import Any
 
-Option = tuple[str, dict[str, Any]]  # (config key, argparse keyword arguments)
+from ..options import Option, at_least, device, pixels, positive, positive_or_all
 
 
-# ---- argument types: checked at parse time -------------------------------------------
-
-
-def at_least(low: int):
-    """An argparse type: a whole number `low` or more."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{text!r} is not a whole number"
-            ) from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be {low} or more, got {value}")
-        return value
-
-    parse.__name__ = f"integer >= {low}"
-    return parse
-
-
-positive = at_least(1)
-
-
-def positive_or_all(text: str) -> int | None:
-    """An argparse type: a whole number 1 or more, or `all` (None: no limit)."""
-    return None if text == "all" else positive(text)
-
-
-pixels = at_least(64)  # a longer side to match at; the 1/8 grid needs cells
-
-
-def device(text: str) -> str:
-    """An argparse type: auto, cpu, cuda or cuda:N, with CUDA present for the last
-    two."""
-    kind, _, index = text.partition(":")
-    if text in ("auto", "cpu"):
-        return text
-    if kind != "cuda" or (index and not index.isdigit()):
-        raise argparse.ArgumentTypeError(f"{text!r}: use auto, cpu, cuda or cuda:N")
-    import torch
-
-    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-    if count == 0:
-        raise argparse.ArgumentTypeError(
-            f"{text}: no CUDA device on this machine; use --device cpu (or auto)"
-        )
-    if index and int(index) >= count:
-        raise argparse.ArgumentTypeError(
-            f"{text}: this machine has CUDA devices cuda:0 to cuda:{count - 1}"
-        )
-    return text
+def within(table: dict[str, Option], old: str, new: str = "") -> dict[str, Option]:
+    """`table` with the keys under the section `old` moved under `new` (`""`: the
+    top level), for a command whose config holds that section elsewhere."""
+    prefix = f"{new}__" if new else ""
+    return {
+        flag: (prefix + key.removeprefix(f"{old}__"), kwargs)
+        for flag, (key, kwargs) in table.items()
+    }
 
 
 # ---- the tables ------------------------------------------------------------------
@@ -350,34 +304,58 @@ def triangulate_options() -> dict[str, Option]:
     }
 
 
-# ---- table -> argparse -> config ---------------------------------------------------
+def pairs_command_options() -> dict[str, Option]:
+    """The options of `oamatcher-sfm pairs` (`PairsConfig`): the pair options of
+    `reconstruct`, with --pairs named --method."""
+    table = within(pairs_options(), "pairs")
+    table["--method"] = table.pop("--pairs")
+    return table
 
 
-def add_options(p: argparse.ArgumentParser, table: dict[str, Option], conf) -> None:
-    """Declare the flags of `table` on `p`, defaults from the config `conf`."""
-    for flag, (key, kwargs) in table.items():
-        kwargs = dict(kwargs)
-        if kwargs.get("action") not in ("store_true", "store_false"):
-            kwargs.setdefault("default", _get(conf, key))
-        p.add_argument(flag, dest=key, **kwargs)
+def localize_options() -> dict[str, Option]:
+    """The options of `oamatcher-sfm localize` (`LocalizeRunConfig`)."""
+    from .localize import DB_SELECTIONS
+    from .retrieval import METHODS
+
+    return {
+        "--num-db": ("localize__num_db", {"type": positive, "metavar": "K"}),
+        "--db-selection": ("localize__db_selection", {"choices": DB_SELECTIONS}),
+        "--retrieval": ("localize__retrieval__method", {"choices": METHODS}),
+        "--radius": (
+            "localize__radius",
+            {
+                "type": float,
+                "help": "snap radius from a match to a model keypoint, "
+                "matching-frame px",
+            },
+        ),
+        "--min-inliers": ("localize__min_inliers", {"type": at_least(0)}),
+        **within(image_options(), "match", "localize"),
+        "--query-masks": (
+            "localize__query_masks",
+            image_options()["--masks"][1],
+        ),
+        **matcher_options(),
+        "--no-progress": RUN_OPTIONS["--no-progress"],
+    }
 
 
-def config_from_args(args: argparse.Namespace, table: dict[str, Option], conf):
-    """`conf` with every field of `table` set from the parsed `args`."""
-    for key, _ in table.values():
-        conf = _set(conf, key.split("__"), getattr(args, key))
-    return conf
+def export_options() -> dict[str, Option]:
+    """The options of `oamatcher-sfm export` (`ExportConfig`)."""
+    from .export import EXPORT_FORMATS
 
-
-def _set(conf, path: list[str], value):
-    """Copy of the frozen dataclass `conf` with the nested field `path` set."""
-    head, *rest = path
-    if rest:
-        value = _set(getattr(conf, head), rest, value)
-    return dataclasses.replace(conf, **{head: value})
-
-
-def _get(conf, key: str):
-    for part in key.split("__"):
-        conf = getattr(conf, part)
-    return conf
+    return {
+        "--format": ("format", {"choices": EXPORT_FORMATS}),
+        "--max-image-size": (
+            "max_image_size",
+            {
+                "type": int,
+                "metavar": "PX",
+                "help": "undistorted: longer side at most PX (-1: as is)",
+            },
+        ),
+        "--overwrite": (
+            "overwrite",
+            {"action": "store_true", "help": "replace a non-empty one"},
+        ),
+    }

@@ -12,6 +12,7 @@
 nerfstudio frames: `transform_matrix` is camera-to-world in nerfstudio's camera
 axes (x right, y up, z backwards: OpenCV's y and z negated); the world frame is the
 model's own (`applied_transform` is the identity), so `sparse_pc.ply` fits it as is.
+`main` is `oamatcher-sfm export`.
 """
 
 from __future__ import annotations
@@ -189,7 +190,7 @@ def export_model(
         DataError: unknown format, a non-empty output without overwrite, images
             missing where the format needs them, or a model nerfstudio cannot read.
     """
-    from .localize import resolve_model
+    from .poses import resolve_model
 
     if conf.format not in EXPORT_FORMATS:
         raise DataError(
@@ -225,3 +226,19 @@ def export_model(
 
 def _present(output: Path, fmt: str) -> list[Path]:
     return [output / n for n in _WRITTEN[fmt] if (output / n).exists()]
+
+
+@dataclass(frozen=True)
+class ExportJob:
+    """What `oamatcher-sfm export` reads and writes."""
+
+    model: Path  # a COLMAP model folder, or the output of `reconstruct`
+    output: Path  # the folder to write
+    images: Path | None = None  # the image folder (default: the run's)
+
+
+def main(conf: ExportConfig, job: ExportJob) -> int:
+    """Export the model of `job` and list what was written."""
+    for path in export_model(job.model, job.output, conf, job.images):
+        print(path)
+    return 0

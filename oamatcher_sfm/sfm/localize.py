@@ -17,7 +17,8 @@ For each query:
    intrinsics from a prior (no EXIF, none given) the focal length is refined.
 
 A query that fails at any step is kept in the results with the reason.
-Poses are written in hloc's format, `name qw qx qy qz tx ty tz` (cam_from_world).
+Poses are written in hloc's format (`sfm/poses.py`); `main` is `oamatcher-sfm
+localize`.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ import pycolmap
 from ..errors import DataError, OAMatcherError
 from ..io.geometry import from_colmap, to_colmap
 from .pair_run import mask_of, match_db
+from .poses import read_query_list, resolve_model, write_poses
 from .retrieval import RetrievalConfig, rank_images
 from .upright import UprightConfig, image_reader, matching_infos
 
@@ -63,100 +65,6 @@ class LocalizeConfig:
     masks: Path | None = None  # masks of the model's images (io/masks.py)
     query_masks: Path | None = None  # masks of the queries
     upright: UprightConfig = field(default_factory=UprightConfig)  # sfm/upright.py
-
-
-# ---- model and files -----------------------------------------------------------------
-
-
-def resolve_model(model: Path) -> tuple[Path, Path | None]:
-    """A COLMAP model folder and, for a `reconstruct` output, its image folder.
-
-    Accepts a model folder (cameras.bin / .txt), or a `reconstruct` output with
-    `sparse/0` and `summary.json` (whose `images_dir` is returned).
-
-    Raises:
-        DataError: no model is found at `model`.
-    """
-    model = Path(model)
-
-    def is_model(p: Path) -> bool:
-        return (p / "cameras.bin").exists() or (p / "cameras.txt").exists()
-
-    if is_model(model):
-        return model, None
-    if is_model(model / "sparse" / "0"):
-        images = None
-        try:
-            summary = json.loads((model / "summary.json").read_text())
-            images = Path(summary["images_dir"])
-        except (OSError, ValueError, KeyError, TypeError):
-            pass
-        return model / "sparse" / "0", images
-    raise DataError(
-        f"no COLMAP model in {model} (no cameras.bin/.txt there or in sparse/0); "
-        "pass a model folder or the --output of `oamatcher-sfm reconstruct`"
-    )
-
-
-def read_query_list(path: Path) -> tuple[list[str], dict[str, pycolmap.Camera]]:
-    """Names, and cameras where given, from a query list.
-
-    Lines are `name` or hloc's `name MODEL WIDTH HEIGHT PARAMS...`.
-
-    Raises:
-        DataError: a line has a camera that COLMAP does not accept.
-    """
-    names, cameras = [], {}
-    for num, line in enumerate(Path(path).read_text().splitlines(), 1):
-        parts = line.split("#", 1)[0].split()
-        if not parts:
-            continue
-        names.append(parts[0])
-        if len(parts) == 1:
-            continue
-        try:
-            model, w, h = parts[1], int(parts[2]), int(parts[3])
-            camera = pycolmap.Camera.create_from_model_name(0, model, 1.0, w, h)
-            camera.params = [float(p) for p in parts[4:]]
-            if not camera.verify_params():
-                raise ValueError("wrong number of parameters")
-        except (IndexError, ValueError) as err:
-            raise DataError(
-                f"line {num} of {path}: `{line.strip()}` is not `name MODEL W H "
-                f"PARAMS...` ({err})"
-            ) from err
-        cameras[parts[0]] = camera
-    return names, cameras
-
-
-def write_poses(path: Path, poses: Mapping[str, pycolmap.Rigid3d]) -> Path:
-    """`name qw qx qy qz tx ty tz` per localized query (hloc's format)."""
-    lines = []
-    for name, pose in poses.items():
-        quat = np.asarray(pose.rotation.quat, np.float64)
-        x, y, z, w = quat / np.linalg.norm(quat)
-        t = pose.translation
-        lines.append(f"{name} {w} {x} {y} {z} {t[0]} {t[1]} {t[2]}\n")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(lines))
-    return path
-
-
-def read_poses(path: Path) -> dict[str, pycolmap.Rigid3d]:
-    """Read a poses file written by `write_poses` (or hloc)."""
-    poses = {}
-    for num, line in enumerate(Path(path).read_text().splitlines(), 1):
-        parts = line.split()
-        if not parts:
-            continue
-        if len(parts) != 8:
-            raise DataError(f"line {num} of {path} is not `name qw qx qy qz tx ty tz`")
-        qw, qx, qy, qz, tx, ty, tz = map(float, parts[1:])
-        quat = np.array([qx, qy, qz, qw])
-        rot = pycolmap.Rotation3d(quat / np.linalg.norm(quat))
-        poses[parts[0]] = pycolmap.Rigid3d(rot, np.array([tx, ty, tz]))
-    return poses
 
 
 # ---- the steps -----------------------------------------------------------------------
@@ -486,3 +394,111 @@ def write_results(
     }
     Path(log_path).write_text(json.dumps(log, indent=2, default=str))
     return log
+
+
+# ---- the command ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LocalizeJob:
+    """What `oamatcher-sfm localize` reads and writes."""
+
+    model: Path  # a COLMAP model folder, or the output of `reconstruct`
+    queries: Path  # a folder of query images, or a query list (`sfm/poses.py`)
+    output: Path  # the poses file
+    images: Path | None = None  # the model's image folder (default: the run's)
+    query_images: Path | None = None  # root of the names in a query list
+    intrinsics: Path | None = None  # a query list with cameras
+    db_pairs: Path | None = None  # `query db` pairs to use instead of retrieval
+    log: Path | None = None  # the JSON log (default: OUTPUT.json)
+
+
+@dataclass(frozen=True)
+class LocalizeRunConfig:
+    """`oamatcher-sfm localize`: the matcher (`make_matcher_for`) and how queries are
+    localized. max_matches: the most confident matches kept per pair (None: all)."""
+
+    matcher: str = "oamatcher"
+    weights: str | None = None
+    device: str = "auto"
+    resize_max: int | None = None
+    max_matches: int | None = None
+    localize: LocalizeConfig = field(default_factory=LocalizeConfig)
+    progress: bool = True
+
+
+def read_queries(
+    job: LocalizeJob,
+) -> tuple[list[str], Path, dict[str, pycolmap.Camera]]:
+    """The query names of `job`, the folder they are in and the cameras given.
+
+    Raises:
+        DataError: `job.queries` is neither a folder nor a list, or holds none.
+    """
+    from .images import list_image_files
+
+    if job.queries.is_dir():
+        names, root, cameras = list_image_files(job.queries)[0], job.queries, {}
+    elif job.queries.is_file():
+        names, cameras = read_query_list(job.queries)
+        root = job.query_images or job.queries.parent
+    else:
+        raise DataError(f"--queries {job.queries} is neither a folder nor a list")
+    if job.intrinsics is not None:
+        cameras.update(read_query_list(job.intrinsics)[1])
+    if not names:
+        raise DataError(f"no query images in {job.queries}")
+    return names, root, cameras
+
+
+def read_db_pairs(path: Path | None) -> dict[str, list[str]] | None:
+    """The database images of each query from a `query db` pairs file (None: none)."""
+    from .pairs import read_pairs
+
+    if path is None:
+        return None
+    db_images: dict[str, list[str]] = {}
+    for query, db in read_pairs(path):
+        db_images.setdefault(query, []).append(db)
+    return db_images
+
+
+def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
+    """Localize the queries of `job`, write the poses and the log, say how many were
+    localized; 1 when none was.
+
+    Raises:
+        DataError: no model or no image folder for it, or no queries.
+    """
+    from ..matcher import make_matcher_for
+
+    model_dir, images = resolve_model(job.model)
+    images = job.images or images
+    if images is None:
+        raise DataError(f"pass --images: the image folder of the model {model_dir}")
+    queries, root, cameras = read_queries(job)
+    db_images = read_db_pairs(job.db_pairs)
+    matcher = make_matcher_for(conf)
+    model = pycolmap.Reconstruction(str(model_dir))
+    start = time.perf_counter()
+    results = localize(
+        model,
+        images,
+        queries,
+        root,
+        matcher,
+        conf.localize,
+        cameras,
+        db_images,
+        progress=conf.progress,
+    )
+    log_path = job.log or job.output.with_suffix(job.output.suffix + ".json")
+    extra = {"model": str(model_dir), "matcher": conf.matcher}
+    extra["config"] = asdict(conf.localize)
+    extra["total_time_s"] = round(time.perf_counter() - start, 3)  # with retrieval
+    log = write_results(results, job.output, log_path, extra)
+    print(f"localized {log['localized']} of {log['queries']} queries -> {job.output}")
+    for name, reason in log["failed"].items():
+        print(f"  not localized: {name}: {reason}")
+    print(f"log: {log_path}")
+    return 0 if log["localized"] else 1

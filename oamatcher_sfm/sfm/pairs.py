@@ -3,7 +3,8 @@
 A pair is a tuple `(name0, name1)` of image names relative to the image root, with
 `/` as separator. Files hold one pair per line, `name0 name1`, as hloc writes them;
 a name with a space, `#`, a quote or a backslash is written in shell quotes
-(`'a b.jpg' c.jpg`), so every name survives the round trip.
+(`'a b.jpg' c.jpg`), so every name survives the round trip. `main` is
+`oamatcher-sfm pairs`.
 """
 
 from __future__ import annotations
@@ -285,7 +286,7 @@ def reference_model(path: Path | None) -> pycolmap.Reconstruction | None:
     """
     if path is None:
         return None
-    from .localize import resolve_model
+    from .poses import resolve_model
 
     return pycolmap.Reconstruction(str(resolve_model(path)[0]))
 
@@ -293,3 +294,61 @@ def reference_model(path: Path | None) -> pycolmap.Reconstruction | None:
 def _keep(pairs: list[Pair], names: Sequence[str]) -> list[Pair]:
     keep = set(names)
     return [(a, b) for a, b in pairs if a in keep and b in keep]
+
+
+# ---- the command ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PairsJob:
+    """What `oamatcher-sfm pairs` reads and writes."""
+
+    output: Path  # the pairs file
+    images: Path | None = None  # the image folder (names are relative to it)
+    model: Path | None = None  # covisibility / spatial: a COLMAP model (or run)
+    poses: Path | None = None  # spatial: known poses (`sfm/poses.py`)
+    weights: str | None = None  # --retrieval backbone: the checkpoint
+
+
+def job_images(
+    job: PairsJob,
+) -> tuple[list[str], pycolmap.Reconstruction | None, dict[str, np.ndarray] | None]:
+    """The names to pair (the folder's images, else the poses', else the model's
+    registered ones), the model and the camera centres of the poses.
+
+    Raises:
+        DataError: no images to pair.
+    """
+    from .images import list_image_files
+    from .poses import read_poses
+
+    model = reference_model(job.model)
+    names = centres = None
+    if model is not None:
+        names = sorted(model.images[i].name for i in model.reg_image_ids())
+    if job.poses is not None:
+        poses = read_poses(job.poses)
+        centres = {
+            n: -p.rotation.matrix().T @ np.asarray(p.translation)
+            for n, p in poses.items()
+        }
+        names = sorted(poses)
+    if job.images is not None:
+        names = list_image_files(job.images)[0]
+    if not names:
+        raise DataError("no images to pair: pass --images DIR (or --model / --poses)")
+    return names, model, centres
+
+
+def main(conf: PairsConfig, job: PairsJob) -> int:
+    """Select the pairs of `job` by `conf`, write them and say how many."""
+    names, model, centres = job_images(job)
+    matcher = None
+    if conf.retrieval.method == "backbone" and conf.method != "exhaustive":
+        from ..matcher import make_matcher
+
+        matcher = make_matcher("oamatcher", job.weights)
+    pairs = make_pairs(conf, names, job.images, model, centres, matcher, True)
+    write_pairs(job.output, pairs)
+    print(f"{len(pairs)} pairs of {len(names)} images -> {job.output}")
+    return 0

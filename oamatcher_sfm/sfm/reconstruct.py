@@ -23,6 +23,7 @@ one COLMAP reads); see `sfm/images.py` for why.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from contextlib import contextmanager
@@ -416,3 +417,33 @@ def sample_accuracy(model, ground_truth: Path) -> dict:
         acc.get("rotation_error_median", float("nan")),
     )  # fmt: skip
     return acc
+
+
+# ---- the command ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ReconstructJob:
+    """What `oamatcher-sfm reconstruct` reads and writes."""
+
+    images: Path | None = None  # the photos (None: the embedded sample)
+    output: Path = Path("outputs/reconstruct")
+
+
+SUMMARY_KEYS = (
+    "images_found",
+    "images_usable",
+    "registered",
+    "points3D",
+    "mean_track_length",
+    "mean_reprojection_error",
+)
+
+
+def main(conf: ReconstructConfig, job: ReconstructJob) -> int:
+    """Reconstruct the photos of `job`; print the main counts and where they are."""
+    summary = reconstruct(job.images, job.output, conf)
+    print(json.dumps({k: summary.get(k) for k in SUMMARY_KEYS}))
+    model, path = job.output / "sparse" / "0", job.output / "summary.json"
+    print(f"model in {model}, summary in {path}")
+    return 0

@@ -8,6 +8,7 @@ external poses, and to compare matchers on fixed geometry.
 
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -185,3 +186,21 @@ def _triangulate(ref, images, output, conf, matcher, summary, timer, stage) -> N
         "triangulated %d points from %d images (poses fixed)",
         summary["points3D"], len(infos),
     )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class TriangulateJob:
+    """What `oamatcher-sfm triangulate` reads and writes."""
+
+    reference: Path  # the COLMAP model whose poses are kept
+    images: Path
+    output: Path
+
+
+def main(conf: TriangulateConfig, job: TriangulateJob) -> int:
+    """Triangulate the photos of `job` with the poses of its reference; print the
+    main counts."""
+    summary = triangulate(job.reference, job.images, job.output, conf)
+    keys = ("registered", "points3D", "mean_track_length", "mean_reprojection_error")
+    print(json.dumps({k: summary.get(k) for k in keys}))
+    return 0

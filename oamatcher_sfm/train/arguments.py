@@ -1,14 +1,17 @@
 """Command-line arguments of training, shared by ``oamatcher-sfm train`` and the
 ``pipelines/train_*.py`` scripts. Every option left out keeps the value of the
 chosen training preset (:mod:`oamatcher_sfm.train.config`), so the CLI cannot
-drift from the dataclasses.
+drift from the dataclasses; the run's folder, weights, device and threads are the
+fields of :class:`~oamatcher_sfm.train.run.TrainJob`.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
+from ..options import Command
 from .config import PRESETS, TrainConfig, preset
 
 # option -> (config key, type, help); None default = the preset's value
@@ -51,20 +54,22 @@ _OPTIONS: dict[str, tuple[str, type, str]] = {
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Declare the training options on ``p``."""
-    base = TrainConfig()
+    from .run import TrainJob
+
+    base, job = TrainConfig(), TrainJob()
     p.add_argument(
         "--preset",
         choices=sorted(PRESETS),
         default="homography",
         help="training preset (data kind, schedule, precision)",
     )
-    p.add_argument("--out", type=Path, default=Path("runs/train"), help="run folder")
+    p.add_argument("--out", type=Path, default=job.out, help="run folder")
     p.add_argument("--size", metavar="HxW", help="homography pairs: input size")
     p.add_argument(
         "--zoom", type=float, help="homography: image-1 zoom within [1/zoom, zoom]"
     )
     p.add_argument("--init", type=Path, help="start from these model weights")
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--device", default=job.device, choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, help="torch CPU threads of this process")
     for flag, (key, typ, text) in _OPTIONS.items():
         default = _get(base, key)
@@ -92,3 +97,32 @@ def _get(cfg: TrainConfig, key: str):
     for part in key.split("__"):
         obj = getattr(obj, part)
     return obj
+
+
+class TrainCommand(Command):
+    """``oamatcher-sfm train``: declared by ``add_arguments``, whose options keep
+    the preset's values when left out (and ``--size`` / ``--zoom`` set two)."""
+
+    def declare(self, p: argparse.ArgumentParser) -> None:
+        add_arguments(p)
+
+    def run(self, args: argparse.Namespace) -> int:
+        fields = dataclasses.fields(self.job)
+        job = self.job(**{f.name: getattr(args, f.name) for f in fields})
+        return self.main(config_from_args(args), job)
+
+
+def command() -> Command:
+    """The ``train`` subcommand."""
+    from .run import TrainJob, main
+
+    return TrainCommand(
+        name="train",
+        help="train OAMatcher (homography pairs from photos, or MegaDepth)",
+        description="Train or resume (OUT/last.pt) OAMatcher; writes OUT/model.pt, "
+        "OUT/losses.jsonl and OUT/val.jsonl. Under torchrun it runs DDP.",
+        main=main,
+        job=TrainJob,
+        inputs={},
+        config=TrainConfig,
+    )

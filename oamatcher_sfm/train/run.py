@@ -3,13 +3,14 @@
 Used by ``oamatcher-sfm train`` and ``pipelines/train_*.py``; works in a plain
 process and under ``torchrun`` (one process per GPU or CPU worker). A run resumes
 from ``out_dir/last.pt`` when it exists, otherwise starts from ``init`` weights (a
-model checkpoint) or from random weights.
+model checkpoint) or from random weights. `main` is ``oamatcher-sfm train``.
 """
 
 from __future__ import annotations
 
 import functools
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -167,6 +168,26 @@ def train(
         return out_dir / "model.pt"
     finally:
         cleanup()
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """Where ``oamatcher-sfm train`` writes and how it runs: the run folder, the
+    weights it starts from, the device and the torch CPU threads (None: torch's)."""
+
+    out: Path = Path("runs/train")
+    init: Path | None = None
+    device: str = "auto"
+    threads: int | None = None
+
+
+def main(cfg: TrainConfig, job: TrainJob) -> int:
+    """Train (or resume) by ``cfg`` into ``job.out``; say where the model is."""
+    if job.threads:
+        torch.set_num_threads(job.threads)
+    path = train(cfg, job.out, job.init, job.device)
+    print(f"model checkpoint: {path}")
+    return 0
 
 
 def make_validation(cfg: TrainConfig, items: list[dict], device: torch.device):

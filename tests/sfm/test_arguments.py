@@ -4,8 +4,12 @@ import argparse
 
 import pytest
 
+from oamatcher_sfm import options as O
 from oamatcher_sfm.sfm import arguments as A
+from oamatcher_sfm.sfm.export import ExportConfig
+from oamatcher_sfm.sfm.localize import LocalizeRunConfig
 from oamatcher_sfm.sfm.match import MatchRunConfig
+from oamatcher_sfm.sfm.pairs import PairsConfig
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig
 from oamatcher_sfm.sfm.triangulate import TriangulateConfig
 
@@ -13,24 +17,27 @@ TABLES = [
     (A.reconstruct_options, ReconstructConfig),
     (A.match_options, MatchRunConfig),
     (A.triangulate_options, TriangulateConfig),
+    (A.pairs_command_options, PairsConfig),
+    (A.localize_options, LocalizeRunConfig),
+    (A.export_options, ExportConfig),
 ]
 
 
 @pytest.mark.parametrize(("table", "config"), TABLES)
 def test_no_flags_give_the_config_defaults(table, config):
     p = argparse.ArgumentParser()
-    A.add_options(p, table(), config())
-    assert A.config_from_args(p.parse_args([]), table(), config()) == config()
+    O.add_options(p, table(), config())
+    assert O.config_from_args(p.parse_args([]), table(), config()) == config()
 
 
 def test_flags_set_their_fields():
     p = argparse.ArgumentParser()
     table = A.reconstruct_options()
-    A.add_options(p, table, ReconstructConfig())
+    O.add_options(p, table, ReconstructConfig())
     argv = ["--matcher", "sift", "--resize", "640", "--pairs", "sequential",
             "--window", "3", "--min-model-size", "2", "--camera-model", "PINHOLE",
             "--camera-params", "1,2,3,4", "--overwrite", "--no-progress"]  # fmt: skip
-    conf = A.config_from_args(p.parse_args(argv), table, ReconstructConfig())
+    conf = O.config_from_args(p.parse_args(argv), table, ReconstructConfig())
     assert (conf.matcher, conf.resize_max, conf.overwrite, conf.progress) == (
         "sift", 640, True, False,
     )  # fmt: skip
@@ -40,7 +47,7 @@ def test_flags_set_their_fields():
     assert conf.max_matches == ReconstructConfig().max_matches
     for flag, value in (("500", 500), ("all", None)):
         args = p.parse_args(["--max-matches", flag])
-        assert A.config_from_args(args, table, ReconstructConfig()).max_matches == value
+        assert O.config_from_args(args, table, ReconstructConfig()).max_matches == value
     assert conf.pairs.num_pairs == ReconstructConfig().pairs.num_pairs
 
 
@@ -51,3 +58,16 @@ def test_every_key_is_a_config_field():
             for part in key.split("__"):
                 assert hasattr(obj, part), (flag, key)
                 obj = getattr(obj, part)
+
+
+def test_localize_options_reach_the_localization_config():
+    p = argparse.ArgumentParser()
+    table = A.localize_options()
+    O.add_options(p, table, LocalizeRunConfig())
+    argv = ["--num-db", "3", "--retrieval", "vocab_tree", "--upright", "search"]
+    argv += ["--query-masks", "qm", "--max-matches", "500", "--no-progress"]
+    conf = O.config_from_args(p.parse_args(argv), table, LocalizeRunConfig())
+    assert conf.localize.num_db == 3 and conf.localize.retrieval.method == "vocab_tree"
+    assert conf.localize.upright.mode == "search" and conf.max_matches == 500
+    assert str(conf.localize.query_masks) == "qm" and not conf.progress
+    assert conf.localize.masks is None

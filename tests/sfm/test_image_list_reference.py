@@ -8,7 +8,8 @@ import pytest
 
 from oamatcher_sfm.cli import build_parser, main
 from oamatcher_sfm.errors import DataError
-from oamatcher_sfm.sfm.arguments import config_from_args, reconstruct_options
+from oamatcher_sfm.options import config_from_args
+from oamatcher_sfm.sfm.arguments import reconstruct_options
 from oamatcher_sfm.sfm.images import read_image_list
 from oamatcher_sfm.sfm.pairs import (
     pairs_covisibility,

@@ -14,12 +14,14 @@ from oamatcher_sfm.sfm.localize import (
     best_per_point,
     lift_matches,
     localize,
+    select_database,
+    write_results,
+)
+from oamatcher_sfm.sfm.poses import (
     read_poses,
     read_query_list,
     resolve_model,
-    select_database,
     write_poses,
-    write_results,
 )
 
 QUERY_ID = 4

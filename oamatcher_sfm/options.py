@@ -1,0 +1,196 @@
+"""The command line declared by tables: argument types and `Command`.
+
+A subcommand is a `Command`: two tables of flags and the function it runs. Each
+table maps a flag to the field it sets (`section__field` for a nested one) and to
+its argparse settings:
+
+- `inputs` set the fields of the command's job, a frozen dataclass of what the run
+  reads and writes (and its switches); a field without a default is a required
+  flag;
+- `options` set the fields of the command's config, whose values are the
+  defaults, so the CLI cannot drift from the Python API. With `presets`,
+  `--preset` picks the config and the options left out keep its values.
+
+`main(conf, job)` runs the command and returns its exit status. Values are checked
+when they are parsed, by the types below: one sentence each, no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+Option = tuple[str, dict[str, Any]]  # (field, argparse keyword arguments)
+Table = Mapping[str, Option]
+
+
+# ---- argument types: checked at parse time -------------------------------------------
+
+
+def at_least(low: int) -> Callable[[str], int]:
+    """An argparse type: a whole number `low` or more."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not a whole number"
+            ) from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be {low} or more, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+positive = at_least(1)
+pixels = at_least(64)  # a longer side to match at; the 1/8 grid needs cells
+
+
+def positive_or_all(text: str) -> int | None:
+    """An argparse type: a whole number 1 or more, or `all` (None: no limit)."""
+    return None if text == "all" else positive(text)
+
+
+def device(text: str) -> str:
+    """An argparse type: auto, cpu, cuda or cuda:N, with CUDA present for the last
+    two."""
+    kind, _, index = text.partition(":")
+    if text in ("auto", "cpu"):
+        return text
+    if kind != "cuda" or (index and not index.isdigit()):
+        raise argparse.ArgumentTypeError(f"{text!r}: use auto, cpu, cuda or cuda:N")
+    import torch
+
+    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if count == 0:
+        raise argparse.ArgumentTypeError(
+            f"{text}: no CUDA device on this machine; use --device cpu (or auto)"
+        )
+    if index and int(index) >= count:
+        raise argparse.ArgumentTypeError(
+            f"{text}: this machine has CUDA devices cuda:0 to cuda:{count - 1}"
+        )
+    return text
+
+
+def image_output(text: str) -> Path:
+    """An argparse type: a PNG / JPEG file to write (not a folder)."""
+    path = Path(text)
+    if text.endswith(("/", "\\")) or path.is_dir():
+        raise argparse.ArgumentTypeError(
+            f"{text} is a folder; give a file name such as {path / 'matches.png'}"
+        )
+    if path.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise argparse.ArgumentTypeError(f"{text}: give a .png or .jpg file name")
+    return path
+
+
+# ---- table -> argparse -> config -----------------------------------------------------
+
+
+def add_options(p: argparse.ArgumentParser, table: Table, conf: Any) -> None:
+    """Declare the flags of `table` on `p`, defaults from the config `conf` (None:
+    a flag left out sets nothing)."""
+    for flag, (key, kwargs) in table.items():
+        kwargs = dict(kwargs)
+        if conf is None:
+            kwargs["default"] = argparse.SUPPRESS
+        elif kwargs.get("action") not in ("store_true", "store_false"):
+            kwargs.setdefault("default", _get(conf, key))
+        p.add_argument(flag, dest=key, **kwargs)
+
+
+def config_from_args(args: argparse.Namespace, table: Table, conf: Any) -> Any:
+    """`conf` with every field of `table` that `args` holds set from it."""
+    for key, _ in table.values():
+        if hasattr(args, key):
+            conf = _set(conf, key.split("__"), getattr(args, key))
+    return conf
+
+
+def _set(conf: Any, path: list[str], value: Any) -> Any:
+    """Copy of the frozen dataclass `conf` with the nested field `path` set."""
+    head, *rest = path
+    if rest:
+        value = _set(getattr(conf, head), rest, value)
+    return dataclasses.replace(conf, **{head: value})
+
+
+def _get(conf: Any, key: str) -> Any:
+    for part in key.split("__"):
+        conf = getattr(conf, part)
+    return conf
+
+
+# ---- the command ---------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Command:
+    """One subcommand: its tables, its job and config, and `main(conf, job)`."""
+
+    name: str
+    help: str
+    main: Callable[[Any, Any], int]
+    job: type
+    inputs: Table
+    config: Callable[[], Any]
+    options: Table = dataclasses.field(default_factory=dict)
+    presets: Mapping[str, Callable[[], Any]] | None = None
+    preset_help: str | None = None
+    description: str | None = None
+    quiet_colmap: bool = False  # COLMAP's INFO lines only with --verbose
+
+    def add_to(self, sub: Any) -> argparse.ArgumentParser:
+        """The subparser of this command on `sub` (`add_subparsers()`)."""
+        p = sub.add_parser(self.name, help=self.help, description=self.description)
+        self.declare(p)
+        p.set_defaults(func=self.run, command_spec=self)
+        return p
+
+    def declare(self, p: argparse.ArgumentParser) -> None:
+        """Declare the inputs, the preset and the options on `p`."""
+        fields = {f.name: f for f in dataclasses.fields(self.job)}
+        for flag, (key, kwargs) in self.inputs.items():
+            _add_input(p, flag, key, fields[key], kwargs)
+        if self.presets:
+            names = list(self.presets)
+            p.add_argument(
+                "--preset",
+                choices=sorted(names),
+                default=names[0],
+                help=self.preset_help,
+            )
+        add_options(p, self.options, None if self.presets else self.config())
+
+    def run(self, args: argparse.Namespace) -> int:
+        """Build the job and the config from `args` and run `main`."""
+        job = self.job(**{key: getattr(args, key) for key, _ in self.inputs.values()})
+        base = self.presets[args.preset]() if self.presets else self.config()
+        return self.main(config_from_args(args, self.options, base), job)
+
+
+def _add_input(
+    p: argparse.ArgumentParser, flag: str, key: str, f: dataclasses.Field, kwargs: dict
+) -> None:
+    """The flag (or positional argument) of the job field `f`: required without a
+    default, else defaulting to it."""
+    kwargs = dict(kwargs)
+    default = f.default
+    if f.default_factory is not dataclasses.MISSING:
+        default = f.default_factory()
+    if not flag.startswith("-"):  # positional: named after the field
+        assert flag == key, (flag, key)
+    elif default is dataclasses.MISSING:
+        kwargs.update(dest=key, required=True)
+    else:
+        kwargs["dest"] = key
+        if kwargs.get("action") not in ("store_true", "store_false"):
+            kwargs.setdefault("default", default)
+    p.add_argument(flag, **kwargs)

@@ -1,0 +1,107 @@
+"""The files around poses: model folders, query lists and hloc pose files.
+
+Poses are written in hloc's format, `name qw qx qy qz tx ty tz` (cam_from_world);
+query lists hold `name` or hloc's `name MODEL WIDTH HEIGHT PARAMS...` lines.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from ..errors import DataError
+
+
+def resolve_model(model: Path) -> tuple[Path, Path | None]:
+    """A COLMAP model folder and, for a `reconstruct` output, its image folder.
+
+    Accepts a model folder (cameras.bin / .txt), or a `reconstruct` output with
+    `sparse/0` and `summary.json` (whose `images_dir` is returned).
+
+    Raises:
+        DataError: no model is found at `model`.
+    """
+    model = Path(model)
+
+    def is_model(p: Path) -> bool:
+        return (p / "cameras.bin").exists() or (p / "cameras.txt").exists()
+
+    if is_model(model):
+        return model, None
+    if is_model(model / "sparse" / "0"):
+        images = None
+        try:
+            summary = json.loads((model / "summary.json").read_text())
+            images = Path(summary["images_dir"])
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+        return model / "sparse" / "0", images
+    raise DataError(
+        f"no COLMAP model in {model} (no cameras.bin/.txt there or in sparse/0); "
+        "pass a model folder or the --output of `oamatcher-sfm reconstruct`"
+    )
+
+
+def read_query_list(path: Path) -> tuple[list[str], dict[str, pycolmap.Camera]]:
+    """Names, and cameras where given, from a query list.
+
+    Lines are `name` or hloc's `name MODEL WIDTH HEIGHT PARAMS...`.
+
+    Raises:
+        DataError: a line has a camera that COLMAP does not accept.
+    """
+    names, cameras = [], {}
+    for num, line in enumerate(Path(path).read_text().splitlines(), 1):
+        parts = line.split("#", 1)[0].split()
+        if not parts:
+            continue
+        names.append(parts[0])
+        if len(parts) == 1:
+            continue
+        try:
+            model, w, h = parts[1], int(parts[2]), int(parts[3])
+            camera = pycolmap.Camera.create_from_model_name(0, model, 1.0, w, h)
+            camera.params = [float(p) for p in parts[4:]]
+            if not camera.verify_params():
+                raise ValueError("wrong number of parameters")
+        except (IndexError, ValueError) as err:
+            raise DataError(
+                f"line {num} of {path}: `{line.strip()}` is not `name MODEL W H "
+                f"PARAMS...` ({err})"
+            ) from err
+        cameras[parts[0]] = camera
+    return names, cameras
+
+
+def write_poses(path: Path, poses: Mapping[str, pycolmap.Rigid3d]) -> Path:
+    """`name qw qx qy qz tx ty tz` per localized query (hloc's format)."""
+    lines = []
+    for name, pose in poses.items():
+        quat = np.asarray(pose.rotation.quat, np.float64)
+        x, y, z, w = quat / np.linalg.norm(quat)
+        t = pose.translation
+        lines.append(f"{name} {w} {x} {y} {z} {t[0]} {t[1]} {t[2]}\n")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(lines))
+    return path
+
+
+def read_poses(path: Path) -> dict[str, pycolmap.Rigid3d]:
+    """Read a poses file written by `write_poses` (or hloc)."""
+    poses = {}
+    for num, line in enumerate(Path(path).read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != 8:
+            raise DataError(f"line {num} of {path} is not `name qw qx qy qz tx ty tz`")
+        qw, qx, qy, qz, tx, ty, tz = map(float, parts[1:])
+        quat = np.array([qx, qy, qz, qw])
+        rot = pycolmap.Rotation3d(quat / np.linalg.norm(quat))
+        poses[parts[0]] = pycolmap.Rigid3d(rot, np.array([tx, ty, tz]))
+    return poses

@@ -1,0 +1,108 @@
+"""`Command`: inputs fill the job (required without a default), options the config
+(defaults from it, or the preset's values); every CLI command builds its defaults."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import pytest
+
+from oamatcher_sfm.cli import build_parser, commands
+from oamatcher_sfm.options import Command
+
+
+@dataclass(frozen=True)
+class Inner:
+    size: int = 3
+
+
+@dataclass(frozen=True)
+class Conf:
+    name: str = "a"
+    inner: Inner = field(default_factory=Inner)
+
+
+@dataclass(frozen=True)
+class Job:
+    source: Path
+    output: Path = Path("out")
+    force: bool = False
+
+
+def _command(presets=None) -> Command:
+    return Command(
+        name="demo",
+        help="demo",
+        main=lambda conf, job: (conf, job),
+        job=Job,
+        inputs={
+            "source": ("source", {"type": Path}),
+            "--output": ("output", {"type": Path}),
+            "--force": ("force", {"action": "store_true"}),
+        },
+        config=Conf,
+        options={"--name": ("name", {}), "--size": ("inner__size", {"type": int})},
+        presets=presets,
+    )
+
+
+def _parse(command: Command, argv: list[str]):
+    parser = argparse.ArgumentParser()
+    command.add_to(parser.add_subparsers())
+    args = parser.parse_args(["demo", *argv])
+    return args.func(args)
+
+
+def test_inputs_fill_the_job_and_options_the_config():
+    conf, job = _parse(_command(), ["src"])
+    assert job == Job(Path("src")) and conf == Conf()
+    conf, job = _parse(_command(), ["src", "--force", "--size", "5", "--name", "b"])
+    assert job == Job(Path("src"), force=True)
+    assert conf == Conf("b", Inner(5))
+
+
+def test_a_field_without_a_default_is_required(capsys):
+    command = Command(
+        name="demo",
+        help="demo",
+        main=lambda conf, job: (conf, job),
+        job=Job,
+        inputs={"--source": ("source", {"type": Path})},
+        config=Conf,
+    )
+    with pytest.raises(SystemExit):
+        _parse(command, [])
+    assert "--source" in capsys.readouterr().err
+    assert _parse(command, ["--source", "s"])[1].source == Path("s")
+
+
+def test_options_left_out_keep_the_presets_values():
+    presets = {"big": lambda: Conf("big", Inner(9)), "small": Conf}
+    conf, _ = _parse(_command(presets), ["src"])
+    assert conf == Conf("big", Inner(9))  # the first preset is the default
+    conf, _ = _parse(_command(presets), ["src", "--preset", "small", "--size", "4"])
+    assert conf == Conf("a", Inner(4))
+
+
+@pytest.mark.parametrize("command", commands(), ids=lambda c: c.name)
+def test_every_option_key_is_a_config_field(command):
+    base = command.presets[next(iter(command.presets))]() if command.presets else None
+    conf = base if base is not None else command.config()
+    for flag, (key, _) in command.options.items():
+        obj = conf
+        for part in key.split("__"):
+            assert hasattr(obj, part), (command.name, flag, key)
+            obj = getattr(obj, part)
+
+
+def test_cli_defaults_are_the_dataclasses():
+    from oamatcher_sfm.sfm.localize import LocalizeJob, LocalizeRunConfig
+
+    argv = ["localize", "--model", "m", "--queries", "q", "--output", "p.txt"]
+    args = build_parser().parse_args(argv)
+    command = replace(args.command_spec, main=lambda conf, job: (conf, job))
+    conf, job = command.run(args)
+    assert conf == LocalizeRunConfig()
+    assert job == LocalizeJob(Path("m"), Path("q"), Path("p.txt"))
