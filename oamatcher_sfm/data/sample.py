@@ -98,9 +98,12 @@ def write_model(
     is corner-origin."""
     cx, cy = to_colmap(np.array([K[0, 2], K[1, 2]]))
     camera = pycolmap.Camera(
-        model="PINHOLE", width=size[0], height=size[1],
-        params=[K[0, 0], K[1, 1], cx, cy], camera_id=1,
-    )  # fmt: skip
+        model="PINHOLE",
+        width=size[0],
+        height=size[1],
+        params=[K[0, 0], K[1, 1], cx, cy],
+        camera_id=1,
+    )
     rec = pycolmap.Reconstruction()
     rec.add_camera_with_trivial_rig(camera)
     for i, (name, T) in enumerate(poses, start=1):

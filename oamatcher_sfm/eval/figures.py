@@ -341,11 +341,9 @@ def fundamental_inliers(
     inliers = np.zeros(len(kpts0), bool)
     if len(kpts0) < 8:
         return inliers
+    x0, x1 = kpts0.astype(np.float64), kpts1.astype(np.float64)
     try:
-        F, mask = cv2.findFundamentalMat(
-            kpts0.astype(np.float64), kpts1.astype(np.float64), cv2.FM_RANSAC,
-            threshold, 0.9999,
-        )  # fmt: skip
+        F, mask = cv2.findFundamentalMat(x0, x1, cv2.FM_RANSAC, threshold, 0.9999)
     except cv2.error:
         return inliers
     return inliers if F is None or mask is None else mask.ravel() > 0

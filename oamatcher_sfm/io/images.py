@@ -17,9 +17,7 @@ import numpy as np
 
 from ..errors import ImageError
 
-IMAGE_EXTENSIONS = (
-    ".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm",
-)  # fmt: skip
+IMAGE_EXTENSIONS = tuple(".jpg .jpeg .png .bmp .tif .tiff .webp .pgm .ppm".split())
 
 
 def is_image_file(path: Path) -> bool:

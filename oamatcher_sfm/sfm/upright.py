@@ -102,10 +102,8 @@ def f_inliers(k0: np.ndarray, k1: np.ndarray, threshold: float) -> int:
     if len(k0) < 8:
         return 0
     cv2.setRNGSeed(0)
-    _, mask = cv2.findFundamentalMat(
-        np.asarray(k0, np.float64), np.asarray(k1, np.float64),
-        cv2.FM_RANSAC, threshold, 0.999, 2000,
-    )  # fmt: skip
+    x0, x1 = np.asarray(k0, np.float64), np.asarray(k1, np.float64)
+    _, mask = cv2.findFundamentalMat(x0, x1, cv2.FM_RANSAC, threshold, 0.999, 2000)
     return 0 if mask is None else int(mask.sum())
 
 
