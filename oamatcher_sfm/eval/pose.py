@@ -28,7 +28,7 @@ import numpy as np
 from ..data.scene_info import SceneInfo, ScenePair
 from ..errors import DataError
 from ..io.images import read_image, to_gray_float
-from ..sfm.refine import RefineConfig, refine_images
+from ..sfm.refine import ImagePoints, RefineConfig, refine_images
 from . import metrics
 from .export import (
     EvalJob,
@@ -177,9 +177,9 @@ def refined(
     start = time.perf_counter()
     gray0, gray1 = (to_gray_float(read_image(p)) for p in (path0, path1))
     scale = 1.0 / protocol_scale((gray1.shape[1], gray1.shape[0]), conf.resize)
-    align = refine_images(
-        gray0, gray1, matches["keypoints0"], matches["keypoints1"], conf.refine, scale
-    )
+    photo0 = ImagePoints(gray0, matches["keypoints0"])
+    photo1 = ImagePoints(gray1, matches["keypoints1"])
+    align = refine_images(photo0, photo1, conf.refine, scale)
     keep = align.accepted | conf.refine.keep_unrefined
     out = {**matches, "keypoints1": align.points[keep]}
     out.update(keypoints0=matches["keypoints0"][keep], scores=matches["scores"][keep])

@@ -20,7 +20,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import OAMatcherError
-from .refine import PyramidCache, RefineConfig, align_patches
+from .refine import ImagePoints, PyramidCache, RefineConfig, align_patches
 
 logger = logging.getLogger(__name__)
 
@@ -113,10 +113,9 @@ def realign(
         idx = todo[a:b]
         ri, ti = int(obs["image"][ref[idx[0]]]), int(obs["image"][idx[0]])
         try:
-            align = align_patches(
-                cache[ri], obs["xy"][ref[idx]], cache[ti], obs["xy"][idx],
-                affine[idx], refine, max_shift,
-            )  # fmt: skip
+            reference = ImagePoints(cache[ri], obs["xy"][ref[idx]])
+            target = ImagePoints(cache[ti], obs["xy"][idx])
+            align = align_patches(reference, target, affine[idx], refine, max_shift)
         except (OAMatcherError, ValueError, np.linalg.LinAlgError) as err:
             logger.warning("post-mapping alignment %d -> %d failed (%s)", ri, ti, err)
             continue
@@ -150,8 +149,9 @@ def refine_model(
     report["moved"] = moved
     report["error_after"] = float(model.compute_mean_reprojection_error())
     report["time_s"] = time.perf_counter() - start
-    logger.info(
-        "after mapping: %s observations re-aligned, reprojection error %.3f -> "
-        "%.3f px", moved, report["error_before"], report["error_after"],
-    )  # fmt: skip
+    errors = report["error_before"], report["error_after"]
+    msg = (
+        "after mapping: %s observations re-aligned, reprojection error %.3f -> %.3f px"
+    )
+    logger.info(msg, moved, *errors)
     return report

@@ -27,6 +27,7 @@ import time
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -70,6 +71,15 @@ class RefineConfig:
     cache_size: int = 8
     keep_unrefined: bool = False
     min_refined: int = 30
+
+
+@dataclass(frozen=True)
+class ImagePoints:
+    """Points (M, 2) in one image, finest-level pixels: the image is a `Pyramid`
+    for `align_patches` / `refine_pair`, a gray photo (H, W) for `refine_images`."""
+
+    image: Any
+    points: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -181,21 +191,21 @@ def to_level(points: np.ndarray, level: int) -> np.ndarray:
 
 
 def align_patches(
-    ref: Pyramid,
-    x_ref: np.ndarray,
-    tgt: Pyramid,
-    x_tgt: np.ndarray,
+    reference: ImagePoints,
+    target: ImagePoints,
     affine: np.ndarray,
     conf: RefineConfig,
     max_shift: float | np.ndarray,
 ) -> Alignment:
-    """Move x_tgt (M, 2) so that the patch of `tgt` around it, warped by `affine`
-    (M, 2, 2: ref offsets -> tgt offsets), matches the patch of `ref` around x_ref.
+    """Move the target points (M, 2) so that the patch of the target pyramid around
+    each, warped by `affine` (M, 2, 2: reference offsets -> target offsets), matches
+    the patch of the reference pyramid around its reference point.
 
     `max_shift` is in pixels of the finest level (scalar or (M,)).
     """
-    x_ref = np.asarray(x_ref, np.float32).reshape(-1, 2)
-    start = np.asarray(x_tgt, np.float64).reshape(-1, 2)
+    ref, tgt = reference.image, target.image
+    x_ref = np.asarray(reference.points, np.float32).reshape(-1, 2)
+    start = np.asarray(target.points, np.float64).reshape(-1, 2)
     affine = np.asarray(affine, np.float32).reshape(-1, 2, 2)
     offs, w = patch_offsets(conf.patch_radius)
     woffs = np.matmul(offs[None], affine.transpose(0, 2, 1))  # (M, P, 2)
@@ -365,34 +375,35 @@ def _global_affine(k0: np.ndarray, k1: np.ndarray) -> np.ndarray:
 
 
 def refine_pair(
-    ref: Pyramid,
-    tgt: Pyramid,
-    k0: np.ndarray,
-    k1: np.ndarray,
+    view0: ImagePoints,
+    view1: ImagePoints,
     conf: RefineConfig,
     scale: float = 1.0,
 ) -> tuple[Alignment, np.ndarray]:
-    """Refine the image-1 keypoints of one pair; returns the alignment and the
-    local affine maps (M, 2, 2) used (image 0 -> image 1)."""
-    k0 = np.asarray(k0, np.float64)
-    k1 = np.asarray(k1, np.float64)
+    """Refine the image-1 keypoints of one pair (k0 <-> k1, in their pyramids);
+    returns the alignment and the local affine maps (M, 2, 2) used (image 0 ->
+    image 1)."""
+    k0 = np.asarray(view0.points, np.float64)
+    k1 = np.asarray(view1.points, np.float64)
     affine = local_affines(k0, k1, conf.neighbours, 2.0 * scale)
-    return align_patches(ref, k0, tgt, k1, affine, conf, conf.max_shift * scale), affine
+    reference, target = ImagePoints(view0.image, k0), ImagePoints(view1.image, k1)
+    align = align_patches(reference, target, affine, conf, conf.max_shift * scale)
+    return align, affine
 
 
 def refine_images(
-    gray0: np.ndarray,
-    gray1: np.ndarray,
-    k0: np.ndarray,
-    k1: np.ndarray,
+    photo0: ImagePoints,
+    photo1: ImagePoints,
     conf: RefineConfig = RefineConfig(),
     scale: float = 1.0,
 ) -> Alignment:
     """Refine the matches k0 <-> k1 of two gray photos (H, W) in their pixels;
     `scale`: photo pixels per matching pixel."""
-    pyr0 = Pyramid(gray0, conf.levels, conf.blur_sigma)
-    pyr1 = Pyramid(gray1, conf.levels, conf.blur_sigma)
-    return refine_pair(pyr0, pyr1, k0, k1, conf, scale)[0]
+    views = (
+        ImagePoints(Pyramid(photo.image, conf.levels, conf.blur_sigma), photo.points)
+        for photo in (photo0, photo1)
+    )
+    return refine_pair(*views, conf, scale)[0]
 
 
 def refine_pairs(
@@ -419,9 +430,8 @@ def refine_pairs(
         stats.pairs += 1
         stats.matches += len(k0)
         try:
-            align, affine = refine_pair(
-                cache[name0], cache[name1], k0, k1, conf, scales.get(name1, 1.0)
-            )
+            views = ImagePoints(cache[name0], k0), ImagePoints(cache[name1], k1)
+            align, affine = refine_pair(*views, conf, scales.get(name1, 1.0))
         except (ImageError, cv2.error, np.linalg.LinAlgError, ValueError) as err:
             logger.warning(
                 "refinement of %s %s failed (%s): unrefined", name0, name1, err
@@ -438,10 +448,8 @@ def refine_pairs(
         if conf.keep_unrefined:
             yield name0, name1, k0, align.points, s, affine
         elif ok.sum() < min(conf.min_refined, len(k0)):
-            logger.info(
-                "%s %s: only %d of %d matches refined, all kept unrefined",
-                name0, name1, ok.sum(), len(k0),
-            )  # fmt: skip
+            msg = "%s %s: only %d of %d matches refined, all kept unrefined"
+            logger.info(msg, name0, name1, ok.sum(), len(k0))
             stats.unrefined_pairs += 1
             yield name0, name1, k0, k1, s, affine
         else:

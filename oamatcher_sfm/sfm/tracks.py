@@ -32,6 +32,7 @@ from .merge import (
     merge_matches,
 )
 from .refine import (
+    ImagePoints,
     PyramidCache,
     RefineConfig,
     RefineStats,
@@ -122,20 +123,20 @@ def adjust_tracks(
     conf: TrackConfig = TrackConfig(),
     refine: RefineConfig = RefineConfig(),
     scales: Mapping[str, float] | None = None,
-    stats: TrackStats | None = None,
-) -> Merged:
-    """Return `merged` with its keypoints aligned to their tracks' references.
+) -> tuple[Merged, TrackStats]:
+    """`merged` with its keypoints aligned to their tracks' references, and what
+    was done.
 
     `paths[name]` are the stored photos; `scales` gives stored pixels per
     matching pixel of each image. Matches and scores are unchanged.
     """
     start = time.perf_counter()
     scales = scales or {}
-    stats = stats if stats is not None else TrackStats()
+    stats = TrackStats()
     names, offset, image_of, edges, scores, _ = match_graph(merged)
     n = len(image_of)
     if not len(edges):
-        return merged
+        return merged, stats
     ref, maps, level = reference_tree(
         n, edges, scores, edge_affines(merged), conf.max_depth
     )
@@ -156,10 +157,9 @@ def adjust_tracks(
         ref_name, name = names[image_of[ref[idx[0]]]], names[image_of[idx[0]]]
         shift = conf.max_shift * scales.get(name, 1.0)
         try:
-            align = align_patches(
-                cache[ref_name], points[ref[idx]], cache[name], points[idx],
-                maps[idx], refine, shift,
-            )  # fmt: skip
+            reference = ImagePoints(cache[ref_name], points[ref[idx]])
+            target = ImagePoints(cache[name], points[idx])
+            align = align_patches(reference, target, maps[idx], refine, shift)
         except (OAMatcherError, ValueError, np.linalg.LinAlgError) as err:
             logger.warning("track adjustment %s -> %s failed (%s)", ref_name, name, err)
             continue
@@ -170,17 +170,13 @@ def adjust_tracks(
         stats.shift_median = float(
             np.median(np.linalg.norm(new[accepted] - points[accepted], axis=1))
         )
-    out = Merged(
-        keypoints={
-            name: new[offset[name] : offset[name] + len(merged.keypoints[name])]
-            for name in names
-        },  # fmt: skip
-        scores=merged.scores,
-        matches=merged.matches,
-        affines=merged.affines,
-    )
+    keypoints = {}
+    for name in names:
+        first = offset[name]
+        keypoints[name] = new[first : first + len(merged.keypoints[name])]
+    out = Merged(keypoints, merged.scores, merged.matches, merged.affines)
     stats.time_s = time.perf_counter() - start
-    return out
+    return out, stats
 
 
 def merge_refined(
@@ -201,21 +197,27 @@ def merge_refined(
         report["refine"] = asdict(rstats)
         logger.info(
             "pair refinement: %d of %d matches refined in %.1f s (median shift "
-            "%.2f px, %d pairs left unrefined)", rstats.refined, rstats.matches,
-            rstats.time_s, rstats.shift_median, rstats.failed_pairs,
-        )  # fmt: skip
+            "%.2f px, %d pairs left unrefined)",
+            rstats.refined,
+            rstats.matches,
+            rstats.time_s,
+            rstats.shift_median,
+            rstats.failed_pairs,
+        )
     start = time.perf_counter()
     merged = merge_matches(raw, merge, scales)
     report["merge"] = {"time_s": time.perf_counter() - start}
     if tracks.enabled:
-        tstats = TrackStats()
         if not refine.enabled:
             tracks = replace(tracks, min_length=min(tracks.min_length, 2))
-        merged = adjust_tracks(merged, paths, tracks, refine, scales, tstats)
+        merged, tstats = adjust_tracks(merged, paths, tracks, refine, scales)
         report["tracks"] = asdict(tstats)
         logger.info(
             "track adjustment: %d of %d observations aligned to their reference in "
-            "%.1f s (median shift %.2f px)", tstats.adjusted, tstats.observations,
-            tstats.time_s, tstats.shift_median,
-        )  # fmt: skip
+            "%.1f s (median shift %.2f px)",
+            tstats.adjusted,
+            tstats.observations,
+            tstats.time_s,
+            tstats.shift_median,
+        )
     return merged, report

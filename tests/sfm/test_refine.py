@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from oamatcher_sfm.sfm.refine import (
+    ImagePoints,
     Pyramid,
     RefineConfig,
     align_patches,
@@ -43,7 +44,7 @@ def test_refinement_recovers_a_rotated_scaled_view(shared_data):
     k0, truth, k1 = _grid_matches(affine, (520, 400))
     conf = RefineConfig()
     pyr0, pyr1 = (Pyramid(i, conf.levels, conf.blur_sigma) for i in (img0, img1))
-    align, maps = refine_pair(pyr0, pyr1, k0, k1, conf)
+    align, maps = refine_pair(ImagePoints(pyr0, k0), ImagePoints(pyr1, k1), conf)
     before = np.linalg.norm(k1 - truth, axis=1)
     after = np.linalg.norm(align.points - truth, axis=1)
     assert np.median(before) > 1.5
@@ -61,7 +62,7 @@ def test_refinement_with_the_true_affine_is_sharper(shared_data):
     conf = RefineConfig()
     pyr0, pyr1 = (Pyramid(i, conf.levels, conf.blur_sigma) for i in (img0, img1))
     maps = np.broadcast_to(affine[:, :2], (len(k0), 2, 2))
-    align = align_patches(pyr0, k0, pyr1, k1, maps, conf, 8.0)
+    align = align_patches(ImagePoints(pyr0, k0), ImagePoints(pyr1, k1), maps, conf, 8.0)
     after = np.linalg.norm(align.points - truth, axis=1)
     assert align.accepted.mean() > 0.8
     assert np.median(after[align.accepted]) < 0.1
@@ -80,7 +81,7 @@ def test_refinement_on_a_homography_pair(shared_data):
     k1 = truth + np.random.default_rng(1).normal(0, 1.5, truth.shape)
     conf = RefineConfig()
     pyr0, pyr1 = (Pyramid(i, conf.levels, conf.blur_sigma) for i in (img0, img1))
-    align, _ = refine_pair(pyr0, pyr1, k0, k1, conf)
+    align, _ = refine_pair(ImagePoints(pyr0, k0), ImagePoints(pyr1, k1), conf)
     before = np.linalg.norm(k1 - truth, axis=1)
     after = np.linalg.norm(align.points - truth, axis=1)
     # The published homography is itself good to a few tenths of a pixel.
@@ -94,7 +95,7 @@ def test_flat_patches_are_left_unrefined():
     conf = RefineConfig()
     pyr = Pyramid(flat, conf.levels, conf.blur_sigma)
     k = np.array([[60.0, 60.0], [80.5, 40.2]])
-    align, _ = refine_pair(pyr, pyr, k, k + 0.7, conf)
+    align, _ = refine_pair(ImagePoints(pyr, k), ImagePoints(pyr, k + 0.7), conf)
     assert not align.accepted.any()
     np.testing.assert_array_equal(align.points, k + 0.7)
 

@@ -7,7 +7,6 @@ from oamatcher_sfm.sfm.merge import MergeConfig, merge_matches, track_statistics
 from oamatcher_sfm.sfm.refine import RefineConfig, read_gray
 from oamatcher_sfm.sfm.tracks import (
     TrackConfig,
-    TrackStats,
     adjust_tracks,
     merge_refined,
     reference_tree,
@@ -73,9 +72,8 @@ def test_track_adjustment_makes_observations_agree(shared_data, tmp_path):
     merged = merge_matches(raw, merge)
     assert track_statistics(merged)["histogram"].get(3, 0) > 100
     before = _disagreement(merged, maps)
-    stats = TrackStats()
-    adjusted = adjust_tracks(
-        merged, paths, TrackConfig(min_length=2), RefineConfig(), None, stats
+    adjusted, stats = adjust_tracks(
+        merged, paths, TrackConfig(min_length=2), RefineConfig()
     )
     after = _disagreement(adjusted, maps)
     assert before > 0.8
