@@ -36,9 +36,14 @@ import pycolmap
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.matcher import make_matcher
-from oamatcher_sfm.sfm.localize import LocalizeConfig, localize
+from oamatcher_sfm.sfm.localize import LocalizeConfig, Queries, localize
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
-from oamatcher_sfm.sfm.retrieval import RetrievalConfig, rank_images, recall_at_k
+from oamatcher_sfm.sfm.retrieval import (
+    ImageSet,
+    RetrievalConfig,
+    rank_images,
+    recall_at_k,
+)
 
 logger = logging.getLogger("benchmark_localization")
 ROOT = Path(__file__).resolve().parents[1]
@@ -109,10 +114,8 @@ def bench_retrieval(conf: BenchConfig, scene: Path, db, queries, matcher) -> dic
         if method == "backbone" and matcher is None:
             continue
         start = time.perf_counter()
-        ranking = rank_images(
-            scene / "images", db, queries, RetrievalConfig(method=method),
-            matcher=matcher,
-        )  # fmt: skip
+        images = ImageSet(scene / "images", db), ImageSet(scene / "images", queries)
+        ranking = rank_images(*images, RetrievalConfig(method=method), matcher)
         out[method] = _recalls(ranking, scene, set(db))
         out[method]["time_s"] = round(time.perf_counter() - start, 2)
     return out
@@ -139,8 +142,8 @@ def bench_collection(conf: BenchConfig, matcher) -> dict:
         if method == "backbone" and matcher is None:
             continue
         start = time.perf_counter()
-        ranking = rank_images(root, names, None, RetrievalConfig(method=method),
-                              matcher=matcher)  # fmt: skip
+        images = ImageSet(root, names)
+        ranking = rank_images(images, None, RetrievalConfig(method=method), matcher)
         out[method] = {
             "selected": recall_at_k(ranking, rel_sel),
             "angle<20": recall_at_k(ranking, rel_close),
@@ -217,10 +220,9 @@ def bench_matcher(
     gt_images = {im.name: im for im in gt.images.values()}
     cameras = {q: gt.cameras[gt_images[q].camera_id] for q in queries}
     start = time.perf_counter()
-    results = localize(
-        model, work / "db", queries, work / "queries", matcher,
-        LocalizeConfig(num_db=conf.num_db), cameras=cameras, progress=False,
-    )  # fmt: skip
+    todo = Queries(queries, work / "queries", cameras)
+    settings = LocalizeConfig(num_db=conf.num_db, progress=False)
+    results = localize(model, work / "db", todo, matcher, settings)
     out["localize_time_s"] = round(time.perf_counter() - start, 1)
     errors, per_query = [], {}
     for r in results:

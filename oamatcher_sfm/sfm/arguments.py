@@ -336,7 +336,7 @@ def localize_options() -> dict[str, Option]:
             image_options()["--masks"][1],
         ),
         **matcher_options(),
-        "--no-progress": RUN_OPTIONS["--no-progress"],
+        "--no-progress": ("localize__progress", RUN_OPTIONS["--no-progress"][1]),
     }
 
 

@@ -24,6 +24,7 @@ localize`.
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import logging
 import time
@@ -40,7 +41,7 @@ from ..errors import DataError, OAMatcherError
 from ..io.geometry import from_colmap, to_colmap
 from .pair_run import mask_of, match_db
 from .poses import read_query_list, resolve_model, write_poses
-from .retrieval import RetrievalConfig, rank_images
+from .retrieval import ImageSet, RetrievalConfig, rank_images
 from .upright import UprightConfig, image_reader, matching_infos
 
 logger = logging.getLogger(__name__)
@@ -65,6 +66,7 @@ class LocalizeConfig:
     masks: Path | None = None  # masks of the model's images (io/masks.py)
     query_masks: Path | None = None  # masks of the queries
     upright: UprightConfig = field(default_factory=UprightConfig)  # sfm/upright.py
+    progress: bool = True  # a progress bar over the queries
 
 
 # ---- the steps -----------------------------------------------------------------------
@@ -236,21 +238,27 @@ def _radius_scale(matcher: Any, info: Any) -> float:
     return matching_scale((info.width, info.height), matcher_resize_max(matcher))
 
 
+@dataclass(frozen=True)
+class Queries:
+    """The images to localize: names under `root`, the cameras known by name (the
+    others from EXIF or the prior), and the database images of each query (None:
+    retrieval chooses them)."""
+
+    names: Sequence[str]
+    root: Path
+    cameras: Mapping[str, pycolmap.Camera] = field(default_factory=dict)
+    db_images: Mapping[str, Sequence[str]] | None = None
+
+
 def localize(
     model: pycolmap.Reconstruction,
     db_root: Path,
-    queries: Sequence[str],
-    q_root: Path,
+    queries: Queries,
     matcher: Any,
     conf: LocalizeConfig = LocalizeConfig(),
-    cameras: Mapping[str, pycolmap.Camera] | None = None,
-    db_images: Mapping[str, Sequence[str]] | None = None,
-    progress: bool = True,
 ) -> list[QueryResult]:
-    """Localize every query; failures are in the results, never left out.
-
-    `cameras` give known intrinsics per query (else EXIF, else the prior);
-    `db_images` replaces retrieval with given database images per query.
+    """Localize every query against `model`, whose images are in `db_root`;
+    failures are in the results, never left out.
 
     Raises:
         DataError: the model has no registered image, or a database image of the
@@ -258,114 +266,159 @@ def localize(
     """
     from tqdm import tqdm
 
+    localizer = _Localizer(model, db_root, matcher, conf)
+    results = {q: QueryResult(q) for q in queries.names}
+    infos = _query_infos(queries, results, conf.upright.mode)
+    db_images = queries.db_images
+    if db_images is None:
+        readable = [q for q in queries.names if q in infos]
+        db_images = localizer.retrieve(queries.root, readable)
+    for q in tqdm(list(infos), desc="localizing", disable=not conf.progress):
+        localizer(results[q], infos[q], db_images.get(q, []), queries.cameras.get(q))
+    return [results[q] for q in queries.names]
+
+
+def _query_infos(
+    queries: Queries, results: dict[str, QueryResult], mode: str
+) -> dict[str, Any]:
+    """The readable queries' infos in the frame `mode` matches; the others get
+    their reason in `results`."""
     from .images import inspect_image
 
-    read_image = image_reader(conf.upright.mode)
-    cameras = cameras or {}
-    reg = {model.images[i].name: model.images[i] for i in model.reg_image_ids()}
-    if not reg:
-        raise DataError("the model has no registered image to localize against")
-    db_names = sorted(reg)
-    q_infos, results = {}, {q: QueryResult(q) for q in queries}
-    for q in queries:
+    infos = {}
+    for q in queries.names:
         try:
-            q_infos[q] = inspect_image(q_root, q)
+            infos[q] = inspect_image(queries.root, q)
         except OAMatcherError as err:
             results[q].reason = f"unreadable query: {err}"
-    q_infos = matching_infos(q_infos, conf.upright.mode)
-    if db_images is None:
-        ok = [q for q in queries if q in q_infos]
-        ranking = (
-            rank_images(db_root, db_names, ok, conf.retrieval, q_root, matcher)
-            if ok
-            else {}
-        )
-        db_images = select_database(ranking, model, conf)
-    db_infos: dict[str, Any] = {}
-    feats = _Features(matcher, conf.cache_size)
-    for q in tqdm(list(q_infos), desc="localizing", disable=not progress):
+    return matching_infos(infos, mode)
+
+
+class _Localizer:
+    """What the queries of one run share: the model's registered images, their
+    infos and matcher features (computed once), the settings."""
+
+    def __init__(self, model, db_root: Path, matcher: Any, conf: LocalizeConfig):
+        self.model, self.db_root, self.conf = model, db_root, conf
+        registered = (model.images[i] for i in model.reg_image_ids())
+        self.reg = {image.name: image for image in registered}
+        if not self.reg:
+            raise DataError("the model has no registered image to localize against")
+        self.feats = _Features(matcher, conf.cache_size)
+        self.read_image = image_reader(conf.upright.mode)
+        self.db_infos: dict[str, Any] = {}
+
+    def retrieve(self, root: Path, names: list[str]) -> dict[str, list[str]]:
+        """The database images of the queries `names` under `root`
+        (`select_database` of their retrieval ranking)."""
+        if not names:
+            return {}
+        db, queries = ImageSet(self.db_root, sorted(self.reg)), ImageSet(root, names)
+        matcher = self.feats.matcher
+        ranking = rank_images(db, queries, self.conf.retrieval, matcher)
+        return select_database(ranking, self.model, self.conf)
+
+    def __call__(
+        self,
+        res: QueryResult,
+        info: Any,
+        db_list: Sequence[str],
+        camera: pycolmap.Camera | None,
+    ) -> None:
+        """Localize one query into `res` (its pose, or why there is none)."""
         start = time.perf_counter()
-        res = results[q]
         try:
-            _localize_one(
-                res, q_infos[q], list(db_images.get(q, [])), reg, db_root,
-                db_infos, feats, model, conf, cameras.get(q), read_image,
-            )  # fmt: skip
+            self._localize(res, info, db_list, camera)
         except OAMatcherError as err:
             res.reason = str(err)
         res.time_s = round(time.perf_counter() - start, 3)
         if res.pose is None:
-            logger.warning("query %s not localized: %s", q, res.reason)
-    return [results[q] for q in queries]
+            logger.warning("query %s not localized: %s", res.name, res.reason)
 
+    def _localize(
+        self,
+        res: QueryResult,
+        info: Any,
+        db_list: Sequence[str],
+        camera: pycolmap.Camera | None,
+    ) -> None:
+        res.db_images = [d for d in db_list if d in self.reg]
+        if not res.db_images:
+            res.reason = "no database image selected (retrieval returned none)"
+            return
+        p2d, pid = self._correspondences(res, info)
+        if camera is None:
+            camera, prior = query_camera(info, self.conf)
+            res.focal_from = "prior" if prior else "exif"
+        else:
+            prior = False
+            res.focal_from = "given"
+        if res.num_2d3d < max(4, self.conf.min_inliers):
+            res.camera = _camera_json(camera)
+            res.reason = (
+                f"only {res.num_2d3d} 2D-3D correspondences from {res.num_matches} "
+                f"matches with {len(res.db_images)} database images"
+            )
+            return
+        self._pose(res, p2d, pid, camera, prior)
 
-def _localize_one(
-    res: QueryResult,
-    info: Any,
-    db_list: list[str],
-    reg: Mapping[str, pycolmap.Image],
-    db_root: Path,
-    db_infos: dict,
-    feats: _Features,
-    model: pycolmap.Reconstruction,
-    conf: LocalizeConfig,
-    camera: pycolmap.Camera | None,
-    read_image: Callable,
-) -> None:
-    from .images import inspect_image
+    def _db_info(self, name: str) -> Any:
+        from .images import inspect_image
 
-    res.db_images = [d for d in db_list if d in reg]
-    if not res.db_images:
-        res.reason = "no database image selected (retrieval returned none)"
-        return
-    fq = feats.get(
-        ("q", res.name), lambda: read_image(info), mask_of(conf.query_masks, info)
-    )
-    pts2d, pids, scores = [], [], []
-    for d in res.db_images:
-        if d not in db_infos:
-            found = {d: inspect_image(db_root, d)}
-            db_infos[d] = matching_infos(found, conf.upright.mode)[d]
-        dinfo = db_infos[d]
-        scale = _radius_scale(feats.matcher, dinfo)
-        out = match_db(feats, fq, dinfo, (conf.masks, conf.upright), read_image, scale)
-        kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
-        kd = dinfo.to_raw(np.asarray(out["keypoints1"], np.float64))
-        res.num_matches += len(kq)
-        radius = conf.radius * _radius_scale(feats.matcher, dinfo)
-        idx, ids, _ = lift_matches(kd, reg[d], radius)
-        pts2d.append(kq[idx])
-        pids.append(ids)
-        scores.append(np.asarray(out["confidence"], np.float64)[idx])
-    p2d, pid, sc = (np.concatenate(x) for x in (pts2d, pids, scores))
-    keep = best_per_point(p2d, pid, sc)
-    p2d, pid = p2d[keep], pid[keep]
-    res.num_2d3d = len(pid)
-    if camera is None:
-        camera, prior = query_camera(info, conf)
-        res.focal_from = "prior" if prior else "exif"
-    else:
-        prior = False
-        res.focal_from = "given"
-    if res.num_2d3d < max(4, conf.min_inliers):
+        if name not in self.db_infos:
+            found = {name: inspect_image(self.db_root, name)}
+            self.db_infos[name] = matching_infos(found, self.conf.upright.mode)[name]
+        return self.db_infos[name]
+
+    def _correspondences(
+        self, res: QueryResult, info: Any
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Query points (M, 2) and the 3D point ids they see: the matches with each
+        database image lifted to its model points, one observation per point."""
+        conf = self.conf
+        load = functools.partial(self.read_image, info)
+        fq = self.feats.get(("q", res.name), load, mask_of(conf.query_masks, info))
+        pts2d, pids, scores = [], [], []
+        for d in res.db_images:
+            dinfo = self._db_info(d)
+            scale = _radius_scale(self.feats.matcher, dinfo)
+            out = match_db(self.feats, fq, dinfo, (conf.masks, conf.upright), scale)
+            kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
+            kd = dinfo.to_raw(np.asarray(out["keypoints1"], np.float64))
+            res.num_matches += len(kq)
+            idx, ids, _ = lift_matches(kd, self.reg[d], conf.radius * scale)
+            pts2d.append(kq[idx])
+            pids.append(ids)
+            scores.append(np.asarray(out["confidence"], np.float64)[idx])
+        p2d, pid, sc = (np.concatenate(x) for x in (pts2d, pids, scores))
+        keep = best_per_point(p2d, pid, sc)
+        res.num_2d3d = len(keep)
+        return p2d[keep], pid[keep]
+
+    def _pose(
+        self,
+        res: QueryResult,
+        p2d: np.ndarray,
+        pid: np.ndarray,
+        camera: pycolmap.Camera,
+        prior: bool,
+    ) -> None:
+        """Absolute pose of the 2D-3D correspondences; the focal refined with a
+        prior camera."""
+        xyz = np.stack([self.model.points3D[int(i)].xyz for i in pid])
+        camera = copy.deepcopy(camera)  # refinement edits it in place
+        found = estimate_pose(p2d, xyz, camera, self.conf, refine_focal=prior)
         res.camera = _camera_json(camera)
-        res.reason = (
-            f"only {res.num_2d3d} 2D-3D correspondences from {res.num_matches} "
-            f"matches with {len(res.db_images)} database images"
-        )
-        return
-    xyz = np.stack([model.points3D[int(i)].xyz for i in pid])
-    camera = copy.deepcopy(camera)  # refinement edits it in place
-    found = estimate_pose(p2d, xyz, camera, conf, refine_focal=prior)
-    res.camera = _camera_json(camera)
-    if found is None:
-        res.reason = f"absolute pose RANSAC found no pose ({res.num_2d3d} 2D-3D)"
-        return
-    res.num_inliers = int(found["num_inliers"])
-    if res.num_inliers < conf.min_inliers:
-        res.reason = f"only {res.num_inliers} PnP inliers (< {conf.min_inliers})"
-        return
-    res.pose = found["cam_from_world"]
+        if found is None:
+            res.reason = f"absolute pose RANSAC found no pose ({res.num_2d3d} 2D-3D)"
+            return
+        res.num_inliers = int(found["num_inliers"])
+        if res.num_inliers < self.conf.min_inliers:
+            res.reason = (
+                f"only {res.num_inliers} PnP inliers (< {self.conf.min_inliers})"
+            )
+            return
+        res.pose = found["cam_from_world"]
 
 
 def _camera_json(camera: pycolmap.Camera) -> dict:
@@ -424,13 +477,11 @@ class LocalizeRunConfig:
     resize_max: int | None = None
     max_matches: int | None = None
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
-    progress: bool = True
 
 
-def read_queries(
-    job: LocalizeJob,
-) -> tuple[list[str], Path, dict[str, pycolmap.Camera]]:
-    """The query names of `job`, the folder they are in and the cameras given.
+def read_queries(job: LocalizeJob) -> Queries:
+    """The queries of `job`: names, the folder they are in, the cameras given and
+    the database images of each when `job.db_pairs` names them.
 
     Raises:
         DataError: `job.queries` is neither a folder nor a list, or holds none.
@@ -448,7 +499,7 @@ def read_queries(
         cameras.update(read_query_list(job.intrinsics)[1])
     if not names:
         raise DataError(f"no query images in {job.queries}")
-    return names, root, cameras
+    return Queries(names, root, cameras, read_db_pairs(job.db_pairs))
 
 
 def read_db_pairs(path: Path | None) -> dict[str, list[str]] | None:
@@ -476,22 +527,11 @@ def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
     images = job.images or images
     if images is None:
         raise DataError(f"pass --images: the image folder of the model {model_dir}")
-    queries, root, cameras = read_queries(job)
-    db_images = read_db_pairs(job.db_pairs)
+    queries = read_queries(job)
     matcher = make_matcher_for(conf)
     model = pycolmap.Reconstruction(str(model_dir))
     start = time.perf_counter()
-    results = localize(
-        model,
-        images,
-        queries,
-        root,
-        matcher,
-        conf.localize,
-        cameras,
-        db_images,
-        progress=conf.progress,
-    )
+    results = localize(model, images, queries, matcher, conf.localize)
     log_path = job.log or job.output.with_suffix(job.output.suffix + ".json")
     extra = {"model": str(model_dir), "matcher": conf.matcher}
     extra["config"] = asdict(conf.localize)

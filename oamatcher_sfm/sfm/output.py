@@ -8,6 +8,8 @@
 - `Staging`: a run writes its derived files into `output/.staging` and moves them
   into place at the end (`commit`), so a run that fails before (bad weights,
   no overlap) leaves the previous results as they were.
+- `recorded(output, summary)`: the `Run` a pipeline fills (summary, stage times,
+  staging), closed by `finish_run` however it ends.
 """
 
 from __future__ import annotations
@@ -19,10 +21,12 @@ import shutil
 import socket
 import sys
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import DataError
+from ..errors import DataError, OAMatcherError
 
 logger = logging.getLogger(__name__)
 
@@ -247,3 +251,50 @@ def finish_run(
     if not keep:
         logger.warning("the previous run in %s is kept (see %s)", output, name)
     write_summary(output, summary, name)
+
+
+class StageTimer:
+    """Seconds spent in each named stage, for summary.json."""
+
+    def __init__(self):
+        self.times: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str):
+        start = time.perf_counter()
+        logger.info("stage %s", name)
+        try:
+            yield
+        finally:
+            self.times[name] = round(time.perf_counter() - start, 3)
+
+
+@dataclass
+class Run:
+    """One run as it goes: its folder, the summary it fills, the seconds of each
+    stage and the staging folder of its derived files (once there is one)."""
+
+    output: Path
+    summary: dict
+    timer: StageTimer = field(default_factory=StageTimer)
+    stage: Staging | None = None
+
+
+@contextmanager
+def recorded(
+    output: Path, summary: dict, stage: Staging | None = None
+) -> Iterator[Run]:
+    """The `Run` of a pipeline in the locked `output`: its summary says how it ended
+    (`finished`, or the `error` of a failure) and `finish_run` swaps the staged
+    files in (or keeps the previous run) and writes it, whatever happens."""
+    run = Run(Path(output), summary, stage=stage)
+    replacing = finished(output)
+    try:
+        yield run
+        summary["finished"] = True
+    except OAMatcherError as err:
+        summary["error"] = str(err)
+        raise
+    finally:
+        summary["time_s"] = run.timer.times
+        finish_run(output, summary, run.stage, replacing)

@@ -96,7 +96,6 @@ def match_db(
     fq: Any,
     dinfo: Any,
     options: tuple[Path | None, UprightConfig],
-    read: Callable,
     scale: float,
 ) -> dict:
     """Localization: the query's features `fq` against database image `dinfo`
@@ -105,6 +104,7 @@ def match_db(
     `options` = (database masks folder, upright config)."""
     masks, upright = options
     mask = mask_of(masks, dinfo)
+    read = image_reader(upright.mode)
 
     def turned(k: int) -> dict:
         m = None if mask is None else (lambda: turn(mask(), k))

@@ -12,14 +12,14 @@ from __future__ import annotations
 import shlex
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
 from ..errors import DataError
-from .retrieval import RetrievalConfig, rank_images
+from .retrieval import ImageSet, RetrievalConfig, rank_images
 
 Pair = tuple[str, str]
 
@@ -204,19 +204,28 @@ class PairsConfig:
 PAIR_METHODS = ("exhaustive", "sequential", "retrieval", "covisibility", "spatial")
 
 
+@dataclass(frozen=True)
+class PairSources:
+    """What pairs are chosen from besides the names: the image folder (retrieval,
+    loop closures), a model (covisibility; spatial) or known camera centres
+    (spatial), and the backbone matcher of `--retrieval backbone`."""
+
+    root: Path | None = None
+    model: pycolmap.Reconstruction | None = None
+    centres: Mapping[str, np.ndarray] | None = None
+    matcher: object | None = None
+
+
 def make_pairs(
     conf: PairsConfig,
     names: Sequence[str],
-    root: Path | None = None,
-    model: pycolmap.Reconstruction | None = None,
-    centres: Mapping[str, np.ndarray] | None = None,
-    matcher: object | None = None,
+    sources: PairSources = PairSources(),
     progress: bool = False,
 ) -> list[Pair]:
     """The pairs of `names` by `conf.method`: the one entry point the CLI uses.
 
-    `root` (image folder) is needed for retrieval and loop closures, `model` for
-    covisibility, `model` or `centres` for spatial.
+    Retrieval and loop closures need `sources.root`, covisibility
+    `sources.model`, spatial `sources.model` or `sources.centres`.
 
     Raises:
         DataError: a method without what it needs, or an unknown method.
@@ -229,21 +238,20 @@ def make_pairs(
     if conf.method == "retrieval" or (
         conf.method == "sequential" and conf.loop_closures > 0
     ):
-        return _retrieved_pairs(conf, names, root, matcher, progress)
+        return _retrieved_pairs(conf, names, sources, progress)
     if conf.method == "sequential":
         return pairs_sequential(names, conf.window)
-    return _pairs_from_poses(conf, names, model, centres)
+    return _pairs_from_poses(conf, names, sources.model, sources.centres)
 
 
 def _retrieved_pairs(
-    conf: PairsConfig, names: list[str], root: Path | None, matcher, progress: bool
+    conf: PairsConfig, names: list[str], sources: PairSources, progress: bool
 ) -> list[Pair]:
     """Retrieval pairs, or sequential pairs with retrieved loop closures."""
-    if root is None:
+    if sources.root is None:
         raise DataError("retrieval pairs need the image folder (--images)")
-    ranking = rank_images(
-        root, names, conf=conf.retrieval, matcher=matcher, progress=progress
-    )
+    images = ImageSet(sources.root, names)
+    ranking = rank_images(images, None, conf.retrieval, sources.matcher, progress)
     if conf.method == "retrieval":
         return pairs_from_ranking(ranking, conf.num_pairs)
     loops = pairs_loop_closures(names, ranking, conf.loop_closures, conf.window)
@@ -310,11 +318,10 @@ class PairsJob:
     weights: str | None = None  # --retrieval backbone: the checkpoint
 
 
-def job_images(
-    job: PairsJob,
-) -> tuple[list[str], pycolmap.Reconstruction | None, dict[str, np.ndarray] | None]:
+def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
     """The names to pair (the folder's images, else the poses', else the model's
-    registered ones), the model and the camera centres of the poses.
+    registered ones) and what they are paired from: the folder, the model, the
+    camera centres of the poses.
 
     Raises:
         DataError: no images to pair.
@@ -337,18 +344,17 @@ def job_images(
         names = list_image_files(job.images)[0]
     if not names:
         raise DataError("no images to pair: pass --images DIR (or --model / --poses)")
-    return names, model, centres
+    return names, PairSources(job.images, model, centres)
 
 
 def main(conf: PairsConfig, job: PairsJob) -> int:
     """Select the pairs of `job` by `conf`, write them and say how many."""
-    names, model, centres = job_images(job)
-    matcher = None
+    names, sources = job_images(job)
     if conf.retrieval.method == "backbone" and conf.method != "exhaustive":
         from ..matcher import make_matcher
 
-        matcher = make_matcher("oamatcher", job.weights)
-    pairs = make_pairs(conf, names, job.images, model, centres, matcher, True)
+        sources = replace(sources, matcher=make_matcher("oamatcher", job.weights))
+    pairs = make_pairs(conf, names, sources, progress=True)
     write_pairs(job.output, pairs)
     print(f"{len(pairs)} pairs of {len(names)} images -> {job.output}")
     return 0

@@ -25,12 +25,10 @@ from __future__ import annotations
 
 import json
 import logging
-import time
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from ..errors import DataError, OAMatcherError
+from ..errors import DataError
 from ..io import colmap_db, h5
 from ..io.colmap_db import CameraConfig
 from ..matcher import (
@@ -45,7 +43,6 @@ from .mapping import MAPPERS, MapperConfig
 from .match import (
     SFM_MAX_MATCHES,
     MatchConfig,
-    MatchStats,
     PairMatcher,
     cache_signature,
     match_pairs,
@@ -54,13 +51,20 @@ from .match import (
 from .merge import MergeConfig, Merged, track_statistics
 from .output import (
     OutputLock,
+    Run,
+    StageTimer,
     Staging,
     check_output,
-    finish_run,
-    finished,
+    recorded,
     run_log,
 )
-from .pairs import PairsConfig, make_pairs, reference_model, write_pairs
+from .pairs import (
+    PairsConfig,
+    PairSources,
+    make_pairs,
+    reference_model,
+    write_pairs,
+)
 from .plots import write_pictures
 from .postmap import PostMapConfig, refine_model
 from .refine import RefineConfig
@@ -104,22 +108,6 @@ class ReconstructConfig:
     progress: bool = True
     image_list: Path | None = None
     reference: Path | None = None
-
-
-class StageTimer:
-    """Seconds spent in each named stage, for summary.json."""
-
-    def __init__(self):
-        self.times: dict[str, float] = {}
-
-    @contextmanager
-    def stage(self, name: str):
-        start = time.perf_counter()
-        logger.info("stage %s", name)
-        try:
-            yield
-        finally:
-            self.times[name] = round(time.perf_counter() - start, 3)
 
 
 def check_config(conf: ReconstructConfig) -> None:
@@ -208,84 +196,36 @@ def reconstruct(
     output = Path(output)
     check_output(output, conf.overwrite)
     with OutputLock(output) as lock, run_log(output, lock):
-        replacing = finished(output)
-        timer, summary = StageTimer(), {"config": asdict(conf)}
-        staging: list[Staging] = []
-        try:
-            _pipeline(images, output, conf, matcher, summary, timer, staging)
-            summary["finished"] = True
-            return summary
-        except OAMatcherError as err:
-            summary["error"] = str(err)
-            raise
-        finally:
-            summary["time_s"] = timer.times
-            finish_run(output, summary, staging[0] if staging else None, replacing)
+        with recorded(output, {"config": asdict(conf)}) as run:
+            _pipeline(images, conf, matcher, run)
+        return run.summary
 
 
-def _pipeline(images, output, conf, matcher, summary, timer, staging) -> None:
+def _pipeline(
+    images: Path | None, conf: ReconstructConfig, matcher: PairMatcher | None, run: Run
+) -> None:
+    """The stages of `reconstruct`, each timed, their figures in `run.summary`."""
     if conf.camera.params is not None:  # known intrinsics are kept as given
         conf = replace(conf, mapper=replace(conf.mapper, refine_intrinsics=False))
-    images, ground_truth, conf = use_sample(images, conf, timer)
-    summary["config"]["pairs"] = asdict(conf.pairs)
-    summary["images_dir"] = str(images)
+    images, ground_truth, conf = use_sample(images, conf, run.timer)
+    run.summary["config"]["pairs"] = asdict(conf.pairs)
+    run.summary["images_dir"] = str(images)
     dense = matcher is not None or conf.matcher == "oamatcher"
     if dense and matcher is None:
-        with timer.stage("load_matcher"):
+        with run.timer.stage("load_matcher"):
             matcher = make_matcher_for(conf)
-    with timer.stage("read_images"):
-        listed = read_image_list(conf.image_list, images) if conf.image_list else None
-        infos, skipped = scan_images(images, listed, progress=conf.progress)
-    summary.update(images_found=len(infos) + len(skipped), images_usable=len(infos))
-    summary["skipped"] = skipped
-    check_usable(infos, skipped, images)
-    with timer.stage("pairs"):
+    infos = read_images(images, conf, run)
+    with run.timer.stage("pairs"):
         pairs = select_pairs(conf, infos, images, matcher)
-    summary["pairs"] = len(pairs)
-    staging.append(Staging(output))
-    stage = staging[0]
-    write_pairs(stage / "pairs.txt", pairs)
-    database = stage / "database.db"
+    run.summary["pairs"] = len(pairs)
+    run.stage = Staging(run.output)
+    write_pairs(run.stage / "pairs.txt", pairs)
     if dense:
-        stats, merged, summary["subpixel"] = dense_matches(
-            matcher, infos, pairs, raw_path(output, None), conf, timer
-        )
-        summary["match"] = asdict(stats)
-        with timer.stage("database"):
-            write_database(merged, infos, database, conf.camera)
+        merged = match_dense(matcher, infos, pairs, conf, run)
     else:
-        from .sift import sift_database
-
-        with timer.stage("match"):
-            merged = sift_database(
-                images, infos, pairs, database, conf.camera, conf.resize_max,
-                conf.match.masks,
-            )  # fmt: skip
-    h5.write_hloc(stage.dir, merged, image_sizes(infos))
-    summary.update(merged_statistics(merged))
-    with timer.stage("verify"):
-        summary["verified_pairs"] = verify(database, conf.mapper, len(pairs))
-    with timer.stage("mapping"):
-        models = map_images(database, images, conf.mapper, stage, len(infos))
-    if conf.postmap.enabled:
-        with timer.stage("post_mapping"):
-            summary["post_mapping"] = refine_model(
-                models[0], {i.name: i.path for i in infos}, conf.refine, conf.postmap
-            )
-    mapping.write_models(models, stage / "sparse", stage / "points.ply")
-    best = models[0]
-    with timer.stage("pictures"):
-        write_pictures(stage.dir, best, database, [i.name for i in infos])
-    summary["models"] = [int(m.num_reg_images()) for m in models]
-    summary.update(mapping.model_statistics(best))
-    summary["unregistered"] = mapping.unregistered(best, [i.name for i in infos])
-    logger.info(
-        "registered %d of %d images, %d points, mean track length %.2f",
-        summary["registered"], len(infos), summary["points3D"],
-        summary["mean_track_length"],
-    )  # fmt: skip
-    if ground_truth is not None:
-        summary["ground_truth"] = sample_accuracy(best, ground_truth)
+        merged = match_sift(images, infos, pairs, conf, run)
+    models = map_database(images, infos, merged, conf, run)
+    describe(models, [i.name for i in infos], ground_truth, run)
 
 
 def use_sample(
@@ -328,40 +268,115 @@ def select_pairs(
     """The pairs to match; raises DataError when there are none or two of them
     cannot be told apart in hloc's matches.h5."""
     names = [i.name for i in infos]
-    pairs = make_pairs(
-        conf.pairs, names, images, reference_model(conf.reference),
-        matcher=matcher, progress=conf.progress,
-    )  # fmt: skip
+    sources = PairSources(images, reference_model(conf.reference), matcher=matcher)
+    pairs = make_pairs(conf.pairs, names, sources, conf.progress)
     if not pairs:
         raise DataError(f"no pairs to match among the {len(names)} images")
     h5.check_pair_keys(pairs)
     return pairs
 
 
-def dense_matches(
+def read_images(images: Path, conf: ReconstructConfig, run: Run) -> list[ImageInfo]:
+    """The usable images of the folder (or of `conf.image_list`); raises DataError
+    unless there are two or more."""
+    with run.timer.stage("read_images"):
+        listed = read_image_list(conf.image_list, images) if conf.image_list else None
+        infos, skipped = scan_images(images, listed, progress=conf.progress)
+    found = len(infos) + len(skipped)
+    run.summary.update(images_found=found, images_usable=len(infos), skipped=skipped)
+    check_usable(infos, skipped, images)
+    return infos
+
+
+def match_dense(
     matcher: PairMatcher,
     infos: list[ImageInfo],
     pairs: list[tuple[str, str]],
-    raw: Path,
     conf: ReconstructConfig,
-    timer: StageTimer,
-) -> tuple[MatchStats, Merged, dict]:
+    run: Run,
+) -> Merged:
     """Match the pairs not yet cached (for these image files and this matcher),
-    then refine and merge the raw matches into one keypoint set per image:
-    `(match counts, merged keypoints, the refinement report)`."""
+    then refine and merge the raw matches into one keypoint set per image, and
+    write them into the staged database; returns them."""
     by_name = {i.name: i for i in infos}
-    with timer.stage("match"):
+    raw = raw_path(run.output, None)
+    with run.timer.stage("match"):
         stats = match_pairs(matcher, by_name, pairs, raw, conf.match, conf.progress)
+    run.summary["match"] = asdict(stats)
     signature = cache_signature(matcher, None, conf.match, list(by_name))
     digests = {i.name: i.digest for i in infos}
-    with timer.stage("merge"):
-        merged, report = merge_refined(
-            h5.iter_raw(raw, pairs, digests, signature),
-            {i.name: i.path for i in infos},
-            conf.merge, conf.refine, conf.tracks,
-            merge_scales(infos, matcher_resize_max(matcher)),
-        )  # fmt: skip
-    return stats, merged, report
+    paths = {i.name: i.path for i in infos}
+    scales = merge_scales(infos, matcher_resize_max(matcher))
+    with run.timer.stage("merge"):
+        raw_pairs = h5.iter_raw(raw, pairs, digests, signature)
+        merged, run.summary["subpixel"] = merge_refined(
+            raw_pairs, paths, conf.merge, conf.refine, conf.tracks, scales
+        )
+    with run.timer.stage("database"):
+        write_database(merged, infos, run.stage / "database.db", conf.camera)
+    return merged
+
+
+def match_sift(
+    images: Path,
+    infos: list[ImageInfo],
+    pairs: list[tuple[str, str]],
+    conf: ReconstructConfig,
+    run: Run,
+) -> Merged:
+    """pycolmap's SIFT keypoints and matches of the pairs in the staged database."""
+    from .sift import SiftOptions, sift_database
+
+    options = SiftOptions(conf.camera, conf.resize_max, conf.match.masks)
+    with run.timer.stage("match"):
+        database = run.stage / "database.db"
+        return sift_database(images, infos, pairs, database, options)
+
+
+def map_database(
+    images: Path,
+    infos: list[ImageInfo],
+    merged: Merged,
+    conf: ReconstructConfig,
+    run: Run,
+) -> list:
+    """The hloc files, verification, mapping (and the optional re-alignment after
+    it) into the staging folder; returns the models, largest first."""
+    stage, summary = run.stage, run.summary
+    database = stage / "database.db"
+    h5.write_hloc(stage.dir, merged, image_sizes(infos))
+    summary.update(merged_statistics(merged))
+    with run.timer.stage("verify"):
+        summary["verified_pairs"] = verify(database, conf.mapper, summary["pairs"])
+    with run.timer.stage("mapping"):
+        models = map_images(database, images, conf.mapper, stage, len(infos))
+    if conf.postmap.enabled:
+        paths = {i.name: i.path for i in infos}
+        with run.timer.stage("post_mapping"):
+            summary["post_mapping"] = refine_model(
+                models[0], paths, conf.refine, conf.postmap
+            )
+    mapping.write_models(models, stage / "sparse", stage / "points.ply")
+    return models
+
+
+def describe(
+    models: list, names: list[str], ground_truth: Path | None, run: Run
+) -> None:
+    """The pictures of the largest model, its figures in the summary and the log,
+    and its accuracy on the sample."""
+    best = models[0]
+    with run.timer.stage("pictures"):
+        write_pictures(run.stage.dir, best, run.stage / "database.db", names)
+    summary = run.summary
+    summary["models"] = [int(m.num_reg_images()) for m in models]
+    summary.update(mapping.model_statistics(best))
+    summary["unregistered"] = mapping.unregistered(best, names)
+    counts = summary["registered"], len(names), summary["points3D"]
+    msg = "registered %d of %d images, %d points, mean track length %.2f"
+    logger.info(msg, *counts, summary["mean_track_length"])
+    if ground_truth is not None:
+        summary["ground_truth"] = sample_accuracy(best, ground_truth)
 
 
 def merged_statistics(merged: Merged) -> dict:
@@ -411,11 +426,12 @@ def sample_accuracy(model, ground_truth: Path) -> dict:
     logger.info(
         "against the sample's ground truth: %d of %d cameras, median centre "
         "error %.4f m (%.2f %% of the spread), median rotation error %.3f deg",
-        acc["num_registered"], acc["num_gt_images"],
+        acc["num_registered"],
+        acc["num_gt_images"],
         acc.get("center_error_median", float("nan")),
         100 * acc.get("center_error_rel_median", float("nan")),
         acc.get("rotation_error_median", float("nan")),
-    )  # fmt: skip
+    )
     return acc
 
 

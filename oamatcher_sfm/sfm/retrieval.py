@@ -51,6 +51,14 @@ class RetrievalConfig:
     max_ranked: int = 1000  # beyond this many images only the top set is ranked
 
 
+@dataclass(frozen=True)
+class ImageSet:
+    """Images by name (relative paths with `/`) under a root folder."""
+
+    root: Path
+    names: Sequence[str]
+
+
 # ---- image loading -------------------------------------------------------------------
 
 
@@ -123,19 +131,18 @@ def backbone_descriptor(features: Mapping[str, Any], p: float = 3.0) -> np.ndarr
 
 
 def global_descriptors(
-    root: Path,
-    names: Sequence[str],
+    images: ImageSet,
     conf: RetrievalConfig,
     describe: Callable[[np.ndarray], np.ndarray] | None = None,
     progress: bool = False,
 ) -> np.ndarray:
-    """(N, D) descriptors of `names` under `root`; `describe` defaults to GIST."""
+    """(N, D) descriptors of the images; `describe` defaults to GIST."""
     from tqdm import tqdm
 
     describe = describe or gist_descriptor
     out = [
-        describe(_load(root, n, conf.resize_max))
-        for n in tqdm(names, desc="global descriptors", disable=not progress)
+        describe(_load(images.root, n, conf.resize_max))
+        for n in tqdm(images.names, desc="global descriptors", disable=not progress)
     ]
     return np.stack(out).astype(np.float32)
 
@@ -229,14 +236,13 @@ def _build_vocab_tree(descriptors: np.ndarray, conf: RetrievalConfig, path: Path
 
 
 def rank_vocab_tree(
-    root: Path,
-    db_names: Sequence[str],
-    q_names: Sequence[str] | None = None,
+    db: ImageSet,
+    queries: ImageSet | None = None,
     conf: RetrievalConfig = RetrievalConfig(),
-    q_root: Path | None = None,
     progress: bool = False,
 ) -> Ranking:
-    """Rank `db_names` for each query with a vocabulary tree built on the database.
+    """Rank the `db` images for each query (default: each of them) with a
+    vocabulary tree built on the database.
 
     The tree is trained on the database images' SIFT descriptors only, so it is
     valid for queries that were never seen. COLMAP returns its top set unordered
@@ -245,16 +251,15 @@ def rank_vocab_tree(
     """
     from tqdm import tqdm
 
-    q_root = Path(q_root or root)
-    self_query = q_names is None
-    q_names = list(db_names if q_names is None else q_names)
+    self_query = queries is None
+    q_names = list(db.names if queries is None else queries.names)
     images = {
-        ("db", n): _load(root, n, conf.resize_max)
-        for n in tqdm(db_names, desc="retrieval: database", disable=not progress)
+        ("db", n): _load(db.root, n, conf.resize_max)
+        for n in tqdm(db.names, desc="retrieval: database", disable=not progress)
     }
-    if not self_query:
+    if queries is not None:
         for n in tqdm(q_names, desc="retrieval: queries", disable=not progress):
-            images[("q", n)] = _load(q_root, n, conf.resize_max)
+            images[("q", n)] = _load(queries.root, n, conf.resize_max)
     with quiet_colmap():
         feats = _sift(images, conf.max_features)
         pairs, words, num_desc = _query_tree(feats, conf, self_query)
@@ -310,11 +315,9 @@ def _query_tree(feats: dict, conf: RetrievalConfig, self_query: bool):
 
 
 def rank_images(
-    root: Path,
-    db_names: Sequence[str],
-    q_names: Sequence[str] | None = None,
+    db: ImageSet,
+    queries: ImageSet | None = None,
     conf: RetrievalConfig = RetrievalConfig(),
-    q_root: Path | None = None,
     matcher: object | None = None,
     progress: bool = False,
 ) -> Ranking:
@@ -329,10 +332,10 @@ def rank_images(
         raise DataError(
             f"unknown retrieval method {conf.method!r}; use one of {METHODS}"
         )
-    if not db_names:
-        raise DataError(f"no database images to retrieve from under {root}")
+    if not db.names:
+        raise DataError(f"no database images to retrieve from under {db.root}")
     if conf.method == "vocab_tree":
-        return rank_vocab_tree(root, db_names, q_names, conf, q_root, progress)
+        return rank_vocab_tree(db, queries, conf, progress)
     describe = None
     if conf.method == "backbone":
         if matcher is None:
@@ -341,11 +344,13 @@ def rank_images(
         def describe(image: np.ndarray) -> np.ndarray:
             return backbone_descriptor(matcher.extract(image))
 
-    db_desc = global_descriptors(root, db_names, conf, describe, progress)
-    if q_names is None:
-        return rank_by_descriptors(db_desc, db_names, db_desc, db_names)
-    q_desc = global_descriptors(Path(q_root or root), q_names, conf, describe)
-    return rank_by_descriptors(db_desc, db_names, q_desc, q_names, exclude_self=False)
+    db_desc = global_descriptors(db, conf, describe, progress)
+    if queries is None:
+        return rank_by_descriptors(db_desc, db.names, db_desc, db.names)
+    q_desc = global_descriptors(queries, conf, describe)
+    return rank_by_descriptors(
+        db_desc, db.names, q_desc, queries.names, exclude_self=False
+    )
 
 
 def recall_at_k(

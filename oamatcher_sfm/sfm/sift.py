@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import tempfile
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -27,35 +28,47 @@ from .merge import Merged
 from .pairs import Pair
 
 
+@dataclass(frozen=True)
+class SiftOptions:
+    """The database's cameras, the longer side SIFT extracts at (None: COLMAP's
+    default) and the user masks (nonzero = ignore, `io/masks.py`)."""
+
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    max_image_size: int | None = None
+    masks: Path | None = None
+
+
 def sift_database(
     images: Path,
     infos: list[ImageInfo],
     pairs: Sequence[Pair],
     database: Path,
-    camera: CameraConfig = CameraConfig(),
-    max_image_size: int | None = None,
-    masks: Path | None = None,
+    options: SiftOptions = SiftOptions(),
 ) -> Merged:
-    """SIFT keypoints and matches of `pairs` into a new `database`; with
-    `masks` (nonzero = ignore), COLMAP-convention copies are written beside the
-    database and given to the extractor.
+    """SIFT keypoints and matches of `pairs` into a new `database`; with masks,
+    COLMAP-convention copies are written beside the database and given to the
+    extractor.
 
     Returns them as a `Merged` (keypoints in the project convention) for the hloc
     files and the track statistics.
     """
-    ids = colmap_db.create_database(database, infos, camera)
+    ids = colmap_db.create_database(database, infos, options.camera)
     extraction = pycolmap.FeatureExtractionOptions()
-    if max_image_size:
-        extraction.max_image_size = max_image_size
+    if options.max_image_size:
+        extraction.max_image_size = options.max_image_size
     reader = pycolmap.ImageReaderOptions()
-    if masks is not None:
+    if options.masks is not None:
         sizes = {i.name: (i.width, i.height) for i in infos}
         out = Path(database).parent / "colmap_masks"
-        reader.mask_path = str(colmap_masks(masks, list(sizes), sizes, out))
+        reader.mask_path = str(colmap_masks(options.masks, list(sizes), sizes, out))
+    names = [i.name for i in infos]
     pycolmap.extract_features(
-        str(database), str(images), image_names=[i.name for i in infos],
-        reader_options=reader, extraction_options=extraction,
-    )  # fmt: skip
+        str(database),
+        str(images),
+        image_names=names,
+        reader_options=reader,
+        extraction_options=extraction,
+    )
     _match_pairs(database, ids, pairs)
     merged = Merged()
     with pycolmap.Database.open(str(database)) as db:

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pycolmap
 
-from ..errors import DataError, OAMatcherError
+from ..errors import DataError
 from ..io import colmap_db, h5
 from ..matcher import make_matcher_for, matcher_resize_max
 from . import mapping
-from .images import scan_images
+from .images import ImageInfo, scan_images
 from .mapping import MapperConfig
 from .match import (
     SFM_MAX_MATCHES,
@@ -29,10 +29,10 @@ from .match import (
     matcher_signature,
     raw_path,
 )
-from .merge import MergeConfig, track_statistics
-from .output import OutputLock, Staging, check_output, finish_run, finished
-from .pairs import PairsConfig, make_pairs, write_pairs
-from .reconstruct import StageTimer, image_sizes, merge_scales
+from .merge import MergeConfig, Merged, track_statistics
+from .output import OutputLock, Run, Staging, check_output, recorded
+from .pairs import PairsConfig, PairSources, make_pairs, write_pairs
+from .reconstruct import image_sizes, merge_scales
 from .refine import RefineConfig
 from .tracks import TrackConfig, merge_refined
 
@@ -97,29 +97,61 @@ def triangulate(
     with OutputLock(output) as lock:
         if lock.taken_over:
             logger.warning(lock.taken_over)
-        replacing = finished(output)
-        timer = StageTimer()
         summary = {"config": asdict(conf), "reference": str(reference)}
-        stage = Staging(output)
-        try:
-            _triangulate(
-                ref, Path(images), output, conf, matcher, summary, timer, stage
-            )
-            summary["finished"] = True
-            return summary
-        except OAMatcherError as err:
-            summary["error"] = str(err)
-            raise
-        finally:
-            summary["time_s"] = timer.times
-            finish_run(output, summary, stage, replacing)
+        with recorded(output, summary, Staging(output)) as run:
+            _triangulate(ref, Path(images), conf, matcher, run)
+        return run.summary
 
 
-def _triangulate(ref, images, output, conf, matcher, summary, timer, stage) -> None:
+def _triangulate(
+    ref: pycolmap.Reconstruction,
+    images: Path,
+    conf: TriangulateConfig,
+    matcher: PairMatcher,
+    run: Run,
+) -> None:
+    """The stages of `triangulate`, each timed, their figures in `run.summary`."""
+    infos = reference_images(ref, images, conf, run)
+    with run.timer.stage("pairs"):
+        sources = PairSources(images, ref, matcher=matcher)
+        pairs = make_pairs(conf.pairs, [i.name for i in infos], sources)
+        h5.check_pair_keys(pairs)
+        write_pairs(run.stage / "pairs.txt", pairs)
+    run.summary["pairs"] = len(pairs)
+    merged = match_and_merge(matcher, infos, pairs, conf, run)
+    database = run.stage / "database.db"
+    with run.timer.stage("database"):
+        ids = colmap_db.create_database_from_model(database, ref)
+        colmap_db.write_keypoints(database, ids, merged.keypoints)
+        matches = ((a, b, m) for (a, b), (m, _) in merged.matches.items())
+        colmap_db.write_matches(database, ids, matches)
+    with run.timer.stage("verify"):
+        run.summary["verified_pairs"] = mapping.verify(database, conf.mapper)
+    if run.summary["verified_pairs"] == 0:
+        raise DataError(
+            f"no pair of the {len(infos)} images has verified matches; nothing to "
+            "triangulate (do the images overlap?)"
+        )
+    with run.timer.stage("triangulate"):
+        model = triangulate_points(ref, images, conf.mapper, run.stage)
+    run.summary.update(mapping.model_statistics(model))
+    msg = "triangulated %d points from %d images (poses fixed)"
+    logger.info(msg, run.summary["points3D"], len(infos))
+
+
+def reference_images(
+    ref: pycolmap.Reconstruction, images: Path, conf: TriangulateConfig, run: Run
+) -> list[ImageInfo]:
+    """The usable images of the reference's posed ones.
+
+    Raises:
+        DataError: an image does not fit its camera, or fewer than two are found.
+    """
     names = sorted(im.name for im in ref.images.values() if im.has_pose)
-    with timer.stage("read_images"):
+    with run.timer.stage("read_images"):
         infos, skipped = scan_images(images, names, progress=conf.progress)
-    summary.update(images_found=len(names), images_usable=len(infos), skipped=skipped)
+    counts = {"images_found": len(names), "images_usable": len(infos)}
+    run.summary.update(counts, skipped=skipped)
     by_id = {im.name: im for im in ref.images.values()}
     for info in infos:
         cam = ref.cameras[by_id[info.name].camera_id]
@@ -131,61 +163,54 @@ def _triangulate(ref, images, output, conf, matcher, summary, timer, stage) -> N
             )
     if len(infos) < 2:
         raise DataError(f"fewer than two images of the reference found in {images}")
+    return infos
+
+
+def match_and_merge(
+    matcher: PairMatcher,
+    infos: list[ImageInfo],
+    pairs: list[tuple[str, str]],
+    conf: TriangulateConfig,
+    run: Run,
+) -> Merged:
+    """Match the pairs not yet cached, refine and merge them; the hloc files go
+    into the staging folder."""
     signature = matcher_signature(matcher)
-    usable = [i.name for i in infos]
-    with timer.stage("pairs"):
-        pairs = make_pairs(conf.pairs, usable, images, model=ref, matcher=matcher)
-        h5.check_pair_keys(pairs)
-        write_pairs(stage / "pairs.txt", pairs)
-    summary["pairs"] = len(pairs)
-    raw = raw_path(output, None)
-    with timer.stage("match"):
+    raw = raw_path(run.output, None)
+    by_name = {i.name: i for i in infos}
+    with run.timer.stage("match"):
         stats = match_pairs(
-            matcher, {i.name: i for i in infos}, pairs, raw, conf.match,
-            conf.progress, signature,
-        )  # fmt: skip
-    summary["match"] = asdict(stats)
-    with timer.stage("merge"):
-        scales = merge_scales(infos, matcher_resize_max(matcher))
-        digests = {i.name: i.digest for i in infos}
-        merged, summary["subpixel"] = merge_refined(
-            h5.iter_raw(raw, pairs, digests, signature),
-            {i.name: i.path for i in infos},
-            conf.merge,
-            conf.refine,
-            conf.tracks,
-            scales,
+            matcher, by_name, pairs, raw, conf.match, conf.progress, signature
         )
-        h5.write_hloc(stage.dir, merged, image_sizes(infos))
-    summary["merged_tracks"] = track_statistics(merged)
-    database = stage / "database.db"
-    with timer.stage("database"):
-        ids = colmap_db.create_database_from_model(database, ref)
-        colmap_db.write_keypoints(database, ids, merged.keypoints)
-        colmap_db.write_matches(
-            database, ids, ((a, b, m) for (a, b), (m, _) in merged.matches.items())
+    run.summary["match"] = asdict(stats)
+    paths = {i.name: i.path for i in infos}
+    digests = {i.name: i.digest for i in infos}
+    scales = merge_scales(infos, matcher_resize_max(matcher))
+    with run.timer.stage("merge"):
+        raw_pairs = h5.iter_raw(raw, pairs, digests, signature)
+        merged, run.summary["subpixel"] = merge_refined(
+            raw_pairs, paths, conf.merge, conf.refine, conf.tracks, scales
         )
-    with timer.stage("verify"):
-        summary["verified_pairs"] = mapping.verify(database, conf.mapper)
-    if summary["verified_pairs"] == 0:
-        raise DataError(
-            f"no pair of the {len(infos)} images has verified matches; nothing to "
-            "triangulate (do the images overlap?)"
-        )
-    with timer.stage("triangulate"):
-        scratch = stage / "sparse" / "0"
-        scratch.mkdir(parents=True, exist_ok=True)
-        options = pycolmap.IncrementalPipelineOptions()
-        options.num_threads = conf.mapper.num_threads
-        model = pycolmap.triangulate_points(
-            ref, str(database), str(images), str(scratch), options=options
-        )
-        mapping.write_models([model], stage / "sparse", stage / "points.ply")
-    summary.update(mapping.model_statistics(model))
-    logger.info(
-        "triangulated %d points from %d images (poses fixed)",
-        summary["points3D"], len(infos),
-    )  # fmt: skip
+        h5.write_hloc(run.stage.dir, merged, image_sizes(infos))
+    run.summary["merged_tracks"] = track_statistics(merged)
+    return merged
+
+
+def triangulate_points(
+    ref: pycolmap.Reconstruction, images: Path, conf: MapperConfig, stage: Staging
+) -> pycolmap.Reconstruction:
+    """COLMAP's point triangulator on the staged database, poses of `ref` fixed;
+    the model is written into the staging folder."""
+    scratch = stage / "sparse" / "0"
+    scratch.mkdir(parents=True, exist_ok=True)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = conf.num_threads
+    database = str(stage / "database.db")
+    model = pycolmap.triangulate_points(
+        ref, database, str(images), str(scratch), options=options
+    )
+    mapping.write_models([model], stage / "sparse", stage / "points.ply")
+    return model
 
 
 @dataclass(frozen=True)

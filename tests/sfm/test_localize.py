@@ -11,6 +11,7 @@ import pytest
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.sfm.localize import (
     LocalizeConfig,
+    Queries,
     best_per_point,
     lift_matches,
     localize,
@@ -25,6 +26,7 @@ from oamatcher_sfm.sfm.poses import (
 )
 
 QUERY_ID = 4
+QUIET = LocalizeConfig(progress=False)
 
 
 class GeometricMatcher:
@@ -118,10 +120,8 @@ def _errors(found: pycolmap.Rigid3d, gt: pycolmap.Rigid3d) -> tuple[float, float
 def test_known_intrinsics_recover_the_pose(scene):
     model, pose, camera, root, db = scene
     matcher = GeometricMatcher(model, pose, camera)
-    results = localize(
-        model, root / "db", ["query.png"], root / "q", matcher,
-        cameras={"query.png": camera}, db_images=db, progress=False,
-    )  # fmt: skip
+    queries = Queries(["query.png"], root / "q", {"query.png": camera}, db)
+    results = localize(model, root / "db", queries, matcher, QUIET)
     (res,) = results
     assert res.pose is not None, res.reason
     rot, pos = _errors(res.pose, pose)
@@ -134,10 +134,8 @@ def test_known_intrinsics_recover_the_pose(scene):
 def test_prior_focal_is_refined(scene):
     model, pose, camera, root, db = scene
     matcher = GeometricMatcher(model, pose, camera, seed=1)
-    (res,) = localize(
-        model, root / "db", ["query.png"], root / "q", matcher, db_images=db,
-        progress=False,
-    )  # fmt: skip
+    queries = Queries(["query.png"], root / "q", db_images=db)
+    (res,) = localize(model, root / "db", queries, matcher, QUIET)
     assert res.focal_from == "prior" and res.pose is not None, res.reason
     assert abs(res.camera["params"][0] - 1280) < 0.01 * 1280  # prior was 1228.8
     rot, pos = _errors(res.pose, pose)
@@ -148,10 +146,8 @@ def test_failures_are_reported_not_dropped(scene, tmp_path):
     model, pose, camera, root, db = scene
     matcher = GeometricMatcher(model, pose, camera)
     names = ["query.png", "other.png", "broken.png"]
-    results = localize(
-        model, root / "db", names, root / "q", matcher, db_images=db,
-        cameras={"query.png": camera}, progress=False,
-    )  # fmt: skip
+    queries = Queries(names, root / "q", {"query.png": camera}, db)
+    results = localize(model, root / "db", queries, matcher, QUIET)
     assert [r.name for r in results] == names
     assert results[0].pose is not None
     assert results[1].pose is None and "2D-3D" in results[1].reason

@@ -4,7 +4,7 @@ turned by 180 degrees still localizes the query, through the turn and back."""
 import numpy as np
 from test_localize import GeometricMatcher, _errors, scene  # noqa: F401
 
-from oamatcher_sfm.sfm.localize import LocalizeConfig, localize
+from oamatcher_sfm.sfm.localize import LocalizeConfig, Queries, localize
 from oamatcher_sfm.sfm.upright import UprightConfig
 
 
@@ -47,11 +47,10 @@ def _localize(fixture, mode):
     matcher = UpsideDownMatcher(
         GeometricMatcher(model, pose, camera), (camera.width, camera.height)
     )
-    conf = LocalizeConfig(upright=UprightConfig(mode=mode, min_inliers=50))
-    (res,) = localize(
-        model, root / "db", ["query.png"], root / "q", matcher, conf,
-        cameras={"query.png": camera}, db_images=db, progress=False,
-    )  # fmt: skip
+    upright = UprightConfig(mode=mode, min_inliers=50)
+    conf = LocalizeConfig(upright=upright, progress=False)
+    queries = Queries(["query.png"], root / "q", {"query.png": camera}, db)
+    (res,) = localize(model, root / "db", queries, matcher, conf)
     return res, matcher, pose
 
 
@@ -90,11 +89,10 @@ def test_masks_reach_the_matcher(scene, tmp_path):  # noqa: F811
     (tmp_path / "q").mkdir()
     cv2.imwrite(str(tmp_path / "q" / "query.png.png"), top[::-1])
     matcher = RecordingMatcher(model, pose, camera)
-    conf = LocalizeConfig(masks=tmp_path, query_masks=tmp_path / "q")
-    (res,) = localize(
-        model, root / "db", ["query.png"], root / "q", matcher, conf,
-        cameras={"query.png": camera}, db_images=db, progress=False,
-    )  # fmt: skip
+    masks = {"masks": tmp_path, "query_masks": tmp_path / "q"}
+    conf = LocalizeConfig(**masks, progress=False)
+    queries = Queries(["query.png"], root / "q", {"query.png": camera}, db)
+    (res,) = localize(model, root / "db", queries, matcher, conf)
     assert res.pose is not None
     query_mask = matcher.masks.pop(4)
     assert query_mask[h - 1].all() and not query_mask[0].any()

@@ -7,6 +7,7 @@ import pytest
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.sfm.pairs import (
     PairsConfig,
+    PairSources,
     dedupe_pairs,
     make_pairs,
     pairs_covisibility,
@@ -55,7 +56,7 @@ def test_sequential_with_loop_closures_through_make_pairs(monkeypatch, tmp_path)
     ranking["f0.jpg"] = ["f1.jpg", "f5.jpg"]
     monkeypatch.setattr("oamatcher_sfm.sfm.pairs.rank_images", lambda *a, **k: ranking)
     conf = PairsConfig(method="sequential", window=1, loop_closures=1)
-    pairs = make_pairs(conf, NAMES, root=tmp_path)
+    pairs = make_pairs(conf, NAMES, PairSources(root=tmp_path))
     expect = [(NAMES[i], NAMES[i + 1]) for i in range(5)] + [("f0.jpg", "f5.jpg")]
     assert pairs == expect
     path = write_pairs(tmp_path / "pairs.txt", pairs)
@@ -90,7 +91,8 @@ def test_covisibility_top_k_by_shared_points():
     assert pairs_covisibility(rec, 2) == [("a.jpg", "b.jpg"), ("b.jpg", "c.jpg")]
     assert pairs_covisibility(rec, 2, min_shared=2) == [("a.jpg", "b.jpg")]
     conf = PairsConfig(method="covisibility", num_pairs=2)
-    assert make_pairs(conf, ["a.jpg", "b.jpg"], model=rec) == [("a.jpg", "b.jpg")]
+    pairs = make_pairs(conf, ["a.jpg", "b.jpg"], PairSources(model=rec))
+    assert pairs == [("a.jpg", "b.jpg")]
     with pytest.raises(DataError, match="model"):
         make_pairs(conf, ["a.jpg"])
 
@@ -116,7 +118,7 @@ def test_spatial_from_model_poses():
     conf = PairsConfig(method="spatial", num_pairs=1)
     names = ["a.jpg", "b.jpg", "c.jpg"]
     # b is 1 from both: the stable sort keeps the first name.
-    assert make_pairs(conf, names, model=rec) == [
+    assert make_pairs(conf, names, PairSources(model=rec)) == [
         ("a.jpg", "b.jpg"),
         ("c.jpg", "b.jpg"),
     ]

@@ -8,6 +8,7 @@ import torch
 
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.sfm.retrieval import (
+    ImageSet,
     RetrievalConfig,
     backbone_descriptor,
     gist_descriptor,
@@ -45,7 +46,7 @@ def _neighbours(query: str) -> set[str]:
 def test_vocab_tree_ranks_sequence_neighbours_first(mixed):
     root, db, queries = mixed
     conf = RetrievalConfig(method="vocab_tree", resize_max=640, max_features=1024)
-    ranking = rank_images(root, db, queries, conf)
+    ranking = rank_images(ImageSet(root, db), ImageSet(root, queries), conf)
     assert set(ranking) == set(queries)
     for q in queries:
         assert len(ranking[q]) == len(db) and q not in ranking[q]
@@ -57,7 +58,8 @@ def test_vocab_tree_ranks_sequence_neighbours_first(mixed):
 
 def test_gist_top1_is_a_neighbour(mixed):
     root, db, queries = mixed
-    ranking = rank_images(root, db, queries, RetrievalConfig(method="gist"))
+    gist = RetrievalConfig(method="gist")
+    ranking = rank_images(ImageSet(root, db), ImageSet(root, queries), gist)
     for q in queries:
         assert ranking[q][0] in _neighbours(q), (q, ranking[q][:3])
 
@@ -100,6 +102,7 @@ def test_global_descriptors_are_unit_vectors():
 
 def test_unknown_method_and_empty_database(tmp_path):
     with pytest.raises(DataError, match="unknown retrieval method"):
-        rank_images(tmp_path, ["a.jpg"], conf=RetrievalConfig(method="netvlad"))
+        netvlad = RetrievalConfig(method="netvlad")
+        rank_images(ImageSet(tmp_path, ["a.jpg"]), conf=netvlad)
     with pytest.raises(DataError, match="no database images"):
-        rank_images(tmp_path, [])
+        rank_images(ImageSet(tmp_path, []))
