@@ -30,15 +30,18 @@ from ..matcher import PairMatcher, matcher_signature
 
 @dataclass(frozen=True, kw_only=True)
 class EvalJob:
-    """What an eval command evaluates and where it writes: the matcher (its kind,
-    weights and device, as `make_matcher` takes them) and the output folder, with
-    the figures, the error curves of earlier runs, and whether the match cache is
-    dropped first (needed after changing the matcher)."""
+    """What an eval run evaluates and where it writes: the matcher (its kind,
+    weights and device, as `make_matcher` takes them; the kind names it in the
+    summary and the figures) and the output folder, with the figures, the error
+    curves of earlier runs, and whether the match cache is dropped first (needed
+    after changing the matcher). `signature` names the matcher's settings in the
+    cache (None: its `signature()`)."""
 
     output: Path
     matcher: str = "oamatcher"
     weights: str | None = None
     device: str = "auto"
+    signature: str | None = None
     save_figures: bool = False
     compare: tuple[Path, ...] = ()
     overwrite: bool = False

@@ -17,9 +17,10 @@ import cv2
 import numpy as np
 
 from ..errors import DataError
+from ..io.geometry import ImagePoints
 from ..io.images import read_image
 from . import metrics
-from .export import PairMatcher, ResizeConfig, match_pair, protocol_scale
+from .export import EvalJob, PairMatcher, ResizeConfig, match_pair, protocol_scale
 
 
 @dataclass(frozen=True)
@@ -62,26 +63,26 @@ def fresh_figures_folder(output: Path) -> Path:
 
 
 def draw_matches(
-    image0: np.ndarray,
-    image1: np.ndarray,
-    kpts0: np.ndarray,
-    kpts1: np.ndarray,
+    view0: ImagePoints,
+    view1: ImagePoints,
     correct: np.ndarray | None = None,
     text: Sequence[str] = (),
     max_lines: int = 2000,
 ) -> np.ndarray:
-    """The two images side by side, matches as lines: green correct, red wrong.
+    """The two RGB images side by side, the matches between their points (M, 2)
+    as lines: green correct, red wrong.
 
     ``correct`` (M,) bool; None draws every match green. At most ``max_lines``
     matches are drawn (an even subsample), wrong ones on top.
     """
+    image0, image1 = view0.image, view1.image
     h = max(image0.shape[0], image1.shape[0])
     gap = 10
     canvas = np.full((h, image0.shape[1] + gap + image1.shape[1], 3), 255, np.uint8)
     canvas[: image0.shape[0], : image0.shape[1]] = image0
     canvas[: image1.shape[0], image0.shape[1] + gap :] = image1
-    kpts0 = np.asarray(kpts0, np.float64).reshape(-1, 2)
-    kpts1 = np.asarray(kpts1, np.float64).reshape(-1, 2)
+    kpts0 = np.asarray(view0.points, np.float64).reshape(-1, 2)
+    kpts1 = np.asarray(view1.points, np.float64).reshape(-1, 2)
     correct = np.ones(len(kpts0), bool) if correct is None else np.asarray(correct)
     order = np.argsort(~correct, kind="stable")  # correct first, wrong on top
     if len(order) > max_lines:
@@ -116,13 +117,11 @@ def draw_overlap_pair(
     image0: np.ndarray, image1: np.ndarray, mask0: np.ndarray, mask1: np.ndarray
 ) -> np.ndarray:
     """Both images with their overlap masks, side by side."""
-    return draw_matches(
-        draw_overlap(image0, mask0),
-        draw_overlap(image1, mask1),
-        np.zeros((0, 2)),
-        np.zeros((0, 2)),
-        text=[f"predicted overlap: {mask0.mean():.0%} / {mask1.mean():.0%} of cells"],
-    )
+    none = np.zeros((0, 2))
+    text = [f"predicted overlap: {mask0.mean():.0%} / {mask1.mean():.0%} of cells"]
+    view0 = ImagePoints(draw_overlap(image0, mask0), none)
+    view1 = ImagePoints(draw_overlap(image1, mask1), none)
+    return draw_matches(view0, view1, text=text)
 
 
 def plot_cumulative_errors(
@@ -218,46 +217,40 @@ def _caption(image: np.ndarray, lines: Sequence[str]) -> np.ndarray:
 
 
 def save_pair_figures(
-    folder: Path,
-    stem: str,
-    path0: Path,
-    path1: Path,
+    prefix: Path,
+    paths: tuple[Path, Path],
     matches: dict[str, Any],
     correct: np.ndarray,
     text: Sequence[str],
 ) -> list[Path]:
-    """matches PNG (and overlap PNG when the matcher predicted masks) of one pair."""
-    image0, image1 = read_image(path0), read_image(path1)
-    k0, k1 = matches["keypoints0"], matches["keypoints1"]
-    out = [
-        save_png(
-            folder / f"{stem}_matches.png",
-            draw_matches(image0, image1, k0, k1, correct, text),
-        )
-    ]
+    """`prefix`_matches.png (and `prefix`_overlap.png when the matcher predicted
+    masks) of the pair of images at `paths`."""
+    image0, image1 = (read_image(p) for p in paths)
+    view0 = ImagePoints(image0, matches["keypoints0"])
+    view1 = ImagePoints(image1, matches["keypoints1"])
+    drawing = draw_matches(view0, view1, correct, text)
+    out = [save_png(prefix.with_name(f"{prefix.name}_matches.png"), drawing)]
     if "overlap_mask0" in matches and "overlap_mask1" in matches:
-        pair = draw_overlap_pair(
-            image0, image1, matches["overlap_mask0"], matches["overlap_mask1"]
-        )
-        out.append(save_png(folder / f"{stem}_overlap.png", pair))
+        masks = matches["overlap_mask0"], matches["overlap_mask1"]
+        pair = draw_overlap_pair(image0, image1, *masks)
+        out.append(save_png(prefix.with_name(f"{prefix.name}_overlap.png"), pair))
     return out
 
 
 def save_pose_figures(
-    output: Path,
-    matcher_name: str,
-    jobs: list,
+    job: EvalJob,
+    items: list,
     rows: list[dict[str, Any]],
     cache: Any,
     count: int,
-    compare: Sequence[Path],
 ) -> list[Path]:
-    """Figures of a pose run: first ``count`` pairs and the cumulative error curve."""
-    folder = fresh_figures_folder(output)
+    """Figures of a pose run: ``count`` of its pairs (`items`: scene, pair, image
+    root, cache key) and the cumulative error curve, with the runs it compares."""
+    folder = fresh_figures_folder(job.output)
     written = []
-    step = max(1, len(jobs) // max(1, count))
-    for k in range(0, len(jobs), step)[:count]:
-        scene, pair, root, key = jobs[k]
+    step = max(1, len(items) // max(1, count))
+    for k in range(0, len(items), step)[:count]:
+        scene, pair, root, key = items[k]
         row = rows[k]
         text = [
             f"{scene}: {pair.image0} - {pair.image1}",
@@ -265,17 +258,11 @@ def save_pose_figures(
             f"epipolar threshold, pose error {row['pose_err']:.1f} deg",
         ]
         stem = f"{k:04d}_{scene}_{Path(pair.image0).stem}_{Path(pair.image1).stem}"
-        written += save_pair_figures(
-            folder,
-            stem,
-            root / pair.image0,
-            root / pair.image1,
-            cache.read(key),
-            row["_correct"],
-            text,
-        )
-    curves = {matcher_name: [r["pose_err"] for r in rows]}
-    for run in compare:
+        paths = root / pair.image0, root / pair.image1
+        matches, correct = cache.read(key), row["_correct"]
+        written += save_pair_figures(folder / stem, paths, matches, correct, text)
+    curves = {job.matcher: [r["pose_err"] for r in rows]}
+    for run in job.compare:
         other, errors = read_run_errors(run, "pose_err")
         curves[other if other not in curves else f"{other} ({Path(run).name})"] = errors
     written.append(
@@ -323,8 +310,10 @@ def show_matches(
         f"{len(k0)} matches, {int(inliers.sum())} fundamental-matrix inliers "
         f"({result['time_s']:.2f} s)",
     ]
-    image0, image1 = read_image(path0), read_image(path1)
-    drawing = draw_matches(image0, image1, k0, k1, inliers, text, conf.max_lines)
+    view0 = ImagePoints(read_image(path0), k0)
+    view1 = ImagePoints(read_image(path1), k1)
+    drawing = draw_matches(view0, view1, inliers, text, conf.max_lines)
+    image0, image1 = view0.image, view1.image
     written = [save_png(output, drawing)]
     if "overlap_mask0" in result and "overlap_mask1" in result:
         masks = draw_overlap_pair(

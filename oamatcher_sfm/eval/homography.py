@@ -168,51 +168,24 @@ def summarize(rows: list[dict[str, Any]], conf: HomographyEvalConfig) -> dict[st
 
 def run_homography_eval(
     data: Path,
-    output: Path,
     matcher: PairMatcher,
-    matcher_name: str,
+    job: EvalJob,
     conf: HomographyEvalConfig | None = None,
-    save_figures: bool = False,
-    compare: list[Path] | None = None,
-    signature: str | None = None,
-    overwrite: bool = False,
 ) -> dict[str, Any]:
-    """Match (cached), evaluate and write ``summary.json`` and ``pairs.csv``.
-
-    ``compare``: earlier run folders whose corner-error curves join the figure;
-    ``signature`` and ``overwrite`` as in `run_pose_eval`.
-    """
+    """Match (cached), evaluate and write ``summary.json`` and ``pairs.csv`` (and
+    the figures) into ``job.output``; returns the summary."""
     conf = conf or HomographyEvalConfig()
-    output = Path(output)
+    output = Path(job.output)
     output.mkdir(parents=True, exist_ok=True)
     pairs = load_homography_pairs(data)
-    rows = []
-    signature = cache_signature(matcher, conf.resize, signature)
-    if overwrite:
+    signature = cache_signature(matcher, conf.resize, job.signature)
+    if job.overwrite:
         (output / "matches.h5").unlink(missing_ok=True)
     with MatchCache(output / "matches.h5", signature) as cache:
-        for k, pair in enumerate(pairs):
-            key = pair_key(
-                f"{pair.sequence}/{pair.image0}", f"{pair.sequence}/{pair.image1}"
-            )
-            if key not in cache:
-                paths = (pair.folder / pair.image0, pair.folder / pair.image1)
-                cache.write(key, match_pair(matcher, *paths, conf.resize))
-                if (k + 1) % 10 == 0 or k + 1 == len(pairs):
-                    logger.info("matched %d / %d pairs", k + 1, len(pairs))
-            row = evaluate_pair(cache.read(key), pair, conf)
-            rows.append(
-                {
-                    "sequence": pair.sequence,
-                    "image0": pair.image0,
-                    "image1": pair.image1,
-                    "_key": key,
-                    **row,
-                }
-            )
+        rows = _evaluate(pairs, matcher, cache, conf)
         sequences = dict.fromkeys(r["sequence"] for r in rows)
         summary = {
-            "matcher": matcher_name,
+            "matcher": job.matcher,
             "signature": cache.signature,
             **summarize(rows, conf),
             "per_sequence": {
@@ -223,9 +196,32 @@ def run_homography_eval(
         }
         _write_csv(output / "pairs.csv", rows)
         write_json(output / "summary.json", summary)
-        if save_figures:
-            _save_figures(output, matcher_name, pairs, rows, cache, conf, compare or [])
+        if job.save_figures:
+            _save_figures(job, pairs, rows, cache, conf)
     return summary
+
+
+def _evaluate(
+    pairs: list[HomographyPair],
+    matcher: PairMatcher,
+    cache: MatchCache,
+    conf: HomographyEvalConfig,
+) -> list[dict[str, Any]]:
+    """The errors of each pair, matched first unless cached."""
+    rows = []
+    for k, pair in enumerate(pairs):
+        key = pair_key(
+            f"{pair.sequence}/{pair.image0}", f"{pair.sequence}/{pair.image1}"
+        )
+        if key not in cache:
+            paths = (pair.folder / pair.image0, pair.folder / pair.image1)
+            cache.write(key, match_pair(matcher, *paths, conf.resize))
+            if (k + 1) % 10 == 0 or k + 1 == len(pairs):
+                logger.info("matched %d / %d pairs", k + 1, len(pairs))
+        row = evaluate_pair(cache.read(key), pair, conf)
+        names = {"image0": pair.image0, "image1": pair.image1}
+        rows.append({"sequence": pair.sequence, **names, "_key": key, **row})
+    return rows
 
 
 CSV_FIELDS = (
@@ -242,13 +238,11 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def _save_figures(
-    output: Path,
-    matcher_name: str,
+    job: EvalJob,
     pairs: list[HomographyPair],
     rows: list[dict[str, Any]],
     cache: MatchCache,
     conf: HomographyEvalConfig,
-    compare: list[Path],
 ) -> None:
     from .figures import (
         fresh_figures_folder,
@@ -258,7 +252,7 @@ def _save_figures(
         save_png,
     )
 
-    folder = fresh_figures_folder(output)
+    folder = fresh_figures_folder(job.output)
     step = max(1, len(pairs) // max(1, conf.figures))
     for k in range(0, len(pairs), step)[: conf.figures]:
         pair, row = pairs[k], rows[k]
@@ -270,17 +264,11 @@ def _save_figures(
         stem = (
             f"{k:04d}_{pair.sequence}_{Path(pair.image0).stem}_{Path(pair.image1).stem}"
         )
-        save_pair_figures(
-            folder,
-            stem,
-            pair.folder / pair.image0,
-            pair.folder / pair.image1,
-            cache.read(row["_key"]),
-            row["_correct"],
-            text,
-        )
-    curves = {matcher_name: [r["corner_err"] for r in rows]}
-    for run in compare:
+        paths = pair.folder / pair.image0, pair.folder / pair.image1
+        matches, correct = cache.read(row["_key"]), row["_correct"]
+        save_pair_figures(folder / stem, paths, matches, correct, text)
+    curves = {job.matcher: [r["corner_err"] for r in rows]}
+    for run in job.compare:
         name, errors = read_run_errors(run, "corner_err")
         curves[name if name not in curves else f"{name} ({Path(run).name})"] = errors
     curve = plot_cumulative_errors(curves, max_error=10.0, xlabel="corner error (px)")
@@ -303,17 +291,7 @@ def main(conf: HomographyEvalConfig, job: HomographyEvalJob) -> int:
     from ..matcher import make_matcher
 
     matcher = make_matcher(job.matcher, job.weights, job.device, resize=False)
-    summary = run_homography_eval(
-        job.data,
-        job.output,
-        matcher,
-        job.matcher,
-        conf,
-        job.save_figures,
-        list(job.compare),
-        matcher.signature(),
-        job.overwrite,
-    )
+    summary = run_homography_eval(job.data, matcher, job, conf)
     keys = [k for k in summary if k.startswith(("corner", "covisible"))]
     keys += ["pairs", "failures", "mean_num_matches", "mean_time_s"]
     print(to_json({k: summary[k] for k in keys}))

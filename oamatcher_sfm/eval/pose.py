@@ -27,8 +27,9 @@ import numpy as np
 
 from ..data.scene_info import SceneInfo, ScenePair
 from ..errors import DataError
+from ..io.geometry import ImagePoints
 from ..io.images import read_image, to_gray_float
-from ..sfm.refine import ImagePoints, RefineConfig, refine_images
+from ..sfm.refine import RefineConfig, refine_images
 from . import metrics
 from .export import (
     EvalJob,
@@ -98,14 +99,13 @@ def estimate_relative_pose(
     kpts1: np.ndarray,
     K0: np.ndarray,
     K1: np.ndarray,
-    threshold_px: float = 0.5,
-    confidence: float = 0.99999,
-    estimator: str = "ransac",
+    conf: PoseEvalConfig = PoseEvalConfig(),
 ) -> PoseEstimate:
     """Essential matrix + cheirality, LoFTR's `estimate_pose`; never raises on data.
 
-    OpenCV errors (e.g. the 5-point solver's assertion on degenerate samples) and
-    too few matches are returned as failures.
+    The RANSAC is `conf`'s: `estimator`, `ransac_px` over the mean focal length,
+    `ransac_conf`. OpenCV errors (e.g. the 5-point solver's assertion on degenerate
+    samples) and too few matches are returned as failures.
     """
     n = len(kpts0)
     none = np.zeros(n, bool)
@@ -119,9 +119,9 @@ def estimate_relative_pose(
             x0,
             x1,
             np.eye(3),
-            method=ESTIMATORS[estimator],
-            prob=confidence,
-            threshold=threshold_px / f_mean,
+            method=ESTIMATORS[conf.estimator],
+            prob=conf.ransac_conf,
+            threshold=conf.ransac_px / f_mean,
         )
         if E is None or mask is None:
             return PoseEstimate(None, None, none, "no essential matrix")
@@ -148,9 +148,7 @@ def evaluate_pair(
     E_gt = metrics.essential_from_pose(pair.T_0to1)
     epi = metrics.symmetric_epipolar_distance(k0, k1, E_gt, pair.K0, pair.K1)
     cv2.setRNGSeed(conf.seed)
-    est = estimate_relative_pose(
-        k0, k1, pair.K0, pair.K1, conf.ransac_px, conf.ransac_conf, conf.estimator
-    )
+    est = estimate_relative_pose(k0, k1, pair.K0, pair.K1, conf)
     if est.failure:
         t_err = R_err = math.inf
     else:
@@ -212,56 +210,30 @@ def summarize(rows: list[dict[str, Any]], conf: PoseEvalConfig) -> dict[str, Any
 
 def run_pose_eval(
     scenes: list[SceneInfo],
-    output: Path,
     matcher: PairMatcher,
-    matcher_name: str,
+    job: EvalJob,
     conf: PoseEvalConfig | None = None,
     images: Path | None = None,
-    save_figures: bool = False,
-    compare: list[Path] | None = None,
-    signature: str | None = None,
-    overwrite: bool = False,
 ) -> dict[str, Any]:
-    """Match (cached), evaluate and write ``summary.json`` and ``pairs.csv``.
+    """Match (cached), evaluate and write ``summary.json`` and ``pairs.csv`` (and
+    the figures) into ``job.output``; returns the summary.
 
     ``images``: root the scene-info image paths are relative to; by default the
-    folder holding each scene-info file (the staged layout). ``compare``: earlier
-    run folders drawn in the same error curve. ``signature``: names the matcher's
-    settings in the cache (default: `matcher_signature`); ``overwrite``: drop the
-    cache first (needed when the settings changed). Returns the summary.
+    folder holding each scene-info file (the staged layout).
     """
     conf = conf or PoseEvalConfig()
-    output = Path(output)
+    output = Path(job.output)
     output.mkdir(parents=True, exist_ok=True)
-    jobs = _jobs(scenes, conf, images)
-    if not jobs:
+    items = _pair_items(scenes, conf, images)
+    if not items:
         raise DataError("no pairs to evaluate (check --min-overlap / the scene info).")
-    rows = []
-    signature = cache_signature(matcher, conf.resize, signature)
-    if overwrite:
+    signature = cache_signature(matcher, conf.resize, job.signature)
+    if job.overwrite:
         (output / "matches.h5").unlink(missing_ok=True)
     with MatchCache(output / "matches.h5", signature) as cache:
-        for k, (scene, pair, root, key) in enumerate(jobs):
-            if key not in cache:
-                paths = (root / pair.image0, root / pair.image1)
-                cache.write(key, match_pair(matcher, *paths, conf.resize))
-                if (k + 1) % 10 == 0 or k + 1 == len(jobs):
-                    logger.info("matched %d / %d pairs", k + 1, len(jobs))
-            matches = cache.read(key)
-            if conf.refine.enabled:
-                matches = refined(matches, root / pair.image0, root / pair.image1, conf)
-            row = evaluate_pair(matches, pair, conf)
-            rows.append(
-                {
-                    "scene": scene,
-                    "image0": pair.image0,
-                    "image1": pair.image1,
-                    "overlap": pair.overlap,
-                    **row,
-                }
-            )
+        rows = _evaluate(items, matcher, cache, conf)
         summary = {
-            "matcher": matcher_name,
+            "matcher": job.matcher,
             "signature": cache.signature,
             **summarize(rows, conf),
             "per_scene": {
@@ -272,26 +244,44 @@ def run_pose_eval(
         }
         _write_csv(output / "pairs.csv", rows)
         write_json(output / "summary.json", summary)
-        if save_figures:
+        if job.save_figures:
             from .figures import save_pose_figures
 
-            save_pose_figures(
-                output, matcher_name, jobs, rows, cache, conf.figures, compare or []
-            )
+            save_pose_figures(job, items, rows, cache, conf.figures)
     return summary
 
 
-def _jobs(
+def _evaluate(
+    items: list, matcher: PairMatcher, cache: MatchCache, conf: PoseEvalConfig
+) -> list[dict[str, Any]]:
+    """The metrics of each pair (`_pair_items`), matched first unless cached."""
+    rows = []
+    for k, (scene, pair, root, key) in enumerate(items):
+        paths = (root / pair.image0, root / pair.image1)
+        if key not in cache:
+            cache.write(key, match_pair(matcher, *paths, conf.resize))
+            if (k + 1) % 10 == 0 or k + 1 == len(items):
+                logger.info("matched %d / %d pairs", k + 1, len(items))
+        matches = cache.read(key)
+        if conf.refine.enabled:
+            matches = refined(matches, *paths, conf)
+        row = evaluate_pair(matches, pair, conf)
+        names = {"image0": pair.image0, "image1": pair.image1}
+        rows.append({"scene": scene, **names, "overlap": pair.overlap, **row})
+    return rows
+
+
+def _pair_items(
     scenes: list[SceneInfo], conf: PoseEvalConfig, images: Path | None
 ) -> list[tuple[str, ScenePair, Path, str]]:
-    jobs = []
+    items = []
     for info in scenes:
         root = Path(images) if images is not None else info.path.parent
         pairs = info.pairs(min_overlap=conf.min_overlap)[: conf.max_pairs]
         for pair in pairs:
             key = pair_key(f"{info.name}/{pair.image0}", f"{info.name}/{pair.image1}")
-            jobs.append((info.name, pair, root, key))
-    return jobs
+            items.append((info.name, pair, root, key))
+    return items
 
 
 CSV_FIELDS = (
@@ -305,11 +295,6 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
         writer = csv.DictWriter(f, CSV_FIELDS, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
-
-
-def with_overrides(conf: PoseEvalConfig, **kwargs: Any) -> PoseEvalConfig:
-    """A copy of ``conf`` with the non-None keyword values replaced."""
-    return replace(conf, **{k: v for k, v in kwargs.items() if v is not None})
 
 
 # ---- the command ---------------------------------------------------------------------
@@ -336,18 +321,7 @@ def main(conf: PoseEvalConfig, job: PoseEvalJob) -> int:
         conf = replace(conf, resize=resize)
     scenes = [info for path in job.scene_info for info in load_scene_infos(path)]
     matcher = make_matcher(job.matcher, job.weights, job.device, resize=False)
-    summary = run_pose_eval(
-        scenes,
-        job.output,
-        matcher,
-        job.matcher,
-        conf,
-        job.images,
-        job.save_figures,
-        list(job.compare),
-        matcher.signature(),
-        job.overwrite,
-    )
+    summary = run_pose_eval(scenes, matcher, job, conf, job.images)
     keys = [k for k in summary if k.startswith(("auc", "precision"))]
     keys += ["pairs", "failures", "matches_per_pair", "time_per_pair_s"]
     print(to_json({k: summary[k] for k in keys}))

@@ -7,7 +7,19 @@ only places that shift by half a pixel.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
+
+
+@dataclass(frozen=True)
+class ImagePoints:
+    """Points (M, 2) in one image, in its pixels: the image is what the consumer
+    reads (an RGB or gray array, or `sfm.refine.Pyramid` of one)."""
+
+    image: Any
+    points: np.ndarray
 
 
 def scale_points(points: np.ndarray, scale: tuple[float, float] | float) -> np.ndarray:

@@ -20,7 +20,8 @@ import numpy as np
 import pycolmap
 
 from ..errors import OAMatcherError
-from .refine import ImagePoints, PyramidCache, RefineConfig, align_patches
+from ..io.geometry import ImagePoints
+from .refine import PyramidCache, RefineConfig, align_patches
 
 logger = logging.getLogger(__name__)
 

@@ -27,13 +27,13 @@ import time
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
 import pycolmap
 
 from ..errors import ImageError
+from ..io.geometry import ImagePoints
 
 logger = logging.getLogger(__name__)
 
@@ -71,15 +71,6 @@ class RefineConfig:
     cache_size: int = 8
     keep_unrefined: bool = False
     min_refined: int = 30
-
-
-@dataclass(frozen=True)
-class ImagePoints:
-    """Points (M, 2) in one image, finest-level pixels: the image is a `Pyramid`
-    for `align_patches` / `refine_pair`, a gray photo (H, W) for `refine_images`."""
-
-    image: Any
-    points: np.ndarray
 
 
 @dataclass(frozen=True)

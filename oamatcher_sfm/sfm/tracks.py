@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import OAMatcherError
+from ..io.geometry import ImagePoints
 from .merge import (
     MergeConfig,
     Merged,
@@ -32,7 +33,6 @@ from .merge import (
     merge_matches,
 )
 from .refine import (
-    ImagePoints,
     PyramidCache,
     RefineConfig,
     RefineStats,
@@ -179,7 +179,7 @@ def adjust_tracks(
     return out, stats
 
 
-def merge_refined(
+def merge_refined(  # noqa: PLR0913 (sfm/match.py passes six by position)
     raw: Iterable[RawPair],
     paths: Mapping[str, Path],
     merge: MergeConfig,

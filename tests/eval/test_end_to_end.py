@@ -13,7 +13,7 @@ from oamatcher_sfm.cli import main
 from oamatcher_sfm.data.scene_info import load_scene_infos
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.eval import metrics
-from oamatcher_sfm.eval.export import ResizeConfig
+from oamatcher_sfm.eval.export import EvalJob, ResizeConfig
 from oamatcher_sfm.eval.homography import HomographyEvalConfig, run_homography_eval
 from oamatcher_sfm.eval.pose import PoseEvalConfig, run_pose_eval
 
@@ -50,10 +50,9 @@ def test_eval_pose_cli_with_sift_then_cache(shared_data, tmp_path, capsys):
 
     # Rerun from the cache, with the same signature: no matching, same numbers.
     conf = PoseEvalConfig(resize=ResizeConfig(max_side=480, divisor=8), max_pairs=2)
-    again = run_pose_eval(
-        load_scene_infos(scene), out, NoMatching(), "sift", conf,
-        signature=summary["signature"].split(" | resize")[0],
-    )  # fmt: skip
+    signature = summary["signature"].split(" | resize")[0]
+    job = EvalJob(output=out, matcher="sift", signature=signature)
+    again = run_pose_eval(load_scene_infos(scene), NoMatching(), job, conf)
     assert again["auc@5"] == summary["auc@5"]
     # Other settings on the same cache are refused with a clear error.
     assert main([*args[:-1], "640"]) == 2
@@ -97,14 +96,8 @@ def test_homography_pipeline_keeps_pixel_conventions(shared_data, tmp_path):
     )
     H = np.loadtxt(graf / "H_img1_img2.txt")
     matcher = ExactHomographyMatcher(H, (800, 640), (800, 640))
-    summary = run_homography_eval(
-        data,
-        tmp_path / "out",
-        matcher,
-        "exact",
-        HomographyEvalConfig(),
-        signature="exact",
-    )
+    job = EvalJob(output=tmp_path / "out", matcher="exact", signature="exact")
+    summary = run_homography_eval(data, matcher, job, HomographyEvalConfig())
     assert summary["pairs"] == 1 and summary["failures"] == 0
     assert summary["corner_median_px"] < 1e-3 and summary["covisible_median_px"] < 1e-3
     assert summary["corner<1px"] == 1.0

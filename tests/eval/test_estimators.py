@@ -8,7 +8,7 @@ import pytest
 
 from oamatcher_sfm.eval import metrics
 from oamatcher_sfm.eval.homography import HomographyEvalConfig, estimate_homography
-from oamatcher_sfm.eval.pose import estimate_relative_pose
+from oamatcher_sfm.eval.pose import PoseEvalConfig, estimate_relative_pose
 
 K0 = np.array([[600.0, 0, 320], [0, 610, 240], [0, 0, 1]])
 K1 = np.array([[580.0, 0, 300], [0, 585, 250], [0, 0, 1]])
@@ -37,7 +37,8 @@ def synthetic_pair(seed: int, n: int = 300, outliers: float = 0.3, noise: float 
 def test_relative_pose_with_known_truth(estimator, outliers):
     k0, k1, T, good = synthetic_pair(seed=1, outliers=outliers)
     cv2.setRNGSeed(0)
-    est = estimate_relative_pose(k0, k1, K0, K1, 0.5, 0.99999, estimator)
+    conf = PoseEvalConfig(ransac_px=0.5, ransac_conf=0.99999, estimator=estimator)
+    est = estimate_relative_pose(k0, k1, K0, K1, conf)
     assert est.failure == ""
     t_err, R_err = metrics.relative_pose_error(T, est.R, est.t)
     # Minimal-sample RANSAC without refinement: about a degree at 0.3 px noise.

@@ -4,8 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
+from oamatcher_sfm.io.geometry import ImagePoints
 from oamatcher_sfm.sfm.refine import (
-    ImagePoints,
     Pyramid,
     RefineConfig,
     align_patches,
