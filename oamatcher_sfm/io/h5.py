@@ -88,7 +88,7 @@ def raw_done(path: Path) -> dict[str, Identity]:
         return {k: _identity(g) for k, g in f.items() if g.attrs.get("complete")}
 
 
-def write_raw(
+def write_raw(  # noqa: PLR0913 (sfm/match.py passes seven by position)
     f: h5py.File,
     name0: str,
     name1: str,

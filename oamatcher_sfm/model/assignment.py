@@ -20,6 +20,8 @@ underflow in float32) it falls back to the exact log-sum-exp path.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+
 import torch
 import torch.nn.functional as F
 
@@ -83,7 +85,48 @@ def maxima(
     return max0, arg0, max1, arg1
 
 
-def dual_softmax_maxima(
+@dataclass(frozen=True, eq=False)
+class _Rows:
+    """S in chunks of `chunk` rows, masked: what both streamed paths read."""
+
+    f0: torch.Tensor
+    f1: torch.Tensor
+    mask0: torch.Tensor | None
+    mask1: torch.Tensor | None
+    temperature: float
+    chunk: int
+
+    @property
+    def starts(self) -> range:
+        return range(0, self.f0.shape[1], self.chunk)
+
+    def scores(self, start: int) -> torch.Tensor:
+        rows = slice(start, start + self.chunk)
+        m0 = self.mask0[:, rows] if self.mask0 is not None else None
+        s = score_matrix(self.f0[:, rows], self.f1, self.temperature)
+        return _masked_scores(s, m0, self.mask1)
+
+    def exps(self, start: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """E = exp(S - r) of the chunk and its row maxima r."""
+        s = self.scores(start)
+        r = s.amax(dim=2)
+        return s.sub_(r[:, :, None]).exp_(), r
+
+
+@dataclass(eq=False)
+class _Sums:
+    """The first streamed pass: row maxima r and sums R, the running maximum M of
+    the valid rows' r, column sums C, and E when it is kept (one chunk)."""
+
+    rmax: torch.Tensor
+    rsum: torch.Tensor
+    top: torch.Tensor
+    csum: torch.Tensor
+    valid_rows: torch.Tensor
+    kept: torch.Tensor | None = None
+
+
+def dual_softmax_maxima(  # noqa: PLR0913 (oamatcher.py passes six by position)
     f0: torch.Tensor,
     f1: torch.Tensor,
     mask0: torch.Tensor | None,
@@ -99,85 +142,84 @@ def dual_softmax_maxima(
     Returns (max0, arg0) (B, N0) and (max1, arg1) (B, N1); padded entries 0.
     """
     b, n0, _ = f0.shape
-    n1 = f1.shape[1]
-    cache = b * n0 * n1 <= cache_elements
-    chunk = n0 if cache else max(1, int(chunk_size))
-    starts = list(range(0, n0, chunk))
-    dev = f0.device
-
-    def exps(start: int) -> tuple[torch.Tensor, torch.Tensor]:
-        rows = slice(start, start + chunk)
-        m0 = mask0[:, rows] if mask0 is not None else None
-        s = _masked_scores(score_matrix(f0[:, rows], f1, temperature), m0, mask1)
-        r = s.amax(dim=2)
-        return s.sub_(r[:, :, None]).exp_(), r
-
-    rmax = torch.empty(b, n0, device=dev)
-    rsum = torch.empty(b, n0, device=dev)
-    top = torch.full((b, 1), float("-inf"), device=dev)  # running M
-    csum = torch.zeros(b, n1, device=dev)
-    valid_rows = mask0 if mask0 is not None else torch.ones(b, n0, dtype=torch.bool)
-    valid_rows = valid_rows.to(dev)
-    kept = None
-    for start in starts:
-        rows = slice(start, start + chunk)
-        e, r = exps(start)
-        rmax[:, rows], rsum[:, rows] = r, e.sum(dim=2)
-        r = torch.where(valid_rows[:, rows], r, float("-inf"))
-        new_top = torch.maximum(top, r.amax(dim=1, keepdim=True))
-        scale = torch.exp(top - new_top).nan_to_num(0.0)  # -inf - -inf -> 0
-        w = torch.exp(r - new_top).nan_to_num(0.0)
-        csum = csum * scale + torch.bmm(w[:, None, :], e)[:, 0]
-        top = new_top
-        kept = e if cache else None
-    spread = torch.where(valid_rows, top - rmax, 0.0)
+    cache = b * n0 * f1.shape[1] <= cache_elements
+    chunk = max(1, int(chunk_size))
+    rows = _Rows(f0, f1, mask0, mask1, temperature, n0 if cache else chunk)
+    sums = _row_and_column_sums(rows, cache)
+    spread = torch.where(sums.valid_rows, sums.top - sums.rmax, 0.0)
     if bool((spread > _SPREAD).any()):
-        return _exact_maxima(f0, f1, mask0, mask1, temperature, chunk_size)
-    w = torch.where(valid_rows, torch.exp(rmax - top), 0.0)
-    sqrt_a = (w / rsum).sqrt()
-    sqrt_b = csum.clamp_min(1e-30).rsqrt()
+        return _exact_maxima(replace(rows, chunk=chunk))
+    return _streamed_maxima(rows, sums)
+
+
+def _row_and_column_sums(rows: _Rows, cache: bool) -> _Sums:
+    """r, R and C of the module doc in one pass over S (E kept when `cache`)."""
+    f0, f1 = rows.f0, rows.f1
+    b, n0, n1, dev = f0.shape[0], f0.shape[1], f1.shape[1], f0.device
+    ones = torch.ones(b, n0, dtype=torch.bool)
+    valid_rows = rows.mask0 if rows.mask0 is not None else ones
+    sums = _Sums(
+        rmax=torch.empty(b, n0, device=dev),
+        rsum=torch.empty(b, n0, device=dev),
+        top=torch.full((b, 1), float("-inf"), device=dev),  # running M
+        csum=torch.zeros(b, n1, device=dev),
+        valid_rows=valid_rows.to(dev),
+    )
+    for start in rows.starts:
+        chunk = slice(start, start + rows.chunk)
+        e, r = rows.exps(start)
+        sums.rmax[:, chunk], sums.rsum[:, chunk] = r, e.sum(dim=2)
+        r = torch.where(sums.valid_rows[:, chunk], r, float("-inf"))
+        new_top = torch.maximum(sums.top, r.amax(dim=1, keepdim=True))
+        scale = torch.exp(sums.top - new_top).nan_to_num(0.0)  # -inf - -inf -> 0
+        w = torch.exp(r - new_top).nan_to_num(0.0)
+        sums.csum = sums.csum * scale + torch.bmm(w[:, None, :], e)[:, 0]
+        sums.top = new_top
+        sums.kept = e if cache else None
+    return sums
+
+
+def _streamed_maxima(
+    rows: _Rows, sums: _Sums
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The second pass: max_j G_ij = a_i (max_j E_ij sqrt(b_j))^2, and columns."""
+    f0, f1 = rows.f0, rows.f1
+    b, n0, n1, dev = f0.shape[0], f0.shape[1], f1.shape[1], f0.device
+    w = torch.where(sums.valid_rows, torch.exp(sums.rmax - sums.top), 0.0)
+    sqrt_a = (w / sums.rsum).sqrt()
+    sqrt_b = sums.csum.clamp_min(1e-30).rsqrt()
     max0 = torch.empty(b, n0, device=dev)
     arg0 = torch.empty(b, n0, dtype=torch.long, device=dev)
     max1 = torch.full((b, n1), -1.0, device=dev)
     arg1 = torch.zeros(b, n1, dtype=torch.long, device=dev)
-    for start in starts:
-        rows = slice(start, start + chunk)
-        e = kept if cache else exps(start)[0]
-        m, arg0[:, rows] = (e * sqrt_b[:, None, :]).max(dim=2)
-        max0[:, rows] = m
-        cm, ca = (e * sqrt_a[:, rows, None]).max(dim=1)
+    for start in rows.starts:
+        chunk = slice(start, start + rows.chunk)
+        e = sums.kept if sums.kept is not None else rows.exps(start)[0]
+        m, arg0[:, chunk] = (e * sqrt_b[:, None, :]).max(dim=2)
+        max0[:, chunk] = m
+        cm, ca = (e * sqrt_a[:, chunk, None]).max(dim=1)
         better = cm > max1
         max1 = torch.where(better, cm, max1)
         arg1 = torch.where(better, ca + start, arg1)
     max0 = max0.square() * sqrt_a.square()
     max1 = max1.square() * sqrt_b.square()
-    if mask0 is not None:
-        max0 = max0 * mask0
-    if mask1 is not None:
-        max1 = max1 * mask1
-    return max0, arg0, max1, arg1
+    return _zero_padded(rows, max0, arg0, max1, arg1)
 
 
-def _exact_maxima(f0, f1, mask0, mask1, temperature, chunk_size):
+def _exact_maxima(
+    rows: _Rows,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Two-pass log-sum-exp version: log G = (2 S - lse_row) - lse_col."""
-    b, n0, _ = f0.shape
-    n1 = f1.shape[1]
-    chunk = max(1, int(chunk_size))
-    dev = f0.device
-
-    def scores(start: int) -> torch.Tensor:
-        rows = slice(start, start + chunk)
-        m0 = mask0[:, rows] if mask0 is not None else None
-        return _masked_scores(score_matrix(f0[:, rows], f1, temperature), m0, mask1)
-
+    f0, f1 = rows.f0, rows.f1
+    b, n0, n1, dev = f0.shape[0], f0.shape[1], f1.shape[1], f0.device
     lse_row = torch.empty(b, n0, device=dev)
     lse_col = torch.full((b, n1), float("-inf"), device=dev)
     max1 = torch.full((b, n1), float("-inf"), device=dev)
     arg1 = torch.zeros(b, n1, dtype=torch.long, device=dev)
-    for start in range(0, n0, chunk):
-        s = scores(start)
+    for start in rows.starts:
+        s = rows.scores(start)
         lse = torch.logsumexp(s, dim=2)
-        lse_row[:, start : start + chunk] = lse
+        lse_row[:, start : start + rows.chunk] = lse
         lse_col = torch.logaddexp(lse_col, torch.logsumexp(s, dim=1))
         cmax, carg = (2.0 * s - lse[:, :, None]).max(dim=1)
         better = cmax > max1
@@ -185,13 +227,25 @@ def _exact_maxima(f0, f1, mask0, mask1, temperature, chunk_size):
         arg1 = torch.where(better, carg + start, arg1)
     max0 = torch.empty(b, n0, device=dev)
     arg0 = torch.empty(b, n0, dtype=torch.long, device=dev)
-    for start in range(0, n0, chunk):
-        rows = slice(start, start + chunk)
-        max0[:, rows], arg0[:, rows] = (2.0 * scores(start) - lse_col[:, None]).max(2)
+    for start in rows.starts:
+        chunk = slice(start, start + rows.chunk)
+        log_g = 2.0 * rows.scores(start) - lse_col[:, None]
+        max0[:, chunk], arg0[:, chunk] = log_g.max(2)
     max0 = (max0 - lse_row).exp()
     max1 = (max1 - lse_col).exp()
-    if mask0 is not None:
-        max0 = max0 * mask0
-    if mask1 is not None:
-        max1 = max1 * mask1
+    return _zero_padded(rows, max0, arg0, max1, arg1)
+
+
+def _zero_padded(
+    rows: _Rows,
+    max0: torch.Tensor,
+    arg0: torch.Tensor,
+    max1: torch.Tensor,
+    arg1: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The maxima with the padded rows and columns set to 0."""
+    if rows.mask0 is not None:
+        max0 = max0 * rows.mask0
+    if rows.mask1 is not None:
+        max1 = max1 * rows.mask1
     return max0, arg0, max1, arg1

@@ -37,7 +37,7 @@ class MatchesProposal(nn.Module):
         super().__init__()
         self.conf = conf
 
-    def forward(
+    def forward(  # noqa: PLR0913 (oamatcher.py passes six by position)
         self,
         f0: torch.Tensor,
         f1: torch.Tensor,

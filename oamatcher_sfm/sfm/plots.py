@@ -310,7 +310,8 @@ def draw_pairs(
             cv2.putText(canvas, str(k), (6, mid + 4), FONT, 0.35, TEXT, 1)
         line = f"{k} {name}" + ("" if ok else "  (not registered)")
         _text(canvas, line, (pad + side + 20, pad + 12 + 14 * k), 0.4, colour)
-    _legend(canvas, pad, pad + max(side, 14 * n) + 18, (lo, top), len(registered), n)
+    at = (pad, pad + max(side, 14 * n) + 18)
+    _legend(canvas, at, (lo, top), len(registered), n)
     return canvas
 
 
@@ -319,7 +320,9 @@ def _text(canvas, text: str, at, scale: float, colour=TEXT) -> None:
     cv2.putText(canvas, text, at, FONT, scale, colour, 1, cv2.LINE_AA)
 
 
-def _legend(canvas, x: int, y: int, scale, registered: int, n: int) -> None:
+def _legend(canvas, at: tuple[int, int], scale, registered: int, n: int) -> None:
+    """The colour scale at `at` (x, y) and what the matrix shows."""
+    x, y = at
     lo, top = scale
     for k, count in enumerate(np.geomspace(max(lo, 1), max(top, 1), 200)):
         colour = _colour(int(round(count)), lo, top)
