@@ -70,8 +70,7 @@ def sample_cameras(
     conf: SampleConfig = SampleConfig(),
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """The sample's cameras (K OpenCV style, T_w2c), in image order. Cheap."""
-    return synthetic.orbit_cameras(
-        conf.num_images,
+    orbit = synthetic.Orbit(
         radius=conf.radius,
         height=conf.height,
         arc_deg=conf.arc_deg,
@@ -80,6 +79,7 @@ def sample_cameras(
         size=conf.size,
         hfov_deg=conf.hfov_deg,
     )
+    return synthetic.orbit_cameras(conf.num_images, orbit)
 
 
 def sample_scene(conf: SampleConfig = SampleConfig()) -> synthetic.Scene:

@@ -13,6 +13,7 @@ Conventions (DESIGN.md): K is OpenCV style (the centre of the top-left pixel is
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -66,8 +67,15 @@ def _texture_for(rng, u, v, texels_per_m: float) -> np.ndarray:
     return procedural_texture(h, w, rng)
 
 
-def _box_faces(rng, center, half, yaw, light, texels_per_m) -> list[Quad]:
+class _Box(NamedTuple):
+    center: tuple[float, float]  # on the ground
+    half: np.ndarray  # half sizes along its axes, (3,)
+    yaw: float  # radians
+
+
+def _box_faces(rng, box: _Box, light, texels_per_m: float) -> list[Quad]:
     """The four sides and the top of a box standing on the ground."""
+    center, half, yaw = box
     ex = np.array([np.cos(yaw), np.sin(yaw), 0.0]) * half[0]
     ey = np.array([-np.sin(yaw), np.cos(yaw), 0.0]) * half[1]
     top = np.array([center[0], center[1], 2 * half[2]])
@@ -110,9 +118,8 @@ def random_scene(seed: int, texels_per_m: float = 100.0) -> Scene:
         r, phi = 3.0 * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
         center = (r * np.cos(phi), r * np.sin(phi))
         half = rng.uniform((0.25, 0.25, 0.2), (1.0, 1.0, 1.1))
-        quads += _box_faces(
-            rng, center, half, rng.uniform(0, np.pi), light, texels_per_m
-        )
+        box = _Box(center, half, rng.uniform(0, np.pi))
+        quads += _box_faces(rng, box, light, texels_per_m)
     for _ in range(int(rng.integers(1, 3))):  # tilted panels leaning on the ground
         yaw, tilt = rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 1.1)
         wdt, hgt = rng.uniform(1.0, 2.5), rng.uniform(1.0, 2.0)
@@ -127,30 +134,47 @@ def random_scene(seed: int, texels_per_m: float = 100.0) -> Scene:
     return Scene(tuple(quads), interior=(-L, L, -L - F, L, H))
 
 
+@dataclass(frozen=True)
+class Orbit:
+    """Cameras on an arc of `arc_deg` degrees around the -y axis at `radius` from
+    the look-at point's vertical and `height` above the ground, all looking at
+    `look_at_point`; `jitter` (metres, drawn from `seed`) perturbs centres and
+    targets; images of `size` (w, h) with a horizontal field of view `hfov_deg`."""
+
+    radius: float = 5.5
+    height: float = 2.2
+    look_at_point: tuple[float, float, float] = (0.0, 0.0, 0.6)
+    arc_deg: float = 70.0
+    jitter: float = 0.0
+    seed: int = 0
+    size: tuple[int, int] = (640, 480)
+    hfov_deg: float = 62.0
+
+
 def orbit_cameras(
-    n: int,
-    radius: float = 5.5,
-    height: float = 2.2,
-    look_at_point=(0.0, 0.0, 0.6),
-    arc_deg: float = 70.0,
-    jitter: float = 0.0,
-    seed: int = 0,
-    size: tuple[int, int] = (640, 480),
-    hfov_deg: float = 62.0,
+    n: int, orbit: Orbit = Orbit()
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """`n` cameras (K, T_w2c) on an arc of `arc_deg` degrees around the -y axis at
-    `radius` from the look-at point's vertical and `height` above the ground, all
-    looking at `look_at_point`; `jitter` (metres) perturbs centres and targets."""
-    rng = np.random.default_rng(seed)
-    K = intrinsics(size, hfov_deg)
-    target = np.asarray(look_at_point, float)
+    """`n` cameras (K, T_w2c) on the `orbit`, evenly spaced along its arc."""
+    rng = np.random.default_rng(orbit.seed)
+    K = intrinsics(orbit.size, orbit.hfov_deg)
+    target = np.asarray(orbit.look_at_point, float)
+    radius, half_arc = orbit.radius, orbit.arc_deg / 2
     cams = []
-    for az in np.radians(-90.0 + np.linspace(-arc_deg / 2, arc_deg / 2, n)):
+    for az in np.radians(-90.0 + np.linspace(-half_arc, half_arc, n)):
         c = np.array([target[0] + radius * np.cos(az), target[1] + radius * np.sin(az)])
-        center = np.array([c[0], c[1], height]) + jitter * rng.normal(size=3)
-        tgt = target + jitter * rng.normal(size=3)
+        center = np.array([c[0], c[1], orbit.height])
+        center = center + orbit.jitter * rng.normal(size=3)
+        tgt = target + orbit.jitter * rng.normal(size=3)
         cams.append((K.copy(), look_at(center, tgt)))
     return cams
+
+
+class DepthView(NamedTuple):
+    """A depth map (H, W) (0 = sky) of a camera K, T_w2c."""
+
+    depth: np.ndarray
+    K: np.ndarray
+    T: np.ndarray
 
 
 class SyntheticPair(NamedTuple):
@@ -166,10 +190,10 @@ class SyntheticPair(NamedTuple):
     T1: np.ndarray
 
 
-def covisibility(depth0, depth1, K0, K1, T0, T1, rel_tol: float = 0.01) -> float:
+def covisibility(view0: DepthView, view1: DepthView, rel_tol: float = 0.01) -> float:
     """Fraction of view 0's surface pixels seen in view 1: reprojected inside it,
     in front of it, and at the depth view 1 has there (within `rel_tol`)."""
-    h0, w0 = depth0.shape
+    (depth0, K0, T0), (depth1, K1, T1) = view0, view1
     ys, xs = np.nonzero(depth0 > 0)
     if xs.size == 0:
         return 0.0
@@ -252,6 +276,6 @@ def random_pair(
         if (d0 > 0).mean() < 0.5 or np.median(d0[d0 > 0]) < 1.0:
             continue
         img1, d1 = render(scene, K1, T1, size)
-        if covisibility(d0, d1, K0, K1, T0, T1) >= min_overlap:
+        if covisibility(DepthView(d0, K0, T0), DepthView(d1, K1, T1)) >= min_overlap:
             return SyntheticPair(img0, img1, d0, d1, K0, K1, T0, T1)
     raise RuntimeError(f"no co-visible camera pair found for seed {seed}")

@@ -24,20 +24,21 @@ _CHARS = "ABCDEFGHKMNPRSTUVWXYZabdefghkmnpqrstuvwxyz0123456789#&%@?"
 
 
 def fractal_noise(
-    h: int,
-    w: int,
+    shape: tuple[int, ...],
     rng: np.random.Generator,
     smallest: float = 3.0,
     beta: float = 0.7,
-    channels: int = 1,
 ) -> np.ndarray:
-    """Multi-octave value noise (H, W) or (H, W, C) float32, zero mean, unit std.
+    """Multi-octave value noise of `shape` (H, W) or (H, W, C), float32, zero mean,
+    unit std.
 
     Octaves span feature sizes from `smallest` px up to the texture size; an octave's
     amplitude grows as size**beta (a pink spectrum, as in natural images). Built
     coarse to fine, upsampling the running sum by 2 per octave, so the cost is about
     one full-size resize.
     """
+    h, w = shape[:2]
+    channels = shape[2] if len(shape) == 3 else 1
     gh, gw = int(np.ceil(h / smallest)) + 3, int(np.ceil(w / smallest)) + 3
     shapes = [(gh, gw)]
     while min(shapes[-1]) > 4:
@@ -57,7 +58,7 @@ def fractal_noise(
     out = big[oy : oy + h, ox : ox + w]
     probe = out[::4, ::4]  # statistics on a subsample: 16x cheaper, same numbers
     out = (out - probe.mean((0, 1))) / np.maximum(probe.std((0, 1)), 1e-6)
-    return out[..., 0] if channels == 1 else out
+    return out if len(shape) == 3 else out[..., 0]
 
 
 def _colour(rng: np.random.Generator, palette: np.ndarray) -> tuple[int, int, int]:
@@ -128,11 +129,11 @@ def procedural_texture(
     """
     palette = rng.uniform(0, 255, (int(rng.integers(3, 7)), 3))
     mix = rng.normal(0, 1, (3, 3)).astype(np.float32)
-    base = fractal_noise(h, w, rng, channels=3) @ mix.T
+    base = fractal_noise((h, w, 3), rng) @ mix.T
     mean = rng.uniform(60, 200, 3).astype(np.float32)
     img = mean + float(rng.uniform(25, 50)) * base / np.sqrt((mix**2).sum(1))
     for _ in range(int(rng.integers(1, 4))):  # blotches
-        field = fractal_noise(h, w, rng, smallest=6.0)
+        field = fractal_noise((h, w), rng, smallest=6.0)
         mask = field > rng.uniform(0.3, 1.2)
         img[mask] = 0.3 * img[mask] + 0.7 * np.asarray(
             _colour(rng, palette), np.float32
@@ -142,7 +143,7 @@ def procedural_texture(
     sizes = _sizes(rng, n, 2.0, max(4.0, min(h, w) / 4.0))
     for size in np.sort(sizes)[::-1]:  # big first, so small ones stay visible
         _draw_shape(img, rng, float(size), palette)
-    shade = 1.0 + 0.25 * np.clip(fractal_noise(h, w, rng, smallest=16.0), -2, 2)
+    shade = 1.0 + 0.25 * np.clip(fractal_noise((h, w), rng, smallest=16.0), -2, 2)
     out = img.astype(np.float32) * shade[..., None]
     out = cv2.GaussianBlur(out, (0, 0), 0.6)  # no single-texel detail to alias
     return np.clip(out, 0, 255).astype(np.uint8)

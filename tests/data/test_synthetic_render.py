@@ -17,7 +17,7 @@ K = S.intrinsics(SIZE, 60.0)
 def _smooth_texture(h: int, w: int, seed: int = 0) -> np.ndarray:
     """Low-frequency colour noise: bilinear vs. mip-mapped sampling agree on it."""
     rng = np.random.default_rng(seed)
-    noise = fractal_noise(h, w, rng, smallest=16.0, channels=3)
+    noise = fractal_noise((h, w, 3), rng, smallest=16.0)
     return np.clip(128 + 50 * noise, 0, 255).astype(np.uint8)
 
 
@@ -118,7 +118,8 @@ def test_near_quad_occludes_far_quad_in_any_order():
 
 def test_two_views_agree_through_depth_and_poses():
     pair = S.random_pair(0, scene=S.random_scene(0, texels_per_m=60), size=SIZE)
-    cov = S.covisibility(pair.depth0, pair.depth1, pair.K0, pair.K1, pair.T0, pair.T1)
+    view0 = S.DepthView(pair.depth0, pair.K0, pair.T0)
+    cov = S.covisibility(view0, S.DepthView(pair.depth1, pair.K1, pair.T1))
     assert cov >= 0.3
     # Same check by hand on one pixel at the centre of a flat region: its colour too.
     d0 = pair.depth0
@@ -145,7 +146,7 @@ def test_rendering_and_scenes_are_deterministic():
     pairs = zip(a.quads, b.quads, strict=True)
     assert all(np.array_equal(p.texture, q.texture) for p, q in pairs)
     assert not np.array_equal(a.quads[0].texture, c.quads[0].texture)
-    (Ka, Ta), (Kb, Tb) = S.orbit_cameras(2, jitter=0.1, seed=3, size=SIZE)
+    (Ka, Ta), (Kb, Tb) = S.orbit_cameras(2, S.Orbit(jitter=0.1, seed=3, size=SIZE))
     assert not np.allclose(Ta, Tb)
     im1, d1 = S.render(a, Ka, Ta, SIZE)
     im2, d2 = S.render(b, Ka, Ta, SIZE)
@@ -153,7 +154,8 @@ def test_rendering_and_scenes_are_deterministic():
 
 
 def test_orbit_cameras_look_at_the_target_with_moderate_baselines():
-    cams = S.orbit_cameras(10, radius=5.5, height=2.2, look_at_point=(0, 0, 0.6))
+    orbit = S.Orbit(radius=5.5, height=2.2, look_at_point=(0, 0, 0.6))
+    cams = S.orbit_cameras(10, orbit)
     target = np.array([0, 0, 0.6, 1.0])
     centres = []
     for Kc, T in cams:
