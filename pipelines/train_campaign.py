@@ -35,6 +35,7 @@ import torch
 
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
 from oamatcher_sfm.train.campaign import (
+    Campaign,
     next_generation,
     read_state,
     run_campaign,
@@ -149,14 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     minutes = 0.0  # no limit
     if deadline != float("inf"):
         minutes = max((deadline - time.time()) / 60, 1e-3)
-    info = run_campaign(
-        next_generation(args.scenes),
-        args.state,
-        args.runs,
-        init=args.init,
-        max_minutes=minutes,
-        device=args.device,
-    )
+    todo = Campaign(next_generation(args.scenes), args.state, args.runs, init=args.init)
+    info = run_campaign(todo, minutes, args.device)
     print(json.dumps({k: v for k, v in info.items() if k != "history"}, indent=1))
     return 0
 

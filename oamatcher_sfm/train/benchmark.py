@@ -32,7 +32,7 @@ def _trainer(preset: str, precision: str, layout: str, max_matches: int, tmp: st
     from ..model.config import preset as model_preset
     from ..model.oamatcher import OAMatcher
     from .config import TrainConfig
-    from .trainer import Trainer
+    from .trainer import TrainData, Trainer
 
     torch.manual_seed(0)
     conf = model_preset(preset).replace(matching__max_matches_train=max_matches)
@@ -42,7 +42,7 @@ def _trainer(preset: str, precision: str, layout: str, max_matches: int, tmp: st
         optim__warmup_steps=10,
         optim__lr=1e-3,
     )
-    return Trainer(OAMatcher(conf), cfg, tmp, [])
+    return Trainer(OAMatcher(conf), cfg, tmp, TrainData([]))
 
 
 def _dataset(photos: str, size: tuple[int, int]):

@@ -26,8 +26,9 @@ import torch
 
 from ..errors import CheckpointError
 from .config import DataConfig, OptimConfig, TrainConfig, TrainerConfig
+from .distributed import DistContext, single_process
 from .trainer import FORMAT as TRAINER_FORMAT
-from .trainer import Trainer, load_init_weights
+from .trainer import TrainData, Trainer, load_init_weights
 
 LOG = logging.getLogger(__name__)
 FORMAT = "oamatcher-sfm-campaign/1"
@@ -187,23 +188,28 @@ def fresh_info(phases: tuple[Phase, ...]) -> dict:
     }
 
 
-def run_campaign(
-    phases: tuple[Phase, ...],
-    state_path: Path,
-    runs: Path,
-    base: TrainConfig | None = None,
-    init: Path | None = None,
-    max_minutes: float = 0.0,
-    device: str = "auto",
-) -> dict:
-    """Run (or resume from ``state_path``) ``phases`` until they are done or
-    ``max_minutes`` have passed; returns the state's info. ``runs`` (git-ignored)
-    receives each phase's logs and ``model.pt``; ``init`` seeds a new campaign."""
-    from ..model.oamatcher import OAMatcher
-    from .distributed import setup
-    from .run import build_datasets, build_model_config, make_validation
+@dataclass(frozen=True)
+class Campaign:
+    """The phases to run, the state file the campaign resumes from, the folder
+    (git-ignored) that receives each phase's logs and ``model.pt``, the base config
+    (None: :func:`base_config`) and the weights a new campaign starts from."""
 
-    base = base or base_config()
+    phases: tuple[Phase, ...]
+    state_path: Path
+    runs: Path
+    base: TrainConfig | None = None
+    init: Path | None = None
+
+
+def run_campaign(
+    campaign: Campaign, max_minutes: float = 0.0, device: str = "auto"
+) -> dict:
+    """Run (or resume from its state file) the campaign's phases until they are
+    done or ``max_minutes`` have passed; returns the state's info."""
+    from .distributed import setup
+
+    phases, state_path = campaign.phases, campaign.state_path
+    base = campaign.base or base_config()
     deadline = time.time() + 60 * max_minutes if max_minutes > 0 else math.inf
     st = read_state(state_path) if state_path.is_file() else None
     info = (
@@ -211,7 +217,7 @@ def run_campaign(
         if st
         else fresh_info(phases)
     )
-    dev = setup(device).device
+    ctx = single_process(setup(device).device)
     while info["phase"] < len(phases) and time.time() < deadline:
         phase = phases[info["phase"]]
         # max_minutes 0 means "no limit": a finite deadline keeps a positive one
@@ -219,23 +225,11 @@ def run_campaign(
             max((deadline - time.time()) / 60, 1e-3) if math.isfinite(deadline) else 0.0
         )
         cfg = phase.config(base).replace(trainer__max_minutes=left)
-        torch.manual_seed(cfg.trainer.seed)
-        model = OAMatcher(build_model_config(cfg))
-        dataset, val_items = build_datasets(cfg)
-        trainer = CampaignTrainer(
-            model,
-            cfg,
-            runs / phase.name,
-            dataset,
-            dev,
-            make_validation(cfg, val_items, dev),
-            state_path=state_path,
-            info={**info, "phase_name": phase.name, "carry": False},
-        )
+        trainer = _phase_trainer(campaign, phase, cfg, ctx, info)
         if st is not None:
             trainer.load_state(st["trainer"], state_path, resume=not info["carry"])
-        elif init is not None:
-            _load_init(trainer, init)
+        elif campaign.init is not None:
+            _load_init(trainer, campaign.init)
         LOG.info("campaign phase %s from step %d", phase.name, trainer.step)
         trainer.fit(max_steps=phase.steps)
         if trainer.step < phase.steps:  # stopped by the deadline
@@ -246,6 +240,28 @@ def run_campaign(
         st = {"trainer": trainer.state()}
         write_state(state_path, st["trainer"], info)
     return info
+
+
+def _phase_trainer(
+    campaign: Campaign, phase: Phase, cfg: TrainConfig, ctx: DistContext, info: dict
+) -> CampaignTrainer:
+    """The trainer of one phase: a fresh model (seeded) on the phase's data."""
+    from ..model.oamatcher import OAMatcher
+    from .run import build_datasets, build_model_config, make_validation
+
+    torch.manual_seed(cfg.trainer.seed)
+    model = OAMatcher(build_model_config(cfg))
+    dataset, val_items = build_datasets(cfg)
+    data = TrainData(dataset, make_validation(cfg, val_items, ctx.device))
+    return CampaignTrainer(
+        model,
+        cfg,
+        campaign.runs / phase.name,
+        data,
+        ctx,
+        state_path=campaign.state_path,
+        info={**info, "phase_name": phase.name, "carry": False},
+    )
 
 
 def _load_init(trainer: Trainer, init: Path) -> None:

@@ -28,6 +28,11 @@ class DistContext:
         return self.rank == 0
 
 
+def single_process(device: torch.device | str = "cpu") -> DistContext:
+    """The context of a plain run (rank 0 of 1) on ``device``."""
+    return DistContext(0, 1, 0, torch.device(device))
+
+
 def setup(device: str = "auto") -> DistContext:
     """Initialise the process group when launched by torchrun (idempotent).
 

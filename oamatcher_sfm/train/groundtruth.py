@@ -65,35 +65,52 @@ def _pixel(pts: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, ...]:
     return yi.clamp(0, h - 1), xi.clamp(0, w - 1), inside
 
 
+@dataclass(frozen=True)
+class DepthWarp:
+    """The depth geometry from image 0 to image 1 of a batch: depths (B, H, W)
+    (0 = unknown), intrinsics K (B, 3, 3) and T_0to1 (B, 4, 4)."""
+
+    depth0: torch.Tensor
+    depth1: torch.Tensor
+    K0: torch.Tensor
+    K1: torch.Tensor
+    T_0to1: torch.Tensor
+
+
+@dataclass(frozen=True)
+class HomographyWarp:
+    """A homography ``H`` (B, 3, 3) mapping source to destination pixels, the
+    destination ``size1`` = (H, W), and the pixel masks (B, H, W) bool of the
+    source and the destination (None: every pixel shows the scene)."""
+
+    H: torch.Tensor
+    size1: tuple[int, int]
+    valid0: torch.Tensor | None = None
+    valid1: torch.Tensor | None = None
+
+
 def warp_depth(
-    pts: torch.Tensor,
-    b: torch.Tensor,
-    depth0: torch.Tensor,
-    depth1: torch.Tensor,
-    K0: torch.Tensor,
-    K1: torch.Tensor,
-    T_0to1: torch.Tensor,
-    rel_thr: float = 0.2,
+    pts: torch.Tensor, b: torch.Tensor, geo: DepthWarp, rel_thr: float = 0.2
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Warp points of image 0 into image 1 with image 0's depth (LoFTR's warp_kpts).
 
-    Args: ``pts`` (M, 2) pixels of image 0, ``b`` (M,) their batch index, depths
-    (B, H, W), ``K`` (B, 3, 3), ``T_0to1`` (B, 4, 4).
+    Args: ``pts`` (M, 2) pixels of image 0, ``b`` (M,) their batch index.
     Returns ``(w_pts (M, 2), valid (M,) bool)``: valid where image 0 has depth at the
     point, the warp lands in front of camera 1 and inside image 1, and image 1's
     depth there agrees within ``rel_thr`` (relative), i.e. the point is not occluded.
     """
+    depth0, depth1 = geo.depth0, geo.depth1
     h0, w0 = depth0.shape[-2:]
     h1, w1 = depth1.shape[-2:]
     pts = pts.float()
     yi, xi, inside0 = _pixel(pts, h0, w0)
     z0 = depth0[b, yi, xi].float()
     ones = torch.ones_like(pts[:, :1])
-    rays = torch.linalg.solve(K0[b].float(), torch.cat([pts, ones], 1)[..., None])
+    rays = torch.linalg.solve(geo.K0[b].float(), torch.cat([pts, ones], 1)[..., None])
     X0 = rays[..., 0] * z0[:, None]
-    T = T_0to1[b].float()
+    T = geo.T_0to1[b].float()
     X1 = (T[:, :3, :3] @ X0[..., None])[..., 0] + T[:, :3, 3]
-    p1 = (K1[b].float() @ X1[..., None])[..., 0]
+    p1 = (geo.K1[b].float() @ X1[..., None])[..., 0]
     z_comp = X1[:, 2]
     w_pts = p1[:, :2] / p1[:, 2:].clamp(min=1e-6)
     yj, xj, inside1 = _pixel(w_pts, h1, w1)
@@ -104,30 +121,24 @@ def warp_depth(
 
 
 def warp_homography(
-    pts: torch.Tensor,
-    b: torch.Tensor,
-    H: torch.Tensor,
-    size1: tuple[int, int],
-    valid_src: torch.Tensor | None = None,
-    valid_dst: torch.Tensor | None = None,
+    pts: torch.Tensor, b: torch.Tensor, geo: HomographyWarp
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Warp points by a homography: exact, visible where both pixel masks allow.
 
-    Args: ``pts`` (M, 2), ``b`` (M,), ``H`` (B, 3, 3) mapping source to destination
-    pixels, ``size1`` = (H, W) of the destination, masks (B, H, W) bool or None.
+    Args: ``pts`` (M, 2) source pixels, ``b`` (M,) their batch index.
     Returns ``(w_pts (M, 2), valid (M,) bool)``.
     """
     pts = pts.float()
     hom = torch.cat([pts, torch.ones_like(pts[:, :1])], 1)
-    p = (H[b].float() @ hom[..., None])[..., 0]
+    p = (geo.H[b].float() @ hom[..., None])[..., 0]
     w_pts = p[:, :2] / p[:, 2:].clamp(min=1e-9)
-    yj, xj, valid = _pixel(w_pts, *size1)
+    yj, xj, valid = _pixel(w_pts, *geo.size1)
     valid = valid & (p[:, 2] > 0)
-    if valid_dst is not None:
-        valid = valid & valid_dst[b, yj, xj]
-    if valid_src is not None:
-        ys, xs, inside = _pixel(pts, *valid_src.shape[-2:])
-        valid = valid & inside & valid_src[b, ys, xs]
+    if geo.valid1 is not None:
+        valid = valid & geo.valid1[b, yj, xj]
+    if geo.valid0 is not None:
+        ys, xs, inside = _pixel(pts, *geo.valid0.shape[-2:])
+        valid = valid & inside & geo.valid0[b, ys, xs]
     return w_pts, valid
 
 
@@ -139,25 +150,15 @@ def warp(
     s, d = ("0", "1") if forward else ("1", "0")
     if "H_0to1" in batch:
         size = tuple(batch[f"image{d}"].shape[-2:])
+        masks = batch.get(f"valid{s}"), batch.get(f"valid{d}")
         return warp_homography(
-            pts,
-            b,
-            batch[f"H_{s}to{d}"],
-            size,
-            batch.get(f"valid{s}"),
-            batch.get(f"valid{d}"),
+            pts, b, HomographyWarp(batch[f"H_{s}to{d}"], size, *masks)
         )
     if "depth0" in batch:
-        return warp_depth(
-            pts,
-            b,
-            batch[f"depth{s}"],
-            batch[f"depth{d}"],
-            batch[f"K{s}"],
-            batch[f"K{d}"],
-            batch[f"T_{s}to{d}"],
-            **kw,
-        )
+        depths = batch[f"depth{s}"], batch[f"depth{d}"]
+        Ks = batch[f"K{s}"], batch[f"K{d}"]
+        geo = DepthWarp(*depths, *Ks, batch[f"T_{s}to{d}"])
+        return warp_depth(pts, b, geo, **kw)
     raise KeyError("batch carries no geometry: need H_0to1 or depth0/K0/T_0to1")
 
 

@@ -29,30 +29,32 @@ def _zero(like: torch.Tensor) -> torch.Tensor:
     return like.sum() * 0.0
 
 
+Entries = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+
+
 def weighted_match_loss(
     conf: torch.Tensor,
-    valid_r: torch.Tensor,
-    valid_c: torch.Tensor,
-    pos: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
-    lc: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
-    pos_weight: torch.Tensor,
+    valid: tuple[torch.Tensor, torch.Tensor],
+    pos: Entries,
+    lc: Entries,
     eps: float = 1e-6,
 ) -> torch.Tensor:
     """The paper's weighted loss on one assignment matrix.
 
     Args:
         conf: (B, R, C) probabilities G.
-        valid_r, valid_c: (B, R), (B, C) bool: entries outside are ignored.
-        pos: (b, r, c) each (P,) long: the GT entries I (all valid).
+        valid: (B, R), (B, C) bool: entries outside are ignored.
+        pos: (b, r, c, weight) each (P,): the GT entries I (all valid) and G_lc
+            at them.
         lc: (b, r, c, value) each (L,): the non-zero G_lc entries that are not in I.
-        pos_weight: (P,) G_lc at the positives.
     Returns: scalar ``-(mean_I G_lc log G + mean_I~ (1 - G_lc) log(1 - G))``.
     """
     conf = conf.float().clamp(eps, 1.0 - eps)
     log_neg = torch.log1p(-conf)
+    valid_r, valid_c = valid
     vmask = (valid_r[:, :, None] & valid_c[:, None, :]).to(conf.dtype)
     n_valid = vmask.sum()
-    pb, pr, pc = pos
+    pb, pr, pc, pos_weight = pos
     n_pos = pb.numel()
     loss = _zero(conf)
     if n_pos > 0:
@@ -81,11 +83,12 @@ def entire_image_loss(
     conf_matrix: torch.Tensor,
     gt: CoarseGT,
     lw: LabelWeights,
-    mask0: torch.Tensor | None = None,
-    mask1: torch.Tensor | None = None,
+    masks: tuple[torch.Tensor | None, torch.Tensor | None] = (None, None),
     eps: float = 1e-6,
 ) -> torch.Tensor:
-    """L_e on G (B, N0, N1); ``mask0`` / ``mask1`` (B, h, w) bool valid cells."""
+    """L_e on G (B, N0, N1); ``masks`` (B, h, w) bool: the valid cells of each
+    image (None: all)."""
+    mask0, mask1 = masks
     B, n0, n1 = conf_matrix.shape
     dev = conf_matrix.device
     v0 = mask0.reshape(B, n0) if mask0 is not None else torch.ones(B, n0, device=dev)
@@ -95,24 +98,19 @@ def entire_image_loss(
     b, i, j, v = _split_lc(lw, pos_key)
     keep = v0.bool()[b, i] & v1.bool()[b, j]
     lc = (b[keep], i[keep], j[keep], v[keep])
-    w = lw.lookup(*pos)
-    return weighted_match_loss(conf_matrix, v0.bool(), v1.bool(), pos, lc, w, eps)
+    pos = (*pos, lw.lookup(*pos))
+    return weighted_match_loss(conf_matrix, (v0.bool(), v1.bool()), pos, lc, eps)
 
 
 def overlap_area_loss(
-    conf_oa: torch.Tensor,
-    oa_index0: torch.Tensor,
-    oa_valid0: torch.Tensor,
-    oa_index1: torch.Tensor,
-    oa_valid1: torch.Tensor,
-    gt: CoarseGT,
-    lw: LabelWeights,
-    eps: float = 1e-6,
+    out: dict, gt: CoarseGT, lw: LabelWeights, eps: float = 1e-6
 ) -> torch.Tensor:
-    """L_a on G_oa (B, K0, K1): G_gt_oa and G_lc_oa are G_gt and G_lc at
-    (oa_index0[k], oa_index1[l]); GT matches of unselected cells drop out."""
-    inv0 = selection_positions(oa_index0, oa_valid0, lw.n0)
-    inv1 = selection_positions(oa_index1, oa_valid1, lw.n1)
+    """L_a on G_oa (B, K0, K1), ``out["conf_matrix_oa"]``: G_gt_oa and G_lc_oa are
+    G_gt and G_lc at (oa_index0[k], oa_index1[l]) of the model's output ``out``;
+    GT matches of unselected cells drop out."""
+    oa_valid0, oa_valid1 = out["oa_valid0"], out["oa_valid1"]
+    inv0 = selection_positions(out["oa_index0"], oa_valid0, lw.n0)
+    inv1 = selection_positions(out["oa_index1"], oa_valid1, lw.n1)
     b, k, m = gt.b_ids, inv0[gt.b_ids, gt.i_ids], inv1[gt.b_ids, gt.j_ids]
     sel = (k >= 0) & (m >= 0)
     pos_key = (gt.b_ids * lw.n0 + gt.i_ids) * lw.n1 + gt.j_ids
@@ -121,8 +119,9 @@ def overlap_area_loss(
     lk, lm = inv0[lb, li], inv1[lb, lj]
     keep = (lk >= 0) & (lm >= 0)
     lc = (lb[keep], lk[keep], lm[keep], lv[keep])
-    pos = (b[sel], k[sel], m[sel])
-    return weighted_match_loss(conf_oa, oa_valid0, oa_valid1, pos, lc, w, eps)
+    pos = (b[sel], k[sel], m[sel], w)
+    valid = (oa_valid0, oa_valid1)
+    return weighted_match_loss(out["conf_matrix_oa"], valid, pos, lc, eps)
 
 
 @torch.no_grad()
@@ -167,19 +166,9 @@ def total_loss(
 ) -> dict[str, torch.Tensor]:
     """L_t = a1 L_e + a2 L_a + a3 L_o + a4 L_c and its parts (detached), plus
     ``n_gt`` and ``fine_pos`` (fraction of refined matches within eta)."""
-    l_e = entire_image_loss(
-        out["conf_matrix"], gt, lw, batch.get("mask0"), batch.get("mask1"), cfg.eps
-    )
-    l_a = overlap_area_loss(
-        out["conf_matrix_oa"],
-        out["oa_index0"],
-        out["oa_valid0"],
-        out["oa_index1"],
-        out["oa_valid1"],
-        gt,
-        lw,
-        cfg.eps,
-    )
+    masks = batch.get("mask0"), batch.get("mask1")
+    l_e = entire_image_loss(out["conf_matrix"], gt, lw, masks, cfg.eps)
+    l_a = overlap_area_loss(out, gt, lw, cfg.eps)
     theta_gt, positive = fine_targets(batch, out, cfg.eta, cfg.depth_rel_thr)
     l_o = offset_loss(out["offset"], theta_gt, positive)
     l_c = confidence_loss(out["fine_confidence"], positive, cfg.eps)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -19,7 +19,7 @@ from ..errors import DataError
 from .config import TrainConfig
 from .distributed import DistContext, cleanup, setup
 from .optim import resolve_precision
-from .trainer import Trainer
+from .trainer import TrainData, Trainer
 
 LOG = logging.getLogger(__name__)
 VAL_SEED = 1_000_003  # validation pairs never share a seed with training pairs
@@ -43,10 +43,11 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
     if "+" in d.kind:
         return mixed_datasets(cfg)
     if d.kind == "synthetic":
-        from .datasets.synthetic import SyntheticDepthPairs
+        from .datasets.synthetic import SyntheticConfig, SyntheticDepthPairs
 
-        synth = SyntheticDepthPairs(d.height, d.width, seed=seed)
-        val = SyntheticDepthPairs(d.height, d.width, seed=seed + VAL_SEED)
+        sconf = SyntheticConfig(height=d.height, width=d.width)
+        synth = SyntheticDepthPairs(sconf, seed=seed)
+        val = SyntheticDepthPairs(sconf, seed=seed + VAL_SEED)
         return synth, [val[n] for n in range(d.val_pairs)]
     if d.kind == "homography":
         from .datasets.homography import HomographyConfig, HomographyPairs, list_photos
@@ -70,16 +71,18 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
         items = [val_ds[n] for n in range(d.val_pairs)]
         return HomographyPairs(train, hcfg, seed=seed), items
     if d.kind == "megadepth":
-        from .datasets.megadepth import MegaDepthPairs
+        from .datasets.megadepth import MegaDepthConfig, MegaDepthPairs
 
         if not d.scene_info:
             raise DataError("MegaDepth training needs --scene-info <npz file/folder>.")
-        ds = MegaDepthPairs(d.scene_info, d.root, d.max_side, seed=seed)
+        mconf = MegaDepthConfig(max_side=d.max_side)
+        ds = MegaDepthPairs(d.scene_info, d.root, mconf, seed=seed)
         # Validation: the last val_pairs pairs in file order, never trained on.
         n_val = min(d.val_pairs, len(ds) // 10)
         val_pairs = ds.pairs[len(ds) - n_val :]
         ds.pairs = ds.pairs[: len(ds) - n_val]
-        val_ds = MegaDepthPairs(d.scene_info, d.root, d.max_side, shuffle=False)
+        in_order = replace(mconf, shuffle=False)
+        val_ds = MegaDepthPairs(d.scene_info, d.root, in_order)
         val_ds.pairs = val_pairs
         return ds, [val_ds[n] for n in range(n_val)]
     if d.kind == "colmap":
@@ -149,9 +152,7 @@ def train(
             LOG.info("initialised from %s", init)
         dataset, val_items = build_datasets(cfg)
         validate = make_validation(cfg, val_items, ctx.device)
-        trainer = Trainer(
-            model, cfg, out_dir, dataset, ctx.device, validate, ctx.rank, ctx.world
-        )
+        trainer = Trainer(model, cfg, out_dir, TrainData(dataset, validate), ctx)
         if last.exists():
             trainer.load(last)
             LOG.info("resumed %s at step %d", last, trainer.step)

@@ -15,8 +15,10 @@ import math
 import os
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -25,6 +27,7 @@ from tqdm import tqdm
 from ..errors import CheckpointError
 from ..model.checkpoint import save_checkpoint
 from .config import TrainConfig
+from .distributed import DistContext, single_process
 from .groundtruth import coarse_gt
 from .losses import total_loss
 from .mlws import label_weights
@@ -53,12 +56,21 @@ def deadline_from(until: str, max_minutes: float, now: float | None = None) -> f
     return out
 
 
-class Trainer:
-    """Trains ``model`` (the fp32 master) on ``dataset`` with ``cfg``.
+@dataclass(frozen=True)
+class TrainData:
+    """What a run trains on: the training pairs, and ``validate(compute_model,
+    dtype) -> dict`` of floats, called on rank 0 (None: no validation)."""
 
-    ``validate`` (optional) is called as ``validate(compute_model, dtype)`` on rank 0
-    and returns a dict of floats. With ``world > 1`` the process group must be
-    initialised (see :mod:`oamatcher_sfm.train.distributed`).
+    dataset: Any
+    validate: Callable[[nn.Module, torch.dtype], dict] | None = None
+
+
+class Trainer:
+    """Trains ``model`` (the fp32 master) on ``data`` with ``cfg`` into ``out_dir``.
+
+    ``ctx`` places the process (default: a plain run on the CPU); with a world
+    larger than 1 the process group must be initialised (see
+    :mod:`oamatcher_sfm.train.distributed`).
     """
 
     def __init__(
@@ -66,18 +78,16 @@ class Trainer:
         model: nn.Module,
         cfg: TrainConfig,
         out_dir: str | Path,
-        dataset: torch.utils.data.Dataset,
-        device: torch.device | str = "cpu",
-        validate: Callable[[nn.Module, torch.dtype], dict] | None = None,
-        rank: int = 0,
-        world: int = 1,
+        data: TrainData,
+        ctx: DistContext | None = None,
     ):
+        ctx = ctx or single_process()
         self.cfg = cfg
-        self.device = torch.device(device)
+        self.device = ctx.device
         self.out_dir = Path(out_dir)
-        self.dataset = dataset
-        self.validate_fn = validate
-        self.rank, self.world = rank, world
+        self.dataset = data.dataset
+        self.validate_fn = data.validate
+        self.rank, self.world = ctx.rank, ctx.world
         model = model.to(self.device)
         if cfg.trainer.channels_last:
             model = model.to(memory_format=torch.channels_last)
@@ -87,7 +97,7 @@ class Trainer:
         self.opt, self.sched = build_optimizer(self.pm.master, cfg.optim)
         self.step = 0
         self.runner: nn.Module = self.pm.compute
-        if world > 1:
+        if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.runner = nn.parallel.DistributedDataParallel(
                 self.pm.compute, device_ids=ids, find_unused_parameters=True

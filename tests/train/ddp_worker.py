@@ -18,7 +18,7 @@ from oamatcher_sfm.train.datasets.homography import (
 )
 from oamatcher_sfm.train.distributed import cleanup, setup
 from oamatcher_sfm.train.run import build_model_config
-from oamatcher_sfm.train.trainer import Trainer
+from oamatcher_sfm.train.trainer import TrainData, Trainer
 
 
 class _Recording(HomographyPairs):
@@ -43,15 +43,7 @@ def main(photos: str, out: str) -> None:
         list_photos(photos, only="val")[:8], HomographyConfig(height=64, width=96)
     )
     torch.manual_seed(0)  # same initial weights on every rank (DDP also broadcasts)
-    tr = Trainer(
-        OAMatcher(build_model_config(cfg)),
-        cfg,
-        out,
-        ds,
-        "cpu",
-        rank=ctx.rank,
-        world=ctx.world,
-    )
+    tr = Trainer(OAMatcher(build_model_config(cfg)), cfg, out, TrainData(ds), ctx)
     tr.fit(max_steps=2)
     state = {k: v.clone() for k, v in tr.pm.master.state_dict().items()}
     torch.save(

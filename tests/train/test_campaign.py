@@ -10,7 +10,13 @@ import pytest
 import torch
 
 from oamatcher_sfm.train import campaign
-from oamatcher_sfm.train.campaign import Phase, read_state, run_campaign, should_ship
+from oamatcher_sfm.train.campaign import (
+    Campaign,
+    Phase,
+    read_state,
+    run_campaign,
+    should_ship,
+)
 from oamatcher_sfm.train.config import TrainConfig
 from oamatcher_sfm.train.trainer import Trainer
 
@@ -40,7 +46,7 @@ def test_campaign_resumes_from_the_state_file_alone(shared_data, tmp_path, monke
     a = Phase("a", 2)
     b = Phase("b", 3, (("data__rotation", 90.0), ("data__scale", (0.5, 2.0))))
     state, runs = tmp_path / "state.pt", tmp_path / "runs"
-    info = run_campaign((a,), state, runs, base, device="cpu")
+    info = run_campaign(Campaign((a,), state, runs, base), device="cpu")
     assert info["phase"] == 1 and info["carry"]
     st = read_state(state)
     assert st["trainer"]["step"] == 2 and [h["phase"] for h in st["history"]] == ["a"]
@@ -55,7 +61,7 @@ def test_campaign_resumes_from_the_state_file_alone(shared_data, tmp_path, monke
     monkeypatch.setattr(
         campaign.CampaignTrainer, "fit", lambda s, max_steps: real_fit(s, 1)
     )
-    info = run_campaign((a, b), state, runs, base, device="cpu")
+    info = run_campaign(Campaign((a, b), state, runs, base), device="cpu")
     assert info["phase"] == 1 and not info["carry"]
     st = read_state(state)
     assert st["trainer"]["step"] == 1 and st["phase_name"] == "b"
@@ -66,7 +72,7 @@ def test_campaign_resumes_from_the_state_file_alone(shared_data, tmp_path, monke
     # Resume on a "new machine": only the state file exists.
     monkeypatch.undo()
     shutil.rmtree(runs)
-    info = run_campaign((a, b), state, runs, base, device="cpu")
+    info = run_campaign(Campaign((a, b), state, runs, base), device="cpu")
     assert info["phase"] == 2 and _steps(runs / "b") == [2, 3]
     st = read_state(state)
     assert st["trainer"]["step"] == 3
@@ -102,7 +108,8 @@ def test_campaign_starts_from_the_shipped_weights(shared_data, tmp_path):
 
     base = _base(shared_data / "train_photos")  # refines 32 matches, shipped 256
     state = tmp_path / "state.pt"
-    run_campaign((Phase("a", 1),), state, tmp_path / "runs", base, DEFAULT_WEIGHTS)
+    one = Campaign((Phase("a", 1),), state, tmp_path / "runs", base, DEFAULT_WEIGHTS)
+    run_campaign(one)
     shipped, _ = load_checkpoint(DEFAULT_WEIGHTS)
     got = read_state(state)["trainer"]["model"]["state_dict"]
     w0 = shipped.state_dict()["backbone.conv1.weight"]
@@ -122,7 +129,8 @@ def test_campaign_script_status_and_export(shared_data, tmp_path):
     spec.loader.exec_module(script)
     base = _base(shared_data / "train_photos")
     state = tmp_path / "state.pt"
-    run_campaign((Phase("a", 2), Phase("b", 2)), state, tmp_path / "runs", base)
+    phases = (Phase("a", 2), Phase("b", 2))
+    run_campaign(Campaign(phases, state, tmp_path / "runs", base))
     st = script.status(state)
     assert st["phase_index"] == 2 and st["step"] == 2 and st["last_validation"]
     model_pt = script.export_model(state, tmp_path / "model.pt")
@@ -137,5 +145,6 @@ def test_campaign_stops_at_its_deadline(shared_data, tmp_path):
     base = _base(shared_data / "train_photos")
     state = tmp_path / "state.pt"
     # The deadline passes while the datasets are built: at most one step follows.
-    info = run_campaign((Phase("a", 50),), state, tmp_path / "runs", base, None, 1e-4)
+    todo = Campaign((Phase("a", 50),), state, tmp_path / "runs", base)
+    info = run_campaign(todo, 1e-4)
     assert info["phase"] == 0 and read_state(state)["trainer"]["step"] <= 1

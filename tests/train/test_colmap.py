@@ -23,7 +23,12 @@ from oamatcher_sfm.train.datasets.colmap import (
     split_pairs,
 )
 from oamatcher_sfm.train.datasets.megadepth import scale_intrinsics
-from oamatcher_sfm.train.groundtruth import cell_centres, coarse_gt, warp_depth
+from oamatcher_sfm.train.groundtruth import (
+    DepthWarp,
+    cell_centres,
+    coarse_gt,
+    warp_depth,
+)
 from oamatcher_sfm.train.sampling import collate
 
 pytestmark = pytest.mark.slow
@@ -82,15 +87,15 @@ def test_correspondences_agree_with_the_true_geometry(scenes, truth):
             d[:h, :w] = torch.from_numpy(_true_depth(truth, v))
             depths.append(d[None])
         pts = cell_centres(SIDE // 8, SIDE // 8)
-        true_pts, true_ok = warp_depth(
-            pts,
-            torch.zeros(len(pts), dtype=torch.long),
+        geo = DepthWarp(
             depths[0],
             depths[1],
             torch.from_numpy(scale_intrinsics(Ka, *va.scale)).float()[None],
             torch.from_numpy(scale_intrinsics(Kb, *vb.scale)).float()[None],
             torch.from_numpy(Tb @ np.linalg.inv(Ta)).float()[None],
         )
+        b = torch.zeros(len(pts), dtype=torch.long)
+        true_pts, true_ok = warp_depth(pts, b, geo)
         ok = gt.w_valid0[0] & true_ok
         assert ok.sum() > 100
         errors.append((gt.w_pt0[0][ok] - true_pts[ok]).norm(dim=1))

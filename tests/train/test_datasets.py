@@ -13,8 +13,12 @@ import torch
 
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.train.datasets.homography import HomographyPairs, list_photos
-from oamatcher_sfm.train.datasets.megadepth import MegaDepthPairs, scale_intrinsics
-from oamatcher_sfm.train.groundtruth import coarse_gt, warp_homography
+from oamatcher_sfm.train.datasets.megadepth import (
+    MegaDepthConfig,
+    MegaDepthPairs,
+    scale_intrinsics,
+)
+from oamatcher_sfm.train.groundtruth import HomographyWarp, coarse_gt, warp_homography
 from oamatcher_sfm.train.sampling import collate
 
 
@@ -59,7 +63,7 @@ def _fake_megadepth(tmp_path):
 
 def test_megadepth_fake_root_resize_pad_and_gt(tmp_path):
     K = _fake_megadepth(tmp_path)
-    ds = MegaDepthPairs(tmp_path / "scene.npz", root=tmp_path, max_side=80)
+    ds = MegaDepthPairs(tmp_path / "scene.npz", tmp_path, MegaDepthConfig(max_side=80))
     item = ds[0]
     assert item["image0"].shape == (1, 80, 80) and item["depth0"].shape == (80, 80)
     assert item["mask0"].shape == (10, 10)
@@ -78,7 +82,7 @@ def test_megadepth_fake_root_resize_pad_and_gt(tmp_path):
 def test_megadepth_names_missing_depth(tmp_path):
     _fake_megadepth(tmp_path)
     (tmp_path / "depth/1.h5").unlink()
-    ds = MegaDepthPairs(tmp_path / "scene.npz", root=tmp_path, max_side=80)
+    ds = MegaDepthPairs(tmp_path / "scene.npz", tmp_path, MegaDepthConfig(max_side=80))
     with pytest.raises(DataError, match="depth/1.h5"):
         ds[0]
 
@@ -100,8 +104,9 @@ def test_homography_pairs_exact_gt_and_determinism(shared_data):
         prod / prod[2, 2], torch.eye(3, dtype=torch.float64), atol=1e-5
     )
     pts = torch.tensor([[100.0, 80.0], [200.5, 150.25]])
-    w, _ = warp_homography(pts, torch.zeros(2).long(), a["H_0to1"][None], (240, 320))
-    back, _ = warp_homography(w, torch.zeros(2).long(), a["H_1to0"][None], (240, 320))
+    b = torch.zeros(2).long()
+    w, _ = warp_homography(pts, b, HomographyWarp(a["H_0to1"][None], (240, 320)))
+    back, _ = warp_homography(w, b, HomographyWarp(a["H_1to0"][None], (240, 320)))
     assert torch.allclose(back, pts, atol=1e-2)
     # exactness: image 1 sampled at the warp of image-0 pixels looks like image 0
     # (up to the photometric changes): high correlation on valid pixels
@@ -116,9 +121,12 @@ def test_homography_pairs_exact_gt_and_determinism(shared_data):
 
 
 def test_synthetic_depth_pairs_gt_is_photo_consistent():
-    from oamatcher_sfm.train.datasets.synthetic import SyntheticDepthPairs
+    from oamatcher_sfm.train.datasets.synthetic import (
+        SyntheticConfig,
+        SyntheticDepthPairs,
+    )
 
-    ds = SyntheticDepthPairs(height=96, width=128, seed=2)
+    ds = SyntheticDepthPairs(SyntheticConfig(height=96, width=128), seed=2)
     item = ds[3]
     assert item["image0"].shape == (1, 96, 128) and item["depth0"].shape == (96, 128)
     assert torch.equal(ds[3]["image1"], item["image1"])  # deterministic

@@ -7,7 +7,12 @@ import math
 import numpy as np
 import torch
 
-from oamatcher_sfm.train.groundtruth import cell_centres, coarse_gt, warp_depth
+from oamatcher_sfm.train.groundtruth import (
+    DepthWarp,
+    cell_centres,
+    coarse_gt,
+    warp_depth,
+)
 
 
 def _depth_batch(depth1: torch.Tensor, tx: float = 0.1) -> dict:
@@ -83,15 +88,10 @@ def test_warp_depth_general_pose_by_hand():
     T[:3, :3], T[:3, 3] = R, t
     depth1 = torch.zeros(1, 480, 640)
     depth1[0, int(round(v)), int(round(u))] = float(X1[2])
-    w, valid = warp_depth(
-        torch.tensor([[x, y]]),
-        torch.tensor([0]),
-        torch.full((1, 480, 640), z),
-        depth1,
-        torch.tensor(K, dtype=torch.float32)[None],
-        torch.tensor(K, dtype=torch.float32)[None],
-        torch.tensor(T, dtype=torch.float32)[None],
-    )
+    Kt = torch.tensor(K, dtype=torch.float32)[None]
+    T_0to1 = torch.tensor(T, dtype=torch.float32)[None]
+    geo = DepthWarp(torch.full((1, 480, 640), z), depth1, Kt, Kt, T_0to1)
+    w, valid = warp_depth(torch.tensor([[x, y]]), torch.tensor([0]), geo)
     assert valid.item()
     assert abs(w[0, 0].item() - u) < 1e-3 and abs(w[0, 1].item() - v) < 1e-3
 

@@ -50,10 +50,10 @@ def test_weighted_match_loss_by_hand():
     G = torch.tensor([[[0.6, 0.3, 0.1], [0.2, 0.5, 0.3]]])
     ones_r = torch.ones(1, 2, dtype=torch.bool)
     ones_c = torch.ones(1, 3, dtype=torch.bool)
-    pos = (torch.tensor([0, 0]), torch.tensor([0, 1]), torch.tensor([0, 1]))
     w = torch.tensor([0.8, 0.6])
+    pos = (torch.tensor([0, 0]), torch.tensor([0, 1]), torch.tensor([0, 1]), w)
     lc = (torch.tensor([0]), torch.tensor([0]), torch.tensor([1]), torch.tensor([0.2]))
-    loss = weighted_match_loss(G, ones_r, ones_c, pos, lc, w)
+    loss = weighted_match_loss(G, (ones_r, ones_c), pos, lc)
     pos_term = (0.8 * math.log(0.6) + 0.6 * math.log(0.5)) / 2
     negs = [(0.3, 0.2), (0.1, 0.0), (0.2, 0.0), (0.3, 0.0)]  # (G, G_lc)
     neg_term = sum((1 - g_lc) * math.log(1 - g) for g, g_lc in negs) / 4
@@ -65,7 +65,7 @@ def test_entire_image_loss_respects_masks():
     gt = _gt([(0, 0)], 2, 3)
     lw = _lw([(0, 0, 0, 0.9), (0, 1, 1, 0.5)], 2, 3)
     mask1 = torch.tensor([[[True, True, False]]])
-    loss = entire_image_loss(G, gt, lw, None, mask1)
+    loss = entire_image_loss(G, gt, lw, (None, mask1))
     pos_term = 0.9 * math.log(0.6)
     neg_term = (math.log(0.7) + math.log(0.8) + 0.5 * math.log(0.5)) / 3
     assert math.isclose(loss.item(), -(pos_term + neg_term), rel_tol=1e-5)
@@ -78,7 +78,9 @@ def test_overlap_area_loss_maps_indices():
     idx1, val1 = torch.tensor([[1, 0, 0]]), torch.tensor([[True, True, False]])
     gt = _gt([(2, 1), (0, 0)], 4, 4)  # (0, 0) is outside the selection: dropped
     lw = _lw([(0, 2, 1, 0.8), (0, 3, 0, 0.3), (0, 0, 0, 1.0)], 4, 4)
-    loss = overlap_area_loss(G_oa, idx0, val0, idx1, val1, gt, lw)
+    out = {"conf_matrix_oa": G_oa, "oa_index0": idx0, "oa_valid0": val0}
+    out.update(oa_index1=idx1, oa_valid1=val1)
+    loss = overlap_area_loss(out, gt, lw)
     pos_term = 0.8 * math.log(0.7)  # (2,1) -> (k=0, l=0)
     neg = [(0.2, 0.0), (0.1, 0.0), (0.4, 0.3)]  # (k,l) = (0,1), (1,0), (1,1)=(3,0)
     neg_term = sum((1 - c) * math.log(1 - g) for g, c in neg) / 3

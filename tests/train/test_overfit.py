@@ -11,7 +11,7 @@ from oamatcher_sfm.io.images import read_image, to_gray_float
 from oamatcher_sfm.model.oamatcher import OAMatcher
 from oamatcher_sfm.train.config import TrainConfig
 from oamatcher_sfm.train.run import build_model_config
-from oamatcher_sfm.train.trainer import Trainer
+from oamatcher_sfm.train.trainer import TrainData, Trainer
 
 SCALE = 0.2  # 800x640 -> 160x128
 
@@ -58,7 +58,7 @@ def test_overfit_one_real_pair(shared_data, tmp_path):
         trainer__precision="bf16-autocast", optim__warmup_steps=0, optim__lr=1e-3
     )
     torch.manual_seed(0)
-    tr = Trainer(OAMatcher(build_model_config(cfg)), cfg, tmp_path, None)
+    tr = Trainer(OAMatcher(build_model_config(cfg)), cfg, tmp_path, TrainData(None))
     n_before, ok_before = _coarse_correct(tr.pm.compute, batch, Hs)
     losses = [tr.train_step(batch)["loss"] for _ in range(60)]
     n_after, ok_after = _coarse_correct(tr.pm.compute, batch, Hs)

@@ -19,7 +19,7 @@ from oamatcher_sfm.train.datasets.homography import (
 )
 from oamatcher_sfm.train.optim import lr_factor
 from oamatcher_sfm.train.run import build_model_config
-from oamatcher_sfm.train.trainer import Trainer, deadline_from
+from oamatcher_sfm.train.trainer import TrainData, Trainer, deadline_from
 
 
 def test_lr_schedule_warmup_then_halving():
@@ -53,7 +53,7 @@ def _tiny(shared_data, precision="fp32"):
 
 def _new(cfg, ds, out):
     torch.manual_seed(0)
-    return Trainer(OAMatcher(build_model_config(cfg)), cfg, out, ds)
+    return Trainer(OAMatcher(build_model_config(cfg)), cfg, out, TrainData(ds))
 
 
 def test_resume_gives_the_same_state(shared_data, tmp_path):

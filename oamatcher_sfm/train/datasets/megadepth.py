@@ -15,6 +15,7 @@ the difference is (1 - s) / 2 px, far below a 1/8 cell.)
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -25,6 +26,20 @@ import torch
 from ...data.scene_info import ScenePair, load_scene_infos
 from ...errors import DataError
 from ...io.images import read_image, to_gray_float
+
+
+@dataclass(frozen=True)
+class MegaDepthConfig:
+    """How pairs are read: the longer side of the network input (a multiple of 8),
+    the overlap range (min, max] of the pairs kept, the root of the depth files
+    (None: the image root), and whether each epoch shuffles the pairs (by the seed)
+    or keeps them in file order."""
+
+    max_side: int = 840
+    min_overlap: float = 0.0
+    max_overlap: float = 1.0
+    depth_root: Path | None = None
+    shuffle: bool = True
 
 
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
@@ -98,31 +113,28 @@ class MegaDepthPairs(torch.utils.data.Dataset):
         self,
         scene_info: str | Path | Sequence[str | Path],
         root: str | Path,
-        max_side: int = 840,
-        min_overlap: float = 0.0,
-        max_overlap: float = 1.0,
-        depth_root: str | Path | None = None,
+        conf: MegaDepthConfig = MegaDepthConfig(),
         seed: int = 0,
-        shuffle: bool = True,
     ):
-        if max_side % 8:
+        if conf.max_side % 8:
             raise ValueError("max_side must be a multiple of 8")
         paths = [scene_info] if isinstance(scene_info, str | Path) else scene_info
+        overlap = (conf.min_overlap, conf.max_overlap)
         self.pairs: list[tuple[str, ScenePair]] = []
         for p in paths:
             for info in load_scene_infos(p):
-                for pair in info.iter_pairs(min_overlap, max_overlap):
+                for pair in info.iter_pairs(*overlap):
                     self.pairs.append((info.name, pair))
         if not self.pairs:
             raise DataError(
-                f"no pairs with overlap in ({min_overlap}, {max_overlap}] in "
+                f"no pairs with overlap in ({overlap[0]}, {overlap[1]}] in "
                 f"{', '.join(str(p) for p in paths)}."
             )
         self.root = Path(root)
-        self.depth_root = Path(depth_root) if depth_root else self.root
-        self.max_side = max_side
+        self.depth_root = Path(conf.depth_root) if conf.depth_root else self.root
+        self.max_side = conf.max_side
         self.seed = seed
-        self.shuffle = shuffle
+        self.shuffle = conf.shuffle
 
     def __len__(self) -> int:
         return len(self.pairs)

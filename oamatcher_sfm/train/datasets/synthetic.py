@@ -10,6 +10,7 @@ and depth discontinuities that no homography has.
 from __future__ import annotations
 
 from collections import OrderedDict
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -17,28 +18,33 @@ import torch
 from ...io.images import to_gray_float
 
 
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """Pairs of `height` x `width` (multiples of 8), `pairs_per_scene` of each
+    scene, at least `min_overlap` co-visible; `cached_scenes` scenes are kept built;
+    the dataset has `length` items."""
+
+    height: int = 240
+    width: int = 320
+    pairs_per_scene: int = 50
+    min_overlap: float = 0.3
+    cached_scenes: int = 4
+    length: int = 10**9
+
+
 class SyntheticDepthPairs(torch.utils.data.Dataset):
     """Item keys: ``image0/1`` (1, H, W) float32 [0, 1], ``depth0/1`` (H, W)
     (0 = sky), ``K0/1`` (3, 3), ``T_0to1``, ``T_1to0`` (4, 4), ``index`` int."""
 
-    def __init__(
-        self,
-        height: int = 240,
-        width: int = 320,
-        pairs_per_scene: int = 50,
-        seed: int = 0,
-        min_overlap: float = 0.3,
-        cached_scenes: int = 4,
-        length: int = 10**9,
-    ):
-        if height % 8 or width % 8:
+    def __init__(self, conf: SyntheticConfig = SyntheticConfig(), seed: int = 0):
+        if conf.height % 8 or conf.width % 8:
             raise ValueError("height and width must be multiples of 8")
-        self.size = (width, height)
-        self.pairs_per_scene = pairs_per_scene
+        self.size = (conf.width, conf.height)
+        self.pairs_per_scene = conf.pairs_per_scene
         self.seed = seed
-        self.min_overlap = min_overlap
-        self.cached_scenes = cached_scenes
-        self.length = length
+        self.min_overlap = conf.min_overlap
+        self.cached_scenes = conf.cached_scenes
+        self.length = conf.length
         self._scenes: OrderedDict[int, object] = OrderedDict()
 
     def __len__(self) -> int:
