@@ -184,9 +184,10 @@ def _make_matcher(name: str, conf: BenchConfig):
 
 
 def bench_matcher(
-    name: str, conf: BenchConfig, scene: Path, db, queries, gt, work: Path
+    name: str, conf: BenchConfig, queries: list[str], gt, work: Path
 ) -> dict:
-    """Reconstruct the database with one matcher, align, localize the queries."""
+    """Reconstruct the database (`work`/db) with one matcher, align it to the
+    ground truth `gt`, localize the queries (`work`/queries)."""
     out: dict = {}
     matcher = _make_matcher(name, conf)
     rconf = ReconstructConfig(
@@ -270,7 +271,7 @@ def run(conf: BenchConfig) -> dict:
         res["retrieval"] = bench_retrieval(conf, scene, db, queries, retrieval_matcher)
         for m in conf.matchers:
             logger.info("%s: %s", s, m)
-            res[m] = bench_matcher(m, conf, scene, db, queries, gt, work)
+            res[m] = bench_matcher(m, conf, queries, gt, work)
             per_query = res[m].get("per_query", {})
             for q in queries:
                 pq = per_query.get(q, {})
