@@ -69,5 +69,5 @@ def test_localize_options_reach_the_localization_config():
     conf = O.config_from_args(p.parse_args(argv), table, LocalizeRunConfig())
     assert conf.localize.num_db == 3 and conf.localize.retrieval.method == "vocab_tree"
     assert conf.localize.upright.mode == "search" and conf.max_matches == 500
-    assert str(conf.localize.query_masks) == "qm" and not conf.progress
+    assert str(conf.localize.query_masks) == "qm" and not conf.localize.progress
     assert conf.localize.masks is None
