@@ -70,8 +70,7 @@ def sample_cameras(
     conf: SampleConfig = SampleConfig(),
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """The sample's cameras (K OpenCV style, T_w2c), in image order. Cheap."""
-    return synthetic.orbit_cameras(
-        conf.num_images,
+    orbit = synthetic.Orbit(
         radius=conf.radius,
         height=conf.height,
         arc_deg=conf.arc_deg,
@@ -80,6 +79,7 @@ def sample_cameras(
         size=conf.size,
         hfov_deg=conf.hfov_deg,
     )
+    return synthetic.orbit_cameras(conf.num_images, orbit)
 
 
 def sample_scene(conf: SampleConfig = SampleConfig()) -> synthetic.Scene:
@@ -98,9 +98,12 @@ def write_model(
     is corner-origin."""
     cx, cy = to_colmap(np.array([K[0, 2], K[1, 2]]))
     camera = pycolmap.Camera(
-        model="PINHOLE", width=size[0], height=size[1],
-        params=[K[0, 0], K[1, 1], cx, cy], camera_id=1,
-    )  # fmt: skip
+        model="PINHOLE",
+        width=size[0],
+        height=size[1],
+        params=[K[0, 0], K[1, 1], cx, cy],
+        camera_id=1,
+    )
     rec = pycolmap.Reconstruction()
     rec.add_camera_with_trivial_rig(camera)
     for i, (name, T) in enumerate(poses, start=1):

@@ -17,12 +17,14 @@ For each query:
    intrinsics from a prior (no EXIF, none given) the focal length is refined.
 
 A query that fails at any step is kept in the results with the reason.
-Poses are written in hloc's format, `name qw qx qy qz tx ty tz` (cam_from_world).
+Poses are written in hloc's format (`sfm/poses.py`); `main` is `oamatcher-sfm
+localize`.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import logging
 import time
@@ -38,7 +40,8 @@ import pycolmap
 from ..errors import DataError, OAMatcherError
 from ..io.geometry import from_colmap, to_colmap
 from .pair_run import mask_of, match_db
-from .retrieval import RetrievalConfig, rank_images
+from .poses import read_query_list, resolve_model, write_poses
+from .retrieval import ImageSet, RetrievalConfig, rank_images
 from .upright import UprightConfig, image_reader, matching_infos
 
 logger = logging.getLogger(__name__)
@@ -63,100 +66,7 @@ class LocalizeConfig:
     masks: Path | None = None  # masks of the model's images (io/masks.py)
     query_masks: Path | None = None  # masks of the queries
     upright: UprightConfig = field(default_factory=UprightConfig)  # sfm/upright.py
-
-
-# ---- model and files -----------------------------------------------------------------
-
-
-def resolve_model(model: Path) -> tuple[Path, Path | None]:
-    """A COLMAP model folder and, for a `reconstruct` output, its image folder.
-
-    Accepts a model folder (cameras.bin / .txt), or a `reconstruct` output with
-    `sparse/0` and `summary.json` (whose `images_dir` is returned).
-
-    Raises:
-        DataError: no model is found at `model`.
-    """
-    model = Path(model)
-
-    def is_model(p: Path) -> bool:
-        return (p / "cameras.bin").exists() or (p / "cameras.txt").exists()
-
-    if is_model(model):
-        return model, None
-    if is_model(model / "sparse" / "0"):
-        images = None
-        try:
-            summary = json.loads((model / "summary.json").read_text())
-            images = Path(summary["images_dir"])
-        except (OSError, ValueError, KeyError, TypeError):
-            pass
-        return model / "sparse" / "0", images
-    raise DataError(
-        f"no COLMAP model in {model} (no cameras.bin/.txt there or in sparse/0); "
-        "pass a model folder or the --output of `oamatcher-sfm reconstruct`"
-    )
-
-
-def read_query_list(path: Path) -> tuple[list[str], dict[str, pycolmap.Camera]]:
-    """Names, and cameras where given, from a query list.
-
-    Lines are `name` or hloc's `name MODEL WIDTH HEIGHT PARAMS...`.
-
-    Raises:
-        DataError: a line has a camera that COLMAP does not accept.
-    """
-    names, cameras = [], {}
-    for num, line in enumerate(Path(path).read_text().splitlines(), 1):
-        parts = line.split("#", 1)[0].split()
-        if not parts:
-            continue
-        names.append(parts[0])
-        if len(parts) == 1:
-            continue
-        try:
-            model, w, h = parts[1], int(parts[2]), int(parts[3])
-            camera = pycolmap.Camera.create_from_model_name(0, model, 1.0, w, h)
-            camera.params = [float(p) for p in parts[4:]]
-            if not camera.verify_params():
-                raise ValueError("wrong number of parameters")
-        except (IndexError, ValueError) as err:
-            raise DataError(
-                f"line {num} of {path}: `{line.strip()}` is not `name MODEL W H "
-                f"PARAMS...` ({err})"
-            ) from err
-        cameras[parts[0]] = camera
-    return names, cameras
-
-
-def write_poses(path: Path, poses: Mapping[str, pycolmap.Rigid3d]) -> Path:
-    """`name qw qx qy qz tx ty tz` per localized query (hloc's format)."""
-    lines = []
-    for name, pose in poses.items():
-        quat = np.asarray(pose.rotation.quat, np.float64)
-        x, y, z, w = quat / np.linalg.norm(quat)
-        t = pose.translation
-        lines.append(f"{name} {w} {x} {y} {z} {t[0]} {t[1]} {t[2]}\n")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(lines))
-    return path
-
-
-def read_poses(path: Path) -> dict[str, pycolmap.Rigid3d]:
-    """Read a poses file written by `write_poses` (or hloc)."""
-    poses = {}
-    for num, line in enumerate(Path(path).read_text().splitlines(), 1):
-        parts = line.split()
-        if not parts:
-            continue
-        if len(parts) != 8:
-            raise DataError(f"line {num} of {path} is not `name qw qx qy qz tx ty tz`")
-        qw, qx, qy, qz, tx, ty, tz = map(float, parts[1:])
-        quat = np.array([qx, qy, qz, qw])
-        rot = pycolmap.Rotation3d(quat / np.linalg.norm(quat))
-        poses[parts[0]] = pycolmap.Rigid3d(rot, np.array([tx, ty, tz]))
-    return poses
+    progress: bool = True  # a progress bar over the queries
 
 
 # ---- the steps -----------------------------------------------------------------------
@@ -328,21 +238,27 @@ def _radius_scale(matcher: Any, info: Any) -> float:
     return matching_scale((info.width, info.height), matcher_resize_max(matcher))
 
 
+@dataclass(frozen=True)
+class Queries:
+    """The images to localize: names under `root`, the cameras known by name (the
+    others from EXIF or the prior), and the database images of each query (None:
+    retrieval chooses them)."""
+
+    names: Sequence[str]
+    root: Path
+    cameras: Mapping[str, pycolmap.Camera] = field(default_factory=dict)
+    db_images: Mapping[str, Sequence[str]] | None = None
+
+
 def localize(
     model: pycolmap.Reconstruction,
     db_root: Path,
-    queries: Sequence[str],
-    q_root: Path,
+    queries: Queries,
     matcher: Any,
     conf: LocalizeConfig = LocalizeConfig(),
-    cameras: Mapping[str, pycolmap.Camera] | None = None,
-    db_images: Mapping[str, Sequence[str]] | None = None,
-    progress: bool = True,
 ) -> list[QueryResult]:
-    """Localize every query; failures are in the results, never left out.
-
-    `cameras` give known intrinsics per query (else EXIF, else the prior);
-    `db_images` replaces retrieval with given database images per query.
+    """Localize every query against `model`, whose images are in `db_root`;
+    failures are in the results, never left out.
 
     Raises:
         DataError: the model has no registered image, or a database image of the
@@ -350,114 +266,159 @@ def localize(
     """
     from tqdm import tqdm
 
+    localizer = _Localizer(model, db_root, matcher, conf)
+    results = {q: QueryResult(q) for q in queries.names}
+    infos = _query_infos(queries, results, conf.upright.mode)
+    db_images = queries.db_images
+    if db_images is None:
+        readable = [q for q in queries.names if q in infos]
+        db_images = localizer.retrieve(queries.root, readable)
+    for q in tqdm(list(infos), desc="localizing", disable=not conf.progress):
+        localizer(results[q], infos[q], db_images.get(q, []), queries.cameras.get(q))
+    return [results[q] for q in queries.names]
+
+
+def _query_infos(
+    queries: Queries, results: dict[str, QueryResult], mode: str
+) -> dict[str, Any]:
+    """The readable queries' infos in the frame `mode` matches; the others get
+    their reason in `results`."""
     from .images import inspect_image
 
-    read_image = image_reader(conf.upright.mode)
-    cameras = cameras or {}
-    reg = {model.images[i].name: model.images[i] for i in model.reg_image_ids()}
-    if not reg:
-        raise DataError("the model has no registered image to localize against")
-    db_names = sorted(reg)
-    q_infos, results = {}, {q: QueryResult(q) for q in queries}
-    for q in queries:
+    infos = {}
+    for q in queries.names:
         try:
-            q_infos[q] = inspect_image(q_root, q)
+            infos[q] = inspect_image(queries.root, q)
         except OAMatcherError as err:
             results[q].reason = f"unreadable query: {err}"
-    q_infos = matching_infos(q_infos, conf.upright.mode)
-    if db_images is None:
-        ok = [q for q in queries if q in q_infos]
-        ranking = (
-            rank_images(db_root, db_names, ok, conf.retrieval, q_root, matcher)
-            if ok
-            else {}
-        )
-        db_images = select_database(ranking, model, conf)
-    db_infos: dict[str, Any] = {}
-    feats = _Features(matcher, conf.cache_size)
-    for q in tqdm(list(q_infos), desc="localizing", disable=not progress):
+    return matching_infos(infos, mode)
+
+
+class _Localizer:
+    """What the queries of one run share: the model's registered images, their
+    infos and matcher features (computed once), the settings."""
+
+    def __init__(self, model, db_root: Path, matcher: Any, conf: LocalizeConfig):
+        self.model, self.db_root, self.conf = model, db_root, conf
+        registered = (model.images[i] for i in model.reg_image_ids())
+        self.reg = {image.name: image for image in registered}
+        if not self.reg:
+            raise DataError("the model has no registered image to localize against")
+        self.feats = _Features(matcher, conf.cache_size)
+        self.read_image = image_reader(conf.upright.mode)
+        self.db_infos: dict[str, Any] = {}
+
+    def retrieve(self, root: Path, names: list[str]) -> dict[str, list[str]]:
+        """The database images of the queries `names` under `root`
+        (`select_database` of their retrieval ranking)."""
+        if not names:
+            return {}
+        db, queries = ImageSet(self.db_root, sorted(self.reg)), ImageSet(root, names)
+        matcher = self.feats.matcher
+        ranking = rank_images(db, queries, self.conf.retrieval, matcher)
+        return select_database(ranking, self.model, self.conf)
+
+    def __call__(
+        self,
+        res: QueryResult,
+        info: Any,
+        db_list: Sequence[str],
+        camera: pycolmap.Camera | None,
+    ) -> None:
+        """Localize one query into `res` (its pose, or why there is none)."""
         start = time.perf_counter()
-        res = results[q]
         try:
-            _localize_one(
-                res, q_infos[q], list(db_images.get(q, [])), reg, db_root,
-                db_infos, feats, model, conf, cameras.get(q), read_image,
-            )  # fmt: skip
+            self._localize(res, info, db_list, camera)
         except OAMatcherError as err:
             res.reason = str(err)
         res.time_s = round(time.perf_counter() - start, 3)
         if res.pose is None:
-            logger.warning("query %s not localized: %s", q, res.reason)
-    return [results[q] for q in queries]
+            logger.warning("query %s not localized: %s", res.name, res.reason)
 
+    def _localize(
+        self,
+        res: QueryResult,
+        info: Any,
+        db_list: Sequence[str],
+        camera: pycolmap.Camera | None,
+    ) -> None:
+        res.db_images = [d for d in db_list if d in self.reg]
+        if not res.db_images:
+            res.reason = "no database image selected (retrieval returned none)"
+            return
+        p2d, pid = self._correspondences(res, info)
+        if camera is None:
+            camera, prior = query_camera(info, self.conf)
+            res.focal_from = "prior" if prior else "exif"
+        else:
+            prior = False
+            res.focal_from = "given"
+        if res.num_2d3d < max(4, self.conf.min_inliers):
+            res.camera = _camera_json(camera)
+            res.reason = (
+                f"only {res.num_2d3d} 2D-3D correspondences from {res.num_matches} "
+                f"matches with {len(res.db_images)} database images"
+            )
+            return
+        self._pose(res, p2d, pid, camera, prior)
 
-def _localize_one(
-    res: QueryResult,
-    info: Any,
-    db_list: list[str],
-    reg: Mapping[str, pycolmap.Image],
-    db_root: Path,
-    db_infos: dict,
-    feats: _Features,
-    model: pycolmap.Reconstruction,
-    conf: LocalizeConfig,
-    camera: pycolmap.Camera | None,
-    read_image: Callable,
-) -> None:
-    from .images import inspect_image
+    def _db_info(self, name: str) -> Any:
+        from .images import inspect_image
 
-    res.db_images = [d for d in db_list if d in reg]
-    if not res.db_images:
-        res.reason = "no database image selected (retrieval returned none)"
-        return
-    fq = feats.get(
-        ("q", res.name), lambda: read_image(info), mask_of(conf.query_masks, info)
-    )
-    pts2d, pids, scores = [], [], []
-    for d in res.db_images:
-        if d not in db_infos:
-            found = {d: inspect_image(db_root, d)}
-            db_infos[d] = matching_infos(found, conf.upright.mode)[d]
-        dinfo = db_infos[d]
-        scale = _radius_scale(feats.matcher, dinfo)
-        out = match_db(feats, fq, dinfo, (conf.masks, conf.upright), read_image, scale)
-        kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
-        kd = dinfo.to_raw(np.asarray(out["keypoints1"], np.float64))
-        res.num_matches += len(kq)
-        radius = conf.radius * _radius_scale(feats.matcher, dinfo)
-        idx, ids, _ = lift_matches(kd, reg[d], radius)
-        pts2d.append(kq[idx])
-        pids.append(ids)
-        scores.append(np.asarray(out["confidence"], np.float64)[idx])
-    p2d, pid, sc = (np.concatenate(x) for x in (pts2d, pids, scores))
-    keep = best_per_point(p2d, pid, sc)
-    p2d, pid = p2d[keep], pid[keep]
-    res.num_2d3d = len(pid)
-    if camera is None:
-        camera, prior = query_camera(info, conf)
-        res.focal_from = "prior" if prior else "exif"
-    else:
-        prior = False
-        res.focal_from = "given"
-    if res.num_2d3d < max(4, conf.min_inliers):
+        if name not in self.db_infos:
+            found = {name: inspect_image(self.db_root, name)}
+            self.db_infos[name] = matching_infos(found, self.conf.upright.mode)[name]
+        return self.db_infos[name]
+
+    def _correspondences(
+        self, res: QueryResult, info: Any
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Query points (M, 2) and the 3D point ids they see: the matches with each
+        database image lifted to its model points, one observation per point."""
+        conf = self.conf
+        load = functools.partial(self.read_image, info)
+        fq = self.feats.get(("q", res.name), load, mask_of(conf.query_masks, info))
+        pts2d, pids, scores = [], [], []
+        for d in res.db_images:
+            dinfo = self._db_info(d)
+            scale = _radius_scale(self.feats.matcher, dinfo)
+            out = match_db(self.feats, fq, dinfo, (conf.masks, conf.upright), scale)
+            kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
+            kd = dinfo.to_raw(np.asarray(out["keypoints1"], np.float64))
+            res.num_matches += len(kq)
+            idx, ids, _ = lift_matches(kd, self.reg[d], conf.radius * scale)
+            pts2d.append(kq[idx])
+            pids.append(ids)
+            scores.append(np.asarray(out["confidence"], np.float64)[idx])
+        p2d, pid, sc = (np.concatenate(x) for x in (pts2d, pids, scores))
+        keep = best_per_point(p2d, pid, sc)
+        res.num_2d3d = len(keep)
+        return p2d[keep], pid[keep]
+
+    def _pose(
+        self,
+        res: QueryResult,
+        p2d: np.ndarray,
+        pid: np.ndarray,
+        camera: pycolmap.Camera,
+        prior: bool,
+    ) -> None:
+        """Absolute pose of the 2D-3D correspondences; the focal refined with a
+        prior camera."""
+        xyz = np.stack([self.model.points3D[int(i)].xyz for i in pid])
+        camera = copy.deepcopy(camera)  # refinement edits it in place
+        found = estimate_pose(p2d, xyz, camera, self.conf, refine_focal=prior)
         res.camera = _camera_json(camera)
-        res.reason = (
-            f"only {res.num_2d3d} 2D-3D correspondences from {res.num_matches} "
-            f"matches with {len(res.db_images)} database images"
-        )
-        return
-    xyz = np.stack([model.points3D[int(i)].xyz for i in pid])
-    camera = copy.deepcopy(camera)  # refinement edits it in place
-    found = estimate_pose(p2d, xyz, camera, conf, refine_focal=prior)
-    res.camera = _camera_json(camera)
-    if found is None:
-        res.reason = f"absolute pose RANSAC found no pose ({res.num_2d3d} 2D-3D)"
-        return
-    res.num_inliers = int(found["num_inliers"])
-    if res.num_inliers < conf.min_inliers:
-        res.reason = f"only {res.num_inliers} PnP inliers (< {conf.min_inliers})"
-        return
-    res.pose = found["cam_from_world"]
+        if found is None:
+            res.reason = f"absolute pose RANSAC found no pose ({res.num_2d3d} 2D-3D)"
+            return
+        res.num_inliers = int(found["num_inliers"])
+        if res.num_inliers < self.conf.min_inliers:
+            res.reason = (
+                f"only {res.num_inliers} PnP inliers (< {self.conf.min_inliers})"
+            )
+            return
+        res.pose = found["cam_from_world"]
 
 
 def _camera_json(camera: pycolmap.Camera) -> dict:
@@ -486,3 +447,98 @@ def write_results(
     }
     Path(log_path).write_text(json.dumps(log, indent=2, default=str))
     return log
+
+
+# ---- the command ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LocalizeJob:
+    """What `oamatcher-sfm localize` reads and writes."""
+
+    model: Path  # a COLMAP model folder, or the output of `reconstruct`
+    queries: Path  # a folder of query images, or a query list (`sfm/poses.py`)
+    output: Path  # the poses file
+    images: Path | None = None  # the model's image folder (default: the run's)
+    query_images: Path | None = None  # root of the names in a query list
+    intrinsics: Path | None = None  # a query list with cameras
+    db_pairs: Path | None = None  # `query db` pairs to use instead of retrieval
+    log: Path | None = None  # the JSON log (default: OUTPUT.json)
+
+
+@dataclass(frozen=True)
+class LocalizeRunConfig:
+    """`oamatcher-sfm localize`: the matcher (`make_matcher_for`) and how queries are
+    localized. max_matches: the most confident matches kept per pair (None: all)."""
+
+    matcher: str = "oamatcher"
+    weights: str | None = None
+    device: str = "auto"
+    resize_max: int | None = None
+    max_matches: int | None = None
+    localize: LocalizeConfig = field(default_factory=LocalizeConfig)
+
+
+def read_queries(job: LocalizeJob) -> Queries:
+    """The queries of `job`: names, the folder they are in, the cameras given and
+    the database images of each when `job.db_pairs` names them.
+
+    Raises:
+        DataError: `job.queries` is neither a folder nor a list, or holds none.
+    """
+    from .images import list_image_files
+
+    if job.queries.is_dir():
+        names, root, cameras = list_image_files(job.queries)[0], job.queries, {}
+    elif job.queries.is_file():
+        names, cameras = read_query_list(job.queries)
+        root = job.query_images or job.queries.parent
+    else:
+        raise DataError(f"--queries {job.queries} is neither a folder nor a list")
+    if job.intrinsics is not None:
+        cameras.update(read_query_list(job.intrinsics)[1])
+    if not names:
+        raise DataError(f"no query images in {job.queries}")
+    return Queries(names, root, cameras, read_db_pairs(job.db_pairs))
+
+
+def read_db_pairs(path: Path | None) -> dict[str, list[str]] | None:
+    """The database images of each query from a `query db` pairs file (None: none)."""
+    from .pairs import read_pairs
+
+    if path is None:
+        return None
+    db_images: dict[str, list[str]] = {}
+    for query, db in read_pairs(path):
+        db_images.setdefault(query, []).append(db)
+    return db_images
+
+
+def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
+    """Localize the queries of `job`, write the poses and the log, say how many were
+    localized; 1 when none was.
+
+    Raises:
+        DataError: no model or no image folder for it, or no queries.
+    """
+    from ..matcher import make_matcher_for
+
+    model_dir, images = resolve_model(job.model)
+    images = job.images or images
+    if images is None:
+        raise DataError(f"pass --images: the image folder of the model {model_dir}")
+    queries = read_queries(job)
+    matcher = make_matcher_for(conf)
+    model = pycolmap.Reconstruction(str(model_dir))
+    start = time.perf_counter()
+    results = localize(model, images, queries, matcher, conf.localize)
+    log_path = job.log or job.output.with_suffix(job.output.suffix + ".json")
+    extra = {"model": str(model_dir), "matcher": conf.matcher}
+    extra["config"] = asdict(conf.localize)
+    extra["total_time_s"] = round(time.perf_counter() - start, 3)  # with retrieval
+    log = write_results(results, job.output, log_path, extra)
+    print(f"localized {log['localized']} of {log['queries']} queries -> {job.output}")
+    for name, reason in log["failed"].items():
+        print(f"  not localized: {name}: {reason}")
+    print(f"log: {log_path}")
+    return 0 if log["localized"] else 1

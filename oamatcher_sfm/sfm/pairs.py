@@ -3,7 +3,8 @@
 A pair is a tuple `(name0, name1)` of image names relative to the image root, with
 `/` as separator. Files hold one pair per line, `name0 name1`, as hloc writes them;
 a name with a space, `#`, a quote or a backslash is written in shell quotes
-(`'a b.jpg' c.jpg`), so every name survives the round trip.
+(`'a b.jpg' c.jpg`), so every name survives the round trip. `main` is
+`oamatcher-sfm pairs`.
 """
 
 from __future__ import annotations
@@ -11,14 +12,14 @@ from __future__ import annotations
 import shlex
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
 from ..errors import DataError
-from .retrieval import RetrievalConfig, rank_images
+from .retrieval import ImageSet, RetrievalConfig, rank_images
 
 Pair = tuple[str, str]
 
@@ -203,19 +204,28 @@ class PairsConfig:
 PAIR_METHODS = ("exhaustive", "sequential", "retrieval", "covisibility", "spatial")
 
 
+@dataclass(frozen=True)
+class PairSources:
+    """What pairs are chosen from besides the names: the image folder (retrieval,
+    loop closures), a model (covisibility; spatial) or known camera centres
+    (spatial), and the backbone matcher of `--retrieval backbone`."""
+
+    root: Path | None = None
+    model: pycolmap.Reconstruction | None = None
+    centres: Mapping[str, np.ndarray] | None = None
+    matcher: object | None = None
+
+
 def make_pairs(
     conf: PairsConfig,
     names: Sequence[str],
-    root: Path | None = None,
-    model: pycolmap.Reconstruction | None = None,
-    centres: Mapping[str, np.ndarray] | None = None,
-    matcher: object | None = None,
+    sources: PairSources = PairSources(),
     progress: bool = False,
 ) -> list[Pair]:
     """The pairs of `names` by `conf.method`: the one entry point the CLI uses.
 
-    `root` (image folder) is needed for retrieval and loop closures, `model` for
-    covisibility, `model` or `centres` for spatial.
+    Retrieval and loop closures need `sources.root`, covisibility
+    `sources.model`, spatial `sources.model` or `sources.centres`.
 
     Raises:
         DataError: a method without what it needs, or an unknown method.
@@ -228,21 +238,20 @@ def make_pairs(
     if conf.method == "retrieval" or (
         conf.method == "sequential" and conf.loop_closures > 0
     ):
-        return _retrieved_pairs(conf, names, root, matcher, progress)
+        return _retrieved_pairs(conf, names, sources, progress)
     if conf.method == "sequential":
         return pairs_sequential(names, conf.window)
-    return _pairs_from_poses(conf, names, model, centres)
+    return _pairs_from_poses(conf, names, sources.model, sources.centres)
 
 
 def _retrieved_pairs(
-    conf: PairsConfig, names: list[str], root: Path | None, matcher, progress: bool
+    conf: PairsConfig, names: list[str], sources: PairSources, progress: bool
 ) -> list[Pair]:
     """Retrieval pairs, or sequential pairs with retrieved loop closures."""
-    if root is None:
+    if sources.root is None:
         raise DataError("retrieval pairs need the image folder (--images)")
-    ranking = rank_images(
-        root, names, conf=conf.retrieval, matcher=matcher, progress=progress
-    )
+    images = ImageSet(sources.root, names)
+    ranking = rank_images(images, None, conf.retrieval, sources.matcher, progress)
     if conf.method == "retrieval":
         return pairs_from_ranking(ranking, conf.num_pairs)
     loops = pairs_loop_closures(names, ranking, conf.loop_closures, conf.window)
@@ -285,7 +294,7 @@ def reference_model(path: Path | None) -> pycolmap.Reconstruction | None:
     """
     if path is None:
         return None
-    from .localize import resolve_model
+    from .poses import resolve_model
 
     return pycolmap.Reconstruction(str(resolve_model(path)[0]))
 
@@ -293,3 +302,59 @@ def reference_model(path: Path | None) -> pycolmap.Reconstruction | None:
 def _keep(pairs: list[Pair], names: Sequence[str]) -> list[Pair]:
     keep = set(names)
     return [(a, b) for a, b in pairs if a in keep and b in keep]
+
+
+# ---- the command ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PairsJob:
+    """What `oamatcher-sfm pairs` reads and writes."""
+
+    output: Path  # the pairs file
+    images: Path | None = None  # the image folder (names are relative to it)
+    model: Path | None = None  # covisibility / spatial: a COLMAP model (or run)
+    poses: Path | None = None  # spatial: known poses (`sfm/poses.py`)
+    weights: str | None = None  # --retrieval backbone: the checkpoint
+
+
+def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
+    """The names to pair (the folder's images, else the poses', else the model's
+    registered ones) and what they are paired from: the folder, the model, the
+    camera centres of the poses.
+
+    Raises:
+        DataError: no images to pair.
+    """
+    from .images import list_image_files
+    from .poses import read_poses
+
+    model = reference_model(job.model)
+    names = centres = None
+    if model is not None:
+        names = sorted(model.images[i].name for i in model.reg_image_ids())
+    if job.poses is not None:
+        poses = read_poses(job.poses)
+        centres = {
+            n: -p.rotation.matrix().T @ np.asarray(p.translation)
+            for n, p in poses.items()
+        }
+        names = sorted(poses)
+    if job.images is not None:
+        names = list_image_files(job.images)[0]
+    if not names:
+        raise DataError("no images to pair: pass --images DIR (or --model / --poses)")
+    return names, PairSources(job.images, model, centres)
+
+
+def main(conf: PairsConfig, job: PairsJob) -> int:
+    """Select the pairs of `job` by `conf`, write them and say how many."""
+    names, sources = job_images(job)
+    if conf.retrieval.method == "backbone" and conf.method != "exhaustive":
+        from ..matcher import make_matcher
+
+        sources = replace(sources, matcher=make_matcher("oamatcher", job.weights))
+    pairs = make_pairs(conf, names, sources, progress=True)
+    write_pairs(job.output, pairs)
+    print(f"{len(pairs)} pairs of {len(names)} images -> {job.output}")
+    return 0
