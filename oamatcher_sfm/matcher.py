@@ -27,7 +27,7 @@ from .io.images import read_image, resize_max_side, to_gray_float
 from .io.masks import ignored_cells
 from .model.checkpoint import load_checkpoint, tensor_digest
 from .model.config import preset
-from .model.oamatcher import OAMatcher
+from .model.oamatcher import MatchOptions, OAMatcher
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "oamatcher_default.pt"
 ImageInput = str | Path | np.ndarray
@@ -138,14 +138,10 @@ class Matcher:
             f"precision={self.precision}"
         )
 
-    def _options(self) -> dict[str, Any]:
-        """The keyword arguments of `OAMatcher.match_features` from `conf`."""
+    def _options(self) -> MatchOptions:
+        """The `OAMatcher.match_features` options from `conf`."""
         conf = self.conf
-        return {
-            "threshold": conf.threshold,
-            "refine": conf.refine,
-            "max_matches": conf.max_matches,
-        }
+        return MatchOptions(conf.threshold, conf.refine, conf.max_matches)
 
     # -- images -> tensors ------------------------------------------------
     def _prepare(
@@ -207,11 +203,9 @@ class Matcher:
     ) -> dict[str, np.ndarray]:
         """Match two :meth:`extract` outputs; same keys as :meth:`match`."""
         out = self.model.match_features(
-            {k: feats0[k] for k in ("coarse", "fine")},
-            {k: feats1[k] for k in ("coarse", "fine")},
-            feats0["mask"],
-            feats1["mask"],
-            **self._options(),
+            {k: feats0[k] for k in ("coarse", "fine", "mask")},
+            {k: feats1[k] for k in ("coarse", "fine", "mask")},
+            self._options(),
         )
         return self._to_numpy(out, 0, feats0, feats1)
 
@@ -250,7 +244,8 @@ class Matcher:
             im0, m0 = self._batch(p0)
             im1, m1 = self._batch(p1)
             f0, f1 = self.model.extract_pair(im0, im1)
-            out = self.model.match_features(f0, f1, m0, m1, **self._options())
+            f0, f1 = {**f0, "mask": m0}, {**f1, "mask": m1}
+            out = self.model.match_features(f0, f1, self._options())
             for k in range(len(chunk)):
                 results.append(self._to_numpy(out, k, p0[k], p1[k]))
         return results
@@ -310,19 +305,21 @@ def matcher_signature(matcher: object) -> str:
     )
 
 
+AS_GIVEN = 0  # `make_matcher(resize_max=AS_GIVEN)`: images are matched unresized
+
+
 def make_matcher(
     kind: str = "oamatcher",
     weights: str | Path | None = None,
     device: str = "auto",
     resize_max: int | None = None,
-    resize: bool = True,
     max_matches: int | None = None,
 ):
     """The one factory of the matchers the pipelines run: `Matcher` or `SiftMatcher`.
 
     weights: None (the shipped checkpoint), a .pt path, or "random" (plumbing only);
-    resize_max: longer side images are matched at (None: the matcher's default);
-    resize=False: images are matched as given (callers that resize them first);
+    resize_max: longer side images are matched at (None: the matcher's default;
+    `AS_GIVEN`: as given, for callers that resize them first);
     max_matches: most confident coarse matches kept per pair (None: all).
     Every returned matcher has `signature()`, its identity in match caches.
 
@@ -335,7 +332,7 @@ def make_matcher(
     if kind == "sift":
         from .baselines import SiftConfig, SiftMatcher
 
-        return SiftMatcher(SiftConfig(resize_max=resize_max if resize else None))
+        return SiftMatcher(SiftConfig(resize_max=resize_max or None))
     if kind != "oamatcher":
         raise DataError(f"unknown matcher {kind!r}; use one of {', '.join(MATCHERS)}")
     if weights is None and not DEFAULT_WEIGHTS.is_file():
@@ -350,10 +347,8 @@ def make_matcher(
             "(or --weights random to test the plumbing)"
         )
     conf = MatcherConfig()
-    if not resize:
-        conf = replace(conf, resize_max=None)
-    elif resize_max is not None:
-        conf = replace(conf, resize_max=resize_max)
+    if resize_max is not None:
+        conf = replace(conf, resize_max=resize_max or None)
     conf = replace(conf, max_matches=max_matches)
     return Matcher(weights=weights, device=device, conf=conf)
 

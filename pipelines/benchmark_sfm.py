@@ -37,17 +37,12 @@ ACC = ("center_error_median", "center_error_rel_median", "rotation_error_median"
        "registered_fraction")  # fmt: skip
 
 
-def run_one(
-    scene: Path,
-    matcher: str,
-    output: Path,
-    conf: ReconstructConfig,
-    sift_resize: int | None = None,
-    gt_intrinsics: bool = False,
-) -> dict:
-    """Reconstruct one scene with one matcher; its figures, or the error met."""
+def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, args):
+    """Reconstruct one scene with one matcher (`args.sift_resize` for SIFT, the
+    ground-truth intrinsics with `args.gt_intrinsics`); its figures, or the error
+    met."""
     conf = replace(conf, matcher=matcher)
-    if gt_intrinsics:
+    if args.gt_intrinsics:
         cam = next(
             iter(pycolmap.Reconstruction(str(scene / "sparse_gt")).cameras.values())
         )
@@ -58,7 +53,7 @@ def run_one(
             mapper=replace(conf.mapper, refine_intrinsics=False),
         )
     if matcher == "sift":
-        conf = replace(conf, resize_max=sift_resize)
+        conf = replace(conf, resize_max=args.sift_resize)
     result: dict = {"num_images": len(list((scene / "images").iterdir()))}
     try:
         summary = reconstruct(scene / "images", output, conf)
@@ -110,14 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     report = {"config": vars(args) | {"work": str(args.work)}, "scenes": {}}
     for name in names:
         report["scenes"][name] = {
-            m: run_one(
-                args.data / name,
-                m,
-                args.work / name / m,
-                conf,
-                args.sift_resize,
-                args.gt_intrinsics,
-            )  # fmt: skip
+            m: run_one(args.data / name, m, args.work / name / m, conf, args)
             for m in args.matchers
         }
         print(json.dumps({name: report["scenes"][name]}, default=str), flush=True)

@@ -33,6 +33,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from oamatcher_sfm.model.oamatcher import MatchOptions
+
 ROOT = Path(__file__).resolve().parents[1]
 PAIR = ROOT.parent / "shared" / "data" / "homography" / "graf"
 
@@ -66,7 +68,7 @@ def _oamatcher(spec: dict):
         _make_naive()
 
     def run(x0, x1):
-        out = model({"image0": x0, "image1": x1}, threshold=0.0)
+        out = model({"image0": x0, "image1": x1}, MatchOptions(threshold=0.0))
         return out["b_ids"].numel()
 
     return model, run, params
@@ -76,7 +78,7 @@ def _make_naive() -> None:
     """Replace the chunked dual-softmax by the materialised one (memory figure)."""
     from oamatcher_sfm.model import coarse, oamatcher, overlap
 
-    def full(f0, f1, m0, m1, temperature, chunk_size, cache_elements=0):
+    def full(f0, f1, m0, m1, temperature, chunk_size, cache_elements=0):  # noqa: PLR0913 (the signature it stands in for)
         return overlap.maxima(overlap.dual_softmax(f0, f1, m0, m1, temperature))
 
     oamatcher.dual_softmax_maxima = full
@@ -123,9 +125,8 @@ def agreement(spec: dict) -> dict:
             model = prepare_for_inference(
                 copy.deepcopy(base), torch.device("cpu"), prec
             )
-            out = model.match_features(
-                model.extract(x0), model.extract(x1), threshold=spec["threshold"]
-            )
+            options = MatchOptions(threshold=spec["threshold"])
+            out = model.match_features(model.extract(x0), model.extract(x1), options)
             outs[prec] = {
                 k: v.float() if v.is_floating_point() else v for k, v in out.items()
             }
@@ -222,7 +223,7 @@ def _force_oamatcher(model, m: int) -> None:
     few mutual neighbours, so the refinement block would be timed on almost none)."""
     orig = model.mpb.forward
 
-    def forced(f0, f1, valid0, valid1, materialize, threshold=None):
+    def forced(f0, f1, valid0, valid1, materialize, threshold=None):  # noqa: PLR0913 (the signature it stands in for)
         out = orig(f0, f1, valid0, valid1, materialize, threshold)
         gen = torch.Generator().manual_seed(0)
         i, j = _distinct_pairs(f0.shape[1], f1.shape[1], m, gen)
@@ -267,7 +268,7 @@ def _shipped_run(spec: dict):
 
     def run(x0, x1):
         f0, f1 = model.extract_pair(x0, x1)
-        out = model.match_features(f0, f1, refine=conf.refine)
+        out = model.match_features(f0, f1, MatchOptions(refine=conf.refine))
         return out["b_ids"].numel()
 
     return matcher, run

@@ -353,9 +353,9 @@ class ShowMatchesJob:
 
 def main(conf: ShowMatchesConfig, job: ShowMatchesJob) -> int:
     """Draw the matches of the two images of `job`; list the files written."""
-    from ..matcher import make_matcher
+    from ..matcher import AS_GIVEN, make_matcher
 
-    matcher = make_matcher(job.matcher, job.weights, job.device, resize=False)
+    matcher = make_matcher(job.matcher, job.weights, job.device, AS_GIVEN)
     for path in show_matches(job.image0, job.image1, job.output, matcher, conf):
         print(path)
     return 0

@@ -288,9 +288,9 @@ class HomographyEvalJob(EvalJob):
 
 def main(conf: HomographyEvalConfig, job: HomographyEvalJob) -> int:
     """Evaluate the matcher of `job` on its pairs; print the errors and counts."""
-    from ..matcher import make_matcher
+    from ..matcher import AS_GIVEN, make_matcher
 
-    matcher = make_matcher(job.matcher, job.weights, job.device, resize=False)
+    matcher = make_matcher(job.matcher, job.weights, job.device, AS_GIVEN)
     summary = run_homography_eval(job.data, matcher, job, conf)
     keys = [k for k in summary if k.startswith(("corner", "covisible"))]
     keys += ["pairs", "failures", "mean_num_matches", "mean_time_s"]

@@ -314,13 +314,13 @@ class PoseEvalJob(EvalJob):
 def main(conf: PoseEvalConfig, job: PoseEvalJob) -> int:
     """Evaluate the matcher of `job` on its scenes; print the AUCs and counts."""
     from ..data.scene_info import load_scene_infos
-    from ..matcher import make_matcher
+    from ..matcher import AS_GIVEN, make_matcher
 
     if job.resize is not None:
         resize = replace(conf.resize, max_side=job.resize, size=None)
         conf = replace(conf, resize=resize)
     scenes = [info for path in job.scene_info for info in load_scene_infos(path)]
-    matcher = make_matcher(job.matcher, job.weights, job.device, resize=False)
+    matcher = make_matcher(job.matcher, job.weights, job.device, AS_GIVEN)
     summary = run_pose_eval(scenes, matcher, job, conf, job.images)
     keys = [k for k in summary if k.startswith(("auc", "precision"))]
     keys += ["pairs", "failures", "matches_per_pair", "time_per_pair_s"]

@@ -7,6 +7,8 @@ matrices G and G_oa for the losses; eval mode streams them in chunks.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
@@ -24,6 +26,24 @@ from .refinement import MatchRefinement
 from .transformer import InterleavedTransformer
 
 _REFINE_CHUNK = 256  # matches refined at once at inference: windows stay in cache
+
+
+@dataclass(frozen=True)
+class MatchOptions:
+    """Inference settings of :meth:`OAMatcher.match_features`.
+
+    threshold: overrides rho (None: the config's);
+    refine: False skips MRB at inference (offset 0, fine confidence 1: the coarse
+    matches are final, for callers that refine them in the photos);
+    max_matches: at inference, the most confident coarse matches kept per pair
+    before MRB (None: all);
+    return_conf_matrix: also return G and G_oa (always in training).
+    """
+
+    threshold: float | None = None
+    refine: bool = True
+    max_matches: int | None = None
+    return_conf_matrix: bool = False
 
 
 def cell_centers(index: torch.Tensor, w8: int) -> torch.Tensor:
@@ -68,14 +88,7 @@ class OAMatcher(nn.Module):
         self.mpb = MatchesProposal(c.matching)
         self.mrb = None
         if c.matching.refine:
-            self.mrb = MatchRefinement(
-                c.fine_dim,
-                t.nhead,
-                t.fine_rounds,
-                t.gamma,
-                t.depthwise_conv,
-                c.matching.window,
-            )
+            self.mrb = MatchRefinement(c.fine_dim, t, c.matching.window)
 
     def extract(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         """Backbone features of ``image`` (B, 1, H, W), H, W multiples of 8.
@@ -104,8 +117,7 @@ class OAMatcher(nn.Module):
     def forward(
         self,
         data: dict[str, torch.Tensor],
-        return_conf_matrix: bool = False,
-        threshold: float | None = None,
+        options: MatchOptions | None = None,
     ) -> dict[str, torch.Tensor]:
         """Match ``data["image0"]`` against ``data["image1"]``; ``data`` is not mutated.
 
@@ -113,41 +125,28 @@ class OAMatcher(nn.Module):
         multiples of 8; optional ``mask0``, ``mask1`` (B, H/8, W/8) bool (valid
         cells); in training optional ``gt_b_ids``, ``gt_i_ids``, ``gt_j_ids``
         (M_gt,) long, ground-truth coarse matches added to the refined set.
-        ``threshold`` overrides rho. See :meth:`match_features` for the
-        output keys.
+        See :class:`MatchOptions` for ``options`` and :meth:`match_features`
+        for the output keys.
         """
         f0, f1 = self.extract_pair(data["image0"], data["image1"])
+        for k, f in ((0, f0), (1, f1)):
+            if data.get(f"mask{k}") is not None:
+                f["mask"] = data[f"mask{k}"]
         gt = None
         if self.training and "gt_b_ids" in data:
             gt = (data["gt_b_ids"], data["gt_i_ids"], data["gt_j_ids"])
-        return self.match_features(
-            f0,
-            f1,
-            data.get("mask0"),
-            data.get("mask1"),
-            gt,
-            return_conf_matrix,
-            threshold,
-        )
+        return self.match_features(f0, f1, options, gt)
 
     def match_features(
         self,
         feats0: dict[str, torch.Tensor],
         feats1: dict[str, torch.Tensor],
-        mask0: torch.Tensor | None = None,
-        mask1: torch.Tensor | None = None,
+        options: MatchOptions | None = None,
         gt: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
-        return_conf_matrix: bool = False,
-        threshold: float | None = None,
-        refine: bool = True,
-        max_matches: int | None = None,
     ) -> dict[str, torch.Tensor]:
-        """Everything after the backbone, on :meth:`extract` outputs.
-
-        ``threshold`` overrides rho; ``refine=False`` skips MRB at inference
-        (offset 0, fine confidence 1: the coarse matches are final, for callers
-        that refine them in the photos); ``max_matches`` keeps, at inference,
-        the most confident coarse matches of each pair before MRB.
+        """Everything after the backbone, on :meth:`extract` outputs (``coarse``,
+        ``fine`` and optionally ``mask`` (B, h, w) bool, True = valid cell);
+        ``gt`` (training): ground-truth coarse matches (b, i, j) to refine too.
         Output (N0 = h0*w0 cells of the 1/8 grid):
 
         - ``conf_matrix`` (B, N0, N1) G, and ``conf_matrix_oa`` (B, K0, K1)
@@ -164,21 +163,26 @@ class OAMatcher(nn.Module):
         - ``confidence`` (M,) = coarse * fine confidence; ``batch_indexes`` (M,).
         - ``is_gt_match`` (M,) bool (training): entries that came from ``gt``.
         """
-        materialize = self.training or return_conf_matrix
+        opt = options or MatchOptions()
+        materialize = self.training or opt.return_conf_matrix
         out, x0, x1, valid0, valid1 = self._coarse(
-            feats0["coarse"], feats1["coarse"], mask0, mask1, materialize
+            feats0["coarse"],
+            feats1["coarse"],
+            feats0.get("mask"),
+            feats1.get("mask"),
+            materialize,
         )
         out.update(self.oapm(out["prob_map0"], out["prob_map1"], valid0, valid1))
-        matches = self._overlap(out, x0, x1, materialize, threshold)
+        matches = self._overlap(out, x0, x1, materialize, opt.threshold)
         if self.training:
             matches = self._cap(*matches)
-        elif max_matches is not None:
-            matches = top_matches_per_pair(*matches, max_matches)
+        elif opt.max_matches is not None:
+            matches = top_matches_per_pair(*matches, opt.max_matches)
         is_gt = torch.zeros_like(matches[0], dtype=torch.bool)
         if self.training and gt is not None:
             n0, n1 = valid0[0].numel(), valid1[0].numel()
-            *matches, is_gt = self._inject(out, *matches, gt, n0=n0, n1=n1)
-        out.update(self._fine(feats0, feats1, matches, refine))
+            *matches, is_gt = self._inject(out, matches, gt, (n0, n1))
+        out.update(self._fine(feats0, feats1, matches, opt.refine))
         if self.training:
             out["is_gt_match"] = is_gt
         return out
@@ -196,7 +200,10 @@ class OAMatcher(nn.Module):
         m0 = None if mask0 is None or bool(v0.all()) else v0
         m1 = None if mask1 is None or bool(v1.all()) else v1
         x0, x1 = self.eitm(
-            c0.reshape(b, -1, dim), c1.reshape(b, -1, dim), m0, m1, (h0, w0), (h1, w1)
+            c0.reshape(b, -1, dim),
+            c1.reshape(b, -1, dim),
+            masks=(m0, m1),
+            grids=((h0, w0), (h1, w1)),
         )
         out = {}
         temp = self.conf.matching.temperature
@@ -221,7 +228,7 @@ class OAMatcher(nn.Module):
         ok0, ok1 = out["oa_valid0"], out["oa_valid1"]
         y0 = x0.gather(1, idx0[..., None].expand(-1, -1, dim))
         y1 = x1.gather(1, idx1[..., None].expand(-1, -1, dim))
-        y0, y1 = self.oatm(y0, y1, ok0, ok1)
+        y0, y1 = self.oatm(y0, y1, masks=(ok0, ok1))
         prop = self.mpb(y0, y1, ok0, ok1, materialize, threshold)
         if materialize:
             out["conf_matrix_oa"] = prop["conf_matrix_oa"]
@@ -239,11 +246,8 @@ class OAMatcher(nn.Module):
             offset, fine_conf = self.mrb(
                 feats0["fine"],
                 feats1["fine"],
-                mb,
-                i_ids,
-                j_ids,
-                w0,
-                w1,
+                (mb, i_ids, j_ids),
+                (w0, w1),
                 chunk=None if self.training else _REFINE_CHUNK,
             )
         else:
@@ -280,8 +284,10 @@ class OAMatcher(nn.Module):
         keep = conf.topk(cap).indices.sort().values
         return b[keep], i[keep], j[keep], conf[keep]
 
-    def _inject(self, out, b, i, j, conf, gt, n0, n1):
-        """Append the ground-truth matches (evenly subsampled to the cap)."""
+    def _inject(self, out, matches, gt, n):
+        """Append the ground-truth matches (evenly subsampled to the cap) to the
+        predicted `matches` (b, i, j, conf); `n` = (N0, N1) cells."""
+        (b, i, j, conf), (n0, n1) = matches, n
         gb, gi, gj = (t.to(b.device).long() for t in gt)
         cap = self.conf.matching.max_matches_train
         if gb.shape[0] > cap:

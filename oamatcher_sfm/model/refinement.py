@@ -21,6 +21,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .config import TransformerConfig
 from .transformer import InterleavedTransformer
 
 
@@ -52,22 +53,15 @@ def crop_windows(
 class MatchRefinement(nn.Module):
     """MRB: windows -> L3 TEL rounds -> six 1x1 convs + max-pool -> (theta, c)."""
 
-    def __init__(
-        self,
-        dim: int,
-        nhead: int,
-        rounds: int,
-        gamma: int,
-        depthwise_conv: bool,
-        window: int,
-        head_dim: int | None = None,
-    ):
+    def __init__(self, dim: int, conf: TransformerConfig, window: int):
+        """``dim`` channels of the fine features; ``conf``: the TEL settings
+        (``fine_rounds`` of them); ``window`` w."""
         super().__init__()
         self.window = window
         self.transformer = InterleavedTransformer(
-            dim, nhead, rounds, gamma, depthwise_conv
+            dim, conf.nhead, conf.fine_rounds, conf.gamma, conf.depthwise_conv
         )
-        hd = head_dim or dim
+        hd = dim
         self.conv1 = nn.Conv2d(2 * dim, hd, 1)
         self.conv2 = nn.Conv2d(hd, hd, 1)
         self.conv3 = nn.Conv2d(hd, hd, 1)
@@ -80,20 +74,19 @@ class MatchRefinement(nn.Module):
         self,
         fine0: torch.Tensor,
         fine1: torch.Tensor,
-        b_ids: torch.Tensor,
-        i_ids: torch.Tensor,
-        j_ids: torch.Tensor,
-        w8_0: int,
-        w8_1: int,
+        matches: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+        widths: tuple[int, int],
         chunk: int | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``fine*`` (B, C, H/2, W/2); ``b_ids``, ``i_ids``, ``j_ids`` (M,) coarse
-        matches (i into the 1/8 grid of image 0 of width ``w8_0``, j of image 1).
+        """``fine*`` (B, C, H/2, W/2); ``matches`` = (b_ids, i_ids, j_ids) (M,)
+        coarse matches, i into the 1/8 grid of image 0 and j of image 1, whose
+        widths are ``widths``.
 
         ``chunk`` bounds the matches processed at once (inference memory).
         Returns ``offset`` (M, 2), input-frame pixels (x, y), and ``confidence``
         (M,) in (0, 1), both float32.
         """
+        b_ids, i_ids, j_ids = matches
         m = b_ids.shape[0]
         if m == 0:
             z = fine0.new_zeros(0, dtype=torch.float32)
@@ -103,8 +96,8 @@ class MatchRefinement(nn.Module):
         for s in range(0, m, step):
             sl = slice(s, s + step)
             o, c = self._refine(
-                crop_windows(fine0, b_ids[sl], i_ids[sl], w8_0, self.window),
-                crop_windows(fine1, b_ids[sl], j_ids[sl], w8_1, self.window),
+                crop_windows(fine0, b_ids[sl], i_ids[sl], widths[0], self.window),
+                crop_windows(fine1, b_ids[sl], j_ids[sl], widths[1], self.window),
             )
             offsets.append(o)
             confs.append(c)
@@ -112,7 +105,7 @@ class MatchRefinement(nn.Module):
 
     def _refine(self, win0: torch.Tensor, win1: torch.Tensor):
         w = self.window
-        win0, win1 = self.transformer(win0, win1, hw0=(w, w), hw1=(w, w))
+        win0, win1 = self.transformer(win0, win1, grids=((w, w), (w, w)))
         x = torch.cat([win0, win1], dim=-1)  # (M, w*w, 2C)
         x = x.transpose(1, 2).reshape(x.shape[0], -1, w, w)
         x = self.act(self.conv2(self.act(self.conv1(x))))

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+_EPS = 1e-6  # of the linear attention's normaliser
 _SLAB_TOKENS = 4096  # tokens of the FFN's widest tensors processed at once
 _MIN_SLAB_ROWS = 4  # fewer rows per slab: the halo rows would cost more than it saves
 
@@ -31,7 +32,6 @@ def linear_attention(
     v: torch.Tensor,
     q_mask: torch.Tensor | None = None,
     kv_mask: torch.Tensor | None = None,
-    eps: float = 1e-6,
 ) -> torch.Tensor:
     """Multi-head linear attention, computed in float32.
 
@@ -51,7 +51,7 @@ def linear_attention(
         v = v.transpose(1, 2)  # (B, H, S, D)
         kv = k @ v  # (B, H, D, D)
         den = q @ k.sum(dim=3, keepdim=True)  # (B, H, L, 1)
-        return ((q @ kv) / (den + eps)).transpose(1, 2)
+        return ((q @ kv) / (den + _EPS)).transpose(1, 2)
 
 
 class TransformerEncoderLayer(nn.Module):
@@ -165,15 +165,15 @@ class InterleavedTransformer(nn.Module):
         self,
         f0: torch.Tensor,
         f1: torch.Tensor,
-        mask0: torch.Tensor | None = None,
-        mask1: torch.Tensor | None = None,
-        hw0: tuple[int, int] | None = None,
-        hw1: tuple[int, int] | None = None,
+        masks: tuple[torch.Tensor | None, torch.Tensor | None] = (None, None),
+        grids: tuple[tuple[int, int] | None, tuple[int, int] | None] = (None, None),
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``f0`` (B, L0, C), ``f1`` (B, L1, C), masks (B, L0), (B, L1) bool.
+        """``f0`` (B, L0, C), ``f1`` (B, L1, C); ``masks`` (B, L0), (B, L1) bool;
+        ``grids`` the (h, w) of each image's tokens (for the DW conv).
 
         Returns the enhanced ``(f0, f1)`` with the same shapes.
         """
+        (mask0, mask1), (hw0, hw1) = masks, grids
         # Same-shaped images run their self layers as one batch (fewer, larger ops).
         joint = (
             f0.shape == f1.shape and hw0 == hw1 and (mask0 is None) == (mask1 is None)

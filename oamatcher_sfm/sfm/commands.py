@@ -34,8 +34,7 @@ def reconstruct() -> Command:
 
 
 def match() -> Command:
-    from .match import MatchRunConfig
-    from .match_command import MatchJob, main
+    from .match import MatchJob, MatchRunConfig, main
 
     inputs: dict[str, Option] = {
         "--images": ("images", _path()),

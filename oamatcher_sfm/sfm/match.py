@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from itertools import islice
 from pathlib import Path
 
@@ -48,13 +48,15 @@ class MatchConfig:
     `extract`) are kept in memory, at most `cache_mb` megabytes of them;
     min_score: raw matches below this confidence are not stored;
     masks: folder of per-image masks, nonzero = ignore (`io/masks.py`);
-    upright: which way up images are matched (`sfm/upright.py`)."""
+    upright: which way up images are matched (`sfm/upright.py`);
+    progress: show a progress bar."""
 
     cache_size: int = 32
     cache_mb: int = 1024
     min_score: float = 0.0
     masks: Path | None = None
     upright: UprightConfig = field(default_factory=UprightConfig)
+    progress: bool = True
 
 
 @dataclass(frozen=True)
@@ -105,7 +107,6 @@ def run_shard(
     shards are being merged) and `conf` with its GPU (LOCAL_RANK) when the device
     is auto."""
     import os
-    from dataclasses import replace
 
     shard = parse_shard(text) or (None if merge_num_shards else shard_from_env())
     if conf.device == "auto" and shard is not None and "LOCAL_RANK" in os.environ:
@@ -233,19 +234,17 @@ def match_pairs(
     pairs: Sequence[Pair],
     path: Path,
     conf: MatchConfig = MatchConfig(),
-    progress: bool = True,
-    signature: str | None = None,
 ) -> MatchStats:
     """Match every pair not yet in the raw cache at `path`; returns counts.
 
-    `signature` names the matcher and its settings (default `matcher_signature`;
-    the upright search and the masks are added, `cache_signature`). A cached pair
-    is reused only when it was made from the same two image files
-    (`ImageInfo.digest`) with the same signature; the others are matched again.
+    The cache is keyed on `matcher_signature(matcher)` with the upright search and
+    the masks added (`cache_signature`): a cached pair is reused only when it was
+    made from the same two image files (`ImageInfo.digest`) with the same
+    signature; the others are matched again.
     """
     from tqdm import tqdm
 
-    sig = cache_signature(matcher, signature, conf, list(images))
+    sig = cache_signature(matcher, None, conf, list(images))
     done = h5.raw_done(path)
     todo, missing, stale = [], 0, 0
     for a, b in pairs:
@@ -270,7 +269,7 @@ def match_pairs(
     run = PairRun(matcher, images, conf, [n for p in todo for n in p])
     total = turned = 0
     with h5.open_raw(path) as f:
-        for a, b in tqdm(todo, desc="matching pairs", disable=not progress):
+        for a, b in tqdm(todo, desc="matching pairs", disable=not conf.progress):
             out, k = run.search(a, b)
             turned += k > 0
             scores = np.asarray(out["confidence"], np.float32)
@@ -309,19 +308,38 @@ class MatchRunConfig:
     progress: bool = True
 
 
+@dataclass(frozen=True)
+class MatchJob:
+    """What `oamatcher-sfm match` reads and writes."""
+
+    images: Path
+    pairs_file: Path  # `name0 name1` lines
+    output: Path
+    shard: str | tuple[int, int] | None = None  # "I/N" or (I, N): block I of N
+    merge_shards: int | None = None  # merge N shards
+
+
+def main(conf: MatchRunConfig, job: MatchJob) -> int:
+    """Match the pairs file of `job` (this shard of it, or merge the shards); print
+    the counts."""
+    import json
+
+    shard, conf = run_shard(job.shard, job.merge_shards, conf)
+    result = match_folder(replace(job, shard=shard), conf)
+    print(json.dumps(result, default=str))
+    return 0
+
+
 def match_folder(
-    images: Path,
-    pairs_path: Path,
-    output: Path,
+    job: MatchJob,
     conf: MatchRunConfig = MatchRunConfig(),
-    shard: tuple[int, int] | None = None,
-    merge_num_shards: int | None = None,
     matcher: PairMatcher | None = None,
 ) -> dict:
-    """Match a pairs file into `output` (raw cache, then hloc features/matches.h5).
+    """Match the pairs file of `job` into its output (raw cache, then hloc
+    features/matches.h5); `matcher` replaces the one `conf` names.
 
-    With `shard`, only that block of pairs is matched into its own cache and the
-    merge is left for later; with `merge_num_shards`, the shard caches are merged
+    With a shard, only that block of pairs is matched into its own cache and the
+    merge is left for later; with `merge_shards`, the shard caches are merged
     first. The folder is locked for the run (a shard locks only its own block, so
     the shards of one pairs file run side by side). Returns counts.
 
@@ -330,78 +348,79 @@ def match_folder(
     """
     from .output import LOCK_NAME, OutputLock
 
+    shard = job.shard
+    if isinstance(shard, str):
+        shard = parse_shard(shard)
+    job = replace(job, shard=shard)
     name = (
         LOCK_NAME
         if shard is None
         else f".oamatcher-sfm.shard{shard[0]}of{shard[1]}.lock"
     )
-    with OutputLock(Path(output), name) as lock:
+    with OutputLock(Path(job.output), name) as lock:
         if lock.taken_over:
             logger.warning(lock.taken_over)
-        return _match_folder(
-            images, pairs_path, output, conf, shard, merge_num_shards, matcher
-        )
+        return _match_folder(job, conf, matcher)
 
 
 def _match_folder(
-    images: Path,
-    pairs_path: Path,
-    output: Path,
-    conf: MatchRunConfig,
-    shard: tuple[int, int] | None,
-    merge_num_shards: int | None,
-    matcher: PairMatcher | None,
+    job: MatchJob, conf: MatchRunConfig, matcher: PairMatcher | None
 ) -> dict:
-    from ..matcher import (
-        MatcherConfig,
-        make_matcher_for,
-        matcher_resize_max,
-        matching_scales,
-    )
+    from ..matcher import make_matcher_for
     from .images import scan_images
-    from .merge import track_statistics
     from .pairs import read_pairs
-    from .tracks import merge_refined
 
-    pairs = read_pairs(pairs_path)
+    pairs = read_pairs(job.pairs_file)
     h5.check_pair_keys(pairs)
-    if matcher is None and not merge_num_shards:
+    if matcher is None and not job.merge_shards:
         matcher = make_matcher_for(conf)
     names = sorted({n for p in pairs for n in p})
-    infos, skipped = scan_images(Path(images), names, progress=conf.progress)
+    infos, skipped = scan_images(Path(job.images), names, progress=conf.progress)
     by_name = {i.name: i for i in infos}
-    output = Path(output)
+    output = Path(job.output)
     output.mkdir(parents=True, exist_ok=True)
     result: dict = {"pairs": len(pairs), "skipped_images": skipped}
     signature = None
-    if merge_num_shards:
-        merge_shards(output, merge_num_shards)
+    if job.merge_shards:
+        merge_shards(output, job.merge_shards)
     else:
         signature = cache_signature(matcher, None, conf.match, list(by_name))
-        mine = shard_pairs(pairs, shard)
-        stats = match_pairs(
-            matcher, by_name, mine, raw_path(output, shard), conf.match, conf.progress
-        )
-        result["match"] = stats.__dict__
-        if shard is not None:
+        mine = shard_pairs(pairs, job.shard)
+        match_conf = replace(conf.match, progress=conf.progress)
+        raw = raw_path(output, job.shard)
+        result["match"] = match_pairs(matcher, by_name, mine, raw, match_conf).__dict__
+        if job.shard is not None:
+            i, n = job.shard
             logger.info(
                 "shard %d/%d done; when all are, run `oamatcher-sfm match "
-                "--merge-shards %d` with the same pairs file", *shard, shard[1]
-            )  # fmt: skip
+                "--merge-shards %d` with the same pairs file",
+                *(i, n, n),
+            )
             return result
+    raw = h5.iter_raw(
+        output / RAW_NAME, pairs, {i.name: i.digest for i in infos}, signature
+    )
+    return result | _merge_and_write(raw, infos, output, conf, matcher)
+
+
+def _merge_and_write(raw, infos, output: Path, conf: MatchRunConfig, matcher) -> dict:
+    """Refine and merge the raw matches into the hloc files of `output`; returns
+    the sub-pixel and track statistics."""
+    from ..matcher import MatcherConfig, matcher_resize_max, matching_scales
+    from .merge import track_statistics
+    from .tracks import merge_refined
+
     # The merge radius follows the resolution the pairs were matched at: the
     # matcher's, or for merged shards the one `make_matcher` gives these options.
     if matcher is None:
         resize = conf.resize_max or MatcherConfig().resize_max
     else:
         resize = matcher_resize_max(matcher)
-    scale = matching_scales({i.name: (i.width, i.height) for i in infos}, resize)
-    digests = {i.name: i.digest for i in infos}
-    raw = h5.iter_raw(output / RAW_NAME, pairs, digests, signature)
-    merged, result["subpixel"] = merge_refined(
-        raw, {i.name: i.path for i in infos}, conf.merge, conf.refine, conf.tracks,
-        scale or None,
-    )  # fmt: skip
-    h5.write_hloc(output, merged, {i.name: (i.width, i.height) for i in infos})
-    result["tracks"] = track_statistics(merged)
-    return result
+    sizes = {i.name: (i.width, i.height) for i in infos}
+    scale = matching_scales(sizes, resize) or None
+    options = (conf.merge, conf.refine, conf.tracks)
+    merged, subpixel = merge_refined(
+        raw, {i.name: i.path for i in infos}, *options, scale
+    )
+    h5.write_hloc(output, merged, sizes)
+    return {"subpixel": subpixel, "tracks": track_statistics(merged)}

@@ -301,7 +301,8 @@ def match_dense(
     by_name = {i.name: i for i in infos}
     raw = raw_path(run.output, None)
     with run.timer.stage("match"):
-        stats = match_pairs(matcher, by_name, pairs, raw, conf.match, conf.progress)
+        match_conf = replace(conf.match, progress=conf.progress)
+        stats = match_pairs(matcher, by_name, pairs, raw, match_conf)
     run.summary["match"] = asdict(stats)
     signature = cache_signature(matcher, None, conf.match, list(by_name))
     digests = {i.name: i.digest for i in infos}

@@ -179,7 +179,7 @@ def adjust_tracks(
     return out, stats
 
 
-def merge_refined(  # noqa: PLR0913 (sfm/match.py passes six by position)
+def merge_refined(  # noqa: PLR0913 (the inputs and the three stage configs)
     raw: Iterable[RawPair],
     paths: Mapping[str, Path],
     merge: MergeConfig,

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import pycolmap
@@ -179,9 +179,8 @@ def match_and_merge(
     raw = raw_path(run.output, None)
     by_name = {i.name: i for i in infos}
     with run.timer.stage("match"):
-        stats = match_pairs(
-            matcher, by_name, pairs, raw, conf.match, conf.progress, signature
-        )
+        match_conf = replace(conf.match, progress=conf.progress)
+        stats = match_pairs(matcher, by_name, pairs, raw, match_conf)
     run.summary["match"] = asdict(stats)
     paths = {i.name: i.path for i in infos}
     digests = {i.name: i.digest for i in infos}

@@ -10,7 +10,7 @@ from oamatcher_sfm.model.config import (
     OAMatcherConfig,
     TransformerConfig,
 )
-from oamatcher_sfm.model.oamatcher import OAMatcher, cell_centers
+from oamatcher_sfm.model.oamatcher import MatchOptions, OAMatcher, cell_centers
 
 H, W = 64, 96
 
@@ -36,7 +36,7 @@ def test_inference_contract(b):
     data = _data(b)
     before = {k: v.clone() for k, v in data.items()}
     with torch.inference_mode():
-        out = net(data, return_conf_matrix=False)
+        out = net(data, MatchOptions(return_conf_matrix=False))
     assert set(before) == set(data)
     assert all(torch.equal(before[k], data[k]) for k in data)
     assert "conf_matrix" not in out and "is_gt_match" not in out
@@ -60,7 +60,7 @@ def test_inference_contract(b):
     assert torch.equal(out["keypoints0"], cell_centers(out["i_ids"], w))
     # the eval path streams G: its maxima equal the materialised G's
     with torch.inference_mode():
-        full = net(data, return_conf_matrix=True)
+        full = net(data, MatchOptions(return_conf_matrix=True))
     torch.testing.assert_close(
         full["conf_matrix"].amax(2).view(b, h, w), out["prob_map0"]
     )
@@ -160,8 +160,10 @@ def test_match_features_steps_give_the_reference_outputs():
     with torch.inference_mode():
         f0, f1 = net.extract_pair(data["image0"], data["image1"])
         runs = {
-            "eval": net.match_features(f0, f1, threshold=0.0),
-            "coarse": net.match_features(f0, f1, threshold=0.0, refine=False),
+            "eval": net.match_features(f0, f1, MatchOptions(threshold=0.0)),
+            "coarse": net.match_features(
+                f0, f1, MatchOptions(threshold=0.0, refine=False)
+            ),
         }
     net.train()
     gt = {"gt_b_ids": [0, 1, 1], "gt_i_ids": [5, 17, 40], "gt_j_ids": [6, 18, 41]}

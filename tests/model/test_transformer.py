@@ -69,7 +69,7 @@ def test_joint_self_layers_equal_separate_ones():
     a, b = torch.randn(2, 6, 8), torch.randn(2, 6, 8)
     mask = torch.ones(2, 6, dtype=torch.bool)
     mask[1, 4:] = False
-    out_a, out_b = net(a, b, mask, mask, (2, 3), (2, 3))
+    out_a, out_b = net(a, b, (mask, mask), ((2, 3), (2, 3)))
     sa, sb = a, b
     for s_layer, c_layer in zip(net.self_layers, net.cross_layers, strict=True):
         sa = s_layer(sa, sa, mask, mask, (2, 3))

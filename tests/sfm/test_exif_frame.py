@@ -15,7 +15,7 @@ from oamatcher_sfm.io import colmap_db, h5
 from oamatcher_sfm.io.colmap_db import CameraConfig
 from oamatcher_sfm.io.images import read_image
 from oamatcher_sfm.sfm.images import scan_images
-from oamatcher_sfm.sfm.match import match_pairs
+from oamatcher_sfm.sfm.match import MatchConfig, match_pairs
 from oamatcher_sfm.sfm.merge import merge_matches
 from oamatcher_sfm.sfm.reconstruct import write_database
 
@@ -45,7 +45,9 @@ def test_rotated_image_keypoints_are_in_the_stored_frame(tmp_path):
     assert skipped == {} and [i.orientation for i in infos] == [1, 6]
     by_name = {i.name: i for i in infos}
     raw = tmp_path / "raw.h5"
-    match_pairs(SiftMatcher(), by_name, [("a.png", "b.jpg")], raw, progress=False)
+    match_pairs(
+        SiftMatcher(), by_name, [("a.png", "b.jpg")], raw, MatchConfig(progress=False)
+    )
     merged = merge_matches(h5.iter_raw(raw))
     db = tmp_path / "database.db"
     ids = write_database(merged, infos, db, CameraConfig(mode="per_image"))

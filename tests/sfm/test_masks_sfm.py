@@ -1,6 +1,8 @@
 """--masks in the pipeline: matching keeps masked stored pixels free of matches (EXIF
 rotated images included), the cache knows the masks, bad masks are one line."""
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -63,16 +65,22 @@ def test_no_match_on_masked_stored_pixels(folder, tmp_path):
     by_name = {i.name: i for i in infos}
     matcher = _tiny_matcher()
     free = tmp_path / "free.h5"
-    match_pairs(matcher, by_name, [("a.jpg", "b.png")], free, MatchConfig(), False)
+    match_pairs(
+        matcher, by_name, [("a.jpg", "b.png")], free, MatchConfig(progress=False)
+    )
     k0 = next(iter(h5.iter_raw(free, [("a.jpg", "b.png")])))[2]
     assert (k0[:, 1] < 64).sum() >= 2  # stored frame: matches in the top half
     raw = tmp_path / "masked.h5"
     conf = MatchConfig(masks=masks)
-    match_pairs(matcher, by_name, [("a.jpg", "b.png")], raw, conf, False)
+    match_pairs(
+        matcher, by_name, [("a.jpg", "b.png")], raw, replace(conf, progress=False)
+    )
     k0 = next(iter(h5.iter_raw(raw, [("a.jpg", "b.png")])))[2]
     assert len(k0) >= 2 and (k0[:, 1] > 64 - 4).all()
     # The cache is keyed on the masks: the unmasked pair is matched again.
-    again = match_pairs(matcher, by_name, [("a.jpg", "b.png")], free, conf, False)
+    again = match_pairs(
+        matcher, by_name, [("a.jpg", "b.png")], free, replace(conf, progress=False)
+    )
     assert (again.matched, again.skipped) == (1, 0)
     k0 = next(iter(h5.iter_raw(free, [("a.jpg", "b.png")])))[2]
     assert (k0[:, 1] > 64 - 4).all()

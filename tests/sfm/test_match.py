@@ -9,6 +9,8 @@ from oamatcher_sfm.io import h5
 from oamatcher_sfm.sfm.images import scan_images
 from oamatcher_sfm.sfm.match import (
     _LRU,
+    MatchConfig,
+    MatchJob,
     cache_friendly_order,
     match_folder,
     match_pairs,
@@ -20,7 +22,11 @@ from oamatcher_sfm.sfm.pairs import pairs_exhaustive, write_pairs
 
 
 class Exploding:
-    """A matcher that must not be called: every pair is already cached."""
+    """A matcher that must not be called: every pair is already cached (it has
+    the identity `signature` of the matcher that filled the cache)."""
+
+    def __init__(self, signature: str):
+        self.signature = lambda: signature
 
     def match(self, image0, image1):
         raise AssertionError("a cached pair was matched again")
@@ -46,21 +52,20 @@ def test_resume_skips_finished_pairs(folder, tmp_path):
     pairs = pairs_exhaustive(sorted(by_name))
     raw = tmp_path / "raw.h5"
     sift = SiftMatcher()
-    first = match_pairs(sift, by_name, pairs[:3], raw, progress=False)
+    first = match_pairs(sift, by_name, pairs[:3], raw, MatchConfig(progress=False))
     assert (first.matched, first.skipped) == (3, 0)
     # An interrupted write: a group without the `complete` flag is redone.
     with h5py.File(raw, "a") as f:
         f.create_group(h5.raw_key(*pairs[3]))
-    again = match_pairs(sift, by_name, pairs, raw, progress=False)
+    again = match_pairs(sift, by_name, pairs, raw, MatchConfig(progress=False))
     assert (again.matched, again.skipped, again.pairs) == (3, 3, 6)
-    last = match_pairs(
-        Exploding(), by_name, pairs, raw, progress=False, signature=sift.signature()
-    )
+    quiet = MatchConfig(progress=False)
+    last = match_pairs(Exploding(sift.signature()), by_name, pairs, raw, quiet)
     assert (last.matched, last.skipped) == (0, 6)
     assert [p[:2] for p in h5.iter_raw(raw, pairs)] == pairs
     # Another matcher (another signature): every pair is matched again.
     other = Counting(sift)
-    again = match_pairs(other, by_name, pairs, raw, progress=False)
+    again = match_pairs(other, by_name, pairs, raw, MatchConfig(progress=False))
     assert (again.matched, again.skipped, other.calls) == (6, 0, 6)
 
 
@@ -86,7 +91,9 @@ def test_a_photo_replaced_in_place_rematches_only_its_pairs(folder, tmp_path):
     infos, _ = scan_images(root, progress=False)
     pairs = pairs_exhaustive(sorted(i.name for i in infos))
     raw, sift = tmp_path / "raw.h5", SiftMatcher()
-    match_pairs(sift, {i.name: i for i in infos}, pairs, raw, progress=False)
+    match_pairs(
+        sift, {i.name: i for i in infos}, pairs, raw, MatchConfig(progress=False)
+    )
     before = {p[:2]: p[2] for p in h5.iter_raw(raw, pairs)}
     # 1.png becomes another photo under the same name.
     image = cv2.imread(str(root / "1.png"))
@@ -95,7 +102,7 @@ def test_a_photo_replaced_in_place_rematches_only_its_pairs(folder, tmp_path):
     by_name = {i.name: i for i in infos}
     counting = Counting(sift)
     counting.signature = sift.signature  # the same matcher identity
-    stats = match_pairs(counting, by_name, pairs, raw, progress=False)
+    stats = match_pairs(counting, by_name, pairs, raw, MatchConfig(progress=False))
     assert (stats.matched, stats.skipped, counting.calls) == (3, 3, 3)
     digests = {i.name: i.digest for i in infos}
     after = {p[:2]: p[2] for p in h5.iter_raw(raw, pairs, digests)}
@@ -107,7 +114,9 @@ def test_a_photo_replaced_in_place_rematches_only_its_pairs(folder, tmp_path):
     for name in ("0.png", "2.png", "3.png"):
         image = cv2.imread(str(root / name))
         cv2.imwrite(str(root / name), np.ascontiguousarray(image[:, ::-1]))
-    fresh = {i.name: i.digest for i in scan_images(root, progress=False)[0]}
+    fresh = {
+        i.name: i.digest for i in scan_images(root, progress=False)[0]
+    }
     assert list(h5.iter_raw(raw, pairs, fresh)) == []
 
 
@@ -133,16 +142,15 @@ def test_pair_keys_do_not_collide(tmp_path):
 def test_shards_give_the_same_result(folder, tmp_path):
     names = sorted(p.name for p in folder.glob("*.png"))
     pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
-    whole = match_folder(folder, pairs_path, tmp_path / "whole", matcher=SiftMatcher())
+    whole = match_folder(
+        MatchJob(folder, pairs_path, tmp_path / "whole"), matcher=SiftMatcher()
+    )
     for i in range(3):
-        match_folder(
-            folder,
-            pairs_path,
-            tmp_path / "sharded",
-            shard=(i, 3),
-            matcher=SiftMatcher(),
-        )
-    merged = match_folder(folder, pairs_path, tmp_path / "sharded", merge_num_shards=3)
+        job = MatchJob(folder, pairs_path, tmp_path / "sharded", shard=(i, 3))
+        match_folder(job, matcher=SiftMatcher())
+    merged = match_folder(
+        MatchJob(folder, pairs_path, tmp_path / "sharded", merge_shards=3)
+    )
     assert whole["tracks"] == merged["tracks"] and whole["tracks"]["num_tracks"] > 100
     for name in names:
         k1, _ = h5.read_features(tmp_path / "whole" / "features.h5", name)
@@ -224,15 +232,17 @@ def test_merged_shards_use_the_matching_scale_of_a_single_run(tmp_path):
     pairs_path = write_pairs(
         tmp_path / "pairs.txt", pairs_exhaustive(["0.png", "1.png", "2.png"])
     )
-    whole = match_folder(root, pairs_path, tmp_path / "whole", matcher=FixedMatcher())
+    whole = match_folder(
+        MatchJob(root, pairs_path, tmp_path / "whole"), matcher=FixedMatcher()
+    )
     for i in range(2):
-        match_folder(
-            root, pairs_path, tmp_path / "sharded", shard=(i, 2), matcher=FixedMatcher()
-        )
-    merged = match_folder(root, pairs_path, tmp_path / "sharded", merge_num_shards=2)
+        job = MatchJob(root, pairs_path, tmp_path / "sharded", shard=f"{i}/2")
+        match_folder(job, matcher=FixedMatcher())
+    merged = match_folder(MatchJob(root, pairs_path, tmp_path / "sharded", None, 2))
     # A merge radius of 2 px instead of 2 * 1200 / 840 px gives other tracks.
     unscaled = match_folder(
-        root, pairs_path, tmp_path / "unscaled", matcher=SiftLike(FixedMatcher())
+        MatchJob(root, pairs_path, tmp_path / "unscaled"),
+        matcher=SiftLike(FixedMatcher()),
     )
     assert whole["tracks"] == merged["tracks"]
     assert whole["tracks"] != unscaled["tracks"]
@@ -289,7 +299,7 @@ def test_match_writes_refined_keypoints(folder, tmp_path):
             tracks=replace(base.tracks, enabled=on),
         )
         out = tmp_path / str(on)
-        match_folder(folder, pairs_path, out, conf, matcher=NoisyTruth(offsets))
+        match_folder(MatchJob(folder, pairs_path, out), conf, NoisyTruth(offsets))
         err = []
         for a, b in pairs_exhaustive(names):
             m, _ = h5.read_matches(out / "matches.h5", a, b)
@@ -312,18 +322,18 @@ def offsets_of(offsets, folder, name):
 
 def test_match_refuses_a_folder_another_run_holds(tmp_path):
     from oamatcher_sfm.errors import DataError
-    from oamatcher_sfm.sfm.match import match_folder
+    from oamatcher_sfm.sfm.match import MatchJob, match_folder
     from oamatcher_sfm.sfm.output import OutputLock
 
     out = tmp_path / "out"
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("a.jpg b.jpg\n")
     with OutputLock(out), pytest.raises(DataError, match="in use by another run"):
-        match_folder(tmp_path, pairs, out, matcher=object())
+        match_folder(MatchJob(tmp_path, pairs, out), matcher=object())
     # a shard takes only its own lock, so shards of one folder run side by side
     with OutputLock(out, ".oamatcher-sfm.shard0of2.lock"):
         with pytest.raises(DataError, match="in use by another run"):
-            match_folder(tmp_path, pairs, out, shard=(0, 2), matcher=object())
-        other = match_folder(tmp_path, pairs, out, shard=(1, 2), matcher=object())
+            match_folder(MatchJob(tmp_path, pairs, out, (0, 2)), matcher=object())
+        other = match_folder(MatchJob(tmp_path, pairs, out, (1, 2)), matcher=object())
         assert other["pairs"] == 1  # ran (its images are missing: nothing matched)
     assert not list(out.glob("*.lock"))
