@@ -260,10 +260,8 @@ def match_pairs(
     if skipped:
         logger.info("%d of %d pairs already matched in %s", skipped, len(pairs), path)
     if stale:
-        logger.info(
-            "%d cached pairs were made from other image files or by another "
-            "matcher: matched again", stale
-        )  # fmt: skip
+        why = "were made from other image files or by another matcher"
+        logger.info("%d cached pairs %s: matched again", stale, why)
     todo = cache_friendly_order(todo, conf.cache_size)
     images = matching_infos(images, conf.upright.mode)
     run = PairRun(matcher, images, conf, [n for p in todo for n in p])

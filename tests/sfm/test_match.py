@@ -114,9 +114,7 @@ def test_a_photo_replaced_in_place_rematches_only_its_pairs(folder, tmp_path):
     for name in ("0.png", "2.png", "3.png"):
         image = cv2.imread(str(root / name))
         cv2.imwrite(str(root / name), np.ascontiguousarray(image[:, ::-1]))
-    fresh = {
-        i.name: i.digest for i in scan_images(root, progress=False)[0]
-    }
+    fresh = {i.name: i.digest for i in scan_images(root, progress=False)[0]}
     assert list(h5.iter_raw(raw, pairs, fresh)) == []
 
 
