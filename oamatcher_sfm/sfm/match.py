@@ -286,8 +286,9 @@ def match_pairs(
 
 # Network matches refined per pair in the SfM commands: the most confident ones.
 # Dense pairs give 3,000 to 6,000 at 840 px; the refinement stages cost time in
-# proportion, while the cameras need far fewer (MODEL_CARD.md has the figures).
-SFM_MAX_MATCHES = 2048
+# proportion, while the cameras need far fewer, and the less confident matches
+# are the less precise ones (MODEL_CARD.md has the figures).
+SFM_MAX_MATCHES = 1024
 
 
 @dataclass(frozen=True)

@@ -55,7 +55,12 @@ def _coarse_correct(model, batch, Hs) -> tuple[int, float]:
 def test_overfit_one_real_pair(shared_data, tmp_path):
     batch, Hs = _pair(shared_data / "homography" / "graf")
     cfg = TrainConfig(max_matches_train=256).replace(
-        trainer__precision="bf16-autocast", optim__warmup_steps=0, optim__lr=1e-3
+        # the precision the trainer picks on this machine: bf16 autocast where
+        # the CPU has native bf16, fp32 elsewhere (emulated bf16 is many times
+        # slower there)
+        trainer__precision="auto",
+        optim__warmup_steps=0,
+        optim__lr=1e-3,
     )
     torch.manual_seed(0)
     tr = Trainer(OAMatcher(build_model_config(cfg)), cfg, tmp_path, TrainData(None))
