@@ -89,9 +89,9 @@ def test_shipped_model_finds_the_turn_of_a_rotated_copy(shared_data, tmp_path):
     pair = [("a.png", "b.png")]
     stats = {}
     for mode in ("exif", "search"):
-        conf = MatchConfig(upright=UprightConfig(mode=mode))
+        conf = MatchConfig(upright=UprightConfig(mode=mode), progress=False)
         raw = tmp_path / f"{mode}.h5"
-        stats[mode] = match_pairs(matcher, infos, pair, raw, conf, False)
+        stats[mode] = match_pairs(matcher, infos, pair, raw, conf)
         _, _, k0, k1, _ = next(iter(h5.iter_raw(raw, pair)))
         truth = np.stack([255 - k0[:, 1], k0[:, 0]], 1)  # clockwise: (h-1-y, x)
         stats[mode + "_ok"] = int((np.linalg.norm(k1 - truth, axis=1) < 4).sum())
