@@ -27,6 +27,7 @@ import json
 import logging
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from ..errors import DataError
 from ..io import colmap_db, h5
@@ -288,16 +289,18 @@ def read_images(images: Path, conf: ReconstructConfig, run: Run) -> list[ImageIn
     return infos
 
 
-def match_dense(
+def match_and_refine(
     matcher: PairMatcher,
     infos: list[ImageInfo],
     pairs: list[tuple[str, str]],
-    conf: ReconstructConfig,
+    conf: Any,
     run: Run,
 ) -> Merged:
-    """Match the pairs not yet cached (for these image files and this matcher),
-    then refine and merge the raw matches into one keypoint set per image, and
-    write them into the staged database; returns them."""
+    """The dense path of `reconstruct` and `triangulate` (`conf` has their `match`,
+    `merge`, `refine`, `tracks` and `progress` fields): match the pairs not yet
+    cached for these image files and this matcher (stage "match"), then read them
+    back with the same cache identity, refine and merge them into one keypoint set
+    per image (stage "merge"); returns them."""
     by_name = {i.name: i for i in infos}
     raw = raw_path(run.output, None)
     with run.timer.stage("match"):
@@ -313,6 +316,18 @@ def match_dense(
         merged, run.summary["subpixel"] = merge_refined(
             raw_pairs, paths, conf.merge, conf.refine, conf.tracks, scales
         )
+    return merged
+
+
+def match_dense(
+    matcher: PairMatcher,
+    infos: list[ImageInfo],
+    pairs: list[tuple[str, str]],
+    conf: ReconstructConfig,
+    run: Run,
+) -> Merged:
+    """`match_and_refine`, then the keypoints into the staged database."""
+    merged = match_and_refine(matcher, infos, pairs, conf, run)
     with run.timer.stage("database"):
         write_database(merged, infos, run.stage / "database.db", conf.camera)
     return merged

@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import pycolmap
 
 from ..errors import DataError
 from ..io import colmap_db, h5
-from ..matcher import make_matcher_for, matcher_resize_max
+from ..matcher import make_matcher_for
 from . import mapping
 from .images import ImageInfo, scan_images
 from .mapping import MapperConfig
@@ -25,16 +25,13 @@ from .match import (
     SFM_MAX_MATCHES,
     MatchConfig,
     PairMatcher,
-    match_pairs,
-    matcher_signature,
-    raw_path,
 )
 from .merge import MergeConfig, Merged, track_statistics
 from .output import OutputLock, Run, Staging, check_output, recorded
 from .pairs import PairsConfig, PairSources, make_pairs, write_pairs
-from .reconstruct import image_sizes, merge_scales
+from .reconstruct import image_sizes, match_and_refine
 from .refine import RefineConfig
-from .tracks import TrackConfig, merge_refined
+from .tracks import TrackConfig
 
 logger = logging.getLogger(__name__)
 
@@ -173,24 +170,9 @@ def match_and_merge(
     conf: TriangulateConfig,
     run: Run,
 ) -> Merged:
-    """Match the pairs not yet cached, refine and merge them; the hloc files go
-    into the staging folder."""
-    signature = matcher_signature(matcher)
-    raw = raw_path(run.output, None)
-    by_name = {i.name: i for i in infos}
-    with run.timer.stage("match"):
-        match_conf = replace(conf.match, progress=conf.progress)
-        stats = match_pairs(matcher, by_name, pairs, raw, match_conf)
-    run.summary["match"] = asdict(stats)
-    paths = {i.name: i.path for i in infos}
-    digests = {i.name: i.digest for i in infos}
-    scales = merge_scales(infos, matcher_resize_max(matcher))
-    with run.timer.stage("merge"):
-        raw_pairs = h5.iter_raw(raw, pairs, digests, signature)
-        merged, run.summary["subpixel"] = merge_refined(
-            raw_pairs, paths, conf.merge, conf.refine, conf.tracks, scales
-        )
-        h5.write_hloc(run.stage.dir, merged, image_sizes(infos))
+    """`reconstruct.match_and_refine`; the hloc files go into the staging folder."""
+    merged = match_and_refine(matcher, infos, pairs, conf, run)
+    h5.write_hloc(run.stage.dir, merged, image_sizes(infos))
     run.summary["merged_tracks"] = track_statistics(merged)
     return merged
 
