@@ -33,6 +33,7 @@ class LRU:
         self.fn, self.size, self.max_bytes = fn, max(1, int(size)), max_bytes
         self.items: OrderedDict[Hashable, Any] = OrderedDict()
         self.sizes: dict[Hashable, int] = {}
+        self.total = 0  # sum of self.sizes
 
     def __call__(self, key: Hashable) -> Any:
         return self.get(key, lambda: self.fn(key))
@@ -43,9 +44,10 @@ class LRU:
             return self.items[key]
         value = self.items[key] = make()
         self.sizes[key] = nbytes(value) if self.max_bytes is not None else 0
+        self.total += self.sizes[key]
         while len(self.items) > self.size or (
-            len(self.items) > 1 and sum(self.sizes.values()) > (self.max_bytes or 0)
+            len(self.items) > 1 and self.total > (self.max_bytes or 0)
         ):
             old, _ = self.items.popitem(last=False)
-            del self.sizes[old]
+            self.total -= self.sizes.pop(old)
         return value

@@ -402,10 +402,24 @@ def _match_folder(
     return result | _merge_and_write(raw, infos, output, conf, matcher)
 
 
+def merge_scales(
+    infos: Sequence[ImageInfo], resize_max: int | None
+) -> dict[str, float]:
+    """Stored pixels per matching pixel of each image (the merge radius scale)."""
+    from ..matcher import matching_scales
+
+    return matching_scales(image_sizes(infos), resize_max)
+
+
+def image_sizes(infos: Sequence[ImageInfo]) -> dict[str, tuple[int, int]]:
+    """Stored (w, h) of each image."""
+    return {i.name: (i.width, i.height) for i in infos}
+
+
 def _merge_and_write(raw, infos, output: Path, conf: MatchRunConfig, matcher) -> dict:
     """Refine and merge the raw matches into the hloc files of `output`; returns
     the sub-pixel and track statistics."""
-    from ..matcher import MatcherConfig, matcher_resize_max, matching_scales
+    from ..matcher import MatcherConfig, matcher_resize_max
     from .merge import track_statistics
     from .tracks import merge_refined
 
@@ -415,11 +429,10 @@ def _merge_and_write(raw, infos, output: Path, conf: MatchRunConfig, matcher) ->
         resize = conf.resize_max or MatcherConfig().resize_max
     else:
         resize = matcher_resize_max(matcher)
-    sizes = {i.name: (i.width, i.height) for i in infos}
-    scale = matching_scales(sizes, resize) or None
+    scale = merge_scales(infos, resize) or None
     options = (conf.merge, conf.refine, conf.tracks)
     merged, subpixel = merge_refined(
         raw, {i.name: i.path for i in infos}, *options, scale
     )
-    h5.write_hloc(output, merged, sizes)
+    h5.write_hloc(output, merged, image_sizes(infos))
     return {"subpixel": subpixel, "tracks": track_statistics(merged)}

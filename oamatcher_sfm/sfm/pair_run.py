@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from ..io.masks import read_mask, read_upright_mask
+from ..matcher import matcher_resize_max, matching_scale
 from .lru import LRU
 from .upright import UprightConfig, check_mode, image_reader, search_turns, turn
 
@@ -35,12 +36,6 @@ def mask_loader(
     for n in sorted(set(names)):
         read_mask(masks, n, (images[n].width, images[n].height))
     return LRU(lambda n: mask_of(masks, images[n])(), size)
-
-
-def _scale(matcher: Any, w: int, h: int) -> float:
-    """Stored pixels per matching pixel (the matcher's `conf.resize_max`)."""
-    resize = getattr(getattr(matcher, "conf", None), "resize_max", None)
-    return max(1.0, max(w, h) / resize) if resize else 1.0
 
 
 class PairRun:
@@ -88,7 +83,7 @@ class PairRun:
             lambda k: self(a, b, k),
             (w, h),
             self.upright,
-            _scale(self.matcher, w, h),
+            matching_scale((w, h), matcher_resize_max(self.matcher)),
         )
         return found.matches, found.turn
 

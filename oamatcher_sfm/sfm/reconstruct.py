@@ -36,7 +36,6 @@ from ..matcher import (
     MATCHERS,
     make_matcher_for,
     matcher_resize_max,
-    matching_scales,
 )
 from . import mapping
 from .images import ImageInfo, read_image_list, scan_images
@@ -46,7 +45,9 @@ from .match import (
     MatchConfig,
     PairMatcher,
     cache_signature,
+    image_sizes,
     match_pairs,
+    merge_scales,
     raw_path,
 )
 from .merge import MergeConfig, Merged, track_statistics
@@ -149,16 +150,6 @@ def check_config(conf: ReconstructConfig) -> None:
 def prepare_output(output: Path, overwrite: bool) -> None:
     """`check_output` (kept for callers of the earlier name): writes nothing."""
     check_output(output, overwrite)
-
-
-def merge_scales(infos: list[ImageInfo], resize_max: int | None) -> dict[str, float]:
-    """Stored pixels per matching pixel of each image (the merge radius scale)."""
-    return matching_scales(image_sizes(infos), resize_max)
-
-
-def image_sizes(infos: list[ImageInfo]) -> dict[str, tuple[int, int]]:
-    """Stored (w, h) of each image."""
-    return {i.name: (i.width, i.height) for i in infos}
 
 
 def write_database(

@@ -25,11 +25,12 @@ from .match import (
     SFM_MAX_MATCHES,
     MatchConfig,
     PairMatcher,
+    image_sizes,
 )
 from .merge import MergeConfig, Merged, track_statistics
 from .output import OutputLock, Run, Staging, check_output, recorded
 from .pairs import PairsConfig, PairSources, make_pairs, write_pairs
-from .reconstruct import image_sizes, match_and_refine
+from .reconstruct import match_and_refine
 from .refine import RefineConfig
 from .tracks import TrackConfig
 
