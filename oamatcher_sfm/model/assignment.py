@@ -14,8 +14,13 @@ largest r_i), row sums R_i = sum_j E_ij and column sums C_j = sum_i E_ij w_i:
 
 so max_j G_ij = a_i (max_j E_ij sqrt(b_j))^2, and the same for columns. It
 needs two passes over S (C_j is global) and about 9 memory passes instead of
-the ~15 of two log-sum-exps. When row maxima spread by more than 80 (w would
-underflow in float32) it falls back to the exact log-sum-exp path.
+the ~15 of two log-sum-exps. The second pass reads E back from a float16 copy
+written by the first (when it fits ``cache_elements``) instead of computing S
+again: 2 bytes an entry instead of a GEMM of 2C flops an entry. E is in (0, 1],
+float16 keeps it to 5e-4 relative, and every match above a threshold t has
+E_ij >= t (G_ij <= E_ij / R_i, R_i >= 1), far above float16's underflow.
+When row maxima spread by more than 80 (w would underflow in float32) it falls
+back to the exact log-sum-exp path.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import torch.nn.functional as F
 _MASKED = -1e9  # finite fill for padded scores: an all-padded row stays NaN-free
 _SPREAD = 80.0  # exp(-80) ~ 1.8e-35: still a normal float32
 _CHUNK_ELEMENTS = 1 << 21  # entries of S held at once by the streamed path (8 MB)
+_STORE_ELEMENTS = 1 << 27  # E kept in float16 between the passes up to this (256 MB)
 
 
 def _fp32(x: torch.Tensor):
@@ -125,6 +131,15 @@ class _Sums:
     csum: torch.Tensor
     valid_rows: torch.Tensor
     kept: torch.Tensor | None = None
+    stored: torch.Tensor | None = None  # (B, N0, N1) float16 copy of E
+
+    def exps(self, rows: _Rows, start: int) -> torch.Tensor:
+        """E of the chunk at ``start`` again: kept, stored or computed."""
+        if self.kept is not None:
+            return self.kept
+        if self.stored is not None:
+            return self.stored[:, start : start + rows.chunk].float()
+        return rows.exps(start)[0]
 
 
 def dual_softmax_maxima(  # noqa: PLR0913 (oamatcher.py passes six by position)
@@ -134,30 +149,34 @@ def dual_softmax_maxima(  # noqa: PLR0913 (oamatcher.py passes six by position)
     mask1: torch.Tensor | None,
     temperature: float,
     chunk_size: int,
-    cache_elements: int = _CHUNK_ELEMENTS,
+    cache_elements: int = _STORE_ELEMENTS,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """What :func:`maxima` gives on :func:`dual_softmax`, without holding G.
 
     At most ``chunk_size`` rows of S are held at once (fewer when a chunk would
-    not fit the CPU caches), or all of S when its B * N0 * N1 entries fit
-    ``cache_elements`` (then S is computed once).
+    not fit the CPU caches). When the B * N0 * N1 entries fit ``cache_elements``
+    S is computed once: E is kept whole in float32 when that fits the caches,
+    else stored in float16 between the passes.
     Returns (max0, arg0) (B, N0) and (max1, arg1) (B, N1); padded entries 0.
     """
     b, n0, _ = f0.shape
-    cache = b * n0 * f1.shape[1] <= cache_elements
+    entries = b * n0 * f1.shape[1]
+    cache = entries <= min(cache_elements, _CHUNK_ELEMENTS)
     # rows small enough that a chunk of S stays in the CPU caches between passes
     fit = min(int(chunk_size), _CHUNK_ELEMENTS // max(1, b * f1.shape[1]))
     chunk = max(1, fit)
     rows = _Rows(f0, f1, mask0, mask1, temperature, n0 if cache else chunk)
-    sums = _row_and_column_sums(rows, cache)
+    store = not cache and entries <= cache_elements
+    sums = _row_and_column_sums(rows, cache, store)
     spread = torch.where(sums.valid_rows, sums.top - sums.rmax, 0.0)
     if bool((spread > _SPREAD).any()):
         return _exact_maxima(replace(rows, chunk=chunk))
     return _streamed_maxima(rows, sums)
 
 
-def _row_and_column_sums(rows: _Rows, cache: bool) -> _Sums:
-    """r, R and C of the module doc in one pass over S (E kept when `cache`)."""
+def _row_and_column_sums(rows: _Rows, cache: bool, store: bool = False) -> _Sums:
+    """r, R and C of the module doc in one pass over S (E kept when `cache`,
+    a float16 copy of it when `store`)."""
     f0, f1 = rows.f0, rows.f1
     b, n0, n1, dev = f0.shape[0], f0.shape[1], f1.shape[1], f0.device
     ones = torch.ones(b, n0, dtype=torch.bool)
@@ -169,6 +188,8 @@ def _row_and_column_sums(rows: _Rows, cache: bool) -> _Sums:
         csum=torch.zeros(b, n1, device=dev),
         valid_rows=valid_rows.to(dev),
     )
+    if store:
+        sums.stored = torch.empty(b, n0, n1, dtype=torch.float16, device=dev)
     for start in rows.starts:
         chunk = slice(start, start + rows.chunk)
         e, r = rows.exps(start)
@@ -180,6 +201,8 @@ def _row_and_column_sums(rows: _Rows, cache: bool) -> _Sums:
         sums.csum = sums.csum * scale + torch.bmm(w[:, None, :], e)[:, 0]
         sums.top = new_top
         sums.kept = e if cache else None
+        if store:
+            sums.stored[:, chunk] = e
     return sums
 
 
@@ -198,7 +221,7 @@ def _streamed_maxima(
     arg1 = torch.zeros(b, n1, dtype=torch.long, device=dev)
     for start in rows.starts:
         chunk = slice(start, start + rows.chunk)
-        e = sums.kept if sums.kept is not None else rows.exps(start)[0]
+        e = sums.exps(rows, start)
         m, arg0[:, chunk] = (e * sqrt_b[:, None, :]).max(dim=2)
         max0[:, chunk] = m
         cm, ca = (e * sqrt_a[:, chunk, None]).max(dim=1)

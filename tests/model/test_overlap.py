@@ -157,3 +157,35 @@ def test_streamed_maxima_exact_fallback_on_extreme_scores():
     # columns whose G underflows to 0 everywhere have no meaningful argmax
     live = full[2] > 0
     assert torch.equal(streamed[3][live], full[3][live]) and live.sum() == 3
+
+
+def test_dual_softmax_maxima_from_the_float16_copy_of_e(monkeypatch):
+    # 1700 x 1500 entries exceed one cached chunk: the second pass reads E back
+    # from its float16 copy instead of computing S again
+    from oamatcher_sfm.model import assignment
+
+    stores = []
+    real = assignment._row_and_column_sums
+
+    def spy(rows, cache, store=False):
+        stores.append(store)
+        return real(rows, cache, store)
+
+    monkeypatch.setattr(assignment, "_row_and_column_sums", spy)
+    g = torch.Generator().manual_seed(1)
+    f0 = torch.randn(1, 1700, 32, generator=g)
+    f1 = torch.randn(1, 1500, 32, generator=g)
+    f1[:, :1000] += 2 * f0[:, :1000]  # a thousand clear matches among noise
+    m0 = torch.rand(1, 1700, generator=g) > 0.1
+    full = maxima(dual_softmax(f0, f1, m0, None, 0.1))
+    stored = dual_softmax_maxima(f0, f1, m0, None, 0.1, 64)
+    recomputed = dual_softmax_maxima(f0, f1, m0, None, 0.1, 64, cache_elements=0)
+    assert stores == [True, False]
+    for out in (stored, recomputed):  # float16 blurs only G far below any threshold
+        torch.testing.assert_close(out[0], full[0], rtol=2e-3, atol=1e-6)
+        torch.testing.assert_close(out[2], full[2], rtol=2e-3, atol=1e-6)
+    # the float16 copy changes no confident row's choice
+    sure = full[0] > 0.2
+    assert sure.sum() > 500
+    assert torch.equal(stored[1][sure], full[1][sure])
+    assert not torch.equal(stored[0], recomputed[0])  # it did read the copy
