@@ -17,6 +17,9 @@ case for OATM/MPB cost. The number of refined matches is reported.
 The real-pair rows ("model": "real") time the shipped checkpoint on a Strecha
 pair as the `Matcher` runs it, and make every random-weight model refine the
 same number of matches it finds, so the fine stages do the work of a real pair.
+Their ``shipped_roofline`` counts the shipped run's GFLOP (backbone apart) and
+times a 2048^3 float32 GEMM: ``floor_s_at_gemm_peak`` is what the run would take
+if every flop ran at this CPU's GEMM rate, the bound kernel tuning cannot beat.
 """
 
 from __future__ import annotations
@@ -298,6 +301,35 @@ def _timed_stages(model) -> dict[str, float]:
     return times
 
 
+def _gemm_peak_gflops(n: int = 2048, repeats: int = 3) -> float:
+    """This CPU's float32 GEMM rate at the current thread count (n x n x n)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    best = float("inf")
+    for _ in range(repeats + 1):  # the first one warms up
+        t0 = time.perf_counter()
+        a @ b.t()
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
+def _roofline(run, x0, x1, seconds: float) -> dict:
+    """GFLOP of one run (the backbone's apart), this CPU's GEMM peak and the time
+    the run would take at that peak: the floor no kernel tuning can go under."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        run(x0, x1)
+    total = counter.get_total_flops() / 1e9
+    backbone = sum(counter.get_flop_counts().get("ResNetFPN", {}).values()) / 1e9
+    peak = _gemm_peak_gflops()
+    return {
+        "gflop": {"backbone_both_images": backbone, "after_backbone": total - backbone},
+        "gemm_peak_gflops": peak,
+        "floor_s_at_gemm_peak": total / peak,
+        "fraction_of_gemm_peak": total / peak / seconds,
+    }
+
+
 def real(spec: dict) -> dict:
     """Real pair, real weights: the shipped model's match count M on the pair sets
     the workload of the random-weight models (forced to refine M matches too);
@@ -307,7 +339,8 @@ def real(spec: dict) -> dict:
     matcher, shipped = _shipped_run(spec)
     with torch.inference_mode():
         m = shipped(x0, x1)
-    runs = {f"shipped_default_{matcher.precision}": shipped}
+    default = f"shipped_default_{matcher.precision}"
+    runs = {default: shipped}
     for prec in spec["precisions"]:
         runs[f"shipped_{prec}"] = _shipped_run({**spec, "precision": prec})[1]
     for prec in spec["precisions"]:
@@ -327,6 +360,8 @@ def real(spec: dict) -> dict:
                 t0 = time.perf_counter()
                 run(x0, x1)
                 best[name] = min(best[name], time.perf_counter() - t0)
+    roofline = _roofline(shipped, x0, x1, best[default])
+    with torch.inference_mode():
         stages = _timed_stages(matcher.model)
         shipped(x0, x1)
     peer = best["kornia_loftr_fp32"]
@@ -340,6 +375,7 @@ def real(spec: dict) -> dict:
         "seconds_per_pair": best,
         "speedup_vs_kornia_loftr_fp32": {k: peer / v for k, v in best.items()},
         "shipped_stage_seconds": {k: round(v, 4) for k, v in stages.items()},
+        "shipped_roofline": roofline,
     }
 
 
