@@ -151,7 +151,11 @@ def main(argv: list[str] | None = None) -> int:
     if deadline != float("inf"):
         minutes = max((deadline - time.time()) / 60, 1e-3)
     todo = Campaign(next_generation(args.scenes), args.state, args.runs, init=args.init)
-    info = run_campaign(todo, minutes, args.device)
+    try:
+        info = run_campaign(todo, minutes, args.device)
+    except KeyboardInterrupt:
+        print(f"interrupted; {args.state} holds the campaign: rerun to resume")
+        return 130
     print(json.dumps({k: v for k, v in info.items() if k != "history"}, indent=1))
     return 0
 

@@ -5,7 +5,8 @@ The state file holds everything a resume needs: the fp32 weights, AdamW's moment
 the phase and its step (the data position: datasets are indexed by the step, see
 :mod:`.sampling`), the RNG, the validation history and the CPU time spent. It is
 rewritten in place (atomically) at every trainer checkpoint and at the end, so a
-campaign interrupted anywhere loses at most ``checkpoint_every_s``, and the file
+campaign stopped by Ctrl-C or SIGTERM writes it after the step in progress (one
+killed outright loses at most ``checkpoint_every_s``), and the file
 can be committed to carry the campaign from one machine or session to the next.
 
 Shipping is a separate decision (:func:`should_ship`): a generation replaces the
@@ -232,13 +233,15 @@ def run_campaign(
             _load_init(trainer, campaign.init)
         LOG.info("campaign phase %s from step %d", phase.name, trainer.step)
         trainer.fit(max_steps=phase.steps)
-        if trainer.step < phase.steps:  # stopped by the deadline
-            info = trainer.current_info()
-            write_state(state_path, trainer.state(), info)  # with the last validation
-            return info
-        info = trainer.current_info(phase=info["phase"] + 1, carry=True)
+        done = trainer.step >= phase.steps
+        next_phase = {"phase": info["phase"] + 1, "carry": True} if done else {}
+        info = trainer.current_info(**next_phase)  # with the last validation
         st = {"trainer": trainer.state()}
         write_state(state_path, st["trainer"], info)
+        if trainer.interrupted:  # SIGINT / SIGTERM: saved, the caller says so
+            raise KeyboardInterrupt
+        if not done:  # the deadline
+            return info
     return info
 
 

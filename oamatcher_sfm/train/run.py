@@ -166,6 +166,8 @@ def train(
             trainer.step,
         )
         trainer.fit()
+        if trainer.interrupted:  # saved: the CLI says how to resume
+            raise KeyboardInterrupt
         return out_dir / "model.pt"
     finally:
         cleanup()

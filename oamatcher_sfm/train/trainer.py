@@ -4,7 +4,9 @@
 schedule, step, config), ``model.pt`` (the model alone, fp32, written by
 :func:`oamatcher_sfm.model.checkpoint.save_checkpoint`: what the Matcher loads),
 ``losses.jsonl`` (one line per ``log_every`` steps: averaged losses, lr, speed)
-and ``val.jsonl`` (one line per validation).
+and ``val.jsonl`` (one line per validation). Ctrl-C (SIGINT) or SIGTERM ends the
+run after the step in progress, with the checkpoint written as at the deadline;
+a second one aborts at once.
 """
 
 from __future__ import annotations
@@ -13,8 +15,10 @@ import json
 import logging
 import math
 import os
+import signal
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
@@ -36,6 +40,34 @@ from .sampling import StepBatchSampler, collate, to_device
 
 LOG = logging.getLogger(__name__)
 FORMAT = "oamatcher-sfm-train/1"
+
+
+@contextmanager
+def stop_requests() -> Iterator[dict[str, bool]]:
+    """While open, SIGINT and SIGTERM set ``flag["stop"]`` instead of killing
+    the process (a second signal raises KeyboardInterrupt at once). Outside the
+    main thread, where handlers cannot be set, the flag never turns True."""
+    flag = {"stop": False}
+
+    def handler(signum, frame):
+        if flag["stop"]:
+            raise KeyboardInterrupt
+        flag["stop"] = True
+        LOG.warning(
+            "%s: stopping after this step and saving (again to abort at once)",
+            signal.Signals(signum).name,
+        )
+
+    try:
+        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    except ValueError:  # not the main thread
+        yield flag
+        return
+    try:
+        yield flag
+    finally:
+        for sig, previous in old.items():
+            signal.signal(sig, previous)
 
 
 def deadline_from(until: str, max_minutes: float, now: float | None = None) -> float:
@@ -96,6 +128,7 @@ class Trainer:
         self.pm.compute.train()
         self.opt, self.sched = build_optimizer(self.pm.master, cfg.optim)
         self.step = 0
+        self.interrupted = False  # the last fit() ended on SIGINT / SIGTERM
         self.runner: nn.Module = self.pm.compute
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
@@ -226,29 +259,39 @@ class Trainer:
         acc: dict[str, float] = {}
         n_acc, t_acc, last_ckpt = 0, time.time(), time.time()
         validated = -1
-        data_iter = iter(loader)
-        while self.step < max_steps and not self._stop(deadline):
-            logs = self.train_step(next(data_iter))
-            for k, v in logs.items():
-                acc[k] = acc.get(k, 0.0) + v
-            n_acc += 1
-            bar.update(1)
-            if self.step % tc.log_every == 0 and main:
-                line = {k: v / n_acc for k, v in acc.items()}
-                line.update(step=self.step, s_per_step=(time.time() - t_acc) / n_acc)
-                line["time"] = datetime.now(timezone.utc).strftime("%H:%M:%S")
-                _append_jsonl(self.out_dir / "losses.jsonl", line)
-                bar.set_postfix(loss=f"{line['loss']:.3f}", refresh=False)
-                acc, n_acc, t_acc = {}, 0, time.time()
-            if tc.validate_every and self.step % tc.validate_every == 0:
-                self._validate()
-                validated = self.step
-            if time.time() - last_ckpt > tc.checkpoint_every_s:
-                self.save()
-                last_ckpt = time.time()
+        with stop_requests() as request:
+            data_iter = iter(loader)
+            while self.step < max_steps and not self._stop(deadline, request):
+                logs = self.train_step(next(data_iter))
+                for k, v in logs.items():
+                    acc[k] = acc.get(k, 0.0) + v
+                n_acc += 1
+                bar.update(1)
+                if self.step % tc.log_every == 0 and main:
+                    line = {k: v / n_acc for k, v in acc.items()}
+                    line.update(
+                        step=self.step, s_per_step=(time.time() - t_acc) / n_acc
+                    )
+                    line["time"] = datetime.now(timezone.utc).strftime("%H:%M:%S")
+                    _append_jsonl(self.out_dir / "losses.jsonl", line)
+                    bar.set_postfix(loss=f"{line['loss']:.3f}", refresh=False)
+                    acc, n_acc, t_acc = {}, 0, time.time()
+                if tc.validate_every and self.step % tc.validate_every == 0:
+                    self._validate()
+                    validated = self.step
+                if time.time() - last_ckpt > tc.checkpoint_every_s:
+                    self.save()
+                    last_ckpt = time.time()
+            self.interrupted = request["stop"]
         bar.close()
         self.save()
-        if tc.validate_every and validated != self.step:
+        if self.interrupted and main:
+            LOG.warning(
+                "interrupted at step %d; saved to %s: run the same command to resume",
+                self.step,
+                self.out_dir,
+            )
+        elif tc.validate_every and validated != self.step:
             self._validate()
         return self.step
 
@@ -262,9 +305,10 @@ class Trainer:
         LOG.info("validation at step %d: %s", self.step, res)
         return res
 
-    def _stop(self, deadline: float) -> bool:
-        """Past the deadline (decided on rank 0 and shared, so ranks stop together)."""
-        stop = time.time() >= deadline
+    def _stop(self, deadline: float, request: dict[str, bool]) -> bool:
+        """Past the deadline or asked to stop (decided on rank 0 and shared, so
+        ranks stop together)."""
+        stop = time.time() >= deadline or request["stop"]
         if self.world > 1:
             flag = torch.tensor([float(stop)], device=self.device)
             torch.distributed.broadcast(flag, 0)

@@ -148,3 +148,29 @@ def test_campaign_stops_at_its_deadline(shared_data, tmp_path):
     todo = Campaign((Phase("a", 50),), state, tmp_path / "runs", base)
     info = run_campaign(todo, 1e-4)
     assert info["phase"] == 0 and read_state(state)["trainer"]["step"] <= 1
+
+
+@pytest.mark.parametrize("at", [1, 2])  # mid-phase, and on the phase's last step
+def test_campaign_sigterm_writes_the_state_and_says_so(
+    shared_data, tmp_path, monkeypatch, at
+):
+    import signal
+
+    base = _base(shared_data / "train_photos").replace(trainer__validate_every=0)
+    state = tmp_path / "state.pt"
+    real_step = Trainer.train_step
+
+    def step_then_signal(self, batch):
+        out = real_step(self, batch)
+        if self.step == at:
+            signal.raise_signal(signal.SIGTERM)  # as a job scheduler would
+        return out
+
+    monkeypatch.setattr(Trainer, "train_step", step_then_signal)
+    todo = Campaign((Phase("a", 2), Phase("b", 5)), state, tmp_path / "runs", base)
+    with pytest.raises(KeyboardInterrupt):
+        run_campaign(todo, device="cpu")
+    st = read_state(state)
+    assert st["trainer"]["step"] == at  # the step in progress was kept
+    assert (st["phase"], st["carry"]) == ((0, False) if at == 1 else (1, True))
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # handler restored

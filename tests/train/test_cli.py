@@ -61,3 +61,40 @@ def test_train_from_the_shipped_checkpoint(shared_data, tmp_path):
     ref = shipped.state_dict()
     same = [k for k, v in model.state_dict().items() if v.equal(ref[k])]
     assert name in ref and len(same) > 0.5 * len(ref)  # started from its weights
+
+
+def test_ctrl_c_saves_after_the_step_and_the_rerun_resumes(shared_data, tmp_path):
+    # Ctrl-C in a terminal signals the whole process group (the data worker too)
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    argv = [sys.executable, "-m", "oamatcher_sfm.cli", "train", "--data",
+            str(shared_data / "train_photos"), "--out", str(tmp_path), "--size",
+            "64x96", "--steps", "100000", "--validate-every", "0", "--max-matches",
+            "32", "--val-pairs", "1", "--log-every", "1", "--precision", "fp32",
+            "--threads", "1"]  # fmt: skip
+    proc = subprocess.Popen(
+        argv, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    losses = tmp_path / "losses.jsonl"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if losses.is_file() and len(losses.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.stderr.read()
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    assert "rerun the same command to resume" in err and "Traceback" not in err
+    steps = [json.loads(x)["step"] for x in losses.read_text().splitlines()]
+    _, meta = load_checkpoint(tmp_path / "model.pt")
+    assert meta["extra"]["step"] == steps[-1] >= 2  # the step in progress finished
+    argv = argv[3:]
+    argv[argv.index("--steps") + 1] = str(steps[-1] + 1)
+    assert main(argv) == 0  # resumes from last.pt: one more step
+    after = [json.loads(x)["step"] for x in losses.read_text().splitlines()]
+    assert after == [*steps, steps[-1] + 1]
