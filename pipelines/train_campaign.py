@@ -1,4 +1,4 @@
-"""The next generation's training campaign: resumes from its one committed state file.
+"""The next generation's training campaign: resumes from its one state file.
 
     nice -n 19 python pipelines/train_campaign.py --threads 1 --until 12:00 \\
         > runs/campaign/train.log 2>&1 &
@@ -10,8 +10,10 @@ homographies + synthetic depth, then the reconstructed ``train_scenes`` joined i
 (``pipelines/train_scenes.py --reconstruct-only`` makes them), then a final phase at
 840 px). Every run continues where the state file
 ``pipelines/train_campaign_state.pt`` stopped (weights, optimiser, schedule, phase,
-step = data position); it is rewritten in place at every checkpoint, so committing
-that one file carries the campaign on. A new campaign starts from the shipped
+step = data position); it is rewritten in place at every checkpoint, so copying
+that one file carries the campaign on. It is git-ignored: with the small preset it
+is 31 MB (fp32 weights + bf16 moments), over what the repository takes for a
+file other than the shipped checkpoint. A new campaign starts from the shipped
 weights. The scenes are git-ignored outputs: on a fresh checkout, rerun
 ``pipelines/train_scenes.py --reconstruct-only`` before the ``scenes`` phase.
 

@@ -7,7 +7,7 @@ the phase and its step (the data position: datasets are indexed by the step, see
 rewritten in place (atomically) at every trainer checkpoint and at the end, so a
 campaign stopped by Ctrl-C or SIGTERM writes it after the step in progress (one
 killed outright loses at most ``checkpoint_every_s``), and the file
-can be committed to carry the campaign from one machine or session to the next.
+can be copied to carry the campaign from one machine or session to the next.
 
 Shipping is a separate decision (:func:`should_ship`): a generation replaces the
 package's weights only when it beats the shipped one on the dev benchmarks.
