@@ -103,12 +103,17 @@ def _kornia(spec: dict):
     return model, run, params
 
 
-def _flops(run, x0, x1) -> float:
+def _flop_counter(run, x0, x1):
+    """The FlopCounterMode of one run (totals and per-module counts)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     with torch.inference_mode(), FlopCounterMode(display=False) as counter:
         run(x0, x1)
-    return counter.get_total_flops() / 1e9
+    return counter
+
+
+def _flops(run, x0, x1) -> float:
+    return _flop_counter(run, x0, x1).get_total_flops() / 1e9
 
 
 def agreement(spec: dict) -> dict:
@@ -315,10 +320,7 @@ def _gemm_peak_gflops(n: int = 2048, repeats: int = 3) -> float:
 def _roofline(run, x0, x1, seconds: float) -> dict:
     """GFLOP of one run (the backbone's apart), this CPU's GEMM peak and the time
     the run would take at that peak: the floor no kernel tuning can go under."""
-    from torch.utils.flop_counter import FlopCounterMode
-
-    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
-        run(x0, x1)
+    counter = _flop_counter(run, x0, x1)
     total = counter.get_total_flops() / 1e9
     backbone = sum(counter.get_flop_counts().get("ResNetFPN", {}).values()) / 1e9
     peak = _gemm_peak_gflops()
