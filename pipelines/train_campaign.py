@@ -5,10 +5,11 @@
     python pipelines/train_campaign.py --status          # phase, step, validation
     python pipelines/train_campaign.py --ship             # evaluate, ship if better
 
-The schedule is :func:`oamatcher_sfm.train.campaign.next_generation` (wide
-homographies + synthetic depth, then the reconstructed ``train_scenes`` joined in
-(``pipelines/train_scenes.py --reconstruct-only`` makes them), then a final phase at
-840 px). Every run continues where the state file
+The schedule is :func:`oamatcher_sfm.train.campaign.next_generation` (the
+reconstructed ``train_scenes`` beside homographies, then the wide augmentations and
+synthetic depth joined in, then a final phase at 840 px);
+``pipelines/train_scenes.py --reconstruct-only`` makes the scenes first. Every run
+continues where the state file
 ``pipelines/train_campaign_state.pt`` stopped (weights, optimiser, schedule, phase,
 step = data position); it is rewritten in place at every checkpoint, so copying
 that one file carries the campaign on. It is git-ignored: with the small preset it

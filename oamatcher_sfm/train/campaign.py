@@ -64,21 +64,28 @@ def base_config() -> TrainConfig:
 
 
 def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
-    """The recipe of the next generation: wide homographies with synthetic depth,
-    then the reconstructed real scenes joined in, then a final phase at the
-    resolution the Matcher uses (longer side 840)."""
+    """The recipe of the next generation: the reconstructed real scenes beside
+    homographies with the shipped generation's augmentations, at a learning rate
+    that continues the shipped weights' decay rather than restarting it; then
+    the wide augmentations and the synthetic depth scenes joined in; then a final
+    phase at the resolution the Matcher uses (longer side 840). Real pairs come
+    first: wide homographies and synthetic scenes alone, from the shipped weights,
+    made every dev figure worse (MODEL_CARD.md)."""
     wide = tuple(WIDE.items())
+    real = (("data__scenes", scenes), ("data__max_side", 480))
     return (
-        Phase("wide", 4000, (("data__kind", "homography+synthetic"), *wide)),
         Phase(
             "scenes",
-            4000,
+            3000,
             (
-                ("data__kind", "homography+synthetic+colmap"),
-                ("data__scenes", scenes),
-                ("data__max_side", 480),
-                *wide,
+                ("data__kind", "homography+colmap"),
+                *real,
+                ("optim__lr", 2e-4),
+                ("optim__decay_every", 1000),
             ),
+        ),
+        Phase(
+            "wide", 3000, (("data__kind", "homography+synthetic+colmap"), *real, *wide)
         ),
         Phase(
             "final-840",
@@ -218,6 +225,7 @@ def run_campaign(
         if st
         else fresh_info(phases)
     )
+    _check_schedule(state_path, info, phases)
     ctx = single_process(setup(device).device)
     while info["phase"] < len(phases) and time.time() < deadline:
         phase = phases[info["phase"]]
@@ -243,6 +251,22 @@ def run_campaign(
         if not done:  # the deadline
             return info
     return info
+
+
+def _check_schedule(path: Path, info: dict, phases: tuple[Phase, ...]) -> None:
+    """A state file resumes a schedule whose phases up to the current one are
+    those it was written for (later phases may be changed or added); ``info``
+    then records this schedule."""
+    theirs = [[name, steps] for name, steps in info["schedule"]]
+    ours = [[p.name, p.steps] for p in phases]
+    n = min(info["phase"] + 1, len(theirs))
+    if ours[:n] != theirs[:n]:
+        raise CheckpointError(
+            f"{path} holds a campaign of another schedule (phases {theirs[:n]} so "
+            f"far, this one has {ours[:n]}); move that file aside to start this "
+            "campaign afresh."
+        )
+    info["schedule"] = [tuple(x) for x in ours]
 
 
 def _phase_trainer(

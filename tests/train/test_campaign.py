@@ -9,6 +9,7 @@ import shutil
 import pytest
 import torch
 
+from oamatcher_sfm.errors import CheckpointError
 from oamatcher_sfm.train import campaign
 from oamatcher_sfm.train.campaign import (
     Campaign,
@@ -96,10 +97,28 @@ def test_ship_rule_needs_no_loss_and_one_gain():
 def test_next_generation_covers_the_recipe():
     phases = campaign.next_generation("scenes_dir")
     cfgs = [p.config(campaign.base_config()) for p in phases]
-    assert cfgs[0].data.kind == "homography+synthetic" and cfgs[0].data.scale[1] == 4.0
-    assert "colmap" in cfgs[1].data.kind and cfgs[1].data.scenes == "scenes_dir"
-    assert cfgs[-1].data.max_side == 840 and cfgs[-1].data.width == 840
-    assert all(c.data.rotation >= 90 and c.data.perspective >= 0.3 for c in cfgs)
+    assert all("colmap" in c.data.kind and c.data.scenes == "scenes_dir" for c in cfgs)
+    first, wide, final = cfgs
+    assert first.data.kind == "homography+colmap" and first.optim.lr < 5e-4
+    assert first.data.rotation == 30.0 and first.data.scale == (0.7, 1.4)
+    assert "synthetic" in wide.data.kind and wide.data.scale[1] == 4.0
+    assert final.data.max_side == 840 and final.data.width == 840
+    assert all(c.data.rotation >= 90 and c.data.perspective >= 0.3 for c in cfgs[1:])
+
+
+def test_a_state_resumes_only_its_own_schedule(shared_data, tmp_path):
+    base = _base(shared_data / "train_photos")
+    state, runs = tmp_path / "state.pt", tmp_path / "runs"
+    run_campaign(Campaign((Phase("a", 1),), state, runs, base), device="cpu")
+    before = state.read_bytes()
+    other = Campaign((Phase("a", 2),), state, runs, base)
+    with pytest.raises(CheckpointError, match=r"state\.pt holds a campaign of another"):
+        run_campaign(other, device="cpu")
+    assert state.read_bytes() == before  # nothing overwritten
+    # Phases after the current one may be changed or added.
+    longer = Campaign((Phase("a", 1), Phase("b", 1)), state, runs, base)
+    info = run_campaign(longer, device="cpu")
+    assert info["phase"] == 2 and info["schedule"] == [("a", 1), ("b", 1)]
 
 
 def test_campaign_starts_from_the_shipped_weights(shared_data, tmp_path):
