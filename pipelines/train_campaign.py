@@ -148,6 +148,14 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.ship:
         return ship(args.state, args.eval_output)
+    if not Path(args.scenes).is_dir():  # every phase trains on the scenes
+        print(
+            f"no reconstructed scenes in {args.scenes}: run "
+            "`python pipelines/train_scenes.py --reconstruct-only` first "
+            "(or pass --scenes).",
+            file=sys.stderr,
+        )
+        return 2
     torch.set_num_threads(args.threads)
     deadline = deadline_from(args.until, args.max_minutes)
     minutes = 0.0  # no limit

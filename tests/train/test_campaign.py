@@ -136,16 +136,22 @@ def test_campaign_starts_from_the_shipped_weights(shared_data, tmp_path):
     assert 0 < step < 1e-2  # one small step away from the shipped weights
 
 
-def test_campaign_script_status_and_export(shared_data, tmp_path):
+def _script():
+    """pipelines/train_campaign.py as a module."""
     import importlib.util
     from pathlib import Path
-
-    from oamatcher_sfm.model.checkpoint import load_checkpoint
 
     path = Path(__file__).resolve().parents[2] / "pipelines" / "train_campaign.py"
     spec = importlib.util.spec_from_file_location("train_campaign", path)
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
+    return script
+
+
+def test_campaign_script_status_and_export(shared_data, tmp_path):
+    from oamatcher_sfm.model.checkpoint import load_checkpoint
+
+    script = _script()
     base = _base(shared_data / "train_photos")
     state = tmp_path / "state.pt"
     phases = (Phase("a", 2), Phase("b", 2))
@@ -158,6 +164,15 @@ def test_campaign_script_status_and_export(shared_data, tmp_path):
     saved = read_state(state)["trainer"]["model"]["state_dict"]
     key = "backbone.conv1.weight"
     assert torch.equal(model.state_dict()[key], saved[key])
+
+
+def test_campaign_script_without_scenes_says_how_to_make_them(tmp_path, capsys):
+    script = _script()
+    state = tmp_path / "state.pt"
+    argv = ["--scenes", str(tmp_path / "none"), "--state", str(state)]
+    assert script.main(argv) == 2
+    assert "train_scenes.py --reconstruct-only" in capsys.readouterr().err
+    assert not state.exists()
 
 
 def test_campaign_stops_at_its_deadline(shared_data, tmp_path):
