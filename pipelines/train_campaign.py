@@ -11,11 +11,13 @@ synthetic depth joined in, then a final phase at 840 px);
 ``pipelines/train_scenes.py --reconstruct-only`` makes the scenes first. Every run
 continues where the state file
 ``pipelines/train_campaign_state.pt`` stopped (weights, optimiser, schedule, phase,
-step = data position); it is rewritten in place at every checkpoint, so copying
-that one file carries the campaign on. It is git-ignored: with the small preset it
-is 31 MB (fp32 weights + bf16 moments), over what the repository takes for a
-file other than the shipped checkpoint. A new campaign starts from the shipped
-weights. The scenes are git-ignored outputs: on a fresh checkout, rerun
+step = data position); it is rewritten in place at every checkpoint and is
+committed, so the next session (a fresh checkout) carries the campaign on. It stays
+small (4 MB with the small preset) by storing the weights as their change since the
+shipped weights (``--init``) in int8 blocks and AdamW's second moment factored, the
+first dropped (:mod:`oamatcher_sfm.train.campaign`); shipping a generation rewrites it
+against the new shipped weights. A new campaign starts from the shipped weights.
+The scenes are git-ignored outputs: on a fresh checkout, rerun
 ``pipelines/train_scenes.py --reconstruct-only`` before the ``scenes`` phase.
 
 ``--ship`` runs the dev benchmarks (``pipelines/eval_homography.py``,
@@ -39,10 +41,12 @@ import torch
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
 from oamatcher_sfm.train.campaign import (
     Campaign,
+    load_base,
     next_generation,
     read_state,
     run_campaign,
     should_ship,
+    write_state,
 )
 from oamatcher_sfm.train.trainer import deadline_from
 
@@ -51,9 +55,9 @@ STATE = ROOT / "pipelines" / "train_campaign_state.pt"
 RUNS = ROOT / "runs" / "campaign"
 
 
-def status(state: Path) -> dict:
+def status(state: Path, init: Path) -> dict:
     """Phase, step, CPU hours and the last validation of the state file."""
-    st = read_state(state)
+    st = read_state(state, load_base(init))
     return {
         "phase": st["phase_name"],
         "phase_index": st["phase"],
@@ -65,13 +69,13 @@ def status(state: Path) -> dict:
     }
 
 
-def export_model(state: Path, dest: Path) -> Path:
-    """The state's weights as a model checkpoint (what eval and shipping read)."""
+def export_model(st: dict, dest: Path) -> Path:
+    """The weights of a state read by ``read_state`` as a model checkpoint (what
+    eval and shipping read)."""
     from oamatcher_sfm.model.checkpoint import save_checkpoint
     from oamatcher_sfm.model.config import OAMatcherConfig
     from oamatcher_sfm.model.oamatcher import OAMatcher
 
-    st = read_state(state)
     payload = st["trainer"]["model"]
     model = OAMatcher(OAMatcherConfig.from_dict(payload["config"]))
     model.load_state_dict(payload["state_dict"])
@@ -102,8 +106,11 @@ def dev_figures(weights: str | None, output: Path) -> dict[str, float]:
     }
 
 
-def ship(state: Path, output: Path) -> int:
-    candidate = export_model(state, RUNS / "candidate" / "model.pt")
+def ship(state: Path, output: Path, init: Path) -> int:
+    """Evaluate the campaign's weights beside the shipped ones; ship them if
+    better, and then store the state against the new shipped weights."""
+    st = read_state(state, load_base(init))
+    candidate = export_model(st, RUNS / "candidate" / "model.pt")
     new = dev_figures(str(candidate), output)
     old = dev_figures(None, output)
     verdict = should_ship(new, old)
@@ -113,9 +120,13 @@ def ship(state: Path, output: Path) -> int:
     sys.path.insert(0, str(ROOT / "pipelines"))
     import ship_checkpoint
 
-    return ship_checkpoint.main(
+    rc = ship_checkpoint.main(
         ["--run", str(candidate.parent), "--dest", str(DEFAULT_WEIGHTS)]
     )
+    if rc == 0 and init.resolve() == DEFAULT_WEIGHTS.resolve():
+        info = {k: v for k, v in st.items() if k not in ("format", "trainer")}
+        write_state(state, st["trainer"], info, load_base(DEFAULT_WEIGHTS))
+    return rc
 
 
 def parse(argv: list[str] | None) -> argparse.Namespace:
@@ -126,7 +137,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--scenes", default=str(ROOT / "outputs" / "train_scenes"))
     p.add_argument(
-        "--init", type=Path, default=DEFAULT_WEIGHTS, help="a new campaign's weights"
+        "--init",
+        type=Path,
+        default=DEFAULT_WEIGHTS,
+        help="a new campaign's weights, which its state is stored against",
     )
     p.add_argument("--until", default="", help="stop at HH:MM UTC (state written)")
     p.add_argument("--max-minutes", type=float, default=0.0)
@@ -144,10 +158,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s] %(message)s")
     args = parse(argv)
     if args.status:
-        print(json.dumps(status(args.state), indent=1))
+        print(json.dumps(status(args.state, args.init), indent=1))
         return 0
     if args.ship:
-        return ship(args.state, args.eval_output)
+        return ship(args.state, args.eval_output, args.init)
     if not Path(args.scenes).is_dir():  # every phase trains on the scenes
         print(
             f"no reconstructed scenes in {args.scenes}: run "

@@ -1,13 +1,19 @@
 """A training campaign: phases run one after another, resumable from ONE state file.
 
-The state file holds everything a resume needs: the fp32 weights, AdamW's moments
-(stored in bfloat16: half the bytes, far below the noise of a step), the schedule,
-the phase and its step (the data position: datasets are indexed by the step, see
-:mod:`.sampling`), the RNG, the validation history and the CPU time spent. It is
-rewritten in place (atomically) at every trainer checkpoint and at the end, so a
-campaign stopped by Ctrl-C or SIGTERM writes it after the step in progress (one
-killed outright loses at most ``checkpoint_every_s``), and the file
-can be copied to carry the campaign from one machine or session to the next.
+The state file holds everything a resume needs: the weights, AdamW's second
+moment, the schedule, the phase and its step (the data position: datasets are
+indexed by the step, see :mod:`.sampling`), the RNG, the validation history and the
+CPU time spent. It is small enough to commit (4 MB for the small preset, against 31
+MB for fp32 weights and bf16 moments): the weights are stored as their change since a
+base checkpoint (the one the campaign started from, e.g. the shipped weights) in
+int8 blocks, each scaled by its largest change, so the fp32 weights come back to
+within 1/254 of a block's largest change; the second moment is factored into row
+and column sums (Adafactor's approximation); the first moment is dropped (a resume
+rebuilds it within about ten steps, a gentle restart). It is rewritten in place
+(atomically) at every trainer checkpoint and at the end, so a campaign stopped by
+Ctrl-C or SIGTERM writes it after the step in progress (one killed outright loses
+at most ``checkpoint_every_s``), and the file carries the campaign from one
+machine or session to the next.
 
 Shipping is a separate decision (:func:`should_ship`): a generation replaces the
 package's weights only when it beats the shipped one on the dev benchmarks.
@@ -15,6 +21,7 @@ package's weights only when it beats the shipped one on the dev benchmarks.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
@@ -32,7 +39,7 @@ from .trainer import FORMAT as TRAINER_FORMAT
 from .trainer import TrainData, Trainer, load_init_weights
 
 LOG = logging.getLogger(__name__)
-FORMAT = "oamatcher-sfm-campaign/1"
+FORMAT = "oamatcher-sfm-campaign/2"
 WIDE = {  # augmentations covering the homography sets' viewpoint and scale changes
     "data__rotation": 90.0,
     "data__scale": (0.25, 4.0),
@@ -105,30 +112,103 @@ def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
 
 # ---- the state file ------------------------------------------------------------------
 
+BLOCK = 256  # weights per int8 block of their change since the base
+
+
+def load_base(path: Path | None) -> tuple[str, dict[str, torch.Tensor]] | None:
+    """The weights a campaign's state is stored against: the digest and fp32
+    state dict of the model checkpoint ``path`` (None: no base)."""
+    if path is None:
+        return None
+    from ..model.checkpoint import load_checkpoint
+
+    model, meta = load_checkpoint(path)
+    return meta["sha256"], model.state_dict()
+
+
+def _encode_weights(payload: dict, base: tuple[str, dict] | None) -> dict:
+    """The model payload with each floating tensor stored as its change since the
+    base in int8 blocks of :data:`BLOCK`, each scaled by its largest change (the
+    error is at most 1/254 of that: far below the noise of a step); without a
+    base, or for a tensor the base lacks, as it is (fp32)."""
+    digest, ref = base if base is not None else (None, {})
+    out = {}
+    for name, t in payload["state_dict"].items():
+        b = ref.get(name)
+        if b is None or not t.is_floating_point() or b.shape != t.shape:
+            out[name] = t
+            continue
+        d = (t.float() - b.float()).reshape(-1)
+        d = torch.nn.functional.pad(d, (0, -d.numel() % BLOCK)).view(-1, BLOCK)
+        scale = d.abs().amax(1).clamp_min(1e-30) / 127
+        out[name] = {
+            "q": torch.round(d / scale[:, None]).to(torch.int8),
+            "scale": scale,
+        }
+    return {**payload, "state_dict": out, "base": digest}
+
+
+def _decode_weights(payload: dict, base: tuple[str, dict] | None, path: Path) -> dict:
+    digest = payload.get("base")
+    if digest is not None and (base is None or base[0] != digest):
+        raise CheckpointError(
+            f"{path} stores its weights as changes to the model checkpoint of "
+            f"digest {digest[:12]}, and "
+            + (
+                f"the base given has digest {base[0][:12]}"
+                if base
+                else "no base checkpoint was given"
+            )
+            + ": pass that checkpoint (--init; the shipped weights of the commit "
+            "that wrote the state, see git log) or move the state aside."
+        )
+    sd = {}
+    for name, t in payload["state_dict"].items():
+        if isinstance(t, dict):
+            b = base[1][name]
+            d = (t["q"].float() * t["scale"][:, None]).reshape(-1)[: b.numel()]
+            t = b.float() + d.view(b.shape)
+        sd[name] = t
+    out = {k: v for k, v in payload.items() if k != "base"}
+    return {**out, "state_dict": sd}
+
 
 def _compact(optimizer_state: dict) -> dict:
-    """AdamW's moments in bfloat16 (the rest as is)."""
+    """AdamW's state without the first moment (it rebuilds within ~10 steps of a
+    resume) and with the second factored into row and column sums (Adafactor's
+    approximation) for tensors of two or more dimensions, else in bfloat16."""
     out = {"param_groups": optimizer_state["param_groups"], "state": {}}
     for k, st in optimizer_state["state"].items():
-        out["state"][k] = {
-            n: v.to(torch.bfloat16) if n.startswith("exp_avg") else v
-            for n, v in st.items()
-        }
+        kept = {n: v for n, v in st.items() if not n.startswith("exp_avg")}
+        v = st["exp_avg_sq"].float()
+        if v.dim() >= 2:
+            m = v.reshape(v.shape[0], -1)
+            kept["exp_avg_sq"] = {"rows": m.sum(1), "cols": m.sum(0), "shape": v.shape}
+        else:
+            kept["exp_avg_sq"] = v.to(torch.bfloat16)
+        out["state"][k] = kept
     return out
 
 
 def _expand(optimizer_state: dict) -> dict:
     out = {"param_groups": optimizer_state["param_groups"], "state": {}}
     for k, st in optimizer_state["state"].items():
-        out["state"][k] = {
-            n: v.float() if n.startswith("exp_avg") else v for n, v in st.items()
-        }
+        v = st["exp_avg_sq"]
+        if isinstance(v, dict):
+            rows, cols = v["rows"], v["cols"]
+            v = (torch.outer(rows, cols) / rows.sum().clamp_min(1e-30)).view(v["shape"])
+        v = v.float()
+        out["state"][k] = {**st, "exp_avg": torch.zeros_like(v), "exp_avg_sq": v}
     return out
 
 
-def write_state(path: Path, trainer_state: dict, info: dict) -> None:
-    """Replace ``path`` atomically by the campaign state."""
+def write_state(
+    path: Path, trainer_state: dict, info: dict, base: tuple[str, dict] | None
+) -> None:
+    """Replace ``path`` atomically by the campaign state, its weights stored
+    against ``base`` (:func:`load_base`)."""
     st = dict(trainer_state)
+    st["model"] = _encode_weights(st["model"], base)
     st["optimizer"] = _compact(st["optimizer"])
     payload = {"format": FORMAT, "trainer": st, **info}
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -137,8 +217,9 @@ def write_state(path: Path, trainer_state: dict, info: dict) -> None:
     os.replace(tmp, path)
 
 
-def read_state(path: Path) -> dict:
-    """The campaign state of ``path`` (moments back in fp32)."""
+def read_state(path: Path, base: tuple[str, dict] | None = None) -> dict:
+    """The campaign state of ``path``: fp32 weights (decoded against ``base``,
+    the one it was written with), AdamW's moments expanded."""
     try:
         st = torch.load(path, map_location="cpu", weights_only=False)
     except (OSError, RuntimeError, EOFError) as err:
@@ -148,9 +229,10 @@ def read_state(path: Path) -> dict:
         ) from err
     if not isinstance(st, dict) or st.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a campaign state ({FORMAT}).")
-    st["trainer"]["optimizer"] = _expand(st["trainer"]["optimizer"])
     if st["trainer"].get("format") != TRAINER_FORMAT:
         raise CheckpointError(f"{path} holds a trainer state of another format.")
+    st["trainer"]["model"] = _decode_weights(st["trainer"]["model"], base, path)
+    st["trainer"]["optimizer"] = _expand(st["trainer"]["optimizer"])
     return st
 
 
@@ -158,9 +240,9 @@ class CampaignTrainer(Trainer):
     """A Trainer whose every checkpoint also rewrites the campaign state file;
     ``info`` carries the phase, CPU hours and validation history."""
 
-    def __init__(self, *args, state_path: Path, info: dict, **kwargs):
+    def __init__(self, *args, state_path: Path, info: dict, base, **kwargs):
         super().__init__(*args, **kwargs)
-        self.state_path = Path(state_path)
+        self.state_path, self.base = Path(state_path), base
         self.info = dict(info, history=list(info["history"]))
         self._cpu0, self._hours0 = time.process_time(), info["cpu_hours"]
 
@@ -177,7 +259,7 @@ class CampaignTrainer(Trainer):
     def save(self, path: str | Path | None = None) -> Path:
         out = super().save(path)
         if self.rank == 0:
-            write_state(self.state_path, self.state(), self.current_info())
+            write_state(self.state_path, self.state(), self.current_info(), self.base)
         return out
 
 
@@ -200,13 +282,19 @@ def fresh_info(phases: tuple[Phase, ...]) -> dict:
 class Campaign:
     """The phases to run, the state file the campaign resumes from, the folder
     (git-ignored) that receives each phase's logs and ``model.pt``, the base config
-    (None: :func:`base_config`) and the weights a new campaign starts from."""
+    (None: :func:`base_config`) and the weights a new campaign starts from, which
+    its state file is stored against."""
 
     phases: tuple[Phase, ...]
     state_path: Path
     runs: Path
     base: TrainConfig | None = None
     init: Path | None = None
+
+    @functools.cached_property
+    def ref(self) -> tuple[str, dict[str, torch.Tensor]] | None:
+        """:func:`load_base` of ``init``, read once."""
+        return load_base(self.init)
 
 
 def run_campaign(
@@ -219,7 +307,7 @@ def run_campaign(
     phases, state_path = campaign.phases, campaign.state_path
     base = campaign.base or base_config()
     deadline = time.time() + 60 * max_minutes if max_minutes > 0 else math.inf
-    st = read_state(state_path) if state_path.is_file() else None
+    st = read_state(state_path, campaign.ref) if state_path.is_file() else None
     info = (
         {k: v for k, v in st.items() if k not in ("format", "trainer")}
         if st
@@ -245,7 +333,7 @@ def run_campaign(
         next_phase = {"phase": info["phase"] + 1, "carry": True} if done else {}
         info = trainer.current_info(**next_phase)  # with the last validation
         st = {"trainer": trainer.state()}
-        write_state(state_path, st["trainer"], info)
+        write_state(state_path, st["trainer"], info, campaign.ref)
         if trainer.interrupted:  # SIGINT / SIGTERM: saved, the caller says so
             raise KeyboardInterrupt
         if not done:  # the deadline
@@ -288,6 +376,7 @@ def _phase_trainer(
         ctx,
         state_path=campaign.state_path,
         info={**info, "phase_name": phase.name, "carry": False},
+        base=campaign.ref,
     )
 
 

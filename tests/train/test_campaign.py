@@ -51,11 +51,18 @@ def test_campaign_resumes_from_the_state_file_alone(shared_data, tmp_path, monke
     assert info["phase"] == 1 and info["carry"]
     st = read_state(state)
     assert st["trainer"]["step"] == 2 and [h["phase"] for h in st["history"]] == ["a"]
-    moments = st["trainer"]["optimizer"]["state"][0]
-    assert moments["exp_avg"].dtype == torch.float32  # stored bf16, read back fp32
-    raw = torch.load(state, weights_only=False)["trainer"]["optimizer"]["state"][0]
-    assert raw["exp_avg_sq"].dtype == torch.bfloat16
+    moments = st["trainer"]["optimizer"]["state"][0]  # backbone.conv1.weight
+    assert moments["exp_avg_sq"].shape == moments["exp_avg"].shape
+    assert moments["exp_avg_sq"].min() > 0 and not moments["exp_avg"].any()
+    raw = torch.load(state, weights_only=False)["trainer"]
+    assert "exp_avg" not in raw["optimizer"]["state"][0]  # the first moment: dropped
+    assert set(raw["optimizer"]["state"][0]["exp_avg_sq"]) == {"rows", "cols", "shape"}
     weights_a = st["trainer"]["model"]["state_dict"]
+    # Without a base checkpoint the weights are stored as they are.
+    assert torch.equal(
+        raw["model"]["state_dict"]["backbone.conv1.weight"],
+        weights_a["backbone.conv1.weight"],
+    )
 
     # Phase b stops after one step (an interrupted run): the state says so.
     real_fit = Trainer.fit
@@ -121,19 +128,59 @@ def test_a_state_resumes_only_its_own_schedule(shared_data, tmp_path):
     assert info["phase"] == 2 and info["schedule"] == [("a", 1), ("b", 1)]
 
 
+def test_second_moments_factor_back():
+    # A rank-one second moment (what Adafactor assumes) comes back exactly;
+    # vectors are kept element by element (bfloat16).
+    v2 = torch.outer(torch.rand(6) + 0.1, torch.rand(12) + 0.1).view(6, 3, 4)
+    v1 = torch.rand(5) + 0.1
+    opt = {
+        "param_groups": [],
+        "state": {
+            0: {
+                "step": torch.tensor(7.0),
+                "exp_avg": torch.ones(6, 3, 4),
+                "exp_avg_sq": v2,
+            },
+            1: {"step": torch.tensor(7.0), "exp_avg": torch.ones(5), "exp_avg_sq": v1},
+        },
+    }
+    back = campaign._expand(campaign._compact(opt))["state"]
+    assert torch.allclose(back[0]["exp_avg_sq"], v2, rtol=1e-5)
+    assert torch.allclose(back[1]["exp_avg_sq"], v1, rtol=1e-2)
+    assert back[0]["step"] == 7 and not back[0]["exp_avg"].any()
+
+
 def test_campaign_starts_from_the_shipped_weights(shared_data, tmp_path):
     from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
-    from oamatcher_sfm.model.checkpoint import load_checkpoint
+    from oamatcher_sfm.model.checkpoint import load_checkpoint, save_checkpoint
 
     base = _base(shared_data / "train_photos")  # refines 32 matches, shipped 256
-    state = tmp_path / "state.pt"
-    one = Campaign((Phase("a", 1),), state, tmp_path / "runs", base, DEFAULT_WEIGHTS)
+    state, runs = tmp_path / "state.pt", tmp_path / "runs"
+    one = Campaign((Phase("a", 1),), state, runs, base, DEFAULT_WEIGHTS)
     run_campaign(one)
     shipped, _ = load_checkpoint(DEFAULT_WEIGHTS)
-    got = read_state(state)["trainer"]["model"]["state_dict"]
+    got = read_state(state, campaign.load_base(DEFAULT_WEIGHTS))
+    got = got["trainer"]["model"]["state_dict"]
     w0 = shipped.state_dict()["backbone.conv1.weight"]
     step = (got["backbone.conv1.weight"] - w0).abs().max()
     assert 0 < step < 1e-2  # one small step away from the shipped weights
+
+    # Stored as int8 changes to the shipped weights: small enough to commit, and
+    # within 1/254 of each tensor's largest change of the trainer's fp32 weights.
+    assert state.stat().st_size < 5e6
+    exact = load_checkpoint(runs / "a" / "model.pt")[0].state_dict()
+    for name, w in shipped.state_dict().items():
+        if w.is_floating_point():
+            change = (exact[name] - w).abs().max()
+            assert (
+                got[name] - exact[name]
+            ).abs().max() <= change / 254 + 1e-6 * w.abs().max(), name
+    # Read against other weights, or none, it is refused by name.
+    trained, _ = load_checkpoint(runs / "a" / "model.pt")
+    other = save_checkpoint(tmp_path / "other.pt", trained)
+    for ref in (campaign.load_base(other), None):
+        with pytest.raises(CheckpointError, match=r"state\.pt stores its weights"):
+            read_state(state, ref)
 
 
 def _script():
@@ -156,9 +203,9 @@ def test_campaign_script_status_and_export(shared_data, tmp_path):
     state = tmp_path / "state.pt"
     phases = (Phase("a", 2), Phase("b", 2))
     run_campaign(Campaign(phases, state, tmp_path / "runs", base))
-    st = script.status(state)
+    st = script.status(state, None)
     assert st["phase_index"] == 2 and st["step"] == 2 and st["last_validation"]
-    model_pt = script.export_model(state, tmp_path / "model.pt")
+    model_pt = script.export_model(read_state(state), tmp_path / "model.pt")
     model, meta = load_checkpoint(model_pt)
     assert meta["extra"]["phase"] == "b" and meta["extra"]["step"] == 2
     saved = read_state(state)["trainer"]["model"]["state_dict"]
@@ -208,3 +255,37 @@ def test_campaign_sigterm_writes_the_state_and_says_so(
     assert st["trainer"]["step"] == at  # the step in progress was kept
     assert (st["phase"], st["carry"]) == ((0, False) if at == 1 else (1, True))
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # handler restored
+
+
+def test_shipping_rewrites_the_state_against_the_new_weights(
+    shared_data, tmp_path, monkeypatch
+):
+    import shutil as sh
+
+    from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
+
+    script = _script()
+    shipped = sh.copy(DEFAULT_WEIGHTS, tmp_path / "shipped.pt")
+    monkeypatch.setattr(script, "DEFAULT_WEIGHTS", shipped)
+    monkeypatch.setattr(script, "RUNS", tmp_path / "runs")
+    better = {m: 1.0 for m in campaign.SHIP_METRICS}
+    monkeypatch.setattr(
+        script,
+        "dev_figures",
+        lambda w, out: better if w else dict(better, **{"strecha_auc@5": 0.5}),
+    )
+    base = _base(shared_data / "train_photos")
+    state = tmp_path / "state.pt"
+    run_campaign(Campaign((Phase("a", 1),), state, tmp_path / "runs", base, shipped))
+    old = campaign.load_base(shipped)
+    trained = read_state(state, old)["trainer"]["model"]["state_dict"]
+
+    assert script.ship(state, tmp_path / "eval", shipped) == 0
+    new = campaign.load_base(shipped)
+    assert new[0] != old[0]  # the shipped weights changed (fp16 of the campaign's)
+    with pytest.raises(CheckpointError, match="stores its weights"):
+        read_state(state, old)
+    again = read_state(state, new)["trainer"]["model"]["state_dict"]
+    key = "backbone.conv1.weight"
+    change = (trained[key] - old[1][key]).abs().max()
+    assert (again[key] - trained[key]).abs().max() <= change / 254
