@@ -13,7 +13,7 @@ continues where the state file
 ``pipelines/train_campaign_state.pt`` stopped (weights, optimiser, schedule, phase,
 step = data position); it is rewritten in place at every checkpoint and is
 committed, so the next session (a fresh checkout) carries the campaign on. It stays
-small (4 MB with the small preset) by storing the weights as their change since the
+small (4.5 MB with the small preset) by storing the weights as their change since the
 shipped weights (``--init``) in int8 blocks and AdamW's second moment factored, the
 first dropped (:mod:`oamatcher_sfm.train.campaign`); shipping a generation rewrites it
 against the new shipped weights. A new campaign starts from the shipped weights.

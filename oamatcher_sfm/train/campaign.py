@@ -3,11 +3,11 @@
 The state file holds everything a resume needs: the weights, AdamW's second
 moment, the schedule, the phase and its step (the data position: datasets are
 indexed by the step, see :mod:`.sampling`), the RNG, the validation history and the
-CPU time spent. It is small enough to commit (4 MB for the small preset, against 31
+CPU time spent. It is small enough to commit (4.5 MB for the small preset, against 31
 MB for fp32 weights and bf16 moments): the weights are stored as their change since a
 base checkpoint (the one the campaign started from, e.g. the shipped weights) in
 int8 blocks, each scaled by its largest change, so the fp32 weights come back to
-within 1/254 of a block's largest change; the second moment is factored into row
+within about 1/254 of a block's largest change; the second moment is factored into row
 and column sums (Adafactor's approximation); the first moment is dropped (a resume
 rebuilds it within about ten steps, a gentle restart). It is rewritten in place
 (atomically) at every trainer checkpoint and at the end, so a campaign stopped by
@@ -113,9 +113,10 @@ def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
 # ---- the state file ------------------------------------------------------------------
 
 BLOCK = 256  # weights per int8 block of their change since the base
+Ref = tuple[str, dict[str, torch.Tensor]]  # a base checkpoint's digest and weights
 
 
-def load_base(path: Path | None) -> tuple[str, dict[str, torch.Tensor]] | None:
+def load_base(path: Path | None) -> Ref | None:
     """The weights a campaign's state is stored against: the digest and fp32
     state dict of the model checkpoint ``path`` (None: no base)."""
     if path is None:
@@ -126,10 +127,10 @@ def load_base(path: Path | None) -> tuple[str, dict[str, torch.Tensor]] | None:
     return meta["sha256"], model.state_dict()
 
 
-def _encode_weights(payload: dict, base: tuple[str, dict] | None) -> dict:
+def _encode_weights(payload: dict, base: Ref | None) -> dict:
     """The model payload with each floating tensor stored as its change since the
     base in int8 blocks of :data:`BLOCK`, each scaled by its largest change (the
-    error is at most 1/254 of that: far below the noise of a step); without a
+    error is about 1/254 of that at most: far below the noise of a step); without a
     base, or for a tensor the base lacks, as it is (fp32)."""
     digest, ref = base if base is not None else (None, {})
     out = {}
@@ -148,7 +149,7 @@ def _encode_weights(payload: dict, base: tuple[str, dict] | None) -> dict:
     return {**payload, "state_dict": out, "base": digest}
 
 
-def _decode_weights(payload: dict, base: tuple[str, dict] | None, path: Path) -> dict:
+def _decode_weights(payload: dict, base: Ref | None, path: Path) -> dict:
     digest = payload.get("base")
     if digest is not None and (base is None or base[0] != digest):
         raise CheckpointError(
@@ -202,9 +203,7 @@ def _expand(optimizer_state: dict) -> dict:
     return out
 
 
-def write_state(
-    path: Path, trainer_state: dict, info: dict, base: tuple[str, dict] | None
-) -> None:
+def write_state(path: Path, trainer_state: dict, info: dict, base: Ref | None) -> None:
     """Replace ``path`` atomically by the campaign state, its weights stored
     against ``base`` (:func:`load_base`)."""
     st = dict(trainer_state)
@@ -217,7 +216,7 @@ def write_state(
     os.replace(tmp, path)
 
 
-def read_state(path: Path, base: tuple[str, dict] | None = None) -> dict:
+def read_state(path: Path, base: Ref | None = None) -> dict:
     """The campaign state of ``path``: fp32 weights (decoded against ``base``,
     the one it was written with), AdamW's moments expanded."""
     try:
@@ -240,9 +239,9 @@ class CampaignTrainer(Trainer):
     """A Trainer whose every checkpoint also rewrites the campaign state file;
     ``info`` carries the phase, CPU hours and validation history."""
 
-    def __init__(self, *args, state_path: Path, info: dict, base, **kwargs):
+    def __init__(self, *args, state_path: Path, info: dict, ref: Ref | None, **kwargs):
         super().__init__(*args, **kwargs)
-        self.state_path, self.base = Path(state_path), base
+        self.state_path, self.ref = Path(state_path), ref
         self.info = dict(info, history=list(info["history"]))
         self._cpu0, self._hours0 = time.process_time(), info["cpu_hours"]
 
@@ -259,7 +258,7 @@ class CampaignTrainer(Trainer):
     def save(self, path: str | Path | None = None) -> Path:
         out = super().save(path)
         if self.rank == 0:
-            write_state(self.state_path, self.state(), self.current_info(), self.base)
+            write_state(self.state_path, self.state(), self.current_info(), self.ref)
         return out
 
 
@@ -292,7 +291,7 @@ class Campaign:
     init: Path | None = None
 
     @functools.cached_property
-    def ref(self) -> tuple[str, dict[str, torch.Tensor]] | None:
+    def ref(self) -> Ref | None:
         """:func:`load_base` of ``init``, read once."""
         return load_base(self.init)
 
@@ -376,7 +375,7 @@ def _phase_trainer(
         ctx,
         state_path=campaign.state_path,
         info={**info, "phase_name": phase.name, "carry": False},
-        base=campaign.ref,
+        ref=campaign.ref,
     )
 
 
