@@ -55,7 +55,7 @@ STATE = ROOT / "pipelines" / "train_campaign_state.pt"
 RUNS = ROOT / "runs" / "campaign"
 
 
-def status(state: Path, init: Path) -> dict:
+def status(state: Path, init: Path | None) -> dict:
     """Phase, step, CPU hours and the last validation of the state file."""
     st = read_state(state, load_base(init))
     return {
