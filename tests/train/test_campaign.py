@@ -260,12 +260,10 @@ def test_campaign_sigterm_writes_the_state_and_says_so(
 def test_shipping_rewrites_the_state_against_the_new_weights(
     shared_data, tmp_path, monkeypatch
 ):
-    import shutil as sh
-
     from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
 
     script = _script()
-    shipped = sh.copy(DEFAULT_WEIGHTS, tmp_path / "shipped.pt")
+    shipped = shutil.copy(DEFAULT_WEIGHTS, tmp_path / "shipped.pt")
     monkeypatch.setattr(script, "DEFAULT_WEIGHTS", shipped)
     monkeypatch.setattr(script, "RUNS", tmp_path / "runs")
     better = {m: 1.0 for m in campaign.SHIP_METRICS}
