@@ -46,6 +46,7 @@ from oamatcher_sfm.train.campaign import (
     read_state,
     run_campaign,
     should_ship,
+    state_info,
     write_state,
 )
 from oamatcher_sfm.train.trainer import deadline_from
@@ -124,8 +125,7 @@ def ship(state: Path, output: Path, init: Path) -> int:
         ["--run", str(candidate.parent), "--dest", str(DEFAULT_WEIGHTS)]
     )
     if rc == 0 and init.resolve() == DEFAULT_WEIGHTS.resolve():
-        info = {k: v for k, v in st.items() if k not in ("format", "trainer")}
-        write_state(state, st["trainer"], info, load_base(DEFAULT_WEIGHTS))
+        write_state(state, st["trainer"], state_info(st), load_base(DEFAULT_WEIGHTS))
     return rc
 
 

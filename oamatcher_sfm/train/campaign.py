@@ -216,6 +216,11 @@ def write_state(path: Path, trainer_state: dict, info: dict, base: Ref | None) -
     os.replace(tmp, path)
 
 
+def state_info(st: dict) -> dict:
+    """The campaign info of a state read by :func:`read_state` (all but the trainer)."""
+    return {k: v for k, v in st.items() if k not in ("format", "trainer")}
+
+
 def read_state(path: Path, base: Ref | None = None) -> dict:
     """The campaign state of ``path``: fp32 weights (decoded against ``base``,
     the one it was written with), AdamW's moments expanded."""
@@ -307,11 +312,7 @@ def run_campaign(
     base = campaign.base or base_config()
     deadline = time.time() + 60 * max_minutes if max_minutes > 0 else math.inf
     st = read_state(state_path, campaign.ref) if state_path.is_file() else None
-    info = (
-        {k: v for k, v in st.items() if k not in ("format", "trainer")}
-        if st
-        else fresh_info(phases)
-    )
+    info = state_info(st) if st else fresh_info(phases)
     _check_schedule(state_path, info, phases)
     ctx = single_process(setup(device).device)
     while info["phase"] < len(phases) and time.time() < deadline:
