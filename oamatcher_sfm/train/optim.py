@@ -45,6 +45,16 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     return "bf16-autocast" if native else "fp32"
 
 
+def channels_last(setting: bool | None, precision: str) -> bool:
+    """Whether the network trains with channels-last convolutions: ``setting``, or
+    where it is None, with bf16 (the layout of oneDNN's bf16 kernels) and not in
+    fp32, where NHWC slowed a step by 1.2-1.4x on an AVX2 CPU (small preset, fp32,
+    `python -m oamatcher_sfm.train.benchmark --layout contiguous channels_last`:
+    6.5 against 8.9 s at 480x480 and 2 threads, 4.0 against 5.1 s at 240x320 and
+    one)."""
+    return precision != "fp32" if setting is None else setting
+
+
 def lr_factor(step: int, cfg: OptimConfig) -> float:
     """Multiplier of ``cfg.lr`` at ``step``: linear warm-up from ``warmup_start``
     to 1 over ``warmup_steps``, then x``decay_factor`` every ``decay_every``."""

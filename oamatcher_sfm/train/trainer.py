@@ -35,7 +35,7 @@ from .distributed import DistContext, single_process
 from .groundtruth import coarse_gt
 from .losses import total_loss
 from .mlws import label_weights
-from .optim import PrecisionModel, build_optimizer
+from .optim import PrecisionModel, build_optimizer, channels_last, resolve_precision
 from .sampling import StepBatchSampler, collate, to_device
 
 LOG = logging.getLogger(__name__)
@@ -121,9 +121,10 @@ class Trainer:
         self.validate_fn = data.validate
         self.rank, self.world = ctx.rank, ctx.world
         model = model.to(self.device)
-        if cfg.trainer.channels_last:
+        precision = resolve_precision(cfg.trainer.precision, self.device)
+        if channels_last(cfg.trainer.channels_last, precision):
             model = model.to(memory_format=torch.channels_last)
-        self.pm = PrecisionModel(model, cfg.trainer.precision)
+        self.pm = PrecisionModel(model, precision)
         self.pm.master.train()
         self.pm.compute.train()
         self.opt, self.sched = build_optimizer(self.pm.master, cfg.optim)

@@ -17,7 +17,7 @@ from oamatcher_sfm.train.datasets.homography import (
     HomographyPairs,
     list_photos,
 )
-from oamatcher_sfm.train.optim import lr_factor
+from oamatcher_sfm.train.optim import channels_last, lr_factor
 from oamatcher_sfm.train.run import build_model_config
 from oamatcher_sfm.train.trainer import TrainData, Trainer, deadline_from
 
@@ -36,6 +36,26 @@ def test_deadline_until_and_max_minutes():
     assert deadline_from("08:00", 30, now) == now + 1800
     assert deadline_from("06:00", 0, now) == now + 23 * 3600  # tomorrow
     assert math.isinf(deadline_from("", 0, now))
+
+
+def test_channels_last_with_bf16_only_unless_set(tmp_path):
+    """The layout follows the precision (NHWC slows fp32 steps on AVX2 CPUs) unless
+    the config names one; the network's 3x3 convolutions show which it got."""
+    assert channels_last(None, "fp32") is False
+    assert channels_last(None, "bf16-autocast") and channels_last(None, "bf16-weights")
+    assert channels_last(True, "fp32") and not channels_last(False, "bf16-autocast")
+    cases = [(None, "fp32", 0), (None, "bf16-autocast", 1), (True, "fp32", 1)]
+    for setting, precision, nhwc in cases:
+        cfg = TrainConfig().replace(
+            trainer__channels_last=setting, trainer__precision=precision
+        )
+        net = Trainer(
+            OAMatcher(build_model_config(cfg)), cfg, tmp_path, TrainData([])
+        ).pm.compute
+        convs = [p for p in net.parameters() if p.dim() == 4 and p.shape[1] > 1]
+        convs = [p for p in convs if p.shape[2] > 1]
+        assert len(convs) > 10
+        assert all(p.is_contiguous() != bool(nhwc) for p in convs), (setting, precision)
 
 
 def _tiny(shared_data, precision="fp32"):
