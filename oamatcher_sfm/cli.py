@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 from . import __version__
@@ -52,6 +53,13 @@ def _set_up_logging(args: argparse.Namespace) -> None:
         pycolmap.logging.minloglevel = 1
 
 
+def broken_pipe() -> int:
+    """The exit status when stdout's reader has gone (``... | head``): stdout is
+    pointed at /dev/null so that the interpreter's last flush stays quiet."""
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 141  # 128 + SIGPIPE, what a shell reports for a killed writer
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _set_up_logging(args)
@@ -70,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted; rerun the same command to resume", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        return broken_pipe()
 
 
 if __name__ == "__main__":

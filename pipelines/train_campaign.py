@@ -38,6 +38,7 @@ from pathlib import Path
 
 import torch
 
+from oamatcher_sfm.cli import broken_pipe
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
 from oamatcher_sfm.train.campaign import (
     Campaign,
@@ -158,7 +159,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s] %(message)s")
     args = parse(argv)
     if args.status:
-        print(json.dumps(status(args.state, args.init), indent=1))
+        try:
+            print(json.dumps(status(args.state, args.init), indent=1), flush=True)
+        except BrokenPipeError:  # `--status | head`
+            return broken_pipe()
         return 0
     if args.ship:
         return ship(args.state, args.eval_output, args.init)

@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -106,3 +108,24 @@ def test_cli_defaults_are_the_dataclasses():
     conf, job = command.run(args)
     assert conf == LocalizeRunConfig()
     assert job == LocalizeJob(Path("m"), Path("q"), Path("p.txt"))
+
+
+def test_a_reader_that_leaves_ends_the_command_quietly():
+    """``oamatcher-sfm ... | head``: the writer exits with 141 (SIGPIPE's status)
+    and no traceback, also at the interpreter's last flush."""
+    child = (
+        "import sys\n"
+        "from oamatcher_sfm.cli import broken_pipe\n"
+        "try:\n"
+        "    for _ in range(20000):\n"
+        "        print('x' * 100)\n"
+        "except BrokenPipeError:\n"
+        "    sys.exit(broken_pipe())\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", child], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    proc.stdout.read(10)
+    proc.stdout.close()
+    assert proc.wait(timeout=60) == 141
+    assert proc.stderr.read() == b""
