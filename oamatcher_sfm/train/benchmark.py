@@ -22,27 +22,32 @@ import itertools
 import statistics
 import tempfile
 import time
+from argparse import Namespace
 
 import torch
 
 LAYOUTS = ("contiguous", "channels_last")
 
 
-def _trainer(preset: str, precision: str, layout: str, max_matches: int, tmp: str):
+def _trainer(variant: tuple[str, str, str], max_matches: int, tmp: str, init: str):
     from ..model.config import preset as model_preset
     from ..model.oamatcher import OAMatcher
     from .config import TrainConfig
-    from .trainer import TrainData, Trainer
+    from .trainer import TrainData, Trainer, load_init_weights
 
+    preset, precision, layout = variant
     torch.manual_seed(0)
     conf = model_preset(preset).replace(matching__max_matches_train=max_matches)
+    model = OAMatcher(conf)
+    if init:
+        load_init_weights(model, init)
     cfg = TrainConfig().replace(
         trainer__precision=precision,
         trainer__channels_last=layout == "channels_last",
         optim__warmup_steps=10,
         optim__lr=1e-3,
     )
-    return Trainer(OAMatcher(conf), cfg, tmp, TrainData([]))
+    return Trainer(model, cfg, tmp, TrainData([]))
 
 
 def _dataset(photos: str, size: tuple[int, int]):
@@ -53,19 +58,17 @@ def _dataset(photos: str, size: tuple[int, int]):
 
 
 def measure(
-    variants: list[tuple[str, str, str]],
-    size: tuple[int, int],
-    steps: int,
-    photos: str,
-    max_matches: int,
+    variants: list[tuple[str, str, str]], size: tuple[int, int], args: Namespace
 ) -> tuple[list[dict], float]:
     """Per variant (preset, precision, layout): seconds per step, interleaved; and
-    the median CPU seconds of preparing one batch."""
+    the median CPU seconds of preparing one batch. ``args``: the command's
+    ``steps``, ``photos``, ``max_matches`` and ``init``."""
     from .sampling import collate
 
-    ds = _dataset(photos, size)
+    steps = args.steps
+    ds = _dataset(args.photos, size)
     with tempfile.TemporaryDirectory() as tmp:
-        trainers = [_trainer(p, pr, lay, max_matches, tmp) for p, pr, lay in variants]
+        trainers = [_trainer(v, args.max_matches, tmp, args.init) for v in variants]
         wall = [[] for _ in variants]
         cpu = [[] for _ in variants]
         logs: list[dict] = [{} for _ in variants]
@@ -108,14 +111,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--max-matches", type=int, default=512)
     p.add_argument("--photos", default="../shared/data/train_photos")
+    p.add_argument(
+        "--init",
+        default="",
+        help="start every variant from these weights (e.g. the shipped ones, whose "
+        "matches cost what a real run's do); default: fresh weights, seed 0",
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     variants = list(itertools.product(args.preset, args.precision, args.layout))
     for size in args.size:
         h, w = (int(x) for x in size.split("x"))
-        rows, data_s = measure(
-            variants, (h, w), args.steps, args.photos, args.max_matches
-        )
+        rows, data_s = measure(variants, (h, w), args)
         for r in rows:
             print(
                 f"{r['preset']:6s} {r['size']:8s} {r['precision']:14s} "

@@ -1,9 +1,12 @@
-"""TEL and the interleaved stacks: shapes, masking, update order, DW switch."""
+"""TEL and the interleaved stacks: shapes, masking, update order, DW switch; the
+MRB refines a repeated match once."""
 
 from __future__ import annotations
 
 import torch
 
+from oamatcher_sfm.model.config import TransformerConfig
+from oamatcher_sfm.model.refinement import MatchRefinement
 from oamatcher_sfm.model.transformer import (
     InterleavedTransformer,
     TransformerEncoderLayer,
@@ -100,3 +103,34 @@ def test_inference_slabs_equal_one_piece():
         finally:
             transformer._SLAB_TOKENS = old
         torch.testing.assert_close(slabs, whole, rtol=1e-5, atol=1e-6)
+
+
+def test_refinement_of_a_repeated_match_equals_refining_it_twice():
+    """MRB refines each (b, i, j) once: outputs and gradients are those of
+    refining every entry, duplicates included, one by one."""
+    torch.manual_seed(0)
+    conf = TransformerConfig(nhead=4, gamma=4, fine_rounds=1)
+    mrb = MatchRefinement(16, conf, window=5)
+    fine0 = torch.randn(2, 16, 12, 16, requires_grad=True)
+    fine1 = torch.randn(2, 16, 12, 16, requires_grad=True)
+    b = torch.tensor([0, 1, 0, 1, 0, 0])
+    i = torch.tensor([3, 5, 3, 5, 7, 3])
+    j = torch.tensor([4, 2, 4, 9, 1, 4])  # entries 0, 2 and 5 are one match
+    refined = []
+    refine = mrb._refine
+    mrb._refine = lambda w0, w1: refined.append(w0.shape[0]) or refine(w0, w1)
+    offset, conf_ = mrb(fine0, fine1, (b, i, j), (4, 4))
+    assert refined == [4]  # four distinct matches
+    (offset.sum() + conf_.sum()).backward()
+    grads = fine0.grad.clone(), fine1.grad.clone()
+    fine0.grad = fine1.grad = None
+    ref = [mrb(fine0, fine1, (b[k : k + 1], i[k : k + 1], j[k : k + 1]), (4, 4))
+           for k in range(6)]  # fmt: skip
+    ref_offset = torch.cat([o for o, _ in ref])
+    ref_conf = torch.cat([c for _, c in ref])
+    (ref_offset.sum() + ref_conf.sum()).backward()
+    torch.testing.assert_close(offset, ref_offset)
+    torch.testing.assert_close(conf_, ref_conf)
+    assert torch.equal(offset[0], offset[5]) and not torch.equal(offset[1], offset[3])
+    torch.testing.assert_close(grads[0], fine0.grad)
+    torch.testing.assert_close(grads[1], fine1.grad)
