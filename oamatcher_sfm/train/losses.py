@@ -51,9 +51,11 @@ def weighted_match_loss(
     """
     conf = conf.float().clamp(eps, 1.0 - eps)
     log_neg = torch.log1p(-conf)
-    valid_r, valid_c = valid
-    vmask = (valid_r[:, :, None] & valid_c[:, None, :]).to(conf.dtype)
-    n_valid = vmask.sum()
+    # The valid entries as row x column sums, no (B, R, C) mask: at 3600 x 3600
+    # (480x480 images) G's dual-softmax and this loss, forward and backward, took
+    # 1.22 s instead of 1.41 s (one thread).
+    valid_r, valid_c = (v.to(conf.dtype) for v in valid)
+    n_valid = (valid_r.sum(1) * valid_c.sum(1)).sum()
     pb, pr, pc, pos_weight = pos
     n_pos = pb.numel()
     loss = _zero(conf)
@@ -61,7 +63,7 @@ def weighted_match_loss(
         loss = loss - (pos_weight * torch.log(conf[pb, pr, pc])).mean()
     n_neg = n_valid - n_pos
     if n_neg > 0:
-        s_all = (log_neg * vmask).sum()
+        s_all = torch.einsum("brc,br,bc->", log_neg, valid_r, valid_c)
         s_pos = log_neg[pb, pr, pc].sum() if n_pos else 0.0
         lb, lr, lcol, lv = lc
         s_lc = (lv * log_neg[lb, lr, lcol]).sum() if lb.numel() else 0.0
