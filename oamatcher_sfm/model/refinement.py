@@ -91,14 +91,20 @@ class MatchRefinement(nn.Module):
         if m == 0:
             z = fine0.new_zeros(0, dtype=torch.float32)
             return z.view(0, 2), z
-        # The same (b, i, j) twice (in training, a predicted match that is also a
-        # ground-truth one: about a fifth of the windows) is refined once; its
-        # gradient is the sum of both uses, as if refined twice.
-        triples, inverse = torch.stack(matches, 1).unique(dim=0, return_inverse=True)
-        if triples.shape[0] < m:
-            b, i, j = triples.unbind(1)
-            offset, conf = self.forward(fine0, fine1, (b, i, j), widths, chunk)
-            return offset[inverse], conf[inverse]
+        if torch.is_grad_enabled():  # inference: mutual nearest neighbours, distinct
+            # The same (b, i, j) twice (in training, a predicted match that is also
+            # a ground-truth one: about a fifth of the windows) is refined once; its
+            # gradient is the sum of both uses, as if refined twice.
+            n0 = (fine0.shape[2] // 4) * widths[0]  # cells of the 1/8 grids
+            n1 = (fine1.shape[2] // 4) * widths[1]
+            keys, inverse = ((b_ids * n0 + i_ids) * n1 + j_ids).unique(
+                return_inverse=True
+            )
+            if keys.shape[0] < m:
+                ij = keys % (n0 * n1)
+                distinct = (keys // (n0 * n1), ij // n1, ij % n1)
+                offset, conf = self.forward(fine0, fine1, distinct, widths, chunk)
+                return offset[inverse], conf[inverse]
         step = chunk or m
         offsets, confs = [], []
         for s in range(0, m, step):
