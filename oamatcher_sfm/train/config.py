@@ -67,9 +67,8 @@ class TrainerConfig:
     batch_size: int = 1  # per process
     max_steps: int = 100000
     precision: str = "auto"  # auto | fp32 | bf16-autocast | bf16-weights (optim.py)
-    channels_last: bool | None = None  # convolutions in NHWC; None: with bf16 only
-    # (oneDNN's bf16 layout). In fp32 it slows a step: 8.9 against 6.5 s on an AVX2
-    # CPU (small, 480x480, 2 threads, `python -m oamatcher_sfm.train.benchmark`).
+    channels_last: bool | None = None  # NHWC convolutions; None: with bf16 only, as
+    # fp32 steps are slower in NHWC (measured in optim.channels_last)
     checkpoint_every_s: float = 300.0  # wall-clock seconds between checkpoints
     validate_every: int = 500  # steps; 0 disables
     log_every: int = 10  # steps between log-file lines
