@@ -4,6 +4,7 @@
         > runs/campaign/train.log 2>&1 &
     python pipelines/train_campaign.py --status          # phase, step, validation
     python pipelines/train_campaign.py --ship             # evaluate, ship if better
+    python pipelines/train_campaign.py --phase-end ...    # stop when a phase ends
 
 The schedule is :func:`oamatcher_sfm.train.campaign.next_generation` (the
 reconstructed ``train_scenes`` beside homographies, then the wide augmentations and
@@ -145,6 +146,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--until", default="", help="stop at HH:MM UTC (state written)")
     p.add_argument("--max-minutes", type=float, default=0.0)
+    p.add_argument(
+        "--phase-end",
+        action="store_true",
+        help="stop when the current phase ends (to evaluate it with --ship)",
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--status", action="store_true", help="print the state and exit")
@@ -181,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         minutes = max((deadline - time.time()) / 60, 1e-3)
     todo = Campaign(next_generation(args.scenes), args.state, args.runs, init=args.init)
     try:
-        info = run_campaign(todo, minutes, args.device)
+        info = run_campaign(todo, minutes, args.device, args.phase_end)
     except KeyboardInterrupt:
         print(f"interrupted; {args.state} holds the campaign: rerun to resume")
         return 130

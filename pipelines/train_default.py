@@ -15,7 +15,9 @@ time (the paper network 3.6 s, fp32 2.4 s), so the small network gets the most s
         > runs/default/train.log 2>&1 &
 
 Rerunning the same command resumes from ``runs/default/last.pt``; ``--init`` starts
-a new run folder from earlier weights (e.g. the shipped checkpoint).
+a new run folder from earlier weights (e.g. the shipped checkpoint);
+``--model-preset paper`` trains the paper's network with the same recipe
+(``pipelines/compare_presets.py`` runs both for the same CPU time).
 """
 
 from __future__ import annotations
@@ -79,6 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--init", type=Path, help="start a new run from these weights")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument(
+        "--model-preset", default="small", help="network preset: small or paper"
+    )
+    p.add_argument("--validate-every", type=int, default=250, help="steps")
     args = p.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO,
@@ -88,8 +94,12 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)  # the pair generator's warps and blurs
     try:
+        cfg = recipe(args.until, args.max_minutes, args.steps).replace(
+            model_preset=args.model_preset,
+            trainer__validate_every=args.validate_every,
+        )
         path = train(
-            recipe(args.until, args.max_minutes, args.steps),
+            cfg,
             args.out,
             args.init,
             args.device,

@@ -302,10 +302,15 @@ class Campaign:
 
 
 def run_campaign(
-    campaign: Campaign, max_minutes: float = 0.0, device: str = "auto"
+    campaign: Campaign,
+    max_minutes: float = 0.0,
+    device: str = "auto",
+    phase_end: bool = False,
 ) -> dict:
     """Run (or resume from its state file) the campaign's phases until they are
-    done or ``max_minutes`` have passed; returns the state's info."""
+    done or ``max_minutes`` have passed, or with ``phase_end`` until the current
+    phase ends (its weights are then the state's, to evaluate before the next
+    phase moves them); returns the state's info."""
     from .distributed import setup
 
     phases, state_path = campaign.phases, campaign.state_path
@@ -336,7 +341,7 @@ def run_campaign(
         write_state(state_path, st["trainer"], info, campaign.ref)
         if trainer.interrupted:  # SIGINT / SIGTERM: saved, the caller says so
             raise KeyboardInterrupt
-        if not done:  # the deadline
+        if not done or phase_end:  # the deadline, or the phase evaluated first
             return info
     return info
 

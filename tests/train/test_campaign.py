@@ -222,6 +222,17 @@ def test_campaign_script_without_scenes_says_how_to_make_them(tmp_path, capsys):
     assert not state.exists()
 
 
+def test_campaign_stops_at_the_end_of_a_phase_when_asked(shared_data, tmp_path):
+    base = _base(shared_data / "train_photos")
+    state, runs = tmp_path / "state.pt", tmp_path / "runs"
+    todo = Campaign((Phase("a", 2), Phase("b", 1)), state, runs, base)
+    info = run_campaign(todo, device="cpu", phase_end=True)
+    assert info["phase"] == 1 and info["carry"] and not (runs / "b").exists()
+    assert read_state(state)["trainer"]["step"] == 2
+    info = run_campaign(todo, device="cpu")  # then on to the next phase
+    assert info["phase"] == 2 and _steps(runs / "b") == [1]
+
+
 def test_campaign_stops_at_its_deadline(shared_data, tmp_path):
     base = _base(shared_data / "train_photos")
     state = tmp_path / "state.pt"
