@@ -70,6 +70,15 @@ def stop_requests() -> Iterator[dict[str, bool]]:
             signal.signal(sig, previous)
 
 
+def _data_worker_ignores_stop_signals(worker_id: int) -> None:
+    """A data worker leaves SIGINT and SIGTERM to the training process, which
+    finishes its step, saves and then shuts the workers down. A scheduler (SLURM)
+    and a terminal signal the whole process group, and PyTorch's workers die of a
+    SIGTERM not sent by their parent, which would end the run without saving."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def deadline_from(until: str, max_minutes: float, now: float | None = None) -> float:
     """Unix time at which to stop: the earlier of ``until`` ("HH:MM" UTC, today;
     tomorrow if that time has passed) and now + ``max_minutes``; inf if neither."""
@@ -250,6 +259,7 @@ class Trainer:
             ),
             collate_fn=collate,
             num_workers=self.cfg.data.num_workers,
+            worker_init_fn=_data_worker_ignores_stop_signals,
         )
         main = self.rank == 0
         if main:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from oamatcher_sfm.cli import build_parser, main
 from oamatcher_sfm.model.checkpoint import load_checkpoint
 from oamatcher_sfm.train.arguments import config_from_args
@@ -63,8 +65,10 @@ def test_train_from_the_shipped_checkpoint(shared_data, tmp_path):
     assert name in ref and len(same) > 0.5 * len(ref)  # started from its weights
 
 
-def test_ctrl_c_saves_after_the_step_and_the_rerun_resumes(shared_data, tmp_path):
-    # Ctrl-C in a terminal signals the whole process group (the data worker too)
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])  # Ctrl-C, a job scheduler
+def test_ctrl_c_saves_after_the_step_and_the_rerun_resumes(shared_data, tmp_path, sig):
+    # Ctrl-C in a terminal and SLURM's scancel signal the whole process group,
+    # the data worker too (which PyTorch lets die of a SIGTERM)
     import os
     import signal
     import subprocess
@@ -86,7 +90,7 @@ def test_ctrl_c_saves_after_the_step_and_the_rerun_resumes(shared_data, tmp_path
             break
         time.sleep(0.2)
     assert proc.poll() is None, proc.stderr.read()
-    os.killpg(proc.pid, signal.SIGINT)
+    os.killpg(proc.pid, getattr(signal, sig))
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, err
     assert "rerun the same command to resume" in err and "Traceback" not in err
