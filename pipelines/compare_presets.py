@@ -6,12 +6,13 @@ Both run the default checkpoint's recipe (``pipelines/train_default.py``:
 homography pairs of ``train_photos`` at 240x320, its optimiser and schedule) from
 fresh weights, side by side, one torch thread each, for the same wall-clock
 minutes: on a machine with a core per run that is the same CPU time, and each
-run's own CPU seconds (its data worker included) are measured and printed. Then
-each run's final weights go through the dev homography benchmark
-(``pipelines/eval_homography.py``). Prints one JSON object: per preset the steps,
-CPU seconds, seconds per step, the validation curve (CCM@3, median corner
-error and precision on the held-out photos) and the dev figures. Rerunning with the same
-``--out`` resumes both runs (``last.pt``) for ``--minutes`` more.
+run's own CPU seconds (its data worker included) are measured, summed over reruns
+in ``OUT/cpu_seconds.json`` and printed. Then each run's final weights go through
+the dev homography benchmark (``pipelines/eval_homography.py``). Prints one JSON
+object: per preset the steps, CPU seconds, CPU seconds per step, the validation
+curve (CCM@3, median corner error and precision on the held-out photos) and the
+dev figures. Rerunning with the same ``--out`` resumes both runs (``last.pt``) for
+``--minutes`` more; Ctrl-C saves both runs after their step.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -43,13 +45,40 @@ def start(preset: str, out: Path, minutes: float, validate_every: int):
         return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
 
 
-def wait_cpu_seconds(proc: subprocess.Popen) -> float:
-    """Wait for ``proc``; its CPU seconds, user + system, with its reaped children."""
-    _, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode != 0:
-        raise SystemExit(f"training run {proc.args} failed ({proc.returncode})")
-    return usage.ru_utime + usage.ru_stime
+def wait_all(procs: dict[str, subprocess.Popen]) -> dict[str, tuple[int, float]]:
+    """Wait for every run: its exit code and CPU seconds (user + system, its data
+    worker included). Ctrl-C reaches the runs as well (one process group): they
+    save after their step, so this only goes on waiting for them; a failed run
+    stops the other one the same way (SIGTERM)."""
+    done: dict[str, tuple[int, float]] = {}
+    for name, proc in procs.items():
+        while True:
+            try:
+                _, status, usage = os.wait4(proc.pid, 0)
+                break
+            except KeyboardInterrupt:
+                continue
+        code = os.waitstatus_to_exitcode(status)
+        proc.returncode = code
+        done[name] = (code, usage.ru_utime + usage.ru_stime)
+        if code not in (0, 130):
+            for other in procs.values():
+                if other.returncode is None:
+                    other.send_signal(signal.SIGTERM)
+    return done
+
+
+def add_cpu_seconds(out: Path, done: dict[str, tuple[int, float]]) -> dict:
+    """The CPU seconds of every run so far (``out/cpu_seconds.json``): a rerun
+    resumes the runs, so their CPU time adds up across invocations."""
+    path = out / "cpu_seconds.json"
+    total = json.loads(path.read_text()) if path.is_file() else {}
+    for name, (_, seconds) in done.items():
+        total[name] = total.get(name, 0.0) + seconds
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(total))
+    tmp.replace(path)
+    return total
 
 
 def read_jsonl(path: Path) -> list[dict]:
@@ -102,7 +131,15 @@ def main(argv: list[str] | None = None) -> int:
         name: start(name, args.out / name, args.minutes, every)
         for name, every in zip(PRESETS, args.validate_every, strict=True)
     }
-    cpu = {name: wait_cpu_seconds(proc) for name, proc in procs.items()}
+    done = wait_all(procs)
+    cpu = add_cpu_seconds(args.out, done)
+    failed = {n: code for n, (code, _) in done.items() if code not in (0, 130)}
+    if failed:
+        print(f"training failed: {failed}; see {args.out}/*/train.log", file=sys.stderr)
+        return 1
+    if any(code == 130 for code, _ in done.values()):
+        print("interrupted: both runs saved; rerun the same command to resume")
+        return 130
     print(json.dumps(report(args.out, cpu), indent=1))
     return 0
 

@@ -107,6 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     except OAMatcherError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # saved after the step unless aborted at once
+        print("interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
     print(f"model checkpoint: {path}")
     return 0
 

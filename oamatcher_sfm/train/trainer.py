@@ -79,6 +79,21 @@ def _data_worker_ignores_stop_signals(worker_id: int) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
+@contextmanager
+def data_batches(loader: torch.utils.data.DataLoader) -> Iterator[Iterator]:
+    """``iter(loader)``, whose worker processes are told to stop and joined on
+    every way out of the block: an error or a second Ctrl-C too, where Python's
+    exit handler would otherwise terminate() them with the SIGTERM they ignore
+    and wait for them."""
+    batches = iter(loader)
+    try:
+        yield batches
+    finally:
+        shutdown = getattr(batches, "_shutdown_workers", None)  # no public API
+        if shutdown is not None:
+            shutdown()
+
+
 def deadline_from(until: str, max_minutes: float, now: float | None = None) -> float:
     """Unix time at which to stop: the earlier of ``until`` ("HH:MM" UTC, today;
     tomorrow if that time has passed) and now + ``max_minutes``; inf if neither."""
@@ -270,8 +285,7 @@ class Trainer:
         acc: dict[str, float] = {}
         n_acc, t_acc, last_ckpt = 0, time.time(), time.time()
         validated = -1
-        with stop_requests() as request:
-            data_iter = iter(loader)
+        with stop_requests() as request, data_batches(loader) as data_iter:
             while self.step < max_steps and not self._stop(deadline, request):
                 logs = self.train_step(next(data_iter))
                 for k, v in logs.items():

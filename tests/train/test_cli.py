@@ -65,31 +65,40 @@ def test_train_from_the_shipped_checkpoint(shared_data, tmp_path):
     assert name in ref and len(same) > 0.5 * len(ref)  # started from its weights
 
 
-@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])  # Ctrl-C, a job scheduler
-def test_ctrl_c_saves_after_the_step_and_the_rerun_resumes(shared_data, tmp_path, sig):
-    # Ctrl-C in a terminal and SLURM's scancel signal the whole process group,
-    # the data worker too (which PyTorch lets die of a SIGTERM)
-    import os
-    import signal
+def _train_in_background(shared_data, out, size="64x96"):
+    """A small training run with a data worker, in its own process group, once it
+    has logged two steps; and its argv."""
     import subprocess
     import sys
     import time
 
     argv = [sys.executable, "-m", "oamatcher_sfm.cli", "train", "--data",
-            str(shared_data / "train_photos"), "--out", str(tmp_path), "--size",
-            "64x96", "--steps", "100000", "--validate-every", "0", "--max-matches",
+            str(shared_data / "train_photos"), "--out", str(out), "--size",
+            size, "--steps", "100000", "--validate-every", "0", "--max-matches",
             "32", "--val-pairs", "1", "--log-every", "1", "--precision", "fp32",
-            "--threads", "1"]  # fmt: skip
+            "--threads", "1", "--workers", "1"]  # fmt: skip
     proc = subprocess.Popen(
         argv, stderr=subprocess.PIPE, text=True, start_new_session=True
     )
-    losses = tmp_path / "losses.jsonl"
+    losses = out / "losses.jsonl"
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:
         if losses.is_file() and len(losses.read_text().splitlines()) >= 2:
             break
         time.sleep(0.2)
     assert proc.poll() is None, proc.stderr.read()
+    return proc, argv
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])  # Ctrl-C, a job scheduler
+def test_ctrl_c_saves_after_the_step_and_the_rerun_resumes(shared_data, tmp_path, sig):
+    # Ctrl-C in a terminal and SLURM's scancel signal the whole process group,
+    # the data worker too (which PyTorch lets die of a SIGTERM)
+    import os
+    import signal
+
+    proc, argv = _train_in_background(shared_data, tmp_path)
+    losses = tmp_path / "losses.jsonl"
     os.killpg(proc.pid, getattr(signal, sig))
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, err
@@ -102,3 +111,48 @@ def test_ctrl_c_saves_after_the_step_and_the_rerun_resumes(shared_data, tmp_path
     assert main(argv) == 0  # resumes from last.pt: one more step
     after = [json.loads(x)["step"] for x in losses.read_text().splitlines()]
     assert after == [*steps, steps[-1] + 1]
+
+
+def test_a_second_signal_aborts_at_once_and_leaves_no_process(shared_data, tmp_path):
+    import os
+    import signal
+    import time
+
+    # 1-second steps, so that the second signal comes while a step runs
+    proc, _ = _train_in_background(shared_data, tmp_path, size="240x320")
+    os.killpg(proc.pid, signal.SIGTERM)
+    time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGTERM)  # the second: no waiting for the step
+    _, err = proc.communicate(timeout=60)  # no data worker left to wait for
+    assert proc.returncode == 130, err
+    assert "rerun the same command to resume" in err
+    time.sleep(1.0)
+    with pytest.raises(ProcessLookupError):  # the whole group is gone
+        os.killpg(proc.pid, 0)
+
+
+def test_an_error_in_a_step_ends_the_run_with_its_data_worker(shared_data, tmp_path):
+    # Uncaught, the error keeps the loader alive until Python's exit handler,
+    # which would wait forever for a worker that ignores its SIGTERM.
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from oamatcher_sfm.cli import main\n"
+        "from oamatcher_sfm.train.trainer import Trainer\n"
+        "step = Trainer.train_step\n"
+        "def failing(self, batch):\n"
+        "    if self.step == 2:\n"
+        "        raise RuntimeError('a failing step')\n"
+        "    return step(self, batch)\n"
+        "Trainer.train_step = failing\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    argv = [sys.executable, "-c", code, "train", "--data",
+            str(shared_data / "train_photos"), "--out", str(tmp_path), "--size",
+            "64x96", "--validate-every", "0", "--max-matches", "32",
+            "--val-pairs", "1", "--precision", "fp32", "--threads", "1",
+            "--workers", "1"]  # fmt: skip
+    run = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 1 and "RuntimeError: a failing step" in run.stderr
