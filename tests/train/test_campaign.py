@@ -109,6 +109,7 @@ def test_next_generation_covers_the_recipe():
     assert first.data.kind == "homography+colmap" and first.optim.lr < 5e-4
     assert first.data.rotation == 30.0 and first.data.scale == (0.7, 1.4)
     assert "synthetic" in wide.data.kind and wide.data.scale[1] == 4.0
+    assert wide.optim.lr == first.optim.lr and wide.optim.decay_every == 1000
     assert final.data.max_side == 840 and final.data.width == 840
     assert all(c.data.rotation >= 90 and c.data.perspective >= 0.3 for c in cfgs[1:])
 
