@@ -59,13 +59,16 @@ RUNS = ROOT / "runs" / "campaign"
 
 
 def status(state: Path, init: Path | None) -> dict:
-    """Phase, step, CPU hours and the last validation of the state file."""
+    """The phase to run (or "done") and its step, the phase and step that wrote
+    the weights (the end of the previous phase when it has not started), CPU
+    hours and the last validation of the state file."""
     st = read_state(state, load_base(init))
+    schedule, i, step = st["schedule"], st["phase"], st["trainer"]["step"]
     return {
-        "phase": st["phase_name"],
-        "phase_index": st["phase"],
-        "step": st["trainer"]["step"],
-        "carry": st["carry"],
+        "phase": schedule[i][0] if i < len(schedule) else "done",
+        "phase_index": i,
+        "step": 0 if st["carry"] else step,
+        "weights": {"phase": st["phase_name"], "step": step},
         "cpu_hours": round(st["cpu_hours"], 3),
         "schedule": st["schedule"],
         "last_validation": st["history"][-1] if st["history"] else None,

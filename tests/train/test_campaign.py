@@ -205,7 +205,8 @@ def test_campaign_script_status_and_export(shared_data, tmp_path):
     phases = (Phase("a", 2), Phase("b", 2))
     run_campaign(Campaign(phases, state, tmp_path / "runs", base))
     st = script.status(state, None)
-    assert st["phase_index"] == 2 and st["step"] == 2 and st["last_validation"]
+    assert st["phase"] == "done" and st["phase_index"] == 2 and st["step"] == 0
+    assert st["weights"] == {"phase": "b", "step": 2} and st["last_validation"]
     model_pt = script.export_model(read_state(state), tmp_path / "model.pt")
     model, meta = load_checkpoint(model_pt)
     assert meta["extra"]["phase"] == "b" and meta["extra"]["step"] == 2
@@ -230,6 +231,12 @@ def test_campaign_stops_at_the_end_of_a_phase_when_asked(shared_data, tmp_path):
     info = run_campaign(todo, device="cpu", phase_end=True)
     assert info["phase"] == 1 and info["carry"] and not (runs / "b").exists()
     assert read_state(state)["trainer"]["step"] == 2
+    st = _script().status(state, None)  # the phase to run, and whose weights
+    assert (st["phase"], st["step"], st["weights"]) == (
+        "b",
+        0,
+        {"phase": "a", "step": 2},
+    )
     info = run_campaign(todo, device="cpu")  # then on to the next phase
     assert info["phase"] == 2 and _steps(runs / "b") == [1]
 
