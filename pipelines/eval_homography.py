@@ -15,20 +15,12 @@ import json
 import sys
 from pathlib import Path
 
+from eval_pose import run_name  # this folder, the first entry of sys.path
+
 from oamatcher_sfm.cli import main as cli
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "homography"
-
-
-def run_name(matcher: str, weights: str | None) -> str:
-    """Output folder of a matcher: sift, oamatcher (shipped), oamatcher-<weights>."""
-    if matcher != "oamatcher" or weights is None:
-        return matcher
-    if weights == "random":
-        return "oamatcher-random"
-    path = Path(weights)
-    return f"oamatcher-{path.parent.name}-{path.stem}"
 
 
 def run(
