@@ -42,29 +42,35 @@ def start(preset: str, out: Path, minutes: float, validate_every: int):
     ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     with open(out / "train.log", "a") as log:
-        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        return subprocess.Popen(
+            cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
 
 
 def wait_all(procs: dict[str, subprocess.Popen]) -> dict[str, tuple[int, float]]:
     """Wait for every run: its exit code and CPU seconds (user + system, its data
-    worker included). Ctrl-C reaches the runs as well (one process group): they
-    save after their step, so this only goes on waiting for them; a failed run
-    stops the other one the same way (SIGTERM)."""
+    worker included). The runs have sessions of their own, so a terminal's Ctrl-C
+    or a SIGTERM reaches them from here, once per signal to this script, whoever
+    sent it: the first makes them save after their step and exit 130, a second
+    aborts them. A failed run stops the other one the same way (SIGTERM)."""
+
+    def forward(signum: int, frame: object) -> None:
+        for proc in procs.values():
+            if proc.returncode is None:  # send_signal skips a run just reaped
+                proc.send_signal(signum)
+
     done: dict[str, tuple[int, float]] = {}
-    for name, proc in procs.items():
-        while True:
-            try:
-                _, status, usage = os.wait4(proc.pid, 0)
-                break
-            except KeyboardInterrupt:
-                continue
-        code = os.waitstatus_to_exitcode(status)
-        proc.returncode = code
-        done[name] = (code, usage.ru_utime + usage.ru_stime)
-        if code not in (0, 130):
-            for other in procs.values():
-                if other.returncode is None:
-                    other.send_signal(signal.SIGTERM)
+    before = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        for name, proc in procs.items():
+            _, status, usage = os.wait4(proc.pid, 0)  # retried after a signal
+            proc.returncode = code = os.waitstatus_to_exitcode(status)
+            done[name] = (code, usage.ru_utime + usage.ru_stime)
+            if code not in (0, 130):
+                forward(signal.SIGTERM, None)
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
     return done
 
 
