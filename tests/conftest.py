@@ -22,3 +22,18 @@ def shared_data() -> Path:
             pytest.fail(f"staged data not found at {root} (OAMATCHER_SHARED_DATA)")
         pytest.skip(f"staged data not found at {root}")
     return root
+
+
+@pytest.fixture(scope="session")
+def pipeline_script():
+    """A script of ``pipelines/`` as a module: ``pipeline_script("train_campaign")``."""
+    import importlib.util
+
+    def load(name: str):
+        path = Path(__file__).resolve().parents[1] / "pipelines" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    return load

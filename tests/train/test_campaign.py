@@ -184,22 +184,10 @@ def test_campaign_starts_from_the_shipped_weights(shared_data, tmp_path):
             read_state(state, ref)
 
 
-def _script():
-    """pipelines/train_campaign.py as a module."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[2] / "pipelines" / "train_campaign.py"
-    spec = importlib.util.spec_from_file_location("train_campaign", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
-    return script
-
-
-def test_campaign_script_status_and_export(shared_data, tmp_path):
+def test_campaign_script_status_and_export(pipeline_script, shared_data, tmp_path):
     from oamatcher_sfm.model.checkpoint import load_checkpoint
 
-    script = _script()
+    script = pipeline_script("train_campaign")
     base = _base(shared_data / "train_photos")
     state = tmp_path / "state.pt"
     phases = (Phase("a", 2), Phase("b", 2))
@@ -215,8 +203,10 @@ def test_campaign_script_status_and_export(shared_data, tmp_path):
     assert torch.equal(model.state_dict()[key], saved[key])
 
 
-def test_campaign_script_without_scenes_says_how_to_make_them(tmp_path, capsys):
-    script = _script()
+def test_campaign_script_without_scenes_says_how_to_make_them(
+    pipeline_script, tmp_path, capsys
+):
+    script = pipeline_script("train_campaign")
     state = tmp_path / "state.pt"
     argv = ["--scenes", str(tmp_path / "none"), "--state", str(state)]
     assert script.main(argv) == 2
@@ -224,19 +214,19 @@ def test_campaign_script_without_scenes_says_how_to_make_them(tmp_path, capsys):
     assert not state.exists()
 
 
-def test_campaign_stops_at_the_end_of_a_phase_when_asked(shared_data, tmp_path):
+def test_campaign_stops_at_the_end_of_a_phase_when_asked(
+    pipeline_script, shared_data, tmp_path
+):
     base = _base(shared_data / "train_photos")
     state, runs = tmp_path / "state.pt", tmp_path / "runs"
     todo = Campaign((Phase("a", 2), Phase("b", 1)), state, runs, base)
     info = run_campaign(todo, device="cpu", phase_end=True)
     assert info["phase"] == 1 and info["carry"] and not (runs / "b").exists()
     assert read_state(state)["trainer"]["step"] == 2
-    st = _script().status(state, None)  # the phase to run, and whose weights
-    assert (st["phase"], st["step"], st["weights"]) == (
-        "b",
-        0,
-        {"phase": "a", "step": 2},
-    )
+    # The phase to run, and the phase and step that wrote the weights.
+    st = pipeline_script("train_campaign").status(state, None)
+    weights = {"phase": "a", "step": 2}
+    assert (st["phase"], st["step"], st["weights"]) == ("b", 0, weights)
     info = run_campaign(todo, device="cpu")  # then on to the next phase
     assert info["phase"] == 2 and _steps(runs / "b") == [1]
 
@@ -277,11 +267,11 @@ def test_campaign_sigterm_writes_the_state_and_says_so(
 
 
 def test_shipping_rewrites_the_state_against_the_new_weights(
-    shared_data, tmp_path, monkeypatch
+    pipeline_script, shared_data, tmp_path, monkeypatch
 ):
     from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
 
-    script = _script()
+    script = pipeline_script("train_campaign")
     shipped = shutil.copy(DEFAULT_WEIGHTS, tmp_path / "shipped.pt")
     monkeypatch.setattr(script, "DEFAULT_WEIGHTS", shipped)
     monkeypatch.setattr(script, "RUNS", tmp_path / "runs")

@@ -2,14 +2,12 @@
 runs that behave as train_default.py does on signals (the first: save after the
 step, exit 130; a second: abort)."""
 
-import importlib.util
 import os
 import signal
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 
@@ -34,14 +32,6 @@ sys.exit(130 if got else 0)
 """
 
 
-def _script():
-    path = Path(__file__).resolve().parents[2] / "pipelines" / "compare_presets.py"
-    spec = importlib.util.spec_from_file_location("compare_presets", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
-    return script
-
-
 def _runs(tmp_path, codes):
     procs = {}
     for name, code in codes.items():
@@ -56,8 +46,8 @@ def _runs(tmp_path, codes):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["INT", "TERM"])
-def test_a_signal_to_the_script_reaches_each_run_once(tmp_path, sig):
-    script = _script()
+def test_a_signal_to_the_script_reaches_each_run_once(pipeline_script, tmp_path, sig):
+    script = pipeline_script("compare_presets")
     procs = _runs(tmp_path, {"small": 0, "paper": 0})
     threading.Timer(0.5, os.kill, (os.getpid(), sig)).start()
     done = script.wait_all(procs)
@@ -69,8 +59,8 @@ def test_a_signal_to_the_script_reaches_each_run_once(tmp_path, sig):
     assert signal.getsignal(signal.SIGINT) == signal.default_int_handler
 
 
-def test_a_failed_run_stops_the_other(tmp_path):
-    script = _script()
+def test_a_failed_run_stops_the_other(pipeline_script, tmp_path):
+    script = pipeline_script("compare_presets")
     procs = _runs(tmp_path, {"small": 3, "paper": 0})
     done = script.wait_all(procs)
     assert done["small"][0] == 3 and done["paper"][0] == 130
