@@ -77,8 +77,8 @@ def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
     the wide augmentations and the synthetic depth scenes joined in; then a final
     phase at the resolution the Matcher uses (longer side 840). Real pairs come
     first: wide homographies and synthetic scenes alone, from the shipped weights,
-    made every dev figure worse (MODEL_CARD.md), and so did its restart at lr 5e-4;
-    ``wide`` therefore keeps the continued decay of ``scenes``."""
+    made every dev figure worse (MODEL_CARD.md); that attempt also restarted the
+    learning rate at 5e-4, so ``wide`` keeps the continued decay of ``scenes``."""
     wide = tuple(WIDE.items())
     real = (("data__scenes", scenes), ("data__max_side", 480))
     cont = (("optim__lr", 2e-4), ("optim__decay_every", 1000))
