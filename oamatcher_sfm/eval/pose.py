@@ -29,7 +29,7 @@ from ..data.scene_info import SceneInfo, ScenePair
 from ..errors import DataError
 from ..io.geometry import ImagePoints
 from ..io.images import read_image, to_gray_float
-from ..sfm.refine import RefineConfig, refine_images
+from ..sfm.refine import RefineConfig, kept_matches, refine_images
 from . import metrics
 from .export import (
     EvalJob,
@@ -170,16 +170,17 @@ def refined(
     matches: dict[str, Any], path0: Path, path1: Path, conf: PoseEvalConfig
 ) -> dict[str, Any]:
     """The cached matches with keypoints1 refined in the photos (`sfm/refine.py`),
-    those not refined dropped unless `keep_unrefined`; the refinement's seconds
-    are added to `time_s`."""
+    kept or dropped by the reconstruction's rule (`kept_matches`: a pair with fewer
+    than `min_refined` refined matches keeps them all, unrefined); the
+    refinement's seconds are added to `time_s`."""
     start = time.perf_counter()
     gray0, gray1 = (to_gray_float(read_image(p)) for p in (path0, path1))
     scale = 1.0 / protocol_scale((gray1.shape[1], gray1.shape[0]), conf.resize)
     photo0 = ImagePoints(gray0, matches["keypoints0"])
     photo1 = ImagePoints(gray1, matches["keypoints1"])
     align = refine_images(photo0, photo1, conf.refine, scale)
-    keep = align.accepted | conf.refine.keep_unrefined
-    out = {**matches, "keypoints1": align.points[keep]}
+    keep, points = kept_matches(align, matches["keypoints1"], conf.refine)
+    out = {**matches, "keypoints1": points[keep]}
     out.update(keypoints0=matches["keypoints0"][keep], scores=matches["scores"][keep])
     out["time_s"] = matches["time_s"] + time.perf_counter() - start
     return out

@@ -382,6 +382,22 @@ def refine_pair(
     return align, affine
 
 
+def kept_matches(
+    align: Alignment, k1: np.ndarray, conf: RefineConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """The rule every user of the alignment applies (reconstruction, eval-pose):
+    `(keep, points)`, the matches kept (M,) bool and the image-1 positions to take
+    them at. All, moved where accepted, with `keep_unrefined`; all at their given
+    positions `k1` (the same array) when fewer than `min_refined` were accepted, so
+    that dropping never loses a whole pair; otherwise the accepted ones, moved."""
+    ok = align.accepted
+    if conf.keep_unrefined:
+        return np.ones_like(ok), align.points
+    if ok.sum() < min(conf.min_refined, len(ok)):
+        return np.ones_like(ok), k1
+    return ok, align.points
+
+
 def refine_images(
     photo0: ImagePoints,
     photo1: ImagePoints,
@@ -435,16 +451,12 @@ def refine_pairs(
         stats.refined += int(align.accepted.sum())
         shifts.append(np.linalg.norm(align.points - k1, axis=1)[align.accepted])
         stats.time_s += time.perf_counter() - start
-        ok = align.accepted
-        if conf.keep_unrefined:
-            yield name0, name1, k0, align.points, s, affine
-        elif ok.sum() < min(conf.min_refined, len(k0)):
+        keep, points = kept_matches(align, k1, conf)
+        if points is k1 and not conf.keep_unrefined:
             msg = "%s %s: only %d of %d matches refined, all kept unrefined"
-            logger.info(msg, name0, name1, ok.sum(), len(k0))
+            logger.info(msg, name0, name1, align.accepted.sum(), len(k0))
             stats.unrefined_pairs += 1
-            yield name0, name1, k0, k1, s, affine
-        else:
-            stats.dropped += int((~ok).sum())
-            yield name0, name1, k0[ok], align.points[ok], s[ok], affine[ok]
+        stats.dropped += int((~keep).sum())
+        yield name0, name1, k0[keep], points[keep], s[keep], affine[keep]
     if shifts:
         stats.shift_median = float(np.median(np.concatenate(shifts)))

@@ -152,3 +152,35 @@ def test_unrefined_matches_kept_or_dropped_by_the_stated_rule(shared_data, tmp_p
     few = RefineConfig(min_refined=len(k0))
     whole = list(refine_pairs(raw, paths, few))[0]
     np.testing.assert_array_equal(whole[3], k1)
+
+
+@pytest.mark.parametrize("min_refined", [30, 10_000])
+def test_eval_pose_keeps_and_drops_as_the_reconstruction_does(
+    shared_data, tmp_path, min_refined
+):
+    # eval-pose once dropped every match not refined, even where the rule keeps
+    # the whole pair unrefined: a textureless pair lost all but a few matches.
+    from oamatcher_sfm.eval.export import ResizeConfig
+    from oamatcher_sfm.eval.pose import PoseEvalConfig, refined
+
+    img0, img1, affine = _warped_pair(shared_data)
+    img1[:, 260:] = 128
+    paths = [tmp_path / "a.png", tmp_path / "b.png"]
+    for path, img in zip(paths, (img0, img1), strict=True):
+        cv2.imwrite(str(path), img)
+    k0, _, k1 = _grid_matches(affine, (520, 400), seed=4)
+    scores = np.linspace(0.1, 1, len(k0)).astype(np.float32)
+    conf = RefineConfig(min_refined=min_refined)
+    raw = [("a", "b", k0, k1, scores)]
+    named = {"a": paths[0], "b": paths[1]}
+    _, _, r0, r1, rs, _ = next(refine_pairs(raw, named, conf))
+    matches = {"keypoints0": k0, "keypoints1": k1, "scores": scores, "time_s": 0.0}
+    pose = PoseEvalConfig(resize=ResizeConfig(), refine=conf)
+    out = refined(matches, *paths, pose)
+    if min_refined > len(k0):
+        np.testing.assert_array_equal(out["keypoints1"], k1)  # all, unrefined
+    else:
+        assert 0 < len(r0) < 0.7 * len(k0)  # the flat half dropped
+    np.testing.assert_array_equal(out["keypoints0"], r0)
+    np.testing.assert_allclose(out["keypoints1"], r1, atol=1e-4)
+    np.testing.assert_array_equal(out["scores"], rs)
