@@ -78,7 +78,10 @@ def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
     phase at the resolution the Matcher uses (longer side 840). Real pairs come
     first: wide homographies and synthetic scenes alone, from the shipped weights,
     made every dev figure worse (MODEL_CARD.md); that attempt also restarted the
-    learning rate at 5e-4, so ``wide`` keeps the continued decay of ``scenes``."""
+    learning rate at 5e-4, so ``wide`` keeps the continued decay of ``scenes``.
+    ``final-840`` warms up again (the input size changes) to half of that and
+    halves it every 250 steps, so the generation ends annealed (1.25e-5) rather
+    than at a constant rate."""
     wide = tuple(WIDE.items())
     real = (("data__scenes", scenes), ("data__max_side", 480))
     cont = (("optim__lr", 2e-4), ("optim__decay_every", 1000))
@@ -98,7 +101,8 @@ def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
                 ("data__height", 632),
                 ("data__width", 840),
                 ("data__max_side", 840),
-                ("optim__lr", 2.5e-4),
+                ("optim__lr", 1e-4),
+                ("optim__decay_every", 250),
                 *wide,
             ),
         ),

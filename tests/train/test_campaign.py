@@ -111,6 +111,9 @@ def test_next_generation_covers_the_recipe():
     assert "synthetic" in wide.data.kind and wide.data.scale[1] == 4.0
     assert wide.optim.lr == first.optim.lr and wide.optim.decay_every == 1000
     assert final.data.max_side == 840 and final.data.width == 840
+    # the last phase ends annealed: at least three halvings within its steps
+    assert final.optim.lr <= wide.optim.lr / 2
+    assert final.optim.decay_every * 3 <= phases[2].steps
     assert all(c.data.rotation >= 90 and c.data.perspective >= 0.3 for c in cfgs[1:])
 
 
