@@ -6,8 +6,8 @@
 
 For each checkpoint and pair set: the co-visible share of the 1/8 grid that the OAPM
 predicts (mean of both images), the mutual nearest neighbours of the co-visible
-dual-softmax per pair, how many of them lie above each confidence in
-``--thresholds``, and quantiles of their confidence. The network's own coarse
+dual-softmax per pair, how many of them lie above each confidence of
+:data:`THRESHOLDS`, and quantiles of their confidence. The network's own coarse
 confidence (refinement block off, nothing refined in the photos), so two generations
 can be compared where they differ in how many matches they keep at the fixed rho.
 

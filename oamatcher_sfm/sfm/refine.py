@@ -452,7 +452,7 @@ def refine_pairs(
         shifts.append(np.linalg.norm(align.points - k1, axis=1)[align.accepted])
         stats.time_s += time.perf_counter() - start
         keep, points = kept_matches(align, k1, conf)
-        if points is k1 and not conf.keep_unrefined:
+        if points is k1:  # too few refined: the whole pair as given
             msg = "%s %s: only %d of %d matches refined, all kept unrefined"
             logger.info(msg, name0, name1, align.accepted.sum(), len(k0))
             stats.unrefined_pairs += 1
