@@ -1,7 +1,5 @@
 """pipelines/match_statistics.py: pair sets and the statistics on real photos."""
 
-from oamatcher_sfm.matcher import Matcher, MatcherConfig
-
 FOUNTAIN = "strecha/fountain-P11/images/0003.jpg"
 HERZ = "strecha/Herz-Jesus-P8/images/0002.jpg"
 
@@ -23,8 +21,7 @@ def test_a_photo_against_itself_keeps_more_confident_matches(
     pipeline_script, shared_data
 ):
     stats = pipeline_script("match_statistics")
-    conf = MatcherConfig(threshold=1e-6, refine=False, precision="fp32")
-    matcher = Matcher(conf=conf)  # the shipped weights
+    matcher = stats.make("shipped")
     same = (shared_data / FOUNTAIN, shared_data / FOUNTAIN)
     other = (shared_data / FOUNTAIN, shared_data / HERZ)
     a = stats.statistics(matcher, [same], size=(320, 240))
