@@ -25,21 +25,26 @@ The scenes are git-ignored outputs: on a fresh checkout, rerun
 ``pipelines/eval_pose.py``) for the campaign's current weights and the shipped
 ones, and replaces ``oamatcher_sfm/weights/`` (``pipelines/ship_checkpoint.py``)
 only when :func:`~oamatcher_sfm.train.campaign.should_ship` says the campaign is
-better; then add its row to ``MODEL_CARD.md``.
+better; then add its row to ``MODEL_CARD.md``. Beside the verdict it prints each
+ship figure's difference and paired-bootstrap standard error (``spread``): the dev
+sets are small, and a difference inside that noise decides nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import logging
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from oamatcher_sfm.cli import broken_pipe
+from oamatcher_sfm.eval.metrics import paired_bootstrap, pose_auc
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
 from oamatcher_sfm.train.campaign import (
     Campaign,
@@ -90,6 +95,14 @@ def export_model(st: dict, dest: Path) -> Path:
     return save_checkpoint(dest, model, extra=extra)
 
 
+def eval_run_name(weights: str | None) -> str:
+    """The folder the dev benchmarks write ``weights``' results into."""
+    sys.path.insert(0, str(ROOT / "pipelines"))
+    import eval_pose
+
+    return eval_pose.run_name("oamatcher", weights)
+
+
 def dev_figures(weights: str | None, output: Path) -> dict[str, float]:
     """The dev figures of :data:`SHIP_METRICS` for ``weights`` (None: shipped)."""
     sys.path.insert(0, str(ROOT / "pipelines"))
@@ -100,7 +113,7 @@ def dev_figures(weights: str | None, output: Path) -> dict[str, float]:
         raise SystemExit("eval_homography failed")
     if eval_pose.run(output, ["oamatcher"], weights, "auto", True) != 0:
         raise SystemExit("eval_pose failed")
-    name = eval_pose.run_name("oamatcher", weights)
+    name = eval_run_name(weights)
 
     def summary(*parts: str) -> dict:
         return json.loads((output.joinpath(*parts) / name / "summary.json").read_text())
@@ -112,6 +125,42 @@ def dev_figures(weights: str | None, output: Path) -> dict[str, float]:
     }
 
 
+PAIR_ERRORS = {  # each ship metric: its benchmark folder, per-pair error, statistic
+    "homography_corner<3px": ("homography", "corner_err", lambda e: np.mean(e < 3)),
+    "strecha_auc@5": ("strecha", "pose_err", lambda e: pose_auc(e, [5])[0]),
+    "scannet_auc@20": ("scannet_sample", "pose_err", lambda e: pose_auc(e, [20])[0]),
+}
+
+
+def pair_errors(csv_path: Path, column: str) -> dict[tuple[str, ...], float]:
+    """One error per pair (keyed by its first three columns: sequence or scene
+    and the two images) from an eval's ``pairs.csv``; failures are inf."""
+    with open(csv_path, newline="") as f:
+        rows = list(csv.reader(f))
+    at = rows[0].index(column)
+    return {tuple(r[:3]): float(r[at] or "inf") for r in rows[1:]}
+
+
+def spread(output: Path, new: str, old: str) -> dict[str, dict[str, float]]:
+    """For each ship metric, the candidate's difference from the shipped weights
+    over the same pairs and its paired-bootstrap standard error (the dev sets are
+    small: a difference within a standard error or two is noise). Printed beside
+    the verdict, which it does not change."""
+    out = {}
+    for metric, (folder, column, statistic) in PAIR_ERRORS.items():
+        a, b = (
+            pair_errors(output / folder / n / "pairs.csv", column) for n in (new, old)
+        )
+        if a.keys() != b.keys():
+            raise SystemExit(f"{output / folder}: {new} and {old} have other pairs")
+        keys = sorted(a)
+        diff, se = paired_bootstrap(
+            [a[k] for k in keys], [b[k] for k in keys], statistic
+        )
+        out[metric] = {"difference": diff, "standard_error": se}
+    return out
+
+
 def ship(state: Path, output: Path, init: Path) -> int:
     """Evaluate the campaign's weights beside the shipped ones; ship them if
     better, and then store the state against the new shipped weights."""
@@ -120,7 +169,9 @@ def ship(state: Path, output: Path, init: Path) -> int:
     new = dev_figures(str(candidate), output)
     old = dev_figures(None, output)
     verdict = should_ship(new, old)
-    print(json.dumps({"candidate": new, "shipped": old, "ship": verdict}, indent=1))
+    names = [eval_run_name(w) for w in (str(candidate), None)]
+    report = {"candidate": new, "shipped": old, "spread": spread(output, *names)}
+    print(json.dumps({**report, "ship": verdict}, indent=1))
     if not verdict:
         return 0
     sys.path.insert(0, str(ROOT / "pipelines"))

@@ -7,7 +7,8 @@ count in the denominators of AUCs and proportions.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -164,3 +165,25 @@ def proportions_under(
         return [0.0 for _ in thresholds]
     errors = np.where(np.isnan(errors), np.inf, errors)
     return [float(np.mean(errors < t)) for t in thresholds]
+
+
+def paired_bootstrap(
+    a: Sequence[float],
+    b: Sequence[float],
+    statistic: Callable[[np.ndarray], float],
+    samples: int = 2000,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """``statistic(a) - statistic(b)`` for two runs over the same pairs (``a[i]``
+    and ``b[i]`` are one pair's errors) and its standard error by the paired
+    bootstrap: pairs drawn with replacement, each with both runs' errors, so that
+    what the pairs share (hard pairs are hard for both) does not count as noise."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired errors of one shape needed, got {a.shape}, {b.shape}")
+    diff = float(statistic(a) - statistic(b))
+    if a.size < 2:
+        return diff, math.inf
+    draws = np.random.default_rng(seed).integers(0, a.size, (samples, a.size))
+    spread = [statistic(a[i]) - statistic(b[i]) for i in draws]
+    return diff, float(np.std(spread))

@@ -80,8 +80,12 @@ def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
     made every dev figure worse (MODEL_CARD.md); that attempt also restarted the
     learning rate at 5e-4, so ``wide`` keeps the continued decay of ``scenes``.
     ``final-840`` warms up again (the input size changes) to half of that and
-    halves it every 250 steps, so the generation ends annealed (1.25e-5) rather
-    than at a constant rate."""
+    halves it every 70 steps, so the generation ends annealed (1.25e-5) rather
+    than at a constant rate. It is 300 steps: a step there costs about 6.5 times
+    one of ``wide`` (38 s against 6 s on the 2-core development CPU, as the
+    pixels of a homography pair grow 6.9 times from 240x320), so its first plan
+    of 1,000 steps would have been 10.7 CPU-hours, more than two thirds of all
+    the phases before it."""
     wide = tuple(WIDE.items())
     real = (("data__scenes", scenes), ("data__max_side", 480))
     cont = (("optim__lr", 2e-4), ("optim__decay_every", 1000))
@@ -94,7 +98,7 @@ def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
         ),
         Phase(
             "final-840",
-            1000,
+            300,
             (
                 ("data__kind", "homography+colmap"),
                 ("data__scenes", scenes),
@@ -102,7 +106,8 @@ def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
                 ("data__width", 840),
                 ("data__max_side", 840),
                 ("optim__lr", 1e-4),
-                ("optim__decay_every", 250),
+                ("optim__warmup_steps", 30),
+                ("optim__decay_every", 70),
                 *wide,
             ),
         ),
@@ -347,11 +352,12 @@ def run_campaign(
 
 def _check_schedule(path: Path, info: dict, phases: tuple[Phase, ...]) -> None:
     """A state file resumes a schedule whose phases up to the current one are
-    those it was written for (later phases may be changed or added); ``info``
-    then records this schedule."""
+    those it was written for (later phases may be changed or added, and so may
+    the current one while it has not started: ``carry``); ``info`` then records
+    this schedule."""
     theirs = [[name, steps] for name, steps in info["schedule"]]
     ours = [[p.name, p.steps] for p in phases]
-    n = min(info["phase"] + 1, len(theirs))
+    n = min(info["phase"] + (0 if info["carry"] else 1), len(theirs))
     if ours[:n] != theirs[:n]:
         raise CheckpointError(
             f"{path} holds a campaign of another schedule (phases {theirs[:n]} so "

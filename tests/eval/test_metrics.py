@@ -88,3 +88,25 @@ def test_proportions_under():
     assert metrics.proportions_under(errors, [1, 3, 5]) == pytest.approx(
         [0.2, 0.4, 0.6]
     )
+
+
+def test_paired_bootstrap_separates_a_shared_difficulty_from_a_real_gain():
+    rng = np.random.default_rng(1)
+    hard = rng.exponential(10.0, 60)  # per-pair difficulty, shared by both runs
+    better = hard * 0.5
+
+    def mean(e):
+        return float(np.mean(e))
+
+    diff, se = metrics.paired_bootstrap(better, hard, mean)
+    assert diff == pytest.approx(-0.5 * hard.mean())
+    # Paired, the gain is many standard errors; unpaired it would be about 2-3.
+    assert abs(diff) > 6 * se
+    same, se0 = metrics.paired_bootstrap(hard, hard, mean)
+    assert same == 0.0 and se0 == 0.0
+    # A statistic of the whole list, as the dev figures are (AUC, share under 3 px).
+    auc = metrics.paired_bootstrap(better, hard, lambda e: metrics.pose_auc(e, [5])[0])
+    assert auc[0] > 0 and 0 < auc[1] < auc[0]
+    assert metrics.paired_bootstrap([1.0], [2.0], mean) == (-1.0, math.inf)
+    with pytest.raises(ValueError, match="one shape"):
+        metrics.paired_bootstrap([1.0, 2.0], [1.0], mean)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
 
@@ -19,6 +20,7 @@ from oamatcher_sfm.train.campaign import (
     should_ship,
 )
 from oamatcher_sfm.train.config import TrainConfig
+from oamatcher_sfm.train.optim import lr_factor
 from oamatcher_sfm.train.trainer import Trainer
 
 
@@ -113,7 +115,7 @@ def test_next_generation_covers_the_recipe():
     assert final.data.max_side == 840 and final.data.width == 840
     # the last phase ends annealed: at least three halvings within its steps
     assert final.optim.lr <= wide.optim.lr / 2
-    assert final.optim.decay_every * 3 <= phases[2].steps
+    assert lr_factor(phases[2].steps - 1, final.optim) <= 1 / 8
     assert all(c.data.rotation >= 90 and c.data.perspective >= 0.3 for c in cfgs[1:])
 
 
@@ -130,6 +132,19 @@ def test_a_state_resumes_only_its_own_schedule(shared_data, tmp_path):
     longer = Campaign((Phase("a", 1), Phase("b", 1)), state, runs, base)
     info = run_campaign(longer, device="cpu")
     assert info["phase"] == 2 and info["schedule"] == [("a", 1), ("b", 1)]
+
+
+def test_the_current_phase_may_change_until_it_starts(tmp_path):
+    path, ours = tmp_path / "state.pt", (Phase("a", 1), Phase("b", 2))
+    started = {"phase": 1, "carry": False, "schedule": [("a", 1), ("b", 3)]}
+    with pytest.raises(CheckpointError, match="another schedule"):
+        campaign._check_schedule(path, started, ours)
+    waiting = dict(started, carry=True)  # "a" done, "b" not begun
+    campaign._check_schedule(path, waiting, ours)
+    assert waiting["schedule"] == [("a", 1), ("b", 2)]
+    changed_done = dict(waiting, schedule=[("a", 2), ("b", 2)])
+    with pytest.raises(CheckpointError, match="another schedule"):
+        campaign._check_schedule(path, changed_done, ours)
 
 
 def test_second_moments_factor_back():
@@ -284,6 +299,7 @@ def test_shipping_rewrites_the_state_against_the_new_weights(
         "dev_figures",
         lambda w, out: better if w else dict(better, **{"strecha_auc@5": 0.5}),
     )
+    monkeypatch.setattr(script, "spread", lambda output, new, old: {})
     base = _base(shared_data / "train_photos")
     state = tmp_path / "state.pt"
     run_campaign(Campaign((Phase("a", 1),), state, tmp_path / "runs", base, shipped))
@@ -299,3 +315,60 @@ def test_shipping_rewrites_the_state_against_the_new_weights(
     key = "backbone.conv1.weight"
     change = (trained[key] - old[1][key]).abs().max()
     assert (again[key] - trained[key]).abs().max() <= change / 254
+
+
+def test_ship_spread_is_the_dev_figures_difference_with_its_noise(
+    pipeline_script, tmp_path
+):
+    import csv
+    import math
+
+    from oamatcher_sfm.eval import homography, pose
+
+    script = pipeline_script("train_campaign")
+    rng = np.random.default_rng(0)
+    n = 40
+    hard = rng.exponential(4.0, n)
+    runs = {"new": hard * 0.8, "old": hard}
+    runs["old"][3] = math.inf  # a failure: written as inf, as the evals write it
+    summaries = {}
+    for name, errors in runs.items():
+        for folder, column, _ in script.PAIR_ERRORS.values():
+            d = tmp_path / folder / name
+            d.mkdir(parents=True, exist_ok=True)
+            with open(d / "pairs.csv", "w", newline="") as f:
+                w = csv.writer(f)
+                w.writerow(["scene", "image0", "image1", column])
+                w.writerows(
+                    [["s", f"{i}.jpg", f"{i + 1}.jpg", e] for i, e in enumerate(errors)]
+                )
+        common = {"failure": "", "num_matches": 1, "num_inliers": 1, "time_s": 0.1}
+        rows = [
+            dict(
+                common,
+                corner_err=e,
+                covisible_err=e,
+                match_precision=1.0,
+                pose_err=e,
+                precision=1.0,
+            )
+            for e in errors
+        ]
+        h = homography.summarize(rows, homography.HomographyEvalConfig())
+        p = pose.summarize(rows, pose.PoseEvalConfig())
+        summaries[name] = {
+            "homography_corner<3px": h["corner<3px"],
+            "strecha_auc@5": p["auc@5"],
+            "scannet_auc@20": p["auc@20"],
+        }
+    out = script.spread(tmp_path, "new", "old")
+    assert out.keys() == set(campaign.SHIP_METRICS)
+    for metric, s in out.items():  # the difference of the figures the evals report
+        want = summaries["new"][metric] - summaries["old"][metric]
+        assert s["difference"] == pytest.approx(want) and want > 0
+        assert 0 < s["standard_error"] < s["difference"]
+    (tmp_path / "strecha" / "old" / "pairs.csv").write_text(
+        "scene,image0,image1,pose_err\n"
+    )
+    with pytest.raises(SystemExit, match="other pairs"):
+        script.spread(tmp_path, "new", "old")
