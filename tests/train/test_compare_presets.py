@@ -48,6 +48,9 @@ def _runs(tmp_path, codes):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["INT", "TERM"])
 def test_a_signal_to_the_script_reaches_each_run_once(pipeline_script, tmp_path, sig):
     script = pipeline_script("compare_presets")
+    # What the handlers were (SIGINT is ignored when the tests run in a background
+    # job of a shell without job control, so no fixed value is assumed).
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     procs = _runs(tmp_path, {"small": 0, "paper": 0})
     threading.Timer(0.5, os.kill, (os.getpid(), sig)).start()
     done = script.wait_all(procs)
@@ -55,8 +58,7 @@ def test_a_signal_to_the_script_reaches_each_run_once(pipeline_script, tmp_path,
     for name in procs:  # each run saw one signal, not two (which would abort it)
         assert (tmp_path / name).read_text() == str(int(sig))
     assert all(cpu > 0 for _, cpu in done.values())
-    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # handlers restored
-    assert signal.getsignal(signal.SIGINT) == signal.default_int_handler
+    assert {s: signal.getsignal(s) for s in before} == before  # handlers restored
 
 
 def test_a_failed_run_stops_the_other(pipeline_script, tmp_path):
