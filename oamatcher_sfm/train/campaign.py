@@ -81,11 +81,11 @@ def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
     learning rate at 5e-4, so ``wide`` keeps the continued decay of ``scenes``.
     ``final-840`` warms up again (the input size changes) to half of that and
     halves it every 70 steps, so the generation ends annealed (1.25e-5) rather
-    than at a constant rate. It is 300 steps: a step there costs about 6.5 times
-    one of ``wide`` (38 s against 6 s on the 2-core development CPU, as the
-    pixels of a homography pair grow 6.9 times from 240x320), so its first plan
-    of 1,000 steps would have been 10.7 CPU-hours, more than two thirds of all
-    the phases before it."""
+    than at a constant rate. It is 300 steps: a step there costs about five
+    times one of ``wide`` (28-41 s against 6 s on the 2-core development CPU, as
+    the pixels of a homography pair grow 6.9 times from 240x320), so its first
+    plan of 1,000 steps would have taken 8-11 hours there (about 20 CPU-hours),
+    more than all the phases before it."""
     wide = tuple(WIDE.items())
     real = (("data__scenes", scenes), ("data__max_side", 480))
     cont = (("optim__lr", 2e-4), ("optim__decay_every", 1000))
