@@ -40,11 +40,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from oamatcher_sfm.cli import broken_pipe
-from oamatcher_sfm.eval.metrics import paired_bootstrap, pose_auc
+from oamatcher_sfm.eval.metrics import paired_bootstrap, pose_auc, proportions_under
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
 from oamatcher_sfm.train.campaign import (
     Campaign,
@@ -126,7 +125,11 @@ def dev_figures(weights: str | None, output: Path) -> dict[str, float]:
 
 
 PAIR_ERRORS = {  # each ship metric: its benchmark folder, per-pair error, statistic
-    "homography_corner<3px": ("homography", "corner_err", lambda e: np.mean(e < 3)),
+    "homography_corner<3px": (
+        "homography",
+        "corner_err",
+        lambda e: proportions_under(e, [3])[0],
+    ),
     "strecha_auc@5": ("strecha", "pose_err", lambda e: pose_auc(e, [5])[0]),
     "scannet_auc@20": ("scannet_sample", "pose_err", lambda e: pose_auc(e, [20])[0]),
 }
