@@ -45,6 +45,7 @@ import torch
 from oamatcher_sfm.cli import broken_pipe
 from oamatcher_sfm.eval.metrics import paired_bootstrap, pose_auc, proportions_under
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
+from oamatcher_sfm.memory import retain_freed_memory
 from oamatcher_sfm.train.campaign import (
     Campaign,
     load_base,
@@ -238,6 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     torch.set_num_threads(args.threads)
+    retain_freed_memory()
     deadline = deadline_from(args.until, args.max_minutes)
     minutes = 0.0  # no limit
     if deadline != float("inf"):

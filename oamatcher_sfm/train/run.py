@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 
 from ..errors import DataError
+from ..memory import retain_freed_memory
 from .config import TrainConfig
 from .distributed import DistContext, cleanup, setup
 from .optim import resolve_precision
@@ -188,6 +189,7 @@ def main(cfg: TrainConfig, job: TrainJob) -> int:
     """Train (or resume) by ``cfg`` into ``job.out``; say where the model is."""
     if job.threads:
         torch.set_num_threads(job.threads)
+    retain_freed_memory()
     path = train(cfg, job.out, job.init, job.device)
     print(f"model checkpoint: {path}")
     return 0
