@@ -46,6 +46,7 @@ from oamatcher_sfm.cli import broken_pipe
 from oamatcher_sfm.eval.metrics import paired_bootstrap, pose_auc, proportions_under
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
 from oamatcher_sfm.memory import retain_freed_memory
+from oamatcher_sfm.train.arguments import MEMORY_FLAG
 from oamatcher_sfm.train.campaign import (
     Campaign,
     load_base,
@@ -210,6 +211,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         help="stop when the current phase ends (to evaluate it with --ship)",
     )
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--memory", **MEMORY_FLAG, default="retain")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--status", action="store_true", help="print the state and exit")
     p.add_argument("--ship", action="store_true", help="evaluate; ship if better")
@@ -239,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     torch.set_num_threads(args.threads)
-    retain_freed_memory()
+    if args.memory == "retain":
+        retain_freed_memory()
     deadline = deadline_from(args.until, args.max_minutes)
     minutes = 0.0  # no limit
     if deadline != float("inf"):

@@ -52,6 +52,14 @@ _OPTIONS: dict[str, tuple[str, type, str]] = {
 }
 
 
+MEMORY_FLAG = dict(
+    choices=("retain", "release"),
+    help="freed memory: retain keeps it for the next step (faster at large sizes; "
+    "resident memory stays at its peak), release gives large blocks back to the "
+    "kernel (glibc's default, less memory)",
+)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Declare the training options on ``p``."""
     from .run import TrainJob
@@ -71,6 +79,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--init", type=Path, help="start from these model weights")
     p.add_argument("--device", default=job.device, choices=["auto", "cpu", "cuda"])
     p.add_argument("--threads", type=int, help="torch CPU threads of this process")
+    p.add_argument("--memory", **MEMORY_FLAG, default=job.memory)
     for flag, (key, typ, text) in _OPTIONS.items():
         default = _get(base, key)
         p.add_argument(flag, type=typ, default=None, help=f"{text} (default {default})")

@@ -27,6 +27,7 @@ from argparse import Namespace
 import torch
 
 from ..memory import retain_freed_memory
+from .arguments import MEMORY_FLAG
 
 LAYOUTS = ("contiguous", "channels_last")
 
@@ -119,16 +120,10 @@ def main(argv: list[str] | None = None) -> None:
         help="start every variant from these weights (e.g. the shipped ones, whose "
         "matches cost what a real run's do); default: fresh weights, seed 0",
     )
-    p.add_argument(
-        "--malloc",
-        choices=("retain", "default"),
-        default="retain",
-        help="retain: keep freed memory in the process as training runs do "
-        "(oamatcher_sfm.memory); default: glibc's own behaviour, to compare",
-    )
+    p.add_argument("--memory", **MEMORY_FLAG, default="retain")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    if args.malloc == "retain":
+    if args.memory == "retain":
         retain_freed_memory()
     variants = list(itertools.product(args.preset, args.precision, args.layout))
     for size in args.size:

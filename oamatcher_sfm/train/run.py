@@ -177,19 +177,24 @@ def train(
 @dataclass(frozen=True)
 class TrainJob:
     """Where ``oamatcher-sfm train`` writes and how it runs: the run folder, the
-    weights it starts from, the device and the torch CPU threads (None: torch's)."""
+    weights it starts from, the device, the torch CPU threads (None: torch's) and
+    what the process does with freed memory (``retain``: keeps it for the next
+    step, faster at large input sizes, the resident memory staying at its peak;
+    ``release``: glibc's default, gives large blocks back to the kernel)."""
 
     out: Path = Path("runs/train")
     init: Path | None = None
     device: str = "auto"
     threads: int | None = None
+    memory: str = "retain"
 
 
 def main(cfg: TrainConfig, job: TrainJob) -> int:
     """Train (or resume) by ``cfg`` into ``job.out``; say where the model is."""
     if job.threads:
         torch.set_num_threads(job.threads)
-    retain_freed_memory()
+    if job.memory == "retain":
+        retain_freed_memory()
     path = train(cfg, job.out, job.init, job.device)
     print(f"model checkpoint: {path}")
     return 0

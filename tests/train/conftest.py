@@ -1,5 +1,7 @@
 """Training tests run single-threaded: the machine is shared, and oversubscribed
-OpenMP threads make tiny steps tens of times slower than one thread."""
+OpenMP threads make tiny steps tens of times slower than one thread. A training
+command run in the test process records its request to retain freed memory
+(process-wide, for the rest of the process) instead of making it."""
 
 from __future__ import annotations
 
@@ -13,6 +15,16 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(autouse=True)
+def retain_requests(monkeypatch):
+    """The calls a training command made to retain freed memory."""
+    from oamatcher_sfm.train import run
+
+    calls = []
+    monkeypatch.setattr(run, "retain_freed_memory", lambda: calls.append(1) or True)
+    return calls
 
 
 @pytest.fixture(scope="session")
