@@ -9,7 +9,11 @@ again and the kernel zeroes every page on first touch: tens of millions of page
 faults, a large share of the step in system time. :func:`retain_freed_memory`
 tells malloc to serve every allocation from its heap and to keep what is freed
 there (the process's resident memory stays at its peak instead of falling
-between steps). Where malloc is not glibc's, it changes nothing.
+between steps). That pays when every step allocates the same sizes; when sizes
+vary (pairs of several shapes), freed blocks often do not fit the next request,
+the heap keeps growing and the gain is lost, which is why training leaves it off
+unless asked (``--memory retain``). Where malloc is not glibc's, it changes
+nothing.
 """
 
 from __future__ import annotations

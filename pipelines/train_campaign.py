@@ -211,7 +211,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         help="stop when the current phase ends (to evaluate it with --ship)",
     )
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--memory", **MEMORY_FLAG, default="retain")
+    p.add_argument("--memory", **MEMORY_FLAG, default="release")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--status", action="store_true", help="print the state and exit")
     p.add_argument("--ship", action="store_true", help="evaluate; ship if better")

@@ -54,9 +54,9 @@ _OPTIONS: dict[str, tuple[str, type, str]] = {
 
 MEMORY_FLAG = dict(
     choices=("retain", "release"),
-    help="freed memory: retain keeps it for the next step (faster at large sizes; "
-    "resident memory stays at its peak), release gives large blocks back to the "
-    "kernel (glibc's default, less memory)",
+    help="freed memory: release gives large blocks back to the kernel (glibc's "
+    "default); retain keeps them for the next step (faster when every step has "
+    "the same size; resident memory stays at its peak, and grows when sizes vary)",
 )
 
 

@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> None:
         help="start every variant from these weights (e.g. the shipped ones, whose "
         "matches cost what a real run's do); default: fresh weights, seed 0",
     )
-    p.add_argument("--memory", **MEMORY_FLAG, default="retain")
+    p.add_argument("--memory", **MEMORY_FLAG, default="release")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.memory == "retain":

@@ -178,15 +178,16 @@ def train(
 class TrainJob:
     """Where ``oamatcher-sfm train`` writes and how it runs: the run folder, the
     weights it starts from, the device, the torch CPU threads (None: torch's) and
-    what the process does with freed memory (``retain``: keeps it for the next
-    step, faster at large input sizes, the resident memory staying at its peak;
-    ``release``: glibc's default, gives large blocks back to the kernel)."""
+    what the process does with freed memory (``release``: glibc's default, gives
+    large blocks back to the kernel; ``retain``: keeps them for the next step,
+    faster when every step has the same size, the resident memory staying at its
+    peak and growing when sizes vary)."""
 
     out: Path = Path("runs/train")
     init: Path | None = None
     device: str = "auto"
     threads: int | None = None
-    memory: str = "retain"
+    memory: str = "release"
 
 
 def main(cfg: TrainConfig, job: TrainJob) -> int:

@@ -31,14 +31,14 @@ def test_train_cli_tiny_run_and_resume(shared_data, tmp_path, retain_requests):
             str(tmp_path), "--size", "64x96", "--steps", "1", "--validate-every", "0",
             "--max-matches", "32", "--val-pairs", "1", "--log-every", "1",
             "--precision", "fp32", "--threads", "1"]  # fmt: skip
-    assert main(argv) == 0
-    assert retain_requests == [1]  # by default a run keeps freed memory
+    assert main([*argv, "--memory", "retain"]) == 0
+    assert retain_requests == [1]
     model, meta = load_checkpoint(tmp_path / "model.pt")
     assert meta["extra"]["step"] == 1
     assert json.loads(meta["extra"]["train_config"])["data"]["height"] == 64
     argv[argv.index("--steps") + 1] = "2"
-    assert main([*argv, "--memory", "release"]) == 0  # resumes: one more step
-    assert retain_requests == [1]  # released: not asked again
+    assert main(argv) == 0  # resumes from last.pt: one more step
+    assert retain_requests == [1]  # by default freed memory is released
     lines = (tmp_path / "losses.jsonl").read_text().splitlines()
     assert [json.loads(x)["step"] for x in lines] == [1, 2]
 
