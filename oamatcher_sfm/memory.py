@@ -8,11 +8,11 @@ coarse score matrix of a 632x840 pair alone is 260 MiB), so every step maps them
 again and the kernel zeroes every page on first touch (a page fault each).
 :func:`retain_freed_memory` tells malloc to serve every allocation from its heap
 and to keep what is freed there (the process's resident memory stays at its peak
-instead of falling between steps). That pays when every step allocates the same sizes; when sizes
-vary (pairs of several shapes), freed blocks often do not fit the next request,
-the heap keeps growing and most of the gain is lost, which is why training leaves it off
-unless asked (``--memory retain``). Where malloc is not glibc's, it changes
-nothing.
+instead of falling between steps). That pays when every step allocates the same
+sizes; when sizes vary (pairs of several shapes), freed blocks often do not fit
+the next request, the heap keeps growing and most of the gain is lost, which is
+why training leaves it off unless asked (``--memory retain``). Where malloc is
+not glibc's, it changes nothing.
 """
 
 from __future__ import annotations
