@@ -6,9 +6,11 @@
     python pipelines/train_campaign.py --ship             # evaluate, ship if better
     python pipelines/train_campaign.py --phase-end ...    # stop when a phase ends
 
-The schedule is :func:`oamatcher_sfm.train.campaign.next_generation` (the
-reconstructed ``train_scenes`` beside homographies, then the wide augmentations and
-synthetic depth joined in, then a final phase at 840 px);
+The schedule is one of :data:`oamatcher_sfm.train.campaign.GENERATIONS`
+(``--generation``): ``second`` (the reconstructed ``train_scenes`` beside
+homographies, then the wide augmentations and synthetic depth joined in, then a
+final phase at 840 px; ended) or ``third`` (the default: the end of the second's
+``wide`` phase, ``--start``, annealed at 480 px);
 ``pipelines/train_scenes.py --reconstruct-only`` makes the scenes first. Every run
 continues where the state file
 ``pipelines/train_campaign_state.pt`` stopped (weights, optimiser, schedule, phase,
@@ -17,7 +19,10 @@ committed, so the next session (a fresh checkout) carries the campaign on. It st
 small (4.5 MB with the small preset) by storing the weights as their change since the
 shipped weights (``--init``) in int8 blocks and AdamW's second moment factored, the
 first dropped (:mod:`oamatcher_sfm.train.campaign`); shipping a generation rewrites it
-against the new shipped weights. A new campaign starts from the shipped weights.
+against the new shipped weights. A new campaign starts from ``--start`` (default:
+the shipped weights); its state is stored against ``--init`` all the same, so a
+fresh checkout reads it without the start weights. One state file holds one
+campaign: move an ended one aside to start the next.
 The scenes are git-ignored outputs: on a fresh checkout, rerun
 ``pipelines/train_scenes.py --reconstruct-only`` before the ``scenes`` phase.
 
@@ -48,9 +53,9 @@ from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
 from oamatcher_sfm.memory import retain_freed_memory
 from oamatcher_sfm.train.arguments import MEMORY_FLAG
 from oamatcher_sfm.train.campaign import (
+    GENERATIONS,
     Campaign,
     load_base,
-    next_generation,
     read_state,
     run_campaign,
     should_ship,
@@ -201,7 +206,19 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         "--init",
         type=Path,
         default=DEFAULT_WEIGHTS,
-        help="a new campaign's weights, which its state is stored against",
+        help="the shipped weights the state is stored against",
+    )
+    p.add_argument(
+        "--start",
+        type=Path,
+        default=None,
+        help="the weights a new campaign starts from (default: --init)",
+    )
+    p.add_argument(
+        "--generation",
+        choices=sorted(GENERATIONS),
+        default="third",
+        help="the schedule (oamatcher_sfm.train.campaign.GENERATIONS)",
     )
     p.add_argument("--until", default="", help="stop at HH:MM UTC (state written)")
     p.add_argument("--max-minutes", type=float, default=0.0)
@@ -247,7 +264,8 @@ def main(argv: list[str] | None = None) -> int:
     minutes = 0.0  # no limit
     if deadline != float("inf"):
         minutes = max((deadline - time.time()) / 60, 1e-3)
-    todo = Campaign(next_generation(args.scenes), args.state, args.runs, init=args.init)
+    phases = GENERATIONS[args.generation](args.scenes)
+    todo = Campaign(phases, args.state, args.runs, init=args.init, start=args.start)
     try:
         info = run_campaign(todo, minutes, args.device, args.phase_end)
     except KeyboardInterrupt:

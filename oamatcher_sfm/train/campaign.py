@@ -114,6 +114,34 @@ def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
     )
 
 
+def anneal_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
+    """The third generation: the end of the second one's ``wide`` phase (its best
+    candidate on every dev figure but Strecha AUC@5) annealed on the same data at
+    the same 480 px, from the learning rate ``wide`` ended at (5e-5) halved every
+    150 steps to 6.25e-6; the second generation's own end, a phase at 840 px,
+    fitted the training scenes and lost on the dev sets (MODEL_CARD.md). Another
+    seed than ``wide``'s, so the phase does not replay ``wide``'s first pairs."""
+    return (
+        Phase(
+            "anneal-480",
+            600,
+            (
+                ("data__kind", "homography+synthetic+colmap"),
+                ("data__scenes", scenes),
+                ("data__max_side", 480),
+                *WIDE.items(),
+                ("optim__lr", 5e-5),
+                ("optim__warmup_steps", 20),
+                ("optim__decay_every", 150),
+                ("trainer__seed", 3),
+            ),
+        ),
+    )
+
+
+GENERATIONS = {"second": next_generation, "third": anneal_generation}
+
+
 # ---- the state file ------------------------------------------------------------------
 
 BLOCK = 256  # weights per int8 block of their change since the base
@@ -290,14 +318,16 @@ def fresh_info(phases: tuple[Phase, ...]) -> dict:
 class Campaign:
     """The phases to run, the state file the campaign resumes from, the folder
     (git-ignored) that receives each phase's logs and ``model.pt``, the base config
-    (None: :func:`base_config`) and the weights a new campaign starts from, which
-    its state file is stored against."""
+    (None: :func:`base_config`), the weights its state file is stored against
+    (``init``: in the repository, so a fresh checkout can read the state) and the
+    weights a new campaign starts from (``start``; None: ``init``)."""
 
     phases: tuple[Phase, ...]
     state_path: Path
     runs: Path
     base: TrainConfig | None = None
     init: Path | None = None
+    start: Path | None = None
 
     @functools.cached_property
     def ref(self) -> Ref | None:
@@ -323,6 +353,10 @@ def run_campaign(
     st = read_state(state_path, campaign.ref) if state_path.is_file() else None
     info = state_info(st) if st else fresh_info(phases)
     _check_schedule(state_path, info, phases)
+    if st is not None and campaign.start is not None:
+        LOG.warning(
+            "%s resumes its campaign: %s is not used", state_path, campaign.start
+        )
     ctx = single_process(setup(device).device)
     while info["phase"] < len(phases) and time.time() < deadline:
         phase = phases[info["phase"]]
@@ -334,8 +368,8 @@ def run_campaign(
         trainer = _phase_trainer(campaign, phase, cfg, ctx, info)
         if st is not None:
             trainer.load_state(st["trainer"], state_path, resume=not info["carry"])
-        elif campaign.init is not None:
-            _load_init(trainer, campaign.init)
+        elif (campaign.start or campaign.init) is not None:
+            _load_init(trainer, campaign.start or campaign.init)
         LOG.info("campaign phase %s from step %d", phase.name, trainer.step)
         trainer.fit(max_steps=phase.steps)
         done = trainer.step >= phase.steps

@@ -119,6 +119,19 @@ def test_next_generation_covers_the_recipe():
     assert all(c.data.rotation >= 90 and c.data.perspective >= 0.3 for c in cfgs[1:])
 
 
+def test_the_third_generation_anneals_where_wide_ended():
+    wide = campaign.next_generation("scenes_dir")[1]
+    (anneal,) = campaign.anneal_generation("scenes_dir")
+    assert campaign.GENERATIONS["third"] is campaign.anneal_generation
+    w, a = (p.config(campaign.base_config()) for p in (wide, anneal))
+    for field in ("kind", "scenes", "max_side", "rotation", "scale", "perspective"):
+        assert getattr(a.data, field) == getattr(w.data, field), field
+    ended = w.optim.lr * lr_factor(wide.steps - 1, w.optim)
+    assert a.optim.lr == pytest.approx(ended)  # 5e-5: no jump up from wide's end
+    assert lr_factor(anneal.steps - 1, a.optim) == pytest.approx(1 / 8)
+    assert a.trainer.seed != w.trainer.seed  # not wide's first pairs again
+
+
 def test_a_state_resumes_only_its_own_schedule(shared_data, tmp_path):
     base = _base(shared_data / "train_photos")
     state, runs = tmp_path / "state.pt", tmp_path / "runs"
@@ -200,6 +213,34 @@ def test_campaign_starts_from_the_shipped_weights(shared_data, tmp_path):
     for ref in (campaign.load_base(other), None):
         with pytest.raises(CheckpointError, match=r"state\.pt stores its weights"):
             read_state(state, ref)
+
+
+def test_a_new_campaign_starts_from_other_weights_stored_against_the_shipped(
+    shared_data, tmp_path, caplog
+):
+    from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
+    from oamatcher_sfm.model.checkpoint import load_checkpoint, save_checkpoint
+
+    shipped, _ = load_checkpoint(DEFAULT_WEIGHTS)
+    key = "backbone.conv1.weight"
+    moved = {k: v.clone() for k, v in shipped.state_dict().items()}
+    moved[key] += 0.05  # far more than one step of training moves it
+    shipped.load_state_dict(moved)
+    start = save_checkpoint(tmp_path / "start.pt", shipped)
+
+    base = _base(shared_data / "train_photos")
+    state, runs = tmp_path / "state.pt", tmp_path / "runs"
+    phases = (Phase("a", 1), Phase("b", 1))
+    todo = Campaign(phases, state, runs, base, DEFAULT_WEIGHTS, start)
+    run_campaign(todo, phase_end=True)
+    got = read_state(state, campaign.load_base(DEFAULT_WEIGHTS))
+    w = got["trainer"]["model"]["state_dict"][key]
+    assert (w - moved[key]).abs().max() < 1e-2  # from start, not from the init
+    assert (w - moved[key] + 0.05).abs().min() > 0.03
+    # Resumed, the state is what continues; start is named as not used.
+    run_campaign(todo)
+    assert "start.pt is not used" in caplog.text
+    assert read_state(state, campaign.load_base(DEFAULT_WEIGHTS))["phase"] == 2
 
 
 def test_campaign_script_status_and_export(pipeline_script, shared_data, tmp_path):
