@@ -48,9 +48,11 @@ from pathlib import Path
 import torch
 
 from oamatcher_sfm.cli import broken_pipe
+from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.metrics import paired_bootstrap, pose_auc, proportions_under
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
 from oamatcher_sfm.memory import retain_freed_memory
+from oamatcher_sfm.model.checkpoint import load_checkpoint
 from oamatcher_sfm.train.arguments import MEMORY_FLAG
 from oamatcher_sfm.train.campaign import (
     GENERATIONS,
@@ -241,14 +243,22 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s] %(message)s")
     args = parse(argv)
-    if args.status:
-        try:
+    try:
+        if args.status:
             print(json.dumps(status(args.state, args.init), indent=1), flush=True)
-        except BrokenPipeError:  # `--status | head`
-            return broken_pipe()
-        return 0
-    if args.ship:
-        return ship(args.state, args.eval_output, args.init)
+            return 0
+        if args.ship:
+            return ship(args.state, args.eval_output, args.init)
+        return train(args)
+    except BrokenPipeError:  # `--status | head`
+        return broken_pipe()
+    except OAMatcherError as err:  # a state, start or init file that does not fit
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+def train(args: argparse.Namespace) -> int:
+    """Run or resume the campaign of ``args`` until its deadline or phase end."""
     if not Path(args.scenes).is_dir():  # every phase trains on the scenes
         print(
             f"no reconstructed scenes in {args.scenes}: run "
@@ -257,6 +267,8 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.start is not None:  # read before the data are built, to fail at once
+        load_checkpoint(args.start)
     torch.set_num_threads(args.threads)
     if args.memory == "retain":
         retain_freed_memory()

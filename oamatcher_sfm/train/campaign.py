@@ -25,6 +25,7 @@ import functools
 import logging
 import math
 import os
+import pickle
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -258,7 +259,7 @@ def read_state(path: Path, base: Ref | None = None) -> dict:
     the one it was written with), AdamW's moments expanded."""
     try:
         st = torch.load(path, map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError) as err:
+    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
         raise CheckpointError(
             f"cannot read campaign state {path} ({err}); restore it from git or "
             "delete it to start the campaign afresh."

@@ -273,6 +273,24 @@ def test_campaign_script_without_scenes_says_how_to_make_them(
     assert not state.exists()
 
 
+def test_campaign_script_refuses_a_bad_start_or_state_in_one_sentence(
+    pipeline_script, tmp_path, capsys
+):
+    script = pipeline_script("train_campaign")
+    state, scenes = tmp_path / "state.pt", tmp_path / "scenes"
+    scenes.mkdir()
+    argv = ["--scenes", str(scenes), "--state", str(state), "--max-minutes", "1"]
+    assert script.main([*argv, "--start", str(tmp_path / "gone.pt")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "gone.pt does not exist" in err
+    assert "Traceback" not in err and not state.exists()
+    state.write_bytes(b"not a campaign")  # kept as it is, named in the message
+    assert script.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "state.pt" in err and "Traceback" not in err
+    assert state.read_bytes() == b"not a campaign"
+
+
 def test_campaign_stops_at_the_end_of_a_phase_when_asked(
     pipeline_script, shared_data, tmp_path
 ):
