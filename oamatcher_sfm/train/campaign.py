@@ -117,11 +117,12 @@ def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
 
 def anneal_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
     """The third generation: the end of the second one's ``wide`` phase (its best
-    candidate on every dev figure but Strecha AUC@5) annealed on the same data at
-    the same 480 px, from the learning rate ``wide`` ended at (5e-5) halved every
-    150 steps to 6.25e-6; the second generation's own end, a phase at 840 px,
-    fitted the training scenes and lost on the dev sets (MODEL_CARD.md). Another
-    seed than ``wide``'s, so the phase does not replay ``wide``'s first pairs."""
+    candidate, short of the shipped weights only on Strecha AUC@5) annealed on the
+    same data at the same 480 px, from the learning rate ``wide`` ended at (5e-5)
+    halved every 150 steps to 6.25e-6; the second generation's own end, a phase at
+    840 px, fitted the training scenes and lost on the dev sets (MODEL_CARD.md).
+    Another seed than ``wide``'s, so the phase does not replay ``wide``'s first
+    pairs."""
     return (
         Phase(
             "anneal-480",
