@@ -42,11 +42,13 @@ def run(
         name = run_name(matcher, weights)
         rows.append((name, "all", summary))
         rows += [(name, seq, s) for seq, s in summary["per_sequence"].items()]
-    lines = [["run", "sequence", "pairs", "corner<1/3/5", "covis<1/3/5", "matches"]]
+    head = ["run", "sequence", "pairs", "corner<1/3/5", "covis<1/3/5", "mma@1/3/5"]
+    lines = [[*head, "matches"]]
     for matcher, seq, s in rows:
         corner = "/".join(f"{100 * s[f'corner<{t}px']:.0f}" for t in (1, 3, 5))
         covis = "/".join(f"{100 * s[f'covisible<{t}px']:.0f}" for t in (1, 3, 5))
-        lines.append([matcher, seq, str(s["pairs"]), corner, covis])
+        mma = "/".join(f"{100 * s[f'mean_mma@{t}px']:.0f}" for t in (1, 3, 5))
+        lines.append([matcher, seq, str(s["pairs"]), corner, covis, mma])
         lines[-1].append(f"{s['mean_num_matches']:.0f}")
     print()
     for cells in lines:

@@ -135,6 +135,12 @@ def evaluate_pair(
         corner = metrics.corner_error(H, pair.H, *size0)
         covisible = metrics.covisible_error(H, pair.H, grid)
     gt_err = np.linalg.norm(metrics.warp_points(k0, pair.H) - k1, axis=1)
+    # Mean matching accuracy (HPatches' per-match figure): the share of this
+    # pair's matches within t stored pixels of where H puts them.
+    mma = {
+        f"mma@{t:g}px": float(np.mean(gt_err < t)) if len(k0) else 0.0
+        for t in conf.thresholds
+    }
     return {
         "num_matches": len(k0),
         "num_inliers": int(inliers.sum()),
@@ -144,6 +150,7 @@ def evaluate_pair(
         "covisible_points": len(grid),
         "time_s": matches["time_s"],
         "failure": failure,
+        **mma,
         "_correct": gt_err < conf.correct_px,
     }
 
@@ -161,7 +168,8 @@ def summarize(rows: list[dict[str, Any]], conf: HomographyEvalConfig) -> dict[st
     aucs = metrics.pose_auc(corner, conf.auc_thresholds)
     for t, a in zip(conf.auc_thresholds, aucs, strict=True):
         out[f"corner_auc@{t:g}px"] = a
-    for key in ("num_matches", "match_precision", "time_s"):
+    mma = [f"mma@{t:g}px" for t in conf.thresholds]  # averaged over pairs
+    for key in ("num_matches", "match_precision", "time_s", *mma):
         out[f"mean_{key}"] = float(np.mean([r[key] for r in rows])) if rows else 0.0
     return out
 

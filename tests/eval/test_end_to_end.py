@@ -14,7 +14,13 @@ from oamatcher_sfm.data.scene_info import load_scene_infos
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.eval import metrics
 from oamatcher_sfm.eval.export import EvalJob, ResizeConfig
-from oamatcher_sfm.eval.homography import HomographyEvalConfig, run_homography_eval
+from oamatcher_sfm.eval.homography import (
+    HomographyEvalConfig,
+    HomographyPair,
+    evaluate_pair,
+    run_homography_eval,
+    summarize,
+)
 from oamatcher_sfm.eval.pose import PoseEvalConfig, run_pose_eval
 
 
@@ -191,3 +197,25 @@ def test_oamatcher_random_weights_plumbing(shared_data, tmp_path):
     )
     assert code == 0
     assert png.exists() and (tmp_path / "oa_overlap.png").exists()
+
+
+def test_mean_matching_accuracy_is_each_pairs_share_of_matches_within_t_px(tmp_path):
+    # A shift by H plus known errors along x: 4 at 0.5 px, 3 at 2, 2 at 4, 1 at 10.
+    H = np.array([[1.0, 0, 5], [0, 1, -3], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    k0 = rng.uniform(50, 550, (10, 2))
+    err = np.array([0.5] * 4 + [2.0] * 3 + [4.0] * 2 + [10.0])
+    k1 = k0 + [5, -3] + np.stack([err, np.zeros(10)], 1)
+    size = np.array([600, 600])
+    matches = {"keypoints0": k0, "keypoints1": k1, "size0": size, "size1": size}
+    pair = HomographyPair("s", tmp_path, "a.png", "b.png", H)
+    conf = HomographyEvalConfig()
+    row = evaluate_pair({**matches, "time_s": 0.1}, pair, conf)
+    assert (row["mma@1px"], row["mma@3px"], row["mma@5px"]) == (0.4, 0.7, 0.9)
+    exact = evaluate_pair(
+        {**matches, "keypoints1": k0 + [5, -3], "time_s": 0.1}, pair, conf
+    )
+    assert exact["mma@1px"] == 1.0
+    out = summarize([row, exact], conf)  # averaged over pairs, not pooled
+    assert out["mean_mma@1px"] == pytest.approx(0.7)
+    assert out["mean_mma@5px"] == pytest.approx(0.95)

@@ -402,6 +402,7 @@ def test_ship_spread_is_the_dev_figures_difference_with_its_noise(
                     [["s", f"{i}.jpg", f"{i + 1}.jpg", e] for i, e in enumerate(errors)]
                 )
         common = {"failure": "", "num_matches": 1, "num_inliers": 1, "time_s": 0.1}
+        common.update({f"mma@{t}px": 1.0 for t in (1, 3, 5)})
         rows = [
             dict(
                 common,
