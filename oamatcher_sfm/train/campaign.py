@@ -123,22 +123,14 @@ def anneal_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]
     840 px, fitted the training scenes and lost on the dev sets (MODEL_CARD.md).
     Another seed than ``wide``'s, so the phase does not replay ``wide``'s first
     pairs."""
-    return (
-        Phase(
-            "anneal-480",
-            600,
-            (
-                ("data__kind", "homography+synthetic+colmap"),
-                ("data__scenes", scenes),
-                ("data__max_side", 480),
-                *WIDE.items(),
-                ("optim__lr", 5e-5),
-                ("optim__warmup_steps", 20),
-                ("optim__decay_every", 150),
-                ("trainer__seed", 3),
-            ),
-        ),
+    wide = next_generation(scenes)[1]  # later overrides win: wide's data, new rate
+    anneal = (
+        ("optim__lr", 5e-5),
+        ("optim__warmup_steps", 20),
+        ("optim__decay_every", 150),
+        ("trainer__seed", 3),
     )
+    return (Phase("anneal-480", 600, (*wide.overrides, *anneal)),)
 
 
 GENERATIONS = {"second": next_generation, "third": anneal_generation}
