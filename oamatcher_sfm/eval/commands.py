@@ -130,13 +130,22 @@ def eval_homography() -> Command:
             },
         ),
         "--ransac-px": ("ransac_px", {"type": float}),
+        "--refine": (
+            "refine__enabled",
+            {
+                "action": argparse.BooleanOptionalAction,
+                "help": "refine the matches in the stored photos before the "
+                "homography, as eval-pose and reconstruct do",
+            },
+        ),
     }
     return Command(
         name="eval-homography",
         help="homography corner error on folders of 'imgA imgB H_file' pairs",
-        description="HPatches protocol: match once (cached), findHomography RANSAC, "
-        "mean corner error and co-visible error, proportions under 1/3/5 px overall "
-        "and per sequence; writes OUTPUT/summary.json and OUTPUT/pairs.csv.",
+        description="HPatches protocol: match once (cached), refine in the photos, "
+        "findHomography RANSAC, mean corner error and co-visible error, proportions "
+        "under 1/3/5 px overall and per sequence, mean matching accuracy; writes "
+        "OUTPUT/summary.json and OUTPUT/pairs.csv.",
         main=main,
         job=HomographyEvalJob,
         inputs={

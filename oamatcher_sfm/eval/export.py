@@ -22,10 +22,11 @@ import h5py
 import numpy as np
 
 from ..errors import DataError
-from ..io.geometry import scale_points
+from ..io.geometry import ImagePoints, scale_points
 from ..io.h5 import names_to_pair, open_raw
-from ..io.images import read_image
+from ..io.images import read_image, to_gray_float
 from ..matcher import PairMatcher, matcher_signature
+from ..sfm.refine import RefineConfig, kept_matches, refine_images
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -112,6 +113,32 @@ def match_pair(
         if out.get(key) is not None:
             result[key] = np.asarray(out[key], bool)
     return result
+
+
+def refined(
+    matches: dict[str, Any],
+    paths: tuple[Path, Path],
+    resize: ResizeConfig,
+    conf: RefineConfig,
+) -> dict[str, Any]:
+    """The cached ``matches`` of the images at ``paths``, keypoints1 refined in the
+    stored photos (`sfm/refine.py`), kept or dropped by the reconstruction's rule
+    (`kept_matches`: a pair with fewer than `min_refined` refined matches keeps them
+    all, unrefined), as every benchmark evaluates them; the refinement's seconds
+    are added to ``time_s``. The matches as given when ``conf`` is disabled."""
+    if not conf.enabled:
+        return matches
+    start = time.perf_counter()
+    gray0, gray1 = (to_gray_float(read_image(p)) for p in paths)
+    scale = 1.0 / protocol_scale((gray1.shape[1], gray1.shape[0]), resize)
+    photo0 = ImagePoints(gray0, matches["keypoints0"])
+    photo1 = ImagePoints(gray1, matches["keypoints1"])
+    align = refine_images(photo0, photo1, conf, scale)
+    keep, points = kept_matches(align, matches["keypoints1"], conf)
+    out = {**matches, "keypoints1": points[keep]}
+    out.update(keypoints0=matches["keypoints0"][keep], scores=matches["scores"][keep])
+    out["time_s"] = matches["time_s"] + time.perf_counter() - start
+    return out
 
 
 def pair_key(name0: str, name1: str) -> str:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -84,6 +84,11 @@ def draw_matches(
     kpts0 = np.asarray(view0.points, np.float64).reshape(-1, 2)
     kpts1 = np.asarray(view1.points, np.float64).reshape(-1, 2)
     correct = np.ones(len(kpts0), bool) if correct is None else np.asarray(correct)
+    if correct.shape != (len(kpts0),) or len(kpts1) != len(kpts0):
+        raise ValueError(
+            f"{len(kpts0)} / {len(kpts1)} points and {correct.size} correctness "
+            "flags: draw the matches the flags were computed on"
+        )
     order = np.argsort(~correct, kind="stable")  # correct first, wrong on top
     if len(order) > max_lines:
         order = order[np.linspace(0, len(order) - 1, max_lines).astype(int)]
@@ -241,11 +246,13 @@ def save_pose_figures(
     job: EvalJob,
     items: list,
     rows: list[dict[str, Any]],
-    cache: Any,
+    matches: Callable[[int], dict[str, Any]],
     count: int,
 ) -> list[Path]:
     """Figures of a pose run: ``count`` of its pairs (`items`: scene, pair, image
-    root, cache key) and the cumulative error curve, with the runs it compares."""
+    root, cache key) and the cumulative error curve, with the runs it compares.
+    ``matches(k)``: the matches of item k as they were evaluated (refined), which
+    the row's ``_correct`` flags describe one by one."""
     folder = fresh_figures_folder(job.output)
     written = []
     step = max(1, len(items) // max(1, count))
@@ -259,8 +266,9 @@ def save_pose_figures(
         ]
         stem = f"{k:04d}_{scene}_{Path(pair.image0).stem}_{Path(pair.image1).stem}"
         paths = root / pair.image0, root / pair.image1
-        matches, correct = cache.read(key), row["_correct"]
-        written += save_pair_figures(folder / stem, paths, matches, correct, text)
+        written += save_pair_figures(
+            folder / stem, paths, matches(k), row["_correct"], text
+        )
     curves = {job.matcher: [r["pose_err"] for r in rows]}
     for run in job.compare:
         other, errors = read_run_errors(run, "pose_err")

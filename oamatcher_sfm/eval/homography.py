@@ -3,7 +3,9 @@
 Each folder with a ``pairs.txt`` is a sequence (``--data`` may be one such folder or
 a parent of several). H maps pixels of A to B. Images are resized as LoFTR's
 HPatches test (shorter side 480, sides multiple of 8), matched once into a cache,
-keypoints mapped back to the stored images; ``cv2.findHomography`` with RANSAC at
+keypoints mapped back to the stored images and refined in them (``refine``, as
+eval-pose and the reconstruction do; the cache keeps them raw, so
+``--no-refine`` needs no rematching); ``cv2.findHomography`` with RANSAC at
 ``ransac_px`` pixels of the matching resolution (converted to stored pixels of B).
 Errors, in stored pixels of B: the mean distance of A's four corners warped by the
 estimate and by the GT, and the mean distance over a grid of A's points that the GT
@@ -24,6 +26,7 @@ import cv2
 import numpy as np
 
 from ..errors import DataError
+from ..sfm.refine import RefineConfig
 from . import metrics
 from .export import (
     EvalJob,
@@ -34,6 +37,7 @@ from .export import (
     match_pair,
     pair_key,
     protocol_scale,
+    refined,
     to_json,
     write_json,
 )
@@ -57,6 +61,9 @@ class HomographyEvalConfig:
     correct_px: float = 3.0  # a match is drawn green under this GT error (figures)
     seed: int = 0  # cv2.setRNGSeed before each pair
     figures: int = 6  # pairs drawn with --save-figures
+    # matches refined in the stored photos before the estimate (sfm/refine.py), as
+    # eval-pose and the reconstruction do
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
 
 @dataclass(frozen=True)
@@ -222,14 +229,24 @@ def _evaluate(
             f"{pair.sequence}/{pair.image0}", f"{pair.sequence}/{pair.image1}"
         )
         if key not in cache:
-            paths = (pair.folder / pair.image0, pair.folder / pair.image1)
-            cache.write(key, match_pair(matcher, *paths, conf.resize))
+            cache.write(key, match_pair(matcher, *_paths(pair), conf.resize))
             if (k + 1) % 10 == 0 or k + 1 == len(pairs):
                 logger.info("matched %d / %d pairs", k + 1, len(pairs))
-        row = evaluate_pair(cache.read(key), pair, conf)
+        row = evaluate_pair(_matches(cache, key, pair, conf), pair, conf)
         names = {"image0": pair.image0, "image1": pair.image1}
         rows.append({"sequence": pair.sequence, **names, "_key": key, **row})
     return rows
+
+
+def _paths(pair: HomographyPair) -> tuple[Path, Path]:
+    return pair.folder / pair.image0, pair.folder / pair.image1
+
+
+def _matches(
+    cache: MatchCache, key: str, pair: HomographyPair, conf: HomographyEvalConfig
+) -> dict[str, Any]:
+    """The cached matches of ``pair`` as they are evaluated (refined)."""
+    return refined(cache.read(key), _paths(pair), conf.resize, conf.refine)
 
 
 CSV_FIELDS = (
@@ -272,9 +289,8 @@ def _save_figures(
         stem = (
             f"{k:04d}_{pair.sequence}_{Path(pair.image0).stem}_{Path(pair.image1).stem}"
         )
-        paths = pair.folder / pair.image0, pair.folder / pair.image1
-        matches, correct = cache.read(row["_key"]), row["_correct"]
-        save_pair_figures(folder / stem, paths, matches, correct, text)
+        matches = _matches(cache, row["_key"], pair, conf)
+        save_pair_figures(folder / stem, _paths(pair), matches, row["_correct"], text)
     curves = {job.matcher: [r["corner_err"] for r in rows]}
     for run in job.compare:
         name, errors = read_run_errors(run, "corner_err")
@@ -301,6 +317,7 @@ def main(conf: HomographyEvalConfig, job: HomographyEvalJob) -> int:
     matcher = make_matcher(job.matcher, job.weights, job.device, AS_GIVEN)
     summary = run_homography_eval(job.data, matcher, job, conf)
     keys = [k for k in summary if k.startswith(("corner", "covisible"))]
+    keys += [k for k in summary if k.startswith("mean_mma@")]
     keys += ["pairs", "failures", "mean_num_matches", "mean_time_s"]
     print(to_json({k: summary[k] for k in keys}))
     return 0

@@ -17,7 +17,6 @@ from __future__ import annotations
 import csv
 import logging
 import math
-import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -27,9 +26,7 @@ import numpy as np
 
 from ..data.scene_info import SceneInfo, ScenePair
 from ..errors import DataError
-from ..io.geometry import ImagePoints
-from ..io.images import read_image, to_gray_float
-from ..sfm.refine import RefineConfig, kept_matches, refine_images
+from ..sfm.refine import RefineConfig
 from . import metrics
 from .export import (
     EvalJob,
@@ -39,7 +36,7 @@ from .export import (
     cache_signature,
     match_pair,
     pair_key,
-    protocol_scale,
+    refined,
     to_json,
     write_json,
 )
@@ -166,26 +163,6 @@ def evaluate_pair(
     }
 
 
-def refined(
-    matches: dict[str, Any], path0: Path, path1: Path, conf: PoseEvalConfig
-) -> dict[str, Any]:
-    """The cached matches with keypoints1 refined in the photos (`sfm/refine.py`),
-    kept or dropped by the reconstruction's rule (`kept_matches`: a pair with fewer
-    than `min_refined` refined matches keeps them all, unrefined); the
-    refinement's seconds are added to `time_s`."""
-    start = time.perf_counter()
-    gray0, gray1 = (to_gray_float(read_image(p)) for p in (path0, path1))
-    scale = 1.0 / protocol_scale((gray1.shape[1], gray1.shape[0]), conf.resize)
-    photo0 = ImagePoints(gray0, matches["keypoints0"])
-    photo1 = ImagePoints(gray1, matches["keypoints1"])
-    align = refine_images(photo0, photo1, conf.refine, scale)
-    keep, points = kept_matches(align, matches["keypoints1"], conf.refine)
-    out = {**matches, "keypoints1": points[keep]}
-    out.update(keypoints0=matches["keypoints0"][keep], scores=matches["scores"][keep])
-    out["time_s"] = matches["time_s"] + time.perf_counter() - start
-    return out
-
-
 def summarize(rows: list[dict[str, Any]], conf: PoseEvalConfig) -> dict[str, Any]:
     """AUCs and means over pairs (failures count, with infinite error)."""
     errors = [r["pose_err"] for r in rows]
@@ -248,7 +225,10 @@ def run_pose_eval(
         if job.save_figures:
             from .figures import save_pose_figures
 
-            save_pose_figures(job, items, rows, cache, conf.figures)
+            def matches(k: int) -> dict[str, Any]:
+                return _matches(cache, items[k], conf)
+
+            save_pose_figures(job, items, rows, matches, conf.figures)
     return summary
 
 
@@ -263,13 +243,18 @@ def _evaluate(
             cache.write(key, match_pair(matcher, *paths, conf.resize))
             if (k + 1) % 10 == 0 or k + 1 == len(items):
                 logger.info("matched %d / %d pairs", k + 1, len(items))
-        matches = cache.read(key)
-        if conf.refine.enabled:
-            matches = refined(matches, *paths, conf)
-        row = evaluate_pair(matches, pair, conf)
+        row = evaluate_pair(_matches(cache, items[k], conf), pair, conf)
         names = {"image0": pair.image0, "image1": pair.image1}
         rows.append({"scene": scene, **names, "overlap": pair.overlap, **row})
     return rows
+
+
+def _matches(cache: MatchCache, item: tuple, conf: PoseEvalConfig) -> dict[str, Any]:
+    """The cached matches of an item of `_pair_items` as they are evaluated
+    (refined)."""
+    _, pair, root, key = item
+    paths = (root / pair.image0, root / pair.image1)
+    return refined(cache.read(key), paths, conf.resize, conf.refine)
 
 
 def _pair_items(

@@ -22,6 +22,7 @@ from oamatcher_sfm.eval.homography import (
     summarize,
 )
 from oamatcher_sfm.eval.pose import PoseEvalConfig, run_pose_eval
+from oamatcher_sfm.sfm.refine import RefineConfig
 
 
 class NoMatching:
@@ -76,8 +77,9 @@ class ExactHomographyMatcher:
     must map the keypoints back so that the corner error is ~0.
     """
 
-    def __init__(self, H: np.ndarray, size0: tuple, size1: tuple):
+    def __init__(self, H: np.ndarray, size0: tuple, size1: tuple, noise: float = 0.0):
         self.H, self.size0, self.size1 = H, size0, size1
+        self.noise = noise  # px of uniform error added to keypoints1 in each axis
 
     def match(self, image0, image1):
         def centre_scale(size, image):
@@ -90,6 +92,8 @@ class ExactHomographyMatcher:
         xs, ys = np.meshgrid(np.arange(8, 200, 16.0), np.arange(8, 200, 16.0))
         k0 = np.stack([xs.ravel(), ys.ravel()], 1)
         k1 = metrics.warp_points(k0, H_small)
+        rng = np.random.default_rng(0)
+        k1 = k1 + rng.uniform(-self.noise, self.noise, k1.shape)
         return {"keypoints0": k0, "keypoints1": k1, "confidence": np.ones(len(k0))}
 
 
@@ -103,12 +107,44 @@ def test_homography_pipeline_keeps_pixel_conventions(shared_data, tmp_path):
     H = np.loadtxt(graf / "H_img1_img2.txt")
     matcher = ExactHomographyMatcher(H, (800, 640), (800, 640))
     job = EvalJob(output=tmp_path / "out", matcher="exact", signature="exact")
-    summary = run_homography_eval(data, matcher, job, HomographyEvalConfig())
+    unrefined = HomographyEvalConfig(refine=RefineConfig(enabled=False))
+    summary = run_homography_eval(data, matcher, job, unrefined)
     assert summary["pairs"] == 1 and summary["failures"] == 0
     assert summary["corner_median_px"] < 1e-3 and summary["covisible_median_px"] < 1e-3
     assert summary["corner<1px"] == 1.0
     assert summary["per_sequence"]["seq"]["corner<1px"] == 1.0
     assert summary["mean_match_precision"] == 1.0
+
+
+def test_homography_eval_refines_the_matches_in_the_photos(shared_data, tmp_path):
+    # graf 1 -> 2 with 2 px (at the matching size) of error on every keypoint1: the
+    # refinement in the stored photos brings them back under 1 px, and the figures
+    # draw the matches that were evaluated (refined), not the cached ones.
+    graf = shared_data / "homography" / "graf"
+    data = tmp_path / "seq"
+    data.mkdir()
+    (data / "pairs.txt").write_text(
+        f"{graf}/img1.png {graf}/img2.png {graf}/H_img1_img2.txt\n"
+    )
+    H = np.loadtxt(graf / "H_img1_img2.txt")
+    matcher = ExactHomographyMatcher(H, (800, 640), (800, 640), noise=2.0)
+    summaries = {}
+    for refine in (False, True):
+        conf = HomographyEvalConfig(refine=RefineConfig(enabled=refine))
+        job = EvalJob(
+            output=tmp_path / "out",
+            matcher="noisy",
+            signature="noisy",
+            save_figures=True,
+        )
+        summaries[refine] = run_homography_eval(data, matcher, job, conf)
+    raw, refined = summaries[False], summaries[True]
+    assert raw["mean_mma@1px"] < 0.2 and raw["mean_num_matches"] == 144
+    assert refined["mean_mma@1px"] > 0.7 and refined["mean_num_matches"] > 100
+    assert refined["mean_mma@3px"] > 0.95 > raw["mean_mma@3px"]
+    assert refined["corner_median_px"] < raw["corner_median_px"]
+    assert refined["config"]["refine"]["enabled"] is True
+    assert any((tmp_path / "out" / "figures").glob("*_matches.png"))
 
 
 def test_eval_homography_cli_sift_and_show_matches(shared_data, tmp_path):
