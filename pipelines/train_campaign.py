@@ -30,9 +30,9 @@ The scenes are git-ignored outputs: on a fresh checkout, rerun
 ``pipelines/eval_pose.py``) for the campaign's current weights and the shipped
 ones, and replaces ``oamatcher_sfm/weights/`` (``pipelines/ship_checkpoint.py``)
 only when :func:`~oamatcher_sfm.train.campaign.should_ship` says the campaign is
-better; then add its row to ``MODEL_CARD.md``. Beside the verdict it prints each
-ship figure's difference and paired-bootstrap standard error (``spread``): the dev
-sets are small, and a difference inside that noise decides nothing.
+better; then add its row to ``MODEL_CARD.md``. The verdict is taken on each ship
+figure's difference and paired-bootstrap standard error (``spread``, printed beside
+it): the dev sets are small, and a difference inside that noise decides nothing.
 """
 
 from __future__ import annotations
@@ -156,8 +156,8 @@ def pair_errors(csv_path: Path, column: str) -> dict[tuple[str, ...], float]:
 def spread(output: Path, new: str, old: str) -> dict[str, dict[str, float]]:
     """For each ship metric, the candidate's difference from the shipped weights
     over the same pairs and its paired-bootstrap standard error (the dev sets are
-    small: a difference within a standard error or two is noise). Printed beside
-    the verdict, which it does not change."""
+    small: a difference within a standard error or two is noise): what
+    :func:`should_ship` decides on."""
     out = {}
     for metric, (folder, column, statistic) in PAIR_ERRORS.items():
         a, b = (
@@ -180,9 +180,9 @@ def ship(state: Path, output: Path, init: Path) -> int:
     candidate = export_model(st, RUNS / "candidate" / "model.pt")
     new = dev_figures(str(candidate), output)
     old = dev_figures(None, output)
-    verdict = should_ship(new, old)
     names = [eval_run_name(w) for w in (str(candidate), None)]
     report = {"candidate": new, "shipped": old, "spread": spread(output, *names)}
+    verdict = should_ship(report["spread"])
     print(json.dumps({**report, "ship": verdict}, indent=1))
     if not verdict:
         return 0

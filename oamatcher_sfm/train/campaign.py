@@ -433,11 +433,22 @@ SHIP_METRICS = (  # dev benchmark figures, higher is better
 )
 
 
-def should_ship(candidate: dict[str, float], shipped: dict[str, float]) -> bool:
-    """A generation ships only when it is at least as good as the shipped one on
-    every dev figure of :data:`SHIP_METRICS` and better on one of them."""
-    missing = [m for m in SHIP_METRICS if m not in candidate or m not in shipped]
+LOSS_SE = 1.0  # a ship figure may be lower by at most this many standard errors
+GAIN_SE = 2.0  # and one must be higher by more than this many
+
+
+def should_ship(spread: dict[str, dict[str, float]]) -> bool:
+    """A generation ships only when it beats the shipped one on the dev benchmarks:
+    no figure of :data:`SHIP_METRICS` lower by more than ``LOSS_SE`` standard
+    errors and one higher by more than ``GAIN_SE``. ``spread``: each figure's
+    ``difference`` (candidate - shipped) and paired-bootstrap ``standard_error``
+    over the same pairs (``pipelines/train_campaign.py: spread``). The dev sets are
+    small (15-69 pairs), so a rule of "no figure lower at all" is decided by noise
+    (a saturated Strecha AUC@5 moves by tenths of a point between equal models)."""
+    missing = [m for m in SHIP_METRICS if m not in spread]
     if missing:
         raise KeyError(f"dev figures missing: {missing}")
-    diff = [candidate[m] - shipped[m] for m in SHIP_METRICS]
-    return all(d >= 0 for d in diff) and any(d > 0 for d in diff)
+    d = [spread[m]["difference"] for m in SHIP_METRICS]
+    se = [spread[m]["standard_error"] for m in SHIP_METRICS]
+    no_loss = all(x >= -LOSS_SE * e for x, e in zip(d, se, strict=True))
+    return no_loss and any(x > GAIN_SE * e for x, e in zip(d, se, strict=True))

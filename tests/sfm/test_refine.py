@@ -155,13 +155,13 @@ def test_unrefined_matches_kept_or_dropped_by_the_stated_rule(shared_data, tmp_p
 
 
 @pytest.mark.parametrize("min_refined", [30, 10_000])
-def test_eval_pose_keeps_and_drops_as_the_reconstruction_does(
+def test_benchmarks_keep_and_drop_as_the_reconstruction_does(
     shared_data, tmp_path, min_refined
 ):
     # eval-pose once dropped every match not refined, even where the rule keeps
     # the whole pair unrefined: a textureless pair lost all but a few matches.
-    from oamatcher_sfm.eval.export import ResizeConfig
-    from oamatcher_sfm.eval.pose import PoseEvalConfig, refined
+    # (eval-pose and eval-homography refine through the same function.)
+    from oamatcher_sfm.eval.export import ResizeConfig, refined
 
     img0, img1, affine = _warped_pair(shared_data)
     img1[:, 260:] = 128
@@ -175,8 +175,7 @@ def test_eval_pose_keeps_and_drops_as_the_reconstruction_does(
     named = {"a": paths[0], "b": paths[1]}
     _, _, r0, r1, rs, _ = next(refine_pairs(raw, named, conf))
     matches = {"keypoints0": k0, "keypoints1": k1, "scores": scores, "time_s": 0.0}
-    pose = PoseEvalConfig(resize=ResizeConfig(), refine=conf)
-    out = refined(matches, *paths, pose)
+    out = refined(matches, tuple(paths), ResizeConfig(), conf)
     if min_refined > len(k0):
         np.testing.assert_array_equal(out["keypoints1"], k1)  # all, unrefined
     else:

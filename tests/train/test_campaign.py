@@ -92,15 +92,23 @@ def test_campaign_resumes_from_the_state_file_alone(shared_data, tmp_path, monke
     assert len(list(tmp_path.glob("state*"))) == 1  # replaced in place
 
 
-def test_ship_rule_needs_no_loss_and_one_gain():
-    old = {m: 0.5 for m in campaign.SHIP_METRICS}
-    assert not should_ship(dict(old), old)
-    better = dict(old, **{"strecha_auc@5": 0.6})
-    assert should_ship(better, old)
-    mixed = dict(better, **{"scannet_auc@20": 0.4})
-    assert not should_ship(mixed, old)
+def test_ship_rule_needs_no_loss_beyond_noise_and_one_clear_gain():
+    def spread(*changes):  # dicts metric -> (difference, standard error)
+        base = {m: (0.0, 0.01) for m in campaign.SHIP_METRICS}
+        for c in changes:
+            base.update(c)
+        return {m: {"difference": d, "standard_error": e} for m, (d, e) in base.items()}
+
+    assert not should_ship(spread())  # level everywhere
+    gain = {"strecha_auc@5": (0.05, 0.01)}
+    assert should_ship(spread(gain))  # five standard errors better
+    # lower by half a standard error elsewhere: noise, still shipped; by two: not
+    assert should_ship(spread(gain, {"scannet_auc@20": (-0.005, 0.01)}))
+    assert not should_ship(spread(gain, {"scannet_auc@20": (-0.02, 0.01)}))
+    # a gain inside two standard errors is not one
+    assert not should_ship(spread({"strecha_auc@5": (0.015, 0.01)}))
     with pytest.raises(KeyError, match="scannet"):
-        should_ship({"homography_corner<3px": 1.0, "strecha_auc@5": 1.0}, old)
+        should_ship({m: v for m, v in spread().items() if "scannet" not in m})
 
 
 def test_next_generation_covers_the_recipe():
@@ -358,7 +366,8 @@ def test_shipping_rewrites_the_state_against_the_new_weights(
         "dev_figures",
         lambda w, out: better if w else dict(better, **{"strecha_auc@5": 0.5}),
     )
-    monkeypatch.setattr(script, "spread", lambda output, new, old: {})
+    gain = {m: {"difference": 0.5, "standard_error": 0.1} for m in better}
+    monkeypatch.setattr(script, "spread", lambda output, new, old: gain)
     base = _base(shared_data / "train_photos")
     state = tmp_path / "state.pt"
     run_campaign(Campaign((Phase("a", 1),), state, tmp_path / "runs", base, shipped))
