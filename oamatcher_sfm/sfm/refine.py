@@ -374,8 +374,11 @@ def refine_pair(
     """Refine the image-1 keypoints of one pair (k0 <-> k1, in their pyramids);
     returns the alignment and the local affine maps (M, 2, 2) used (image 0 ->
     image 1)."""
-    k0 = np.asarray(view0.points, np.float64)
-    k1 = np.asarray(view1.points, np.float64)
+    k0 = np.asarray(view0.points, np.float64).reshape(-1, 2)
+    k1 = np.asarray(view1.points, np.float64).reshape(-1, 2)
+    if len(k0) == 0:  # a pair without matches: nothing to align
+        nothing = Alignment(k1.copy(), np.zeros(0), np.zeros(0, bool))
+        return nothing, np.zeros((0, 2, 2))
     affine = local_affines(k0, k1, conf.neighbours, 2.0 * scale)
     reference, target = ImagePoints(view0.image, k0), ImagePoints(view1.image, k1)
     align = align_patches(reference, target, affine, conf, conf.max_shift * scale)
@@ -458,5 +461,6 @@ def refine_pairs(
             stats.unrefined_pairs += 1
         stats.dropped += int((~keep).sum())
         yield name0, name1, k0[keep], points[keep], s[keep], affine[keep]
-    if shifts:
-        stats.shift_median = float(np.median(np.concatenate(shifts)))
+    moved = np.concatenate(shifts) if shifts else np.zeros(0)
+    if len(moved):
+        stats.shift_median = float(np.median(moved))

@@ -1,5 +1,7 @@
 """Pair refinement on real photos warped by known maps (true correspondences)."""
 
+import warnings
+
 import cv2
 import numpy as np
 import pytest
@@ -108,6 +110,25 @@ def test_unreadable_photo_passes_the_pair_unrefined(tmp_path, caplog):
     assert len(out) == 1
     np.testing.assert_array_equal(out[0][3], k + 1)
     assert "unrefined" in caplog.text
+
+
+def test_a_pair_without_matches_passes_through(shared_data, caplog):
+    # A benchmark pair where a matcher found nothing (eval-pose, eval-homography)
+    # or an empty raw pair: no error, no "failed" warning, nothing out.
+    from oamatcher_sfm.eval.export import ResizeConfig, refined
+
+    graf = shared_data / "homography" / "graf"
+    paths = (graf / "img1.png", graf / "img2.png")
+    none = np.zeros((0, 2))
+    matches = {"keypoints0": none, "keypoints1": none, "scores": np.zeros(0)}
+    out = refined({**matches, "time_s": 0.0}, paths, ResizeConfig(), RefineConfig())
+    assert out["keypoints0"].shape == out["keypoints1"].shape == (0, 2)
+    raw = [("a", "b", none, none, np.zeros(0, np.float32))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no mean of an empty slice either
+        got = list(refine_pairs(raw, {"a": paths[0], "b": paths[1]}))
+    assert len(got) == 1 and got[0][3].shape == (0, 2) and got[0][5].shape == (0, 2, 2)
+    assert "failed" not in caplog.text
 
 
 def test_knn_finds_the_nearest_points():
