@@ -14,6 +14,7 @@ per image so one image can be matched against many.
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -22,8 +23,8 @@ import numpy as np
 import torch
 
 from .errors import CheckpointError
-from .io.geometry import scale_points
-from .io.images import read_image, resize_max_side, to_gray_float
+from .io.geometry import f_inliers, scale_points
+from .io.images import read_image, resize_max_side, shrink, to_gray_float
 from .io.masks import ignored_cells
 from .model.checkpoint import load_checkpoint, tensor_digest
 from .model.config import preset
@@ -50,6 +51,12 @@ class MatcherConfig:
     batch_size: int = 4  # pairs per forward in match_pairs
     refine: bool = True  # run the refinement block (MRB); False: coarse matches
     max_matches: int | None = None  # most confident coarse matches kept per pair
+    # Relative scales also tried per pair by match / match_pairs (not by extract /
+    # match_features), for pairs whose scene scale differs: r < 1 (image 1 shows
+    # the scene at r times image 0's scale) matches image 0 shrunk by r, r > 1
+    # matches image 1 shrunk by 1 / r; of these tries and the images as given,
+    # the one with the most epipolar inliers is kept. (): as given only.
+    scale_search: tuple[float, ...] = ()
 
 
 def _pick_device(name: str) -> torch.device:
@@ -97,6 +104,11 @@ class Matcher:
             raise ValueError(
                 f"max_matches {self.conf.max_matches}: give None or at least 1"
             )
+        bad = bad_scales(self.conf.scale_search)
+        if bad:
+            raise ValueError(
+                f"scale_search {bad}: give relative scales in [1/8, 8] other than 1"
+            )
         if self.conf.precision not in ("fp32", "bf16", "auto"):
             raise ValueError(
                 f"precision '{self.conf.precision}': use fp32, bf16 or auto"
@@ -136,7 +148,7 @@ class Matcher:
             f"pad_multiple={conf.pad_multiple} threshold={conf.threshold} "
             f"refine={conf.refine} max_matches={conf.max_matches} "
             f"precision={self.precision}"
-        )
+        ) + (f" scale_search={conf.scale_search}" if conf.scale_search else "")
 
     def _options(self) -> MatchOptions:
         """The `OAMatcher.match_features` options from `conf`."""
@@ -159,7 +171,8 @@ class Matcher:
         gray, scale = resize_max_side(gray, self.conf.resize_max)
         if mask is not None and np.shape(mask) != (h0, w0):
             raise ValueError(f"mask of shape {np.shape(mask)} for an image {h0}x{w0}")
-        return {"gray": gray, "size": (w0, h0), "scale": scale, "ignore": mask}
+        prepared = {"gray": gray, "size": (w0, h0), "scale": scale, "ignore": mask}
+        return {**prepared, "base_scale": scale}
 
     def _batch(
         self, prepared: list[dict[str, Any]]
@@ -245,9 +258,43 @@ class Matcher:
             im1, m1 = self._batch(p1)
             f0, f1 = self.model.extract_pair(im0, im1)
             f0, f1 = {**f0, "mask": m0}, {**f1, "mask": m1}
-            out = self.model.match_features(f0, f1, self._options())
-            for k in range(len(chunk)):
-                results.append(self._to_numpy(out, k, p0[k], p1[k]))
+            best = self._match_batch(f0, f1, p0, p1)
+            for r in self.conf.scale_search:  # the side shrunk is extracted again
+                q0 = [_shrunk(p, r) for p in p0] if r < 1 else p0
+                q1 = [_shrunk(p, 1 / r) for p in p1] if r > 1 else p1
+                g0 = self._extract_batch(q0) if r < 1 else f0
+                g1 = self._extract_batch(q1) if r > 1 else f1
+                tries = self._match_batch(g0, g1, q0, q1)
+                best = [max(b, t, key=_score) for b, t in zip(best, tries, strict=True)]
+            results += [res for res, _ in best]
+        return results
+
+    def _extract_batch(self, prepared: list[dict[str, Any]]) -> dict[str, Any]:
+        images, masks = self._batch(prepared)
+        return {**self.model.extract(images), "mask": masks}
+
+    def _match_batch(
+        self,
+        f0: dict[str, Any],
+        f1: dict[str, Any],
+        p0: list[dict[str, Any]],
+        p1: list[dict[str, Any]],
+    ) -> list[tuple[dict[str, np.ndarray], int]]:
+        """Each pair's results and, when a scale search compares tries, its
+        epipolar inliers (pixels of the images as given to the search's first
+        try, so that tries at other scales are judged alike)."""
+        out = self.model.match_features(f0, f1, self._options())
+        results = []
+        for k in range(len(p0)):
+            res = self._to_numpy(out, k, p0[k], p1[k])
+            inliers = 0
+            if self.conf.scale_search:
+                k0, k1 = (
+                    scale_points(res[f"keypoints{i}"], p["base_scale"])
+                    for i, p in ((0, p0[k]), (1, p1[k]))
+                )
+                inliers = f_inliers(k0, k1, SEARCH_INLIER_PX)
+            results.append((res, inliers))
         return results
 
     @staticmethod
@@ -264,6 +311,22 @@ class Matcher:
             res["overlap_mask" + name] = out["overlap_mask" + name][k].cpu().numpy()
         res["confidence"] = out["confidence"][sel].float().cpu().numpy()
         return res
+
+
+SEARCH_INLIER_PX = 2.0  # F-RANSAC threshold of the scale search, matching pixels (as
+# the turn search's, `sfm/upright.py`)
+
+
+def _shrunk(prepared: dict[str, Any], factor: float) -> dict[str, Any]:
+    """A prepared image (`Matcher._prepare`) shrunk by ``factor`` < 1 for a try of
+    the scale search; its ``base_scale`` stays that of the first try."""
+    gray, (sx, sy) = shrink(prepared["gray"], factor)
+    scale = (prepared["scale"][0] * sx, prepared["scale"][1] * sy)
+    return {**prepared, "gray": gray, "scale": scale}
+
+
+def _score(tried: tuple[dict[str, np.ndarray], int]) -> int:
+    return tried[1]
 
 
 def prepare_for_inference(
@@ -313,14 +376,15 @@ def make_matcher(
     weights: str | Path | None = None,
     device: str = "auto",
     resize_max: int | None = None,
-    max_matches: int | None = None,
+    settings: Mapping[str, Any] | None = None,
 ):
     """The one factory of the matchers the pipelines run: `Matcher` or `SiftMatcher`.
 
     weights: None (the shipped checkpoint), a .pt path, or "random" (plumbing only);
     resize_max: longer side images are matched at (None: the matcher's default;
     `AS_GIVEN`: as given, for callers that resize them first);
-    max_matches: most confident coarse matches kept per pair (None: all).
+    settings: other `MatcherConfig` fields of oamatcher, `max_matches` (most
+    confident coarse matches kept per pair; None: all) and `scale_search`.
     Every returned matcher has `signature()`, its identity in match caches.
 
     Raises:
@@ -329,6 +393,8 @@ def make_matcher(
     """
     from .errors import DataError
 
+    settings = dict(settings or {})
+    scale_search = check_scale_search(kind, settings.pop("scale_search", ()))
     if kind == "sift":
         from .baselines import SiftConfig, SiftMatcher
 
@@ -349,19 +415,52 @@ def make_matcher(
     conf = MatcherConfig()
     if resize_max is not None:
         conf = replace(conf, resize_max=resize_max or None)
-    conf = replace(conf, max_matches=max_matches)
+    conf = replace(conf, **settings, scale_search=scale_search)
     return Matcher(weights=weights, device=device, conf=conf)
+
+
+def bad_scales(scales: tuple[float, ...]) -> list[float]:
+    """The relative scales a scale search cannot try: outside [1/8, 8], or 1."""
+    return [r for r in scales if not 1 / 8 <= r <= 8 or r == 1]
+
+
+def check_scale_search(kind: str, scales: Any) -> tuple[float, ...]:
+    """`scales` as the tuple `MatcherConfig.scale_search` takes.
+
+    Raises:
+        DataError: a search for another matcher than oamatcher, or a scale
+            outside [1/8, 8] or of 1, in one sentence.
+    """
+    from .errors import DataError
+
+    scales = tuple(float(r) for r in scales or ())
+    if scales and kind != "oamatcher":
+        raise DataError(
+            f"--scale-search is for the oamatcher matcher, not {kind} (SIFT "
+            "detects its keypoints across scales already)"
+        )
+    bad = bad_scales(scales)
+    if bad:
+        raise DataError(
+            f"--scale-search {' '.join(f'{r:g}' for r in bad)}: give relative "
+            "scales between 0.125 and 8 other than 1, e.g. 0.5 2"
+        )
+    return scales
 
 
 def make_matcher_for(conf: Any):
     """`make_matcher` from the matcher fields of an SfM config (`matcher` if it has
-    one, else oamatcher; `weights`, `device`, `resize_max`, `max_matches`)."""
+    one, else oamatcher; `weights`, `device`, `resize_max`, `max_matches`,
+    `scale_search` if it has one)."""
     return make_matcher(
         getattr(conf, "matcher", "oamatcher"),
         conf.weights,
         conf.device,
         conf.resize_max,
-        max_matches=conf.max_matches,
+        {
+            "max_matches": conf.max_matches,
+            "scale_search": getattr(conf, "scale_search", ()),
+        },
     )
 
 

@@ -54,6 +54,8 @@ def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, ar
         )
     if matcher == "sift":
         conf = replace(conf, resize_max=args.sift_resize)
+    else:
+        conf = replace(conf, scale_search=tuple(args.scale_search))
     result: dict = {"num_images": len(list((scene / "images").iterdir()))}
     try:
         summary = reconstruct(scene / "images", output, conf)
@@ -82,6 +84,10 @@ def main(argv: list[str] | None = None) -> int:
         help="oamatcher: matches refined per pair, or 'all'",
     )
     parser.add_argument("--sift-resize", type=int, default=None, help="None: full")
+    parser.add_argument(
+        "--scale-search", type=float, nargs="+", default=(), metavar="R",
+        help="oamatcher: relative scales each pair is also matched at",
+    )  # fmt: skip
     parser.add_argument("--device", default="auto")
     parser.add_argument("--mapper", choices=MAPPERS, default="incremental")
     parser.add_argument(

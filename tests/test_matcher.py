@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 from oamatcher_sfm.errors import CheckpointError
+from oamatcher_sfm.io.images import read_image
 from oamatcher_sfm.matcher import Matcher, MatcherConfig
 from oamatcher_sfm.model.checkpoint import save_checkpoint
 from oamatcher_sfm.model.config import (
@@ -160,3 +162,34 @@ def test_max_matches_keeps_the_most_confident_coarse_matches():
     assert {tuple(k) for k in capped["keypoints0"].tolist()} <= full0
     with pytest.raises(ValueError, match="max_matches"):
         Matcher(model=tiny_model(), conf=replace(conf, max_matches=0))
+
+
+def test_scale_search_matches_across_a_scale_change(shared_data):
+    # A real photo against itself at 0.4 of its size. As given, the network does
+    # not match across that scale; the try with image 0 shrunk by half does and is
+    # kept for having the most epipolar inliers; the other way round, the try
+    # with image 1 shrunk (R = 2). Precision: the share of matches within 2 px of
+    # where the scaling puts them, in pixels of the small image.
+    a = read_image(shared_data / "train_photos" / "test" / "100007.jpg")
+    b = cv2.resize(a, None, fx=0.4, fy=0.4, interpolation=cv2.INTER_AREA)
+    s = np.array([b.shape[1] / a.shape[1], b.shape[0] / a.shape[0]])
+
+    def precision(out, forward=True):
+        big, small = (out[f"keypoints{i}"] for i in ((0, 1) if forward else (1, 0)))
+        return float(np.mean(np.linalg.norm((big + 0.5) * s - 0.5 - small, axis=1) < 2))
+
+    conf = MatcherConfig(resize_max=None, precision="fp32")
+    plain = Matcher(conf=conf, device="cpu")
+    search = Matcher(conf=replace(conf, scale_search=(0.5, 2.0)), device="cpu")
+    as_given, searched = plain.match(a, b), search.match(a, b)
+    assert precision(as_given) < 0.2
+    assert precision(searched) > 0.6
+    assert len(searched["keypoints0"]) > 2 * len(as_given["keypoints0"])
+    assert precision(search.match(b, a), forward=False) > 0.6
+    # keypoints stay in the original pixels of each image
+    assert searched["keypoints0"].max(0)[0] <= a.shape[1] - 0.5
+    assert search.signature() != plain.signature()
+    assert "scale_search" not in plain.signature()  # old caches stay valid
+    for bad in ((1.0,), (16.0,), (0.0,)):
+        with pytest.raises(ValueError, match="scale_search"):
+            Matcher(conf=replace(conf, scale_search=bad), device="cpu")

@@ -10,7 +10,8 @@ from ..options import Command, Option, device, image_output
 
 
 def matcher_inputs() -> dict[str, Option]:
-    """--matcher, --weights, --device: the matcher evaluated (`EvalJob`)."""
+    """--matcher, --weights, --device, --scale-search: the matcher evaluated
+    (`EvalJob`)."""
     from ..matcher import MATCHERS
 
     return {
@@ -23,6 +24,18 @@ def matcher_inputs() -> dict[str, Option]:
             },
         ),
         "--device": ("device", {"type": device, "help": "auto, cpu, cuda, cuda:1"}),
+        "--scale-search": (
+            "scale_search",
+            {
+                "type": float,
+                "nargs": "+",
+                "metavar": "R",
+                "help": "oamatcher: also match each pair with one image shrunk, "
+                "for scale changes (R < 1: image 0 shrunk by R, R > 1: image 1 "
+                "by 1/R), and keep the try with the most epipolar inliers; "
+                "e.g. 0.5 2",
+            },
+        ),
     }
 
 

@@ -36,12 +36,13 @@ class EvalJob:
     summary and the figures) and the output folder, with the figures, the error
     curves of earlier runs, and whether the match cache is dropped first (needed
     after changing the matcher). `signature` names the matcher's settings in the
-    cache (None: its `signature()`)."""
+    cache (None: its `signature()`); `scale_search` as `MatcherConfig`'s."""
 
     output: Path
     matcher: str = "oamatcher"
     weights: str | None = None
     device: str = "auto"
+    scale_search: tuple[float, ...] = ()
     signature: str | None = None
     save_figures: bool = False
     compare: tuple[Path, ...] = ()

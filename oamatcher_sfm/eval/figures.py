@@ -357,13 +357,20 @@ class ShowMatchesJob:
     matcher: str = "oamatcher"
     weights: str | None = None
     device: str = "auto"
+    scale_search: tuple[float, ...] = ()
 
 
 def main(conf: ShowMatchesConfig, job: ShowMatchesJob) -> int:
     """Draw the matches of the two images of `job`; list the files written."""
     from ..matcher import AS_GIVEN, make_matcher
 
-    matcher = make_matcher(job.matcher, job.weights, job.device, AS_GIVEN)
+    matcher = make_matcher(
+        job.matcher,
+        job.weights,
+        job.device,
+        AS_GIVEN,
+        {"scale_search": job.scale_search},
+    )
     for path in show_matches(job.image0, job.image1, job.output, matcher, conf):
         print(path)
     return 0

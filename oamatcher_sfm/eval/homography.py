@@ -314,7 +314,13 @@ def main(conf: HomographyEvalConfig, job: HomographyEvalJob) -> int:
     """Evaluate the matcher of `job` on its pairs; print the errors and counts."""
     from ..matcher import AS_GIVEN, make_matcher
 
-    matcher = make_matcher(job.matcher, job.weights, job.device, AS_GIVEN)
+    matcher = make_matcher(
+        job.matcher,
+        job.weights,
+        job.device,
+        AS_GIVEN,
+        {"scale_search": job.scale_search},
+    )
     summary = run_homography_eval(job.data, matcher, job, conf)
     keys = [k for k in summary if k.startswith(("corner", "covisible"))]
     keys += [k for k in summary if k.startswith("mean_mma@")]

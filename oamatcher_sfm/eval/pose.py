@@ -306,7 +306,13 @@ def main(conf: PoseEvalConfig, job: PoseEvalJob) -> int:
         resize = replace(conf.resize, max_side=job.resize, size=None)
         conf = replace(conf, resize=resize)
     scenes = [info for path in job.scene_info for info in load_scene_infos(path)]
-    matcher = make_matcher(job.matcher, job.weights, job.device, AS_GIVEN)
+    matcher = make_matcher(
+        job.matcher,
+        job.weights,
+        job.device,
+        AS_GIVEN,
+        {"scale_search": job.scale_search},
+    )
     summary = run_pose_eval(scenes, matcher, job, conf, job.images)
     keys = [k for k in summary if k.startswith(("auc", "precision"))]
     keys += ["pairs", "failures", "matches_per_pair", "time_per_pair_s"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 
 
@@ -41,3 +42,15 @@ def to_colmap(points: np.ndarray) -> np.ndarray:
 def from_colmap(points: np.ndarray) -> np.ndarray:
     """COLMAP convention (pixel corner at 0) to the project's (pixel centre at 0)."""
     return np.asarray(points) - 0.5
+
+
+def f_inliers(k0: np.ndarray, k1: np.ndarray, threshold: float) -> int:
+    """Inliers of a fundamental-matrix RANSAC of the matches k0 <-> k1 (M, 2) at
+    ``threshold`` pixels, seeded (0 with fewer than 8 matches): how the turn and
+    scale searches compare their tries."""
+    if len(k0) < 8:
+        return 0
+    cv2.setRNGSeed(0)
+    x0, x1 = np.asarray(k0, np.float64), np.asarray(k1, np.float64)
+    _, mask = cv2.findFundamentalMat(x0, x1, cv2.FM_RANSAC, threshold, 0.999, 2000)
+    return 0 if mask is None else int(mask.sum())

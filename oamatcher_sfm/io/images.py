@@ -129,6 +129,17 @@ def resize_max_side(
     return out, (nw / w, nh / h)
 
 
+def shrink(image: np.ndarray, factor: float) -> tuple[np.ndarray, tuple[float, float]]:
+    """``image`` resized by ``factor`` <= 1 (area interpolation, sides at least 8
+    pixels) and the scale (sx, sy) = new / old; as given for 1."""
+    if factor >= 1.0:
+        return image, (1.0, 1.0)
+    h, w = image.shape[:2]
+    nw, nh = max(8, round(w * factor)), max(8, round(h * factor))
+    out = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+    return out, (nw / w, nh / h)
+
+
 def upright_to_raw(
     points: np.ndarray, orientation: int, raw_size: tuple[int, int]
 ) -> np.ndarray:

@@ -26,8 +26,9 @@ def within(table: dict[str, Option], old: str, new: str = "") -> dict[str, Optio
 # ---- the tables ------------------------------------------------------------------
 
 
-def matcher_options(kinds: bool = True) -> dict[str, Option]:
-    """--matcher (with `kinds`), --weights, --device, --resize, --max-matches."""
+def matcher_options(kinds: bool = True, scales: bool = True) -> dict[str, Option]:
+    """--matcher (with `kinds`), --weights, --device, --resize, --max-matches,
+    --scale-search (with `scales`)."""
     from ..matcher import MATCHERS
 
     table: dict[str, Option] = {}
@@ -62,6 +63,19 @@ def matcher_options(kinds: bool = True) -> dict[str, Option]:
             "help": "most confident network matches refined per pair, or 'all'",
         },
     )
+    if scales:
+        table["--scale-search"] = (
+            "scale_search",
+            {
+                "type": float,
+                "nargs": "+",
+                "metavar": "R",
+                "help": "oamatcher: also match each pair with one image shrunk, for "
+                "zoom changes (R < 1: the first by R, R > 1: the second by 1/R), "
+                "keeping the try with the most epipolar inliers; e.g. 0.5 2 "
+                "(each try costs about half a pair)",
+            },
+        )
     return table
 
 
@@ -335,7 +349,7 @@ def localize_options() -> dict[str, Option]:
             "localize__query_masks",
             image_options()["--masks"][1],
         ),
-        **matcher_options(),
+        **matcher_options(scales=False),
         "--no-progress": ("localize__progress", RUN_OPTIONS["--no-progress"][1]),
     }
 

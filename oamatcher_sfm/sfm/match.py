@@ -300,6 +300,7 @@ class MatchRunConfig:
     device: str = "auto"
     resize_max: int | None = None
     max_matches: int | None = SFM_MAX_MATCHES
+    scale_search: tuple[float, ...] = ()  # MatcherConfig.scale_search
     match: MatchConfig = field(default_factory=MatchConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)

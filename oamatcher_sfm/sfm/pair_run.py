@@ -1,7 +1,9 @@
-"""Matching one pair the way `--masks` and `--upright` ask, for `match_pairs` and
-`localize`: pixels in the frame the mode matches, the images' masks, backbone
-features computed once per image, and image 1 turned by k quarter turns when the
-turn search (`sfm/upright.py`) asks for it.
+"""Matching one pair the way `--masks`, `--upright` and `--scale-search` ask, for
+`match_pairs` and `localize`: pixels in the frame the mode matches, the images'
+masks, backbone features computed once per image, image 1 turned by k quarter
+turns when the turn search (`sfm/upright.py`) asks for it, and one image shrunk
+for each relative scale of the matcher's `scale_search` (`MatcherConfig`): the
+try with the most F-RANSAC inliers is kept, as `Matcher.match` keeps it.
 """
 
 from __future__ import annotations
@@ -10,10 +12,13 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
+from ..io.geometry import f_inliers, scale_points
+from ..io.images import shrink
 from ..io.masks import read_mask, read_upright_mask
-from ..matcher import matcher_resize_max, matching_scale
+from ..matcher import SEARCH_INLIER_PX, matcher_resize_max, matching_scale
 from .lru import LRU
 from .upright import UprightConfig, check_mode, image_reader, search_turns, turn
 
@@ -53,6 +58,8 @@ class PairRun:
         self.pixels = LRU(lambda n: read(images[n]), pixels, limit)
         self.mask = mask_loader(conf.masks, images, names, pixels)
         self.feats = LRU(lambda n: self.extract(n, 0), size, limit)
+        conf = getattr(matcher, "conf", None)
+        self.scales = getattr(conf, "scale_search", ()) if self.reuse else ()
 
     def _turned(self, n: str, k: int) -> tuple[np.ndarray, np.ndarray | None]:
         mask = None if self.mask is None else turn(self.mask(n), k)
@@ -71,10 +78,44 @@ class PairRun:
         kw = {} if ma is None else {"mask0": ma, "mask1": mb}
         return self.matcher.match(ia, ib, **kw)
 
+    def scaled(self, a: str, b: str, r: float) -> dict:
+        """Matches of a and b with a shrunk by r (r < 1) or b by 1 / r, relative to
+        the size the matcher matches them at; keypoints in the images' pixels."""
+        name, factor = (a, r) if r < 1 else (b, 1 / r)
+        image, mask = self._turned(name, 0)
+        h, w = image.shape[:2]
+        factor /= matching_scale((w, h), matcher_resize_max(self.matcher))
+        small, (sx, sy) = shrink(image, factor)
+        if mask is not None:
+            size = (small.shape[1], small.shape[0])
+            mask = cv2.resize(mask.astype(np.uint8), size, cv2.INTER_NEAREST) > 0
+        fs = self.matcher.extract(small, **({} if mask is None else {"mask": mask}))
+        f0, f1 = (fs, self.feats(b)) if r < 1 else (self.feats(a), fs)
+        out = dict(self.matcher.match_features(f0, f1))
+        key = "keypoints0" if r < 1 else "keypoints1"
+        out[key] = scale_points(np.asarray(out[key]), (1 / sx, 1 / sy))
+        return out
+
+    def _best_scale(self, a: str, b: str, first: dict) -> dict:
+        """`first` or the `scaled` try with more F-RANSAC inliers (the first on
+        ties), the threshold in matching pixels of b."""
+        h, w = self.pixels(b).shape[:2]
+        px = SEARCH_INLIER_PX * matching_scale((w, h), matcher_resize_max(self.matcher))
+        best, most = first, f_inliers(first["keypoints0"], first["keypoints1"], px)
+        for r in self.scales:
+            out = self.scaled(a, b, r)
+            n = f_inliers(out["keypoints0"], out["keypoints1"], px)
+            if n > most:
+                best, most = out, n
+        return best
+
     def search(self, a: str, b: str) -> tuple[dict, int]:
         """The matches of (a, b), keypoints in the unturned frames, and the turn of
-        b they were made with (0 unless `--upright search` found a better one)."""
+        b they were made with (0 unless `--upright search` found a better one);
+        with a scale search, the best of its tries (made unturned)."""
         out = self(a, b)
+        if self.scales:
+            out = self._best_scale(a, b, out)
         if self.upright.mode != "search":
             return out, 0
         h, w = self.pixels(b).shape[:2]

@@ -46,6 +46,7 @@ class TriangulateConfig:
     device: str = "auto"
     resize_max: int | None = None
     max_matches: int | None = SFM_MAX_MATCHES
+    scale_search: tuple[float, ...] = ()  # MatcherConfig.scale_search
     pairs: PairsConfig = field(default_factory=PairsConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)

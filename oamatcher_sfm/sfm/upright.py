@@ -21,10 +21,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
-import cv2
 import numpy as np
 
 from ..errors import DataError
+from ..io.geometry import f_inliers
 from ..io.images import read_image, upright_to_raw
 
 UPRIGHT_MODES = ("exif", "none", "search")
@@ -95,16 +95,6 @@ def unturn_points(points: np.ndarray, k: int, size: tuple[int, int]) -> np.ndarr
     else:  # counter-clockwise: (x, y) -> (y, w - 1 - x)
         back = (w - 1 - y, x)
     return np.stack(back, axis=1).astype(points.dtype, copy=False)
-
-
-def f_inliers(k0: np.ndarray, k1: np.ndarray, threshold: float) -> int:
-    """Inliers of a fundamental-matrix RANSAC (0 with fewer than 8 matches)."""
-    if len(k0) < 8:
-        return 0
-    cv2.setRNGSeed(0)
-    x0, x1 = np.asarray(k0, np.float64), np.asarray(k1, np.float64)
-    _, mask = cv2.findFundamentalMat(x0, x1, cv2.FM_RANSAC, threshold, 0.999, 2000)
-    return 0 if mask is None else int(mask.sum())
 
 
 @dataclass(frozen=True)

@@ -97,3 +97,41 @@ def test_shipped_model_finds_the_turn_of_a_rotated_copy(shared_data, tmp_path):
         stats[mode + "_ok"] = int((np.linalg.norm(k1 - truth, axis=1) < 4).sum())
     assert stats["exif"].turned == 0 and stats["search"].turned == 1
     assert stats["search_ok"] > 100 and stats["search_ok"] > 5 * stats["exif_ok"]
+
+
+def test_scale_search_in_the_pair_run_finds_a_zoomed_copy(shared_data, tmp_path):
+    # The SfM path (features per image, `PairRun`) searches as `Matcher.match`
+    # does: a photo and a copy at 0.4 of its size, matched at most 400 px, the
+    # photo's right half masked; the try with the photo shrunk by half (and its
+    # mask with it) is kept, its keypoints back in the stored pixels of both
+    # images, none in the masked half. The cache key names the search.
+    img = read_image(shared_data / "train_photos" / "test" / "100007.jpg")
+    small = cv2.resize(img, None, fx=0.4, fy=0.4, interpolation=cv2.INTER_AREA)
+    (tmp_path / "im").mkdir()
+    cv2.imwrite(str(tmp_path / "im" / "a.png"), img[..., ::-1])
+    cv2.imwrite(str(tmp_path / "im" / "b.png"), small[..., ::-1])
+    infos = {n: inspect_image(tmp_path / "im", n) for n in ("a.png", "b.png")}
+    (tmp_path / "masks").mkdir()
+    mask = np.zeros(img.shape[:2], np.uint8)
+    half = img.shape[1] // 2
+    mask[:, half:] = 255
+    cv2.imwrite(str(tmp_path / "masks" / "a.png.png"), mask)
+    cv2.imwrite(str(tmp_path / "masks" / "b.png.png"), np.zeros(small.shape[:2]))
+    s = np.array([small.shape[1] / img.shape[1], small.shape[0] / img.shape[0]])
+    pair = [("a.png", "b.png")]
+    found = {}
+    for scales in ((), (0.5, 2.0)):
+        matcher = make_matcher("oamatcher", None, "cpu", 400, {"scale_search": scales})
+        raw = tmp_path / f"{len(scales)}.h5"
+        conf = MatchConfig(masks=tmp_path / "masks", progress=False)
+        match_pairs(matcher, infos, pair, raw, conf)
+        _, _, k0, k1, _ = next(iter(h5.iter_raw(raw, pair)))
+        sig = h5.raw_done(raw).popitem()[1][2]
+        assert ("scale_search=(0.5, 2.0)" in sig) == bool(scales)
+        assert k0[:, 0].max() < half + 16  # a whole cell in the mask is ignored
+        err = np.linalg.norm((k0 + 0.5) * s - 0.5 - k1, axis=1)  # pixels of b
+        found[scales] = int((err < 2).sum()), len(k0)
+        assert k0.max(0)[0] <= img.shape[1] and k1.max(0)[0] <= small.shape[1]
+    (plain, n_plain), (searched, n_searched) = found.values()
+    assert searched > 100 and searched > 0.8 * n_searched
+    assert plain < 0.3 * n_plain and searched > 5 * plain
