@@ -55,7 +55,8 @@ class MatcherConfig:
     # match_features), for pairs whose scene scale differs: r < 1 (image 1 shows
     # the scene at r times image 0's scale) matches image 0 shrunk by r, r > 1
     # matches image 1 shrunk by 1 / r; of these tries and the images as given,
-    # the one with the most epipolar inliers is kept. (): as given only.
+    # the one with the most F-RANSAC inliers is kept. Only a pair fewer than half
+    # of whose matches are inliers as given is tried (`needs_search`). (): off.
     scale_search: tuple[float, ...] = ()
 
 
@@ -259,15 +260,24 @@ class Matcher:
             f0, f1 = self.model.extract_pair(im0, im1)
             f0, f1 = {**f0, "mask": m0}, {**f1, "mask": m1}
             best = self._match_batch(f0, f1, p0, p1)
-            for r in self.conf.scale_search:  # the side shrunk is extracted again
-                q0 = [_shrunk(p, r) for p in p0] if r < 1 else p0
-                q1 = [_shrunk(p, 1 / r) for p in p1] if r > 1 else p1
-                g0 = self._extract_batch(q0) if r < 1 else f0
-                g1 = self._extract_batch(q1) if r > 1 else f1
-                tries = self._match_batch(g0, g1, q0, q1)
-                best = [max(b, t, key=_score) for b, t in zip(best, tries, strict=True)]
+            todo = [k for k, (res, n) in enumerate(best) if needs_search(res, n)]
+            if self.conf.scale_search and todo:
+                self._search_scales(best, todo, (f0, f1), (p0, p1))
             results += [res for res, _ in best]
         return results
+
+    def _search_scales(self, best: list, todo: list[int], feats, prepared) -> None:
+        """Replace ``best[k]`` for k in ``todo`` by the try of the scale search
+        with more inliers (the side shrunk is extracted again)."""
+        f0, f1 = (_select(f, todo) for f in feats)
+        p0, p1 = ([p[k] for k in todo] for p in prepared)
+        for r in self.conf.scale_search:
+            q0 = [_shrunk(p, r) for p in p0] if r < 1 else p0
+            q1 = [_shrunk(p, 1 / r) for p in p1] if r > 1 else p1
+            g0 = self._extract_batch(q0) if r < 1 else f0
+            g1 = self._extract_batch(q1) if r > 1 else f1
+            for k, tried in zip(todo, self._match_batch(g0, g1, q0, q1), strict=True):
+                best[k] = max(best[k], tried, key=_score)
 
     def _extract_batch(self, prepared: list[dict[str, Any]]) -> dict[str, Any]:
         images, masks = self._batch(prepared)
@@ -281,7 +291,7 @@ class Matcher:
         p1: list[dict[str, Any]],
     ) -> list[tuple[dict[str, np.ndarray], int]]:
         """Each pair's results and, when a scale search compares tries, its
-        epipolar inliers (pixels of the images as given to the search's first
+        F-RANSAC inliers (pixels of the images as given to the search's first
         try, so that tries at other scales are judged alike)."""
         out = self.model.match_features(f0, f1, self._options())
         results = []
@@ -315,6 +325,20 @@ class Matcher:
 
 SEARCH_INLIER_PX = 2.0  # F-RANSAC threshold of the scale search, matching pixels (as
 # the turn search's, `sfm/upright.py`)
+SEARCH_BELOW = 0.5  # a pair is searched when fewer of its matches than this are inliers
+
+
+def needs_search(matches: dict[str, np.ndarray], inliers: int) -> bool:
+    """Whether the scale search tries a pair matched as given: when fewer than
+    half of its matches (or than 8) are F-RANSAC inliers. A pair most of whose
+    matches fit one geometry is matched already; the others cost the tries."""
+    return inliers < max(8.0, SEARCH_BELOW * len(matches["keypoints0"]))
+
+
+def _select(feats: dict[str, Any], rows: list[int]) -> dict[str, Any]:
+    """The batch rows ``rows`` of a features dict (tensors with a batch axis)."""
+    index = torch.tensor(rows, device=feats["coarse"].device)
+    return {k: v.index_select(0, index) for k, v in feats.items()}
 
 
 def _shrunk(prepared: dict[str, Any], factor: float) -> dict[str, Any]:

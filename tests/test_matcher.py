@@ -11,7 +11,7 @@ import torch
 
 from oamatcher_sfm.errors import CheckpointError
 from oamatcher_sfm.io.images import read_image
-from oamatcher_sfm.matcher import Matcher, MatcherConfig
+from oamatcher_sfm.matcher import Matcher, MatcherConfig, needs_search
 from oamatcher_sfm.model.checkpoint import save_checkpoint
 from oamatcher_sfm.model.config import (
     BackboneConfig,
@@ -193,3 +193,30 @@ def test_scale_search_matches_across_a_scale_change(shared_data):
     for bad in ((1.0,), (16.0,), (0.0,)):
         with pytest.raises(ValueError, match="scale_search"):
             Matcher(conf=replace(conf, scale_search=bad), device="cpu")
+
+
+def test_scale_search_tries_only_the_pairs_that_need_it(shared_data):
+    # In one batch: a photo against itself (its matches fit one geometry: not
+    # searched) and against its 0.4 copy (searched). Each try extracts the shrunk
+    # images of the searched pairs only: one image per try.
+    a = read_image(shared_data / "train_photos" / "test" / "100007.jpg")
+    b = cv2.resize(a, None, fx=0.4, fy=0.4, interpolation=cv2.INTER_AREA)
+    conf = MatcherConfig(resize_max=None, precision="fp32", scale_search=(0.5, 2.0))
+    search = Matcher(conf=conf, device="cpu")
+    extracted = []
+    extract = search._extract_batch
+    search._extract_batch = lambda p: extracted.append(len(p)) or extract(p)
+    same, zoomed = search.match_pairs([(a, a), (a, b)])
+    assert extracted == [1, 1]
+    k0, k1 = same["keypoints0"], same["keypoints1"]
+    assert len(k0) > 1000 and np.mean(np.linalg.norm(k0 - k1, axis=1) < 1) > 0.95
+    s = np.array([b.shape[1] / a.shape[1], b.shape[0] / a.shape[0]])
+    err = np.linalg.norm(
+        (zoomed["keypoints0"] + 0.5) * s - 0.5 - zoomed["keypoints1"], axis=1
+    )
+    assert np.mean(err < 2) > 0.6
+    # the rule: fewer than half of the matches, or than 8, are inliers
+    ten, hundred = ({"keypoints0": np.zeros((n, 2))} for n in (10, 100))
+    assert needs_search(ten, 7) and not needs_search(ten, 8)
+    assert needs_search(hundred, 49) and not needs_search(hundred, 50)
+    assert needs_search({"keypoints0": np.zeros((0, 2))}, 0)

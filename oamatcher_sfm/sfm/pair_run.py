@@ -18,7 +18,12 @@ import numpy as np
 from ..io.geometry import f_inliers, scale_points
 from ..io.images import shrink
 from ..io.masks import read_mask, read_upright_mask
-from ..matcher import SEARCH_INLIER_PX, matcher_resize_max, matching_scale
+from ..matcher import (
+    SEARCH_INLIER_PX,
+    matcher_resize_max,
+    matching_scale,
+    needs_search,
+)
 from .lru import LRU
 from .upright import UprightConfig, check_mode, image_reader, search_turns, turn
 
@@ -97,11 +102,13 @@ class PairRun:
         return out
 
     def _best_scale(self, a: str, b: str, first: dict) -> dict:
-        """`first` or the `scaled` try with more F-RANSAC inliers (the first on
-        ties), the threshold in matching pixels of b."""
+        """`first`, or, when it `needs_search`, the `scaled` try with more F-RANSAC
+        inliers (the first on ties), the threshold in matching pixels of b."""
         h, w = self.pixels(b).shape[:2]
         px = SEARCH_INLIER_PX * matching_scale((w, h), matcher_resize_max(self.matcher))
         best, most = first, f_inliers(first["keypoints0"], first["keypoints1"], px)
+        if not needs_search(first, most):
+            return first
         for r in self.scales:
             out = self.scaled(a, b, r)
             n = f_inliers(out["keypoints0"], out["keypoints1"], px)
