@@ -93,7 +93,10 @@ class PairRun:
         small, (sx, sy) = shrink(image, factor)
         if mask is not None:
             size = (small.shape[1], small.shape[0])
-            mask = cv2.resize(mask.astype(np.uint8), size, cv2.INTER_NEAREST) > 0
+            small_mask = cv2.resize(
+                mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST
+            )
+            mask = small_mask > 0
         fs = self.matcher.extract(small, **({} if mask is None else {"mask": mask}))
         f0, f1 = (fs, self.feats(b)) if r < 1 else (self.feats(a), fs)
         out = dict(self.matcher.match_features(f0, f1))
