@@ -25,7 +25,7 @@ from ..errors import DataError
 from ..io.geometry import ImagePoints, scale_points
 from ..io.h5 import names_to_pair, open_raw
 from ..io.images import read_image, to_gray_float
-from ..matcher import PairMatcher, matcher_signature
+from ..matcher import AS_GIVEN, PairMatcher, make_matcher, matcher_signature
 from ..sfm.refine import RefineConfig, kept_matches, refine_images
 
 
@@ -47,6 +47,13 @@ class EvalJob:
     save_figures: bool = False
     compare: tuple[Path, ...] = ()
     overwrite: bool = False
+
+
+def job_matcher(job: Any) -> PairMatcher:
+    """The matcher an eval or figure job names (`matcher`, `weights`, `device`,
+    `scale_search`), matching the images as the protocol gives them."""
+    settings = {"scale_search": job.scale_search}
+    return make_matcher(job.matcher, job.weights, job.device, AS_GIVEN, settings)
 
 
 @dataclass(frozen=True)

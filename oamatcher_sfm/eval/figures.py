@@ -20,7 +20,14 @@ from ..errors import DataError
 from ..io.geometry import ImagePoints
 from ..io.images import read_image
 from . import metrics
-from .export import EvalJob, PairMatcher, ResizeConfig, match_pair, protocol_scale
+from .export import (
+    EvalJob,
+    PairMatcher,
+    ResizeConfig,
+    job_matcher,
+    match_pair,
+    protocol_scale,
+)
 
 
 @dataclass(frozen=True)
@@ -362,15 +369,7 @@ class ShowMatchesJob:
 
 def main(conf: ShowMatchesConfig, job: ShowMatchesJob) -> int:
     """Draw the matches of the two images of `job`; list the files written."""
-    from ..matcher import AS_GIVEN, make_matcher
-
-    matcher = make_matcher(
-        job.matcher,
-        job.weights,
-        job.device,
-        AS_GIVEN,
-        {"scale_search": job.scale_search},
-    )
+    matcher = job_matcher(job)
     for path in show_matches(job.image0, job.image1, job.output, matcher, conf):
         print(path)
     return 0

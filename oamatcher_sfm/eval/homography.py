@@ -34,6 +34,7 @@ from .export import (
     PairMatcher,
     ResizeConfig,
     cache_signature,
+    job_matcher,
     match_pair,
     pair_key,
     protocol_scale,
@@ -312,15 +313,7 @@ class HomographyEvalJob(EvalJob):
 
 def main(conf: HomographyEvalConfig, job: HomographyEvalJob) -> int:
     """Evaluate the matcher of `job` on its pairs; print the errors and counts."""
-    from ..matcher import AS_GIVEN, make_matcher
-
-    matcher = make_matcher(
-        job.matcher,
-        job.weights,
-        job.device,
-        AS_GIVEN,
-        {"scale_search": job.scale_search},
-    )
+    matcher = job_matcher(job)
     summary = run_homography_eval(job.data, matcher, job, conf)
     keys = [k for k in summary if k.startswith(("corner", "covisible"))]
     keys += [k for k in summary if k.startswith("mean_mma@")]

@@ -34,6 +34,7 @@ from .export import (
     PairMatcher,
     ResizeConfig,
     cache_signature,
+    job_matcher,
     match_pair,
     pair_key,
     refined,
@@ -300,19 +301,12 @@ class PoseEvalJob(EvalJob):
 def main(conf: PoseEvalConfig, job: PoseEvalJob) -> int:
     """Evaluate the matcher of `job` on its scenes; print the AUCs and counts."""
     from ..data.scene_info import load_scene_infos
-    from ..matcher import AS_GIVEN, make_matcher
 
     if job.resize is not None:
         resize = replace(conf.resize, max_side=job.resize, size=None)
         conf = replace(conf, resize=resize)
     scenes = [info for path in job.scene_info for info in load_scene_infos(path)]
-    matcher = make_matcher(
-        job.matcher,
-        job.weights,
-        job.device,
-        AS_GIVEN,
-        {"scale_search": job.scale_search},
-    )
+    matcher = job_matcher(job)
     summary = run_pose_eval(scenes, matcher, job, conf, job.images)
     keys = [k for k in summary if k.startswith(("auc", "precision"))]
     keys += ["pairs", "failures", "matches_per_pair", "time_per_pair_s"]

@@ -97,14 +97,18 @@ class ExactHomographyMatcher:
         return {"keypoints0": k0, "keypoints1": k1, "confidence": np.ones(len(k0))}
 
 
-def test_homography_pipeline_keeps_pixel_conventions(shared_data, tmp_path):
+def _graf_sequence(shared_data, data):
+    """A one-pair sequence folder `data` (graf 1 -> 2) and the pair's H."""
     graf = shared_data / "homography" / "graf"
-    data = tmp_path / "seq"
     data.mkdir()
     (data / "pairs.txt").write_text(
         f"{graf}/img1.png {graf}/img2.png {graf}/H_img1_img2.txt\n"
     )
-    H = np.loadtxt(graf / "H_img1_img2.txt")
+    return data, np.loadtxt(graf / "H_img1_img2.txt")
+
+
+def test_homography_pipeline_keeps_pixel_conventions(shared_data, tmp_path):
+    data, H = _graf_sequence(shared_data, tmp_path / "seq")
     matcher = ExactHomographyMatcher(H, (800, 640), (800, 640))
     job = EvalJob(output=tmp_path / "out", matcher="exact", signature="exact")
     unrefined = HomographyEvalConfig(refine=RefineConfig(enabled=False))
@@ -120,13 +124,7 @@ def test_homography_eval_refines_the_matches_in_the_photos(shared_data, tmp_path
     # graf 1 -> 2 with 2 px (at the matching size) of error on every keypoint1: the
     # refinement in the stored photos brings them back under 1 px, and the figures
     # draw the matches that were evaluated (refined), not the cached ones.
-    graf = shared_data / "homography" / "graf"
-    data = tmp_path / "seq"
-    data.mkdir()
-    (data / "pairs.txt").write_text(
-        f"{graf}/img1.png {graf}/img2.png {graf}/H_img1_img2.txt\n"
-    )
-    H = np.loadtxt(graf / "H_img1_img2.txt")
+    data, H = _graf_sequence(shared_data, tmp_path / "seq")
     matcher = ExactHomographyMatcher(H, (800, 640), (800, 640), noise=2.0)
     summaries = {}
     for refine in (False, True):
@@ -149,11 +147,7 @@ def test_homography_eval_refines_the_matches_in_the_photos(shared_data, tmp_path
 
 def test_eval_homography_cli_sift_and_show_matches(shared_data, tmp_path):
     graf = shared_data / "homography" / "graf"
-    data = tmp_path / "graf2"
-    data.mkdir()
-    (data / "pairs.txt").write_text(
-        f"{graf}/img1.png {graf}/img2.png {graf}/H_img1_img2.txt\n"
-    )
+    data, _ = _graf_sequence(shared_data, tmp_path / "graf2")
     out = tmp_path / "homography"
     args = [
         "eval-homography",
