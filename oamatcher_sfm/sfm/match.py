@@ -344,10 +344,13 @@ def match_folder(
     the shards of one pairs file run side by side). Returns counts.
 
     Raises:
-        DataError: another live run holds the folder (or this shard of it).
+        DataError: another live run holds the folder (or this shard of it), or a
+            `scale_search` it cannot try.
     """
+    from ..matcher import check_scale_search
     from .output import LOCK_NAME, OutputLock
 
+    check_scale_search("oamatcher", conf.scale_search)  # before the folder is made
     shard = job.shard
     if isinstance(shard, str):
         shard = parse_shard(shard)

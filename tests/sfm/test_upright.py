@@ -135,3 +135,25 @@ def test_scale_search_in_the_pair_run_finds_a_zoomed_copy(shared_data, tmp_path)
     (plain, n_plain), (searched, n_searched) = found.values()
     assert searched > 100 and searched > 0.8 * n_searched
     assert plain < 0.3 * n_plain and searched > 5 * plain
+
+
+def test_a_bad_scale_search_is_one_sentence_before_anything_is_written(
+    tmp_path, capsys
+):
+    from oamatcher_sfm.cli import main
+
+    (tmp_path / "im").mkdir()
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(tmp_path / "im" / name), np.full((64, 64), 128, np.uint8))
+    (tmp_path / "pairs.txt").write_text("a.png b.png\n")
+    images, out = str(tmp_path / "im"), tmp_path / "out"
+    for args in (
+        ["reconstruct", "--images", images, "--scale-search", "1"],
+        ["reconstruct", "--images", images, "--matcher", "sift", "--scale-search", "2"],
+        ["match", "--images", images, "--pairs-file", str(tmp_path / "pairs.txt")]
+        + ["--scale-search", "9"],
+    ):
+        assert main([*args, "--output", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "--scale-search" in err and len(err.strip().splitlines()) == 1
+        assert not out.exists()
