@@ -222,6 +222,10 @@ def _pipeline(
         merged = match_sift(images, infos, pairs, conf, run)
     models = map_database(images, infos, merged, conf, run)
     describe(models, [i.name for i in infos], ground_truth, run)
+    hint = search_hint(conf, dense, run.summary["unregistered"])
+    if hint:
+        run.summary["hint"] = hint
+        logger.warning(hint)
 
 
 def use_sample(
@@ -388,6 +392,25 @@ def describe(
     logger.info(msg, *counts, summary["mean_track_length"])
     if ground_truth is not None:
         summary["ground_truth"] = sample_accuracy(best, ground_truth)
+
+
+def search_hint(conf: ReconstructConfig, dense: bool, left: list[str]) -> str | None:
+    """What to try when images stay out of the model: the network matches neither
+    across turns of the pixels nor across large zoom changes unless asked to (the
+    searches not already on). None when every image is in, or for SIFT."""
+    tries = []
+    if conf.match.upright.mode != "search":
+        tries.append("if they are turned in their pixels, rerun with --upright search")
+    if not conf.scale_search:
+        tries.append("if their zoom differs by 2x or more, with --scale-search 0.5 2")
+    if not left or not dense or not tries:
+        return None
+    few = ", ".join(left[:5]) + (f" and {len(left) - 5} more" if len(left) > 5 else "")
+    return (
+        f"{len(left)} of the images are not registered ({few}): "
+        + "; ".join(tries)
+        + " (each search costs matching time; MODEL_CARD.md has figures)"
+    )
 
 
 def merged_statistics(merged: Merged) -> dict:

@@ -157,3 +157,23 @@ def test_a_bad_scale_search_is_one_sentence_before_anything_is_written(
         err = capsys.readouterr().err
         assert "--scale-search" in err and len(err.strip().splitlines()) == 1
         assert not out.exists()
+
+
+def test_images_left_out_get_the_searches_not_yet_on_as_one_hint():
+    from dataclasses import replace
+
+    from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, search_hint
+
+    conf = ReconstructConfig()
+    hint = search_hint(conf, True, ["a.jpg", "b.jpg"])
+    assert hint.startswith("2 of the images are not registered (a.jpg, b.jpg)")
+    assert "--upright search" in hint and "--scale-search 0.5 2" in hint
+    upright = replace(conf.match, upright=replace(conf.match.upright, mode="search"))
+    only_scale = search_hint(replace(conf, match=upright), True, ["a.jpg"])
+    assert "--upright" not in only_scale and "--scale-search" in only_scale
+    many = search_hint(conf, True, [f"{i}.jpg" for i in range(7)])
+    assert "4.jpg and 2 more" in many and "5.jpg" not in many
+    both_on = replace(conf, match=upright, scale_search=(0.5, 2.0))
+    assert search_hint(both_on, True, ["a.jpg"]) is None
+    assert search_hint(conf, True, []) is None  # all registered
+    assert search_hint(conf, False, ["a.jpg"]) is None  # SIFT: nothing to search
