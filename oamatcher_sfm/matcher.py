@@ -16,6 +16,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
+from operator import itemgetter
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -172,8 +173,14 @@ class Matcher:
         gray, scale = resize_max_side(gray, self.conf.resize_max)
         if mask is not None and np.shape(mask) != (h0, w0):
             raise ValueError(f"mask of shape {np.shape(mask)} for an image {h0}x{w0}")
-        prepared = {"gray": gray, "size": (w0, h0), "scale": scale, "ignore": mask}
-        return {**prepared, "base_scale": scale}
+        # base_scale: the scale of the first try of a scale search (`_shrunk`)
+        return {
+            "gray": gray,
+            "size": (w0, h0),
+            "scale": scale,
+            "base_scale": scale,
+            "ignore": mask,
+        }
 
     def _batch(
         self, prepared: list[dict[str, Any]]
@@ -260,9 +267,10 @@ class Matcher:
             f0, f1 = self.model.extract_pair(im0, im1)
             f0, f1 = {**f0, "mask": m0}, {**f1, "mask": m1}
             best = self._match_batch(f0, f1, p0, p1)
-            todo = [k for k, (res, n) in enumerate(best) if needs_search(res, n)]
-            if self.conf.scale_search and todo:
-                self._search_scales(best, todo, (f0, f1), (p0, p1))
+            if self.conf.scale_search:
+                todo = [k for k, (res, n) in enumerate(best) if needs_search(res, n)]
+                if todo:
+                    self._search_scales(best, todo, (f0, f1), (p0, p1))
             results += [res for res, _ in best]
         return results
 
@@ -277,7 +285,7 @@ class Matcher:
             g0 = self._extract_batch(q0) if r < 1 else f0
             g1 = self._extract_batch(q1) if r > 1 else f1
             for k, tried in zip(todo, self._match_batch(g0, g1, q0, q1), strict=True):
-                best[k] = max(best[k], tried, key=_score)
+                best[k] = max(best[k], tried, key=itemgetter(1))  # ties: as given
 
     def _extract_batch(self, prepared: list[dict[str, Any]]) -> dict[str, Any]:
         images, masks = self._batch(prepared)
@@ -347,10 +355,6 @@ def _shrunk(prepared: dict[str, Any], factor: float) -> dict[str, Any]:
     gray, (sx, sy) = shrink(prepared["gray"], factor)
     scale = (prepared["scale"][0] * sx, prepared["scale"][1] * sy)
     return {**prepared, "gray": gray, "scale": scale}
-
-
-def _score(tried: tuple[dict[str, np.ndarray], int]) -> int:
-    return tried[1]
 
 
 def prepare_for_inference(
