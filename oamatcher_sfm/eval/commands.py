@@ -30,10 +30,10 @@ def matcher_inputs() -> dict[str, Option]:
                 "type": float,
                 "nargs": "+",
                 "metavar": "R",
-                "help": "oamatcher: also match each pair with one image shrunk, "
-                "for scale changes (R < 1: image 0 shrunk by R, R > 1: image 1 "
-                "by 1/R), and keep the try with the most epipolar inliers; "
-                "e.g. 0.5 2",
+                "help": "oamatcher, for zoom changes: a pair fewer than half of "
+                "whose matches are epipolar inliers is matched again with one "
+                "image shrunk (R < 1: image 0 by R, R > 1: image 1 by 1/R), the "
+                "try with the most inliers kept; e.g. 0.5 2",
             },
         ),
     }

@@ -70,10 +70,10 @@ def matcher_options(kinds: bool = True, scales: bool = True) -> dict[str, Option
                 "type": float,
                 "nargs": "+",
                 "metavar": "R",
-                "help": "oamatcher: also match each pair with one image shrunk, for "
-                "zoom changes (R < 1: the first by R, R > 1: the second by 1/R), "
-                "keeping the try with the most epipolar inliers; e.g. 0.5 2 "
-                "(each try costs about half a pair)",
+                "help": "oamatcher, for zoom changes: a pair fewer than half of "
+                "whose matches are epipolar inliers is matched again with one "
+                "image shrunk (R < 1: the first by R, R > 1: the second by 1/R), "
+                "the try with the most inliers kept; e.g. 0.5 2",
             },
         )
     return table
