@@ -13,6 +13,7 @@ def matcher_inputs() -> dict[str, Option]:
     """--matcher, --weights, --device, --scale-search: the matcher evaluated
     (`EvalJob`)."""
     from ..matcher import MATCHERS
+    from ..sfm.arguments import SCALE_SEARCH
 
     return {
         "--matcher": ("matcher", {"choices": MATCHERS}),
@@ -24,18 +25,7 @@ def matcher_inputs() -> dict[str, Option]:
             },
         ),
         "--device": ("device", {"type": device, "help": "auto, cpu, cuda, cuda:1"}),
-        "--scale-search": (
-            "scale_search",
-            {
-                "type": float,
-                "nargs": "+",
-                "metavar": "R",
-                "help": "oamatcher, for zoom changes: a pair fewer than half of "
-                "whose matches are epipolar inliers is matched again with one "
-                "image shrunk (R < 1: image 0 by R, R > 1: image 1 by 1/R), the "
-                "try with the most inliers kept; e.g. 0.5 2",
-            },
-        ),
+        "--scale-search": SCALE_SEARCH,
     }
 
 

@@ -64,19 +64,22 @@ def matcher_options(kinds: bool = True, scales: bool = True) -> dict[str, Option
         },
     )
     if scales:
-        table["--scale-search"] = (
-            "scale_search",
-            {
-                "type": float,
-                "nargs": "+",
-                "metavar": "R",
-                "help": "oamatcher, for zoom changes: a pair fewer than half of "
-                "whose matches are epipolar inliers is matched again with one "
-                "image shrunk (R < 1: the first by R, R > 1: the second by 1/R), "
-                "the try with the most inliers kept; e.g. 0.5 2",
-            },
-        )
+        table["--scale-search"] = SCALE_SEARCH
     return table
+
+
+SCALE_SEARCH: Option = (  # --scale-search, for the SfM commands and the evals
+    "scale_search",
+    {
+        "type": float,
+        "nargs": "+",
+        "metavar": "R",
+        "help": "oamatcher, for zoom changes: a pair fewer than half of whose "
+        "matches are epipolar inliers is matched again with one image shrunk (R < "
+        "1: the first by R, R > 1: the second by 1/R), the try with the most "
+        "inliers kept; e.g. 0.5 2",
+    },
+)
 
 
 def pairs_options(methods: tuple[str, ...] | None = None) -> dict[str, Option]:
