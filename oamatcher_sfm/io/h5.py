@@ -8,8 +8,11 @@ Layouts (DESIGN.md):
 - `raw_matches.h5[raw_key(name0, name1)]`: `keypoints0`, `keypoints1` (M, 2)
   float32, `scores` (M,) float32; attributes `name0`, `name1`, `hash0`, `hash1`
   (sha256 of the image files) and `matcher` (the matcher's signature): a pair is
-  reused only while all three are the same. A group is written whole and then
-  flagged `complete`, so an interrupted run never trusts half a pair.
+  reused only while all three are the same; with `--upright search`, also `turn`
+  (quarter turns of image 1 it was matched at) and `inliers` (its F-RANSAC
+  inliers), from which a rerun rebuilds the turn groups (`sfm/upright.py`). A
+  group is written whole and then flagged `complete`, so an interrupted run never
+  trusts half a pair.
 
 All keypoints are in the OpenCV convention (centre of the top-left pixel at 0, 0)
 of the image as stored on disk (the frame COLMAP reads, see `sfm/images.py`).
@@ -96,10 +99,13 @@ def write_raw(  # noqa: PLR0913 (sfm/match.py passes seven by position)
     keypoints1: np.ndarray,
     scores: np.ndarray,
     identity: Identity = ("", "", ""),
+    *,
+    turn: tuple[int, int] | None = None,
 ) -> None:
     """Write one pair's dense matches into the open raw cache `f` and flush it.
 
-    `identity`: the two images' sha256 and the matcher's signature.
+    `identity`: the two images' sha256 and the matcher's signature; `turn`: the
+    turn search's (quarter turns of image 1, F-RANSAC inliers), see `raw_turns`.
     """
     key = raw_key(name0, name1)
     if key in f:
@@ -110,8 +116,32 @@ def write_raw(  # noqa: PLR0913 (sfm/match.py passes seven by position)
     g.create_dataset("scores", data=np.asarray(scores, np.float32))
     g.attrs["name0"], g.attrs["name1"] = name0, name1
     g.attrs["hash0"], g.attrs["hash1"], g.attrs["matcher"] = identity
+    if turn is not None:
+        g.attrs["turn"], g.attrs["inliers"] = turn
     g.attrs["complete"] = True
     f.flush()
+
+
+def set_raw_identity(f: h5py.File, name0: str, name1: str, identity: Identity):
+    """Give the complete pair (name0, name1) of the open raw cache `f` another
+    identity (a pair whose turn search ended keeping the matches it had)."""
+    g = f[raw_key(name0, name1)]
+    g.attrs["hash0"], g.attrs["hash1"], g.attrs["matcher"] = identity
+    f.flush()
+
+
+def raw_turns(path: Path, keys: Iterable[str]) -> dict[str, tuple[int, int]]:
+    """`{key: (turn, inliers)}` of the complete pairs among `keys` written with a
+    turn (`write_raw(turn=...)`); the others are left out."""
+    if not Path(path).exists():
+        return {}
+    out = {}
+    with _open(path, "r") as f:
+        for key in keys:
+            g = f.get(key)
+            if g is not None and g.attrs.get("complete") and "turn" in g.attrs:
+                out[key] = (int(g.attrs["turn"]), int(g.attrs["inliers"]))
+    return out
 
 
 def raw_signature(path: Path) -> str | None:

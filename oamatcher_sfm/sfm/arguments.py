@@ -200,8 +200,10 @@ def image_options() -> dict[str, Option]:
             {
                 "choices": UPRIGHT_MODES,
                 "help": "exif: match EXIF-upright images; none: as stored; search: "
-                "also retry a pair with few verified matches with image 2 turned "
-                "90/180/270",
+                "as exif, and a pair with few verified matches that joins images "
+                "not yet joined by verified pairs is matched again with image 2 "
+                "turned 90/180/270 (localize: every such pair). Default search "
+                "(localize: exif)",
             },
         ),
         "--upright-min-inliers": (
@@ -209,7 +211,7 @@ def image_options() -> dict[str, Option]:
             {
                 "type": at_least(0),
                 "metavar": "N",
-                "help": "search: retry pairs with fewer F-RANSAC inliers than N",
+                "help": "search: a pair verifies with N F-RANSAC inliers or more",
             },
         ),
     }
@@ -313,9 +315,11 @@ def match_options() -> dict[str, Option]:
 
 def triangulate_options() -> dict[str, Option]:
     """Every option of `oamatcher-sfm triangulate` (`TriangulateConfig`)."""
+    turns = {k: v for k, v in image_options().items() if k.startswith("--upright")}
     return {
         **matcher_options(),
         **pairs_options(),
+        **turns,
         **subpixel_options(),
         **RUN_OPTIONS,
     }

@@ -35,7 +35,7 @@ from .pair_run import PairRun
 from .pairs import Pair
 from .refine import RefineConfig
 from .tracks import TrackConfig
-from .upright import UprightConfig, matching_infos
+from .upright import TurnGroups, UprightConfig, matching_infos
 
 logger = logging.getLogger(__name__)
 
@@ -48,14 +48,16 @@ class MatchConfig:
     `extract`) are kept in memory, at most `cache_mb` megabytes of them;
     min_score: raw matches below this confidence are not stored;
     masks: folder of per-image masks, nonzero = ignore (`io/masks.py`);
-    upright: which way up images are matched (`sfm/upright.py`);
+    upright: which way up images are matched (`sfm/upright.py`): EXIF-upright,
+        and the turns of images stored turned searched (`localize` matches
+        EXIF-upright only, unless asked);
     progress: show a progress bar."""
 
     cache_size: int = 32
     cache_mb: int = 1024
     min_score: float = 0.0
     masks: Path | None = None
-    upright: UprightConfig = field(default_factory=UprightConfig)
+    upright: UprightConfig = UprightConfig(mode="search")
     progress: bool = True
 
 
@@ -63,7 +65,8 @@ class MatchConfig:
 class MatchStats:
     """pairs: in the list (this shard); skipped: already cached; matched: now;
     missing: naming an unusable image; matches: raw matches written now;
-    turned: pairs kept with image 1 turned (`--upright search`)."""
+    turned: pairs kept with image 1 turned; retried: pairs matched turned
+    (`--upright search`)."""
 
     pairs: int
     skipped: int
@@ -71,6 +74,7 @@ class MatchStats:
     missing: int
     matches: int
     turned: int = 0
+    retried: int = 0
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -223,8 +227,9 @@ def cache_signature(
 ) -> str:
     """What the raw cache is keyed on: the matcher's signature and the masks."""
     sig = signature or matcher_signature(matcher)
-    if conf.upright != UprightConfig():
+    if conf.upright != UprightConfig(mode="exif"):
         sig += f" upright={conf.upright}"
+        sig += " by-groups" if conf.upright.mode == "search" else ""
     return sig + masks_signature(conf.masks, list(names))
 
 
@@ -245,43 +250,146 @@ def match_pairs(
     from tqdm import tqdm
 
     sig = cache_signature(matcher, None, conf, list(images))
-    done = h5.raw_done(path)
-    todo, missing, stale = [], 0, 0
-    for a, b in pairs:
-        if a not in images or b not in images:
-            missing += 1
-            logger.info("skipping pair %s %s: an image is not usable", a, b)
-            continue
-        old = done.get(h5.raw_key(a, b))
-        if old != (images[a].digest, images[b].digest, sig):
-            todo.append((a, b))
-            stale += old is not None
-    skipped = len(pairs) - missing - len(todo)
+    todo, cached = _split_cached(pairs, images, h5.raw_done(path), sig)
+    skipped, missing = len(cached), len(pairs) - len(cached) - len(todo)
     if skipped:
         logger.info("%d of %d pairs already matched in %s", skipped, len(pairs), path)
-    if stale:
-        why = "were made from other image files or by another matcher"
-        logger.info("%d cached pairs %s: matched again", stale, why)
     todo = cache_friendly_order(todo, conf.cache_size)
     images = matching_infos(images, conf.upright.mode)
     run = PairRun(matcher, images, conf, [n for p in todo for n in p])
-    total = turned = 0
+    writer = _RawWriter(images, sig, conf.min_score)
+    search = conf.upright.mode == "search"
+    groups = _cached_groups(path, cached, conf.upright) if search else None
+    pending = []  # (a, b, F-RANSAC inliers as given) of the pairs that do not verify
     with h5.open_raw(path) as f:
         for a, b in tqdm(todo, desc="matching pairs", disable=not conf.progress):
-            out, k = run.search(a, b)
-            turned += k > 0
-            scores = np.asarray(out["confidence"], np.float32)
-            keep = scores >= conf.min_score
-            k0 = images[a].to_raw(np.asarray(out["keypoints0"], np.float64)[keep])
-            k1 = images[b].to_raw(np.asarray(out["keypoints1"], np.float64)[keep])
-            identity = (images[a].digest, images[b].digest, sig)
-            h5.write_raw(f, a, b, k0, k1, scores[keep], identity)
-            total += int(keep.sum())
-    if turned:
+            out = run.first(a, b)
+            if not search:
+                writer(f, a, b, out)
+                continue
+            n = run.inliers(b, out, conf.upright.ransac_px)
+            if n >= conf.upright.min_inliers:
+                groups.join(a, b, 0)
+                writer(f, a, b, out, (0, n))
+            else:  # kept as pending until the turn search has seen it
+                pending.append((a, b, n))
+                writer(f, a, b, out, (0, n), final=False)
+        turned, retried = 0, 0
+        if search:
+            turned, retried = _retry_turned(run, groups, pending, conf, (f, writer))
+    if retried:
         logger.info(
-            "--upright search: %d of %d pairs matched turned", turned, len(todo)
+            "--upright search: %d of %d pairs do not verify as given; %d of them "
+            "were matched turned (pairs between groups of images that verify, or "
+            "inside a group whose images are turned to each other), %d kept turned",
+            len(pending),
+            len(todo),
+            retried,
+            turned,
         )
-    return MatchStats(len(pairs), skipped, len(todo), missing, total, turned)
+    stats = (len(pairs), skipped, len(todo), missing, writer.total, turned, retried)
+    return MatchStats(*stats)
+
+
+PENDING = " turn-search-pending"  # signature suffix of a pair not yet searched
+
+
+class _RawWriter:
+    """Writes a pair's matches (upright frame, as `PairRun` makes them) into the
+    raw cache in the stored frame, above `min_score`; counts what it wrote."""
+
+    def __init__(self, images: Mapping[str, ImageInfo], sig: str, min_score: float):
+        self.images, self.sig, self.min_score = images, sig, min_score
+        self.total = 0
+
+    def identity(self, a: str, b: str, final: bool = True) -> h5.Identity:
+        sig = self.sig if final else self.sig + PENDING
+        return (self.images[a].digest, self.images[b].digest, sig)
+
+    def __call__(self, f, a, b, out, turn=None, final=True) -> None:  # noqa: PLR0913
+        scores = np.asarray(out["confidence"], np.float32)
+        keep = scores >= self.min_score
+        k0 = self.images[a].to_raw(np.asarray(out["keypoints0"], np.float64)[keep])
+        k1 = self.images[b].to_raw(np.asarray(out["keypoints1"], np.float64)[keep])
+        identity = self.identity(a, b, final)
+        h5.write_raw(f, a, b, k0, k1, scores[keep], identity, turn=turn)
+        self.total += int(keep.sum())
+
+
+def _split_cached(
+    pairs: Sequence[Pair],
+    images: Mapping[str, ImageInfo],
+    done: Mapping[str, h5.Identity],
+    sig: str,
+) -> tuple[list[Pair], list[Pair]]:
+    """(pairs to match, pairs cached from these image files with `sig`); pairs
+    naming an unusable image are in neither."""
+    todo, cached, stale = [], [], 0
+    for a, b in pairs:
+        if a not in images or b not in images:
+            logger.info("skipping pair %s %s: an image is not usable", a, b)
+            continue
+        old = done.get(h5.raw_key(a, b))
+        if old == (images[a].digest, images[b].digest, sig):
+            cached.append((a, b))
+        else:
+            todo.append((a, b))
+            stale += old is not None
+    if stale:
+        why = "were made from other image files, by another matcher or before "
+        why += "their turn search ended"
+        logger.info("%d cached pairs %s: matched again", stale, why)
+    return todo, cached
+
+
+def _cached_groups(path: Path, cached: Sequence[Pair], conf: UprightConfig):
+    """The turn groups the `cached` pairs make: each one that verifies joins its
+    images at the turn it was kept at."""
+    groups = TurnGroups()
+    found = h5.raw_turns(path, [h5.raw_key(a, b) for a, b in cached])
+    for a, b in cached:
+        k, n = found.get(h5.raw_key(a, b), (0, -1))
+        if n >= conf.min_inliers:
+            groups.join(a, b, k)
+    return groups
+
+
+def _retry_turned(
+    run: PairRun,
+    groups: TurnGroups,
+    pending: Sequence[tuple[str, str, int]],
+    conf: MatchConfig,
+    output: tuple,
+) -> tuple[int, int]:
+    """The turn search over the pairs that did not verify as given, in order: a
+    pair inside one group is tried once at the turn the group implies (not at
+    all at turn 0), a pair between two groups at each of the three turns, and a
+    turn that verifies joins the groups. Each pair is written final: its best try
+    (the first on ties). `output` = (open raw cache, `_RawWriter`). Returns
+    (pairs kept turned, pairs tried turned)."""
+    from tqdm import tqdm
+
+    f, writer = output
+    turned = retried = 0
+    disable = not conf.progress or not pending
+    for a, b, most in tqdm(pending, desc="turn search", disable=disable):
+        known = groups.relative(a, b)
+        turns = (1, 2, 3) if known is None else (known,) if known else ()
+        best, k_best = None, 0
+        for k in turns:
+            out = run.turned(a, b, k)
+            n = run.inliers(b, out, conf.upright.ransac_px)
+            if n > most:
+                best, most, k_best = out, n, k
+        retried += bool(turns)
+        if best is None:  # kept as given: only its identity changes
+            h5.set_raw_identity(f, a, b, writer.identity(a, b))
+            continue
+        if most >= conf.upright.min_inliers:
+            groups.join(a, b, k_best)
+        writer(f, a, b, best, (k_best, most))
+        turned += 1
+    return turned, retried
 
 
 # Network matches refined per pair in the SfM commands: the most confident ones.

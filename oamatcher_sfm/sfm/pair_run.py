@@ -1,9 +1,10 @@
 """Matching one pair the way `--masks`, `--upright` and `--scale-search` ask, for
 `match_pairs` and `localize`: pixels in the frame the mode matches, the images'
-masks, backbone features computed once per image, image 1 turned by k quarter
-turns when the turn search (`sfm/upright.py`) asks for it, and one image shrunk
-for each relative scale of the matcher's `scale_search` (`MatcherConfig`): the
-try with the most F-RANSAC inliers is kept, as `Matcher.match` keeps it.
+masks, backbone features computed once per image (and per turn), image 1 turned
+by k quarter turns when the turn search (`sfm/upright.py`) asks for it, and one
+image shrunk for each relative scale of the matcher's `scale_search`
+(`MatcherConfig`): the try with the most F-RANSAC inliers is kept, as
+`Matcher.match` keeps it.
 """
 
 from __future__ import annotations
@@ -25,7 +26,14 @@ from ..matcher import (
     needs_search,
 )
 from .lru import LRU
-from .upright import UprightConfig, check_mode, image_reader, search_turns, turn
+from .upright import (
+    UprightConfig,
+    check_mode,
+    image_reader,
+    search_turns,
+    turn,
+    unturn_points,
+)
 
 
 def mask_of(masks: Path | None, info: Any) -> Callable[[], np.ndarray] | None:
@@ -54,7 +62,7 @@ class PairRun:
 
     def __init__(self, matcher: Any, images: Mapping, conf: Any, names: Sequence):
         check_mode(conf.upright)
-        self.matcher, self.upright = matcher, conf.upright
+        self.matcher, self.images = matcher, images
         read = image_reader(conf.upright.mode)
         self.reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
         # with feature reuse the pixels are read once per extraction: keep two
@@ -62,9 +70,15 @@ class PairRun:
         pixels = 2 if self.reuse else size
         self.pixels = LRU(lambda n: read(images[n]), pixels, limit)
         self.mask = mask_loader(conf.masks, images, names, pixels)
-        self.feats = LRU(lambda n: self.extract(n, 0), size, limit)
+        self.feats = LRU(lambda key: self.extract(*key), size, limit)
         conf = getattr(matcher, "conf", None)
         self.scales = getattr(conf, "scale_search", ()) if self.reuse else ()
+
+    def size(self, n: str) -> tuple[int, int]:
+        """(w, h) of image n in the frame it is matched in (EXIF applied)."""
+        info = self.images[n]
+        w, h = info.width, info.height
+        return (w, h) if info.orientation <= 4 else (h, w)
 
     def _turned(self, n: str, k: int) -> tuple[np.ndarray, np.ndarray | None]:
         mask = None if self.mask is None else turn(self.mask(n), k)
@@ -77,11 +91,16 @@ class PairRun:
     def __call__(self, a: str, b: str, k: int = 0) -> dict:
         """Matches of a and b turned by k (keypoints1 in the turned frame)."""
         if self.reuse:
-            fb = self.feats(b) if k == 0 else self.extract(b, k)
-            return self.matcher.match_features(self.feats(a), fb)
+            return self.matcher.match_features(self.feats((a, 0)), self.feats((b, k)))
         (ia, ma), (ib, mb) = self._turned(a, 0), self._turned(b, k)
         kw = {} if ma is None else {"mask0": ma, "mask1": mb}
         return self.matcher.match(ia, ib, **kw)
+
+    def inliers(self, b: str, out: dict, px: float) -> int:
+        """F-RANSAC inliers of a pair's matches, the threshold `px` in matching
+        pixels of b."""
+        scale = matching_scale(self.size(b), matcher_resize_max(self.matcher))
+        return f_inliers(out["keypoints0"], out["keypoints1"], px * scale)
 
     def scaled(self, a: str, b: str, r: float) -> dict:
         """Matches of a and b with a shrunk by r (r < 1) or b by 1 / r, relative to
@@ -98,45 +117,36 @@ class PairRun:
             )
             mask = small_mask > 0
         fs = self.matcher.extract(small, **({} if mask is None else {"mask": mask}))
-        f0, f1 = (fs, self.feats(b)) if r < 1 else (self.feats(a), fs)
+        f0, f1 = (fs, self.feats((b, 0))) if r < 1 else (self.feats((a, 0)), fs)
         out = dict(self.matcher.match_features(f0, f1))
         key = "keypoints0" if r < 1 else "keypoints1"
         out[key] = scale_points(np.asarray(out[key]), (1 / sx, 1 / sy))
         return out
 
-    def _best_scale(self, a: str, b: str, first: dict) -> dict:
-        """`first`, or, when it `needs_search`, the `scaled` try with more F-RANSAC
-        inliers (the first on ties), the threshold in matching pixels of b."""
-        h, w = self.pixels(b).shape[:2]
-        px = SEARCH_INLIER_PX * matching_scale((w, h), matcher_resize_max(self.matcher))
-        best, most = first, f_inliers(first["keypoints0"], first["keypoints1"], px)
-        if not needs_search(first, most):
-            return first
+    def first(self, a: str, b: str) -> dict:
+        """The matches of (a, b) as given (keypoints in the images' pixels); when
+        they `needs_search` and the matcher has a scale search, the `scaled` try
+        with more F-RANSAC inliers (the first on ties)."""
+        best = self(a, b)
+        if not self.scales:
+            return best
+        most = self.inliers(b, best, SEARCH_INLIER_PX)
+        if not needs_search(best, most):
+            return best
         for r in self.scales:
             out = self.scaled(a, b, r)
-            n = f_inliers(out["keypoints0"], out["keypoints1"], px)
+            n = self.inliers(b, out, SEARCH_INLIER_PX)
             if n > most:
                 best, most = out, n
         return best
 
-    def search(self, a: str, b: str) -> tuple[dict, int]:
-        """The matches of (a, b), keypoints in the unturned frames, and the turn of
-        b they were made with (0 unless `--upright search` found a better one);
-        with a scale search, the best of its tries (made unturned)."""
-        out = self(a, b)
-        if self.scales:
-            out = self._best_scale(a, b, out)
-        if self.upright.mode != "search":
-            return out, 0
-        h, w = self.pixels(b).shape[:2]
-        found = search_turns(
-            out,
-            lambda k: self(a, b, k),
-            (w, h),
-            self.upright,
-            matching_scale((w, h), matcher_resize_max(self.matcher)),
-        )
-        return found.matches, found.turn
+    def turned(self, a: str, b: str, k: int) -> dict:
+        """The matches of a and b turned by k quarter turns, keypoints1 mapped back
+        into b's unturned frame (no scale search)."""
+        out = dict(self(a, b, k))
+        kp1 = np.asarray(out["keypoints1"])
+        out["keypoints1"] = unturn_points(kp1, k, self.size(b))
+        return out
 
 
 def match_db(

@@ -5,12 +5,19 @@ matched in matters:
 
 - `exif` (default): the upright image, EXIF orientation applied (`read_image`);
 - `none`: the stored pixels as they are, EXIF ignored;
-- `search`: as `exif`, and a pair with few matches is matched again with the
-  second image turned by 90, 180 and 270 degrees. Rule: a pair is retried when a
-  quick fundamental-matrix RANSAC (threshold `ransac_px` matching-frame pixels)
-  keeps fewer than `min_inliers` of its matches; the turn with the most RANSAC
-  inliers is kept (the unturned one on ties) and its second keypoints are mapped
-  back into the unturned frame, so the rest of the pipeline never sees the turn.
+- `search`: as `exif`, and pairs with few matches are matched again with the
+  second image turned by 90, 180 and 270 degrees. A pair verifies when a quick
+  fundamental-matrix RANSAC (threshold `ransac_px` matching-frame pixels) keeps
+  at least `min_inliers` of its matches. Every pair is matched as given first;
+  the pairs that verify join their images into groups of one orientation
+  (`TurnGroups`). Only a pair that does not verify and joins two groups is
+  retried at the three turns; a turn that verifies joins the groups with that
+  relative turn, and a later pair between them is tried once, at the turn the
+  groups imply. The try with the most RANSAC inliers is kept (the unturned one on
+  ties) and its second keypoints are mapped back into the unturned frame, so the
+  rest of the pipeline never sees the turn. A collection whose pairs connect its
+  images as given is therefore never retried; `localize` retries each query's
+  weak pairs (`search_turns`).
 
 Turns are clockwise quarter turns `k` (1, 2, 3), made by `np.rot90(image, -k)`.
 """
@@ -129,3 +136,38 @@ def search_turns(
         if n > best:
             best, kept, k_best = n, out, k
     return TurnResult(kept, k_best, tuple(tries))
+
+
+class TurnGroups:
+    """Images joined by verified pairs, each with its clockwise quarter turn
+    relative to its group (a union-find whose links carry turns).
+
+    `join(a, b, k)`: b turned by k matches a. `relative(a, b)`: the turn of b that
+    matches a, None while they are in different groups.
+    """
+
+    def __init__(self) -> None:
+        self.parent: dict[str, str] = {}
+        self.offset: dict[str, int] = {}  # turn of a name relative to its parent
+
+    def find(self, name: str) -> tuple[str, int]:
+        """(root of name's group, turn of name relative to the root)."""
+        path = []
+        while self.parent.get(name, name) != name:
+            path.append(name)
+            name = self.parent[name]
+        total = 0
+        for node in reversed(path):  # from the root down: compress the path
+            total = (total + self.offset[node]) % 4
+            self.parent[node], self.offset[node] = name, total
+        return name, self.offset[path[0]] if path else 0
+
+    def relative(self, a: str, b: str) -> int | None:
+        (ra, ta), (rb, tb) = self.find(a), self.find(b)
+        return (tb - ta) % 4 if ra == rb else None
+
+    def join(self, a: str, b: str, k: int) -> None:
+        """Record that b turned by k matches a (kept: an earlier join of theirs)."""
+        (ra, ta), (rb, tb) = self.find(a), self.find(b)
+        if ra != rb:
+            self.parent[rb], self.offset[rb] = ra, (ta + k - tb) % 4

@@ -71,3 +71,15 @@ def test_localize_options_reach_the_localization_config():
     assert conf.localize.upright.mode == "search" and conf.max_matches == 500
     assert str(conf.localize.query_masks) == "qm" and not conf.localize.progress
     assert conf.localize.masks is None
+
+
+def test_turns_are_searched_by_default_except_for_queries():
+    for config in (ReconstructConfig(), MatchRunConfig(), TriangulateConfig()):
+        assert config.match.upright.mode == "search"
+    assert LocalizeRunConfig().localize.upright.mode == "exif"
+    p = argparse.ArgumentParser()
+    table = A.triangulate_options()
+    O.add_options(p, table, TriangulateConfig())
+    args = p.parse_args(["--upright", "exif", "--upright-min-inliers", "80"])
+    conf = O.config_from_args(args, table, TriangulateConfig()).match.upright
+    assert (conf.mode, conf.min_inliers) == ("exif", 80)

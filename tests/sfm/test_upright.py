@@ -164,12 +164,14 @@ def test_images_left_out_get_the_searches_not_yet_on_as_one_hint():
 
     from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, search_hint
 
-    conf = ReconstructConfig()
+    default = ReconstructConfig()  # the turn search is on by default
+    exif = replace(default.match, upright=replace(default.match.upright, mode="exif"))
+    conf = replace(default, match=exif)
     hint = search_hint(conf, True, ["a.jpg", "b.jpg"])
     assert hint.startswith("2 of the images are not registered (a.jpg, b.jpg)")
     assert "--upright search" in hint and "--scale-search 0.5 2" in hint
-    upright = replace(conf.match, upright=replace(conf.match.upright, mode="search"))
-    only_scale = search_hint(replace(conf, match=upright), True, ["a.jpg"])
+    upright = default.match
+    only_scale = search_hint(default, True, ["a.jpg"])
     assert "--upright" not in only_scale and "--scale-search" in only_scale
     many = search_hint(conf, True, [f"{i}.jpg" for i in range(7)])
     assert "4.jpg and 2 more" in many and "5.jpg" not in many

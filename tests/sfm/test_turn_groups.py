@@ -1,0 +1,142 @@
+"""--upright search by groups: the turns a union of verified pairs implies, which
+pairs are matched turned (and how often), and a run interrupted inside the search
+resuming to the same cache."""
+
+import cv2
+import numpy as np
+import pytest
+
+from oamatcher_sfm.io.images import read_image
+from oamatcher_sfm.matcher import make_matcher
+from oamatcher_sfm.sfm import h5
+from oamatcher_sfm.sfm.images import inspect_image
+from oamatcher_sfm.sfm.match import PENDING, MatchConfig, match_pairs
+from oamatcher_sfm.sfm.pair_run import PairRun
+from oamatcher_sfm.sfm.upright import TurnGroups, UprightConfig, turn
+
+
+def test_groups_compose_quarter_turns():
+    g = TurnGroups()
+    g.join("a", "b", 1)  # b turned once clockwise matches a
+    g.join("c", "d", 3)
+    assert g.relative("a", "b") == 1 and g.relative("b", "a") == 3
+    assert g.relative("a", "c") is None and g.relative("x", "a") is None
+    g.join("b", "c", 2)  # joins the two groups: c is 1 + 2 from a, d 1 + 2 + 3
+    assert [g.relative("a", n) for n in "abcd"] == [0, 1, 3, 2]
+    assert g.relative("d", "b") == 3 and g.relative("c", "c") == 0
+    g.join("a", "d", 1)  # contradicts the turns already joined: the first is kept
+    assert g.relative("a", "d") == 2
+
+
+class Counting:
+    """The shipped matcher, counting the pairs it matches."""
+
+    def __init__(self, matcher):
+        self.inner, self.calls = matcher, 0
+        self.conf = matcher.conf
+
+    def extract(self, image, **kw):
+        return self.inner.extract(image, **kw)
+
+    def match_features(self, f0, f1):
+        self.calls += 1
+        return self.inner.match_features(f0, f1)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def _collection(shared_data, root):
+    """Three overlapping crops of one photo, left to right (A and C do not
+    overlap), and D: C turned by half a turn. Returns the infos and the pairs."""
+    photo = read_image(shared_data / "homography" / "graf" / "img1.png")
+    photo = cv2.resize(photo, (640, 320))
+    crops = {"A": photo[:, :320], "B": photo[:, 160:480], "C": photo[:, 320:]}
+    crops["D"] = turn(crops["C"], 2)
+    root.mkdir()
+    for n, im in crops.items():
+        cv2.imwrite(str(root / f"{n}.png"), im[..., ::-1])
+    infos = {f"{n}.png": inspect_image(root, f"{n}.png") for n in crops}
+    names = sorted(infos)
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+    return infos, pairs
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return make_matcher("oamatcher", None, "cpu", 320)
+
+
+def test_only_pairs_between_groups_are_searched_and_a_found_turn_is_reused(
+    shared_data, tmp_path, shipped
+):
+    infos, pairs = _collection(shared_data, tmp_path / "im")
+    matcher = Counting(shipped)
+    conf = MatchConfig(upright=UprightConfig(mode="search"), progress=False)
+    raw = tmp_path / "raw.h5"
+    stats = match_pairs(matcher, infos, pairs, raw, conf)
+    turns = h5.raw_turns(raw, [h5.raw_key(a, b) for a, b in pairs])
+    got = {(a[0], b[0]): turns[h5.raw_key(a, b)] for a, b in pairs}
+    # A-B and B-C verify as given: one group. A-C does not (no overlap) but lies
+    # inside it: never matched turned. D (C upside down) joins at half a turn
+    # through B-D or C-D, and the other of the two is then tried at that turn
+    # only: 6 pairs as given, 3 + 3 + 1 turned at most (the old per-pair rule:
+    # every pair short of inliers at all three turns, 12 in all).
+    for pair in ("AB", "BC"):
+        assert got[tuple(pair)][0] == 0 and got[tuple(pair)][1] >= 50
+    assert got["A", "C"][0] == 0 and got["A", "C"][1] < 50
+    assert got["B", "D"] == (2, got["B", "D"][1]) and got["B", "D"][1] >= 50
+    assert got["C", "D"][0] == 2 and got["C", "D"][1] >= 50
+    assert stats.retried == 3 and stats.matched == 6
+    assert matcher.calls <= 6 + 3 + 3 + 1
+    # The kept C-D matches are right: D's keypoints, mapped back into its frame,
+    # are C's turned by half a turn.
+    _, _, k0, k1, _ = next(h5.iter_raw(raw, [("C.png", "D.png")]))
+    truth = np.stack([319 - k0[:, 0], 319 - k0[:, 1]], 1)
+    assert np.mean(np.linalg.norm(k1 - truth, axis=1) < 3) > 0.8
+    # A rerun finds every pair final: nothing matched again.
+    again = match_pairs(matcher, infos, pairs, raw, conf)
+    assert again.skipped == 6 and again.matched == 0
+
+
+def test_a_run_stopped_in_the_turn_search_resumes_to_the_same_cache(
+    shared_data, tmp_path, shipped, monkeypatch
+):
+    infos, pairs = _collection(shared_data, tmp_path / "im")
+    conf = MatchConfig(upright=UprightConfig(mode="search"), progress=False)
+    whole = tmp_path / "whole.h5"
+    match_pairs(shipped, infos, pairs, whole, conf)
+
+    def stop(*args):
+        raise KeyboardInterrupt
+
+    stopped = tmp_path / "stopped.h5"
+    with monkeypatch.context() as m:
+        m.setattr(PairRun, "turned", stop)
+        with pytest.raises(KeyboardInterrupt):
+            match_pairs(shipped, infos, pairs, stopped, conf)
+    done = h5.raw_done(stopped)
+    pending = [k for k, (_, _, sig) in done.items() if sig.endswith(PENDING)]
+    # Stopped at the first pair to be matched turned: the pairs with D are still
+    # pending (A-C, inside the group, may already be final).
+    assert len(done) == 6 and {"A.png D.png", "B.png D.png", "C.png D.png"} <= set(
+        pending
+    )
+    resumed = match_pairs(shipped, infos, pairs, stopped, conf)
+    assert resumed.matched == len(pending) and resumed.skipped == 6 - len(pending)
+    for a, b, k0, k1, s in h5.iter_raw(whole, pairs):
+        _, _, r0, r1, rs = next(h5.iter_raw(stopped, [(a, b)]))
+        same = [np.array_equal(x, y) for x, y in ((k0, r0), (k1, r1), (s, rs))]
+        assert all(same), (a, b)
+    signatures = {sig for _, _, sig in h5.raw_done(stopped).values()}
+    assert len(signatures) == 1 and not signatures.pop().endswith(PENDING)
+
+
+def test_search_and_as_given_caches_are_not_mixed(shared_data, tmp_path, shipped):
+    infos, pairs = _collection(shared_data, tmp_path / "im")
+    raw = tmp_path / "raw.h5"
+    plain = MatchConfig(upright=UprightConfig(mode="exif"), progress=False)
+    match_pairs(shipped, infos, pairs[:2], raw, plain)
+    search = MatchConfig(upright=UprightConfig(mode="search"), progress=False)
+    stats = match_pairs(shipped, infos, pairs[:2], raw, search)
+    assert stats.skipped == 0 and stats.matched == 2
