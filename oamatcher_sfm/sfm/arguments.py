@@ -74,10 +74,12 @@ SCALE_SEARCH: Option = (  # --scale-search, for the SfM commands and the evals
         "type": float,
         "nargs": "+",
         "metavar": "R",
-        "help": "oamatcher, for zoom changes: a pair fewer than half of whose "
-        "matches are epipolar inliers is matched again with one image shrunk (R < "
-        "1: the first by R, R > 1: the second by 1/R), the try with the most "
-        "inliers kept; e.g. 0.5 2",
+        "help": "oamatcher, for zoom changes: a pair is matched again with one "
+        "image shrunk (R < 1: the first by R, R > 1: the second by 1/R), the try "
+        "with the most epipolar inliers kept; e.g. 0.5 2. Evals and show-matches "
+        "retry a pair fewer than half of whose matches are inliers; the SfM "
+        "commands only a pair that does not verify and joins images the "
+        "verified pairs leave apart",
     },
 )
 

@@ -34,8 +34,9 @@ from .pair_run import LRU as _LRU  # noqa: F401 (tests use the name)
 from .pair_run import PairRun
 from .pairs import Pair
 from .refine import RefineConfig
+from .searches import PENDING, Found, cached_groups, search_pending, searching
 from .tracks import TrackConfig
-from .upright import TurnGroups, UprightConfig, matching_infos
+from .upright import UprightConfig, matching_infos
 
 logger = logging.getLogger(__name__)
 
@@ -65,8 +66,8 @@ class MatchConfig:
 class MatchStats:
     """pairs: in the list (this shard); skipped: already cached; matched: now;
     missing: naming an unusable image; matches: raw matches written now;
-    turned: pairs kept with image 1 turned; retried: pairs matched turned
-    (`--upright search`)."""
+    turned: pairs kept with image 1 turned; retried: pairs matched again (turned
+    or shrunk); scaled: pairs kept with an image shrunk (`sfm/searches.py`)."""
 
     pairs: int
     skipped: int
@@ -75,6 +76,7 @@ class MatchStats:
     matches: int
     turned: int = 0
     retried: int = 0
+    scaled: int = 0
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -229,7 +231,7 @@ def cache_signature(
     sig = signature or matcher_signature(matcher)
     if conf.upright != UprightConfig(mode="exif"):
         sig += f" upright={conf.upright}"
-        sig += " by-groups" if conf.upright.mode == "search" else ""
+    sig += " by-groups" if searching(matcher, conf.upright) else ""
     return sig + masks_signature(conf.masks, list(names))
 
 
@@ -258,12 +260,12 @@ def match_pairs(
     images = matching_infos(images, conf.upright.mode)
     run = PairRun(matcher, images, conf, [n for p in todo for n in p])
     writer = _RawWriter(images, sig, conf.min_score)
-    search = conf.upright.mode == "search"
-    groups = _cached_groups(path, cached, conf.upright) if search else None
+    search = searching(matcher, conf.upright)
+    groups = cached_groups(path, cached, conf.upright) if search else None
     pending = []  # (a, b, F-RANSAC inliers as given) of the pairs that do not verify
     with h5.open_raw(path) as f:
         for a, b in tqdm(todo, desc="matching pairs", disable=not conf.progress):
-            out = run.first(a, b)
+            out = run(a, b)
             if not search:
                 writer(f, a, b, out)
                 continue
@@ -271,27 +273,26 @@ def match_pairs(
             if n >= conf.upright.min_inliers:
                 groups.join(a, b, 0)
                 writer(f, a, b, out, (0, n))
-            else:  # kept as pending until the turn search has seen it
+            else:  # kept as pending until the searches have seen it
                 pending.append((a, b, n))
                 writer(f, a, b, out, (0, n), final=False)
-        turned, retried = 0, 0
+        found = Found()
         if search:
-            turned, retried = _retry_turned(run, groups, pending, conf, (f, writer))
-    if retried:
+            found = search_pending(run, groups, pending, conf, (f, writer))
+    if found.retried:
         logger.info(
-            "--upright search: %d of %d pairs do not verify as given; %d of them "
-            "were matched turned (pairs between groups of images that verify, or "
-            "inside a group whose images are turned to each other), %d kept turned",
+            "searches: %d of %d pairs do not verify as given; %d of them were "
+            "matched again (pairs between groups of images that verify, or inside "
+            "a group whose images are turned to each other), %d kept turned, %d "
+            "kept at another scale",
             len(pending),
             len(todo),
-            retried,
-            turned,
+            found.retried,
+            found.turned,
+            found.scaled,
         )
-    stats = (len(pairs), skipped, len(todo), missing, writer.total, turned, retried)
-    return MatchStats(*stats)
-
-
-PENDING = " turn-search-pending"  # signature suffix of a pair not yet searched
+    counts = (len(pairs), skipped, len(todo), missing, writer.total)
+    return MatchStats(*counts, found.turned, found.retried, found.scaled)
 
 
 class _RawWriter:
@@ -340,56 +341,6 @@ def _split_cached(
         why += "their turn search ended"
         logger.info("%d cached pairs %s: matched again", stale, why)
     return todo, cached
-
-
-def _cached_groups(path: Path, cached: Sequence[Pair], conf: UprightConfig):
-    """The turn groups the `cached` pairs make: each one that verifies joins its
-    images at the turn it was kept at."""
-    groups = TurnGroups()
-    found = h5.raw_turns(path, [h5.raw_key(a, b) for a, b in cached])
-    for a, b in cached:
-        k, n = found.get(h5.raw_key(a, b), (0, -1))
-        if n >= conf.min_inliers:
-            groups.join(a, b, k)
-    return groups
-
-
-def _retry_turned(
-    run: PairRun,
-    groups: TurnGroups,
-    pending: Sequence[tuple[str, str, int]],
-    conf: MatchConfig,
-    output: tuple,
-) -> tuple[int, int]:
-    """The turn search over the pairs that did not verify as given, in order: a
-    pair inside one group is tried once at the turn the group implies (not at
-    all at turn 0), a pair between two groups at each of the three turns, and a
-    turn that verifies joins the groups. Each pair is written final: its best try
-    (the first on ties). `output` = (open raw cache, `_RawWriter`). Returns
-    (pairs kept turned, pairs tried turned)."""
-    from tqdm import tqdm
-
-    f, writer = output
-    turned = retried = 0
-    disable = not conf.progress or not pending
-    for a, b, most in tqdm(pending, desc="turn search", disable=disable):
-        known = groups.relative(a, b)
-        turns = (1, 2, 3) if known is None else (known,) if known else ()
-        best, k_best = None, 0
-        for k in turns:
-            out = run.turned(a, b, k)
-            n = run.inliers(b, out, conf.upright.ransac_px)
-            if n > most:
-                best, most, k_best = out, n, k
-        retried += bool(turns)
-        if best is None:  # kept as given: only its identity changes
-            h5.set_raw_identity(f, a, b, writer.identity(a, b))
-            continue
-        if most >= conf.upright.min_inliers:
-            groups.join(a, b, k_best)
-        writer(f, a, b, best, (k_best, most))
-        turned += 1
-    return turned, retried
 
 
 # Network matches refined per pair in the SfM commands: the most confident ones.

@@ -1,10 +1,8 @@
 """Matching one pair the way `--masks`, `--upright` and `--scale-search` ask, for
 `match_pairs` and `localize`: pixels in the frame the mode matches, the images'
 masks, backbone features computed once per image (and per turn), image 1 turned
-by k quarter turns when the turn search (`sfm/upright.py`) asks for it, and one
-image shrunk for each relative scale of the matcher's `scale_search`
-(`MatcherConfig`): the try with the most F-RANSAC inliers is kept, as
-`Matcher.match` keeps it.
+by k quarter turns (`turned`) and one image shrunk by a relative scale of the
+matcher's `scale_search` (`scaled`) when the searches of `sfm/match.py` try them.
 """
 
 from __future__ import annotations
@@ -19,12 +17,7 @@ import numpy as np
 from ..io.geometry import f_inliers, scale_points
 from ..io.images import shrink
 from ..io.masks import read_mask, read_upright_mask
-from ..matcher import (
-    SEARCH_INLIER_PX,
-    matcher_resize_max,
-    matching_scale,
-    needs_search,
-)
+from ..matcher import matcher_resize_max, matching_scale
 from .lru import LRU
 from .upright import (
     UprightConfig,
@@ -34,6 +27,14 @@ from .upright import (
     turn,
     unturn_points,
 )
+
+
+def scale_search(matcher: Any) -> tuple[float, ...]:
+    """The relative scales `PairRun` tries for `matcher`: its `scale_search` when
+    it can match stored features (`extract` / `match_features`), else none."""
+    if not (hasattr(matcher, "extract") and hasattr(matcher, "match_features")):
+        return ()
+    return tuple(getattr(getattr(matcher, "conf", None), "scale_search", ()))
 
 
 def mask_of(masks: Path | None, info: Any) -> Callable[[], np.ndarray] | None:
@@ -71,8 +72,7 @@ class PairRun:
         self.pixels = LRU(lambda n: read(images[n]), pixels, limit)
         self.mask = mask_loader(conf.masks, images, names, pixels)
         self.feats = LRU(lambda key: self.extract(*key), size, limit)
-        conf = getattr(matcher, "conf", None)
-        self.scales = getattr(conf, "scale_search", ()) if self.reuse else ()
+        self.scales = scale_search(matcher)
 
     def size(self, n: str) -> tuple[int, int]:
         """(w, h) of image n in the frame it is matched in (EXIF applied)."""
@@ -122,23 +122,6 @@ class PairRun:
         key = "keypoints0" if r < 1 else "keypoints1"
         out[key] = scale_points(np.asarray(out[key]), (1 / sx, 1 / sy))
         return out
-
-    def first(self, a: str, b: str) -> dict:
-        """The matches of (a, b) as given (keypoints in the images' pixels); when
-        they `needs_search` and the matcher has a scale search, the `scaled` try
-        with more F-RANSAC inliers (the first on ties)."""
-        best = self(a, b)
-        if not self.scales:
-            return best
-        most = self.inliers(b, best, SEARCH_INLIER_PX)
-        if not needs_search(best, most):
-            return best
-        for r in self.scales:
-            out = self.scaled(a, b, r)
-            n = self.inliers(b, out, SEARCH_INLIER_PX)
-            if n > most:
-                best, most = out, n
-        return best
 
     def turned(self, a: str, b: str, k: int) -> dict:
         """The matches of a and b turned by k quarter turns, keypoints1 mapped back

@@ -3,21 +3,18 @@
 The network, like LoFTR, is not rotation invariant, so the frame images are
 matched in matters:
 
-- `exif` (default): the upright image, EXIF orientation applied (`read_image`);
+- `exif` (`localize`'s default): the upright image, EXIF orientation applied
+  (`read_image`);
 - `none`: the stored pixels as they are, EXIF ignored;
-- `search`: as `exif`, and pairs with few matches are matched again with the
-  second image turned by 90, 180 and 270 degrees. A pair verifies when a quick
-  fundamental-matrix RANSAC (threshold `ransac_px` matching-frame pixels) keeps
-  at least `min_inliers` of its matches. Every pair is matched as given first;
-  the pairs that verify join their images into groups of one orientation
-  (`TurnGroups`). Only a pair that does not verify and joins two groups is
-  retried at the three turns; a turn that verifies joins the groups with that
-  relative turn, and a later pair between them is tried once, at the turn the
-  groups imply. The try with the most RANSAC inliers is kept (the unturned one on
-  ties) and its second keypoints are mapped back into the unturned frame, so the
-  rest of the pipeline never sees the turn. A collection whose pairs connect its
-  images as given is therefore never retried; `localize` retries each query's
-  weak pairs (`search_turns`).
+- `search` (the SfM commands' default): as `exif`, and pairs with few verified
+  matches are matched again with the second image turned by 90, 180 and 270
+  degrees: in the SfM commands only the pairs that join images the verified
+  pairs leave apart (`sfm/searches.py`, with `TurnGroups`); in `localize` each
+  query pair that does not verify (`search_turns`). A pair verifies when a quick
+  fundamental-matrix RANSAC (threshold `ransac_px` matching-frame pixels) keeps at
+  least `min_inliers` of its matches; the try with the most RANSAC inliers is kept
+  (the unturned one on ties) and its second keypoints are mapped back into the
+  unturned frame, so the rest of the pipeline never sees the turn.
 
 Turns are clockwise quarter turns `k` (1, 2, 3), made by `np.rot90(image, -k)`.
 """

@@ -6,12 +6,14 @@ import cv2
 import numpy as np
 import pytest
 
+from oamatcher_sfm.io.geometry import f_inliers
 from oamatcher_sfm.io.images import read_image
 from oamatcher_sfm.matcher import make_matcher
 from oamatcher_sfm.sfm import h5
 from oamatcher_sfm.sfm.images import inspect_image
-from oamatcher_sfm.sfm.match import PENDING, MatchConfig, match_pairs
+from oamatcher_sfm.sfm.match import MatchConfig, match_pairs
 from oamatcher_sfm.sfm.pair_run import PairRun
+from oamatcher_sfm.sfm.searches import PENDING
 from oamatcher_sfm.sfm.upright import TurnGroups, UprightConfig, turn
 
 
@@ -140,3 +142,38 @@ def test_search_and_as_given_caches_are_not_mixed(shared_data, tmp_path, shipped
     search = MatchConfig(upright=UprightConfig(mode="search"), progress=False)
     stats = match_pairs(shipped, infos, pairs[:2], raw, search)
     assert stats.skipped == 0 and stats.matched == 2
+
+
+def test_the_scale_search_joins_a_zoomed_out_copy_to_its_group(
+    shared_data, tmp_path, shipped
+):
+    infos, _ = _collection(shared_data, tmp_path / "im")
+    b = read_image(tmp_path / "im" / "B.png")
+    zoomed = cv2.resize(b, (144, 144), interpolation=cv2.INTER_AREA)  # 0.45 of B
+    cv2.imwrite(str(tmp_path / "im" / "Z.png"), zoomed[..., ::-1])
+    infos["Z.png"] = inspect_image(tmp_path / "im", "Z.png")
+    pairs = [("A.png", "B.png"), ("A.png", "Z.png"), ("B.png", "Z.png")]
+    exif = UprightConfig(mode="exif")
+    conf = MatchConfig(upright=exif, progress=False)
+    scaled = make_matcher("oamatcher", None, "cpu", 320, {"scale_search": (0.5, 2)})
+    found = {}
+    for name, matcher in (("plain", shipped), ("search", scaled)):
+        raw = tmp_path / f"{name}.h5"
+        stats = match_pairs(matcher, infos, pairs, raw, conf)
+        if name == "plain":  # no search on: no turns or inliers stored
+            assert h5.raw_turns(raw, [h5.raw_key(*p) for p in pairs]) == {}
+            continue
+        turns = h5.raw_turns(raw, [h5.raw_key(*p) for p in pairs])
+        found = {p[1][0] + p[0][0]: turns[h5.raw_key(*p)] for p in pairs}
+    # A-B verifies as given; Z (B zoomed out 2.2x) does not, with A or B, until
+    # one of its pairs is matched with the larger image shrunk by half; then Z is
+    # in the group, and its other pair is not tried again.
+    assert found["BA"][1] >= 50
+    joined = [k for k in ("ZA", "ZB") if found[k][1] >= 50]
+    assert joined and stats.scaled >= 1 and 1 <= stats.retried <= 2
+    assert all(found[k][0] == 0 for k in found)  # no turn searched in exif mode
+    # Without the scale search neither pair with Z verifies.
+    plain = tmp_path / "plain.h5"
+    run = {(a[0], b[0]): (k0, k1) for a, b, k0, k1, _ in h5.iter_raw(plain, pairs)}
+    for key in (("B", "Z"), ("A", "Z")):
+        assert f_inliers(*run[key], 2.0) < 50

@@ -1,0 +1,112 @@
+"""The searches of the SfM matching: pairs that do not verify as given, tried again
+with image 1 turned (`--upright search`, `sfm/upright.py`) or with one image
+shrunk (`--scale-search`, `MatcherConfig.scale_search`).
+
+`match_pairs` matches every pair as given first. A pair verifies when a quick
+fundamental-matrix RANSAC keeps at least `UprightConfig.min_inliers` of its matches
+(threshold `ransac_px` matching pixels); verified pairs join their images into
+groups of one orientation (`TurnGroups`). Then, in the matching order, each pair
+that did not verify is
+
+- left as given when its images are already in one group at turn 0 (the search
+  is for images the collection cannot connect, not for every weak pair);
+- tried once at the turn the groups imply when they imply another;
+- tried at each of the three turns and each scale when it joins two groups.
+
+The try with the most RANSAC inliers is kept (the first on ties); a kept try that
+verifies joins the groups (at its turn; a shrunk try at turn 0). A collection
+whose pairs connect its images as given is never tried again. A pair is written
+with a pending identity until it has been searched, so an interrupted run matches
+it again; the raw cache keeps each pair's turn and inliers, from which a rerun
+rebuilds the groups (`cached_groups`). A shard (`--shard`) groups its own pairs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..io import h5
+from .pair_run import PairRun, scale_search
+from .upright import TurnGroups, UprightConfig
+
+PENDING = " search-pending"  # signature suffix of a pair not yet searched
+TURNS = (1, 2, 3)
+
+
+def searching(matcher: Any, upright: UprightConfig) -> bool:
+    """Whether `match_pairs` runs the searches: a turn or a scale search is on."""
+    return upright.mode == "search" or bool(scale_search(matcher))
+
+
+def cached_groups(path: Path, cached: Sequence, conf: UprightConfig) -> TurnGroups:
+    """The turn groups the `cached` pairs of the raw cache at `path` make: each one
+    that verifies joins its images at the turn it was kept at."""
+    groups = TurnGroups()
+    found = h5.raw_turns(path, [h5.raw_key(a, b) for a, b in cached])
+    for a, b in cached:
+        k, n = found.get(h5.raw_key(a, b), (0, -1))
+        if n >= conf.min_inliers:
+            groups.join(a, b, k)
+    return groups
+
+
+@dataclass(frozen=True)
+class Found:
+    """What the searches did: pairs matched again, kept turned, kept shrunk."""
+
+    retried: int = 0
+    turned: int = 0
+    scaled: int = 0
+
+
+def tries(run: PairRun, groups: TurnGroups, pair: tuple[str, str], turning: bool):
+    """[(turn, scaled?, make matches)] for a pair that did not verify (module doc)."""
+    a, b = pair
+    known = groups.relative(a, b)
+    if known is not None:
+        return [(known, False, lambda: run.turned(a, b, known))] if known else []
+    out: list[tuple[int, bool, Callable[[], dict]]] = []
+    for k in TURNS if turning else ():
+        out.append((k, False, lambda k=k: run.turned(a, b, k)))
+    for r in run.scales:
+        out.append((0, True, lambda r=r: run.scaled(a, b, r)))
+    return out
+
+
+def search_pending(
+    run: PairRun,
+    groups: TurnGroups,
+    pending: Sequence[tuple[str, str, int]],
+    conf: Any,
+    output: tuple,
+) -> Found:
+    """Search the `pending` (a, b, inliers as given) pairs in order and write each
+    final: its best try, or its identity made final when the matches as given
+    stay. `conf`: the `MatchConfig`; `output` = (open raw cache, writer)."""
+    from tqdm import tqdm
+
+    f, writer = output
+    upright = conf.upright
+    retried = turned = scaled = 0
+    disable = not conf.progress or not pending
+    for a, b, most in tqdm(pending, desc="searches", disable=disable):
+        options = tries(run, groups, (a, b), upright.mode == "search")
+        best = None
+        for k, shrunk, make in options:
+            out = make()
+            n = run.inliers(b, out, upright.ransac_px)
+            if n > most:
+                best, most = (k, shrunk, out), n
+        retried += bool(options)
+        if best is None:  # kept as given: only its identity changes
+            h5.set_raw_identity(f, a, b, writer.identity(a, b))
+            continue
+        k, shrunk, out = best
+        if most >= upright.min_inliers:
+            groups.join(a, b, k)
+        writer(f, a, b, out, (k, most))
+        turned, scaled = turned + (k > 0), scaled + shrunk
+    return Found(retried, turned, scaled)
