@@ -3,7 +3,9 @@
 For every scene folder (`images/`, `sparse_gt/`) and matcher, runs `reconstruct`
 (exhaustive pairs, incremental mapper unless told otherwise) and compares
 `sparse/0` to the ground truth after a robust similarity alignment of the camera
-centres (`eval.sfm_accuracy.compare_to_ground_truth`). Writes one JSON:
+centres (`eval.sfm_accuracy.compare_to_ground_truth`). A scene named in `--scenes`
+without `sparse_gt/` (a collection of `train_scenes`) gets the run's figures only.
+Writes one JSON:
 
     {"config": {...}, "scenes": {scene: {matcher: {registered, num_images,
      points3D, mean_track_length, mean_reprojection_error, center_error_median,
@@ -11,6 +13,8 @@ centres (`eval.sfm_accuracy.compare_to_ground_truth`). Writes one JSON:
 
     python pipelines/benchmark_sfm.py --weights random --resize 320   # plumbing
     python pipelines/benchmark_sfm.py                                  # shipped model
+    python pipelines/benchmark_sfm.py --data ../shared/data/train_scenes \
+        --scenes cyprus tum_indoor --upright exif                       # no search
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.sfm.mapping import MAPPERS
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
+from oamatcher_sfm.sfm.upright import UPRIGHT_MODES
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "strecha"
@@ -64,14 +69,16 @@ def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, ar
         result["error"] = str(err)
     result.update({k: summary.get(k) for k in KEYS})
     result["time_s"] = summary.get("time_s")
+    result["match"] = summary.get("match")  # pairs retried, kept turned or shrunk
     result["merged_tracks"] = summary.get("merged_tracks")
-    if (output / "sparse" / "0").is_dir():
+    if (output / "sparse" / "0").is_dir() and (scene / "sparse_gt").is_dir():
         acc = compare_to_ground_truth(output / "sparse" / "0", scene / "sparse_gt")
         result.update({k: acc.get(k) for k in ACC})
     return result
 
 
 def main(argv: list[str] | None = None) -> int:
+    base = ReconstructConfig()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--scenes", nargs="*", help="default: every folder in --data")
@@ -88,6 +95,10 @@ def main(argv: list[str] | None = None) -> int:
         "--scale-search", type=float, nargs="+", default=(), metavar="R",
         help="oamatcher: relative scales each pair is also matched at",
     )  # fmt: skip
+    parser.add_argument(
+        "--upright", choices=UPRIGHT_MODES, default=base.match.upright.mode,
+        help="oamatcher: which way up images are matched (sfm/upright.py)",
+    )  # fmt: skip
     parser.add_argument("--device", default="auto")
     parser.add_argument("--mapper", choices=MAPPERS, default="incremental")
     parser.add_argument(
@@ -98,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--output", type=Path, default=None, help="the JSON file")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s] %(message)s")
-    base = ReconstructConfig()
+    upright = replace(base.match.upright, mode=args.upright)
+    base = replace(base, match=replace(base.match, upright=upright))
     conf = replace(
         base, weights=args.weights, resize_max=args.resize, device=args.device,
         max_matches=None if args.max_matches == "all" else int(args.max_matches),

@@ -204,8 +204,8 @@ def image_options() -> dict[str, Option]:
                 "help": "exif: match EXIF-upright images; none: as stored; search: "
                 "as exif, and a pair with few verified matches that joins images "
                 "not yet joined by verified pairs is matched again with image 2 "
-                "turned 90/180/270 (localize: every such pair). Default search "
-                "(localize: exif)",
+                "turned 90/180/270 (localize: a query none of whose pairs "
+                "verifies, until a turn verifies). Default search (localize: exif)",
             },
         ),
         "--upright-min-inliers": (

@@ -39,10 +39,16 @@ import pycolmap
 
 from ..errors import DataError, OAMatcherError
 from ..io.geometry import from_colmap, to_colmap
-from .pair_run import mask_of, match_db
+from .pair_run import db_matcher, mask_of
 from .poses import read_query_list, resolve_model, write_poses
 from .retrieval import ImageSet, RetrievalConfig, rank_images
-from .upright import UprightConfig, image_reader, matching_infos
+from .upright import (
+    UprightConfig,
+    image_reader,
+    matching_infos,
+    search_query,
+    upright_size,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -378,15 +384,23 @@ class _Localizer:
         conf = self.conf
         load = functools.partial(self.read_image, info)
         fq = self.feats.get(("q", res.name), load, mask_of(conf.query_masks, info))
+        infos = {d: self._db_info(d) for d in res.db_images}
+        scales = {d: _radius_scale(self.feats.matcher, i) for d, i in infos.items()}
+        turned = {
+            d: db_matcher(self.feats, fq, i, conf.masks, conf.upright.mode)
+            for d, i in infos.items()
+        }
+        found = {d: turned[d](0) for d in infos}
+        if conf.upright.mode == "search":
+            sizes = {d: upright_size(i) for d, i in infos.items()}
+            again = lambda d, k: turned[d](k)  # noqa: E731
+            found = search_query(found, again, sizes, conf.upright, scales)
         pts2d, pids, scores = [], [], []
-        for d in res.db_images:
-            dinfo = self._db_info(d)
-            scale = _radius_scale(self.feats.matcher, dinfo)
-            out = match_db(self.feats, fq, dinfo, (conf.masks, conf.upright), scale)
+        for d, out in found.items():
             kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
-            kd = dinfo.to_raw(np.asarray(out["keypoints1"], np.float64))
+            kd = infos[d].to_raw(np.asarray(out["keypoints1"], np.float64))
             res.num_matches += len(kq)
-            idx, ids, _ = lift_matches(kd, self.reg[d], conf.radius * scale)
+            idx, ids, _ = lift_matches(kd, self.reg[d], conf.radius * scales[d])
             pts2d.append(kq[idx])
             pids.append(ids)
             scores.append(np.asarray(out["confidence"], np.float64)[idx])

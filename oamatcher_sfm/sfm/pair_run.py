@@ -20,12 +20,11 @@ from ..io.masks import read_mask, read_upright_mask
 from ..matcher import matcher_resize_max, matching_scale
 from .lru import LRU
 from .upright import (
-    UprightConfig,
     check_mode,
     image_reader,
-    search_turns,
     turn,
     unturn_points,
+    upright_size,
 )
 
 
@@ -76,9 +75,7 @@ class PairRun:
 
     def size(self, n: str) -> tuple[int, int]:
         """(w, h) of image n in the frame it is matched in (EXIF applied)."""
-        info = self.images[n]
-        w, h = info.width, info.height
-        return (w, h) if info.orientation <= 4 else (h, w)
+        return upright_size(self.images[n])
 
     def _turned(self, n: str, k: int) -> tuple[np.ndarray, np.ndarray | None]:
         mask = None if self.mask is None else turn(self.mask(n), k)
@@ -132,29 +129,16 @@ class PairRun:
         return out
 
 
-def match_db(
-    feats: Any,
-    fq: Any,
-    dinfo: Any,
-    options: tuple[Path | None, UprightConfig],
-    scale: float,
-) -> dict:
-    """Localization: the query's features `fq` against database image `dinfo`
-    through `feats` (localize's feature cache), with the database masks and, for
-    `--upright search`, the database image turned when too few matches verify.
-    `options` = (database masks folder, upright config)."""
-    masks, upright = options
+def db_matcher(feats: Any, fq: Any, dinfo: Any, masks: Path | None, mode: str):
+    """Localization: k -> the query's features `fq` matched against database
+    image `dinfo` turned by k quarter turns (keypoints1 in the turned frame),
+    through `feats` (localize's feature cache), with the database masks."""
     mask = mask_of(masks, dinfo)
-    read = image_reader(upright.mode)
+    read = image_reader(mode)
 
     def turned(k: int) -> dict:
         m = None if mask is None else (lambda: turn(mask(), k))
         fd = feats.get(("db", dinfo.name, k), lambda: turn(read(dinfo), k), m)
         return feats.match(fq, fd)
 
-    out = turned(0)
-    if upright.mode != "search":
-        return out
-    w, h = dinfo.width, dinfo.height
-    size = (w, h) if dinfo.orientation <= 4 else (h, w)
-    return search_turns(out, turned, size, upright, scale).matches
+    return turned

@@ -9,8 +9,9 @@ matched in matters:
 - `search` (the SfM commands' default): as `exif`, and pairs with few verified
   matches are matched again with the second image turned by 90, 180 and 270
   degrees: in the SfM commands only the pairs that join images the verified
-  pairs leave apart (`sfm/searches.py`, with `TurnGroups`); in `localize` each
-  query pair that does not verify (`search_turns`). A pair verifies when a quick
+  pairs leave apart (`sfm/searches.py`, with `TurnGroups`); in `localize` the
+  pairs of a query none of whose pairs verifies, until one verifies at a turn
+  (`search_query`). A pair verifies when a quick
   fundamental-matrix RANSAC (threshold `ransac_px` matching-frame pixels) keeps at
   least `min_inliers` of its matches; the try with the most RANSAC inliers is kept
   (the unturned one on ties) and its second keypoints are mapped back into the
@@ -79,6 +80,12 @@ def matching_infos(images: dict, mode: str) -> dict:
     return {n: replace(i, orientation=1) for n, i in images.items()}
 
 
+def upright_size(info: Any) -> tuple[int, int]:
+    """(w, h) of an image (an `ImageInfo`) in the frame it is matched in."""
+    w, h = info.width, info.height
+    return (w, h) if info.orientation <= 4 else (h, w)
+
+
 def turn(image: np.ndarray, k: int) -> np.ndarray:
     """`image` turned clockwise by k quarter turns."""
     return np.ascontiguousarray(np.rot90(image, -k))
@@ -110,22 +117,24 @@ class TurnResult:
     inliers: tuple[int, ...]
 
 
-def search_turns(
+def search_turns(  # noqa: PLR0913
     first: dict,
     match_turned: Callable[[int], dict],
     size1: tuple[int, int],
     conf: UprightConfig,
     scale: float = 1.0,
+    turns: tuple[int, ...] = (1, 2, 3),
 ) -> TurnResult:
     """`first` (image 1 unturned) or, when it has too few inliers, the best of the
-    matches `match_turned(k)` (image 1 turned by k, keypoints1 in that frame)
-    with keypoints1 mapped back. `scale`: stored pixels per matching pixel."""
+    matches `match_turned(k)` for k in `turns` (image 1 turned by k, keypoints1
+    in that frame) with keypoints1 mapped back. `scale`: stored pixels per
+    matching pixel."""
     threshold = conf.ransac_px * scale
     best = f_inliers(first["keypoints0"], first["keypoints1"], threshold)
     tries, kept, k_best = [best], first, 0
     if best >= conf.min_inliers:
         return TurnResult(first, 0, tuple(tries))
-    for k in (1, 2, 3):
+    for k in turns:
         out = dict(match_turned(k))
         out["keypoints1"] = unturn_points(np.asarray(out["keypoints1"]), k, size1)
         n = f_inliers(out["keypoints0"], out["keypoints1"], threshold)
@@ -168,3 +177,35 @@ class TurnGroups:
         (ra, ta), (rb, tb) = self.find(a), self.find(b)
         if ra != rb:
             self.parent[rb], self.offset[rb] = ra, (ta + k - tb) % 4
+
+
+def search_query(
+    first: dict[str, dict],
+    match_turned: Callable[[str, int], dict],
+    sizes: dict[str, tuple[int, int]],
+    conf: UprightConfig,
+    scales: dict[str, float],
+) -> dict[str, dict]:
+    """Localization's turn search over one query's database pairs, `first` (db
+    name -> matches as given, in retrieval order): as given when any pair
+    verifies (the query is upright to the model); else each pair in order is
+    searched (`search_turns`) at the three turns until one verifies at a turn,
+    and the pairs after it at that turn only. `match_turned(d, k)`: the matches
+    with database image d turned by k; `sizes`, `scales`: per database image."""
+
+    def verified(d: str) -> bool:
+        k0, k1 = first[d]["keypoints0"], first[d]["keypoints1"]
+        return f_inliers(k0, k1, conf.ransac_px * scales[d]) >= conf.min_inliers
+
+    if any(verified(d) for d in first):
+        return first
+    out, known = {}, None
+    for d, matches in first.items():
+        turns = (1, 2, 3) if known is None else (known,)
+        found = search_turns(
+            matches, lambda k, d=d: match_turned(d, k), sizes[d], conf, scales[d], turns
+        )
+        out[d] = found.matches
+        if known is None and found.turn and max(found.inliers) >= conf.min_inliers:
+            known = found.turn
+    return out

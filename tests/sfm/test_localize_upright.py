@@ -59,9 +59,44 @@ def test_search_localizes_through_the_turn(scene):  # noqa: F811
     assert res.pose is not None, res.reason
     rot, pos = _errors(res.pose, pose)
     assert rot < 0.1 and pos < 0.02, (rot, pos)
+    # 7 database images as given, the first at the three turns (found: 2), the
+    # other six at that turn only (the per-pair rule before: 7 + 7 * 3).
     assert set(matcher.turns_seen) == {0, 1, 2, 3}
+    assert matcher.turns_seen == [0] * 7 + [1, 2, 3] + [2] * 6
     plain, matcher, _ = _localize(scene, "exif")
     assert plain.pose is None and set(matcher.turns_seen) == {0}
+
+
+class OneBlindMatcher(GeometricMatcher):
+    """GeometricMatcher with random matches for one database image; counts the
+    pairs it matches."""
+
+    def __init__(self, *args, blind):
+        super().__init__(*args)
+        self.blind, self.calls = blind, 0
+
+    def match_features(self, query_id, db_id):
+        self.calls += 1
+        if db_id != self.blind:
+            return super().match_features(query_id, db_id)
+        n, size = 120, (self.camera.width, self.camera.height)
+        return {
+            "keypoints0": self.rng.uniform(0, size, (n, 2)),
+            "keypoints1": self.rng.uniform(0, size, (n, 2)),
+            "confidence": np.ones(n),
+        }
+
+
+def test_an_upright_query_is_not_searched_for_its_weak_pairs(scene):  # noqa: F811
+    model, pose, camera, root, db = scene
+    blind = sorted(model.reg_image_ids())[0]
+    matcher = OneBlindMatcher(model, pose, camera, blind=blind)
+    upright = UprightConfig(mode="search", min_inliers=50)
+    conf = LocalizeConfig(upright=upright, progress=False)
+    queries = Queries(["query.png"], root / "q", {"query.png": camera}, db)
+    (res,) = localize(model, root / "db", queries, matcher, conf)
+    assert res.pose is not None, res.reason
+    assert matcher.calls == 7  # the other pairs verify: none tried turned
 
 
 class RecordingMatcher(GeometricMatcher):
