@@ -45,6 +45,8 @@ class SiftMatcher:
     >>> out["keypoints0"], out["keypoints1"], out["confidence"]
     """
 
+    rotation_invariant = True  # the turn search of `sfm/searches.py` skips it
+
     def __init__(self, conf: SiftConfig | None = None):
         self.conf = conf or SiftConfig()
         self._extractor = None  # created on first use: no work at construction

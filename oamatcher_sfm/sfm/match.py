@@ -31,7 +31,7 @@ from ..matcher import PairMatcher, matcher_signature
 from .images import ImageInfo
 from .merge import MergeConfig
 from .pair_run import LRU as _LRU  # noqa: F401 (tests use the name)
-from .pair_run import PairRun
+from .pair_run import PairRun, scale_search
 from .pairs import Pair
 from .refine import RefineConfig
 from .searches import PENDING, Found, cached_groups, search_pending, searching
@@ -231,7 +231,10 @@ def cache_signature(
     sig = signature or matcher_signature(matcher)
     if conf.upright != UprightConfig(mode="exif"):
         sig += f" upright={conf.upright}"
-    sig += " by-groups" if searching(matcher, conf.upright) else ""
+    # the rule in effect, whatever the matcher (SIFT is never turned, the label
+    # stays: a wrapper of it shares its caches)
+    by_groups = conf.upright.mode == "search" or scale_search(matcher)
+    sig += " by-groups" if by_groups else ""
     return sig + masks_signature(conf.masks, list(names))
 
 
@@ -247,7 +250,8 @@ def match_pairs(
     The cache is keyed on `matcher_signature(matcher)` with the upright search and
     the masks added (`cache_signature`): a cached pair is reused only when it was
     made from the same two image files (`ImageInfo.digest`) with the same
-    signature; the others are matched again.
+    signature; the others are matched again. With a turn or scale search on,
+    the pairs that do not verify as given are then searched (`sfm/searches.py`).
     """
     from tqdm import tqdm
 
@@ -301,7 +305,11 @@ class _RawWriter:
 
     def __init__(self, images: Mapping[str, ImageInfo], sig: str, min_score: float):
         self.images, self.sig, self.min_score = images, sig, min_score
-        self.total = 0
+        self.counts: dict[tuple[str, str], int] = {}  # the last write of each pair
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
 
     def identity(self, a: str, b: str, final: bool = True) -> h5.Identity:
         sig = self.sig if final else self.sig + PENDING
@@ -314,7 +322,7 @@ class _RawWriter:
         k1 = self.images[b].to_raw(np.asarray(out["keypoints1"], np.float64)[keep])
         identity = self.identity(a, b, final)
         h5.write_raw(f, a, b, k0, k1, scores[keep], identity, turn=turn)
-        self.total += int(keep.sum())
+        self.counts[a, b] = int(keep.sum())
 
 
 def _split_cached(
@@ -338,7 +346,7 @@ def _split_cached(
             stale += old is not None
     if stale:
         why = "were made from other image files, by another matcher or before "
-        why += "their turn search ended"
+        why += "their search ended"
         logger.info("%d cached pairs %s: matched again", stale, why)
     return todo, cached
 

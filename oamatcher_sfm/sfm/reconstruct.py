@@ -407,7 +407,8 @@ def search_hint(conf: ReconstructConfig, dense: bool, left: list[str]) -> str | 
         return None
     few = ", ".join(left[:5]) + (f" and {len(left) - 5} more" if len(left) > 5 else "")
     return (
-        f"{len(left)} of the images are not registered ({few}): "
+        f"{len(left)} of the images {'is' if len(left) == 1 else 'are'} not "
+        f"registered ({few}): "
         + "; ".join(tries)
         + " (each search costs matching time; MODEL_CARD.md has figures)"
     )

@@ -36,9 +36,15 @@ PENDING = " search-pending"  # signature suffix of a pair not yet searched
 TURNS = (1, 2, 3)
 
 
+def turning(matcher: Any, upright: UprightConfig) -> bool:
+    """Whether turns are searched: `--upright search`, and a matcher that is not
+    rotation invariant (SIFT is: `rotation_invariant`)."""
+    return upright.mode == "search" and not getattr(matcher, "rotation_invariant", 0)
+
+
 def searching(matcher: Any, upright: UprightConfig) -> bool:
     """Whether `match_pairs` runs the searches: a turn or a scale search is on."""
-    return upright.mode == "search" or bool(scale_search(matcher))
+    return turning(matcher, upright) or bool(scale_search(matcher))
 
 
 def cached_groups(path: Path, cached: Sequence, conf: UprightConfig) -> TurnGroups:
@@ -93,7 +99,7 @@ def search_pending(
     retried = turned = scaled = 0
     disable = not conf.progress or not pending
     for a, b, most in tqdm(pending, desc="searches", disable=disable):
-        options = tries(run, groups, (a, b), upright.mode == "search")
+        options = tries(run, groups, (a, b), turning(run.matcher, upright))
         best = None
         for k, shrunk, make in options:
             out = make()

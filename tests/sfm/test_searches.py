@@ -177,3 +177,16 @@ def test_the_scale_search_joins_a_zoomed_out_copy_to_its_group(
     run = {(a[0], b[0]): (k0, k1) for a, b, k0, k1, _ in h5.iter_raw(plain, pairs)}
     for key in (("B", "Z"), ("A", "Z")):
         assert f_inliers(*run[key], 2.0) < 50
+
+
+def test_what_is_searched_depends_on_the_matcher(shipped):
+    from oamatcher_sfm.baselines import SiftMatcher
+    from oamatcher_sfm.sfm.searches import searching, turning
+
+    search, exif = UprightConfig(mode="search"), UprightConfig(mode="exif")
+    assert turning(shipped, search) and searching(shipped, search)
+    assert not searching(shipped, exif)
+    # SIFT is rotation invariant: no turn search even when asked for
+    assert not turning(SiftMatcher(), search) and not searching(SiftMatcher(), search)
+    scaled = make_matcher("oamatcher", None, "cpu", 320, {"scale_search": (0.5,)})
+    assert searching(scaled, exif) and not turning(scaled, exif)
