@@ -8,9 +8,9 @@ Layouts (DESIGN.md):
 - `raw_matches.h5[raw_key(name0, name1)]`: `keypoints0`, `keypoints1` (M, 2)
   float32, `scores` (M,) float32; attributes `name0`, `name1`, `hash0`, `hash1`
   (sha256 of the image files) and `matcher` (the matcher's signature): a pair is
-  reused only while all three are the same; with `--upright search`, also `turn`
+  reused only while all three are the same; with a search on, also `turn`
   (quarter turns of image 1 it was matched at) and `inliers` (its F-RANSAC
-  inliers), from which a rerun rebuilds the turn groups (`sfm/upright.py`). A
+  inliers), from which a rerun rebuilds the groups of `sfm/searches.py`. A
   group is written whole and then flagged `complete`, so an interrupted run never
   trusts half a pair.
 
@@ -105,7 +105,7 @@ def write_raw(  # noqa: PLR0913 (sfm/match.py passes seven by position)
     """Write one pair's dense matches into the open raw cache `f` and flush it.
 
     `identity`: the two images' sha256 and the matcher's signature; `turn`: the
-    turn search's (quarter turns of image 1, F-RANSAC inliers), see `raw_turns`.
+    searches' (quarter turns of image 1, F-RANSAC inliers), see `raw_turns`.
     """
     key = raw_key(name0, name1)
     if key in f:
@@ -124,7 +124,7 @@ def write_raw(  # noqa: PLR0913 (sfm/match.py passes seven by position)
 
 def set_raw_identity(f: h5py.File, name0: str, name1: str, identity: Identity):
     """Give the complete pair (name0, name1) of the open raw cache `f` another
-    identity (a pair whose turn search ended keeping the matches it had)."""
+    identity (a pair whose search ended keeping the matches it had)."""
     g = f[raw_key(name0, name1)]
     g.attrs["hash0"], g.attrs["hash1"], g.attrs["matcher"] = identity
     f.flush()

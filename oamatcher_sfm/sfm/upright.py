@@ -11,11 +11,11 @@ matched in matters:
   degrees: in the SfM commands only the pairs that join images the verified
   pairs leave apart (`sfm/searches.py`, with `TurnGroups`); in `localize` the
   pairs of a query none of whose pairs verifies, until one verifies at a turn
-  (`search_query`). A pair verifies when a quick
-  fundamental-matrix RANSAC (threshold `ransac_px` matching-frame pixels) keeps at
-  least `min_inliers` of its matches; the try with the most RANSAC inliers is kept
-  (the unturned one on ties) and its second keypoints are mapped back into the
-  unturned frame, so the rest of the pipeline never sees the turn.
+  (`search_query`). A pair verifies when a quick fundamental-matrix RANSAC
+  (threshold `ransac_px` matching-frame pixels) keeps at least `min_inliers` of
+  its matches; the try with the most RANSAC inliers is kept (the unturned one on
+  ties) and its second keypoints are mapped back into the unturned frame, so the
+  rest of the pipeline never sees the turn.
 
 Turns are clockwise quarter turns `k` (1, 2, 3), made by `np.rot90(image, -k)`.
 """
