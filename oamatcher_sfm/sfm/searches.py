@@ -13,8 +13,9 @@ that did not verify is
 - tried once at the turn the groups imply when they imply another;
 - tried at each of the three turns and each scale when it joins two groups.
 
-The try with the most RANSAC inliers is kept (the first on ties); a kept try that
-verifies joins the groups (at its turn; a shrunk try at turn 0). A collection
+A try is kept only when it verifies and has more than `MARGIN` times the inliers
+of the matches as given (the try with the most, the first on ties); it joins the
+groups (at its turn; a shrunk try at turn 0). A collection
 whose pairs connect its images as given is never tried again. A pair is written
 with a pending identity until it has been searched, so an interrupted run matches
 it again; the raw cache keeps each pair's turn and inliers, from which a rerun
@@ -34,6 +35,11 @@ from .upright import TurnGroups, UprightConfig
 
 PENDING = " search-pending"  # signature suffix of a pair not yet searched
 TURNS = (1, 2, 3)
+# A try replaces a pair's matches as given only when it verifies and has more than
+# MARGIN times their inliers: garbage tries (dense matches of views that do not
+# overlap keep tens of RANSAC inliers) never replace weak real matches, while a
+# turned or zoomed pair found gains tenfold or more (MODEL_CARD.md).
+MARGIN = 2
 
 
 def turning(matcher: Any, upright: UprightConfig) -> bool:
@@ -98,9 +104,9 @@ def search_pending(
     upright = conf.upright
     retried = turned = scaled = 0
     disable = not conf.progress or not pending
-    for a, b, most in tqdm(pending, desc="searches", disable=disable):
+    for a, b, given in tqdm(pending, desc="searches", disable=disable):
         options = tries(run, groups, (a, b), turning(run.matcher, upright))
-        best = None
+        best, most = None, max(upright.min_inliers - 1, MARGIN * given)
         for k, shrunk, make in options:
             out = make()
             n = run.inliers(b, out, upright.ransac_px)
@@ -111,8 +117,7 @@ def search_pending(
             h5.set_raw_identity(f, a, b, writer.identity(a, b))
             continue
         k, shrunk, out = best
-        if most >= upright.min_inliers:
-            groups.join(a, b, k)
+        groups.join(a, b, k)
         writer(f, a, b, out, (k, most))
         turned, scaled = turned + (k > 0), scaled + shrunk
     return Found(retried, turned, scaled)

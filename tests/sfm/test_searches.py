@@ -90,6 +90,10 @@ def test_only_pairs_between_groups_are_searched_and_a_found_turn_is_reused(
     assert got["B", "D"] == (2, got["B", "D"][1]) and got["B", "D"][1] >= 50
     assert got["C", "D"][0] == 2 and got["C", "D"][1] >= 50
     assert stats.retried == 3 and stats.matched == 6
+    # A-D overlap nowhere: their turned tries are garbage, and garbage with more
+    # RANSAC inliers than the matches as given does not replace them (a try must
+    # verify, with more than twice the inliers as given).
+    assert got["A", "D"][0] == 0 and got["A", "D"][1] < 50 and stats.turned == 2
     assert matcher.calls <= 6 + 3 + 3 + 1
     # The kept C-D matches are right: D's keypoints, mapped back into its frame,
     # are C's turned by half a turn.
