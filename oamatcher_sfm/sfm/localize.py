@@ -39,7 +39,7 @@ import pycolmap
 
 from ..errors import DataError, OAMatcherError
 from ..io.geometry import from_colmap, to_colmap
-from .pair_run import db_matcher, mask_of
+from .pair_run import db_matcher, mask_of, reuses_features
 from .poses import read_query_list, resolve_model, write_poses
 from .retrieval import ImageSet, RetrievalConfig, rank_images
 from .upright import (
@@ -216,7 +216,7 @@ class _Features:
         from .lru import LRU
 
         self.matcher, self.cache = matcher, LRU(None, size)
-        self.reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
+        self.reuse = reuses_features(matcher)
 
     def get(
         self,

@@ -28,10 +28,16 @@ from .upright import (
 )
 
 
+def reuses_features(matcher: Any) -> bool:
+    """Whether `matcher` matches stored features (`extract` / `match_features`),
+    so an image's features can serve all its pairs."""
+    return hasattr(matcher, "extract") and hasattr(matcher, "match_features")
+
+
 def scale_search(matcher: Any) -> tuple[float, ...]:
     """The relative scales `PairRun` tries for `matcher`: its `scale_search` when
-    it can match stored features (`extract` / `match_features`), else none."""
-    if not (hasattr(matcher, "extract") and hasattr(matcher, "match_features")):
+    it `reuses_features`, else none."""
+    if not reuses_features(matcher):
         return ()
     return tuple(getattr(getattr(matcher, "conf", None), "scale_search", ()))
 
@@ -64,7 +70,7 @@ class PairRun:
         check_mode(conf.upright)
         self.matcher, self.images = matcher, images
         read = image_reader(conf.upright.mode)
-        self.reuse = hasattr(matcher, "extract") and hasattr(matcher, "match_features")
+        self.reuse = reuses_features(matcher)
         # with feature reuse the pixels are read once per extraction: keep two
         size, limit = conf.cache_size, conf.cache_mb << 20
         pixels = 2 if self.reuse else size
