@@ -52,6 +52,19 @@ positive = at_least(1)
 pixels = at_least(64)  # a longer side to match at; the 1/8 grid needs cells
 
 
+def threads(text: str) -> int:
+    """An argparse type: a number of threads, 1 or more, or -1 (every core)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1 and value != -1:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: use 1 thread or more, or -1 for every core"
+        )
+    return value
+
+
 def positive_or_all(text: str) -> int | None:
     """An argparse type: a whole number 1 or more, or `all` (None: no limit)."""
     return None if text == "all" else positive(text)

@@ -4,7 +4,9 @@ For every scene folder (`images/`, `sparse_gt/`) and matcher, runs `reconstruct`
 (exhaustive pairs, incremental mapper unless told otherwise) and compares
 `sparse/0` to the ground truth after a robust similarity alignment of the camera
 centres (`eval.sfm_accuracy.compare_to_ground_truth`). A scene named in `--scenes`
-without `sparse_gt/` (a collection of `train_scenes`) gets the run's figures only.
+without `sparse_gt/` (`sfm/sacre_coeur`, a collection of `train_scenes`) is compared
+to SIFT's model of the same run instead when SIFT ran (keys `*_vs_sift`: a pseudo
+ground truth, as MegaDepth's are SIFT reconstructions, so it favours SIFT).
 Writes one JSON:
 
     {"config": {...}, "scenes": {scene: {matcher: {registered, num_images,
@@ -15,6 +17,7 @@ Writes one JSON:
     python pipelines/benchmark_sfm.py                                  # shipped model
     python pipelines/benchmark_sfm.py --data ../shared/data/train_scenes \
         --scenes cyprus tum_indoor --upright exif                       # no search
+    python pipelines/benchmark_sfm.py --data ../shared/data/sfm --scenes sacre_coeur
 """
 
 from __future__ import annotations
@@ -77,6 +80,19 @@ def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, ar
     return result
 
 
+def against_sift(runs: dict, work: Path) -> None:
+    """Without a ground truth: each matcher's model against SIFT's of the same
+    run, added to its figures as `<key>_vs_sift`."""
+    ref = work / "sift" / "sparse" / "0"
+    if "sift" not in runs or not ref.is_dir():
+        return
+    for matcher, result in runs.items():
+        model = work / matcher / "sparse" / "0"
+        if matcher != "sift" and model.is_dir():
+            acc = compare_to_ground_truth(model, ref)
+            result.update({f"{k}_vs_sift": acc.get(k) for k in ACC})
+
+
 def main(argv: list[str] | None = None) -> int:
     base = ReconstructConfig()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -126,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
             m: run_one(args.data / name, m, args.work / name / m, conf, args)
             for m in args.matchers
         }
+        if not (args.data / name / "sparse_gt").is_dir():
+            against_sift(report["scenes"][name], args.work / name)
         print(json.dumps({name: report["scenes"][name]}, default=str), flush=True)
     out = args.output or args.work / "benchmark_sfm.json"
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -10,7 +10,15 @@ from __future__ import annotations
 
 import argparse
 
-from ..options import Option, at_least, device, pixels, positive, positive_or_all
+from ..options import (
+    Option,
+    at_least,
+    device,
+    pixels,
+    positive,
+    positive_or_all,
+    threads,
+)
 
 
 def within(table: dict[str, Option], old: str, new: str = "") -> dict[str, Option]:
@@ -76,10 +84,10 @@ SCALE_SEARCH: Option = (  # --scale-search, for the SfM commands and the evals
         "metavar": "R",
         "help": "oamatcher, for zoom changes: a pair is matched again with one "
         "image shrunk (R < 1: the first by R, R > 1: the second by 1/R), the try "
-        "with the most epipolar inliers kept; e.g. 0.5 2. Evals and show-matches "
-        "retry a pair fewer than half of whose matches are inliers; the SfM "
-        "commands only a pair that does not verify and joins images the "
-        "verified pairs leave apart",
+        "with the most epipolar inliers kept; e.g. 0.5 2. A pair fewer than "
+        "half of whose matches are inliers is retried (the SfM commands also a "
+        "pair that does not verify and joins images the verified pairs leave "
+        "apart; a try kept verifies)",
     },
 )
 
@@ -219,6 +227,20 @@ def image_options() -> dict[str, Option]:
     }
 
 
+MAPPER_THREADS: dict[str, Option] = {
+    "--mapper-threads": (
+        "mapper__mapper_threads",
+        {
+            "type": threads,
+            "metavar": "N",
+            "help": "threads of the mapper's bundle adjustment: 1 (default) makes "
+            "a run repeatable; -1 uses every core, faster on large collections, "
+            "but runs then differ slightly",
+        },
+    ),
+}
+
+
 RUN_OPTIONS: dict[str, Option] = {
     "--overwrite": (
         "overwrite",
@@ -254,6 +276,7 @@ def reconstruct_options() -> dict[str, Option]:
             },
         ),
         "--mapper": ("mapper__mapper", {"choices": MAPPERS}),
+        **MAPPER_THREADS,
         "--min-model-size": (
             "mapper__min_model_size",
             {
@@ -323,6 +346,7 @@ def triangulate_options() -> dict[str, Option]:
         **pairs_options(),
         **turns,
         **subpixel_options(),
+        **MAPPER_THREADS,
         **RUN_OPTIONS,
     }
 

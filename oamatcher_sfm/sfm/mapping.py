@@ -27,15 +27,21 @@ class MapperConfig:
     """mapper: `incremental` (COLMAP) or `global` (GLOMAP in pycolmap);
     min_model_size: smallest model kept (None: 3, or 2 with two usable images);
     min_num_matches: verified matches for an edge of the view graph;
-    ransac_max_error: verification threshold in pixels; num_threads: -1 = all
-    cores; seed: fixed for repeatable runs (verification and mapping);
-    refine_intrinsics: False keeps the cameras as given (known intrinsics)."""
+    ransac_max_error: verification threshold in pixels; num_threads:
+    verification threads (-1 = all cores; each pair's RANSAC is seeded, so the
+    result is the same for any number); mapper_threads: threads of the mapper and
+    the triangulator (bundle adjustment): with 1 a run is repeatable, with more
+    (-1 = all cores) Ceres sums in the order its threads finish and runs differ
+    slightly, which can change which images register; seed: fixed for
+    repeatable runs; refine_intrinsics: False keeps the cameras as given (known
+    intrinsics)."""
 
     mapper: str = "incremental"
     min_model_size: int | None = None
     min_num_matches: int = 15
     ransac_max_error: float = 4.0
     num_threads: int = -1
+    mapper_threads: int = 1
     seed: int = 0
     refine_intrinsics: bool = True
 
@@ -87,7 +93,7 @@ def run_mapper(
         options = pycolmap.IncrementalPipelineOptions()
         options.min_model_size = smallest
         options.min_num_matches = conf.min_num_matches
-        options.num_threads = conf.num_threads
+        options.num_threads = conf.mapper_threads
         options.random_seed = conf.seed
         # Two images have only two-view tracks, which COLMAP skips by default.
         options.triangulation.ignore_two_view_tracks = num_images > 2
@@ -104,7 +110,7 @@ def run_mapper(
         options = pycolmap.GlobalPipelineOptions()
         options.min_model_size = smallest
         options.min_num_matches = conf.min_num_matches
-        options.num_threads = conf.num_threads
+        options.num_threads = conf.mapper_threads
         options.random_seed = conf.seed
         if not conf.refine_intrinsics:
             ba = options.mapper.bundle_adjustment

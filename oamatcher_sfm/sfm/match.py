@@ -27,7 +27,7 @@ import numpy as np
 from ..errors import DataError
 from ..io import h5
 from ..io.masks import masks_signature
-from ..matcher import PairMatcher, matcher_signature
+from ..matcher import PairMatcher, matcher_signature, needs_search
 from .images import ImageInfo
 from .merge import MergeConfig
 from .pair_run import LRU as _LRU  # noqa: F401 (tests use the name)
@@ -235,6 +235,9 @@ def cache_signature(
     # stays: a wrapper of it shares its caches)
     by_groups = conf.upright.mode == "search" or scale_search(matcher)
     sig += " by-groups" if by_groups else ""
+    # weak pairs inside a group are tried shrunk too (since 2026-12-20): caches of
+    # the rule before are not reused
+    sig += " weak-scaled" if scale_search(matcher) else ""
     return sig + masks_signature(conf.masks, list(names))
 
 
@@ -266,7 +269,7 @@ def match_pairs(
     writer = _RawWriter(images, sig, conf.min_score)
     search = searching(matcher, conf.upright)
     groups = cached_groups(path, cached, conf.upright) if search else None
-    pending = []  # (a, b, F-RANSAC inliers as given) of the pairs that do not verify
+    pending = []  # (a, b, inliers as given, weak) of the pairs the searches see
     with h5.open_raw(path) as f:
         for a, b in tqdm(todo, desc="matching pairs", disable=not conf.progress):
             out = run(a, b)
@@ -274,21 +277,23 @@ def match_pairs(
                 writer(f, a, b, out)
                 continue
             n = run.inliers(b, out, conf.upright.ransac_px)
-            if n >= conf.upright.min_inliers:
+            verified = n >= conf.upright.min_inliers
+            weak = bool(run.scales) and needs_search(out, n)
+            if verified:
                 groups.join(a, b, 0)
+            if verified and not weak:
                 writer(f, a, b, out, (0, n))
             else:  # kept as pending until the searches have seen it
-                pending.append((a, b, n))
+                pending.append((a, b, n, weak))
                 writer(f, a, b, out, (0, n), final=False)
         found = Found()
         if search:
             found = search_pending(run, groups, pending, conf, (f, writer))
     if found.retried:
         logger.info(
-            "searches: %d of %d pairs do not verify as given; %d of them were "
-            "matched again (pairs between groups of images that verify, or inside "
-            "a group whose images are turned to each other), %d kept turned, %d "
-            "kept at another scale",
+            "searches: %d of %d pairs do not verify as given (or, with the scale "
+            "search, have fewer than half of their matches as inliers); %d of "
+            "them were matched again, %d kept turned, %d kept at another scale",
             len(pending),
             len(todo),
             found.retried,

@@ -107,8 +107,22 @@ class PairRun:
 
     def scaled(self, a: str, b: str, r: float) -> dict:
         """Matches of a and b with a shrunk by r (r < 1) or b by 1 / r, relative to
-        the size the matcher matches them at; keypoints in the images' pixels."""
+        the size the matcher matches them at; keypoints in the images' pixels. The
+        shrunk image's features are kept with the others (a photo is often tried
+        shrunk against several)."""
         name, factor = (a, r) if r < 1 else (b, 1 / r)
+        fs, (sx, sy) = self.feats.get(
+            (name, 0, factor), lambda: self._extract_shrunk(name, factor)
+        )
+        f0, f1 = (fs, self.feats((b, 0))) if r < 1 else (self.feats((a, 0)), fs)
+        out = dict(self.matcher.match_features(f0, f1))
+        key = "keypoints0" if r < 1 else "keypoints1"
+        out[key] = scale_points(np.asarray(out[key]), (1 / sx, 1 / sy))
+        return out
+
+    def _extract_shrunk(self, name: str, factor: float) -> tuple[Any, tuple]:
+        """(features, (sx, sy)) of image `name` shrunk by `factor` relative to its
+        matching size; (sx, sy) maps its stored pixels to the shrunk ones."""
         image, mask = self._turned(name, 0)
         h, w = image.shape[:2]
         factor /= matching_scale((w, h), matcher_resize_max(self.matcher))
@@ -120,11 +134,7 @@ class PairRun:
             )
             mask = small_mask > 0
         fs = self.matcher.extract(small, **({} if mask is None else {"mask": mask}))
-        f0, f1 = (fs, self.feats((b, 0))) if r < 1 else (self.feats((a, 0)), fs)
-        out = dict(self.matcher.match_features(f0, f1))
-        key = "keypoints0" if r < 1 else "keypoints1"
-        out[key] = scale_points(np.asarray(out[key]), (1 / sx, 1 / sy))
-        return out
+        return fs, (sx, sy)
 
     def turned(self, a: str, b: str, k: int) -> dict:
         """The matches of a and b turned by k quarter turns, keypoints1 mapped back

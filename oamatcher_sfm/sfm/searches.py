@@ -5,17 +5,23 @@ shrunk (`--scale-search`, `MatcherConfig.scale_search`).
 `match_pairs` matches every pair as given first. A pair verifies when a quick
 fundamental-matrix RANSAC keeps at least `UprightConfig.min_inliers` of its matches
 (threshold `ransac_px` matching pixels); verified pairs join their images into
-groups of one orientation (`TurnGroups`). Then, in the matching order, each pair
-that did not verify is
+groups of one orientation (`TurnGroups`). With the scale search on, a pair is also
+weak when fewer than half of its matches (or than 8) are inliers
+(`matcher.needs_search`, the two-view rule). Then, in the matching order, each
+pair that did not verify or is weak is
 
-- left as given when its images are already in one group at turn 0 (the search
-  is for images the collection cannot connect, not for every weak pair);
 - tried once at the turn the groups imply when they imply another;
+- tried at each scale when its images are in one group at turn 0 and it is weak
+  (the scale of a view is not a property the groups carry: a close-up and a
+  distant view of one facade can be joined through the views between them and
+  still not match as given), else left as given (the turn search is for images the
+  collection cannot connect, not for every weak pair);
 - tried at each of the three turns and each scale when it joins two groups.
 
-A try is kept only when it verifies and has more than `MARGIN` times the inliers
-of the matches as given (the try with the most, the first on ties); it joins the
-groups (at its turn; a shrunk try at turn 0). A collection
+A try is kept only when it verifies and has more inliers than the matches as
+given, more than `MARGIN` times as many when it joins groups or turns an image
+(the try with the most, the first on ties); it joins the groups (at its turn; a
+shrunk try at turn 0). Without the scale search, a collection
 whose pairs connect its images as given is never tried again. A pair is written
 with a pending identity until it has been searched, so an interrupted run matches
 it again; the raw cache keeps each pair's turn and inliers, from which a rerun
@@ -35,10 +41,12 @@ from .upright import TurnGroups, UprightConfig
 
 PENDING = " search-pending"  # signature suffix of a pair not yet searched
 TURNS = (1, 2, 3)
-# A try replaces a pair's matches as given only when it verifies and has more than
-# MARGIN times their inliers: garbage tries (dense matches of views that do not
-# overlap keep tens of RANSAC inliers) never replace weak real matches, while a
-# turned or zoomed pair found gains tenfold or more (MODEL_CARD.md).
+# A try that joins groups or turns an image replaces a pair's matches as given
+# only when it verifies and has more than MARGIN times their inliers: garbage tries
+# (dense matches of views that do not overlap keep tens of RANSAC inliers) never
+# replace weak real matches, while a turned or zoomed pair found gains tenfold or
+# more (MODEL_CARD.md). A shrunk try inside a group joins nothing; it needs to
+# verify and to have more inliers, as in the two-view search.
 MARGIN = 2
 
 
@@ -74,16 +82,17 @@ class Found:
     scaled: int = 0
 
 
-def tries(run: PairRun, groups: TurnGroups, pair: tuple[str, str], turning: bool):
-    """[(turn, scaled?, make matches)] for a pair that did not verify (module doc)."""
-    a, b = pair
+def tries(run: PairRun, groups: TurnGroups, pending: tuple, turning: bool):
+    """[(turn, scaled?, make matches)] for a `pending` pair (a, b, inliers as
+    given, weak) that did not verify or is weak (module doc)."""
+    a, b, _, weak = pending
     known = groups.relative(a, b)
-    if known is not None:
-        return [(known, False, lambda: run.turned(a, b, known))] if known else []
+    if known:
+        return [(known, False, lambda: run.turned(a, b, known))]
     out: list[tuple[int, bool, Callable[[], dict]]] = []
-    for k in TURNS if turning else ():
+    for k in TURNS if turning and known is None else ():
         out.append((k, False, lambda k=k: run.turned(a, b, k)))
-    for r in run.scales:
+    for r in run.scales if known is None or weak else ():
         out.append((0, True, lambda r=r: run.scaled(a, b, r)))
     return out
 
@@ -91,11 +100,11 @@ def tries(run: PairRun, groups: TurnGroups, pair: tuple[str, str], turning: bool
 def search_pending(
     run: PairRun,
     groups: TurnGroups,
-    pending: Sequence[tuple[str, str, int]],
+    pending: Sequence[tuple[str, str, int, bool]],
     conf: Any,
     output: tuple,
 ) -> Found:
-    """Search the `pending` (a, b, inliers as given) pairs in order and write each
+    """Search the `pending` (a, b, inliers as given, weak) pairs in order, write each
     final: its best try, or its identity made final when the matches as given
     stay. `conf`: the `MatchConfig`; `output` = (open raw cache, writer)."""
     from tqdm import tqdm
@@ -104,9 +113,12 @@ def search_pending(
     upright = conf.upright
     retried = turned = scaled = 0
     disable = not conf.progress or not pending
-    for a, b, given in tqdm(pending, desc="searches", disable=disable):
-        options = tries(run, groups, (a, b), turning(run.matcher, upright))
-        best, most = None, max(upright.min_inliers - 1, MARGIN * given)
+    for item in tqdm(pending, desc="searches", disable=disable):
+        a, b, given, _ = item
+        options = tries(run, groups, item, turning(run.matcher, upright))
+        # inside a group at turn 0 a try joins nothing: more inliers suffice
+        margin = 1 if groups.relative(a, b) == 0 else MARGIN
+        best, most = None, max(upright.min_inliers - 1, margin * given)
         for k, shrunk, make in options:
             out = make()
             n = run.inliers(b, out, upright.ransac_px)

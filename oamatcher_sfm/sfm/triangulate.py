@@ -187,7 +187,7 @@ def triangulate_points(
     scratch = stage / "sparse" / "0"
     scratch.mkdir(parents=True, exist_ok=True)
     options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = conf.num_threads
+    options.num_threads = conf.mapper_threads
     database = str(stage / "database.db")
     model = pycolmap.triangulate_points(
         ref, database, str(images), str(scratch), options=options

@@ -130,6 +130,36 @@ def test_verification_repeats_with_the_seed(tmp_path):
     assert all(np.array_equal(a, b) for a, b in zip(first, second, strict=True))
 
 
+def _poses(model):
+    return {
+        im.name: np.r_[
+            im.cam_from_world().rotation.quat, im.cam_from_world().translation
+        ]
+        for im in model.images.values()
+        if im.has_pose
+    }
+
+
+def test_a_reconstruction_repeats_with_the_default_settings(tmp_path):
+    # Verification runs on every core (each pair's RANSAC is seeded); the mapper's
+    # bundle adjustment on one thread, as more make Ceres sum in whatever order
+    # its threads finish (a real collection registered 9 or 10 of 10 images run
+    # to run that way).
+    conf = MapperConfig()
+    assert conf.num_threads == -1 and conf.mapper_threads == 1
+    db, _ = _odd_database(tmp_path, noise=2.0, outliers=0.4)
+    runs = []
+    for k in range(2):
+        mapping.verify(db, conf)
+        models = mapping.run_mapper(db, tmp_path, conf, tmp_path / f"scratch{k}")
+        runs.append(models[0])
+    first, second = (_poses(m) for m in runs)
+    assert len(first) == 7 and first.keys() == second.keys()
+    assert all(np.array_equal(first[n], second[n]) for n in first)
+    points = [sorted(tuple(p.xyz) for p in m.points3D.values()) for m in runs]
+    assert len(points[0]) >= 200 and points[0] == points[1]
+
+
 def test_the_smallest_model_follows_the_number_of_images():
     conf = MapperConfig(num_threads=1)
     assert mapping.min_model_size(conf, 2) == 2

@@ -170,11 +170,12 @@ def test_the_scale_search_joins_a_zoomed_out_copy_to_its_group(
         turns = h5.raw_turns(raw, [h5.raw_key(*p) for p in pairs])
         found = {p[1][0] + p[0][0]: turns[h5.raw_key(*p)] for p in pairs}
     # A-B verifies as given; Z (B zoomed out 2.2x) does not, with A or B, until
-    # one of its pairs is matched with the larger image shrunk by half; then Z is
-    # in the group, and its other pair is not tried again.
+    # its pair is matched with the larger image shrunk by half. Both of Z's pairs
+    # are weak as given, so both are tried shrunk, the second although Z is in the
+    # group by then: the groups carry turns, not scales.
     assert found["BA"][1] >= 50
-    joined = [k for k in ("ZA", "ZB") if found[k][1] >= 50]
-    assert joined and stats.scaled >= 1 and 1 <= stats.retried <= 2
+    assert all(found[k][1] >= 50 for k in ("ZA", "ZB"))
+    assert stats.scaled == 2 and stats.retried == 2
     assert all(found[k][0] == 0 for k in found)  # no turn searched in exif mode
     # Without the scale search neither pair with Z verifies.
     plain = tmp_path / "plain.h5"
