@@ -398,7 +398,16 @@ def export_options() -> dict[str, Option]:
             {
                 "type": int,
                 "metavar": "PX",
-                "help": "undistorted: longer side at most PX (-1: as is)",
+                "help": "undistorted, scene-info: longer side at most PX (-1: as is)",
+            },
+        ),
+        "--min-shared": (
+            "min_shared",
+            {
+                "type": at_least(1),
+                "metavar": "N",
+                "help": "scene-info: a pair is two images that see N 3D points or "
+                "more together (default 15)",
             },
         ),
         "--overwrite": (

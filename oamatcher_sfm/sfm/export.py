@@ -8,6 +8,10 @@
     nerfstudio    transforms.json (+ sparse_pc.ply, the points to start splats from)
     undistorted   images/, sparse/ (PINHOLE cameras), stereo/: COLMAP's undistorter,
                   the input of COLMAP MVS and of Gaussian-splatting trainers
+    scene-info    the same, and scene_info.npz: LoFTR's scene-info file of the
+                  undistorted model (`scene_info_of`), so that `eval-pose` measures
+                  matchers on one's own reconstruction (a pseudo ground truth, as
+                  MegaDepth's are COLMAP models: it favours the matcher that made it)
 
 nerfstudio frames: `transform_matrix` is camera-to-world in nerfstudio's camera
 axes (x right, y up, z backwards: OpenCV's y and z negated); the world frame is the
@@ -19,8 +23,11 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import shutil
+from collections import Counter
 from dataclasses import dataclass
+from itertools import combinations
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +35,15 @@ import pycolmap
 
 from ..errors import DataError
 
-EXPORT_FORMATS = ("colmap-text", "colmap-bin", "ply", "nerfstudio", "undistorted")
+EXPORT_FORMATS = (
+    "colmap-text",
+    "colmap-bin",
+    "ply",
+    "nerfstudio",
+    "undistorted",
+    "scene-info",
+)
+UNDISTORTED = ("undistorted", "scene-info")  # the formats that read the images
 
 # COLMAP camera model -> (nerfstudio camera_model, names of its distortion params)
 _NERFSTUDIO_MODELS = {
@@ -52,18 +67,22 @@ _WRITTEN = {
 _WRITTEN["colmap-text"] += ("rigs.txt", "frames.txt")
 _WRITTEN["colmap-bin"] += ("rigs.bin", "frames.bin")
 _WRITTEN["undistorted"] += ("run-colmap-geometric.sh", "run-colmap-photometric.sh")
+_WRITTEN["scene-info"] = (*_WRITTEN["undistorted"], "scene_info.npz")
 
 
 @dataclass(frozen=True)
 class ExportConfig:
     """format: one of EXPORT_FORMATS; overwrite: write into a non-empty folder;
     max_image_size: undistorted images' longer side at most this (-1: as is);
-    copy: how undistorted images are placed (copy, softlink, hardlink)."""
+    copy: how undistorted images are placed (copy, softlink, hardlink);
+    min_shared: scene-info pairs are the images that see this many 3D points or
+    more together."""
 
     format: str = "colmap-text"
     overwrite: bool = False
     max_image_size: int = -1
     copy: str = "copy"
+    min_shared: int = 15
 
 
 def prepare_export_folder(output: Path, fmt: str, overwrite: bool) -> Path:
@@ -198,9 +217,9 @@ def export_model(
         )
     model_dir, found = resolve_model(model)
     images = images if images is not None else found
-    if conf.format == "undistorted" and (images is None or not Path(images).is_dir()):
+    if conf.format in UNDISTORTED and (images is None or not Path(images).is_dir()):
         raise DataError(
-            f"--format undistorted reads the images: pass --images DIR (got {images})"
+            f"--format {conf.format} reads the images: pass --images DIR (got {images})"
         )
     rec = pycolmap.Reconstruction(str(model_dir))
     if rec.num_reg_images() == 0:
@@ -221,7 +240,60 @@ def export_model(
         rec.export_PLY(str(output / "sparse_pc.ply"))
         return [path, output / "sparse_pc.ply"]
     undistort(model_dir, output, Path(images), conf)
-    return [output / "images", output / "sparse"]
+    if conf.format == "undistorted":
+        return [output / "images", output / "sparse"]
+    info = scene_info_of(pycolmap.Reconstruction(str(output / "sparse")), conf)
+    path = output / "scene_info.npz"
+    with open(path, "wb") as f:  # a pickled dict despite the suffix, as LoFTR's
+        pickle.dump(info, f, protocol=4)
+    return [output / "images", output / "sparse", path]
+
+
+def scene_info_of(rec: pycolmap.Reconstruction, conf: ExportConfig) -> dict:
+    """LoFTR's scene-info dict of a model with PINHOLE cameras: its registered
+    images (`images/<name>`, in name order), K in the project's pixel-centre
+    convention, world-to-camera poses, and every pair of images that see
+    `conf.min_shared` 3D points or more together, whose overlap is the shared
+    points over the fewer points of the two (a co-visibility score in [0, 1])."""
+    images = sorted((im for im in rec.images.values() if im.has_pose), key=_name)
+    index = {im.image_id: k for k, im in enumerate(images)}
+    seen = np.zeros(len(images), np.int64)
+    shared: Counter = Counter()
+    for point in rec.points3D.values():
+        ids = sorted({index[e.image_id] for e in point.track.elements})
+        seen[ids] += 1
+        shared.update(combinations(ids, 2))
+    intrinsics, poses = [], []
+    for im in images:
+        K = rec.cameras[im.camera_id].calibration_matrix().copy()
+        K[:2, 2] -= 0.5  # COLMAP's principal point counts from the pixel corner
+        T = np.eye(4)
+        T[:3] = im.cam_from_world().matrix()
+        intrinsics.append(K)
+        poses.append(T)
+    pairs = [
+        (np.array([i, j]), float(n / max(1, min(seen[i], seen[j]))), np.zeros(4))
+        for (i, j), n in sorted(shared.items())
+        if n >= conf.min_shared
+    ]
+    return {
+        "image_paths": _objects([f"images/{im.name}" for im in images]),
+        "depth_paths": _objects([None] * len(images)),
+        "intrinsics": _objects(intrinsics),
+        "poses": _objects(poses),
+        "pair_infos": pairs,
+    }
+
+
+def _name(image: pycolmap.Image) -> str:
+    return image.name
+
+
+def _objects(values: list) -> np.ndarray:
+    """An object array of `values` (what LoFTR's files hold)."""
+    out = np.empty(len(values), dtype=object)
+    out[:] = values
+    return out
 
 
 def _present(output: Path, fmt: str) -> list[Path]:

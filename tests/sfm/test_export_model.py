@@ -99,6 +99,44 @@ def test_undistorted_model_and_images(scene, tmp_path, capsys):
         assert cv2.imread(str(out / "images" / image.name)) is not None
 
 
+def test_scene_info_is_the_undistorted_model(scene, tmp_path, capsys):
+    from oamatcher_sfm.data.scene_info import load_scene_info
+
+    root, rec = scene
+    out = tmp_path / "si"
+    args = ("--images", root / "images", "--min-shared", "10")
+    rc, _ = _export(capsys, root, out, "scene-info", *args)
+    assert rc == 0
+    back = pycolmap.Reconstruction(str(out / "sparse"))
+    info = load_scene_info(out / "scene_info.npz")
+    by_name = {im.name: im for im in back.images.values()}
+    pairs = list(info.pairs())
+    # every pair of the 6 images that shares 10 points or more, once
+    counts = {}
+    for point in back.points3D.values():
+        ids = sorted({e.image_id for e in point.track.elements})
+        for a in range(len(ids)):
+            for b in range(a + 1, len(ids)):
+                counts[ids[a], ids[b]] = counts.get((ids[a], ids[b]), 0) + 1
+    assert len(pairs) == sum(n >= 10 for n in counts.values()) > 0
+    for pair in pairs:
+        im0 = by_name[pair.image0.removeprefix("images/")]
+        im1 = by_name[pair.image1.removeprefix("images/")]
+        assert cv2.imread(str(out / pair.image0)) is not None
+        assert 0 < pair.overlap <= 1
+        # K in pixel centres (COLMAP's principal point less half a pixel)
+        fx, fy, cx, cy = back.cameras[im0.camera_id].params
+        assert np.allclose(pair.K0, [[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]])
+        rel = im1.cam_from_world() * im0.cam_from_world().inverse()
+        assert np.allclose(pair.T_0to1[:3], rel.matrix(), atol=1e-9)
+    # a 3D point of image 0 projects where COLMAP says, through K and T0
+    im = by_name[pairs[0].image0.removeprefix("images/")]
+    p2d = next(p for p in im.points2D if p.has_point3D())
+    x = pairs[0].T0[:3] @ np.r_[back.points3D[p2d.point3D_id].xyz, 1.0]
+    uv = (pairs[0].K0 @ x)[:2] / x[2]
+    assert np.allclose(uv, np.asarray(p2d.xy) - 0.5, atol=1e-6)
+
+
 def test_bad_inputs_are_one_line(scene, tmp_path, capsys):
     root, _ = scene
     out = tmp_path / "busy"
