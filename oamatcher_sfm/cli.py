@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
+from contextlib import contextmanager
 
 from . import __version__
 from .errors import OAMatcherError
@@ -60,11 +62,32 @@ def broken_pipe() -> int:
     return 141  # 128 + SIGPIPE, what a shell reports for a killed writer
 
 
+@contextmanager
+def sigterm_as_ctrl_c():
+    """Inside the block SIGTERM (`kill`, `timeout`, a job scheduler) stops a
+    command as Ctrl-C does; the handler before is restored after it.
+
+    Loading pycolmap installs COLMAP's failure handler for SIGTERM, which prints a
+    stack trace from inside C code and can hang there (seen: caught inside malloc,
+    the run went on computing and kept its output lock). Python's handler instead
+    raises KeyboardInterrupt in the main thread, so locks are released and caches
+    kept; training puts its own handler over it while it fits.
+    """
+    import pycolmap  # noqa: F401  (COLMAP's handler first, then Python's over it)
+
+    old = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _set_up_logging(args)
     try:
-        return int(args.func(args) or 0)
+        with sigterm_as_ctrl_c():
+            return int(args.func(args) or 0)
     except OAMatcherError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

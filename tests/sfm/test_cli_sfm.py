@@ -1,6 +1,7 @@
 """The sfm subcommands: help, every bad-input message, resume through the CLI."""
 
 import json
+import os
 
 import cv2
 import numpy as np
@@ -260,3 +261,39 @@ def test_model_pairs_without_a_reference_say_which_option(method, tmp_path, caps
     rc, err = _run(capsys, "--images", tmp_path, "--output", out, "--pairs", method)
     assert rc == 2 and "pass --reference MODEL" in err and err.count("\n") == 1
     assert not out.exists()
+
+
+def test_sigterm_stops_a_run_as_ctrl_c_and_the_rerun_resumes(tmp_path, capsys):
+    # pycolmap installs COLMAP's failure handler for SIGTERM, which caught the
+    # signal inside malloc, printed a stack trace and kept the run going, holding
+    # its output lock; the CLI stops on it as on Ctrl-C instead.
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(8):  # 28 pairs: matching lasts well beyond the signal
+        _noise(images / f"{k}.png", 20 + k, (192, 256))
+    out = tmp_path / "out"
+    args = ["--images", images, "--output", out, "--weights", "random"]
+    args += ["--resize", "256", "--no-progress"]
+    argv = [sys.executable, "-m", "oamatcher_sfm.cli", "reconstruct", *map(str, args)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if (out / "raw_matches.h5").is_file():  # matching has begun
+            break
+        time.sleep(0.1)
+    time.sleep(1.0)
+    assert proc.poll() is None, proc.stderr.read()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "rerun the same command to resume" in err and "Aborted at" not in err
+    assert not (out / ".oamatcher-sfm.lock").exists()  # released
+    _run(capsys, *args)  # the rerun takes the output and finishes the pairs
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["match"]["skipped"] + summary["match"]["matched"] == 28
