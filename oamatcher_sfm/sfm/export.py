@@ -34,6 +34,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError
+from ..io.geometry import from_colmap
 
 EXPORT_FORMATS = (
     "colmap-text",
@@ -244,8 +245,10 @@ def export_model(
         return [output / "images", output / "sparse"]
     info = scene_info_of(pycolmap.Reconstruction(str(output / "sparse")), conf)
     path = output / "scene_info.npz"
-    with open(path, "wb") as f:  # a pickled dict despite the suffix, as LoFTR's
+    partial = path.with_suffix(".npz.partial")  # never a half-written file
+    with open(partial, "wb") as f:  # a pickled dict despite the suffix, as LoFTR's
         pickle.dump(info, f, protocol=4)
+    os.replace(partial, path)
     return [output / "images", output / "sparse", path]
 
 
@@ -266,7 +269,7 @@ def scene_info_of(rec: pycolmap.Reconstruction, conf: ExportConfig) -> dict:
     intrinsics, poses = [], []
     for im in images:
         K = rec.cameras[im.camera_id].calibration_matrix().copy()
-        K[:2, 2] -= 0.5  # COLMAP's principal point counts from the pixel corner
+        K[:2, 2] = from_colmap(K[:2, 2])  # the principal point in pixel centres
         T = np.eye(4)
         T[:3] = im.cam_from_world().matrix()
         intrinsics.append(K)
