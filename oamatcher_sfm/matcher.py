@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from .errors import CheckpointError
+from .hardware import native_bf16
 from .io.geometry import f_inliers, scale_points
 from .io.images import read_image, resize_max_side, shrink, to_gray_float
 from .io.masks import ignored_cells
@@ -33,6 +34,7 @@ from .model.oamatcher import MatchOptions, OAMatcher
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "oamatcher_default.pt"
 ImageInput = str | Path | np.ndarray
+PRECISIONS = ("auto", "fp32", "bf16")  # MatcherConfig.precision
 
 
 @dataclass(frozen=True)
@@ -43,9 +45,9 @@ class MatcherConfig:
         840  # longer side after resizing (never upscaled); None: as is
     )
     pad_multiple: int = 8  # pad H and W up to a multiple of this (a multiple of 8)
-    precision: str = (
-        "auto"  # fp32 | bf16 | auto (bf16 where the CPU has AMX/AVX512-BF16)
-    )
+    # auto (bf16 where the device computes it natively, `hardware.native_bf16`;
+    # else fp32), fp32 or bf16
+    precision: str = "auto"
     threshold: float | None = None  # overrides the checkpoint's coarse threshold rho
     device: str = "auto"  # auto (cuda if available, else cpu) | cpu | cuda[:i]
     preset: str = "paper"  # architecture of weights="random"
@@ -65,13 +67,6 @@ def _pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
-
-
-def _bf16_is_fast(device: torch.device) -> bool:
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    amx = getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
-    return bool(amx())
 
 
 def _valid_cells(h: int, w: int, hp: int, wp: int) -> torch.Tensor:
@@ -111,9 +106,9 @@ class Matcher:
             raise ValueError(
                 f"scale_search {bad}: give relative scales in [1/8, 8] other than 1"
             )
-        if self.conf.precision not in ("fp32", "bf16", "auto"):
+        if self.conf.precision not in PRECISIONS:
             raise ValueError(
-                f"precision '{self.conf.precision}': use fp32, bf16 or auto"
+                f"precision '{self.conf.precision}': use {', '.join(PRECISIONS)}"
             )
         self.device = _pick_device(device if device != "auto" else self.conf.device)
         if model is None:
@@ -123,7 +118,7 @@ class Matcher:
         self.weights_digest = tensor_digest(model.state_dict())
         precision = self.conf.precision
         if precision == "auto":
-            precision = "bf16" if _bf16_is_fast(self.device) else "fp32"
+            precision = "bf16" if native_bf16(self.device) else "fp32"
         self.precision = precision
         self.model = prepare_for_inference(model, self.device, precision)
 
@@ -412,17 +407,27 @@ def make_matcher(
     resize_max: longer side images are matched at (None: the matcher's default;
     `AS_GIVEN`: as given, for callers that resize them first);
     settings: other `MatcherConfig` fields of oamatcher, `max_matches` (most
-    confident coarse matches kept per pair; None: all) and `scale_search`.
+    confident coarse matches kept per pair; None: all), `scale_search` and
+    `precision`.
     Every returned matcher has `signature()`, its identity in match caches.
 
     Raises:
-        DataError: an unknown `kind`.
+        DataError: an unknown `kind`, a scale search or precision that `kind`
+            does not have.
         CheckpointError: the weights file is missing, corrupt or does not fit.
     """
     from .errors import DataError
 
     settings = dict(settings or {})
     scale_search = check_scale_search(kind, settings.pop("scale_search", ()))
+    precision = settings.pop("precision", "auto")
+    if precision not in PRECISIONS:
+        raise DataError(f"--precision {precision}: use {', '.join(PRECISIONS)}")
+    if precision != "auto" and kind != "oamatcher":
+        raise DataError(
+            f"--precision is for the oamatcher matcher, not {kind} (SIFT runs in "
+            "float32)"
+        )
     if kind == "sift":
         from .baselines import SiftConfig, SiftMatcher
 
@@ -443,7 +448,7 @@ def make_matcher(
     conf = MatcherConfig()
     if resize_max is not None:
         conf = replace(conf, resize_max=resize_max or None)
-    conf = replace(conf, **settings, scale_search=scale_search)
+    conf = replace(conf, **settings, scale_search=scale_search, precision=precision)
     return Matcher(weights=weights, device=device, conf=conf)
 
 
@@ -478,8 +483,8 @@ def check_scale_search(kind: str, scales: Any) -> tuple[float, ...]:
 
 def make_matcher_for(conf: Any):
     """`make_matcher` from the matcher fields of an SfM config (`matcher` if it has
-    one, else oamatcher; `weights`, `device`, `resize_max`, `max_matches`,
-    `scale_search` if it has one)."""
+    one, else oamatcher; `weights`, `device`, `precision`, `resize_max`,
+    `max_matches`, `scale_search` if it has one)."""
     return make_matcher(
         getattr(conf, "matcher", "oamatcher"),
         conf.weights,
@@ -488,6 +493,7 @@ def make_matcher_for(conf: Any):
         {
             "max_matches": conf.max_matches,
             "scale_search": getattr(conf, "scale_search", ()),
+            "precision": conf.precision,
         },
     )
 

@@ -18,6 +18,10 @@ Writes one JSON:
     python pipelines/benchmark_sfm.py --data ../shared/data/train_scenes \
         --scenes cyprus tum_indoor --upright exif                       # no search
     python pipelines/benchmark_sfm.py --data ../shared/data/sfm --scenes sacre_coeur
+    python pipelines/benchmark_sfm.py --matchers oamatcher-fp32 oamatcher-bf16 sift
+
+A matcher `oamatcher-fp32` / `oamatcher-bf16` is oamatcher with that `--precision`
+(plain `oamatcher`: auto), so both arithmetics alternate scene by scene.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
 from oamatcher_sfm.sfm.upright import UPRIGHT_MODES
 
 ROOT = Path(__file__).resolve().parents[1]
+MATCHERS = ("oamatcher", "oamatcher-fp32", "oamatcher-bf16", "sift")
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "strecha"
 KEYS = ("registered", "points3D", "mean_track_length", "mean_reprojection_error")
 ACC = ("center_error_median", "center_error_rel_median", "rotation_error_median",
@@ -49,7 +54,8 @@ def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, ar
     """Reconstruct one scene with one matcher (`args.sift_resize` for SIFT, the
     ground-truth intrinsics with `args.gt_intrinsics`); its figures, or the error
     met."""
-    conf = replace(conf, matcher=matcher)
+    kind, _, precision = matcher.partition("-")
+    conf = replace(conf, matcher=kind, precision=precision or "auto")
     if args.gt_intrinsics:
         cam = next(
             iter(pycolmap.Reconstruction(str(scene / "sparse_gt")).cameras.values())
@@ -60,7 +66,7 @@ def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, ar
             camera=replace(conf.camera, model=cam.model_name, params=params),
             mapper=replace(conf.mapper, refine_intrinsics=False),
         )
-    if matcher == "sift":
+    if kind == "sift":
         conf = replace(conf, resize_max=args.sift_resize)
     else:
         conf = replace(conf, scale_search=tuple(args.scale_search))
@@ -98,7 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--scenes", nargs="*", help="default: every folder in --data")
-    parser.add_argument("--matchers", nargs="+", default=["oamatcher", "sift"])
+    parser.add_argument(
+        "--matchers", nargs="+", default=["oamatcher", "sift"], choices=MATCHERS,
+        help="oamatcher-fp32 / oamatcher-bf16: oamatcher in that precision",
+    )  # fmt: skip
     parser.add_argument("--weights", default=None, help="None: shipped; 'random'")
     parser.add_argument("--resize", type=int, default=None, help="oamatcher")
     parser.add_argument(

@@ -38,9 +38,10 @@ def test_card_names_the_shipped_file():
     assert meta["extra"]["step"] == step
 
 
-@pytest.fixture(scope="module")
-def matcher():
-    return Matcher(conf=MatcherConfig(precision="fp32", device="cpu"))
+@pytest.fixture(scope="module", params=["fp32", "bf16"])
+def matcher(request):
+    """Both arithmetics keep the floors: bf16 is the default where it is native."""
+    return Matcher(conf=MatcherConfig(precision=request.param, device="cpu"))
 
 
 @pytest.mark.parametrize("k", sorted(FLOORS))

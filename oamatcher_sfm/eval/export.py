@@ -42,6 +42,7 @@ class EvalJob:
     matcher: str = "oamatcher"
     weights: str | None = None
     device: str = "auto"
+    precision: str = "auto"  # MatcherConfig.precision: auto | fp32 | bf16
     scale_search: tuple[float, ...] = ()
     signature: str | None = None
     save_figures: bool = False
@@ -51,8 +52,8 @@ class EvalJob:
 
 def job_matcher(job: Any) -> PairMatcher:
     """The matcher an eval or figure job names (`matcher`, `weights`, `device`,
-    `scale_search`), matching the images as the protocol gives them."""
-    settings = {"scale_search": job.scale_search}
+    `precision`, `scale_search`), matching the images as the protocol gives them."""
+    settings = {"scale_search": job.scale_search, "precision": job.precision}
     return make_matcher(job.matcher, job.weights, job.device, AS_GIVEN, settings)
 
 

@@ -364,6 +364,7 @@ class ShowMatchesJob:
     matcher: str = "oamatcher"
     weights: str | None = None
     device: str = "auto"
+    precision: str = "auto"  # MatcherConfig.precision: auto | fp32 | bf16
     scale_search: tuple[float, ...] = ()
 
 

@@ -35,8 +35,8 @@ def within(table: dict[str, Option], old: str, new: str = "") -> dict[str, Optio
 
 
 def matcher_options(kinds: bool = True, scales: bool = True) -> dict[str, Option]:
-    """--matcher (with `kinds`), --weights, --device, --resize, --max-matches,
-    --scale-search (with `scales`)."""
+    """--matcher (with `kinds`), --weights, --device, --precision, --resize,
+    --max-matches, --scale-search (with `scales`)."""
     from ..matcher import MATCHERS
 
     table: dict[str, Option] = {}
@@ -55,6 +55,7 @@ def matcher_options(kinds: bool = True, scales: bool = True) -> dict[str, Option
         },
     )
     table["--device"] = ("device", {"type": device, "help": "auto, cpu, cuda, cuda:1"})
+    table["--precision"] = precision_option()
     table["--resize"] = (
         "resize_max",
         {
@@ -74,6 +75,20 @@ def matcher_options(kinds: bool = True, scales: bool = True) -> dict[str, Option
     if scales:
         table["--scale-search"] = SCALE_SEARCH
     return table
+
+
+def precision_option() -> Option:
+    """--precision, for the SfM commands and the evals."""
+    from ..matcher import PRECISIONS
+
+    return (
+        "precision",
+        {
+            "choices": PRECISIONS,
+            "help": "oamatcher's arithmetic: auto is bf16 where the device computes "
+            "it natively (CPUs with AMX or AVX512-BF16, most CUDA GPUs), else fp32",
+        },
+    )
 
 
 SCALE_SEARCH: Option = (  # --scale-search, for the SfM commands and the evals

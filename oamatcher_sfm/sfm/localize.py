@@ -488,6 +488,7 @@ class LocalizeRunConfig:
     matcher: str = "oamatcher"
     weights: str | None = None
     device: str = "auto"
+    precision: str = "auto"  # MatcherConfig.precision: auto | fp32 | bf16
     resize_max: int | None = None
     max_matches: int | None = None
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)

@@ -98,6 +98,7 @@ class ReconstructConfig:
     matcher: str = "oamatcher"
     weights: str | None = None
     device: str = "auto"
+    precision: str = "auto"  # MatcherConfig.precision: auto | fp32 | bf16
     resize_max: int | None = None
     max_matches: int | None = SFM_MAX_MATCHES
     scale_search: tuple[float, ...] = ()  # MatcherConfig.scale_search

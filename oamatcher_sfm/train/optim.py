@@ -22,27 +22,21 @@ import copy
 import torch
 from torch import nn
 
+from ..hardware import native_bf16
 from .config import OptimConfig
 
 PRECISIONS = ("fp32", "bf16-autocast", "bf16-weights")
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:
-    """``auto``: bf16 autocast where the device has native bf16 (GPUs that support
-    it; CPUs with AVX512-BF16 / AMX), else fp32. Measured on this project's CPU
-    (small preset, 240x320, one thread): fp32 2.41 s, autocast 1.41 s, bf16 weights
-    1.49 s per step; autocast learned as well as fp32, bf16 weights failed to learn
-    in one of three overfitting runs, so they are opt-in (``bf16-weights``)."""
+    """``auto``: bf16 autocast where the device computes bf16 natively
+    (`hardware.native_bf16`: GPUs that support it, CPUs with AMX or AVX512-BF16),
+    else fp32. Autocast learned as well as fp32 in the overfitting runs; bf16
+    weights failed to learn in one of three, so they are opt-in
+    (``bf16-weights``)."""
     if precision != "auto":
         return precision
-    if device.type == "cuda":
-        return "bf16-autocast" if torch.cuda.is_bf16_supported() else "fp32"
-    native = getattr(torch.backends.mkldnn, "is_available", lambda: False)()
-    try:
-        native = native and torch.ops.mkldnn._is_mkldnn_bf16_supported()
-    except (AttributeError, RuntimeError):
-        native = False
-    return "bf16-autocast" if native else "fp32"
+    return "bf16-autocast" if native_bf16(device) else "fp32"
 
 
 def channels_last(setting: bool | None, precision: str) -> bool:

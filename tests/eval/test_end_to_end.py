@@ -249,3 +249,19 @@ def test_mean_matching_accuracy_is_each_pairs_share_of_matches_within_t_px(tmp_p
     out = summarize([row, exact], conf)  # averaged over pairs, not pooled
     assert out["mean_mma@1px"] == pytest.approx(0.7)
     assert out["mean_mma@5px"] == pytest.approx(0.95)
+
+
+@pytest.mark.parametrize("command", ["eval-pose", "eval-homography", "show-matches"])
+def test_the_evals_take_the_matchers_precision(tmp_path, command):
+    from oamatcher_sfm.cli import build_parser
+    from oamatcher_sfm.eval.export import job_matcher
+
+    inputs = {"show-matches": ["a.png", "b.png", "--output", str(tmp_path / "m.png")]}
+    argv = [command, *inputs.get(command, ["--output", str(tmp_path)])]
+    argv += ["--scene-info", "s.npz"] if command == "eval-pose" else []
+    argv += ["--data", "d"] if command == "eval-homography" else []
+    argv += ["--weights", "random", "--precision", "bf16"]
+    args = build_parser().parse_args(argv)
+    spec = args.command_spec
+    job = spec.job(**{key: getattr(args, key) for key, _ in spec.inputs.values()})
+    assert job.precision == "bf16" and job_matcher(job).precision == "bf16"

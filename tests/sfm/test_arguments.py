@@ -83,3 +83,23 @@ def test_turns_are_searched_by_default_except_for_queries():
     args = p.parse_args(["--upright", "exif", "--upright-min-inliers", "80"])
     conf = O.config_from_args(args, table, TriangulateConfig()).match.upright
     assert (conf.mode, conf.min_inliers) == ("exif", 80)
+
+
+@pytest.mark.parametrize(("table", "config"), TABLES[:3] + TABLES[4:5])
+def test_precision_reaches_the_matcher(table, config):
+    from oamatcher_sfm.errors import DataError
+    from oamatcher_sfm.matcher import make_matcher_for
+
+    p = argparse.ArgumentParser()
+    O.add_options(p, table(), config())
+    for flag in ("fp32", "bf16"):
+        args = p.parse_args(["--precision", flag, "--weights", "random"])
+        conf = O.config_from_args(args, table(), config())
+        assert make_matcher_for(conf).precision == flag
+    with pytest.raises(SystemExit):
+        p.parse_args(["--precision", "fp16"])
+    if hasattr(config(), "matcher"):
+        args = p.parse_args(["--precision", "bf16", "--matcher", "sift"])
+        conf = O.config_from_args(args, table(), config())
+        with pytest.raises(DataError, match="--precision is for the oamatcher"):
+            make_matcher_for(conf)
