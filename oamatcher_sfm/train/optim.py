@@ -12,7 +12,8 @@ Precision modes (``TrainerConfig.precision``):
   bf16 gradients are copied into the master's fp32 ``.grad``, AdamW steps there
   and the result is rounded back into the bf16 network. Small updates are thus
   accumulated in fp32 and not lost to bf16 rounding (8 mantissa bits). On CPUs with
-  AMX / AVX512-BF16 this is several times faster than fp32.
+  AMX / AVX512-BF16 it is faster than fp32, about as fast as autocast
+  (MODEL_CARD.md has the figures).
 """
 
 from __future__ import annotations
