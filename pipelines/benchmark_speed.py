@@ -78,14 +78,23 @@ def _oamatcher(spec: dict):
 
 
 def _make_naive() -> None:
-    """Replace the chunked dual-softmax by the materialised one (memory figure)."""
+    """Replace the streamed dual-softmax by the materialised one (memory figure)."""
     from oamatcher_sfm.model import coarse, oamatcher, overlap
 
     def full(f0, f1, m0, m1, temperature, chunk_size, cache_elements=0):  # noqa: PLR0913 (the signature it stands in for)
-        return overlap.maxima(overlap.dual_softmax(f0, f1, m0, m1, temperature))
+        max0, _, max1, _ = overlap.maxima(
+            overlap.dual_softmax(f0, f1, m0, m1, temperature)
+        )
+        return max0, max1
+
+    def mutual(f0, f1, m0, m1, temperature, chunk_size, threshold, cache_elements=0):  # noqa: PLR0913 (the signature it stands in for)
+        g = overlap.dual_softmax(f0, f1, m0, m1, temperature)
+        max0, arg0, _, arg1 = overlap.maxima(g)
+        valid = m0 if m0 is not None else torch.ones_like(max0, dtype=torch.bool)
+        return overlap.mutual_matches(max0, arg0, arg1, valid, threshold)
 
     oamatcher.dual_softmax_maxima = full
-    coarse.dual_softmax_maxima = full
+    coarse.dual_softmax_mutual = mutual
 
 
 def _kornia(spec: dict):

@@ -1,26 +1,28 @@
 """Dual-softmax soft assignment G = softmax_row(S) * softmax_col(S) (paper eq. 6).
 
-Training materialises G (:func:`dual_softmax`). Inference only needs the row
-and column maxima of G (the OAPM probability maps and the MPB mutual nearest
-neighbours); :func:`dual_softmax_maxima` streams S in row chunks so memory is
-O(chunk * N1), never N0 x N1 (a 1600 x 1200 pair has N = 30000 cells: one
-float32 N x N matrix is 3.6 GB).
+Training materialises G (:func:`dual_softmax`). Inference needs less: OAPM the
+row and column maxima of G (:func:`dual_softmax_maxima`), MPB its mutual
+nearest neighbours above a threshold (:func:`dual_softmax_mutual`). Both stream S
+in row chunks so memory is O(chunk * N1), never N0 x N1 (a 1600 x 1200 pair has
+N = 30000 cells: one float32 N x N matrix is 3.6 GB).
 
 The streamed path shares one exponential between both softmaxes. With
 E_ij = exp(S_ij - r_i) (r_i the row maximum), w_i = exp(r_i - M) (M the
 largest r_i), row sums R_i = sum_j E_ij and column sums C_j = sum_i E_ij w_i:
 
-    G_ij = E_ij^2 * a_i * b_j,   a_i = w_i / R_i,   b_j = 1 / C_j,
+    G_ij = g_ij^2,  g_ij = E_ij sqrt(a_i) sqrt(b_j),  a_i = w_i / R_i,  b_j = 1 / C_j,
 
-so max_j G_ij = a_i (max_j E_ij sqrt(b_j))^2, and the same for columns. It
-needs two passes over S (C_j is global) and about 9 memory passes instead of
-the ~15 of two log-sum-exps. The second pass reads E back from a float16 copy
-written by the first (when it fits ``cache_elements``) instead of computing S
-again: 2 bytes an entry instead of a GEMM of 2C flops an entry. E is in (0, 1],
-float16 keeps it to 5e-4 relative, and every match above a threshold t has
-E_ij >= t (G_ij <= E_ij / R_i, R_i >= 1), far above float16's underflow.
-When row maxima spread by more than 80 (w would underflow in float32) it falls
-back to the exact log-sum-exp path.
+so the maxima of G are those of g. It needs two passes over S (C_j is global).
+The second pass reads E back from a float16 copy written by the first (when it
+fits ``cache_elements``) instead of computing S again: 2 bytes an entry instead
+of a GEMM of 2C flops an entry. E is in (0, 1], float16 keeps it to 5e-4
+relative, and every match above a threshold t has E_ij >= t (G_ij <= E_ij / R_i,
+R_i >= 1), far above float16's underflow. The second pass takes values only
+(``amax``): a reduction that also returns its index costs about five times as
+much on a CPU, so a mutual neighbour is found as an entry equal to its row's
+maximum (compared while the chunk is at hand) and then to its column's. When
+row maxima spread by more than 80 (w would underflow in float32) it falls back
+to the exact log-sum-exp path.
 """
 
 from __future__ import annotations
@@ -141,24 +143,32 @@ class _Sums:
             return self.stored[:, start : start + rows.chunk].float()
         return rows.exps(start)[0]
 
+    def scales(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """sqrt(a) (B, N0) and sqrt(b) (B, N1) of the module doc; 0 on padded rows."""
+        w = torch.where(self.valid_rows, torch.exp(self.rmax - self.top), 0.0)
+        return (w / self.rsum).sqrt(), self.csum.clamp_min(1e-30).rsqrt()
 
-def dual_softmax_maxima(  # noqa: PLR0913 (oamatcher.py passes six by position)
+    def roots(self, rows: _Rows, start: int, scales) -> torch.Tensor:
+        """g = sqrt(G) of the chunk at ``start``, a new tensor; ``scales`` from
+        :meth:`scales`."""
+        sqrt_a, sqrt_b = scales
+        chunk = slice(start, start + rows.chunk)
+        e = self.exps(rows, start)
+        g = e * sqrt_b[:, None, :] if e is self.kept else e.mul_(sqrt_b[:, None, :])
+        return g.mul_(sqrt_a[:, chunk, None])
+
+
+def _first_pass(  # noqa: PLR0913 (both public functions pass theirs through)
     f0: torch.Tensor,
     f1: torch.Tensor,
     mask0: torch.Tensor | None,
     mask1: torch.Tensor | None,
     temperature: float,
     chunk_size: int,
-    cache_elements: int = _STORE_ELEMENTS,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """What :func:`maxima` gives on :func:`dual_softmax`, without holding G.
-
-    At most ``chunk_size`` rows of S are held at once (fewer when a chunk would
-    not fit the CPU caches). When the B * N0 * N1 entries fit ``cache_elements``
-    S is computed once: E is kept whole in float32 when that fits the caches,
-    else stored in float16 between the passes.
-    Returns (max0, arg0) (B, N0) and (max1, arg1) (B, N1); padded entries 0.
-    """
+    cache_elements: int,
+) -> tuple[_Rows, _Sums | None]:
+    """The chunking and the first pass; no sums when the exact path is needed
+    (the rows then come in chunks of the exact path's size)."""
     b, n0, _ = f0.shape
     entries = b * n0 * f1.shape[1]
     cache = entries <= min(cache_elements, _CHUNK_ELEMENTS)
@@ -170,8 +180,103 @@ def dual_softmax_maxima(  # noqa: PLR0913 (oamatcher.py passes six by position)
     sums = _row_and_column_sums(rows, cache, store)
     spread = torch.where(sums.valid_rows, sums.top - sums.rmax, 0.0)
     if bool((spread > _SPREAD).any()):
-        return _exact_maxima(replace(rows, chunk=chunk))
-    return _streamed_maxima(rows, sums)
+        return replace(rows, chunk=chunk), None
+    return rows, sums
+
+
+def dual_softmax_maxima(  # noqa: PLR0913 (oamatcher.py passes six by position)
+    f0: torch.Tensor,
+    f1: torch.Tensor,
+    mask0: torch.Tensor | None,
+    mask1: torch.Tensor | None,
+    temperature: float,
+    chunk_size: int,
+    cache_elements: int = _STORE_ELEMENTS,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The row and column maxima of :func:`dual_softmax`, without holding G.
+
+    At most ``chunk_size`` rows of S are held at once (fewer when a chunk would
+    not fit the CPU caches). When the B * N0 * N1 entries fit ``cache_elements``
+    S is computed once: E is kept whole in float32 when that fits the caches,
+    else stored in float16 between the passes.
+    Returns max0 (B, N0) and max1 (B, N1); padded entries 0.
+    """
+    rows, sums = _first_pass(
+        f0, f1, mask0, mask1, temperature, chunk_size, cache_elements
+    )
+    if sums is None:
+        max0, _, max1, _ = _exact_maxima(rows)
+        return max0, max1
+    root0, root1 = _root_maxima(rows, sums, sums.scales())
+    max0, _, max1, _ = _zero_padded(rows, root0.square(), None, root1.square(), None)
+    return max0, max1
+
+
+def dual_softmax_mutual(  # noqa: PLR0913 (coarse.py passes seven by position)
+    f0: torch.Tensor,
+    f1: torch.Tensor,
+    mask0: torch.Tensor | None,
+    mask1: torch.Tensor | None,
+    temperature: float,
+    chunk_size: int,
+    threshold: float,
+    cache_elements: int = _STORE_ELEMENTS,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What :func:`mutual_matches` gives on :func:`maxima` of :func:`dual_softmax`
+    (ties to the lowest index), without holding G; chunking as in
+    :func:`dual_softmax_maxima`. Returns ``b``, ``i``, ``j`` (M,) long and G(i, j)
+    (M,), ordered by (b, i).
+    """
+    rows, sums = _first_pass(
+        f0, f1, mask0, mask1, temperature, chunk_size, cache_elements
+    )
+    valid0 = rows.mask0
+    if valid0 is None:
+        valid0 = torch.ones(f0.shape[:2], dtype=torch.bool, device=f0.device)
+    if sums is None:
+        max0, arg0, _, arg1 = _exact_maxima(rows)
+        return mutual_matches(max0, arg0, arg1, valid0, threshold)
+    root0, root1, (b, i, j) = _root_maxima(rows, sums, sums.scales(), threshold)
+    mutual = root0[b, i] == root1[b, j]  # the row's maximum is its column's too
+    b, i, j = _first_of_ties(b[mutual], i[mutual], j[mutual], f1.shape[1])
+    return b, i, j, root0[b, i].square()
+
+
+def _first_of_ties(
+    b: torch.Tensor, i: torch.Tensor, j: torch.Tensor, n1: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One entry per (b, i) and per (b, j), the lowest index of each tie, from
+    entries ordered by (b, i, j)."""
+    first_j = torch.ones_like(i, dtype=torch.bool)
+    first_j[1:] = (b[1:] != b[:-1]) | (i[1:] != i[:-1])
+    b, i, j = b[first_j], i[first_j], j[first_j]
+    key = b * n1 + j  # lowest i of each (b, j): i ascends within b
+    order = torch.argsort(key, stable=True)
+    first_i = torch.ones_like(order, dtype=torch.bool)
+    first_i[1:] = key[order][1:] != key[order][:-1]
+    keep = order[first_i].sort().values
+    return b[keep], i[keep], j[keep]
+
+
+def mutual_matches(
+    max0: torch.Tensor,
+    arg0: torch.Tensor,
+    arg1: torch.Tensor,
+    valid0: torch.Tensor,
+    threshold: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Pairs (i, arg0[i]) with arg1[arg0[i]] == i and G(i, arg0[i]) > threshold.
+
+    ``max0``, ``arg0``, ``valid0`` (B, K0): row maxima / argmax of G; ``arg1``
+    (B, K1) the column argmax. Returns ``b``, ``i``, ``j`` (M,) long (indices
+    into K0 / K1) and the confidence G(i, j) (M,).
+    """
+    k0 = arg0.shape[1]
+    rows = torch.arange(k0, device=arg0.device)[None]
+    mutual = arg1.gather(1, arg0) == rows
+    keep = mutual & (max0 > threshold) & valid0
+    b, i = keep.nonzero(as_tuple=True)
+    return b, i, arg0[b, i], max0[b, i]
 
 
 def _row_and_column_sums(rows: _Rows, cache: bool, store: bool = False) -> _Sums:
@@ -206,31 +311,35 @@ def _row_and_column_sums(rows: _Rows, cache: bool, store: bool = False) -> _Sums
     return sums
 
 
-def _streamed_maxima(
-    rows: _Rows, sums: _Sums
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The second pass: max_j G_ij = a_i (max_j E_ij sqrt(b_j))^2, and columns."""
-    f0, f1 = rows.f0, rows.f1
-    b, n0, n1, dev = f0.shape[0], f0.shape[1], f1.shape[1], f0.device
-    w = torch.where(sums.valid_rows, torch.exp(sums.rmax - sums.top), 0.0)
-    sqrt_a = (w / sums.rsum).sqrt()
-    sqrt_b = sums.csum.clamp_min(1e-30).rsqrt()
-    max0 = torch.empty(b, n0, device=dev)
-    arg0 = torch.empty(b, n0, dtype=torch.long, device=dev)
-    max1 = torch.full((b, n1), -1.0, device=dev)
-    arg1 = torch.zeros(b, n1, dtype=torch.long, device=dev)
+def _root_maxima(
+    rows: _Rows,
+    sums: _Sums,
+    scales: tuple[torch.Tensor, torch.Tensor],
+    threshold: float | None = None,
+):
+    """The second pass, values only: max_j g_ij (B, N0) and max_i g_ij (B, N1);
+    with a ``threshold``, also the entries (b, i, j) equal to their row's
+    maximum in the valid rows whose G exceeds it, ordered by (b, i, j)."""
+    b, n0, n1 = rows.f0.shape[0], rows.f0.shape[1], rows.f1.shape[1]
+    dev = rows.f0.device
+    root0 = torch.empty(b, n0, device=dev)
+    root1 = torch.zeros(b, n1, device=dev)
+    found = []
     for start in rows.starts:
         chunk = slice(start, start + rows.chunk)
-        e = sums.exps(rows, start)
-        m, arg0[:, chunk] = (e * sqrt_b[:, None, :]).max(dim=2)
-        max0[:, chunk] = m
-        cm, ca = (e * sqrt_a[:, chunk, None]).max(dim=1)
-        better = cm > max1
-        max1 = torch.where(better, cm, max1)
-        arg1 = torch.where(better, ca + start, arg1)
-    max0 = max0.square() * sqrt_a.square()
-    max1 = max1.square() * sqrt_b.square()
-    return _zero_padded(rows, max0, arg0, max1, arg1)
+        g = sums.roots(rows, start, scales)
+        top = root0[:, chunk] = g.amax(dim=2)
+        root1 = torch.maximum(root1, g.amax(dim=1))
+        if threshold is not None:
+            sure = sums.valid_rows[:, chunk] & (top.square() > threshold)
+            at_top = g == torch.where(sure, top, -1.0)[:, :, None]  # g >= 0
+            bi, ii, jj = at_top.nonzero(as_tuple=True)
+            found.append((bi, ii + start, jj))
+    if threshold is None:
+        return root0, root1
+    b, i, j = (torch.cat(t) for t in zip(*found, strict=True))
+    order = torch.argsort(b * n0 + i, stable=True)  # chunks hold every b
+    return root0, root1, (b[order], i[order], j[order])
 
 
 def _exact_maxima(
@@ -266,10 +375,10 @@ def _exact_maxima(
 def _zero_padded(
     rows: _Rows,
     max0: torch.Tensor,
-    arg0: torch.Tensor,
+    arg0: torch.Tensor | None,
     max1: torch.Tensor,
-    arg1: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    arg1: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor | None]:
     """The maxima with the padded rows and columns set to 0."""
     if rows.mask0 is not None:
         max0 = max0 * rows.mask0

@@ -6,28 +6,12 @@ import torch
 from torch import nn
 
 from .config import MatchingConfig
-from .overlap import dual_softmax, dual_softmax_maxima, maxima
-
-
-def mutual_matches(
-    max0: torch.Tensor,
-    arg0: torch.Tensor,
-    arg1: torch.Tensor,
-    valid0: torch.Tensor,
-    threshold: float,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Pairs (i, arg0[i]) with arg1[arg0[i]] == i and G(i, arg0[i]) > threshold.
-
-    ``max0``, ``arg0``, ``valid0`` (B, K0): row maxima / argmax of G; ``arg1``
-    (B, K1) the column argmax. Returns ``b``, ``i``, ``j`` (M,) long (indices
-    into K0 / K1) and the confidence G(i, j) (M,).
-    """
-    k0 = arg0.shape[1]
-    rows = torch.arange(k0, device=arg0.device)[None]
-    mutual = arg1.gather(1, arg0) == rows
-    keep = mutual & (max0 > threshold) & valid0
-    b, i = keep.nonzero(as_tuple=True)
-    return b, i, arg0[b, i], max0[b, i]
+from .overlap import (
+    dual_softmax,
+    dual_softmax_mutual,
+    maxima,
+    mutual_matches,
+)
 
 
 class MatchesProposal(nn.Module):
@@ -64,10 +48,16 @@ class MatchesProposal(nn.Module):
             g = dual_softmax(f0, f1, valid0, valid1, self.conf.temperature)
             max0, arg0, _, arg1 = maxima(g)
             out["conf_matrix_oa"] = g
+            b, i, j, conf = mutual_matches(max0, arg0, arg1, ok0, rho)
         else:
-            max0, arg0, _, arg1 = dual_softmax_maxima(
-                f0, f1, valid0, valid1, self.conf.temperature, self.conf.chunk_size
+            b, i, j, conf = dual_softmax_mutual(
+                f0,
+                f1,
+                valid0,
+                valid1,
+                self.conf.temperature,
+                self.conf.chunk_size,
+                rho,
             )
-        b, i, j, conf = mutual_matches(max0, arg0, arg1, ok0, rho)
         out.update(b=b, i=i, j=j, confidence=conf)
         return out

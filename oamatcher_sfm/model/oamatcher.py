@@ -212,7 +212,7 @@ class OAMatcher(nn.Module):
             max0, _, max1, _ = maxima(g)
             out["conf_matrix"] = g
         else:
-            max0, _, max1, _ = dual_softmax_maxima(
+            max0, max1 = dual_softmax_maxima(
                 x0, x1, m0, m1, temp, self.conf.matching.chunk_size
             )
         out["prob_map0"] = max0.view(b, h0, w0)

@@ -19,7 +19,9 @@ from torch import nn
 from .assignment import (  # noqa: F401  (re-exported: OAPM's G lives there)
     dual_softmax,
     dual_softmax_maxima,
+    dual_softmax_mutual,
     maxima,
+    mutual_matches,
     score_matrix,
 )
 from .config import OverlapConfig

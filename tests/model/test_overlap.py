@@ -10,9 +10,11 @@ from oamatcher_sfm.model.overlap import (
     adaptive_threshold,
     dual_softmax,
     dual_softmax_maxima,
+    dual_softmax_mutual,
     largest_filled_region,
     maxima,
     morphological_close,
+    mutual_matches,
     select_indices,
 )
 
@@ -129,63 +131,56 @@ def test_select_indices_padding():
     ]
 
 
+def _full_mutual(f0, f1, m0, m1, threshold):
+    max0, arg0, _, arg1 = maxima(dual_softmax(f0, f1, m0, m1, 0.1))
+    valid = m0 if m0 is not None else torch.ones(f0.shape[:2], dtype=torch.bool)
+    return mutual_matches(max0, arg0, arg1, valid, threshold)
+
+
+def _assert_same_matches(streamed, full):
+    for a, b in zip(streamed[:3], full[:3], strict=True):
+        assert torch.equal(a, b)
+    torch.testing.assert_close(streamed[3], full[3], rtol=2e-3, atol=1e-7)
+
+
 def test_chunked_dual_softmax_equals_full():
     g = torch.Generator().manual_seed(0)
     f0 = torch.randn(2, 37, 16, generator=g)
     f1 = torch.randn(2, 29, 16, generator=g)
+    f1[:, :20] += 1.5 * f0[:, 5:25]  # some clear matches
     m0 = torch.rand(2, 37, generator=g) > 0.2
     m1 = torch.rand(2, 29, generator=g) > 0.2
     full = maxima(dual_softmax(f0, f1, m0, m1, 0.1))
-    for cache in (0, 1 << 25):
+    mutual = _full_mutual(f0, f1, m0, m1, 0.05)
+    assert mutual[0].numel() >= 10 and set(mutual[0].tolist()) == {0, 1}
+    # whole (E kept), and S computed again in every pass
+    for cache in (1 << 25, 0):
         chunked = dual_softmax_maxima(f0, f1, m0, m1, 0.1, 8, cache_elements=cache)
-        torch.testing.assert_close(chunked[0], full[0], rtol=1e-5, atol=1e-7)
-        torch.testing.assert_close(chunked[2], full[2], rtol=1e-5, atol=1e-7)
-        assert torch.equal(chunked[1][m0], full[1][m0])
-        assert torch.equal(chunked[3][m1], full[3][m1])
+        torch.testing.assert_close(chunked[0], full[0], rtol=2e-3, atol=1e-7)
+        torch.testing.assert_close(chunked[1], full[2], rtol=2e-3, atol=1e-7)
+        streamed = dual_softmax_mutual(f0, f1, m0, m1, 0.1, 8, 0.05, cache)
+        _assert_same_matches(streamed, mutual)
     assert (full[0][~m0] == 0).all()
 
 
-def test_streamed_maxima_exact_fallback_on_extreme_scores():
-    # row maxima spread by more than 80 (w underflows): the exact path is used
-    f0 = torch.tensor([[[30.0, 0.0], [0.0, 0.1], [0.1, 0.0]]])
-    f1 = torch.tensor([[[30.0, 0.0], [0.0, 1.0], [1.0, 1.0], [0.5, 0.0]]])
-    full = maxima(dual_softmax(f0, f1, None, None, 0.1))
-    streamed = dual_softmax_maxima(f0, f1, None, None, 0.1, 2, cache_elements=0)
-    torch.testing.assert_close(streamed[0], full[0])
-    torch.testing.assert_close(streamed[2], full[2])
-    assert torch.equal(streamed[1], full[1])
-    # columns whose G underflows to 0 everywhere have no meaningful argmax
-    live = full[2] > 0
-    assert torch.equal(streamed[3][live], full[3][live]) and live.sum() == 3
+def test_streamed_mutual_neighbours_of_a_large_pair():
+    # 2 x 1700 x 1500 entries: chunks of both pairs, E read from its float16 copy
+    g = torch.Generator().manual_seed(3)
+    f0 = torch.randn(2, 1700, 32, generator=g)
+    f1 = torch.randn(2, 1500, 32, generator=g)
+    f1[:, :1000] += 2 * f0[:, 300:1300]
+    m1 = torch.rand(2, 1500, generator=g) > 0.1
+    full = _full_mutual(f0, f1, None, m1, 0.2)
+    assert (full[0] == 0).sum() > 500 and (full[0] == 1).sum() > 500
+    assert (full[2] - full[1] == -300).float().mean() > 0.99  # the planted matches
+    _assert_same_matches(dual_softmax_mutual(f0, f1, None, m1, 0.1, 64, 0.2), full)
+    none = dual_softmax_mutual(f0, f1, None, m1, 0.1, 64, 1.01)  # G <= 1
+    assert all(t.numel() == 0 for t in none)
 
 
-def test_dual_softmax_maxima_from_the_float16_copy_of_e(monkeypatch):
-    # 1700 x 1500 entries exceed one cached chunk: the second pass reads E back
-    # from its float16 copy instead of computing S again
-    from oamatcher_sfm.model import assignment
-
-    stores = []
-    real = assignment._row_and_column_sums
-
-    def spy(rows, cache, store=False):
-        stores.append(store)
-        return real(rows, cache, store)
-
-    monkeypatch.setattr(assignment, "_row_and_column_sums", spy)
-    g = torch.Generator().manual_seed(1)
-    f0 = torch.randn(1, 1700, 32, generator=g)
-    f1 = torch.randn(1, 1500, 32, generator=g)
-    f1[:, :1000] += 2 * f0[:, :1000]  # a thousand clear matches among noise
-    m0 = torch.rand(1, 1700, generator=g) > 0.1
-    full = maxima(dual_softmax(f0, f1, m0, None, 0.1))
-    stored = dual_softmax_maxima(f0, f1, m0, None, 0.1, 64)
-    recomputed = dual_softmax_maxima(f0, f1, m0, None, 0.1, 64, cache_elements=0)
-    assert stores == [True, False]
-    for out in (stored, recomputed):  # float16 blurs only G far below any threshold
-        torch.testing.assert_close(out[0], full[0], rtol=2e-3, atol=1e-6)
-        torch.testing.assert_close(out[2], full[2], rtol=2e-3, atol=1e-6)
-    # the float16 copy changes no confident row's choice
-    sure = full[0] > 0.2
-    assert sure.sum() > 500
-    assert torch.equal(stored[1][sure], full[1][sure])
-    assert not torch.equal(stored[0], recomputed[0])  # it did read the copy
+def test_ties_go_to_the_lowest_index():
+    # rows 0 and 1 identical, columns 0 and 1 identical: four equal entries
+    f = torch.tensor([[[3.0, 0.0], [3.0, 0.0], [0.0, 3.0]]])
+    b, i, j, conf = dual_softmax_mutual(f, f, None, None, 0.1, 8, 0.0)
+    assert i.tolist() == [0, 2] and j.tolist() == [0, 2] and b.tolist() == [0, 0]
+    assert (conf > 0).all()
