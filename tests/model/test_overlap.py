@@ -15,6 +15,7 @@ from oamatcher_sfm.model.overlap import (
     maxima,
     morphological_close,
     mutual_matches,
+    score_matrix,
     select_indices,
 )
 
@@ -184,3 +185,18 @@ def test_ties_go_to_the_lowest_index():
     b, i, j, conf = dual_softmax_mutual(f, f, None, None, 0.1, 8, 0.0)
     assert i.tolist() == [0, 2] and j.tolist() == [0, 2] and b.tolist() == [0, 0]
     assert (conf > 0).all()
+
+
+def test_score_matrix_paths_agree():
+    # one CPU pair without autograd takes oneDNN's product; a graph takes bmm
+    g = torch.Generator().manual_seed(4)
+    f0 = torch.randn(1, 50, 16, generator=g, requires_grad=True)
+    f1 = torch.randn(1, 40, 16, generator=g).bfloat16()
+    with torch.no_grad():
+        fast = score_matrix(f0, f1, 0.1)
+    s = score_matrix(f0, f1, 0.1)
+    expected = torch.bmm(f0.detach(), f1.float().transpose(1, 2)) / (16 * 0.1)
+    torch.testing.assert_close(fast, expected, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(s.detach(), expected, rtol=1e-5, atol=1e-5)
+    s.sum().backward()
+    torch.testing.assert_close(f0.grad[0, 0], f1[0].float().sum(0) / 1.6)
