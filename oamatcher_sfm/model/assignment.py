@@ -27,6 +27,7 @@ to the exact log-sum-exp path.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import torch
@@ -42,11 +43,20 @@ def _fp32(x: torch.Tensor):
     return torch.autocast(x.device.type, enabled=False)
 
 
-# oneDNN's inner product: about 1.4x the rate of the default GEMM for these
-# shapes (C = 128) on the CPUs measured; inference only (no autograd formula).
-_ONEDNN_PRODUCT = torch.backends.mkldnn.is_available() and hasattr(
-    torch.ops.mkldnn, "_linear_pointwise"
-)
+@functools.cache
+def onednn_product() -> bool:
+    """Whether oneDNN's inner product (``torch.ops.mkldnn._linear_pointwise``)
+    is in this torch build and gives a @ b^T: for S it runs at about 1.4x the
+    default GEMM's rate on the CPUs measured (C = 128). It has no autograd
+    formula, so only inference takes it."""
+    if not torch.backends.mkldnn.is_available():
+        return False
+    a, b = torch.arange(6.0).view(2, 3), torch.arange(12.0).view(4, 3)
+    try:
+        out = torch.ops.mkldnn._linear_pointwise(a, b, None, "none", [], "")
+    except (AttributeError, RuntimeError, TypeError):
+        return False
+    return torch.equal(out, a @ b.T)
 
 
 def score_matrix(
@@ -61,12 +71,8 @@ def score_matrix(
         scaled = f0.float() * (1.0 / (f0.shape[-1] * temperature))
         f1 = f1.float()
         graph = torch.is_grad_enabled() and (scaled.requires_grad or f1.requires_grad)
-        if (
-            _ONEDNN_PRODUCT
-            and f0.device.type == "cpu"
-            and f0.shape[0] == 1
-            and not graph
-        ):
+        one_cpu_pair = f0.device.type == "cpu" and f0.shape[0] == 1
+        if one_cpu_pair and not graph and onednn_product():
             return torch.ops.mkldnn._linear_pointwise(
                 scaled[0], f1[0].contiguous(), None, "none", [], ""
             )[None]

@@ -187,8 +187,18 @@ def test_ties_go_to_the_lowest_index():
     assert (conf > 0).all()
 
 
-def test_score_matrix_paths_agree():
+def test_score_matrix_paths_agree(monkeypatch):
     # one CPU pair without autograd takes oneDNN's product; a graph takes bmm
+    from oamatcher_sfm.model import assignment
+
+    assert assignment.onednn_product()  # torch's CPU wheels have oneDNN
+    calls = []
+    real = torch.ops.mkldnn._linear_pointwise
+    monkeypatch.setattr(
+        assignment.torch.ops.mkldnn,
+        "_linear_pointwise",
+        lambda *a: calls.append(1) or real(*a),
+    )
     g = torch.Generator().manual_seed(4)
     f0 = torch.randn(1, 50, 16, generator=g, requires_grad=True)
     f1 = torch.randn(1, 40, 16, generator=g).bfloat16()
@@ -198,5 +208,6 @@ def test_score_matrix_paths_agree():
     expected = torch.bmm(f0.detach(), f1.float().transpose(1, 2)) / (16 * 0.1)
     torch.testing.assert_close(fast, expected, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(s.detach(), expected, rtol=1e-5, atol=1e-5)
+    assert calls == [1]  # the graph took bmm
     s.sum().backward()
     torch.testing.assert_close(f0.grad[0, 0], f1[0].float().sum(0) / 1.6)
