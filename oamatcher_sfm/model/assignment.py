@@ -232,7 +232,7 @@ def dual_softmax_maxima(  # noqa: PLR0913 (oamatcher.py passes six by position)
     if sums is None:
         max0, _, max1, _ = _exact_maxima(rows)
         return max0, max1
-    root0, root1 = _root_maxima(rows, sums, sums.scales())
+    root0, root1, _ = _root_maxima(rows, sums, sums.scales())
     max0, _, max1, _ = _zero_padded(rows, root0.square(), None, root1.square(), None)
     return max0, max1
 
@@ -341,10 +341,10 @@ def _root_maxima(
     sums: _Sums,
     scales: tuple[torch.Tensor, torch.Tensor],
     threshold: float | None = None,
-):
-    """The second pass, values only: max_j g_ij (B, N0) and max_i g_ij (B, N1);
-    with a ``threshold``, also the entries (b, i, j) equal to their row's
-    maximum in the valid rows whose G exceeds it, ordered by (b, i, j)."""
+) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, ...] | None]:
+    """The second pass, values only: max_j g_ij (B, N0), max_i g_ij (B, N1) and,
+    with a ``threshold``, the entries (b, i, j) equal to their row's maximum in
+    the valid rows whose G exceeds it, ordered by (b, i, j) (else None)."""
     b, n0, n1 = rows.f0.shape[0], rows.f0.shape[1], rows.f1.shape[1]
     dev = rows.f0.device
     root0 = torch.empty(b, n0, device=dev)
@@ -361,7 +361,7 @@ def _root_maxima(
             bi, ii, jj = at_top.nonzero(as_tuple=True)
             found.append((bi, ii + start, jj))
     if threshold is None:
-        return root0, root1
+        return root0, root1, None
     b, i, j = (torch.cat(t) for t in zip(*found, strict=True))
     order = torch.argsort(b * n0 + i, stable=True)  # chunks hold every b
     return root0, root1, (b[order], i[order], j[order])
