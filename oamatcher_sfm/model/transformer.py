@@ -26,6 +26,14 @@ def _phi(x: torch.Tensor) -> torch.Tensor:
     return F.elu(x) + 1.0
 
 
+def _heads_first(x: torch.Tensor) -> torch.Tensor:
+    """(B, L, H, D) -> a contiguous float32 (B, H, L, D), in one copy."""
+    x = x.transpose(1, 2)
+    if x.dtype == torch.float32:
+        return x.contiguous()  # `to` would return the transposed view itself
+    return x.to(torch.float32, memory_format=torch.contiguous_format)
+
+
 def linear_attention(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -38,20 +46,29 @@ def linear_attention(
     ``q`` (B, L, H, D), ``k`` and ``v`` (B, S, H, D); masks (B, L) / (B, S) bool
     (True = valid). Padded keys contribute nothing, padded queries give zeros.
     Returns (B, L, H, D) in float32 (the sums over S are kept in float32).
+
+    Layout: the heads are moved first by explicit contiguous copies, and every
+    element-wise operation (and so its gradient) sees operands of one layout. An
+    operation between a transposed view and a contiguous tensor takes PyTorch's
+    strided, unvectorised loop: ELU's backward ran 14x slower that way. The
+    normaliser sum_s phi(K_s) comes out of the same product as the messages: V
+    gets a column of ones, whose row of (K^T [V 1])^T is that sum.
     """
+    b, _, h, d = q.shape
     with torch.autocast(q.device.type, enabled=False):
-        q, k, v = _phi(q.float()), _phi(k.float()), v.float()
+        q, k = _phi(_heads_first(q)), _phi(_heads_first(k))  # (B, H, L|S, D)
+        ones = v.new_ones(b, h, v.shape[1], 1, dtype=torch.float32)
+        v = torch.cat([v.transpose(1, 2).float(), ones], dim=3)  # (B, H, S, D + 1)
         if q_mask is not None:
-            q = q * q_mask[:, :, None, None]
+            q = q * q_mask[:, None, :, None]
         if kv_mask is not None:
-            k = k * kv_mask[:, :, None, None]
-            v = v * kv_mask[:, :, None, None]
-        q = q.transpose(1, 2)  # (B, H, L, D)
-        k = k.permute(0, 2, 3, 1)  # (B, H, D, S)
-        v = v.transpose(1, 2)  # (B, H, S, D)
-        kv = k @ v  # (B, H, D, D)
-        den = q @ k.sum(dim=3, keepdim=True)  # (B, H, L, 1)
-        return ((q @ kv) / (den + _EPS)).transpose(1, 2)
+            k = k * kv_mask[:, None, :, None]
+            v = v * kv_mask[:, None, :, None]
+        # (K^T [V 1])^T rather than K^T [V 1]: K's gradient then comes out of its
+        # product in K's own layout.
+        vk = v.transpose(2, 3) @ k  # (B, H, D + 1, D)
+        out = (q @ vk.transpose(2, 3)).transpose(1, 2).contiguous()  # (B, L, H, D+1)
+        return out[..., :d] / (out[..., d:] + _EPS)
 
 
 class TransformerEncoderLayer(nn.Module):

@@ -25,6 +25,50 @@ def test_linear_attention_matches_explicit_formula():
     torch.testing.assert_close(out[0, :, 0], num / den[:, None], rtol=1e-4, atol=1e-5)
 
 
+def _reference_attention(q, k, v, q_mask, kv_mask):
+    """Per batch element and head, in float64: phi(Q) phi(K)^T V / phi(Q) sum phi(K)."""
+    out = torch.zeros(q.shape, dtype=torch.float64)
+    for b in range(q.shape[0]):
+        for h in range(q.shape[2]):
+            pq = torch.nn.functional.elu(q[b, :, h].double()) + 1
+            pk = torch.nn.functional.elu(k[b, :, h].double()) + 1
+            pk = pk * kv_mask[b, :, None]
+            num = pq @ (pk.T @ v[b, :, h].double())
+            den = pq @ pk.sum(0)
+            out[b, :, h] = num / (den[:, None] + 1e-6) * q_mask[b, :, None]
+    return out
+
+
+def test_linear_attention_heads_masks_and_gradients():
+    """Several heads and batch elements with padding: values and the gradients of
+    q, k and v equal the per-head formula's (the layout copies change nothing)."""
+    g = torch.Generator().manual_seed(1)
+    q, k, v = (torch.randn(2, n, 3, 4, generator=g) for n in (6, 7, 7))
+    q_mask = torch.tensor([[True] * 6, [True] * 4 + [False] * 2])
+    kv_mask = torch.tensor([[True] * 5 + [False] * 2, [True] * 7])
+    weights = torch.randn(2, 6, 3, 4, generator=g)
+    grads = []
+    for fn in (linear_attention, _reference_attention):
+        leaves = [t.clone().requires_grad_() for t in (q, k, v)]
+        out = fn(*leaves, q_mask, kv_mask)
+        (out * weights).sum().backward()
+        grads.append((out.detach(), [t.grad for t in leaves]))
+    (out, dq), (ref, dref) = grads
+    assert out.dtype == torch.float32 and out.is_contiguous()
+    torch.testing.assert_close(out.double(), ref, rtol=1e-5, atol=1e-6)
+    for got, want in zip(dq, dref, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+    assert float(dq[1][0, 5:].abs().max()) == 0.0  # padded keys get no gradient
+    # bfloat16 inputs (autocast's Linear outputs): float32 sums, the same values
+    low = linear_attention(q.bfloat16(), k.bfloat16(), v.bfloat16(), q_mask, kv_mask)
+    ref_low = _reference_attention(
+        q.bfloat16().float(), k.bfloat16().float(), v.bfloat16().float(),
+        q_mask, kv_mask,
+    )  # fmt: skip
+    assert low.dtype == torch.float32
+    torch.testing.assert_close(low.double(), ref_low, rtol=1e-5, atol=1e-6)
+
+
 def test_tel_shapes_and_padded_keys_are_ignored():
     torch.manual_seed(0)
     tel = TransformerEncoderLayer(16, 4, gamma=4, depthwise_conv=False)
