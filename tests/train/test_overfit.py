@@ -59,13 +59,19 @@ def test_overfit_one_real_pair(shared_data, tmp_path):
         # the CPU has native bf16, fp32 elsewhere (emulated bf16 is many times
         # slower there)
         trainer__precision="auto",
-        optim__warmup_steps=0,
-        optim__lr=1e-3,
+        # With lr 1e-3 and no warm-up, fresh weights in bf16 sometimes collapsed
+        # the coarse features (loss_e stuck at log N, 2-6 matches): 2 of 7 seeds
+        # with one version of the linear attention, 1 of 7 with another, so the
+        # test passed or failed by the last bits of a sum. 5e-4 after 10 warm-up
+        # steps, 90 steps: 7 of 7 seeds overfit (last losses 1.6-3.5, 161-191
+        # matches, 97-100 % within a cell).
+        optim__warmup_steps=10,
+        optim__lr=5e-4,
     )
     torch.manual_seed(0)
     tr = Trainer(OAMatcher(build_model_config(cfg)), cfg, tmp_path, TrainData(None))
     n_before, ok_before = _coarse_correct(tr.pm.compute, batch, Hs)
-    losses = [tr.train_step(batch)["loss"] for _ in range(60)]
+    losses = [tr.train_step(batch)["loss"] for _ in range(90)]
     n_after, ok_after = _coarse_correct(tr.pm.compute, batch, Hs)
-    assert np.mean(losses[-3:]) < losses[0] / 3  # 23.8 -> 2.6 when written
-    assert ok_before < 0.1 and n_after >= 20 and ok_after > 0.5  # 0.00 -> 0.97 (fp32)
+    assert np.mean(losses[-3:]) < losses[0] / 3  # 23.8 -> 1.6 (bf16, seed 0)
+    assert ok_before < 0.1 and n_after >= 20 and ok_after > 0.5  # 0.00 -> 0.98 (bf16)
