@@ -12,6 +12,7 @@ import logging
 import os
 import signal
 import sys
+from collections.abc import Callable
 from contextlib import contextmanager
 
 from . import __version__
@@ -80,6 +81,22 @@ def sigterm_as_ctrl_c():
         yield
     finally:
         signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
+
+
+def run_script(main: Callable[[], object]) -> int:
+    """The entry point of a `pipelines/` script: `main()` inside
+    `sigterm_as_ctrl_c()` (`timeout` or a scheduler's SIGTERM stops it as Ctrl-C
+    does, instead of COLMAP's handler printing a stack trace from inside C code
+    and possibly running on), and Ctrl-C or SIGTERM ending it with the CLI's
+    message and status 130. The exit status: what `main()` returns if it is an
+    int, else 0 (some scripts return their report)."""
+    try:
+        with sigterm_as_ctrl_c():
+            status = main()
+        return status if isinstance(status, int) else 0
+    except KeyboardInterrupt:
+        print("interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
 
 
 def main(argv: list[str] | None = None) -> int:

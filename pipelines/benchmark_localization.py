@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.matcher import make_matcher
@@ -323,4 +324,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_script(main))

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import pycolmap
 
+from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.sfm.mapping import MAPPERS
@@ -162,4 +163,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main))

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.model.oamatcher import MatchOptions
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -550,4 +551,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run_script(main))

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.data.scene_info import load_scene_infos
 from oamatcher_sfm.eval.pose import evaluate_pair, megadepth, summarize
 from oamatcher_sfm.io.geometry import f_inliers
@@ -107,4 +108,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run_script(main))

@@ -18,6 +18,7 @@ from pathlib import Path
 from eval_pose import run_name  # this folder, the first entry of sys.path
 
 from oamatcher_sfm.cli import main as cli
+from oamatcher_sfm.cli import run_script
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "homography"
@@ -56,7 +57,7 @@ def run(
     return 0
 
 
-if __name__ == "__main__":
+def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--output", type=Path, default=ROOT / "outputs" / "eval")
     parser.add_argument("--matchers", nargs="+", default=["sift", "oamatcher"])
@@ -68,4 +69,8 @@ if __name__ == "__main__":
         "--overwrite", action="store_true", help="rematch OAMatcher (new checkpoint)"
     )
     args = parser.parse_args()
-    sys.exit(run(args.output, args.matchers, args.weights, args.device, args.overwrite))
+    return run(args.output, args.matchers, args.weights, args.device, args.overwrite)
+
+
+if __name__ == "__main__":
+    sys.exit(run_script(main))

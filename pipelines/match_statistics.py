@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.data.scene_info import load_scene_infos
 from oamatcher_sfm.eval.export import ResizeConfig, resize_for_protocol
 from oamatcher_sfm.io.images import read_image
@@ -128,4 +129,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main))

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS, Matcher, MatcherConfig
 from oamatcher_sfm.model.checkpoint import load_checkpoint, save_checkpoint
 
@@ -69,4 +70,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main))

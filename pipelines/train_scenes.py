@@ -24,6 +24,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from oamatcher_sfm.cli import main as cli_main
+from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
 
 LOG = logging.getLogger("train_scenes")
@@ -101,4 +102,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main))

@@ -2,6 +2,7 @@
 
 import json
 import os
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -297,3 +298,51 @@ def test_sigterm_stops_a_run_as_ctrl_c_and_the_rerun_resumes(tmp_path, capsys):
     _run(capsys, *args)  # the rerun takes the output and finishes the pairs
     summary = json.loads((out / "summary.json").read_text())
     assert summary["match"]["skipped"] + summary["match"]["matched"] == 28
+
+
+def test_sigterm_stops_a_pipeline_script_as_ctrl_c(tmp_path):
+    # The scripts of pipelines/ call the stages directly; they kept COLMAP's
+    # SIGTERM handler ("*** Aborted at ...", a stack trace, exit -15) until they
+    # ran inside cli.run_script.
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    images = tmp_path / "data" / "noise" / "images"
+    images.mkdir(parents=True)
+    for k in range(8):
+        _noise(images / f"{k}.png", 40 + k, (192, 256))
+    work = tmp_path / "work"
+    script = Path(__file__).resolve().parents[2] / "pipelines" / "benchmark_sfm.py"
+    argv = [sys.executable, str(script), "--data", str(tmp_path / "data")]
+    argv += ["--matchers", "oamatcher", "--weights", "random", "--resize", "256"]
+    argv += ["--scenes", "noise", "--work", str(work)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True, env=env)
+    run_dir = work / "noise" / "oamatcher"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if (run_dir / "raw_matches.h5").is_file():  # matching has begun
+            break
+        time.sleep(0.1)
+    time.sleep(1.0)
+    assert proc.poll() is None, proc.stderr.read()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "rerun the same command to resume" in err and "Aborted at" not in err
+    assert not (run_dir / ".oamatcher-sfm.lock").exists()  # released
+
+
+def test_run_script_statuses(capsys):
+    from oamatcher_sfm.cli import run_script
+
+    assert run_script(lambda: 3) == 3
+    assert run_script(lambda: {"report": 1}) == 0  # scripts that return a report
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    assert run_script(interrupted) == 130
+    assert "rerun the same command to resume" in capsys.readouterr().err
