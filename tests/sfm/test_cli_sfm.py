@@ -264,63 +264,16 @@ def test_model_pairs_without_a_reference_say_which_option(method, tmp_path, caps
     assert not out.exists()
 
 
-def test_sigterm_stops_a_run_as_ctrl_c_and_the_rerun_resumes(tmp_path, capsys):
-    # pycolmap installs COLMAP's failure handler for SIGTERM, which caught the
-    # signal inside malloc, printed a stack trace and kept the run going, holding
-    # its output lock; the CLI stops on it as on Ctrl-C instead.
+def _terminated_while_matching(argv: list[str], run_dir: Path) -> None:
+    """Run `argv`, SIGTERM it a second after `run_dir/raw_matches.h5` appears, and
+    check that it stopped as on Ctrl-C: status 130, the CLI's message, no COLMAP
+    stack trace, the output lock released."""
     import signal
     import subprocess
-    import sys
     import time
 
-    images = tmp_path / "images"
-    images.mkdir()
-    for k in range(8):  # 28 pairs: matching lasts well beyond the signal
-        _noise(images / f"{k}.png", 20 + k, (192, 256))
-    out = tmp_path / "out"
-    args = ["--images", images, "--output", out, "--weights", "random"]
-    args += ["--resize", "256", "--no-progress"]
-    argv = [sys.executable, "-m", "oamatcher_sfm.cli", "reconstruct", *map(str, args)]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True, env=env)
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None:
-        if (out / "raw_matches.h5").is_file():  # matching has begun
-            break
-        time.sleep(0.1)
-    time.sleep(1.0)
-    assert proc.poll() is None, proc.stderr.read()
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err
-    assert "rerun the same command to resume" in err and "Aborted at" not in err
-    assert not (out / ".oamatcher-sfm.lock").exists()  # released
-    _run(capsys, *args)  # the rerun takes the output and finishes the pairs
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["match"]["skipped"] + summary["match"]["matched"] == 28
-
-
-def test_sigterm_stops_a_pipeline_script_as_ctrl_c(tmp_path):
-    # The scripts of pipelines/ call the stages directly; they kept COLMAP's
-    # SIGTERM handler ("*** Aborted at ...", a stack trace, exit -15) until they
-    # ran inside cli.run_script.
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    images = tmp_path / "data" / "noise" / "images"
-    images.mkdir(parents=True)
-    for k in range(8):
-        _noise(images / f"{k}.png", 40 + k, (192, 256))
-    work = tmp_path / "work"
-    script = Path(__file__).resolve().parents[2] / "pipelines" / "benchmark_sfm.py"
-    argv = [sys.executable, str(script), "--data", str(tmp_path / "data")]
-    argv += ["--matchers", "oamatcher", "--weights", "random", "--resize", "256"]
-    argv += ["--scenes", "noise", "--work", str(work)]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True, env=env)
-    run_dir = work / "noise" / "oamatcher"
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:
         if (run_dir / "raw_matches.h5").is_file():  # matching has begun
@@ -333,6 +286,44 @@ def test_sigterm_stops_a_pipeline_script_as_ctrl_c(tmp_path):
     assert proc.returncode == 130, err
     assert "rerun the same command to resume" in err and "Aborted at" not in err
     assert not (run_dir / ".oamatcher-sfm.lock").exists()  # released
+
+
+def test_sigterm_stops_a_run_as_ctrl_c_and_the_rerun_resumes(tmp_path, capsys):
+    # pycolmap installs COLMAP's failure handler for SIGTERM, which caught the
+    # signal inside malloc, printed a stack trace and kept the run going, holding
+    # its output lock; the CLI stops on it as on Ctrl-C instead.
+    import sys
+
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(8):  # 28 pairs: matching lasts well beyond the signal
+        _noise(images / f"{k}.png", 20 + k, (192, 256))
+    out = tmp_path / "out"
+    args = ["--images", images, "--output", out, "--weights", "random"]
+    args += ["--resize", "256", "--no-progress"]
+    argv = [sys.executable, "-m", "oamatcher_sfm.cli", "reconstruct", *map(str, args)]
+    _terminated_while_matching(argv, out)
+    _run(capsys, *args)  # the rerun takes the output and finishes the pairs
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["match"]["skipped"] + summary["match"]["matched"] == 28
+
+
+def test_sigterm_stops_a_pipeline_script_as_ctrl_c(tmp_path):
+    # The scripts of pipelines/ call the stages directly; they kept COLMAP's
+    # SIGTERM handler ("*** Aborted at ...", a stack trace, exit -15) until they
+    # ran inside cli.run_script.
+    import sys
+
+    images = tmp_path / "data" / "noise" / "images"
+    images.mkdir(parents=True)
+    for k in range(8):
+        _noise(images / f"{k}.png", 40 + k, (192, 256))
+    work = tmp_path / "work"
+    script = Path(__file__).resolve().parents[2] / "pipelines" / "benchmark_sfm.py"
+    argv = [sys.executable, str(script), "--data", str(tmp_path / "data")]
+    argv += ["--matchers", "oamatcher", "--weights", "random", "--resize", "256"]
+    argv += ["--scenes", "noise", "--work", str(work)]
+    _terminated_while_matching(argv, work / "noise" / "oamatcher")
 
 
 def test_run_script_statuses(capsys):
