@@ -20,12 +20,14 @@ from operator import itemgetter
 from pathlib import Path
 from typing import Any, Protocol
 
+import cv2
 import numpy as np
 import torch
 
 from .errors import CheckpointError
+from .eval import metrics
 from .hardware import native_bf16
-from .io.geometry import f_inliers, scale_points
+from .io.geometry import f_inliers, fit_homography, scale_points, warp_image
 from .io.images import read_image, resize_max_side, shrink, to_gray_float
 from .io.masks import ignored_cells
 from .model.checkpoint import load_checkpoint, tensor_digest
@@ -61,6 +63,13 @@ class MatcherConfig:
     # the one with the most F-RANSAC inliers is kept. Only a pair fewer than half
     # of whose matches are inliers as given is tried (`needs_search`). (): off.
     scale_search: tuple[float, ...] = ()
+    # Also tried by match / match_pairs (not by extract / match_features), for the
+    # pairs the scale search would try, after its tries:
+    # image 1 warped into image 0's frame by the homography its matches fit best
+    # (`RECTIFY_PX`, at least `RECTIFY_MIN_INLIERS` inliers) and matched again,
+    # the try kept when it has more F-RANSAC inliers; for views of one plane
+    # (facades, documents, aerial views) seen from far apart. False: off.
+    rectify: bool = False
 
 
 def _pick_device(name: str) -> torch.device:
@@ -141,11 +150,15 @@ class Matcher:
         its tensors and the settings that change the matches."""
         conf = self.conf
         return (
-            f"oamatcher sha256={self.weights_digest} resize_max={conf.resize_max} "
-            f"pad_multiple={conf.pad_multiple} threshold={conf.threshold} "
-            f"refine={conf.refine} max_matches={conf.max_matches} "
-            f"precision={self.precision}"
-        ) + (f" scale_search={conf.scale_search}" if conf.scale_search else "")
+            (
+                f"oamatcher sha256={self.weights_digest} resize_max={conf.resize_max} "
+                f"pad_multiple={conf.pad_multiple} threshold={conf.threshold} "
+                f"refine={conf.refine} max_matches={conf.max_matches} "
+                f"precision={self.precision}"
+            )
+            + (f" scale_search={conf.scale_search}" if conf.scale_search else "")
+            + (" rectify" if conf.rectify else "")
+        )
 
     def _options(self) -> MatchOptions:
         """The `OAMatcher.match_features` options from `conf`."""
@@ -262,12 +275,38 @@ class Matcher:
             f0, f1 = self.model.extract_pair(im0, im1)
             f0, f1 = {**f0, "mask": m0}, {**f1, "mask": m1}
             best = self._match_batch(f0, f1, p0, p1)
-            if self.conf.scale_search:
+            todo = []
+            if self._searching:
                 todo = [k for k, (res, n) in enumerate(best) if needs_search(res, n)]
-                if todo:
-                    self._search_scales(best, todo, (f0, f1), (p0, p1))
+            if todo and self.conf.scale_search:
+                self._search_scales(best, todo, (f0, f1), (p0, p1))
+            for k in todo if self.conf.rectify else ():
+                tried = self._rectified(best[k][0], f0, k, p0[k], p1[k])
+                best[k] = max(best[k], tried, key=itemgetter(1))  # ties: as given
             results += [res for res, _ in best]
         return results
+
+    @property
+    def _searching(self) -> bool:
+        """Whether match_pairs compares tries of a pair (scale search, rectify)."""
+        return bool(self.conf.scale_search) or self.conf.rectify
+
+    def _rectified(
+        self, given: dict, f0: dict, k: int, p0: dict, p1: dict
+    ) -> tuple[dict[str, np.ndarray], int]:
+        """The try of `MatcherConfig.rectify` for pair ``k`` of the batch (its best
+        matches so far ``given``; features ``f0`` of image 0 as given) and its
+        inliers; (given, -1) when its matches fit no homography."""
+        H = rectifying_homography(given, p1)
+        if H is None:
+            return given, -1
+        q1 = _warped(p1, H, p0)
+        g1 = self._extract_batch([q1])
+        out = self.model.match_features(_select(f0, [k]), g1, self._options())
+        res = unwarped(self._to_numpy(out, 0, p0, q1), H, p1["size"])
+        # the try's grid of image 1 is image 0's frame: keep the prediction on 1's
+        res["overlap_mask1"] = given["overlap_mask1"]
+        return res, self._inliers(res, p0, p1)
 
     def _search_scales(self, best: list, todo: list[int], feats, prepared) -> None:
         """Replace ``best[k]`` for k in ``todo`` by the try of the scale search
@@ -300,15 +339,19 @@ class Matcher:
         results = []
         for k in range(len(p0)):
             res = self._to_numpy(out, k, p0[k], p1[k])
-            inliers = 0
-            if self.conf.scale_search:
-                k0, k1 = (
-                    scale_points(res[f"keypoints{i}"], p["base_scale"])
-                    for i, p in ((0, p0[k]), (1, p1[k]))
-                )
-                inliers = f_inliers(k0, k1, SEARCH_INLIER_PX)
+            inliers = self._inliers(res, p0[k], p1[k]) if self._searching else 0
             results.append((res, inliers))
         return results
+
+    @staticmethod
+    def _inliers(res: dict[str, np.ndarray], p0: dict, p1: dict) -> int:
+        """F-RANSAC inliers of a try, in pixels of the images as given to the
+        first try, so that tries at other scales or warps are judged alike."""
+        k0, k1 = (
+            scale_points(res[f"keypoints{i}"], p["base_scale"])
+            for i, p in ((0, p0), (1, p1))
+        )
+        return f_inliers(k0, k1, SEARCH_INLIER_PX)
 
     @staticmethod
     def _to_numpy(out, k: int, p0: dict[str, Any], p1: dict[str, Any]):
@@ -336,6 +379,57 @@ def needs_search(matches: dict[str, np.ndarray], inliers: int) -> bool:
     half of its matches (or than 8) are F-RANSAC inliers. A pair most of whose
     matches fit one geometry is matched already; the others cost the tries."""
     return inliers < max(8.0, SEARCH_BELOW * len(matches["keypoints0"]))
+
+
+RECTIFY_PX = 3.0  # homography RANSAC threshold of `rectify`, matching pixels
+RECTIFY_MIN_INLIERS = 12  # fewer homography inliers: no rectified try
+
+
+def rectifying_homography(matches: dict, p1: dict) -> np.ndarray | None:
+    """The homography (stored pixels of image 0 -> of image 1) that ``matches`` fit,
+    or None (`io.geometry.fit_homography`); ``p1`` the prepared image 1."""
+    scale = (p1["base_scale"][0] + p1["base_scale"][1]) / 2
+    k0, k1 = matches["keypoints0"], matches["keypoints1"]
+    return fit_homography(k0, k1, RECTIFY_PX / scale, RECTIFY_MIN_INLIERS)
+
+
+def _warped(p1: dict, H: np.ndarray, p0: dict) -> dict[str, Any]:
+    """Prepared image 1 (as given) resampled by H (stored pixels 0 -> 1) onto the
+    frame image 0 is matched in: its pixels, size and scale are image 0's, its
+    mask the pixels that show no part of image 1 or that image 1's mask hides."""
+    s0, s1 = _scaling(p0["base_scale"]), _scaling(p1["base_scale"])
+    # frame pixel -> stored pixel of 0 -> stored of 1 -> matched pixel of 1
+    to1 = s1 @ H @ np.linalg.inv(s0)
+    h0, w0 = p0["gray"].shape
+    mask = p1.get("ignore")
+    if mask is not None:  # in stored pixels: onto the matched ones
+        size = p1["gray"].shape[::-1]
+        mask = cv2.resize(mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST)
+        mask = mask > 0
+    gray, outside = warp_image(p1["gray"], to1, (w0, h0), mask)
+    scale = p0["base_scale"]
+    return {**p0, "gray": gray, "scale": scale, "base_scale": scale, "ignore": outside}
+
+
+def unwarped(
+    matches: dict[str, np.ndarray], H: np.ndarray, size1: tuple[int, int]
+) -> dict[str, np.ndarray]:
+    """The matches of a rectified try, keypoints1 mapped by H from image 0's frame
+    into image 1 (of (w, h) ``size1``), those that leave it dropped."""
+    kp1 = metrics.warp_points(matches["keypoints1"], H)
+    w, h = size1
+    keep = (kp1 >= -0.5).all(1) & (kp1[:, 0] <= w - 0.5) & (kp1[:, 1] <= h - 0.5)
+    out = {k: v for k, v in matches.items()}
+    out["keypoints1"] = kp1[keep].astype(np.float32)
+    for key in ("keypoints0", "confidence"):
+        out[key] = np.asarray(matches[key])[keep]
+    return out
+
+
+def _scaling(scale: tuple[float, float]) -> np.ndarray:
+    """The 3x3 map of `scale_points` (pixel centres onto pixel centres)."""
+    sx, sy = scale
+    return np.array([[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2], [0, 0, 1.0]])
 
 
 def _select(feats: dict[str, Any], rows: list[int]) -> dict[str, Any]:
@@ -407,8 +501,8 @@ def make_matcher(
     resize_max: longer side images are matched at (None: the matcher's default;
     `AS_GIVEN`: as given, for callers that resize them first);
     settings: other `MatcherConfig` fields of oamatcher, `max_matches` (most
-    confident coarse matches kept per pair; None: all), `scale_search` and
-    `precision`.
+    confident coarse matches kept per pair; None: all), `scale_search`, `rectify`
+    and `precision`.
     Every returned matcher has `signature()`, its identity in match caches.
 
     Raises:
@@ -420,6 +514,9 @@ def make_matcher(
 
     settings = dict(settings or {})
     scale_search = check_scale_search(kind, settings.pop("scale_search", ()))
+    check_rectify(kind, settings.get("rectify", False))
+    if kind != "oamatcher":
+        settings.pop("rectify", None)
     precision = settings.pop("precision", "auto")
     if precision not in PRECISIONS:
         raise DataError(f"--precision {precision}: use {', '.join(PRECISIONS)}")
@@ -481,10 +578,21 @@ def check_scale_search(kind: str, scales: Any) -> tuple[float, ...]:
     return scales
 
 
+def check_rectify(kind: str, rectify: bool) -> None:
+    """Raises DataError when `rectify` is asked of another matcher than oamatcher."""
+    from .errors import DataError
+
+    if rectify and kind != "oamatcher":
+        raise DataError(
+            f"--rectify is for the oamatcher matcher, not {kind} (SIFT describes "
+            "its keypoints in their own affine frames already)"
+        )
+
+
 def make_matcher_for(conf: Any):
     """`make_matcher` from the matcher fields of an SfM config (`matcher` if it has
     one, else oamatcher; `weights`, `device`, `precision`, `resize_max`,
-    `max_matches`, `scale_search` if it has one)."""
+    `max_matches`, `scale_search` and `rectify` if it has them)."""
     return make_matcher(
         getattr(conf, "matcher", "oamatcher"),
         conf.weights,
@@ -493,6 +601,7 @@ def make_matcher_for(conf: Any):
         {
             "max_matches": conf.max_matches,
             "scale_search": getattr(conf, "scale_search", ()),
+            "rectify": getattr(conf, "rectify", False),
             "precision": conf.precision,
         },
     )

@@ -71,6 +71,7 @@ def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, ar
         conf = replace(conf, resize_max=args.sift_resize)
     else:
         conf = replace(conf, scale_search=tuple(args.scale_search))
+        conf = replace(conf, rectify=args.rectify)
     result: dict = {"num_images": len(list((scene / "images").iterdir()))}
     try:
         summary = reconstruct(scene / "images", output, conf)
@@ -79,7 +80,7 @@ def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, ar
         result["error"] = str(err)
     result.update({k: summary.get(k) for k in KEYS})
     result["time_s"] = summary.get("time_s")
-    result["match"] = summary.get("match")  # pairs retried, kept turned or shrunk
+    result["match"] = summary.get("match")  # pairs retried, kept turned, shrunk...
     result["merged_tracks"] = summary.get("merged_tracks")
     if (output / "sparse" / "0").is_dir() and (scene / "sparse_gt").is_dir():
         acc = compare_to_ground_truth(output / "sparse" / "0", scene / "sparse_gt")
@@ -121,6 +122,11 @@ def main(argv: list[str] | None = None) -> int:
         "--scale-search", type=float, nargs="+", default=(), metavar="R",
         help="oamatcher: relative scales each pair is also matched at",
     )  # fmt: skip
+    parser.add_argument(
+        "--rectify",
+        action="store_true",
+        help="oamatcher: weak pairs also matched with image 1 warped by a homography",
+    )
     parser.add_argument(
         "--upright", choices=UPRIGHT_MODES, default=base.match.upright.mode,
         help="oamatcher: which way up images are matched (sfm/upright.py)",

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from oamatcher_sfm.errors import CheckpointError
+from oamatcher_sfm.eval.metrics import warp_points
 from oamatcher_sfm.io.images import read_image
 from oamatcher_sfm.matcher import Matcher, MatcherConfig, needs_search
 from oamatcher_sfm.model.checkpoint import save_checkpoint
@@ -193,6 +194,48 @@ def test_scale_search_matches_across_a_scale_change(shared_data):
     for bad in ((1.0,), (16.0,), (0.0,)):
         with pytest.raises(ValueError, match="scale_search"):
             Matcher(conf=replace(conf, scale_search=bad), device="cpu")
+
+
+def test_rectify_matches_across_a_strong_tilt(shared_data):
+    # A real photo against a copy seen tilted far back (its top edge shrunk to a
+    # fifth of the width). As given, few matches and most wrong; the homography
+    # of those that fit warps the copy back into the photo's frame, and that try
+    # matches nearly everything. Precision: the share within 2 px of where the
+    # tilt puts them.
+    a = read_image(shared_data / "train_photos" / "test" / "100007.jpg")
+    h, w = a.shape[:2]
+    corners = np.float32([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
+    tilted = np.float32(
+        [[0.4 * w, 0.3 * h], [0.6 * w, 0.3 * h], [w - 1, h - 1], [0, h - 1]]
+    )
+    H = cv2.getPerspectiveTransform(corners, tilted).astype(np.float64)
+    b = cv2.warpPerspective(a, H, (w, h))
+
+    def precision(out):
+        err = np.linalg.norm(
+            warp_points(out["keypoints0"], H) - out["keypoints1"], axis=1
+        )
+        return float(np.mean(err < 2))
+
+    conf = MatcherConfig(resize_max=None, precision="fp32")
+    plain = Matcher(conf=conf, device="cpu")
+    rect = Matcher(conf=replace(conf, rectify=True), device="cpu")
+    as_given, rectified = plain.match(a, b), rect.match(a, b)
+    assert precision(as_given) < 0.3
+    assert precision(rectified) > 0.8
+    assert len(rectified["keypoints0"]) > 4 * len(as_given["keypoints0"])
+    # keypoints in the pixels of each image; the overlap mask on image 1's grid
+    assert (rectified["keypoints1"] >= -0.5).all()
+    assert (rectified["keypoints1"] <= [w - 0.5, h - 0.5]).all()
+    assert rectified["overlap_mask1"].shape == as_given["overlap_mask1"].shape
+    # image 1's mask holds in the warped try: nothing matched in its left half
+    mask1 = np.zeros((h, w), bool)
+    mask1[:, : w // 2] = True
+    masked = rect.match(a, b, None, mask1)
+    assert precision(masked) > 0.8
+    assert masked["keypoints1"][:, 0].min() > w // 2 - 8
+    assert rect.signature() != plain.signature()
+    assert "rectify" not in plain.signature()  # old caches stay valid
 
 
 def test_scale_search_tries_only_the_pairs_that_need_it(shared_data):

@@ -10,10 +10,10 @@ from ..options import Command, Option, device, image_output
 
 
 def matcher_inputs() -> dict[str, Option]:
-    """--matcher, --weights, --device, --precision, --scale-search: the matcher
-    evaluated (`EvalJob`)."""
+    """--matcher, --weights, --device, --precision, --scale-search, --rectify: the
+    matcher evaluated (`EvalJob`)."""
     from ..matcher import MATCHERS
-    from ..sfm.arguments import SCALE_SEARCH, precision_option
+    from ..sfm.arguments import RECTIFY, SCALE_SEARCH, precision_option
 
     return {
         "--matcher": ("matcher", {"choices": MATCHERS}),
@@ -27,6 +27,7 @@ def matcher_inputs() -> dict[str, Option]:
         "--device": ("device", {"type": device, "help": "auto, cpu, cuda, cuda:1"}),
         "--precision": precision_option(),
         "--scale-search": SCALE_SEARCH,
+        "--rectify": RECTIFY,
     }
 
 

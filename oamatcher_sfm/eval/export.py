@@ -36,7 +36,8 @@ class EvalJob:
     summary and the figures) and the output folder, with the figures, the error
     curves of earlier runs, and whether the match cache is dropped first (needed
     after changing the matcher). `signature` names the matcher's settings in the
-    cache (None: its `signature()`); `scale_search` as `MatcherConfig`'s."""
+    cache (None: its `signature()`); `scale_search` and `rectify` as
+    `MatcherConfig`'s."""
 
     output: Path
     matcher: str = "oamatcher"
@@ -44,6 +45,7 @@ class EvalJob:
     device: str = "auto"
     precision: str = "auto"  # MatcherConfig.precision: auto | fp32 | bf16
     scale_search: tuple[float, ...] = ()
+    rectify: bool = False
     signature: str | None = None
     save_figures: bool = False
     compare: tuple[Path, ...] = ()
@@ -52,8 +54,10 @@ class EvalJob:
 
 def job_matcher(job: Any) -> PairMatcher:
     """The matcher an eval or figure job names (`matcher`, `weights`, `device`,
-    `precision`, `scale_search`), matching the images as the protocol gives them."""
+    `precision`, `scale_search`, `rectify`), matching the images as the protocol
+    gives them."""
     settings = {"scale_search": job.scale_search, "precision": job.precision}
+    settings["rectify"] = getattr(job, "rectify", False)
     return make_matcher(job.matcher, job.weights, job.device, AS_GIVEN, settings)
 
 

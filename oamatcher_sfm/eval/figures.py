@@ -366,6 +366,7 @@ class ShowMatchesJob:
     device: str = "auto"
     precision: str = "auto"  # MatcherConfig.precision: auto | fp32 | bf16
     scale_search: tuple[float, ...] = ()
+    rectify: bool = False
 
 
 def main(conf: ShowMatchesConfig, job: ShowMatchesJob) -> int:

@@ -54,3 +54,57 @@ def f_inliers(k0: np.ndarray, k1: np.ndarray, threshold: float) -> int:
     x0, x1 = np.asarray(k0, np.float64), np.asarray(k1, np.float64)
     _, mask = cv2.findFundamentalMat(x0, x1, cv2.FM_RANSAC, threshold, 0.999, 2000)
     return 0 if mask is None else int(mask.sum())
+
+
+def fit_homography(
+    k0: np.ndarray, k1: np.ndarray, threshold: float, min_inliers: int
+) -> np.ndarray | None:
+    """The homography k0 -> k1 that MAGSAC++ fits at ``threshold`` pixels of image 1
+    (OpenCV's USAC, its own fixed seed); None with fewer than ``min_inliers``
+    inliers, or when it is not finite and invertible."""
+    if len(k0) < max(4, min_inliers):
+        return None
+    x0, x1 = np.asarray(k0, np.float64), np.asarray(k1, np.float64)
+    H, mask = cv2.findHomography(
+        x0, x1, cv2.USAC_MAGSAC, threshold, maxIters=10000, confidence=0.9999
+    )
+    if H is None or mask is None or int(mask.sum()) < min_inliers:
+        return None
+    if not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-12:
+        return None
+    return H
+
+
+def warp_image(
+    image: np.ndarray,
+    H: np.ndarray,
+    size: tuple[int, int],
+    mask: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``image`` resampled onto a (w, h) = ``size`` frame whose pixel x shows the
+    image's pixel H x (bilinear; pixel centres at integers), and the (h, w) bool
+    mask of frame pixels that fall outside the image, behind its projection
+    centre or on its ``mask`` (True = hidden; of the image's shape). There the
+    frame holds 0."""
+    w, h = size
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    out = cv2.warpPerspective(image, H, (w, h), flags=flags)
+    shown = np.ones(image.shape[:2], bool) if mask is None else ~np.asarray(mask, bool)
+    inside = cv2.warpPerspective(
+        shown.view(np.uint8), H, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
+    )
+    outside = inside == 0
+    # a homography flips the sign of w across the horizon line; where it differs
+    # from the centre's sign, the projected point lies behind the camera (w is
+    # linear: no pixel is when the four corners agree)
+    a, b, c = H[2]
+    centre = np.sign(a * (w - 1) / 2 + b * (h - 1) / 2 + c)
+    corners = np.sign(
+        [c, a * (w - 1) + c, b * (h - 1) + c, a * (w - 1) + b * (h - 1) + c]
+    )
+    if (corners != centre).any():
+        xs = np.arange(w, dtype=np.float32)[None, :]
+        ys = np.arange(h, dtype=np.float32)[:, None]
+        outside |= np.sign(a * xs + b * ys + c) != centre
+    out[outside] = 0
+    return out, outside

@@ -36,7 +36,7 @@ def within(table: dict[str, Option], old: str, new: str = "") -> dict[str, Optio
 
 def matcher_options(kinds: bool = True, scales: bool = True) -> dict[str, Option]:
     """--matcher (with `kinds`), --weights, --device, --precision, --resize,
-    --max-matches, --scale-search (with `scales`)."""
+    --max-matches, --scale-search and --rectify (with `scales`)."""
     from ..matcher import MATCHERS
 
     table: dict[str, Option] = {}
@@ -74,6 +74,7 @@ def matcher_options(kinds: bool = True, scales: bool = True) -> dict[str, Option
     )
     if scales:
         table["--scale-search"] = SCALE_SEARCH
+        table["--rectify"] = RECTIFY
     return table
 
 
@@ -103,6 +104,18 @@ SCALE_SEARCH: Option = (  # --scale-search, for the SfM commands and the evals
         "half of whose matches are inliers is retried (the SfM commands also a "
         "pair that does not verify and joins images the verified pairs leave "
         "apart; a try kept verifies)",
+    },
+)
+
+
+RECTIFY: Option = (  # --rectify, for the SfM commands and the evals
+    "rectify",
+    {
+        "action": "store_true",
+        "help": "oamatcher, for views of a plane from far apart: a pair fewer than "
+        "half of whose matches are epipolar inliers is matched again with image 1 "
+        "warped into image 0's frame by the homography its matches fit, that try "
+        "kept when it has more inliers (as --scale-search's tries, after them)",
     },
 )
 

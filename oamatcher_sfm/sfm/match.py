@@ -31,7 +31,7 @@ from ..matcher import PairMatcher, matcher_signature, needs_search
 from .images import ImageInfo
 from .merge import MergeConfig
 from .pair_run import LRU as _LRU  # noqa: F401 (tests use the name)
-from .pair_run import PairRun, scale_search
+from .pair_run import PairRun, rectifies, scale_search
 from .pairs import Pair
 from .refine import RefineConfig
 from .searches import PENDING, Found, cached_groups, search_pending, searching
@@ -66,8 +66,9 @@ class MatchConfig:
 class MatchStats:
     """pairs: in the list (this shard); skipped: already cached; matched: now;
     missing: naming an unusable image; matches: raw matches written now;
-    turned: pairs kept with image 1 turned; retried: pairs matched again (turned
-    or shrunk); scaled: pairs kept with an image shrunk (`sfm/searches.py`)."""
+    turned: pairs kept with image 1 turned; retried: pairs matched again (turned,
+    shrunk or rectified); scaled: pairs kept with an image shrunk; rectified:
+    pairs kept with image 1 warped by their homography (`sfm/searches.py`)."""
 
     pairs: int
     skipped: int
@@ -77,6 +78,7 @@ class MatchStats:
     turned: int = 0
     retried: int = 0
     scaled: int = 0
+    rectified: int = 0
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -234,6 +236,7 @@ def cache_signature(
     # the rule in effect, whatever the matcher (SIFT is never turned, the label
     # stays: a wrapper of it shares its caches)
     by_groups = conf.upright.mode == "search" or scale_search(matcher)
+    by_groups = by_groups or rectifies(matcher)
     sig += " by-groups" if by_groups else ""
     # weak pairs inside a group are tried shrunk too (since 2026-12-20): caches of
     # the rule before are not reused
@@ -278,7 +281,7 @@ def match_pairs(
                 continue
             n = run.inliers(b, out, conf.upright.ransac_px)
             verified = n >= conf.upright.min_inliers
-            weak = bool(run.scales) and needs_search(out, n)
+            weak = (bool(run.scales) or run.rectify) and needs_search(out, n)
             if verified:
                 groups.join(a, b, 0)
             if verified and not weak:
@@ -292,16 +295,19 @@ def match_pairs(
     if found.retried:
         logger.info(
             "searches: %d of %d pairs do not verify as given (or, with the scale "
-            "search, have fewer than half of their matches as inliers); %d of "
-            "them were matched again, %d kept turned, %d kept at another scale",
+            "search or rectify, have fewer than half of their matches as "
+            "inliers); %d of them were matched again, %d kept turned, %d kept at "
+            "another scale, %d kept rectified",
             len(pending),
             len(todo),
             found.retried,
             found.turned,
             found.scaled,
+            found.rectified,
         )
     counts = (len(pairs), skipped, len(todo), missing, writer.total)
-    return MatchStats(*counts, found.turned, found.retried, found.scaled)
+    searched = (found.turned, found.retried, found.scaled, found.rectified)
+    return MatchStats(*counts, *searched)
 
 
 class _RawWriter:
@@ -374,6 +380,7 @@ class MatchRunConfig:
     resize_max: int | None = None
     max_matches: int | None = SFM_MAX_MATCHES
     scale_search: tuple[float, ...] = ()  # MatcherConfig.scale_search
+    rectify: bool = False  # MatcherConfig.rectify
     match: MatchConfig = field(default_factory=MatchConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)

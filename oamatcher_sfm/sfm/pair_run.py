@@ -1,8 +1,10 @@
 """Matching one pair the way `--masks`, `--upright` and `--scale-search` ask, for
 `match_pairs` and `localize`: pixels in the frame the mode matches, the images'
 masks, backbone features computed once per image (and per turn), image 1 turned
-by k quarter turns (`turned`) and one image shrunk by a relative scale of the
-matcher's `scale_search` (`scaled`) when the searches of `sfm/match.py` try them.
+by k quarter turns (`turned`), one image shrunk by a relative scale of the
+matcher's `scale_search` (`scaled`) and image 1 warped into image 0's frame by the
+homography of their matches (`rectified`, the matcher's `rectify`) when the
+searches of `sfm/match.py` try them.
 """
 
 from __future__ import annotations
@@ -14,10 +16,16 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..io.geometry import f_inliers, scale_points
+from ..io.geometry import f_inliers, fit_homography, scale_points, warp_image
 from ..io.images import shrink
 from ..io.masks import read_mask, read_upright_mask
-from ..matcher import matcher_resize_max, matching_scale
+from ..matcher import (
+    RECTIFY_MIN_INLIERS,
+    RECTIFY_PX,
+    matcher_resize_max,
+    matching_scale,
+    unwarped,
+)
 from .lru import LRU
 from .upright import (
     check_mode,
@@ -40,6 +48,13 @@ def scale_search(matcher: Any) -> tuple[float, ...]:
     if not reuses_features(matcher):
         return ()
     return tuple(getattr(getattr(matcher, "conf", None), "scale_search", ()))
+
+
+def rectifies(matcher: Any) -> bool:
+    """Whether `PairRun` tries `rectified` for `matcher`: its `rectify` when it
+    `reuses_features`."""
+    conf = getattr(matcher, "conf", None)
+    return reuses_features(matcher) and bool(getattr(conf, "rectify", False))
 
 
 def mask_of(masks: Path | None, info: Any) -> Callable[[], np.ndarray] | None:
@@ -78,6 +93,7 @@ class PairRun:
         self.mask = mask_loader(conf.masks, images, names, pixels)
         self.feats = LRU(lambda key: self.extract(*key), size, limit)
         self.scales = scale_search(matcher)
+        self.rectify = rectifies(matcher)
 
     def size(self, n: str) -> tuple[int, int]:
         """(w, h) of image n in the frame it is matched in (EXIF applied)."""
@@ -135,6 +151,23 @@ class PairRun:
             mask = small_mask > 0
         fs = self.matcher.extract(small, **({} if mask is None else {"mask": mask}))
         return fs, (sx, sy)
+
+    def rectified(self, a: str, b: str) -> dict | None:
+        """Matches of a and b with b warped into a's frame by the homography its
+        matches as given fit (`MatcherConfig.rectify`), keypoints in the images'
+        pixels; None when they fit none. The warped image is this pair's alone:
+        its features are not kept."""
+        given = self(a, b)
+        scale = matching_scale(self.size(b), matcher_resize_max(self.matcher))
+        k0, k1 = given["keypoints0"], given["keypoints1"]
+        H = fit_homography(k0, k1, RECTIFY_PX * scale, RECTIFY_MIN_INLIERS)
+        if H is None:
+            return None
+        image, mask = self._turned(b, 0)
+        warped, outside = warp_image(image, H, self.size(a), mask)
+        fw = self.matcher.extract(warped, mask=outside)
+        out = self.matcher.match_features(self.feats((a, 0)), fw)
+        return unwarped(out, H, self.size(b))
 
     def turned(self, a: str, b: str, k: int) -> dict:
         """The matches of a and b turned by k quarter turns, keypoints1 mapped back

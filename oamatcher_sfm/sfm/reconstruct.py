@@ -34,6 +34,7 @@ from ..io import colmap_db, h5
 from ..io.colmap_db import CameraConfig
 from ..matcher import (
     MATCHERS,
+    check_rectify,
     check_scale_search,
     make_matcher_for,
     matcher_resize_max,
@@ -89,6 +90,8 @@ class ReconstructConfig:
     resize_max: longer side images are matched at (None: the matcher's default).
     max_matches: the most confident network matches refined per pair (None: all).
     scale_search: relative scales each pair is also matched at (`MatcherConfig`).
+    rectify: weak pairs also matched with image 1 warped by their homography
+      (`MatcherConfig`).
     pairs: pair selection (`sfm/pairs.py`; covisibility and spatial need a
       `reference`).
     image_list: a file of image names (relative to the image folder): only these.
@@ -102,6 +105,7 @@ class ReconstructConfig:
     resize_max: int | None = None
     max_matches: int | None = SFM_MAX_MATCHES
     scale_search: tuple[float, ...] = ()  # MatcherConfig.scale_search
+    rectify: bool = False  # MatcherConfig.rectify
     pairs: PairsConfig = field(default_factory=PairsConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
@@ -125,6 +129,7 @@ def check_config(conf: ReconstructConfig) -> None:
     if conf.matcher not in MATCHERS:
         raise DataError(f"unknown --matcher {conf.matcher!r}; use one of {MATCHERS}")
     check_scale_search(conf.matcher, conf.scale_search)
+    check_rectify(conf.matcher, conf.rectify)
     if conf.pairs.method in MODEL_PAIRS and conf.reference is None:
         raise DataError(
             f"--pairs {conf.pairs.method} needs a prior model: pass --reference "

@@ -1,6 +1,7 @@
 """The searches of the SfM matching: pairs that do not verify as given, tried again
-with image 1 turned (`--upright search`, `sfm/upright.py`) or with one image
-shrunk (`--scale-search`, `MatcherConfig.scale_search`).
+with image 1 turned (`--upright search`, `sfm/upright.py`), with one image
+shrunk (`--scale-search`, `MatcherConfig.scale_search`) or with image 1 warped
+into image 0's frame by the homography of their matches (`--rectify`).
 
 `match_pairs` matches every pair as given first. A pair verifies when a quick
 fundamental-matrix RANSAC keeps at least `UprightConfig.min_inliers` of its matches
@@ -15,13 +16,15 @@ pair that did not verify or is weak is
   (the scale of a view is not a property the groups carry: a close-up and a
   distant view of one facade can be joined through the views between them and
   still not match as given), else left as given (the turn search is for images the
-  collection cannot connect, not for every weak pair);
-- tried at each of the three turns and each scale when it joins two groups.
+  collection cannot connect, not for every weak pair); rectified, after the
+  scales, on the same terms;
+- tried at each of the three turns, each scale and rectified when it joins two
+  groups.
 
 A try is kept only when it verifies and has more inliers than the matches as
 given, more than `MARGIN` times as many when it joins groups or turns an image
 (the try with the most, the first on ties); it joins the groups (at its turn; a
-shrunk try at turn 0). Without the scale search, a collection
+shrunk or rectified try at turn 0). Without the scale search, a collection
 whose pairs connect its images as given is never tried again. A pair is written
 with a pending identity until it has been searched, so an interrupted run matches
 it again; the raw cache keeps each pair's turn and inliers, from which a rerun
@@ -36,7 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from ..io import h5
-from .pair_run import PairRun, scale_search
+from .pair_run import PairRun, rectifies, scale_search
 from .upright import TurnGroups, UprightConfig
 
 PENDING = " search-pending"  # signature suffix of a pair not yet searched
@@ -57,8 +60,11 @@ def turning(matcher: Any, upright: UprightConfig) -> bool:
 
 
 def searching(matcher: Any, upright: UprightConfig) -> bool:
-    """Whether `match_pairs` runs the searches: a turn or a scale search is on."""
-    return turning(matcher, upright) or bool(scale_search(matcher))
+    """Whether `match_pairs` runs the searches: a turn or a scale search, or
+    rectify, is on."""
+    return (
+        turning(matcher, upright) or bool(scale_search(matcher)) or rectifies(matcher)
+    )
 
 
 def cached_groups(path: Path, cached: Sequence, conf: UprightConfig) -> TurnGroups:
@@ -75,25 +81,30 @@ def cached_groups(path: Path, cached: Sequence, conf: UprightConfig) -> TurnGrou
 
 @dataclass(frozen=True)
 class Found:
-    """What the searches did: pairs matched again, kept turned, kept shrunk."""
+    """What the searches did: pairs matched again, kept turned, kept shrunk, kept
+    rectified."""
 
     retried: int = 0
     turned: int = 0
     scaled: int = 0
+    rectified: int = 0
 
 
 def tries(run: PairRun, groups: TurnGroups, pending: tuple, turning: bool):
-    """[(turn, scaled?, make matches)] for a `pending` pair (a, b, inliers as
-    given, weak) that did not verify or is weak (module doc)."""
+    """[(turn, kind, make matches or None)] for a `pending` pair (a, b, inliers as
+    given, weak) that did not verify or is weak (module doc); kind is "turned",
+    "scaled" or "rectified"."""
     a, b, _, weak = pending
     known = groups.relative(a, b)
     if known:
-        return [(known, False, lambda: run.turned(a, b, known))]
-    out: list[tuple[int, bool, Callable[[], dict]]] = []
+        return [(known, "turned", lambda: run.turned(a, b, known))]
+    out: list[tuple[int, str, Callable[[], dict | None]]] = []
     for k in TURNS if turning and known is None else ():
-        out.append((k, False, lambda k=k: run.turned(a, b, k)))
+        out.append((k, "turned", lambda k=k: run.turned(a, b, k)))
     for r in run.scales if known is None or weak else ():
-        out.append((0, True, lambda r=r: run.scaled(a, b, r)))
+        out.append((0, "scaled", lambda r=r: run.scaled(a, b, r)))
+    if run.rectify and (known is None or weak):
+        out.append((0, "rectified", lambda: run.rectified(a, b)))
     return out
 
 
@@ -111,7 +122,8 @@ def search_pending(
 
     f, writer = output
     upright = conf.upright
-    retried = turned = scaled = 0
+    kept = {"turned": 0, "scaled": 0, "rectified": 0}
+    retried = 0
     disable = not conf.progress or not pending
     for item in tqdm(pending, desc="searches", disable=disable):
         a, b, given, _ = item
@@ -119,17 +131,17 @@ def search_pending(
         # inside a group at turn 0 a try joins nothing: more inliers suffice
         margin = 1 if groups.relative(a, b) == 0 else MARGIN
         best, most = None, max(upright.min_inliers - 1, margin * given)
-        for k, shrunk, make in options:
+        for k, kind, make in options:
             out = make()
-            n = run.inliers(b, out, upright.ransac_px)
+            n = -1 if out is None else run.inliers(b, out, upright.ransac_px)
             if n > most:
-                best, most = (k, shrunk, out), n
+                best, most = (k, kind, out), n
         retried += bool(options)
         if best is None:  # kept as given: only its identity changes
             h5.set_raw_identity(f, a, b, writer.identity(a, b))
             continue
-        k, shrunk, out = best
+        k, kind, out = best
         groups.join(a, b, k)
         writer(f, a, b, out, (k, most))
-        turned, scaled = turned + (k > 0), scaled + shrunk
-    return Found(retried, turned, scaled)
+        kept[kind] += 1
+    return Found(retried, **kept)

@@ -48,6 +48,7 @@ class TriangulateConfig:
     resize_max: int | None = None
     max_matches: int | None = SFM_MAX_MATCHES
     scale_search: tuple[float, ...] = ()  # MatcherConfig.scale_search
+    rectify: bool = False  # MatcherConfig.rectify
     pairs: PairsConfig = field(default_factory=PairsConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)

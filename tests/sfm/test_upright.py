@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from exif_jpeg import write_jpeg_with_exif
 
+from oamatcher_sfm.eval.metrics import warp_points
 from oamatcher_sfm.io.images import read_image
 from oamatcher_sfm.matcher import make_matcher
 from oamatcher_sfm.sfm import h5
@@ -137,6 +138,49 @@ def test_scale_search_in_the_pair_run_finds_a_zoomed_copy(shared_data, tmp_path)
     assert plain < 0.3 * n_plain and searched > 5 * plain
 
 
+def test_rectify_in_the_pair_run_matches_a_tilted_copy(shared_data, tmp_path):
+    # The SfM path rectifies as `Matcher.match` does: a photo against a copy seen
+    # tilted far back, matched at most 400 px, the copy's left quarter masked. The
+    # try with the copy warped back by the homography of the matches as given is
+    # kept (MatchStats.rectified), its keypoints in the stored pixels of both
+    # images, none in the masked quarter. The cache key names it.
+    img = read_image(shared_data / "train_photos" / "test" / "100007.jpg")
+    h, w = img.shape[:2]
+    corners = np.float32([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
+    top = np.float32(
+        [[0.42 * w, 0.35 * h], [0.58 * w, 0.35 * h], [w - 1, h - 1], [0, h - 1]]
+    )
+    H = cv2.getPerspectiveTransform(corners, top).astype(np.float64)
+    tilted = cv2.warpPerspective(img, H, (w, h))
+    (tmp_path / "im").mkdir()
+    cv2.imwrite(str(tmp_path / "im" / "a.png"), img[..., ::-1])
+    cv2.imwrite(str(tmp_path / "im" / "b.png"), tilted[..., ::-1])
+    infos = {n: inspect_image(tmp_path / "im", n) for n in ("a.png", "b.png")}
+    (tmp_path / "masks").mkdir()
+    mask = np.zeros((h, w), np.uint8)
+    mask[:, : w // 4] = 255
+    cv2.imwrite(str(tmp_path / "masks" / "b.png.png"), mask)
+    cv2.imwrite(str(tmp_path / "masks" / "a.png.png"), np.zeros((h, w), np.uint8))
+    pair = [("a.png", "b.png")]
+    found = {}
+    for rectify in (False, True):
+        matcher = make_matcher("oamatcher", None, "cpu", 400, {"rectify": rectify})
+        raw = tmp_path / f"{rectify}.h5"
+        conf = MatchConfig(masks=tmp_path / "masks", progress=False)
+        stats = match_pairs(matcher, infos, pair, raw, conf)
+        assert stats.rectified == int(rectify)
+        _, _, k0, k1, _ = next(iter(h5.iter_raw(raw, pair)))
+        sig = h5.raw_done(raw).popitem()[1][2]
+        assert ("rectify" in sig.split()) == rectify
+        assert k1[:, 0].min() > w // 4 - 16  # a whole cell in the mask is ignored
+        assert k1.max(0)[0] <= w and k1.max(0)[1] <= h
+        err = np.linalg.norm(warp_points(k0, H) - k1, axis=1)
+        found[rectify] = int((err < 2).sum()), len(k0)
+    (plain, n_plain), (rect, n_rect) = found.values()
+    assert rect > 200 and rect > 0.8 * n_rect
+    assert plain < 0.4 * n_plain and rect > 4 * plain
+
+
 def test_a_bad_scale_search_is_one_sentence_before_anything_is_written(
     tmp_path, capsys
 ):
@@ -156,6 +200,25 @@ def test_a_bad_scale_search_is_one_sentence_before_anything_is_written(
         assert main([*args, "--output", str(out)]) == 2
         err = capsys.readouterr().err
         assert "--scale-search" in err and len(err.strip().splitlines()) == 1
+        assert not out.exists()
+
+
+def test_rectify_with_sift_is_one_sentence_before_anything_is_written(tmp_path, capsys):
+    from oamatcher_sfm.cli import main
+
+    (tmp_path / "im").mkdir()
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(tmp_path / "im" / name), np.full((64, 64), 128, np.uint8))
+    out = tmp_path / "out"
+    for args in (
+        ["reconstruct", "--images", str(tmp_path / "im")],
+        ["eval-homography", "--data", str(tmp_path / "im")],
+    ):
+        assert (
+            main([*args, "--matcher", "sift", "--rectify", "--output", str(out)]) == 2
+        )
+        err = capsys.readouterr().err
+        assert "--rectify" in err and len(err.strip().splitlines()) == 1
         assert not out.exists()
 
 
