@@ -37,3 +37,25 @@ def pipeline_script():
         return module
 
     return load
+
+
+@pytest.fixture(scope="session")
+def tilted_photo(shared_data):
+    """``tilted_photo(x, y)`` -> (photo, copy, H): a real photo and a copy of it seen
+    tilted far back, the copy's top corners at (x w, y h) and ((1 - x) w, y h), its
+    bottom ones at the photo's; H (3, 3) maps the photo's pixels to the copy's."""
+    import cv2
+    import numpy as np
+
+    from oamatcher_sfm.io.images import read_image
+
+    photo = read_image(shared_data / "train_photos" / "test" / "100007.jpg")
+    h, w = photo.shape[:2]
+    corners = np.float32([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
+
+    def make(x: float, y: float):
+        top = [[x * w, y * h], [(1 - x) * w, y * h], [w - 1, h - 1], [0, h - 1]]
+        H = cv2.getPerspectiveTransform(corners, np.float32(top)).astype(np.float64)
+        return photo, cv2.warpPerspective(photo, H, (w, h)), H
+
+    return make

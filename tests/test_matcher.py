@@ -196,20 +196,14 @@ def test_scale_search_matches_across_a_scale_change(shared_data):
             Matcher(conf=replace(conf, scale_search=bad), device="cpu")
 
 
-def test_rectify_matches_across_a_strong_tilt(shared_data):
+def test_rectify_matches_across_a_strong_tilt(tilted_photo):
     # A real photo against a copy seen tilted far back (its top edge shrunk to a
     # fifth of the width). As given, few matches and most wrong; the homography
     # of those that fit warps the copy back into the photo's frame, and that try
     # matches nearly everything. Precision: the share within 2 px of where the
     # tilt puts them.
-    a = read_image(shared_data / "train_photos" / "test" / "100007.jpg")
+    a, b, H = tilted_photo(0.4, 0.3)
     h, w = a.shape[:2]
-    corners = np.float32([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
-    tilted = np.float32(
-        [[0.4 * w, 0.3 * h], [0.6 * w, 0.3 * h], [w - 1, h - 1], [0, h - 1]]
-    )
-    H = cv2.getPerspectiveTransform(corners, tilted).astype(np.float64)
-    b = cv2.warpPerspective(a, H, (w, h))
 
     def precision(out):
         err = np.linalg.norm(

@@ -138,20 +138,14 @@ def test_scale_search_in_the_pair_run_finds_a_zoomed_copy(shared_data, tmp_path)
     assert plain < 0.3 * n_plain and searched > 5 * plain
 
 
-def test_rectify_in_the_pair_run_matches_a_tilted_copy(shared_data, tmp_path):
+def test_rectify_in_the_pair_run_matches_a_tilted_copy(tilted_photo, tmp_path):
     # The SfM path rectifies as `Matcher.match` does: a photo against a copy seen
     # tilted far back, matched at most 400 px, the copy's left quarter masked. The
     # try with the copy warped back by the homography of the matches as given is
     # kept (MatchStats.rectified), its keypoints in the stored pixels of both
     # images, none in the masked quarter. The cache key names it.
-    img = read_image(shared_data / "train_photos" / "test" / "100007.jpg")
+    img, tilted, H = tilted_photo(0.42, 0.35)
     h, w = img.shape[:2]
-    corners = np.float32([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
-    top = np.float32(
-        [[0.42 * w, 0.35 * h], [0.58 * w, 0.35 * h], [w - 1, h - 1], [0, h - 1]]
-    )
-    H = cv2.getPerspectiveTransform(corners, top).astype(np.float64)
-    tilted = cv2.warpPerspective(img, H, (w, h))
     (tmp_path / "im").mkdir()
     cv2.imwrite(str(tmp_path / "im" / "a.png"), img[..., ::-1])
     cv2.imwrite(str(tmp_path / "im" / "b.png"), tilted[..., ::-1])
