@@ -297,7 +297,7 @@ class Matcher:
         """The try of `MatcherConfig.rectify` for pair ``k`` of the batch (its best
         matches so far ``given``; features ``f0`` of image 0 as given) and its
         inliers; (given, -1) when its matches fit no homography."""
-        H = rectifying_homography(given, p1)
+        H = rectifying_homography(given, 2 / sum(p1["base_scale"]))
         if H is None:
             return given, -1
         q1 = _warped(p1, H, p0)
@@ -385,12 +385,12 @@ RECTIFY_PX = 3.0  # homography RANSAC threshold of `rectify`, matching pixels
 RECTIFY_MIN_INLIERS = 12  # fewer homography inliers: no rectified try
 
 
-def rectifying_homography(matches: dict, p1: dict) -> np.ndarray | None:
+def rectifying_homography(matches: dict, scale1: float) -> np.ndarray | None:
     """The homography (stored pixels of image 0 -> of image 1) that ``matches`` fit,
-    or None (`io.geometry.fit_homography`); ``p1`` the prepared image 1."""
-    scale = (p1["base_scale"][0] + p1["base_scale"][1]) / 2
+    or None (`io.geometry.fit_homography`); ``scale1``: stored pixels of image 1
+    per matching pixel."""
     k0, k1 = matches["keypoints0"], matches["keypoints1"]
-    return fit_homography(k0, k1, RECTIFY_PX / scale, RECTIFY_MIN_INLIERS)
+    return fit_homography(k0, k1, RECTIFY_PX * scale1, RECTIFY_MIN_INLIERS)
 
 
 def _warped(p1: dict, H: np.ndarray, p0: dict) -> dict[str, Any]:
@@ -419,7 +419,7 @@ def unwarped(
     kp1 = metrics.warp_points(matches["keypoints1"], H)
     w, h = size1
     keep = (kp1 >= -0.5).all(1) & (kp1[:, 0] <= w - 0.5) & (kp1[:, 1] <= h - 0.5)
-    out = {k: v for k, v in matches.items()}
+    out = dict(matches)
     out["keypoints1"] = kp1[keep].astype(np.float32)
     for key in ("keypoints0", "confidence"):
         out[key] = np.asarray(matches[key])[keep]

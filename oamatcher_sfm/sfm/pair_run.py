@@ -16,14 +16,13 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..io.geometry import f_inliers, fit_homography, scale_points, warp_image
+from ..io.geometry import f_inliers, scale_points, warp_image
 from ..io.images import shrink
 from ..io.masks import read_mask, read_upright_mask
 from ..matcher import (
-    RECTIFY_MIN_INLIERS,
-    RECTIFY_PX,
     matcher_resize_max,
     matching_scale,
+    rectifying_homography,
     unwarped,
 )
 from .lru import LRU
@@ -159,8 +158,7 @@ class PairRun:
         its features are not kept."""
         given = self(a, b)
         scale = matching_scale(self.size(b), matcher_resize_max(self.matcher))
-        k0, k1 = given["keypoints0"], given["keypoints1"]
-        H = fit_homography(k0, k1, RECTIFY_PX * scale, RECTIFY_MIN_INLIERS)
+        H = rectifying_homography(given, scale)
         if H is None:
             return None
         image, mask = self._turned(b, 0)
