@@ -272,7 +272,9 @@ def match_pairs(
     writer = _RawWriter(images, sig, conf.min_score)
     search = searching(matcher, conf.upright)
     groups = cached_groups(path, cached, conf.upright) if search else None
-    pending = []  # (a, b, inliers as given, weak) of the pairs the searches see
+    # (a, b, inliers as given, weak, homography of the matches as given for
+    # rectify or None) of the pairs the searches see
+    pending = []
     with h5.open_raw(path) as f:
         for a, b in tqdm(todo, desc="matching pairs", disable=not conf.progress):
             out = run(a, b)
@@ -287,7 +289,8 @@ def match_pairs(
             if verified and not weak:
                 writer(f, a, b, out, (0, n))
             else:  # kept as pending until the searches have seen it
-                pending.append((a, b, n, weak))
+                H = run.homography(b, out) if run.rectify else None
+                pending.append((a, b, n, weak, H))
                 writer(f, a, b, out, (0, n), final=False)
         found = Found()
         if search:

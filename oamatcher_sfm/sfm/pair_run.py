@@ -151,14 +151,17 @@ class PairRun:
         fs = self.matcher.extract(small, **({} if mask is None else {"mask": mask}))
         return fs, (sx, sy)
 
-    def rectified(self, a: str, b: str) -> dict | None:
-        """Matches of a and b with b warped into a's frame by the homography its
-        matches as given fit (`MatcherConfig.rectify`), keypoints in the images'
-        pixels; None when they fit none. The warped image is this pair's alone:
-        its features are not kept."""
-        given = self(a, b)
+    def homography(self, b: str, matches: dict) -> np.ndarray | None:
+        """The homography (pixels of a -> of b) that a pair's matches fit for
+        `rectified`, or None (`matcher.rectifying_homography`)."""
         scale = matching_scale(self.size(b), matcher_resize_max(self.matcher))
-        H = rectifying_homography(given, scale)
+        return rectifying_homography(matches, scale)
+
+    def rectified(self, a: str, b: str, H: np.ndarray | None) -> dict | None:
+        """Matches of a and b with b warped into a's frame by ``H`` (`homography`
+        of their best matches so far; `MatcherConfig.rectify`), keypoints in the
+        images' pixels; None without H. The warped image is this pair's alone:
+        its features are not kept."""
         if H is None:
             return None
         image, mask = self._turned(b, 0)

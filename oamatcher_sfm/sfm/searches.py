@@ -17,7 +17,8 @@ pair that did not verify or is weak is
   distant view of one facade can be joined through the views between them and
   still not match as given), else left as given (the turn search is for images the
   collection cannot connect, not for every weak pair); rectified, after the
-  scales, on the same terms;
+  scales, on the same terms, by the homography of its best matches at turn 0 so
+  far (as given, fitted when they were made, or of a shrunk try kept over them);
 - tried at each of the three turns, each scale and rectified when it joins two
   groups.
 
@@ -90,11 +91,18 @@ class Found:
     rectified: int = 0
 
 
-def tries(run: PairRun, groups: TurnGroups, pending: tuple, turning: bool):
+def tries(
+    run: PairRun,
+    groups: TurnGroups,
+    pending: tuple,
+    turning: bool,
+    homography: Callable[[], Any],
+):
     """[(turn, kind, make matches or None)] for a `pending` pair (a, b, inliers as
-    given, weak) that did not verify or is weak (module doc); kind is "turned",
-    "scaled" or "rectified"."""
-    a, b, _, weak = pending
+    given, weak, H) that did not verify or is weak (module doc); kind is
+    "turned", "scaled" or "rectified" (by the H that ``homography`` gives when
+    the try is made)."""
+    a, b, _, weak, _ = pending
     known = groups.relative(a, b)
     if known:
         return [(known, "turned", lambda: run.turned(a, b, known))]
@@ -104,7 +112,7 @@ def tries(run: PairRun, groups: TurnGroups, pending: tuple, turning: bool):
     for r in run.scales if known is None or weak else ():
         out.append((0, "scaled", lambda r=r: run.scaled(a, b, r)))
     if run.rectify and (known is None or weak):
-        out.append((0, "rectified", lambda: run.rectified(a, b)))
+        out.append((0, "rectified", lambda: run.rectified(a, b, homography())))
     return out
 
 
@@ -115,9 +123,10 @@ def search_pending(
     conf: Any,
     output: tuple,
 ) -> Found:
-    """Search the `pending` (a, b, inliers as given, weak) pairs in order, write each
-    final: its best try, or its identity made final when the matches as given
-    stay. `conf`: the `MatchConfig`; `output` = (open raw cache, writer)."""
+    """Search the `pending` (a, b, inliers as given, weak, homography of the
+    matches as given or None) pairs in order, write each final: its best try, or
+    its identity made final when the matches as given stay. `conf`: the
+    `MatchConfig`; `output` = (open raw cache, writer)."""
     from tqdm import tqdm
 
     f, writer = output
@@ -126,8 +135,10 @@ def search_pending(
     retried = 0
     disable = not conf.progress or not pending
     for item in tqdm(pending, desc="searches", disable=disable):
-        a, b, given, _ = item
-        options = tries(run, groups, item, turning(run.matcher, upright))
+        a, b, given, _, H = item
+        basis = [H]  # what rectified warps by: the best matches at turn 0 so far
+        turns = turning(run.matcher, upright)
+        options = tries(run, groups, item, turns, lambda basis=basis: basis[0])
         # inside a group at turn 0 a try joins nothing: more inliers suffice
         margin = 1 if groups.relative(a, b) == 0 else MARGIN
         best, most = None, max(upright.min_inliers - 1, margin * given)
@@ -136,6 +147,8 @@ def search_pending(
             n = -1 if out is None else run.inliers(b, out, upright.ransac_px)
             if n > most:
                 best, most = (k, kind, out), n
+                fit = run.homography(b, out) if kind == "scaled" else None
+                basis[0] = basis[0] if fit is None else fit
         retried += bool(options)
         if best is None:  # kept as given: only its identity changes
             h5.set_raw_identity(f, a, b, writer.identity(a, b))

@@ -195,3 +195,54 @@ def test_what_is_searched_depends_on_the_matcher(shipped):
     assert not turning(SiftMatcher(), search) and not searching(SiftMatcher(), search)
     scaled = make_matcher("oamatcher", None, "cpu", 320, {"scale_search": (0.5,)})
     assert searching(scaled, exif) and not turning(scaled, exif)
+
+
+class _Tries:
+    """A `PairRun` whose tries are tags: the scaled try keeps `scaled` inliers,
+    a try's homography is named after its matches, and the rectified try
+    records the homography it was given."""
+
+    matcher, scales, rectify = None, (0.5,), True
+
+    def __init__(self, scaled: int):
+        self.counts = {"scaled": scaled, "rectified": 80}
+        self.warped_by: list = []
+
+    def scaled(self, a, b, r):
+        return {"tag": "scaled"}
+
+    def homography(self, b, out):
+        return "H of " + out["tag"]
+
+    def rectified(self, a, b, H):
+        self.warped_by.append(H)
+        return {"tag": "rectified"}
+
+    def inliers(self, b, out, px):
+        return self.counts[out["tag"]]
+
+
+@pytest.mark.parametrize("scaled, basis", [(100, "H of scaled"), (10, "H as given")])
+def test_rectified_warps_by_the_best_matches_at_turn_0_so_far(scaled, basis):
+    # A weak pair inside a group (60 inliers as given): the shrunk try is made
+    # first; the rectified one (80 inliers) warps by the homography of the shrunk
+    # try's matches when that try was kept over the matches as given, else by the
+    # one fitted to the matches as given when they were made (they are not matched
+    # again); the try with the most inliers is written.
+    from oamatcher_sfm.sfm.searches import search_pending
+
+    run, groups = _Tries(scaled), TurnGroups()
+    groups.join("a", "b", 0)
+    written = []
+    pending = [("a", "b", 60, True, "H as given")]
+    conf = MatchConfig(progress=False)
+    found = search_pending(
+        run, groups, pending, conf, (None, lambda *args: written.append(args))
+    )
+    kept = "scaled" if scaled > 80 else "rectified"  # the try with most inliers
+    assert run.warped_by == [basis]
+    assert found.retried == 1 and (found.scaled, found.rectified) == (
+        int(kept == "scaled"),
+        int(kept == "rectified"),
+    )
+    assert [w[3]["tag"] for w in written] == [kept]
