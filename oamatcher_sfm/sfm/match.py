@@ -241,6 +241,9 @@ def cache_signature(
     # weak pairs inside a group are tried shrunk too (since 2026-12-20): caches of
     # the rule before are not reused
     sig += " weak-scaled" if scale_search(matcher) else ""
+    # rectified after a shrunk try by the homography of the better of the two (since
+    # 2026-12-21; before, always by the matches as given)
+    sig += " rectified-by-best" if scale_search(matcher) and rectifies(matcher) else ""
     return sig + masks_signature(conf.masks, list(names))
 
 

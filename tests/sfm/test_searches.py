@@ -246,3 +246,22 @@ def test_rectified_warps_by_the_best_matches_at_turn_0_so_far(scaled, basis):
         int(kept == "rectified"),
     )
     assert [w[3]["tag"] for w in written] == [kept]
+
+
+def test_the_raw_cache_key_names_the_searches_and_their_rule():
+    # Each combination of the searches gets its own key (their pairs differ),
+    # and the scale search with rectify names the rule that picks the homography.
+    from oamatcher_sfm.sfm.match import cache_signature
+
+    exif = MatchConfig(upright=UprightConfig(mode="exif"))
+    keys = {}
+    for opts in ({}, {"scale_search": (0.5, 2)}, {"rectify": True}):
+        m = make_matcher("oamatcher", None, "cpu", 320, opts)
+        keys[tuple(opts)] = cache_signature(m, None, exif, ["a.png"])
+    both = make_matcher(
+        "oamatcher", None, "cpu", 320, {"scale_search": (0.5, 2), "rectify": True}
+    )
+    keys["both"] = cache_signature(both, None, exif, ["a.png"])
+    assert len(set(keys.values())) == 4
+    assert "by-groups" not in keys[()] and "rectified-by-best" in keys["both"]
+    assert all("rectified-by-best" not in keys[k] for k in keys if k != "both")
