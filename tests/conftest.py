@@ -59,3 +59,29 @@ def tilted_photo(shared_data):
         return photo, cv2.warpPerspective(photo, H, (w, h)), H
 
     return make
+
+
+class CountingMatcher:
+    """A matcher that reuses features (`extract` / `match_features`), counting the
+    pairs it matches in ``calls``."""
+
+    def __init__(self, matcher):
+        self.inner, self.calls = matcher, 0
+        self.conf = matcher.conf
+
+    def extract(self, image, **kw):
+        return self.inner.extract(image, **kw)
+
+    def match_features(self, f0, f1):
+        self.calls += 1
+        return self.inner.match_features(f0, f1)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+@pytest.fixture
+def counting():
+    """``counting(matcher)``: `matcher` wrapped to count its network matches
+    (`CountingMatcher`)."""
+    return CountingMatcher

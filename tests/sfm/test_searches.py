@@ -30,24 +30,6 @@ def test_groups_compose_quarter_turns():
     assert g.relative("a", "d") == 2
 
 
-class Counting:
-    """The shipped matcher, counting the pairs it matches."""
-
-    def __init__(self, matcher):
-        self.inner, self.calls = matcher, 0
-        self.conf = matcher.conf
-
-    def extract(self, image, **kw):
-        return self.inner.extract(image, **kw)
-
-    def match_features(self, f0, f1):
-        self.calls += 1
-        return self.inner.match_features(f0, f1)
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-
 def _collection(shared_data, root):
     """Three overlapping crops of one photo, left to right (A and C do not
     overlap), and D: C turned by half a turn. Returns the infos and the pairs."""
@@ -70,10 +52,10 @@ def shipped():
 
 
 def test_only_pairs_between_groups_are_searched_and_a_found_turn_is_reused(
-    shared_data, tmp_path, shipped
+    shared_data, tmp_path, shipped, counting
 ):
     infos, pairs = _collection(shared_data, tmp_path / "im")
-    matcher = Counting(shipped)
+    matcher = counting(shipped)
     conf = MatchConfig(upright=UprightConfig(mode="search"), progress=False)
     raw = tmp_path / "raw.h5"
     stats = match_pairs(matcher, infos, pairs, raw, conf)

@@ -138,19 +138,9 @@ def test_scale_search_in_the_pair_run_finds_a_zoomed_copy(shared_data, tmp_path)
     assert plain < 0.3 * n_plain and searched > 5 * plain
 
 
-def _count_network_matches(matcher) -> list:
-    """A list that gets an entry at each `matcher.match_features` call."""
-    calls, network = [], matcher.match_features
-
-    def counted(*args, **kwargs):
-        calls.append(1)
-        return network(*args, **kwargs)
-
-    matcher.match_features = counted
-    return calls
-
-
-def test_rectify_in_the_pair_run_matches_a_tilted_copy(tilted_photo, tmp_path):
+def test_rectify_in_the_pair_run_matches_a_tilted_copy(
+    tilted_photo, tmp_path, counting
+):
     # The SfM path rectifies as `Matcher.match` does: a photo against a copy seen
     # tilted far back, matched at most 400 px, the copy's left quarter masked. The
     # try with the copy warped back by the homography of the matches as given is
@@ -171,15 +161,15 @@ def test_rectify_in_the_pair_run_matches_a_tilted_copy(tilted_photo, tmp_path):
     pair = [("a.png", "b.png")]
     found = {}
     for rectify in (False, True):
-        matcher = make_matcher("oamatcher", None, "cpu", 400, {"rectify": rectify})
-        calls = _count_network_matches(matcher)
+        opts = {"rectify": rectify}
+        matcher = counting(make_matcher("oamatcher", None, "cpu", 400, opts))
         raw = tmp_path / f"{rectify}.h5"
         conf = MatchConfig(masks=tmp_path / "masks", progress=False)
         stats = match_pairs(matcher, infos, pair, raw, conf)
         assert stats.rectified == int(rectify)
         # as given, at the three other turns (the pair does not verify as
         # given), and rectified: the matches as given are not made again
-        assert len(calls) == 1 + 3 + rectify
+        assert matcher.calls == 1 + 3 + rectify
         _, _, k0, k1, _ = next(iter(h5.iter_raw(raw, pair)))
         sig = h5.raw_done(raw).popitem()[1][2]
         assert ("rectify" in sig.split()) == rectify
