@@ -405,6 +405,14 @@ def localize_options() -> dict[str, Option]:
             },
         ),
         "--min-inliers": ("localize__min_inliers", {"type": at_least(0)}),
+        "--refine": (
+            "localize__refine__enabled",
+            {
+                "action": argparse.BooleanOptionalAction,
+                "help": "move each query point onto the model keypoint its match "
+                "is snapped to, aligned in the photos (not for SIFT)",
+            },
+        ),
         **within(image_options(), "match", "localize"),
         "--query-masks": (
             "localize__query_masks",

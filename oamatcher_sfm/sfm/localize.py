@@ -11,6 +11,13 @@ For each query:
    keypoint that carries a 3D point if that keypoint is within `radius` pixels
    of the matching frame (scaled to stored pixels as the merge radius is);
    matches farther away are dropped (they land where the model has no point).
+   The query point is then moved to where that keypoint's scene point is
+   (`refine`, on by default for detector-free matchers): by the snap offset,
+   carried into the query by the local affine map of the pair's matches, and
+   then aligned in the photos to the database patch around the keypoint
+   (`refine.refine_pair`, the database image as reference; the reconstruction's
+   keep-or-drop rule). Without it the query point is the network's, off the
+   3D point's projection by up to `radius` matching pixels.
    A 3D point keeps only its most confident query observation (it projects
    once), so duplicates from several database images do not weigh twice;
 4. `pycolmap.estimate_and_refine_absolute_pose` (LO-RANSAC + refinement); with
@@ -30,17 +37,28 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pycolmap
 
-from ..errors import DataError, OAMatcherError
-from ..io.geometry import from_colmap, to_colmap
+from ..baselines import SiftMatcher
+from ..errors import DataError, ImageError, OAMatcherError
+from ..io.geometry import ImagePoints, from_colmap, to_colmap
 from .pair_run import db_matcher, mask_of, reuses_features
 from .poses import read_query_list, resolve_model, write_poses
+from .refine import (
+    Pyramid,
+    PyramidCache,
+    RefineConfig,
+    kept_matches,
+    local_affines,
+    read_gray,
+    refine_pair,
+)
 from .retrieval import ImageSet, RetrievalConfig, rank_images
 from .upright import (
     UprightConfig,
@@ -72,6 +90,9 @@ class LocalizeConfig:
     masks: Path | None = None  # masks of the model's images (io/masks.py)
     query_masks: Path | None = None  # masks of the queries
     upright: UprightConfig = field(default_factory=UprightConfig)  # sfm/upright.py
+    # query points moved onto the model keypoints they are snapped to, in the
+    # photos (step 3 above; not for SIFT, whose keypoints are detections)
+    refine: RefineConfig = field(default_factory=RefineConfig)
     progress: bool = True  # a progress bar over the queries
 
 
@@ -85,12 +106,13 @@ def lift_matches(
 
     `db_keypoints` are in the stored frame, project convention (pixel centre at
     0); the model's points2D are in COLMAP's and are shifted once here.
-    Returns (indices into the M matches, point3D ids, snap distances).
+    Returns (indices into the M matches, point3D ids, the keypoints snapped to
+    (K, 2), project convention).
     """
     with_3d = [(p.xy, p.point3D_id) for p in db_image.points2D if p.has_point3D()]
     empty = np.zeros(0, np.int64)
     if not with_3d or len(db_keypoints) == 0:
-        return empty, empty, np.zeros(0)
+        return empty, empty, np.zeros((0, 2))
     xy = from_colmap(np.array([a for a, _ in with_3d], np.float64))
     ids = np.array([b for _, b in with_3d], np.int64)
     query = np.asarray(db_keypoints, np.float64)
@@ -101,7 +123,34 @@ def lift_matches(
         nearest[start : start + 2048] = d2.argmin(1)
         dist[start : start + 2048] = np.sqrt(d2.min(1))
     keep = np.flatnonzero(dist <= radius)
-    return keep, ids[nearest[keep]], dist[keep]
+    return keep, ids[nearest[keep]], xy[nearest[keep]]
+
+
+def points_on_model(
+    db: ImagePoints,
+    query: Callable[[np.ndarray], ImagePoints],
+    matches: tuple[np.ndarray, np.ndarray, np.ndarray],
+    conf: RefineConfig,
+    scale: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Query points where the model keypoints a query's matches were snapped to
+    are (step 3 of the module docstring).
+
+    `db`: the database pyramid and the snapped keypoints (K, 2); `query`: query
+    points -> the query pyramid with them; `matches`: (kq, kd, idx), the pair's
+    matches (M, 2) in the query and the database image (stored pixels) and the
+    indices (K,) of those `lift_matches` snapped. Each snap offset is carried
+    into the query by the local affine map the pair's matches fit, then the
+    query point is aligned to the database patch around the keypoint
+    (`refine_pair`, kept or dropped by `kept_matches`). Returns (kept (K,) bool,
+    points (kept, 2)). `scale`: query stored pixels per matching pixel.
+    """
+    kq, kd, idx = matches
+    to_query = local_affines(kd, kq, conf.neighbours, 2.0 * scale)[idx]
+    start = kq[idx] + np.einsum("kij,kj->ki", to_query, db.points - kd[idx])
+    align, _ = refine_pair(db, query(start), conf, scale)
+    keep, points = kept_matches(align, start, conf)
+    return keep, points[keep]
 
 
 def best_per_point(
@@ -238,6 +287,21 @@ class _Features:
         return self.matcher.match(a[0], b[0], **kw)
 
 
+class _QueryPhoto:
+    """The pyramid of a query's stored pixels (`refine.Pyramid`), read when first
+    needed; a photo COLMAP cannot read raises `ImageError` there."""
+
+    def __init__(self, info: Any, conf: RefineConfig):
+        self.name, self.path, self.conf = info.name, info.path, conf
+        self.pyramid: Pyramid | None = None
+
+    def view(self, points: np.ndarray) -> ImagePoints:
+        if self.pyramid is None:
+            gray = read_gray(self.path)
+            self.pyramid = Pyramid(gray, self.conf.levels, self.conf.blur_sigma)
+        return ImagePoints(self.pyramid, points)
+
+
 def _radius_scale(matcher: Any, info: Any) -> float:
     from ..matcher import matcher_resize_max, matching_scale
 
@@ -313,6 +377,12 @@ class _Localizer:
         self.feats = _Features(matcher, conf.cache_size)
         self.read_image = image_reader(conf.upright.mode)
         self.db_infos: dict[str, Any] = {}
+        self.refines = conf.refine.enabled and not isinstance(matcher, SiftMatcher)
+        # the photos of one query's database images stay read for the next query
+        photos = replace(
+            conf.refine, cache_size=max(conf.refine.cache_size, conf.num_db)
+        )
+        self.photos = PyramidCache({n: db_root / n for n in self.reg}, photos)
 
     def retrieve(self, root: Path, names: list[str]) -> dict[str, list[str]]:
         """The database images of the queries `names` under `root`
@@ -396,18 +466,44 @@ class _Localizer:
             again = lambda d, k: turned[d](k)  # noqa: E731
             found = search_query(found, again, sizes, conf.upright, scales)
         pts2d, pids, scores = [], [], []
+        photo = _QueryPhoto(info, conf.refine) if self.refines else None
         for d, out in found.items():
             kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
             kd = infos[d].to_raw(np.asarray(out["keypoints1"], np.float64))
             res.num_matches += len(kq)
-            idx, ids, _ = lift_matches(kd, self.reg[d], conf.radius * scales[d])
-            pts2d.append(kq[idx])
+            idx, ids, snapped = lift_matches(kd, self.reg[d], conf.radius * scales[d])
+            points = kq[idx]
+            if photo is not None and len(idx):
+                scale = _radius_scale(self.feats.matcher, info)
+                kept, points = self._aligned(photo, d, (kq, kd, idx), snapped, scale)
+                idx, ids = idx[kept], ids[kept]
+            pts2d.append(points)
             pids.append(ids)
             scores.append(np.asarray(out["confidence"], np.float64)[idx])
         p2d, pid, sc = (np.concatenate(x) for x in (pts2d, pids, scores))
         keep = best_per_point(p2d, pid, sc)
         res.num_2d3d = len(keep)
         return p2d[keep], pid[keep]
+
+    def _aligned(
+        self,
+        photo: _QueryPhoto,
+        db_name: str,
+        matches: tuple[np.ndarray, np.ndarray, np.ndarray],
+        snapped: np.ndarray,
+        scale: float,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """`points_on_model` in the photos of the query and of `db_name`; a photo
+        that cannot be read or aligned gives the network's points (logged)."""
+        kq, _, idx = matches
+        try:
+            db = ImagePoints(self.photos[db_name], snapped)
+            return points_on_model(db, photo.view, matches, self.conf.refine, scale)
+        except (ImageError, cv2.error, np.linalg.LinAlgError, ValueError) as err:
+            logger.warning(
+                "query %s, %s: points not aligned (%s)", photo.name, db_name, err
+            )
+            return np.ones(len(idx), bool), kq[idx]
 
     def _pose(
         self,

@@ -9,12 +9,15 @@ import pycolmap
 import pytest
 
 from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.eval import metrics
+from oamatcher_sfm.io.geometry import ImagePoints
 from oamatcher_sfm.sfm.localize import (
     LocalizeConfig,
     Queries,
     best_per_point,
     lift_matches,
     localize,
+    points_on_model,
     select_database,
     write_results,
 )
@@ -24,6 +27,7 @@ from oamatcher_sfm.sfm.poses import (
     resolve_model,
     write_poses,
 )
+from oamatcher_sfm.sfm.refine import Pyramid, RefineConfig
 
 QUERY_ID = 4
 QUIET = LocalizeConfig(progress=False)
@@ -34,14 +38,17 @@ class GeometricMatcher:
 
     `extract` reads the image id painted into pixel (0, 0). For the query and a
     database image it returns every 3D point the database image observes and the
-    query sees: the query side at its true projection plus 0.3 px noise, the
-    database side 0.8 px off the model keypoint (a dense matcher never lands on
-    a merged keypoint exactly), and 30 % outliers that snap to wrong points.
+    query sees, as a dense matcher would: the database side `offset` px off the
+    model keypoint in a random direction (a dense matcher never lands on a
+    merged keypoint exactly), the query side where the scene point seen there
+    projects (on the plane through the 3D point parallel to the database image)
+    plus 0.3 px noise, and 30 % outliers that snap to wrong points.
     """
 
-    def __init__(self, model, query_pose, query_camera, seed=0):
+    def __init__(self, model, query_pose, query_camera, seed=0, offset=0.8):
         self.model, self.pose, self.camera = model, query_pose, query_camera
         self.rng = np.random.default_rng(seed)
+        self.offset = offset
 
     def extract(self, image):
         return int(image[0, 0, 0]) + 256 * int(image[0, 0, 1])
@@ -55,16 +62,23 @@ class GeometricMatcher:
         db = self.model.images[db_id]
         obs = [p for p in db.points2D if p.has_point3D()]
         xyz = np.array([self.model.points3D[p.point3D_id].xyz for p in obs])
-        cam_pts = self.pose * xyz
+        n_all = len(obs)
+        angle = self.rng.uniform(0, 2 * np.pi, n_all)
+        offset = self.offset * np.stack([np.cos(angle), np.sin(angle)], 1)
+        kd = np.array([p.xy for p in obs]) + offset  # COLMAP convention here
+        # the scene point seen at kd, at the depth of the model's point
+        db_cam = self.model.cameras[db.camera_id]
+        depth = (db.cam_from_world() * xyz)[:, 2:]
+        rays = np.hstack([db_cam.cam_from_img(kd), np.ones((n_all, 1))])
+        seen = db.cam_from_world().inverse() * (rays * depth)
+        cam_pts = self.pose * seen
         proj = self.camera.img_from_cam(cam_pts)
         w, h = self.camera.width, self.camera.height
         vis = (cam_pts[:, 2] > 0) & (proj[:, 0] >= 0) & (proj[:, 0] < w)
         vis &= (proj[:, 1] >= 0) & (proj[:, 1] < h)
         n = int(vis.sum())
         kq = proj[vis] - 0.5 + self.rng.normal(0, 0.3, (n, 2))
-        angle = self.rng.uniform(0, 2 * np.pi, n)
-        offset = 0.8 * np.stack([np.cos(angle), np.sin(angle)], 1)
-        kd = np.array([p.xy for p in obs])[vis] - 0.5 + offset
+        kd = kd[vis] - 0.5
         outliers = int(0.3 * n / 0.7)
         kq = np.vstack([kq, self.rng.uniform(0, [w, h], (outliers, 2))])
         kd = np.vstack([kd, kd[self.rng.integers(0, n, outliers)][::-1]])
@@ -172,10 +186,47 @@ def test_lift_snaps_to_nearest_keypoint_with_a_3d_point():
     # Project convention: keypoint 0 is at (10, 10), keypoint 2 at (30, 10);
     # (19.6, 10) is nearest to keypoint 1, which has no 3D point: dropped.
     matches = np.array([[10.8, 9.5], [19.6, 10.0], [31.5, 10.0], [27.0, 10.0]])
-    idx, ids, dist = lift_matches(matches, image, radius=2.0)
+    idx, ids, snapped = lift_matches(matches, image, radius=2.0)
     np.testing.assert_array_equal(idx, [0, 2])
     np.testing.assert_array_equal(ids, [7, 9])
-    np.testing.assert_allclose(dist, [np.hypot(0.8, 0.5), 1.5])
+    np.testing.assert_allclose(snapped, [[10, 10], [30, 10]])
+
+
+def test_query_points_move_onto_the_scene_points_of_the_model_keypoints():
+    """A textured database photo and a query that shows it under a homography;
+    dense matches on an 8-px grid, each up to 1.8 px from the model keypoint it
+    is snapped to. The network's query points are that far from the keypoints'
+    scene points; moved (offset through the local affine, then aligned in the
+    photos) they land on them."""
+    rng = np.random.default_rng(0)
+    noise = rng.uniform(0, 1, (240, 320)).astype(np.float32)
+    noise = cv2.GaussianBlur(noise, (0, 0), 2)
+    db_photo = (noise - noise.min()) / np.ptp(noise)
+    H = np.array([[0.9, 0.08, 12.0], [-0.05, 1.05, 6.0], [2e-4, -1e-4, 1.0]])
+    query_photo = cv2.warpPerspective(db_photo, H, (320, 240), flags=cv2.INTER_CUBIC)
+    xx, yy = np.meshgrid(np.arange(40, 240, 8.0), np.arange(40, 180, 8.0))
+    kd = np.stack([xx.ravel(), yy.ravel()], 1)
+    kq = metrics.warp_points(kd, H) + rng.normal(0, 0.2, kd.shape)
+    angle = rng.uniform(0, 2 * np.pi, len(kd))
+    radius = rng.uniform(0.5, 1.8, len(kd))
+    snapped = kd + radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], 1)
+    idx = np.arange(len(kd))
+    conf = RefineConfig()
+    pyramids = [
+        Pyramid(p, conf.levels, conf.blur_sigma) for p in (db_photo, query_photo)
+    ]
+    db = ImagePoints(pyramids[0], snapped)
+    keep, moved = points_on_model(
+        db, lambda pts: ImagePoints(pyramids[1], pts), (kq, kd, idx), conf, 1.0
+    )
+    truth = metrics.warp_points(snapped, H)
+    network = np.linalg.norm(kq - truth, axis=1)
+    error = np.linalg.norm(moved - truth[keep], axis=1)
+    assert keep.mean() > 0.9
+    assert np.median(network) > 1.0 and np.median(error) < 0.1, (
+        np.median(network),
+        np.median(error),
+    )
 
 
 def test_best_per_point_keeps_the_most_confident():
