@@ -7,8 +7,9 @@
 Images are resized so the longer side is at most ``resize_max`` (never
 upscaled), padded at the bottom/right to a multiple of 8 and the padded 1/8
 cells masked out. Keypoints come back in the original image's pixels (centre of
-the top-left pixel at (0, 0), DESIGN.md). ``extract`` runs the backbone once
-per image so one image can be matched against many.
+the top-left pixel at (0, 0), DESIGN.md), refined there by patch alignment
+(``photo_refine``). ``extract`` runs the backbone once per image so one image
+can be matched against many (``match_features`` gives the network's matches).
 """
 
 from __future__ import annotations
@@ -27,7 +28,14 @@ import torch
 from .errors import CheckpointError
 from .eval import metrics
 from .hardware import native_bf16
-from .io.geometry import f_inliers, fit_homography, scale_points, warp_image
+from .io.align import RefineConfig, kept_matches, refine_images
+from .io.geometry import (
+    ImagePoints,
+    f_inliers,
+    fit_homography,
+    scale_points,
+    warp_image,
+)
 from .io.images import read_image, resize_max_side, shrink, to_gray_float
 from .io.masks import ignored_cells
 from .model.checkpoint import load_checkpoint, tensor_digest
@@ -70,6 +78,14 @@ class MatcherConfig:
     # the try kept when it has more F-RANSAC inliers; for views of one plane
     # (facades, documents, aerial views) seen from far apart. False: off.
     rectify: bool = False
+    # match / match_pairs (not match_features, which has no photos): each match
+    # then refined in the images as given, at their full resolution
+    # (`io/align.py`: image 1's keypoint aligned to image 0's patch under the
+    # local affine map; the matches not aligned dropped, unless fewer than
+    # `RefineConfig.min_refined` align), as the SfM commands and the benchmarks
+    # refine them in the stored photos. False: the network's matches, which the
+    # pipelines take (`make_matcher`), since they refine in the stored photos.
+    photo_refine: bool = True
 
 
 def _pick_device(name: str) -> torch.device:
@@ -158,6 +174,7 @@ class Matcher:
             )
             + (f" scale_search={conf.scale_search}" if conf.scale_search else "")
             + (" rectify" if conf.rectify else "")
+            + (" photo_refine" if conf.photo_refine else "")
         )
 
     def _options(self) -> MatchOptions:
@@ -176,18 +193,20 @@ class Matcher:
             raise ValueError(
                 f"image of shape {image.shape}: need (H, W[, 3]), H, W >= 8"
             )
-        gray = to_gray_float(image)
-        h0, w0 = gray.shape
-        gray, scale = resize_max_side(gray, self.conf.resize_max)
+        photo = to_gray_float(image)
+        h0, w0 = photo.shape
+        gray, scale = resize_max_side(photo, self.conf.resize_max)
         if mask is not None and np.shape(mask) != (h0, w0):
             raise ValueError(f"mask of shape {np.shape(mask)} for an image {h0}x{w0}")
-        # base_scale: the scale of the first try of a scale search (`_shrunk`)
+        # base_scale: the scale of the first try of a scale search (`_shrunk`);
+        # photo: the image as given, gray, for `photo_refine`
         return {
             "gray": gray,
             "size": (w0, h0),
             "scale": scale,
             "base_scale": scale,
             "ignore": mask,
+            "photo": photo if self.conf.photo_refine else None,
         }
 
     def _batch(
@@ -249,7 +268,8 @@ class Matcher:
         ``mask0``, ``mask1`` as in :meth:`extract`.
 
         Returns ``keypoints0``, ``keypoints1`` (M, 2) float32 in original
-        pixels, ``confidence`` (M,) float32, ``overlap_mask0`` (h0, w0) and
+        pixels (``keypoints1`` refined in the images with ``photo_refine``),
+        ``confidence`` (M,) float32, ``overlap_mask0`` (h0, w0) and
         ``overlap_mask1`` bool (the 1/8 grid of the resized, padded image).
         """
         return self.match_pairs([(image0, image1)], [(mask0, mask1)])[0]
@@ -283,7 +303,11 @@ class Matcher:
             for k in todo if self.conf.rectify else ():
                 tried = self._rectified(best[k][0], f0, k, p0[k], p1[k])
                 best[k] = max(best[k], tried, key=itemgetter(1))  # ties: as given
-            results += [res for res, _ in best]
+            for k, (res, _) in enumerate(best):
+                photos = p0[k]["photo"], p1[k]["photo"]
+                results.append(
+                    in_photos(res, *photos, p1[k]) if photos[0] is not None else res
+                )
         return results
 
     @property
@@ -367,6 +391,25 @@ class Matcher:
             res["overlap_mask" + name] = out["overlap_mask" + name][k].cpu().numpy()
         res["confidence"] = out["confidence"][sel].float().cpu().numpy()
         return res
+
+
+PHOTO_REFINE = RefineConfig()  # `MatcherConfig.photo_refine`: the SfM default
+
+
+def in_photos(
+    matches: dict[str, np.ndarray], photo0: np.ndarray, photo1: np.ndarray, p1: dict
+) -> dict[str, np.ndarray]:
+    """``matches`` with image 1's keypoints refined in the gray images as given
+    (`MatcherConfig.photo_refine`); ``p1``: image 1 as prepared (its scale)."""
+    k0, k1 = matches["keypoints0"], matches["keypoints1"]
+    scale = 2 / sum(p1["base_scale"])  # pixels of image 1 per matching pixel
+    views = ImagePoints(photo0, k0), ImagePoints(photo1, k1)
+    align = refine_images(*views, PHOTO_REFINE, scale)
+    keep, points = kept_matches(align, k1, PHOTO_REFINE)
+    out = dict(matches)
+    out["keypoints0"], out["confidence"] = k0[keep], matches["confidence"][keep]
+    out["keypoints1"] = points[keep].astype(np.float32)
+    return out
 
 
 SEARCH_INLIER_PX = 2.0  # F-RANSAC threshold of the scale search, matching pixels (as
@@ -542,7 +585,7 @@ def make_matcher(
             f"weights file {weights} does not exist; pass a checkpoint .pt "
             "(or --weights random to test the plumbing)"
         )
-    conf = MatcherConfig()
+    conf = MatcherConfig(photo_refine=False)  # the pipelines refine in the photos
     if resize_max is not None:
         conf = replace(conf, resize_max=resize_max or None)
     conf = replace(conf, **settings, scale_search=scale_search, precision=precision)

@@ -99,7 +99,9 @@ def make(weights: str, threads: int | None = None) -> Matcher:
 
     if threads:
         torch.set_num_threads(threads)
-    conf = MatcherConfig(threshold=1e-6, refine=False, precision="fp32")
+    conf = MatcherConfig(
+        threshold=1e-6, refine=False, precision="fp32", photo_refine=False
+    )
     return Matcher(weights=None if weights == "shipped" else weights, conf=conf)
 
 

@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     extra = dict(meta.get("extra", {}))
     extra["source_sha256"] = meta["sha256"]
     save_checkpoint(args.dest, model, extra=extra, half=not args.fp32)
-    conf = MatcherConfig(precision="fp32")
+    conf = MatcherConfig(precision="fp32", photo_refine=False)  # the networks'
     images = (PAIR / "img1.png", PAIR / "img2.png")
     full = Matcher(model=model, conf=conf).match(*images)
     shipped = Matcher(weights=args.dest, conf=conf).match(*images)

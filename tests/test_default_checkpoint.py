@@ -40,8 +40,10 @@ def test_card_names_the_shipped_file():
 
 @pytest.fixture(scope="module", params=["fp32", "bf16"])
 def matcher(request):
-    """Both arithmetics keep the floors: bf16 is the default where it is native."""
-    return Matcher(conf=MatcherConfig(precision=request.param, device="cpu"))
+    """Both arithmetics keep the floors: bf16 is the default where it is native.
+    The floors are the network's: its matches, not refined in the photos."""
+    conf = MatcherConfig(precision=request.param, device="cpu", photo_refine=False)
+    return Matcher(conf=conf)
 
 
 @pytest.mark.parametrize("k", sorted(FLOORS))

@@ -211,7 +211,8 @@ def test_rectify_matches_across_a_strong_tilt(tilted_photo):
         )
         return float(np.mean(err < 2))
 
-    conf = MatcherConfig(resize_max=None, precision="fp32")
+    # the network's matches (no photo refinement), as the SfM searches see them
+    conf = MatcherConfig(resize_max=None, precision="fp32", photo_refine=False)
     plain = Matcher(conf=conf, device="cpu")
     rect = Matcher(conf=replace(conf, rectify=True), device="cpu")
     as_given, rectified = plain.match(a, b), rect.match(a, b)
@@ -230,6 +231,35 @@ def test_rectify_matches_across_a_strong_tilt(tilted_photo):
     assert masked["keypoints1"][:, 0].min() > w // 2 - 8
     assert rect.signature() != plain.signature()
     assert "rectify" not in plain.signature()  # old caches stay valid
+
+
+def test_photo_refine_aligns_the_matches_in_the_images_as_given(tilted_photo):
+    # A real photo against a copy tilted back a little: under 30 % of the
+    # network's matches (photo_refine False) are within half a pixel of the
+    # truth; refined in the images, over 90 %, on the same image-0 keypoints.
+    # Errors in pixels of image 1, against where the tilt puts image 0's keypoint.
+    a, b, H = tilted_photo(0.12, 0.08)
+
+    def errors(out):
+        diff = warp_points(out["keypoints0"], H) - out["keypoints1"]
+        return np.linalg.norm(diff, axis=1)
+
+    conf = MatcherConfig(precision="fp32")
+    network = Matcher(conf=replace(conf, photo_refine=False), device="cpu")
+    refined = Matcher(conf=conf, device="cpu")
+    raw, out = network.match(a, b), refined.match(a, b)
+    assert np.mean(errors(raw) < 0.5) < 0.4
+    assert np.mean(errors(out) < 0.5) > 0.85
+    assert np.median(errors(out)) < 0.3 * np.median(errors(raw))
+    # the matches not aligned are dropped; the kept ones keep their image-0 points
+    n = len(out["keypoints0"])
+    assert 0.5 * len(raw["keypoints0"]) < n <= len(raw["keypoints0"])
+    assert out["keypoints1"].shape == (n, 2) and out["confidence"].shape == (n,)
+    assert out["keypoints1"].dtype == np.float32
+    raw0 = {tuple(k) for k in raw["keypoints0"].tolist()}
+    assert {tuple(k) for k in out["keypoints0"].tolist()} <= raw0
+    assert "photo_refine" in refined.signature()
+    assert "photo_refine" not in network.signature()  # the pipelines' caches
 
 
 def test_scale_search_tries_only_the_pairs_that_need_it(shared_data):

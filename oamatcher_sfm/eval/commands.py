@@ -174,6 +174,14 @@ def show_matches() -> Command:
     options: dict[str, Option] = {
         "--resize": ("resize__max_side", {"type": int, "metavar": "PX"}),
         "--ransac-px": ("ransac_px", {"type": float}),
+        "--refine": (
+            "refine__enabled",
+            {
+                "action": argparse.BooleanOptionalAction,
+                "help": "refine the matches in the stored photos before drawing "
+                "them, as the benchmarks do",
+            },
+        ),
     }
     return Command(
         name="show-matches",

@@ -22,11 +22,11 @@ import h5py
 import numpy as np
 
 from ..errors import DataError
+from ..io.align import RefineConfig, kept_matches, refine_images
 from ..io.geometry import ImagePoints, scale_points
 from ..io.h5 import names_to_pair, open_raw
 from ..io.images import read_image, to_gray_float
 from ..matcher import AS_GIVEN, PairMatcher, make_matcher, matcher_signature
-from ..sfm.refine import RefineConfig, kept_matches, refine_images
 
 
 @dataclass(frozen=True, kw_only=True)

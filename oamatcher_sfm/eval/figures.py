@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from ..errors import DataError
+from ..io.align import RefineConfig
 from ..io.geometry import ImagePoints
 from ..io.images import read_image
 from . import metrics
@@ -27,6 +28,7 @@ from .export import (
     job_matcher,
     match_pair,
     protocol_scale,
+    refined,
 )
 
 
@@ -39,6 +41,9 @@ class ShowMatchesConfig:
     )
     ransac_px: float = 1.5  # fundamental-matrix threshold, pixels at matching size
     max_lines: int = 2000
+    # the matches refined in the stored photos before drawing, as the benchmarks
+    # evaluate them (`export.refined`)
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
 
 GREEN, RED, BLUE = (40, 200, 40), (230, 40, 40), (40, 90, 230)
@@ -315,7 +320,10 @@ def show_matches(
     """
     conf = conf or ShowMatchesConfig()
     output = Path(output)
-    result = match_pair(matcher, Path(path0), Path(path1), conf.resize)
+    paths = Path(path0), Path(path1)
+    result = refined(
+        match_pair(matcher, *paths, conf.resize), paths, conf.resize, conf.refine
+    )
     k0, k1 = result["keypoints0"], result["keypoints1"]
     inliers = fundamental_inliers(
         k0, k1, conf.ransac_px / protocol_scale(result["size1"], conf.resize)

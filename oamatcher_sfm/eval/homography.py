@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from ..errors import DataError
-from ..sfm.refine import RefineConfig
+from ..io.align import RefineConfig
 from . import metrics
 from .export import (
     EvalJob,

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..data.scene_info import SceneInfo, ScenePair
 from ..errors import DataError
-from ..sfm.refine import RefineConfig
+from ..io.align import RefineConfig
 from . import metrics
 from .export import (
     EvalJob,

@@ -47,18 +47,18 @@ import pycolmap
 
 from ..baselines import SiftMatcher
 from ..errors import DataError, ImageError, OAMatcherError
-from ..io.geometry import ImagePoints, from_colmap, to_colmap
-from .pair_run import db_matcher, mask_of, reuses_features
-from .poses import read_query_list, resolve_model, write_poses
-from .refine import (
+from ..io.align import (
     Pyramid,
-    PyramidCache,
     RefineConfig,
     kept_matches,
     local_affines,
     read_gray,
     refine_pair,
 )
+from ..io.geometry import ImagePoints, from_colmap, to_colmap
+from .pair_run import db_matcher, mask_of, reuses_features
+from .poses import read_query_list, resolve_model, write_poses
+from .refine import PyramidCache
 from .retrieval import ImageSet, RetrievalConfig, rank_images
 from .upright import (
     UprightConfig,

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..io import h5
+from ..io.align import RefineConfig
 from ..io.masks import masks_signature
 from ..matcher import PairMatcher, matcher_signature, needs_search
 from .images import ImageInfo
@@ -33,7 +34,6 @@ from .merge import MergeConfig
 from .pair_run import LRU as _LRU  # noqa: F401 (tests use the name)
 from .pair_run import PairRun, rectifies, scale_search
 from .pairs import Pair
-from .refine import RefineConfig
 from .searches import PENDING, Found, cached_groups, search_pending, searching
 from .tracks import TrackConfig
 from .upright import UprightConfig, matching_infos

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import DataError
-from .refine import pairs_within
+from ..io.align import pairs_within
 
 RawPair = tuple[str, str, np.ndarray, np.ndarray, np.ndarray]
 

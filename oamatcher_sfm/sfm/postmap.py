@@ -20,8 +20,9 @@ import numpy as np
 import pycolmap
 
 from ..errors import OAMatcherError
+from ..io.align import RefineConfig, align_patches
 from ..io.geometry import ImagePoints
-from .refine import PyramidCache, RefineConfig, align_patches
+from .refine import PyramidCache
 
 logger = logging.getLogger(__name__)
 

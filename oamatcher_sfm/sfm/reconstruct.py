@@ -31,6 +31,7 @@ from typing import Any
 
 from ..errors import DataError
 from ..io import colmap_db, h5
+from ..io.align import RefineConfig
 from ..io.colmap_db import CameraConfig
 from ..matcher import (
     MATCHERS,
@@ -71,7 +72,6 @@ from .pairs import (
 )
 from .plots import write_pictures
 from .postmap import PostMapConfig, refine_model
-from .refine import RefineConfig
 from .tracks import TrackConfig, merge_refined
 
 logger = logging.getLogger(__name__)

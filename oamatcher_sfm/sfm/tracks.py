@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import OAMatcherError
+from ..io.align import RefineConfig, align_patches, local_affines
 from ..io.geometry import ImagePoints
 from .merge import (
     MergeConfig,
@@ -32,14 +33,7 @@ from .merge import (
     match_graph,
     merge_matches,
 )
-from .refine import (
-    PyramidCache,
-    RefineConfig,
-    RefineStats,
-    align_patches,
-    local_affines,
-    refine_pairs,
-)
+from .refine import PyramidCache, RefineStats, refine_pairs
 
 logger = logging.getLogger(__name__)
 

@@ -17,6 +17,7 @@ import pycolmap
 
 from ..errors import DataError
 from ..io import colmap_db, h5
+from ..io.align import RefineConfig
 from ..matcher import make_matcher_for
 from . import mapping
 from .images import ImageInfo, scan_images
@@ -31,7 +32,6 @@ from .merge import MergeConfig, Merged, track_statistics
 from .output import OutputLock, Run, Staging, check_output, recorded
 from .pairs import PairsConfig, PairSources, make_pairs, write_pairs
 from .reconstruct import match_and_refine
-from .refine import RefineConfig
 from .tracks import TrackConfig
 
 logger = logging.getLogger(__name__)

@@ -22,7 +22,7 @@ from oamatcher_sfm.eval.homography import (
     summarize,
 )
 from oamatcher_sfm.eval.pose import PoseEvalConfig, run_pose_eval
-from oamatcher_sfm.sfm.refine import RefineConfig
+from oamatcher_sfm.io.align import RefineConfig
 
 
 class NoMatching:

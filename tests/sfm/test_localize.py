@@ -10,6 +10,7 @@ import pytest
 
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.eval import metrics
+from oamatcher_sfm.io.align import Pyramid, RefineConfig
 from oamatcher_sfm.io.geometry import ImagePoints
 from oamatcher_sfm.sfm.localize import (
     LocalizeConfig,
@@ -27,7 +28,6 @@ from oamatcher_sfm.sfm.poses import (
     resolve_model,
     write_poses,
 )
-from oamatcher_sfm.sfm.refine import Pyramid, RefineConfig
 
 QUERY_ID = 4
 QUIET = LocalizeConfig(progress=False)

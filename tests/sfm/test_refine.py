@@ -6,8 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from oamatcher_sfm.io.geometry import ImagePoints
-from oamatcher_sfm.sfm.refine import (
+from oamatcher_sfm.io.align import (
     Pyramid,
     RefineConfig,
     align_patches,
@@ -15,8 +14,9 @@ from oamatcher_sfm.sfm.refine import (
     local_affines,
     read_gray,
     refine_pair,
-    refine_pairs,
 )
+from oamatcher_sfm.io.geometry import ImagePoints
+from oamatcher_sfm.sfm.refine import refine_pairs
 
 PHOTO = "strecha/fountain-P11/images/0003.jpg"
 

@@ -3,8 +3,8 @@
 import cv2
 import numpy as np
 
+from oamatcher_sfm.io.align import RefineConfig, read_gray
 from oamatcher_sfm.sfm.merge import MergeConfig, merge_matches, track_statistics
-from oamatcher_sfm.sfm.refine import RefineConfig, read_gray
 from oamatcher_sfm.sfm.tracks import (
     TrackConfig,
     adjust_tracks,
