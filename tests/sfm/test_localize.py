@@ -330,3 +330,54 @@ def test_cli_localizes_held_out_sample_images(tmp_path, capsys):
             error / extent,
             align["center_error_median"],
         )
+
+
+@pytest.mark.slow
+def test_cli_localizes_sample_queries_onto_the_model_keypoints(tmp_path):
+    """`reconstruct` 8 of the embedded sample's views with the shipped model, then
+    `localize` the other 2 (one stored a quarter turn round, found by the upright
+    search): with the query points aligned onto the model keypoints the camera
+    centres are within 0.1 % of the scene's extent (the network's points give
+    0.5-0.9 %)."""
+    import os
+
+    from oamatcher_sfm.cli import main
+    from oamatcher_sfm.data.sample import ensure_sample
+    from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
+
+    sample = ensure_sample(tmp_path / "sample")
+    names = sorted(p.name for p in (sample / "images").iterdir())
+    (tmp_path / "db").mkdir()
+    (tmp_path / "q").mkdir()
+    for n in names:
+        if n not in (names[3], names[7]):
+            os.symlink(sample / "images" / n, tmp_path / "db" / n)
+    image = cv2.imread(str(sample / "images" / names[3]))
+    cv2.imwrite(
+        str(tmp_path / "q" / "turned.jpg"), cv2.rotate(image, cv2.ROTATE_90_CLOCKWISE)
+    )
+    os.symlink(sample / "images" / names[7], tmp_path / "q" / names[7])
+    run = tmp_path / "run"
+    args = ["reconstruct", "--images", str(tmp_path / "db"), "--output", str(run)]
+    assert main([*args, "--no-progress"]) == 0
+    poses = tmp_path / "poses.txt"
+    assert main([
+        "localize", "--model", str(run), "--queries", str(tmp_path / "q"),
+        "--output", str(poses), "--upright", "search", "--num-db", "4",
+        "--no-progress",
+    ]) == 0  # fmt: skip
+    gt = pycolmap.Reconstruction(str(sample / "sparse_gt"))
+    align = compare_to_ground_truth(
+        pycolmap.Reconstruction(str(run / "sparse" / "0")), gt
+    )
+    s, R_a = align["scale"], np.array(align["rotation"])
+    t_a = np.array(align["translation"])
+    gt_by_name = {im.name: im.cam_from_world() for im in gt.images.values()}
+    found = read_poses(poses)
+    assert sorted(found) == sorted(["turned.jpg", names[7]])
+    for name, pose in found.items():
+        R = pose.rotation.matrix()
+        centre = s * R_a @ (-R.T @ pose.translation) + t_a
+        ref = gt_by_name[names[3] if name == "turned.jpg" else name]
+        error = np.linalg.norm(centre + ref.rotation.matrix().T @ ref.translation)
+        assert error < 1e-3 * align["gt_extent"], (name, error / align["gt_extent"])
