@@ -281,6 +281,41 @@ def pairs_within(points: np.ndarray, radius: float, cap: int = 8) -> np.ndarray:
     return np.stack([src[near], dst[near]], 1)
 
 
+def nearest_within(
+    points: np.ndarray, reference: np.ndarray, radius: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """For each of `points` (M, 2), the index of the nearest of `reference` (N, 2)
+    no farther than `radius` (-1 if none; ties: the lower index) and its distance
+    (inf if none). The reference points are hashed into square cells of side
+    `radius`, so only the 3x3 cells around a point are searched: M x (points in
+    a cell) work instead of M x N."""
+    m = len(points)
+    arg, best = np.full(m, -1, np.int64), np.full(m, np.inf)
+    if m == 0 or len(reference) == 0:
+        return arg, best
+    cell = max(float(radius), 1e-6)
+    origin = np.minimum(points.min(0), reference.min(0))
+    rij = np.floor((reference - origin) / cell).astype(np.int64)
+    qij = np.floor((points - origin) / cell).astype(np.int64)
+    ncol = int(max(rij[:, 1].max(), qij[:, 1].max())) + 3
+    order = np.argsort((rij[:, 0] + 1) * ncol + rij[:, 1] + 1, kind="stable")
+    keys = ((rij[:, 0] + 1) * ncol + rij[:, 1] + 1)[order]
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            q = (qij[:, 0] + 1 + dx) * ncol + qij[:, 1] + 1 + dy
+            lo = np.searchsorted(keys, q, "left")
+            count = np.searchsorted(keys, q, "right") - lo
+            for slot in range(int(count.max())):
+                rows = np.flatnonzero(count > slot)
+                cand = order[lo[rows] + slot]
+                d = np.sqrt(((reference[cand] - points[rows]) ** 2).sum(1))
+                better = (d < best[rows]) | ((d == best[rows]) & (cand < arg[rows]))
+                arg[rows[better]], best[rows[better]] = cand[better], d[better]
+    outside = best > radius
+    arg[outside], best[outside] = -1, np.inf
+    return arg, best
+
+
 def local_affines(
     k0: np.ndarray, k1: np.ndarray, neighbours: int, scale: float = 1.0
 ) -> np.ndarray:

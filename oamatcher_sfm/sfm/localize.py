@@ -52,6 +52,7 @@ from ..io.align import (
     RefineConfig,
     kept_matches,
     local_affines,
+    nearest_within,
     read_gray,
     refine_pair,
 )
@@ -115,14 +116,8 @@ def lift_matches(
         return empty, empty, np.zeros((0, 2))
     xy = from_colmap(np.array([a for a, _ in with_3d], np.float64))
     ids = np.array([b for _, b in with_3d], np.int64)
-    query = np.asarray(db_keypoints, np.float64)
-    nearest = np.empty(len(query), np.int64)
-    dist = np.empty(len(query))
-    for start in range(0, len(query), 2048):  # bounded memory: (2048, N) at a time
-        d2 = ((query[start : start + 2048, None] - xy[None]) ** 2).sum(-1)
-        nearest[start : start + 2048] = d2.argmin(1)
-        dist[start : start + 2048] = np.sqrt(d2.min(1))
-    keep = np.flatnonzero(dist <= radius)
+    nearest, _ = nearest_within(np.asarray(db_keypoints, np.float64), xy, radius)
+    keep = np.flatnonzero(nearest >= 0)
     return keep, ids[nearest[keep]], xy[nearest[keep]]
 
 
