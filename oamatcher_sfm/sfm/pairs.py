@@ -159,20 +159,28 @@ def pairs_spatial(
     if not names:
         return []
     pos = np.stack([np.asarray(centres[n], np.float64) for n in names])
-    dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-    np.fill_diagonal(dist, np.inf)
-    if max_distance is not None:
-        dist[dist > max_distance] = np.inf
+    d = None
     if directions is not None and max_angle is not None:
         d = np.stack([np.asarray(directions[n], np.float64) for n in names])
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        cos = np.clip(d @ d.T, -1.0, 1.0)
-        dist[np.degrees(np.arccos(cos)) > max_angle] = np.inf
     out = []
-    for i, name in enumerate(names):
-        order = np.argsort(dist[i], kind="stable")[:k]
-        out.extend((name, names[j]) for j in order if np.isfinite(dist[i, j]))
+    # SPATIAL_ROWS images at a time: (rows, N) distances, not N x N at once
+    for start in range(0, len(names), SPATIAL_ROWS):
+        rows = np.arange(start, min(start + SPATIAL_ROWS, len(names)))
+        dist = np.linalg.norm(pos[rows, None] - pos[None], axis=-1)
+        dist[np.arange(len(rows)), rows] = np.inf
+        if max_distance is not None:
+            dist[dist > max_distance] = np.inf
+        if d is not None:
+            cos = np.clip(d[rows] @ d.T, -1.0, 1.0)
+            dist[np.degrees(np.arccos(cos)) > max_angle] = np.inf
+        for r, i in enumerate(rows):
+            order = np.argsort(dist[r], kind="stable")[:k]
+            out.extend((names[i], names[j]) for j in order if np.isfinite(dist[r, j]))
     return dedupe_pairs(out)
+
+
+SPATIAL_ROWS = 256  # rows of the distance matrix `pairs_spatial` holds at once
 
 
 def poses_of_model(

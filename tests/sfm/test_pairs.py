@@ -144,3 +144,17 @@ def test_cli_pairs_writes_the_file(tmp_path, capsys):
     assert out.read_text() == "0.png 1.png\n1.png 2.png\n2.png 3.png\n"
     assert main([*args, "--method", "covisibility"]) == 2
     assert "model" in capsys.readouterr().err
+
+
+def test_spatial_pairs_in_blocks_of_rows_are_the_same(monkeypatch):
+    # the distance matrix is taken SPATIAL_ROWS images at a time: blocks of 7
+    # rows give the pairs of one block of all 50
+    from oamatcher_sfm.sfm import pairs as module
+
+    rng = np.random.default_rng(0)
+    centres = {f"{i:03d}.jpg": rng.uniform(0, 10, 3) for i in range(50)}
+    dirs = {n: rng.normal(size=3) for n in centres}
+    want = pairs_spatial(centres, 4, max_distance=3.0, directions=dirs, max_angle=90)
+    monkeypatch.setattr(module, "SPATIAL_ROWS", 7)
+    got = pairs_spatial(centres, 4, max_distance=3.0, directions=dirs, max_angle=90)
+    assert got == want and len(want) > 30
