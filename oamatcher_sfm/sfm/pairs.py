@@ -174,8 +174,13 @@ def pairs_spatial(
         if d is not None:
             cos = np.clip(d[rows] @ d.T, -1.0, 1.0)
             dist[np.degrees(np.arccos(cos)) > max_angle] = np.inf
+        kth = np.partition(dist, min(k, len(names)) - 1, axis=1)[
+            :, min(k, len(names)) - 1
+        ]
         for r, i in enumerate(rows):
-            order = np.argsort(dist[r], kind="stable")[:k]
+            # the k nearest, ties to the lower index (a stable sort's first k)
+            near = np.flatnonzero(dist[r] <= kth[r])
+            order = near[np.lexsort((near, dist[r, near]))][:k]
             out.extend((names[i], names[j]) for j in order if np.isfinite(dist[r, j]))
     return dedupe_pairs(out)
 

@@ -158,3 +158,19 @@ def test_spatial_pairs_in_blocks_of_rows_are_the_same(monkeypatch):
     monkeypatch.setattr(module, "SPATIAL_ROWS", 7)
     got = pairs_spatial(centres, 4, max_distance=3.0, directions=dirs, max_angle=90)
     assert got == want and len(want) > 30
+
+
+def test_spatial_pairs_break_ties_by_name():
+    # centres on a grid: many neighbours at one distance; the k nearest are the
+    # first k by name among them, as a stable sort of the whole row gives
+    centres = {f"{i:03d}": np.array([i % 5, i // 5, 0.0]) for i in range(25)}
+    names = sorted(centres)
+    pos = np.stack([centres[n] for n in names])
+    for k in (1, 3, 8, 30):
+        want = []
+        for i, name in enumerate(names):
+            dist = np.linalg.norm(pos - pos[i], axis=1)
+            dist[i] = np.inf
+            order = np.argsort(dist, kind="stable")[:k]
+            want += [(name, names[j]) for j in order if np.isfinite(dist[j])]
+        assert pairs_spatial(centres, k) == dedupe_pairs(want), k
