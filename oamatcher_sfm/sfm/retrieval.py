@@ -197,18 +197,34 @@ def quiet_colmap(level: int = 1):
         pycolmap.logging.minloglevel = old
 
 
-def _sift(images: Mapping[str, np.ndarray], max_features: int) -> dict:
+def _sift_extractor(max_features: int) -> Callable[[np.ndarray], tuple]:
+    """RGB image -> pycolmap SIFT (keypoints, descriptors)."""
     import pycolmap
 
     opts = pycolmap.FeatureExtractionOptions()
     opts.sift.max_num_features = max_features
     opts.num_threads = 1
     extractor = pycolmap.FeatureExtractor.create(opts)
-    out = {}
-    for name, image in images.items():
+
+    def extract(image: np.ndarray) -> tuple:
         gray = np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))
-        out[name] = extractor.extract_from_uint8_array(gray)
-    return out
+        return extractor.extract_from_uint8_array(gray)
+
+    return extract
+
+
+VOCAB_TRAINING = 500_000  # descriptors the vocabulary is trained on, at most
+
+
+def _training_set(descriptors: np.ndarray) -> np.ndarray:
+    """The database descriptors the vocabulary is trained on: all of them up to
+    `VOCAB_TRAINING` (about 250 images of 2048 features), else a seeded random
+    subset of that size, so that a large collection's k-means keeps to a few
+    hundred MB and minutes; every descriptor is still indexed."""
+    if len(descriptors) <= VOCAB_TRAINING:
+        return descriptors
+    rows = np.random.default_rng(0).choice(len(descriptors), VOCAB_TRAINING, False)
+    return descriptors[np.sort(rows)]
 
 
 def _build_vocab_tree(descriptors: np.ndarray, conf: RetrievalConfig, path: Path):
@@ -253,15 +269,16 @@ def rank_vocab_tree(
 
     self_query = queries is None
     q_names = list(db.names if queries is None else queries.names)
-    images = {
-        ("db", n): _load(db.root, n, conf.resize_max)
-        for n in tqdm(db.names, desc="retrieval: database", disable=not progress)
-    }
+    sets = [("db", db, "retrieval: database")]
     if queries is not None:
-        for n in tqdm(q_names, desc="retrieval: queries", disable=not progress):
-            images[("q", n)] = _load(queries.root, n, conf.resize_max)
+        sets.append(("q", queries, "retrieval: queries"))
     with quiet_colmap():
-        feats = _sift(images, conf.max_features)
+        extract = _sift_extractor(conf.max_features)
+        feats = {  # one image in memory at a time: only its features are kept
+            (kind, n): extract(_load(images.root, n, conf.resize_max))
+            for kind, images, desc in sets
+            for n in tqdm(images.names, desc=desc, disable=not progress)
+        }
         pairs, words, num_desc = _query_tree(feats, conf, self_query)
     logger.debug("vocabulary tree with %d words on %d descriptors", words, num_desc)
     kind = "db" if self_query else "q"
@@ -281,8 +298,8 @@ def _query_tree(feats: dict, conf: RetrievalConfig, self_query: bool):
     db_keys = [key for key in feats if key[0] == "db"]
     with tempfile.TemporaryDirectory(prefix="oamatcher_vt_") as tmp:
         tmp = Path(tmp)
-        db_desc = np.concatenate([feats[key][1].to_float().data for key in db_keys])
-        words = _build_vocab_tree(db_desc, conf, tmp / "tree.bin")
+        db_desc = np.concatenate([feats[key][1].data for key in db_keys])  # uint8
+        words = _build_vocab_tree(_training_set(db_desc), conf, tmp / "tree.bin")
         db = pycolmap.Database.open(str(tmp / "retrieval.db"))
         try:
             camera = pycolmap.Camera.create_from_model_id(
