@@ -110,3 +110,16 @@ def test_unknown_method_and_empty_database(tmp_path):
         rank_images(ImageSet(tmp_path, ["a.jpg"]), conf=netvlad)
     with pytest.raises(DataError, match="no database images"):
         rank_images(ImageSet(tmp_path, []))
+
+
+def test_the_vocabulary_trains_on_a_bounded_seeded_subset(monkeypatch):
+    from oamatcher_sfm.sfm import retrieval
+
+    desc = np.random.default_rng(0).integers(0, 255, (1000, 128), dtype=np.uint8)
+    assert retrieval._training_set(desc) is desc  # under the bound: all of them
+    monkeypatch.setattr(retrieval, "VOCAB_TRAINING", 100)
+    a, b = retrieval._training_set(desc), retrieval._training_set(desc)
+    np.testing.assert_array_equal(a, b)  # seeded: the same subset every run
+    assert a.shape == (100, 128)
+    rows = {r.tobytes() for r in desc}
+    assert all(r.tobytes() in rows for r in a) and len({r.tobytes() for r in a}) == 100
