@@ -163,7 +163,7 @@ def pairs_spatial(
     if directions is not None and max_angle is not None:
         d = np.stack([np.asarray(directions[n], np.float64) for n in names])
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-    out = []
+    out, depth = [], min(k, len(names))
     # SPATIAL_ROWS images at a time: (rows, N) distances, not N x N at once
     for start in range(0, len(names), SPATIAL_ROWS):
         rows = np.arange(start, min(start + SPATIAL_ROWS, len(names)))
@@ -174,9 +174,7 @@ def pairs_spatial(
         if d is not None:
             cos = np.clip(d[rows] @ d.T, -1.0, 1.0)
             dist[np.degrees(np.arccos(cos)) > max_angle] = np.inf
-        kth = np.partition(dist, min(k, len(names)) - 1, axis=1)[
-            :, min(k, len(names)) - 1
-        ]
+        kth = np.partition(dist, depth - 1, axis=1)[:, depth - 1]
         for r, i in enumerate(rows):
             # the k nearest, ties to the lower index (a stable sort's first k)
             near = np.flatnonzero(dist[r] <= kth[r])
