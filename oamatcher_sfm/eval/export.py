@@ -135,7 +135,7 @@ def refined(
     conf: RefineConfig,
 ) -> dict[str, Any]:
     """The cached ``matches`` of the images at ``paths``, keypoints1 refined in the
-    stored photos (`sfm/refine.py`), kept or dropped by the reconstruction's rule
+    stored photos (`io/align.py`), kept or dropped by the reconstruction's rule
     (`kept_matches`: a pair with fewer than `min_refined` refined matches keeps them
     all, unrefined), as every benchmark evaluates them; the refinement's seconds
     are added to ``time_s``. The matches as given when ``conf`` is disabled."""

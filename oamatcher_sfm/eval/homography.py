@@ -62,7 +62,7 @@ class HomographyEvalConfig:
     correct_px: float = 3.0  # a match is drawn green under this GT error (figures)
     seed: int = 0  # cv2.setRNGSeed before each pair
     figures: int = 6  # pairs drawn with --save-figures
-    # matches refined in the stored photos before the estimate (sfm/refine.py), as
+    # matches refined in the stored photos before the estimate (io/align.py), as
     # eval-pose and the reconstruction do
     refine: RefineConfig = field(default_factory=RefineConfig)
 

@@ -63,7 +63,7 @@ class PoseEvalConfig:
     max_pairs: int | None = None  # first N pairs of each scene (quick runs)
     seed: int = 0  # cv2.setRNGSeed before each pair: reproducible RANSAC
     figures: int = 6  # pairs drawn with --save-figures
-    # matches refined in the stored photos before the pose (sfm/refine.py)
+    # matches refined in the stored photos before the pose (io/align.py)
     refine: RefineConfig = field(default_factory=RefineConfig)
 
 

@@ -17,7 +17,7 @@ import numpy as np
 @dataclass(frozen=True)
 class ImagePoints:
     """Points (M, 2) in one image, in its pixels: the image is what the consumer
-    reads (an RGB or gray array, or `sfm.refine.Pyramid` of one)."""
+    reads (an RGB or gray array, or `io.align.Pyramid` of one)."""
 
     image: Any
     points: np.ndarray
