@@ -17,6 +17,8 @@ distractors. Relevant = the data's selected pairs (angle < 60 deg, overlap
 proxy >= 0.3) and, stricter, angle < 20 deg.
 
     python pipelines/benchmark_localization.py --output outputs/bench_loc.json
+    python pipelines/benchmark_localization.py --query-crop 0.4 \
+        --scale-search 0.5 0.25        # queries zoomed in 2.5x, scale search on
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import zlib  # noqa: F401  (before pycolmap: see oamatcher_sfm.ZLIB_SAFE)
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 
@@ -66,6 +69,10 @@ class BenchConfig:
     num_db: int = 5
     retrieval: tuple[str, ...] = RETRIEVAL
     work: Path = ROOT / "outputs" / "bench_localization"
+    # < 1: each query replaced by its centre cut to this fraction of each side
+    # (the camera's principal point moved with it): a view zoomed in 1/crop times
+    query_crop: float = 1.0
+    scale_search: tuple[float, ...] = ()  # oamatcher's, when localizing
 
 
 def relevant_pairs(scene: Path, prefix: str = "", max_angle: float | None = None):
@@ -181,7 +188,29 @@ def recall_table(errors: list[tuple[float, float] | None]) -> dict:
 def _make_matcher(name: str, conf: BenchConfig):
     if name == "sift":
         return make_matcher("sift")
-    return make_matcher("oamatcher", conf.weights, "auto", conf.resize)
+    settings = {"scale_search": conf.scale_search}
+    return make_matcher("oamatcher", conf.weights, "auto", conf.resize, settings)
+
+
+def _cropped_queries(
+    queries: list[str], src: Path, dest: Path, cameras: dict, fraction: float
+) -> dict:
+    """The centre `fraction` of each query written into `dest` (JPEG quality 95)
+    and its camera with the principal point moved by the cut."""
+    dest.mkdir(parents=True, exist_ok=True)
+    out = {}
+    for q in queries:
+        image = cv2.imread(str(src / q))
+        h, w = image.shape[:2]
+        cw, ch = round(w * fraction), round(h * fraction)
+        x0, y0 = (w - cw) // 2, (h - ch) // 2
+        crop = image[y0 : y0 + ch, x0 : x0 + cw]
+        cv2.imwrite(str(dest / q), crop, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        fx, fy, cx, cy = cameras[q].params  # PINHOLE (Strecha)
+        camera = pycolmap.Camera.create_from_model_name(0, "PINHOLE", fx, cw, ch)
+        camera.params = [fx, fy, cx - x0, cy - y0]
+        out[q] = camera
+    return out
 
 
 def bench_matcher(
@@ -221,8 +250,14 @@ def bench_matcher(
         return out
     gt_images = {im.name: im for im in gt.images.values()}
     cameras = {q: gt.cameras[gt_images[q].camera_id] for q in queries}
+    folder = work / "queries"
+    if conf.query_crop < 1:
+        folder = work / f"queries_crop{conf.query_crop:g}"
+        cameras = _cropped_queries(
+            queries, work / "queries", folder, cameras, conf.query_crop
+        )
     start = time.perf_counter()
-    todo = Queries(queries, work / "queries", cameras)
+    todo = Queries(queries, folder, cameras)
     settings = LocalizeConfig(num_db=conf.num_db, progress=False)
     results = localize(model, work / "db", todo, matcher, settings)
     out["localize_time_s"] = round(time.perf_counter() - start, 1)
@@ -304,6 +339,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--resize", type=int, default=base.resize)
     p.add_argument("--num-db", type=int, default=base.num_db)
     p.add_argument("--retrieval", nargs="*", default=list(base.retrieval))
+    p.add_argument(
+        "--query-crop", type=float, default=base.query_crop,
+        help="< 1: localize each query's centre cut to this fraction (zoomed views)",
+    )  # fmt: skip
+    p.add_argument(
+        "--scale-search", type=float, nargs="+", default=list(base.scale_search),
+        help="oamatcher's scale search when localizing, e.g. 0.5 0.25",
+    )  # fmt: skip
     p.add_argument("--work", type=Path, default=base.work)
     p.add_argument("--output", type=Path, default=base.work / "results.json")
     args = p.parse_args(argv)
@@ -312,6 +355,7 @@ def main(argv: list[str] | None = None) -> int:
         base, data=args.data, scenes=tuple(args.scenes), matchers=tuple(args.matchers),
         weights=args.weights, resize=args.resize, num_db=args.num_db,
         retrieval=tuple(args.retrieval), work=args.work,
+        query_crop=args.query_crop, scale_search=tuple(args.scale_search),
     )  # fmt: skip
     start = time.perf_counter()
     report = run(conf)

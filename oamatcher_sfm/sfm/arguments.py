@@ -418,7 +418,7 @@ def localize_options() -> dict[str, Option]:
             "localize__query_masks",
             image_options()["--masks"][1],
         ),
-        **matcher_options(scales=False),
+        **matcher_options(),
         "--no-progress": ("localize__progress", RUN_OPTIONS["--no-progress"][1]),
     }
 

@@ -57,7 +57,7 @@ from ..io.align import (
     refine_pair,
 )
 from ..io.geometry import ImagePoints, from_colmap, to_colmap
-from .pair_run import db_matcher, mask_of, reuses_features
+from .pair_run import db_matcher, mask_of, rectifies, reuses_features, scale_search
 from .poses import read_query_list, resolve_model, write_poses
 from .refine import PyramidCache
 from .retrieval import ImageSet, RetrievalConfig, rank_images
@@ -260,7 +260,10 @@ class _Features:
         from .lru import LRU
 
         self.matcher, self.cache = matcher, LRU(None, size)
-        self.reuse = reuses_features(matcher)
+        # a matcher that searches a pair (`scale_search`, `rectify`) does so in
+        # `match`: then each pair is matched whole, its images kept, not features
+        searches = scale_search(matcher) or rectifies(matcher)
+        self.reuse = reuses_features(matcher) and not searches
 
     def get(
         self,
@@ -574,7 +577,11 @@ class LocalizeJob:
 @dataclass(frozen=True)
 class LocalizeRunConfig:
     """`oamatcher-sfm localize`: the matcher (`make_matcher_for`) and how queries are
-    localized. max_matches: the most confident matches kept per pair (None: all)."""
+    localized. max_matches: the most confident matches kept per pair (None: all);
+    scale_search, rectify: a query pair with few epipolar inliers also matched
+    with one image shrunk / image 1 warped (`MatcherConfig`), for queries taken
+    closer, zoomed or from far to the side; each pair is then matched on its own
+    (`Matcher.match`), without features shared between pairs."""
 
     matcher: str = "oamatcher"
     weights: str | None = None
@@ -582,6 +589,8 @@ class LocalizeRunConfig:
     precision: str = "auto"  # MatcherConfig.precision: auto | fp32 | bf16
     resize_max: int | None = None
     max_matches: int | None = None
+    scale_search: tuple[float, ...] = ()  # MatcherConfig.scale_search
+    rectify: bool = False  # MatcherConfig.rectify
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
 
 

@@ -332,52 +332,104 @@ def test_cli_localizes_held_out_sample_images(tmp_path, capsys):
         )
 
 
-@pytest.mark.slow
-def test_cli_localizes_sample_queries_onto_the_model_keypoints(tmp_path):
-    """`reconstruct` 8 of the embedded sample's views with the shipped model, then
-    `localize` the other 2 (one stored a quarter turn round, found by the upright
-    search): with the query points aligned onto the model keypoints the camera
-    centres are within 0.1 % of the scene's extent (the network's points give
-    0.5-0.9 %)."""
+@pytest.fixture(scope="module")
+def sample_model(tmp_path_factory):
+    """The embedded sample reconstructed from 8 of its 10 views with the shipped
+    model: (sample folder, run folder, the two names held out)."""
     import os
 
     from oamatcher_sfm.cli import main
     from oamatcher_sfm.data.sample import ensure_sample
+
+    tmp = tmp_path_factory.mktemp("sample_model")
+    sample = ensure_sample(tmp / "sample")
+    names = sorted(p.name for p in (sample / "images").iterdir())
+    held_out = names[3], names[7]
+    (tmp / "db").mkdir()
+    for n in names:
+        if n not in held_out:
+            os.symlink(sample / "images" / n, tmp / "db" / n)
+    run = tmp / "run"
+    args = ["reconstruct", "--images", str(tmp / "db"), "--output", str(run)]
+    assert main([*args, "--no-progress"]) == 0
+    return sample, run, held_out
+
+
+def _centre_errors(sample, run, poses, truth_of):
+    """Camera-centre errors of the poses file, as fractions of the GT extent."""
     from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 
-    sample = ensure_sample(tmp_path / "sample")
-    names = sorted(p.name for p in (sample / "images").iterdir())
-    (tmp_path / "db").mkdir()
+    gt = pycolmap.Reconstruction(str(sample / "sparse_gt"))
+    model = pycolmap.Reconstruction(str(run / "sparse" / "0"))
+    align = compare_to_ground_truth(model, gt)
+    s, R_a = align["scale"], np.array(align["rotation"])
+    t_a = np.array(align["translation"])
+    gt_by_name = {im.name: im.cam_from_world() for im in gt.images.values()}
+    errors = {}
+    for name, pose in read_poses(poses).items():
+        R = pose.rotation.matrix()
+        centre = s * R_a @ (-R.T @ pose.translation) + t_a
+        ref = gt_by_name[truth_of(name)]
+        error = np.linalg.norm(centre + ref.rotation.matrix().T @ ref.translation)
+        errors[name] = error / align["gt_extent"]
+    return errors
+
+
+@pytest.mark.slow
+def test_cli_localizes_sample_queries_onto_the_model_keypoints(sample_model, tmp_path):
+    """`localize` the sample's 2 held-out views through the CLI, one stored a
+    quarter turn round (found by the upright search): with the query points
+    aligned onto the model keypoints the camera centres are within 0.1 % of the
+    scene's extent (the network's points, `--no-refine`, give 0.5-0.9 %)."""
+    import os
+
+    from oamatcher_sfm.cli import main
+
+    sample, run, (turned, plain) = sample_model
     (tmp_path / "q").mkdir()
-    for n in names:
-        if n not in (names[3], names[7]):
-            os.symlink(sample / "images" / n, tmp_path / "db" / n)
-    image = cv2.imread(str(sample / "images" / names[3]))
-    cv2.imwrite(
-        str(tmp_path / "q" / "turned.jpg"), cv2.rotate(image, cv2.ROTATE_90_CLOCKWISE)
-    )
-    os.symlink(sample / "images" / names[7], tmp_path / "q" / names[7])
-    run = tmp_path / "run"
-    args = ["reconstruct", "--images", str(tmp_path / "db"), "--output", str(run)]
-    assert main([*args, "--no-progress"]) == 0
+    image = cv2.imread(str(sample / "images" / turned))
+    rotated = cv2.rotate(image, cv2.ROTATE_90_CLOCKWISE)
+    cv2.imwrite(str(tmp_path / "q" / "turned.jpg"), rotated)
+    os.symlink(sample / "images" / plain, tmp_path / "q" / plain)
     poses = tmp_path / "poses.txt"
     assert main([
         "localize", "--model", str(run), "--queries", str(tmp_path / "q"),
         "--output", str(poses), "--upright", "search", "--num-db", "4",
         "--no-progress",
     ]) == 0  # fmt: skip
-    gt = pycolmap.Reconstruction(str(sample / "sparse_gt"))
-    align = compare_to_ground_truth(
-        pycolmap.Reconstruction(str(run / "sparse" / "0")), gt
+    errors = _centre_errors(
+        sample, run, poses, lambda n: turned if n == "turned.jpg" else n
     )
-    s, R_a = align["scale"], np.array(align["rotation"])
-    t_a = np.array(align["translation"])
-    gt_by_name = {im.name: im.cam_from_world() for im in gt.images.values()}
-    found = read_poses(poses)
-    assert sorted(found) == sorted(["turned.jpg", names[7]])
-    for name, pose in found.items():
-        R = pose.rotation.matrix()
-        centre = s * R_a @ (-R.T @ pose.translation) + t_a
-        ref = gt_by_name[names[3] if name == "turned.jpg" else name]
-        error = np.linalg.norm(centre + ref.rotation.matrix().T @ ref.translation)
-        assert error < 1e-3 * align["gt_extent"], (name, error / align["gt_extent"])
+    assert sorted(errors) == sorted(["turned.jpg", plain])
+    assert all(e < 1e-3 for e in errors.values()), errors
+
+
+@pytest.mark.slow
+def test_cli_scale_search_localizes_a_zoomed_query(sample_model, tmp_path):
+    """A held-out view zoomed 2.5x (its centre 40 % cut out and enlarged, the
+    camera's focal scaled with it): matched as given its pose is far off (5.8
+    times the extent, measured by hand); `--scale-search 0.5 0.25` matches the
+    pairs again with the query shrunk and finds it within 2 % of the extent
+    (measured 0.5 %: an enlarged crop is blurred)."""
+    from oamatcher_sfm.cli import main
+
+    sample, run, (_, name) = sample_model
+    image = cv2.imread(str(sample / "images" / name))
+    gt = pycolmap.Reconstruction(str(sample / "sparse_gt"))
+    camera = next(iter(gt.cameras.values()))
+    fx, fy, cx, cy = camera.params  # PINHOLE 640 x 480
+    crop = image[144 : 144 + 192, 192 : 192 + 256]
+    zoom = cv2.resize(crop, (640, 480), interpolation=cv2.INTER_CUBIC)
+    (tmp_path / "q").mkdir()
+    cv2.imwrite(str(tmp_path / "q" / "zoom.jpg"), zoom)
+    params = [2.5 * fx, 2.5 * fy, 2.5 * (cx - 192), 2.5 * (cy - 144)]
+    line = "zoom.jpg PINHOLE 640 480 " + " ".join(f"{v:.6f}" for v in params)
+    (tmp_path / "queries.txt").write_text(line + "\n")
+    poses = tmp_path / "poses.txt"
+    assert main([
+        "localize", "--model", str(run), "--queries", str(tmp_path / "queries.txt"),
+        "--query-images", str(tmp_path / "q"), "--output", str(poses),
+        "--num-db", "4", "--scale-search", "0.5", "0.25", "--no-progress",
+    ]) == 0  # fmt: skip
+    errors = _centre_errors(sample, run, poses, lambda n: name)
+    assert errors["zoom.jpg"] < 0.02, errors
