@@ -270,27 +270,36 @@ def test_query_list_poses_and_model_resolution(tmp_path):
     assert model_dir == tmp_path / "run" / "sparse" / "0" and str(images) == "/x/images"
 
 
-@pytest.mark.slow
-def test_cli_localizes_held_out_sample_images(tmp_path, capsys):
-    """`reconstruct` 8 of the embedded sample's 10 views with SIFT, then
-    `localize` the other 2 through the CLI and compare with the GT poses."""
+def _sample_run(tmp, matcher: str):
+    """The embedded sample reconstructed under `tmp` from 8 of its 10 views with
+    `matcher`: (sample folder, run folder, the two names held out)."""
     import os
 
     from oamatcher_sfm.cli import main
     from oamatcher_sfm.data.sample import ensure_sample
+
+    sample = ensure_sample(tmp / "sample")
+    names = sorted(p.name for p in (sample / "images").iterdir())
+    held_out = names[3], names[7]
+    (tmp / "db").mkdir()
+    for n in names:
+        if n not in held_out:
+            os.symlink(sample / "images" / n, tmp / "db" / n)
+    run = tmp / "run"
+    args = ["reconstruct", "--images", str(tmp / "db"), "--output", str(run)]
+    assert main([*args, "--matcher", matcher, "--no-progress"]) == 0
+    return sample, run, held_out
+
+
+@pytest.mark.slow
+def test_cli_localizes_held_out_sample_images(tmp_path, capsys):
+    """`reconstruct` 8 of the embedded sample's 10 views with SIFT, then
+    `localize` the other 2 through the CLI and compare with the GT poses."""
+    from oamatcher_sfm.cli import main
     from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 
-    sample = ensure_sample(tmp_path / "sample")
+    sample, run, queries = _sample_run(tmp_path, "sift")
     gt = pycolmap.Reconstruction(str(sample / "sparse_gt"))
-    names = sorted(p.name for p in (sample / "images").iterdir())
-    queries = [names[3], names[7]]
-    (tmp_path / "db").mkdir()
-    for n in names:
-        if n not in queries:
-            os.symlink(sample / "images" / n, tmp_path / "db" / n)
-    run = tmp_path / "run"
-    args = ["reconstruct", "--images", str(tmp_path / "db"), "--output", str(run)]
-    assert main([*args, "--matcher", "sift", "--no-progress"]) == 0
     camera = gt.cameras[1]
     params = " ".join(str(p) for p in camera.params)
     lines = [f"{q} {camera.model.name} {camera.width} {camera.height} {params}"
@@ -334,25 +343,8 @@ def test_cli_localizes_held_out_sample_images(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def sample_model(tmp_path_factory):
-    """The embedded sample reconstructed from 8 of its 10 views with the shipped
-    model: (sample folder, run folder, the two names held out)."""
-    import os
-
-    from oamatcher_sfm.cli import main
-    from oamatcher_sfm.data.sample import ensure_sample
-
-    tmp = tmp_path_factory.mktemp("sample_model")
-    sample = ensure_sample(tmp / "sample")
-    names = sorted(p.name for p in (sample / "images").iterdir())
-    held_out = names[3], names[7]
-    (tmp / "db").mkdir()
-    for n in names:
-        if n not in held_out:
-            os.symlink(sample / "images" / n, tmp / "db" / n)
-    run = tmp / "run"
-    args = ["reconstruct", "--images", str(tmp / "db"), "--output", str(run)]
-    assert main([*args, "--no-progress"]) == 0
-    return sample, run, held_out
+    """`_sample_run` with the shipped model, once for the tests that localize."""
+    return _sample_run(tmp_path_factory.mktemp("sample_model"), "oamatcher")
 
 
 def _centre_errors(sample, run, poses, truth_of):
