@@ -465,6 +465,7 @@ class _Localizer:
             found = search_query(found, again, sizes, conf.upright, scales)
         pts2d, pids, scores = [], [], []
         photo = _QueryPhoto(info, conf.refine) if self.refines else None
+        query_scale = _radius_scale(self.feats.matcher, info)
         for d, out in found.items():
             kq = info.to_raw(np.asarray(out["keypoints0"], np.float64))
             kd = infos[d].to_raw(np.asarray(out["keypoints1"], np.float64))
@@ -472,8 +473,8 @@ class _Localizer:
             idx, ids, snapped = lift_matches(kd, self.reg[d], conf.radius * scales[d])
             points = kq[idx]
             if photo is not None and len(idx):
-                scale = _radius_scale(self.feats.matcher, info)
-                kept, points = self._aligned(photo, d, (kq, kd, idx), snapped, scale)
+                pair = (kq, kd, idx)
+                kept, points = self._aligned(photo, d, pair, snapped, query_scale)
                 idx, ids = idx[kept], ids[kept]
             pts2d.append(points)
             pids.append(ids)
