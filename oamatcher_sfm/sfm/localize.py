@@ -389,7 +389,11 @@ class _Localizer:
             return {}
         db, queries = ImageSet(self.db_root, sorted(self.reg)), ImageSet(root, names)
         matcher = self.feats.matcher
-        ranking = rank_images(db, queries, self.conf.retrieval, matcher)
+        conf = self.conf
+        seeds = conf.db_selection == "covisibility"
+        depth = conf.covisibility_seeds if seeds else conf.num_db
+        retrieval = replace(conf.retrieval, depth=depth)
+        ranking = rank_images(db, queries, retrieval, matcher)
         return select_database(ranking, self.model, self.conf)
 
     def __call__(
@@ -630,6 +634,31 @@ def read_db_pairs(path: Path | None) -> dict[str, list[str]] | None:
     return db_images
 
 
+def search_hint(conf: LocalizeRunConfig, failed: Sequence[str]) -> str | None:
+    """What to try when queries are not localized: the network matches neither
+    across turns of the pixels, nor across large zoom changes, nor from far to
+    the side unless asked to (the searches not already on). None when every
+    query is localized, or for SIFT."""
+    tries = []
+    if conf.localize.upright.mode != "search":
+        tries.append("if they are turned in their pixels, rerun with --upright search")
+    if not conf.scale_search:
+        tries.append(
+            "if they are zoomed in 2x or more against the model's photos, with "
+            "--scale-search 0.5 0.25 (2 4 if zoomed out)"
+        )
+    if not conf.rectify:
+        tries.append("if they see the scene from far to the side, with --rectify")
+    if not failed or conf.matcher == "sift" or not tries:
+        return None
+    return (
+        f"{len(failed)} of the queries {'is' if len(failed) == 1 else 'are'} not "
+        "localized: "
+        + "; ".join(tries)
+        + " (each search costs matching time; MODEL_CARD.md has figures)"
+    )
+
+
 def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
     """Localize the queries of `job`, write the poses and the log, say how many were
     localized; 1 when none was.
@@ -652,9 +681,14 @@ def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
     extra = {"model": str(model_dir), "matcher": conf.matcher}
     extra["config"] = asdict(conf.localize)
     extra["total_time_s"] = round(time.perf_counter() - start, 3)  # with retrieval
+    hint = search_hint(conf, [r.name for r in results if r.pose is None])
+    if hint:
+        extra["hint"] = hint
     log = write_results(results, job.output, log_path, extra)
     print(f"localized {log['localized']} of {log['queries']} queries -> {job.output}")
     for name, reason in log["failed"].items():
         print(f"  not localized: {name}: {reason}")
+    if hint:
+        print(hint)
     print(f"log: {log_path}")
     return 0 if log["localized"] else 1

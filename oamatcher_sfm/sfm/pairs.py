@@ -262,7 +262,14 @@ def _retrieved_pairs(
     if sources.root is None:
         raise DataError("retrieval pairs need the image folder (--images)")
     images = ImageSet(sources.root, names)
-    ranking = rank_images(images, None, conf.retrieval, sources.matcher, progress)
+    # How deep the pairs read: a sequence's nearer frames, at most 2 x window,
+    # come before its loop closures.
+    if conf.method == "retrieval":
+        depth = conf.num_pairs
+    else:
+        depth = conf.loop_closures + 2 * conf.window
+    retrieval = replace(conf.retrieval, depth=depth)
+    ranking = rank_images(images, None, retrieval, sources.matcher, progress)
     if conf.method == "retrieval":
         return pairs_from_ranking(ranking, conf.num_pairs)
     loops = pairs_loop_closures(names, ranking, conf.loop_closures, conf.window)

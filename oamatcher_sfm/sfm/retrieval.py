@@ -48,7 +48,9 @@ class RetrievalConfig:
     num_visual_words: int = 2048
     descriptors_per_word: int = 10
     num_iterations: int = 10  # k-means iterations of the vocabulary
-    max_ranked: int = 1000  # beyond this many images only the top set is ranked
+    # database images each query's ranking holds, best first (None: all of them,
+    # a collection's square); the pair and localization steps set how deep they read
+    depth: int | None = None
 
 
 @dataclass(frozen=True)
@@ -147,19 +149,22 @@ def global_descriptors(
     return np.stack(out).astype(np.float32)
 
 
-def rank_by_descriptors(
+def rank_by_descriptors(  # noqa: PLR0913 (two named sets, and how deep)
     db_desc: np.ndarray,
     db_names: Sequence[str],
     q_desc: np.ndarray,
     q_names: Sequence[str],
     exclude_self: bool = True,
+    depth: int | None = None,
 ) -> Ranking:
     """Rank database images by cosine similarity after centring on the db mean.
 
     Centring removes what every image of the collection shares (sky, the same
     facade colour), which otherwise dominates small, homogeneous collections.
     With `exclude_self` (queries are database images) a query never retrieves
-    the image of its own name.
+    the image of its own name. Each ranking holds the best `depth` images (all
+    when None), ties in database order; the similarities are taken a block of
+    queries at a time, so memory grows with the database, not its square.
     """
     mean = db_desc.mean(axis=0, keepdims=True)
 
@@ -167,14 +172,34 @@ def rank_by_descriptors(
         x = x - mean
         return x / (np.linalg.norm(x, axis=1, keepdims=True) + 1e-12)
 
-    sim = norm(q_desc) @ norm(db_desc).T
+    db_unit = norm(db_desc).astype(np.float32)
+    own = {n: j for j, n in enumerate(db_names)} if exclude_self else {}
+    keep = len(db_names) if depth is None else min(depth, len(db_names))
     ranking = {}
-    for qi, q in enumerate(q_names):
-        order = np.argsort(-sim[qi], kind="stable")
-        ranking[q] = [
-            db_names[j] for j in order if not (exclude_self and db_names[j] == q)
-        ]
+    for start in range(0, len(q_names), RANK_BLOCK):
+        block = q_names[start : start + RANK_BLOCK]
+        sim = norm(q_desc[start : start + len(block)]).astype(np.float32) @ db_unit.T
+        for row, q in zip(sim, block, strict=True):
+            self_j = own.get(q, -1)
+            if self_j >= 0:
+                row[self_j] = -np.inf
+            order = _best_first(row, keep)
+            ranking[q] = [db_names[j] for j in order[order != self_j].tolist()]
     return ranking
+
+
+RANK_BLOCK = 256  # query rows whose similarities are held at once
+
+
+def _best_first(scores: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the `k` highest scores, best first, ties by index: the head of
+    a stable descending sort, without sorting the whole row."""
+    if k >= len(scores):
+        return np.argsort(-scores, kind="stable")
+    kth = np.partition(scores, len(scores) - k)[len(scores) - k]
+    candidates = np.flatnonzero(scores >= kth)  # every tie of the k-th score
+    order = np.argsort(-scores[candidates], kind="stable")
+    return candidates[order[:k]]
 
 
 # ---- vocabulary tree (pycolmap) ------------------------------------------------------
@@ -216,15 +241,32 @@ def _sift_extractor(max_features: int) -> Callable[[np.ndarray], tuple]:
 VOCAB_TRAINING = 500_000  # descriptors the vocabulary is trained on, at most
 
 
-def _training_set(descriptors: np.ndarray) -> np.ndarray:
-    """The database descriptors the vocabulary is trained on: all of them up to
-    `VOCAB_TRAINING` (about 250 images of 2048 features), else a seeded random
-    subset of that size, so that a large collection's k-means keeps to a few
-    hundred MB and minutes; every descriptor is still indexed."""
-    if len(descriptors) <= VOCAB_TRAINING:
-        return descriptors
-    rows = np.random.default_rng(0).choice(len(descriptors), VOCAB_TRAINING, False)
-    return descriptors[np.sort(rows)]
+def _training_rows(total: int) -> np.ndarray | None:
+    """Which of the database's `total` descriptors (in image order) the vocabulary
+    is trained on: all of them (None) up to `VOCAB_TRAINING`, about 250 images
+    of 2048 features, else a seeded random subset of that size, so that a large
+    collection's k-means keeps to a few hundred MB and minutes; every
+    descriptor is still indexed."""
+    if total <= VOCAB_TRAINING:
+        return None
+    return np.sort(np.random.default_rng(0).choice(total, VOCAB_TRAINING, False))
+
+
+def _training_set(database: Any, counts: Mapping[int, int]) -> np.ndarray:
+    """The training descriptors (`_training_rows`), read back from `database`
+    image by image; `counts` gives each database image's descriptors, in order."""
+    rows = _training_rows(sum(counts.values()))
+    parts, start = [], 0
+    for image_id, n in counts.items():
+        if rows is None:
+            take = slice(None)
+        else:
+            lo, hi = np.searchsorted(rows, [start, start + n])
+            take = rows[lo:hi] - start
+        start += n
+        if n and (rows is None or len(take)):
+            parts.append(database.read_descriptors(image_id).data[take])
+    return np.concatenate(parts) if parts else np.zeros((0, 128), np.uint8)
 
 
 def _build_vocab_tree(descriptors: np.ndarray, conf: RetrievalConfig, path: Path):
@@ -237,6 +279,9 @@ def _build_vocab_tree(descriptors: np.ndarray, conf: RetrievalConfig, path: Path
     # with 2048); see `benchmark_localization.py`.
     per_word = conf.descriptors_per_word
     words = int(max(16, min(conf.num_visual_words, len(descriptors) // per_word)))
+    # The vocabulary's k-means draws from COLMAP's process-wide generator (it
+    # has no seed option): seeded, a rerun ranks, and so pairs, the same.
+    pycolmap.set_random_seed(0)
     index = pycolmap.VisualIndex.create(128, 64)
     opts = pycolmap.VisualIndex.BuildOptions()
     opts.num_visual_words = words
@@ -258,74 +303,87 @@ def rank_vocab_tree(
     progress: bool = False,
 ) -> Ranking:
     """Rank the `db` images for each query (default: each of them) with a
-    vocabulary tree built on the database.
+    vocabulary tree built on the database; each ranking holds the best
+    `conf.depth` database images (all when None).
 
     The tree is trained on the database images' SIFT descriptors only, so it is
-    valid for queries that were never seen. COLMAP returns its top set unordered
-    unless it returns every image, so up to `conf.max_ranked` images the full
-    ranking is requested; beyond it each query gets an unordered top-100 set.
+    valid for queries that were never seen. Each image's features go to a
+    scratch COLMAP database as soon as they are extracted, so memory does not
+    grow with the collection; COLMAP scores every indexed image and returns
+    the best `num_images` in order of score.
     """
-    from tqdm import tqdm
+    import pycolmap
 
     self_query = queries is None
-    q_names = list(db.names if queries is None else queries.names)
     sets = [("db", db, "retrieval: database")]
     if queries is not None:
         sets.append(("q", queries, "retrieval: queries"))
-    with quiet_colmap():
-        extract = _sift_extractor(conf.max_features)
-        feats = {  # one image in memory at a time: only its features are kept
-            (kind, n): extract(_load(images.root, n, conf.resize_max))
-            for kind, images, desc in sets
-            for n in tqdm(images.names, desc=desc, disable=not progress)
-        }
-        pairs, words, num_desc = _query_tree(feats, conf, self_query)
-    logger.debug("vocabulary tree with %d words on %d descriptors", words, num_desc)
-    kind = "db" if self_query else "q"
-    ranking: Ranking = {q: [] for q in q_names}
-    for (qkind, q), (dkind, d) in pairs:
-        if qkind != kind or dkind != "db" or (self_query and d == q):
-            continue
-        if d not in ranking[q]:
-            ranking[q].append(d)
-    return ranking
+    kind, depth = ("db" if self_query else "q"), conf.depth
+    with quiet_colmap(), tempfile.TemporaryDirectory(prefix="oamatcher_vt_") as tmp:
+        database = pycolmap.Database.open(str(Path(tmp) / "retrieval.db"))
+        try:
+            ids = _write_features(database, sets, conf, progress)
+            counts = {
+                i: database.num_descriptors_for_image(i)
+                for i, key in ids.items()
+                if key[0] == "db"
+            }
+            training = _training_set(database, counts)
+            tree = Path(tmp) / "tree.bin"
+            words = _build_vocab_tree(training, conf, tree)
+            # Query images are indexed too and may take places in a query's
+            # list; `depth` database images survive the filter below.
+            num_images = len(ids)
+            if depth is not None:
+                extra = 1 if self_query else len(ids) - len(counts)
+                num_images = min(num_images, depth + extra)
+            qids = [i for i, key in ids.items() if key[0] == kind]
+            pairs = _query_tree(database, tree, num_images, qids)
+        finally:
+            database.close()
+    logger.debug(
+        "vocabulary tree with %d words on %d descriptors", words, len(training)
+    )
+    ranking: dict[str, dict[str, None]] = {n: {} for n in sets[-1][1].names}
+    for a, b in pairs:
+        (qkind, q), (dkind, d) = ids[a], ids[b]
+        if qkind == kind and dkind == "db" and not (self_query and d == q):
+            ranking[q][d] = None  # an ordered set: the first place counts
+    return {q: list(r)[:depth] for q, r in ranking.items()}
 
 
-def _query_tree(feats: dict, conf: RetrievalConfig, self_query: bool):
-    """Build the tree on the database features, index all, query; key pairs out."""
+def _write_features(database: Any, sets: list, conf: RetrievalConfig, progress: bool):
+    """Extract each image's SIFT features into `database`; image id -> (kind, name)."""
+    import pycolmap
+    from tqdm import tqdm
+
+    camera = pycolmap.Camera.create_from_model_id(
+        0, pycolmap.CameraModelId.PINHOLE, 1.0, 1, 1
+    )
+    cam_id = database.write_camera(camera)
+    extract = _sift_extractor(conf.max_features)
+    ids: dict[int, tuple[str, str]] = {}
+    for kind, images, desc in sets:
+        for n in tqdm(images.names, desc=desc, disable=not progress):
+            kps, descriptors = extract(_load(images.root, n, conf.resize_max))
+            image = pycolmap.Image(name=f"{kind}:{n}", camera_id=cam_id)
+            image_id = database.write_image(image)
+            kp = np.array([[k.x, k.y, k.a11, k.a12, k.a21, k.a22] for k in kps])
+            database.write_keypoints(image_id, kp.reshape(-1, 6).astype(np.float32))
+            database.write_descriptors(image_id, descriptors)
+            ids[image_id] = (kind, n)
+    return ids
+
+
+def _query_tree(database: Any, tree: Path, num_images: int, qids: list[int]) -> list:
+    """COLMAP's vocabulary-tree pairs of the query ids, best first per query."""
     import pycolmap
 
-    db_keys = [key for key in feats if key[0] == "db"]
-    with tempfile.TemporaryDirectory(prefix="oamatcher_vt_") as tmp:
-        tmp = Path(tmp)
-        db_desc = np.concatenate([feats[key][1].data for key in db_keys])  # uint8
-        words = _build_vocab_tree(_training_set(db_desc), conf, tmp / "tree.bin")
-        db = pycolmap.Database.open(str(tmp / "retrieval.db"))
-        try:
-            camera = pycolmap.Camera.create_from_model_id(
-                0, pycolmap.CameraModelId.PINHOLE, 1.0, 1, 1
-            )
-            cam_id = db.write_camera(camera)
-            ids: dict[int, tuple[str, str]] = {}
-            for key, (kps, desc) in feats.items():
-                name = f"{key[0]}:{key[1]}"
-                image_id = db.write_image(pycolmap.Image(name=name, camera_id=cam_id))
-                kp = np.array([[k.x, k.y, k.a11, k.a12, k.a21, k.a22] for k in kps])
-                db.write_keypoints(image_id, kp.reshape(-1, 6).astype(np.float32))
-                db.write_descriptors(image_id, desc)
-                ids[image_id] = key
-            total = len(ids)
-            opts = pycolmap.VocabTreePairingOptions()
-            opts.vocab_tree_path = str(tmp / "tree.bin")
-            opts.num_images = total if total <= conf.max_ranked else 100
-            opts.num_threads = 2
-            kind = "db" if self_query else "q"
-            qids = [i for i, key in ids.items() if key[0] == kind]
-            gen = pycolmap.VocabTreePairGenerator(opts, db, qids)
-            pairs = gen.all_pairs()
-        finally:
-            db.close()
-    return [(ids[a], ids[b]) for a, b in pairs], words, len(db_desc)
+    opts = pycolmap.VocabTreePairingOptions()
+    opts.vocab_tree_path = str(tree)
+    opts.num_images = num_images
+    opts.num_threads = 2
+    return pycolmap.VocabTreePairGenerator(opts, database, qids).all_pairs()
 
 
 # ---- one entry point -----------------------------------------------------------------
@@ -338,7 +396,9 @@ def rank_images(
     matcher: object | None = None,
     progress: bool = False,
 ) -> Ranking:
-    """For each query (default: each database image) the database names, best first.
+    """For each query (default: each database image) the database names, best first:
+    the best `conf.depth` of them, or all when None (a collection's square:
+    callers say how deep they read).
 
     `matcher` (with `.extract(image)`) is needed for ``method="backbone"`` only.
 
@@ -363,10 +423,12 @@ def rank_images(
 
     db_desc = global_descriptors(db, conf, describe, progress)
     if queries is None:
-        return rank_by_descriptors(db_desc, db.names, db_desc, db.names)
+        return rank_by_descriptors(
+            db_desc, db.names, db_desc, db.names, depth=conf.depth
+        )
     q_desc = global_descriptors(queries, conf, describe)
     return rank_by_descriptors(
-        db_desc, db.names, q_desc, queries.names, exclude_self=False
+        db_desc, db.names, q_desc, queries.names, exclude_self=False, depth=conf.depth
     )
 
 

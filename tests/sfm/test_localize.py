@@ -2,6 +2,7 @@
 
 import copy
 import json
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -14,11 +15,13 @@ from oamatcher_sfm.io.align import Pyramid, RefineConfig
 from oamatcher_sfm.io.geometry import ImagePoints
 from oamatcher_sfm.sfm.localize import (
     LocalizeConfig,
+    LocalizeRunConfig,
     Queries,
     best_per_point,
     lift_matches,
     localize,
     points_on_model,
+    search_hint,
     select_database,
     write_results,
 )
@@ -245,6 +248,22 @@ def test_covisibility_selection_grows_from_retrieved_seeds(scene):
     assert chosen == [names[-1], names[0], names[1]]
     conf = LocalizeConfig(num_db=2)
     assert select_database(ranking, model, conf) == {"q": names[::-1][:2]}
+
+
+def test_failed_queries_get_the_searches_not_yet_on_as_one_hint():
+    conf = LocalizeRunConfig()  # no search is on by default
+    hint = search_hint(conf, ["q1.jpg", "q2.jpg"])
+    assert hint.startswith("2 of the queries are not localized: ")
+    for option in ("--upright search", "--scale-search 0.5 0.25", "--rectify"):
+        assert option in hint
+    upright = replace(conf.localize.upright, mode="search")
+    some = replace(conf, localize=replace(conf.localize, upright=upright), rectify=True)
+    one = search_hint(some, ["q1.jpg"])
+    assert one.startswith("1 of the queries is not localized")
+    assert "--scale-search" in one and "--upright" not in one and "--rectify" not in one
+    assert search_hint(replace(some, scale_search=(0.5,)), ["q1.jpg"]) is None
+    assert search_hint(conf, []) is None  # every query localized
+    assert search_hint(replace(conf, matcher="sift"), ["q1.jpg"]) is None
 
 
 def test_query_list_poses_and_model_resolution(tmp_path):

@@ -54,9 +54,17 @@ def test_loop_closures_only_beyond_the_window():
 def test_sequential_with_loop_closures_through_make_pairs(monkeypatch, tmp_path):
     ranking = {n: [] for n in NAMES}
     ranking["f0.jpg"] = ["f1.jpg", "f5.jpg"]
-    monkeypatch.setattr("oamatcher_sfm.sfm.pairs.rank_images", lambda *a, **k: ranking)
+    asked = []
+
+    def rank(images, queries, conf, *args):
+        asked.append(conf.depth)
+        return ranking
+
+    monkeypatch.setattr("oamatcher_sfm.sfm.pairs.rank_images", rank)
     conf = PairsConfig(method="sequential", window=1, loop_closures=1)
     pairs = make_pairs(conf, NAMES, PairSources(root=tmp_path))
+    # Deep enough for one loop closure behind the two frames of the window.
+    assert asked == [3]
     expect = [(NAMES[i], NAMES[i + 1]) for i in range(5)] + [("f0.jpg", "f5.jpg")]
     assert pairs == expect
     path = write_pairs(tmp_path / "pairs.txt", pairs)

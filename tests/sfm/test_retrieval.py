@@ -1,6 +1,7 @@
 """Retrieval on real photos: overlapping images first, other scenes last."""
 
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -60,6 +61,18 @@ def test_vocab_tree_ranks_sequence_neighbours_first(mixed):
         assert len(top) >= 3, ranking[q]
 
 
+def test_vocab_tree_depth_is_the_head_of_the_full_ranking(mixed):
+    # One seeded vocabulary: the ranking of a shallower request is the head of
+    # the full one (which the test above checks), every query filled.
+    root, db, queries = mixed
+    conf = RetrievalConfig(method="vocab_tree", resize_max=640, max_features=1024)
+    full = rank_images(ImageSet(root, db), ImageSet(root, queries), conf)
+    top = rank_images(
+        ImageSet(root, db), ImageSet(root, queries), replace(conf, depth=3)
+    )
+    assert top == {q: full[q][:3] for q in queries}
+
+
 def test_gist_top1_is_a_neighbour(mixed):
     root, db, queries = mixed
     gist = RetrievalConfig(method="gist")
@@ -75,6 +88,29 @@ def test_rank_by_descriptors_centres_and_excludes_self():
     names = ["a", "b", "c"]
     ranking = rank_by_descriptors(desc, names, desc, names)
     assert ranking == {"a": ["c", "b"], "b": ["a", "c"], "c": ["a", "b"]}
+
+
+def test_rank_by_descriptors_depth_and_blocks_keep_the_full_order(monkeypatch):
+    from oamatcher_sfm.sfm import retrieval
+
+    # Queries a few at a time; every ranking below takes the same products.
+    monkeypatch.setattr(retrieval, "RANK_BLOCK", 7)
+    rng = np.random.default_rng(1)
+    desc = rng.normal(size=(40, 6)).astype(np.float32)
+    desc[10:20] = desc[0]  # ten exact ties with image 0: broken by database order
+    names = [f"i{j:02d}" for j in range(40)]
+    full = rank_by_descriptors(desc, names, desc, names)
+    assert full["i00"][:10] == names[10:20]  # its copies, before everything else
+    assert all(len(r) == 39 and q not in r for q, r in full.items())
+    for depth in (1, 5, 12, 39, 100):
+        top = rank_by_descriptors(desc, names, desc, names, depth=depth)
+        assert top == {q: r[:depth] for q, r in full.items()}
+    q = rng.normal(size=(3, 6)).astype(np.float32)
+    q[0] = desc[0]  # a query of its own, named like a database image
+    others = rank_by_descriptors(desc, names, q, names[:3], exclude_self=False)
+    assert others["i00"][:11] == ["i00"] + names[10:20]
+    top = rank_by_descriptors(desc, names, q, names[:3], False, depth=4)
+    assert top == {k: r[:4] for k, r in others.items()}
 
 
 def test_recall_at_k_hand_computed():
@@ -112,14 +148,32 @@ def test_unknown_method_and_empty_database(tmp_path):
         rank_images(ImageSet(tmp_path, []))
 
 
-def test_the_vocabulary_trains_on_a_bounded_seeded_subset(monkeypatch):
+def test_the_vocabulary_trains_on_a_bounded_seeded_subset(monkeypatch, tmp_path):
+    import pycolmap
+
     from oamatcher_sfm.sfm import retrieval
 
-    desc = np.random.default_rng(0).integers(0, 255, (1000, 128), dtype=np.uint8)
-    assert retrieval._training_set(desc) is desc  # under the bound: all of them
+    rng = np.random.default_rng(0)
+    desc = rng.integers(0, 255, (1000, 128), dtype=np.uint8)
+    sizes = [300, 0, 450, 250]  # one image without features
+    database = pycolmap.Database.open(str(tmp_path / "r.db"))
+    cam = pycolmap.Camera.create_from_model_id(
+        0, pycolmap.CameraModelId.PINHOLE, 1.0, 1, 1
+    )
+    cam_id, counts, start = database.write_camera(cam), {}, 0
+    for k, n in enumerate(sizes):
+        image_id = database.write_image(pycolmap.Image(name=f"{k}", camera_id=cam_id))
+        part = pycolmap.FeatureDescriptors(
+            pycolmap.FeatureExtractorType.SIFT, desc[start : start + n]
+        )
+        database.write_descriptors(image_id, part)
+        counts[image_id], start = n, start + n
+    # Under the bound: all of them, in image order.
+    np.testing.assert_array_equal(retrieval._training_set(database, counts), desc)
     monkeypatch.setattr(retrieval, "VOCAB_TRAINING", 100)
-    a, b = retrieval._training_set(desc), retrieval._training_set(desc)
-    np.testing.assert_array_equal(a, b)  # seeded: the same subset every run
-    assert a.shape == (100, 128)
-    rows = {r.tobytes() for r in desc}
-    assert all(r.tobytes() in rows for r in a) and len({r.tobytes() for r in a}) == 100
+    rows = retrieval._training_rows(1000)
+    np.testing.assert_array_equal(rows, retrieval._training_rows(1000))  # seeded
+    assert len(set(rows.tolist())) == 100 and rows.min() >= 0 and rows.max() < 1000
+    # Read back image by image: the same rows of the whole collection.
+    np.testing.assert_array_equal(retrieval._training_set(database, counts), desc[rows])
+    database.close()
