@@ -98,6 +98,10 @@ def pairs() -> Command:
             _path("spatial: known poses, `name qw qx qy qz tx ty tz` (cam_from_world)"),
         ),
         "--weights": ("weights", {"help": "--retrieval backbone: the checkpoint"}),
+        "--overwrite": (
+            "overwrite",
+            {"action": "store_true", "help": "replace an existing pairs file"},
+        ),
     }
     return Command(
         name="pairs",
@@ -139,6 +143,10 @@ def localize() -> Command:
             _path("pairs file `query db` to use instead of retrieval"),
         ),
         "--log": ("log", _path("JSON log (default: OUTPUT.json)")),
+        "--overwrite": (
+            "overwrite",
+            {"action": "store_true", "help": "replace an existing poses file and log"},
+        ),
     }
     return Command(
         name="localize",

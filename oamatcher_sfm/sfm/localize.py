@@ -57,6 +57,7 @@ from ..io.align import (
     refine_pair,
 )
 from ..io.geometry import ImagePoints, from_colmap, to_colmap
+from ..io.lists import check_new, write_text
 from .pair_run import db_matcher, mask_of, rectifies, reuses_features, scale_search
 from .poses import read_query_list, resolve_model, write_poses
 from .refine import PyramidCache
@@ -232,6 +233,9 @@ def select_database(
 # ---- the whole thing -----------------------------------------------------------------
 
 
+UNREADABLE = "unreadable query"  # the reason of a query whose image is not read
+
+
 @dataclass
 class QueryResult:
     """What happened to one query; `pose` is None when it failed (see `reason`)."""
@@ -358,7 +362,7 @@ def _query_infos(
         try:
             infos[q] = inspect_image(queries.root, q)
         except OAMatcherError as err:
-            results[q].reason = f"unreadable query: {err}"
+            results[q].reason = f"{UNREADABLE}: {err}"
     return matching_infos(infos, mode)
 
 
@@ -548,7 +552,6 @@ def write_results(
 ) -> dict:
     """Poses of the localized queries, and a JSON log of every query."""
     poses = {r.name: r.pose for r in results if r.pose is not None}
-    write_poses(poses_path, poses)
     failed = {r.name: r.reason for r in results if r.pose is None}
     log = {
         "queries": len(results),
@@ -558,7 +561,8 @@ def write_results(
         **extra,
         "per_query": [r.to_json() for r in results],
     }
-    Path(log_path).write_text(json.dumps(log, indent=2, default=str))
+    write_poses(poses_path, poses)
+    write_text(log_path, json.dumps(log, indent=2, default=str))
     return log
 
 
@@ -577,6 +581,7 @@ class LocalizeJob:
     intrinsics: Path | None = None  # a query list with cameras
     db_pairs: Path | None = None  # `query db` pairs to use instead of retrieval
     log: Path | None = None  # the JSON log (default: OUTPUT.json)
+    overwrite: bool = False  # replace an existing poses file and log
 
 
 @dataclass(frozen=True)
@@ -634,26 +639,32 @@ def read_db_pairs(path: Path | None) -> dict[str, list[str]] | None:
     return db_images
 
 
-def search_hint(conf: LocalizeRunConfig, failed: Sequence[str]) -> str | None:
+def search_hint(conf: LocalizeRunConfig, results: Sequence[QueryResult]) -> str | None:
     """What to try when queries are not localized: the network matches neither
     across turns of the pixels, nor across large zoom changes, nor from far to
     the side unless asked to (the searches not already on). None when every
-    query is localized, or for SIFT."""
+    query whose image could be read is localized, or for SIFT."""
+    failed = [
+        r.name
+        for r in results
+        if r.pose is None and not r.reason.startswith(UNREADABLE)
+    ]
+    one = len(failed) == 1
+    are, see = ("it is", "it sees") if one else ("they are", "they see")
     tries = []
     if conf.localize.upright.mode != "search":
-        tries.append("if they are turned in their pixels, rerun with --upright search")
+        tries.append(f"if {are} turned in the pixels, rerun with --upright search")
     if not conf.scale_search:
         tries.append(
-            "if they are zoomed in 2x or more against the model's photos, with "
+            f"if {are} zoomed in 2x or more against the model's photos, with "
             "--scale-search 0.5 0.25 (2 4 if zoomed out)"
         )
     if not conf.rectify:
-        tries.append("if they see the scene from far to the side, with --rectify")
+        tries.append(f"if {see} the scene from far to the side, with --rectify")
     if not failed or conf.matcher == "sift" or not tries:
         return None
     return (
-        f"{len(failed)} of the queries {'is' if len(failed) == 1 else 'are'} not "
-        "localized: "
+        f"{len(failed)} of the queries {'is' if one else 'are'} not localized: "
         + "; ".join(tries)
         + " (each search costs matching time; MODEL_CARD.md has figures)"
     )
@@ -668,6 +679,9 @@ def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
     """
     from ..matcher import make_matcher_for
 
+    log_path = job.log or job.output.with_suffix(job.output.suffix + ".json")
+    check_new(job.output, job.overwrite, "poses file")
+    check_new(log_path, job.overwrite, "log")
     model_dir, images = resolve_model(job.model)
     images = job.images or images
     if images is None:
@@ -677,11 +691,10 @@ def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
     model = pycolmap.Reconstruction(str(model_dir))
     start = time.perf_counter()
     results = localize(model, images, queries, matcher, conf.localize)
-    log_path = job.log or job.output.with_suffix(job.output.suffix + ".json")
     extra = {"model": str(model_dir), "matcher": conf.matcher}
     extra["config"] = asdict(conf.localize)
     extra["total_time_s"] = round(time.perf_counter() - start, 3)  # with retrieval
-    hint = search_hint(conf, [r.name for r in results if r.pose is None])
+    hint = search_hint(conf, results)
     if hint:
         extra["hint"] = hint
     log = write_results(results, job.output, log_path, extra)

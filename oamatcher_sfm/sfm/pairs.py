@@ -1,15 +1,12 @@
 """Image pairs to match: selection strategies and the hloc pairs-file format.
 
 A pair is a tuple `(name0, name1)` of image names relative to the image root, with
-`/` as separator. Files hold one pair per line, `name0 name1`, as hloc writes them;
-a name with a space, `#`, a quote or a backslash is written in shell quotes
-(`'a b.jpg' c.jpg`), so every name survives the round trip. `main` is
-`oamatcher-sfm pairs`.
+`/` as separator. Files hold one pair per line, `name0 name1`, as hloc writes them
+(names quoted as `io/lists.py` says). `main` is `oamatcher-sfm pairs`.
 """
 
 from __future__ import annotations
 
-import shlex
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -19,6 +16,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError
+from ..io.lists import check_new, quote_name, split_line, write_lines
 from .retrieval import ImageSet, RetrievalConfig, rank_images
 
 Pair = tuple[str, str]
@@ -41,16 +39,8 @@ def pairs_sequential(names: Sequence[str], window: int) -> list[Pair]:
 
 
 def write_pairs(path: Path, pairs: Sequence[Pair]) -> Path:
-    """Write `pairs` to `path`, one `name0 name1` line each."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(f"{_quote(a)} {_quote(b)}\n" for a, b in pairs))
-    return path
-
-
-def _quote(name: str) -> str:
-    plain = name and not any(c.isspace() or c in "#'\"\\" for c in name)
-    return name if plain else shlex.quote(name)
+    """Write `pairs` to `path`, one `name0 name1` line each (whole or not at all)."""
+    return write_lines(path, (f"{quote_name(a)} {quote_name(b)}\n" for a, b in pairs))
 
 
 def read_pairs(path: Path) -> list[Pair]:
@@ -67,13 +57,7 @@ def read_pairs(path: Path) -> list[Pair]:
         )
     pairs = []
     for num, line in enumerate(path.read_text().splitlines(), 1):
-        try:
-            parts = shlex.split(line, comments=True)
-        except ValueError as err:  # an unclosed quote
-            raise DataError(
-                f"line {num} of pairs file {path} cannot be read ({err}); quote "
-                "names with spaces as 'a b.jpg'"
-            ) from err
+        parts = split_line(line, path, num)
         if not parts:
             continue
         if len(parts) != 2:
@@ -334,6 +318,7 @@ class PairsJob:
     model: Path | None = None  # covisibility / spatial: a COLMAP model (or run)
     poses: Path | None = None  # spatial: known poses (`sfm/poses.py`)
     weights: str | None = None  # --retrieval backbone: the checkpoint
+    overwrite: bool = False  # replace an existing pairs file
 
 
 def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
@@ -367,6 +352,7 @@ def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
 
 def main(conf: PairsConfig, job: PairsJob) -> int:
     """Select the pairs of `job` by `conf`, write them and say how many."""
+    check_new(job.output, job.overwrite, "pairs file")
     names, sources = job_images(job)
     if conf.retrieval.method == "backbone" and conf.method != "exhaustive":
         from ..matcher import make_matcher

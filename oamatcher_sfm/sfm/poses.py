@@ -1,7 +1,8 @@
 """The files around poses: model folders, query lists and hloc pose files.
 
 Poses are written in hloc's format, `name qw qx qy qz tx ty tz` (cam_from_world);
-query lists hold `name` or hloc's `name MODEL WIDTH HEIGHT PARAMS...` lines.
+query lists hold `name` or hloc's `name MODEL WIDTH HEIGHT PARAMS...` lines; names
+are quoted as `io/lists.py` says.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError
+from ..io.lists import quote_name, split_line, write_lines
 
 
 def resolve_model(model: Path) -> tuple[Path, Path | None]:
@@ -56,7 +58,7 @@ def read_query_list(path: Path) -> tuple[list[str], dict[str, pycolmap.Camera]]:
     """
     names, cameras = [], {}
     for num, line in enumerate(Path(path).read_text().splitlines(), 1):
-        parts = line.split("#", 1)[0].split()
+        parts = split_line(line, path, num)
         if not parts:
             continue
         names.append(parts[0])
@@ -84,23 +86,32 @@ def write_poses(path: Path, poses: Mapping[str, pycolmap.Rigid3d]) -> Path:
         quat = np.asarray(pose.rotation.quat, np.float64)
         x, y, z, w = quat / np.linalg.norm(quat)
         t = pose.translation
-        lines.append(f"{name} {w} {x} {y} {z} {t[0]} {t[1]} {t[2]}\n")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(lines))
-    return path
+        lines.append(f"{quote_name(name)} {w} {x} {y} {z} {t[0]} {t[1]} {t[2]}\n")
+    return write_lines(path, lines)
 
 
 def read_poses(path: Path) -> dict[str, pycolmap.Rigid3d]:
-    """Read a poses file written by `write_poses` (or hloc)."""
+    """Read a poses file written by `write_poses` (or hloc).
+
+    Raises:
+        DataError: the file is missing or a line is not a pose.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"poses file {path} does not exist")
     poses = {}
-    for num, line in enumerate(Path(path).read_text().splitlines(), 1):
-        parts = line.split()
+    for num, line in enumerate(path.read_text().splitlines(), 1):
+        parts = split_line(line, path, num)
         if not parts:
             continue
-        if len(parts) != 8:
-            raise DataError(f"line {num} of {path} is not `name qw qx qy qz tx ty tz`")
-        qw, qx, qy, qz, tx, ty, tz = map(float, parts[1:])
+        try:
+            if len(parts) != 8:
+                raise ValueError(f"{len(parts)} fields")
+            qw, qx, qy, qz, tx, ty, tz = map(float, parts[1:])
+        except ValueError as err:
+            raise DataError(
+                f"line {num} of {path} is not `name qw qx qy qz tx ty tz` ({err})"
+            ) from err
         quat = np.array([qx, qy, qz, qw])
         rot = pycolmap.Rotation3d(quat / np.linalg.norm(quat))
         poses[parts[0]] = pycolmap.Rigid3d(rot, np.array([tx, ty, tz]))

@@ -404,11 +404,12 @@ def search_hint(conf: ReconstructConfig, dense: bool, left: list[str]) -> str | 
     """What to try when images stay out of the model: the network matches neither
     across turns of the pixels nor across large zoom changes unless asked to (the
     searches not already on). None when every image is in, or for SIFT."""
+    are, its = ("it is", "its") if len(left) == 1 else ("they are", "their")
     tries = []
     if conf.match.upright.mode != "search":
-        tries.append("if they are turned in their pixels, rerun with --upright search")
+        tries.append(f"if {are} turned in the pixels, rerun with --upright search")
     if not conf.scale_search:
-        tries.append("if their zoom differs by 2x or more, with --scale-search 0.5 2")
+        tries.append(f"if {its} zoom differs by 2x or more, with --scale-search 0.5 2")
     if not left or not dense or not tries:
         return None
     few = ", ".join(left[:5]) + (f" and {len(left) - 5} more" if len(left) > 5 else "")

@@ -11,6 +11,9 @@ Three descriptors, all computed offline on CPU from the collection itself:
   (`Matcher.extract`); only as good as the weights it is given.
 
 Global descriptors are centred on the database mean and compared by cosine.
+A ranking holds as many images as its reader asks for (`RetrievalConfig.depth`),
+so neither method holds a collection's square; the vocabulary is seeded, so a
+rerun ranks the same.
 `benchmark_localization.py` measures the three against ground-truth overlap on
 the Strecha scenes; the default is the best of that measurement (`vocab_tree`).
 """

@@ -251,19 +251,24 @@ def test_covisibility_selection_grows_from_retrieved_seeds(scene):
 
 
 def test_failed_queries_get_the_searches_not_yet_on_as_one_hint():
+    from oamatcher_sfm.sfm.localize import UNREADABLE, QueryResult
+
     conf = LocalizeRunConfig()  # no search is on by default
-    hint = search_hint(conf, ["q1.jpg", "q2.jpg"])
+    ok = QueryResult("ok.jpg", pose=pycolmap.Rigid3d())
+    failed = [QueryResult(f"q{i}.jpg", reason="only 7 PnP inliers") for i in (1, 2)]
+    unread = QueryResult("x.jpg", reason=f"{UNREADABLE}: cannot read image x.jpg")
+    hint = search_hint(conf, [ok, *failed, unread])  # no search reads an image
     assert hint.startswith("2 of the queries are not localized: ")
     for option in ("--upright search", "--scale-search 0.5 0.25", "--rectify"):
         assert option in hint
     upright = replace(conf.localize.upright, mode="search")
     some = replace(conf, localize=replace(conf.localize, upright=upright), rectify=True)
-    one = search_hint(some, ["q1.jpg"])
-    assert one.startswith("1 of the queries is not localized")
+    one = search_hint(some, failed[:1])
+    assert one.startswith("1 of the queries is not localized: if it is zoomed in")
     assert "--scale-search" in one and "--upright" not in one and "--rectify" not in one
-    assert search_hint(replace(some, scale_search=(0.5,)), ["q1.jpg"]) is None
-    assert search_hint(conf, []) is None  # every query localized
-    assert search_hint(replace(conf, matcher="sift"), ["q1.jpg"]) is None
+    assert search_hint(replace(some, scale_search=(0.5,)), failed) is None
+    assert search_hint(conf, [ok, unread]) is None  # every readable query localized
+    assert search_hint(replace(conf, matcher="sift"), failed) is None
 
 
 def test_query_list_poses_and_model_resolution(tmp_path):
@@ -280,6 +285,19 @@ def test_query_list_poses_and_model_resolution(tmp_path):
     assert line[0] == "x.jpg" and np.allclose(
         [float(v) for v in line[1:]], [0.7071068, 0, 0, 0.7071068, 1, 2, 3]
     )
+    # Names with spaces, `#` or quotes survive the round trip, quoted.
+    odd = {"a b.jpg": pose, "c#1.jpg": pose, "it's.jpg": pose, "d/e.jpg": pose}
+    write_poses(tmp_path / "odd.txt", odd)
+    back = read_poses(tmp_path / "odd.txt")
+    assert list(back) == list(odd)
+    assert np.allclose(back["a b.jpg"].translation, [1, 2, 3])
+    (tmp_path / "q2.txt").write_text("'a b.jpg' PINHOLE 640 480 500 500 320 240 # x\n")
+    assert read_query_list(tmp_path / "q2.txt")[0] == ["a b.jpg"]
+    (tmp_path / "bad_pose.txt").write_text("x.jpg 1 0 0 0 1 2 three\n")
+    with pytest.raises(DataError, match="line 1 of .*bad_pose.txt"):
+        read_poses(tmp_path / "bad_pose.txt")
+    with pytest.raises(DataError, match="does not exist"):
+        read_poses(tmp_path / "missing.txt")
     with pytest.raises(DataError, match="no COLMAP model"):
         resolve_model(tmp_path)
     (tmp_path / "run" / "sparse" / "0").mkdir(parents=True)

@@ -150,8 +150,15 @@ def test_cli_pairs_writes_the_file(tmp_path, capsys):
     args = ["pairs", "--images", str(tmp_path / "img"), "--output", str(out)]
     assert main([*args, "--method", "sequential", "--window", "1"]) == 0
     assert out.read_text() == "0.png 1.png\n1.png 2.png\n2.png 3.png\n"
-    assert main([*args, "--method", "covisibility"]) == 2
+    # An existing file is kept unless --overwrite (checked before any work).
+    assert main([*args, "--method", "exhaustive"]) == 2
+    assert "already exists; pass --overwrite" in capsys.readouterr().err
+    assert out.read_text() == "0.png 1.png\n1.png 2.png\n2.png 3.png\n"
+    assert main([*args, "--method", "exhaustive", "--overwrite"]) == 0
+    assert len(out.read_text().splitlines()) == 6
+    assert main([*args, "--method", "covisibility", "--overwrite"]) == 2
     assert "model" in capsys.readouterr().err
+    assert len(out.read_text().splitlines()) == 6  # a failed run writes nothing
 
 
 def test_spatial_pairs_in_blocks_of_rows_are_the_same(monkeypatch):

@@ -237,7 +237,7 @@ def test_images_left_out_get_the_searches_not_yet_on_as_one_hint():
     upright = default.match
     only_scale = search_hint(default, True, ["a.jpg"])
     assert "--upright" not in only_scale and "--scale-search" in only_scale
-    assert only_scale.startswith("1 of the images is not registered (a.jpg)")
+    assert only_scale.startswith("1 of the images is not registered (a.jpg): if its")
     many = search_hint(conf, True, [f"{i}.jpg" for i in range(7)])
     assert "4.jpg and 2 more" in many and "5.jpg" not in many
     both_on = replace(conf, match=upright, scale_search=(0.5, 2.0))

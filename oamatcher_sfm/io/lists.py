@@ -1,0 +1,71 @@
+"""Text files of image names (pairs, query lists, poses): one line per entry, fields
+split by whitespace, `#` comments.
+
+A name with a space, `#`, a quote or a backslash is written in shell quotes
+(`'a b.jpg' c.jpg`), so every name survives the round trip; names without them
+are written as they are, so the files stay hloc's. Files are written whole or
+not at all (a temporary file beside them, then renamed), so an interrupted run
+never leaves half a list.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+from collections.abc import Iterable
+from pathlib import Path
+
+from ..errors import DataError
+
+
+def quote_name(name: str) -> str:
+    """`name` as a field of a list line."""
+    plain = name and not any(c.isspace() or c in "#'\"\\" for c in name)
+    return name if plain else shlex.quote(name)
+
+
+def split_line(line: str, path: Path, num: int) -> list[str]:
+    """The fields of line `num` of `path` (none for a blank or comment line).
+
+    Raises:
+        DataError: an unclosed quote.
+    """
+    try:
+        return shlex.split(line, comments=True)
+    except ValueError as err:
+        raise DataError(
+            f"line {num} of {path} cannot be read ({err}); quote names with "
+            "spaces as 'a b.jpg'"
+        ) from err
+
+
+def write_lines(path: Path, lines: Iterable[str]) -> Path:
+    """Write `lines` (each ending in a newline) to `path` atomically."""
+    write_text(path, "".join(lines))
+    return Path(path)
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write `text` to `path` whole or not at all (a same-folder temporary file,
+    then `os.replace`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def check_new(path: Path, overwrite: bool, what: str) -> None:
+    """Refuse to replace an existing file unless asked to, before any work.
+
+    Raises:
+        DataError: `path` exists and `overwrite` is False.
+    """
+    if Path(path).exists() and not overwrite:
+        raise DataError(
+            f"{what} {path} already exists; pass --overwrite to replace it or "
+            "choose another path"
+        )
