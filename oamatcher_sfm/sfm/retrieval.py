@@ -31,7 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..errors import DataError
+from ..errors import DataError, ImageError
 
 logger = logging.getLogger(__name__)
 
@@ -72,6 +72,19 @@ def _load(root: Path, name: str, resize_max: int) -> np.ndarray:
 
     image, _ = resize_max_side(read_image(Path(root) / name), resize_max)
     return image
+
+
+def _readable(images: ImageSet, conf: RetrievalConfig, desc: str, progress: bool):
+    """`(name, image)` for each image of the set that can be read, at the
+    descriptor size; the others are skipped with a warning (they retrieve, and
+    are retrieved by, nothing)."""
+    from tqdm import tqdm
+
+    for name in tqdm(images.names, desc=desc, disable=not progress):
+        try:
+            yield name, _load(images.root, name, conf.resize_max)
+        except ImageError as err:
+            logger.warning("retrieval skips %s: %s", name, err)
 
 
 # ---- handcrafted global descriptor ---------------------------------------------------
@@ -140,16 +153,17 @@ def global_descriptors(
     conf: RetrievalConfig,
     describe: Callable[[np.ndarray], np.ndarray] | None = None,
     progress: bool = False,
-) -> np.ndarray:
-    """(N, D) descriptors of the images; `describe` defaults to GIST."""
-    from tqdm import tqdm
-
+) -> tuple[np.ndarray, list[str]]:
+    """(N, D) descriptors of the N readable images, and their names; `describe`
+    defaults to GIST."""
     describe = describe or gist_descriptor
-    out = [
-        describe(_load(images.root, n, conf.resize_max))
-        for n in tqdm(images.names, desc="global descriptors", disable=not progress)
-    ]
-    return np.stack(out).astype(np.float32)
+    names, out = [], []
+    for name, image in _readable(images, conf, "global descriptors", progress):
+        names.append(name)
+        out.append(describe(image))
+    if not out:
+        return np.zeros((0, 0), np.float32), names
+    return np.stack(out).astype(np.float32), names
 
 
 def rank_by_descriptors(  # noqa: PLR0913 (two named sets, and how deep)
@@ -331,6 +345,8 @@ def rank_vocab_tree(
                 for i, key in ids.items()
                 if key[0] == "db"
             }
+            if not counts:
+                raise DataError(f"no readable database images under {db.root}")
             training = _training_set(database, counts)
             tree = Path(tmp) / "tree.bin"
             words = _build_vocab_tree(training, conf, tree)
@@ -356,9 +372,9 @@ def rank_vocab_tree(
 
 
 def _write_features(database: Any, sets: list, conf: RetrievalConfig, progress: bool):
-    """Extract each image's SIFT features into `database`; image id -> (kind, name)."""
+    """Extract each readable image's SIFT features into `database`; image id ->
+    (kind, name)."""
     import pycolmap
-    from tqdm import tqdm
 
     camera = pycolmap.Camera.create_from_model_id(
         0, pycolmap.CameraModelId.PINHOLE, 1.0, 1, 1
@@ -367,8 +383,8 @@ def _write_features(database: Any, sets: list, conf: RetrievalConfig, progress: 
     extract = _sift_extractor(conf.max_features)
     ids: dict[int, tuple[str, str]] = {}
     for kind, images, desc in sets:
-        for n in tqdm(images.names, desc=desc, disable=not progress):
-            kps, descriptors = extract(_load(images.root, n, conf.resize_max))
+        for n, image in _readable(images, conf, desc, progress):
+            kps, descriptors = extract(image)
             image = pycolmap.Image(name=f"{kind}:{n}", camera_id=cam_id)
             image_id = database.write_image(image)
             kp = np.array([[k.x, k.y, k.a11, k.a12, k.a21, k.a22] for k in kps])
@@ -424,15 +440,20 @@ def rank_images(
         def describe(image: np.ndarray) -> np.ndarray:
             return backbone_descriptor(matcher.extract(image))
 
-    db_desc = global_descriptors(db, conf, describe, progress)
+    db_desc, db_names = global_descriptors(db, conf, describe, progress)
+    if not db_names:
+        raise DataError(f"no readable database images under {db.root}")
     if queries is None:
-        return rank_by_descriptors(
-            db_desc, db.names, db_desc, db.names, depth=conf.depth
+        ranking = rank_by_descriptors(
+            db_desc, db_names, db_desc, db_names, depth=conf.depth
         )
-    q_desc = global_descriptors(queries, conf, describe)
-    return rank_by_descriptors(
-        db_desc, db.names, q_desc, queries.names, exclude_self=False, depth=conf.depth
-    )
+    else:
+        q_desc, q_names = global_descriptors(queries, conf, describe)
+        ranking = rank_by_descriptors(
+            db_desc, db_names, q_desc, q_names, exclude_self=False, depth=conf.depth
+        )
+    asked = db if queries is None else queries
+    return {q: ranking.get(q, []) for q in asked.names}
 
 
 def recall_at_k(

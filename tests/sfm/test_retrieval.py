@@ -140,6 +140,24 @@ def test_global_descriptors_are_unit_vectors():
         backbone_descriptor({"other": torch.zeros(1, 2, 2, 2)})
 
 
+@pytest.mark.parametrize("method", ["gist", "vocab_tree"])
+def test_unreadable_images_are_skipped_not_fatal(shared_data, tmp_path, caplog, method):
+    src = sorted((shared_data / "strecha/fountain-P11/images").iterdir())[:3]
+    for path in src:
+        os.symlink(path, tmp_path / path.name)
+    (tmp_path / "broken.jpg").write_bytes(b"not a jpeg")
+    names = sorted(p.name for p in tmp_path.iterdir())
+    conf = RetrievalConfig(method=method, resize_max=320, max_features=512)
+    ranking = rank_images(ImageSet(tmp_path, names), conf=conf)
+    assert ranking["broken.jpg"] == []  # it retrieves nothing ...
+    good = [p.name for p in src]
+    for q in good:  # ... and nothing retrieves it
+        assert sorted(ranking[q]) == sorted(set(good) - {q})
+    assert "retrieval skips broken.jpg" in caplog.text
+    with pytest.raises(DataError, match="no readable database images"):
+        rank_images(ImageSet(tmp_path, ["broken.jpg"]), conf=conf)
+
+
 def test_unknown_method_and_empty_database(tmp_path):
     with pytest.raises(DataError, match="unknown retrieval method"):
         netvlad = RetrievalConfig(method="netvlad")
