@@ -211,6 +211,8 @@ RANK_BLOCK = 256  # query rows whose similarities are held at once
 def _best_first(scores: np.ndarray, k: int) -> np.ndarray:
     """Indices of the `k` highest scores, best first, ties by index: the head of
     a stable descending sort, without sorting the whole row."""
+    if k <= 0:
+        return np.zeros(0, np.int64)
     if k >= len(scores):
         return np.argsort(-scores, kind="stable")
     kth = np.partition(scores, len(scores) - k)[len(scores) - k]

@@ -102,7 +102,7 @@ def test_rank_by_descriptors_depth_and_blocks_keep_the_full_order(monkeypatch):
     full = rank_by_descriptors(desc, names, desc, names)
     assert full["i00"][:10] == names[10:20]  # its copies, before everything else
     assert all(len(r) == 39 and q not in r for q, r in full.items())
-    for depth in (1, 5, 12, 39, 100):
+    for depth in (0, 1, 5, 12, 39, 100):
         top = rank_by_descriptors(desc, names, desc, names, depth=depth)
         assert top == {q: r[:depth] for q, r in full.items()}
     q = rng.normal(size=(3, 6)).astype(np.float32)
