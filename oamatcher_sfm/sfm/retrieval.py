@@ -181,7 +181,8 @@ def rank_by_descriptors(  # noqa: PLR0913 (two named sets, and how deep)
     With `exclude_self` (queries are database images) a query never retrieves
     the image of its own name. Each ranking holds the best `depth` images (all
     when None), ties in database order; the similarities are taken a block of
-    queries at a time, so memory grows with the database, not its square.
+    queries at a time, so with a `depth` memory grows with the database, not
+    its square.
     """
     mean = db_desc.mean(axis=0, keepdims=True)
 
