@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import DataError, OAMatcherError
+from ..io.lists import write_text
 
 logger = logging.getLogger(__name__)
 
@@ -206,10 +207,7 @@ def _remove(path: Path) -> None:
 
 def write_summary(output: Path, summary: dict, name: str = "summary.json") -> None:
     """Write output/summary.json atomically (a reader never sees half a file)."""
-    path = Path(output) / name
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(summary, indent=2, default=str))
-    tmp.replace(path)
+    write_text(Path(output) / name, json.dumps(summary, indent=2, default=str))
 
 
 @contextmanager
