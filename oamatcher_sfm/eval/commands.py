@@ -170,6 +170,10 @@ def show_matches() -> Command:
         "image1": ("image1", {"type": Path}),
         "--output": ("output", {"type": image_output, "help": "PNG file"}),
         **matcher_inputs(),
+        "--overwrite": (
+            "overwrite",
+            {"action": "store_true", "help": "replace existing pictures"},
+        ),
     }
     options: dict[str, Option] = {
         "--resize": ("resize__max_side", {"type": int, "metavar": "PX"}),

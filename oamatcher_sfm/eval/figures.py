@@ -1,7 +1,8 @@
 """Pictures of matches, overlap masks and pose-error curves, drawn with OpenCV.
 
 Images passed in and returned are RGB uint8 (the project's `read_image` layout);
-`save_png` converts to BGR for `cv2.imwrite`. `main` is `oamatcher-sfm show-matches`.
+`save_png` converts to BGR for `io/images.write_image`. `main` is `oamatcher-sfm
+show-matches`.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ import numpy as np
 from ..errors import DataError
 from ..io.align import RefineConfig
 from ..io.geometry import ImagePoints
-from ..io.images import read_image
+from ..io.images import read_image, write_image
+from ..io.lists import check_new
 from . import metrics
 from .export import (
     EvalJob,
@@ -58,11 +60,7 @@ PALETTE = [
 
 def save_png(path: Path, image: np.ndarray) -> Path:
     """Write an RGB image as PNG, creating the folder; `DataError` if it fails."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
-        raise DataError(f"cannot write {path}; check the folder is writable.")
-    return path
+    return write_image(path, cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
 
 
 def fresh_figures_folder(output: Path) -> Path:
@@ -342,8 +340,13 @@ def show_matches(
         masks = draw_overlap_pair(
             image0, image1, result["overlap_mask0"], result["overlap_mask1"]
         )
-        written.append(save_png(output.with_name(f"{output.stem}_overlap.png"), masks))
+        written.append(save_png(overlap_picture(output), masks))
     return written
+
+
+def overlap_picture(output: Path) -> Path:
+    """Where `show_matches` draws the overlap masks beside `output`."""
+    return Path(output).with_name(f"{Path(output).stem}_overlap.png")
 
 
 def fundamental_inliers(
@@ -375,10 +378,19 @@ class ShowMatchesJob:
     precision: str = "auto"  # MatcherConfig.precision: auto | fp32 | bf16
     scale_search: tuple[float, ...] = ()
     rectify: bool = False
+    overwrite: bool = False  # replace pictures of an earlier run
 
 
 def main(conf: ShowMatchesConfig, job: ShowMatchesJob) -> int:
-    """Draw the matches of the two images of `job`; list the files written."""
+    """Draw the matches of the two images of `job`; list the files written.
+
+    Raises:
+        DataError: a picture it would write exists and `job.overwrite` is False
+            (checked before matching).
+    """
+    check_new(job.output, job.overwrite, "picture")
+    if job.matcher == "oamatcher":  # the only matcher that predicts overlaps
+        check_new(overlap_picture(job.output), job.overwrite, "picture")
     matcher = job_matcher(job)
     for path in show_matches(job.image0, job.image1, job.output, matcher, conf):
         print(path)

@@ -15,7 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import ImageError
+from ..errors import DataError, ImageError
+from .lists import write_bytes
 
 IMAGE_EXTENSIONS = tuple(".jpg .jpeg .png .bmp .tif .tiff .webp .pgm .ppm".split())
 
@@ -70,6 +71,30 @@ def decode_image(data: bytes, path: str | Path) -> np.ndarray:
     if image is None:
         raise ImageError(path, "not a readable image (corrupt or unknown format)")
     return _to_rgb8(image)
+
+
+def write_image(path: str | Path, bgr: np.ndarray) -> Path:
+    """Write a BGR uint8 image in the format its suffix names (PNG, JPEG), whole
+    or not at all (`io/lists.write_bytes`), creating the folder.
+
+    Raises:
+        DataError: the suffix is not an image format, or the file cannot be
+            written.
+    """
+    path = Path(path)
+    try:
+        ok, data = cv2.imencode(path.suffix or ".png", bgr)
+    except cv2.error:
+        ok = False
+    if not ok:
+        raise DataError(f"cannot encode {path}; give a .png or .jpg file name")
+    try:
+        write_bytes(path, data.tobytes())
+    except OSError as err:
+        raise DataError(
+            f"cannot write {path} ({err.strerror}); check that its folder is writable"
+        ) from err
+    return path
 
 
 def _with_stderr(fn):

@@ -46,13 +46,18 @@ def write_lines(path: Path, lines: Iterable[str]) -> Path:
 
 
 def write_text(path: Path, text: str) -> None:
-    """Write `text` to `path` whole or not at all (a same-folder temporary file,
-    then `os.replace`)."""
+    """Write `text` (UTF-8) to `path` whole or not at all (`write_bytes`)."""
+    write_bytes(path, text.encode("utf-8"))
+
+
+def write_bytes(path: Path, data: bytes) -> None:
+    """Write `data` to `path` whole or not at all (a same-folder temporary file,
+    then `os.replace`), creating the folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
     try:
-        tmp.write_text(text)
+        tmp.write_bytes(data)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

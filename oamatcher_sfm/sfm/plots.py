@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from ..errors import DataError
+from ..io.images import write_image
 
 BACKGROUND = (32, 32, 32)
 UNMATCHED = (64, 64, 64)
@@ -47,17 +47,6 @@ class PlotConfig:
     view_size: int = 720
     frustum: float = 0.06
     max_labels: int = 40
-
-
-def write_png(path: Path, bgr: np.ndarray) -> Path:
-    """Write a BGR uint8 image.
-
-    Raises:
-        DataError: the file cannot be written.
-    """
-    if not cv2.imwrite(str(path), bgr):
-        raise DataError(f"cannot write {path}; check that its folder is writable")
-    return Path(path)
 
 
 # ---- model.png ---------------------------------------------------------------------
@@ -360,9 +349,9 @@ def write_pictures(
     tentative, verified = pair_counts(database)
     paths = [output / "pairs.png"]
     names = sorted(names)
-    write_png(paths[0], draw_pairs(names, tentative, verified, registered, conf))
+    write_image(paths[0], draw_pairs(names, tentative, verified, registered, conf))
     if model is not None and model.num_reg_images():
         paths.append(output / "model.png")
         labels = {n: k for k, n in enumerate(names)}
-        write_png(paths[1], draw_model(model, conf, labels))
+        write_image(paths[1], draw_model(model, conf, labels))
     return paths

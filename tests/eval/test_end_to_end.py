@@ -204,29 +204,37 @@ def test_missing_data_is_a_clear_error(tmp_path, capsys):
         load_scene_infos(tmp_path / "none.npz")
 
 
-def test_oamatcher_random_weights_plumbing(shared_data, tmp_path):
-    """The network path: overlap masks reach the cache and the figures."""
+def test_oamatcher_random_weights_plumbing(shared_data, tmp_path, capsys):
+    """The network path: overlap masks reach the cache and the figures; pictures
+    of an earlier run are replaced only when asked."""
     graf = shared_data / "homography" / "graf"
     png = tmp_path / "oa.png"
-    code = main(
-        [
-            "show-matches",
-            str(graf / "img1.png"),
-            str(graf / "img2.png"),
-            "--output",
-            str(png),
-            "--matcher",
-            "oamatcher",
-            "--weights",
-            "random",
-            "--device",
-            "cpu",
-            "--resize",
-            "256",
-        ]
-    )
+    args = [
+        "show-matches",
+        str(graf / "img1.png"),
+        str(graf / "img2.png"),
+        "--output",
+        str(png),
+        "--matcher",
+        "oamatcher",
+        "--weights",
+        "random",
+        "--device",
+        "cpu",
+        "--resize",
+        "256",
+    ]
+    code = main(args)
     assert code == 0
-    assert png.exists() and (tmp_path / "oa_overlap.png").exists()
+    overlap = tmp_path / "oa_overlap.png"
+    assert png.exists() and overlap.exists()
+    overlap.write_bytes(b"kept")  # a picture of an earlier run beside the new one
+    png.unlink()
+    assert main(args) == 2  # refused before matching: nothing is replaced
+    assert "oa_overlap.png already exists; pass --overwrite" in capsys.readouterr().err
+    assert not png.exists() and overlap.read_bytes() == b"kept"
+    assert main([*args, "--overwrite"]) == 0
+    assert cv2.imread(str(png)) is not None and cv2.imread(str(overlap)) is not None
 
 
 def test_mean_matching_accuracy_is_each_pairs_share_of_matches_within_t_px(tmp_path):

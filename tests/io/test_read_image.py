@@ -1,3 +1,4 @@
+import os
 import struct
 
 import cv2
@@ -5,13 +6,14 @@ import numpy as np
 import pycolmap
 import pytest
 
-from oamatcher_sfm.errors import ImageError
+from oamatcher_sfm.errors import DataError, ImageError
 from oamatcher_sfm.io.geometry import from_colmap, scale_points, to_colmap
 from oamatcher_sfm.io.images import (
     read_image,
     resize_max_side,
     to_gray_float,
     upright_to_raw,
+    write_image,
 )
 
 
@@ -106,3 +108,21 @@ def test_jpeg_corrupt_in_the_middle_is_refused(tmp_path):
     good = tmp_path / "good.jpg"
     good.write_bytes(enc.tobytes())
     assert read_image(good).shape == (256, 256, 3)
+
+
+def test_write_image_round_trips_and_fails_whole(tmp_path, monkeypatch):
+    bgr = np.zeros((6, 9, 3), np.uint8)
+    bgr[2, 3] = (10, 20, 30)
+    path = write_image(tmp_path / "sub" / "m.png", bgr)
+    assert np.array_equal(cv2.imread(str(path)), bgr)  # PNG is lossless
+    with pytest.raises(DataError, match="cannot encode .*m.tif2"):
+        write_image(tmp_path / "m.tif2", bgr)
+
+    def no_replace(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", no_replace)
+    with pytest.raises(DataError, match="cannot write .*m.png .No space left"):
+        write_image(path, np.full((6, 9, 3), 255, np.uint8))
+    assert np.array_equal(cv2.imread(str(path)), bgr)  # the old picture stays
+    assert sorted(p.name for p in path.parent.iterdir()) == ["m.png"]
