@@ -23,7 +23,8 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-Option = tuple[str, dict[str, Any]]  # (field, argparse keyword arguments)
+# (field, argparse keyword arguments; "aliases": other flags of the same option)
+Option = tuple[str, dict[str, Any]]
 Table = Mapping[str, Option]
 
 
@@ -116,7 +117,7 @@ def add_options(p: argparse.ArgumentParser, table: Table, conf: Any) -> None:
             kwargs["default"] = argparse.SUPPRESS
         elif kwargs.get("action") not in ("store_true", "store_false"):
             kwargs.setdefault("default", _get(conf, key))
-        p.add_argument(flag, dest=key, **kwargs)
+        p.add_argument(flag, *kwargs.pop("aliases", ()), dest=key, **kwargs)
 
 
 def config_from_args(args: argparse.Namespace, table: Table, conf: Any) -> Any:
@@ -206,4 +207,4 @@ def _add_input(
         kwargs["dest"] = key
         if kwargs.get("action") not in ("store_true", "store_false"):
             kwargs.setdefault("default", default)
-    p.add_argument(flag, **kwargs)
+    p.add_argument(flag, *kwargs.pop("aliases", ()), **kwargs)

@@ -381,9 +381,11 @@ def triangulate_options() -> dict[str, Option]:
 
 def pairs_command_options() -> dict[str, Option]:
     """The options of `oamatcher-sfm pairs` (`PairsConfig`): the pair options of
-    `reconstruct`, with --pairs named --method."""
+    `reconstruct`, with --pairs named --method (--pairs still understood, so
+    that flags copied from a `reconstruct` command line work)."""
     table = within(pairs_options(), "pairs")
-    table["--method"] = table.pop("--pairs")
+    key, kwargs = table.pop("--pairs")
+    table["--method"] = (key, {**kwargs, "aliases": ("--pairs",)})
     return table
 
 

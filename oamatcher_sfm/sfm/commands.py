@@ -92,7 +92,10 @@ def pairs() -> Command:
     inputs: dict[str, Option] = {
         "--images": ("images", _path("image folder (names relative to it)")),
         "--output": ("output", _path("pairs file to write")),
-        "--model": ("model", _path("covisibility / spatial: COLMAP model")),
+        "--model": (  # --reference: reconstruct's name for it
+            "model",
+            _path("covisibility / spatial: COLMAP model", aliases=("--reference",)),
+        ),
         "--poses": (
             "poses",
             _path("spatial: known poses, `name qw qx qy qz tx ty tz` (cam_from_world)"),

@@ -7,8 +7,9 @@ A pair is a tuple `(name0, name1)` of image names relative to the image root, wi
 
 from __future__ import annotations
 
+import logging
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -18,6 +19,8 @@ import pycolmap
 from ..errors import DataError
 from ..io.lists import check_new, quote_name, split_line, write_lines
 from .retrieval import ImageSet, RetrievalConfig, rank_images
+
+logger = logging.getLogger(__name__)
 
 Pair = tuple[str, str]
 
@@ -301,6 +304,54 @@ def reference_model(path: Path | None) -> pycolmap.Reconstruction | None:
     return pycolmap.Reconstruction(str(resolve_model(path)[0]))
 
 
+def check_reference(
+    method: str,
+    names: Sequence[str],
+    known: Collection[str],
+    source: str,
+    num_points: int | None = None,
+) -> None:
+    """That the `method` pairs (covisibility, spatial) of `names` can come from a
+    model or poses file (`source`, its name for the messages) that holds the
+    images `known` and, for a model, `num_points` 3D points; warns when some of
+    `names` are not in it, as those get no pairs.
+
+    Raises:
+        DataError: none of `names` is in it, or covisibility pairs from a model
+            without 3D points.
+    """
+    if method not in ("covisibility", "spatial"):
+        return
+    known = set(known)
+    outside = [n for n in names if n not in known]
+    if len(outside) == len(names):
+        example = f" (such as {min(known)!r})" if known else ""
+        raise DataError(
+            f"none of the {len(names)} images is in {source}, which holds "
+            f"{len(known)} images{example}; {method} pairs join the images it "
+            "holds: check that it belongs to these images"
+        )
+    if method == "covisibility" and num_points == 0:
+        raise DataError(
+            f"{source} has no 3D points, so no two images share one; covisibility "
+            "pairs need a reconstruction with points (--pairs spatial takes the "
+            "camera poses alone)"
+        )
+    if outside:
+        logger.warning(
+            "%d of %d images are not in %s (such as %r) and get no %s pairs",
+            len(outside), len(names), source, outside[0], method,
+        )  # fmt: skip
+
+
+def check_model(
+    method: str, names: Sequence[str], model: pycolmap.Reconstruction, path: Path
+) -> None:
+    """`check_reference` for the model read from `path`."""
+    known = [model.images[i].name for i in model.reg_image_ids()]
+    check_reference(method, names, known, f"model {path}", model.num_points3D())
+
+
 def _keep(pairs: list[Pair], names: Sequence[str]) -> list[Pair]:
     keep = set(names)
     return [(a, b) for a, b in pairs if a in keep and b in keep]
@@ -350,10 +401,23 @@ def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
     return names, PairSources(job.images, model, centres)
 
 
+def check_job_sources(
+    conf: PairsConfig, job: PairsJob, names: list[str], sources: PairSources
+) -> None:
+    """`check_reference` for what the pairs of `job` come from: the poses file
+    for spatial pairs when there is one, else the model."""
+    if conf.method == "spatial" and sources.centres is not None:
+        where = f"poses file {job.poses}"
+        check_reference(conf.method, names, sources.centres.keys(), where)
+    elif sources.model is not None:
+        check_model(conf.method, names, sources.model, job.model)
+
+
 def main(conf: PairsConfig, job: PairsJob) -> int:
     """Select the pairs of `job` by `conf`, write them and say how many."""
     check_new(job.output, job.overwrite, "pairs file")
     names, sources = job_images(job)
+    check_job_sources(conf, job, names, sources)
     if conf.retrieval.method == "backbone" and conf.method != "exhaustive":
         from ..matcher import make_matcher
 

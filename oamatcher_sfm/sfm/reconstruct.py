@@ -66,6 +66,7 @@ from .output import (
 from .pairs import (
     PairsConfig,
     PairSources,
+    check_model,
     make_pairs,
     reference_model,
     write_pairs,
@@ -274,7 +275,10 @@ def select_pairs(
     """The pairs to match; raises DataError when there are none or two of them
     cannot be told apart in hloc's matches.h5."""
     names = [i.name for i in infos]
-    sources = PairSources(images, reference_model(conf.reference), matcher=matcher)
+    reference = reference_model(conf.reference)
+    if reference is not None:
+        check_model(conf.pairs.method, names, reference, conf.reference)
+    sources = PairSources(images, reference, matcher=matcher)
     pairs = make_pairs(conf.pairs, names, sources, conf.progress)
     if not pairs:
         raise DataError(f"no pairs to match among the {len(names)} images")

@@ -1,5 +1,7 @@
 """Pair selection on constructed collections whose answers can be checked by hand."""
 
+from pathlib import Path
+
 import numpy as np
 import pycolmap
 import pytest
@@ -8,6 +10,7 @@ from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.sfm.pairs import (
     PairsConfig,
     PairSources,
+    check_model,
     dedupe_pairs,
     make_pairs,
     pairs_covisibility,
@@ -132,6 +135,24 @@ def test_spatial_from_model_poses():
     ]
 
 
+def test_a_reference_of_other_images_or_without_points_is_refused(caplog):
+    rec = _model()
+    check_model("covisibility", ["a.jpg", "b.jpg"], rec, Path("m"))  # fine
+    check_model("exhaustive", ["x.jpg"], pycolmap.Reconstruction(), Path("m"))
+    with pytest.raises(DataError, match=r"none of the 2 images is in model m, which "
+                       r"holds 3 images \(such as 'a.jpg'\)"):  # fmt: skip
+        check_model("spatial", ["x.jpg", "y.jpg"], rec, Path("m"))
+    with caplog.at_level("WARNING"):
+        check_model("spatial", ["a.jpg", "new.jpg", "b.jpg"], rec, Path("m"))
+    assert "1 of 3 images are not in model m (such as 'new.jpg')" in caplog.text
+    posed = pycolmap.Reconstruction(rec)  # the same poses, no 3D points
+    for point_id in list(posed.point3D_ids()):
+        posed.delete_point3D(point_id)
+    check_model("spatial", ["a.jpg", "b.jpg"], posed, Path("m"))
+    with pytest.raises(DataError, match="model m has no 3D points"):
+        check_model("covisibility", ["a.jpg", "b.jpg"], posed, Path("m"))
+
+
 def test_make_pairs_rejects_unknown_method():
     with pytest.raises(DataError, match="unknown pairs method"):
         make_pairs(PairsConfig(method="random"), NAMES)
@@ -159,6 +180,15 @@ def test_cli_pairs_writes_the_file(tmp_path, capsys):
     assert main([*args, "--method", "covisibility", "--overwrite"]) == 2
     assert "model" in capsys.readouterr().err
     assert len(out.read_text().splitlines()) == 6  # a failed run writes nothing
+    # reconstruct's names of the options work too
+    rec = _model()
+    rec.write(str(tmp_path))
+    again = [*args, "--overwrite", "--pairs", "covisibility", "--reference"]
+    assert main([*again, str(tmp_path)]) == 2
+    assert "none of the 4 images is in model" in capsys.readouterr().err
+    assert len(out.read_text().splitlines()) == 6
+    assert main([*args, "--overwrite", "--pairs", "sequential", "--window", "1"]) == 0
+    assert len(out.read_text().splitlines()) == 3
 
 
 def test_spatial_pairs_in_blocks_of_rows_are_the_same(monkeypatch):
