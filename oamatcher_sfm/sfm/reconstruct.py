@@ -406,19 +406,25 @@ def describe(
 
 def search_hint(conf: ReconstructConfig, dense: bool, left: list[str]) -> str | None:
     """What to try when images stay out of the model: the network matches neither
-    across turns of the pixels nor across large zoom changes unless asked to (the
-    searches not already on). None when every image is in, or for SIFT."""
-    are, its = ("it is", "its") if len(left) == 1 else ("they are", "their")
+    across turns of the pixels, nor across large zoom changes, nor from far to the
+    side unless asked to (the searches not already on). None when every image is
+    in, or for SIFT."""
+    one = len(left) == 1
+    are, its, see = (
+        ("it is", "its", "it sees") if one else ("they are", "their", "they see")
+    )
     tries = []
     if conf.match.upright.mode != "search":
         tries.append(f"if {are} turned in the pixels, rerun with --upright search")
     if not conf.scale_search:
         tries.append(f"if {its} zoom differs by 2x or more, with --scale-search 0.5 2")
+    if not conf.rectify:
+        tries.append(f"if {see} a plane from far to the side, with --rectify")
     if not left or not dense or not tries:
         return None
     few = ", ".join(left[:5]) + (f" and {len(left) - 5} more" if len(left) > 5 else "")
     return (
-        f"{len(left)} of the images {'is' if len(left) == 1 else 'are'} not "
+        f"{len(left)} of the images {'is' if one else 'are'} not "
         f"registered ({few}): "
         + "; ".join(tries)
         + " (each search costs matching time; MODEL_CARD.md has figures)"

@@ -234,13 +234,16 @@ def test_images_left_out_get_the_searches_not_yet_on_as_one_hint():
     hint = search_hint(conf, True, ["a.jpg", "b.jpg"])
     assert hint.startswith("2 of the images are not registered (a.jpg, b.jpg)")
     assert "--upright search" in hint and "--scale-search 0.5 2" in hint
+    assert "if they see a plane from far to the side, with --rectify" in hint
     upright = default.match
-    only_scale = search_hint(default, True, ["a.jpg"])
+    only_scale = search_hint(replace(default, rectify=True), True, ["a.jpg"])
     assert "--upright" not in only_scale and "--scale-search" in only_scale
     assert only_scale.startswith("1 of the images is not registered (a.jpg): if its")
+    assert "--rectify" not in only_scale
+    assert "if it sees a plane" in search_hint(default, True, ["a.jpg"])
     many = search_hint(conf, True, [f"{i}.jpg" for i in range(7)])
     assert "4.jpg and 2 more" in many and "5.jpg" not in many
-    both_on = replace(conf, match=upright, scale_search=(0.5, 2.0))
-    assert search_hint(both_on, True, ["a.jpg"]) is None
+    all_on = replace(conf, match=upright, scale_search=(0.5, 2.0), rectify=True)
+    assert search_hint(all_on, True, ["a.jpg"]) is None
     assert search_hint(conf, True, []) is None  # all registered
     assert search_hint(conf, False, ["a.jpg"]) is None  # SIFT: nothing to search
