@@ -12,7 +12,11 @@ import pytest
 import torch
 
 from oamatcher_sfm.errors import DataError
-from oamatcher_sfm.train.datasets.homography import HomographyPairs, list_photos
+from oamatcher_sfm.train.datasets.homography import (
+    HomographyConfig,
+    HomographyPairs,
+    list_photos,
+)
 from oamatcher_sfm.train.datasets.megadepth import (
     MegaDepthConfig,
     MegaDepthPairs,
@@ -155,3 +159,21 @@ def test_alternating_pairs_one_kind_per_batch():
     got = [mixed[n] for n in range(8)]
     assert got == [("a", 0), ("a", 1), ("b", 0), ("b", 1),
                    ("a", 2), ("a", 3), ("b", 2), ("b", 3)]  # fmt: skip
+
+
+def test_homography_pairs_leave_out_unreadable_photos(shared_data, tmp_path, caplog):
+    good = (shared_data / "train_photos" / "train" / "100075.jpg").read_bytes()
+    (tmp_path / "a_truncated.jpg").write_bytes(good[:5000])
+    (tmp_path / "b_text.jpg").write_text("not an image")
+    (tmp_path / "c_good.jpg").write_bytes(good)
+    photos = list_photos(tmp_path)
+    ds = HomographyPairs(photos, HomographyConfig(height=64, width=64), seed=1)
+    alone = HomographyPairs(photos[2:], HomographyConfig(height=64, width=64))
+    # photos 0 and 1 cannot be read: each stands for the next readable one
+    assert np.array_equal(ds._photo(0), alone._photo(0))
+    assert np.array_equal(ds._photo(1), alone._photo(0))
+    assert ds[0]["image0"].shape == (1, 64, 64)
+    warned = " ".join(r.getMessage() for r in caplog.records)
+    assert "a_truncated.jpg" in warned and "b_text.jpg" in warned
+    with pytest.raises(DataError, match="none of the 2 photos"):
+        HomographyPairs(photos[:2])[0]

@@ -13,6 +13,7 @@ come from outside the photo or lie under an occluder are marked invalid
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,8 +22,10 @@ import cv2
 import numpy as np
 import torch
 
-from ...errors import DataError
+from ...errors import DataError, ImageError
 from ...io.images import is_image_file, read_image, to_gray_float
+
+LOG = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -166,19 +169,34 @@ class HomographyPairs(torch.utils.data.Dataset):
             raise ValueError("height and width must be multiples of 8")
         self.seed = seed
         self.length = length
-        self._cache: dict[int, np.ndarray] = {}
+        self._cache: dict[int, np.ndarray | None] = {}  # None: unreadable
 
     def __len__(self) -> int:
         return self.length
 
     def _photo(self, k: int) -> np.ndarray:
-        """(h, w) float32 gray of photo k, landscape (portrait photos rotated)."""
-        if k not in self._cache:
-            g = (to_gray_float(read_image(self.photos[k])) * 255).astype(np.uint8)
-            self._cache[k] = (
-                np.ascontiguousarray(np.rot90(g)) if g.shape[0] > g.shape[1] else g
-            )
-        return self._cache[k].astype(np.float32) / 255
+        """(h, w) float32 gray of photo k, landscape (portrait photos rotated); an
+        unreadable photo is left out with a warning and the next readable one
+        taken, so that one bad file among many does not end a long run."""
+        n = len(self.photos)
+        for j in ((k + step) % n for step in range(n)):
+            if j not in self._cache:
+                try:
+                    rgb = read_image(self.photos[j])
+                except ImageError as err:
+                    LOG.warning("%s; training goes on without it", err)
+                    self._cache[j] = None
+                    continue
+                g = (to_gray_float(rgb) * 255).astype(np.uint8)
+                self._cache[j] = (
+                    np.ascontiguousarray(np.rot90(g)) if g.shape[0] > g.shape[1] else g
+                )
+            if self._cache[j] is not None:
+                return self._cache[j].astype(np.float32) / 255
+        raise DataError(
+            f"none of the {n} photos from {self.photos[0].parent} can be read; "
+            "replace them with readable images."
+        )
 
     def __getitem__(self, n: int) -> dict:
         cfg = self.cfg
