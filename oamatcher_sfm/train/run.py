@@ -66,8 +66,9 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
             val = list_photos(root, only=d.val_folder)
         else:  # any photo folder: every tenth photo is held out
             photos = list_photos(root)
-            train = [p for k, p in enumerate(photos) if k % 10]
-            val = [p for k, p in enumerate(photos) if not k % 10] or photos[:1]
+            # a folder of one photo has nothing left to hold out: it trains on it
+            train = [p for k, p in enumerate(photos) if k % 10] or photos
+            val = [p for k, p in enumerate(photos) if not k % 10]
         val_ds = HomographyPairs(val, hcfg, seed=seed + VAL_SEED)
         items = [val_ds[n] for n in range(d.val_pairs)]
         return HomographyPairs(train, hcfg, seed=seed), items
