@@ -164,3 +164,20 @@ def test_undistort_moves_a_point_to_its_pinhole_position():
     expected = (p + 0.5) * 0.5 - 0.5
     assert np.abs(centroid(undistort(small, view)) - expected).max() < 0.3
     assert np.abs(centroid(small) - expected).max() > 1  # what distortion moved
+
+
+def test_model_images_missing_on_disk_are_one_sentence(tmp_path):
+    import pycolmap
+
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=3, num_points3D=60
+    )
+    rec = pycolmap.synthesize_dataset(options)
+    (tmp_path / "sparse" / "0").mkdir(parents=True)
+    rec.write(str(tmp_path / "sparse" / "0"))
+    names = sorted(im.name for im in rec.images.values())
+    (tmp_path / "images").mkdir()
+    for name in names[:2]:  # the third image is not on disk
+        cv2.imwrite(str(tmp_path / "images" / name), np.zeros((8, 8), np.uint8))
+    with pytest.raises(DataError, match=f"1 of the 3 images .*first: {names[2]}"):
+        ColmapScenes(tmp_path, ColmapDataConfig(max_side=64))

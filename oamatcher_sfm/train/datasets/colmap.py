@@ -146,6 +146,15 @@ def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
                 points=np.unique(np.asarray(ids, dtype=np.int64)),
             )
         )
+    # checked here, not when a pair is first drawn: there it would end a run that
+    # has trained for hours, without a checkpoint of its last steps
+    missing = [v.path for v in views if not v.path.is_file()]
+    if missing:
+        raise DataError(
+            f"{len(missing)} of the {len(views)} images of the COLMAP model "
+            f"{model_dir} are not in {scene / 'images'} (first: {missing[0].name}); "
+            "restore them or point --data at the scene the model was made from."
+        )
     return views, xyz
 
 
