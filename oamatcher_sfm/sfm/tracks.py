@@ -144,7 +144,10 @@ def adjust_tracks(
     group = image_of[ref[todo]] * len(names) + image_of[todo]
     order = np.argsort(group, kind="stable")
     todo, group = todo[order], group[order]
-    bounds = np.flatnonzero(np.r_[True, group[1:] != group[:-1], True])
+    # with no observation to adjust (one pair: tracks of two) there is no group,
+    # where the two ends alone would make one empty group
+    change = np.r_[True, group[1:] != group[:-1], True] if len(todo) else [True]
+    bounds = np.flatnonzero(change)
     accepted = np.zeros(n, bool)
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
         idx = todo[a:b]

@@ -114,3 +114,13 @@ def test_reference_tree_composes_maps_along_matches():
     np.testing.assert_allclose(maps[2], bc)
     ref, maps, level = reference_tree(3, edges, scores, np.stack([ab, bc]), 0)
     np.testing.assert_array_equal(level, [-1, 0, -1])
+
+
+def test_tracks_of_one_pair_are_left_as_they_are(shared_data, tmp_path):
+    paths, maps = _views(shared_data, tmp_path)
+    merged = merge_matches(_dense_raw(maps)[:1], MergeConfig(radius=2.5))
+    assert set(track_statistics(merged)["histogram"]) == {2}
+    adjusted, stats = adjust_tracks(merged, paths, TrackConfig(), RefineConfig())
+    assert stats.observations == 0 and stats.adjusted == 0
+    for name, points in merged.keypoints.items():
+        assert np.array_equal(adjusted.keypoints[name], points)
