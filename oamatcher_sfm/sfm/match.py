@@ -459,7 +459,7 @@ def _match_folder(
     from .images import scan_images
     from .pairs import read_pairs
 
-    pairs = read_pairs(job.pairs_file)
+    pairs = _without_self_pairs(read_pairs(job.pairs_file), job.pairs_file)
     h5.check_pair_keys(pairs)
     if matcher is None and not job.merge_shards:
         matcher = make_matcher_for(conf)
@@ -490,6 +490,19 @@ def _match_folder(
         output / RAW_NAME, pairs, {i.name: i.digest for i in infos}, signature
     )
     return result | _merge_and_write(raw, infos, output, conf, matcher)
+
+
+def _without_self_pairs(pairs: list[Pair], path: Path) -> list[Pair]:
+    """`pairs` less those of an image with itself, with a warning: matched, they
+    become matches of keypoints to themselves, which say nothing of the scene."""
+    kept = [(a, b) for a, b in pairs if a != b]
+    if len(kept) < len(pairs):
+        first = next(a for a, b in pairs if a == b)
+        logger.warning(
+            "left out %d pairs of an image with itself in %s (first: %s %s)",
+            *(len(pairs) - len(kept), path, first, first),
+        )
+    return kept
 
 
 def merge_scales(

@@ -335,3 +335,14 @@ def test_match_refuses_a_folder_another_run_holds(tmp_path):
         other = match_folder(MatchJob(tmp_path, pairs, out, (1, 2)), matcher=object())
         assert other["pairs"] == 1  # ran (its images are missing: nothing matched)
     assert not list(out.glob("*.lock"))
+
+
+def test_pairs_of_an_image_with_itself_are_left_out(folder, tmp_path, caplog):
+    pairs = [("0.png", "1.png"), ("2.png", "2.png"), ("1.png", "2.png")]
+    pairs_path = write_pairs(tmp_path / "pairs.txt", pairs)
+    out = tmp_path / "out"
+    result = match_folder(MatchJob(folder, pairs_path, out), matcher=SiftMatcher())
+    assert result["pairs"] == 2 and result["match"]["matched"] == 2
+    assert "1 pairs of an image with itself" in caplog.text and "2.png" in caplog.text
+    with h5py.File(out / "matches.h5") as f:
+        assert sorted(f) == ["0.png_1.png", "1.png_2.png"]
