@@ -231,10 +231,10 @@ class Trainer:
         path = Path(path)
         try:
             st = torch.load(path, map_location=self.device, weights_only=False)
-        except (OSError, RuntimeError, EOFError) as err:
+        except Exception as err:  # zip/pickle errors differ by torch version
             raise CheckpointError(
-                f"cannot read training checkpoint {path} ({err}); delete it to start "
-                "afresh."
+                f"cannot read training checkpoint {path} ({type(err).__name__}: "
+                f"{err}); delete it to start afresh."
             ) from err
         self.load_state(st, path)
 

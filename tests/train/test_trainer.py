@@ -9,6 +9,7 @@ from datetime import datetime, timezone
 import pytest
 import torch
 
+from oamatcher_sfm.errors import CheckpointError
 from oamatcher_sfm.model.checkpoint import load_checkpoint
 from oamatcher_sfm.model.oamatcher import OAMatcher
 from oamatcher_sfm.train.config import OptimConfig, TrainConfig
@@ -101,6 +102,14 @@ def test_resume_gives_the_same_state(shared_data, tmp_path):
     assert torch.equal(
         model.state_dict()["backbone.conv1.weight"], sa["backbone.conv1.weight"]
     )
+
+
+@pytest.mark.parametrize("content", [b"not a checkpoint\n", b"PK\x03\x04"])
+def test_an_unreadable_last_checkpoint_is_one_sentence(shared_data, tmp_path, content):
+    cfg, ds = _tiny(shared_data)
+    (tmp_path / "last.pt").write_bytes(content)
+    with pytest.raises(CheckpointError, match="last.pt.*delete it to start afresh"):
+        _new(cfg, ds, tmp_path).load(tmp_path / "last.pt")
 
 
 def test_bf16_weights_keeps_fp32_master(shared_data, tmp_path):
