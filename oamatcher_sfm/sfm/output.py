@@ -94,6 +94,11 @@ class OutputLock:
                 f"cannot write to --output {self.output} ({err.strerror}); choose "
                 "a folder you can write to"
             ) from err
+        except (FileExistsError, NotADirectoryError) as err:  # it, or a parent
+            raise DataError(
+                f"--output {self.output} is a file or lies under one ({err.filename}); "
+                "give a folder"
+            ) from err
         return self
 
     def _acquire(self) -> None:

@@ -12,6 +12,7 @@ import pytest
 
 from oamatcher_sfm.cli import main
 from oamatcher_sfm.data.sample import ensure_sample
+from oamatcher_sfm.errors import DataError
 
 LOCK = ".oamatcher-sfm.lock"
 
@@ -158,3 +159,19 @@ def test_two_overlapping_photos_make_a_model_without_options(
     assert s["registered"] == 2 and s["points3D"] > 100
     rc, err = _reconstruct(capsys, images, tmp_path / "strict", "--min-model-size", 3)
     assert rc == 2 and "no model of 3 or more images" in err
+
+
+def test_an_output_that_is_a_file_is_one_sentence(tmp_path, capsys):
+    from oamatcher_sfm.sfm.output import OutputLock
+
+    (tmp_path / "notes.txt").write_text("mine")
+    for out in (tmp_path / "notes.txt", tmp_path / "notes.txt" / "run"):
+        with pytest.raises(DataError, match="is a file or lies under one"):
+            OutputLock(out).__enter__()
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("a.jpg b.jpg\n")
+    argv = ["match", "--images", str(tmp_path), "--pairs-file", str(pairs),
+            "--output", str(tmp_path / "notes.txt"), "--weights", "random"]  # fmt: skip
+    assert main(argv) == 2
+    assert "Traceback" not in capsys.readouterr().err
+    assert (tmp_path / "notes.txt").read_text() == "mine"
