@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import functools
 import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -142,37 +144,54 @@ def train(
 
     ctx: DistContext = setup(device)
     try:
-        prec = resolve_precision(cfg.trainer.precision, ctx.device)
-        cfg = cfg.replace(trainer__precision=prec)  # the log and checkpoint say which
-        torch.manual_seed(cfg.trainer.seed)
-        conf = build_model_config(cfg)
-        model = OAMatcher(conf)
-        out_dir = Path(out_dir)
-        last = out_dir / "last.pt"
-        if init and not last.exists():
-            load_init_weights(model, init)
-            LOG.info("initialised from %s", init)
-        dataset, val_items = build_datasets(cfg)
-        validate = make_validation(cfg, val_items, ctx.device)
-        trainer = Trainer(model, cfg, out_dir, TrainData(dataset, validate), ctx)
-        if last.exists():
-            trainer.load(last)
-            LOG.info("resumed %s at step %d", last, trainer.step)
-        LOG.info(
-            "training %s (%s) on %s, precision %s, world %d, from step %d",
-            cfg.model_preset,
-            cfg.data.kind,
-            ctx.device,
-            prec,
-            ctx.world,
-            trainer.step,
-        )
-        trainer.fit()
-        if trainer.interrupted:  # saved: the CLI says how to resume
-            raise KeyboardInterrupt
-        return out_dir / "model.pt"
+        with run_folder(Path(out_dir), ctx.rank):
+            prec = resolve_precision(cfg.trainer.precision, ctx.device)
+            # the log and checkpoint say which
+            cfg = cfg.replace(trainer__precision=prec)
+            torch.manual_seed(cfg.trainer.seed)
+            conf = build_model_config(cfg)
+            model = OAMatcher(conf)
+            out_dir = Path(out_dir)
+            last = out_dir / "last.pt"
+            if init and not last.exists():
+                load_init_weights(model, init)
+                LOG.info("initialised from %s", init)
+            dataset, val_items = build_datasets(cfg)
+            validate = make_validation(cfg, val_items, ctx.device)
+            trainer = Trainer(model, cfg, out_dir, TrainData(dataset, validate), ctx)
+            if last.exists():
+                trainer.load(last)
+                LOG.info("resumed %s at step %d", last, trainer.step)
+            LOG.info(
+                "training %s (%s) on %s, precision %s, world %d, from step %d",
+                cfg.model_preset,
+                cfg.data.kind,
+                ctx.device,
+                prec,
+                ctx.world,
+                trainer.step,
+            )
+            trainer.fit()
+            if trainer.interrupted:  # saved: the CLI says how to resume
+                raise KeyboardInterrupt
+            return out_dir / "model.pt"
     finally:
         cleanup()
+
+
+@contextmanager
+def run_folder(out_dir: Path, rank: int) -> Iterator[None]:
+    """Exclusive use of ``out_dir`` by this run: two runs into one folder would
+    overwrite each other's checkpoints. Rank 0 holds the lock for all ranks."""
+    if rank != 0:
+        yield
+        return
+    from ..sfm.output import OutputLock
+
+    with OutputLock(out_dir) as lock:
+        if lock.taken_over:
+            LOG.warning(lock.taken_over)
+        yield
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,16 @@
-"""`train.run`: the datasets a training config builds."""
+"""`train.run`: the datasets a training config builds; one run per folder."""
 
 from __future__ import annotations
 
+import json
+import os
+import socket
+
+import pytest
+
+from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.train.config import preset
-from oamatcher_sfm.train.run import build_datasets
+from oamatcher_sfm.train.run import build_datasets, train
 
 
 def test_a_photo_folder_of_one_photo_trains_on_it(shared_data, tmp_path):
@@ -15,3 +22,22 @@ def test_a_photo_folder_of_one_photo_trains_on_it(shared_data, tmp_path):
     train, val = build_datasets(cfg)
     assert [p.name for p in train.photos] == ["only.jpg"]
     assert train[0]["image0"].shape == (1, 64, 64) and len(val) == 1
+
+
+def test_a_run_folder_another_live_run_holds_is_refused(shared_data, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    lock = out / ".oamatcher-sfm.lock"
+    other = {"pid": os.getppid(), "host": socket.gethostname(), "command": "train"}
+    lock.write_text(json.dumps(other))
+    cfg = preset("homography").replace(
+        data__root=str(shared_data / "train_photos"),
+        data__height=64,
+        data__width=64,
+        data__val_pairs=1,
+        trainer__max_steps=1,
+        trainer__validate_every=0,
+    )
+    with pytest.raises(DataError, match=f"in use by another run \\(pid {os.getppid()}"):
+        train(cfg, out, device="cpu")
+    assert sorted(p.name for p in out.iterdir()) == [lock.name]  # nothing written
