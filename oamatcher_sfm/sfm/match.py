@@ -141,11 +141,18 @@ def raw_path(output: Path, shard: tuple[int, int] | None) -> Path:
     return Path(output) / f"raw_matches.shard-{shard[0]}-of-{shard[1]}.h5"
 
 
-def merge_shards(output: Path, num_shards: int) -> Path:
-    """Merge the n shard caches of `output` into `output/raw_matches.h5`.
+def merge_shards(
+    output: Path,
+    num_shards: int,
+    pairs: Sequence[Pair] = (),
+    digests: Mapping[str, str] | None = None,
+) -> Path:
+    """Merge the n shard caches of `output` into `output/raw_matches.h5`; with
+    `pairs` (the whole list) and `digests` (sha256 of each usable image), only
+    once every shard holds each pair of its block, made from those images.
 
     Raises:
-        DataError: a shard file is missing.
+        DataError: a shard file is missing, or a shard lacks pairs of its block.
     """
     shards = [raw_path(output, (i, num_shards)) for i in range(num_shards)]
     missing = [s.name for s in shards if not s.exists()]
@@ -154,7 +161,32 @@ def merge_shards(output: Path, num_shards: int) -> Path:
             f"shards {', '.join(missing)} are missing in {output}; run "
             "`oamatcher-sfm match --shard i/n` for each before merging"
         )
+    for i, shard in enumerate(shards):
+        block = shard_pairs(pairs, (i, num_shards))
+        _check_shard_done(shard, block, digests or {}, f"{i}/{num_shards}")
     return h5.merge_raw_shards(shards, Path(output) / RAW_NAME)
+
+
+def _check_shard_done(
+    shard: Path, block: Sequence[Pair], digests: Mapping[str, str], text: str
+) -> None:
+    """Refuse a shard that lacks a usable pair of its block: merged, the pair
+    would be left out of the matches without a word."""
+    done = h5.raw_done(shard)
+    left = []
+    for a, b in block:
+        if a not in digests or b not in digests:
+            continue  # an unusable image: its pairs are never matched
+        hash0, hash1, sig = done.get(h5.raw_key(a, b), ("", "", ""))
+        if (hash0, hash1) != (digests[a], digests[b]) or sig.endswith(PENDING):
+            left.append((a, b))
+    if left:
+        raise DataError(
+            f"{shard} lacks {len(left)} pairs of its block (first: {left[0][0]} "
+            f"{left[0][1]}): it was interrupted or an image changed since; run "
+            f"`oamatcher-sfm match --shard {text}` again with the same pairs file, "
+            "then merge"
+        )
 
 
 def cache_friendly_order(pairs: Sequence[Pair], size: int) -> list[Pair]:
@@ -471,7 +503,7 @@ def _match_folder(
     result: dict = {"pairs": len(pairs), "skipped_images": skipped}
     signature = None
     if job.merge_shards:
-        merge_shards(output, job.merge_shards)
+        merge_shards(output, job.merge_shards, pairs, {i.name: i.digest for i in infos})
     else:
         signature = cache_signature(matcher, None, conf.match, list(by_name))
         mine = shard_pairs(pairs, job.shard)

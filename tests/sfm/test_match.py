@@ -346,3 +346,25 @@ def test_pairs_of_an_image_with_itself_are_left_out(folder, tmp_path, caplog):
     assert "1 pairs of an image with itself" in caplog.text and "2.png" in caplog.text
     with h5py.File(out / "matches.h5") as f:
         assert sorted(f) == ["0.png_1.png", "1.png_2.png"]
+
+
+def test_a_shard_that_was_interrupted_is_not_merged(folder, tmp_path):
+    names = sorted(p.name for p in folder.glob("*.png"))
+    pairs = pairs_exhaustive(names)
+    pairs_path = write_pairs(tmp_path / "pairs.txt", pairs)
+    out = tmp_path / "sharded"
+    for i in range(2):
+        match_folder(MatchJob(folder, pairs_path, out, (i, 2)), matcher=SiftMatcher())
+    with h5py.File(out / "raw_matches.shard-1-of-2.h5", "a") as f:
+        del f[h5.raw_key(*pairs[-1])]  # the pair in progress when it stopped
+    merge = MatchJob(folder, pairs_path, out, merge_shards=2)
+    with pytest.raises(DataError, match=r"shard-1-of-2.h5 lacks 1 pairs.*--shard 1/2"):
+        match_folder(merge)
+    assert not (out / "matches.h5").exists()
+    again = match_folder(
+        MatchJob(folder, pairs_path, out, (1, 2)), matcher=SiftMatcher()
+    )
+    assert (again["match"]["matched"], again["match"]["skipped"]) == (1, 2)
+    assert match_folder(merge)["tracks"]["num_tracks"] > 100
+    with h5py.File(out / "matches.h5") as f:
+        assert len(f) == len(pairs)
