@@ -153,6 +153,12 @@ def train(
             model = OAMatcher(conf)
             out_dir = Path(out_dir)
             last = out_dir / "last.pt"
+            if not last.exists() and (out_dir / "model.pt").exists():
+                raise DataError(
+                    f"{out_dir} holds a model.pt but no last.pt to resume from, and "
+                    "a new run would replace it; choose another --out (with --init "
+                    f"{out_dir / 'model.pt'} to start from it)."
+                )
             if init and not last.exists():
                 load_init_weights(model, init)
                 LOG.info("initialised from %s", init)

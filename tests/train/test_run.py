@@ -41,3 +41,20 @@ def test_a_run_folder_another_live_run_holds_is_refused(shared_data, tmp_path):
     with pytest.raises(DataError, match=f"in use by another run \\(pid {os.getppid()}"):
         train(cfg, out, device="cpu")
     assert sorted(p.name for p in out.iterdir()) == [lock.name]  # nothing written
+
+
+def test_a_model_without_its_training_checkpoint_is_not_replaced(shared_data, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "model.pt").write_bytes(b"weights of an earlier run")
+    cfg = preset("homography").replace(
+        data__root=str(shared_data / "train_photos"),
+        data__height=64,
+        data__width=64,
+        data__val_pairs=1,
+        trainer__max_steps=1,
+        trainer__validate_every=0,
+    )
+    with pytest.raises(DataError, match="holds a model.pt but no last.pt"):
+        train(cfg, out, device="cpu")
+    assert (out / "model.pt").read_bytes() == b"weights of an earlier run"
