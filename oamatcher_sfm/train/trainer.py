@@ -287,7 +287,7 @@ class Trainer:
         validated = -1
         with stop_requests() as request, data_batches(loader) as data_iter:
             while self.step < max_steps and not self._stop(deadline, request):
-                logs = self.train_step(next(data_iter))
+                logs = self.train_step(self._next_batch(data_iter))
                 for k, v in logs.items():
                     acc[k] = acc.get(k, 0.0) + v
                 n_acc += 1
@@ -319,6 +319,17 @@ class Trainer:
         elif tc.validate_every and validated != self.step:
             self._validate()
         return self.step
+
+    def _next_batch(self, data_iter: Iterator) -> dict:
+        """The next batch; an error reading it (an image unreadable since the run
+        began) ends the run with the checkpoint of the last step written, which
+        the rerun after the fix resumes, instead of the steps since the last one
+        being lost."""
+        try:
+            return next(data_iter)
+        except Exception:
+            self.save()
+            raise
 
     def _validate(self) -> dict | None:
         if self.rank != 0 or self.validate_fn is None:

@@ -9,7 +9,7 @@ from datetime import datetime, timezone
 import pytest
 import torch
 
-from oamatcher_sfm.errors import CheckpointError
+from oamatcher_sfm.errors import CheckpointError, DataError
 from oamatcher_sfm.model.checkpoint import load_checkpoint
 from oamatcher_sfm.model.oamatcher import OAMatcher
 from oamatcher_sfm.train.config import OptimConfig, TrainConfig
@@ -110,6 +110,33 @@ def test_an_unreadable_last_checkpoint_is_one_sentence(shared_data, tmp_path, co
     (tmp_path / "last.pt").write_bytes(content)
     with pytest.raises(CheckpointError, match="last.pt.*delete it to start afresh"):
         _new(cfg, ds, tmp_path).load(tmp_path / "last.pt")
+
+
+class _FailsFrom:
+    """``dataset`` whose items from ``first_bad`` on cannot be read."""
+
+    def __init__(self, dataset, first_bad: int):
+        self.dataset, self.first_bad = dataset, first_bad
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, n: int) -> dict:
+        if n >= self.first_bad:
+            raise DataError(f"cannot read item {n}")
+        return self.dataset[n]
+
+
+def test_a_data_error_ends_the_run_with_its_steps_saved(shared_data, tmp_path):
+    cfg, ds = _tiny(shared_data)
+    failing = _new(cfg, _FailsFrom(ds, 3), tmp_path)
+    with pytest.raises(DataError, match="cannot read item 3"):
+        failing.fit(max_steps=6)
+    resumed = _new(cfg, ds, tmp_path)
+    resumed.load(tmp_path / "last.pt")
+    assert resumed.step == 3  # the three steps before the error are kept
+    sa, sb = failing.pm.master.state_dict(), resumed.pm.master.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
 def test_bf16_weights_keeps_fp32_master(shared_data, tmp_path):
