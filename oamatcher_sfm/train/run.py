@@ -163,7 +163,12 @@ def train(
                 load_init_weights(model, init)
                 LOG.info("initialised from %s", init)
             dataset, val_items = build_datasets(cfg)
-            validate = make_validation(cfg, val_items, ctx.device)
+            validate = (
+                make_validation(cfg, val_items, ctx.device) if val_items else None
+            )
+            if not val_items and cfg.trainer.validate_every:
+                # metrics of no pair would read as a model that matches nothing
+                LOG.warning("no validation pairs in the data: the run is not validated")
             trainer = Trainer(model, cfg, out_dir, TrainData(dataset, validate), ctx)
             if last.exists():
                 trainer.load(last)

@@ -58,3 +58,19 @@ def test_a_model_without_its_training_checkpoint_is_not_replaced(shared_data, tm
     with pytest.raises(DataError, match="holds a model.pt but no last.pt"):
         train(cfg, out, device="cpu")
     assert (out / "model.pt").read_bytes() == b"weights of an earlier run"
+
+
+def test_no_validation_pairs_write_no_validation_metrics(shared_data, tmp_path, caplog):
+    cfg = preset("homography").replace(
+        data__root=str(shared_data / "train_photos"),
+        data__height=64,
+        data__width=64,
+        data__val_pairs=0,
+        max_matches_train=32,
+        trainer__max_steps=1,
+        trainer__validate_every=1,
+        trainer__precision="fp32",
+    )
+    assert train(cfg, tmp_path / "run", device="cpu").is_file()
+    assert not (tmp_path / "run" / "val.jsonl").exists()
+    assert "no validation pairs" in caplog.text
