@@ -9,14 +9,66 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from ..options import Command
 from .config import PRESETS, TrainConfig, preset
 
+
+def _multiple_of_8(text: str) -> int:
+    """A positive multiple of 8 (the network's coarse stride)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0 or value % 8:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive multiple of 8")
+    return value
+
+
+def _size(text: str) -> tuple[int, int]:
+    """``HxW``, both positive multiples of 8."""
+    parts = text.lower().split("x")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"{text!r} is not HxW, e.g. 240x320")
+    h, w = (_multiple_of_8(x) for x in parts)
+    return h, w
+
+
+def _utc_time(text: str) -> str:
+    """``HH:MM``, a time of day."""
+    try:
+        hh, mm = (int(x) for x in text.split(":"))
+    except ValueError:
+        hh = mm = -1
+    if not (0 <= hh < 24 and 0 <= mm < 60):
+        raise argparse.ArgumentTypeError(f"{text!r} is not HH:MM, e.g. 07:30")
+    return text
+
+
+def _precision(text: str) -> str:
+    from .optim import PRECISIONS  # torch: only once the flag is given
+
+    if text not in (*PRECISIONS, "auto"):
+        raise argparse.ArgumentTypeError(f"{text!r} is not one of {PRECISIONS} or auto")
+    return text
+
+
+def _model_preset(text: str) -> str:
+    from ..model.config import PRESETS as MODEL_PRESETS
+
+    if text not in MODEL_PRESETS:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not {' or '.join(MODEL_PRESETS)}"
+        )
+    return text
+
+
 # option -> (config key, type, help); None default = the preset's value
-_OPTIONS: dict[str, tuple[str, type, str]] = {
-    "--model-preset": ("model_preset", str, "network preset: small or paper"),
+_OPTIONS: dict[str, tuple[str, Callable[[str], Any], str]] = {
+    "--model-preset": ("model_preset", _model_preset, "network preset: small or paper"),
     "--max-matches": ("max_matches_train", int, "cap of refined matches per batch"),
     "--data": ("data__root", str, "photo folder (homography) or MegaDepth root"),
     "--kind": (
@@ -28,7 +80,11 @@ _OPTIONS: dict[str, tuple[str, type, str]] = {
     "--rotation": ("data__rotation", float, "homography: max rotation, degrees"),
     "--perspective": ("data__perspective", float, "homography: corner jitter"),
     "--scene-info": ("data__scene_info", str, "MegaDepth scene-info npz file/folder"),
-    "--max-side": ("data__max_side", int, "MegaDepth: longer side after resizing"),
+    "--max-side": (
+        "data__max_side",
+        _multiple_of_8,
+        "MegaDepth: longer side after resizing",
+    ),
     "--val-pairs": ("data__val_pairs", int, "held-out validation pairs"),
     "--workers": ("data__num_workers", int, "data-loader worker processes"),
     "--lr": ("optim__lr", float, "peak learning rate"),
@@ -40,14 +96,14 @@ _OPTIONS: dict[str, tuple[str, type, str]] = {
     "--steps": ("trainer__max_steps", int, "total optimiser steps"),
     "--precision": (
         "trainer__precision",
-        str,
+        _precision,
         "fp32, bf16-autocast, bf16-weights, auto",
     ),
     "--checkpoint-every": ("trainer__checkpoint_every_s", float, "seconds"),
     "--validate-every": ("trainer__validate_every", int, "steps (0: never)"),
     "--log-every": ("trainer__log_every", int, "steps between log lines"),
     "--seed": ("trainer__seed", int, "seed of data and initialisation"),
-    "--until": ("trainer__until", str, "stop at HH:MM UTC with a checkpoint"),
+    "--until": ("trainer__until", _utc_time, "stop at HH:MM UTC with a checkpoint"),
     "--max-minutes": ("trainer__max_minutes", float, "stop after this many minutes"),
 }
 
@@ -72,7 +128,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="training preset (data kind, schedule, precision)",
     )
     p.add_argument("--out", type=Path, default=job.out, help="run folder")
-    p.add_argument("--size", metavar="HxW", help="homography pairs: input size")
+    p.add_argument(
+        "--size", metavar="HxW", type=_size, help="homography pairs: input size"
+    )
     p.add_argument(
         "--zoom", type=float, help="homography: image-1 zoom within [1/zoom, zoom]"
     )
@@ -94,7 +152,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         if value is not None:
             overrides[key] = value
     if args.size:
-        h, w = (int(x) for x in args.size.lower().split("x"))
+        h, w = args.size
         overrides.update(data__height=h, data__width=w)
     if args.zoom:
         overrides["data__scale"] = (1.0 / args.zoom, args.zoom)

@@ -26,6 +26,25 @@ def test_train_options_map_to_config():
     assert md.data.kind == "megadepth" and md.data.max_side == 840
 
 
+@pytest.mark.parametrize(
+    ("flag", "value", "says"),
+    [
+        ("--size", "60x60", "'60' is not a positive multiple of 8"),
+        ("--size", "240", "'240' is not HxW"),
+        ("--max-side", "100", "'100' is not a positive multiple of 8"),
+        ("--until", "25:00", "'25:00' is not HH:MM"),
+        ("--precision", "fp16", "'fp16' is not one of"),
+        ("--model-preset", "huge", "'huge' is not paper or small"),
+    ],
+)
+def test_malformed_options_are_one_line_before_training(flag, value, says, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        build_parser().parse_args(["train", flag, value])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {flag}: {says}" in err and "Traceback" not in err
+
+
 def test_train_cli_tiny_run_and_resume(shared_data, tmp_path, retain_requests):
     argv = ["train", "--data", str(shared_data / "train_photos"), "--out",
             str(tmp_path), "--size", "64x96", "--steps", "1", "--validate-every", "0",
