@@ -472,6 +472,12 @@ def match_folder(
     shard = job.shard
     if isinstance(shard, str):
         shard = parse_shard(shard)
+    if job.merge_shards is not None and (job.merge_shards < 1 or shard is not None):
+        # a shard's lock would not keep a whole run out of the merged files
+        raise DataError(
+            f"--merge-shards {job.merge_shards} must be a count of shards of at least "
+            "1, in a run without --shard: match each shard first, then merge them"
+        )
     job = replace(job, shard=shard)
     name = (
         LOCK_NAME

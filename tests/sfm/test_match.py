@@ -171,6 +171,15 @@ def test_shard_arguments(monkeypatch):
     assert sum(blocks, []) == pairs and [len(b) for b in blocks] == [3, 4, 3]
 
 
+@pytest.mark.parametrize(("shard", "merge"), [((0, 2), 2), (None, 0), (None, -1)])
+def test_merge_shards_needs_a_count_and_no_shard(tmp_path, shard, merge):
+    pairs = write_pairs(tmp_path / "pairs.txt", [("a.png", "b.png")])
+    job = MatchJob(tmp_path, pairs, tmp_path / "out", shard, merge)
+    with pytest.raises(DataError, match=f"--merge-shards {merge} must be a count"):
+        match_folder(job, matcher=object())
+    assert not (tmp_path / "out").exists()
+
+
 def _extractions(seq, size):
     calls = []
     lru = _LRU(calls.append, size)
