@@ -68,14 +68,15 @@ class OutputLock:
     """Exclusive use of an output folder by this process (a context manager).
 
     `taken_over` says whose stale lock was replaced (None: there was none), for
-    the run's log, which is opened only once the folder is ours.
+    the run's log, which is opened only once the folder is ours; `flag`: the
+    option that names the folder, for the messages.
 
     Raises:
         DataError: another live run holds the folder, or it cannot be written.
     """
 
-    def __init__(self, output: Path, name: str = LOCK_NAME):
-        self.output = Path(output)
+    def __init__(self, output: Path, name: str = LOCK_NAME, flag: str = "--output"):
+        self.output, self.flag = Path(output), flag
         self.path = self.output / name
         self.info = {
             "pid": os.getpid(),
@@ -91,13 +92,13 @@ class OutputLock:
             self._acquire()
         except PermissionError as err:
             raise DataError(
-                f"cannot write to --output {self.output} ({err.strerror}); choose "
+                f"cannot write to {self.flag} {self.output} ({err.strerror}); choose "
                 "a folder you can write to"
             ) from err
         except (FileExistsError, NotADirectoryError) as err:  # it, or a parent
             raise DataError(
-                f"--output {self.output} is a file or lies under one ({err.filename}); "
-                "give a folder"
+                f"{self.flag} {self.output} is a file or lies under one "
+                f"({err.filename}); give a folder"
             ) from err
         return self
 
@@ -122,15 +123,16 @@ class OutputLock:
                 return
             if age < _UNREADABLE_LOCK_AGE_S:
                 raise DataError(
-                    f"--output {self.output} is being locked by another run "
-                    f"({self.path}); wait for it or choose another --output"
+                    f"{self.flag} {self.output} is being locked by another run "
+                    f"({self.path}); wait for it or choose another {self.flag}"
                 )
         elif other.get("host") != self.info["host"] or _alive(int(other["pid"])):
             raise DataError(
-                f"--output {self.output} is in use by another run (pid "
+                f"{self.flag} {self.output} is in use by another run (pid "
                 f"{other.get('pid')} on {other.get('host')}, started "
                 f"{other.get('started')}: {other.get('command')}); wait for it to "
-                f"finish or choose another --output (if it is gone, delete {self.path})"
+                f"finish or choose another {self.flag} (if it is gone, delete "
+                f"{self.path})"
             )
         whose = "unreadable" if other is None else f"pid {other.get('pid')}"
         self.taken_over = (

@@ -199,7 +199,7 @@ def run_folder(out_dir: Path, rank: int) -> Iterator[None]:
         return
     from ..sfm.output import OutputLock
 
-    with OutputLock(out_dir) as lock:
+    with OutputLock(out_dir, flag="--out") as lock:
         if lock.taken_over:
             LOG.warning(lock.taken_over)
         yield

@@ -38,8 +38,11 @@ def test_a_run_folder_another_live_run_holds_is_refused(shared_data, tmp_path):
         trainer__max_steps=1,
         trainer__validate_every=0,
     )
-    with pytest.raises(DataError, match=f"in use by another run \\(pid {os.getppid()}"):
+    with pytest.raises(
+        DataError, match=f"in use by another run \\(pid {os.getppid()}"
+    ) as e:
         train(cfg, out, device="cpu")
+    assert str(e.value).startswith("--out ") and "another --out (if" in str(e.value)
     assert sorted(p.name for p in out.iterdir()) == [lock.name]  # nothing written
 
 
