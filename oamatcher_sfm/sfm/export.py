@@ -225,6 +225,8 @@ def export_model(
     rec = pycolmap.Reconstruction(str(model_dir))
     if rec.num_reg_images() == 0:
         raise DataError(f"the model in {model_dir} has no registered image to export")
+    if conf.format in UNDISTORTED:
+        check_images(rec, Path(images))
     output = prepare_export_folder(output, conf.format, conf.overwrite)
     if conf.format == "colmap-text":
         rec.write_text(str(output))
@@ -250,6 +252,24 @@ def export_model(
         pickle.dump(info, f, protocol=4)
     os.replace(partial, path)
     return [output / "images", output / "sparse", path]
+
+
+def check_images(rec: pycolmap.Reconstruction, images: Path) -> None:
+    """Every registered image of `rec` is a file in `images` (COLMAP's undistorter
+    skips a missing one with a log line, which would leave a model and a
+    scene_info.npz naming images that are not there).
+
+    Raises:
+        DataError: an image is missing.
+    """
+    names = [rec.images[i].name for i in rec.reg_image_ids()]
+    missing = sorted(n for n in names if not (images / n).is_file())
+    if missing:
+        raise DataError(
+            f"{len(missing)} of the {len(names)} images of the model are not in "
+            f"--images {images} (first: {missing[0]}); give the folder the model "
+            "was made from"
+        )
 
 
 def scene_info_of(rec: pycolmap.Reconstruction, conf: ExportConfig) -> dict:

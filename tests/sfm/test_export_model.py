@@ -153,3 +153,19 @@ def test_bad_inputs_are_one_line(scene, tmp_path, capsys):
     assert rc == 2 and "pass --images DIR" in cap.err
     rc = main(["export", "--model", str(tmp_path), "--output", str(tmp_path / "x")])
     assert rc == 2 and "no COLMAP model" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fmt", ["undistorted", "scene-info"])
+def test_missing_images_are_refused_before_writing(scene, tmp_path, capsys, fmt):
+    root, rec = scene
+    some = tmp_path / "some"
+    some.mkdir()
+    names = sorted(image.name for image in rec.images.values())
+    for name in names[:4]:  # two of the six images are not there
+        (some / name).write_bytes((root / "images" / name).read_bytes())
+    out = tmp_path / "out"
+    rc, cap = _export(capsys, root, out, fmt, "--images", some)
+    assert rc == 2 and cap.err.count("\n") == 1
+    assert f"2 of the 6 images of the model are not in --images {some}" in cap.err
+    assert f"(first: {names[4]})" in cap.err
+    assert not out.exists()
