@@ -207,8 +207,9 @@ def export_model(
     returns the files (or folders) written.
 
     Raises:
-        DataError: unknown format, a non-empty output without overwrite, images
-            missing where the format needs them, or a model nerfstudio cannot read.
+        DataError: unknown format, an unreadable model, a non-empty output
+            without overwrite, images missing where the format needs them, or a
+            model nerfstudio cannot read.
     """
     from .poses import resolve_model
 
@@ -222,9 +223,7 @@ def export_model(
         raise DataError(
             f"--format {conf.format} reads the images: pass --images DIR (got {images})"
         )
-    rec = pycolmap.Reconstruction(str(model_dir))
-    if rec.num_reg_images() == 0:
-        raise DataError(f"the model in {model_dir} has no registered image to export")
+    rec = read_model(model_dir)
     if conf.format in UNDISTORTED:
         check_images(rec, Path(images))
     output = prepare_export_folder(output, conf.format, conf.overwrite)
@@ -252,6 +251,24 @@ def export_model(
         pickle.dump(info, f, protocol=4)
     os.replace(partial, path)
     return [output / "images", output / "sparse", path]
+
+
+def read_model(model_dir: Path) -> pycolmap.Reconstruction:
+    """The model in `model_dir`, with a registered image or more.
+
+    Raises:
+        DataError: it cannot be read, or registers no image.
+    """
+    try:
+        rec = pycolmap.Reconstruction(str(model_dir))
+    except (RuntimeError, ValueError) as err:  # what pycolmap raises on a bad file
+        raise DataError(
+            f"cannot read the COLMAP model in {model_dir} ({err}); repair it or "
+            "export it again from COLMAP"
+        ) from err
+    if rec.num_reg_images() == 0:
+        raise DataError(f"the model in {model_dir} has no registered image to export")
+    return rec
 
 
 def check_images(rec: pycolmap.Reconstruction, images: Path) -> None:

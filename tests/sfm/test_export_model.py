@@ -169,3 +169,17 @@ def test_missing_images_are_refused_before_writing(scene, tmp_path, capsys, fmt)
     assert f"2 of the 6 images of the model are not in --images {some}" in cap.err
     assert f"(first: {names[4]})" in cap.err
     assert not out.exists()
+
+
+def test_a_corrupt_model_is_one_line(scene, tmp_path, capsys):
+    root, _ = scene
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "cameras.txt").write_text("1 PINHOLE 160 120 200 200 80 60\n")
+    (bad / "images.txt").write_text("1 2 3\n")  # cut short: no pose, no name
+    (bad / "points3D.txt").write_text("")
+    rc = main(["export", "--model", str(bad), "--output", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1
+    assert err.startswith(f"error: cannot read the COLMAP model in {bad} (")
+    assert not (tmp_path / "out").exists()
