@@ -86,12 +86,17 @@ class ExportConfig:
     min_shared: int = 15
 
 
-def prepare_export_folder(output: Path, fmt: str, overwrite: bool) -> Path:
+def prepare_export_folder(
+    output: Path, fmt: str, overwrite: bool, inputs: tuple[Path, ...] = ()
+) -> Path:
     """Create `output`. A non-empty one is written into only with `overwrite`,
-    which removes what format `fmt` writes there (and nothing else).
+    which removes what format `fmt` writes there (and nothing else), never what
+    holds `inputs` (the model and images being exported: a project folder has
+    its own `images/` and `sparse/`).
 
     Raises:
-        DataError: `output` is a file, or not empty and `overwrite` is False.
+        DataError: `output` is a file, not empty and `overwrite` is False, or an
+            entry to remove holds one of `inputs`.
     """
     output = Path(output)
     if output.exists() and not output.is_dir():
@@ -104,12 +109,28 @@ def prepare_export_folder(output: Path, fmt: str, overwrite: bool) -> Path:
             )
         for name in _WRITTEN[fmt]:
             path = output / name
+            _check_not_input(path, inputs)
+        for name in _WRITTEN[fmt]:
+            path = output / name
             if path.is_dir() and not path.is_symlink():
                 shutil.rmtree(path)
             elif path.exists() or path.is_symlink():
                 path.unlink()
     output.mkdir(parents=True, exist_ok=True)
     return output
+
+
+def _check_not_input(path: Path, inputs: tuple[Path, ...]) -> None:
+    """Raises DataError: removing `path` would remove one of `inputs` or part of
+    it (a link at `path` is removed, not what it points to)."""
+    where = path.parent.resolve() / path.name
+    for read in inputs:
+        read = Path(read).resolve()
+        if where == read or where in read.parents or read in where.parents:
+            raise DataError(
+                f"--overwrite would delete {path}, which is or holds part of the model "
+                f"or images being exported ({read}); choose another --output"
+            )
 
 
 def nerfstudio_intrinsics(camera: pycolmap.Camera) -> dict:
@@ -226,7 +247,8 @@ def export_model(
     rec = read_model(model_dir)
     if conf.format in UNDISTORTED:
         check_images(rec, Path(images))
-    output = prepare_export_folder(output, conf.format, conf.overwrite)
+    inputs = (model_dir,) if images is None else (model_dir, Path(images))
+    output = prepare_export_folder(output, conf.format, conf.overwrite, inputs)
     if conf.format == "colmap-text":
         rec.write_text(str(output))
         return _present(output, conf.format)

@@ -183,3 +183,29 @@ def test_a_corrupt_model_is_one_line(scene, tmp_path, capsys):
     assert rc == 2 and err.count("\n") == 1
     assert err.startswith(f"error: cannot read the COLMAP model in {bad} (")
     assert not (tmp_path / "out").exists()
+
+
+def test_overwrite_never_deletes_the_inputs(scene, tmp_path, capsys):
+    root, rec = scene
+    project = tmp_path / "project"  # COLMAP's layout: images/ and sparse/0 inside
+    model = project / "sparse" / "0"
+    model.mkdir(parents=True)
+    rec.write_binary(str(model))
+    (project / "images").mkdir()
+    for image in rec.images.values():
+        (project / "images" / image.name).write_bytes(
+            (root / "images" / image.name).read_bytes()
+        )
+    args = ["export", "--model", model, "--images", project / "images"]
+    args += ["--format", "undistorted"]
+    rc = main([str(a) for a in (*args, "--output", project, "--overwrite")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1
+    assert f"--overwrite would delete {project / 'images'}" in err
+    assert len(list((project / "images").iterdir())) == 6
+    assert pycolmap.Reconstruction(str(model)).num_reg_images() == 6
+    # nor is the model folder itself an earlier export to replace
+    args = ["export", "--model", model, "--output", model, "--format", "colmap-bin"]
+    rc = main([str(a) for a in (*args, "--overwrite")])
+    assert rc == 2 and "--overwrite would delete" in capsys.readouterr().err
+    assert pycolmap.Reconstruction(str(model)).num_reg_images() == 6
