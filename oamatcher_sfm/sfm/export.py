@@ -35,6 +35,7 @@ import pycolmap
 
 from ..errors import DataError
 from ..io.geometry import from_colmap
+from .output import LOCK_NAME, STAGING_NAME, OutputLock
 
 EXPORT_FORMATS = (
     "colmap-text",
@@ -86,30 +87,43 @@ class ExportConfig:
     min_shared: int = 15
 
 
-def prepare_export_folder(
+def check_export_folder(
     output: Path, fmt: str, overwrite: bool, inputs: tuple[Path, ...] = ()
-) -> Path:
-    """Create `output`. A non-empty one is written into only with `overwrite`,
-    which removes what format `fmt` writes there (and nothing else), never what
-    holds `inputs` (the model and images being exported: a project folder has
-    its own `images/` and `sparse/`).
+) -> None:
+    """Refuse an `output` that format `fmt` may not be written into: a file, a
+    non-empty folder without `overwrite`, or one where `overwrite` would remove
+    what holds `inputs` (the model and images being exported: a project folder
+    has its own `images/` and `sparse/`). Writes nothing.
 
     Raises:
-        DataError: `output` is a file, not empty and `overwrite` is False, or an
-            entry to remove holds one of `inputs`.
+        DataError: one of these.
     """
     output = Path(output)
     if output.exists() and not output.is_dir():
         raise DataError(f"--output {output} is a file; give a folder")
-    if output.is_dir() and any(output.iterdir()):
+    ours = (LOCK_NAME, STAGING_NAME)
+    if output.is_dir() and any(p.name not in ours for p in output.iterdir()):
         if not overwrite:
             raise DataError(
                 f"--output {output} is not empty; pass --overwrite to write into it "
                 "(replacing an earlier export) or choose another folder"
             )
         for name in _WRITTEN[fmt]:
-            path = output / name
-            _check_not_input(path, inputs)
+            _check_not_input(output / name, inputs)
+
+
+def prepare_export_folder(
+    output: Path, fmt: str, overwrite: bool, inputs: tuple[Path, ...] = ()
+) -> Path:
+    """Create `output`, checked by `check_export_folder`; with `overwrite`, remove
+    what format `fmt` writes there (and nothing else).
+
+    Raises:
+        DataError: as `check_export_folder`.
+    """
+    output = Path(output)
+    check_export_folder(output, fmt, overwrite, inputs)
+    if overwrite:
         for name in _WRITTEN[fmt]:
             path = output / name
             if path.is_dir() and not path.is_symlink():
@@ -225,12 +239,13 @@ def export_model(
 ) -> list[Path]:
     """Write the model (a COLMAP model folder, or a `reconstruct` output, whose
     image folder is then the default `images`) to `output` in `conf.format`;
-    returns the files (or folders) written.
+    returns the files (or folders) written. One export at a time writes into
+    `output` (`OutputLock`), whole or not at all.
 
     Raises:
         DataError: unknown format, an unreadable model, a non-empty output
-            without overwrite, images missing where the format needs them, or a
-            model nerfstudio cannot read.
+            without overwrite, images missing where the format needs them, a model
+            nerfstudio cannot read, or another run writing into `output`.
     """
     from .poses import resolve_model
 
@@ -247,32 +262,49 @@ def export_model(
     rec = read_model(model_dir)
     if conf.format in UNDISTORTED:
         check_images(rec, Path(images))
-    inputs = (model_dir,) if images is None else (model_dir, Path(images))
-    output = prepare_export_folder(output, conf.format, conf.overwrite, inputs)
-    if conf.format == "colmap-text":
-        rec.write_text(str(output))
-        return _present(output, conf.format)
-    if conf.format == "colmap-bin":
-        rec.write_binary(str(output))
-        return _present(output, conf.format)
+    job = ExportJob(model_dir, Path(output), None if images is None else Path(images))
+    inputs = tuple(p for p in (job.model, job.images) if p is not None)
+    check_export_folder(job.output, conf.format, conf.overwrite, inputs)
+    with OutputLock(job.output):
+        # Written beside the folder's entries and moved in whole at the end, so an
+        # interrupted or failed export leaves the folder as it was.
+        stage = job.output / STAGING_NAME
+        shutil.rmtree(stage, ignore_errors=True)  # left by an export that was killed
+        stage.mkdir()
+        try:
+            names = _write(rec, stage, conf, job)
+            prepare_export_folder(job.output, conf.format, conf.overwrite, inputs)
+            for entry in sorted(stage.iterdir()):
+                os.replace(entry, job.output / entry.name)
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+    return [job.output / name for name in names]
+
+
+def _write(
+    rec: pycolmap.Reconstruction, stage: Path, conf: ExportConfig, job: ExportJob
+) -> list[str]:
+    """Write `conf.format` into the folder `stage` (`job.output` once moved);
+    returns the names of what is listed to the user."""
+    if conf.format in ("colmap-text", "colmap-bin"):
+        write = rec.write_text if conf.format == "colmap-text" else rec.write_binary
+        write(str(stage))
+        return [n for n in _WRITTEN[conf.format] if (stage / n).exists()]
     if conf.format == "ply":
-        rec.export_PLY(str(output / "points.ply"))
-        return [output / "points.ply"]
+        rec.export_PLY(str(stage / "points.ply"))
+        return ["points.ply"]
     if conf.format == "nerfstudio":
-        path = output / "transforms.json"
-        path.write_text(json.dumps(nerfstudio_frames(rec, output, images), indent=2))
-        rec.export_PLY(str(output / "sparse_pc.ply"))
-        return [path, output / "sparse_pc.ply"]
-    undistort(model_dir, output, Path(images), conf)
+        frames = nerfstudio_frames(rec, job.output, job.images)
+        (stage / "transforms.json").write_text(json.dumps(frames, indent=2))
+        rec.export_PLY(str(stage / "sparse_pc.ply"))
+        return ["transforms.json", "sparse_pc.ply"]
+    undistort(job.model, stage, job.images, conf)
     if conf.format == "undistorted":
-        return [output / "images", output / "sparse"]
-    info = scene_info_of(pycolmap.Reconstruction(str(output / "sparse")), conf)
-    path = output / "scene_info.npz"
-    partial = path.with_suffix(".npz.partial")  # never a half-written file
-    with open(partial, "wb") as f:  # a pickled dict despite the suffix, as LoFTR's
+        return ["images", "sparse"]
+    info = scene_info_of(pycolmap.Reconstruction(str(stage / "sparse")), conf)
+    with open(stage / "scene_info.npz", "wb") as f:  # a pickled dict, as LoFTR's
         pickle.dump(info, f, protocol=4)
-    os.replace(partial, path)
-    return [output / "images", output / "sparse", path]
+    return ["images", "sparse", "scene_info.npz"]
 
 
 def read_model(model_dir: Path) -> pycolmap.Reconstruction:
@@ -356,10 +388,6 @@ def _objects(values: list) -> np.ndarray:
     out = np.empty(len(values), dtype=object)
     out[:] = values
     return out
-
-
-def _present(output: Path, fmt: str) -> list[Path]:
-    return [output / n for n in _WRITTEN[fmt] if (output / n).exists()]
 
 
 @dataclass(frozen=True)

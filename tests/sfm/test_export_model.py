@@ -209,3 +209,56 @@ def test_overwrite_never_deletes_the_inputs(scene, tmp_path, capsys):
     rc = main([str(a) for a in (*args, "--overwrite")])
     assert rc == 2 and "--overwrite would delete" in capsys.readouterr().err
     assert pycolmap.Reconstruction(str(model)).num_reg_images() == 6
+
+
+def test_an_interrupted_export_leaves_the_folder_as_it_was(
+    scene, tmp_path, capsys, monkeypatch
+):
+    from oamatcher_sfm.sfm import export
+
+    root, _ = scene
+    out = tmp_path / "si"
+    args = ("--images", root / "images")
+
+    def interrupted(*_):  # where a SIGTERM during the undistorter lands
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patch:
+        patch.setattr(export, "scene_info_of", interrupted)
+        assert _export(capsys, root, out, "scene-info", *args)[0] == 130
+    assert list(out.iterdir()) == []
+    assert _export(capsys, root, out, "scene-info", *args)[0] == 0  # the same again
+    before = (out / "scene_info.npz").read_bytes()
+    with monkeypatch.context() as patch:  # an --overwrite cut short keeps the last
+        patch.setattr(export, "scene_info_of", interrupted)
+        rc, _ = _export(capsys, root, out, "scene-info", *args, "--overwrite")
+        assert rc == 130
+    assert (out / "scene_info.npz").read_bytes() == before
+    assert len(list((out / "images").iterdir())) == 6
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        export._WRITTEN["scene-info"]
+    )
+
+
+def test_a_second_export_into_a_folder_in_use_is_refused(
+    scene, tmp_path, capsys, monkeypatch
+):
+    from oamatcher_sfm.sfm import export
+
+    root, _ = scene
+    out = tmp_path / "si"
+    args = ("--images", root / "images", "--overwrite")
+    scene_info_of = export.scene_info_of
+    second = []
+
+    def meanwhile(*a):  # another export of the same folder starts midway
+        monkeypatch.setattr(export, "scene_info_of", scene_info_of)
+        second.append(_export(capsys, root, out, "scene-info", *args))
+        return scene_info_of(*a)
+
+    monkeypatch.setattr(export, "scene_info_of", meanwhile)
+    rc, cap = _export(capsys, root, out, "scene-info", *args)
+    ((rc2, cap2),) = second
+    assert rc2 == 2 and f"--output {out} is in use by another run" in cap2.err
+    assert rc == 0 and len(list((out / "images").iterdir())) == 6
+    assert (out / "scene_info.npz").is_file() and not (out / ".staging").exists()
