@@ -99,6 +99,12 @@ def load_homography_pairs(data: Path) -> list[HomographyPair]:
                 ) from err
             if H.shape != (3, 3):
                 raise DataError(f"{file.parent / fields[2]}: not a 3x3 matrix.")
+            # A NaN or singular ground truth would score every estimate as wrong.
+            if not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-12:
+                raise DataError(
+                    f"{file.parent / fields[2]}: not a finite invertible 3x3 "
+                    "matrix; check the H file of this pair."
+                )
             pairs.append(HomographyPair(file.parent.name, file.parent, *fields[:2], H))
     return pairs
 

@@ -1,0 +1,36 @@
+"""The pairs of a homography folder (`load_homography_pairs`): what is read, and
+what is refused in one sentence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.eval.homography import load_homography_pairs
+
+
+def _folder(tmp_path, H_text: str):
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    (seq / "H.txt").write_text(H_text)
+    (seq / "pairs.txt").write_text("a.png b.png H.txt\n")
+    return seq
+
+
+@pytest.mark.parametrize(
+    "H_text",
+    ["nan 0 0\n0 1 0\n0 0 1\n", "1 0 inf\n0 1 0\n0 0 1\n", "1 2 3\n2 4 6\n0 0 1\n"],
+)
+def test_a_ground_truth_that_is_not_a_homography_is_refused(tmp_path, H_text):
+    seq = _folder(tmp_path, H_text)
+    with pytest.raises(DataError, match="not a finite invertible 3x3 matrix") as err:
+        load_homography_pairs(seq)
+    assert str(seq / "H.txt") in str(err.value)
+
+
+def test_a_homography_is_read_as_given(tmp_path):
+    seq = _folder(tmp_path, "1 0 5\n0 2 -3\n0 0.001 1\n")
+    (pair,) = load_homography_pairs(seq)
+    assert (pair.sequence, pair.image0, pair.image1) == ("seq", "a.png", "b.png")
+    assert np.array_equal(pair.H, [[1, 0, 5], [0, 2, -3], [0, 0.001, 1]])
