@@ -77,7 +77,11 @@ class HomographyPair:
 
 
 def load_homography_pairs(data: Path) -> list[HomographyPair]:
-    """Pairs of ``data/pairs.txt``, or of every ``data/*/pairs.txt`` (sorted)."""
+    """Pairs of ``data/pairs.txt``, or of every ``data/*/pairs.txt`` (sorted).
+
+    Raises:
+        DataError: no pairs file, no pair, or an H file that cannot be used.
+    """
     data = Path(data)
     files = [data / "pairs.txt"] if (data / "pairs.txt").is_file() else []
     files = files or sorted(data.glob("*/pairs.txt"))
@@ -106,6 +110,10 @@ def load_homography_pairs(data: Path) -> list[HomographyPair]:
                     "matrix; check the H file of this pair."
                 )
             pairs.append(HomographyPair(file.parent.name, file.parent, *fields[:2], H))
+    if not pairs:  # else a summary of zeros, as if the matcher had failed
+        raise DataError(
+            f"no pair in {', '.join(map(str, files))}; add lines 'imgA imgB H_file'."
+        )
     return pairs
 
 

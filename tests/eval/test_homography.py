@@ -34,3 +34,17 @@ def test_a_homography_is_read_as_given(tmp_path):
     (pair,) = load_homography_pairs(seq)
     assert (pair.sequence, pair.image0, pair.image1) == ("seq", "a.png", "b.png")
     assert np.array_equal(pair.H, [[1, 0, 5], [0, 2, -3], [0, 0.001, 1]])
+
+
+def test_a_folder_without_a_pair_is_refused(tmp_path, capsys):
+    from oamatcher_sfm.cli import main
+
+    seq = _folder(tmp_path, "1 0 0\n0 1 0\n0 0 1\n")
+    (seq / "pairs.txt").write_text("# every pair left out\n\n")
+    args = ["eval-homography", "--data", str(tmp_path), "--output", str(tmp_path / "o")]
+    assert main([*args, "--matcher", "sift"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err == f"error: no pair in {seq / 'pairs.txt'}; add lines 'imgA imgB H_file'.\n"
+    )
+    assert not (tmp_path / "o" / "summary.json").exists()
