@@ -48,3 +48,11 @@ def test_a_folder_without_a_pair_is_refused(tmp_path, capsys):
         err == f"error: no pair in {seq / 'pairs.txt'}; add lines 'imgA imgB H_file'.\n"
     )
     assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_a_pairs_file_that_is_not_text_is_refused(tmp_path):
+    seq = _folder(tmp_path, "1 0 0\n0 1 0\n0 0 1\n")
+    (seq / "pairs.txt").write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
+    with pytest.raises(DataError, match="is not a text file") as err:
+        load_homography_pairs(seq)
+    assert str(err.value).startswith(f"{seq / 'pairs.txt'} is not a text file (")
