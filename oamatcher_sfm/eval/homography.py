@@ -1,10 +1,11 @@
 """Homography benchmark (HPatches protocol) on folders of ``imgA imgB H_file`` pairs.
 
 Each folder with a ``pairs.txt`` is a sequence (``--data`` may be one such folder or
-a parent of several). H maps pixels of A to B. Images are resized as LoFTR's
-HPatches test (shorter side 480, sides multiple of 8), matched once into a cache,
-keypoints mapped back to the stored images and refined in them (``refine``, as
-eval-pose and the reconstruction do; the cache keeps them raw, so
+a parent of several), read as the project's other lists (`io/lists.py`: ``#``
+comments, names with spaces in quotes). H maps pixels of A to B. Images are
+resized as LoFTR's HPatches test (shorter side 480, sides multiple of 8), matched
+once into a cache, keypoints mapped back to the stored images and refined in them
+(``refine``, as eval-pose and the reconstruction do; the cache keeps them raw, so
 ``--no-refine`` needs no rematching); ``cv2.findHomography`` with RANSAC at
 ``ransac_px`` pixels of the matching resolution (converted to stored pixels of B).
 Errors, in stored pixels of B: the mean distance of A's four corners warped by the
@@ -27,6 +28,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..io.align import RefineConfig
+from ..io.lists import split_line
 from . import metrics
 from .export import (
     EvalJob,
@@ -90,8 +92,8 @@ def load_homography_pairs(data: Path) -> list[HomographyPair]:
     pairs = []
     for file in files:
         for n, line in enumerate(_lines(file), 1):
-            fields = line.split()
-            if not fields or line.startswith("#"):
+            fields = split_line(line, file, n)
+            if not fields:
                 continue
             if len(fields) != 3:
                 raise DataError(f"{file}:{n}: expected 'imgA imgB H_file'.")

@@ -56,3 +56,20 @@ def test_a_pairs_file_that_is_not_text_is_refused(tmp_path):
     with pytest.raises(DataError, match="is not a text file") as err:
         load_homography_pairs(seq)
     assert str(err.value).startswith(f"{seq / 'pairs.txt'} is not a text file (")
+
+
+def test_pairs_files_are_read_as_the_other_lists(tmp_path):
+    seq = _folder(tmp_path, "1 0 0\n0 1 0\n0 0 1\n")
+    (seq / "pairs.txt").write_text(
+        "  # an indented comment\n"
+        "a.png b.png H.txt  # a comment after a pair\n"
+        "'photo 1.png' \"sub dir/é #2.png\" H.txt\n"
+    )
+    pairs = load_homography_pairs(seq)
+    assert [(p.image0, p.image1) for p in pairs] == [
+        ("a.png", "b.png"),
+        ("photo 1.png", "sub dir/é #2.png"),
+    ]
+    (seq / "pairs.txt").write_text("a.png 'b.png H.txt\n")
+    with pytest.raises(DataError, match=r"line 1 of .*pairs.txt cannot be read"):
+        load_homography_pairs(seq)
