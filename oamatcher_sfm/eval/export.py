@@ -10,6 +10,8 @@ same settings only recomputes the metrics.
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 import time
@@ -26,6 +28,7 @@ from ..io.align import RefineConfig, kept_matches, refine_images
 from ..io.geometry import ImagePoints, scale_points
 from ..io.h5 import names_to_pair, open_raw
 from ..io.images import read_image, to_gray_float
+from ..io.lists import write_text
 from ..matcher import AS_GIVEN, PairMatcher, make_matcher, matcher_signature
 
 
@@ -174,7 +177,17 @@ def to_json(data: Any) -> str:
 
 
 def write_json(path: Path, data: Any) -> None:
-    Path(path).write_text(to_json(data) + "\n")
+    """`to_json(data)` written to `path` whole or not at all."""
+    write_text(path, to_json(data) + "\n")
+
+
+def write_csv(path: Path, fields: list[str], rows: list[dict[str, Any]]) -> None:
+    """The `fields` of `rows` as CSV (header first), written whole or not at all."""
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fields, extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(rows)
+    write_text(path, text.getvalue())
 
 
 def cache_signature(

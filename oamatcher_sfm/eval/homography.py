@@ -16,7 +16,6 @@ maps inside B (the co-visible part, which matters for partly overlapping pairs).
 
 from __future__ import annotations
 
-import csv
 import logging
 import math
 from dataclasses import asdict, dataclass, field
@@ -42,6 +41,7 @@ from .export import (
     protocol_scale,
     refined,
     to_json,
+    write_csv,
     write_json,
 )
 
@@ -288,10 +288,7 @@ CSV_FIELDS = (
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, CSV_FIELDS, extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(path, CSV_FIELDS, rows)
 
 
 def _save_figures(

@@ -14,7 +14,6 @@ under 1e-4 (MegaDepth) / 5e-4 (ScanNet) in normalised coordinates. `main` is
 
 from __future__ import annotations
 
-import csv
 import logging
 import math
 from dataclasses import asdict, dataclass, field, replace
@@ -39,6 +38,7 @@ from .export import (
     pair_key,
     refined,
     to_json,
+    write_csv,
     write_json,
 )
 
@@ -278,10 +278,7 @@ CSV_FIELDS = (
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, CSV_FIELDS, extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(path, CSV_FIELDS, rows)
 
 
 # ---- the command ---------------------------------------------------------------------

@@ -56,3 +56,25 @@ def test_match_cache_round_trip_and_signature(tmp_path):
             cache.read("missing")
     with pytest.raises(DataError, match="other matcher settings"):
         MatchCache(path, "sift b").__enter__()
+
+
+def test_summaries_and_tables_are_replaced_whole_or_not_at_all(tmp_path, monkeypatch):
+    from oamatcher_sfm.eval.export import write_csv, write_json
+    from oamatcher_sfm.io import lists
+
+    summary, table = tmp_path / "summary.json", tmp_path / "pairs.csv"
+    write_json(summary, {"auc@5": 0.5, "pairs": 2})
+    write_csv(table, ["a", "b"], [{"a": 1, "b": "x y", "_hidden": 0}])
+    assert table.read_bytes() == b"a,b\r\n1,x y\r\n"  # as csv writes files
+    before = summary.read_text(), table.read_text()
+
+    def killed(*_):  # a run stopped before the new file is moved into place
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(lists.os, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        write_json(summary, {"auc@5": float("nan"), "pairs": 3})
+    with pytest.raises(KeyboardInterrupt):
+        write_csv(table, ["a", "b"], [{"a": 2, "b": "z"}])
+    assert (summary.read_text(), table.read_text()) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pairs.csv", "summary.json"]
