@@ -142,6 +142,16 @@ def load_scene_info(path: str | Path) -> SceneInfo:
             f"scene-info file {path} lacks the keys {', '.join(REQUIRED_KEYS)}; "
             "it is not a LoFTR scene_info file."
         )
+    try:
+        return _scene_info(path, raw)
+    except (TypeError, ValueError) as err:  # a value of the wrong kind
+        raise DataError(
+            f"scene-info file {path} is malformed ({err}); it is not a LoFTR "
+            "scene_info file, regenerate it."
+        ) from err
+
+
+def _scene_info(path: Path, raw: dict) -> SceneInfo:
     n = len(raw["image_paths"])
     depths = raw.get("depth_paths")
     return SceneInfo(

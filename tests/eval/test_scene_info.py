@@ -86,3 +86,26 @@ def test_missing_entry_of_a_used_image(tmp_path):
     info = load_scene_info(path)
     with pytest.raises(DataError, match="image_paths\\[1\\] is missing"):
         info.pairs()
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("image_paths", 5),
+        ("pair_infos", 5),
+        ("intrinsics", np.array(["K", "K"], dtype=object)),
+        ("pair_infos", [(np.array([0, 1]), "high", np.zeros(4))]),
+    ],
+)
+def test_values_of_the_wrong_kind_are_one_sentence(tmp_path, key, value):
+    raw = {
+        "image_paths": np.array(["a.jpg", "b.jpg"], dtype=object),
+        "intrinsics": np.array([np.eye(3), np.eye(3)], dtype=object),
+        "poses": np.array([np.eye(4), np.eye(4)], dtype=object),
+        "pair_infos": [(np.array([0, 1]), 0.5, np.zeros(4))],
+    }
+    path = tmp_path / "scene.npz"
+    path.write_bytes(pickle.dumps({**raw, key: value}, protocol=4))
+    with pytest.raises(DataError, match="is malformed") as err:
+        load_scene_info(path)
+    assert str(err.value).startswith(f"scene-info file {path} is malformed (")
