@@ -185,6 +185,10 @@ def _opt_array(value, shape: tuple[int, int], path: Path) -> np.ndarray | None:
     array = np.asarray(value, dtype=np.float64)
     if array.shape != shape:
         raise DataError(f"{path}: expected a {shape} matrix, found {array.shape}.")
+    if not np.isfinite(array).all():  # else every pose of its pairs fails, silently
+        raise DataError(
+            f"{path}: a {shape} matrix holds NaN or infinity; regenerate the file."
+        )
     return array
 
 

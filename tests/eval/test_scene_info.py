@@ -109,3 +109,22 @@ def test_values_of_the_wrong_kind_are_one_sentence(tmp_path, key, value):
     with pytest.raises(DataError, match="is malformed") as err:
         load_scene_info(path)
     assert str(err.value).startswith(f"scene-info file {path} is malformed (")
+
+
+@pytest.mark.parametrize("key", ["intrinsics", "poses"])
+def test_a_matrix_with_nan_is_refused(tmp_path, key):
+    K, T = np.eye(3), np.eye(4)
+    bad = {"intrinsics": K.copy(), "poses": T.copy()}[key]
+    bad[0, 0] = np.nan
+    raw = {
+        "image_paths": np.array(["a.jpg", "b.jpg"], dtype=object),
+        "intrinsics": np.array([K, K], dtype=object),
+        "poses": np.array([T, T], dtype=object),
+        "pair_infos": [(np.array([0, 1]), 0.5, np.zeros(4))],
+    }
+    raw[key] = np.array([raw[key][0], bad], dtype=object)
+    path = tmp_path / "scene.npz"
+    path.write_bytes(pickle.dumps(raw, protocol=4))
+    with pytest.raises(DataError, match="holds NaN or infinity") as err:
+        load_scene_info(path)
+    assert str(err.value).startswith(f"{path}: a ")
