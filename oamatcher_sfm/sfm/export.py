@@ -262,6 +262,8 @@ def export_model(
     rec = read_model(model_dir)
     if conf.format in UNDISTORTED:
         check_images(rec, Path(images))
+    if conf.format == "colmap-text":
+        check_text_names(rec)
     job = ExportJob(model_dir, Path(output), None if images is None else Path(images))
     inputs = tuple(p for p in (job.model, job.images) if p is not None)
     check_export_folder(job.output, conf.format, conf.overwrite, inputs)
@@ -340,6 +342,22 @@ def check_images(rec: pycolmap.Reconstruction, images: Path) -> None:
             f"{len(missing)} of the {len(names)} images of the model are not in "
             f"--images {images} (first: {missing[0]}); give the folder the model "
             "was made from"
+        )
+
+
+def check_text_names(rec: pycolmap.Reconstruction) -> None:
+    """No image name of `rec` holds whitespace, where COLMAP's text reader cuts a
+    name (`a b.jpg` is read back as `a`).
+
+    Raises:
+        DataError: a name does.
+    """
+    names = sorted(im.name for im in rec.images.values())
+    spaced = [n for n in names if any(c.isspace() for c in n)]
+    if spaced:
+        raise DataError(
+            f"{len(spaced)} image names hold spaces (first: {spaced[0]!r}), which "
+            "COLMAP's text format cannot read back; use --format colmap-bin"
         )
 
 

@@ -262,3 +262,19 @@ def test_a_second_export_into_a_folder_in_use_is_refused(
     assert rc2 == 2 and f"--output {out} is in use by another run" in cap2.err
     assert rc == 0 and len(list((out / "images").iterdir())) == 6
     assert (out / "scene_info.npz").is_file() and not (out / ".staging").exists()
+
+
+def test_names_with_spaces_are_kept_or_refused(scene, tmp_path, capsys):
+    root, rec = scene
+    spaced = pycolmap.Reconstruction(rec)
+    first = min(spaced.images)
+    spaced.images[first].name = "my photos/a b.png"
+    (tmp_path / "model").mkdir()
+    spaced.write_binary(str(tmp_path / "model"))
+    rc, cap = _export(capsys, tmp_path, tmp_path / "text", "colmap-text")
+    assert rc == 2 and cap.err.count("\n") == 1  # COLMAP would read back "my"
+    assert "1 image names hold spaces (first: 'my photos/a b.png')" in cap.err
+    assert not (tmp_path / "text").exists()
+    assert _export(capsys, tmp_path, tmp_path / "bin", "colmap-bin")[0] == 0
+    back = pycolmap.Reconstruction(str(tmp_path / "bin"))
+    assert back.images[first].name == "my photos/a b.png"
