@@ -304,6 +304,11 @@ def _write(
     if conf.format == "undistorted":
         return ["images", "sparse"]
     info = scene_info_of(pycolmap.Reconstruction(str(stage / "sparse")), conf)
+    if not info["pair_infos"]:  # eval-pose would have nothing to measure
+        raise DataError(
+            f"no two images of the model in {job.model} see {conf.min_shared} 3D "
+            "points together; lower --min-shared (or triangulate points first)"
+        )
     with open(stage / "scene_info.npz", "wb") as f:  # a pickled dict, as LoFTR's
         pickle.dump(info, f, protocol=4)
     return ["images", "sparse", "scene_info.npz"]

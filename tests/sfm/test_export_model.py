@@ -278,3 +278,14 @@ def test_names_with_spaces_are_kept_or_refused(scene, tmp_path, capsys):
     assert _export(capsys, tmp_path, tmp_path / "bin", "colmap-bin")[0] == 0
     back = pycolmap.Reconstruction(str(tmp_path / "bin"))
     assert back.images[first].name == "my photos/a b.png"
+
+
+def test_a_scene_info_without_a_pair_is_refused(scene, tmp_path, capsys):
+    root, rec = scene
+    assert rec.num_points3D() == 60
+    out = tmp_path / "si"
+    args = ("--images", root / "images", "--min-shared", "61")
+    rc, cap = _export(capsys, root, out, "scene-info", *args)
+    assert rc == 2 and cap.err.count("\n") == 1
+    assert "no two images of the model in" in cap.err and "see 61 3D points" in cap.err
+    assert list(out.iterdir()) == []  # not even the undistorted images
