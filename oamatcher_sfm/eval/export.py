@@ -176,6 +176,22 @@ def to_json(data: Any) -> str:
     return json.dumps(clean(data), indent=2, allow_nan=False)
 
 
+def output_folder(output: Path) -> Path:
+    """The output folder of an eval run, created if needed.
+
+    Raises:
+        DataError: `output`, or a folder above it, is a file.
+    """
+    output = Path(output)
+    try:
+        output.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as err:
+        raise DataError(
+            f"--output {output} is a file (or inside one); give a folder"
+        ) from err
+    return output
+
+
 def write_json(path: Path, data: Any) -> None:
     """`to_json(data)` written to `path` whole or not at all."""
     write_text(path, to_json(data) + "\n")

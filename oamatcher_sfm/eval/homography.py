@@ -37,6 +37,7 @@ from .export import (
     cache_signature,
     job_matcher,
     match_pair,
+    output_folder,
     pair_key,
     protocol_scale,
     refined,
@@ -222,8 +223,7 @@ def run_homography_eval(
     """Match (cached), evaluate and write ``summary.json`` and ``pairs.csv`` (and
     the figures) into ``job.output``; returns the summary."""
     conf = conf or HomographyEvalConfig()
-    output = Path(job.output)
-    output.mkdir(parents=True, exist_ok=True)
+    output = output_folder(job.output)
     pairs = load_homography_pairs(data)
     signature = cache_signature(matcher, conf.resize, job.signature)
     if job.overwrite:

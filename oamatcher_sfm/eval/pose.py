@@ -35,6 +35,7 @@ from .export import (
     cache_signature,
     job_matcher,
     match_pair,
+    output_folder,
     pair_key,
     refined,
     to_json,
@@ -201,8 +202,7 @@ def run_pose_eval(
     folder holding each scene-info file (the staged layout).
     """
     conf = conf or PoseEvalConfig()
-    output = Path(job.output)
-    output.mkdir(parents=True, exist_ok=True)
+    output = output_folder(job.output)
     items = _pair_items(scenes, conf, images)
     if not items:
         raise DataError("no pairs to evaluate (check --min-overlap / the scene info).")

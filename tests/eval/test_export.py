@@ -78,3 +78,26 @@ def test_summaries_and_tables_are_replaced_whole_or_not_at_all(tmp_path, monkeyp
         write_csv(table, ["a", "b"], [{"a": 2, "b": "z"}])
     assert (summary.read_text(), table.read_text()) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["pairs.csv", "summary.json"]
+
+
+@pytest.mark.parametrize("command", ["eval-pose", "eval-homography"])
+def test_an_output_that_is_a_file_is_one_sentence(
+    shared_data, tmp_path, capsys, command
+):
+    from oamatcher_sfm.cli import main
+
+    taken = tmp_path / "results.txt"
+    taken.write_text("someone's notes")
+    inputs = {
+        "eval-pose": ["--scene-info", shared_data / "strecha/Herz-Jesus-P8"],
+        "eval-homography": ["--data", shared_data / "homography/graf"],
+    }[command]
+    for output in (taken, taken / "run"):
+        argv = [command, *inputs, "--output", output, "--matcher", "sift"]
+        assert main([str(a) for a in argv]) == 2
+        err = capsys.readouterr().err
+        assert (
+            err
+            == f"error: --output {output} is a file (or inside one); give a folder\n"
+        )
+    assert taken.read_text() == "someone's notes"
