@@ -175,3 +175,22 @@ def test_an_output_that_is_a_file_is_one_sentence(tmp_path, capsys):
     assert main(argv) == 2
     assert "Traceback" not in capsys.readouterr().err
     assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_an_output_inside_a_file_is_one_sentence(tmp_path, capsys):
+    from oamatcher_sfm.sfm.output import OutputLock
+
+    notes = tmp_path / "notes.txt"
+    notes.write_text("kept")
+    with pytest.raises(DataError, match="is a file or lies under one") as err:
+        with OutputLock(notes / "run"):
+            pass
+    assert str(notes / "run") in str(err.value) and notes.read_text() == "kept"
+    model = tmp_path / "model"  # `export` goes through the same lock
+    model.mkdir()
+    (model / "cameras.txt").write_text("1 PINHOLE 100 80 90 90 50 40\n")
+    (model / "images.txt").write_text("1 1 0 0 0 0 0 0 1 a.png\n\n")
+    (model / "points3D.txt").write_text("")
+    argv = ["export", "--model", model, "--output", notes / "run", "--format", "ply"]
+    assert main([str(a) for a in argv]) == 2
+    assert "is a file or lies under one" in capsys.readouterr().err
