@@ -66,6 +66,19 @@ def threads(text: str) -> int:
     return value
 
 
+def side_or_as_is(text: str) -> int:
+    """An argparse type: a longer side in pixels, 1 or more, or -1 (as is)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1 and value != -1:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: use a longer side of 1 pixel or more, or -1 to keep the size"
+        )
+    return value
+
+
 def positive_or_all(text: str) -> int | None:
     """An argparse type: a whole number 1 or more, or `all` (None: no limit)."""
     return None if text == "all" else positive(text)

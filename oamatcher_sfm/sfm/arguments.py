@@ -17,6 +17,7 @@ from ..options import (
     pixels,
     positive,
     positive_or_all,
+    side_or_as_is,
     threads,
 )
 
@@ -434,7 +435,7 @@ def export_options() -> dict[str, Option]:
         "--max-image-size": (
             "max_image_size",
             {
-                "type": int,
+                "type": side_or_as_is,
                 "metavar": "PX",
                 "help": "undistorted, scene-info: longer side at most PX (-1: as is)",
             },

@@ -103,3 +103,17 @@ def test_precision_reaches_the_matcher(table, config):
         conf = O.config_from_args(args, table(), config())
         with pytest.raises(DataError, match="--precision is for the oamatcher"):
             make_matcher_for(conf)
+
+
+def test_export_max_image_size_is_a_side_or_as_is(capsys):
+    p = argparse.ArgumentParser()
+    table = A.export_options()
+    O.add_options(p, table, ExportConfig())
+    for flag, value in (("1000", 1000), ("1", 1), ("-1", -1)):
+        args = p.parse_args(["--max-image-size", flag])
+        assert O.config_from_args(args, table, ExportConfig()).max_image_size == value
+    for flag in ("0", "-5", "big"):  # COLMAP's undistorter aborts on 0
+        with pytest.raises(SystemExit):
+            p.parse_args(["--max-image-size", flag])
+        err = capsys.readouterr().err
+        assert f"'{flag}': use a longer side of 1 pixel or more, or -1" in err
