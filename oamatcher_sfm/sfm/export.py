@@ -333,12 +333,13 @@ def read_model(model_dir: Path) -> pycolmap.Reconstruction:
 
 
 def check_images(rec: pycolmap.Reconstruction, images: Path) -> None:
-    """Every registered image of `rec` is a file in `images` (COLMAP's undistorter
-    skips a missing one with a log line, which would leave a model and a
-    scene_info.npz naming images that are not there).
+    """Every registered image of `rec` is a file in `images` that COLMAP reads at
+    its camera's size (its undistorter skips a missing one with a log line,
+    leaving a model and a scene_info.npz that name images that are not there,
+    and aborts the whole process on one of another size).
 
     Raises:
-        DataError: an image is missing.
+        DataError: an image is missing, unreadable or of another size.
     """
     names = [rec.images[i].name for i in rec.reg_image_ids()]
     missing = sorted(n for n in names if not (images / n).is_file())
@@ -348,6 +349,17 @@ def check_images(rec: pycolmap.Reconstruction, images: Path) -> None:
             f"--images {images} (first: {missing[0]}); give the folder the model "
             "was made from"
         )
+    for i in rec.reg_image_ids():
+        image, camera = rec.images[i], rec.cameras[rec.images[i].camera_id]
+        bitmap = pycolmap.Bitmap.read(str(images / image.name), False)
+        size = None if bitmap is None else (bitmap.width, bitmap.height)
+        if size != (camera.width, camera.height):
+            found = "cannot be read" if size is None else f"is {size[0]}x{size[1]}"
+            raise DataError(
+                f"image {images / image.name} {found} but its camera in the model "
+                f"is {camera.width}x{camera.height}; give the images the model "
+                "was made from"
+            )
 
 
 def check_text_names(rec: pycolmap.Reconstruction) -> None:

@@ -289,3 +289,32 @@ def test_a_scene_info_without_a_pair_is_refused(scene, tmp_path, capsys):
     assert rc == 2 and cap.err.count("\n") == 1
     assert "no two images of the model in" in cap.err and "see 61 3D points" in cap.err
     assert list(out.iterdir()) == []  # not even the undistorted images
+
+
+def test_images_that_do_not_fit_the_cameras_are_one_sentence(scene, tmp_path):
+    import subprocess
+    import sys
+
+    root, rec = scene
+    other = tmp_path / "other"
+    other.mkdir()
+    names = sorted(image.name for image in rec.images.values())
+    for name in names:
+        image = cv2.imread(str(root / "images" / name))
+        cv2.imwrite(str(other / name), cv2.resize(image, (80, 60)))
+    out = tmp_path / "out"
+
+    def export():  # in a process of its own: COLMAP aborted the whole process
+        argv = ["export", "--model", root / "model", "--images", other]
+        argv += ["--output", out, "--format", "undistorted"]
+        cli = [sys.executable, "-m", "oamatcher_sfm.cli", *map(str, argv)]
+        return subprocess.run(cli, capture_output=True, text=True, timeout=120)
+
+    done = export()
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    assert f"image {other / names[0]} is 80x60 but its camera" in done.stderr
+    (other / names[0]).write_bytes(b"not an image")
+    done = export()
+    assert done.returncode == 2
+    assert f"image {other / names[0]} cannot be read but its camera" in done.stderr
+    assert not out.exists()
