@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..options import Command, Option, device, image_output
+from ..options import Command, Option, device, image_output, pixels, positive
 
 
 def matcher_inputs() -> dict[str, Option]:
@@ -83,7 +83,7 @@ def eval_pose() -> Command:
         **run_inputs("eval-pose"),
         "--resize": (
             "resize",
-            {"type": int, "metavar": "PX", "help": "longer side override"},
+            {"type": pixels, "metavar": "PX", "help": "longer side override"},
         ),
     }
     options: dict[str, Option] = {
@@ -98,7 +98,7 @@ def eval_pose() -> Command:
         ),
         "--max-pairs": (
             "max_pairs",
-            {"type": int, "help": "first N pairs of each scene"},
+            {"type": positive, "help": "first N pairs of each scene"},
         ),
         "--min-overlap": (
             "min_overlap",
@@ -129,7 +129,7 @@ def eval_homography() -> Command:
         "--short-side": (
             "resize__short_side",
             {
-                "type": int,
+                "type": pixels,
                 "metavar": "PX",
                 "help": "shorter side images are matched at",
             },
@@ -176,7 +176,7 @@ def show_matches() -> Command:
         ),
     }
     options: dict[str, Option] = {
-        "--resize": ("resize__max_side", {"type": int, "metavar": "PX"}),
+        "--resize": ("resize__max_side", {"type": pixels, "metavar": "PX"}),
         "--ransac-px": ("ransac_px", {"type": float}),
         "--refine": (
             "refine__enabled",
