@@ -176,11 +176,18 @@ def to_json(data: Any) -> str:
     return json.dumps(clean(data), indent=2, allow_nan=False)
 
 
+EVAL_OUTPUTS = ("matches.h5", "summary.json", "pairs.csv", "figures")
+
+
 def output_folder(output: Path) -> Path:
-    """The output folder of an eval run, created if needed.
+    """The output folder of an eval run, created if needed: a new or empty one, or
+    that of an earlier eval run (its cache is reused, its results replaced).
 
     Raises:
-        DataError: `output`, or a folder above it, is a file.
+        DataError: `output`, or a folder above it, is a file, or it holds files
+            of something else (a reconstruction's matches.h5 and summary.json
+            would be written into), even with --overwrite, which deletes
+            matches.h5.
     """
     output = Path(output)
     try:
@@ -189,7 +196,28 @@ def output_folder(output: Path) -> Path:
         raise DataError(
             f"--output {output} is a file (or inside one); give a folder"
         ) from err
+    names = (p.name for p in output.iterdir() if not p.name.startswith("."))
+    foreign = sorted(n for n in names if n not in EVAL_OUTPUTS)
+    if not foreign and not _is_eval_summary(output / "summary.json"):
+        foreign = ["summary.json"]
+    if foreign:
+        raise DataError(
+            f"--output {output} holds files that are not of an eval run (first: "
+            f"{foreign[0]}); choose an empty folder or the output of an earlier "
+            "eval run"
+        )
     return output
+
+
+def _is_eval_summary(path: Path) -> bool:
+    """No file at `path`, or the summary.json of an eval run."""
+    try:
+        summary = json.loads(path.read_text())
+    except FileNotFoundError:
+        return True
+    except (OSError, ValueError):
+        return False
+    return isinstance(summary, dict) and {"matcher", "signature"} <= summary.keys()
 
 
 def write_json(path: Path, data: Any) -> None:

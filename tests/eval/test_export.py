@@ -101,3 +101,41 @@ def test_an_output_that_is_a_file_is_one_sentence(
             == f"error: --output {output} is a file (or inside one); give a folder\n"
         )
     assert taken.read_text() == "someone's notes"
+
+
+def test_an_output_of_something_else_is_left_as_it_was(shared_data, tmp_path, capsys):
+    from oamatcher_sfm.cli import main
+
+    graf = shared_data / "homography" / "graf"
+    data = tmp_path / "graf"
+    data.mkdir()
+    (data / "pairs.txt").write_text(
+        f"{graf}/img1.png {graf}/img2.png {graf}/H_img1_img2.txt\n"
+    )
+    run = tmp_path / "reconstruction"  # what `reconstruct` leaves
+    (run / "sparse" / "0").mkdir(parents=True)
+    (run / "summary.json").write_text('{"finished": true, "images_dir": "/photos"}')
+    (run / "matches.h5").write_bytes(b"the run's hloc matches")
+    notes = tmp_path / "notes"  # or a folder of someone's own summary
+    notes.mkdir()
+    (notes / "summary.json").write_text('{"mine": 1}')
+    before = {
+        p: p.read_bytes() for p in (*run.iterdir(), *notes.iterdir()) if p.is_file()
+    }
+    argv = ["eval-homography", "--data", str(data), "--matcher", "sift"]
+    for output, first in ((run, "sparse"), (notes, "summary.json")):
+        for extra in ([], ["--overwrite"]):
+            assert main([*argv, "--output", str(output), *extra]) == 2
+            err = capsys.readouterr().err
+            assert f"--output {output} holds files that are not of an eval run" in err
+            assert f"(first: {first})" in err
+    assert {p: p.read_bytes() for p in before} == before
+    assert sorted(p.name for p in notes.iterdir()) == ["summary.json"]
+    out = tmp_path / "eval"  # an earlier eval run's folder is reused
+    for _ in range(2):
+        assert main([*argv, "--output", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "matches.h5",
+        "pairs.csv",
+        "summary.json",
+    ]
