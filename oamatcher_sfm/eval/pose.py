@@ -261,6 +261,21 @@ def _matches(cache: MatchCache, item: tuple, conf: PoseEvalConfig) -> dict[str, 
 def _pair_items(
     scenes: list[SceneInfo], conf: PoseEvalConfig, images: Path | None
 ) -> list[tuple[str, ScenePair, Path, str]]:
+    """(scene name, pair, image root, cache key) of every pair evaluated.
+
+    Raises:
+        DataError: two scenes have one name, so their pairs would share cache
+            keys (and rows of the summary).
+    """
+    first: dict[str, Path] = {}
+    for info in scenes:
+        other = first.setdefault(info.name, info.path)
+        if other != info.path:
+            raise DataError(
+                f"the scene-info files {other} and {info.path} both name the scene "
+                f"{info.name!r}, and their matches would share one cache; rename a "
+                "folder or evaluate them into separate --output folders."
+            )
     items = []
     for info in scenes:
         root = Path(images) if images is not None else info.path.parent
