@@ -170,8 +170,9 @@ def export() -> Command:
         name="export",
         help="a model as COLMAP text/binary, PLY, nerfstudio, or undistorted for MVS",
         description="Write a COLMAP model (or a `reconstruct` output) in another "
-        "format: colmap-text, colmap-bin, ply, nerfstudio (transforms.json), or "
-        "undistorted (images + PINHOLE model for COLMAP MVS and Gaussian splatting).",
+        "format: colmap-text, colmap-bin, ply, nerfstudio (transforms.json), "
+        "undistorted (images + PINHOLE model for COLMAP MVS and Gaussian splatting), "
+        "or scene-info (the same + LoFTR's scene_info.npz, for eval-pose).",
         main=main,
         job=ExportJob,
         inputs={

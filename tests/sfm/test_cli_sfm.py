@@ -337,3 +337,11 @@ def test_run_script_statuses(capsys):
 
     assert run_script(interrupted) == 130
     assert "rerun the same command to resume" in capsys.readouterr().err
+
+
+def test_export_help_names_every_format():
+    from oamatcher_sfm.sfm.commands import export
+    from oamatcher_sfm.sfm.export import EXPORT_FORMATS
+
+    description = export().description
+    assert [f for f in EXPORT_FORMATS if f not in description] == []
