@@ -13,8 +13,10 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import math
 import time
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +32,9 @@ from ..io.h5 import names_to_pair, open_raw
 from ..io.images import read_image, to_gray_float
 from ..io.lists import write_text
 from ..matcher import AS_GIVEN, PairMatcher, make_matcher, matcher_signature
+from ..sfm.output import OutputLock
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -242,26 +247,41 @@ def cache_signature(
 
 
 class MatchCache:
-    """The h5 match cache of one evaluation run (a context manager).
+    """The h5 match cache of one evaluation run (a context manager), which holds
+    the lock of its folder (`OutputLock`) while open: one run at a time writes
+    the cache and the results beside it.
 
     ``signature`` (`cache_signature`) is stored; reopening with another raises
-    `DataError`.
+    `DataError`. ``fresh`` drops the cache first (once the folder is ours).
+
+    Raises:
+        DataError: another run holds the folder, or the signature differs.
     """
 
-    def __init__(self, path: Path, signature: str):
+    def __init__(self, path: Path, signature: str, fresh: bool = False):
         self.path = Path(path)
         self.signature = signature
+        self.fresh = fresh
         self._file: h5py.File | None = None
+        self._held = ExitStack()
 
     def __enter__(self) -> MatchCache:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open_raw(self.path, self.signature)
+        with ExitStack() as held:
+            lock = held.enter_context(OutputLock(self.path.parent))
+            if lock.taken_over:
+                logger.warning(lock.taken_over)
+            if self.fresh:
+                self.path.unlink(missing_ok=True)
+            self._file = open_raw(self.path, self.signature)
+            self._held = held.pop_all()
         return self
 
     def __exit__(self, *exc) -> None:
         if self._file is not None:
             self._file.close()
             self._file = None
+        self._held.close()
 
     @property
     def file(self) -> h5py.File:

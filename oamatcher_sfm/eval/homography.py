@@ -226,9 +226,7 @@ def run_homography_eval(
     output = output_folder(job.output)
     pairs = load_homography_pairs(data)
     signature = cache_signature(matcher, conf.resize, job.signature)
-    if job.overwrite:
-        (output / "matches.h5").unlink(missing_ok=True)
-    with MatchCache(output / "matches.h5", signature) as cache:
+    with MatchCache(output / "matches.h5", signature, job.overwrite) as cache:
         rows = _evaluate(pairs, matcher, cache, conf)
         sequences = dict.fromkeys(r["sequence"] for r in rows)
         summary = {

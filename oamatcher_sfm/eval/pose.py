@@ -207,9 +207,7 @@ def run_pose_eval(
     if not items:
         raise DataError("no pairs to evaluate (check --min-overlap / the scene info).")
     signature = cache_signature(matcher, conf.resize, job.signature)
-    if job.overwrite:
-        (output / "matches.h5").unlink(missing_ok=True)
-    with MatchCache(output / "matches.h5", signature) as cache:
+    with MatchCache(output / "matches.h5", signature, job.overwrite) as cache:
         rows = _evaluate(items, matcher, cache, conf)
         summary = {
             "matcher": job.matcher,

@@ -139,3 +139,28 @@ def test_an_output_of_something_else_is_left_as_it_was(shared_data, tmp_path, ca
         "pairs.csv",
         "summary.json",
     ]
+
+
+def test_one_run_at_a_time_holds_the_cache_and_its_folder(tmp_path):
+    result = {
+        "keypoints0": np.array([[1.0, 2.0]]),
+        "keypoints1": np.array([[3.0, 4.0]]),
+        "scores": np.array([0.5]),
+        "time_s": 0.1,
+        "size0": (8, 8),
+        "size1": (8, 8),
+    }
+    path = tmp_path / "run" / "matches.h5"
+    with MatchCache(path, "sift a") as cache:
+        cache.write("s/a_s/b", result)
+        # a second run, rematching with --overwrite, while the first writes
+        with pytest.raises(DataError, match=r"--output .*run is in use by another"):
+            MatchCache(path, "sift a", fresh=True).__enter__()
+        assert "s/a_s/b" in cache
+    with MatchCache(path, "sift a") as cache:  # released: cached, then dropped
+        assert "s/a_s/b" in cache
+    with MatchCache(path, "sift a", fresh=True) as cache:
+        assert "s/a_s/b" not in cache
+    with pytest.raises(DataError, match="other matcher settings"):
+        MatchCache(path, "sift b").__enter__()
+    assert [p.name for p in path.parent.iterdir()] == ["matches.h5"]  # no lock left
