@@ -140,14 +140,14 @@ def adjust_tracks(
     todo = np.flatnonzero((level > 0) & (size[np.maximum(ref, 0)] >= conf.min_length))
     stats.tracks = int(np.sum(level == 0))
     stats.observations = int(len(todo))
+    if not len(todo):  # every track shorter than min_length (few, scattered matches)
+        stats.time_s = time.perf_counter() - start
+        return merged, stats
     cache = PyramidCache(paths, replace(refine, cache_size=max(refine.cache_size, 4)))
     group = image_of[ref[todo]] * len(names) + image_of[todo]
     order = np.argsort(group, kind="stable")
     todo, group = todo[order], group[order]
-    # with no observation to adjust (one pair: tracks of two) there is no group,
-    # where the two ends alone would make one empty group
-    change = np.r_[True, group[1:] != group[:-1], True] if len(todo) else [True]
-    bounds = np.flatnonzero(change)
+    bounds = np.flatnonzero(np.r_[True, group[1:] != group[:-1], True])
     accepted = np.zeros(n, bool)
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
         idx = todo[a:b]

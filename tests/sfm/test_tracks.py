@@ -124,3 +124,22 @@ def test_tracks_of_one_pair_are_left_as_they_are(shared_data, tmp_path):
     assert stats.observations == 0 and stats.adjusted == 0
     for name, points in merged.keypoints.items():
         assert np.array_equal(adjusted.keypoints[name], points)
+
+
+def test_no_track_long_enough_leaves_the_keypoints_as_they_are(tmp_path):
+    from oamatcher_sfm.sfm.merge import Merged
+
+    # Two-view tracks only (a-b, c-d), none of the 3 observations tracks need.
+    keypoints = {n: np.array([[10.0, 20.0], [30.0, 40.0]]) for n in "abcd"}
+    one = (np.array([[0, 1]]), np.array([0.9], np.float32))
+    merged = Merged(
+        keypoints,
+        {n: np.ones(2, np.float32) for n in "abcd"},
+        {("a", "b"): one, ("c", "d"): one},
+        {("a", "b"): np.eye(2)[None], ("c", "d"): np.eye(2)[None]},
+    )
+    paths = {n: tmp_path / f"{n}.png" for n in "abcd"}  # never read
+    out, stats = adjust_tracks(merged, paths, TrackConfig(min_length=3))
+    assert (stats.observations, stats.adjusted) == (0, 0)
+    for name in "abcd":
+        np.testing.assert_array_equal(out.keypoints[name], keypoints[name])
