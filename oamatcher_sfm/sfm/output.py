@@ -153,14 +153,24 @@ def finished(output: Path) -> bool:
         return False
 
 
-def check_output(output: Path, overwrite: bool) -> None:
-    """Refuse a finished run without `overwrite`, a file, or a folder of foreign
-    files; writes nothing.
+def check_output(output: Path, overwrite: bool, inputs: tuple[Path, ...] = ()) -> None:
+    """Refuse a finished run without `overwrite`, a file, a folder of foreign
+    files, or one where the derived files replaced at the end would remove
+    `inputs` (what the run reads: `--output proj` of a COLMAP project whose
+    reference model is `proj/sparse/0`); writes nothing.
 
     Raises:
         DataError: one of these.
     """
     output = Path(output)
+    for name in DERIVED:
+        where = output.resolve() / name
+        for read in map(Path.resolve, map(Path, inputs)):
+            if where == read or where in read.parents:
+                raise DataError(
+                    f"--output {output} would replace {output / name}, which holds "
+                    f"{read} that the run reads; choose another --output"
+                )
     if output.exists() and not output.is_dir():
         raise DataError(f"--output {output} is a file; give a folder")
     if finished(output) and not overwrite:

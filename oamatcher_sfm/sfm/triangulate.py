@@ -92,7 +92,7 @@ def triangulate(
     """
     ref = read_reference(reference)
     output = Path(output)
-    check_output(output, conf.overwrite)
+    check_output(output, conf.overwrite, (Path(reference), Path(images)))
     if matcher is None:
         matcher = make_matcher_for(conf)
     with OutputLock(output) as lock:

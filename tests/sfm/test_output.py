@@ -194,3 +194,33 @@ def test_an_output_inside_a_file_is_one_sentence(tmp_path, capsys):
     argv = ["export", "--model", model, "--output", notes / "run", "--format", "ply"]
     assert main([str(a) for a in argv]) == 2
     assert "is a file or lies under one" in capsys.readouterr().err
+
+
+def test_triangulate_never_replaces_the_reference_it_reads(tmp_path, capsys):
+    import numpy as np
+    import pycolmap
+
+    from oamatcher_sfm.sfm.output import check_output
+
+    project = tmp_path / "project"  # COLMAP's layout: images/ and sparse/0 inside
+    reference = project / "sparse" / "0"
+    reference.mkdir(parents=True)
+    pycolmap.set_random_seed(1)
+    opts = pycolmap.SyntheticDatasetOptions(num_frames_per_rig=3, num_points3D=40)
+    opts.camera_width, opts.camera_height = 160, 120
+    rec = pycolmap.synthesize_dataset(opts)
+    rec.write_binary(str(reference))
+    (project / "images").mkdir()
+    rng = np.random.default_rng(0)
+    for image in rec.images.values():
+        pixels = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+        cv2.imwrite(str(project / "images" / image.name), pixels)
+    before = {p.name: p.read_bytes() for p in reference.iterdir()}
+    argv = ["triangulate", "--reference", reference, "--images", project / "images"]
+    argv += ["--output", project, "--overwrite", "--matcher", "sift"]
+    assert main([str(a) for a in argv]) == 2
+    assert reference.is_dir()  # refused before matching (a failed run removed it)
+    assert {p.name: p.read_bytes() for p in reference.iterdir()} == before
+    err = capsys.readouterr().err
+    assert f"would replace {project / 'sparse'}, which holds {reference}" in err
+    check_output(project / "sparse" / "0", True, (reference,))  # beside it: fine
