@@ -179,11 +179,20 @@ def check_output(output: Path, overwrite: bool, inputs: tuple[Path, ...] = ()) -
             "to replace it (cached matches are reused) or choose another --output"
         )
     ours = any((output / n).exists() for n in ("summary.json", "reconstruct.log"))
-    if output.is_dir() and _foreign_files(output) and not ours and not overwrite:
-        raise DataError(
-            f"--output {output} is not empty and holds no oamatcher-sfm run; choose "
-            "an empty folder or pass --overwrite to write into it"
-        )
+    if output.is_dir() and _foreign_files(output) and not ours:
+        if not overwrite:
+            raise DataError(
+                f"--output {output} is not empty and holds no oamatcher-sfm run; "
+                "choose an empty folder or pass --overwrite to write into it"
+            )
+        # --overwrite writes beside someone's files, never over them: the end of
+        # the run replaces these names, failed or not
+        taken = [n for n in DERIVED if (output / n).exists()]
+        if taken:
+            raise DataError(
+                f"--output {output} holds no oamatcher-sfm run, and the run would "
+                f"replace its {', '.join(taken)}; choose another --output"
+            )
 
 
 def _foreign_files(output: Path) -> bool:

@@ -123,6 +123,12 @@ def test_foreign_output_folder_is_left_alone(tmp_path, capsys):
     rc, err = _run(capsys, "--images", images, "--output", out, "--matcher", "sift")
     assert rc == 2 and "holds no oamatcher-sfm run" in err
     assert (out / "database.db").read_bytes() == b"someone else's database"
+    # --overwrite writes beside someone's files, never over them
+    args = ["--images", images, "--output", out, "--matcher", "sift", "--overwrite"]
+    rc, err = _run(capsys, *args)
+    assert rc == 2 and "would replace its database.db; choose another" in err
+    assert sorted(p.name for p in out.iterdir()) == ["database.db"]
+    assert (out / "database.db").read_bytes() == b"someone else's database"
 
 
 def test_match_command_shards(tmp_path, capsys):
