@@ -39,6 +39,28 @@ def split_line(line: str, path: Path, num: int) -> list[str]:
         ) from err
 
 
+def read_lines(path: Path, what: str) -> list[str]:
+    """The lines of the list file `path` (`what` names it in the messages).
+
+    A byte-order mark, as Windows editors write, is not taken for part of the
+    first name.
+
+    Raises:
+        DataError: `path` is not a readable file of UTF-8 text.
+    """
+    try:
+        return Path(path).read_text(encoding="utf-8-sig").splitlines()
+    except UnicodeDecodeError as err:
+        raise DataError(
+            f"{what} {path} is not a text file (byte {err.start} is not UTF-8); "
+            "pass a list with one entry per line"
+        ) from err
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError) as err:
+        raise DataError(
+            f"{what} {path} is not a file; pass a list with one entry per line"
+        ) from err
+
+
 def write_lines(path: Path, lines: Iterable[str]) -> Path:
     """Write `lines` (each ending in a newline) to `path` atomically."""
     write_text(path, "".join(lines))

@@ -21,6 +21,7 @@ import pycolmap
 
 from ..errors import DataError, ImageError
 from ..io.images import decode_image, is_image_file, upright_to_raw
+from ..io.lists import read_lines
 
 logger = logging.getLogger(__name__)
 
@@ -80,13 +81,14 @@ def read_image_list(path: Path, root: Path) -> list[str]:
     and `#` comments skipped), in the file's order, repeats dropped.
 
     Raises:
-        DataError: the list is missing or empty, or names files not under `root`.
+        DataError: the list is missing, not text or empty, or names files not
+            under `root`.
     """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"image list {path} does not exist; one name per line")
     names = []
-    for line in path.read_text().splitlines():
+    for line in read_lines(path, "image list"):
         name = line.split("#", 1)[0].strip()
         if name and name not in names:
             names.append(name)

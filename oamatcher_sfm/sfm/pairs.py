@@ -17,7 +17,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError
-from ..io.lists import check_new, quote_name, split_line, write_lines
+from ..io.lists import check_new, quote_name, read_lines, split_line, write_lines
 from .retrieval import ImageSet, RetrievalConfig, rank_images
 
 logger = logging.getLogger(__name__)
@@ -50,7 +50,8 @@ def read_pairs(path: Path) -> list[Pair]:
     """Read a pairs file; blank lines and `#` comments are ignored.
 
     Raises:
-        DataError: the file is missing or a line does not hold two names.
+        DataError: the file is missing or not text, or a line does not hold two
+            names.
     """
     path = Path(path)
     if not path.is_file():
@@ -59,7 +60,7 @@ def read_pairs(path: Path) -> list[Pair]:
             "line per pair or use `oamatcher-sfm pairs`"
         )
     pairs = []
-    for num, line in enumerate(path.read_text().splitlines(), 1):
+    for num, line in enumerate(read_lines(path, "pairs file"), 1):
         parts = split_line(line, path, num)
         if not parts:
             continue

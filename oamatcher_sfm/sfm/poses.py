@@ -15,7 +15,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError
-from ..io.lists import quote_name, split_line, write_lines
+from ..io.lists import quote_name, read_lines, split_line, write_lines
 
 
 def resolve_model(model: Path) -> tuple[Path, Path | None]:
@@ -54,10 +54,11 @@ def read_query_list(path: Path) -> tuple[list[str], dict[str, pycolmap.Camera]]:
     Lines are `name` or hloc's `name MODEL WIDTH HEIGHT PARAMS...`.
 
     Raises:
-        DataError: a line has a camera that COLMAP does not accept.
+        DataError: the list is missing or not text, or a line has a camera that
+            COLMAP does not accept.
     """
     names, cameras = [], {}
-    for num, line in enumerate(Path(path).read_text().splitlines(), 1):
+    for num, line in enumerate(read_lines(path, "query list"), 1):
         parts = split_line(line, path, num)
         if not parts:
             continue
@@ -94,13 +95,13 @@ def read_poses(path: Path) -> dict[str, pycolmap.Rigid3d]:
     """Read a poses file written by `write_poses` (or hloc).
 
     Raises:
-        DataError: the file is missing or a line is not a pose.
+        DataError: the file is missing or not text, or a line is not a pose.
     """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"poses file {path} does not exist")
     poses = {}
-    for num, line in enumerate(path.read_text().splitlines(), 1):
+    for num, line in enumerate(read_lines(path, "poses file"), 1):
         parts = split_line(line, path, num)
         if not parts:
             continue

@@ -8,6 +8,7 @@ from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.io.lists import (
     check_new,
     quote_name,
+    read_lines,
     split_line,
     write_lines,
     write_text,
@@ -54,3 +55,30 @@ def test_an_existing_file_is_replaced_only_when_asked(tmp_path):
     with pytest.raises(DataError, match="poses file .*poses.txt already exists"):
         check_new(path, False, "poses file")
     check_new(path, True, "poses file")
+
+
+def test_every_list_reader_says_what_is_wrong_with_a_file_that_is_not_a_list(
+    tmp_path, shared_data
+):
+    from oamatcher_sfm.sfm.images import read_image_list
+    from oamatcher_sfm.sfm.pairs import read_pairs
+    from oamatcher_sfm.sfm.poses import read_poses, read_query_list
+
+    photo = shared_data / "strecha" / "fountain-P11" / "images" / "0000.jpg"
+    readers = {
+        "pairs file": read_pairs,
+        "query list": read_query_list,
+        "poses file": read_poses,
+        "image list": lambda p: read_image_list(p, tmp_path),
+    }
+    for what, read in readers.items():
+        with pytest.raises(DataError, match=f"{what} .*0000.jpg is not a text file"):
+            read(photo)  # a photo passed where the list goes
+    with pytest.raises(DataError, match="query list .* is not a file"):
+        read_query_list(tmp_path)  # a folder
+    with pytest.raises(DataError, match="query list .*none.txt is not a file"):
+        read_query_list(tmp_path / "none.txt")
+    # Windows editors start the file with a byte-order mark: not part of a name.
+    (tmp_path / "pairs.txt").write_text("\ufeffa.jpg b.jpg\n", encoding="utf-8")
+    assert read_lines(tmp_path / "pairs.txt", "pairs file") == ["a.jpg b.jpg"]
+    assert read_pairs(tmp_path / "pairs.txt") == [("a.jpg", "b.jpg")]
