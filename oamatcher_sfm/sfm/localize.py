@@ -59,7 +59,7 @@ from ..io.align import (
 from ..io.geometry import ImagePoints, from_colmap, to_colmap
 from ..io.lists import check_new, write_text
 from .pair_run import db_matcher, mask_of, rectifies, reuses_features, scale_search
-from .poses import read_query_list, resolve_model, write_poses
+from .poses import read_model, read_query_list, resolve_model, write_poses
 from .refine import PyramidCache
 from .retrieval import ImageSet, RetrievalConfig, rank_images
 from .upright import (
@@ -675,7 +675,8 @@ def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
     localized; 1 when none was.
 
     Raises:
-        DataError: no model or no image folder for it, or no queries.
+        DataError: no readable model with a registered image, no image folder
+            for it, or no queries.
     """
     from ..matcher import make_matcher_for
 
@@ -687,8 +688,14 @@ def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
     if images is None:
         raise DataError(f"pass --images: the image folder of the model {model_dir}")
     queries = read_queries(job)
+    model = read_model(model_dir)
+    if model.num_reg_images() == 0 or model.num_points3D() == 0:
+        raise DataError(
+            f"the model in {model_dir} has no registered image or no 3D point to "
+            "localize against; pass a reconstruction (`oamatcher-sfm triangulate "
+            "--reference MODEL` adds points to known poses)"
+        )
     matcher = make_matcher_for(conf)
-    model = pycolmap.Reconstruction(str(model_dir))
     start = time.perf_counter()
     results = localize(model, images, queries, matcher, conf.localize)
     extra = {"model": str(model_dir), "matcher": conf.matcher}

@@ -296,13 +296,13 @@ def reference_model(path: Path | None) -> pycolmap.Reconstruction | None:
     """The prior model at `path` (a model folder or a `reconstruct` run), or None.
 
     Raises:
-        DataError: no model there.
+        DataError: no model there, or one pycolmap cannot read.
     """
     if path is None:
         return None
-    from .poses import resolve_model
+    from .poses import read_model, resolve_model
 
-    return pycolmap.Reconstruction(str(resolve_model(path)[0]))
+    return read_model(resolve_model(path)[0])
 
 
 def check_reference(

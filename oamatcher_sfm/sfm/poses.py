@@ -48,6 +48,22 @@ def resolve_model(model: Path) -> tuple[Path, Path | None]:
     )
 
 
+def read_model(model_dir: Path) -> pycolmap.Reconstruction:
+    """The COLMAP model in `model_dir` (a folder `resolve_model` found).
+
+    Raises:
+        DataError: pycolmap cannot read it (a truncated or corrupt file).
+    """
+    try:
+        return pycolmap.Reconstruction(str(model_dir))
+    # a corrupt file's counts and ids surface as any of these from pycolmap
+    except (RuntimeError, ValueError, IndexError, MemoryError) as err:
+        raise DataError(
+            f"cannot read the COLMAP model in {model_dir} ({err}); repair it or "
+            "export it again from COLMAP"
+        ) from err
+
+
 def read_query_list(path: Path) -> tuple[list[str], dict[str, pycolmap.Camera]]:
     """Names, and cameras where given, from a query list.
 

@@ -307,6 +307,35 @@ def test_query_list_poses_and_model_resolution(tmp_path):
     assert model_dir == tmp_path / "run" / "sparse" / "0" and str(images) == "/x/images"
 
 
+def test_a_corrupt_or_pointless_model_is_refused_before_matching(scene, tmp_path):
+    from oamatcher_sfm.sfm.localize import LocalizeJob, main
+    from oamatcher_sfm.sfm.pairs import reference_model
+
+    model, _, _, root, _ = scene
+    conf = LocalizeRunConfig(matcher="sift")
+    # images.bin cut short (IndexError), images.txt cut mid-line (ValueError)
+    for ext, write in ("bin", model.write_binary), ("txt", model.write_text):
+        bad = tmp_path / ext
+        bad.mkdir()
+        write(str(bad))
+        images = bad / f"images.{ext}"
+        images.write_bytes(images.read_bytes()[:300])
+        job = LocalizeJob(bad, root / "q", tmp_path / "poses.txt", images=root / "db")
+        with pytest.raises(DataError, match=f"cannot read the COLMAP model in .*{ext}"):
+            main(conf, job)
+        with pytest.raises(DataError, match=f"cannot read the COLMAP model in .*{ext}"):
+            reference_model(bad)
+    # known poses without 3D points (a ground-truth model): nothing to lift to
+    points = copy.deepcopy(model)
+    for point_id in list(points.points3D):
+        points.delete_point3D(point_id)
+    (tmp_path / "gt").mkdir()
+    points.write_binary(str(tmp_path / "gt"))
+    with pytest.raises(DataError, match="no registered image or no 3D point"):
+        main(conf, replace(job, model=tmp_path / "gt"))
+    assert not job.output.exists()
+
+
 def _sample_run(tmp, matcher: str):
     """The embedded sample reconstructed under `tmp` from 8 of its 10 views with
     `matcher`: (sample folder, run folder, the two names held out)."""
