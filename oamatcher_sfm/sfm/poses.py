@@ -83,10 +83,15 @@ def read_query_list(path: Path) -> tuple[list[str], dict[str, pycolmap.Camera]]:
             continue
         try:
             model, w, h = parts[1], int(parts[2]), int(parts[3])
+            if w < 1 or h < 1:
+                raise ValueError("the width and height must be positive")
             camera = pycolmap.Camera.create_from_model_name(0, model, 1.0, w, h)
             camera.params = [float(p) for p in parts[4:]]
             if not camera.verify_params():
                 raise ValueError("wrong number of parameters")
+            focal = camera.params[camera.focal_length_idxs()]
+            if not np.isfinite(camera.params).all() or (focal <= 0).any():
+                raise ValueError("the parameters must be finite, the focal positive")
         except (IndexError, ValueError) as err:
             raise DataError(
                 f"line {num} of {path}: `{line.strip()}` is not `name MODEL W H "

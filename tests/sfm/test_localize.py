@@ -279,6 +279,16 @@ def test_query_list_poses_and_model_resolution(tmp_path):
     (tmp_path / "bad.txt").write_text("c.jpg PINHOLE 640 480 500\n")
     with pytest.raises(DataError, match="line 1"):
         read_query_list(tmp_path / "bad.txt")
+    # sizes pycolmap rejects with a TypeError, cameras no pose can come from
+    for size, params, why in (
+        ("-640 480", "500 500 320 240", "width and height must be positive"),
+        ("640 0", "500 500 320 240", "width and height must be positive"),
+        ("640 480", "nan 500 320 240", "finite, the focal positive"),
+        ("640 480", "-500 600 320 240", "finite, the focal positive"),
+    ):
+        (tmp_path / "bad.txt").write_text(f"c.jpg PINHOLE {size} {params}\n")
+        with pytest.raises(DataError, match=f"line 1 of .*bad.txt.*{why}"):
+            read_query_list(tmp_path / "bad.txt")
     pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0, 0, 1.0, 1])), [1, 2, 3])
     write_poses(tmp_path / "p.txt", {"x.jpg": pose})
     line = (tmp_path / "p.txt").read_text().split()
