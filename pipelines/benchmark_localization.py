@@ -350,6 +350,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", type=Path, default=base.work)
     p.add_argument("--output", type=Path, default=base.work / "results.json")
     args = p.parse_args(argv)
+    strecha = args.data / "strecha"
+    missing = [s for s in args.scenes if not (strecha / s / "sparse_gt").is_dir()]
+    if missing:  # checked before any scene is reconstructed
+        p.error(
+            f"no scene {', '.join(missing)} with images/ and sparse_gt/ in {strecha}; "
+            "pass --data, the staged data folder, and its Strecha --scenes"
+        )
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
     conf = replace(
         base, data=args.data, scenes=tuple(args.scenes), matchers=tuple(args.matchers),

@@ -149,9 +149,20 @@ def main(argv: list[str] | None = None) -> int:
         mapper=replace(base.mapper, mapper=args.mapper), overwrite=True,
         progress=False,
     )  # fmt: skip
+    if not args.data.is_dir():
+        parser.error(f"--data {args.data} is not a folder; pass the scenes' folder")
     names = args.scenes or sorted(
         p.name for p in args.data.iterdir() if (p / "sparse_gt").is_dir()
     )
+    # checked before any scene runs, not found hours into the benchmark
+    missing = [n for n in names if not (args.data / n / "images").is_dir()]
+    if missing or not names:
+        parser.error(
+            f"no scene {', '.join(missing)} with images/ in {args.data}; "
+            "check --data and --scenes"
+            if missing
+            else f"no scene with sparse_gt/ in {args.data}; pass --data or --scenes"
+        )
     report = {"config": vars(args) | {"work": str(args.work)}, "scenes": {}}
     for name in names:
         report["scenes"][name] = {

@@ -351,3 +351,29 @@ def test_export_help_names_every_format():
 
     description = export().description
     assert [f for f in EXPORT_FORMATS if f not in description] == []
+
+
+def test_benchmarks_refuse_scenes_they_cannot_find_before_running(tmp_path, capsys):
+    import runpy
+
+    calls = {
+        "benchmark_sfm": [
+            (["--scenes", "nope"], "no scene nope with images/ in"),
+            (["--data", str(tmp_path)], "no scene with sparse_gt/ in"),
+            (["--data", str(tmp_path / "none")], "is not a folder"),
+        ],
+        "benchmark_localization": [
+            (["--scenes", "nope"], "no scene nope with images/ and sparse_gt/"),
+            (["--data", str(tmp_path)], "no scene fountain-P11, Herz-Jesus-P8"),
+        ],
+    }
+    pipelines = Path(__file__).resolve().parents[2] / "pipelines"
+    for script, cases in calls.items():
+        # run_path registers the module while it runs, as its dataclasses need
+        main = runpy.run_path(str(pipelines / f"{script}.py"), run_name=script)["main"]
+        for argv, message in cases:
+            output = ["--output", str(tmp_path / "report.json")]
+            with pytest.raises(SystemExit) as stop:
+                main([*argv, *output, "--work", str(tmp_path / "work")])
+            assert stop.value.code == 2 and message in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written
