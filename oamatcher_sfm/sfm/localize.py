@@ -234,6 +234,7 @@ def select_database(
 
 
 UNREADABLE = "unreadable query"  # the reason of a query whose image is not read
+NO_DATABASE = "no database image"  # the reason of a query matched with none
 
 
 @dataclass
@@ -426,7 +427,12 @@ class _Localizer:
     ) -> None:
         res.db_images = [d for d in db_list if d in self.reg]
         if not res.db_images:
-            res.reason = "no database image selected (retrieval returned none)"
+            res.reason = (
+                f"{NO_DATABASE} to match: none of the {len(db_list)} named for it "
+                f"(such as {db_list[0]!r}) is registered in the model"
+                if db_list
+                else f"{NO_DATABASE} to match (none retrieved, or none in --db-pairs)"
+            )
             return
         p2d, pid = self._correspondences(res, info)
         if camera is None:
@@ -643,11 +649,12 @@ def search_hint(conf: LocalizeRunConfig, results: Sequence[QueryResult]) -> str 
     """What to try when queries are not localized: the network matches neither
     across turns of the pixels, nor across large zoom changes, nor from far to
     the side unless asked to (the searches not already on). None when every
-    query whose image could be read is localized, or for SIFT."""
+    query whose image could be read and that had database images to match is
+    localized, or for SIFT."""
     failed = [
         r.name
         for r in results
-        if r.pose is None and not r.reason.startswith(UNREADABLE)
+        if r.pose is None and not r.reason.startswith((UNREADABLE, NO_DATABASE))
     ]
     one = len(failed) == 1
     are, see = ("it is", "it sees") if one else ("they are", "they see")

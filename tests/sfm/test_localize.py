@@ -180,6 +180,23 @@ def test_failures_are_reported_not_dropped(scene, tmp_path):
     )
 
 
+def test_db_pairs_naming_images_outside_the_model_say_so(scene):
+    model, pose, camera, root, _ = scene
+    matcher = GeometricMatcher(model, pose, camera)
+    db = {"query.png": ["not_in_model.png"]}  # other.png: not in the pairs file
+    queries = Queries(["query.png", "other.png"], root / "q", {}, db)
+    named, left_out = localize(model, root / "db", queries, matcher, QUIET)
+    assert named.pose is None and named.reason == (
+        "no database image to match: none of the 1 named for it "
+        "(such as 'not_in_model.png') is registered in the model"
+    )
+    assert left_out.reason == (
+        "no database image to match (none retrieved, or none in --db-pairs)"
+    )
+    # matching searches cannot help a query that was matched with nothing
+    assert search_hint(LocalizeRunConfig(), [named, left_out]) is None
+
+
 def test_lift_snaps_to_nearest_keypoint_with_a_3d_point():
     image = pycolmap.Image(
         name="a", keypoints=np.array([[10.5, 10.5], [20.5, 10.5], [30.5, 10.5]])
