@@ -688,6 +688,11 @@ def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
     from ..matcher import make_matcher_for
 
     log_path = job.log or job.output.with_suffix(job.output.suffix + ".json")
+    if log_path.resolve() == job.output.resolve():
+        raise DataError(
+            f"--log {log_path} is the poses file --output; the log would replace "
+            "the poses: give it another name (default: OUTPUT.json)"
+        )
     check_new(job.output, job.overwrite, "poses file")
     check_new(log_path, job.overwrite, "log")
     model_dir, images = resolve_model(job.model)

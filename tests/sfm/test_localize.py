@@ -363,6 +363,18 @@ def test_a_corrupt_or_pointless_model_is_refused_before_matching(scene, tmp_path
     assert not job.output.exists()
 
 
+def test_a_log_that_would_replace_the_poses_is_refused(scene, tmp_path):
+    from oamatcher_sfm.sfm.localize import LocalizeJob, main
+
+    model, _, _, root, _ = scene
+    model.write_binary(str(tmp_path))
+    poses = tmp_path / "poses.txt"
+    job = LocalizeJob(tmp_path, root / "q", poses, images=root / "db", log=poses)
+    with pytest.raises(DataError, match="--log .*poses.txt is the poses file"):
+        main(LocalizeRunConfig(matcher="sift"), job)
+    assert not poses.exists()
+
+
 def _sample_run(tmp, matcher: str):
     """The embedded sample reconstructed under `tmp` from 8 of its 10 views with
     `matcher`: (sample folder, run folder, the two names held out)."""
