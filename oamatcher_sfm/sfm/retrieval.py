@@ -289,6 +289,9 @@ def _training_set(database: Any, counts: Mapping[int, int]) -> np.ndarray:
     return np.concatenate(parts) if parts else np.zeros((0, 128), np.uint8)
 
 
+MIN_WORDS = 16  # the smallest vocabulary; faiss needs a descriptor per word
+
+
 def _build_vocab_tree(descriptors: np.ndarray, conf: RetrievalConfig, path: Path):
     import pycolmap
 
@@ -298,7 +301,9 @@ def _build_vocab_tree(descriptors: np.ndarray, conf: RetrievalConfig, path: Path
     # many hurt with distractors (29 images: mAP 0.85 with 4096 words, 0.98
     # with 2048); see `benchmark_localization.py`.
     per_word = conf.descriptors_per_word
-    words = int(max(16, min(conf.num_visual_words, len(descriptors) // per_word)))
+    words = int(
+        max(MIN_WORDS, min(conf.num_visual_words, len(descriptors) // per_word))
+    )
     # The vocabulary's k-means draws from COLMAP's process-wide generator (it
     # has no seed option): seeded, a rerun ranks, and so pairs, the same.
     pycolmap.set_random_seed(0)
@@ -351,6 +356,12 @@ def rank_vocab_tree(
             if not counts:
                 raise DataError(f"no readable database images under {db.root}")
             training = _training_set(database, counts)
+            if len(training) < MIN_WORDS:  # faiss cannot cluster them into words
+                raise DataError(
+                    f"the database images under {db.root} hold {len(training)} "
+                    "SIFT features, too few for a vocabulary tree (blank or "
+                    "featureless photos?); use --retrieval gist or backbone"
+                )
             tree = Path(tmp) / "tree.bin"
             words = _build_vocab_tree(training, conf, tree)
             # Query images are indexed too and may take places in a query's

@@ -164,6 +164,13 @@ def test_unknown_method_and_empty_database(tmp_path):
         rank_images(ImageSet(tmp_path, ["a.jpg"]), conf=netvlad)
     with pytest.raises(DataError, match="no database images"):
         rank_images(ImageSet(tmp_path, []))
+    # flat grey photos: no SIFT feature to train the vocabulary on
+    import cv2
+
+    for name in "ab":
+        cv2.imwrite(str(tmp_path / f"{name}.png"), np.full((64, 64, 3), 128, np.uint8))
+    with pytest.raises(DataError, match="hold 0 SIFT features, too few"):
+        rank_images(ImageSet(tmp_path, ["a.png", "b.png"]))
 
 
 def test_the_vocabulary_trains_on_a_bounded_seeded_subset(monkeypatch, tmp_path):
