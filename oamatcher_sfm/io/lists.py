@@ -89,8 +89,11 @@ def check_new(path: Path, overwrite: bool, what: str) -> None:
     """Refuse to replace an existing file unless asked to, before any work.
 
     Raises:
-        DataError: `path` exists and `overwrite` is False.
+        DataError: `path` exists and `overwrite` is False, or is a folder (no
+            file can replace it, and the run would fail only at its end).
     """
+    if Path(path).is_dir():
+        raise DataError(f"{what} {path} is a folder; pass the path of a file in it")
     if Path(path).exists() and not overwrite:
         raise DataError(
             f"{what} {path} already exists; pass --overwrite to replace it or "

@@ -55,6 +55,8 @@ def test_an_existing_file_is_replaced_only_when_asked(tmp_path):
     with pytest.raises(DataError, match="poses file .*poses.txt already exists"):
         check_new(path, False, "poses file")
     check_new(path, True, "poses file")
+    with pytest.raises(DataError, match="poses file .* is a folder"):
+        check_new(tmp_path, True, "poses file")  # even with --overwrite
 
 
 def test_every_list_reader_says_what_is_wrong_with_a_file_that_is_not_a_list(
