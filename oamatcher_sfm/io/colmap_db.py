@@ -110,12 +110,16 @@ def make_camera(image: ImageRecord, conf: CameraConfig) -> pycolmap.Camera:
             values = [float(v) for v in conf.params.split(",")]
         except ValueError:
             values = []
-        if len(values) != len(camera.params):
+        fits = len(values) == len(camera.params) and np.isfinite(values).all()
+        if fits:
+            camera.params = values
+            fits = (camera.params[camera.focal_length_idxs()] > 0).all()
+        if not fits:
             raise DataError(
                 f"--camera-params {conf.params!r} must be {len(camera.params)} "
-                f"comma-separated numbers for {conf.model} ({camera.params_info})"
+                f"comma-separated numbers for {conf.model} ({camera.params_info}), "
+                "finite, the focal lengths positive"
             )
-        camera.params = values
         camera.has_prior_focal_length = True
     return camera
 

@@ -99,7 +99,11 @@ def test_known_camera_params(tmp_path):
         (cam,) = db.read_all_cameras()
     np.testing.assert_allclose(cam.params, [500, 501, 320.5, 240.25])
     assert cam.has_prior_focal_length
-    with pytest.raises(DataError, match="4 comma-separated numbers for PINHOLE"):
-        colmap_db.create_database(
-            tmp_path / "bad.db", IMAGES[:1], CameraConfig(model="PINHOLE", params="1,2")
-        )
+    # too few, not finite (the mapper then made no model), a negative focal
+    for k, params in enumerate(["1,2", "500,500,nan,240", "-500,500,320,240"]):
+        with pytest.raises(DataError, match="4 comma-separated numbers for PINHOLE"):
+            colmap_db.create_database(
+                tmp_path / f"bad{k}.db",
+                IMAGES[:1],
+                CameraConfig(model="PINHOLE", params=params),
+            )
