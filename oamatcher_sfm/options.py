@@ -53,30 +53,26 @@ positive = at_least(1)
 pixels = at_least(64)  # a longer side to match at; the 1/8 grid needs cells
 
 
-def threads(text: str) -> int:
-    """An argparse type: a number of threads, 1 or more, or -1 (every core)."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1 and value != -1:
-        raise argparse.ArgumentTypeError(
-            f"{text!r}: use 1 thread or more, or -1 for every core"
-        )
-    return value
+def one_or_more_or_minus_one(unit: str, minus_one: str) -> Callable[[str], int]:
+    """An argparse type: a whole number of `unit`s, 1 or more, or -1 (what
+    `minus_one` says it means)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = 0
+        if value < 1 and value != -1:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: use 1 {unit} or more, or -1 {minus_one}"
+            )
+        return value
+
+    return parse
 
 
-def side_or_as_is(text: str) -> int:
-    """An argparse type: a longer side in pixels, 1 or more, or -1 (as is)."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1 and value != -1:
-        raise argparse.ArgumentTypeError(
-            f"{text!r}: use a longer side of 1 pixel or more, or -1 to keep the size"
-        )
-    return value
+threads = one_or_more_or_minus_one("thread", "for every core")
+side_or_as_is = one_or_more_or_minus_one("pixel", "to keep the size")
 
 
 def positive_or_all(text: str) -> int | None:

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ..options import Command
+from ..options import Command, positive
 from .config import PRESETS, TrainConfig, preset
 
 
@@ -25,17 +25,6 @@ def _multiple_of_8(text: str) -> int:
         value = 0
     if value <= 0 or value % 8:
         raise argparse.ArgumentTypeError(f"{text!r} is not a positive multiple of 8")
-    return value
-
-
-def _positive(text: str) -> int:
-    """An integer of at least 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a positive integer")
     return value
 
 
@@ -103,7 +92,7 @@ _OPTIONS: dict[str, tuple[str, Callable[[str], Any], str]] = {
     "--warmup-steps": ("optim__warmup_steps", int, "linear warm-up steps"),
     "--decay-every": ("optim__decay_every", int, "steps between x0.5 drops"),
     "--grad-clip": ("optim__grad_clip", float, "max gradient norm"),
-    "--batch-size": ("trainer__batch_size", _positive, "pairs per process and step"),
+    "--batch-size": ("trainer__batch_size", positive, "pairs per process and step"),
     "--steps": ("trainer__max_steps", int, "total optimiser steps"),
     "--precision": (
         "trainer__precision",
@@ -112,7 +101,7 @@ _OPTIONS: dict[str, tuple[str, Callable[[str], Any], str]] = {
     ),
     "--checkpoint-every": ("trainer__checkpoint_every_s", float, "seconds"),
     "--validate-every": ("trainer__validate_every", int, "steps (0: never)"),
-    "--log-every": ("trainer__log_every", _positive, "steps between log lines"),
+    "--log-every": ("trainer__log_every", positive, "steps between log lines"),
     "--seed": ("trainer__seed", int, "seed of data and initialisation"),
     "--until": ("trainer__until", _utc_time, "stop at HH:MM UTC with a checkpoint"),
     "--max-minutes": ("trainer__max_minutes", float, "stop after this many minutes"),

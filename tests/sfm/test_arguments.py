@@ -116,4 +116,4 @@ def test_export_max_image_size_is_a_side_or_as_is(capsys):
         with pytest.raises(SystemExit):
             p.parse_args(["--max-image-size", flag])
         err = capsys.readouterr().err
-        assert f"'{flag}': use a longer side of 1 pixel or more, or -1" in err
+        assert f"'{flag}': use 1 pixel or more, or -1 to keep the size" in err

@@ -35,8 +35,8 @@ def test_train_options_map_to_config():
         ("--until", "25:00", "'25:00' is not HH:MM"),
         ("--precision", "fp16", "'fp16' is not one of"),
         ("--model-preset", "huge", "'huge' is not paper or small"),
-        ("--log-every", "0", "'0' is not a positive integer"),
-        ("--batch-size", "0", "'0' is not a positive integer"),
+        ("--log-every", "0", "must be 1 or more, got 0"),
+        ("--batch-size", "0", "must be 1 or more, got 0"),
     ],
 )
 def test_malformed_options_are_one_line_before_training(flag, value, says, capsys):

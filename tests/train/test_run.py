@@ -24,20 +24,26 @@ def test_a_photo_folder_of_one_photo_trains_on_it(shared_data, tmp_path):
     assert train[0]["image0"].shape == (1, 64, 64) and len(val) == 1
 
 
+def _one_step(shared_data, **changes):
+    """A one-step homography run on 64 x 64 crops of the training photos."""
+    settings = {
+        "data__root": str(shared_data / "train_photos"),
+        "data__height": 64,
+        "data__width": 64,
+        "data__val_pairs": 1,
+        "trainer__max_steps": 1,
+        "trainer__validate_every": 0,
+    }
+    return preset("homography").replace(**{**settings, **changes})
+
+
 def test_a_run_folder_another_live_run_holds_is_refused(shared_data, tmp_path):
     out = tmp_path / "run"
     out.mkdir()
     lock = out / ".oamatcher-sfm.lock"
     other = {"pid": os.getppid(), "host": socket.gethostname(), "command": "train"}
     lock.write_text(json.dumps(other))
-    cfg = preset("homography").replace(
-        data__root=str(shared_data / "train_photos"),
-        data__height=64,
-        data__width=64,
-        data__val_pairs=1,
-        trainer__max_steps=1,
-        trainer__validate_every=0,
-    )
+    cfg = _one_step(shared_data)
     with pytest.raises(
         DataError, match=f"in use by another run \\(pid {os.getppid()}"
     ) as e:
@@ -50,27 +56,17 @@ def test_a_model_without_its_training_checkpoint_is_not_replaced(shared_data, tm
     out = tmp_path / "run"
     out.mkdir()
     (out / "model.pt").write_bytes(b"weights of an earlier run")
-    cfg = preset("homography").replace(
-        data__root=str(shared_data / "train_photos"),
-        data__height=64,
-        data__width=64,
-        data__val_pairs=1,
-        trainer__max_steps=1,
-        trainer__validate_every=0,
-    )
+    cfg = _one_step(shared_data)
     with pytest.raises(DataError, match="holds a model.pt but no last.pt"):
         train(cfg, out, device="cpu")
     assert (out / "model.pt").read_bytes() == b"weights of an earlier run"
 
 
 def test_no_validation_pairs_write_no_validation_metrics(shared_data, tmp_path, caplog):
-    cfg = preset("homography").replace(
-        data__root=str(shared_data / "train_photos"),
-        data__height=64,
-        data__width=64,
+    cfg = _one_step(
+        shared_data,
         data__val_pairs=0,
         max_matches_train=32,
-        trainer__max_steps=1,
         trainer__validate_every=1,
         trainer__precision="fp32",
     )
