@@ -339,10 +339,9 @@ def check_reference(
             "camera poses alone)"
         )
     if outside:
-        logger.warning(
-            "%d of %d images are not in %s (such as %r) and get no %s pairs",
-            len(outside), len(names), source, outside[0], method,
-        )  # fmt: skip
+        counts = len(outside), len(names)
+        msg = "%d of %d images are not in %s (such as %r) and get no %s pairs"
+        logger.warning(msg, *counts, source, outside[0], method)
 
 
 def check_model(
