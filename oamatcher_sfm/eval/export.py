@@ -3,9 +3,10 @@
 The cache (``matches.h5`` of an eval output folder) is keyed by pair as the raw match
 cache of `sfm/h5.py` (``keypoints0``, ``keypoints1``, ``scores``, in pixels of the
 images as stored) and adds what the benchmarks report: ``time_s`` and the image
-sizes as attributes, the overlap masks when the matcher predicts them. Its
-``matcher`` attribute records the matcher and the resize protocol; a rerun with the
-same settings only recomputes the metrics.
+sizes as attributes, the overlap masks when the matcher predicts them, and the
+sha256 of both image files. Its ``matcher`` attribute records the matcher and the
+resize protocol; a rerun with the same settings only recomputes the metrics, and
+matches again only the pairs whose files changed.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from ..errors import DataError
 from ..io.align import RefineConfig, kept_matches, refine_images
 from ..io.geometry import ImagePoints, scale_points
 from ..io.h5 import names_to_pair, open_raw
-from ..io.images import read_image, to_gray_float
+from ..io.images import file_digest, read_image, to_gray_float
 from ..io.lists import write_text
 from ..matcher import AS_GIVEN, PairMatcher, make_matcher, matcher_signature
 from ..sfm.output import OutputLock
@@ -115,7 +116,9 @@ def protocol_scale(size: tuple[int, int], conf: ResizeConfig) -> float:
 def match_pair(
     matcher: PairMatcher, path0: Path, path1: Path, resize: ResizeConfig
 ) -> dict[str, Any]:
-    """Match two image files at the protocol size; keypoints back in stored pixels."""
+    """Match two image files at the protocol size; keypoints back in stored pixels,
+    with the sha256 of both files (``digests``, what the cache keys them on)."""
+    digests = file_digest(path0), file_digest(path1)
     image0, image1 = read_image(path0), read_image(path1)
     small0, s0 = resize_for_protocol(image0, resize)
     small1, s1 = resize_for_protocol(image1, resize)
@@ -129,6 +132,7 @@ def match_pair(
         "time_s": elapsed,
         "size0": (image0.shape[1], image0.shape[0]),
         "size1": (image1.shape[1], image1.shape[0]),
+        "digests": digests,
     }
     for key in ("overlap_mask0", "overlap_mask1"):
         if out.get(key) is not None:
@@ -252,7 +256,9 @@ class MatchCache:
     the cache and the results beside it.
 
     ``signature`` (`cache_signature`) is stored; reopening with another raises
-    `DataError`. ``fresh`` drops the cache first (once the folder is ours).
+    `DataError`. ``fresh`` drops the cache first (once the folder is ours). Each
+    pair stores the sha256 of its two image files: `holds` is false for a pair
+    whose files changed since (the same names, other pixels).
 
     Raises:
         DataError: another run holds the folder, or the signature differs.
@@ -293,8 +299,18 @@ class MatchCache:
         group = self.file.get(key)
         return group is not None and bool(group.attrs.get("complete", False))
 
+    def holds(self, key: str, paths: tuple[Path, Path]) -> bool:
+        """Whether pair `key` is cached whole, matched from the files at `paths`
+        as they are now."""
+        if key not in self:
+            return False
+        attrs = self.file[key].attrs
+        stored = tuple(str(attrs.get(f"sha256_{i}", "")) for i in (0, 1))
+        return stored == tuple(file_digest(p) for p in paths)
+
     def write(self, key: str, result: dict[str, Any]) -> None:
-        """Write one pair whole, then flag it complete (safe against interruption)."""
+        """Write one pair whole (with the sha256 of its files, ``digests``, when
+        given), then flag it complete (safe against interruption)."""
         if key in self.file:
             del self.file[key]
         group = self.file.create_group(key)
@@ -307,6 +323,8 @@ class MatchCache:
         group.attrs["time_s"] = float(result["time_s"])
         group.attrs["size0"] = np.asarray(result["size0"], np.int64)
         group.attrs["size1"] = np.asarray(result["size1"], np.int64)
+        for i, digest in enumerate(result.get("digests", ())):
+            group.attrs[f"sha256_{i}"] = digest
         group.attrs["complete"] = True
         self.file.flush()
 

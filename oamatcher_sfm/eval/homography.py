@@ -258,7 +258,7 @@ def _evaluate(
         key = pair_key(
             f"{pair.sequence}/{pair.image0}", f"{pair.sequence}/{pair.image1}"
         )
-        if key not in cache:
+        if not cache.holds(key, _paths(pair)):
             cache.write(key, match_pair(matcher, *_paths(pair), conf.resize))
             if (k + 1) % 10 == 0 or k + 1 == len(pairs):
                 logger.info("matched %d / %d pairs", k + 1, len(pairs))

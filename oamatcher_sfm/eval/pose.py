@@ -238,7 +238,7 @@ def _evaluate(
     rows = []
     for k, (scene, pair, root, key) in enumerate(items):
         paths = (root / pair.image0, root / pair.image1)
-        if key not in cache:
+        if not cache.holds(key, paths):
             cache.write(key, match_pair(matcher, *paths, conf.resize))
             if (k + 1) % 10 == 0 or k + 1 == len(items):
                 logger.info("matched %d / %d pairs", k + 1, len(items))

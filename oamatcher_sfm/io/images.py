@@ -8,6 +8,7 @@ into the stored (raw) pixel frame when callers need it.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -71,6 +72,11 @@ def decode_image(data: bytes, path: str | Path) -> np.ndarray:
     if image is None:
         raise ImageError(path, "not a readable image (corrupt or unknown format)")
     return _to_rgb8(image)
+
+
+def file_digest(path: str | Path) -> str:
+    """The sha256 of the file's bytes: what caches of matches of it are keyed on."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def write_image(path: str | Path, bgr: np.ndarray) -> Path:

@@ -273,3 +273,32 @@ def test_the_evals_take_the_matchers_precision(tmp_path, command):
     spec = args.command_spec
     job = spec.job(**{key: getattr(args, key) for key, _ in spec.inputs.values()})
     assert job.precision == "bf16" and job_matcher(job).precision == "bf16"
+
+
+def test_a_cached_pair_whose_image_changed_is_matched_again(shared_data, tmp_path):
+    graf = shared_data / "homography" / "graf"
+    data = tmp_path / "seq"
+    data.mkdir()
+    for name in ("img1.png", "img2.png", "H_img1_img2.txt"):
+        (data / name).write_bytes((graf / name).read_bytes())
+    (data / "pairs.txt").write_text("img1.png img2.png H_img1_img2.txt\n")
+    H = np.loadtxt(graf / "H_img1_img2.txt")
+
+    class Counting(ExactHomographyMatcher):
+        calls = 0
+
+        def match(self, image0, image1):
+            Counting.calls += 1
+            return super().match(image0, image1)
+
+    matcher = Counting(H, (800, 640), (800, 640))
+    job = EvalJob(output=tmp_path / "out", matcher="exact", signature="exact")
+    conf = HomographyEvalConfig(refine=RefineConfig(enabled=False))
+    run_homography_eval(data, matcher, job, conf)
+    run_homography_eval(data, matcher, job, conf)
+    assert Counting.calls == 1  # the second run read the cache
+    # the same name, the same pixels, other bytes: a file the cache has not seen
+    pixels = cv2.imread(str(data / "img2.png"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(data / "img2.png"), pixels, [cv2.IMWRITE_PNG_COMPRESSION, 0])
+    summary = run_homography_eval(data, matcher, job, conf)
+    assert Counting.calls == 2 and summary["corner<1px"] == 1.0
