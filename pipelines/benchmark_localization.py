@@ -39,6 +39,7 @@ import pycolmap
 from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
+from oamatcher_sfm.io.lists import write_text
 from oamatcher_sfm.matcher import make_matcher
 from oamatcher_sfm.sfm.localize import LocalizeConfig, Queries, localize
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
@@ -367,8 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     report = run(conf)
     report["time_s"] = round(time.perf_counter() - start, 1)
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(report, indent=2, default=str))
+    write_text(args.output, json.dumps(report, indent=2, default=str))
     print(json.dumps(report["summary"], indent=2))
     print(f"-> {args.output}")
     return 0

@@ -39,6 +39,7 @@ import pycolmap
 from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
+from oamatcher_sfm.io.lists import write_text
 from oamatcher_sfm.sfm.mapping import MAPPERS
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
 from oamatcher_sfm.sfm.upright import UPRIGHT_MODES
@@ -173,8 +174,7 @@ def main(argv: list[str] | None = None) -> int:
             against_sift(report["scenes"][name], args.work / name)
         print(json.dumps({name: report["scenes"][name]}, default=str), flush=True)
     out = args.output or args.work / "benchmark_sfm.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2, default=str))
+    write_text(out, json.dumps(report, indent=2, default=str))
     print(f"wrote {out}")
     return 0
 

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from oamatcher_sfm.cli import run_script
+from oamatcher_sfm.io.lists import write_text
 from oamatcher_sfm.model.oamatcher import MatchOptions
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -487,7 +488,7 @@ def main(argv: list[str] | None = None) -> dict:
         text = json.dumps({"results": rows}, indent=1)
         print(text)
         if args.out:
-            args.out.write_text(text)
+            write_text(args.out, text)
         return {"results": rows}
     for s in args.sizes:
         reps = args.repeats if max(size(s)) <= 1000 else 1
@@ -546,7 +547,7 @@ def main(argv: list[str] | None = None) -> dict:
     text = json.dumps(result, indent=1)
     print(text)
     if args.out:
-        args.out.write_text(text)
+        write_text(args.out, text)
     return result
 
 
