@@ -434,6 +434,16 @@ class _Localizer:
                 else f"{NO_DATABASE} to match (none retrieved, or none in --db-pairs)"
             )
             return
+        if camera is not None and (camera.width, camera.height) != (
+            info.width,
+            info.height,
+        ):  # its points are in the stored pixels: other intrinsics, a wrong pose
+            res.reason = (
+                f"its camera in the query list is {camera.width}x{camera.height} but "
+                f"the image is stored at {info.width}x{info.height}; give the "
+                "intrinsics of the image as stored"
+            )
+            return
         p2d, pid = self._correspondences(res, info)
         if camera is None:
             camera, prior = query_camera(info, self.conf)

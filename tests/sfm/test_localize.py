@@ -180,6 +180,22 @@ def test_failures_are_reported_not_dropped(scene, tmp_path):
     )
 
 
+def test_a_given_camera_of_another_size_than_the_query_is_refused(scene):
+    model, pose, camera, root, db = scene
+    matcher = GeometricMatcher(model, pose, camera)
+    w, h = camera.width, camera.height
+    model_name = camera.model.name
+    twice = pycolmap.Camera.create_from_model_name(0, model_name, 1, 2 * w, 2 * h)
+    twice.params = camera.params * 2  # the same camera at twice the resolution
+    queries = Queries(["query.png"], root / "q", {"query.png": twice}, db)
+    (res,) = localize(model, root / "db", queries, matcher, QUIET)
+    assert res.pose is None and res.num_matches == 0  # refused before matching
+    assert res.reason == (
+        f"its camera in the query list is {2 * w}x{2 * h} but the image is stored "
+        f"at {w}x{h}; give the intrinsics of the image as stored"
+    )
+
+
 def test_db_pairs_naming_images_outside_the_model_say_so(scene):
     model, pose, camera, root, _ = scene
     matcher = GeometricMatcher(model, pose, camera)
