@@ -28,7 +28,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from ..errors import CheckpointError
+from ..errors import CheckpointError, DataError
 from ..model.checkpoint import save_checkpoint
 from .config import TrainConfig
 from .distributed import DistContext, single_process
@@ -327,9 +327,15 @@ class Trainer:
         being lost."""
         try:
             return next(data_iter)
-        except Exception:
+        except Exception as err:
             self.save()
-            raise
+            sentence = worker_error(err)
+            if sentence is None:
+                raise
+            raise DataError(
+                f"{sentence}; {self.out_dir / 'last.pt'} holds step {self.step}: "
+                "mend the data and rerun the same command to resume"
+            ) from err
 
     def _validate(self) -> dict | None:
         if self.rank != 0 or self.validate_fn is None:
@@ -374,6 +380,17 @@ def load_model_payload(model: nn.Module, payload: dict, path: Path) -> None:
             "with the checkpoint's config or start a fresh run directory."
         )
     model.load_state_dict(payload["state_dict"])
+
+
+def worker_error(err: Exception) -> str | None:
+    """The message of the error a data-loader worker raised, or None for an error
+    of this process. PyTorch passes a worker's error on with the worker's
+    traceback in its text, as a RuntimeError when it cannot rebuild the error's
+    type: its last line is the error itself, `module.Type: message`."""
+    text = str(err).rstrip()
+    if "Original Traceback" not in text:
+        return None
+    return text.splitlines()[-1].split(": ", 1)[-1]
 
 
 def load_init_weights(model: nn.Module, path: str | Path) -> None:

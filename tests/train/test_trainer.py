@@ -9,7 +9,7 @@ from datetime import datetime, timezone
 import pytest
 import torch
 
-from oamatcher_sfm.errors import CheckpointError, DataError
+from oamatcher_sfm.errors import CheckpointError, DataError, ImageError
 from oamatcher_sfm.model.checkpoint import load_checkpoint
 from oamatcher_sfm.model.oamatcher import OAMatcher
 from oamatcher_sfm.train.config import OptimConfig, TrainConfig
@@ -127,11 +127,29 @@ class _FailsFrom:
         return self.dataset[n]
 
 
+class _UnreadableFrom(_FailsFrom):
+    """``dataset`` whose photo of item ``first_bad`` on is unreadable: an error
+    PyTorch cannot rebuild in the training process (it takes two arguments)."""
+
+    def __getitem__(self, n: int) -> dict:
+        if n >= self.first_bad:
+            raise ImageError(f"photo{n}.jpg", "truncated")
+        return self.dataset[n]
+
+
 def test_a_data_error_ends_the_run_with_its_steps_saved(shared_data, tmp_path):
     cfg, ds = _tiny(shared_data)
+    assert cfg.data.num_workers == 1  # the error comes from a data-loader worker
     failing = _new(cfg, _FailsFrom(ds, 3), tmp_path)
-    with pytest.raises(DataError, match="cannot read item 3"):
+    with pytest.raises(DataError) as err:
         failing.fit(max_steps=6)
+    assert str(err.value) == (  # one sentence, not the worker's traceback
+        f"cannot read item 3; {tmp_path / 'last.pt'} holds step 3: mend the data "
+        "and rerun the same command to resume"
+    )
+    unreadable = _new(cfg, _UnreadableFrom(ds, 1), tmp_path / "b")
+    with pytest.raises(DataError, match=r"^cannot read image photo1.jpg: truncated; "):
+        unreadable.fit(max_steps=3)
     resumed = _new(cfg, ds, tmp_path)
     resumed.load(tmp_path / "last.pt")
     assert resumed.step == 3  # the three steps before the error are kept
