@@ -28,11 +28,13 @@ def shared_data() -> Path:
 def pipeline_script():
     """A script of ``pipelines/`` as a module: ``pipeline_script("train_campaign")``."""
     import importlib.util
+    import sys
 
     def load(name: str):
         path = Path(__file__).resolve().parents[1] / "pipelines" / f"{name}.py"
         spec = importlib.util.spec_from_file_location(name, path)
         module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module  # where dataclasses look their module up
         spec.loader.exec_module(module)
         return module
 

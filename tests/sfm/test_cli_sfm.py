@@ -353,9 +353,9 @@ def test_export_help_names_every_format():
     assert [f for f in EXPORT_FORMATS if f not in description] == []
 
 
-def test_benchmarks_refuse_scenes_they_cannot_find_before_running(tmp_path, capsys):
-    import runpy
-
+def test_benchmarks_refuse_scenes_they_cannot_find_before_running(
+    tmp_path, capsys, pipeline_script
+):
     calls = {
         "benchmark_sfm": [
             (["--scenes", "nope"], "no scene nope with images/ in"),
@@ -367,10 +367,8 @@ def test_benchmarks_refuse_scenes_they_cannot_find_before_running(tmp_path, caps
             (["--data", str(tmp_path)], "no scene fountain-P11, Herz-Jesus-P8"),
         ],
     }
-    pipelines = Path(__file__).resolve().parents[2] / "pipelines"
     for script, cases in calls.items():
-        # run_path registers the module while it runs, as its dataclasses need
-        main = runpy.run_path(str(pipelines / f"{script}.py"), run_name=script)["main"]
+        main = pipeline_script(script).main
         for argv, message in cases:
             output = ["--output", str(tmp_path / "report.json")]
             with pytest.raises(SystemExit) as stop:
