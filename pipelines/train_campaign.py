@@ -53,6 +53,7 @@ from oamatcher_sfm.eval.metrics import paired_bootstrap, pose_auc, proportions_u
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
 from oamatcher_sfm.memory import retain_freed_memory
 from oamatcher_sfm.model.checkpoint import load_checkpoint
+from oamatcher_sfm.sfm.output import OutputLock
 from oamatcher_sfm.train.arguments import MEMORY_FLAG
 from oamatcher_sfm.train.campaign import (
     GENERATIONS,
@@ -278,8 +279,11 @@ def train(args: argparse.Namespace) -> int:
         minutes = max((deadline - time.time()) / 60, 1e-3)
     phases = GENERATIONS[args.generation](args.scenes)
     todo = Campaign(phases, args.state, args.runs, init=args.init, start=args.start)
+    # one campaign at a time: two would write the state file over each other
+    lock = OutputLock(args.state.parent, f".{args.state.name}.lock", flag="--state")
     try:
-        info = run_campaign(todo, minutes, args.device, args.phase_end)
+        with lock:
+            info = run_campaign(todo, minutes, args.device, args.phase_end)
     except KeyboardInterrupt:
         print(f"interrupted; {args.state} holds the campaign: rerun to resume")
         return 130

@@ -4,7 +4,9 @@ mid-phase or at the next phase with nothing else on disk; and the ship rule."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import socket
 
 import numpy as np
 import pytest
@@ -297,6 +299,14 @@ def test_campaign_script_refuses_a_bad_start_or_state_in_one_sentence(
     err = capsys.readouterr().err
     assert "state.pt" in err and "Traceback" not in err
     assert state.read_bytes() == b"not a campaign"
+    state.unlink()  # a campaign running in another process holds the state file
+    lock = tmp_path / ".state.pt.lock"
+    other = {"pid": os.getppid(), "host": socket.gethostname(), "command": "train"}
+    lock.write_text(json.dumps(other))
+    assert script.main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"--state {tmp_path} is in use by another run (pid {os.getppid()}" in err
+    assert not state.exists() and lock.exists()
 
 
 def test_campaign_stops_at_the_end_of_a_phase_when_asked(
