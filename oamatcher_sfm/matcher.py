@@ -88,6 +88,23 @@ class MatcherConfig:
     photo_refine: bool = True
 
 
+def check_ranges(conf: MatcherConfig) -> None:
+    """Raises ValueError, in one sentence, for a `MatcherConfig` number with which
+    matching would find nothing (a longer side under 8 pixels: one padded cell; a
+    threshold above 1) or not run (a batch size under 1)."""
+    if conf.resize_max is not None and conf.resize_max < 8:
+        raise ValueError(
+            f"resize_max {conf.resize_max}: give None (as given) or at least 8"
+        )
+    if conf.threshold is not None and not 0 <= conf.threshold <= 1:
+        raise ValueError(
+            f"threshold {conf.threshold}: give None (the checkpoint's) or a "
+            "confidence between 0 and 1"
+        )
+    if conf.batch_size < 1:
+        raise ValueError(f"batch_size {conf.batch_size}: give at least 1")
+
+
 def _pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -135,6 +152,7 @@ class Matcher:
             raise ValueError(
                 f"precision '{self.conf.precision}': use {', '.join(PRECISIONS)}"
             )
+        check_ranges(self.conf)
         self.device = _pick_device(device if device != "auto" else self.conf.device)
         if model is None:
             model = self._load(weights)

@@ -287,3 +287,31 @@ def test_scale_search_tries_only_the_pairs_that_need_it(shared_data):
     assert needs_search(ten, 7) and not needs_search(ten, 8)
     assert needs_search(hundred, 49) and not needs_search(hundred, 50)
     assert needs_search({"keypoints0": np.zeros((0, 2))}, 0)
+
+
+@pytest.mark.parametrize(
+    ("changed", "named"),
+    [
+        ({"resize_max": -5}, "resize_max -5"),
+        ({"resize_max": 0}, "resize_max 0"),
+        ({"threshold": 1.5}, "threshold 1.5"),
+        ({"threshold": -0.1}, "threshold -0.1"),
+        ({"batch_size": 0}, "batch_size 0"),
+    ],
+)
+def test_config_values_that_would_match_nothing_are_refused(changed, named):
+    # Unchecked, resize_max -5 shrank every image to one pixel and threshold 1.5
+    # kept no match (both silently: zero matches), and batch_size 0 failed in
+    # range() deep in match_pairs.
+    conf = replace(MatcherConfig(precision="fp32"), **changed)
+    with pytest.raises(ValueError, match=named):
+        Matcher(conf=conf, device="cpu", model=tiny_model())
+
+
+def test_config_values_at_the_edges_of_their_ranges_match():
+    a, b = _images()
+    conf = MatcherConfig(resize_max=8, threshold=0.0, batch_size=1, precision="fp32")
+    out = Matcher(conf=conf, device="cpu", model=tiny_model()).match(a, b)
+    assert out["overlap_mask0"].shape == (1, 1)
+    conf = replace(conf, resize_max=64, threshold=1.0)
+    Matcher(conf=conf, device="cpu", model=tiny_model()).match(a, b)
