@@ -106,9 +106,20 @@ def check_ranges(conf: MatcherConfig) -> None:
 
 
 def _pick_device(name: str) -> torch.device:
+    """The torch device of `MatcherConfig.device`; ValueError, in one sentence, for
+    a name torch does not know or a GPU this machine does not have."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"device {name!r}: use auto, cpu or cuda[:i]") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            f"device {name!r}: this machine has no CUDA GPU that torch can use; "
+            "use device='cpu' or 'auto'"
+        )
+    return device
 
 
 def _valid_cells(h: int, w: int, hp: int, wp: int) -> torch.Tensor:

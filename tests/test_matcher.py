@@ -315,3 +315,14 @@ def test_config_values_at_the_edges_of_their_ranges_match():
     assert out["overlap_mask0"].shape == (1, 1)
     conf = replace(conf, resize_max=64, threshold=1.0)
     Matcher(conf=conf, device="cpu", model=tiny_model()).match(a, b)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a machine without a GPU")
+def test_a_device_this_machine_lacks_is_named_in_one_sentence():
+    # torch alone says "Torch not compiled with CUDA enabled" (an AssertionError)
+    # from deep inside model.to, or lists its device types for a typo.
+    for name in ("cuda", "cuda:1"):
+        with pytest.raises(ValueError, match=f"device '{name}'.*no CUDA GPU"):
+            Matcher(conf=MatcherConfig(device=name), model=tiny_model())
+    with pytest.raises(ValueError, match="device 'gpu': use auto, cpu or cuda"):
+        Matcher(device="gpu", model=tiny_model())
