@@ -136,12 +136,19 @@ def _to_rgb8(image: np.ndarray) -> np.ndarray:
 
 
 def to_gray_float(image: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 RGB or (H, W) gray -> (H, W) float32 in [0, 1]."""
+    """(H, W, 3 or 4) RGB[A] or (H, W[, 1]) gray, uint8, uint16 or float in [0, 1]
+    -> (H, W) float32 in [0, 1]."""
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[..., 0]
+    if image.dtype == np.uint16:
+        image = image.astype(np.float32) / 65535.0
+    elif image.dtype != np.uint8:
+        image = image.astype(np.float32)  # cvtColor takes no float64 or bool
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     if image.dtype == np.uint8:
         return image.astype(np.float32) / 255.0
-    return image.astype(np.float32)
+    return image
 
 
 def resize_max_side(

@@ -56,6 +56,28 @@ def test_sixteen_bit_gray_and_alpha(tmp_path):
     assert im.shape == (8, 10, 3) and im[0, 0, 0] == 200 and im[0, 0, 2] == 0
 
 
+def test_gray_float_of_arrays_of_every_depth_and_channel_count():
+    # uint16 was passed on unscaled (values up to 65535: the matcher found next to
+    # nothing) and float64 or (H, W, 1) arrays failed inside cv2.cvtColor.
+    rgb = np.zeros((2, 3, 3), np.uint8)
+    rgb[0, 0] = (255, 0, 0)  # red: 0.299 of white in BT.601 gray
+    rgb[1, 2] = (255, 255, 255)
+    want = to_gray_float(rgb)
+    assert want.dtype == np.float32
+    assert want[0, 0] == pytest.approx(0.299, abs=2e-3) and want[1, 2] == 1.0
+    for same in (
+        rgb.astype(np.uint16) * 257,
+        rgb / 255.0,  # float64
+        np.dstack([rgb, np.full((2, 3), 255, np.uint8)]),  # RGBA
+    ):
+        got = to_gray_float(same)
+        assert got.dtype == np.float32 and got.shape == (2, 3)
+        np.testing.assert_allclose(got, want, atol=2e-3)
+    gray = np.array([[0, 32768, 65535]], np.uint16)[..., None]  # (1, 3, 1)
+    np.testing.assert_allclose(to_gray_float(gray), [[0, 0.5, 1]], atol=1e-4)
+    np.testing.assert_array_equal(to_gray_float(np.eye(2, dtype=bool)), np.eye(2))
+
+
 def test_bad_files_name_the_file(tmp_path):
     (tmp_path / "empty.jpg").write_bytes(b"")
     (tmp_path / "text.jpg").write_text("not an image")
