@@ -88,6 +88,26 @@ class MatcherConfig:
     photo_refine: bool = True
 
 
+def check_intensities(gray: np.ndarray, dtype: np.dtype) -> None:
+    """Raises ValueError, in one sentence, for an image (``gray``, from an array of
+    ``dtype``) with NaN or infinite pixels, which leave no match, or beyond [0, 1],
+    as floats of 0..255 are, which the network was not trained on."""
+    if not np.isfinite(gray).all():
+        raise ValueError(
+            "the image has NaN or infinite pixels; replace them (e.g. np.nan_to_num)"
+        )
+    low, high = float(gray.min()), float(gray.max())
+    if low < -INTENSITY_SLACK or high > 1 + INTENSITY_SLACK:
+        raise ValueError(
+            f"the {dtype} image has values from {low:g} to {high:g}; give uint8, "
+            "uint16 or floats in [0, 1] (divide 0..255 floats by 255)"
+        )
+
+
+# resampling (area, linear) can overshoot [0, 1] by rounding
+INTENSITY_SLACK = 1e-3
+
+
 def check_ranges(conf: MatcherConfig) -> None:
     """Raises ValueError, in one sentence, for a `MatcherConfig` number with which
     matching would find nothing (a longer side under 8 pixels: one padded cell; a
@@ -223,6 +243,7 @@ class Matcher:
                 f"image of shape {image.shape}: need (H, W[, 3]), H, W >= 8"
             )
         photo = to_gray_float(image)
+        check_intensities(photo, image.dtype)
         h0, w0 = photo.shape
         gray, scale = resize_max_side(photo, self.conf.resize_max)
         if mask is not None and np.shape(mask) != (h0, w0):

@@ -326,3 +326,29 @@ def test_a_device_this_machine_lacks_is_named_in_one_sentence():
             Matcher(conf=MatcherConfig(device=name), model=tiny_model())
     with pytest.raises(ValueError, match="device 'gpu': use auto, cpu or cuda"):
         Matcher(device="gpu", model=tiny_model())
+
+
+def test_images_with_nan_or_0_to_255_floats_are_refused():
+    # Both used to come back as zero matches (NaN spreads over every cell) or as
+    # matches of an input the network was not trained on, with no word why.
+    a, b = _images()
+    m = Matcher(
+        conf=MatcherConfig(resize_max=64, precision="fp32"),
+        device="cpu",
+        model=tiny_model(),
+    )
+    with_nan = b.copy()
+    with_nan[3, 4] = np.nan
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        m.match(a, with_nan)
+    with pytest.raises(
+        ValueError, match="float64 image has values from 3.807 to 250.7"
+    ):
+        m.match(a.astype(np.float64), b)
+    with pytest.raises(ValueError, match="float32 image has values from -0.4998"):
+        m.extract(b - 0.5)
+    # the same images in [0, 1], uint8 and uint16 match alike
+    ref = m.match(a, b)
+    for same in (a / 255.0, a.astype(np.uint16) * 257):
+        out = m.match(same, b)
+        np.testing.assert_allclose(out["keypoints0"], ref["keypoints0"], atol=1e-3)
