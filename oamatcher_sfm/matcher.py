@@ -335,6 +335,11 @@ class Matcher:
         """
         results = []
         masks = masks if masks is not None else [(None, None)] * len(pairs)
+        if len(masks) != len(pairs):
+            raise ValueError(
+                f"{len(masks)} mask pairs for {len(pairs)} image pairs: give one "
+                "(mask0, mask1) per pair, (None, None) for a pair without masks"
+            )
         both = list(zip(pairs, masks, strict=True))
         for start in range(0, len(pairs), self.conf.batch_size):
             chunk = both[start : start + self.conf.batch_size]

@@ -352,3 +352,13 @@ def test_images_with_nan_or_0_to_255_floats_are_refused():
     for same in (a / 255.0, a.astype(np.uint16) * 257):
         out = m.match(same, b)
         np.testing.assert_allclose(out["keypoints0"], ref["keypoints0"], atol=1e-3)
+
+
+def test_match_pairs_with_masks_of_another_count_says_so():
+    # zip(strict=True) raised "zip() argument 2 is shorter than argument 1"
+    a, b = _images()
+    m = Matcher(conf=MatcherConfig(precision="fp32"), device="cpu", model=tiny_model())
+    with pytest.raises(ValueError, match="1 mask pairs for 2 image pairs"):
+        m.match_pairs([(a, b), (b, a)], [(None, None)])
+    with pytest.raises(ValueError, match="2 mask pairs for 1 image pairs"):
+        m.match_pairs([(a, b)], [(None, None)] * 2)
