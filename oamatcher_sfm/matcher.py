@@ -288,18 +288,42 @@ class Matcher:
 
         Returns ``coarse`` (1, h, w, C), ``fine`` (1, C_f, 4h, 4w) tensors,
         ``mask`` (1, h, w) bool (unpadded cells), ``size`` (W, H) of the
-        original image and ``scale`` (sx, sy) of the resize.
+        original image, ``scale`` (sx, sy) of the resize and ``features_of``,
+        the weights and precision that computed them (:meth:`match_features`
+        takes only its own).
         """
         p = self._prepare(image, mask)
         images, masks = self._batch([p])
         feats = self.model.extract(images)
-        return {**feats, "mask": masks, "size": p["size"], "scale": p["scale"]}
+        return {
+            **feats,
+            "mask": masks,
+            "size": p["size"],
+            "scale": p["scale"],
+            "features_of": self._features_of,
+        }
+
+    @property
+    def _features_of(self) -> str:
+        """What makes this matcher's features its own: its weights and precision."""
+        return f"sha256={self.weights_digest} precision={self.precision}"
 
     @torch.inference_mode()
     def match_features(
         self, feats0: dict[str, Any], feats1: dict[str, Any]
     ) -> dict[str, np.ndarray]:
-        """Match two :meth:`extract` outputs; same keys as :meth:`match`."""
+        """Match two :meth:`extract` outputs; same keys as :meth:`match`.
+
+        Raises ValueError for features another matcher extracted (other weights
+        or precision), whose matches would mean nothing.
+        """
+        for name, feats in (("feats0", feats0), ("feats1", feats1)):
+            theirs = feats.get("features_of", self._features_of)
+            if theirs != self._features_of:
+                raise ValueError(
+                    f"{name} were extracted by another matcher ({theirs}), not this "
+                    f"one ({self._features_of}); extract them with this matcher"
+                )
         out = self.model.match_features(
             {k: feats0[k] for k in ("coarse", "fine", "mask")},
             {k: feats1[k] for k in ("coarse", "fine", "mask")},

@@ -362,3 +362,26 @@ def test_match_pairs_with_masks_of_another_count_says_so():
         m.match_pairs([(a, b), (b, a)], [(None, None)])
     with pytest.raises(ValueError, match="2 mask pairs for 1 image pairs"):
         m.match_pairs([(a, b)], [(None, None)] * 2)
+
+
+def test_match_features_refuses_the_features_of_another_matcher():
+    # Same architecture, other weights: the features were matched as if they
+    # were this matcher's, giving matches that mean nothing, with no error.
+    a, b = _images()
+    conf = MatcherConfig(resize_max=64, threshold=0.0, precision="fp32")
+    m = Matcher(conf=conf, device="cpu", model=tiny_model())
+    other = tiny_model()
+    with torch.no_grad():
+        next(other.parameters()).mul_(-1.0)
+    stranger = Matcher(conf=conf, device="cpu", model=other)
+    with pytest.raises(ValueError, match="feats1 were extracted by another matcher"):
+        m.match_features(m.extract(a), stranger.extract(b))
+    bf16 = Matcher(conf=replace(conf, precision="bf16"), model=tiny_model())
+    with pytest.raises(ValueError, match="feats0 .*precision=bf16"):
+        m.match_features(bf16.extract(a), m.extract(b))
+    # another resize setting of the same matcher is a scale, not another network:
+    # it matches, each image's keypoints in its own original pixels
+    small = Matcher(conf=replace(conf, resize_max=32), model=tiny_model())
+    out = m.match_features(m.extract(a), small.extract(b))
+    assert len(out["keypoints0"]) > 0
+    assert (out["keypoints1"][:, 0] <= b.shape[1] - 0.5).all()
