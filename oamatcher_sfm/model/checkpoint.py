@@ -134,7 +134,7 @@ def load_checkpoint(
         )
     try:
         conf = OAMatcherConfig.from_dict(payload["config"])
-    except (KeyError, TypeError) as exc:
+    except (KeyError, TypeError, AttributeError) as exc:  # AttributeError: no dict
         raise CheckpointError(
             f"checkpoint {path} has a config this code does not know: {exc}; "
             "use the oamatcher-sfm version that wrote it"

@@ -101,6 +101,8 @@ def config_from_dict(cls: type, d: dict[str, Any], prefix: str = "") -> Any:
         sub = fields[name].default_factory
         if isinstance(value, dict) and dataclasses.is_dataclass(sub):
             kwargs[name] = config_from_dict(sub, value, f"{prefix}{name}.")
+        elif dataclasses.is_dataclass(sub) and not isinstance(value, sub):
+            raise TypeError(f"config section '{prefix}{name}' is {value!r}, not a dict")
         else:
             kwargs[name] = tuple(value) if isinstance(value, list) else value
     return cls(**kwargs)

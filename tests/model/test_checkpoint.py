@@ -84,6 +84,20 @@ def test_mismatched_config_names_the_key(tmp_path, model):
         load_checkpoint(path)
 
 
+@pytest.mark.parametrize(
+    "config", ["paper", None, {"backbone": 64}], ids=["str", "none", "section"]
+)
+def test_a_config_that_is_no_dict_is_refused(tmp_path, model, config):
+    # The sha256 covers the tensors only, so an edited config reaches from_dict,
+    # which raised AttributeError ('str' object has no attribute 'items').
+    path = save_checkpoint(tmp_path / "m.pt", model)
+    payload = torch.load(path, weights_only=True)
+    payload["config"] = config
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match="m.pt has a config this code does not"):
+        load_checkpoint(path)
+
+
 def test_pickled_code_is_not_executed(tmp_path):
     class Evil:
         def __reduce__(self):
