@@ -88,12 +88,16 @@ def run_script(main: Callable[[], object]) -> int:
     `sigterm_as_ctrl_c()` (`timeout` or a scheduler's SIGTERM stops it as Ctrl-C
     does, instead of COLMAP's handler printing a stack trace from inside C code
     and possibly running on), and Ctrl-C or SIGTERM ending it with the CLI's
-    message and status 130. The exit status: what `main()` returns if it is an
-    int, else 0 (some scripts return their report)."""
+    message and status 130, and an `OAMatcherError` with its sentence and status
+    2, as the CLI does. The exit status: what `main()` returns if it is an int,
+    else 0 (some scripts return their report)."""
     try:
         with sigterm_as_ctrl_c():
             status = main()
         return status if isinstance(status, int) else 0
+    except OAMatcherError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted; rerun the same command to resume", file=sys.stderr)
         return 130

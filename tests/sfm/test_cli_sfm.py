@@ -345,6 +345,24 @@ def test_run_script_statuses(capsys):
     assert "rerun the same command to resume" in capsys.readouterr().err
 
 
+def test_a_pipeline_script_says_a_user_error_in_one_sentence(tmp_path):
+    # run_script let an OAMatcherError through: ship_checkpoint with a --run that
+    # holds no model.pt printed a traceback ending in the sentence.
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[2] / "pipelines" / "ship_checkpoint.py"
+    dest = tmp_path / "shipped.pt"
+    argv = [sys.executable, str(script), "--run", str(tmp_path / "no_run")]
+    proc = subprocess.run(
+        [*argv, "--dest", str(dest)], capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 2
+    want = f"error: checkpoint {tmp_path / 'no_run' / 'model.pt'} does not exist"
+    assert proc.stderr.startswith(want)
+    assert "Traceback" not in proc.stderr and not dest.exists()
+
+
 def test_export_help_names_every_format():
     from oamatcher_sfm.sfm.commands import export
     from oamatcher_sfm.sfm.export import EXPORT_FORMATS
