@@ -5,7 +5,7 @@ Reads a run's ``model.pt``, stores it in float16 inside the package
 copy matches a real pair like the original, and prints JSON with the file's
 sha256, size, training step and the agreement (for ``MODEL_CARD.md``).
 
-    python pipelines/ship_checkpoint.py --run runs/default
+    python pipelines/ship_checkpoint.py --run runs/default --force
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from oamatcher_sfm.cli import run_script
+from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS, Matcher, MatcherConfig
 from oamatcher_sfm.model.checkpoint import load_checkpoint, save_checkpoint
 
@@ -43,7 +44,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--run", type=Path, default=ROOT / "runs" / "default")
     p.add_argument("--dest", type=Path, default=DEFAULT_WEIGHTS)
     p.add_argument("--fp32", action="store_true", help="store float32, not float16")
+    p.add_argument("--force", action="store_true", help="replace an existing --dest")
     args = p.parse_args(argv)
+    if args.dest.exists() and not args.force:
+        # the default --dest is the package's own checkpoint, which the campaign
+        # state is stored against: replacing it is never a side effect
+        raise DataError(
+            f"{args.dest} exists; pass --force to replace it with "
+            f"{args.run / 'model.pt'}, or choose another --dest"
+        )
     model, meta = load_checkpoint(args.run / "model.pt", "cpu")
     extra = dict(meta.get("extra", {}))
     extra["source_sha256"] = meta["sha256"]

@@ -191,7 +191,7 @@ def ship(state: Path, output: Path, init: Path) -> int:
     import ship_checkpoint
 
     rc = ship_checkpoint.main(
-        ["--run", str(candidate.parent), "--dest", str(DEFAULT_WEIGHTS)]
+        ["--run", str(candidate.parent), "--dest", str(DEFAULT_WEIGHTS), "--force"]
     )
     if rc == 0 and init.resolve() == DEFAULT_WEIGHTS.resolve():
         write_state(state, st["trainer"], state_info(st), load_base(DEFAULT_WEIGHTS))

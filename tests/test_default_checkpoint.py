@@ -83,3 +83,26 @@ def test_default_reconstruction_of_the_sample(tmp_path, monkeypatch):
     assert s["mean_reprojection_error"] < SAMPLE_FLOORS["reprojection_px"]
     assert gt["center_error_rel_median"] < SAMPLE_FLOORS["center_rel"]
     assert gt["rotation_error_median"] < SAMPLE_FLOORS["rotation_deg"]
+
+
+def test_shipping_does_not_replace_a_checkpoint_unasked(tmp_path):
+    # ship_checkpoint wrote --dest (by default the package's own checkpoint)
+    # whether or not a file was there.
+    import subprocess
+    import sys
+
+    from oamatcher_sfm.model.checkpoint import save_checkpoint
+    from oamatcher_sfm.model.config import preset
+    from oamatcher_sfm.model.oamatcher import OAMatcher
+
+    save_checkpoint(tmp_path / "run" / "model.pt", OAMatcher(preset("small")))
+    dest = tmp_path / "shipped.pt"
+    dest.write_bytes(b"the checkpoint shipped before")
+    script = Path(__file__).resolve().parents[1] / "pipelines" / "ship_checkpoint.py"
+    argv = [sys.executable, str(script), "--run", str(tmp_path / "run")]
+    proc = subprocess.run(
+        [*argv, "--dest", str(dest)], capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.startswith(f"error: {dest} exists; pass --force to replace")
+    assert dest.read_bytes() == b"the checkpoint shipped before"
