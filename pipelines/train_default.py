@@ -31,6 +31,7 @@ import cv2
 import torch
 
 from oamatcher_sfm.errors import OAMatcherError
+from oamatcher_sfm.train.arguments import _model_preset, _utc_time
 from oamatcher_sfm.train.config import (
     DataConfig,
     OptimConfig,
@@ -75,17 +76,27 @@ def recipe(
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "default")
-    p.add_argument("--until", default="", help="stop at HH:MM UTC (checkpoint saved)")
+    p.add_argument(
+        "--until",
+        default=None,  # not "": argparse would give it to _utc_time
+        type=_utc_time,
+        help="stop at HH:MM UTC (checkpoint saved)",
+    )
     p.add_argument("--max-minutes", type=float, default=0.0)
     p.add_argument("--steps", type=int, default=100000)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--init", type=Path, help="start a new run from these weights")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument(
-        "--model-preset", default="small", help="network preset: small or paper"
+        "--model-preset",
+        default="small",
+        type=_model_preset,
+        help="network preset: small or paper",
     )
     p.add_argument("--validate-every", type=int, default=250, help="steps")
     args = p.parse_args(argv)
+    if args.threads < 1:
+        p.error(f"argument --threads: must be 1 or more, got {args.threads}")
     logging.basicConfig(
         level=logging.INFO,
         format="[%(asctime)s %(name)s %(levelname)s] %(message)s",
@@ -94,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)  # the pair generator's warps and blurs
     try:
-        cfg = recipe(args.until, args.max_minutes, args.steps).replace(
+        cfg = recipe(args.until or "", args.max_minutes, args.steps).replace(
             model_preset=args.model_preset,
             trainer__validate_every=args.validate_every,
         )

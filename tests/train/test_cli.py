@@ -47,6 +47,31 @@ def test_malformed_options_are_one_line_before_training(flag, value, says, capsy
     assert f"argument {flag}: {says}" in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize(
+    ("flag", "value", "says"),
+    [
+        ("--until", "25:99", "'25:99' is not HH:MM"),
+        ("--model-preset", "huge", "'huge' is not paper or small"),
+        ("--threads", "0", "must be 1 or more, got 0"),
+    ],
+)
+def test_train_default_malformed_options_are_one_line(flag, value, says, capsys):
+    # pipelines/train_default.py took these unchecked: a traceback (ValueError
+    # from datetime, from the preset table, RuntimeError from torch) at start.
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "pipelines" / "train_default.py"
+    spec = importlib.util.spec_from_file_location("train_default", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    with pytest.raises(SystemExit) as exit_:
+        module.main([flag, value])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {flag}: {says}" in err and "Traceback" not in err
+
+
 def test_train_cli_tiny_run_and_resume(shared_data, tmp_path, retain_requests):
     argv = ["train", "--data", str(shared_data / "train_photos"), "--out",
             str(tmp_path), "--size", "64x96", "--steps", "1", "--validate-every", "0",
