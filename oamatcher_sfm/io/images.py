@@ -44,6 +44,8 @@ def read_image(path: str | Path) -> np.ndarray:
     corrupt or not an image.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ImageError(path, "it is a folder; give the path of an image file")
     if not path.is_file():
         raise ImageError(path, "no such file; check the path")
     return decode_image(path.read_bytes(), path)

@@ -56,6 +56,12 @@ def test_sixteen_bit_gray_and_alpha(tmp_path):
     assert im.shape == (8, 10, 3) and im[0, 0, 0] == 200 and im[0, 0, 2] == 0
 
 
+def test_a_folder_is_named_a_folder(tmp_path):
+    # it was "no such file; check the path", of a path that exists
+    with pytest.raises(ImageError, match=f"image {tmp_path}: it is a folder"):
+        read_image(tmp_path)
+
+
 def test_gray_float_of_arrays_of_every_depth_and_channel_count():
     # uint16 was passed on unscaled (values up to 65535: the matcher found next to
     # nothing) and float64 or (H, W, 1) arrays failed inside cv2.cvtColor.
