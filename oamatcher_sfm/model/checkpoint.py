@@ -87,6 +87,11 @@ def _first_difference(a: dict, b: dict, prefix: str = "") -> str | None:
 
 
 def _read(path: Path) -> dict[str, Any]:
+    if path.is_dir():
+        raise CheckpointError(
+            f"checkpoint {path} is a folder; pass the path of the .pt file in it "
+            "(a training run's is model.pt)"
+        )
     if not path.is_file():
         raise CheckpointError(
             f"checkpoint {path} does not exist; pass the path of a .pt file saved "

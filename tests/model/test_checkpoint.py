@@ -65,6 +65,9 @@ def test_truncated_and_missing_files_are_refused(tmp_path, model):
         load_checkpoint(path)
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "nope.pt")
+    # a run folder for its model.pt was "does not exist", of a path that exists
+    with pytest.raises(CheckpointError, match=f"{tmp_path} is a folder.*model.pt"):
+        load_checkpoint(tmp_path)
 
 
 def test_mismatched_config_names_the_key(tmp_path, model):
