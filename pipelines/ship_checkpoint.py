@@ -1,4 +1,4 @@
-"""Ship a trained checkpoint as the package's default model (issue 8).
+"""Ship a trained checkpoint as the package's default model.
 
 Reads a run's ``model.pt``, stores it in float16 inside the package
 (``oamatcher_sfm/weights/oamatcher_default.pt``), checks that the half-precision

@@ -1,4 +1,4 @@
-"""The recipe of the shipped default checkpoint (issue 8), runnable and resumable.
+"""The recipe of the shipped default checkpoint, runnable and resumable.
 
 Self-supervised homography pairs from ``../shared/data/train_photos`` (BSDS500:
 train + test photos for training, the ``val`` photos held out for validation),
@@ -7,9 +7,10 @@ the ``small`` network at 240x320, batch 1, bf16 autocast on CPUs with native bf1
 lr 5e-4 after a 100-step linear warm-up from 5e-5, x0.5 every 600 steps, gradient
 clipping 0.5, the paper's losses and MLWS, at most 256 predicted + 256 GT matches
 refined per step (the fine stage costs as much as the backbone). Why these
-numbers: the step timings of ``python -m oamatcher_sfm.train.benchmark`` (issue 4
-note): one CPU core buys one step of the small network at 240x320 per ~1.4 s of CPU
-time (the paper network 3.6 s, fp32 2.4 s), so the small network gets the most steps.
+numbers: the step timings of ``python -m oamatcher_sfm.train.benchmark`` (in
+MODEL_CARD.md): one CPU core buys one step of the small network at 240x320 per
+~1.4 s of CPU time (the paper network 3.6 s, fp32 2.4 s), so the small network
+gets the most steps.
 
     nohup python pipelines/train_default.py --until 08:00 \
         > runs/default/train.log 2>&1 &

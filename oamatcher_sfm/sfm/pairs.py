@@ -73,7 +73,7 @@ def read_pairs(path: Path) -> list[Pair]:
     return pairs
 
 
-# ---- pairs from retrieval, a model or known poses (issue 7) --------------------------
+# ---- pairs from retrieval, a model or known poses ------------------------------------
 
 
 def dedupe_pairs(pairs: Iterable[Pair]) -> list[Pair]:
