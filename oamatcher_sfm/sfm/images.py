@@ -14,7 +14,7 @@ import hashlib
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 import pycolmap
@@ -76,13 +76,34 @@ def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
     return names, skipped
 
 
+def check_names(names: Sequence[str], path: Path, what: str) -> None:
+    """Refuse image names not written as a scan of the folder writes them.
+
+    `./a.jpg` and `a.jpg` are one file under two names (two cameras, and h5py
+    stores both as `a.jpg`); `..` and absolute names leave the image folder.
+
+    Raises:
+        DataError: the first such name, with the way to write it.
+    """
+    for name in names:
+        plain = PurePosixPath(name)
+        outside = plain.is_absolute() or ".." in plain.parts
+        if plain.as_posix() == name and not outside:
+            continue
+        how = "keep to the images under it" if outside else f"write {plain}"
+        raise DataError(
+            f"{what} {path} names the image {name!r}: names are relative to "
+            f"--images with '/' between folders and no '.' or '..'; {how}"
+        )
+
+
 def read_image_list(path: Path, root: Path) -> list[str]:
     """Image names from a list file (one per line, relative to `root`; blank lines
     and `#` comments skipped), in the file's order, repeats dropped.
 
     Raises:
         DataError: the list is missing, not text or empty, or names files not
-            under `root`.
+            under `root` (or not as `check_names` wants them).
     """
     path = Path(path)
     if not path.is_file():
@@ -94,6 +115,7 @@ def read_image_list(path: Path, root: Path) -> list[str]:
             names.append(name)
     if not names:
         raise DataError(f"image list {path} names no image; one name per line")
+    check_names(names, path, "image list")
     missing = [n for n in names if not (Path(root) / n).is_file()]
     if missing:
         more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""

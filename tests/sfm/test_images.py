@@ -1,9 +1,11 @@
 import cv2
 import numpy as np
 import pycolmap
+import pytest
 
+from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.io.images import read_image
-from oamatcher_sfm.sfm.images import list_image_files, scan_images
+from oamatcher_sfm.sfm.images import list_image_files, read_image_list, scan_images
 
 
 def test_image_kinds_read_alike_by_us_and_colmap(tmp_path):
@@ -54,3 +56,21 @@ def test_image_digest_is_of_the_file_content(tmp_path):
     cv2.imwrite(str(tmp_path / "b.png"), 255 - a)  # replaced in place, same name
     second = {i.name: i.digest for i in scan_images(tmp_path, progress=False)[0]}
     assert second["a.png"] == first["a.png"] and second["b.png"] != first["b.png"]
+
+
+def test_an_image_list_names_images_inside_the_folder_one_way(tmp_path):
+    root = tmp_path / "images"
+    (root / "sub").mkdir(parents=True)
+    cv2.imwrite(str(root / "a.png"), np.zeros((20, 20), np.uint8))
+    cv2.imwrite(str(tmp_path / "out.png"), np.zeros((20, 20), np.uint8))
+    for name, hint in [
+        ("./a.png", "write a.png"),
+        ("sub/../a.png", "keep to the images"),
+        ("../out.png", "keep to the images"),
+        (str(tmp_path / "out.png"), "keep to the images"),
+    ]:
+        (tmp_path / "list.txt").write_text(f"a.png\n{name}\n")
+        with pytest.raises(DataError, match=f"image list .* names the image.*{hint}"):
+            read_image_list(tmp_path / "list.txt", root)
+    (tmp_path / "list.txt").write_text("a.png\n")
+    assert read_image_list(tmp_path / "list.txt", root) == ["a.png"]

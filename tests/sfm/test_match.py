@@ -377,3 +377,17 @@ def test_a_shard_that_was_interrupted_is_not_merged(folder, tmp_path):
     assert match_folder(merge)["tracks"]["num_tracks"] > 100
     with h5py.File(out / "matches.h5") as f:
         assert len(f) == len(pairs)
+
+
+@pytest.mark.parametrize(
+    ("name", "hint"),
+    [("./0.png", "write 0.png"), ("../images/0.png", "keep to the images")],
+)
+def test_a_pairs_file_names_each_image_one_way(folder, tmp_path, name, hint):
+    # `./0.png` beside `0.png` is one file under two names: h5py stores both as
+    # `0.png`, and the second features.h5 group would fail at the end of the run.
+    pairs_path = tmp_path / "pairs.txt"
+    pairs_path.write_text(f"0.png 1.png\n{name} 2.png\n")
+    with pytest.raises(DataError, match=f"names the image '{name}'.*{hint}"):
+        match_folder(MatchJob(folder, pairs_path, tmp_path / "out"), matcher=object())
+    assert not (tmp_path / "out" / "raw_matches.h5").exists()
