@@ -148,6 +148,31 @@ def _write_image(
     return image_id
 
 
+def check_sizes(images: Sequence[ImageRecord], conf: CameraConfig) -> None:
+    """Refuse cameras shared by images of several sizes.
+
+    Known params are given once for every camera, and a principal point fits one
+    image size only: kept fixed, it would put the others' off their centre.
+
+    Raises:
+        DataError: `single` mode or `params` with images of several sizes.
+    """
+    sizes = sorted({(i.width, i.height) for i in images}, reverse=True)
+    if len(sizes) < 2:
+        return
+    if conf.mode == "single":
+        raise DataError(
+            "--camera-mode single needs all images the same size; use auto or per_image"
+        )
+    if conf.params is not None:
+        listed = ", ".join(f"{w}x{h}" for w, h in sizes[:3])
+        raise DataError(
+            f"--camera-params {conf.params!r} are for every camera, but the images "
+            f"are of {len(sizes)} sizes ({listed}); reconstruct the images of "
+            "one size (--image-list) or leave --camera-params out"
+        )
+
+
 def create_database(
     path: Path, images: Sequence[ImageRecord], conf: CameraConfig = CameraConfig()
 ) -> dict[str, int]:
@@ -156,15 +181,13 @@ def create_database(
     Returns `{image name: image_id}`.
 
     Raises:
-        DataError: the file exists, or `single` mode with images of several sizes.
+        DataError: the file exists, or cameras shared by images of several sizes
+            (`check_sizes`).
     """
     path = Path(path)
     if path.exists():
         raise DataError(f"database {path} already exists; remove it first")
-    if conf.mode == "single" and len({(i.width, i.height) for i in images}) > 1:
-        raise DataError(
-            "--camera-mode single needs all images the same size; use auto or per_image"
-        )
+    check_sizes(images, conf)
     path.parent.mkdir(parents=True, exist_ok=True)
     cameras: dict[tuple, tuple[int, int]] = {}
     ids = {}

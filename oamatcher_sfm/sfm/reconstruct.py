@@ -295,6 +295,7 @@ def read_images(images: Path, conf: ReconstructConfig, run: Run) -> list[ImageIn
     found = len(infos) + len(skipped)
     run.summary.update(images_found=found, images_usable=len(infos), skipped=skipped)
     check_usable(infos, skipped, images)
+    colmap_db.check_sizes(infos, conf.camera)  # before the matching, not after
     return infos
 
 

@@ -107,3 +107,15 @@ def test_known_camera_params(tmp_path):
                 IMAGES[:1],
                 CameraConfig(model="PINHOLE", params=params),
             )
+
+
+def test_known_camera_params_need_images_of_one_size(tmp_path):
+    # One principal point (320, 240) fits the 640x480 images; kept fixed, it would
+    # sit at the corner of a 320x240 one.
+    images = [*IMAGES[:2], Img("a/small.jpg", 320, 240)]
+    conf = CameraConfig(model="PINHOLE", params="500,500,320,240")
+    with pytest.raises(DataError, match=r"are of 2 sizes \(640x480, 320x240\)"):
+        colmap_db.create_database(tmp_path / "mixed.db", images, conf)
+    assert not (tmp_path / "mixed.db").exists()
+    ids = colmap_db.create_database(tmp_path / "one.db", IMAGES[:2], conf)
+    assert len(ids) == 2

@@ -165,3 +165,28 @@ def test_the_smallest_model_follows_the_number_of_images():
     assert mapping.min_model_size(conf, 2) == 2
     assert mapping.min_model_size(conf, 10) == 3
     assert mapping.min_model_size(MapperConfig(min_model_size=5), 2) == 5
+
+
+def test_known_camera_params_of_one_size_are_refused_before_matching(tmp_path):
+    import cv2
+
+    from oamatcher_sfm.errors import DataError
+    from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
+
+    class Exploding:
+        def signature(self):
+            return "exploding"
+
+        def match(self, image0, image1):
+            raise AssertionError("matched before the cameras were checked")
+
+    rng = np.random.default_rng(0)
+    images = tmp_path / "images"
+    images.mkdir()
+    cv2.imwrite(str(images / "a.png"), rng.integers(0, 255, (480, 640), np.uint8))
+    cv2.imwrite(str(images / "b.png"), rng.integers(0, 255, (240, 320), np.uint8))
+    camera = CameraConfig(model="PINHOLE", params="500,500,320,240")
+    conf = ReconstructConfig(camera=camera, progress=False)
+    with pytest.raises(DataError, match="are of 2 sizes"):
+        reconstruct(images, tmp_path / "out", conf, matcher=Exploding())
+    assert not (tmp_path / "out" / "raw_matches.h5").exists()
