@@ -506,6 +506,8 @@ def _match_folder(
     infos, skipped = scan_images(Path(job.images), names, progress=conf.progress)
     by_name = {i.name: i for i in infos}
     output = Path(job.output)
+    if job.shard is None:
+        _check_hloc_files(output)
     output.mkdir(parents=True, exist_ok=True)
     result: dict = {"pairs": len(pairs), "skipped_images": skipped}
     signature = None
@@ -529,6 +531,24 @@ def _match_folder(
         output / RAW_NAME, pairs, {i.name: i.digest for i in infos}, signature
     )
     return result | _merge_and_write(raw, infos, output, conf, matcher)
+
+
+def _check_hloc_files(output: Path) -> None:
+    """Refuse to replace a features.h5 / matches.h5 that no match run wrote (one
+    writes its raw cache first): hloc's outputs of another extractor, say.
+
+    Raises:
+        DataError: such files are in `output`.
+    """
+    if (output / RAW_NAME).exists():
+        return
+    taken = [n for n in ("features.h5", "matches.h5") if (output / n).exists()]
+    if taken:
+        raise DataError(
+            f"--output {output} holds {' and '.join(taken)} without the "
+            f"{RAW_NAME} a match run writes first, so not of this command; "
+            "choose another --output or move them away"
+        )
 
 
 def _without_self_pairs(pairs: list[Pair], path: Path) -> list[Pair]:

@@ -391,3 +391,23 @@ def test_a_pairs_file_names_each_image_one_way(folder, tmp_path, name, hint):
     with pytest.raises(DataError, match=f"names the image '{name}'.*{hint}"):
         match_folder(MatchJob(folder, pairs_path, tmp_path / "out"), matcher=object())
     assert not (tmp_path / "out" / "raw_matches.h5").exists()
+
+
+def test_features_of_another_tool_in_the_output_are_not_replaced(folder, tmp_path):
+    pairs_path = write_pairs(tmp_path / "pairs.txt", [("0.png", "1.png")])
+    out = tmp_path / "hloc"
+    out.mkdir()
+    h5.write_features(
+        out / "features.h5", {"0.png": (np.ones((7, 2)), np.ones(7), (320, 240))}
+    )
+    before = (out / "features.h5").read_bytes()
+    with pytest.raises(DataError, match="holds features.h5 without the raw_matches"):
+        match_folder(MatchJob(folder, pairs_path, out), matcher=SiftMatcher())
+    assert (out / "features.h5").read_bytes() == before
+    # A run of this command is redone in place, its hloc files replaced.
+    mine = tmp_path / "mine"
+    match_folder(MatchJob(folder, pairs_path, mine), matcher=SiftMatcher())
+    again = match_folder(MatchJob(folder, pairs_path, mine), matcher=SiftMatcher())
+    assert again["match"]["skipped"] == 1
+    with h5py.File(mine / "features.h5") as f:
+        assert sorted(f) == ["0.png", "1.png"]
