@@ -139,6 +139,7 @@ def check_config(conf: ReconstructConfig) -> None:
     for name, value in (
         ("--num-pairs", conf.pairs.num_pairs),
         ("--window", conf.pairs.window),
+        ("--max-matches", 1 if conf.max_matches is None else conf.max_matches),
     ):
         if value < 1:
             raise DataError(f"{name} must be 1 or more, got {value}")

@@ -190,3 +190,19 @@ def test_known_camera_params_of_one_size_are_refused_before_matching(tmp_path):
     with pytest.raises(DataError, match="are of 2 sizes"):
         reconstruct(images, tmp_path / "out", conf, matcher=Exploding())
     assert not (tmp_path / "out" / "raw_matches.h5").exists()
+
+
+def test_odd_api_configs_are_one_sentence_before_the_folder_is_made(tmp_path):
+    from dataclasses import replace
+
+    from oamatcher_sfm.errors import DataError
+    from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
+
+    base = ReconstructConfig(weights="random", progress=False)
+    for conf, text in [
+        (replace(base, max_matches=0), "--max-matches must be 1 or more, got 0"),
+        (replace(base, max_matches=-5), "--max-matches must be 1 or more, got -5"),
+    ]:
+        with pytest.raises(DataError, match=text):
+            reconstruct(tmp_path, tmp_path / "out", conf)
+        assert not (tmp_path / "out").exists()
