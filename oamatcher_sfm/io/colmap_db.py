@@ -73,7 +73,8 @@ def check_camera_config(conf: CameraConfig) -> None:
     """Check the mode, model and known params before any work is done.
 
     Raises:
-        DataError: an unknown mode or model, or params that do not fit the model.
+        DataError: an unknown mode or model, a focal prior not above 0, or params
+            that do not fit the model.
     """
     if conf.mode not in CAMERA_MODES:
         choices = ", ".join(CAMERA_MODES)
@@ -81,6 +82,11 @@ def check_camera_config(conf: CameraConfig) -> None:
     if conf.model not in CAMERA_MODELS:
         models = ", ".join(CAMERA_MODELS)
         raise DataError(f"unknown camera model {conf.model!r}; use one of {models}")
+    if not conf.focal_prior > 0:  # also NaN
+        raise DataError(
+            f"the focal prior {conf.focal_prior} must be a positive factor of the "
+            "longer image side (COLMAP's is 1.2)"
+        )
     probe = _Probe("probe", 100, 100, None, "")
     make_camera(probe, conf)
 

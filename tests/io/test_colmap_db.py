@@ -119,3 +119,11 @@ def test_known_camera_params_need_images_of_one_size(tmp_path):
     assert not (tmp_path / "mixed.db").exists()
     ids = colmap_db.create_database(tmp_path / "one.db", IMAGES[:2], conf)
     assert len(ids) == 2
+
+
+def test_a_focal_prior_must_be_positive():
+    # a negative prior made cameras of negative focal length, which COLMAP took
+    for prior in (-1.0, 0.0, float("nan")):
+        with pytest.raises(DataError, match="must be a positive factor"):
+            colmap_db.check_camera_config(CameraConfig(focal_prior=prior))
+    colmap_db.check_camera_config(CameraConfig(focal_prior=0.8))
