@@ -152,6 +152,14 @@ def check_config(conf: ReconstructConfig) -> None:
         raise DataError(
             f"unknown --mapper {conf.mapper.mapper!r}; use one of {MAPPERS}"
         )
+    if conf.mapper.min_num_matches < 1 or not conf.mapper.ransac_max_error > 0:
+        # pycolmap's own check would stop the run only at the mapping, with a
+        # traceback
+        raise DataError(
+            "MapperConfig needs min_num_matches of 1 or more and a ransac_max_error "
+            f"above 0, got {conf.mapper.min_num_matches} and "
+            f"{conf.mapper.ransac_max_error}"
+        )
     if conf.mapper.min_model_size is not None and conf.mapper.min_model_size < 2:
         raise DataError(
             f"--min-model-size must be 2 or more, got {conf.mapper.min_model_size}"

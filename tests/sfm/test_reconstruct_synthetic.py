@@ -202,6 +202,14 @@ def test_odd_api_configs_are_one_sentence_before_the_folder_is_made(tmp_path):
     for conf, text in [
         (replace(base, max_matches=0), "--max-matches must be 1 or more, got 0"),
         (replace(base, max_matches=-5), "--max-matches must be 1 or more, got -5"),
+        (
+            replace(base, mapper=MapperConfig(min_num_matches=0)),
+            "min_num_matches of 1 or more .* got 0 and 4.0",
+        ),
+        (
+            replace(base, mapper=MapperConfig(ransac_max_error=0.0)),
+            "ransac_max_error above 0, got 15 and 0.0",
+        ),
     ]:
         with pytest.raises(DataError, match=text):
             reconstruct(tmp_path, tmp_path / "out", conf)
