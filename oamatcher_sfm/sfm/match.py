@@ -561,6 +561,21 @@ def _without_self_pairs(pairs: list[Pair], path: Path) -> list[Pair]:
             "left out %d pairs of an image with itself in %s (first: %s %s)",
             *(len(pairs) - len(kept), path, first, first),
         )
+    return _without_repeats(kept, path)
+
+
+def _without_repeats(pairs: list[Pair], path: Path) -> list[Pair]:
+    """`pairs` less the repeats of a pair (in either order), with a warning: kept,
+    a pair is matched twice and written to matches.h5 under both keys, which
+    COLMAP's database cannot hold."""
+    from .pairs import dedupe_pairs
+
+    kept = dedupe_pairs(pairs)
+    if len(kept) < len(pairs):
+        logger.warning(
+            "left out %d repeats of a pair in %s (the first of each is matched)",
+            *(len(pairs) - len(kept), path),
+        )
     return kept
 
 

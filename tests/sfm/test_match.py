@@ -411,3 +411,14 @@ def test_features_of_another_tool_in_the_output_are_not_replaced(folder, tmp_pat
     assert again["match"]["skipped"] == 1
     with h5py.File(mine / "features.h5") as f:
         assert sorted(f) == ["0.png", "1.png"]
+
+
+def test_repeats_of_a_pair_are_matched_once(folder, tmp_path, caplog):
+    pairs_path = tmp_path / "pairs.txt"
+    pairs_path.write_text("0.png 1.png\n1.png 0.png\n0.png 1.png\n1.png 2.png\n")
+    out = tmp_path / "out"
+    result = match_folder(MatchJob(folder, pairs_path, out), matcher=SiftMatcher())
+    assert result["pairs"] == 2 and result["match"]["matched"] == 2
+    assert "left out 2 repeats of a pair" in caplog.text
+    with h5py.File(out / "matches.h5") as f:
+        assert sorted(f) == ["0.png_1.png", "1.png_2.png"]
