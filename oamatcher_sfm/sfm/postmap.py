@@ -134,9 +134,13 @@ def refine_model(
     image_paths: Mapping[str, Path],
     refine: RefineConfig,
     conf: PostMapConfig,
+    refine_intrinsics: bool = True,
 ) -> dict:
     """Re-align the observations of `model` and bundle-adjust it, in place;
-    returns the reprojection error before / after, counts and seconds."""
+    returns the reprojection error before / after, counts and seconds.
+
+    `refine_intrinsics=False` keeps the cameras as they are (known intrinsics,
+    as the mapper kept them)."""
     start = time.perf_counter()
     paths = {
         i: image_paths[im.name]
@@ -144,10 +148,14 @@ def refine_model(
         if im.name in image_paths
     }
     report = {"error_before": float(model.compute_mean_reprojection_error())}
+    options = pycolmap.BundleAdjustmentOptions()
+    if not refine_intrinsics:
+        options.refine_focal_length = options.refine_extra_params = False
+        options.refine_principal_point = False
     moved = []
     for _ in range(conf.rounds):
         moved.append(realign(model, paths, refine, conf.max_shift))
-        pycolmap.bundle_adjustment(model, pycolmap.BundleAdjustmentOptions())
+        pycolmap.bundle_adjustment(model, options)
     report["moved"] = moved
     report["error_after"] = float(model.compute_mean_reprojection_error())
     report["time_s"] = time.perf_counter() - start

@@ -389,7 +389,11 @@ def map_database(
         paths = {i.name: i.path for i in infos}
         with run.timer.stage("post_mapping"):
             summary["post_mapping"] = refine_model(
-                models[0], paths, conf.refine, conf.postmap
+                models[0],
+                paths,
+                conf.refine,
+                conf.postmap,
+                conf.mapper.refine_intrinsics,
             )
     mapping.write_models(models, stage / "sparse", stage / "points.ply")
     return models

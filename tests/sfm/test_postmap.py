@@ -48,3 +48,26 @@ def test_predicted_affines_map_offsets_on_the_plane_facing_the_reference():
     d_ref = np.diff(project(model, np.repeat(obs["image"][0], 2), x), axis=0)[0]
     d_k = np.diff(project(model, np.repeat(obs["image"][k], 2), x), axis=0)[0]
     np.testing.assert_allclose(affine[k] @ d_ref, d_k, rtol=0.02, atol=0.02)
+
+
+def test_known_intrinsics_stay_through_the_bundle_adjustment(tmp_path):
+    import cv2
+
+    from oamatcher_sfm.io.align import RefineConfig
+    from oamatcher_sfm.sfm.postmap import PostMapConfig, refine_model
+
+    paths = {}
+    for image in _model().images.values():
+        camera = image.camera
+        paths[image.name] = tmp_path / image.name
+        blank = np.zeros((camera.height, camera.width), np.uint8)
+        cv2.imwrite(str(paths[image.name]), blank)
+    for known in (False, True):
+        model = _model()
+        (camera,) = model.cameras.values()
+        given = camera.params.copy()
+        given[camera.focal_length_idxs()] *= 1.05  # off the truth: BA would move it
+        camera.params = given
+        refine_model(model, paths, RefineConfig(), PostMapConfig(True), not known)
+        after = next(iter(model.cameras.values())).params
+        assert np.array_equal(after, given) == known, (given, after)
