@@ -164,24 +164,15 @@ def test_eval_homography_cli_sift_and_show_matches(shared_data, tmp_path):
     assert summary["corner<3px"] == 1.0 and summary["mean_match_precision"] > 0.8
     assert (out / "figures" / "corner_error_curve.png").exists()
     png = tmp_path / "show" / "m.png"
-    assert (
-        main(
-            [
-                "show-matches",
-                str(graf / "img1.png"),
-                str(graf / "img2.png"),
-                "--output",
-                str(png),
-                "--matcher",
-                "sift",
-                "--resize",
-                "400",
-            ]
-        )
-        == 0
-    )
+    assert main(_show_matches(graf, png, "--matcher", "sift", "--resize", "400")) == 0
     image = cv2.imread(str(png))
     assert image is not None and image.shape[1] > 800  # two images side by side
+
+
+def _show_matches(graf, png, *options: str) -> list[str]:
+    """`show-matches` of graf 1 -> 2 into `png` with `options`."""
+    images = [str(graf / "img1.png"), str(graf / "img2.png")]
+    return ["show-matches", *images, "--output", str(png), *options]
 
 
 def test_missing_data_is_a_clear_error(tmp_path, capsys):
@@ -209,21 +200,8 @@ def test_oamatcher_random_weights_plumbing(shared_data, tmp_path, capsys):
     of an earlier run are replaced only when asked."""
     graf = shared_data / "homography" / "graf"
     png = tmp_path / "oa.png"
-    args = [
-        "show-matches",
-        str(graf / "img1.png"),
-        str(graf / "img2.png"),
-        "--output",
-        str(png),
-        "--matcher",
-        "oamatcher",
-        "--weights",
-        "random",
-        "--device",
-        "cpu",
-        "--resize",
-        "256",
-    ]
+    args = _show_matches(graf, png, "--weights", "random", "--device", "cpu")
+    args += ["--resize", "256"]
     code = main(args)
     assert code == 0
     overlap = tmp_path / "oa_overlap.png"
