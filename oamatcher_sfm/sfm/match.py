@@ -498,7 +498,7 @@ def _match_folder(
     from .pairs import read_pairs
 
     pairs = _without_self_pairs(read_pairs(job.pairs_file), job.pairs_file)
-    check_names([n for p in pairs for n in p], job.pairs_file, "pairs file")
+    check_names(sorted({n for p in pairs for n in p}), job.pairs_file, "pairs file")
     h5.check_pair_keys(pairs)
     if matcher is None and not job.merge_shards:
         matcher = make_matcher_for(conf)
