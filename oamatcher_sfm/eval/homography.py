@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..io.align import RefineConfig
-from ..io.lists import split_line
+from ..io.lists import read_lines, split_line
 from . import metrics
 from .export import (
     EvalJob,
@@ -92,7 +92,7 @@ def load_homography_pairs(data: Path) -> list[HomographyPair]:
         raise DataError(f"no pairs.txt in {data} or its subfolders; check --data.")
     pairs = []
     for file in files:
-        for n, line in enumerate(_lines(file), 1):
+        for n, line in enumerate(read_lines(file, "homography pairs file"), 1):
             fields = split_line(line, file, n)
             if not fields:
                 continue
@@ -118,21 +118,6 @@ def load_homography_pairs(data: Path) -> list[HomographyPair]:
             f"no pair in {', '.join(map(str, files))}; add lines 'imgA imgB H_file'."
         )
     return pairs
-
-
-def _lines(file: Path) -> list[str]:
-    """The lines of the text file `file`.
-
-    Raises:
-        DataError: it is not text (UTF-8).
-    """
-    try:
-        return file.read_text(encoding="utf-8").splitlines()
-    except UnicodeDecodeError as err:
-        raise DataError(
-            f"{file} is not a text file ({err.reason} at byte {err.start}); it must "
-            "hold lines 'imgA imgB H_file'."
-        ) from err
 
 
 def estimate_homography(

@@ -35,6 +35,7 @@ import pycolmap
 
 from ..errors import DataError
 from ..io.geometry import from_colmap
+from . import poses
 from .output import LOCK_NAME, STAGING_NAME, OutputLock
 
 EXPORT_FORMATS = (
@@ -247,13 +248,11 @@ def export_model(
             without overwrite, images missing where the format needs them, a model
             nerfstudio cannot read, or another run writing into `output`.
     """
-    from .poses import resolve_model
-
     if conf.format not in EXPORT_FORMATS:
         raise DataError(
             f"unknown --format {conf.format!r}; use one of {EXPORT_FORMATS}"
         )
-    model_dir, found = resolve_model(model)
+    model_dir, found = poses.resolve_model(model)
     images = images if images is not None else found
     if conf.format in UNDISTORTED and (images is None or not Path(images).is_dir()):
         raise DataError(
@@ -315,18 +314,12 @@ def _write(
 
 
 def read_model(model_dir: Path) -> pycolmap.Reconstruction:
-    """The model in `model_dir`, with a registered image or more.
+    """The model in `model_dir` (`poses.read_model`), with a registered image or more.
 
     Raises:
         DataError: it cannot be read, or registers no image.
     """
-    try:
-        rec = pycolmap.Reconstruction(str(model_dir))
-    except (RuntimeError, ValueError) as err:  # what pycolmap raises on a bad file
-        raise DataError(
-            f"cannot read the COLMAP model in {model_dir} ({err}); repair it or "
-            "export it again from COLMAP"
-        ) from err
+    rec = poses.read_model(model_dir)
     if rec.num_reg_images() == 0:
         raise DataError(f"the model in {model_dir} has no registered image to export")
     return rec

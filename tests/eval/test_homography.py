@@ -55,7 +55,9 @@ def test_a_pairs_file_that_is_not_text_is_refused(tmp_path):
     (seq / "pairs.txt").write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00")
     with pytest.raises(DataError, match="is not a text file") as err:
         load_homography_pairs(seq)
-    assert str(err.value).startswith(f"{seq / 'pairs.txt'} is not a text file (")
+    assert str(err.value).startswith(
+        f"homography pairs file {seq / 'pairs.txt'} is not a text file ("
+    )
 
 
 def test_pairs_files_are_read_as_the_other_lists(tmp_path):
