@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -51,6 +52,30 @@ def at_least(low: int) -> Callable[[str], int]:
 
 positive = at_least(1)
 pixels = at_least(64)  # a longer side to match at; the 1/8 grid needs cells
+
+
+def positive_number(text: str) -> float:
+    """An argparse type: a finite number above 0 (a threshold, a radius)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a number above 0, got {text}")
+    return value
+
+
+def fraction(text: str) -> float:
+    """An argparse type: a number from 0 up to, not including, 1 (an overlap)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 <= value < 1:  # NaN fails too
+        raise argparse.ArgumentTypeError(
+            f"must be a number from 0 up to (not including) 1, got {text}"
+        )
+    return value
 
 
 def one_or_more_or_minus_one(unit: str, minus_one: str) -> Callable[[str], int]:

@@ -6,7 +6,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..options import Command, Option, device, image_output, pixels, positive
+from ..options import (
+    Command,
+    Option,
+    device,
+    fraction,
+    image_output,
+    pixels,
+    positive,
+    positive_number,
+)
 
 
 def matcher_inputs() -> dict[str, Option]:
@@ -102,7 +111,7 @@ def eval_pose() -> Command:
         ),
         "--min-overlap": (
             "min_overlap",
-            {"type": float, "help": "keep pairs above this overlap"},
+            {"type": fraction, "help": "keep pairs above this overlap (0 to 1)"},
         ),
     }
     return Command(
@@ -134,7 +143,14 @@ def eval_homography() -> Command:
                 "help": "shorter side images are matched at",
             },
         ),
-        "--ransac-px": ("ransac_px", {"type": float}),
+        "--ransac-px": (
+            "ransac_px",
+            {
+                "type": positive_number,
+                "metavar": "PX",
+                "help": "RANSAC threshold, pixels of the matching resolution",
+            },
+        ),
         "--refine": (
             "refine__enabled",
             {
@@ -177,7 +193,14 @@ def show_matches() -> Command:
     }
     options: dict[str, Option] = {
         "--resize": ("resize__max_side", {"type": pixels, "metavar": "PX"}),
-        "--ransac-px": ("ransac_px", {"type": float}),
+        "--ransac-px": (
+            "ransac_px",
+            {
+                "type": positive_number,
+                "metavar": "PX",
+                "help": "RANSAC threshold, pixels of the matching resolution",
+            },
+        ),
         "--refine": (
             "refine__enabled",
             {

@@ -16,6 +16,7 @@ from ..options import (
     device,
     pixels,
     positive,
+    positive_number,
     positive_or_all,
     side_or_as_is,
     threads,
@@ -402,7 +403,7 @@ def localize_options() -> dict[str, Option]:
         "--radius": (
             "localize__radius",
             {
-                "type": float,
+                "type": positive_number,
                 "help": "snap radius from a match to a model keypoint, "
                 "matching-frame px",
             },

@@ -117,3 +117,15 @@ def test_export_max_image_size_is_a_side_or_as_is(capsys):
             p.parse_args(["--max-image-size", flag])
         err = capsys.readouterr().err
         assert f"'{flag}': use 1 pixel or more, or -1 to keep the size" in err
+
+
+def test_localize_radius_is_a_positive_number(capsys):
+    p = argparse.ArgumentParser()
+    table = A.localize_options()
+    O.add_options(p, table, LocalizeRunConfig())
+    args = p.parse_args(["--radius", "3.5"])
+    assert O.config_from_args(args, table, LocalizeRunConfig()).localize.radius == 3.5
+    for flag in ("0", "-2", "nan"):  # no match snaps: every query fails
+        with pytest.raises(SystemExit):
+            p.parse_args(["--radius", flag])
+        assert f"must be a number above 0, got {flag}" in capsys.readouterr().err
