@@ -289,13 +289,43 @@ def save_pose_figures(
     return written
 
 
+def check_compare(job: EvalJob, column: str) -> None:
+    """The runs of `job.compare`, checked before any matching: each one an earlier
+    eval run with the error `column` (read as `save_*_figures` will), not
+    `job.output` (replaced by this run before it is drawn), and only with
+    `job.save_figures` (the curve they are drawn in).
+
+    Raises:
+        DataError: one of these does not hold.
+    """
+    if job.compare and not job.save_figures:
+        raise DataError(
+            "--compare draws earlier runs in the error curve of --save-figures; "
+            "add --save-figures"
+        )
+    output = Path(job.output).resolve()
+    for run in job.compare:
+        if Path(run).resolve() == output:
+            raise DataError(
+                f"--compare {run} is the --output of this run, whose results are "
+                "replaced before the curve is drawn; copy it elsewhere first"
+            )
+        read_run_errors(run, column)
+
+
 def read_run_errors(run: Path, column: str) -> tuple[str, list[float]]:
     """(matcher name, one error column of pairs.csv) of an earlier eval run folder."""
     run = Path(run)
     try:
-        name = json.loads((run / "summary.json").read_text())["matcher"]
+        summary = json.loads((run / "summary.json").read_text())
+        name = summary["matcher"] if isinstance(summary, dict) else None
         with open(run / "pairs.csv", newline="") as f:
-            errors = [float(r[column]) for r in csv.DictReader(f)]
+            rows = list(csv.DictReader(f))
+        if rows and column not in rows[0]:
+            raise ValueError(f"its pairs.csv has no column {column}")
+        errors = [float(r[column]) for r in rows]
+        if not isinstance(name, str):
+            raise ValueError("its summary.json names no matcher")
     except (OSError, KeyError, ValueError) as err:
         raise DataError(
             f"cannot read the eval run {run} ({err}); --compare takes output "

@@ -207,7 +207,10 @@ def run_homography_eval(
 ) -> dict[str, Any]:
     """Match (cached), evaluate and write ``summary.json`` and ``pairs.csv`` (and
     the figures) into ``job.output``; returns the summary."""
+    from .figures import check_compare
+
     conf = conf or HomographyEvalConfig()
+    check_compare(job, "corner_err")
     output = output_folder(job.output)
     pairs = load_homography_pairs(data)
     signature = cache_signature(matcher, conf.resize, job.signature)

@@ -201,7 +201,10 @@ def run_pose_eval(
     ``images``: root the scene-info image paths are relative to; by default the
     folder holding each scene-info file (the staged layout).
     """
+    from .figures import check_compare
+
     conf = conf or PoseEvalConfig()
+    check_compare(job, "pose_err")
     output = output_folder(job.output)
     items = _pair_items(scenes, conf, images)
     if not items:

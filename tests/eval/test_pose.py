@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -40,3 +41,27 @@ def test_two_scenes_of_one_name_are_refused_before_matching(tmp_path):
         run_pose_eval([a, b], NoMatching(), job)
     assert f"{a.path} and {b.path}" in str(err.value)
     assert not (tmp_path / "out" / "matches.h5").exists()
+
+
+def test_runs_to_compare_are_checked_before_matching(tmp_path):
+    scene = _scene(tmp_path / "scene", ["images/1.jpg", "images/2.jpg"])
+    homography = tmp_path / "homography_run"  # an eval run of the other kind
+    homography.mkdir()
+    (homography / "summary.json").write_text('{"matcher": "sift", "signature": "s"}')
+    (homography / "pairs.csv").write_text("sequence,corner_err\ngraf,1.5\n")
+    out = tmp_path / "out"
+    job = EvalJob(output=out, matcher="none", signature="none", save_figures=True)
+    for compare, message in (
+        (tmp_path / "missing", "cannot read the eval run .*missing .*No such file"),
+        (homography, "homography_run .its pairs.csv has no column pose_err"),
+        (out, "--compare .*out is the --output of this run"),
+    ):
+        with pytest.raises(DataError, match=message):
+            run_pose_eval([scene], NoMatching(), replace(job, compare=(compare,)))
+    with pytest.raises(DataError, match="error curve of --save-figures; add --save"):
+        run_pose_eval(
+            [scene],
+            NoMatching(),
+            replace(job, save_figures=False, compare=(homography,)),
+        )
+    assert not out.exists()
