@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import hashlib
 import json
 import logging
 import time
@@ -58,8 +59,9 @@ from ..io.align import (
 )
 from ..io.geometry import ImagePoints, from_colmap, to_colmap
 from ..io.lists import check_new, write_text
+from .output import OutputLock
 from .pair_run import db_matcher, mask_of, rectifies, reuses_features, scale_search
-from .poses import read_model, read_query_list, resolve_model, write_poses
+from .poses import poses_text, read_model, read_query_list, resolve_model
 from .refine import PyramidCache
 from .retrieval import ImageSet, RetrievalConfig, rank_images
 from .upright import (
@@ -566,20 +568,55 @@ def _camera_json(camera: pycolmap.Camera) -> dict:
 def write_results(
     results: Sequence[QueryResult], poses_path: Path, log_path: Path, extra: dict
 ) -> dict:
-    """Poses of the localized queries, and a JSON log of every query."""
+    """Poses of the localized queries, and a JSON log of every query.
+
+    The log is written first and names the poses file and the sha256 of its
+    text: a run stopped between the two leaves a log whose poses file is
+    missing, which `check_outputs` lets a rerun replace."""
     poses = {r.name: r.pose for r in results if r.pose is not None}
     failed = {r.name: r.reason for r in results if r.pose is None}
+    text = poses_text(poses)
     log = {
         "queries": len(results),
         "localized": len(poses),
         "failed": failed,
         "time_s": round(sum(r.time_s for r in results), 3),
         **extra,
+        "poses_file": str(poses_path),
+        "poses_sha256": hashlib.sha256(text.encode("utf-8")).hexdigest(),
         "per_query": [r.to_json() for r in results],
     }
-    write_poses(poses_path, poses)
     write_text(log_path, json.dumps(log, indent=2, default=str))
+    write_text(poses_path, text)
     return log
+
+
+def check_outputs(poses_path: Path, log_path: Path, overwrite: bool) -> bool:
+    """Refuse, before any work, a poses file or log that exists, unless
+    `overwrite`, or unless the log is the one of a run stopped before it wrote
+    its poses (`write_results`): then True (it is replaced).
+
+    Raises:
+        DataError: as `check_new`, or the log is the poses file.
+    """
+    if log_path.resolve() == poses_path.resolve():
+        raise DataError(
+            f"--log {log_path} is the poses file --output; the log would replace "
+            "the poses: give it another name (default: OUTPUT.json)"
+        )
+    check_new(poses_path, overwrite, "poses file")
+    interrupted = not poses_path.exists() and _is_run_log(log_path)
+    check_new(log_path, overwrite or interrupted, "log")
+    return interrupted and not overwrite
+
+
+def _is_run_log(path: Path) -> bool:
+    """Whether `path` is a log that `write_results` wrote (with its poses' digest)."""
+    try:
+        log = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(log, dict) and "poses_sha256" in log
 
 
 # ---- the command ---------------------------------------------------------------------
@@ -693,18 +730,26 @@ def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
 
     Raises:
         DataError: no readable model with a registered image, no image folder
-            for it, or no queries.
+            for it, no queries, or another run writing the same poses file.
     """
+    log_path = job.log or job.output.with_suffix(job.output.suffix + ".json")
+    lock = f".{job.output.name}.lock"  # one run at a time writes these poses
+    with OutputLock(job.output.parent, lock, "--output") as held:
+        if held.taken_over:
+            logger.warning(held.taken_over)
+        if check_outputs(job.output, log_path, job.overwrite):
+            logger.warning(
+                "replacing the log %s of a run stopped before it wrote %s",
+                log_path,
+                job.output,
+            )
+        return _run(conf, job, log_path)
+
+
+def _run(conf: LocalizeRunConfig, job: LocalizeJob, log_path: Path) -> int:
+    """`main` once the outputs are checked and held."""
     from ..matcher import make_matcher_for
 
-    log_path = job.log or job.output.with_suffix(job.output.suffix + ".json")
-    if log_path.resolve() == job.output.resolve():
-        raise DataError(
-            f"--log {log_path} is the poses file --output; the log would replace "
-            "the poses: give it another name (default: OUTPUT.json)"
-        )
-    check_new(job.output, job.overwrite, "poses file")
-    check_new(log_path, job.overwrite, "log")
     model_dir, images = resolve_model(job.model)
     images = job.images or images
     if images is None:

@@ -101,7 +101,7 @@ def read_query_list(path: Path) -> tuple[list[str], dict[str, pycolmap.Camera]]:
     return names, cameras
 
 
-def write_poses(path: Path, poses: Mapping[str, pycolmap.Rigid3d]) -> Path:
+def poses_text(poses: Mapping[str, pycolmap.Rigid3d]) -> str:
     """`name qw qx qy qz tx ty tz` per localized query (hloc's format)."""
     lines = []
     for name, pose in poses.items():
@@ -109,7 +109,12 @@ def write_poses(path: Path, poses: Mapping[str, pycolmap.Rigid3d]) -> Path:
         x, y, z, w = quat / np.linalg.norm(quat)
         t = pose.translation
         lines.append(f"{quote_name(name)} {w} {x} {y} {z} {t[0]} {t[1]} {t[2]}\n")
-    return write_lines(path, lines)
+    return "".join(lines)
+
+
+def write_poses(path: Path, poses: Mapping[str, pycolmap.Rigid3d]) -> Path:
+    """`poses_text(poses)` written to `path` whole or not at all."""
+    return write_lines(path, [poses_text(poses)])
 
 
 def read_poses(path: Path) -> dict[str, pycolmap.Rigid3d]:

@@ -13,6 +13,7 @@ from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.eval import metrics
 from oamatcher_sfm.io.align import Pyramid, RefineConfig
 from oamatcher_sfm.io.geometry import ImagePoints
+from oamatcher_sfm.io.lists import write_text
 from oamatcher_sfm.sfm.localize import (
     LocalizeConfig,
     LocalizeRunConfig,
@@ -546,3 +547,75 @@ def test_cli_scale_search_localizes_a_zoomed_query(sample_model, tmp_path):
     ]) == 0  # fmt: skip
     errors = _centre_errors(sample, run, poses, lambda n: name)
     assert errors["zoom.jpg"] < 0.02, errors
+
+
+def _localize_job(scene, tmp_path, monkeypatch):
+    """A `localize` job of the synthetic query (`main`, `GeometricMatcher`)."""
+    from oamatcher_sfm.sfm.localize import LocalizeJob
+
+    model, pose, camera, root, db = scene
+    monkeypatch.setattr(
+        "oamatcher_sfm.matcher.make_matcher_for",
+        lambda conf: GeometricMatcher(model, pose, camera),
+    )
+    (tmp_path / "model").mkdir()
+    model.write_binary(str(tmp_path / "model"))
+    pairs = "".join(f"query.png {d}\n" for d in db["query.png"])
+    (tmp_path / "db_pairs.txt").write_text(pairs)
+    (tmp_path / "q.txt").write_text("query.png\n")
+    return LocalizeJob(
+        tmp_path / "model",
+        tmp_path / "q.txt",
+        tmp_path / "out" / "poses.txt",
+        images=root / "db",
+        query_images=root / "q",
+        db_pairs=tmp_path / "db_pairs.txt",
+    )
+
+
+def test_a_run_stopped_between_the_log_and_the_poses_reruns(
+    scene, tmp_path, monkeypatch, capsys
+):
+    from oamatcher_sfm.sfm import localize as L
+
+    job = _localize_job(scene, tmp_path, monkeypatch)
+    conf = LocalizeRunConfig(localize=QUIET)
+    writes = []
+
+    def stop_at_the_second(path, text):  # Ctrl-C between the two writes
+        if writes:
+            raise KeyboardInterrupt
+        writes.append(path)
+        write_text(path, text)
+
+    monkeypatch.setattr(L, "write_text", stop_at_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        L.main(conf, job)
+    assert writes == [tmp_path / "out" / "poses.txt.json"]
+    monkeypatch.setattr(L, "write_text", write_text)
+    assert L.main(conf, job) == 0  # no --overwrite needed
+    assert "localized 1 of 1 queries" in capsys.readouterr().out
+    assert list(read_poses(job.output)) == ["query.png"]
+    assert not list((tmp_path / "out").glob(".*"))  # no lock left
+    # a complete result, or a poses file of another tool, is never replaced
+    with pytest.raises(DataError, match="poses file .*poses.txt already exists"):
+        L.main(conf, job)
+    log = tmp_path / "out" / "poses.txt.json"
+    log.unlink()
+    with pytest.raises(DataError, match="poses file .*poses.txt already exists"):
+        L.main(conf, job)
+    job.output.unlink()
+    log.write_text('{"queries": 3}')  # a log without its poses' digest
+    with pytest.raises(DataError, match="log .*poses.txt.json already exists"):
+        L.main(conf, job)
+
+
+def test_two_runs_writing_one_poses_file_are_refused(scene, tmp_path, monkeypatch):
+    from oamatcher_sfm.sfm import localize as L
+    from oamatcher_sfm.sfm.output import OutputLock
+
+    job = _localize_job(scene, tmp_path, monkeypatch)
+    with OutputLock(tmp_path / "out", ".poses.txt.lock"):  # the other run
+        with pytest.raises(DataError, match="--output .*out is in use by another"):
+            L.main(LocalizeRunConfig(localize=QUIET), job)
+    assert not job.output.exists()
