@@ -61,7 +61,13 @@ from ..io.geometry import ImagePoints, from_colmap, to_colmap
 from ..io.lists import check_new, write_text
 from .output import OutputLock
 from .pair_run import db_matcher, mask_of, rectifies, reuses_features, scale_search
-from .poses import poses_text, read_model, read_query_list, resolve_model
+from .poses import (
+    poses_text,
+    read_model,
+    read_query_list,
+    resolve_model,
+    run_models,
+)
 from .refine import PyramidCache
 from .retrieval import ImageSet, RetrievalConfig, rank_images
 from .upright import (
@@ -237,6 +243,18 @@ def select_database(
 
 UNREADABLE = "unreadable query"  # the reason of a query whose image is not read
 NO_DATABASE = "no database image"  # the reason of a query matched with none
+# the reason of a query whose database images are in another model of the run
+OTHER_MODEL = "in another model"
+
+
+def other_model(names: Sequence[str], elsewhere: Mapping[str, str]) -> str | None:
+    """The other model (`elsewhere`: image name -> model folder) that registers
+    more than half of `names`, the database images of a query; None if none."""
+    counts = Counter(elsewhere[n] for n in names if n in elsewhere)
+    if not counts:
+        return None
+    folder, count = counts.most_common(1)[0]
+    return folder if count > len(names) / 2 else None
 
 
 @dataclass
@@ -325,15 +343,22 @@ class Queries:
     db_images: Mapping[str, Sequence[str]] | None = None
 
 
-def localize(
+def localize(  # noqa: PLR0913 (the other models of a run, keyword-only)
     model: pycolmap.Reconstruction,
     db_root: Path,
     queries: Queries,
     matcher: Any,
     conf: LocalizeConfig = LocalizeConfig(),
+    *,
+    elsewhere: Mapping[str, str] | None = None,
 ) -> list[QueryResult]:
     """Localize every query against `model`, whose images are in `db_root`;
     failures are in the results, never left out.
+
+    `elsewhere`: the images registered in the other models of the run `model`
+    is the largest of (name -> model folder), in `db_root` too. Retrieval then
+    ranks them as well, and a query most of whose database images (retrieved or
+    given) are in another model is not matched: its reason names that model.
 
     Raises:
         DataError: the model has no registered image, or a database image of the
@@ -342,6 +367,9 @@ def localize(
     from tqdm import tqdm
 
     localizer = _Localizer(model, db_root, matcher, conf)
+    localizer.elsewhere = {
+        n: f for n, f in (elsewhere or {}).items() if n not in localizer.reg
+    }
     results = {q: QueryResult(q) for q in queries.names}
     infos = _query_infos(queries, results, conf.upright.mode)
     db_images = queries.db_images
@@ -388,20 +416,26 @@ class _Localizer:
             conf.refine, cache_size=max(conf.refine.cache_size, conf.num_db)
         )
         self.photos = PyramidCache({n: db_root / n for n in self.reg}, photos)
+        self.elsewhere: Mapping[str, str] = {}  # see `localize`
 
     def retrieve(self, root: Path, names: list[str]) -> dict[str, list[str]]:
         """The database images of the queries `names` under `root`
         (`select_database` of their retrieval ranking)."""
         if not names:
             return {}
-        db, queries = ImageSet(self.db_root, sorted(self.reg)), ImageSet(root, names)
-        matcher = self.feats.matcher
-        conf = self.conf
+        conf, others = self.conf, sorted(self.elsewhere)
+        db = ImageSet(self.db_root, sorted(self.reg) + others)
         seeds = conf.db_selection == "covisibility"
         depth = conf.covisibility_seeds if seeds else conf.num_db
-        retrieval = replace(conf.retrieval, depth=depth)
-        ranking = rank_images(db, queries, retrieval, matcher)
-        return select_database(ranking, self.model, self.conf)
+        # deep enough that `depth` images of this model follow the others'
+        retrieval = replace(conf.retrieval, depth=depth + len(others))
+        ranking = rank_images(db, ImageSet(root, names), retrieval, self.feats.matcher)
+        moved = {}
+        for q, ranked in ranking.items():
+            if other_model(ranked[:depth], self.elsewhere):
+                moved[q] = list(ranked[:depth])  # `_localize` says where they are
+            ranking[q] = [n for n in ranked if n in self.reg]
+        return {**select_database(ranking, self.model, conf), **moved}
 
     def __call__(
         self,
@@ -427,6 +461,16 @@ class _Localizer:
         db_list: Sequence[str],
         camera: pycolmap.Camera | None,
     ) -> None:
+        other = other_model(db_list, self.elsewhere)
+        if other is not None:
+            count = sum(self.elsewhere.get(d) == other for d in db_list)
+            example = next(d for d in db_list if self.elsewhere.get(d) == other)
+            res.reason = (
+                f"{OTHER_MODEL}: {count} of its {len(db_list)} database images (such "
+                f"as {example!r}) are registered in {other}, not in the model "
+                f"localized against; localize it with --model {other}"
+            )
+            return
         res.db_images = [d for d in db_list if d in self.reg]
         if not res.db_images:
             res.reason = (
@@ -701,7 +745,8 @@ def search_hint(conf: LocalizeRunConfig, results: Sequence[QueryResult]) -> str 
     failed = [
         r.name
         for r in results
-        if r.pose is None and not r.reason.startswith((UNREADABLE, NO_DATABASE))
+        if r.pose is None
+        and not r.reason.startswith((UNREADABLE, NO_DATABASE, OTHER_MODEL))
     ]
     one = len(failed) == 1
     are, see = ("it is", "it sees") if one else ("they are", "they see")
@@ -722,6 +767,29 @@ def search_hint(conf: LocalizeRunConfig, results: Sequence[QueryResult]) -> str 
         + "; ".join(tries)
         + " (each search costs matching time; MODEL_CARD.md has figures)"
     )
+
+
+def other_models(run: Path) -> dict[str, str]:
+    """The images registered in the models of the `reconstruct` output `run`
+    other than `sparse/0` (name -> model folder); says, when there are some,
+    which model the queries are localized against."""
+    models = run_models(run)
+    elsewhere: dict[str, str] = {}
+    sizes = []
+    for folder in models:
+        model = read_model(folder)
+        sizes.append(f"sparse/{folder.name}: {model.num_reg_images()} images")
+        if folder != models[0]:
+            for i in model.reg_image_ids():
+                elsewhere.setdefault(model.images[i].name, str(folder))
+    if len(models) > 1:
+        print(
+            f"{run} holds {len(models)} models ({', '.join(sizes)}): the queries are "
+            f"localized against the largest, {models[0]}, in its frame; a query "
+            "whose database images are in another is reported with the --model "
+            "to pass"
+        )
+    return elsewhere
 
 
 def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
@@ -762,9 +830,12 @@ def _run(conf: LocalizeRunConfig, job: LocalizeJob, log_path: Path) -> int:
             "localize against; pass a reconstruction (`oamatcher-sfm triangulate "
             "--reference MODEL` adds points to known poses)"
         )
+    elsewhere = other_models(job.model)
     matcher = make_matcher_for(conf)
     start = time.perf_counter()
-    results = localize(model, images, queries, matcher, conf.localize)
+    results = localize(
+        model, images, queries, matcher, conf.localize, elsewhere=elsewhere
+    )
     extra = {"model": str(model_dir), "matcher": conf.matcher}
     extra["config"] = asdict(conf.localize)
     extra["total_time_s"] = round(time.perf_counter() - start, 3)  # with retrieval

@@ -18,23 +18,35 @@ from ..errors import DataError
 from ..io.lists import quote_name, read_lines, split_line, write_lines
 
 
-def resolve_model(model: Path) -> tuple[Path, Path | None]:
-    """A COLMAP model folder and, for a `reconstruct` output, its image folder.
+def _is_model(path: Path) -> bool:
+    return (path / "cameras.bin").exists() or (path / "cameras.txt").exists()
 
-    Accepts a model folder (cameras.bin / .txt), or a `reconstruct` output with
-    `sparse/0` and `summary.json` (whose `images_dir` is returned).
+
+def run_models(model: Path) -> list[Path]:
+    """The model folders of a `reconstruct` output, `sparse/0` (the largest) first
+    and the others by number; none for a model folder or anything else."""
+    sparse = Path(model) / "sparse"
+    if _is_model(Path(model)) or not _is_model(sparse / "0"):
+        return []
+    found = [p for p in sparse.iterdir() if p.name.isdigit() and _is_model(p)]
+    return sorted(found, key=lambda p: int(p.name))
+
+
+def resolve_model(model: Path) -> tuple[Path, Path | None]:
+    """A COLMAP model folder and, for a `reconstruct` or `triangulate` output, its
+    image folder.
+
+    Accepts a model folder (cameras.bin / .txt), or a run output with `sparse/0`
+    and `summary.json` (whose `images_dir` is returned); `run_models` lists the
+    other models of a run.
 
     Raises:
         DataError: no model is found at `model`.
     """
     model = Path(model)
-
-    def is_model(p: Path) -> bool:
-        return (p / "cameras.bin").exists() or (p / "cameras.txt").exists()
-
-    if is_model(model):
+    if _is_model(model):
         return model, None
-    if is_model(model / "sparse" / "0"):
+    if _is_model(model / "sparse" / "0"):
         images = None
         try:
             summary = json.loads((model / "summary.json").read_text())

@@ -619,3 +619,63 @@ def test_two_runs_writing_one_poses_file_are_refused(scene, tmp_path, monkeypatc
         with pytest.raises(DataError, match="--output .*out is in use by another"):
             L.main(LocalizeRunConfig(localize=QUIET), job)
     assert not job.output.exists()
+
+
+def _two_model_run(scene, tmp_path):
+    """A `reconstruct` output whose sparse/1 holds images 1 and 2 of the scene,
+    sparse/0 the others."""
+    model, _, _, root, _ = scene
+    run = tmp_path / "run"
+    for k, ids in ((0, (1, 2)), (1, (3, 5, 6, 7, 8))):
+        part = copy.deepcopy(model)
+        for i in ids:  # the images of the other model
+            part.deregister_frame(part.images[i].frame_id)
+        (run / "sparse" / str(k)).mkdir(parents=True)
+        part.write_binary(str(run / "sparse" / str(k)))
+    (run / "summary.json").write_text(json.dumps({"images_dir": str(root / "db")}))
+    return run, [model.images[i].name for i in (1, 2)]
+
+
+def test_queries_of_another_model_of_the_run_name_it(
+    scene, tmp_path, monkeypatch, capsys
+):
+    from oamatcher_sfm.sfm import localize as L
+
+    job = _localize_job(scene, tmp_path, monkeypatch)
+    run, second = _two_model_run(scene, tmp_path)
+    (tmp_path / "db_pairs.txt").write_text(f"query.png {second[0]}\n")
+    assert L.main(LocalizeRunConfig(localize=QUIET), replace(job, model=run)) == 1
+    out = capsys.readouterr().out
+    assert (
+        f"{run} holds 2 models (sparse/0: 5 images, sparse/1: 2 images): the "
+        f"queries are localized against the largest, {run / 'sparse' / '0'}, in "
+        "its frame"
+    ) in out
+    assert (
+        f"not localized: query.png: in another model: 1 of its 1 database images "
+        f"(such as '{second[0]}') are registered in {run / 'sparse' / '1'}, not in "
+        f"the model localized against; localize it with --model {run / 'sparse' / '1'}"
+    ) in out
+    # retrieval ranks the other model's images too; a query they win is not matched
+    model, pose, camera, root, _ = scene
+    first = sorted(
+        model.images[i].name for i in model.reg_image_ids() if i not in (1, 2)
+    )
+    ranked = {"query.png": second + first, "other.png": first + second}
+
+    def rank(db, queries, conf, matcher):
+        assert sorted(db.names) == sorted(first + second) and conf.depth == 2 + 2
+        return {q: ranked[q] for q in queries.names}
+
+    monkeypatch.setattr(L, "rank_images", rank)
+    part = pycolmap.Reconstruction(str(run / "sparse" / "0"))
+    conf = replace(QUIET, num_db=2)
+    queries = Queries(["query.png", "other.png"], root / "q")
+    elsewhere = {n: "run/sparse/1" for n in second}
+    matcher = GeometricMatcher(model, pose, camera)
+    moved, kept = localize(
+        part, root / "db", queries, matcher, conf, elsewhere=elsewhere
+    )
+    assert moved.reason.startswith("in another model: 2 of its 2 database images")
+    assert moved.num_matches == 0 and moved.db_images == []
+    assert kept.db_images == first[:2]
