@@ -76,8 +76,11 @@ def triangulate() -> Command:
         main=main,
         job=TriangulateJob,
         inputs={
-            "--reference": ("reference", _path("COLMAP model dir")),
-            "--images": ("images", _path()),
+            "--reference": (
+                "reference",
+                _path("COLMAP model folder, or a reconstruct output (its sparse/0)"),
+            ),
+            "--images": ("images", _path("the photos (default: the run's)")),
             "--output": ("output", _path()),
         },
         config=TriangulateConfig,

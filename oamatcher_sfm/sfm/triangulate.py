@@ -31,6 +31,7 @@ from .match import (
 from .merge import MergeConfig, Merged, track_statistics
 from .output import OutputLock, Run, Staging, check_output, recorded
 from .pairs import PairsConfig, PairSources, make_pairs, write_pairs
+from .poses import read_model, resolve_model, run_models
 from .reconstruct import match_and_refine
 from .tracks import TrackConfig
 
@@ -59,48 +60,58 @@ class TriangulateConfig:
     progress: bool = True
 
 
-def read_reference(path: Path) -> pycolmap.Reconstruction:
-    """A COLMAP model folder (binary or text).
+def read_reference(path: Path) -> tuple[pycolmap.Reconstruction, Path, Path | None]:
+    """The reference model, read from a COLMAP model folder (binary or text) or
+    from a `reconstruct` / `triangulate` output (its `sparse/0`), as `export` and
+    `localize` read theirs (`poses.resolve_model`): (model, its folder, the run's
+    image folder or None).
 
     Raises:
         DataError: missing or unreadable.
     """
-    path = Path(path)
-    if not any((path / f"images.{ext}").exists() for ext in ("bin", "txt")):
-        raise DataError(
-            f"--reference {path} holds no COLMAP model (images.bin or images.txt)"
+    model_dir, images = resolve_model(Path(path))
+    models = run_models(Path(path))
+    if len(models) > 1:
+        logger.warning(
+            "--reference %s holds %d models: the poses of the largest, %s, are kept",
+            path,
+            len(models),
+            model_dir,
         )
-    try:
-        return pycolmap.Reconstruction(str(path))
-    except Exception as err:  # pycolmap raises RuntimeError / ValueError
-        raise DataError(f"cannot read the COLMAP model {path}: {err}") from err
+    return read_model(model_dir), model_dir, images
 
 
 def triangulate(
     reference: Path,
-    images: Path,
+    images: Path | None,
     output: Path,
     conf: TriangulateConfig = TriangulateConfig(),
     matcher: PairMatcher | None = None,
 ) -> dict:
     """Match the reference's images and triangulate with its poses fixed.
 
-    Returns the summary (also in output/summary.json).
+    `reference`: a model folder or a run's output, whose image folder is then
+    the default `images`. Returns the summary (also in output/summary.json).
 
     Raises:
-        DataError: bad reference, images that do not fit its cameras, no matches.
+        DataError: bad reference, no images, images that do not fit its cameras,
+            no matches.
     """
-    ref = read_reference(reference)
+    ref, reference, found = read_reference(reference)
+    if images is None and found is None:
+        raise DataError(f"pass --images: the image folder of the model {reference}")
+    images = Path(images if images is not None else found)
     output = Path(output)
-    check_output(output, conf.overwrite, (Path(reference), Path(images)))
+    check_output(output, conf.overwrite, (reference, images))
     if matcher is None:
         matcher = make_matcher_for(conf)
     with OutputLock(output) as lock:
         if lock.taken_over:
             logger.warning(lock.taken_over)
         summary = {"config": asdict(conf), "reference": str(reference)}
+        summary["images_dir"] = str(images)  # what `resolve_model` reads back
         with recorded(output, summary, Staging(output)) as run:
-            _triangulate(ref, Path(images), conf, matcher, run)
+            _triangulate(ref, images, conf, matcher, run)
         return run.summary
 
 
@@ -202,9 +213,9 @@ def triangulate_points(
 class TriangulateJob:
     """What `oamatcher-sfm triangulate` reads and writes."""
 
-    reference: Path  # the COLMAP model whose poses are kept
-    images: Path
+    reference: Path  # the COLMAP model whose poses are kept, or a run's output
     output: Path
+    images: Path | None = None  # default: the reference run's image folder
 
 
 def main(conf: TriangulateConfig, job: TriangulateJob) -> int:

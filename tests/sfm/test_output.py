@@ -196,13 +196,11 @@ def test_an_output_inside_a_file_is_one_sentence(tmp_path, capsys):
     assert "is a file or lies under one" in capsys.readouterr().err
 
 
-def test_triangulate_never_replaces_the_reference_it_reads(tmp_path, capsys):
+def _project(project):
+    """COLMAP's layout, images/ and sparse/0 inside, of a synthetic model."""
     import numpy as np
     import pycolmap
 
-    from oamatcher_sfm.sfm.output import check_output
-
-    project = tmp_path / "project"  # COLMAP's layout: images/ and sparse/0 inside
     reference = project / "sparse" / "0"
     reference.mkdir(parents=True)
     pycolmap.set_random_seed(1)
@@ -215,6 +213,14 @@ def test_triangulate_never_replaces_the_reference_it_reads(tmp_path, capsys):
     for image in rec.images.values():
         pixels = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
         cv2.imwrite(str(project / "images" / image.name), pixels)
+    return reference
+
+
+def test_triangulate_never_replaces_the_reference_it_reads(tmp_path, capsys):
+    from oamatcher_sfm.sfm.output import check_output
+
+    project = tmp_path / "project"
+    reference = _project(project)
     before = {p.name: p.read_bytes() for p in reference.iterdir()}
     argv = ["triangulate", "--reference", reference, "--images", project / "images"]
     argv += ["--output", project, "--overwrite", "--matcher", "sift"]
@@ -224,3 +230,18 @@ def test_triangulate_never_replaces_the_reference_it_reads(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"would replace {project / 'sparse'}, which holds {reference}" in err
     check_output(project / "sparse" / "0", True, (reference,))  # beside it: fine
+
+
+def test_triangulate_takes_a_run_as_reference_as_export_and_localize_do(
+    tmp_path, capsys
+):
+    run = tmp_path / "run"  # a reconstruct output: sparse/0 and its image folder
+    _project(run)
+    (run / "summary.json").write_text(json.dumps({"images_dir": str(run / "images")}))
+    argv = ["triangulate", "--reference", run, "--output", tmp_path / "tri"]
+    assert main([str(a) for a in [*argv, "--matcher", "sift", "--no-progress"]]) == 2
+    # read, its images found and matched: the noise photos do not verify
+    assert "no pair of the 6 images has verified matches" in capsys.readouterr().err
+    summary = json.loads((tmp_path / "tri" / "summary.json").read_text())
+    assert summary["reference"] == str(run / "sparse" / "0")
+    assert summary["images_dir"] == str(run / "images")
