@@ -47,6 +47,8 @@ EXPORT_FORMATS = (
     "scene-info",
 )
 UNDISTORTED = ("undistorted", "scene-info")  # the formats that read the images
+# the formats that name the images: their paths must lead to them
+NAME_IMAGES = ("nerfstudio", *UNDISTORTED)
 
 # COLMAP camera model -> (nerfstudio camera_model, names of its distortion params)
 _NERFSTUDIO_MODELS = {
@@ -190,8 +192,8 @@ def nerfstudio_frames(
     model: pycolmap.Reconstruction, output: Path, images: Path | None
 ) -> dict:
     """The transforms.json dict: shared intrinsics on top when there is one camera,
-    else per frame; `file_path` relative to `output` (absolute names without
-    `images`)."""
+    else per frame; `file_path` relative to `output` (the bare names without
+    `images`, which `export_model` refuses: nerfstudio could not open them)."""
     ids = sorted(model.reg_image_ids(), key=lambda i: model.images[i].name)
     cameras = {model.images[i].camera_id for i in ids}
     shared = len(cameras) == 1
@@ -252,15 +254,18 @@ def export_model(
         raise DataError(
             f"unknown --format {conf.format!r}; use one of {EXPORT_FORMATS}"
         )
+    check_options(conf)
     model_dir, found = poses.resolve_model(model)
     images = images if images is not None else found
-    if conf.format in UNDISTORTED and (images is None or not Path(images).is_dir()):
+    if conf.format in NAME_IMAGES and (images is None or not Path(images).is_dir()):
+        does = "reads" if conf.format in UNDISTORTED else "writes the paths of"
         raise DataError(
-            f"--format {conf.format} reads the images: pass --images DIR (got {images})"
+            f"--format {conf.format} {does} the images: pass --images DIR (got "
+            f"{images})"
         )
     rec = read_model(model_dir)
-    if conf.format in UNDISTORTED:
-        check_images(rec, Path(images))
+    if conf.format in NAME_IMAGES:
+        check_images(rec, Path(images), sizes=conf.format in UNDISTORTED)
     if conf.format == "colmap-text":
         check_text_names(rec)
     job = ExportJob(model_dir, Path(output), None if images is None else Path(images))
@@ -325,11 +330,35 @@ def read_model(model_dir: Path) -> pycolmap.Reconstruction:
     return rec
 
 
-def check_images(rec: pycolmap.Reconstruction, images: Path) -> None:
+def check_options(conf: ExportConfig) -> None:
+    """Refuse the options `conf.format` has no use for, set to other values than
+    their defaults (they would be ignored).
+
+    Raises:
+        DataError: --max-image-size or --min-shared with a format that does not
+            use it.
+    """
+    default, fmt = ExportConfig(), conf.format
+    if conf.max_image_size != default.max_image_size and fmt not in UNDISTORTED:
+        raise DataError(
+            f"--max-image-size is for --format undistorted and scene-info, which "
+            f"write images; --format {fmt} writes none"
+        )
+    if conf.min_shared != default.min_shared and fmt != "scene-info":
+        raise DataError(
+            f"--min-shared is for --format scene-info, which lists image pairs; "
+            f"--format {fmt} lists none"
+        )
+
+
+def check_images(
+    rec: pycolmap.Reconstruction, images: Path, sizes: bool = True
+) -> None:
     """Every registered image of `rec` is a file in `images` that COLMAP reads at
     its camera's size (its undistorter skips a missing one with a log line,
     leaving a model and a scene_info.npz that name images that are not there,
-    and aborts the whole process on one of another size).
+    and aborts the whole process on one of another size); without `sizes`,
+    only that the files are there (nerfstudio opens them itself).
 
     Raises:
         DataError: an image is missing, unreadable or of another size.
@@ -342,7 +371,7 @@ def check_images(rec: pycolmap.Reconstruction, images: Path) -> None:
             f"--images {images} (first: {missing[0]}); give the folder the model "
             "was made from"
         )
-    for i in rec.reg_image_ids():
+    for i in rec.reg_image_ids() if sizes else ():
         image, camera = rec.images[i], rec.cameras[rec.images[i].camera_id]
         bitmap = pycolmap.Bitmap.read(str(images / image.name), False)
         size = None if bitmap is None else (bitmap.width, bitmap.height)

@@ -318,3 +318,31 @@ def test_images_that_do_not_fit_the_cameras_are_one_sentence(scene, tmp_path):
     assert done.returncode == 2
     assert f"image {other / names[0]} cannot be read but its camera" in done.stderr
     assert not out.exists()
+
+
+def test_nerfstudio_needs_the_images_it_names(scene, tmp_path, capsys):
+    root, rec = scene
+    rc, cap = _export(capsys, root, tmp_path / "ns", "nerfstudio")
+    assert rc == 2 and cap.err.count("\n") == 1  # bare names nerfstudio cannot open
+    assert "--format nerfstudio writes the paths of the images: pass --images" in (
+        cap.err
+    )
+    some = tmp_path / "some"
+    some.mkdir()
+    names = sorted(image.name for image in rec.images.values())
+    (some / names[0]).write_bytes((root / "images" / names[0]).read_bytes())
+    rc, cap = _export(capsys, root, tmp_path / "ns", "nerfstudio", "--images", some)
+    assert rc == 2 and "5 of the 6 images of the model are not in --images" in cap.err
+    assert not (tmp_path / "ns").exists()
+
+
+def test_options_a_format_ignores_are_refused(scene, tmp_path, capsys):
+    root, _ = scene
+    for fmt, option, message in (
+        ("ply", "--max-image-size=800", "--max-image-size is for --format undist"),
+        ("nerfstudio", "--max-image-size=800", "--format nerfstudio writes none"),
+        ("colmap-bin", "--min-shared=5", "--min-shared is for --format scene-info"),
+        ("undistorted", "--min-shared=5", "--format undistorted lists none"),
+    ):
+        rc, cap = _export(capsys, root, tmp_path / "x", fmt, option, "--images", root)
+        assert rc == 2 and message in cap.err and not (tmp_path / "x").exists()
