@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -81,6 +82,40 @@ def scannet() -> PoseEvalConfig:
 
 
 PRESETS = {"megadepth": megadepth, "scannet": scannet}
+
+# ScanNet's scene ids (scene0711_00), in the image paths of its scene-info files
+_SCANNET_NAME = re.compile(r"(^|/)scene\d{4}_\d{2}[_/]")
+
+
+def preset_warning(scenes: list[SceneInfo], conf: PoseEvalConfig) -> str | None:
+    """A sentence when `scenes` are ScanNet's (their image paths are named after
+    its scene ids) but `conf` is not the ScanNet protocol (640x480, epipolar
+    5e-4): the AUCs would not be LoFTR's ScanNet ones. None otherwise."""
+    reference = scannet()
+    if (conf.resize, conf.epipolar_threshold) == (
+        reference.resize,
+        reference.epipolar_threshold,
+    ):
+        return None
+    for info in scenes:
+        paths = [str(p) for p in info.image_paths]
+        named = [p for p in paths if _SCANNET_NAME.search(p)]
+        if paths and len(named) > len(paths) / 2:
+            return (
+                f"the images of {info.path} are named as ScanNet's ({named[0]}), but "
+                f"they are matched at {_resize_text(conf.resize)} with the epipolar "
+                f"threshold {conf.epipolar_threshold:g}; LoFTR's ScanNet protocol is "
+                "--preset scannet (640x480, 5e-4)"
+            )
+    return None
+
+
+def _resize_text(resize: ResizeConfig) -> str:
+    if resize.size is not None:
+        return f"{resize.size[0]}x{resize.size[1]}"
+    if resize.max_side is not None:
+        return f"longer side {resize.max_side}"
+    return "their stored size"
 
 
 @dataclass(frozen=True)
@@ -319,6 +354,9 @@ def main(conf: PoseEvalConfig, job: PoseEvalJob) -> int:
         resize = replace(conf.resize, max_side=job.resize, size=None)
         conf = replace(conf, resize=resize)
     scenes = [info for path in job.scene_info for info in load_scene_infos(path)]
+    warning = preset_warning(scenes, conf)
+    if warning:
+        logger.warning(warning)
     matcher = job_matcher(job)
     summary = run_pose_eval(scenes, matcher, job, conf, job.images)
     keys = [k for k in summary if k.startswith(("auc", "precision"))]

@@ -65,3 +65,26 @@ def test_runs_to_compare_are_checked_before_matching(tmp_path):
             replace(job, save_figures=False, compare=(homography,)),
         )
     assert not out.exists()
+
+
+def test_scannet_scenes_without_the_scannet_preset_are_warned(shared_data, tmp_path):
+    from oamatcher_sfm.data.scene_info import load_scene_infos
+    from oamatcher_sfm.eval.pose import megadepth, preset_warning, scannet
+
+    scenes = load_scene_infos(shared_data / "pose" / "scannet_sample")
+    assert preset_warning(scenes, megadepth()) == (
+        f"the images of {scenes[0].path} are named as ScanNet's "
+        "(images/scene0711_00_frame-001680.jpg), but they are matched at longer "
+        "side 840 with the epipolar threshold 0.0001; LoFTR's ScanNet protocol is "
+        "--preset scannet (640x480, 5e-4)"
+    )
+    assert preset_warning(scenes, scannet()) is None
+    fountain = load_scene_infos(shared_data / "strecha" / "fountain-P11")
+    assert preset_warning(fountain, megadepth()) is None
+    # LoFTR's ScanNet layout, and names that only look alike
+    names = ["scene0711_00/color/0.jpg", "scene0711_00/color/15.jpg"]
+    assert "scene0711_00/color/0.jpg" in preset_warning(
+        [_scene(tmp_path / "loftr", names)], megadepth()
+    )
+    names = ["myscene0001_01.jpg", "scene12_3.jpg"]
+    assert preset_warning([_scene(tmp_path / "mine", names)], megadepth()) is None
