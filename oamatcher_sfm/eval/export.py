@@ -166,6 +166,20 @@ def refined(
     return out
 
 
+def check_images_exist(paths: list[Path], named_in: str) -> None:
+    """Every image of the pairs to evaluate is a file, checked before matching.
+
+    Raises:
+        DataError: one is not, `named_in` saying where its name comes from.
+    """
+    missing = sorted({Path(p) for p in paths if not Path(p).is_file()})
+    if missing:
+        raise DataError(
+            f"{len(missing)} of the images named in {named_in} are not there "
+            f"(first: {missing[0]}); check the paths"
+        )
+
+
 def pair_key(name0: str, name1: str) -> str:
     return names_to_pair(name0, name1)
 

@@ -35,6 +35,7 @@ from .export import (
     PairMatcher,
     ResizeConfig,
     cache_signature,
+    check_images_exist,
     job_matcher,
     match_pair,
     output_folder,
@@ -211,8 +212,9 @@ def run_homography_eval(
 
     conf = conf or HomographyEvalConfig()
     check_compare(job, "corner_err")
-    output = output_folder(job.output)
     pairs = load_homography_pairs(data)
+    check_images_exist([p for pair in pairs for p in _paths(pair)], "pairs.txt")
+    output = output_folder(job.output)
     signature = cache_signature(matcher, conf.resize, job.signature)
     with MatchCache(output / "matches.h5", signature, job.overwrite) as cache:
         rows = _evaluate(pairs, matcher, cache, conf)

@@ -34,6 +34,7 @@ from .export import (
     PairMatcher,
     ResizeConfig,
     cache_signature,
+    check_images_exist,
     job_matcher,
     match_pair,
     output_folder,
@@ -240,10 +241,13 @@ def run_pose_eval(
 
     conf = conf or PoseEvalConfig()
     check_compare(job, "pose_err")
-    output = output_folder(job.output)
     items = _pair_items(scenes, conf, images)
     if not items:
         raise DataError("no pairs to evaluate (check --min-overlap / the scene info).")
+    paths = [root / p for _, pair, root, _ in items for p in (pair.image0, pair.image1)]
+    where = "the scene-info files" + (" under --images" if images else "")
+    check_images_exist(paths, where)
+    output = output_folder(job.output)
     signature = cache_signature(matcher, conf.resize, job.signature)
     with MatchCache(output / "matches.h5", signature, job.overwrite) as cache:
         rows = _evaluate(items, matcher, cache, conf)

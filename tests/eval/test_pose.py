@@ -88,3 +88,20 @@ def test_scannet_scenes_without_the_scannet_preset_are_warned(shared_data, tmp_p
     )
     names = ["myscene0001_01.jpg", "scene12_3.jpg"]
     assert preset_warning([_scene(tmp_path / "mine", names)], megadepth()) is None
+
+
+def test_missing_images_are_one_sentence_before_matching(tmp_path):
+    from oamatcher_sfm.eval.homography import run_homography_eval
+
+    scene = _scene(tmp_path / "scene", ["images/1.jpg", "images/2.jpg"])
+    job = EvalJob(output=tmp_path / "out", matcher="none", signature="none")
+    with pytest.raises(DataError, match=r"2 of the images named in the scene-info"):
+        run_pose_eval([scene], NoMatching(), job)
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    (seq / "H.txt").write_text("1 0 0\n0 1 0\n0 0 1\n")
+    (seq / "a.png").write_bytes(b"")
+    (seq / "pairs.txt").write_text("a.png b.png H.txt\n")
+    with pytest.raises(DataError, match=r"1 of the images named in pairs.txt .*b.png"):
+        run_homography_eval(seq, NoMatching(), job)
+    assert not job.output.exists()
