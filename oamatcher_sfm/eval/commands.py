@@ -170,7 +170,14 @@ def eval_homography() -> Command:
         main=main,
         job=HomographyEvalJob,
         inputs={
-            "--data": ("data", {"type": Path, "help": "folder(s) with pairs.txt"}),
+            "--data": (
+                "data",
+                {
+                    "type": Path,
+                    "help": "a folder with pairs.txt, a parent of several, or a "
+                    "pairs file",
+                },
+            ),
             **run_inputs("eval-homography"),
         },
         config=HomographyEvalConfig,

@@ -81,14 +81,15 @@ class HomographyPair:
 
 
 def load_homography_pairs(data: Path) -> list[HomographyPair]:
-    """Pairs of ``data/pairs.txt``, or of every ``data/*/pairs.txt`` (sorted).
+    """Pairs of ``data/pairs.txt``, or of every ``data/*/pairs.txt`` (sorted), or
+    of ``data`` itself when it is a pairs file.
 
     Raises:
         DataError: no pairs file, no pair, or an H file that cannot be used.
     """
     data = Path(data)
     files = [data / "pairs.txt"] if (data / "pairs.txt").is_file() else []
-    files = files or sorted(data.glob("*/pairs.txt"))
+    files = [data] if data.is_file() else files or sorted(data.glob("*/pairs.txt"))
     if not files:
         raise DataError(f"no pairs.txt in {data} or its subfolders; check --data.")
     pairs = []

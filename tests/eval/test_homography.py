@@ -75,3 +75,10 @@ def test_pairs_files_are_read_as_the_other_lists(tmp_path):
     (seq / "pairs.txt").write_text("a.png 'b.png H.txt\n")
     with pytest.raises(DataError, match=r"line 1 of .*pairs.txt cannot be read"):
         load_homography_pairs(seq)
+
+
+def test_data_may_be_the_pairs_file_itself(tmp_path):
+    seq = _folder(tmp_path, "1 0 0\n0 1 0\n0 0 1\n")
+    (seq / "mine.txt").write_text("b.png a.png H.txt\n")
+    (pair,) = load_homography_pairs(seq / "mine.txt")
+    assert (pair.sequence, pair.folder, pair.image0) == (seq.name, seq, "b.png")
