@@ -378,7 +378,7 @@ def localize(  # noqa: PLR0913 (the other models of a run, keyword-only)
         db_images = localizer.retrieve(queries.root, readable)
     for q in tqdm(list(infos), desc="localizing", disable=not conf.progress):
         localizer(results[q], infos[q], db_images.get(q, []), queries.cameras.get(q))
-    return [results[q] for q in queries.names]
+    return list(results.values())  # one per name, in the order first listed
 
 
 def _query_infos(
@@ -721,7 +721,18 @@ def read_queries(job: LocalizeJob) -> Queries:
         cameras.update(read_query_list(job.intrinsics)[1])
     if not names:
         raise DataError(f"no query images in {job.queries}")
-    return Queries(names, root, cameras, read_db_pairs(job.db_pairs))
+    repeated = [n for n, count in Counter(names).items() if count > 1]
+    if repeated:  # one pose per name: the poses file cannot hold two
+        logger.warning(
+            "%d queries are listed more than once in %s (first: %s); each is "
+            "localized once",
+            len(repeated),
+            job.queries,
+            repeated[0],
+        )
+    return Queries(
+        list(dict.fromkeys(names)), root, cameras, read_db_pairs(job.db_pairs)
+    )
 
 
 def read_db_pairs(path: Path | None) -> dict[str, list[str]] | None:

@@ -679,3 +679,16 @@ def test_queries_of_another_model_of_the_run_name_it(
     assert moved.reason.startswith("in another model: 2 of its 2 database images")
     assert moved.num_matches == 0 and moved.db_images == []
     assert kept.db_images == first[:2]
+
+
+def test_a_query_listed_twice_is_localized_and_counted_once(
+    scene, tmp_path, monkeypatch, capsys
+):
+    from oamatcher_sfm.sfm import localize as L
+
+    job = _localize_job(scene, tmp_path, monkeypatch)
+    (tmp_path / "q.txt").write_text("query.png\nquery.png\n")
+    assert L.main(LocalizeRunConfig(localize=QUIET), job) == 0
+    assert "localized 1 of 1 queries" in capsys.readouterr().out
+    log = json.loads(job.output.with_suffix(".txt.json").read_text())
+    assert log["queries"] == log["localized"] == len(log["per_query"]) == 1
