@@ -22,6 +22,7 @@ model's own (`applied_transform` is the identity), so `sparse_pc.ply` fits it as
 from __future__ import annotations
 
 import json
+import logging
 import os
 import pickle
 import shutil
@@ -37,6 +38,8 @@ from ..errors import DataError
 from ..io.geometry import from_colmap
 from . import poses
 from .output import LOCK_NAME, STAGING_NAME, OutputLock
+
+logger = logging.getLogger(__name__)
 
 EXPORT_FORMATS = (
     "colmap-text",
@@ -257,6 +260,16 @@ def export_model(
     check_options(conf)
     model_dir, found = poses.resolve_model(model)
     images = images if images is not None else found
+    others = poses.run_models(model)[1:]
+    if others:
+        logger.warning(
+            "%s holds %d models: exporting the largest, %s (pass --model %s for "
+            "another)",
+            model,
+            len(others) + 1,
+            model_dir,
+            others[0],
+        )
     if conf.format in NAME_IMAGES and (images is None or not Path(images).is_dir()):
         does = "reads" if conf.format in UNDISTORTED else "writes the paths of"
         raise DataError(

@@ -346,3 +346,22 @@ def test_options_a_format_ignores_are_refused(scene, tmp_path, capsys):
     ):
         rc, cap = _export(capsys, root, tmp_path / "x", fmt, option, "--images", root)
         assert rc == 2 and message in cap.err and not (tmp_path / "x").exists()
+
+
+def test_a_run_of_several_models_says_which_is_exported(scene, tmp_path, caplog):
+    from oamatcher_sfm.sfm.export import ExportConfig, export_model
+
+    root, rec = scene
+    run = tmp_path / "run"
+    for k in (0, 1):
+        (run / "sparse" / str(k)).mkdir(parents=True)
+        rec.write_binary(str(run / "sparse" / str(k)))
+    conf = ExportConfig(format="ply")
+    export_model(run, tmp_path / "ply", conf)
+    assert (
+        f"{run} holds 2 models: exporting the largest, {run / 'sparse' / '0'} (pass "
+        f"--model {run / 'sparse' / '1'} for another)"
+    ) in caplog.text
+    caplog.clear()
+    export_model(run / "sparse" / "1", tmp_path / "one", conf)
+    assert "holds" not in caplog.text
