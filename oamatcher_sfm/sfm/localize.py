@@ -833,6 +833,9 @@ def _run(conf: LocalizeRunConfig, job: LocalizeJob, log_path: Path) -> int:
     images = job.images or images
     if images is None:
         raise DataError(f"pass --images: the image folder of the model {model_dir}")
+    for flag, folder in (("--images", images), ("--query-images", job.query_images)):
+        if folder is not None and not Path(folder).is_dir():
+            raise DataError(f"{flag} {folder} is not a folder; pass the image folder")
     queries = read_queries(job)
     model = read_model(model_dir)
     if model.num_reg_images() == 0 or model.num_points3D() == 0:

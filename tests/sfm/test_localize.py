@@ -692,3 +692,16 @@ def test_a_query_listed_twice_is_localized_and_counted_once(
     assert "localized 1 of 1 queries" in capsys.readouterr().out
     log = json.loads(job.output.with_suffix(".txt.json").read_text())
     assert log["queries"] == log["localized"] == len(log["per_query"]) == 1
+
+
+def test_image_folders_that_are_not_there_are_refused_before_matching(
+    scene, tmp_path, monkeypatch
+):
+    from oamatcher_sfm.sfm import localize as L
+
+    job = _localize_job(scene, tmp_path, monkeypatch)
+    conf = LocalizeRunConfig(localize=QUIET)
+    for flag, field in (("--images", "images"), ("--query-images", "query_images")):
+        with pytest.raises(DataError, match=f"{flag} .*nope is not a folder"):
+            L.main(conf, replace(job, **{field: tmp_path / "nope"}))
+    assert not job.output.exists()  # every query unreadable was a result
