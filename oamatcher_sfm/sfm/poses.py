@@ -146,7 +146,12 @@ def read_poses(path: Path) -> dict[str, pycolmap.Rigid3d]:
         try:
             if len(parts) != 8:
                 raise ValueError(f"{len(parts)} fields")
-            qw, qx, qy, qz, tx, ty, tz = map(float, parts[1:])
+            values = np.array([float(v) for v in parts[1:]])
+            if not np.isfinite(values).all():
+                raise ValueError("a value is not finite")
+            qw, qx, qy, qz, tx, ty, tz = values
+            if np.linalg.norm(values[:4]) < 1e-12:
+                raise ValueError("the quaternion is zero")
         except ValueError as err:
             raise DataError(
                 f"line {num} of {path} is not `name qw qx qy qz tx ty tz` ({err})"

@@ -340,6 +340,13 @@ def test_query_list_poses_and_model_resolution(tmp_path):
     (tmp_path / "bad_pose.txt").write_text("x.jpg 1 0 0 0 1 2 three\n")
     with pytest.raises(DataError, match="line 1 of .*bad_pose.txt"):
         read_poses(tmp_path / "bad_pose.txt")
+    zero, nan = ("0 0 0 0 1 2 3", "quaternion is zero"), ("1 0 0 0 nan 2 3", "finite")
+    for values, why in (zero, nan):
+        (tmp_path / "bad_pose.txt").write_text(
+            f"ok.jpg 1 0 0 0 1 2 3\nx.jpg {values}\n"
+        )
+        with pytest.raises(DataError, match=f"line 2 of .*bad_pose.txt .*{why}"):
+            read_poses(tmp_path / "bad_pose.txt")
     with pytest.raises(DataError, match="does not exist"):
         read_poses(tmp_path / "missing.txt")
     with pytest.raises(DataError, match="no COLMAP model"):
