@@ -27,6 +27,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..io.align import RefineConfig
+from ..io.h5 import check_pair_keys
 from ..io.lists import read_lines, split_line
 from . import metrics
 from .export import (
@@ -215,6 +216,7 @@ def run_homography_eval(
     check_compare(job, "corner_err")
     pairs = load_homography_pairs(data)
     check_images_exist([p for pair in pairs for p in _paths(pair)], "pairs.txt")
+    check_pair_keys(_names(pair) for pair in pairs)  # one cache entry per pair
     output = output_folder(job.output)
     signature = cache_signature(matcher, conf.resize, job.signature)
     with MatchCache(output / "matches.h5", signature, job.overwrite) as cache:
@@ -246,9 +248,7 @@ def _evaluate(
     """The errors of each pair, matched first unless cached."""
     rows = []
     for k, pair in enumerate(pairs):
-        key = pair_key(
-            f"{pair.sequence}/{pair.image0}", f"{pair.sequence}/{pair.image1}"
-        )
+        key = pair_key(*_names(pair))
         if not cache.holds(key, _paths(pair)):
             cache.write(key, match_pair(matcher, *_paths(pair), conf.resize))
             if (k + 1) % 10 == 0 or k + 1 == len(pairs):
@@ -257,6 +257,11 @@ def _evaluate(
         names = {"image0": pair.image0, "image1": pair.image1}
         rows.append({"sequence": pair.sequence, **names, "_key": key, **row})
     return rows
+
+
+def _names(pair: HomographyPair) -> tuple[str, str]:
+    """The names of `pair` in the match cache (`pair_key`)."""
+    return f"{pair.sequence}/{pair.image0}", f"{pair.sequence}/{pair.image1}"
 
 
 def _paths(pair: HomographyPair) -> tuple[Path, Path]:

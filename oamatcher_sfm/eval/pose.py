@@ -27,6 +27,7 @@ import numpy as np
 from ..data.scene_info import SceneInfo, ScenePair
 from ..errors import DataError
 from ..io.align import RefineConfig
+from ..io.h5 import check_pair_keys
 from . import metrics
 from .export import (
     EvalJob,
@@ -316,13 +317,14 @@ def _pair_items(
                 f"{info.name!r}, and their matches would share one cache; rename a "
                 "folder or evaluate them into separate --output folders."
             )
-    items = []
+    items, names = [], []
     for info in scenes:
         root = Path(images) if images is not None else info.path.parent
         pairs = info.pairs(min_overlap=conf.min_overlap)[: conf.max_pairs]
         for pair in pairs:
-            key = pair_key(f"{info.name}/{pair.image0}", f"{info.name}/{pair.image1}")
-            items.append((info.name, pair, root, key))
+            names.append((f"{info.name}/{pair.image0}", f"{info.name}/{pair.image1}"))
+            items.append((info.name, pair, root, pair_key(*names[-1])))
+    check_pair_keys(names)  # one cache entry per pair
     return items
 
 

@@ -19,13 +19,13 @@ class NoMatching:
         raise AssertionError("nothing should be matched")
 
 
-def _scene(folder, names):
+def _scene(folder, names, pairs=((0, 1),)):
     folder.mkdir(parents=True)
     raw = {
         "image_paths": np.array(names, dtype=object),
         "intrinsics": np.array([np.eye(3)] * len(names), dtype=object),
         "poses": np.array([np.eye(4)] * len(names), dtype=object),
-        "pair_infos": [(np.array([0, 1]), 0.5, np.zeros(4))],
+        "pair_infos": [(np.array(p), 0.5, np.zeros(4)) for p in pairs],
     }
     (folder / "scene_info.npz").write_bytes(pickle.dumps(raw, protocol=4))
     return load_scene_info(folder / "scene_info.npz")
@@ -105,3 +105,10 @@ def test_missing_images_are_one_sentence_before_matching(tmp_path):
     with pytest.raises(DataError, match=r"1 of the images named in pairs.txt .*b.png"):
         run_homography_eval(seq, NoMatching(), job)
     assert not job.output.exists()
+
+
+def test_pairs_the_match_cache_cannot_tell_apart_are_refused(tmp_path):
+    scene = _scene(tmp_path / "s", ["a/b.jpg", "a-b.jpg", "c.jpg"], [(0, 2), (1, 2)])
+    job = EvalJob(output=tmp_path / "out", matcher="none", signature="none")
+    with pytest.raises(DataError, match=r"s/a/b.jpg s/c.jpg and s/a-b.jpg s/c.jpg"):
+        run_pose_eval([scene], NoMatching(), job)
