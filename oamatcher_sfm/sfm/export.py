@@ -259,6 +259,8 @@ def export_model(
         )
     check_options(conf)
     model_dir, found = poses.resolve_model(model)
+    if conf.format in NAME_IMAGES:
+        images = poses.image_folder(model, images, found)
     images = images if images is not None else found
     others = poses.run_models(model)[1:]
     if others:

@@ -62,6 +62,7 @@ from ..io.lists import check_new, write_text
 from .output import OutputLock
 from .pair_run import db_matcher, mask_of, rectifies, reuses_features, scale_search
 from .poses import (
+    image_folder,
     poses_text,
     read_model,
     read_query_list,
@@ -829,13 +830,15 @@ def _run(conf: LocalizeRunConfig, job: LocalizeJob, log_path: Path) -> int:
     """`main` once the outputs are checked and held."""
     from ..matcher import make_matcher_for
 
-    model_dir, images = resolve_model(job.model)
-    images = job.images or images
+    model_dir, recorded = resolve_model(job.model)
+    images = image_folder(job.model, job.images, recorded)
     if images is None:
         raise DataError(f"pass --images: the image folder of the model {model_dir}")
-    for flag, folder in (("--images", images), ("--query-images", job.query_images)):
-        if folder is not None and not Path(folder).is_dir():
-            raise DataError(f"{flag} {folder} is not a folder; pass the image folder")
+    if job.query_images is not None and not job.query_images.is_dir():
+        raise DataError(
+            f"--query-images {job.query_images} is not a folder; pass the folder "
+            "of the queries"
+        )
     queries = read_queries(job)
     model = read_model(model_dir)
     if model.num_reg_images() == 0 or model.num_points3D() == 0:

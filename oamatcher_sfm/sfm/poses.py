@@ -60,6 +60,27 @@ def resolve_model(model: Path) -> tuple[Path, Path | None]:
     )
 
 
+def image_folder(model: Path, given: Path | None, recorded: Path | None) -> Path | None:
+    """The image folder of the model `model`: `given` (--images), else the one its
+    run recorded (`resolve_model`); None when neither is known.
+
+    Raises:
+        DataError: the folder is not there (a recorded relative path is read
+            from where the command runs).
+    """
+    if given is not None:
+        if not Path(given).is_dir():
+            raise DataError(f"--images {given} is not a folder; pass the image folder")
+        return Path(given)
+    if recorded is not None and not recorded.is_dir():
+        raise DataError(
+            f"the image folder {recorded} that {Path(model) / 'summary.json'} "
+            "records is not a folder from here (a relative path is read from where "
+            "the command runs); pass --images"
+        )
+    return recorded
+
+
 def read_model(model_dir: Path) -> pycolmap.Reconstruction:
     """The COLMAP model in `model_dir` (a folder `resolve_model` found).
 

@@ -31,7 +31,7 @@ from .match import (
 from .merge import MergeConfig, Merged, track_statistics
 from .output import OutputLock, Run, Staging, check_output, recorded
 from .pairs import PairsConfig, PairSources, make_pairs, write_pairs
-from .poses import read_model, resolve_model, run_models
+from .poses import image_folder, read_model, resolve_model, run_models
 from .reconstruct import match_and_refine
 from .tracks import TrackConfig
 
@@ -97,10 +97,11 @@ def triangulate(
         DataError: bad reference, no images, images that do not fit its cameras,
             no matches.
     """
-    ref, reference, found = read_reference(reference)
-    if images is None and found is None:
+    given = Path(reference)
+    ref, reference, found = read_reference(given)
+    images = image_folder(given, images, found)
+    if images is None:
         raise DataError(f"pass --images: the image folder of the model {reference}")
-    images = Path(images if images is not None else found)
     output = Path(output)
     check_output(output, conf.overwrite, (reference, images))
     if matcher is None:
@@ -109,7 +110,8 @@ def triangulate(
         if lock.taken_over:
             logger.warning(lock.taken_over)
         summary = {"config": asdict(conf), "reference": str(reference)}
-        summary["images_dir"] = str(images)  # what `resolve_model` reads back
+        # what `resolve_model` reads back, from wherever it runs
+        summary["images_dir"] = str(images.absolute())
         with recorded(output, summary, Staging(output)) as run:
             _triangulate(ref, images, conf, matcher, run)
         return run.summary

@@ -712,3 +712,20 @@ def test_image_folders_that_are_not_there_are_refused_before_matching(
         with pytest.raises(DataError, match=f"{flag} .*nope is not a folder"):
             L.main(conf, replace(job, **{field: tmp_path / "nope"}))
     assert not job.output.exists()  # every query unreadable was a result
+
+
+def test_a_relative_image_folder_of_a_run_read_from_elsewhere_is_one_sentence(
+    scene, tmp_path, monkeypatch
+):
+    from oamatcher_sfm.sfm import localize as L
+
+    job = _localize_job(scene, tmp_path, monkeypatch)
+    run, _ = _two_model_run(scene, tmp_path)
+    (run / "summary.json").write_text('{"images_dir": "photos"}')  # as given
+    with pytest.raises(DataError) as err:
+        L.main(LocalizeRunConfig(localize=QUIET), replace(job, model=run, images=None))
+    assert str(err.value) == (
+        f"the image folder photos that {run / 'summary.json'} records is not a "
+        "folder from here (a relative path is read from where the command runs); "
+        "pass --images"
+    )
