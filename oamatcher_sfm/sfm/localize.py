@@ -781,19 +781,18 @@ def search_hint(conf: LocalizeRunConfig, results: Sequence[QueryResult]) -> str 
     )
 
 
-def other_models(run: Path) -> dict[str, str]:
+def other_models(run: Path, largest: pycolmap.Reconstruction) -> dict[str, str]:
     """The images registered in the models of the `reconstruct` output `run`
-    other than `sparse/0` (name -> model folder); says, when there are some,
-    which model the queries are localized against."""
+    other than `sparse/0` (`largest`, read already): name -> model folder; says,
+    when there are some, which model the queries are localized against."""
     models = run_models(run)
     elsewhere: dict[str, str] = {}
-    sizes = []
-    for folder in models:
+    sizes = [f"sparse/0: {largest.num_reg_images()} images"]
+    for folder in models[1:]:
         model = read_model(folder)
         sizes.append(f"sparse/{folder.name}: {model.num_reg_images()} images")
-        if folder != models[0]:
-            for i in model.reg_image_ids():
-                elsewhere.setdefault(model.images[i].name, str(folder))
+        for i in model.reg_image_ids():
+            elsewhere.setdefault(model.images[i].name, str(folder))
     if len(models) > 1:
         print(
             f"{run} holds {len(models)} models ({', '.join(sizes)}): the queries are "
@@ -847,7 +846,7 @@ def _run(conf: LocalizeRunConfig, job: LocalizeJob, log_path: Path) -> int:
             "localize against; pass a reconstruction (`oamatcher-sfm triangulate "
             "--reference MODEL` adds points to known poses)"
         )
-    elsewhere = other_models(job.model)
+    elsewhere = other_models(job.model, model)
     matcher = make_matcher_for(conf)
     start = time.perf_counter()
     results = localize(
