@@ -731,9 +731,15 @@ def read_queries(job: LocalizeJob) -> Queries:
             job.queries,
             repeated[0],
         )
-    return Queries(
-        list(dict.fromkeys(names)), root, cameras, read_db_pairs(job.db_pairs)
-    )
+    names = list(dict.fromkeys(names))
+    db_images = read_db_pairs(job.db_pairs)
+    if db_images is not None and not set(db_images) & set(names):
+        raise DataError(
+            f"--db-pairs {job.db_pairs} names none of the {len(names)} queries (such "
+            f"as {names[0]!r}) first on a line; its lines are `query db_image`"
+            + ("" if db_images else ", and it holds none")
+        )
+    return Queries(names, root, cameras, db_images)
 
 
 def read_db_pairs(path: Path | None) -> dict[str, list[str]] | None:

@@ -729,3 +729,23 @@ def test_a_relative_image_folder_of_a_run_read_from_elsewhere_is_one_sentence(
         "folder from here (a relative path is read from where the command runs); "
         "pass --images"
     )
+
+
+def test_db_pairs_that_name_no_query_are_refused_before_matching(
+    scene, tmp_path, monkeypatch
+):
+    from oamatcher_sfm.sfm import localize as L
+
+    model, *_ = scene
+    job = _localize_job(scene, tmp_path, monkeypatch)
+    db = model.images[1].name
+    conf = LocalizeRunConfig(localize=QUIET)
+    for text, tail in ((f"{db} query.png\n", "db_image`"), ("# none\n", "holds none")):
+        (tmp_path / "db_pairs.txt").write_text(text)  # reversed, or empty
+        with pytest.raises(DataError) as err:
+            L.main(conf, job)
+        assert str(err.value).startswith(
+            f"--db-pairs {tmp_path / 'db_pairs.txt'} names none of the 1 queries "
+            "(such as 'query.png') first on a line; its lines are `query db_image`"
+        ) and str(err.value).endswith(tail)
+    assert not job.output.exists()
