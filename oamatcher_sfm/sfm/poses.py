@@ -37,27 +37,36 @@ def resolve_model(model: Path) -> tuple[Path, Path | None]:
     image folder.
 
     Accepts a model folder (cameras.bin / .txt), or a run output with `sparse/0`
-    and `summary.json` (whose `images_dir` is returned); `run_models` lists the
-    other models of a run.
+    and `summary.json` (whose `images_dir` is returned, as for a model folder
+    `sparse/K` of a run); `run_models` lists the other models of a run.
 
     Raises:
         DataError: no model is found at `model`.
     """
     model = Path(model)
     if _is_model(model):
-        return model, None
+        return model, _recorded_images(_summary_of(model))
     if _is_model(model / "sparse" / "0"):
-        images = None
-        try:
-            summary = json.loads((model / "summary.json").read_text())
-            images = Path(summary["images_dir"])
-        except (OSError, ValueError, KeyError, TypeError):
-            pass
-        return model / "sparse" / "0", images
+        return model / "sparse" / "0", _recorded_images(_summary_of(model))
     raise DataError(
         f"no COLMAP model in {model} (no cameras.bin/.txt there or in sparse/0); "
         "pass a model folder or the --output of `oamatcher-sfm reconstruct`"
     )
+
+
+def _summary_of(model: Path) -> Path:
+    """The summary.json of the run that `model` is (or is a `sparse/K` of)."""
+    if _is_model(model) and model.parent.name == "sparse":
+        return model.parent.parent / "summary.json"
+    return model / "summary.json"
+
+
+def _recorded_images(summary: Path) -> Path | None:
+    """The `images_dir` a run's `summary` records; None without one."""
+    try:
+        return Path(json.loads(summary.read_text())["images_dir"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def image_folder(model: Path, given: Path | None, recorded: Path | None) -> Path | None:
@@ -74,7 +83,7 @@ def image_folder(model: Path, given: Path | None, recorded: Path | None) -> Path
         return Path(given)
     if recorded is not None and not recorded.is_dir():
         raise DataError(
-            f"the image folder {recorded} that {Path(model) / 'summary.json'} "
+            f"the image folder {recorded} that {_summary_of(Path(model))} "
             "records is not a folder from here (a relative path is read from where "
             "the command runs); pass --images"
         )

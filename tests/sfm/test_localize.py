@@ -663,6 +663,10 @@ def test_queries_of_another_model_of_the_run_name_it(
         f"(such as '{second[0]}') are registered in {run / 'sparse' / '1'}, not in "
         f"the model localized against; localize it with --model {run / 'sparse' / '1'}"
     ) in out
+    # the model it names, its image folder found as the run's
+    again = replace(job, model=run / "sparse" / "1", images=None, overwrite=True)
+    assert L.main(LocalizeRunConfig(localize=QUIET), again) == 0
+    assert "localized 1 of 1 queries" in capsys.readouterr().out
     # retrieval ranks the other model's images too; a query they win is not matched
     model, pose, camera, root, _ = scene
     first = sorted(
