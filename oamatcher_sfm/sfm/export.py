@@ -429,14 +429,14 @@ def scene_info_of(rec: pycolmap.Reconstruction, conf: ExportConfig) -> dict:
         ids = sorted({index[e.image_id] for e in point.track.elements})
         seen[ids] += 1
         shared.update(combinations(ids, 2))
-    intrinsics, poses = [], []
+    intrinsics, cams_from_world = [], []
     for im in images:
         K = rec.cameras[im.camera_id].calibration_matrix().copy()
         K[:2, 2] = from_colmap(K[:2, 2])  # the principal point in pixel centres
         T = np.eye(4)
         T[:3] = im.cam_from_world().matrix()
         intrinsics.append(K)
-        poses.append(T)
+        cams_from_world.append(T)
     pairs = [
         (np.array([i, j]), float(n / max(1, min(seen[i], seen[j]))), np.zeros(4))
         for (i, j), n in sorted(shared.items())
@@ -446,7 +446,7 @@ def scene_info_of(rec: pycolmap.Reconstruction, conf: ExportConfig) -> dict:
         "image_paths": _objects([f"images/{im.name}" for im in images]),
         "depth_paths": _objects([None] * len(images)),
         "intrinsics": _objects(intrinsics),
-        "poses": _objects(poses),
+        "poses": _objects(cams_from_world),
         "pair_infos": pairs,
     }
 
