@@ -36,7 +36,7 @@ def read_mask(masks: Path, name: str, size: tuple[int, int]) -> np.ndarray:
 
     Raises:
         DataError: the mask is missing (with the likely misnamed file, if any),
-            unreadable, or of another size than the image.
+            unreadable, of another size than the image, or ignores every pixel.
     """
     path = mask_path(masks, name)
     if not path.is_file():
@@ -54,7 +54,16 @@ def read_mask(masks: Path, name: str, size: tuple[int, int]) -> np.ndarray:
             f"mask {path} is {mask.shape[1]}x{mask.shape[0]} but image {name} is "
             f"{size[0]}x{size[1]}; give a mask of the stored image's size"
         )
-    return (mask.reshape(mask.shape[0], mask.shape[1], -1) != 0).any(axis=2)
+    ignore = (mask.reshape(mask.shape[0], mask.shape[1], -1) != 0).any(axis=2)
+    if ignore.all():
+        # an image no match may start in: most likely a mask of COLMAP's convention
+        # (white = keep), which left in would drop the image from the model unsaid
+        raise DataError(
+            f"mask {path} of image {name} ignores every pixel (here nonzero = "
+            "ignore, the opposite of COLMAP's black = ignore); invert it (255 - "
+            "mask) or leave the image out with --image-list"
+        )
+    return ignore
 
 
 def to_upright(mask: np.ndarray, orientation: int) -> np.ndarray:

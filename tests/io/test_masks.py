@@ -49,8 +49,10 @@ def _write(path, array):
 
 def test_mask_files_missing_misnamed_and_wrong_size(tmp_path):
     masks = tmp_path / "masks"
-    _write(masks / "sub" / "a.jpg.png", np.full((6, 8), 255, np.uint8))
-    assert read_mask(masks, "sub/a.jpg", (8, 6)).all()
+    kept_corner = np.full((6, 8), 255, np.uint8)
+    kept_corner[5, 7] = 0
+    _write(masks / "sub" / "a.jpg.png", kept_corner)
+    assert read_mask(masks, "sub/a.jpg", (8, 6)).sum() == 47
     with pytest.raises(
         DataError, match=r"no mask for image b.jpg: expected .*b.jpg.png"
     ):
@@ -62,12 +64,25 @@ def test_mask_files_missing_misnamed_and_wrong_size(tmp_path):
         read_mask(masks, "sub/a.jpg", (6, 8))
     # COLMAP's copy means the opposite: 0 = ignore.
     out = colmap_masks(masks, ["sub/a.jpg"], {"sub/a.jpg": (8, 6)}, tmp_path / "cm")
-    assert (cv2.imread(str(out / "sub" / "a.jpg.png"), 0) == 0).all()
+    assert (cv2.imread(str(out / "sub" / "a.jpg.png"), 0) == 255 - kept_corner).all()
     rgb = np.zeros((6, 8, 3), np.uint8)
     rgb[0, 0, 2] = 1  # any nonzero channel counts
     _write(masks / "d.jpg.png", rgb)
     got = read_upright_mask(masks, "d.jpg", (8, 6), 1)
     assert got.sum() == 1 and got[0, 0]
+
+
+def test_a_mask_that_ignores_every_pixel_is_refused(tmp_path):
+    # COLMAP's "keep everything" mask (all white) read in this convention
+    masks = tmp_path / "masks"
+    _write(masks / "a.jpg.png", np.full((6, 8), 255, np.uint8))
+    with pytest.raises(DataError) as err:
+        read_mask(masks, "a.jpg", (8, 6))
+    assert str(err.value) == (
+        f"mask {masks / 'a.jpg.png'} of image a.jpg ignores every pixel (here "
+        "nonzero = ignore, the opposite of COLMAP's black = ignore); invert it "
+        "(255 - mask) or leave the image out with --image-list"
+    )
 
 
 def _textured(seed, shape=(96, 128)):

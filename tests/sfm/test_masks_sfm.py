@@ -100,3 +100,20 @@ def test_missing_mask_is_one_line_naming_the_image(folder, tmp_path, capsys):
         err = capsys.readouterr().err
         assert rc == 2 and err.count("\n") == 1
         assert "no mask for image b.png: expected" in err and "b.png.png" in err
+
+
+def test_a_mask_of_colmaps_convention_is_refused_not_left_unregistered(
+    folder, tmp_path, capsys
+):
+    images, masks = folder
+    cv2.imwrite(str(masks / "b.png.png"), np.full((96, 128), 255, np.uint8))
+    for matcher in ("sift", "oamatcher"):
+        out = tmp_path / matcher
+        args = ["--images", images, "--output", out, "--masks", masks]
+        args += ["--matcher", matcher, "--weights", "random", "--no-progress"]
+        rc = main(["reconstruct", *map(str, args)])
+        err = capsys.readouterr().err
+        assert rc == 2 and err.count("\n") == 1
+        assert f"mask {masks / 'b.png.png'} of image b.png ignores every pixel" in err
+        assert "opposite of COLMAP's black = ignore" in err
+        assert not (out / "sparse").exists()
