@@ -305,7 +305,19 @@ def read_images(images: Path, conf: ReconstructConfig, run: Run) -> list[ImageIn
     run.summary.update(images_found=found, images_usable=len(infos), skipped=skipped)
     check_usable(infos, skipped, images)
     colmap_db.check_sizes(infos, conf.camera)  # before the matching, not after
+    check_model_size(conf.mapper, len(infos), images)
     return infos
+
+
+def check_model_size(conf: MapperConfig, num_images: int, images: Path) -> None:
+    """Refuse a smallest model larger than the usable images now: the mapper would
+    say so only after all the matching."""
+    if conf.min_model_size is not None and conf.min_model_size > num_images:
+        raise DataError(
+            f"--min-model-size {conf.min_model_size} is more than the {num_images} "
+            f"usable images of {images}, so no model could be kept; give "
+            f"{num_images} or less, or add images"
+        )
 
 
 def match_and_refine(

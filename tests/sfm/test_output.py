@@ -158,7 +158,10 @@ def test_two_overlapping_photos_make_a_model_without_options(
     s = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert s["registered"] == 2 and s["points3D"] > 100
     rc, err = _reconstruct(capsys, images, tmp_path / "strict", "--min-model-size", 3)
-    assert rc == 2 and "no model of 3 or more images" in err
+    assert rc == 2 and err.count("\n") == 1
+    assert f"--min-model-size 3 is more than the 2 usable images of {images}" in err
+    s = json.loads((tmp_path / "strict" / "summary.json").read_text())
+    assert "match" not in s["time_s"]  # refused before any matching
 
 
 def test_an_output_that_is_a_file_is_one_sentence(tmp_path, capsys):
