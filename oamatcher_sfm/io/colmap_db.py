@@ -9,7 +9,8 @@ and frame, as COLMAP >= 3.12 expects.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -179,6 +180,27 @@ def check_sizes(images: Sequence[ImageRecord], conf: CameraConfig) -> None:
         )
 
 
+@contextmanager
+def _new_database(path: Path) -> Iterator[pycolmap.Database]:
+    """A new database at `path`, open; removed again when writing it fails (bad
+    camera params, Ctrl-C), so no half-written database is left behind.
+
+    Raises:
+        DataError: the file exists.
+    """
+    path = Path(path)
+    if path.exists():
+        raise DataError(f"database {path} already exists; remove it first")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with pycolmap.Database.open(str(path)) as db:
+            yield db
+    except BaseException:
+        for suffix in ("", "-journal", "-wal", "-shm"):  # SQLite's side files
+            path.with_name(path.name + suffix).unlink(missing_ok=True)
+        raise
+
+
 def create_database(
     path: Path, images: Sequence[ImageRecord], conf: CameraConfig = CameraConfig()
 ) -> dict[str, int]:
@@ -187,17 +209,14 @@ def create_database(
     Returns `{image name: image_id}`.
 
     Raises:
-        DataError: the file exists, or cameras shared by images of several sizes
-            (`check_sizes`).
+        DataError: the file exists, cameras shared by images of several sizes
+            (`check_sizes`), or params that do not fit the model (`make_camera`);
+            the database is not left behind.
     """
-    path = Path(path)
-    if path.exists():
-        raise DataError(f"database {path} already exists; remove it first")
     check_sizes(images, conf)
-    path.parent.mkdir(parents=True, exist_ok=True)
     cameras: dict[tuple, tuple[int, int]] = {}
     ids = {}
-    with pycolmap.Database.open(str(path)) as db:
+    with _new_database(path) as db:
         for image in images:
             key = _camera_key(image, conf.mode)
             if key not in cameras:
@@ -214,11 +233,7 @@ def create_database_from_model(
     `pycolmap.triangulate_points` pairs database and model images by id, so ids are
     kept. Returns `{image name: image_id}`.
     """
-    path = Path(path)
-    if path.exists():
-        raise DataError(f"database {path} already exists; remove it first")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with pycolmap.Database.open(str(path)) as db:
+    with _new_database(path) as db:
         rigs = {
             camera_id: _write_camera(db, camera, keep_id=True)[1]
             for camera_id, camera in reconstruction.cameras.items()

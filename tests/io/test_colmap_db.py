@@ -100,13 +100,17 @@ def test_known_camera_params(tmp_path):
     np.testing.assert_allclose(cam.params, [500, 501, 320.5, 240.25])
     assert cam.has_prior_focal_length
     # too few, not finite (the mapper then made no model), a negative focal
-    for k, params in enumerate(["1,2", "500,500,nan,240", "-500,500,320,240"]):
+    for params in ["1,2", "500,500,nan,240", "-500,500,320,240"]:
         with pytest.raises(DataError, match="4 comma-separated numbers for PINHOLE"):
             colmap_db.create_database(
-                tmp_path / f"bad{k}.db",
+                tmp_path / "bad.db",
                 IMAGES[:1],
                 CameraConfig(model="PINHOLE", params=params),
             )
+        # nothing half-written left: the next try (same path) is not refused
+        assert list(tmp_path.glob("bad.db*")) == []
+    ids = colmap_db.create_database(tmp_path / "bad.db", IMAGES[:1])
+    assert colmap_db.read_image_ids(tmp_path / "bad.db") == ids == {"a/1.jpg": 1}
 
 
 def test_known_camera_params_need_images_of_one_size(tmp_path):
