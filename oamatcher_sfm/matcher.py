@@ -711,6 +711,22 @@ def check_rectify(kind: str, rectify: bool) -> None:
         )
 
 
+def check_max_matches(kind: str, max_matches: int | None, default: int | None):
+    """Raises DataError when a cap of matches other than the command's `default`
+    (or `all`, None) is asked of another matcher than oamatcher: the cap is of the
+    network's matches, which the refinement costs time in proportion to; SIFT keeps
+    every match its ratio test passes, as COLMAP does, so that it stays the
+    baseline the figures compare with."""
+    from .errors import DataError
+
+    if kind != "oamatcher" and max_matches not in (None, default):
+        raise DataError(
+            f"--max-matches {max_matches} is for the oamatcher matcher, not {kind} "
+            "(SIFT keeps every match its ratio test passes, as COLMAP does); "
+            f"leave it out with --matcher {kind}"
+        )
+
+
 def make_matcher_for(conf: Any):
     """`make_matcher` from the matcher fields of an SfM config (`matcher` if it has
     one, else oamatcher; `weights`, `device`, `precision`, `resize_max`,

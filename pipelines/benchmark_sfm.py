@@ -68,8 +68,8 @@ def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, ar
             camera=replace(conf.camera, model=cam.model_name, params=params),
             mapper=replace(conf.mapper, refine_intrinsics=False),
         )
-    if kind == "sift":
-        conf = replace(conf, resize_max=args.sift_resize)
+    if kind == "sift":  # --max-matches is oamatcher's: SIFT keeps all its matches
+        conf = replace(conf, resize_max=args.sift_resize, max_matches=None)
     else:
         conf = replace(conf, scale_search=tuple(args.scale_search))
         conf = replace(conf, rectify=args.rectify)

@@ -817,6 +817,9 @@ def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
         DataError: no readable model with a registered image, no image folder
             for it, no queries, or another run writing the same poses file.
     """
+    from ..matcher import check_max_matches
+
+    check_max_matches(conf.matcher, conf.max_matches, LocalizeRunConfig.max_matches)
     log_path = job.log or job.output.with_suffix(job.output.suffix + ".json")
     lock = f".{job.output.name}.lock"  # one run at a time writes these poses
     with OutputLock(job.output.parent, lock, "--output") as held:

@@ -35,6 +35,7 @@ from ..io.align import RefineConfig
 from ..io.colmap_db import CameraConfig
 from ..matcher import (
     MATCHERS,
+    check_max_matches,
     check_rectify,
     check_scale_search,
     make_matcher_for,
@@ -89,7 +90,8 @@ class ReconstructConfig:
     matcher: `oamatcher`, or `sift` (pycolmap SIFT into the same pipeline).
     weights: None (the shipped checkpoint), a .pt path, or "random" (plumbing only).
     resize_max: longer side images are matched at (None: the matcher's default).
-    max_matches: the most confident network matches refined per pair (None: all).
+    max_matches: the most confident network matches refined per pair (None: all;
+      oamatcher only: SIFT keeps all its matches, as COLMAP does).
     scale_search: relative scales each pair is also matched at (`MatcherConfig`).
     rectify: weak pairs also matched with image 1 warped by their homography
       (`MatcherConfig`).
@@ -131,6 +133,7 @@ def check_config(conf: ReconstructConfig) -> None:
         raise DataError(f"unknown --matcher {conf.matcher!r}; use one of {MATCHERS}")
     check_scale_search(conf.matcher, conf.scale_search)
     check_rectify(conf.matcher, conf.rectify)
+    check_max_matches(conf.matcher, conf.max_matches, SFM_MAX_MATCHES)
     if conf.pairs.method in MODEL_PAIRS and conf.reference is None:
         raise DataError(
             f"--pairs {conf.pairs.method} needs a prior model: pass --reference "

@@ -18,7 +18,7 @@ import pycolmap
 from ..errors import DataError
 from ..io import colmap_db, h5
 from ..io.align import RefineConfig
-from ..matcher import make_matcher_for
+from ..matcher import check_max_matches, make_matcher_for
 from . import mapping
 from .images import ImageInfo, scan_images
 from .mapping import MapperConfig
@@ -97,6 +97,7 @@ def triangulate(
         DataError: bad reference, no images, images that do not fit its cameras,
             no matches.
     """
+    check_max_matches(conf.matcher, conf.max_matches, SFM_MAX_MATCHES)
     given = Path(reference)
     ref, reference, found = read_reference(given)
     images = image_folder(given, images, found)

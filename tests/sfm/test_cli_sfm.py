@@ -393,3 +393,32 @@ def test_benchmarks_refuse_scenes_they_cannot_find_before_running(
                 main([*argv, *output, "--work", str(tmp_path / "work")])
             assert stop.value.code == 2 and message in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written
+
+
+def test_max_matches_with_sift_is_one_sentence_before_anything_is_written(
+    tmp_path, capsys
+):
+    from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, check_config
+
+    images, out, ref = tmp_path / "im", tmp_path / "out", tmp_path / "ref"
+    images.mkdir()
+    for k in range(2):
+        _noise(images / f"{k}.png", k)
+    localize = ["localize", "--model", str(ref), "--queries", str(images)]
+    for command in (["reconstruct"], ["triangulate", "--reference", str(ref)]):
+        args = [*command, "--images", str(images), "--output", str(out)]
+        assert main([*args, "--matcher", "sift", "--max-matches", "500"]) == 2
+        err = capsys.readouterr().err
+        assert err == (
+            "error: --max-matches 500 is for the oamatcher matcher, not sift (SIFT "
+            "keeps every match its ratio test passes, as COLMAP does); leave it out "
+            "with --matcher sift\n"
+        )
+        assert not out.exists()
+    argv = [*localize, "--output", str(out / "poses.txt"), "--matcher", "sift"]
+    assert main([*argv, "--max-matches", "500"]) == 2
+    assert "--max-matches 500 is for the oamatcher" in capsys.readouterr().err
+    assert not out.exists()
+    # the default and 'all' say what SIFT does anyway
+    for max_matches in (1024, None):
+        check_config(ReconstructConfig(matcher="sift", max_matches=max_matches))
