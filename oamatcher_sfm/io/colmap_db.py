@@ -257,6 +257,17 @@ def write_keypoints(
             db.write_keypoints(name_to_id[name], pts.reshape(-1, 2))
 
 
+def move_keypoints(path: Path, positions: Mapping[int, np.ndarray]) -> None:
+    """Set the positions `{image_id: (N, 2)}` (COLMAP's convention, as a model's
+    points2D are) of the keypoints of those images; other columns (SIFT's affine
+    shape, which a shift leaves as it is) are kept."""
+    with pycolmap.Database.open(str(path)) as db:
+        for image_id, xy in positions.items():
+            kpts = np.array(db.read_keypoints(image_id), np.float32)
+            kpts[:, :2] = xy
+            db.update_keypoints(image_id, kpts)
+
+
 def write_matches(
     path: Path,
     name_to_id: Mapping[str, int],

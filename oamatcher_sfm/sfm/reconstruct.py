@@ -29,10 +29,13 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ..errors import DataError
 from ..io import colmap_db, h5
 from ..io.align import RefineConfig
 from ..io.colmap_db import CameraConfig
+from ..io.geometry import from_colmap
 from ..matcher import (
     MATCHERS,
     check_max_matches,
@@ -410,8 +413,24 @@ def map_database(
                 conf.postmap,
                 conf.mapper.refine_intrinsics,
             )
+            keep_refined(models[0], merged, database)
+            h5.write_hloc(stage.dir, merged, image_sizes(infos))
     mapping.write_models(models, stage / "sparse", stage / "points.ply")
     return models
+
+
+def keep_refined(model, merged: Merged, database: Path) -> None:
+    """The observations `--post-refine` moved in `model`, into the database's
+    keypoints and `merged` (for features.h5): COLMAP's point_triangulator given
+    sparse/0 and database.db takes the database's positions, not the model's, and
+    would otherwise triangulate the unrefined ones."""
+    positions = {}
+    for image_id in model.reg_image_ids():
+        image = model.images[image_id]
+        xy = np.array([p.xy for p in image.points2D], np.float64).reshape(-1, 2)
+        positions[image_id] = xy
+        merged.keypoints[image.name] = from_colmap(xy)
+    colmap_db.move_keypoints(database, positions)
 
 
 def describe(

@@ -71,3 +71,47 @@ def test_known_intrinsics_stay_through_the_bundle_adjustment(tmp_path):
         refine_model(model, paths, RefineConfig(), PostMapConfig(True), not known)
         after = next(iter(model.cameras.values())).params
         assert np.array_equal(after, given) == known, (given, after)
+
+
+def test_refined_observations_reach_the_database_and_features(tmp_path):
+    # COLMAP's point_triangulator and image_registrator (and hloc) read the keypoints
+    # of database.db / features.h5 beside sparse/0: they must be the refined ones.
+    import shutil
+
+    import pycolmap
+
+    from oamatcher_sfm.data.sample import ensure_sample
+    from oamatcher_sfm.io import colmap_db, h5
+    from oamatcher_sfm.sfm.postmap import PostMapConfig
+    from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
+
+    sample = ensure_sample(tmp_path / "cache" / "oamatcher-sfm" / "sample-v1")
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(3):
+        shutil.copy(sample / "images" / f"00{k}.jpg", images / f"{k}.jpg")
+    out = tmp_path / "run"
+    conf = ReconstructConfig(
+        matcher="sift", postmap=PostMapConfig(enabled=True), progress=False
+    )
+    summary = reconstruct(images, out, conf)
+    assert summary["registered"] == 3 and sum(summary["post_mapping"]["moved"]) > 100
+    model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    for image_id, image in model.images.items():
+        xy = np.array([p.xy for p in image.points2D])
+        stored = colmap_db.read_keypoints(out / "database.db", image_id)
+        np.testing.assert_allclose(stored, xy - 0.5, atol=1e-4)
+        np.testing.assert_allclose(
+            h5.read_features(out / "features.h5", image.name)[0], xy - 0.5, atol=1e-4
+        )
+    # COLMAP's triangulator on the two files keeps the refined positions
+    again = pycolmap.triangulate_points(
+        pycolmap.Reconstruction(str(out / "sparse" / "0")),
+        str(out / "database.db"),
+        str(images),
+        str(tmp_path / "tri"),
+    )
+    for image_id, image in again.images.items():
+        xy = np.array([p.xy for p in image.points2D])
+        before = np.array([p.xy for p in model.images[image_id].points2D])
+        np.testing.assert_allclose(xy, before, atol=1e-4)
