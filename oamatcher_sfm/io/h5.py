@@ -317,17 +317,29 @@ def read_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.nda
 def write_hloc(output: Path, merged, sizes: Mapping[str, tuple[int, int]]) -> None:
     """`output/features.h5` and `output/matches.h5` from merged keypoints.
 
-    `merged` is a `sfm.merge.Merged`; `sizes` maps names to stored (w, h).
+    `merged` is a `sfm.merge.Merged`; `sizes` maps names to stored (w, h). Both
+    are written beside the old ones and then put in their place, so a run
+    stopped while writing (Ctrl-C, kill) leaves the previous pair of files whole,
+    never a half-written file or a features.h5 whose keypoints the matches.h5
+    beside it does not index.
     """
     output = Path(output)
-    write_features(
-        output / "features.h5",
-        {n: (k, merged.scores[n], sizes[n]) for n, k in merged.keypoints.items()},
-    )
+    final = [output / "features.h5", output / "matches.h5"]
+    partial = [p.with_name(f".{p.name}.partial") for p in final]
     out = {}
     for (a, b), (m, s) in merged.matches.items():
         m0 = np.full(len(merged.keypoints[a]), -1, np.int32)
         s0 = np.zeros(len(m0), np.float32)
         m0[m[:, 0]], s0[m[:, 0]] = m[:, 1], s
         out[(a, b)] = (m0, s0)
-    write_matches(output / "matches.h5", out)
+    try:
+        write_features(
+            partial[0],
+            {n: (k, merged.scores[n], sizes[n]) for n, k in merged.keypoints.items()},
+        )
+        write_matches(partial[1], out)
+        for new, old in zip(partial, final, strict=True):
+            new.replace(old)
+    finally:
+        for path in partial:
+            path.unlink(missing_ok=True)

@@ -422,3 +422,34 @@ def test_repeats_of_a_pair_are_matched_once(folder, tmp_path, caplog):
     assert "left out 2 repeats of a pair" in caplog.text
     with h5py.File(out / "matches.h5") as f:
         assert sorted(f) == ["0.png_1.png", "1.png_2.png"]
+
+
+def test_a_match_run_stopped_while_writing_keeps_the_hloc_files_whole(
+    folder, tmp_path, monkeypatch
+):
+    pairs_path = write_pairs(tmp_path / "pairs.txt", [("0.png", "1.png")])
+    out = tmp_path / "out"
+    match_folder(MatchJob(folder, pairs_path, out), matcher=SiftMatcher())
+    before = {n: (out / n).read_bytes() for n in ("features.h5", "matches.h5")}
+    # a rerun with another pair list, Ctrl-C once features.h5 is written
+    pairs_path = write_pairs(
+        tmp_path / "pairs.txt", [("0.png", "1.png"), ("1.png", "2.png")]
+    )
+
+    def interrupted(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(h5, "write_matches", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        match_folder(MatchJob(folder, pairs_path, out), matcher=SiftMatcher())
+    assert {n: (out / n).read_bytes() for n in before} == before
+    assert sorted(p.name for p in out.iterdir()) == [
+        "features.h5",
+        "matches.h5",
+        "raw_matches.h5",
+    ]
+    monkeypatch.undo()
+    again = match_folder(MatchJob(folder, pairs_path, out), matcher=SiftMatcher())
+    assert again["match"]["skipped"] == 2  # both pairs were in the raw cache
+    with h5py.File(out / "features.h5") as f:
+        assert sorted(f) == ["0.png", "1.png", "2.png"]
