@@ -36,6 +36,7 @@ from ..io import colmap_db, h5
 from ..io.align import RefineConfig
 from ..io.colmap_db import CameraConfig
 from ..io.geometry import from_colmap
+from ..io.masks import CELL
 from ..matcher import (
     MATCHERS,
     check_max_matches,
@@ -307,6 +308,7 @@ def read_images(images: Path, conf: ReconstructConfig, run: Run) -> list[ImageIn
     with run.timer.stage("read_images"):
         listed = read_image_list(conf.image_list, images) if conf.image_list else None
         infos, skipped = scan_images(images, listed, progress=conf.progress)
+    infos = without_unregistrable(infos, skipped, conf.mapper.min_num_matches)
     found = len(infos) + len(skipped)
     run.summary.update(images_found=found, images_usable=len(infos), skipped=skipped)
     check_usable(infos, skipped, images)
@@ -324,6 +326,29 @@ def check_model_size(conf: MapperConfig, num_images: int, images: Path) -> None:
             f"usable images of {images}, so no model could be kept; give "
             f"{num_images} or less, or add images"
         )
+
+
+def without_unregistrable(
+    infos: list[ImageInfo], skipped: dict[str, str], min_matches: int
+) -> list[ImageInfo]:
+    """`infos` less the images too small to ever register, each added to `skipped`
+    with a warning: a match starts in one cell of 8x8 pixels of the matching grid
+    (SIFT finds as few keypoints), so an image of fewer cells than the verified
+    matches a pair needs has no pair that verifies (a 20x20 thumbnail among
+    photos), and would be matched for nothing and reported only as unregistered."""
+    kept = []
+    for info in infos:
+        cells = -(-info.width // CELL) * -(-info.height // CELL)
+        if cells >= min_matches:
+            kept.append(info)
+            continue
+        skipped[info.name] = reason = (
+            f"it is too small to register ({info.width}x{info.height}: {cells} "
+            f"cells of {CELL}x{CELL} px, so at most {cells} matches, fewer than the "
+            f"{min_matches} verified matches a pair needs)"
+        )
+        logger.warning("skipping %s: %s", info.name, reason)
+    return kept
 
 
 def match_and_refine(

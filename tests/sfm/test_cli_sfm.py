@@ -422,3 +422,30 @@ def test_max_matches_with_sift_is_one_sentence_before_anything_is_written(
     # the default and 'all' say what SIFT does anyway
     for max_matches in (1024, None):
         check_config(ReconstructConfig(matcher="sift", max_matches=max_matches))
+
+
+def test_an_image_too_small_to_register_is_skipped_with_one_sentence(tmp_path, capsys):
+    import shutil
+
+    from oamatcher_sfm.data.sample import ensure_sample
+
+    sample = ensure_sample(tmp_path / "cache" / "oamatcher-sfm" / "sample-v1")
+    images = tmp_path / "images"
+    images.mkdir()
+    for name in ("000.jpg", "001.jpg", "002.jpg"):
+        shutil.copy(sample / "images" / name, images / name)
+    photo = cv2.imread(str(images / "000.jpg"))
+    cv2.imwrite(str(images / "thumb.png"), photo[:20, :20])  # 3x3 cells
+    cv2.imwrite(str(images / "small.png"), photo[:32, :32])  # 16 cells: kept
+    out = tmp_path / "out"
+    rc, err = _run(capsys, "--images", images, "--output", out, "--matcher", "sift")
+    assert rc == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["skipped"] == {
+        "thumb.png": "it is too small to register (20x20: 9 cells of 8x8 px, so at "
+        "most 9 matches, fewer than the 15 verified matches a pair needs)"
+    }
+    assert summary["images_found"] == 5 and summary["images_usable"] == 4
+    log = (out / "reconstruct.log").read_text()
+    assert "WARNING] skipping thumb.png: it is too small to register" in log
+    assert summary["registered"] >= 3
