@@ -228,7 +228,7 @@ def _pipeline(
         conf = replace(conf, mapper=replace(conf.mapper, refine_intrinsics=False))
     images, ground_truth, conf = use_sample(images, conf, run.timer)
     run.summary["config"]["pairs"] = asdict(conf.pairs)
-    run.summary["images_dir"] = str(images)
+    run.summary["images_dir"] = str(Path(images).absolute())  # read from elsewhere
     dense = matcher is not None or conf.matcher == "oamatcher"
     if dense and matcher is None:
         with run.timer.stage("load_matcher"):

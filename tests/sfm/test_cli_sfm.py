@@ -449,3 +449,15 @@ def test_an_image_too_small_to_register_is_skipped_with_one_sentence(tmp_path, c
     log = (out / "reconstruct.log").read_text()
     assert "WARNING] skipping thumb.png: it is too small to register" in log
     assert summary["registered"] >= 3
+
+
+def test_the_image_folder_a_run_records_is_absolute(tmp_path, capsys, monkeypatch):
+    # export, localize and triangulate read it from wherever they run
+    images = tmp_path / "photos"
+    images.mkdir()
+    for k in range(2):
+        _noise(images / f"{k}.png", k)
+    monkeypatch.chdir(tmp_path)
+    _run(capsys, "--images", "photos", "--output", "out", "--matcher", "sift")
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["images_dir"] == str(images)
