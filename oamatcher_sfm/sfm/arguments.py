@@ -159,14 +159,14 @@ def pairs_options(methods: tuple[str, ...] | None = None) -> dict[str, Option]:
         "--max-distance": (
             "pairs__max_distance",
             {
-                "type": float,
+                "type": positive_number,
                 "help": "spatial: farthest neighbour, in the poses' unit",
             },
         ),
         "--max-angle": (
             "pairs__max_angle",
             {
-                "type": float,
+                "type": positive_number,
                 "help": "spatial: degrees between optical axes",
             },
         ),
@@ -211,7 +211,7 @@ def subpixel_options() -> dict[str, Option]:
         "--merge-radius": (
             "merge__radius",
             {
-                "type": float,
+                "type": positive_number,
                 "metavar": "PX",
                 "help": "join keypoints closer than this (matching-resolution pixels)",
             },

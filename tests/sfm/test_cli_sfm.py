@@ -177,6 +177,12 @@ BAD_ARGUMENTS = [
         "must be 64 or more",
     ),  # fmt: skip
     (["pairs", "--output", "p.txt", "--window", "0"], "must be 1 or more"),
+    (
+        ["reconstruct", "--merge-radius", "0"],
+        "--merge-radius: must be a number above 0",
+    ),
+    (["pairs", "--output", "p.txt", "--max-distance", "-1"], "must be a number above"),
+    (["pairs", "--output", "p.txt", "--max-angle", "nan"], "must be a number above 0"),
 ]
 
 
