@@ -300,9 +300,16 @@ def reference_model(path: Path | None) -> pycolmap.Reconstruction | None:
     """
     if path is None:
         return None
-    from .poses import read_model, resolve_model
+    from .poses import read_model, resolve_model, run_models
 
-    return read_model(resolve_model(path)[0])
+    model_dir = resolve_model(path)[0]
+    others = run_models(path)[1:]
+    if others:  # the pairs of the images in the others would be missing unsaid
+        logger.warning(
+            "%s holds %d models: pairs from the largest, %s (pass %s for another)",
+            *(path, len(others) + 1, model_dir, others[0]),
+        )
+    return read_model(model_dir)
 
 
 def check_reference(

@@ -219,3 +219,21 @@ def test_spatial_pairs_break_ties_by_name():
             order = np.argsort(dist, kind="stable")[:k]
             want += [(name, names[j]) for j in order if np.isfinite(dist[j])]
         assert pairs_spatial(centres, k) == dedupe_pairs(want), k
+
+
+def test_a_reference_run_of_several_models_says_which_gives_the_pairs(tmp_path, caplog):
+    from oamatcher_sfm.sfm.pairs import reference_model
+
+    rec, run = _model(), tmp_path / "run"
+    for k in (0, 1):
+        (run / "sparse" / str(k)).mkdir(parents=True)
+        rec.write_binary(str(run / "sparse" / str(k)))
+    (run / "summary.json").write_text('{"images_dir": "/photos"}')
+    assert reference_model(run).num_reg_images() == rec.num_reg_images()
+    assert (
+        f"{run} holds 2 models: pairs from the largest, {run / 'sparse' / '0'} "
+        f"(pass {run / 'sparse' / '1'} for another)"
+    ) in caplog.text
+    caplog.clear()
+    reference_model(run / "sparse" / "1")
+    assert "holds" not in caplog.text
