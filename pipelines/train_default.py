@@ -39,6 +39,7 @@ from oamatcher_sfm.train.config import (
     TrainConfig,
     TrainerConfig,
 )
+from oamatcher_sfm.train.distributed import QuietExit, reporting
 from oamatcher_sfm.train.run import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -116,13 +117,16 @@ def main(argv: list[str] | None = None) -> int:
             args.init,
             args.device,
         )
+    except QuietExit as stop:  # rank 0 (or the rank that failed) says why
+        return stop.status
     except OAMatcherError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # saved after the step unless aborted at once
         print("interrupted; rerun the same command to resume", file=sys.stderr)
         return 130
-    print(f"model checkpoint: {path}")
+    if reporting():
+        print(f"model checkpoint: {path}")
     return 0
 
 

@@ -8,10 +8,14 @@ GPU per process when CUDA is available and gloo on CPUs, and returns the context
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import torch
 import torch.distributed as dist
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -54,3 +58,39 @@ def cleanup() -> None:
     """Tear down the process group if one was set up."""
     if dist.is_available() and dist.is_initialized():
         dist.destroy_process_group()
+
+
+class QuietExit(Exception):  # noqa: N818 (an exit, not an error)
+    """Ends a rank that leaves the report to another (``status``: its exit code):
+    rank 0, or the first rank whose set-up failed."""
+
+    def __init__(self, status: int):
+        super().__init__(status)
+        self.status = status
+
+
+def reporting() -> bool:
+    """Whether this process reports to the user: rank 0, or a plain run."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def agreed(ctx: DistContext, step: Callable[[], T]) -> T:
+    """``step()`` on every rank, then the ranks meet: when any failed, all stop
+    together, the first rank that failed raising its error and the others
+    :class:`QuietExit` (a rank left waiting for a failed one would hang until
+    torchrun ended it, and say it was interrupted)."""
+    if ctx.world == 1:
+        return step()
+    error: Exception | None = None
+    try:
+        value = step()
+    except Exception as err:
+        error = err
+    failed = torch.zeros(ctx.world, device=ctx.device)
+    failed[ctx.rank] = float(error is not None)
+    dist.all_reduce(failed)
+    if not failed.any():
+        return value
+    if error is not None and ctx.rank == int(failed.nonzero()[0]):
+        raise error
+    raise QuietExit(2)

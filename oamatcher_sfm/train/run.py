@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 import logging
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -20,7 +20,7 @@ import torch
 from ..errors import DataError
 from ..memory import retain_freed_memory
 from .config import TrainConfig
-from .distributed import DistContext, cleanup, setup
+from .distributed import DistContext, QuietExit, agreed, cleanup, reporting, setup
 from .optim import resolve_precision
 from .trainer import TrainData, Trainer
 
@@ -138,65 +138,101 @@ def train(
     init: str | Path | None = None,
     device: str = "auto",
 ) -> Path:
-    """Train (or resume) into ``out_dir``; returns the path of ``model.pt``."""
-    from ..model.oamatcher import OAMatcher
-    from .trainer import load_init_weights
+    """Train (or resume) into ``out_dir``; returns the path of ``model.pt``.
 
+    Under torchrun only rank 0 reports: the other ranks log errors only, and
+    leave with :class:`QuietExit` where rank 0 (or the first rank that failed
+    to set up) says why the run ended."""
     ctx: DistContext = setup(device)
+    out_dir = Path(out_dir)
+    package_log = logging.getLogger("oamatcher_sfm")
+    level = package_log.level
+    if not ctx.main:  # every rank would say the same
+        package_log.setLevel(logging.ERROR)
     try:
-        with run_folder(Path(out_dir), ctx.rank):
-            prec = resolve_precision(cfg.trainer.precision, ctx.device)
-            # the log and checkpoint say which
-            cfg = cfg.replace(trainer__precision=prec)
-            torch.manual_seed(cfg.trainer.seed)
-            conf = build_model_config(cfg)
-            model = OAMatcher(conf)
-            out_dir = Path(out_dir)
-            last = out_dir / "last.pt"
-            if not last.exists() and (out_dir / "model.pt").exists():
-                raise DataError(
-                    f"{out_dir} holds a model.pt but no last.pt to resume from, and "
-                    "a new run would replace it; choose another --out (with --init "
-                    f"{out_dir / 'model.pt'} to start from it)."
-                )
-            if init and not last.exists():
-                load_init_weights(model, init)
-                LOG.info("initialised from %s", init)
-            dataset, val_items = build_datasets(cfg)
-            validate = (
-                make_validation(cfg, val_items, ctx.device) if val_items else None
-            )
-            if not val_items and cfg.trainer.validate_every:
-                # metrics of no pair would read as a model that matches nothing
-                LOG.warning("no validation pairs in the data: the run is not validated")
-            trainer = Trainer(model, cfg, out_dir, TrainData(dataset, validate), ctx)
-            if last.exists():
-                trainer.load(last)
-                LOG.info("resumed %s at step %d", last, trainer.step)
-            LOG.info(
-                "training %s (%s) on %s, precision %s, world %d, from step %d",
-                cfg.model_preset,
-                cfg.data.kind,
-                ctx.device,
-                prec,
-                ctx.world,
-                trainer.step,
-            )
-            trainer.fit()
-            if trainer.interrupted:  # saved: the CLI says how to resume
-                raise KeyboardInterrupt
-            return out_dir / "model.pt"
+        with ExitStack() as stack:
+            run = agreed(ctx, lambda: _prepare(stack, cfg, out_dir, init, ctx))
+            return _fit(run, out_dir, ctx)
+    except KeyboardInterrupt:
+        if ctx.main:
+            raise
+        raise QuietExit(130) from None
     finally:
+        package_log.setLevel(level)
         cleanup()
 
 
+@dataclass(frozen=True)
+class _Run:
+    """What :func:`_prepare` makes of the config before the ranks meet."""
+
+    cfg: TrainConfig
+    model: torch.nn.Module
+    data: TrainData
+
+
+def _prepare(
+    stack: ExitStack,
+    cfg: TrainConfig,
+    out_dir: Path,
+    init: str | Path | None,
+    ctx: DistContext,
+) -> _Run:
+    """The run folder locked (rank 0), the checks of what it holds, the model
+    and the data; nothing here talks to the other ranks."""
+    from ..model.oamatcher import OAMatcher
+    from .trainer import load_init_weights
+
+    if ctx.main:
+        stack.enter_context(run_folder(out_dir))
+    prec = resolve_precision(cfg.trainer.precision, ctx.device)
+    cfg = cfg.replace(trainer__precision=prec)  # the log and checkpoint say which
+    torch.manual_seed(cfg.trainer.seed)
+    model = OAMatcher(build_model_config(cfg))
+    last = out_dir / "last.pt"
+    if not last.exists() and (out_dir / "model.pt").exists():
+        raise DataError(
+            f"{out_dir} holds a model.pt but no last.pt to resume from, and "
+            "a new run would replace it; choose another --out (with --init "
+            f"{out_dir / 'model.pt'} to start from it)."
+        )
+    if init and not last.exists():
+        load_init_weights(model, init)
+        LOG.info("initialised from %s", init)
+    dataset, val_items = build_datasets(cfg)
+    validate = make_validation(cfg, val_items, ctx.device) if val_items else None
+    if not val_items and cfg.trainer.validate_every:
+        # metrics of no pair would read as a model that matches nothing
+        LOG.warning("no validation pairs in the data: the run is not validated")
+    return _Run(cfg, model, TrainData(dataset, validate))
+
+
+def _fit(run: _Run, out_dir: Path, ctx: DistContext) -> Path:
+    """Resume from ``last.pt`` if there is one, then train to the end."""
+    cfg, last = run.cfg, out_dir / "last.pt"
+    trainer = Trainer(run.model, cfg, out_dir, run.data, ctx)
+    if last.exists():
+        agreed(ctx, lambda: trainer.load(last))
+        LOG.info("resumed %s at step %d", last, trainer.step)
+    LOG.info(
+        "training %s (%s) on %s, precision %s, world %d, from step %d",
+        cfg.model_preset,
+        cfg.data.kind,
+        ctx.device,
+        cfg.trainer.precision,
+        ctx.world,
+        trainer.step,
+    )
+    trainer.fit()
+    if trainer.interrupted:  # saved: the CLI says how to resume
+        raise KeyboardInterrupt
+    return out_dir / "model.pt"
+
+
 @contextmanager
-def run_folder(out_dir: Path, rank: int) -> Iterator[None]:
+def run_folder(out_dir: Path) -> Iterator[None]:
     """Exclusive use of ``out_dir`` by this run: two runs into one folder would
     overwrite each other's checkpoints. Rank 0 holds the lock for all ranks."""
-    if rank != 0:
-        yield
-        return
     from ..sfm.output import OutputLock
 
     with OutputLock(out_dir, flag="--out") as lock:
@@ -227,8 +263,12 @@ def main(cfg: TrainConfig, job: TrainJob) -> int:
         torch.set_num_threads(job.threads)
     if job.memory == "retain":
         retain_freed_memory()
-    path = train(cfg, job.out, job.init, job.device)
-    print(f"model checkpoint: {path}")
+    try:
+        path = train(cfg, job.out, job.init, job.device)
+    except QuietExit as stop:  # rank 0 (or the rank that failed) says why
+        return stop.status
+    if reporting():
+        print(f"model checkpoint: {path}")
     return 0
 
 

@@ -47,3 +47,45 @@ def test_ddp_gloo_two_processes(shared_data, tmp_path):
         init["backbone.conv1.weight"], r0["state"]["backbone.conv1.weight"]
     )
     assert (tmp_path / "last.pt").exists() and (tmp_path / "losses.jsonl").exists()
+
+
+@pytest.mark.slow
+def test_under_torchrun_only_rank_0_reports(shared_data, tmp_path):
+    # rank 1 printed "model checkpoint: ..." too, and when rank 0 refused a
+    # locked folder it trained on until torchrun's SIGTERM and printed
+    # "interrupted; rerun the same command to resume"
+    import json
+    import socket
+
+    out = tmp_path / "run"
+    options = (
+        f"--data {shared_data / 'train_photos'} --out {out} --size 64x96 "
+        "--validate-every 0 --max-matches 32 --val-pairs 1 --precision fp32 "
+        "--threads 1 --device cpu --workers 0"
+    ).split()
+    done = _torchrun([*options, "--steps", "1"], 29518)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.count("model checkpoint:") == 1
+    assert done.stderr.count("training small (homography)") == 1
+    holder = {"pid": os.getpid(), "host": socket.gethostname(), "command": "train"}
+    (out / ".oamatcher-sfm.lock").write_text(json.dumps(holder))
+    refused = _torchrun([*options, "--steps", "2"], 29519)
+    assert refused.returncode != 0
+    lines = refused.stderr.splitlines()
+    ours = [x for x in lines if x.startswith("error") or " oamatcher_sfm." in x]
+    assert len(ours) == 1, refused.stderr[-3000:]
+    assert ours[0].startswith("error: --out ") and "in use by another run" in ours[0]
+    assert "interrupted" not in refused.stderr
+    assert "model checkpoint" not in refused.stdout
+    assert "exitcode  : 130" not in refused.stderr  # rank 1 stopped, not killed
+
+
+def _torchrun(train_options: list[str], port: int) -> subprocess.CompletedProcess:
+    """``torchrun`` of ``oamatcher-sfm train`` on two CPU processes."""
+    torchrun = shutil.which("torchrun") or str(
+        Path(sys.executable).with_name("torchrun")
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [torchrun, "--nproc_per_node=2", f"--master_port={port}"]
+    cmd += ["-m", "oamatcher_sfm.cli", "train", *train_options]
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
