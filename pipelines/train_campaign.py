@@ -53,8 +53,9 @@ from oamatcher_sfm.eval.metrics import paired_bootstrap, pose_auc, proportions_u
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
 from oamatcher_sfm.memory import retain_freed_memory
 from oamatcher_sfm.model.checkpoint import load_checkpoint
+from oamatcher_sfm.options import positive
 from oamatcher_sfm.sfm.output import OutputLock
-from oamatcher_sfm.train.arguments import MEMORY_FLAG
+from oamatcher_sfm.train.arguments import MEMORY_FLAG, _utc_time, real
 from oamatcher_sfm.train.campaign import (
     GENERATIONS,
     Campaign,
@@ -223,14 +224,19 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         default="third",
         help="the schedule (oamatcher_sfm.train.campaign.GENERATIONS)",
     )
-    p.add_argument("--until", default="", help="stop at HH:MM UTC (state written)")
-    p.add_argument("--max-minutes", type=float, default=0.0)
+    p.add_argument(
+        "--until",
+        default=None,  # not "": argparse would give it to _utc_time
+        type=_utc_time,
+        help="stop at HH:MM UTC (state written)",
+    )
+    p.add_argument("--max-minutes", type=real(0), default=0.0)
     p.add_argument(
         "--phase-end",
         action="store_true",
         help="stop when the current phase ends (to evaluate it with --ship)",
     )
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=positive, default=1)
     p.add_argument("--memory", **MEMORY_FLAG, default="release")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--status", action="store_true", help="print the state and exit")
@@ -273,7 +279,7 @@ def train(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     if args.memory == "retain":
         retain_freed_memory()
-    deadline = deadline_from(args.until, args.max_minutes)
+    deadline = deadline_from(args.until or "", args.max_minutes)
     minutes = 0.0  # no limit
     if deadline != float("inf"):
         minutes = max((deadline - time.time()) / 60, 1e-3)

@@ -32,7 +32,8 @@ import cv2
 import torch
 
 from oamatcher_sfm.errors import OAMatcherError
-from oamatcher_sfm.train.arguments import _model_preset, _utc_time
+from oamatcher_sfm.options import at_least, positive
+from oamatcher_sfm.train.arguments import _model_preset, _utc_time, real
 from oamatcher_sfm.train.config import (
     DataConfig,
     OptimConfig,
@@ -84,9 +85,9 @@ def main(argv: list[str] | None = None) -> int:
         type=_utc_time,
         help="stop at HH:MM UTC (checkpoint saved)",
     )
-    p.add_argument("--max-minutes", type=float, default=0.0)
-    p.add_argument("--steps", type=int, default=100000)
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--max-minutes", type=real(0), default=0.0)
+    p.add_argument("--steps", type=positive, default=100000)
+    p.add_argument("--threads", type=positive, default=1, help="torch CPU threads")
     p.add_argument("--init", type=Path, help="start a new run from these weights")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument(
@@ -95,10 +96,10 @@ def main(argv: list[str] | None = None) -> int:
         type=_model_preset,
         help="network preset: small or paper",
     )
-    p.add_argument("--validate-every", type=int, default=250, help="steps")
+    p.add_argument(
+        "--validate-every", type=at_least(0), default=250, help="steps (0: never)"
+    )
     args = p.parse_args(argv)
-    if args.threads < 1:
-        p.error(f"argument --threads: must be 1 or more, got {args.threads}")
     logging.basicConfig(
         level=logging.INFO,
         format="[%(asctime)s %(name)s %(levelname)s] %(message)s",

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ..options import Command, positive
+from ..options import Command, at_least, positive
 from .config import PRESETS, TrainConfig, preset
 
 
@@ -26,6 +27,24 @@ def _multiple_of_8(text: str) -> int:
     if value <= 0 or value % 8:
         raise argparse.ArgumentTypeError(f"{text!r} is not a positive multiple of 8")
     return value
+
+
+def real(low: float, above: bool = False) -> Callable[[str], float]:
+    """An argparse type: a finite number ``low`` or more (``above``: more than
+    ``low``)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(value) or value < low or (above and value == low):
+            bound = f"more than {low:g}" if above else f"{low:g} or more"
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {text}")
+        return value
+
+    parse.__name__ = f"number >= {low:g}"
+    return parse
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -69,7 +88,11 @@ def _model_preset(text: str) -> str:
 # option -> (config key, type, help); None default = the preset's value
 _OPTIONS: dict[str, tuple[str, Callable[[str], Any], str]] = {
     "--model-preset": ("model_preset", _model_preset, "network preset: small or paper"),
-    "--max-matches": ("max_matches_train", int, "cap of refined matches per batch"),
+    "--max-matches": (
+        "max_matches_train",
+        at_least(0),
+        "cap of refined matches per batch",
+    ),
     "--data": ("data__root", str, "photo folder (homography) or MegaDepth root"),
     "--kind": (
         "data__kind",
@@ -77,34 +100,34 @@ _OPTIONS: dict[str, tuple[str, Callable[[str], Any], str]] = {
         "homography, synthetic, megadepth, colmap or several joined by +",
     ),
     "--scenes": ("data__scenes", str, "COLMAP scene folder(s) of a mixed kind"),
-    "--rotation": ("data__rotation", float, "homography: max rotation, degrees"),
-    "--perspective": ("data__perspective", float, "homography: corner jitter"),
+    "--rotation": ("data__rotation", real(0), "homography: max rotation, degrees"),
+    "--perspective": ("data__perspective", real(0), "homography: corner jitter"),
     "--scene-info": ("data__scene_info", str, "MegaDepth scene-info npz file/folder"),
     "--max-side": (
         "data__max_side",
         _multiple_of_8,
         "MegaDepth: longer side after resizing",
     ),
-    "--val-pairs": ("data__val_pairs", int, "held-out validation pairs"),
-    "--workers": ("data__num_workers", int, "data-loader worker processes"),
-    "--lr": ("optim__lr", float, "peak learning rate"),
-    "--weight-decay": ("optim__weight_decay", float, "AdamW weight decay"),
-    "--warmup-steps": ("optim__warmup_steps", int, "linear warm-up steps"),
-    "--decay-every": ("optim__decay_every", int, "steps between x0.5 drops"),
-    "--grad-clip": ("optim__grad_clip", float, "max gradient norm"),
+    "--val-pairs": ("data__val_pairs", at_least(0), "held-out validation pairs"),
+    "--workers": ("data__num_workers", at_least(0), "data-loader worker processes"),
+    "--lr": ("optim__lr", real(0), "peak learning rate"),
+    "--weight-decay": ("optim__weight_decay", real(0), "AdamW weight decay"),
+    "--warmup-steps": ("optim__warmup_steps", at_least(0), "linear warm-up steps"),
+    "--decay-every": ("optim__decay_every", positive, "steps between x0.5 drops"),
+    "--grad-clip": ("optim__grad_clip", real(0, above=True), "max gradient norm"),
     "--batch-size": ("trainer__batch_size", positive, "pairs per process and step"),
-    "--steps": ("trainer__max_steps", int, "total optimiser steps"),
+    "--steps": ("trainer__max_steps", positive, "total optimiser steps"),
     "--precision": (
         "trainer__precision",
         _precision,
         "fp32, bf16-autocast, bf16-weights, auto",
     ),
-    "--checkpoint-every": ("trainer__checkpoint_every_s", float, "seconds"),
-    "--validate-every": ("trainer__validate_every", int, "steps (0: never)"),
+    "--checkpoint-every": ("trainer__checkpoint_every_s", real(0), "seconds"),
+    "--validate-every": ("trainer__validate_every", at_least(0), "steps (0: never)"),
     "--log-every": ("trainer__log_every", positive, "steps between log lines"),
-    "--seed": ("trainer__seed", int, "seed of data and initialisation"),
+    "--seed": ("trainer__seed", at_least(0), "seed of data and initialisation"),
     "--until": ("trainer__until", _utc_time, "stop at HH:MM UTC with a checkpoint"),
-    "--max-minutes": ("trainer__max_minutes", float, "stop after this many minutes"),
+    "--max-minutes": ("trainer__max_minutes", real(0), "stop after this many minutes"),
 }
 
 
@@ -132,11 +155,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--size", metavar="HxW", type=_size, help="homography pairs: input size"
     )
     p.add_argument(
-        "--zoom", type=float, help="homography: image-1 zoom within [1/zoom, zoom]"
+        "--zoom", type=real(1), help="homography: image-1 zoom within [1/zoom, zoom]"
     )
     p.add_argument("--init", type=Path, help="start from these model weights")
     p.add_argument("--device", default=job.device, choices=["auto", "cpu", "cuda"])
-    p.add_argument("--threads", type=int, help="torch CPU threads of this process")
+    p.add_argument("--threads", type=positive, help="torch CPU threads of this process")
     p.add_argument("--memory", **MEMORY_FLAG, default=job.memory)
     for flag, (key, typ, text) in _OPTIONS.items():
         default = _get(base, key)

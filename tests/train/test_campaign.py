@@ -283,6 +283,25 @@ def test_campaign_script_without_scenes_says_how_to_make_them(
     assert not state.exists()
 
 
+@pytest.mark.parametrize(
+    ("flag", "value", "says"),
+    [
+        ("--until", "25:00", "'25:00' is not HH:MM"),  # was a ValueError traceback
+        ("--max-minutes", "-1", "must be 0 or more, got -1"),
+        ("--threads", "0", "must be 1 or more, got 0"),
+    ],
+)
+def test_campaign_script_malformed_options_are_one_line(
+    pipeline_script, flag, value, says, capsys
+):
+    script = pipeline_script("train_campaign")
+    with pytest.raises(SystemExit) as exit_:
+        script.main([flag, value])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {flag}: {says}" in err and "Traceback" not in err
+
+
 def test_campaign_script_refuses_a_bad_start_or_state_in_one_sentence(
     pipeline_script, tmp_path, capsys
 ):

@@ -37,6 +37,19 @@ def test_train_options_map_to_config():
         ("--model-preset", "huge", "'huge' is not paper or small"),
         ("--log-every", "0", "must be 1 or more, got 0"),
         ("--batch-size", "0", "must be 1 or more, got 0"),
+        # these trained: --steps -1 wrote the starting weights as a model.pt
+        ("--steps", "-1", "must be 1 or more, got -1"),
+        ("--steps", "0", "must be 1 or more, got 0"),
+        ("--decay-every", "0", "must be 1 or more, got 0"),
+        ("--seed", "-1", "must be 0 or more, got -1"),
+        ("--workers", "-1", "must be 0 or more, got -1"),
+        ("--val-pairs", "-2", "must be 0 or more, got -2"),
+        ("--threads", "0", "must be 1 or more, got 0"),
+        ("--lr", "-0.001", "must be 0 or more, got -0.001"),
+        ("--grad-clip", "0", "must be more than 0, got 0"),
+        ("--max-minutes", "nan", "must be 0 or more, got nan"),
+        ("--zoom", "0.5", "must be 1 or more, got 0.5"),
+        ("--lr", "fast", "'fast' is not a number"),
     ],
 )
 def test_malformed_options_are_one_line_before_training(flag, value, says, capsys):
@@ -53,6 +66,9 @@ def test_malformed_options_are_one_line_before_training(flag, value, says, capsy
         ("--until", "25:99", "'25:99' is not HH:MM"),
         ("--model-preset", "huge", "'huge' is not paper or small"),
         ("--threads", "0", "must be 1 or more, got 0"),
+        ("--steps", "0", "must be 1 or more, got 0"),
+        ("--max-minutes", "-5", "must be 0 or more, got -5"),
+        ("--validate-every", "-1", "must be 0 or more, got -1"),
     ],
 )
 def test_train_default_malformed_options_are_one_line(flag, value, says, capsys):
