@@ -22,7 +22,7 @@ from ..memory import retain_freed_memory
 from .config import TrainConfig
 from .distributed import DistContext, QuietExit, agreed, cleanup, reporting, setup
 from .optim import resolve_precision
-from .trainer import TrainData, Trainer
+from .trainer import TrainData, Trainer, trim_logs
 
 LOG = logging.getLogger(__name__)
 VAL_SEED = 1_000_003  # validation pairs never share a seed with training pairs
@@ -214,6 +214,8 @@ def _fit(run: _Run, out_dir: Path, ctx: DistContext) -> Path:
     if last.exists():
         agreed(ctx, lambda: trainer.load(last))
         LOG.info("resumed %s at step %d", last, trainer.step)
+    if ctx.main:
+        trim_logs(out_dir, trainer.step)
     LOG.info(
         "training %s (%s) on %s, precision %s, world %d, from step %d",
         cfg.model_preset,

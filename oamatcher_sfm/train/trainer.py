@@ -40,6 +40,7 @@ from .sampling import StepBatchSampler, collate, to_device
 
 LOG = logging.getLogger(__name__)
 FORMAT = "oamatcher-sfm-train/1"
+LOGS = ("losses.jsonl", "val.jsonl")
 
 
 @contextmanager
@@ -284,7 +285,8 @@ class Trainer:
         )
         acc: dict[str, float] = {}
         n_acc, t_acc, last_ckpt = 0, time.time(), time.time()
-        validated = -1
+        # a rerun of a finished run does not validate its last step again
+        validated = _last_step(self.out_dir / "val.jsonl") if main else -1
         with stop_requests() as request, data_batches(loader) as data_iter:
             while self.step < max_steps and not self._stop(deadline, request):
                 logs = self.train_step(self._next_batch(data_iter))
@@ -421,6 +423,51 @@ def _atomic_save(obj, path: Path) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
+
+
+def trim_logs(out_dir: Path, step: int) -> None:
+    """Drop the lines of ``losses.jsonl`` and ``val.jsonl`` past ``step``, the
+    step a run resumes from (or 0 for a fresh one), and a last line cut short: a
+    run killed (``kill -9``, a crash) after its last checkpoint logged steps
+    that the resumed run repeats. Each file is rewritten whole or not at all."""
+    for name in LOGS:
+        path = out_dir / name
+        if not path.is_file():
+            continue
+        lines = path.read_text().splitlines(keepends=True)
+        kept = [line for line in lines if not _past(line, step)]
+        if len(kept) == len(lines):
+            continue
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text("".join(kept))
+        os.replace(tmp, path)
+        LOG.warning(
+            "%s: dropped %d line(s) past step %d, where this run starts",
+            path,
+            len(lines) - len(kept),
+            step,
+        )
+
+
+def _past(line: str, step: int) -> bool:
+    """Whether a log line is of a step past ``step``, or a last line cut short."""
+    try:
+        record = json.loads(line)
+    except ValueError:
+        return not line.endswith("\n")  # a line being written when killed
+    return isinstance(record, dict) and record.get("step", 0) > step
+
+
+def _last_step(path: Path) -> int:
+    """The step of the last line of a log (-1: none)."""
+    if not path.is_file():
+        return -1
+    for line in reversed(path.read_text().splitlines()):
+        try:
+            return int(json.loads(line).get("step", -1))
+        except (ValueError, AttributeError):  # cut short, or not a record
+            continue
+    return -1
 
 
 def _append_jsonl(path: Path, record: dict) -> None:

@@ -73,3 +73,28 @@ def test_no_validation_pairs_write_no_validation_metrics(shared_data, tmp_path, 
     assert train(cfg, tmp_path / "run", device="cpu").is_file()
     assert not (tmp_path / "run" / "val.jsonl").exists()
     assert "no validation pairs" in caplog.text
+
+
+def test_a_resumed_run_drops_the_log_lines_past_its_checkpoint(shared_data, tmp_path):
+    # killed (kill -9) after its last checkpoint, a run had logged steps that
+    # the resumed run logged again: losses.jsonl read steps 1, 2, 3, 2
+    out = tmp_path / "run"
+    cfg = _one_step(shared_data, max_matches_train=32, trainer__precision="fp32")
+    cfg = cfg.replace(trainer__log_every=1)
+    train(cfg, out, device="cpu")
+    losses, val = out / "losses.jsonl", out / "val.jsonl"
+    first = losses.read_text()
+    with open(losses, "a") as f:  # what the killed run wrote after last.pt
+        f.write('{"loss": 9.0, "step": 2}\n{"loss": 9.0, "step": 3}\n{"loss": 9.')
+    val.write_text('{"auc": 0.5, "step": 1}\n{"auc": 0.25, "step": 2}\n')
+    train(cfg.replace(trainer__max_steps=2), out, device="cpu")
+    lines = losses.read_text().splitlines(keepends=True)
+    assert lines[0] == first and [json.loads(x)["step"] for x in lines] == [1, 2]
+    assert json.loads(lines[1])["loss"] != 9.0  # the step trained again
+    assert val.read_text() == '{"auc": 0.5, "step": 1}\n'
+    assert not list(out.glob("*.tmp"))
+    # a rerun of the finished run validates its last step once, not again
+    validated = cfg.replace(trainer__max_steps=2, trainer__validate_every=1)
+    train(validated, out, device="cpu")
+    train(validated, out, device="cpu")
+    assert [json.loads(x)["step"] for x in val.read_text().splitlines()] == [1, 2]
