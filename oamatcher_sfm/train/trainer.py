@@ -472,4 +472,19 @@ def _last_step(path: Path) -> int:
 
 def _append_jsonl(path: Path, record: dict) -> None:
     with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+        f.write(json.dumps(json_record(record), allow_nan=False) + "\n")
+
+
+def json_record(record: dict) -> dict:
+    """``record`` as valid JSON holds it: a non-finite number (the loss of a
+    step that was skipped for it) is null, and ``not_finite`` says what it was,
+    e.g. ``{"loss": "nan"}`` (most JSON readers refuse NaN and Infinity)."""
+    out, not_finite = {}, {}
+    for key, value in record.items():
+        if isinstance(value, float) and not math.isfinite(value):
+            not_finite[key] = str(value)
+            value = None
+        out[key] = value
+    if not_finite:
+        out["not_finite"] = not_finite
+    return out

@@ -31,8 +31,9 @@ def homography_from_matches(kp0: np.ndarray, kp1: np.ndarray) -> np.ndarray | No
 @torch.no_grad()
 def validate_homography(
     model: nn.Module, pairs: list[dict], device: torch.device, dtype: torch.dtype
-) -> dict[str, float]:
-    """CCM@1/3/5, mean corner error, match precision@3px and matches per pair.
+) -> dict[str, float | None]:
+    """CCM@1/3/5, median corner error of the pairs that gave a homography (None
+    where none did) and their count, match precision@3px, matches per pair.
 
     ``pairs`` are items of :class:`HomographyPairs` (unbatched). ``model`` is put
     in eval mode and restored to its previous mode.
@@ -65,7 +66,9 @@ def validate_homography(
     finite = [e for e in errors if np.isfinite(e)]
     return {
         **{f"ccm@{int(t)}": c for t, c in zip(THRESHOLDS, ccm, strict=True)},
-        "corner_err_median": float(np.median(finite)) if finite else float("inf"),
+        # None (JSON null) where no pair gave a homography, as the next key says
+        "corner_err_median": float(np.median(finite)) if finite else None,
+        "pairs_with_homography": len(finite),
         "precision@3": float(np.mean(precisions)),
         "matches": float(np.mean(counts)),
     }

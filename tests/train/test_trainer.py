@@ -171,3 +171,40 @@ def test_bf16_weights_keeps_fp32_master(shared_data, tmp_path):
     # master keeps those updates that the bf16 copy cannot represent
     assert not torch.equal(w_master, before)
     assert not torch.equal(w_master, w_compute.float())
+
+
+def _strict_json(line: str) -> dict:
+    """A JSON line as readers other than Python's read it: no NaN, no Infinity."""
+
+    def refuse(name: str):
+        raise ValueError(f"{name} is not JSON")
+
+    return json.loads(line, parse_constant=refuse)
+
+
+def test_logs_are_valid_json_when_a_value_is_not_finite(shared_data, tmp_path):
+    # val.jsonl held "corner_err_median": Infinity where no pair gave a
+    # homography, and losses.jsonl NaN for a skipped step
+    from oamatcher_sfm.train.trainer import _append_jsonl
+    from oamatcher_sfm.train.validation import validate_homography
+
+    class NoMatches(torch.nn.Module):
+        def forward(self, data: dict) -> dict:
+            return {"keypoints0": torch.zeros(0, 2), "keypoints1": torch.zeros(0, 2)}
+
+    photos = list_photos(shared_data / "train_photos", only="val")[:2]
+    pairs = HomographyPairs(photos, HomographyConfig(height=64, width=64))
+    res = validate_homography(NoMatches(), [pairs[0], pairs[1]], "cpu", torch.float32)
+    assert res["corner_err_median"] is None and res["pairs_with_homography"] == 0
+    assert res["ccm@3"] == 0.0 and res["matches"] == 0.0
+    log = tmp_path / "losses.jsonl"
+    _append_jsonl(log, {"loss": math.nan, "grad_norm": math.inf, "step": 3})
+    _append_jsonl(log, {**res, "step": 4})
+    first, second = (_strict_json(x) for x in log.read_text().splitlines())
+    assert first == {
+        "loss": None,
+        "grad_norm": None,
+        "step": 3,
+        "not_finite": {"loss": "nan", "grad_norm": "inf"},
+    }
+    assert second["corner_err_median"] is None and "not_finite" not in second
