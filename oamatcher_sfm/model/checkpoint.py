@@ -28,6 +28,8 @@ from .oamatcher import OAMatcher
 FORMAT = "oamatcher"
 FORMAT_VERSION = 1
 
+_TRAINING_STATE = "oamatcher-sfm-train/1"  # a run's last.pt (train/trainer.py)
+
 
 def tensor_digest(state_dict: dict[str, torch.Tensor]) -> str:
     """sha256 hex digest over the names, dtypes, shapes and bytes of the tensors."""
@@ -104,6 +106,12 @@ def _read(path: Path) -> dict[str, Any]:
             f"checkpoint {path} is truncated, corrupt or not a torch file "
             f"({type(exc).__name__}); copy it again or re-save it"
         ) from exc
+    if isinstance(payload, dict) and payload.get("format") == _TRAINING_STATE:
+        raise CheckpointError(
+            f"checkpoint {path} is the resume state of a training run, not model "
+            f"weights; pass {path.with_name('model.pt')}, written beside it at the "
+            "same step"
+        )
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(
             f"checkpoint {path} is not an OAMatcher checkpoint (no format tag); "

@@ -196,9 +196,10 @@ def _prepare(
             "a new run would replace it; choose another --out (with --init "
             f"{out_dir / 'model.pt'} to start from it)."
         )
-    if init and not last.exists():
-        load_init_weights(model, init)
-        LOG.info("initialised from %s", init)
+    if init and last.exists():
+        LOG.info("resuming %s: --init %s served the run's start only", last, init)
+    elif init:
+        LOG.info("initialised from %s", load_init_weights(model, init))
     dataset, val_items = build_datasets(cfg)
     validate = make_validation(cfg, val_items, ctx.device) if val_items else None
     if not val_items and cfg.trainer.validate_every:

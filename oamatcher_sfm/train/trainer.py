@@ -395,19 +395,40 @@ def worker_error(err: Exception) -> str | None:
     return text.splitlines()[-1].split(": ", 1)[-1]
 
 
-def load_init_weights(model: nn.Module, path: str | Path) -> None:
+def load_init_weights(model: nn.Module, path: str | Path) -> str:
     """Start ``model`` from the weights of a model checkpoint (e.g. the shipped
-    one) trained with the same architecture; the training-only cap of refined
-    matches may differ."""
+    one, or a run's ``model.pt``) or of a run's ``last.pt``, trained with the
+    same architecture (the training-only cap of refined matches may differ).
+    Returns what it started from, for the log."""
     from ..model.checkpoint import load_checkpoint
 
-    init, _ = load_checkpoint(path)
-    if _arch(init.conf.to_dict()) != _arch(model.conf.to_dict()):
+    path = Path(path)
+    state = _resume_state(path)
+    if state is None:
+        init, _ = load_checkpoint(path)
+        conf, weights, what = init.conf.to_dict(), init.state_dict(), str(path)
+    else:  # the weights only: a new run, its own schedule from step 0
+        conf, weights = state["model"]["config"], state["model"]["state_dict"]
+        what = (
+            f"the weights of {path} at step {state['step']} (a new run from step 0; "
+            f"to go on with that run instead, give --out {path.parent})"
+        )
+    if _arch(conf) != _arch(model.conf.to_dict()):
         raise CheckpointError(
             f"{path} has another architecture than this run's network; pick the "
             "matching --model-preset or start from random weights."
         )
-    model.load_state_dict(init.state_dict())
+    model.load_state_dict(weights)
+    return what
+
+
+def _resume_state(path: Path) -> dict | None:
+    """The :meth:`Trainer.state` a ``last.pt`` holds; None for any other file."""
+    try:
+        st = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # not a file, or not torch's: load_checkpoint says which
+        return None
+    return st if isinstance(st, dict) and st.get("format") == FORMAT else None
 
 
 def _arch(conf: dict | None) -> dict | None:

@@ -7,6 +7,7 @@ import os
 import socket
 
 import pytest
+import torch
 
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.train.config import preset
@@ -98,3 +99,29 @@ def test_a_resumed_run_drops_the_log_lines_past_its_checkpoint(shared_data, tmp_
     train(validated, out, device="cpu")
     train(validated, out, device="cpu")
     assert [json.loads(x)["step"] for x in val.read_text().splitlines()] == [1, 2]
+
+
+def test_init_from_a_runs_last_pt_starts_a_new_run_from_its_weights(
+    shared_data, tmp_path, caplog
+):
+    # --init RUN/last.pt was refused: "not an OAMatcher checkpoint (no format
+    # tag); save it with oamatcher_sfm.model.checkpoint.save_checkpoint"
+    import logging
+
+    from oamatcher_sfm.errors import CheckpointError
+    from oamatcher_sfm.model.checkpoint import load_checkpoint
+
+    first, second = tmp_path / "first", tmp_path / "second"
+    cfg = _one_step(shared_data, max_matches_train=32, trainer__precision="fp32")
+    train(cfg, first, device="cpu")
+    caplog.set_level(logging.INFO)
+    train(cfg.replace(optim__lr=0.0), second, init=first / "last.pt", device="cpu")
+    assert f"weights of {first / 'last.pt'} at step 1 (a new run" in caplog.text
+    a, _ = load_checkpoint(first / "model.pt")
+    b, meta = load_checkpoint(second / "model.pt")
+    assert meta["extra"]["step"] == 1  # its own step 1, not the first run's 2
+    name = "backbone.conv1.weight"
+    assert torch.equal(a.state_dict()[name], b.state_dict()[name])
+    with pytest.raises(CheckpointError, match="resume state of a training run") as e:
+        load_checkpoint(first / "last.pt")  # e.g. reconstruct --weights RUN/last.pt
+    assert f"pass {first / 'model.pt'}" in str(e.value)
