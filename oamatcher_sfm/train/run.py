@@ -14,6 +14,7 @@ from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -215,6 +216,15 @@ def _fit(run: _Run, out_dir: Path, ctx: DistContext) -> Path:
     if last.exists():
         agreed(ctx, lambda: trainer.load(last))
         LOG.info("resumed %s at step %d", last, trainer.step)
+        changed = config_changes(trainer.resumed_config, cfg.to_dict())
+        if changed:
+            LOG.warning(
+                "%s was trained to step %d with %s; it continues with %s",
+                last,
+                trainer.step,
+                ", ".join(f"{k}={old!r}" for k, old, _ in changed),
+                ", ".join(f"{k}={new!r}" for k, _, new in changed),
+            )
     if ctx.main:
         trim_logs(out_dir, trainer.step)
     LOG.info(
@@ -230,6 +240,51 @@ def _fit(run: _Run, out_dir: Path, ctx: DistContext) -> Path:
     if trainer.interrupted:  # saved: the CLI says how to resume
         raise KeyboardInterrupt
     return out_dir / "model.pt"
+
+
+# what a rerun may change without a word: how long, how often, how many workers
+FREE_ON_RESUME = {
+    "trainer.max_steps",
+    "trainer.until",
+    "trainer.max_minutes",
+    "trainer.checkpoint_every_s",
+    "trainer.validate_every",
+    "trainer.log_every",
+    "data.num_workers",
+}
+_PATHS = {"data.root", "data.scenes", "data.scene_info"}
+
+
+def config_changes(before: dict | None, after: dict) -> list[tuple[str, Any, Any]]:
+    """(key, value before, value after) of each setting of a resumed run's config
+    (``section.key``) that differs from its checkpoint's, the keys of
+    :data:`FREE_ON_RESUME` left out; paths are compared resolved."""
+    if before is None:
+        return []
+    flat_before, flat_after = _flat(before), _flat(after)
+    out = []
+    for key in sorted(set(flat_before) | set(flat_after)):
+        old, new = flat_before.get(key), flat_after.get(key)
+        if key in FREE_ON_RESUME or _same(key, old, new):
+            continue
+        out.append((key, old, new))
+    return out
+
+
+def _flat(conf: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for key, value in conf.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def _same(key: str, old: Any, new: Any) -> bool:
+    if key in _PATHS and old and new:
+        return Path(old).resolve() == Path(new).resolve()
+    return old == new
 
 
 @contextmanager

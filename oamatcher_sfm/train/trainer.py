@@ -35,7 +35,13 @@ from .distributed import DistContext, single_process
 from .groundtruth import coarse_gt
 from .losses import total_loss
 from .mlws import label_weights
-from .optim import PrecisionModel, build_optimizer, channels_last, resolve_precision
+from .optim import (
+    PrecisionModel,
+    build_optimizer,
+    channels_last,
+    lr_factor,
+    resolve_precision,
+)
 from .sampling import StepBatchSampler, collate, to_device
 
 LOG = logging.getLogger(__name__)
@@ -154,6 +160,7 @@ class Trainer:
         self.pm.compute.train()
         self.opt, self.sched = build_optimizer(self.pm.master, cfg.optim)
         self.step = 0
+        self.resumed_config: dict | None = None  # train_config of a loaded last.pt
         self.interrupted = False  # the last fit() ended on SIGINT / SIGTERM
         self.runner: nn.Module = self.pm.compute
         if self.world > 1:
@@ -253,12 +260,26 @@ class Trainer:
             self.sched.load_state_dict(st["scheduler"])
             self.step = int(st["step"])
             torch.set_rng_state(st["torch_rng"])
+            self.resumed_config = st.get("train_config")
+            self._apply_optim_config()
         else:  # keep this schedule's learning rates, carry the moments
             groups = self.opt.state_dict()["param_groups"]
             self.opt.load_state_dict(
                 {"state": st["optimizer"]["state"], "param_groups": groups}
             )
         self.pm.buffers_to_compute()
+
+    def _apply_optim_config(self) -> None:
+        """The learning rate, weight decay and betas of this run's config over
+        those the loaded optimiser and schedule restored, as the warm-up and decay
+        (read from the config at each step) already are: a run resumed with
+        another ``--lr`` goes on with it."""
+        oc = self.cfg.optim
+        self.sched.base_lrs = [oc.lr for _ in self.opt.param_groups]
+        for group in self.opt.param_groups:
+            group.update(initial_lr=oc.lr, weight_decay=oc.weight_decay)
+            group.update(betas=oc.betas, lr=oc.lr * lr_factor(self.step, oc))
+        self.sched._last_lr = [g["lr"] for g in self.opt.param_groups]
 
     # ---- the loop ------------------------------------------------------------------
 

@@ -125,3 +125,28 @@ def test_init_from_a_runs_last_pt_starts_a_new_run_from_its_weights(
     with pytest.raises(CheckpointError, match="resume state of a training run") as e:
         load_checkpoint(first / "last.pt")  # e.g. reconstruct --weights RUN/last.pt
     assert f"pass {first / 'model.pt'}" in str(e.value)
+
+
+def test_a_run_resumed_with_other_settings_says_so_and_uses_them(
+    shared_data, tmp_path, caplog
+):
+    # resumed with another --data / --size / --lr, a run went on without a word,
+    # and with the learning rate of its checkpoint, not the one asked for
+    from oamatcher_sfm.train.optim import lr_factor
+    from oamatcher_sfm.train.run import config_changes
+
+    out = tmp_path / "run"
+    cfg = _one_step(shared_data, max_matches_train=32, trainer__precision="fp32")
+    cfg = cfg.replace(trainer__log_every=1)
+    train(cfg, out, device="cpu")
+    again = cfg.replace(trainer__max_steps=2, trainer__max_minutes=5.0)
+    assert config_changes(cfg.to_dict(), again.to_dict()) == []  # how long: free
+    other = again.replace(data__width=96, optim__lr=0.002)
+    train(other, out, device="cpu")
+    assert (
+        f"{out / 'last.pt'} was trained to step 1 with data.width=64, optim.lr=0.008;"
+        " it continues with data.width=96, optim.lr=0.002"
+    ) in caplog.text
+    last = json.loads((out / "losses.jsonl").read_text().splitlines()[-1])
+    assert last["step"] == 2
+    assert last["lr"] == pytest.approx(0.002 * lr_factor(2, other.optim))
