@@ -153,6 +153,26 @@ def raw_signature(path: Path) -> str | None:
     return None if value is None else str(value)
 
 
+RESIZE_ATTR = "resize_max"  # longer side a raw cache was matched at; 0: as stored
+
+
+def raw_resize(path: Path) -> int | None:
+    """The longer side the pairs of a raw cache were matched at (0: as stored;
+    None: not recorded, a cache written before it was)."""
+    if not Path(path).exists():
+        return None
+    with _open(path, "r") as f:
+        value = f.attrs.get(RESIZE_ATTR)
+    return None if value is None else int(value)
+
+
+def set_raw_resize(path: Path, resize: int) -> None:
+    """Record the longer side the pairs of the raw cache at `path` were matched
+    at (0: as stored)."""
+    with _open(path, "a") as f:
+        f.attrs[RESIZE_ATTR] = resize
+
+
 def open_raw(path: Path, signature: str | None = None) -> h5py.File:
     """Open (creating) a raw cache for appending; check the matcher signature.
 

@@ -28,7 +28,12 @@ from ..errors import DataError
 from ..io import h5
 from ..io.align import RefineConfig
 from ..io.masks import masks_signature
-from ..matcher import PairMatcher, matcher_signature, needs_search
+from ..matcher import (
+    PairMatcher,
+    matcher_resize_max,
+    matcher_signature,
+    needs_search,
+)
 from .images import ImageInfo
 from .merge import MergeConfig
 from .pair_run import LRU as _LRU  # noqa: F401 (tests use the name)
@@ -165,6 +170,44 @@ def merge_shards(
         block = shard_pairs(pairs, (i, num_shards))
         _check_shard_done(shard, block, digests or {}, f"{i}/{num_shards}")
     return h5.merge_raw_shards(shards, Path(output) / RAW_NAME)
+
+
+def merge_resize(output: Path, num_shards: int, asked: int | None) -> int | None:
+    """The longer side the shards of `output` were matched at, which the merge
+    radius follows (0: as stored); `asked`: the merge run's `--resize` (None: not
+    given). Shards that do not record it (written before they did) are merged at
+    `asked`, or the matcher's default.
+
+    Raises:
+        DataError: two shards were matched at different sizes, or `asked` is not
+            the size they were matched at.
+    """
+    from ..matcher import MatcherConfig
+
+    shards = [raw_path(output, (i, num_shards)) for i in range(num_shards)]
+    found = {s: h5.raw_resize(s) for s in shards if s.exists()}
+    found = {s: v for s, v in found.items() if v is not None}
+    if not found:
+        return asked or MatcherConfig().resize_max
+    first, value = next(iter(found.items()))
+    for shard, other in found.items():
+        if other != value:
+            raise DataError(
+                f"{shard} was matched at {_side(other)} and {first} at "
+                f"{_side(value)}; match the shards again with one --resize, then "
+                "merge"
+            )
+    if asked is not None and asked != value:
+        raise DataError(
+            f"{first} was matched at {_side(value)}, not at the --resize {asked} of "
+            "this merge; merge without --resize (the shards' size is used) or "
+            "match the shards again at it"
+        )
+    return value
+
+
+def _side(resize: int) -> str:
+    return f"--resize {resize}" if resize else "the stored size (no resizing)"
 
 
 def _check_shard_done(
@@ -311,6 +354,8 @@ def match_pairs(
     # rectify or None) of the pairs the searches see
     pending = []
     with h5.open_raw(path) as f:
+        # what a merge of shards scales its radius by (merge_resize)
+        f.attrs[h5.RESIZE_ATTR] = matcher_resize_max(matcher) or 0
         for a, b in tqdm(todo, desc="matching pairs", disable=not conf.progress):
             out = run(a, b)
             if not search:
@@ -512,8 +557,11 @@ def _match_folder(
     result: dict = {"pairs": len(pairs), "skipped_images": skipped}
     signature = None
     if job.merge_shards:
+        resize = merge_resize(output, job.merge_shards, conf.resize_max)
         merge_shards(output, job.merge_shards, pairs, {i.name: i.digest for i in infos})
+        h5.set_raw_resize(output / RAW_NAME, resize or 0)
     else:
+        resize = matcher_resize_max(matcher)
         signature = cache_signature(matcher, None, conf.match, list(by_name))
         mine = shard_pairs(pairs, job.shard)
         match_conf = replace(conf.match, progress=conf.progress)
@@ -530,7 +578,7 @@ def _match_folder(
     raw = h5.iter_raw(
         output / RAW_NAME, pairs, {i.name: i.digest for i in infos}, signature
     )
-    return result | _merge_and_write(raw, infos, output, conf, matcher)
+    return result | _merge_and_write(raw, infos, output, conf, resize)
 
 
 def _check_hloc_files(output: Path) -> None:
@@ -593,19 +641,15 @@ def image_sizes(infos: Sequence[ImageInfo]) -> dict[str, tuple[int, int]]:
     return {i.name: (i.width, i.height) for i in infos}
 
 
-def _merge_and_write(raw, infos, output: Path, conf: MatchRunConfig, matcher) -> dict:
+def _merge_and_write(
+    raw, infos, output: Path, conf: MatchRunConfig, resize: int | None
+) -> dict:
     """Refine and merge the raw matches into the hloc files of `output`; returns
-    the sub-pixel and track statistics."""
-    from ..matcher import MatcherConfig, matcher_resize_max
+    the sub-pixel and track statistics. `resize`: the longer side the pairs were
+    matched at (the merge radius follows it; None or 0: as stored)."""
     from .merge import track_statistics
     from .tracks import merge_refined
 
-    # The merge radius follows the resolution the pairs were matched at: the
-    # matcher's, or for merged shards the one `make_matcher` gives these options.
-    if matcher is None:
-        resize = conf.resize_max or MatcherConfig().resize_max
-    else:
-        resize = matcher_resize_max(matcher)
     scale = merge_scales(infos, resize) or None
     options = (conf.merge, conf.refine, conf.tracks)
     merged, subpixel = merge_refined(

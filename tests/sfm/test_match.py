@@ -255,6 +255,49 @@ def test_merged_shards_use_the_matching_scale_of_a_single_run(tmp_path):
     assert whole["tracks"] != unscaled["tracks"]
 
 
+class FixedAt1200(FixedMatcher):
+    class conf:  # noqa: N801 - stands in for a MatcherConfig
+        resize_max = 1200
+
+
+def test_merged_shards_use_the_size_they_were_matched_at(tmp_path):
+    # shards matched at --resize 1200 were merged with the merge run's own
+    # --resize (default 840): another merge radius than a single run's, silently
+    from oamatcher_sfm.sfm.match import MatchRunConfig
+
+    root = tmp_path / "images"
+    root.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(root / f"{k}.png"), np.full((1200, 1600), 40 * k, np.uint8))
+    names = ["0.png", "1.png", "2.png"]
+    pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
+    whole = match_folder(
+        MatchJob(root, pairs_path, tmp_path / "whole"), matcher=FixedAt1200()
+    )
+    out = tmp_path / "sharded"
+    for i in range(2):
+        match_folder(MatchJob(root, pairs_path, out, f"{i}/2"), matcher=FixedAt1200())
+    merge = MatchJob(root, pairs_path, out, None, 2)
+    at_840 = MatchRunConfig(resize_max=840)
+    with pytest.raises(DataError) as e:
+        match_folder(merge, at_840)
+    assert str(e.value) == (
+        f"{out / 'raw_matches.shard-0-of-2.h5'} was matched at --resize 1200, not "
+        "at the --resize 840 of this merge; merge without --resize (the shards' "
+        "size is used) or match the shards again at it"
+    )
+    assert not (out / "matches.h5").exists()
+    assert match_folder(merge)["tracks"] == whole["tracks"]
+    assert (
+        match_folder(merge, MatchRunConfig(resize_max=1200))["tracks"]
+        == (whole["tracks"])
+    )
+    h5.set_raw_resize(out / "raw_matches.shard-1-of-2.h5", 840)  # another size
+    two = r"shard-1-of-2.h5 was matched at --resize 840 and .*0-of-2.h5 at --resize 12"
+    with pytest.raises(DataError, match=two):
+        match_folder(merge)
+
+
 class SiftLike:
     """The same matches from a matcher that does not resize."""
 
