@@ -72,9 +72,9 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
             # a folder of one photo has nothing left to hold out: it trains on it
             train = [p for k, p in enumerate(photos) if k % 10] or photos
             val = [p for k, p in enumerate(photos) if not k % 10]
-        val_ds = HomographyPairs(val, hcfg, seed=seed + VAL_SEED)
-        items = [val_ds[n] for n in range(d.val_pairs)]
-        return HomographyPairs(train, hcfg, seed=seed), items
+        train_ds = HomographyPairs(train, hcfg, seed=seed)
+        train_ds[0]  # noqa: B018 (no usable photo: one sentence before anything)
+        return train_ds, held_out_pairs(val, hcfg, seed + VAL_SEED, d.val_pairs)
     if d.kind == "megadepth":
         from .datasets.megadepth import MegaDepthConfig, MegaDepthPairs
 
@@ -96,6 +96,23 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
         f"unknown data kind '{d.kind}'; use homography, synthetic, megadepth or "
         "colmap, or several joined by '+' (e.g. homography+synthetic)."
     )
+
+
+def held_out_pairs(photos: list[Path], hcfg, seed: int, count: int) -> list[dict]:
+    """``count`` validation pairs of the held-out ``photos``; none, with a
+    warning, when no photo of them can be used (the run is not validated)."""
+    from .datasets.homography import MIN_SIDE, HomographyPairs
+
+    val_ds = HomographyPairs(photos, hcfg, seed=seed)
+    try:
+        return [val_ds[n] for n in range(count)]
+    except DataError:
+        LOG.warning(
+            "no validation pairs: none of the %d held-out photos (first: %s) is "
+            "readable and %d px a side or more",
+            *(len(photos), photos[0], MIN_SIDE),
+        )
+        return []
 
 
 def mixed_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dict]]:

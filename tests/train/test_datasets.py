@@ -175,5 +175,5 @@ def test_homography_pairs_leave_out_unreadable_photos(shared_data, tmp_path, cap
     assert ds[0]["image0"].shape == (1, 64, 64)
     warned = " ".join(r.getMessage() for r in caplog.records)
     assert "a_truncated.jpg" in warned and "b_text.jpg" in warned
-    with pytest.raises(DataError, match="none of the 2 photos"):
+    with pytest.raises(DataError, match="no photo of the 2 from .* is readable"):
         HomographyPairs(photos[:2])[0]

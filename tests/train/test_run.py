@@ -150,3 +150,26 @@ def test_a_run_resumed_with_other_settings_says_so_and_uses_them(
     last = json.loads((out / "losses.jsonl").read_text().splitlines()[-1])
     assert last["step"] == 2
     assert last["lr"] == pytest.approx(0.002 * lr_factor(2, other.optim))
+
+
+def test_photos_too_small_to_show_anything_are_left_out(shared_data, tmp_path, caplog):
+    # a folder of 1x1 icons trained for as long as asked, on flat grey pairs
+    import cv2
+
+    photo = cv2.imread(str(shared_data / "train_photos" / "train" / "100075.jpg"))
+    for name, (w, h) in {"a.png": (1, 1), "b.png": (8, 6), "d.png": (90, 60)}.items():
+        cv2.imwrite(str(tmp_path / name), cv2.resize(photo, (w, h)))
+    cv2.imwrite(str(tmp_path / "c.png"), photo)
+    cfg = preset("homography").replace(
+        data__root=str(tmp_path), data__height=64, data__width=96, data__val_pairs=1
+    )
+    train_ds, val = build_datasets(cfg)  # held out: a.png, the first of ten
+    assert val == [] and "none of the 1 held-out photos (first: " in caplog.text
+    shapes = [train_ds._photo(k).shape for k in range(3)]
+    assert shapes == [(321, 481), (321, 481), (60, 90)]  # b.png: the next one
+    assert "b.png is 8x6 pixels, under 16 a side: training goes on" in caplog.text
+    assert "d.png (90x60) is smaller than the 96x64 network input" in caplog.text
+    for name in ("c.png", "d.png"):
+        (tmp_path / name).unlink()
+    with pytest.raises(DataError, match="no photo of the 1 from .* is readable and 16"):
+        build_datasets(cfg)

@@ -26,6 +26,7 @@ from ...errors import DataError, ImageError
 from ...io.images import is_image_file, read_image, to_gray_float
 
 LOG = logging.getLogger(__name__)
+MIN_SIDE = 16  # px: a photo under it shows nothing to match (io and sfm skip it too)
 
 
 @dataclass(frozen=True)
@@ -170,6 +171,12 @@ class HomographyPairs(torch.utils.data.Dataset):
         self.seed = seed
         self.length = length
         self._cache: dict[int, np.ndarray | None] = {}  # None: unreadable
+        # (long side, short side) of the network input; said once per process
+        self._input = (
+            max(self.cfg.width, self.cfg.height),
+            min(self.cfg.width, self.cfg.height),
+        )
+        self._told_small = False
 
     def __len__(self) -> int:
         return self.length
@@ -181,22 +188,41 @@ class HomographyPairs(torch.utils.data.Dataset):
         n = len(self.photos)
         for j in ((k + step) % n for step in range(n)):
             if j not in self._cache:
-                try:
-                    rgb = read_image(self.photos[j])
-                except ImageError as err:
-                    LOG.warning("%s; training goes on without it", err)
-                    self._cache[j] = None
-                    continue
-                g = (to_gray_float(rgb) * 255).astype(np.uint8)
-                self._cache[j] = (
-                    np.ascontiguousarray(np.rot90(g)) if g.shape[0] > g.shape[1] else g
-                )
+                self._cache[j] = self._read(self.photos[j])
             if self._cache[j] is not None:
                 return self._cache[j].astype(np.float32) / 255
         raise DataError(
-            f"none of the {n} photos from {self.photos[0].parent} can be read; "
-            "replace them with readable images."
+            f"no photo of the {n} from {self.photos[0].parent} is readable and "
+            f"{MIN_SIDE} px a side or more; replace them with readable photos."
         )
+
+    def _read(self, path: Path) -> np.ndarray | None:
+        """(h, w) uint8 gray of a photo, landscape; None (with a warning) for one
+        that cannot be read or is too small to show anything (a pair of it would
+        be a flat, blurred stretch: a thumbnail, an icon)."""
+        try:
+            rgb = read_image(path)
+        except ImageError as err:
+            LOG.warning("%s; training goes on without it", err)
+            return None
+        h, w = rgb.shape[:2]
+        if min(h, w) < MIN_SIDE:
+            LOG.warning(
+                "photo %s is %dx%d pixels, under %d a side: training goes on "
+                "without it",
+                *(path, w, h, MIN_SIDE),
+            )
+            return None
+        long, short = self._input
+        if not self._told_small and (max(h, w) < long or min(h, w) < short):
+            self._told_small = True
+            LOG.warning(
+                "photo %s (%dx%d) is smaller than the %dx%d network input: its "
+                "pairs, and those of any photo as small, are upscaled",
+                *(path, w, h, self.cfg.width, self.cfg.height),
+            )
+        g = (to_gray_float(rgb) * 255).astype(np.uint8)
+        return np.ascontiguousarray(np.rot90(g)) if g.shape[0] > g.shape[1] else g
 
     def __getitem__(self, n: int) -> dict:
         cfg = self.cfg
