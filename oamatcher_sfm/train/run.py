@@ -72,6 +72,13 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
             # a folder of one photo has nothing left to hold out: it trains on it
             train = [p for k, p in enumerate(photos) if k % 10] or photos
             val = [p for k, p in enumerate(photos) if not k % 10]
+            if train == val and d.val_pairs:
+                LOG.warning(
+                    "%s holds one photo: the validation pairs are made of the "
+                    "photo trained on, so they tell how well it is learnt, not "
+                    "how the network does on other photos",
+                    root,
+                )
         train_ds = HomographyPairs(train, hcfg, seed=seed)
         train_ds[0]  # noqa: B018 (no usable photo: one sentence before anything)
         return train_ds, held_out_pairs(val, hcfg, seed + VAL_SEED, d.val_pairs)

@@ -14,7 +14,7 @@ from oamatcher_sfm.train.config import preset
 from oamatcher_sfm.train.run import build_datasets, train
 
 
-def test_a_photo_folder_of_one_photo_trains_on_it(shared_data, tmp_path):
+def test_a_photo_folder_of_one_photo_trains_on_it(shared_data, tmp_path, caplog):
     photo = shared_data / "train_photos" / "train" / "100075.jpg"
     (tmp_path / "only.jpg").write_bytes(photo.read_bytes())
     cfg = preset("homography").replace(
@@ -23,6 +23,10 @@ def test_a_photo_folder_of_one_photo_trains_on_it(shared_data, tmp_path):
     train, val = build_datasets(cfg)
     assert [p.name for p in train.photos] == ["only.jpg"]
     assert train[0]["image0"].shape == (1, 64, 64) and len(val) == 1
+    # its validation pairs are of the photo trained on: said, not left to guess
+    assert f"{tmp_path} holds one photo: the validation pairs are made of" in (
+        caplog.text
+    )
 
 
 def _one_step(shared_data, **changes):
