@@ -104,7 +104,11 @@ def run_script(main: Callable[[], object]) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:  # building the parser imports torch and pycolmap: seconds
+        args = build_parser().parse_args(argv)
+    except KeyboardInterrupt:  # Ctrl-C at once: nothing started, nothing to resume
+        print("interrupted", file=sys.stderr)
+        return 130
     _set_up_logging(args)
     try:
         with sigterm_as_ctrl_c():

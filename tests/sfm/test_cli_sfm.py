@@ -467,3 +467,16 @@ def test_the_image_folder_a_run_records_is_absolute(tmp_path, capsys, monkeypatc
     _run(capsys, "--images", "photos", "--output", "out", "--matcher", "sift")
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["images_dir"] == str(images)
+
+
+def test_ctrl_c_while_the_command_line_is_read_is_one_word(monkeypatch, capsys):
+    # a Ctrl-C in the seconds the imports take was a traceback of torch's or
+    # pycolmap's import
+    from oamatcher_sfm import cli
+
+    def slow_imports():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", slow_imports)
+    assert cli.main(["train", "--steps", "1"]) == 130
+    assert capsys.readouterr().err == "interrupted\n"
