@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from ..errors import DataError
+from ..errors import CheckpointError, DataError
 from ..memory import retain_freed_memory
 from .config import TrainConfig
 from .distributed import DistContext, QuietExit, agreed, cleanup, reporting, setup
@@ -220,6 +220,12 @@ def _prepare(
             f"{out_dir} holds a model.pt but no last.pt to resume from, and "
             "a new run would replace it; choose another --out (with --init "
             f"{out_dir / 'model.pt'} to start from it)."
+        )
+    if init and not Path(init).is_file():
+        raise CheckpointError(
+            f"--init {init} is not a file; give a model.pt (the shipped one, a "
+            "run's) or a run's last.pt, or leave --init out to start from random "
+            "weights."
         )
     if init and last.exists():
         LOG.info("resuming %s: --init %s served the run's start only", last, init)

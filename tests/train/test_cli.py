@@ -220,3 +220,42 @@ def test_an_error_in_a_step_ends_the_run_with_its_data_worker(shared_data, tmp_p
             "--workers", "1"]  # fmt: skip
     run = subprocess.run(argv, capture_output=True, text=True, timeout=120)
     assert run.returncode == 1 and "RuntimeError: a failing step" in run.stderr
+
+
+@pytest.mark.parametrize(
+    ("layout", "says"),
+    [
+        ({}, "no image files found in {d}; pass a folder of photos as --data."),
+        (
+            {"a.jpg": 1, "val/": None},
+            "{d}/val holds no photo to validate on; put held-out photos",
+        ),
+        ({"val/a.jpg": 1}, "{d} holds photos only in val/, which is held out for"),
+        ({"a.jpg": 1, "data": "a.jpg"}, "--data {d}/a.jpg is a file; pass the folder"),
+        ({"a.jpg": 1, "init": "gone.pt"}, "--init {d}/gone.pt is not a file; give a"),
+    ],
+)
+def test_a_photo_folder_it_cannot_train_on_is_one_sentence(
+    shared_data, tmp_path, layout, says, capsys
+):
+    # these read "no image files found in D (exclude='', only='val')", "photo
+    # folder D/a.jpg does not exist" and, for --init, "(or weights='random' for
+    # an untrained model)", an option of another command
+    photo = (shared_data / "train_photos" / "train" / "100075.jpg").read_bytes()
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    layout = dict(layout)
+    data, init = layout.pop("data", ""), layout.pop("init", "")
+    for name in layout:
+        if name.endswith("/"):
+            (folder / name).mkdir()
+        else:
+            (folder / name).parent.mkdir(parents=True, exist_ok=True)
+            (folder / name).write_bytes(photo)
+    argv = ["train", "--data", str(folder / data), "--out", str(tmp_path / "run")]
+    argv += ["--init", str(folder / init)] if init else []
+    assert main([*argv, "--size", "64x64", "--steps", "1"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err.startswith("error: " + says.format(d=folder)) and len(err.split("\n")) == 2
+    )

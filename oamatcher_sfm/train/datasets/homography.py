@@ -57,6 +57,10 @@ def list_photos(root: str | Path, exclude: str = "", only: str = "") -> list[Pat
     """Image files below ``root`` (recursive, sorted); ``exclude`` / ``only`` name a
     first-level sub-folder to leave out / keep (the held-out validation split)."""
     root = Path(root)
+    if root.is_file():
+        raise DataError(
+            f"--data {root} is a file; pass the folder of photos (e.g. {root.parent})."
+        )
     if not root.is_dir():
         raise DataError(f"photo folder {root} does not exist; pass --data <folder>.")
     files = []
@@ -68,8 +72,23 @@ def list_photos(root: str | Path, exclude: str = "", only: str = "") -> list[Pat
             continue
         files.append(p)
     if not files:
-        raise DataError(f"no image files found in {root} ({exclude=}, {only=}).")
+        raise DataError(_no_photos(root, exclude, only))
     return files
+
+
+def _no_photos(root: Path, exclude: str, only: str) -> str:
+    """Why ``list_photos`` found nothing, and what to do."""
+    if only:
+        return (
+            f"{root / only} holds no photo to validate on; put held-out photos in "
+            "it, or remove it (every tenth photo is then held out)."
+        )
+    if exclude:
+        return (
+            f"{root} holds photos only in {exclude}/, which is held out for "
+            "validation; put the training photos beside it."
+        )
+    return f"no image files found in {root}; pass a folder of photos as --data."
 
 
 def _square(w: float, h: float) -> np.ndarray:
