@@ -28,10 +28,11 @@ ROOT = Path(__file__).resolve().parents[1]
 PAIR = ROOT.parent / "shared" / "data" / "homography" / "graf"
 
 
-def agreement(a: dict, b: dict, tol: float = 0.5) -> float:
-    """Fraction of ``a``'s matches that ``b`` also has (both ends within ``tol``)."""
+def agreement(a: dict, b: dict, tol: float = 0.5) -> float | None:
+    """Fraction of ``a``'s matches that ``b`` also has (both ends within ``tol``);
+    None (JSON null) when ``a`` has none."""
     if len(a["keypoints0"]) == 0:
-        return float("nan")
+        return None
     hits = 0
     for p0, p1 in zip(a["keypoints0"], a["keypoints1"], strict=True):
         d = np.abs(b["keypoints0"] - p0).max(1) + np.abs(b["keypoints1"] - p1).max(1)
@@ -41,19 +42,25 @@ def agreement(a: dict, b: dict, tol: float = 0.5) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--run", type=Path, default=ROOT / "runs" / "default")
+    p.add_argument(
+        "--run",
+        type=Path,
+        default=ROOT / "runs" / "default",
+        help="a training run's folder, or the model.pt in it",
+    )
     p.add_argument("--dest", type=Path, default=DEFAULT_WEIGHTS)
     p.add_argument("--fp32", action="store_true", help="store float32, not float16")
     p.add_argument("--force", action="store_true", help="replace an existing --dest")
     args = p.parse_args(argv)
+    source = args.run if args.run.is_file() else args.run / "model.pt"
     if args.dest.exists() and not args.force:
         # the default --dest is the package's own checkpoint, which the campaign
         # state is stored against: replacing it is never a side effect
         raise DataError(
-            f"{args.dest} exists; pass --force to replace it with "
-            f"{args.run / 'model.pt'}, or choose another --dest"
+            f"{args.dest} exists; pass --force to replace it with {source}, or "
+            "choose another --dest"
         )
-    model, meta = load_checkpoint(args.run / "model.pt", "cpu")
+    model, meta = load_checkpoint(source, "cpu")
     extra = dict(meta.get("extra", {}))
     extra["source_sha256"] = meta["sha256"]
     save_checkpoint(args.dest, model, extra=extra, half=not args.fp32)

@@ -106,3 +106,33 @@ def test_shipping_does_not_replace_a_checkpoint_unasked(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.startswith(f"error: {dest} exists; pass --force to replace")
     assert dest.read_bytes() == b"the checkpoint shipped before"
+
+
+def test_shipping_takes_a_model_pt_and_prints_valid_json(tmp_path):
+    # --run RUN/model.pt read RUN/model.pt/model.pt ("does not exist"), and a
+    # model with no match on graf printed "agreement_with_fp32": NaN
+    import subprocess
+    import sys
+
+    import torch
+
+    from oamatcher_sfm.model.checkpoint import save_checkpoint
+    from oamatcher_sfm.model.config import preset
+    from oamatcher_sfm.model.oamatcher import OAMatcher
+
+    model = tmp_path / "run" / "model.pt"
+    net = OAMatcher(preset("small"))
+    torch.nn.init.zeros_(net.backbone.conv1.weight)  # a network that matches nothing
+    save_checkpoint(model, net)
+    script = Path(__file__).resolve().parents[1] / "pipelines" / "ship_checkpoint.py"
+    dest = tmp_path / "shipped.pt"
+    argv = [sys.executable, str(script), "--run", str(model), "--dest", str(dest)]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+    def refuse(name: str):
+        raise ValueError(f"{name} is not JSON")
+
+    report = json.loads(proc.stdout, parse_constant=refuse)
+    assert report["path"] == str(dest) and dest.is_file()
+    assert report["matches_fp32"] == 0 and report["agreement_with_fp32"] is None
