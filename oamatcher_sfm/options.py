@@ -54,23 +54,33 @@ positive = at_least(1)
 pixels = at_least(64)  # a longer side to match at; the 1/8 grid needs cells
 
 
-def positive_number(text: str) -> float:
-    """An argparse type: a finite number above 0 (a threshold, a radius)."""
+def _number(text: str) -> float:
     try:
-        value = float(text)
+        return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a number above 0, got {text}")
-    return value
+
+
+def real(low: float, above: bool = False) -> Callable[[str], float]:
+    """An argparse type: a finite number `low` or more (`above`: more than `low`)."""
+
+    def parse(text: str) -> float:
+        value = _number(text)
+        if not math.isfinite(value) or value < low or (above and value == low):
+            bound = f"a number above {low:g}" if above else f"{low:g} or more"
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {text}")
+        return value
+
+    parse.__name__ = f"number {'>' if above else '>='} {low:g}"
+    return parse
+
+
+positive_number = real(0, above=True)  # a threshold, a radius
 
 
 def fraction(text: str) -> float:
     """An argparse type: a number from 0 up to, not including, 1 (an overlap)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    value = _number(text)
     if not 0 <= value < 1:  # NaN fails too
         raise argparse.ArgumentTypeError(
             f"must be a number from 0 up to (not including) 1, got {text}"

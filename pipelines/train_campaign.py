@@ -55,7 +55,7 @@ from oamatcher_sfm.memory import retain_freed_memory
 from oamatcher_sfm.model.checkpoint import load_checkpoint
 from oamatcher_sfm.options import positive
 from oamatcher_sfm.sfm.output import OutputLock
-from oamatcher_sfm.train.arguments import MEMORY_FLAG, _utc_time, real
+from oamatcher_sfm.train.arguments import MEMORY_FLAG, add_stop_arguments
 from oamatcher_sfm.train.campaign import (
     GENERATIONS,
     Campaign,
@@ -224,13 +224,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         default="third",
         help="the schedule (oamatcher_sfm.train.campaign.GENERATIONS)",
     )
-    p.add_argument(
-        "--until",
-        default=None,  # not "": argparse would give it to _utc_time
-        type=_utc_time,
-        help="stop at HH:MM UTC (state written)",
-    )
-    p.add_argument("--max-minutes", type=real(0), default=0.0)
+    add_stop_arguments(p, "state written")
     p.add_argument(
         "--phase-end",
         action="store_true",

@@ -33,7 +33,7 @@ import torch
 
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.options import at_least, positive
-from oamatcher_sfm.train.arguments import _model_preset, _utc_time, real
+from oamatcher_sfm.train.arguments import _model_preset, add_stop_arguments
 from oamatcher_sfm.train.config import (
     DataConfig,
     OptimConfig,
@@ -79,13 +79,7 @@ def recipe(
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "default")
-    p.add_argument(
-        "--until",
-        default=None,  # not "": argparse would give it to _utc_time
-        type=_utc_time,
-        help="stop at HH:MM UTC (checkpoint saved)",
-    )
-    p.add_argument("--max-minutes", type=real(0), default=0.0)
+    add_stop_arguments(p, "checkpoint saved")
     p.add_argument("--steps", type=positive, default=100000)
     p.add_argument("--threads", type=positive, default=1, help="torch CPU threads")
     p.add_argument("--init", type=Path, help="start a new run from these weights")

@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ..options import Command, at_least, positive
+from ..options import Command, at_least, positive, real
 from .config import PRESETS, TrainConfig, preset
 
 
@@ -29,22 +28,16 @@ def _multiple_of_8(text: str) -> int:
     return value
 
 
-def real(low: float, above: bool = False) -> Callable[[str], float]:
-    """An argparse type: a finite number ``low`` or more (``above``: more than
-    ``low``)."""
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not math.isfinite(value) or value < low or (above and value == low):
-            bound = f"more than {low:g}" if above else f"{low:g} or more"
-            raise argparse.ArgumentTypeError(f"must be {bound}, got {text}")
-        return value
-
-    parse.__name__ = f"number >= {low:g}"
-    return parse
+def add_stop_arguments(p: argparse.ArgumentParser, saved: str) -> None:
+    """`--until HH:MM` and `--max-minutes M` of a training script; `saved` says
+    what is written when it stops."""
+    p.add_argument(
+        "--until",
+        default=None,  # not "": argparse would give it to _utc_time
+        type=_utc_time,
+        help=f"stop at HH:MM UTC ({saved})",
+    )
+    p.add_argument("--max-minutes", type=real(0), default=0.0)
 
 
 def _size(text: str) -> tuple[int, int]:

@@ -46,7 +46,7 @@ def test_train_options_map_to_config():
         ("--val-pairs", "-2", "must be 0 or more, got -2"),
         ("--threads", "0", "must be 1 or more, got 0"),
         ("--lr", "-0.001", "must be 0 or more, got -0.001"),
-        ("--grad-clip", "0", "must be more than 0, got 0"),
+        ("--grad-clip", "0", "must be a number above 0, got 0"),
         ("--max-minutes", "nan", "must be 0 or more, got nan"),
         ("--zoom", "0.5", "must be 1 or more, got 0.5"),
         ("--lr", "fast", "'fast' is not a number"),
