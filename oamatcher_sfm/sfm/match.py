@@ -16,6 +16,7 @@ shard and LOCAL_RANK the GPU); `merge_shards` copies all shards into
 from __future__ import annotations
 
 import logging
+import re
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -493,7 +494,7 @@ def match_folder(
 def _match_folder(
     job: MatchJob, conf: MatchRunConfig, matcher: PairMatcher | None
 ) -> dict:
-    from ..matcher import make_matcher_for
+    from ..matcher import make_matcher_for, matcher_resize_max
     from .images import check_names, scan_images
     from .pairs import read_pairs
 
@@ -513,6 +514,7 @@ def _match_folder(
     signature = None
     if job.merge_shards:
         merge_shards(output, job.merge_shards, pairs, {i.name: i.digest for i in infos})
+        resize = shards_resize(output, conf.resize_max)
     else:
         signature = cache_signature(matcher, None, conf.match, list(by_name))
         mine = shard_pairs(pairs, job.shard)
@@ -527,10 +529,36 @@ def _match_folder(
                 *(i, n, n),
             )
             return result
+        resize = matcher_resize_max(matcher)
     raw = h5.iter_raw(
         output / RAW_NAME, pairs, {i.name: i.digest for i in infos}, signature
     )
-    return result | _merge_and_write(raw, infos, output, conf, matcher)
+    return result | _merge_and_write(raw, infos, output, conf, resize)
+
+
+def shards_resize(output: Path, given: int | None) -> int | None:
+    """The longer side the shards merged into `output` were matched at (None: as
+    stored), read from their matcher's signature; the merge radius follows it.
+    `given`: the merge's --resize (None: left out), which must be the same; used,
+    or the default, when the signature does not say.
+
+    Raises:
+        DataError: `given` is not the shards' size.
+    """
+    from ..matcher import MatcherConfig
+
+    sig = h5.raw_signature(output / RAW_NAME) or ""
+    found = re.search(r"resize_max'?[=:] ?(\d+|None)\b", sig)
+    if found is None:
+        return given or MatcherConfig().resize_max
+    theirs = None if found[1] == "None" else int(found[1])
+    if given is not None and given != theirs:
+        raise DataError(
+            f"--resize {given}: the shards in {output} were matched at "
+            f"{theirs or 'their stored size'}; leave --resize out to merge them "
+            f"(the merge radius follows it), or match the shards again with it"
+        )
+    return theirs
 
 
 def _check_hloc_files(output: Path) -> None:
@@ -593,19 +621,15 @@ def image_sizes(infos: Sequence[ImageInfo]) -> dict[str, tuple[int, int]]:
     return {i.name: (i.width, i.height) for i in infos}
 
 
-def _merge_and_write(raw, infos, output: Path, conf: MatchRunConfig, matcher) -> dict:
+def _merge_and_write(
+    raw, infos, output: Path, conf: MatchRunConfig, resize: int | None
+) -> dict:
     """Refine and merge the raw matches into the hloc files of `output`; returns
-    the sub-pixel and track statistics."""
-    from ..matcher import MatcherConfig, matcher_resize_max
+    the sub-pixel and track statistics. `resize`: the longer side the pairs were
+    matched at (None: as stored), which the merge radius follows."""
     from .merge import track_statistics
     from .tracks import merge_refined
 
-    # The merge radius follows the resolution the pairs were matched at: the
-    # matcher's, or for merged shards the one `make_matcher` gives these options.
-    if matcher is None:
-        resize = conf.resize_max or MatcherConfig().resize_max
-    else:
-        resize = matcher_resize_max(matcher)
     scale = merge_scales(infos, resize) or None
     options = (conf.merge, conf.refine, conf.tracks)
     merged, subpixel = merge_refined(

@@ -3,7 +3,7 @@ import h5py
 import numpy as np
 import pytest
 
-from oamatcher_sfm.baselines import SiftMatcher
+from oamatcher_sfm.baselines import SiftConfig, SiftMatcher
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.io import h5
 from oamatcher_sfm.sfm.images import scan_images
@@ -11,6 +11,7 @@ from oamatcher_sfm.sfm.match import (
     _LRU,
     MatchConfig,
     MatchJob,
+    MatchRunConfig,
     cache_friendly_order,
     match_folder,
     match_pairs,
@@ -153,6 +154,25 @@ def test_shards_give_the_same_result(folder, tmp_path):
     for name in names:
         k1, _ = h5.read_features(tmp_path / "whole" / "features.h5", name)
         k2, _ = h5.read_features(tmp_path / "sharded" / "features.h5", name)
+        np.testing.assert_array_equal(k1, k2)
+
+
+def test_shards_merge_at_the_size_they_were_matched_at(folder, tmp_path):
+    # matched at 160 px (the photos are 320 x 240), the merge radius is 2 stored
+    # px: merged without --resize, the shards give the whole run's keypoints
+    names = sorted(p.name for p in folder.glob("*.png"))
+    pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
+    sift = SiftMatcher(SiftConfig(resize_max=160))
+    whole = match_folder(MatchJob(folder, pairs_path, tmp_path / "whole"), matcher=sift)
+    for i in range(2):
+        match_folder(MatchJob(folder, pairs_path, tmp_path / "s", (i, 2)), matcher=sift)
+    merge = MatchJob(folder, pairs_path, tmp_path / "s", merge_shards=2)
+    with pytest.raises(DataError, match="--resize 200: the shards .* matched at 160"):
+        match_folder(merge, MatchRunConfig(resize_max=200))
+    assert match_folder(merge)["tracks"] == whole["tracks"]
+    for name in names:
+        k1, _ = h5.read_features(tmp_path / "whole" / "features.h5", name)
+        k2, _ = h5.read_features(tmp_path / "s" / "features.h5", name)
         np.testing.assert_array_equal(k1, k2)
 
 
