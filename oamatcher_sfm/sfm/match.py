@@ -513,6 +513,7 @@ def _match_folder(
     result: dict = {"pairs": len(pairs), "skipped_images": skipped}
     signature = None
     if job.merge_shards:
+        _warn_unused_by_merge(conf)
         merge_shards(output, job.merge_shards, pairs, {i.name: i.digest for i in infos})
         resize = shards_resize(output, conf.resize_max)
     else:
@@ -534,6 +535,41 @@ def _match_folder(
         output / RAW_NAME, pairs, {i.name: i.digest for i in infos}, signature
     )
     return result | _merge_and_write(raw, infos, output, conf, resize)
+
+
+# The matching settings of `MatchRunConfig`: a merge of shards does not match, so
+# it does not use them (the shards' own are in their matches' signature).
+MATCHING_FIELDS = ("weights", "device", "precision", "max_matches", "scale_search")
+MATCHING_FIELDS += ("rectify", "match")
+
+
+def unused_by_merge(conf: MatchRunConfig) -> list[str]:
+    """The flags of `oamatcher-sfm match` set in `conf` (away from their defaults)
+    that a merge of shards does not use, in the order of `--help`."""
+    from functools import reduce
+
+    from .arguments import match_options
+
+    default = MatchRunConfig()
+    unused = []
+    for flag, (key, _) in match_options().items():
+        if key.split("__")[0] not in MATCHING_FIELDS:
+            continue
+        path = key.split("__")
+        if reduce(getattr, path, conf) != reduce(getattr, path, default):
+            unused.append(flag)
+    return unused
+
+
+def _warn_unused_by_merge(conf: MatchRunConfig) -> None:
+    unused = unused_by_merge(conf)
+    if unused:
+        verb, them = ("is", "it") if len(unused) == 1 else ("are", "them")
+        logger.warning(
+            "--merge-shards merges the matches as the shards made them: %s given "
+            "here %s not used (match the shards again to change %s)",
+            *(", ".join(unused), verb, them),
+        )
 
 
 def shards_resize(output: Path, given: int | None) -> int | None:

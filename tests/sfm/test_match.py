@@ -157,7 +157,7 @@ def test_shards_give_the_same_result(folder, tmp_path):
         np.testing.assert_array_equal(k1, k2)
 
 
-def test_shards_merge_at_the_size_they_were_matched_at(folder, tmp_path):
+def test_shards_merge_at_the_size_they_were_matched_at(folder, tmp_path, caplog):
     # matched at 160 px (the photos are 320 x 240), the merge radius is 2 stored
     # px: merged without --resize, the shards give the whole run's keypoints
     names = sorted(p.name for p in folder.glob("*.png"))
@@ -170,6 +170,12 @@ def test_shards_merge_at_the_size_they_were_matched_at(folder, tmp_path):
     with pytest.raises(DataError, match="--resize 200: the shards .* matched at 160"):
         match_folder(merge, MatchRunConfig(resize_max=200))
     assert match_folder(merge)["tracks"] == whole["tracks"]
+    assert "not used" not in caplog.text
+    # matching options given to a merge do nothing: one warning line names them
+    unused = MatchRunConfig(weights="other.pt", max_matches=5, precision="fp32")
+    assert match_folder(merge, unused)["tracks"] == whole["tracks"]
+    warned = "--weights, --precision, --max-matches given here are not used"
+    assert caplog.text.count(warned) == 1
     for name in names:
         k1, _ = h5.read_features(tmp_path / "whole" / "features.h5", name)
         k2, _ = h5.read_features(tmp_path / "s" / "features.h5", name)
