@@ -19,6 +19,7 @@ import logging
 import re
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from itertools import islice
 from pathlib import Path
@@ -460,14 +461,15 @@ def match_folder(
     With a shard, only that block of pairs is matched into its own cache and the
     merge is left for later; with `merge_shards`, the shard caches are merged
     first. The folder is locked for the run (a shard locks only its own block, so
-    the shards of one pairs file run side by side). Returns counts.
+    the shards of one pairs file run side by side; a merge locks the folder and
+    the blocks it reads, so no shard run writes them meanwhile). Returns counts.
 
     Raises:
         DataError: another live run holds the folder (or this shard of it), or a
             `scale_search` it cannot try.
     """
     from ..matcher import check_scale_search
-    from .output import LOCK_NAME, OutputLock
+    from .output import OutputLock
 
     check_scale_search("oamatcher", conf.scale_search)  # before the folder is made
     shard = job.shard
@@ -480,15 +482,26 @@ def match_folder(
             "1, in a run without --shard: match each shard first, then merge them"
         )
     job = replace(job, shard=shard)
-    name = (
+    # a merge reads the shard caches: it also holds their locks, so that no shard
+    # run writes them meanwhile (and none starts until it is done)
+    shards = [(i, job.merge_shards) for i in range(job.merge_shards or 0)]
+    with ExitStack() as locks:
+        for name in (shard_lock(shard), *map(shard_lock, shards)):
+            lock = locks.enter_context(OutputLock(Path(job.output), name))
+            if lock.taken_over:
+                logger.warning(lock.taken_over)
+        return _match_folder(job, conf, matcher)
+
+
+def shard_lock(shard: tuple[int, int] | None) -> str:
+    """The name of the lock of a run (None) or of one shard of it in its output."""
+    from .output import LOCK_NAME
+
+    return (
         LOCK_NAME
         if shard is None
         else f".oamatcher-sfm.shard{shard[0]}of{shard[1]}.lock"
     )
-    with OutputLock(Path(job.output), name) as lock:
-        if lock.taken_over:
-            logger.warning(lock.taken_over)
-        return _match_folder(job, conf, matcher)
 
 
 def _match_folder(

@@ -372,6 +372,23 @@ def test_match_refuses_a_folder_another_run_holds(tmp_path):
     assert not list(out.glob("*.lock"))
 
 
+def test_no_merge_while_a_shard_run_writes_its_cache(folder, tmp_path):
+    from oamatcher_sfm.sfm.output import OutputLock
+
+    pairs = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(["0.png", "1.png"]))
+    out = tmp_path / "out"
+    for i in range(2):
+        match_folder(MatchJob(folder, pairs, out, (i, 2)), matcher=SiftMatcher())
+    merge = MatchJob(folder, pairs, out, merge_shards=2)
+    # shard 1 run again (say, its images changed): the merge would copy a cache
+    # being rewritten; refused, naming that run
+    with OutputLock(out, ".oamatcher-sfm.shard1of2.lock"):
+        with pytest.raises(DataError, match=r"in use by another run \(pid \d+"):
+            match_folder(merge)
+    assert not (out / "raw_matches.h5").exists()
+    assert match_folder(merge)["pairs"] == 1 and not list(out.glob(".*.lock"))
+
+
 def test_pairs_of_an_image_with_itself_are_left_out(folder, tmp_path, caplog):
     pairs = [("0.png", "1.png"), ("2.png", "2.png"), ("1.png", "2.png")]
     pairs_path = write_pairs(tmp_path / "pairs.txt", pairs)
