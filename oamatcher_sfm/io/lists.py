@@ -90,10 +90,17 @@ def check_new(path: Path, overwrite: bool, what: str) -> None:
 
     Raises:
         DataError: `path` exists and `overwrite` is False, or is a folder (no
-            file can replace it, and the run would fail only at its end).
+            file can replace it, and the run would fail only at its end), or
+            lies under a file (its folder cannot be made).
     """
     if Path(path).is_dir():
         raise DataError(f"{what} {path} is a folder; pass the path of a file in it")
+    above = next((p for p in Path(path).parents if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise DataError(
+            f"{what} {path} lies under the file {above}, not a folder; choose a "
+            "path in a folder"
+        )
     if Path(path).exists() and not overwrite:
         raise DataError(
             f"{what} {path} already exists; pass --overwrite to replace it or "

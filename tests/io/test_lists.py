@@ -57,6 +57,9 @@ def test_an_existing_file_is_replaced_only_when_asked(tmp_path):
     check_new(path, True, "poses file")
     with pytest.raises(DataError, match="poses file .* is a folder"):
         check_new(tmp_path, True, "poses file")  # even with --overwrite
+    # under a file, its folder cannot be made: said before any work, not at the end
+    with pytest.raises(DataError, match="poses.txt/a/p.txt lies under the file .*"):
+        check_new(path / "a" / "p.txt", True, "poses file")
 
 
 def test_every_list_reader_says_what_is_wrong_with_a_file_that_is_not_a_list(
