@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import DataError
 from ..io.align import RefineConfig
 from ..io.geometry import ImagePoints
-from ..io.images import read_image, write_image
+from ..io.images import check_image_file, read_image, write_image
 from ..io.lists import check_new
 from . import metrics
 from .export import (
@@ -411,16 +411,37 @@ class ShowMatchesJob:
     overwrite: bool = False  # replace pictures of an earlier run
 
 
+def check_pictures(job: ShowMatchesJob) -> None:
+    """Before any matching: both images are files, and the pictures `job` writes
+    are new (or `job.overwrite`) and neither of them.
+
+    Raises:
+        ImageError: an image is missing or a folder.
+        DataError: a picture exists without `job.overwrite`, or is an image.
+    """
+    images = [check_image_file(job.image0), check_image_file(job.image1)]
+    pictures = [job.output]
+    if job.matcher == "oamatcher":  # the only matcher that predicts overlaps
+        pictures.append(overlap_picture(job.output))
+    for picture in pictures:
+        check_new(picture, job.overwrite, "picture")
+        same = [i for i in images if picture.resolve() == i.resolve()]
+        if same:
+            raise DataError(
+                f"the picture {picture} would replace the image {same[0]} it "
+                "draws; choose another --output"
+            )
+
+
 def main(conf: ShowMatchesConfig, job: ShowMatchesJob) -> int:
     """Draw the matches of the two images of `job`; list the files written.
 
     Raises:
-        DataError: a picture it would write exists and `job.overwrite` is False
-            (checked before matching).
+        DataError: a picture it would write exists and `job.overwrite` is False,
+            or is one of the images; `ImageError`: an image is missing (all
+            checked before matching).
     """
-    check_new(job.output, job.overwrite, "picture")
-    if job.matcher == "oamatcher":  # the only matcher that predicts overlaps
-        check_new(overlap_picture(job.output), job.overwrite, "picture")
+    check_pictures(job)
     matcher = job_matcher(job)
     for path in show_matches(job.image0, job.image1, job.output, matcher, conf):
         print(path)

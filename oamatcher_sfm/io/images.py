@@ -43,12 +43,22 @@ def read_image(path: str | Path) -> np.ndarray:
     Raises `ImageError` naming the file when it is missing, empty, truncated,
     corrupt or not an image.
     """
+    path = check_image_file(path)
+    return decode_image(path.read_bytes(), path)
+
+
+def check_image_file(path: str | Path) -> Path:
+    """`path`, a file that exists (its contents are read by `read_image`).
+
+    Raises:
+        ImageError: `path` is missing or a folder.
+    """
     path = Path(path)
     if path.is_dir():
         raise ImageError(path, "it is a folder; give the path of an image file")
     if not path.is_file():
         raise ImageError(path, "no such file; check the path")
-    return decode_image(path.read_bytes(), path)
+    return path
 
 
 def decode_image(data: bytes, path: str | Path) -> np.ndarray:

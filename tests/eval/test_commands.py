@@ -58,3 +58,33 @@ def test_sizes_and_counts_in_range_are_kept():
     assert args.min_overlap == 0.1
     argv = [*INPUTS["eval-homography"], "--ransac-px", "1.5"]
     assert build_parser().parse_args(["eval-homography", *argv]).ransac_px == 1.5
+
+
+def test_show_matches_refuses_a_missing_image_or_drawing_over_one(tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    from oamatcher_sfm.cli import main
+
+    photo, other = tmp_path / "a.png", tmp_path / "m_overlap.png"
+    cv2.imwrite(str(photo), np.full((64, 64, 3), 100, np.uint8))
+    kept = photo.read_bytes()
+    other.write_bytes(kept)
+    missing = tmp_path / "b.png"
+    args = [
+        "show-matches",
+        str(photo),
+        str(missing),
+        "--output",
+        str(tmp_path / "x.png"),
+    ]
+    assert main([*args, "--matcher", "sift"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: cannot read image {missing}: no such file; check the path\n"
+    # --overwrite replaces pictures, never a photo drawn (a.png, or m_overlap.png
+    # beside the picture m.png)
+    for output in ("a.png", "m.png"):
+        args = ["show-matches", str(photo), str(other), "--overwrite", "--weights"]
+        assert main([*args, "random", "--output", str(tmp_path / output)]) == 2
+        assert "would replace the image" in capsys.readouterr().err
+        assert photo.read_bytes() == kept and other.read_bytes() == kept
