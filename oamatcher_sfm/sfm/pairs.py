@@ -385,7 +385,7 @@ def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
     camera centres of the poses.
 
     Raises:
-        DataError: no images to pair.
+        DataError: fewer than two images to pair.
     """
     from .images import list_image_files
     from .poses import read_poses
@@ -403,8 +403,15 @@ def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
         names = sorted(poses)
     if job.images is not None:
         names = list_image_files(job.images)[0]
-    if not names:
+    if names is None:
         raise DataError("no images to pair: pass --images DIR (or --model / --poses)")
+    if len(names) < 2:
+        where = job.images or job.poses or job.model
+        which = f"only one image ({names[0]})" if names else "no image"
+        raise DataError(
+            f"{which} to pair in {where}; pairs need two images or more (JPEG, "
+            "PNG, TIFF...)"
+        )
     return names, PairSources(job.images, model, centres)
 
 

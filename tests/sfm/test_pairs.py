@@ -191,6 +191,24 @@ def test_cli_pairs_writes_the_file(tmp_path, capsys):
     assert len(out.read_text().splitlines()) == 3
 
 
+def test_cli_pairs_of_one_image_or_none_is_a_sentence(tmp_path, capsys):
+    import cv2
+
+    from oamatcher_sfm.cli import main
+
+    (tmp_path / "img").mkdir()
+    out = tmp_path / "pairs.txt"
+    args = ["pairs", "--images", str(tmp_path / "img"), "--output", str(out)]
+    assert main(args) == 2
+    assert capsys.readouterr().err.startswith("error: no image to pair in ")
+    cv2.imwrite(str(tmp_path / "img" / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    for method in ("exhaustive", "sequential"):
+        assert main([*args, "--method", method]) == 2
+        err = capsys.readouterr().err
+        assert "only one image (a.png) to pair in" in err and err.count("\n") == 1
+    assert not out.exists()  # not an empty pairs file that matches nothing
+
+
 def test_spatial_pairs_in_blocks_of_rows_are_the_same(monkeypatch):
     # the distance matrix is taken SPATIAL_ROWS images at a time: blocks of 7
     # rows give the pairs of one block of all 50
