@@ -127,6 +127,16 @@ def device(text: str) -> str:
     return text
 
 
+def file_output(text: str) -> Path:
+    """An argparse type: a file to write; a name ending in / is a folder (`Path`
+    would drop the slash and write a file of the folder's name)."""
+    if text.endswith(("/", "\\")):
+        raise argparse.ArgumentTypeError(
+            f"{text} is a folder; give a file name such as {Path(text) / 'pairs.txt'}"
+        )
+    return Path(text)
+
+
 def image_output(text: str) -> Path:
     """An argparse type: a PNG / JPEG file to write (not a folder)."""
     path = Path(text)

@@ -129,3 +129,12 @@ def test_a_reader_that_leaves_ends_the_command_quietly():
     proc.stdout.close()
     assert proc.wait(timeout=60) == 141
     assert proc.stderr.read() == b""
+
+
+def test_a_pairs_file_ending_in_a_slash_is_refused_at_parse_time(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["pairs", "--output", f"{tmp_path}/pairs/"])
+    err = capsys.readouterr().err
+    assert f"--output: {tmp_path}/pairs/ is a folder; give a file name such as" in err
+    args = build_parser().parse_args(["pairs", "--output", f"{tmp_path}/p.txt"])
+    assert args.output == tmp_path / "p.txt"

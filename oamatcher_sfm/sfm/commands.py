@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..options import Command, Option, positive
+from ..options import Command, Option, file_output, positive
 from . import arguments
 
 
@@ -94,7 +94,7 @@ def pairs() -> Command:
 
     inputs: dict[str, Option] = {
         "--images": ("images", _path("image folder (names relative to it)")),
-        "--output": ("output", _path("pairs file to write")),
+        "--output": ("output", _path("pairs file to write", type=file_output)),
         "--model": (  # --reference: reconstruct's name for it
             "model",
             _path("covisibility / spatial: COLMAP model", aliases=("--reference",)),
