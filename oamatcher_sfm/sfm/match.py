@@ -512,6 +512,11 @@ def _match_folder(
     from .pairs import read_pairs
 
     pairs = _without_self_pairs(read_pairs(job.pairs_file), job.pairs_file)
+    if not pairs:  # else features.h5 and matches.h5 of nothing
+        raise DataError(
+            f"pairs file {job.pairs_file} holds no pair of two images; write one "
+            "`name0 name1` line per pair or use `oamatcher-sfm pairs`"
+        )
     check_names(sorted({n for p in pairs for n in p}), job.pairs_file, "pairs file")
     h5.check_pair_keys(pairs)
     if matcher is None and not job.merge_shards:

@@ -400,6 +400,15 @@ def test_pairs_of_an_image_with_itself_are_left_out(folder, tmp_path, caplog):
         assert sorted(f) == ["0.png_1.png", "1.png_2.png"]
 
 
+@pytest.mark.parametrize("text", ["", "# no pairs yet\n", "0.png 0.png\n"])
+def test_a_pairs_file_of_no_pairs_is_refused(folder, tmp_path, text):
+    (tmp_path / "pairs.txt").write_text(text)
+    job = MatchJob(folder, tmp_path / "pairs.txt", tmp_path / "out")
+    with pytest.raises(DataError, match=r"pairs.txt holds no pair of two images"):
+        match_folder(job, matcher=SiftMatcher())
+    assert not (tmp_path / "out" / "features.h5").exists()
+
+
 def test_a_shard_that_was_interrupted_is_not_merged(folder, tmp_path):
     names = sorted(p.name for p in folder.glob("*.png"))
     pairs = pairs_exhaustive(names)
