@@ -55,9 +55,10 @@ def read_pairs(path: Path) -> list[Pair]:
     """
     path = Path(path)
     if not path.is_file():
+        what = "is a folder" if path.is_dir() else "does not exist"
         raise DataError(
-            f"pairs file {path} does not exist; write one `name0 name1` "
-            "line per pair or use `oamatcher-sfm pairs`"
+            f"pairs file {path} {what}; write one `name0 name1` line per pair in "
+            "a file or use `oamatcher-sfm pairs`"
         )
     pairs = []
     for num, line in enumerate(read_lines(path, "pairs file"), 1):

@@ -80,3 +80,10 @@ def test_names_with_spaces_hash_and_unicode_round_trip(tmp_path):
     (tmp_path / "bad.txt").write_text('"a b.jpg c.jpg\n')
     with pytest.raises(DataError, match="line 1"):
         read_pairs(tmp_path / "bad.txt")
+
+
+def test_a_pairs_file_that_is_a_folder_or_missing_is_named_so(tmp_path):
+    with pytest.raises(DataError, match=r"pairs file .* is a folder; write one"):
+        read_pairs(tmp_path)
+    with pytest.raises(DataError, match=r"pairs file .*none.txt does not exist"):
+        read_pairs(tmp_path / "none.txt")
