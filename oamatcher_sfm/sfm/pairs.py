@@ -428,9 +428,50 @@ def check_job_sources(
         check_model(conf.method, names, sources.model, job.model)
 
 
+# The `PairsConfig` fields each method reads (sequential also `retrieval` with
+# loop closures).
+METHOD_FIELDS = {
+    "exhaustive": (),
+    "sequential": ("window", "loop_closures"),
+    "retrieval": ("num_pairs", "retrieval"),
+    "covisibility": ("num_pairs",),
+    "spatial": ("num_pairs", "max_distance", "max_angle"),
+}
+
+
+def unused_options(conf: PairsConfig, weights: str | None) -> list[str]:
+    """The flags of `oamatcher-sfm pairs` set in `conf` (away from their defaults),
+    and --weights when given, that `conf.method` does not read."""
+    from functools import reduce
+
+    from .arguments import pairs_command_options
+
+    used = set(METHOD_FIELDS.get(conf.method, ()))
+    if conf.method == "sequential" and conf.loop_closures > 0:
+        used.add("retrieval")
+    default, unused = PairsConfig(), []
+    for flag, (key, _) in pairs_command_options().items():
+        path = key.split("__")
+        if path[0] in used or path[0] == "method":
+            continue
+        if reduce(getattr, path, conf) != reduce(getattr, path, default):
+            unused.append(flag)
+    if weights is not None and not (
+        "retrieval" in used and conf.retrieval.method == "backbone"
+    ):
+        unused.append("--weights")
+    return unused
+
+
 def main(conf: PairsConfig, job: PairsJob) -> int:
     """Select the pairs of `job` by `conf`, write them and say how many."""
     check_new(job.output, job.overwrite, "pairs file")
+    unused = unused_options(conf, job.weights)
+    if unused:
+        verb = "is" if len(unused) == 1 else "are"
+        logger.warning(
+            "%s %s not used by --method %s", ", ".join(unused), verb, conf.method
+        )
     names, sources = job_images(job)
     check_job_sources(conf, job, names, sources)
     if conf.retrieval.method == "backbone" and conf.method != "exhaustive":

@@ -255,3 +255,23 @@ def test_a_reference_run_of_several_models_says_which_gives_the_pairs(tmp_path, 
     caplog.clear()
     reference_model(run / "sparse" / "1")
     assert "holds" not in caplog.text
+
+
+def test_cli_pairs_names_the_options_its_method_does_not_use(tmp_path, caplog):
+    import cv2
+
+    from oamatcher_sfm.cli import main
+
+    (tmp_path / "img").mkdir()
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / "img" / f"{i}.png"), np.zeros((8, 8, 3), np.uint8))
+    args = ["pairs", "--images", str(tmp_path / "img"), "--overwrite", "--output"]
+    args.append(str(tmp_path / "pairs.txt"))
+    # --window without --method sequential: exhaustive pairs, and one line says so
+    assert main([*args, "--window", "1", "--weights", "x.pt"]) == 0
+    assert len((tmp_path / "pairs.txt").read_text().splitlines()) == 3
+    warned = "--window, --weights are not used by --method exhaustive"
+    assert caplog.text.count(warned) == 1
+    caplog.clear()
+    assert main([*args, "--method", "sequential", "--window", "1"]) == 0
+    assert "not used" not in caplog.text
