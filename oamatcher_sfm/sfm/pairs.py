@@ -214,6 +214,7 @@ class PairSources:
     model: pycolmap.Reconstruction | None = None
     centres: Mapping[str, np.ndarray] | None = None
     matcher: object | None = None
+    directions: Mapping[str, np.ndarray] | None = None  # viewing, with `centres`
 
 
 def make_pairs(
@@ -241,7 +242,7 @@ def make_pairs(
         return _retrieved_pairs(conf, names, sources, progress)
     if conf.method == "sequential":
         return pairs_sequential(names, conf.window)
-    return _pairs_from_poses(conf, names, sources.model, sources.centres)
+    return _pairs_from_poses(conf, names, sources)
 
 
 def _retrieved_pairs(
@@ -266,12 +267,11 @@ def _retrieved_pairs(
 
 
 def _pairs_from_poses(
-    conf: PairsConfig,
-    names: list[str],
-    model: pycolmap.Reconstruction | None,
-    centres: Mapping[str, np.ndarray] | None,
+    conf: PairsConfig, names: list[str], sources: PairSources
 ) -> list[Pair]:
-    """Covisibility pairs of a model, or spatial pairs of a model or known centres."""
+    """Covisibility pairs of a model, or spatial pairs of a model or known centres
+    (and viewing directions, for `max_angle`)."""
+    model, centres = sources.model, sources.centres
     if conf.method == "covisibility":
         if model is None:
             raise DataError(
@@ -279,7 +279,7 @@ def _pairs_from_poses(
                 "`pairs`, --reference MODEL for `reconstruct`)"
             )
         return _keep(pairs_covisibility(model, conf.num_pairs), names)
-    directions = None
+    directions = sources.directions
     if centres is None:
         if model is None:
             raise DataError(
@@ -392,7 +392,7 @@ def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
     from .poses import read_poses
 
     model = reference_model(job.model)
-    names = centres = None
+    names = centres = directions = None
     if model is not None:
         names = sorted(model.images[i].name for i in model.reg_image_ids())
     if job.poses is not None:
@@ -401,6 +401,8 @@ def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
             n: -p.rotation.matrix().T @ np.asarray(p.translation)
             for n, p in poses.items()
         }
+        # the optical axis in the world: the third row of R (cam_from_world)
+        directions = {n: p.rotation.matrix()[2] for n, p in poses.items()}
         names = sorted(poses)
     if job.images is not None:
         names = list_image_files(job.images)[0]
@@ -413,7 +415,7 @@ def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
             f"{which} to pair in {where}; pairs need two images or more (JPEG, "
             "PNG, TIFF...)"
         )
-    return names, PairSources(job.images, model, centres)
+    return names, PairSources(job.images, model, centres, directions=directions)
 
 
 def check_job_sources(

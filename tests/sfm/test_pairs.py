@@ -275,3 +275,23 @@ def test_cli_pairs_names_the_options_its_method_does_not_use(tmp_path, caplog):
     caplog.clear()
     assert main([*args, "--method", "sequential", "--window", "1"]) == 0
     assert "not used" not in caplog.text
+
+
+def test_cli_spatial_pairs_of_a_poses_file_keep_to_max_angle(tmp_path):
+    from oamatcher_sfm.cli import main
+
+    # c.jpg sits between a.jpg and b.jpg but is turned 180 degrees about y (its
+    # optical axis opposite theirs); d.jpg is turned 20 degrees about y
+    turn = np.radians(20) / 2
+    poses = tmp_path / "poses.txt"
+    poses.write_text(
+        "a.jpg 1 0 0 0 0 0 0\nb.jpg 1 0 0 0 0.2 0 0\nc.jpg 0 0 1 0 0.1 0 0\n"
+        f"d.jpg {np.cos(turn)} 0 {np.sin(turn)} 0 0.3 0 0\n"
+    )
+    out = tmp_path / "pairs.txt"
+    args = ["pairs", "--poses", str(poses), "--output", str(out), "--method"]
+    args += ["spatial", "--num-pairs", "3", "--overwrite", "--max-angle"]
+    assert main([*args, "30"]) == 0
+    assert out.read_text() == "a.jpg b.jpg\na.jpg d.jpg\nb.jpg d.jpg\n"
+    assert main([*args, "10"]) == 0
+    assert out.read_text() == "a.jpg b.jpg\n"
