@@ -19,8 +19,8 @@ import numpy as np
 
 from ..errors import DataError
 from ..io.align import RefineConfig
-from ..io.geometry import ImagePoints
-from ..io.images import check_image_file, read_image, write_image
+from ..io.geometry import ImagePoints, scale_points
+from ..io.images import check_image_file, read_image, resize_max_side, write_image
 from ..io.lists import check_new
 from . import metrics
 from .export import (
@@ -43,6 +43,9 @@ class ShowMatchesConfig:
     )
     ransac_px: float = 1.5  # fundamental-matrix threshold, pixels at matching size
     max_lines: int = 2000
+    # longer side of each photo in the picture: larger ones are drawn shrunk, so
+    # that the lines stay visible and the file small
+    picture_side: int = 2000
     # the matches refined in the stored photos before drawing, as the benchmarks
     # evaluate them (`export.refined`)
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -361,8 +364,8 @@ def show_matches(
         f"{len(k0)} matches, {int(inliers.sum())} fundamental-matrix inliers "
         f"({result['time_s']:.2f} s)",
     ]
-    view0 = ImagePoints(read_image(path0), k0)
-    view1 = ImagePoints(read_image(path1), k1)
+    view0 = _shrunk(ImagePoints(read_image(path0), k0), conf.picture_side)
+    view1 = _shrunk(ImagePoints(read_image(path1), k1), conf.picture_side)
     drawing = draw_matches(view0, view1, inliers, text, conf.max_lines)
     image0, image1 = view0.image, view1.image
     written = [save_png(output, drawing)]
@@ -372,6 +375,12 @@ def show_matches(
         )
         written.append(save_png(overlap_picture(output), masks))
     return written
+
+
+def _shrunk(view: ImagePoints, side: int) -> ImagePoints:
+    """`view` with its image shrunk to a longer side of at most `side` pixels."""
+    image, scale = resize_max_side(view.image, side)
+    return ImagePoints(image, scale_points(view.points, scale))
 
 
 def overlap_picture(output: Path) -> Path:

@@ -88,3 +88,22 @@ def test_show_matches_refuses_a_missing_image_or_drawing_over_one(tmp_path, caps
         assert main([*args, "random", "--output", str(tmp_path / output)]) == 2
         assert "would replace the image" in capsys.readouterr().err
         assert photo.read_bytes() == kept and other.read_bytes() == kept
+
+
+def test_show_matches_draws_a_large_photo_shrunk(tmp_path):
+    import cv2
+    import numpy as np
+
+    from oamatcher_sfm.cli import main
+
+    rng = np.random.default_rng(0)
+    small = cv2.resize(rng.integers(0, 255, (60, 80, 3), np.uint8), (800, 600))
+    cv2.imwrite(str(tmp_path / "small.png"), small)
+    cv2.imwrite(str(tmp_path / "large.png"), cv2.resize(small, (4000, 3000)))
+    png = tmp_path / "m.png"
+    args = [str(tmp_path / "large.png"), str(tmp_path / "small.png"), "--output"]
+    args += [str(png), "--matcher", "sift", "--resize", "400"]
+    assert main(["show-matches", *args]) == 0
+    # 4000 x 3000 drawn at 2000 x 1500, 800 x 600 as stored, 10 px apart, under
+    # two caption lines (50 px)
+    assert cv2.imread(str(png)).shape == (1550, 2810, 3)
