@@ -19,7 +19,16 @@ from ..errors import DataError
 
 
 def quote_name(name: str) -> str:
-    """`name` as a field of a list line."""
+    """`name` as a field of a list line.
+
+    Raises:
+        DataError: `name` holds a line break, which no line can hold.
+    """
+    if "\n" in name or "\r" in name:
+        raise DataError(
+            f"the image name {name!r} holds a line break, which a list file (one "
+            "entry a line) cannot hold; rename the image"
+        )
     plain = name and not any(c.isspace() or c in "#'\"\\" for c in name)
     return name if plain else shlex.quote(name)
 

@@ -87,3 +87,10 @@ def test_a_pairs_file_that_is_a_folder_or_missing_is_named_so(tmp_path):
         read_pairs(tmp_path)
     with pytest.raises(DataError, match=r"pairs file .*none.txt does not exist"):
         read_pairs(tmp_path / "none.txt")
+
+
+def test_a_name_with_a_line_break_is_refused_not_written_unreadable(tmp_path):
+    path = tmp_path / "pairs.txt"
+    with pytest.raises(DataError, match=r"'b\\nc.jpg' holds a line break"):
+        write_pairs(path, [("a.jpg", "b\nc.jpg")])
+    assert not path.exists()
