@@ -16,7 +16,6 @@ shard and LOCAL_RANK the GPU); `merge_shards` copies all shards into
 from __future__ import annotations
 
 import logging
-import re
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from contextlib import ExitStack
@@ -30,7 +29,12 @@ from ..errors import DataError
 from ..io import h5
 from ..io.align import RefineConfig
 from ..io.masks import masks_signature
-from ..matcher import PairMatcher, matcher_signature, needs_search
+from ..matcher import (
+    PairMatcher,
+    matcher_resize_max,
+    matcher_signature,
+    needs_search,
+)
 from .images import ImageInfo
 from .merge import MergeConfig
 from .pair_run import LRU as _LRU  # noqa: F401 (tests use the name)
@@ -167,6 +171,44 @@ def merge_shards(
         block = shard_pairs(pairs, (i, num_shards))
         _check_shard_done(shard, block, digests or {}, f"{i}/{num_shards}")
     return h5.merge_raw_shards(shards, Path(output) / RAW_NAME)
+
+
+def merge_resize(output: Path, num_shards: int, asked: int | None) -> int | None:
+    """The longer side the shards of `output` were matched at, which the merge
+    radius follows (0: as stored); `asked`: the merge run's `--resize` (None: not
+    given). Shards that do not record it (written before they did) are merged at
+    `asked`, or the matcher's default.
+
+    Raises:
+        DataError: two shards were matched at different sizes, or `asked` is not
+            the size they were matched at.
+    """
+    from ..matcher import MatcherConfig
+
+    shards = [raw_path(output, (i, num_shards)) for i in range(num_shards)]
+    found = {s: h5.raw_resize(s) for s in shards if s.exists()}
+    found = {s: v for s, v in found.items() if v is not None}
+    if not found:
+        return asked or MatcherConfig().resize_max
+    first, value = next(iter(found.items()))
+    for shard, other in found.items():
+        if other != value:
+            raise DataError(
+                f"{shard} was matched at {_side(other)} and {first} at "
+                f"{_side(value)}; match the shards again with one --resize, then "
+                "merge"
+            )
+    if asked is not None and asked != value:
+        raise DataError(
+            f"{first} was matched at {_side(value)}, not at the --resize {asked} of "
+            "this merge; merge without --resize (the shards' size is used) or "
+            "match the shards again at it"
+        )
+    return value
+
+
+def _side(resize: int) -> str:
+    return f"--resize {resize}" if resize else "the stored size (no resizing)"
 
 
 def _check_shard_done(
@@ -313,6 +355,8 @@ def match_pairs(
     # rectify or None) of the pairs the searches see
     pending = []
     with h5.open_raw(path) as f:
+        # what a merge of shards scales its radius by (merge_resize)
+        f.attrs[h5.RESIZE_ATTR] = matcher_resize_max(matcher) or 0
         for a, b in tqdm(todo, desc="matching pairs", disable=not conf.progress):
             out = run(a, b)
             if not search:
@@ -507,7 +551,7 @@ def shard_lock(shard: tuple[int, int] | None) -> str:
 def _match_folder(
     job: MatchJob, conf: MatchRunConfig, matcher: PairMatcher | None
 ) -> dict:
-    from ..matcher import make_matcher_for, matcher_resize_max
+    from ..matcher import make_matcher_for
     from .images import check_names, scan_images
     from .pairs import read_pairs
 
@@ -532,9 +576,11 @@ def _match_folder(
     signature = None
     if job.merge_shards:
         _warn_unused_by_merge(conf)
+        resize = merge_resize(output, job.merge_shards, conf.resize_max)
         merge_shards(output, job.merge_shards, pairs, {i.name: i.digest for i in infos})
-        resize = shards_resize(output, conf.resize_max)
+        h5.set_raw_resize(output / RAW_NAME, resize or 0)
     else:
+        resize = matcher_resize_max(matcher)
         signature = cache_signature(matcher, None, conf.match, list(by_name))
         mine = shard_pairs(pairs, job.shard)
         match_conf = replace(conf.match, progress=conf.progress)
@@ -548,7 +594,6 @@ def _match_folder(
                 *(i, n, n),
             )
             return result
-        resize = matcher_resize_max(matcher)
     raw = h5.iter_raw(
         output / RAW_NAME, pairs, {i.name: i.digest for i in infos}, signature
     )
@@ -588,31 +633,6 @@ def _warn_unused_by_merge(conf: MatchRunConfig) -> None:
             "here %s not used (match the shards again to change %s)",
             *(", ".join(unused), verb, them),
         )
-
-
-def shards_resize(output: Path, given: int | None) -> int | None:
-    """The longer side the shards merged into `output` were matched at (None: as
-    stored), read from their matcher's signature; the merge radius follows it.
-    `given`: the merge's --resize (None: left out), which must be the same; used,
-    or the default, when the signature does not say.
-
-    Raises:
-        DataError: `given` is not the shards' size.
-    """
-    from ..matcher import MatcherConfig
-
-    sig = h5.raw_signature(output / RAW_NAME) or ""
-    found = re.search(r"resize_max'?[=:] ?(\d+|None)\b", sig)
-    if found is None:
-        return given or MatcherConfig().resize_max
-    theirs = None if found[1] == "None" else int(found[1])
-    if given is not None and given != theirs:
-        raise DataError(
-            f"--resize {given}: the shards in {output} were matched at "
-            f"{theirs or 'their stored size'}; leave --resize out to merge them "
-            f"(the merge radius follows it), or match the shards again with it"
-        )
-    return theirs
 
 
 def _check_hloc_files(output: Path) -> None:
@@ -680,7 +700,7 @@ def _merge_and_write(
 ) -> dict:
     """Refine and merge the raw matches into the hloc files of `output`; returns
     the sub-pixel and track statistics. `resize`: the longer side the pairs were
-    matched at (None: as stored), which the merge radius follows."""
+    matched at (the merge radius follows it; None or 0: as stored)."""
     from .merge import track_statistics
     from .tracks import merge_refined
 

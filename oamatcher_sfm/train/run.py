@@ -11,18 +11,19 @@ from __future__ import annotations
 import functools
 import logging
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import torch
 
-from ..errors import DataError
+from ..errors import CheckpointError, DataError
 from ..memory import retain_freed_memory
 from .config import TrainConfig
-from .distributed import DistContext, cleanup, setup
+from .distributed import DistContext, QuietExit, agreed, cleanup, reporting, setup
 from .optim import resolve_precision
-from .trainer import TrainData, Trainer
+from .trainer import TrainData, Trainer, trim_logs
 
 LOG = logging.getLogger(__name__)
 VAL_SEED = 1_000_003  # validation pairs never share a seed with training pairs
@@ -71,9 +72,16 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
             # a folder of one photo has nothing left to hold out: it trains on it
             train = [p for k, p in enumerate(photos) if k % 10] or photos
             val = [p for k, p in enumerate(photos) if not k % 10]
-        val_ds = HomographyPairs(val, hcfg, seed=seed + VAL_SEED)
-        items = [val_ds[n] for n in range(d.val_pairs)]
-        return HomographyPairs(train, hcfg, seed=seed), items
+            if train == val and d.val_pairs:
+                LOG.warning(
+                    "%s holds one photo: the validation pairs are made of the "
+                    "photo trained on, so they tell how well it is learnt, not "
+                    "how the network does on other photos",
+                    root,
+                )
+        train_ds = HomographyPairs(train, hcfg, seed=seed)
+        train_ds[0]  # noqa: B018 (no usable photo: one sentence before anything)
+        return train_ds, held_out_pairs(val, hcfg, seed + VAL_SEED, d.val_pairs)
     if d.kind == "megadepth":
         from .datasets.megadepth import MegaDepthConfig, MegaDepthPairs
 
@@ -95,6 +103,23 @@ def build_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dic
         f"unknown data kind '{d.kind}'; use homography, synthetic, megadepth or "
         "colmap, or several joined by '+' (e.g. homography+synthetic)."
     )
+
+
+def held_out_pairs(photos: list[Path], hcfg, seed: int, count: int) -> list[dict]:
+    """``count`` validation pairs of the held-out ``photos``; none, with a
+    warning, when no photo of them can be used (the run is not validated)."""
+    from .datasets.homography import MIN_SIDE, HomographyPairs
+
+    val_ds = HomographyPairs(photos, hcfg, seed=seed)
+    try:
+        return [val_ds[n] for n in range(count)]
+    except DataError:
+        LOG.warning(
+            "no validation pairs: none of the %d held-out photos (first: %s) is "
+            "readable and %d px a side or more",
+            *(len(photos), photos[0], MIN_SIDE),
+        )
+        return []
 
 
 def mixed_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[dict]]:
@@ -138,65 +163,164 @@ def train(
     init: str | Path | None = None,
     device: str = "auto",
 ) -> Path:
-    """Train (or resume) into ``out_dir``; returns the path of ``model.pt``."""
-    from ..model.oamatcher import OAMatcher
-    from .trainer import load_init_weights
+    """Train (or resume) into ``out_dir``; returns the path of ``model.pt``.
 
+    Under torchrun only rank 0 reports: the other ranks log errors only, and
+    leave with :class:`QuietExit` where rank 0 (or the first rank that failed
+    to set up) says why the run ended."""
     ctx: DistContext = setup(device)
+    out_dir = Path(out_dir)
+    package_log = logging.getLogger("oamatcher_sfm")
+    level = package_log.level
+    if not ctx.main:  # every rank would say the same
+        package_log.setLevel(logging.ERROR)
     try:
-        with run_folder(Path(out_dir), ctx.rank):
-            prec = resolve_precision(cfg.trainer.precision, ctx.device)
-            # the log and checkpoint say which
-            cfg = cfg.replace(trainer__precision=prec)
-            torch.manual_seed(cfg.trainer.seed)
-            conf = build_model_config(cfg)
-            model = OAMatcher(conf)
-            out_dir = Path(out_dir)
-            last = out_dir / "last.pt"
-            if not last.exists() and (out_dir / "model.pt").exists():
-                raise DataError(
-                    f"{out_dir} holds a model.pt but no last.pt to resume from, and "
-                    "a new run would replace it; choose another --out (with --init "
-                    f"{out_dir / 'model.pt'} to start from it)."
-                )
-            if init and not last.exists():
-                load_init_weights(model, init)
-                LOG.info("initialised from %s", init)
-            dataset, val_items = build_datasets(cfg)
-            validate = (
-                make_validation(cfg, val_items, ctx.device) if val_items else None
-            )
-            if not val_items and cfg.trainer.validate_every:
-                # metrics of no pair would read as a model that matches nothing
-                LOG.warning("no validation pairs in the data: the run is not validated")
-            trainer = Trainer(model, cfg, out_dir, TrainData(dataset, validate), ctx)
-            if last.exists():
-                trainer.load(last)
-                LOG.info("resumed %s at step %d", last, trainer.step)
-            LOG.info(
-                "training %s (%s) on %s, precision %s, world %d, from step %d",
-                cfg.model_preset,
-                cfg.data.kind,
-                ctx.device,
-                prec,
-                ctx.world,
-                trainer.step,
-            )
-            trainer.fit()
-            if trainer.interrupted:  # saved: the CLI says how to resume
-                raise KeyboardInterrupt
-            return out_dir / "model.pt"
+        with ExitStack() as stack:
+            run = agreed(ctx, lambda: _prepare(stack, cfg, out_dir, init, ctx))
+            return _fit(run, out_dir, ctx)
+    except KeyboardInterrupt:
+        if ctx.main:
+            raise
+        raise QuietExit(130) from None
     finally:
+        package_log.setLevel(level)
         cleanup()
 
 
+@dataclass(frozen=True)
+class _Run:
+    """What :func:`_prepare` makes of the config before the ranks meet."""
+
+    cfg: TrainConfig
+    model: torch.nn.Module
+    data: TrainData
+
+
+def _prepare(
+    stack: ExitStack,
+    cfg: TrainConfig,
+    out_dir: Path,
+    init: str | Path | None,
+    ctx: DistContext,
+) -> _Run:
+    """The run folder locked (rank 0), the checks of what it holds, the model
+    and the data; nothing here talks to the other ranks."""
+    from ..model.oamatcher import OAMatcher
+    from .trainer import load_init_weights
+
+    if ctx.main:
+        stack.enter_context(run_folder(out_dir))
+    prec = resolve_precision(cfg.trainer.precision, ctx.device)
+    cfg = cfg.replace(trainer__precision=prec)  # the log and checkpoint say which
+    torch.manual_seed(cfg.trainer.seed)
+    model = OAMatcher(build_model_config(cfg))
+    last = out_dir / "last.pt"
+    if not last.exists() and (out_dir / "model.pt").exists():
+        raise DataError(
+            f"{out_dir} holds a model.pt but no last.pt to resume from, and "
+            "a new run would replace it; choose another --out (with --init "
+            f"{out_dir / 'model.pt'} to start from it)."
+        )
+    if init and not Path(init).is_file():
+        raise CheckpointError(
+            f"--init {init} is not a file; give a model.pt (the shipped one, a "
+            "run's) or a run's last.pt, or leave --init out to start from random "
+            "weights."
+        )
+    if init and last.exists():
+        LOG.info("resuming %s: --init %s served the run's start only", last, init)
+    elif init:
+        LOG.info("initialised from %s", load_init_weights(model, init))
+    dataset, val_items = build_datasets(cfg)
+    validate = make_validation(cfg, val_items, ctx.device) if val_items else None
+    if not val_items and cfg.trainer.validate_every:
+        # metrics of no pair would read as a model that matches nothing
+        LOG.warning("no validation pairs in the data: the run is not validated")
+    return _Run(cfg, model, TrainData(dataset, validate))
+
+
+def _fit(run: _Run, out_dir: Path, ctx: DistContext) -> Path:
+    """Resume from ``last.pt`` if there is one, then train to the end."""
+    cfg, last = run.cfg, out_dir / "last.pt"
+    trainer = Trainer(run.model, cfg, out_dir, run.data, ctx)
+    if last.exists():
+        agreed(ctx, lambda: trainer.load(last))
+        LOG.info("resumed %s at step %d", last, trainer.step)
+        changed = config_changes(trainer.resumed_config, cfg.to_dict())
+        if changed:
+            LOG.warning(
+                "%s was trained to step %d with %s; it continues with %s",
+                last,
+                trainer.step,
+                ", ".join(f"{k}={old!r}" for k, old, _ in changed),
+                ", ".join(f"{k}={new!r}" for k, _, new in changed),
+            )
+    if ctx.main:
+        trim_logs(out_dir, trainer.step)
+    LOG.info(
+        "training %s (%s) on %s, precision %s, world %d, from step %d",
+        cfg.model_preset,
+        cfg.data.kind,
+        ctx.device,
+        cfg.trainer.precision,
+        ctx.world,
+        trainer.step,
+    )
+    trainer.fit()
+    if trainer.interrupted:  # saved: the CLI says how to resume
+        raise KeyboardInterrupt
+    return out_dir / "model.pt"
+
+
+# what a rerun may change without a word: how long, how often, how many workers
+FREE_ON_RESUME = {
+    "trainer.max_steps",
+    "trainer.until",
+    "trainer.max_minutes",
+    "trainer.checkpoint_every_s",
+    "trainer.validate_every",
+    "trainer.log_every",
+    "data.num_workers",
+}
+_PATHS = {"data.root", "data.scenes", "data.scene_info"}
+
+
+def config_changes(before: dict | None, after: dict) -> list[tuple[str, Any, Any]]:
+    """(key, value before, value after) of each setting of a resumed run's config
+    (``section.key``) that differs from its checkpoint's, the keys of
+    :data:`FREE_ON_RESUME` left out; paths are compared resolved."""
+    if before is None:
+        return []
+    flat_before, flat_after = _flat(before), _flat(after)
+    out = []
+    for key in sorted(set(flat_before) | set(flat_after)):
+        old, new = flat_before.get(key), flat_after.get(key)
+        if key in FREE_ON_RESUME or _same(key, old, new):
+            continue
+        out.append((key, old, new))
+    return out
+
+
+def _flat(conf: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for key, value in conf.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def _same(key: str, old: Any, new: Any) -> bool:
+    if key in _PATHS and old and new:
+        return Path(old).resolve() == Path(new).resolve()
+    return old == new
+
+
 @contextmanager
-def run_folder(out_dir: Path, rank: int) -> Iterator[None]:
+def run_folder(out_dir: Path) -> Iterator[None]:
     """Exclusive use of ``out_dir`` by this run: two runs into one folder would
     overwrite each other's checkpoints. Rank 0 holds the lock for all ranks."""
-    if rank != 0:
-        yield
-        return
     from ..sfm.output import OutputLock
 
     with OutputLock(out_dir, flag="--out") as lock:
@@ -227,8 +351,12 @@ def main(cfg: TrainConfig, job: TrainJob) -> int:
         torch.set_num_threads(job.threads)
     if job.memory == "retain":
         retain_freed_memory()
-    path = train(cfg, job.out, job.init, job.device)
-    print(f"model checkpoint: {path}")
+    try:
+        path = train(cfg, job.out, job.init, job.device)
+    except QuietExit as stop:  # rank 0 (or the rank that failed) says why
+        return stop.status
+    if reporting():
+        print(f"model checkpoint: {path}")
     return 0
 
 

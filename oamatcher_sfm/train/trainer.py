@@ -35,11 +35,18 @@ from .distributed import DistContext, single_process
 from .groundtruth import coarse_gt
 from .losses import total_loss
 from .mlws import label_weights
-from .optim import PrecisionModel, build_optimizer, channels_last, resolve_precision
+from .optim import (
+    PrecisionModel,
+    build_optimizer,
+    channels_last,
+    lr_factor,
+    resolve_precision,
+)
 from .sampling import StepBatchSampler, collate, to_device
 
 LOG = logging.getLogger(__name__)
 FORMAT = "oamatcher-sfm-train/1"
+LOGS = ("losses.jsonl", "val.jsonl")
 
 
 @contextmanager
@@ -153,6 +160,7 @@ class Trainer:
         self.pm.compute.train()
         self.opt, self.sched = build_optimizer(self.pm.master, cfg.optim)
         self.step = 0
+        self.resumed_config: dict | None = None  # train_config of a loaded last.pt
         self.interrupted = False  # the last fit() ended on SIGINT / SIGTERM
         self.runner: nn.Module = self.pm.compute
         if self.world > 1:
@@ -252,12 +260,26 @@ class Trainer:
             self.sched.load_state_dict(st["scheduler"])
             self.step = int(st["step"])
             torch.set_rng_state(st["torch_rng"])
+            self.resumed_config = st.get("train_config")
+            self._apply_optim_config()
         else:  # keep this schedule's learning rates, carry the moments
             groups = self.opt.state_dict()["param_groups"]
             self.opt.load_state_dict(
                 {"state": st["optimizer"]["state"], "param_groups": groups}
             )
         self.pm.buffers_to_compute()
+
+    def _apply_optim_config(self) -> None:
+        """The learning rate, weight decay and betas of this run's config over
+        those the loaded optimiser and schedule restored, as the warm-up and decay
+        (read from the config at each step) already are: a run resumed with
+        another ``--lr`` goes on with it."""
+        oc = self.cfg.optim
+        self.sched.base_lrs = [oc.lr for _ in self.opt.param_groups]
+        for group in self.opt.param_groups:
+            group.update(initial_lr=oc.lr, weight_decay=oc.weight_decay)
+            group.update(betas=oc.betas, lr=oc.lr * lr_factor(self.step, oc))
+        self.sched._last_lr = [g["lr"] for g in self.opt.param_groups]
 
     # ---- the loop ------------------------------------------------------------------
 
@@ -284,7 +306,8 @@ class Trainer:
         )
         acc: dict[str, float] = {}
         n_acc, t_acc, last_ckpt = 0, time.time(), time.time()
-        validated = -1
+        # a rerun of a finished run does not validate its last step again
+        validated = _last_step(self.out_dir / "val.jsonl") if main else -1
         with stop_requests() as request, data_batches(loader) as data_iter:
             while self.step < max_steps and not self._stop(deadline, request):
                 logs = self.train_step(self._next_batch(data_iter))
@@ -393,19 +416,40 @@ def worker_error(err: Exception) -> str | None:
     return text.splitlines()[-1].split(": ", 1)[-1]
 
 
-def load_init_weights(model: nn.Module, path: str | Path) -> None:
+def load_init_weights(model: nn.Module, path: str | Path) -> str:
     """Start ``model`` from the weights of a model checkpoint (e.g. the shipped
-    one) trained with the same architecture; the training-only cap of refined
-    matches may differ."""
+    one, or a run's ``model.pt``) or of a run's ``last.pt``, trained with the
+    same architecture (the training-only cap of refined matches may differ).
+    Returns what it started from, for the log."""
     from ..model.checkpoint import load_checkpoint
 
-    init, _ = load_checkpoint(path)
-    if _arch(init.conf.to_dict()) != _arch(model.conf.to_dict()):
+    path = Path(path)
+    state = _resume_state(path)
+    if state is None:
+        init, _ = load_checkpoint(path)
+        conf, weights, what = init.conf.to_dict(), init.state_dict(), str(path)
+    else:  # the weights only: a new run, its own schedule from step 0
+        conf, weights = state["model"]["config"], state["model"]["state_dict"]
+        what = (
+            f"the weights of {path} at step {state['step']} (a new run from step 0; "
+            f"to go on with that run instead, give --out {path.parent})"
+        )
+    if _arch(conf) != _arch(model.conf.to_dict()):
         raise CheckpointError(
             f"{path} has another architecture than this run's network; pick the "
             "matching --model-preset or start from random weights."
         )
-    model.load_state_dict(init.state_dict())
+    model.load_state_dict(weights)
+    return what
+
+
+def _resume_state(path: Path) -> dict | None:
+    """The :meth:`Trainer.state` a ``last.pt`` holds; None for any other file."""
+    try:
+        st = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # not a file, or not torch's: load_checkpoint says which
+        return None
+    return st if isinstance(st, dict) and st.get("format") == FORMAT else None
 
 
 def _arch(conf: dict | None) -> dict | None:
@@ -423,6 +467,66 @@ def _atomic_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def trim_logs(out_dir: Path, step: int) -> None:
+    """Drop the lines of ``losses.jsonl`` and ``val.jsonl`` past ``step``, the
+    step a run resumes from (or 0 for a fresh one), and a last line cut short: a
+    run killed (``kill -9``, a crash) after its last checkpoint logged steps
+    that the resumed run repeats. Each file is rewritten whole or not at all."""
+    for name in LOGS:
+        path = out_dir / name
+        if not path.is_file():
+            continue
+        lines = path.read_text().splitlines(keepends=True)
+        kept = [line for line in lines if not _past(line, step)]
+        if len(kept) == len(lines):
+            continue
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text("".join(kept))
+        os.replace(tmp, path)
+        LOG.warning(
+            "%s: dropped %d line(s) past step %d, where this run starts",
+            path,
+            len(lines) - len(kept),
+            step,
+        )
+
+
+def _past(line: str, step: int) -> bool:
+    """Whether a log line is of a step past ``step``, or a last line cut short."""
+    try:
+        record = json.loads(line)
+    except ValueError:
+        return not line.endswith("\n")  # a line being written when killed
+    return isinstance(record, dict) and record.get("step", 0) > step
+
+
+def _last_step(path: Path) -> int:
+    """The step of the last line of a log (-1: none)."""
+    if not path.is_file():
+        return -1
+    for line in reversed(path.read_text().splitlines()):
+        try:
+            return int(json.loads(line).get("step", -1))
+        except (ValueError, AttributeError):  # cut short, or not a record
+            continue
+    return -1
+
+
 def _append_jsonl(path: Path, record: dict) -> None:
     with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+        f.write(json.dumps(json_record(record), allow_nan=False) + "\n")
+
+
+def json_record(record: dict) -> dict:
+    """``record`` as valid JSON holds it: a non-finite number (the loss of a
+    step that was skipped for it) is null, and ``not_finite`` says what it was,
+    e.g. ``{"loss": "nan"}`` (most JSON readers refuse NaN and Infinity)."""
+    out, not_finite = {}, {}
+    for key, value in record.items():
+        if isinstance(value, float) and not math.isfinite(value):
+            not_finite[key] = str(value)
+            value = None
+        out[key] = value
+    if not_finite:
+        out["not_finite"] = not_finite
+    return out

@@ -157,9 +157,7 @@ def test_shards_give_the_same_result(folder, tmp_path):
         np.testing.assert_array_equal(k1, k2)
 
 
-def test_shards_merge_at_the_size_they_were_matched_at(folder, tmp_path, caplog):
-    # matched at 160 px (the photos are 320 x 240), the merge radius is 2 stored
-    # px: merged without --resize, the shards give the whole run's keypoints
+def test_a_merge_names_the_matching_options_it_does_not_use(folder, tmp_path, caplog):
     names = sorted(p.name for p in folder.glob("*.png"))
     pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
     sift = SiftMatcher(SiftConfig(resize_max=160))
@@ -167,8 +165,6 @@ def test_shards_merge_at_the_size_they_were_matched_at(folder, tmp_path, caplog)
     for i in range(2):
         match_folder(MatchJob(folder, pairs_path, tmp_path / "s", (i, 2)), matcher=sift)
     merge = MatchJob(folder, pairs_path, tmp_path / "s", merge_shards=2)
-    with pytest.raises(DataError, match="--resize 200: the shards .* matched at 160"):
-        match_folder(merge, MatchRunConfig(resize_max=200))
     assert match_folder(merge)["tracks"] == whole["tracks"]
     assert "not used" not in caplog.text
     # matching options given to a merge do nothing: one warning line names them
@@ -279,6 +275,49 @@ def test_merged_shards_use_the_matching_scale_of_a_single_run(tmp_path):
     )
     assert whole["tracks"] == merged["tracks"]
     assert whole["tracks"] != unscaled["tracks"]
+
+
+class FixedAt1200(FixedMatcher):
+    class conf:  # noqa: N801 - stands in for a MatcherConfig
+        resize_max = 1200
+
+
+def test_merged_shards_use_the_size_they_were_matched_at(tmp_path):
+    # shards matched at --resize 1200 were merged with the merge run's own
+    # --resize (default 840): another merge radius than a single run's, silently
+    from oamatcher_sfm.sfm.match import MatchRunConfig
+
+    root = tmp_path / "images"
+    root.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(root / f"{k}.png"), np.full((1200, 1600), 40 * k, np.uint8))
+    names = ["0.png", "1.png", "2.png"]
+    pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
+    whole = match_folder(
+        MatchJob(root, pairs_path, tmp_path / "whole"), matcher=FixedAt1200()
+    )
+    out = tmp_path / "sharded"
+    for i in range(2):
+        match_folder(MatchJob(root, pairs_path, out, f"{i}/2"), matcher=FixedAt1200())
+    merge = MatchJob(root, pairs_path, out, None, 2)
+    at_840 = MatchRunConfig(resize_max=840)
+    with pytest.raises(DataError) as e:
+        match_folder(merge, at_840)
+    assert str(e.value) == (
+        f"{out / 'raw_matches.shard-0-of-2.h5'} was matched at --resize 1200, not "
+        "at the --resize 840 of this merge; merge without --resize (the shards' "
+        "size is used) or match the shards again at it"
+    )
+    assert not (out / "matches.h5").exists()
+    assert match_folder(merge)["tracks"] == whole["tracks"]
+    assert (
+        match_folder(merge, MatchRunConfig(resize_max=1200))["tracks"]
+        == (whole["tracks"])
+    )
+    h5.set_raw_resize(out / "raw_matches.shard-1-of-2.h5", 840)  # another size
+    two = r"shard-1-of-2.h5 was matched at --resize 840 and .*0-of-2.h5 at --resize 12"
+    with pytest.raises(DataError, match=two):
+        match_folder(merge)
 
 
 class SiftLike:
