@@ -19,8 +19,8 @@ import numpy as np
 
 from ..errors import DataError
 from ..io.align import RefineConfig
-from ..io.geometry import ImagePoints
-from ..io.images import read_image, write_image
+from ..io.geometry import ImagePoints, scale_points
+from ..io.images import check_image_file, read_image, resize_max_side, write_image
 from ..io.lists import check_new
 from . import metrics
 from .export import (
@@ -43,6 +43,9 @@ class ShowMatchesConfig:
     )
     ransac_px: float = 1.5  # fundamental-matrix threshold, pixels at matching size
     max_lines: int = 2000
+    # longer side of each photo in the picture: larger ones are drawn shrunk, so
+    # that the lines stay visible and the file small
+    picture_side: int = 2000
     # the matches refined in the stored photos before drawing, as the benchmarks
     # evaluate them (`export.refined`)
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -361,8 +364,8 @@ def show_matches(
         f"{len(k0)} matches, {int(inliers.sum())} fundamental-matrix inliers "
         f"({result['time_s']:.2f} s)",
     ]
-    view0 = ImagePoints(read_image(path0), k0)
-    view1 = ImagePoints(read_image(path1), k1)
+    view0 = _shrunk(ImagePoints(read_image(path0), k0), conf.picture_side)
+    view1 = _shrunk(ImagePoints(read_image(path1), k1), conf.picture_side)
     drawing = draw_matches(view0, view1, inliers, text, conf.max_lines)
     image0, image1 = view0.image, view1.image
     written = [save_png(output, drawing)]
@@ -372,6 +375,12 @@ def show_matches(
         )
         written.append(save_png(overlap_picture(output), masks))
     return written
+
+
+def _shrunk(view: ImagePoints, side: int) -> ImagePoints:
+    """`view` with its image shrunk to a longer side of at most `side` pixels."""
+    image, scale = resize_max_side(view.image, side)
+    return ImagePoints(image, scale_points(view.points, scale))
 
 
 def overlap_picture(output: Path) -> Path:
@@ -411,16 +420,37 @@ class ShowMatchesJob:
     overwrite: bool = False  # replace pictures of an earlier run
 
 
+def check_pictures(job: ShowMatchesJob) -> None:
+    """Before any matching: both images are files, and the pictures `job` writes
+    are new (or `job.overwrite`) and neither of them.
+
+    Raises:
+        ImageError: an image is missing or a folder.
+        DataError: a picture exists without `job.overwrite`, or is an image.
+    """
+    images = [check_image_file(job.image0), check_image_file(job.image1)]
+    pictures = [job.output]
+    if job.matcher == "oamatcher":  # the only matcher that predicts overlaps
+        pictures.append(overlap_picture(job.output))
+    for picture in pictures:
+        check_new(picture, job.overwrite, "picture")
+        same = [i for i in images if picture.resolve() == i.resolve()]
+        if same:
+            raise DataError(
+                f"the picture {picture} would replace the image {same[0]} it "
+                "draws; choose another --output"
+            )
+
+
 def main(conf: ShowMatchesConfig, job: ShowMatchesJob) -> int:
     """Draw the matches of the two images of `job`; list the files written.
 
     Raises:
-        DataError: a picture it would write exists and `job.overwrite` is False
-            (checked before matching).
+        DataError: a picture it would write exists and `job.overwrite` is False,
+            or is one of the images; `ImageError`: an image is missing (all
+            checked before matching).
     """
-    check_new(job.output, job.overwrite, "picture")
-    if job.matcher == "oamatcher":  # the only matcher that predicts overlaps
-        check_new(overlap_picture(job.output), job.overwrite, "picture")
+    check_pictures(job)
     matcher = job_matcher(job)
     for path in show_matches(job.image0, job.image1, job.output, matcher, conf):
         print(path)

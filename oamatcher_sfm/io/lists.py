@@ -19,7 +19,16 @@ from ..errors import DataError
 
 
 def quote_name(name: str) -> str:
-    """`name` as a field of a list line."""
+    """`name` as a field of a list line.
+
+    Raises:
+        DataError: `name` holds a line break, which no line can hold.
+    """
+    if "\n" in name or "\r" in name:
+        raise DataError(
+            f"the image name {name!r} holds a line break, which a list file (one "
+            "entry a line) cannot hold; rename the image"
+        )
     plain = name and not any(c.isspace() or c in "#'\"\\" for c in name)
     return name if plain else shlex.quote(name)
 
@@ -90,10 +99,17 @@ def check_new(path: Path, overwrite: bool, what: str) -> None:
 
     Raises:
         DataError: `path` exists and `overwrite` is False, or is a folder (no
-            file can replace it, and the run would fail only at its end).
+            file can replace it, and the run would fail only at its end), or
+            lies under a file (its folder cannot be made).
     """
     if Path(path).is_dir():
         raise DataError(f"{what} {path} is a folder; pass the path of a file in it")
+    above = next((p for p in Path(path).parents if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise DataError(
+            f"{what} {path} lies under the file {above}, not a folder; choose a "
+            "path in a folder"
+        )
     if Path(path).exists() and not overwrite:
         raise DataError(
             f"{what} {path} already exists; pass --overwrite to replace it or "

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from itertools import islice
 from pathlib import Path
@@ -504,14 +505,15 @@ def match_folder(
     With a shard, only that block of pairs is matched into its own cache and the
     merge is left for later; with `merge_shards`, the shard caches are merged
     first. The folder is locked for the run (a shard locks only its own block, so
-    the shards of one pairs file run side by side). Returns counts.
+    the shards of one pairs file run side by side; a merge locks the folder and
+    the blocks it reads, so no shard run writes them meanwhile). Returns counts.
 
     Raises:
         DataError: another live run holds the folder (or this shard of it), or a
             `scale_search` it cannot try.
     """
     from ..matcher import check_scale_search
-    from .output import LOCK_NAME, OutputLock
+    from .output import OutputLock
 
     check_scale_search("oamatcher", conf.scale_search)  # before the folder is made
     shard = job.shard
@@ -524,15 +526,26 @@ def match_folder(
             "1, in a run without --shard: match each shard first, then merge them"
         )
     job = replace(job, shard=shard)
-    name = (
+    # a merge reads the shard caches: it also holds their locks, so that no shard
+    # run writes them meanwhile (and none starts until it is done)
+    shards = [(i, job.merge_shards) for i in range(job.merge_shards or 0)]
+    with ExitStack() as locks:
+        for name in (shard_lock(shard), *map(shard_lock, shards)):
+            lock = locks.enter_context(OutputLock(Path(job.output), name))
+            if lock.taken_over:
+                logger.warning(lock.taken_over)
+        return _match_folder(job, conf, matcher)
+
+
+def shard_lock(shard: tuple[int, int] | None) -> str:
+    """The name of the lock of a run (None) or of one shard of it in its output."""
+    from .output import LOCK_NAME
+
+    return (
         LOCK_NAME
         if shard is None
         else f".oamatcher-sfm.shard{shard[0]}of{shard[1]}.lock"
     )
-    with OutputLock(Path(job.output), name) as lock:
-        if lock.taken_over:
-            logger.warning(lock.taken_over)
-        return _match_folder(job, conf, matcher)
 
 
 def _match_folder(
@@ -543,6 +556,11 @@ def _match_folder(
     from .pairs import read_pairs
 
     pairs = _without_self_pairs(read_pairs(job.pairs_file), job.pairs_file)
+    if not pairs:  # else features.h5 and matches.h5 of nothing
+        raise DataError(
+            f"pairs file {job.pairs_file} holds no pair of two images; write one "
+            "`name0 name1` line per pair or use `oamatcher-sfm pairs`"
+        )
     check_names(sorted({n for p in pairs for n in p}), job.pairs_file, "pairs file")
     h5.check_pair_keys(pairs)
     if matcher is None and not job.merge_shards:
@@ -557,6 +575,7 @@ def _match_folder(
     result: dict = {"pairs": len(pairs), "skipped_images": skipped}
     signature = None
     if job.merge_shards:
+        _warn_unused_by_merge(conf)
         resize = merge_resize(output, job.merge_shards, conf.resize_max)
         merge_shards(output, job.merge_shards, pairs, {i.name: i.digest for i in infos})
         h5.set_raw_resize(output / RAW_NAME, resize or 0)
@@ -579,6 +598,41 @@ def _match_folder(
         output / RAW_NAME, pairs, {i.name: i.digest for i in infos}, signature
     )
     return result | _merge_and_write(raw, infos, output, conf, resize)
+
+
+# The matching settings of `MatchRunConfig`: a merge of shards does not match, so
+# it does not use them (the shards' own are in their matches' signature).
+MATCHING_FIELDS = ("weights", "device", "precision", "max_matches", "scale_search")
+MATCHING_FIELDS += ("rectify", "match")
+
+
+def unused_by_merge(conf: MatchRunConfig) -> list[str]:
+    """The flags of `oamatcher-sfm match` set in `conf` (away from their defaults)
+    that a merge of shards does not use, in the order of `--help`."""
+    from functools import reduce
+
+    from .arguments import match_options
+
+    default = MatchRunConfig()
+    unused = []
+    for flag, (key, _) in match_options().items():
+        if key.split("__")[0] not in MATCHING_FIELDS:
+            continue
+        path = key.split("__")
+        if reduce(getattr, path, conf) != reduce(getattr, path, default):
+            unused.append(flag)
+    return unused
+
+
+def _warn_unused_by_merge(conf: MatchRunConfig) -> None:
+    unused = unused_by_merge(conf)
+    if unused:
+        verb, them = ("is", "it") if len(unused) == 1 else ("are", "them")
+        logger.warning(
+            "--merge-shards merges the matches as the shards made them: %s given "
+            "here %s not used (match the shards again to change %s)",
+            *(", ".join(unused), verb, them),
+        )
 
 
 def _check_hloc_files(output: Path) -> None:

@@ -55,9 +55,10 @@ def read_pairs(path: Path) -> list[Pair]:
     """
     path = Path(path)
     if not path.is_file():
+        what = "is a folder" if path.is_dir() else "does not exist"
         raise DataError(
-            f"pairs file {path} does not exist; write one `name0 name1` "
-            "line per pair or use `oamatcher-sfm pairs`"
+            f"pairs file {path} {what}; write one `name0 name1` line per pair in "
+            "a file or use `oamatcher-sfm pairs`"
         )
     pairs = []
     for num, line in enumerate(read_lines(path, "pairs file"), 1):
@@ -213,6 +214,7 @@ class PairSources:
     model: pycolmap.Reconstruction | None = None
     centres: Mapping[str, np.ndarray] | None = None
     matcher: object | None = None
+    directions: Mapping[str, np.ndarray] | None = None  # viewing, with `centres`
 
 
 def make_pairs(
@@ -240,7 +242,7 @@ def make_pairs(
         return _retrieved_pairs(conf, names, sources, progress)
     if conf.method == "sequential":
         return pairs_sequential(names, conf.window)
-    return _pairs_from_poses(conf, names, sources.model, sources.centres)
+    return _pairs_from_poses(conf, names, sources)
 
 
 def _retrieved_pairs(
@@ -265,12 +267,11 @@ def _retrieved_pairs(
 
 
 def _pairs_from_poses(
-    conf: PairsConfig,
-    names: list[str],
-    model: pycolmap.Reconstruction | None,
-    centres: Mapping[str, np.ndarray] | None,
+    conf: PairsConfig, names: list[str], sources: PairSources
 ) -> list[Pair]:
-    """Covisibility pairs of a model, or spatial pairs of a model or known centres."""
+    """Covisibility pairs of a model, or spatial pairs of a model or known centres
+    (and viewing directions, for `max_angle`)."""
+    model, centres = sources.model, sources.centres
     if conf.method == "covisibility":
         if model is None:
             raise DataError(
@@ -278,7 +279,7 @@ def _pairs_from_poses(
                 "`pairs`, --reference MODEL for `reconstruct`)"
             )
         return _keep(pairs_covisibility(model, conf.num_pairs), names)
-    directions = None
+    directions = sources.directions
     if centres is None:
         if model is None:
             raise DataError(
@@ -385,13 +386,13 @@ def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
     camera centres of the poses.
 
     Raises:
-        DataError: no images to pair.
+        DataError: fewer than two images to pair.
     """
     from .images import list_image_files
     from .poses import read_poses
 
     model = reference_model(job.model)
-    names = centres = None
+    names = centres = directions = None
     if model is not None:
         names = sorted(model.images[i].name for i in model.reg_image_ids())
     if job.poses is not None:
@@ -400,12 +401,21 @@ def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
             n: -p.rotation.matrix().T @ np.asarray(p.translation)
             for n, p in poses.items()
         }
+        # the optical axis in the world: the third row of R (cam_from_world)
+        directions = {n: p.rotation.matrix()[2] for n, p in poses.items()}
         names = sorted(poses)
     if job.images is not None:
         names = list_image_files(job.images)[0]
-    if not names:
+    if names is None:
         raise DataError("no images to pair: pass --images DIR (or --model / --poses)")
-    return names, PairSources(job.images, model, centres)
+    if len(names) < 2:
+        where = job.images or job.poses or job.model
+        which = f"only one image ({names[0]})" if names else "no image"
+        raise DataError(
+            f"{which} to pair in {where}; pairs need two images or more (JPEG, "
+            "PNG, TIFF...)"
+        )
+    return names, PairSources(job.images, model, centres, directions=directions)
 
 
 def check_job_sources(
@@ -420,9 +430,50 @@ def check_job_sources(
         check_model(conf.method, names, sources.model, job.model)
 
 
+# The `PairsConfig` fields each method reads (sequential also `retrieval` with
+# loop closures).
+METHOD_FIELDS = {
+    "exhaustive": (),
+    "sequential": ("window", "loop_closures"),
+    "retrieval": ("num_pairs", "retrieval"),
+    "covisibility": ("num_pairs",),
+    "spatial": ("num_pairs", "max_distance", "max_angle"),
+}
+
+
+def unused_options(conf: PairsConfig, weights: str | None) -> list[str]:
+    """The flags of `oamatcher-sfm pairs` set in `conf` (away from their defaults),
+    and --weights when given, that `conf.method` does not read."""
+    from functools import reduce
+
+    from .arguments import pairs_command_options
+
+    used = set(METHOD_FIELDS.get(conf.method, ()))
+    if conf.method == "sequential" and conf.loop_closures > 0:
+        used.add("retrieval")
+    default, unused = PairsConfig(), []
+    for flag, (key, _) in pairs_command_options().items():
+        path = key.split("__")
+        if path[0] in used or path[0] == "method":
+            continue
+        if reduce(getattr, path, conf) != reduce(getattr, path, default):
+            unused.append(flag)
+    if weights is not None and not (
+        "retrieval" in used and conf.retrieval.method == "backbone"
+    ):
+        unused.append("--weights")
+    return unused
+
+
 def main(conf: PairsConfig, job: PairsJob) -> int:
     """Select the pairs of `job` by `conf`, write them and say how many."""
     check_new(job.output, job.overwrite, "pairs file")
+    unused = unused_options(conf, job.weights)
+    if unused:
+        verb = "is" if len(unused) == 1 else "are"
+        logger.warning(
+            "%s %s not used by --method %s", ", ".join(unused), verb, conf.method
+        )
     names, sources = job_images(job)
     check_job_sources(conf, job, names, sources)
     if conf.retrieval.method == "backbone" and conf.method != "exhaustive":

@@ -58,3 +58,52 @@ def test_sizes_and_counts_in_range_are_kept():
     assert args.min_overlap == 0.1
     argv = [*INPUTS["eval-homography"], "--ransac-px", "1.5"]
     assert build_parser().parse_args(["eval-homography", *argv]).ransac_px == 1.5
+
+
+def test_show_matches_refuses_a_missing_image_or_drawing_over_one(tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    from oamatcher_sfm.cli import main
+
+    photo, other = tmp_path / "a.png", tmp_path / "m_overlap.png"
+    cv2.imwrite(str(photo), np.full((64, 64, 3), 100, np.uint8))
+    kept = photo.read_bytes()
+    other.write_bytes(kept)
+    missing = tmp_path / "b.png"
+    args = [
+        "show-matches",
+        str(photo),
+        str(missing),
+        "--output",
+        str(tmp_path / "x.png"),
+    ]
+    assert main([*args, "--matcher", "sift"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: cannot read image {missing}: no such file; check the path\n"
+    # --overwrite replaces pictures, never a photo drawn (a.png, or m_overlap.png
+    # beside the picture m.png)
+    for output in ("a.png", "m.png"):
+        args = ["show-matches", str(photo), str(other), "--overwrite", "--weights"]
+        assert main([*args, "random", "--output", str(tmp_path / output)]) == 2
+        assert "would replace the image" in capsys.readouterr().err
+        assert photo.read_bytes() == kept and other.read_bytes() == kept
+
+
+def test_show_matches_draws_a_large_photo_shrunk(tmp_path):
+    import cv2
+    import numpy as np
+
+    from oamatcher_sfm.cli import main
+
+    rng = np.random.default_rng(0)
+    small = cv2.resize(rng.integers(0, 255, (60, 80, 3), np.uint8), (800, 600))
+    cv2.imwrite(str(tmp_path / "small.png"), small)
+    cv2.imwrite(str(tmp_path / "large.png"), cv2.resize(small, (4000, 3000)))
+    png = tmp_path / "m.png"
+    args = [str(tmp_path / "large.png"), str(tmp_path / "small.png"), "--output"]
+    args += [str(png), "--matcher", "sift", "--resize", "400"]
+    assert main(["show-matches", *args]) == 0
+    # 4000 x 3000 drawn at 2000 x 1500, 800 x 600 as stored, 10 px apart, under
+    # two caption lines (50 px)
+    assert cv2.imread(str(png)).shape == (1550, 2810, 3)

@@ -3,7 +3,7 @@ import h5py
 import numpy as np
 import pytest
 
-from oamatcher_sfm.baselines import SiftMatcher
+from oamatcher_sfm.baselines import SiftConfig, SiftMatcher
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.io import h5
 from oamatcher_sfm.sfm.images import scan_images
@@ -11,6 +11,7 @@ from oamatcher_sfm.sfm.match import (
     _LRU,
     MatchConfig,
     MatchJob,
+    MatchRunConfig,
     cache_friendly_order,
     match_folder,
     match_pairs,
@@ -153,6 +154,27 @@ def test_shards_give_the_same_result(folder, tmp_path):
     for name in names:
         k1, _ = h5.read_features(tmp_path / "whole" / "features.h5", name)
         k2, _ = h5.read_features(tmp_path / "sharded" / "features.h5", name)
+        np.testing.assert_array_equal(k1, k2)
+
+
+def test_a_merge_names_the_matching_options_it_does_not_use(folder, tmp_path, caplog):
+    names = sorted(p.name for p in folder.glob("*.png"))
+    pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
+    sift = SiftMatcher(SiftConfig(resize_max=160))
+    whole = match_folder(MatchJob(folder, pairs_path, tmp_path / "whole"), matcher=sift)
+    for i in range(2):
+        match_folder(MatchJob(folder, pairs_path, tmp_path / "s", (i, 2)), matcher=sift)
+    merge = MatchJob(folder, pairs_path, tmp_path / "s", merge_shards=2)
+    assert match_folder(merge)["tracks"] == whole["tracks"]
+    assert "not used" not in caplog.text
+    # matching options given to a merge do nothing: one warning line names them
+    unused = MatchRunConfig(weights="other.pt", max_matches=5, precision="fp32")
+    assert match_folder(merge, unused)["tracks"] == whole["tracks"]
+    warned = "--weights, --precision, --max-matches given here are not used"
+    assert caplog.text.count(warned) == 1
+    for name in names:
+        k1, _ = h5.read_features(tmp_path / "whole" / "features.h5", name)
+        k2, _ = h5.read_features(tmp_path / "s" / "features.h5", name)
         np.testing.assert_array_equal(k1, k2)
 
 
@@ -389,6 +411,23 @@ def test_match_refuses_a_folder_another_run_holds(tmp_path):
     assert not list(out.glob("*.lock"))
 
 
+def test_no_merge_while_a_shard_run_writes_its_cache(folder, tmp_path):
+    from oamatcher_sfm.sfm.output import OutputLock
+
+    pairs = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(["0.png", "1.png"]))
+    out = tmp_path / "out"
+    for i in range(2):
+        match_folder(MatchJob(folder, pairs, out, (i, 2)), matcher=SiftMatcher())
+    merge = MatchJob(folder, pairs, out, merge_shards=2)
+    # shard 1 run again (say, its images changed): the merge would copy a cache
+    # being rewritten; refused, naming that run
+    with OutputLock(out, ".oamatcher-sfm.shard1of2.lock"):
+        with pytest.raises(DataError, match=r"in use by another run \(pid \d+"):
+            match_folder(merge)
+    assert not (out / "raw_matches.h5").exists()
+    assert match_folder(merge)["pairs"] == 1 and not list(out.glob(".*.lock"))
+
+
 def test_pairs_of_an_image_with_itself_are_left_out(folder, tmp_path, caplog):
     pairs = [("0.png", "1.png"), ("2.png", "2.png"), ("1.png", "2.png")]
     pairs_path = write_pairs(tmp_path / "pairs.txt", pairs)
@@ -398,6 +437,15 @@ def test_pairs_of_an_image_with_itself_are_left_out(folder, tmp_path, caplog):
     assert "1 pairs of an image with itself" in caplog.text and "2.png" in caplog.text
     with h5py.File(out / "matches.h5") as f:
         assert sorted(f) == ["0.png_1.png", "1.png_2.png"]
+
+
+@pytest.mark.parametrize("text", ["", "# no pairs yet\n", "0.png 0.png\n"])
+def test_a_pairs_file_of_no_pairs_is_refused(folder, tmp_path, text):
+    (tmp_path / "pairs.txt").write_text(text)
+    job = MatchJob(folder, tmp_path / "pairs.txt", tmp_path / "out")
+    with pytest.raises(DataError, match=r"pairs.txt holds no pair of two images"):
+        match_folder(job, matcher=SiftMatcher())
+    assert not (tmp_path / "out" / "features.h5").exists()
 
 
 def test_a_shard_that_was_interrupted_is_not_merged(folder, tmp_path):

@@ -191,6 +191,24 @@ def test_cli_pairs_writes_the_file(tmp_path, capsys):
     assert len(out.read_text().splitlines()) == 3
 
 
+def test_cli_pairs_of_one_image_or_none_is_a_sentence(tmp_path, capsys):
+    import cv2
+
+    from oamatcher_sfm.cli import main
+
+    (tmp_path / "img").mkdir()
+    out = tmp_path / "pairs.txt"
+    args = ["pairs", "--images", str(tmp_path / "img"), "--output", str(out)]
+    assert main(args) == 2
+    assert capsys.readouterr().err.startswith("error: no image to pair in ")
+    cv2.imwrite(str(tmp_path / "img" / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    for method in ("exhaustive", "sequential"):
+        assert main([*args, "--method", method]) == 2
+        err = capsys.readouterr().err
+        assert "only one image (a.png) to pair in" in err and err.count("\n") == 1
+    assert not out.exists()  # not an empty pairs file that matches nothing
+
+
 def test_spatial_pairs_in_blocks_of_rows_are_the_same(monkeypatch):
     # the distance matrix is taken SPATIAL_ROWS images at a time: blocks of 7
     # rows give the pairs of one block of all 50
@@ -237,3 +255,43 @@ def test_a_reference_run_of_several_models_says_which_gives_the_pairs(tmp_path, 
     caplog.clear()
     reference_model(run / "sparse" / "1")
     assert "holds" not in caplog.text
+
+
+def test_cli_pairs_names_the_options_its_method_does_not_use(tmp_path, caplog):
+    import cv2
+
+    from oamatcher_sfm.cli import main
+
+    (tmp_path / "img").mkdir()
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / "img" / f"{i}.png"), np.zeros((8, 8, 3), np.uint8))
+    args = ["pairs", "--images", str(tmp_path / "img"), "--overwrite", "--output"]
+    args.append(str(tmp_path / "pairs.txt"))
+    # --window without --method sequential: exhaustive pairs, and one line says so
+    assert main([*args, "--window", "1", "--weights", "x.pt"]) == 0
+    assert len((tmp_path / "pairs.txt").read_text().splitlines()) == 3
+    warned = "--window, --weights are not used by --method exhaustive"
+    assert caplog.text.count(warned) == 1
+    caplog.clear()
+    assert main([*args, "--method", "sequential", "--window", "1"]) == 0
+    assert "not used" not in caplog.text
+
+
+def test_cli_spatial_pairs_of_a_poses_file_keep_to_max_angle(tmp_path):
+    from oamatcher_sfm.cli import main
+
+    # c.jpg sits between a.jpg and b.jpg but is turned 180 degrees about y (its
+    # optical axis opposite theirs); d.jpg is turned 20 degrees about y
+    turn = np.radians(20) / 2
+    poses = tmp_path / "poses.txt"
+    poses.write_text(
+        "a.jpg 1 0 0 0 0 0 0\nb.jpg 1 0 0 0 0.2 0 0\nc.jpg 0 0 1 0 0.1 0 0\n"
+        f"d.jpg {np.cos(turn)} 0 {np.sin(turn)} 0 0.3 0 0\n"
+    )
+    out = tmp_path / "pairs.txt"
+    args = ["pairs", "--poses", str(poses), "--output", str(out), "--method"]
+    args += ["spatial", "--num-pairs", "3", "--overwrite", "--max-angle"]
+    assert main([*args, "30"]) == 0
+    assert out.read_text() == "a.jpg b.jpg\na.jpg d.jpg\nb.jpg d.jpg\n"
+    assert main([*args, "10"]) == 0
+    assert out.read_text() == "a.jpg b.jpg\n"
