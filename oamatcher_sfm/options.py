@@ -137,14 +137,20 @@ def device(text: str) -> str:
     return text
 
 
-def file_output(text: str) -> Path:
+def file_output(example: str) -> Callable[[str], Path]:
     """An argparse type: a file to write; a name ending in / is a folder (`Path`
-    would drop the slash and write a file of the folder's name)."""
-    if text.endswith(("/", "\\")):
-        raise argparse.ArgumentTypeError(
-            f"{text} is a folder; give a file name such as {Path(text) / 'pairs.txt'}"
-        )
-    return Path(text)
+    would drop the slash and write a file of the folder's name). `example`: a
+    file name for the message."""
+
+    def parse(text: str) -> Path:
+        if text.endswith(("/", "\\")):
+            raise argparse.ArgumentTypeError(
+                f"{text} is a folder; give a file name such as {Path(text) / example}"
+            )
+        return Path(text)
+
+    parse.__name__ = "file"
+    return parse
 
 
 def image_output(text: str) -> Path:

@@ -138,3 +138,15 @@ def test_a_pairs_file_ending_in_a_slash_is_refused_at_parse_time(tmp_path, capsy
     assert f"--output: {tmp_path}/pairs/ is a folder; give a file name such as" in err
     args = build_parser().parse_args(["pairs", "--output", f"{tmp_path}/p.txt"])
     assert args.output == tmp_path / "p.txt"
+
+
+def test_a_poses_file_ending_in_a_slash_is_refused_at_parse_time(tmp_path, capsys):
+    argv = ["localize", "--model", "m", "--queries", "q", "--output"]
+    with pytest.raises(SystemExit):
+        build_parser().parse_args([*argv, f"{tmp_path}/poses/"])
+    err = capsys.readouterr().err
+    assert (
+        f"--output: {tmp_path}/poses/ is a folder; give a file name such as "
+        f"{tmp_path / 'poses' / 'poses.txt'}"
+    ) in err
+    assert build_parser().parse_args([*argv, "p.txt"]).output == Path("p.txt")

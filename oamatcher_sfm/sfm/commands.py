@@ -94,7 +94,10 @@ def pairs() -> Command:
 
     inputs: dict[str, Option] = {
         "--images": ("images", _path("image folder (names relative to it)")),
-        "--output": ("output", _path("pairs file to write", type=file_output)),
+        "--output": (
+            "output",
+            _path("pairs file to write", type=file_output("pairs.txt")),
+        ),
         "--model": (  # --reference: reconstruct's name for it
             "model",
             _path("covisibility / spatial: COLMAP model", aliases=("--reference",)),
@@ -135,7 +138,10 @@ def localize() -> Command:
                 "folder of query images, or a list (`name` or `name MODEL W H PARAMS`)"
             ),
         ),
-        "--output": ("output", _path("poses file to write")),
+        "--output": (
+            "output",
+            _path("poses file to write", type=file_output("poses.txt")),
+        ),
         "--images": ("images", _path("the model's image folder")),
         "--query-images": ("query_images", _path("root of the names in a list")),
         "--intrinsics": (
