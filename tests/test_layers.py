@@ -55,3 +55,13 @@ def test_io_imports_nothing_above_it():
             if not m.startswith(("oamatcher_sfm.io", "oamatcher_sfm.errors"))
         }
         assert not above, (name, above)
+
+
+def test_the_metrics_of_eval_stay_at_the_io_layer():
+    """sfm/ imports eval/metrics.py and eval/sfm_accuracy.py (DESIGN.md's table):
+    they import io, errors and each other only, never sfm/."""
+    allowed = ("oamatcher_sfm.io", "oamatcher_sfm.errors", "oamatcher_sfm.eval.metrics")
+    modules = _imports("eval")
+    for name in ("metrics.py", "sfm_accuracy.py"):
+        above = {m for m in modules[name] if not m.startswith(allowed)}
+        assert not above, (name, above)

@@ -10,7 +10,9 @@ rotation error (degrees). Registered fraction: GT images with a pose in ``rec``.
 
 >>> compare_to_ground_truth(pycolmap.Reconstruction("sparse/0"), "strecha/x/sparse_gt")
 
-Script: ``python -m oamatcher_sfm.eval.sfm_accuracy REC GT [--output FILE.json]``.
+Script: ``python -m oamatcher_sfm.eval.sfm_accuracy REC GT [--output FILE.json]``,
+REC and GT each a COLMAP model folder or a `reconstruct` output (its `sparse/0`,
+the largest model).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError
+from ..io.colmap_model import read_model, resolve_model, run_models
 from .metrics import rotation_angle
 
 
@@ -150,18 +153,10 @@ def compare_to_ground_truth(
 
 
 def _load(model: pycolmap.Reconstruction | str | Path) -> pycolmap.Reconstruction:
+    """`model`, or the model of a model folder or run output (`resolve_model`)."""
     if isinstance(model, pycolmap.Reconstruction):
         return model
-    path = Path(model)
-    if not path.is_dir():
-        raise DataError(f"model folder {path} does not exist; check the path.")
-    try:
-        return pycolmap.Reconstruction(str(path))
-    except Exception as err:  # pycolmap raises plain RuntimeError / ValueError
-        raise DataError(
-            f"cannot read the COLMAP model in {path} ({err}); it needs "
-            "cameras, images and points3D (.bin or .txt)."
-        ) from err
+    return read_model(resolve_model(Path(model))[0])
 
 
 def _pair_names(rec: dict[str, Any], gt: dict[str, Any]) -> dict[str, str]:
@@ -179,20 +174,35 @@ def _pair_names(rec: dict[str, Any], gt: dict[str, Any]) -> dict[str, str]:
     }
 
 
+def _compare_paths(rec: Path, gt: Path) -> dict[str, Any]:
+    """`compare_to_ground_truth` of two folders, with the model folders compared
+    (`model`, `gt_model`) and, for a run of several models, how many were left."""
+    rec_dir, gt_dir = resolve_model(rec)[0], resolve_model(gt)[0]
+    result = compare_to_ground_truth(rec_dir, gt_dir)
+    others = run_models(rec)[1:]
+    head = {"model": str(rec_dir), "gt_model": str(gt_dir)}
+    if others:
+        head["other_models_not_compared"] = [str(p) for p in others]
+    return head | result
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("rec", type=Path, help="reconstruction folder (COLMAP model)")
-    parser.add_argument("gt", type=Path, help="ground-truth COLMAP model folder")
+    parser.add_argument(
+        "rec", type=Path, help="COLMAP model folder, or a `reconstruct` output"
+    )
+    parser.add_argument(
+        "gt", type=Path, help="ground-truth COLMAP model folder (or a run output)"
+    )
     parser.add_argument("--output", type=Path, help="write the result as JSON here")
     args = parser.parse_args(argv)
     try:
-        result = compare_to_ground_truth(args.rec, args.gt)
+        result = _compare_paths(args.rec, args.gt)
     except DataError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    text = json.dumps(result, indent=2)
     if args.output:
-        args.output.write_text(text + "\n")
+        args.output.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps({k: v for k, v in result.items() if k != "per_image"}, indent=2))
     return 0
 

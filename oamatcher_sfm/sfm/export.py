@@ -35,6 +35,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError
+from ..io import colmap_model
 from ..io.geometry import from_colmap
 from . import poses
 from .output import LOCK_NAME, STAGING_NAME, OutputLock
@@ -258,11 +259,11 @@ def export_model(
             f"unknown --format {conf.format!r}; use one of {EXPORT_FORMATS}"
         )
     check_options(conf)
-    model_dir, found = poses.resolve_model(model)
+    model_dir, found = colmap_model.resolve_model(model)
     if conf.format in NAME_IMAGES:
         images = poses.image_folder(model, images, found)
     images = images if images is not None else found
-    others = poses.run_models(model)[1:]
+    others = colmap_model.run_models(model)[1:]
     if others:
         logger.warning(
             "%s holds %d models: exporting the largest, %s (pass --model %s for "
@@ -334,12 +335,13 @@ def _write(
 
 
 def read_model(model_dir: Path) -> pycolmap.Reconstruction:
-    """The model in `model_dir` (`poses.read_model`), with a registered image or more.
+    """The model in `model_dir` (`colmap_model.read_model`), with a registered
+    image or more.
 
     Raises:
         DataError: it cannot be read, or registers no image.
     """
-    rec = poses.read_model(model_dir)
+    rec = colmap_model.read_model(model_dir)
     if rec.num_reg_images() == 0:
         raise DataError(f"the model in {model_dir} has no registered image to export")
     return rec

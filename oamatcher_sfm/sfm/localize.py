@@ -57,18 +57,12 @@ from ..io.align import (
     read_gray,
     refine_pair,
 )
+from ..io.colmap_model import read_model, resolve_model, run_models
 from ..io.geometry import ImagePoints, from_colmap, to_colmap
 from ..io.lists import check_new, write_text
 from .output import OutputLock
 from .pair_run import db_matcher, mask_of, rectifies, reuses_features, scale_search
-from .poses import (
-    image_folder,
-    poses_text,
-    read_model,
-    read_query_list,
-    resolve_model,
-    run_models,
-)
+from .poses import image_folder, poses_text, read_query_list
 from .refine import PyramidCache
 from .retrieval import ImageSet, RetrievalConfig, rank_images
 from .upright import (

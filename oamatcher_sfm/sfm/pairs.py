@@ -301,7 +301,7 @@ def reference_model(path: Path | None) -> pycolmap.Reconstruction | None:
     """
     if path is None:
         return None
-    from .poses import read_model, resolve_model, run_models
+    from ..io.colmap_model import read_model, resolve_model, run_models
 
     model_dir = resolve_model(path)[0]
     others = run_models(path)[1:]

@@ -1,4 +1,4 @@
-"""The files around poses: model folders, query lists and hloc pose files.
+"""The files around poses: image folders of runs, query lists and hloc pose files.
 
 Poses are written in hloc's format, `name qw qx qy qz tx ty tz` (cam_from_world);
 query lists hold `name` or hloc's `name MODEL WIDTH HEIGHT PARAMS...` lines; names
@@ -7,7 +7,6 @@ are quoted as `io/lists.py` says.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -15,63 +14,13 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError
+from ..io.colmap_model import summary_of
 from ..io.lists import quote_name, read_lines, split_line, write_lines
-
-
-def _is_model(path: Path) -> bool:
-    return (path / "cameras.bin").exists() or (path / "cameras.txt").exists()
-
-
-def run_models(model: Path) -> list[Path]:
-    """The model folders of a `reconstruct` output, `sparse/0` (the largest) first
-    and the others by number; none for a model folder or anything else."""
-    sparse = Path(model) / "sparse"
-    if _is_model(Path(model)) or not _is_model(sparse / "0"):
-        return []
-    found = [p for p in sparse.iterdir() if p.name.isdigit() and _is_model(p)]
-    return sorted(found, key=lambda p: int(p.name))
-
-
-def resolve_model(model: Path) -> tuple[Path, Path | None]:
-    """A COLMAP model folder and, for a `reconstruct` or `triangulate` output, its
-    image folder.
-
-    Accepts a model folder (cameras.bin / .txt), or a run output with `sparse/0`
-    and `summary.json` (whose `images_dir` is returned, as for a model folder
-    `sparse/K` of a run); `run_models` lists the other models of a run.
-
-    Raises:
-        DataError: no model is found at `model`.
-    """
-    model = Path(model)
-    if _is_model(model):
-        return model, _recorded_images(_summary_of(model))
-    if _is_model(model / "sparse" / "0"):
-        return model / "sparse" / "0", _recorded_images(_summary_of(model))
-    raise DataError(
-        f"no COLMAP model in {model} (no cameras.bin/.txt there or in sparse/0); "
-        "pass a model folder or the --output of `oamatcher-sfm reconstruct`"
-    )
-
-
-def _summary_of(model: Path) -> Path:
-    """The summary.json of the run that `model` is (or is a `sparse/K` of)."""
-    if _is_model(model) and model.parent.name == "sparse":
-        return model.parent.parent / "summary.json"
-    return model / "summary.json"
-
-
-def _recorded_images(summary: Path) -> Path | None:
-    """The `images_dir` a run's `summary` records; None without one."""
-    try:
-        return Path(json.loads(summary.read_text())["images_dir"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
 
 
 def image_folder(model: Path, given: Path | None, recorded: Path | None) -> Path | None:
     """The image folder of the model `model`: `given` (--images), else the one its
-    run recorded (`resolve_model`); None when neither is known.
+    run recorded (`io/colmap_model.resolve_model`); None when neither is known.
 
     Raises:
         DataError: the folder is not there (a recorded relative path is read
@@ -83,27 +32,11 @@ def image_folder(model: Path, given: Path | None, recorded: Path | None) -> Path
         return Path(given)
     if recorded is not None and not recorded.is_dir():
         raise DataError(
-            f"the image folder {recorded} that {_summary_of(Path(model))} "
+            f"the image folder {recorded} that {summary_of(Path(model))} "
             "records is not a folder from here (a relative path is read from where "
             "the command runs); pass --images"
         )
     return recorded
-
-
-def read_model(model_dir: Path) -> pycolmap.Reconstruction:
-    """The COLMAP model in `model_dir` (a folder `resolve_model` found).
-
-    Raises:
-        DataError: pycolmap cannot read it (a truncated or corrupt file).
-    """
-    try:
-        return pycolmap.Reconstruction(str(model_dir))
-    # a corrupt file's counts and ids surface as any of these from pycolmap
-    except (RuntimeError, ValueError, IndexError, MemoryError) as err:
-        raise DataError(
-            f"cannot read the COLMAP model in {model_dir} ({err}); repair it or "
-            "export it again from COLMAP"
-        ) from err
 
 
 def read_query_list(path: Path) -> tuple[list[str], dict[str, pycolmap.Camera]]:

@@ -18,6 +18,7 @@ import pycolmap
 from ..errors import DataError
 from ..io import colmap_db, h5
 from ..io.align import RefineConfig
+from ..io.colmap_model import read_model, resolve_model, run_models
 from ..matcher import check_max_matches, make_matcher_for
 from . import mapping
 from .images import ImageInfo, scan_images
@@ -31,7 +32,7 @@ from .match import (
 from .merge import MergeConfig, Merged, track_statistics
 from .output import OutputLock, Run, Staging, check_output, recorded
 from .pairs import PairsConfig, PairSources, make_pairs, write_pairs
-from .poses import image_folder, read_model, resolve_model, run_models
+from .poses import image_folder
 from .reconstruct import match_and_refine
 from .tracks import TrackConfig
 
@@ -63,8 +64,8 @@ class TriangulateConfig:
 def read_reference(path: Path) -> tuple[pycolmap.Reconstruction, Path, Path | None]:
     """The reference model, read from a COLMAP model folder (binary or text) or
     from a `reconstruct` / `triangulate` output (its `sparse/0`), as `export` and
-    `localize` read theirs (`poses.resolve_model`): (model, its folder, the run's
-    image folder or None).
+    `localize` read theirs (`io/colmap_model.resolve_model`): (model, its folder,
+    the run's image folder or None).
 
     Raises:
         DataError: missing or unreadable.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pycolmap
 import pytest
@@ -75,5 +77,26 @@ def test_script_and_errors(shared_data, tmp_path, capsys):
     assert main([str(gt), str(gt), "--output", str(tmp_path / "r.json")]) == 0
     assert '"registered_fraction": 1.0' in capsys.readouterr().out
     assert (tmp_path / "r.json").exists()
-    with pytest.raises(DataError, match="does not exist"):
+    with pytest.raises(DataError, match="no COLMAP model in .*nothing"):
         compare_to_ground_truth(tmp_path / "nothing", gt)
+
+
+def test_a_reconstruct_output_is_compared_by_its_largest_model(
+    shared_data, tmp_path, capsys
+):
+    """As export, localize and triangulate take it: REC may be the run folder."""
+    gt = shared_data / "strecha" / "fountain-P11" / "sparse_gt"
+    run = tmp_path / "run"
+    perturbed_copy(gt).write(str(_mkdir(run / "sparse" / "0")))
+    pycolmap.Reconstruction(str(gt)).write(str(_mkdir(run / "sparse" / "1")))
+    (run / "summary.json").write_text('{"images_dir": "/x/images"}')
+    assert main([str(run), str(gt)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["model"] == str(run / "sparse" / "0")
+    assert out["other_models_not_compared"] == [str(run / "sparse" / "1")]
+    assert out["num_registered"] == 10 and out["num_aligned_inliers"] == 9
+
+
+def _mkdir(path):
+    path.mkdir(parents=True)
+    return path

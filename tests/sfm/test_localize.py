@@ -12,6 +12,7 @@ import pytest
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.eval import metrics
 from oamatcher_sfm.io.align import Pyramid, RefineConfig
+from oamatcher_sfm.io.colmap_model import resolve_model
 from oamatcher_sfm.io.geometry import ImagePoints
 from oamatcher_sfm.io.lists import write_text
 from oamatcher_sfm.sfm.localize import (
@@ -26,12 +27,7 @@ from oamatcher_sfm.sfm.localize import (
     select_database,
     write_results,
 )
-from oamatcher_sfm.sfm.poses import (
-    read_poses,
-    read_query_list,
-    resolve_model,
-    write_poses,
-)
+from oamatcher_sfm.sfm.poses import read_poses, read_query_list, write_poses
 
 QUERY_ID = 4
 QUIET = LocalizeConfig(progress=False)

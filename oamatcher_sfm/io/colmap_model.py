@@ -1,0 +1,84 @@
+"""COLMAP model folders: a model folder itself, or a `reconstruct` / `triangulate`
+run output (`sparse/0` the largest model, `sparse/1`... the others, and the
+`summary.json` that records the image folder).
+
+Below `sfm/` and `eval/`, so that every command that reads a model (export,
+localize, triangulate, pairs, the SfM accuracy) accepts the same folders.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pycolmap
+
+from ..errors import DataError
+
+
+def is_model(path: Path) -> bool:
+    """Whether `path` holds a COLMAP model (cameras.bin or cameras.txt)."""
+    return (path / "cameras.bin").exists() or (path / "cameras.txt").exists()
+
+
+def run_models(model: Path) -> list[Path]:
+    """The model folders of a `reconstruct` output, `sparse/0` (the largest) first
+    and the others by number; none for a model folder or anything else."""
+    sparse = Path(model) / "sparse"
+    if is_model(Path(model)) or not is_model(sparse / "0"):
+        return []
+    found = [p for p in sparse.iterdir() if p.name.isdigit() and is_model(p)]
+    return sorted(found, key=lambda p: int(p.name))
+
+
+def resolve_model(model: Path) -> tuple[Path, Path | None]:
+    """A COLMAP model folder and, for a `reconstruct` or `triangulate` output, its
+    image folder.
+
+    Accepts a model folder (cameras.bin / .txt), or a run output with `sparse/0`
+    and `summary.json` (whose `images_dir` is returned, as for a model folder
+    `sparse/K` of a run); `run_models` lists the other models of a run.
+
+    Raises:
+        DataError: no model is found at `model`.
+    """
+    model = Path(model)
+    if is_model(model):
+        return model, _recorded_images(summary_of(model))
+    if is_model(model / "sparse" / "0"):
+        return model / "sparse" / "0", _recorded_images(summary_of(model))
+    raise DataError(
+        f"no COLMAP model in {model} (no cameras.bin/.txt there or in sparse/0); "
+        "pass a model folder or the --output of `oamatcher-sfm reconstruct`"
+    )
+
+
+def summary_of(model: Path) -> Path:
+    """The summary.json of the run that `model` is (or is a `sparse/K` of)."""
+    if is_model(model) and model.parent.name == "sparse":
+        return model.parent.parent / "summary.json"
+    return model / "summary.json"
+
+
+def _recorded_images(summary: Path) -> Path | None:
+    """The `images_dir` a run's `summary` records; None without one."""
+    try:
+        return Path(json.loads(summary.read_text())["images_dir"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def read_model(model_dir: Path) -> pycolmap.Reconstruction:
+    """The COLMAP model in `model_dir` (a folder `resolve_model` found).
+
+    Raises:
+        DataError: pycolmap cannot read it (a truncated or corrupt file).
+    """
+    try:
+        return pycolmap.Reconstruction(str(model_dir))
+    # a corrupt file's counts and ids surface as any of these from pycolmap
+    except (RuntimeError, ValueError, IndexError, MemoryError) as err:
+        raise DataError(
+            f"cannot read the COLMAP model in {model_dir} ({err}); repair it or "
+            "export it again from COLMAP"
+        ) from err
