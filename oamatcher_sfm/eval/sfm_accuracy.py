@@ -12,7 +12,8 @@ rotation error (degrees). Registered fraction: GT images with a pose in ``rec``.
 
 Script: ``python -m oamatcher_sfm.eval.sfm_accuracy REC GT [--output FILE.json]``,
 REC and GT each a COLMAP model folder or a `reconstruct` output (its `sparse/0`,
-the largest model).
+the largest model); ``--output`` is written whole or not at all, and an existing
+one is kept unless ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import pycolmap
 
 from ..errors import DataError
 from ..io.colmap_model import read_model, resolve_model, run_models
+from ..io.lists import check_new, write_text
 from .metrics import rotation_angle
 
 
@@ -195,14 +197,19 @@ def main(argv: list[str] | None = None) -> int:
         "gt", type=Path, help="ground-truth COLMAP model folder (or a run output)"
     )
     parser.add_argument("--output", type=Path, help="write the result as JSON here")
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace an existing --output"
+    )
     args = parser.parse_args(argv)
     try:
+        if args.output:  # before the comparison, not after it
+            check_new(args.output, args.overwrite, "--output")
         result = _compare_paths(args.rec, args.gt)
     except DataError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if args.output:
-        args.output.write_text(json.dumps(result, indent=2) + "\n")
+        write_text(args.output, json.dumps(result, indent=2) + "\n")
     print(json.dumps({k: v for k, v in result.items() if k != "per_image"}, indent=2))
     return 0
 

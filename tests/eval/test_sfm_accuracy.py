@@ -100,3 +100,18 @@ def test_a_reconstruct_output_is_compared_by_its_largest_model(
 def _mkdir(path):
     path.mkdir(parents=True)
     return path
+
+
+def test_an_existing_output_is_kept_without_overwrite(shared_data, tmp_path, capsys):
+    gt = shared_data / "strecha" / "Herz-Jesus-P8" / "sparse_gt"
+    out = tmp_path / "r.json"
+    out.write_text("earlier result\n")
+    assert main([str(gt), str(gt), "--output", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"--output {out} already exists; pass --overwrite" in err
+    assert out.read_text() == "earlier result\n"
+    assert main([str(gt), str(gt), "--output", str(out), "--overwrite"]) == 0
+    assert json.loads(out.read_text())["registered_fraction"] == 1.0
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]  # no partial file
+    assert main([str(gt), str(gt), "--output", str(tmp_path)]) == 2
+    assert "is a folder; pass the path of a file" in capsys.readouterr().err
