@@ -74,30 +74,61 @@ def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, ar
         conf = replace(conf, scale_search=tuple(args.scale_search))
         conf = replace(conf, rectify=args.rectify)
     result: dict = {"num_images": len(list((scene / "images").iterdir()))}
+    before = _summary_stamps(output)
     try:
         summary = reconstruct(scene / "images", output, conf)
     except OAMatcherError as err:
-        summary = json.loads((output / "summary.json").read_text())
+        summary = failed_summary(output, before)
         result["error"] = str(err)
     result.update({k: summary.get(k) for k in KEYS})
     result["time_s"] = summary.get("time_s")
     result["match"] = summary.get("match")  # pairs retried, kept turned, shrunk...
     result["merged_tracks"] = summary.get("merged_tracks")
-    if (output / "sparse" / "0").is_dir() and (scene / "sparse_gt").is_dir():
+    # a failed run keeps the model of the run it was to replace: not this one's
+    model = output / "sparse" / "0"
+    if "error" not in result and model.is_dir() and (scene / "sparse_gt").is_dir():
         acc = compare_to_ground_truth(output / "sparse" / "0", scene / "sparse_gt")
         result.update({k: acc.get(k) for k in ACC})
     return result
+
+
+SUMMARIES = ("summary.failed.json", "summary.json")
+
+
+def _summary_stamps(output: Path) -> dict[str, tuple[int, int] | None]:
+    """(mtime_ns, inode) of each summary file in `output`, None where absent."""
+    stamps = {}
+    for name in SUMMARIES:
+        path = output / name
+        stat = path.stat() if path.is_file() else None
+        stamps[name] = None if stat is None else (stat.st_mtime_ns, stat.st_ino)
+    return stamps
+
+
+def failed_summary(output: Path, before: dict) -> dict:
+    """The summary a failed run wrote (`before`: `_summary_stamps` as it began):
+    `summary.failed.json` where it was to replace a finished run (whose
+    summary.json stays the earlier run's), else `summary.json`; {} if it wrote
+    none (refused before it began, e.g. the folder in use by another run)."""
+    now = _summary_stamps(output)
+    for name in SUMMARIES:
+        if now[name] is not None and now[name] != before[name]:
+            try:
+                return json.loads((output / name).read_text())
+            except ValueError:
+                return {}
+    return {}
 
 
 def against_sift(runs: dict, work: Path) -> None:
     """Without a ground truth: each matcher's model against SIFT's of the same
     run, added to its figures as `<key>_vs_sift`."""
     ref = work / "sift" / "sparse" / "0"
-    if "sift" not in runs or not ref.is_dir():
+    if "sift" not in runs or "error" in runs["sift"] or not ref.is_dir():
         return
     for matcher, result in runs.items():
         model = work / matcher / "sparse" / "0"
-        if matcher != "sift" and model.is_dir():
+        if matcher != "sift" and "error" not in result and model.is_dir():
             acc = compare_to_ground_truth(model, ref)
             result.update({f"{k}_vs_sift": acc.get(k) for k in ACC})
 

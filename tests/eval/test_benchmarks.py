@@ -1,0 +1,45 @@
+"""The benchmark scripts of pipelines/: what they report when a run fails, and the
+checks made before any work."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+from oamatcher_sfm.errors import DataError
+
+
+def _finished_run(folder, gt):
+    """What an earlier benchmark left in `folder`: a finished run of the GT."""
+    shutil.copytree(gt, folder / "sparse" / "0")
+    summary = {"finished": True, "registered": 8, "points3D": 1234, "time_s": 9.0}
+    (folder / "summary.json").write_text(json.dumps(summary))
+
+
+def test_a_failed_rerun_reports_its_own_figures_not_the_earlier_run(
+    shared_data, tmp_path, pipeline_script, monkeypatch
+):
+    bench = pipeline_script("benchmark_sfm")
+    scene = shared_data / "strecha" / "Herz-Jesus-P8"
+    output = tmp_path / "work" / "sift"
+    _finished_run(output, scene / "sparse_gt")
+
+    def fails(images, out, conf):  # as reconstruct fails replacing a finished run
+        (out / "summary.failed.json").write_text('{"registered": 0, "time_s": 2.0}')
+        raise DataError("the mapper made no model of 3 or more images")
+
+    monkeypatch.setattr(bench, "reconstruct", fails)
+    args = bench.argparse.Namespace(gt_intrinsics=False, sift_resize=None)
+    result = bench.run_one(scene, "sift", output, bench.ReconstructConfig(), args)
+    assert result["error"] == "the mapper made no model of 3 or more images"
+    assert result["registered"] == 0 and result["time_s"] == 2.0
+    assert result["points3D"] is None and "center_error_median" not in result
+
+    def refused(images, out, conf):  # before it writes anything (folder in use)
+        raise DataError(f"{out} is in use by another run")
+
+    monkeypatch.setattr(bench, "reconstruct", refused)
+    (output / "summary.failed.json").unlink()
+    result = bench.run_one(scene, "sift", output, bench.ReconstructConfig(), args)
+    assert result["error"] == f"{output} is in use by another run"
+    assert result["registered"] is None and result["time_s"] is None
