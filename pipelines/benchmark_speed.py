@@ -37,7 +37,8 @@ import numpy as np
 import torch
 
 from oamatcher_sfm.cli import run_script
-from oamatcher_sfm.io.lists import write_text
+from oamatcher_sfm.eval.export import to_json
+from oamatcher_sfm.io.lists import check_new, write_text
 from oamatcher_sfm.model.oamatcher import MatchOptions
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -450,6 +451,18 @@ def _spawn(spec: dict) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def positive_int(text: str) -> int:
+    """An argparse type: a whole number of 1 or more (0 timed runs would report
+    an infinite time and a NaN speed-up)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of 1 or more")
+    return value
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--worker", help=argparse.SUPPRESS)
@@ -459,7 +472,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--peer-sizes", nargs="*", default=["640x480"])
     p.add_argument("--naive-size", default="1600x1200", help="'' to skip")
     p.add_argument("--oa", choices=["all", "model"], default="all")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=positive_int, default=3, help="timed runs")
     p.add_argument("--agreement-threshold", type=float, default=0.0)
     p.add_argument("--threads", type=int, default=0, help="0: torch default")
     p.add_argument("--out", type=Path, help="also write the JSON here")
@@ -468,6 +481,8 @@ def main(argv: list[str] | None = None) -> dict:
     )
     p.add_argument("--real-threads", nargs="+", type=int, default=[1, 2])
     args = p.parse_args(argv)
+    if args.out is not None:  # before the runs, not after them
+        check_new(args.out, True, "--out")
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
         return {}
@@ -485,7 +500,7 @@ def main(argv: list[str] | None = None) -> dict:
             rows.append(_spawn(spec))
             print(json.dumps(rows[-1]), file=sys.stderr)
     if args.real_only:
-        text = json.dumps({"results": rows}, indent=1)
+        text = to_json({"results": rows})
         print(text)
         if args.out:
             write_text(args.out, text)
@@ -544,7 +559,7 @@ def main(argv: list[str] | None = None) -> dict:
                     }
                 )
     result = {"results": rows, "ratios": ratios}
-    text = json.dumps(result, indent=1)
+    text = to_json(result)
     print(text)
     if args.out:
         write_text(args.out, text)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import shutil
 
+import pytest
+
 from oamatcher_sfm.errors import DataError
 
 
@@ -43,3 +45,36 @@ def test_a_failed_rerun_reports_its_own_figures_not_the_earlier_run(
     result = bench.run_one(scene, "sift", output, bench.ReconstructConfig(), args)
     assert result["error"] == f"{output} is in use by another run"
     assert result["registered"] is None and result["time_s"] is None
+
+
+def _strict(text: str):
+    """`text` parsed as strict JSON (Infinity / NaN tokens refused)."""
+
+    def refuse(token):
+        raise ValueError(f"{token} is not JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_benchmark_speed_prints_strict_json_and_refuses_zero_repeats(
+    tmp_path, pipeline_script, monkeypatch, capsys
+):
+    bench = pipeline_script("benchmark_speed")
+    with pytest.raises(SystemExit) as stop:
+        bench.main(["--repeats", "0", "--real-only"])
+    assert stop.value.code == 2
+    assert (
+        "--repeats: '0' is not a whole number of 1 or more" in capsys.readouterr().err
+    )
+    with pytest.raises(DataError, match="--out .* is a folder"):
+        bench.main(["--real-only", "--out", str(tmp_path)])
+    # a configuration that never ran a pair: no time, no speed-up
+    row = {"model": "real", "seconds_per_pair": {"a": float("inf")}}
+    row["speedup_vs_kornia_loftr_fp32"] = {"a": float("nan")}
+    monkeypatch.setattr(bench, "_spawn", lambda spec: row)
+    out = tmp_path / "speed.json"
+    bench.main(["--real-only", "--real-threads", "1", "--out", str(out)])
+    printed = _strict(capsys.readouterr().out)
+    assert printed == _strict(out.read_text())
+    assert printed["results"][0]["seconds_per_pair"] == {"a": None}
+    assert printed["results"][0]["speedup_vs_kornia_loftr_fp32"] == {"a": None}
