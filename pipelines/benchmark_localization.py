@@ -24,7 +24,6 @@ proxy >= 0.3) and, stricter, angle < 20 deg.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import time
@@ -38,6 +37,7 @@ import pycolmap
 
 from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.errors import OAMatcherError
+from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.io.lists import write_text
 from oamatcher_sfm.matcher import make_matcher
@@ -368,8 +368,8 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     report = run(conf)
     report["time_s"] = round(time.perf_counter() - start, 1)
-    write_text(args.output, json.dumps(report, indent=2, default=str))
-    print(json.dumps(report["summary"], indent=2))
+    write_text(args.output, to_json(report))  # a recall of no query: null
+    print(to_json(report["summary"]))
     print(f"-> {args.output}")
     return 0
 

@@ -38,6 +38,7 @@ import pycolmap
 
 from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.errors import OAMatcherError
+from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.io.lists import write_text
 from oamatcher_sfm.sfm.mapping import MAPPERS
@@ -195,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
             if missing
             else f"no scene with sparse_gt/ in {args.data}; pass --data or --scenes"
         )
-    report = {"config": vars(args) | {"work": str(args.work)}, "scenes": {}}
+    config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
+    report = {"config": config, "scenes": {}}
     for name in names:
         report["scenes"][name] = {
             m: run_one(args.data / name, m, args.work / name / m, conf, args)
@@ -203,9 +205,9 @@ def main(argv: list[str] | None = None) -> int:
         }
         if not (args.data / name / "sparse_gt").is_dir():
             against_sift(report["scenes"][name], args.work / name)
-        print(json.dumps({name: report["scenes"][name]}, default=str), flush=True)
+        print(to_json({name: report["scenes"][name]}, indent=None), flush=True)
     out = args.output or args.work / "benchmark_sfm.json"
-    write_text(out, json.dumps(report, indent=2, default=str))
+    write_text(out, to_json(report))
     print(f"wrote {out}")
     return 0
 

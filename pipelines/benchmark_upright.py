@@ -13,7 +13,6 @@ are mapped back into its unturned frame, then the pose protocol of `eval-pose`
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import numpy as np
 
 from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.data.scene_info import load_scene_infos
+from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.eval.pose import evaluate_pair, megadepth, summarize
 from oamatcher_sfm.io.geometry import f_inliers
 from oamatcher_sfm.io.images import read_image
@@ -104,7 +104,7 @@ def main() -> None:
     p.add_argument("--resize", type=int, default=640)
     p.add_argument("--max-pairs", type=int, default=6, help="first N pairs per scene")
     p.add_argument("--min-inliers", type=int, default=UprightConfig().min_inliers)
-    print(json.dumps(run(p.parse_args()), indent=2))
+    print(to_json(run(p.parse_args())))
 
 
 if __name__ == "__main__":

@@ -184,10 +184,16 @@ def pair_key(name0: str, name1: str) -> str:
     return names_to_pair(name0, name1)
 
 
-def to_json(data: Any) -> str:
-    """Strict JSON (no Infinity / NaN tokens): non-finite floats become null."""
+def to_json(data: Any, indent: int | None = 2) -> str:
+    """Strict JSON (no Infinity / NaN tokens): non-finite floats become null;
+    numpy scalars are written as numbers and paths as text (`indent` None: on
+    one line)."""
 
     def clean(value: Any) -> Any:
+        if isinstance(value, np.generic):
+            value = value.item()
+        if isinstance(value, Path):
+            return str(value)
         if isinstance(value, float) and not math.isfinite(value):
             return None
         if isinstance(value, dict):
@@ -196,7 +202,7 @@ def to_json(data: Any) -> str:
             return [clean(v) for v in value]
         return value
 
-    return json.dumps(clean(data), indent=2, allow_nan=False)
+    return json.dumps(clean(data), indent=indent, allow_nan=False)
 
 
 EVAL_OUTPUTS = ("matches.h5", "summary.json", "pairs.csv", "figures")

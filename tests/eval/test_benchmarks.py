@@ -78,3 +78,32 @@ def test_benchmark_speed_prints_strict_json_and_refuses_zero_repeats(
     assert printed == _strict(out.read_text())
     assert printed["results"][0]["seconds_per_pair"] == {"a": None}
     assert printed["results"][0]["speedup_vs_kornia_loftr_fp32"] == {"a": None}
+
+
+def test_benchmark_reports_are_strict_json_where_a_figure_is_missing(
+    shared_data, tmp_path, pipeline_script, monkeypatch, capsys
+):
+    nan = float("nan")  # recall_at_k of no scorable query, a mean of no pair
+    loc = pipeline_script("benchmark_localization")
+    recall = loc.recall_at_k({"q": ["a"]}, {})
+    assert recall["mAP"] != recall["mAP"]  # NaN, as the scripts met it
+    report = {"summary": {"sift": {"recall": recall}}, "scenes": {}}
+    monkeypatch.setattr(loc, "run", lambda conf: report)
+    out = tmp_path / "loc.json"
+    assert loc.main(["--scenes", "fountain-P11", "--output", str(out)]) == 0
+    assert _strict(out.read_text())["summary"]["sift"]["recall"]["mAP"] is None
+    assert _strict(capsys.readouterr().out.split("\n-> ")[0])["sift"]["recall"] == {
+        "num_queries": 0.0, "recall@1": None, "recall@3": None, "recall@5": None,
+        "mAP": None,
+    }  # fmt: skip
+    sfm = pipeline_script("benchmark_sfm")
+    row = {"registered": 0, "mean_reprojection_error": nan}
+    monkeypatch.setattr(sfm, "run_one", lambda *args: row)
+    out = tmp_path / "sfm.json"
+    argv = ["--scenes", "Herz-Jesus-P8", "--matchers", "sift", "--output", str(out)]
+    assert sfm.main([*argv, "--work", str(tmp_path / "work")]) == 0
+    scene = _strict(out.read_text())["scenes"]["Herz-Jesus-P8"]["sift"]
+    assert scene == {"registered": 0, "mean_reprojection_error": None}
+    assert _strict(capsys.readouterr().out.splitlines()[0])["Herz-Jesus-P8"] == {
+        "sift": scene
+    }
