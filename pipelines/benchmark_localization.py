@@ -39,7 +39,7 @@ from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
-from oamatcher_sfm.io.lists import write_text
+from oamatcher_sfm.io.lists import check_new, write_text
 from oamatcher_sfm.matcher import make_matcher
 from oamatcher_sfm.sfm.localize import LocalizeConfig, Queries, localize
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
@@ -358,6 +358,7 @@ def main(argv: list[str] | None = None) -> int:
             f"no scene {', '.join(missing)} with images/ and sparse_gt/ in {strecha}; "
             "pass --data, the staged data folder, and its Strecha --scenes"
         )
+    check_new(args.output, True, "--output")  # before the scenes run
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
     conf = replace(
         base, data=args.data, scenes=tuple(args.scenes), matchers=tuple(args.matchers),

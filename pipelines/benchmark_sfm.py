@@ -40,7 +40,7 @@ from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
-from oamatcher_sfm.io.lists import write_text
+from oamatcher_sfm.io.lists import check_new, write_text
 from oamatcher_sfm.sfm.mapping import MAPPERS
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
 from oamatcher_sfm.sfm.upright import UPRIGHT_MODES
@@ -197,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
             else f"no scene with sparse_gt/ in {args.data}; pass --data or --scenes"
         )
     config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
+    out = args.output or args.work / "benchmark_sfm.json"
+    check_new(out, True, "--output")  # before the scenes run, not after them
     report = {"config": config, "scenes": {}}
     for name in names:
         report["scenes"][name] = {
@@ -206,7 +208,6 @@ def main(argv: list[str] | None = None) -> int:
         if not (args.data / name / "sparse_gt").is_dir():
             against_sift(report["scenes"][name], args.work / name)
         print(to_json({name: report["scenes"][name]}, indent=None), flush=True)
-    out = args.output or args.work / "benchmark_sfm.json"
     write_text(out, to_json(report))
     print(f"wrote {out}")
     return 0

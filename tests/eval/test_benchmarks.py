@@ -107,3 +107,25 @@ def test_benchmark_reports_are_strict_json_where_a_figure_is_missing(
     assert _strict(capsys.readouterr().out.splitlines()[0])["Herz-Jesus-P8"] == {
         "sift": scene
     }
+
+
+def test_an_output_that_cannot_be_written_is_refused_before_any_scene_runs(
+    tmp_path, pipeline_script, monkeypatch
+):
+    (tmp_path / "a_file").write_text("")
+    cases = {
+        "benchmark_sfm": ["--scenes", "Herz-Jesus-P8", "--matchers", "sift"],
+        "benchmark_localization": ["--scenes", "Herz-Jesus-P8", "--matchers"],
+    }
+    for script, argv in cases.items():
+        bench = pipeline_script(script)
+        ran = []
+        monkeypatch.setattr(bench, "run_one" if "sfm" in script else "run", ran.append)
+        work = ["--work", str(tmp_path / "work")]
+        with pytest.raises(DataError, match=f"--output {tmp_path} is a folder"):
+            bench.main([*argv, *work, "--output", str(tmp_path)])
+        below_a_file = tmp_path / "a_file" / "r.json"
+        message = f"--output {below_a_file} lies under the file .*a_file, not a folder"
+        with pytest.raises(DataError, match=message):
+            bench.main([*argv, *work, "--output", str(below_a_file)])
+        assert ran == [] and not (tmp_path / "work").exists()
