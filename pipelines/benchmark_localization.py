@@ -41,6 +41,7 @@ from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.io.lists import check_new, write_text
 from oamatcher_sfm.matcher import make_matcher
+from oamatcher_sfm.options import pixels, positive
 from oamatcher_sfm.sfm.localize import LocalizeConfig, Queries, localize
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
 from oamatcher_sfm.sfm.retrieval import (
@@ -337,8 +338,8 @@ def main(argv: list[str] | None = None) -> int:
         help="none: retrieval only",
     )  # fmt: skip
     p.add_argument("--weights", default=base.weights, help="None: shipped; 'random'")
-    p.add_argument("--resize", type=int, default=base.resize)
-    p.add_argument("--num-db", type=int, default=base.num_db)
+    p.add_argument("--resize", type=pixels, default=base.resize)
+    p.add_argument("--num-db", type=positive, default=base.num_db)
     p.add_argument("--retrieval", nargs="*", default=list(base.retrieval))
     p.add_argument(
         "--query-crop", type=float, default=base.query_crop,

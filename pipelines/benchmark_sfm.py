@@ -41,6 +41,7 @@ from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.io.lists import check_new, write_text
+from oamatcher_sfm.options import pixels, positive_or_all
 from oamatcher_sfm.sfm.mapping import MAPPERS
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
 from oamatcher_sfm.sfm.upright import UPRIGHT_MODES
@@ -144,13 +145,14 @@ def main(argv: list[str] | None = None) -> int:
         help="oamatcher-fp32 / oamatcher-bf16: oamatcher in that precision",
     )  # fmt: skip
     parser.add_argument("--weights", default=None, help="None: shipped; 'random'")
-    parser.add_argument("--resize", type=int, default=None, help="oamatcher")
+    parser.add_argument("--resize", type=pixels, default=None, help="oamatcher")
     parser.add_argument(
         "--max-matches",
-        default=str(ReconstructConfig().max_matches),
+        type=positive_or_all,
+        default=ReconstructConfig().max_matches,
         help="oamatcher: matches refined per pair, or 'all'",
     )
-    parser.add_argument("--sift-resize", type=int, default=None, help="None: full")
+    parser.add_argument("--sift-resize", type=pixels, default=None, help="None: full")
     parser.add_argument(
         "--scale-search", type=float, nargs="+", default=(), metavar="R",
         help="oamatcher: relative scales each pair is also matched at",
@@ -178,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     base = replace(base, match=replace(base.match, upright=upright))
     conf = replace(
         base, weights=args.weights, resize_max=args.resize, device=args.device,
-        max_matches=None if args.max_matches == "all" else int(args.max_matches),
+        max_matches=args.max_matches,
         mapper=replace(base.mapper, mapper=args.mapper), overwrite=True,
         progress=False,
     )  # fmt: skip

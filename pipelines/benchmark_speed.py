@@ -40,6 +40,7 @@ from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.io.lists import check_new, write_text
 from oamatcher_sfm.model.oamatcher import MatchOptions
+from oamatcher_sfm.options import positive
 
 ROOT = Path(__file__).resolve().parents[1]
 PAIR = ROOT.parent / "shared" / "data" / "homography" / "graf"
@@ -451,18 +452,6 @@ def _spawn(spec: dict) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def positive_int(text: str) -> int:
-    """An argparse type: a whole number of 1 or more (0 timed runs would report
-    an infinite time and a NaN speed-up)."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of 1 or more")
-    return value
-
-
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--worker", help=argparse.SUPPRESS)
@@ -472,7 +461,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--peer-sizes", nargs="*", default=["640x480"])
     p.add_argument("--naive-size", default="1600x1200", help="'' to skip")
     p.add_argument("--oa", choices=["all", "model"], default="all")
-    p.add_argument("--repeats", type=positive_int, default=3, help="timed runs")
+    p.add_argument("--repeats", type=positive, default=3, help="timed runs")
     p.add_argument("--agreement-threshold", type=float, default=0.0)
     p.add_argument("--threads", type=int, default=0, help="0: torch default")
     p.add_argument("--out", type=Path, help="also write the JSON here")

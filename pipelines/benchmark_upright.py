@@ -25,6 +25,7 @@ from oamatcher_sfm.eval.pose import evaluate_pair, megadepth, summarize
 from oamatcher_sfm.io.geometry import f_inliers
 from oamatcher_sfm.io.images import read_image
 from oamatcher_sfm.matcher import make_matcher
+from oamatcher_sfm.options import pixels, positive
 from oamatcher_sfm.sfm.upright import UprightConfig, search_turns, turn, unturn_points
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,14 +98,16 @@ def run(args) -> dict:
     return out
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--weights", help="checkpoint (default: the shipped one)")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--resize", type=int, default=640)
-    p.add_argument("--max-pairs", type=int, default=6, help="first N pairs per scene")
+    p.add_argument("--resize", type=pixels, default=640)
+    p.add_argument(
+        "--max-pairs", type=positive, default=6, help="first N pairs per scene"
+    )
     p.add_argument("--min-inliers", type=int, default=UprightConfig().min_inliers)
-    print(to_json(run(p.parse_args())))
+    print(to_json(run(p.parse_args(argv))))
 
 
 if __name__ == "__main__":

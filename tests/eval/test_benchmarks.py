@@ -63,9 +63,7 @@ def test_benchmark_speed_prints_strict_json_and_refuses_zero_repeats(
     with pytest.raises(SystemExit) as stop:
         bench.main(["--repeats", "0", "--real-only"])
     assert stop.value.code == 2
-    assert (
-        "--repeats: '0' is not a whole number of 1 or more" in capsys.readouterr().err
-    )
+    assert "argument --repeats: must be 1 or more, got 0" in capsys.readouterr().err
     with pytest.raises(DataError, match="--out .* is a folder"):
         bench.main(["--real-only", "--out", str(tmp_path)])
     # a configuration that never ran a pair: no time, no speed-up
@@ -129,3 +127,15 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_scene_runs(
         with pytest.raises(DataError, match=message):
             bench.main([*argv, *work, "--output", str(below_a_file)])
         assert ran == [] and not (tmp_path / "work").exists()
+
+
+def test_numeric_options_are_one_sentence_at_parse_time(pipeline_script, capsys):
+    cases = {
+        "benchmark_sfm": (["--max-matches", "many"], "--max-matches: 'many' is not"),
+        "benchmark_upright": (["--max-pairs", "0"], "--max-pairs: must be 1 or more"),
+        "benchmark_localization": (["--num-db", "0"], "--num-db: must be 1 or more"),
+    }
+    for script, (argv, message) in cases.items():
+        with pytest.raises(SystemExit) as stop:
+            pipeline_script(script).main(argv)
+        assert stop.value.code == 2 and message in capsys.readouterr().err
