@@ -328,6 +328,19 @@ def run(conf: BenchConfig) -> dict:
     return report
 
 
+def crop_fraction(text: str) -> float:
+    """An argparse type for --query-crop: a number above 0, up to 1 (no crop)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 < value <= 1:  # NaN fails too
+        raise argparse.ArgumentTypeError(
+            f"must be a fraction above 0 and up to 1 (the whole query), got {text}"
+        )
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     base = BenchConfig()
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -335,14 +348,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", nargs="+", default=list(base.scenes))
     p.add_argument(
         "--matchers", nargs="*", default=list(base.matchers),
-        help="none: retrieval only",
+        choices=("oamatcher", "sift"), help="none: retrieval only",
     )  # fmt: skip
     p.add_argument("--weights", default=base.weights, help="None: shipped; 'random'")
     p.add_argument("--resize", type=pixels, default=base.resize)
     p.add_argument("--num-db", type=positive, default=base.num_db)
-    p.add_argument("--retrieval", nargs="*", default=list(base.retrieval))
     p.add_argument(
-        "--query-crop", type=float, default=base.query_crop,
+        "--retrieval", nargs="*", default=list(base.retrieval), choices=RETRIEVAL
+    )
+    p.add_argument(
+        "--query-crop", type=crop_fraction, default=base.query_crop,
         help="< 1: localize each query's centre cut to this fraction (zoomed views)",
     )  # fmt: skip
     p.add_argument(

@@ -139,3 +139,19 @@ def test_numeric_options_are_one_sentence_at_parse_time(pipeline_script, capsys)
         with pytest.raises(SystemExit) as stop:
             pipeline_script(script).main(argv)
         assert stop.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_localization_options_are_checked_before_the_scenes_run(
+    pipeline_script, capsys
+):
+    main = pipeline_script("benchmark_localization").main
+    cases = (
+        (["--matchers", "superglue"], "--matchers: invalid choice: 'superglue'"),
+        (["--retrieval", "netvlad"], "--retrieval: invalid choice: 'netvlad'"),
+        (["--query-crop", "0"], "--query-crop: must be a fraction above 0"),
+        (["--query-crop", "1.5"], "--query-crop: must be a fraction above 0"),
+    )
+    for argv, message in cases:
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        assert stop.value.code == 2 and message in capsys.readouterr().err
