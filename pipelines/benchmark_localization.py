@@ -36,7 +36,7 @@ import numpy as np
 import pycolmap
 
 from oamatcher_sfm.cli import run_script
-from oamatcher_sfm.errors import OAMatcherError
+from oamatcher_sfm.errors import DataError, OAMatcherError
 from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.io.lists import check_new, write_text
@@ -95,10 +95,26 @@ def relevant_pairs(scene: Path, prefix: str = "", max_angle: float | None = None
 
 
 def _link(names: list[str], src: Path, dest: Path) -> Path:
+    """`dest` holding a link to each of `names` in `src`, and nothing else.
+
+    Targets are absolute (a relative --data would make links relative to `dest`),
+    and a link left by a run on other data or other images is replaced or removed.
+
+    Raises:
+        DataError: `dest` holds a file that is not a link (not this script's).
+    """
     dest.mkdir(parents=True, exist_ok=True)
+    for entry in dest.iterdir():
+        if not entry.is_symlink():
+            raise DataError(
+                f"{entry} is not a link this benchmark made; remove it or pass "
+                "another --work"
+            )
+        if entry.name not in names or entry.readlink() != (src / entry.name).absolute():
+            entry.unlink()
     for n in names:
-        if not (dest / n).exists():
-            os.symlink(src / n, dest / n)
+        if not (dest / n).is_symlink():
+            os.symlink((src / n).absolute(), dest / n)
     return dest
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -155,3 +156,24 @@ def test_localization_options_are_checked_before_the_scenes_run(
         with pytest.raises(SystemExit) as stop:
             main(argv)
         assert stop.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_localization_links_images_by_absolute_paths_and_drops_stale_links(
+    shared_data, tmp_path, pipeline_script, monkeypatch
+):
+    link = pipeline_script("benchmark_localization")._link
+    images = shared_data / "strecha" / "Herz-Jesus-P8" / "images"
+    old = tmp_path / "old"
+    old.mkdir()
+    for name in ("0000.jpg", "0005.jpg"):
+        (old / name).write_bytes(b"other data")
+    dest = link(["0000.jpg", "0005.jpg"], old, tmp_path / "db")  # an earlier run
+    monkeypatch.chdir(images.parent)
+    link(["0000.jpg", "0001.jpg"], Path("images"), dest)  # --data given relative
+    assert sorted(p.name for p in dest.iterdir()) == ["0000.jpg", "0001.jpg"]
+    for name in ("0000.jpg", "0001.jpg"):
+        assert (dest / name).readlink() == images / name
+        assert (dest / name).read_bytes() == (images / name).read_bytes()
+    (dest / "notes.txt").write_text("mine")
+    with pytest.raises(DataError, match="notes.txt is not a link this benchmark"):
+        link(["0000.jpg"], images, dest)
