@@ -43,6 +43,7 @@ from oamatcher_sfm.io.lists import check_new, write_text
 from oamatcher_sfm.matcher import make_matcher
 from oamatcher_sfm.options import pixels, positive
 from oamatcher_sfm.sfm.localize import LocalizeConfig, Queries, localize
+from oamatcher_sfm.sfm.output import OutputLock
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
 from oamatcher_sfm.sfm.retrieval import (
     ImageSet,
@@ -399,9 +400,10 @@ def main(argv: list[str] | None = None) -> int:
         query_crop=args.query_crop, scale_search=tuple(args.scale_search),
     )  # fmt: skip
     start = time.perf_counter()
-    report = run(conf)
-    report["time_s"] = round(time.perf_counter() - start, 1)
-    write_text(args.output, to_json(report))  # a recall of no query: null
+    with OutputLock(conf.work, ".benchmark_localization.lock", "--work"):
+        report = run(conf)  # one benchmark per --work (its links, its runs)
+        report["time_s"] = round(time.perf_counter() - start, 1)
+        write_text(args.output, to_json(report))  # a recall of no query: null
     print(to_json(report["summary"]))
     print(f"-> {args.output}")
     return 0

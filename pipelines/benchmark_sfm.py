@@ -43,6 +43,7 @@ from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.io.lists import check_new, write_text
 from oamatcher_sfm.options import pixels, positive_or_all
 from oamatcher_sfm.sfm.mapping import MAPPERS
+from oamatcher_sfm.sfm.output import OutputLock
 from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
 from oamatcher_sfm.sfm.upright import UPRIGHT_MODES
 
@@ -202,15 +203,18 @@ def main(argv: list[str] | None = None) -> int:
     out = args.output or args.work / "benchmark_sfm.json"
     check_new(out, True, "--output")  # before the scenes run, not after them
     report = {"config": config, "scenes": {}}
-    for name in names:
-        report["scenes"][name] = {
-            m: run_one(args.data / name, m, args.work / name / m, conf, args)
-            for m in args.matchers
-        }
-        if not (args.data / name / "sparse_gt").is_dir():
-            against_sift(report["scenes"][name], args.work / name)
-        print(to_json({name: report["scenes"][name]}, indent=None), flush=True)
-    write_text(out, to_json(report))
+    # one benchmark per --work: a second would fail every scene on the locks of
+    # the first one's runs, then replace its report with those errors
+    with OutputLock(args.work, ".benchmark_sfm.lock", "--work"):
+        for name in names:
+            report["scenes"][name] = {
+                m: run_one(args.data / name, m, args.work / name / m, conf, args)
+                for m in args.matchers
+            }
+            if not (args.data / name / "sparse_gt").is_dir():
+                against_sift(report["scenes"][name], args.work / name)
+            print(to_json({name: report["scenes"][name]}, indent=None), flush=True)
+        write_text(out, to_json(report))
     print(f"wrote {out}")
     return 0
 

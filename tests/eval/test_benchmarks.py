@@ -177,3 +177,24 @@ def test_localization_links_images_by_absolute_paths_and_drops_stale_links(
     (dest / "notes.txt").write_text("mine")
     with pytest.raises(DataError, match="notes.txt is not a link this benchmark"):
         link(["0000.jpg"], images, dest)
+
+
+def test_a_second_benchmark_into_one_work_folder_is_refused_before_it_runs(
+    tmp_path, pipeline_script, monkeypatch
+):
+    from oamatcher_sfm.sfm.output import OutputLock
+
+    work = tmp_path / "work"
+    cases = {
+        "benchmark_sfm": ["--scenes", "Herz-Jesus-P8", "--matchers", "sift"],
+        "benchmark_localization": ["--scenes", "Herz-Jesus-P8", "--matchers"],
+    }
+    for script, argv in cases.items():
+        bench = pipeline_script(script)
+        ran = []
+        monkeypatch.setattr(bench, "run_one" if "sfm" in script else "run", ran.append)
+        out = tmp_path / f"{script}.json"
+        with OutputLock(work, f".{script}.lock"):  # the first benchmark, running
+            with pytest.raises(DataError, match=f"--work {work} is .* another run"):
+                bench.main([*argv, "--work", str(work), "--output", str(out)])
+        assert ran == [] and not out.exists()
