@@ -19,6 +19,7 @@ from pathlib import Path
 
 from oamatcher_sfm.cli import main as cli
 from oamatcher_sfm.cli import run_script
+from oamatcher_sfm.matcher import MATCHERS
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -79,10 +80,12 @@ def run(
     return 0
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--output", type=Path, default=ROOT / "outputs" / "eval")
-    parser.add_argument("--matchers", nargs="+", default=["sift", "oamatcher"])
+    parser.add_argument(
+        "--matchers", nargs="+", default=["sift", "oamatcher"], choices=MATCHERS
+    )
     parser.add_argument(
         "--weights", help="OAMatcher checkpoint (default: the shipped one)"
     )
@@ -90,7 +93,7 @@ def main() -> int:
     parser.add_argument(
         "--overwrite", action="store_true", help="rematch OAMatcher (new checkpoint)"
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     return run(args.output, args.matchers, args.weights, args.device, args.overwrite)
 
 

@@ -198,3 +198,17 @@ def test_a_second_benchmark_into_one_work_folder_is_refused_before_it_runs(
             with pytest.raises(DataError, match=f"--work {work} is .* another run"):
                 bench.main([*argv, "--work", str(work), "--output", str(out)])
         assert ran == [] and not out.exists()
+
+
+def test_eval_scripts_refuse_an_unknown_matcher_before_the_first_one_runs(
+    pipeline_script, monkeypatch, capsys
+):
+    # eval_homography imports eval_pose as its neighbour, as when run as a script
+    monkeypatch.syspath_prepend(str(Path(__file__).parents[2] / "pipelines"))
+    for script in ("eval_pose", "eval_homography"):
+        bench = pipeline_script(script)
+        monkeypatch.setattr(bench, "run", lambda *args: pytest.fail("it ran"))
+        with pytest.raises(SystemExit) as stop:
+            bench.main(["--matchers", "sift", "superpoint"])
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and "invalid choice: 'superpoint'" in err
