@@ -133,6 +133,9 @@ def main(argv: list[str] | None = None) -> int:
         help="steps between validations (paper steps cost ~3.4x small ones)",
     )
     args = p.parse_args(argv)
+    above = next((d for d in (args.out, *args.out.parents) if d.exists()), None)
+    if above is not None and not above.is_dir():  # before two runs start
+        p.error(f"--out {args.out} cannot be a folder: {above} is a file")
     procs = {
         name: start(name, args.out / name, args.minutes, every)
         for name, every in zip(PRESETS, args.validate_every, strict=True)

@@ -114,6 +114,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
     p.add_argument("--threads", type=int, default=None)
     args = p.parse_args(argv)
+    named = ("shipped", "random")
+    missing = [w for w in args.weights if w not in named and not Path(w).is_file()]
+    if missing:  # before the first checkpoint's pairs, not after them
+        p.error(
+            f"--weights {missing[0]} is not a file; pass .pt files, shipped, random"
+        )
     sets: dict[str, tuple[list[Pair], tuple[int, int] | None]] = {}
     if args.scenes.is_dir() and args.per_scene > 0:
         sets[args.scenes.name] = (scene_pairs(args.scenes, args.per_scene), None)

@@ -212,3 +212,21 @@ def test_eval_scripts_refuse_an_unknown_matcher_before_the_first_one_runs(
             bench.main(["--matchers", "sift", "superpoint"])
         err = capsys.readouterr().err
         assert stop.value.code == 2 and "invalid choice: 'superpoint'" in err
+
+
+def test_scripts_refuse_a_bad_path_before_the_first_run(
+    tmp_path, pipeline_script, capsys
+):
+    (tmp_path / "a_file").write_text("")
+    stats = pipeline_script("match_statistics")
+    stats.make = lambda *args: pytest.fail("a checkpoint was loaded")
+    with pytest.raises(SystemExit) as stop:
+        stats.main(["--weights", "shipped", str(tmp_path / "none.pt")])
+    assert stop.value.code == 2
+    assert f"--weights {tmp_path / 'none.pt'} is not a file" in capsys.readouterr().err
+    presets = pipeline_script("compare_presets")
+    presets.start = lambda *args: pytest.fail("a training run started")
+    with pytest.raises(SystemExit) as stop:
+        presets.main(["--out", str(tmp_path / "a_file" / "runs")])
+    assert stop.value.code == 2
+    assert f"{tmp_path / 'a_file'} is a file" in capsys.readouterr().err
