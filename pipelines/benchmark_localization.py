@@ -385,7 +385,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--output", type=Path, default=base.work / "results.json")
     args = p.parse_args(argv)
     strecha = args.data / "strecha"
-    missing = [s for s in args.scenes if not (strecha / s / "sparse_gt").is_dir()]
+    missing = [
+        s
+        for s in args.scenes
+        if not all((strecha / s / d).is_dir() for d in ("images", "sparse_gt"))
+    ]
     if missing:  # checked before any scene is reconstructed
         p.error(
             f"no scene {', '.join(missing)} with images/ and sparse_gt/ in {strecha}; "

@@ -230,3 +230,21 @@ def test_scripts_refuse_a_bad_path_before_the_first_run(
         presets.main(["--out", str(tmp_path / "a_file" / "runs")])
     assert stop.value.code == 2
     assert f"{tmp_path / 'a_file'} is a file" in capsys.readouterr().err
+
+
+def test_localization_refuses_a_scene_without_images_before_any_runs(
+    shared_data, tmp_path, pipeline_script, capsys
+):
+    scene = tmp_path / "data" / "strecha" / "Herz-Jesus-P8"
+    shutil.copytree(
+        shared_data / "strecha" / "Herz-Jesus-P8" / "sparse_gt", scene / "sparse_gt"
+    )
+    main = pipeline_script("benchmark_localization").main
+    argv = ["--data", str(tmp_path / "data"), "--scenes", "Herz-Jesus-P8"]
+    with pytest.raises(SystemExit) as stop:
+        main([*argv, "--work", str(tmp_path / "work")])
+    assert stop.value.code == 2
+    assert (
+        "no scene Herz-Jesus-P8 with images/ and sparse_gt/" in capsys.readouterr().err
+    )
+    assert not (tmp_path / "work").exists()
