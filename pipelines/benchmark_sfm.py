@@ -199,6 +199,12 @@ def main(argv: list[str] | None = None) -> int:
             if missing
             else f"no scene with sparse_gt/ in {args.data}; pass --data or --scenes"
         )
+    no_gt = [n for n in names if not (args.data / n / "sparse_gt").is_dir()]
+    if args.gt_intrinsics and no_gt:
+        parser.error(
+            f"--gt-intrinsics needs sparse_gt/, which {', '.join(no_gt)} in "
+            f"{args.data} lacks; leave it out or drop those --scenes"
+        )
     config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
     out = args.output or args.work / "benchmark_sfm.json"
     check_new(out, True, "--output")  # before the scenes run, not after them

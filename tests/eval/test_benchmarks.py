@@ -248,3 +248,17 @@ def test_localization_refuses_a_scene_without_images_before_any_runs(
         "no scene Herz-Jesus-P8 with images/ and sparse_gt/" in capsys.readouterr().err
     )
     assert not (tmp_path / "work").exists()
+
+
+def test_gt_intrinsics_without_a_ground_truth_is_refused_before_any_scene_runs(
+    shared_data, tmp_path, pipeline_script, capsys
+):
+    bench = pipeline_script("benchmark_sfm")
+    bench.run_one = lambda *args: pytest.fail("a scene ran")
+    argv = ["--data", str(shared_data / "sfm"), "--scenes", "sacre_coeur"]
+    with pytest.raises(SystemExit) as stop:
+        bench.main([*argv, "--gt-intrinsics", "--work", str(tmp_path / "work")])
+    assert stop.value.code == 2
+    assert (
+        "--gt-intrinsics needs sparse_gt/, which sacre_coeur" in capsys.readouterr().err
+    )
