@@ -90,9 +90,21 @@ def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, ar
     # a failed run keeps the model of the run it was to replace: not this one's
     model = output / "sparse" / "0"
     if "error" not in result and model.is_dir() and (scene / "sparse_gt").is_dir():
-        acc = compare_to_ground_truth(output / "sparse" / "0", scene / "sparse_gt")
-        result.update({k: acc.get(k) for k in ACC})
+        result.update(accuracy(model, scene / "sparse_gt"))
     return result
+
+
+def accuracy(model: Path, gt: Path, suffix: str = "") -> dict:
+    """The `ACC` figures of `model` against `gt` (keys + `suffix`), or, where they
+    cannot be computed (collinear centres, a GT without poses), `None` for each and
+    the reason as `accuracy_error` + `suffix`: the other scenes still run."""
+    try:
+        acc = compare_to_ground_truth(model, gt)
+    except OAMatcherError as err:
+        return {f"{k}{suffix}": None for k in ACC} | {
+            f"accuracy_error{suffix}": str(err)
+        }
+    return {f"{k}{suffix}": acc.get(k) for k in ACC}
 
 
 SUMMARIES = ("summary.failed.json", "summary.json")
@@ -132,8 +144,7 @@ def against_sift(runs: dict, work: Path) -> None:
     for matcher, result in runs.items():
         model = work / matcher / "sparse" / "0"
         if matcher != "sift" and "error" not in result and model.is_dir():
-            acc = compare_to_ground_truth(model, ref)
-            result.update({f"{k}_vs_sift": acc.get(k) for k in ACC})
+            result.update(accuracy(model, ref, "_vs_sift"))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -262,3 +262,25 @@ def test_gt_intrinsics_without_a_ground_truth_is_refused_before_any_scene_runs(
     assert (
         "--gt-intrinsics needs sparse_gt/, which sacre_coeur" in capsys.readouterr().err
     )
+
+
+def test_an_accuracy_that_cannot_be_computed_is_null_with_its_reason(
+    shared_data, tmp_path, pipeline_script, monkeypatch
+):
+    bench = pipeline_script("benchmark_sfm")
+    scene = shared_data / "strecha" / "Herz-Jesus-P8"
+    output = tmp_path / "work" / "sift"
+
+    def reconstructs(images, out, conf):
+        _finished_run(out, scene / "sparse_gt")
+        return json.loads((out / "summary.json").read_text())
+
+    def degenerate(model, gt):
+        raise DataError("the camera centres are degenerate (collinear); cannot align")
+
+    monkeypatch.setattr(bench, "reconstruct", reconstructs)
+    monkeypatch.setattr(bench, "compare_to_ground_truth", degenerate)
+    args = bench.argparse.Namespace(gt_intrinsics=False, sift_resize=None)
+    result = bench.run_one(scene, "sift", output, bench.ReconstructConfig(), args)
+    assert result["registered"] == 8 and result["center_error_median"] is None
+    assert result["accuracy_error"].startswith("the camera centres are degenerate")
