@@ -257,7 +257,10 @@ def bench_matcher(
     }  # fmt: skip
     out["sfm"]["time_s"] = round(time.perf_counter() - start, 1)
     model = pycolmap.Reconstruction(str(work / name / "sparse" / "0"))
-    align = compare_to_ground_truth(model, gt)
+    try:
+        align = compare_to_ground_truth(model, gt)
+    except OAMatcherError as err:  # collinear centres: the other scenes still run
+        align = {"aligned": False, "reason": str(err)}
     out["sfm"]["alignment"] = {
         k: align.get(k)
         for k in ("aligned", "num_aligned_inliers", "scale", "center_error_median",
@@ -265,7 +268,9 @@ def bench_matcher(
     }  # fmt: skip
     if not align.get("aligned"):
         out["recall"] = recall_table([None] * len(queries))
-        out["error"] = "model could not be aligned to GT (< 3 registered images)"
+        out["error"] = "model could not be aligned to GT: " + align.get(
+            "reason", "< 3 registered images"
+        )
         return out
     gt_images = {im.name: im for im in gt.images.values()}
     cameras = {q: gt.cameras[gt_images[q].camera_id] for q in queries}

@@ -284,3 +284,30 @@ def test_an_accuracy_that_cannot_be_computed_is_null_with_its_reason(
     result = bench.run_one(scene, "sift", output, bench.ReconstructConfig(), args)
     assert result["registered"] == 8 and result["center_error_median"] is None
     assert result["accuracy_error"].startswith("the camera centres are degenerate")
+
+
+def test_localization_goes_on_past_a_model_it_cannot_align(
+    shared_data, tmp_path, pipeline_script, monkeypatch
+):
+    import pycolmap
+
+    bench = pipeline_script("benchmark_localization")
+    gt_dir = shared_data / "strecha" / "Herz-Jesus-P8" / "sparse_gt"
+
+    def reconstructs(images, out, conf, matcher=None):
+        _finished_run(out, gt_dir)
+        return {"registered": 8}
+
+    def degenerate(model, gt):
+        raise DataError("the camera centres are degenerate (collinear); cannot align")
+
+    monkeypatch.setattr(bench, "reconstruct", reconstructs)
+    monkeypatch.setattr(bench, "compare_to_ground_truth", degenerate)
+    conf = bench.BenchConfig(work=tmp_path)
+    gt = pycolmap.Reconstruction(str(gt_dir))
+    out = bench.bench_matcher("sift", conf, ["0001.jpg"], gt, tmp_path)
+    assert out["error"] == (
+        "model could not be aligned to GT: the camera centres are degenerate "
+        "(collinear); cannot align"
+    )
+    assert out["recall"] == {"0.25m,2deg": 0.0, "0.5m,5deg": 0.0, "5.0m,10deg": 0.0}
