@@ -7,11 +7,14 @@ centres (`eval.sfm_accuracy.compare_to_ground_truth`). A scene named in `--scene
 without `sparse_gt/` (`sfm/sacre_coeur`, a collection of `train_scenes`) is compared
 to SIFT's model of the same run instead when SIFT ran (keys `*_vs_sift`: a pseudo
 ground truth, as MegaDepth's are SIFT reconstructions, so it favours SIFT).
-Writes one JSON:
+Writes one JSON, again after each scene (`finished` false until the last one, so
+an interrupted benchmark keeps the scenes it ran; a rerun reuses the oamatcher
+runs' match caches, raw_matches.h5):
 
-    {"config": {...}, "scenes": {scene: {matcher: {registered, num_images,
-     points3D, mean_track_length, mean_reprojection_error, center_error_median,
-     center_error_rel_median, rotation_error_median, time_s, error}}}}
+    {"config": {...}, "finished": bool, "scenes": {scene: {matcher: {registered,
+     num_images, points3D, mean_track_length, mean_reprojection_error,
+     center_error_median, center_error_rel_median, rotation_error_median, time_s,
+     error}}}}
 
     python pipelines/benchmark_sfm.py --weights random --resize 320   # plumbing
     python pipelines/benchmark_sfm.py                                  # shipped model
@@ -219,11 +222,11 @@ def main(argv: list[str] | None = None) -> int:
     config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
     out = args.output or args.work / "benchmark_sfm.json"
     check_new(out, True, "--output")  # before the scenes run, not after them
-    report = {"config": config, "scenes": {}}
+    report = {"config": config, "finished": False, "scenes": {}}
     # one benchmark per --work: a second would fail every scene on the locks of
     # the first one's runs, then replace its report with those errors
     with OutputLock(args.work, ".benchmark_sfm.lock", "--work"):
-        for name in names:
+        for done, name in enumerate(names, 1):
             report["scenes"][name] = {
                 m: run_one(args.data / name, m, args.work / name / m, conf, args)
                 for m in args.matchers
@@ -231,7 +234,8 @@ def main(argv: list[str] | None = None) -> int:
             if not (args.data / name / "sparse_gt").is_dir():
                 against_sift(report["scenes"][name], args.work / name)
             print(to_json({name: report["scenes"][name]}, indent=None), flush=True)
-        write_text(out, to_json(report))
+            # after each scene: an interrupted benchmark keeps the scenes it ran
+            write_text(out, to_json(report | {"finished": done == len(names)}))
     print(f"wrote {out}")
     return 0
 

@@ -311,3 +311,26 @@ def test_localization_goes_on_past_a_model_it_cannot_align(
         "(collinear); cannot align"
     )
     assert out["recall"] == {"0.25m,2deg": 0.0, "0.5m,5deg": 0.0, "5.0m,10deg": 0.0}
+
+
+def test_an_interrupted_benchmark_keeps_the_scenes_it_ran(
+    tmp_path, pipeline_script, monkeypatch
+):
+    bench = pipeline_script("benchmark_sfm")
+
+    def run_one(scene, matcher, output, conf, args):
+        if scene.name == "fountain-P11":
+            raise KeyboardInterrupt
+        return {"registered": 8}
+
+    monkeypatch.setattr(bench, "run_one", run_one)
+    out = tmp_path / "sfm.json"
+    argv = ["--scenes", "Herz-Jesus-P8", "fountain-P11", "--matchers", "sift"]
+    with pytest.raises(KeyboardInterrupt):
+        bench.main([*argv, "--work", str(tmp_path / "work"), "--output", str(out)])
+    report = _strict(out.read_text())
+    assert report["finished"] is False
+    assert report["scenes"] == {"Herz-Jesus-P8": {"sift": {"registered": 8}}}
+    monkeypatch.setattr(bench, "run_one", lambda *args: {"registered": 11})
+    bench.main([*argv, "--work", str(tmp_path / "work"), "--output", str(out)])
+    assert _strict(out.read_text())["finished"] is True
