@@ -108,18 +108,24 @@ def test_benchmark_reports_are_strict_json_where_a_figure_is_missing(
     }
 
 
-def test_an_output_that_cannot_be_written_is_refused_before_any_scene_runs(
-    tmp_path, pipeline_script, monkeypatch
-):
-    (tmp_path / "a_file").write_text("")
+def _stubbed_benchmarks(pipeline_script, monkeypatch):
+    """(name, module, argv, runs) of the two SfM benchmarks, each with the
+    function that runs a scene replaced by one that records its call in runs."""
     cases = {
         "benchmark_sfm": ["--scenes", "Herz-Jesus-P8", "--matchers", "sift"],
         "benchmark_localization": ["--scenes", "Herz-Jesus-P8", "--matchers"],
     }
     for script, argv in cases.items():
-        bench = pipeline_script(script)
-        ran = []
+        bench, ran = pipeline_script(script), []
         monkeypatch.setattr(bench, "run_one" if "sfm" in script else "run", ran.append)
+        yield script, bench, argv, ran
+
+
+def test_an_output_that_cannot_be_written_is_refused_before_any_scene_runs(
+    tmp_path, pipeline_script, monkeypatch
+):
+    (tmp_path / "a_file").write_text("")
+    for _, bench, argv, ran in _stubbed_benchmarks(pipeline_script, monkeypatch):
         work = ["--work", str(tmp_path / "work")]
         with pytest.raises(DataError, match=f"--output {tmp_path} is a folder"):
             bench.main([*argv, *work, "--output", str(tmp_path)])
@@ -185,14 +191,7 @@ def test_a_second_benchmark_into_one_work_folder_is_refused_before_it_runs(
     from oamatcher_sfm.sfm.output import OutputLock
 
     work = tmp_path / "work"
-    cases = {
-        "benchmark_sfm": ["--scenes", "Herz-Jesus-P8", "--matchers", "sift"],
-        "benchmark_localization": ["--scenes", "Herz-Jesus-P8", "--matchers"],
-    }
-    for script, argv in cases.items():
-        bench = pipeline_script(script)
-        ran = []
-        monkeypatch.setattr(bench, "run_one" if "sfm" in script else "run", ran.append)
+    for script, bench, argv, ran in _stubbed_benchmarks(pipeline_script, monkeypatch):
         out = tmp_path / f"{script}.json"
         with OutputLock(work, f".{script}.lock"):  # the first benchmark, running
             with pytest.raises(DataError, match=f"--work {work} is .* another run"):
