@@ -85,9 +85,14 @@ class OutputLock:
             "command": " ".join(sys.argv),
         }
         self.taken_over: str | None = None
+        # the folders this lock makes, deepest first: removed again if left empty
+        self.made: list[Path] = []
 
     def __enter__(self) -> OutputLock:
         try:
+            self.made = [
+                p for p in (self.output, *self.output.parents) if not p.exists()
+            ]
             self.output.mkdir(parents=True, exist_ok=True)
             self._acquire()
         except PermissionError as err:
@@ -143,6 +148,11 @@ class OutputLock:
     def __exit__(self, *exc) -> None:
         if _read_lock(self.path) == self.info:
             self.path.unlink(missing_ok=True)
+        for folder in self.made:  # a run refused or stopped before writing leaves none
+            try:
+                folder.rmdir()
+            except OSError:  # not empty (the run wrote there), or gone
+                break
 
 
 def finished(output: Path) -> bool:

@@ -13,6 +13,7 @@ import pytest
 from oamatcher_sfm.cli import main
 from oamatcher_sfm.data.sample import ensure_sample
 from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.sfm.output import OutputLock
 
 LOCK = ".oamatcher-sfm.lock"
 
@@ -248,3 +249,20 @@ def test_triangulate_takes_a_run_as_reference_as_export_and_localize_do(
     summary = json.loads((tmp_path / "tri" / "summary.json").read_text())
     assert summary["reference"] == str(run / "sparse" / "0")
     assert summary["images_dir"] == str(run / "images")
+
+
+def test_a_run_that_writes_nothing_leaves_no_folder_behind(tmp_path):
+    # a localize refused for a missing model made newdir/sub and left them empty
+    out = tmp_path / "newdir" / "sub"
+    with pytest.raises(DataError, match="refused"):
+        with OutputLock(out):
+            assert out.is_dir()
+            raise DataError("refused")
+    assert not (tmp_path / "newdir").exists()
+    with OutputLock(out):  # one that writes keeps its folder, the lock gone
+        (out / "result.txt").write_text("x")
+    assert sorted(p.name for p in out.iterdir()) == ["result.txt"]
+    (tmp_path / "mine").mkdir()
+    with OutputLock(tmp_path / "mine"):  # a folder it did not make stays
+        pass
+    assert (tmp_path / "mine").is_dir()
