@@ -226,7 +226,7 @@ def test_an_interrupted_export_leaves_the_folder_as_it_was(
     with monkeypatch.context() as patch:
         patch.setattr(export, "scene_info_of", interrupted)
         assert _export(capsys, root, out, "scene-info", *args)[0] == 130
-    assert list(out.iterdir()) == []
+    assert not out.exists()  # as it was: the export made the folder, and removed it
     assert _export(capsys, root, out, "scene-info", *args)[0] == 0  # the same again
     before = (out / "scene_info.npz").read_bytes()
     with monkeypatch.context() as patch:  # an --overwrite cut short keeps the last
@@ -288,7 +288,7 @@ def test_a_scene_info_without_a_pair_is_refused(scene, tmp_path, capsys):
     rc, cap = _export(capsys, root, out, "scene-info", *args)
     assert rc == 2 and cap.err.count("\n") == 1
     assert "no two images of the model in" in cap.err and "see 61 3D points" in cap.err
-    assert list(out.iterdir()) == []  # not even the undistorted images
+    assert not out.exists()  # not even the undistorted images, nor the folder
 
 
 def test_images_that_do_not_fit_the_cameras_are_one_sentence(scene, tmp_path):
