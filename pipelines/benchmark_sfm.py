@@ -8,8 +8,10 @@ without `sparse_gt/` (`sfm/sacre_coeur`, a collection of `train_scenes`) is comp
 to SIFT's model of the same run instead when SIFT ran (keys `*_vs_sift`: a pseudo
 ground truth, as MegaDepth's are SIFT reconstructions, so it favours SIFT).
 Writes one JSON, again after each scene (`finished` false until the last one, so
-an interrupted benchmark keeps the scenes it ran; a rerun reuses the oamatcher
-runs' match caches, raw_matches.h5):
+an interrupted benchmark keeps the scenes it ran). A rerun with the same --work
+reuses each scene's figures that were made from the same scene files, weights and
+options (`<work>/<scene>/<matcher>.result.json`, `eval/scene_results.py`; a failed
+run is tried again), and the oamatcher runs' match caches, raw_matches.h5:
 
     {"config": {...}, "finished": bool, "scenes": {scene: {matcher: {registered,
      num_images, points3D, mean_track_length, mean_reprojection_error,
@@ -34,7 +36,7 @@ import json
 import logging
 import sys
 import zlib  # noqa: F401  (before pycolmap: see oamatcher_sfm.ZLIB_SAFE)
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import pycolmap
@@ -42,6 +44,12 @@ import pycolmap
 from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.export import to_json
+from oamatcher_sfm.eval.scene_results import (
+    files_identity,
+    result_key,
+    reuse_or_run,
+    weights_identity,
+)
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.io.lists import check_new, write_text
 from oamatcher_sfm.options import pixels, positive_or_all
@@ -58,10 +66,9 @@ ACC = ("center_error_median", "center_error_rel_median", "rotation_error_median"
        "registered_fraction")  # fmt: skip
 
 
-def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, args):
-    """Reconstruct one scene with one matcher (`args.sift_resize` for SIFT, the
-    ground-truth intrinsics with `args.gt_intrinsics`); its figures, or the error
-    met."""
+def run_conf(scene: Path, matcher: str, conf: ReconstructConfig, args):
+    """The `ReconstructConfig` of one scene and matcher (`args.sift_resize` for
+    SIFT, the ground-truth intrinsics with `args.gt_intrinsics`)."""
     kind, _, precision = matcher.partition("-")
     conf = replace(conf, matcher=kind, precision=precision or "auto")
     if args.gt_intrinsics:
@@ -79,6 +86,31 @@ def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, ar
     else:
         conf = replace(conf, scale_search=tuple(args.scale_search))
         conf = replace(conf, rectify=args.rectify)
+    return conf
+
+
+def scene_result(scene: Path, matcher: str, output: Path, conf, args) -> dict:
+    """`run_one`'s figures, or those an earlier benchmark stored beside `output`
+    (`<matcher>.result.json`) when made from the same scene files, weights and
+    options (`eval/scene_results.py`)."""
+    run = run_conf(scene, matcher, conf, args)
+    # SIFT on exhaustive pairs never loads the weights: a new checkpoint keeps it
+    uses_weights = run.matcher != "sift" or run.pairs.method != "exhaustive"
+    key = result_key(
+        benchmark="benchmark_sfm",
+        scene=files_identity(scene),
+        matcher=matcher,
+        config=asdict(run if uses_weights else replace(run, weights=None)),
+        weights=weights_identity(run.weights) if uses_weights else None,
+    )
+    path = output.with_name(f"{output.name}.result.json")
+    return reuse_or_run(path, key, lambda: run_one(scene, matcher, output, conf, args))
+
+
+def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, args):
+    """Reconstruct one scene with one matcher (`run_conf`); its figures, or the
+    error met."""
+    conf = run_conf(scene, matcher, conf, args)
     result: dict = {"num_images": len(list((scene / "images").iterdir()))}
     before = _summary_stamps(output)
     try:
@@ -228,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     with OutputLock(args.work, ".benchmark_sfm.lock", "--work"):
         for done, name in enumerate(names, 1):
             report["scenes"][name] = {
-                m: run_one(args.data / name, m, args.work / name / m, conf, args)
+                m: scene_result(args.data / name, m, args.work / name / m, conf, args)
                 for m in args.matchers
             }
             if not (args.data / name / "sparse_gt").is_dir():

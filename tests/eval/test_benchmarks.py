@@ -4,6 +4,7 @@ checks made before any work."""
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 from pathlib import Path
 
@@ -333,3 +334,92 @@ def test_an_interrupted_benchmark_keeps_the_scenes_it_ran(
     monkeypatch.setattr(bench, "run_one", lambda *args: {"registered": 11})
     bench.main([*argv, "--work", str(tmp_path / "work"), "--output", str(out)])
     assert _strict(out.read_text())["finished"] is True
+
+
+def _two_scenes(shared_data, tmp_path):
+    """A --data folder of copies of the two Strecha scenes (their files' stamps
+    are part of what a stored result is keyed on)."""
+    for name in ("Herz-Jesus-P8", "fountain-P11"):
+        shutil.copytree(shared_data / "strecha" / name, tmp_path / "data" / name)
+    return tmp_path / "data"
+
+
+def test_a_rerun_reuses_the_scenes_made_from_the_same_data_weights_and_options(
+    shared_data, tmp_path, pipeline_script, monkeypatch, caplog
+):
+    bench, calls = pipeline_script("benchmark_sfm"), []
+
+    def run_one(scene, matcher, output, conf, args):
+        calls.append((scene.name, matcher))
+        return {"registered": len(calls)}
+
+    monkeypatch.setattr(bench, "run_one", run_one)
+    weights, out = tmp_path / "w.pt", tmp_path / "sfm.json"
+    weights.write_bytes(b"a checkpoint")  # hashed only: the runs are stubbed
+    argv = [
+        "--data",
+        str(_two_scenes(shared_data, tmp_path)),
+        "--weights",
+        str(weights),
+    ]
+    argv += ["--matchers", "oamatcher", "sift", "--work", str(tmp_path / "work")]
+
+    def figures(*options):
+        assert bench.main([*argv, *options, "--output", str(out)]) == 0
+        report = _strict(out.read_text())
+        assert report["finished"] is True
+        return [
+            [r["registered"] for r in s.values()] for s in report["scenes"].values()
+        ]
+
+    assert figures() == [[1, 2], [3, 4]]  # Herz-Jesus-P8, fountain-P11
+    with caplog.at_level(logging.INFO):
+        assert figures() == [[1, 2], [3, 4]] and len(calls) == 4
+    assert caplog.text.count("reused") == 4
+    assert "Herz-Jesus-P8/oamatcher.result.json (same data" in caplog.text
+    weights.write_bytes(b"another checkpoint")  # SIFT never loads it
+    assert figures() == [[5, 2], [6, 4]]
+    assert figures("--max-matches", "100") == [[7, 2], [8, 4]]  # oamatcher's
+    assert figures("--max-matches", "100", "--sift-resize", "320") == [[7, 9], [8, 10]]
+    image = tmp_path / "data" / "fountain-P11" / "images" / "0000.jpg"
+    image.write_bytes(image.read_bytes() + b"\0")  # the data changed: that scene
+    assert figures("--max-matches", "100", "--sift-resize", "320") == [
+        [7, 9],
+        [11, 12],
+    ]
+    assert len(calls) == 12
+
+
+def test_a_corrupt_or_failed_scene_result_is_run_again(
+    shared_data, tmp_path, pipeline_script, monkeypatch, caplog
+):
+    bench, calls = pipeline_script("benchmark_sfm"), []
+
+    def run_one(scene, matcher, output, conf, args):
+        calls.append(scene.name)
+        if len(calls) == 2:  # fountain-P11, first time: an error is not kept
+            return {"registered": 0, "error": "the mapper made no model"}
+        return {"registered": len(calls)}
+
+    monkeypatch.setattr(bench, "run_one", run_one)
+    work, out = tmp_path / "work", tmp_path / "sfm.json"
+    argv = ["--data", str(_two_scenes(shared_data, tmp_path)), "--matchers", "sift"]
+    argv += ["--work", str(work), "--output", str(out)]
+    bench.main(argv)
+    assert calls == ["Herz-Jesus-P8", "fountain-P11"]
+    bench.main(argv)  # the failure tried again, the finished scene reused
+    assert calls == ["Herz-Jesus-P8", "fountain-P11", "fountain-P11"]
+    stored = work / "Herz-Jesus-P8" / "sift.result.json"
+    for broken in (stored.read_text()[:40], '{"key": {}}', "[1, 2]"):
+        stored.write_text(broken)  # cut short, or not a stored result
+        with caplog.at_level(logging.WARNING):
+            bench.main(argv)
+        assert f"{stored} cannot be read" in caplog.text
+        caplog.clear()
+    report = _strict(out.read_text())["scenes"]
+    assert report == {
+        "Herz-Jesus-P8": {"sift": {"registered": 6}},
+        "fountain-P11": {"sift": {"registered": 3}},
+    }
+    assert calls.count("Herz-Jesus-P8") == 4 and calls.count("fountain-P11") == 2
+    assert _strict(stored.read_text())["result"] == {"registered": 6}

@@ -1,0 +1,94 @@
+"""The benchmarks' results of one scene, kept so a rerun reuses what is finished.
+
+A benchmark of pipelines/ stops part way when it is interrupted; its rerun with
+the same --work picks each result up again, but only one made by the same thing:
+every result is stored with the key it was made under (the scene's files, the
+weights' sha256, the options) and reused only under an equal key. One made
+otherwise, a file that cannot be read, or a result that failed is run again. The
+files are written whole or not at all (`io/lists.write_text`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from .. import __version__
+from ..io.images import file_digest
+from ..io.lists import write_text
+from ..matcher import DEFAULT_WEIGHTS
+from .export import to_json
+
+logger = logging.getLogger(__name__)
+
+
+def files_identity(folder: Path) -> list[list[Any]]:
+    """[name relative to `folder`, size, mtime_ns] of each file under it, sorted:
+    what a scene's results are made from, without reading every image."""
+    rows = []
+    for path in sorted(Path(folder).rglob("*")):
+        if path.is_file():
+            stat = path.stat()
+            rows.append([path.relative_to(folder).as_posix(), stat.st_size])
+            rows[-1].append(stat.st_mtime_ns)
+    return rows
+
+
+def weights_identity(weights: str | Path | None) -> str:
+    """The sha256 of the checkpoint `weights` names (None: the shipped one), or
+    "random"; a missing file as "missing PATH" (its run fails with its own
+    message)."""
+    if weights == "random":
+        return "random"
+    path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
+    return file_digest(path) if path.is_file() else f"missing {path}"
+
+
+def result_key(**parts: Any) -> dict[str, Any]:
+    """`parts` as the JSON they are stored as, with the package version."""
+    return json.loads(to_json({"version": __version__, **parts}))
+
+
+def stored_result(path: Path, key: dict[str, Any]) -> dict[str, Any] | None:
+    """The result stored in `path` under `key`; None where there is none, it was
+    made under another key, or the file cannot be read (with a warning)."""
+    if not path.is_file():
+        return None
+    try:
+        stored = json.loads(path.read_text(encoding="utf-8"))
+        old_key, result = stored["key"], stored["result"]
+        if not isinstance(result, dict):
+            raise TypeError(f"the result is a {type(result).__name__}, not an object")
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        logger.warning("%s cannot be read (%s); it is run again", path, err)
+        return None
+    if old_key != key:
+        logger.info("%s was made with other data, weights or options: run again", path)
+        return None
+    return result
+
+
+def reuse_or_run(
+    path: Path, key: dict[str, Any], run: Callable[[], dict[str, Any]]
+) -> dict[str, Any]:
+    """The result stored in `path` under `key` (logged as reused), else `run()`'s,
+    stored there under `key` unless it failed (an `error` in it or its values):
+    a rerun tries a failure again."""
+    result = stored_result(path, key)
+    if result is not None:
+        logger.info("reused %s (same data, weights and options)", path)
+        return result
+    path.unlink(missing_ok=True)  # not left to describe what `run` replaces
+    result = run()
+    if not failed(result):
+        write_text(path, to_json({"key": key, "result": result}))
+    return result
+
+
+def failed(result: dict[str, Any]) -> bool:
+    """Whether `result`, or a dict among its values, holds an `error`."""
+    parts = [result, *(v for v in result.values() if isinstance(v, dict))]
+    return any("error" in part for part in parts)
