@@ -16,6 +16,11 @@ against the database, and over one collection of all scenes plus Sacre-Coeur as
 distractors. Relevant = the data's selected pairs (angle < 60 deg, overlap
 proxy >= 0.3) and, stricter, angle < 20 deg.
 
+A rerun with the same --work reuses each scene's retrieval figures and each
+matcher's results that were made from the same scene files, queries, weights and
+options (`<work>/<scene>/<part>.result.json`, `eval/scene_results.py`; a failed
+run is tried again); the collection is ranked again.
+
     python pipelines/benchmark_localization.py --output outputs/bench_loc.json
     python pipelines/benchmark_localization.py --query-crop 0.4 \
         --scale-search 0.5 0.25        # queries zoomed in 2.5x, scale search on
@@ -29,6 +34,7 @@ import os
 import time
 import zlib  # noqa: F401  (before pycolmap: see oamatcher_sfm.ZLIB_SAFE)
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -38,6 +44,12 @@ import pycolmap
 from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.errors import DataError, OAMatcherError
 from oamatcher_sfm.eval.export import to_json
+from oamatcher_sfm.eval.scene_results import (
+    files_identity,
+    result_key,
+    reuse_or_run,
+    weights_identity,
+)
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
 from oamatcher_sfm.io.lists import check_new, write_text
 from oamatcher_sfm.matcher import make_matcher
@@ -302,6 +314,76 @@ def bench_matcher(
     return out
 
 
+def part_key(conf: BenchConfig, scene: Path, queries: list[str], part: str) -> dict:
+    """What one part of a scene's results (`retrieval` or a matcher) is made from:
+    the scene's files, its queries, and the options and weights that part uses."""
+    fields = ["retrieval"] if part == "retrieval" else ["num_db", "query_crop"]
+    backbone = "backbone" in conf.retrieval if part == "retrieval" else part != "sift"
+    if backbone:
+        fields += ["resize", "scale_search"]
+    return result_key(
+        benchmark="benchmark_localization",
+        part=part,
+        scene=files_identity(scene),
+        queries=queries,
+        options={f: getattr(conf, f) for f in fields},
+        weights=weights_identity(conf.weights) if backbone else None,
+    )
+
+
+def bench_scene(conf: BenchConfig, name: str, retrieval_matcher) -> dict:
+    """One scene: its queries held out, the retrieval figures and each matcher's
+    results, each reused when an earlier run made it from the same files, queries,
+    weights and options (`part_key`)."""
+    scene, work = conf.data / "strecha" / name, conf.work / name
+    names = sorted(p.name for p in (scene / "images").iterdir())
+    every, offset = conf.holdout_every, conf.holdout_offset
+    queries = [n for i, n in enumerate(names) if i % every == offset]
+    db = [n for n in names if n not in queries]
+    _link(db, scene / "images", work / "db")
+    _link(queries, scene / "images", work / "queries")
+    gt = pycolmap.Reconstruction(str(scene / "sparse_gt"))
+    logger.info("%s: %d database images, queries %s", name, len(db), queries)
+    res: dict = {"queries": queries, "database": db}
+    res["retrieval"] = reuse_or_run(
+        work / "retrieval.result.json",
+        part_key(conf, scene, queries, "retrieval"),
+        partial(bench_retrieval, conf, scene, db, queries, retrieval_matcher),
+    )
+    for m in conf.matchers:
+        logger.info("%s: %s", name, m)
+        res[m] = reuse_or_run(
+            work / f"{m}.result.json",
+            part_key(conf, scene, queries, m),
+            partial(bench_matcher, m, conf, queries, gt, work),
+        )
+    return res
+
+
+def query_errors(scenes: dict, matcher: str) -> list[tuple[float, float] | None]:
+    """(rotation deg, position m) of each query of `scenes` that `matcher`
+    localized, None for each it did not."""
+    errors = []
+    for res in scenes.values():
+        per_query = res[matcher].get("per_query", {})
+        for q in res["queries"]:
+            pq = per_query.get(q, {})
+            err = pq.get("position_error_m")
+            errors.append(None if err is None else (pq["rotation_error_deg"], err))
+    return errors
+
+
+def summary(scenes: dict, matchers: tuple[str, ...]) -> dict:
+    """Queries, localized queries and recall of each matcher over `scenes`."""
+    out = {}
+    for m in matchers:
+        errors = query_errors(scenes, m)
+        localized = sum(e is not None for e in errors)
+        out[m] = {"queries": len(errors), "localized": localized}
+        out[m]["recall"] = recall_table(errors)
+    return out
+
+
 def run(conf: BenchConfig) -> dict:
     """The whole benchmark; returns the JSON-ready result."""
     report: dict = {"config": {k: str(v) for k, v in asdict(conf).items()}}
@@ -312,41 +394,10 @@ def run(conf: BenchConfig) -> dict:
         except OAMatcherError as err:
             report["backbone_error"] = str(err)
     report["weights"] = conf.weights or "shipped default"
-    scenes: dict = {}
-    all_errors: dict[str, list] = {m: [] for m in conf.matchers}
-    for s in conf.scenes:
-        scene = conf.data / "strecha" / s
-        names = sorted(p.name for p in (scene / "images").iterdir())
-        queries = [
-            n for i, n in enumerate(names)
-            if i % conf.holdout_every == conf.holdout_offset
-        ]  # fmt: skip
-        db = [n for n in names if n not in queries]
-        work = conf.work / s
-        _link(db, scene / "images", work / "db")
-        _link(queries, scene / "images", work / "queries")
-        gt = pycolmap.Reconstruction(str(scene / "sparse_gt"))
-        logger.info("%s: %d database images, queries %s", s, len(db), queries)
-        res: dict = {"queries": queries, "database": db}
-        res["retrieval"] = bench_retrieval(conf, scene, db, queries, retrieval_matcher)
-        for m in conf.matchers:
-            logger.info("%s: %s", s, m)
-            res[m] = bench_matcher(m, conf, queries, gt, work)
-            per_query = res[m].get("per_query", {})
-            for q in queries:
-                pq = per_query.get(q, {})
-                err = pq.get("position_error_m")
-                all_errors[m].append(
-                    None if err is None else (pq["rotation_error_deg"], err)
-                )
-        scenes[s] = res
+    scenes = {s: bench_scene(conf, s, retrieval_matcher) for s in conf.scenes}
     report["scenes"] = scenes
     report["collection_retrieval"] = bench_collection(conf, retrieval_matcher)
-    report["summary"] = {
-        m: {"queries": len(e), "localized": sum(x is not None for x in e),
-            "recall": recall_table(e)}
-        for m, e in all_errors.items()
-    }  # fmt: skip
+    report["summary"] = summary(scenes, conf.matchers)
     return report
 
 

@@ -336,12 +336,12 @@ def test_an_interrupted_benchmark_keeps_the_scenes_it_ran(
     assert _strict(out.read_text())["finished"] is True
 
 
-def _two_scenes(shared_data, tmp_path):
-    """A --data folder of copies of the two Strecha scenes (their files' stamps
-    are part of what a stored result is keyed on)."""
+def _two_scenes(shared_data, folder):
+    """`folder` holding copies of the two Strecha scenes (their files' stamps are
+    part of what a stored result is keyed on)."""
     for name in ("Herz-Jesus-P8", "fountain-P11"):
-        shutil.copytree(shared_data / "strecha" / name, tmp_path / "data" / name)
-    return tmp_path / "data"
+        shutil.copytree(shared_data / "strecha" / name, folder / name)
+    return folder
 
 
 def test_a_rerun_reuses_the_scenes_made_from_the_same_data_weights_and_options(
@@ -358,7 +358,7 @@ def test_a_rerun_reuses_the_scenes_made_from_the_same_data_weights_and_options(
     weights.write_bytes(b"a checkpoint")  # hashed only: the runs are stubbed
     argv = [
         "--data",
-        str(_two_scenes(shared_data, tmp_path)),
+        str(_two_scenes(shared_data, tmp_path / "data")),
         "--weights",
         str(weights),
     ]
@@ -403,7 +403,12 @@ def test_a_corrupt_or_failed_scene_result_is_run_again(
 
     monkeypatch.setattr(bench, "run_one", run_one)
     work, out = tmp_path / "work", tmp_path / "sfm.json"
-    argv = ["--data", str(_two_scenes(shared_data, tmp_path)), "--matchers", "sift"]
+    argv = [
+        "--data",
+        str(_two_scenes(shared_data, tmp_path / "data")),
+        "--matchers",
+        "sift",
+    ]
     argv += ["--work", str(work), "--output", str(out)]
     bench.main(argv)
     assert calls == ["Herz-Jesus-P8", "fountain-P11"]
@@ -423,3 +428,51 @@ def test_a_corrupt_or_failed_scene_result_is_run_again(
     }
     assert calls.count("Herz-Jesus-P8") == 4 and calls.count("fountain-P11") == 2
     assert _strict(stored.read_text())["result"] == {"registered": 6}
+
+
+def test_a_localization_rerun_reuses_each_part_made_the_same_way(
+    shared_data, tmp_path, pipeline_script, monkeypatch, caplog
+):
+    bench, calls = pipeline_script("benchmark_localization"), []
+
+    def retrieval(conf, scene, db, queries, matcher):
+        calls.append(scene.name)
+        return {"gist": len(calls)}
+
+    def localization(name, conf, queries, gt, work):
+        calls.append(name)
+        return {"localized": len(calls), "recall": {}}
+
+    monkeypatch.setattr(bench, "bench_retrieval", retrieval)
+    monkeypatch.setattr(bench, "bench_matcher", localization)
+    monkeypatch.setattr(bench, "bench_collection", lambda conf, matcher: {})
+    weights, out = tmp_path / "w.pt", tmp_path / "loc.json"
+    weights.write_bytes(b"a checkpoint")
+    _two_scenes(shared_data, tmp_path / "data" / "strecha")
+    argv = ["--data", str(tmp_path / "data"), "--weights"]
+    argv += [str(weights), "--scenes", "Herz-Jesus-P8", "fountain-P11"]
+    argv += ["--retrieval", "gist", "--work", str(tmp_path / "work")]
+
+    def figures(*options):
+        assert bench.main([*argv, *options, "--output", str(out)]) == 0
+        scenes = _strict(out.read_text())["scenes"].values()
+        return [
+            [
+                s["retrieval"]["gist"],
+                s["oamatcher"]["localized"],
+                s["sift"]["localized"],
+            ]
+            for s in scenes
+        ]
+
+    assert figures() == [[1, 2, 3], [4, 5, 6]]  # Herz-Jesus-P8, fountain-P11
+    with caplog.at_level(logging.INFO):
+        assert figures() == [[1, 2, 3], [4, 5, 6]] and len(calls) == 6
+    assert caplog.text.count("reused") == 6
+    weights.write_bytes(b"another checkpoint")  # neither gist nor SIFT loads it
+    assert figures() == [[1, 7, 3], [4, 8, 6]]
+    assert figures("--num-db", "3") == [[1, 9, 10], [4, 11, 12]]
+    assert figures("--num-db", "3", "--retrieval", "gist", "vocab_tree") == [
+        [13, 9, 10],
+        [14, 11, 12],
+    ]
