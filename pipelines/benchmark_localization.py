@@ -16,10 +16,12 @@ against the database, and over one collection of all scenes plus Sacre-Coeur as
 distractors. Relevant = the data's selected pairs (angle < 60 deg, overlap
 proxy >= 0.3) and, stricter, angle < 20 deg.
 
-A rerun with the same --work reuses each scene's retrieval figures and each
-matcher's results that were made from the same scene files, queries, weights and
-options (`<work>/<scene>/<part>.result.json`, `eval/scene_results.py`; a failed
-run is tried again); the collection is ranked again.
+The report (--output) is written after each scene too, with `finished` false
+until the end, so an interrupted benchmark keeps the scenes it ran. A rerun with
+the same --work reuses each scene's retrieval figures and each matcher's results
+that were made from the same scene files, queries, weights and options
+(`<work>/<scene>/<part>.result.json`, `eval/scene_results.py`; a failed run is
+tried again); the collection is ranked again.
 
     python pipelines/benchmark_localization.py --output outputs/bench_loc.json
     python pipelines/benchmark_localization.py --query-crop 0.4 \
@@ -49,9 +51,10 @@ from oamatcher_sfm.eval.scene_results import (
     result_key,
     reuse_or_run,
     weights_identity,
+    write_report,
 )
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
-from oamatcher_sfm.io.lists import check_new, write_text
+from oamatcher_sfm.io.lists import check_new
 from oamatcher_sfm.matcher import make_matcher
 from oamatcher_sfm.options import pixels, positive
 from oamatcher_sfm.sfm.localize import LocalizeConfig, Queries, localize
@@ -88,6 +91,7 @@ class BenchConfig:
     # (the camera's principal point moved with it): a view zoomed in 1/crop times
     query_crop: float = 1.0
     scale_search: tuple[float, ...] = ()  # oamatcher's, when localizing
+    output: Path | None = None  # the report, after each scene (None: not written)
 
 
 def relevant_pairs(scene: Path, prefix: str = "", max_angle: float | None = None):
@@ -385,7 +389,8 @@ def summary(scenes: dict, matchers: tuple[str, ...]) -> dict:
 
 
 def run(conf: BenchConfig) -> dict:
-    """The whole benchmark; returns the JSON-ready result."""
+    """The whole benchmark; returns the JSON-ready result, written to
+    `conf.output` after each scene too (`finished` false)."""
     report: dict = {"config": {k: str(v) for k, v in asdict(conf).items()}}
     retrieval_matcher = None
     if "backbone" in conf.retrieval:
@@ -394,10 +399,13 @@ def run(conf: BenchConfig) -> dict:
         except OAMatcherError as err:
             report["backbone_error"] = str(err)
     report["weights"] = conf.weights or "shipped default"
-    scenes = {s: bench_scene(conf, s, retrieval_matcher) for s in conf.scenes}
-    report["scenes"] = scenes
+    report["scenes"] = {}
+    for s in conf.scenes:
+        report["scenes"][s] = bench_scene(conf, s, retrieval_matcher)
+        report["summary"] = summary(report["scenes"], conf.matchers)
+        if conf.output is not None:
+            write_report(conf.output, report, finished=False)
     report["collection_retrieval"] = bench_collection(conf, retrieval_matcher)
-    report["summary"] = summary(scenes, conf.matchers)
     return report
 
 
@@ -458,12 +466,13 @@ def main(argv: list[str] | None = None) -> int:
         weights=args.weights, resize=args.resize, num_db=args.num_db,
         retrieval=tuple(args.retrieval), work=args.work,
         query_crop=args.query_crop, scale_search=tuple(args.scale_search),
+        output=args.output,
     )  # fmt: skip
     start = time.perf_counter()
     with OutputLock(conf.work, ".benchmark_localization.lock", "--work"):
         report = run(conf)  # one benchmark per --work (its links, its runs)
         report["time_s"] = round(time.perf_counter() - start, 1)
-        write_text(args.output, to_json(report))  # a recall of no query: null
+        write_report(args.output, report, finished=True)  # no query's recall: null
     print(to_json(report["summary"]))
     print(f"-> {args.output}")
     return 0

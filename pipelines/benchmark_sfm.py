@@ -49,9 +49,10 @@ from oamatcher_sfm.eval.scene_results import (
     result_key,
     reuse_or_run,
     weights_identity,
+    write_report,
 )
 from oamatcher_sfm.eval.sfm_accuracy import compare_to_ground_truth
-from oamatcher_sfm.io.lists import check_new, write_text
+from oamatcher_sfm.io.lists import check_new
 from oamatcher_sfm.options import pixels, positive_or_all
 from oamatcher_sfm.sfm.mapping import MAPPERS
 from oamatcher_sfm.sfm.output import OutputLock
@@ -266,8 +267,7 @@ def main(argv: list[str] | None = None) -> int:
             if not (args.data / name / "sparse_gt").is_dir():
                 against_sift(report["scenes"][name], args.work / name)
             print(to_json({name: report["scenes"][name]}, indent=None), flush=True)
-            # after each scene: an interrupted benchmark keeps the scenes it ran
-            write_text(out, to_json(report | {"finished": done == len(names)}))
+            write_report(out, report, finished=done == len(names))
     print(f"wrote {out}")
     return 0
 

@@ -1,4 +1,5 @@
-"""The benchmarks' results of one scene, kept so a rerun reuses what is finished.
+"""The benchmarks' results of one scene, kept so a rerun reuses what is finished,
+and their reports, written after each scene.
 
 A benchmark of pipelines/ stops part way when it is interrupted; its rerun with
 the same --work picks each result up again, but only one made by the same thing:
@@ -92,3 +93,9 @@ def failed(result: dict[str, Any]) -> bool:
     """Whether `result`, or a dict among its values, holds an `error`."""
     parts = [result, *(v for v in result.values() if isinstance(v, dict))]
     return any("error" in part for part in parts)
+
+
+def write_report(path: Path, report: dict[str, Any], finished: bool) -> None:
+    """`report` as strict JSON in `path` (whole or not at all) with `finished`:
+    written after each scene, so an interrupted benchmark keeps the scenes it ran."""
+    write_text(path, to_json(report | {"finished": finished}))

@@ -476,3 +476,35 @@ def test_a_localization_rerun_reuses_each_part_made_the_same_way(
         [13, 9, 10],
         [14, 11, 12],
     ]
+
+
+def test_an_interrupted_localization_benchmark_keeps_the_scenes_it_ran(
+    tmp_path, pipeline_script, monkeypatch
+):
+    bench = pipeline_script("benchmark_localization")
+    localized = {"0001.jpg": {"rotation_error_deg": 1.0, "position_error_m": 0.1}}
+
+    def bench_scene(conf, name, retrieval_matcher):
+        if name == "fountain-P11":
+            raise KeyboardInterrupt
+        return {"queries": ["0001.jpg", "0004.jpg"], "sift": {"per_query": localized}}
+
+    monkeypatch.setattr(bench, "bench_scene", bench_scene)
+    out = tmp_path / "loc.json"
+    argv = ["--scenes", "Herz-Jesus-P8", "fountain-P11", "--matchers", "sift"]
+    argv += ["--retrieval", "gist"]
+    with pytest.raises(KeyboardInterrupt):
+        bench.main([*argv, "--work", str(tmp_path / "work"), "--output", str(out)])
+    report = _strict(out.read_text())
+    assert report["finished"] is False and list(report["scenes"]) == ["Herz-Jesus-P8"]
+    assert report["summary"] == {
+        "sift": {
+            "queries": 2,
+            "localized": 1,
+            "recall": {"0.25m,2deg": 0.5, "0.5m,5deg": 0.5, "5.0m,10deg": 0.5},
+        }
+    }
+    monkeypatch.setattr(bench, "bench_collection", lambda conf, matcher: {})
+    work = ["--work", str(tmp_path / "work"), "--output", str(out)]
+    bench.main(["--scenes", "Herz-Jesus-P8", *argv[3:], *work])
+    assert _strict(out.read_text())["finished"] is True
