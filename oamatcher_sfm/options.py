@@ -165,6 +165,19 @@ def image_output(text: str) -> Path:
     return path
 
 
+def check_data(
+    parser: argparse.ArgumentParser, data: Path, needed: list[str], what: str
+) -> None:
+    """Stop the script (exit 2) before any work when the folder `data` (its
+    --data, `what`: the folder it should be) lacks one of `needed`, paths relative
+    to it, in one sentence."""
+    missing = [name for name in needed if not (Path(data) / name).exists()]
+    if missing:
+        parser.error(
+            f"--data {data} has no {', '.join(missing)}; pass {what} with --data"
+        )
+
+
 # ---- table -> argparse -> config -----------------------------------------------------
 
 

@@ -3,7 +3,7 @@
 Every configuration runs in its own subprocess, so ``peak_rss_mb`` (the
 process's maximum resident set) is per configuration. Both models get the
 same (1, 1, H, W) float input pair (the Graffiti pair of the staged data,
-resized; random noise if absent) and random weights. Random weights give
+--data, resized; random noise if absent) and random weights. Random weights give
 almost no matches above the default thresholds, which would skip the fine
 stage, so both coarse thresholds are set to 0 (every mutual nearest neighbour
 is refined) and, with ``--oa all`` (default), OAPM keeps every cell: with
@@ -40,19 +40,23 @@ from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.io.lists import check_new, write_text
 from oamatcher_sfm.model.oamatcher import MatchOptions
-from oamatcher_sfm.options import positive
+from oamatcher_sfm.options import check_data, positive
 
 ROOT = Path(__file__).resolve().parents[1]
-PAIR = ROOT.parent / "shared" / "data" / "homography" / "graf"
+DATA = ROOT.parent / "shared" / "data"
+PAIR = "homography/graf"  # in --data: the input pair (noise if absent)
+REAL_PAIR = [f"strecha/fountain-P11/images/000{k}.jpg" for k in (3, 4)]
 
 
-def _input_pair(w: int, h: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _input_pair(w: int, h: int, data: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """The Graffiti pair of `data` (random noise if absent) resized to w x h."""
     import cv2
 
     from oamatcher_sfm.io.images import read_image, to_gray_float
 
-    if (PAIR / "img1.png").is_file():
-        ims = [to_gray_float(read_image(PAIR / f"img{k}.png")) for k in (1, 2)]
+    pair = Path(data) / PAIR
+    if (pair / "img1.png").is_file():
+        ims = [to_gray_float(read_image(pair / f"img{k}.png")) for k in (1, 2)]
         ims = [cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in ims]
     else:
         rng = np.random.default_rng(0)
@@ -139,7 +143,7 @@ def agreement(spec: dict) -> dict:
         conf = conf.replace(overlap__min_keypoints=10**9)
     torch.manual_seed(0)
     base = OAMatcher(conf)
-    x0, x1 = _input_pair(*spec["size"])
+    x0, x1 = _input_pair(*spec["size"], spec["data"])
     outs = {}
     with torch.inference_mode():
         for prec in ("fp32", "bf16"):
@@ -191,7 +195,7 @@ def interleaved(spec: dict) -> dict:
     ratios measured under the same conditions.
     """
     w, h = spec["size"]
-    x0, x1 = _input_pair(w, h)
+    x0, x1 = _input_pair(w, h, spec["data"])
     runs = {"kornia_loftr_fp32": _kornia(spec)[1]}
     for name in spec["presets"]:
         for prec in spec["precisions"]:
@@ -217,16 +221,16 @@ def interleaved(spec: dict) -> dict:
 
 
 # -- real pairs ---------------------------------------------------------------
-REAL_PAIR = ROOT.parent / "shared" / "data" / "strecha" / "fountain-P11" / "images"
 
 
-def _real_pair(w: int, h: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """fountain-P11 0003/0004 (real photos) resized to w x h, gray in [0, 1]."""
+def _real_pair(w: int, h: int, data: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """fountain-P11 0003/0004 of `data` (real photos) resized to w x h, gray in
+    [0, 1]."""
     import cv2
 
     from oamatcher_sfm.io.images import read_image, to_gray_float
 
-    ims = [to_gray_float(read_image(REAL_PAIR / f"000{k}.jpg")) for k in (3, 4)]
+    ims = [to_gray_float(read_image(Path(data) / name)) for name in REAL_PAIR]
     ims = [cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in ims]
     return tuple(torch.from_numpy(im)[None, None].contiguous() for im in ims)
 
@@ -350,7 +354,7 @@ def real(spec: dict) -> dict:
     the workload of the random-weight models (forced to refine M matches too);
     all runs alternate round by round in this process (minimum per model)."""
     w, h = spec["size"]
-    x0, x1 = _real_pair(w, h)
+    x0, x1 = _real_pair(w, h, spec["data"])
     matcher, shipped = _shipped_run(spec)
     with torch.inference_mode():
         m = shipped(x0, x1)
@@ -408,9 +412,9 @@ def worker(spec: dict) -> dict:
     model, run, params = (_kornia if spec["model"] == "kornia_loftr" else _oamatcher)(
         spec
     )
-    x0, x1 = _input_pair(w, h)
+    x0, x1 = _input_pair(w, h, spec["data"])
     with torch.inference_mode():
-        wx0, wx1 = _input_pair(min(w, 320), min(h, 240))
+        wx0, wx1 = _input_pair(min(w, 320), min(h, 240), spec["data"])
         run(wx0, wx1)  # library warm-up on a small pair
         if spec["repeats"] > 1:
             run(x0, x1)  # and one at this size
@@ -455,6 +459,7 @@ def _spawn(spec: dict) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--worker", help=argparse.SUPPRESS)
+    p.add_argument("--data", type=Path, default=DATA, help="the staged data folder")
     p.add_argument("--sizes", nargs="+", default=["640x480", "1600x1200"])
     p.add_argument("--presets", nargs="+", default=["paper", "small"])
     p.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
@@ -475,12 +480,16 @@ def main(argv: list[str] | None = None) -> dict:
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
         return {}
+    # the real rows (one per --peer-sizes) read the real pair; the others fall
+    # back to noise without the Graffiti pair
+    needed = REAL_PAIR if args.peer_sizes else []
+    check_data(p, args.data, needed, "the staged data folder")
 
     def size(s: str) -> list[int]:
         w, h = s.lower().split("x")
         return [int(w), int(h)]
 
-    base = {"oa": args.oa, "threads": args.threads}
+    base = {"oa": args.oa, "threads": args.threads, "data": str(args.data.absolute())}
     rows = []
     for s in args.peer_sizes:
         for threads in args.real_threads:

@@ -1,7 +1,8 @@
 """`--upright search` on rotated copies of Strecha pairs: matches, pose AUC, time.
 
-For each pair of the scene-info files, image 1 is turned clockwise by 90, 180 or
-270 degrees (cycling over the pairs) and matched against image 0 three ways:
+For each pair of the scene-info files of two Strecha scenes (in --data), image 1
+is turned clockwise by 90, 180 or 270 degrees (cycling over the pairs) and
+matched against image 0 three ways:
 `upright` (the unturned pair: the ceiling), `exif` (the turned copy as it is, what
 a run without search does) and `search` (`sfm/upright.py`). Keypoints of image 1
 are mapped back into its unturned frame, then the pose protocol of `eval-pose`
@@ -25,12 +26,12 @@ from oamatcher_sfm.eval.pose import evaluate_pair, megadepth, summarize
 from oamatcher_sfm.io.geometry import f_inliers
 from oamatcher_sfm.io.images import read_image
 from oamatcher_sfm.matcher import make_matcher
-from oamatcher_sfm.options import pixels, positive
+from oamatcher_sfm.options import check_data, pixels, positive
 from oamatcher_sfm.sfm.upright import UprightConfig, search_turns, turn, unturn_points
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "strecha"
-SCENES = [DATA / s / "scene_info.npz" for s in ("fountain-P11", "Herz-Jesus-P8")]
+SCENES = [f"{s}/scene_info.npz" for s in ("fountain-P11", "Herz-Jesus-P8")]
 
 
 def match_three_ways(matcher, image0, image1, k: int, conf: UprightConfig) -> dict:
@@ -72,7 +73,7 @@ def run(args) -> dict:
     protocol = megadepth()
     rows: dict[str, list] = {"upright": [], "exif": [], "search": []}
     found, checks, n = [], [], 0
-    for info in (s for path in SCENES for s in load_scene_infos(path)):
+    for info in (s for name in SCENES for s in load_scene_infos(args.data / name)):
         for pair in info.pairs()[: args.max_pairs]:
             k = 1 + n % 3
             n += 1
@@ -100,6 +101,7 @@ def run(args) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, default=DATA, help="the Strecha scenes")
     p.add_argument("--weights", help="checkpoint (default: the shipped one)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--resize", type=pixels, default=640)
@@ -107,7 +109,10 @@ def main(argv: list[str] | None = None) -> None:
         "--max-pairs", type=positive, default=6, help="first N pairs per scene"
     )
     p.add_argument("--min-inliers", type=int, default=UprightConfig().min_inliers)
-    print(to_json(run(p.parse_args(argv))))
+    args = p.parse_args(argv)
+    # before the checkpoint is loaded
+    check_data(p, args.data, SCENES, "the staged strecha folder")
+    print(to_json(run(args)))
 
 
 if __name__ == "__main__":

@@ -508,3 +508,63 @@ def test_an_interrupted_localization_benchmark_keeps_the_scenes_it_ran(
     work = ["--work", str(tmp_path / "work"), "--output", str(out)]
     bench.main(["--scenes", "Herz-Jesus-P8", *argv[3:], *work])
     assert _strict(out.read_text())["finished"] is True
+
+
+def test_upright_and_speed_read_data_from_data_and_name_what_it_lacks(
+    tmp_path, pipeline_script, monkeypatch, capsys
+):
+    upright, speed = (
+        pipeline_script("benchmark_upright"),
+        pipeline_script("benchmark_speed"),
+    )
+    monkeypatch.setattr(upright, "make_matcher", lambda *args: pytest.fail("loaded"))
+    monkeypatch.setattr(speed, "_spawn", lambda spec: pytest.fail("a row ran"))
+    data = tmp_path / "data"
+    cases = (
+        (upright, "fountain-P11/scene_info.npz, Herz-Jesus-P8/scene_info.npz"),
+        (speed, "strecha/fountain-P11/images/0003.jpg, strecha/fountain-P11/"),
+    )
+    for bench, lacks in cases:
+        with pytest.raises(SystemExit) as stop:
+            bench.main(["--data", str(data)])
+        assert stop.value.code == 2
+        assert f"--data {data} has no {lacks}" in capsys.readouterr().err
+    seen = []
+
+    def load_scene_infos(path):  # as a scene-info file that cannot be read
+        seen.append(path)
+        raise DataError(f"{path} is not a scene-info file")
+
+    for scene in ("fountain-P11", "Herz-Jesus-P8"):
+        (data / scene).mkdir(parents=True)
+        (data / scene / "scene_info.npz").write_bytes(b"")
+    monkeypatch.setattr(upright, "make_matcher", lambda *args: None)
+    monkeypatch.setattr(upright, "load_scene_infos", load_scene_infos)
+    with pytest.raises(DataError, match="is not a scene-info file"):
+        upright.main(["--data", str(data)])
+    assert seen == [data / "fountain-P11" / "scene_info.npz"]
+
+
+def test_speed_matches_the_pairs_of_data(tmp_path, pipeline_script, monkeypatch):
+    import cv2
+    import numpy as np
+
+    speed = pipeline_script("benchmark_speed")
+    data, ramp = tmp_path / "data", np.arange(48 * 64).reshape(48, 64) % 256
+    for k, name in enumerate([*speed.REAL_PAIR, "homography/graf/img1.png"]):
+        (data / name).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(data / name), ((ramp + k) % 256).astype(np.uint8))
+    (data / "homography/graf/img2.png").write_bytes(
+        (data / "homography/graf/img1.png").read_bytes()
+    )
+    x0, x1 = speed._real_pair(64, 48, str(data))
+    assert x0.shape == (1, 1, 48, 64)
+    assert float(x0[0, 0, 0, 1]) == pytest.approx(1 / 255)  # ramp, image 0
+    assert float(x1[0, 0, 0, 1]) == pytest.approx(2 / 255)  # ramp + 1
+    g0, g1 = speed._input_pair(64, 48, str(data))
+    assert float(g0[0, 0, 0, 1]) == float(g1[0, 0, 0, 1]) == pytest.approx(3 / 255)
+    rows = []
+    monkeypatch.setattr(speed, "_spawn", lambda spec: rows.append(spec) or {})
+    monkeypatch.chdir(tmp_path)  # the workers run in the repository: paths absolute
+    speed.main(["--data", "data", "--real-only", "--real-threads", "1"])
+    assert [row["data"] for row in rows] == [str(data)]
