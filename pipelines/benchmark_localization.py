@@ -35,7 +35,7 @@ import logging
 import os
 import time
 import zlib  # noqa: F401  (before pycolmap: see oamatcher_sfm.ZLIB_SAFE)
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from functools import partial
 from pathlib import Path
 
@@ -71,6 +71,21 @@ logger = logging.getLogger("benchmark_localization")
 ROOT = Path(__file__).resolve().parents[1]
 THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # metres, degrees
 RETRIEVAL = ("vocab_tree", "gist", "backbone")
+# what the report keeps of each reconstruction's summary and of its alignment
+SFM_KEYS = (
+    "registered",
+    "points3D",
+    "mean_track_length",
+    "mean_reprojection_error",
+    "unregistered",
+)
+ALIGNMENT_KEYS = (
+    "aligned",
+    "num_aligned_inliers",
+    "scale",
+    "center_error_median",
+    "rotation_error_median",
+)
 
 
 @dataclass(frozen=True)
@@ -256,9 +271,12 @@ def bench_matcher(
     out: dict = {}
     matcher = _make_matcher(name, conf)
     rconf = ReconstructConfig(
-        matcher=name, weights=conf.weights, overwrite=True, progress=False,
+        matcher=name,
+        weights=conf.weights,
+        overwrite=True,
+        progress=False,
         resize_max=conf.resize if name == "oamatcher" else None,
-    )  # fmt: skip
+    )
     start = time.perf_counter()
     try:
         summary = reconstruct(work / "db", work / name, rconf, matcher=None)
@@ -266,22 +284,14 @@ def bench_matcher(
         out["sfm"] = {"error": str(err)}
         out["recall"] = recall_table([None] * len(queries))
         return out
-    out["sfm"] = {
-        k: summary.get(k)
-        for k in ("registered", "points3D", "mean_track_length",
-                  "mean_reprojection_error", "unregistered")
-    }  # fmt: skip
+    out["sfm"] = {k: summary.get(k) for k in SFM_KEYS}
     out["sfm"]["time_s"] = round(time.perf_counter() - start, 1)
     model = pycolmap.Reconstruction(str(work / name / "sparse" / "0"))
     try:
         align = compare_to_ground_truth(model, gt)
     except OAMatcherError as err:  # collinear centres: the other scenes still run
         align = {"aligned": False, "reason": str(err)}
-    out["sfm"]["alignment"] = {
-        k: align.get(k)
-        for k in ("aligned", "num_aligned_inliers", "scale", "center_error_median",
-                  "rotation_error_median")
-    }  # fmt: skip
+    out["sfm"]["alignment"] = {k: align.get(k) for k in ALIGNMENT_KEYS}
     if not align.get("aligned"):
         out["recall"] = recall_table([None] * len(queries))
         out["error"] = "model could not be aligned to GT: " + align.get(
@@ -422,15 +432,25 @@ def crop_fraction(text: str) -> float:
     return value
 
 
+def config_from(args: argparse.Namespace, base: BenchConfig) -> BenchConfig:
+    """`base` with each field that `args` has an option of (lists as tuples)."""
+    given = {f.name: getattr(args, f.name) for f in fields(base) if f.name in args}
+    lists = {k: tuple(v) for k, v in given.items() if isinstance(v, list)}
+    return replace(base, **given | lists)
+
+
 def main(argv: list[str] | None = None) -> int:
     base = BenchConfig()
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, default=base.data)
     p.add_argument("--scenes", nargs="+", default=list(base.scenes))
     p.add_argument(
-        "--matchers", nargs="*", default=list(base.matchers),
-        choices=("oamatcher", "sift"), help="none: retrieval only",
-    )  # fmt: skip
+        "--matchers",
+        nargs="*",
+        default=list(base.matchers),
+        choices=("oamatcher", "sift"),
+        help="none: retrieval only",
+    )
     p.add_argument("--weights", default=base.weights, help="None: shipped; 'random'")
     p.add_argument("--resize", type=pixels, default=base.resize)
     p.add_argument("--num-db", type=positive, default=base.num_db)
@@ -438,13 +458,18 @@ def main(argv: list[str] | None = None) -> int:
         "--retrieval", nargs="*", default=list(base.retrieval), choices=RETRIEVAL
     )
     p.add_argument(
-        "--query-crop", type=crop_fraction, default=base.query_crop,
+        "--query-crop",
+        type=crop_fraction,
+        default=base.query_crop,
         help="< 1: localize each query's centre cut to this fraction (zoomed views)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--scale-search", type=float, nargs="+", default=list(base.scale_search),
+        "--scale-search",
+        type=float,
+        nargs="+",
+        default=list(base.scale_search),
         help="oamatcher's scale search when localizing, e.g. 0.5 0.25",
-    )  # fmt: skip
+    )
     p.add_argument("--work", type=Path, default=base.work)
     p.add_argument("--output", type=Path, default=base.work / "results.json")
     args = p.parse_args(argv)
@@ -461,13 +486,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     check_new(args.output, True, "--output")  # before the scenes run
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(name)s] %(message)s")
-    conf = replace(
-        base, data=args.data, scenes=tuple(args.scenes), matchers=tuple(args.matchers),
-        weights=args.weights, resize=args.resize, num_db=args.num_db,
-        retrieval=tuple(args.retrieval), work=args.work,
-        query_crop=args.query_crop, scale_search=tuple(args.scale_search),
-        output=args.output,
-    )  # fmt: skip
+    conf = config_from(args, base)
     start = time.perf_counter()
     with OutputLock(conf.work, ".benchmark_localization.lock", "--work"):
         report = run(conf)  # one benchmark per --work (its links, its runs)

@@ -63,8 +63,12 @@ ROOT = Path(__file__).resolve().parents[1]
 MATCHERS = ("oamatcher", "oamatcher-fp32", "oamatcher-bf16", "sift")
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "strecha"
 KEYS = ("registered", "points3D", "mean_track_length", "mean_reprojection_error")
-ACC = ("center_error_median", "center_error_rel_median", "rotation_error_median",
-       "registered_fraction")  # fmt: skip
+ACC = (
+    "center_error_median",
+    "center_error_rel_median",
+    "rotation_error_median",
+    "registered_fraction",
+)
 
 
 def run_conf(scene: Path, matcher: str, conf: ReconstructConfig, args):
@@ -189,9 +193,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--scenes", nargs="*", help="default: every folder in --data")
     parser.add_argument(
-        "--matchers", nargs="+", default=["oamatcher", "sift"], choices=MATCHERS,
+        "--matchers",
+        nargs="+",
+        default=["oamatcher", "sift"],
+        choices=MATCHERS,
         help="oamatcher-fp32 / oamatcher-bf16: oamatcher in that precision",
-    )  # fmt: skip
+    )
     parser.add_argument("--weights", default=None, help="None: shipped; 'random'")
     parser.add_argument("--resize", type=pixels, default=None, help="oamatcher")
     parser.add_argument(
@@ -202,24 +209,31 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--sift-resize", type=pixels, default=None, help="None: full")
     parser.add_argument(
-        "--scale-search", type=float, nargs="+", default=(), metavar="R",
+        "--scale-search",
+        type=float,
+        nargs="+",
+        default=(),
+        metavar="R",
         help="oamatcher: relative scales each pair is also matched at",
-    )  # fmt: skip
+    )
     parser.add_argument(
         "--rectify",
         action="store_true",
         help="oamatcher: weak pairs also matched with image 1 warped by a homography",
     )
     parser.add_argument(
-        "--upright", choices=UPRIGHT_MODES, default=base.match.upright.mode,
+        "--upright",
+        choices=UPRIGHT_MODES,
+        default=base.match.upright.mode,
         help="oamatcher: which way up images are matched (sfm/upright.py)",
-    )  # fmt: skip
+    )
     parser.add_argument("--device", default="auto")
     parser.add_argument("--mapper", choices=MAPPERS, default="incremental")
     parser.add_argument(
-        "--gt-intrinsics", action="store_true",
+        "--gt-intrinsics",
+        action="store_true",
         help="fix the cameras to the GT intrinsics (pose errors from matching only)",
-    )  # fmt: skip
+    )
     parser.add_argument("--work", type=Path, default=ROOT / "outputs" / "bench_sfm")
     parser.add_argument("--output", type=Path, default=None, help="the JSON file")
     args = parser.parse_args(argv)
@@ -227,11 +241,15 @@ def main(argv: list[str] | None = None) -> int:
     upright = replace(base.match.upright, mode=args.upright)
     base = replace(base, match=replace(base.match, upright=upright))
     conf = replace(
-        base, weights=args.weights, resize_max=args.resize, device=args.device,
+        base,
+        weights=args.weights,
+        resize_max=args.resize,
+        device=args.device,
         max_matches=args.max_matches,
-        mapper=replace(base.mapper, mapper=args.mapper), overwrite=True,
+        mapper=replace(base.mapper, mapper=args.mapper),
+        overwrite=True,
         progress=False,
-    )  # fmt: skip
+    )
     if not args.data.is_dir():
         parser.error(f"--data {args.data} is not a folder; pass the scenes' folder")
     names = args.scenes or sorted(

@@ -93,9 +93,12 @@ def test_benchmark_reports_are_strict_json_where_a_figure_is_missing(
     assert loc.main(["--scenes", "fountain-P11", "--output", str(out)]) == 0
     assert _strict(out.read_text())["summary"]["sift"]["recall"]["mAP"] is None
     assert _strict(capsys.readouterr().out.split("\n-> ")[0])["sift"]["recall"] == {
-        "num_queries": 0.0, "recall@1": None, "recall@3": None, "recall@5": None,
+        "num_queries": 0.0,
+        "recall@1": None,
+        "recall@3": None,
+        "recall@5": None,
         "mAP": None,
-    }  # fmt: skip
+    }
     sfm = pipeline_script("benchmark_sfm")
     row = {"registered": 0, "mean_reprojection_error": nan}
     monkeypatch.setattr(sfm, "run_one", lambda *args: row)
@@ -568,3 +571,31 @@ def test_speed_matches_the_pairs_of_data(tmp_path, pipeline_script, monkeypatch)
     monkeypatch.chdir(tmp_path)  # the workers run in the repository: paths absolute
     speed.main(["--data", "data", "--real-only", "--real-threads", "1"])
     assert [row["data"] for row in rows] == [str(data)]
+
+
+def test_every_localization_option_reaches_the_config_it_runs(
+    tmp_path, pipeline_script, monkeypatch
+):
+    bench, confs = pipeline_script("benchmark_localization"), []
+    monkeypatch.setattr(
+        bench, "run", lambda conf: confs.append(conf) or {"summary": {}}
+    )
+    out = tmp_path / "r.json"
+    argv = ["--scenes", "fountain-P11", "--matchers", "sift", "--weights", "random"]
+    argv += ["--resize", "320", "--num-db", "3", "--retrieval", "gist", "vocab_tree"]
+    argv += ["--query-crop", "0.5", "--scale-search", "0.5", "0.25"]
+    bench.main([*argv, "--work", str(tmp_path), "--output", str(out)])
+    assert confs == [
+        bench.BenchConfig(
+            scenes=("fountain-P11",),
+            matchers=("sift",),
+            weights="random",
+            resize=320,
+            num_db=3,
+            retrieval=("gist", "vocab_tree"),
+            work=tmp_path,
+            query_crop=0.5,
+            scale_search=(0.5, 0.25),
+            output=out,
+        )
+    ]
