@@ -336,7 +336,12 @@ def test_an_interrupted_benchmark_keeps_the_scenes_it_ran(
     assert report["scenes"] == {"Herz-Jesus-P8": {"sift": {"registered": 8}}}
     monkeypatch.setattr(bench, "run_one", lambda *args: {"registered": 11})
     bench.main([*argv, "--work", str(tmp_path / "work"), "--output", str(out)])
-    assert _strict(out.read_text())["finished"] is True
+    report = _strict(out.read_text())
+    assert report["finished"] is True
+    assert report["scenes"] == {  # the scene it had run reused, not run again
+        "Herz-Jesus-P8": {"sift": {"registered": 8}},
+        "fountain-P11": {"sift": {"registered": 11}},
+    }
 
 
 def _two_scenes(shared_data, folder):
