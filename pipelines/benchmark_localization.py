@@ -471,8 +471,9 @@ def main(argv: list[str] | None = None) -> int:
         help="oamatcher's scale search when localizing, e.g. 0.5 0.25",
     )
     p.add_argument("--work", type=Path, default=base.work)
-    p.add_argument("--output", type=Path, default=base.work / "results.json")
+    p.add_argument("--output", type=Path, help="default: results.json in --work")
     args = p.parse_args(argv)
+    args.output = args.output or args.work / "results.json"  # one report per --work
     strecha = args.data / "strecha"
     missing = [
         s

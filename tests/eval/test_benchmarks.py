@@ -604,3 +604,15 @@ def test_every_localization_option_reaches_the_config_it_runs(
             output=out,
         )
     ]
+
+
+def test_the_localization_report_lies_in_its_work_folder_unless_told(
+    tmp_path, pipeline_script, monkeypatch
+):
+    bench = pipeline_script("benchmark_localization")
+    monkeypatch.setattr(bench, "run", lambda conf: {"summary": {}})
+    argv = ["--scenes", "fountain-P11", "--matchers", "--retrieval", "gist"]
+    for work in ("a", "b"):  # two benchmarks, each its own report
+        bench.main([*argv, "--work", str(tmp_path / work)])
+    reports = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*.json"))
+    assert [p.as_posix() for p in reports] == ["a/results.json", "b/results.json"]
