@@ -32,9 +32,8 @@ def files_identity(folder: Path) -> list[list[Any]]:
     rows = []
     for path in sorted(Path(folder).rglob("*")):
         if path.is_file():
-            stat = path.stat()
-            rows.append([path.relative_to(folder).as_posix(), stat.st_size])
-            rows[-1].append(stat.st_mtime_ns)
+            name, stat = path.relative_to(folder).as_posix(), path.stat()
+            rows.append([name, stat.st_size, stat.st_mtime_ns])
     return rows
 
 
