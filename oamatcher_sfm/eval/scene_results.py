@@ -4,18 +4,24 @@ and their reports, written after each scene.
 A benchmark of pipelines/ stops part way when it is interrupted; its rerun with
 the same --work picks each result up again, but only one made by the same thing:
 every result is stored with the key it was made under (the scene's files, the
-weights' sha256, the options) and reused only under an equal key. One made
+weights' sha256, the options, the code's sources, the host and its thread count)
+and reused only under an equal key. One made
 otherwise, a file that cannot be read, or a result that failed is run again. The
 files are written whole or not at all (`io/lists.write_text`).
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import logging
-from collections.abc import Callable
+import platform
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
+
+import torch
 
 from .. import __version__
 from ..io.images import file_digest
@@ -24,6 +30,7 @@ from ..matcher import DEFAULT_WEIGHTS
 from .export import to_json
 
 logger = logging.getLogger(__name__)
+PACKAGE = Path(__file__).resolve().parents[1]
 
 
 def files_identity(folder: Path) -> list[list[Any]]:
@@ -47,9 +54,32 @@ def weights_identity(weights: str | Path | None) -> str:
     return file_digest(path) if path.is_file() else f"missing {path}"
 
 
+def sources_digest(roots: Iterable[Path]) -> str:
+    """sha256 over the `.py` files under `roots` (each file's path relative to its
+    root, then its bytes), in sorted order."""
+    digest = hashlib.sha256()
+    for root in roots:
+        for path in sorted(Path(root).rglob("*.py")):
+            digest.update(path.relative_to(root).as_posix().encode() + b"\0")
+            digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+@functools.cache
+def code_identity() -> str:
+    """The digest of the package's sources and, in a source checkout, of the
+    pipelines/ scripts beside it: a result made by other code is run again (the
+    version alone stays the same across commits)."""
+    scripts = PACKAGE.parent / "pipelines"
+    return sources_digest([PACKAGE, *([scripts] if scripts.is_dir() else [])])
+
+
 def result_key(**parts: Any) -> dict[str, Any]:
-    """`parts` as the JSON they are stored as, with the package version."""
-    return json.loads(to_json({"version": __version__, **parts}))
+    """`parts` as the JSON they are stored as, with the package version, the
+    code's digest and the machine the figures (times among them) come from."""
+    machine = {"host": platform.node(), "threads": torch.get_num_threads()}
+    made_by = {"version": __version__, "code": code_identity(), "machine": machine}
+    return json.loads(to_json({**made_by, **parts}))
 
 
 def stored_result(path: Path, key: dict[str, Any]) -> dict[str, Any] | None:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import logging
 
+import torch
+
 from oamatcher_sfm.eval import scene_results as sr
 from oamatcher_sfm.io.images import file_digest
 from oamatcher_sfm.matcher import DEFAULT_WEIGHTS
@@ -28,6 +30,24 @@ def test_weights_are_known_by_the_sha256_of_their_file(tmp_path):
         "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
     )
     assert sr.weights_identity(tmp_path / "no.pt") == f"missing {tmp_path / 'no.pt'}"
+
+
+def test_a_result_is_keyed_on_the_code_and_machine_that_made_it(tmp_path):
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "a.py").write_text("x = 1\n")
+    (tmp_path / "pkg" / "notes.txt").write_text("not code")
+    before = sr.sources_digest([tmp_path / "pkg"])
+    (tmp_path / "pkg" / "notes.txt").write_text("still not code")
+    assert sr.sources_digest([tmp_path / "pkg"]) == before
+    (tmp_path / "pkg" / "a.py").write_text("x = 2\n")
+    assert sr.sources_digest([tmp_path / "pkg"]) != before
+    key = sr.result_key(scene=[])
+    assert (
+        key["code"]
+        == sr.code_identity()
+        == sr.sources_digest([sr.PACKAGE, sr.PACKAGE.parent / "pipelines"])
+    )
+    assert key["machine"]["threads"] == torch.get_num_threads()
 
 
 def test_a_result_is_reused_only_under_its_key_and_a_failure_is_not_kept(
