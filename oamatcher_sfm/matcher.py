@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import torch
 
-from .errors import CheckpointError
+from .errors import CheckpointError, DataError
 from .eval import metrics
 from .hardware import native_bf16
 from .io.align import RefineConfig, kept_matches, refine_images
@@ -643,10 +643,7 @@ def make_matcher(
     if precision not in PRECISIONS:
         raise DataError(f"--precision {precision}: use {', '.join(PRECISIONS)}")
     if precision != "auto" and kind != "oamatcher":
-        raise DataError(
-            f"--precision is for the oamatcher matcher, not {kind} (SIFT runs in "
-            "float32)"
-        )
+        raise oamatcher_only("--precision", kind)
     if kind == "sift":
         from .baselines import SiftConfig, SiftMatcher
 
@@ -687,10 +684,7 @@ def check_scale_search(kind: str, scales: Any) -> tuple[float, ...]:
 
     scales = tuple(float(r) for r in scales or ())
     if scales and kind != "oamatcher":
-        raise DataError(
-            f"--scale-search is for the oamatcher matcher, not {kind} (SIFT "
-            "detects its keypoints across scales already)"
-        )
+        raise oamatcher_only("--scale-search", kind)
     bad = bad_scales(scales)
     if bad:
         raise DataError(
@@ -702,13 +696,8 @@ def check_scale_search(kind: str, scales: Any) -> tuple[float, ...]:
 
 def check_rectify(kind: str, rectify: bool) -> None:
     """Raises DataError when `rectify` is asked of another matcher than oamatcher."""
-    from .errors import DataError
-
     if rectify and kind != "oamatcher":
-        raise DataError(
-            f"--rectify is for the oamatcher matcher, not {kind} (SIFT describes "
-            "its keypoints in their own affine frames already)"
-        )
+        raise oamatcher_only("--rectify", kind)
 
 
 def check_max_matches(kind: str, max_matches: int | None, default: int | None):
@@ -716,15 +705,47 @@ def check_max_matches(kind: str, max_matches: int | None, default: int | None):
     (or `all`, None) is asked of another matcher than oamatcher: the cap is of the
     network's matches, which the refinement costs time in proportion to; SIFT keeps
     every match its ratio test passes, as COLMAP does, so that it stays the
-    baseline the figures compare with."""
-    from .errors import DataError
-
+    baseline the figures compare with. (From the command line, where a default
+    typed can be told from one left out: `check_given_matcher_options`.)"""
     if kind != "oamatcher" and max_matches not in (None, default):
-        raise DataError(
-            f"--max-matches {max_matches} is for the oamatcher matcher, not {kind} "
-            "(SIFT keeps every match its ratio test passes, as COLMAP does); "
-            f"leave it out with --matcher {kind}"
-        )
+        raise oamatcher_only("--max-matches", kind, max_matches)
+
+
+# The flags of the oamatcher matcher only, and why the others have no use for them.
+OAMATCHER_ONLY = {
+    "--precision": "SIFT runs in float32",
+    "--max-matches": "SIFT keeps every match its ratio test passes, as COLMAP does",
+    "--scale-search": "SIFT detects its keypoints across scales already",
+    "--rectify": "SIFT describes its keypoints in their own affine frames already",
+}
+
+
+def oamatcher_only(flag: str, kind: str, value: object = None) -> DataError:
+    """The DataError for `flag` (typed `value`, None: not shown) asked of the
+    matcher `kind`, which has no use for it."""
+    typed = flag if value is None else f"{flag} {value}"
+    return DataError(
+        f"{typed} is for the oamatcher matcher, not {kind} ({OAMATCHER_ONLY[flag]}); "
+        f"leave it out with --matcher {kind}"
+    )
+
+
+def check_given_matcher_options(conf: Any, given: frozenset[str]) -> None:
+    """`Command.check_given` of the commands with --matcher: an option of
+    oamatcher's typed with another matcher is refused, also when typed with its
+    default value (--max-matches all excepted: SIFT keeps all its matches).
+
+    Raises:
+        DataError: the first such option, in one sentence.
+    """
+    kind = getattr(conf, "matcher", "oamatcher")
+    if kind == "oamatcher":
+        return
+    for flag in OAMATCHER_ONLY:
+        if flag not in given or (flag == "--max-matches" and conf.max_matches is None):
+            continue
+        value = conf.max_matches if flag == "--max-matches" else None
+        raise oamatcher_only(flag, kind, value)
 
 
 def make_matcher_for(conf: Any):

@@ -8,8 +8,9 @@ its argparse settings:
   reads and writes (and its switches); a field without a default is a required
   flag;
 - `options` set the fields of the command's config, whose values are the
-  defaults, so the CLI cannot drift from the Python API. With `presets`,
-  `--preset` picks the config and the options left out keep its values.
+  defaults, so the CLI cannot drift from the Python API: an option left out sets
+  nothing. With `presets`, `--preset` picks the config and the options left out
+  keep its values.
 
 `main(conf, job)` runs the command and returns its exit status. Values are checked
 when they are parsed, by the types below: one sentence each, no traceback.
@@ -181,15 +182,12 @@ def check_data(
 # ---- table -> argparse -> config -----------------------------------------------------
 
 
-def add_options(p: argparse.ArgumentParser, table: Table, conf: Any) -> None:
-    """Declare the flags of `table` on `p`, defaults from the config `conf` (None:
-    a flag left out sets nothing)."""
+def add_options(p: argparse.ArgumentParser, table: Table) -> None:
+    """Declare the flags of `table` on `p`. A flag left out sets nothing: the
+    config (`config_from_args`) keeps its value, and `given_flags` can tell a
+    default typed from a flag left out."""
     for flag, (key, kwargs) in table.items():
-        kwargs = dict(kwargs)
-        if conf is None:
-            kwargs["default"] = argparse.SUPPRESS
-        elif kwargs.get("action") not in ("store_true", "store_false"):
-            kwargs.setdefault("default", _get(conf, key))
+        kwargs = {**kwargs, "default": argparse.SUPPRESS}
         p.add_argument(flag, *kwargs.pop("aliases", ()), dest=key, **kwargs)
 
 
@@ -201,18 +199,18 @@ def config_from_args(args: argparse.Namespace, table: Table, conf: Any) -> Any:
     return conf
 
 
+def given_flags(args: argparse.Namespace, table: Table) -> frozenset[str]:
+    """The flags of `table` typed on the command line (`add_options`), also those
+    typed with their default value."""
+    return frozenset(flag for flag, (key, _) in table.items() if hasattr(args, key))
+
+
 def _set(conf: Any, path: list[str], value: Any) -> Any:
     """Copy of the frozen dataclass `conf` with the nested field `path` set."""
     head, *rest = path
     if rest:
         value = _set(getattr(conf, head), rest, value)
     return dataclasses.replace(conf, **{head: value})
-
-
-def _get(conf: Any, key: str) -> Any:
-    for part in key.split("__"):
-        conf = getattr(conf, part)
-    return conf
 
 
 # ---- the command ---------------------------------------------------------------------
@@ -233,6 +231,10 @@ class Command:
     preset_help: str | None = None
     description: str | None = None
     quiet_colmap: bool = False  # COLMAP's INFO lines only with --verbose
+    # check_given(conf, flags typed): refuses an option typed that the run has no
+    # use for, before `main`; `main`'s own checks see only values, and cannot tell
+    # a default typed from one left out
+    check_given: Callable[[Any, frozenset[str]], None] | None = None
 
     def add_to(self, sub: Any) -> argparse.ArgumentParser:
         """The subparser of this command on `sub` (`add_subparsers()`)."""
@@ -254,13 +256,17 @@ class Command:
                 default=names[0],
                 help=self.preset_help,
             )
-        add_options(p, self.options, None if self.presets else self.config())
+        add_options(p, self.options)
 
     def run(self, args: argparse.Namespace) -> int:
-        """Build the job and the config from `args` and run `main`."""
+        """Build the job and the config from `args`, check the options typed
+        (`check_given`) and run `main`."""
         job = self.job(**{key: getattr(args, key) for key, _ in self.inputs.values()})
         base = self.presets[args.preset]() if self.presets else self.config()
-        return self.main(config_from_args(args, self.options, base), job)
+        conf = config_from_args(args, self.options, base)
+        if self.check_given is not None:
+            self.check_given(conf, given_flags(args, self.options))
+        return self.main(conf, job)
 
 
 def _add_input(

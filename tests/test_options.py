@@ -88,6 +88,27 @@ def test_options_left_out_keep_the_presets_values():
     assert conf == Conf("a", Inner(4))
 
 
+def test_check_given_sees_the_options_typed_also_with_their_default():
+    seen = []
+    command = replace(_command(), check_given=lambda conf, given: seen.append(given))
+    assert _parse(command, ["src"])[0] == Conf()
+    assert _parse(command, ["src", "--size", "3"])[0] == Conf()  # 3: the default
+    assert _parse(command, ["src", "--name", "b", "--size", "4"])[0].name == "b"
+    assert seen == [frozenset(), {"--size"}, {"--name", "--size"}]
+
+
+def test_oamatcher_options_typed_with_sift_are_refused_all_but_max_matches_all():
+    from oamatcher_sfm.errors import DataError
+    from oamatcher_sfm.matcher import check_given_matcher_options
+    from oamatcher_sfm.sfm.reconstruct import ReconstructConfig
+
+    sift = ReconstructConfig(matcher="sift", max_matches=None)
+    check_given_matcher_options(sift, frozenset({"--max-matches", "--resize"}))
+    check_given_matcher_options(ReconstructConfig(), frozenset({"--precision"}))
+    with pytest.raises(DataError, match="^--rectify is for the oamatcher matcher"):
+        check_given_matcher_options(sift, frozenset({"--rectify", "--device"}))
+
+
 @pytest.mark.parametrize("command", commands(), ids=lambda c: c.name)
 def test_every_option_key_is_a_config_field(command):
     base = command.presets[next(iter(command.presets))]() if command.presets else None

@@ -15,6 +15,7 @@ def _path(help: str | None = None, **kwargs) -> dict:
 
 
 def reconstruct() -> Command:
+    from ..matcher import check_given_matcher_options
     from .reconstruct import ReconstructConfig, ReconstructJob, main
 
     return Command(
@@ -28,6 +29,7 @@ def reconstruct() -> Command:
             "--output": ("output", _path()),
         },
         config=ReconstructConfig,
+        check_given=check_given_matcher_options,
         options=arguments.reconstruct_options(),
         quiet_colmap=True,
     )
@@ -68,6 +70,7 @@ def match() -> Command:
 
 
 def triangulate() -> Command:
+    from ..matcher import check_given_matcher_options
     from .triangulate import TriangulateConfig, TriangulateJob, main
 
     return Command(
@@ -84,6 +87,7 @@ def triangulate() -> Command:
             "--output": ("output", _path()),
         },
         config=TriangulateConfig,
+        check_given=check_given_matcher_options,
         options=arguments.triangulate_options(),
         quiet_colmap=True,
     )
@@ -125,6 +129,7 @@ def pairs() -> Command:
 
 
 def localize() -> Command:
+    from ..matcher import check_given_matcher_options
     from .localize import LocalizeJob, LocalizeRunConfig, main
 
     inputs: dict[str, Option] = {
@@ -168,12 +173,13 @@ def localize() -> Command:
         job=LocalizeJob,
         inputs=inputs,
         config=LocalizeRunConfig,
+        check_given=check_given_matcher_options,
         options=arguments.localize_options(),
     )
 
 
 def export() -> Command:
-    from .export import ExportConfig, ExportJob, main
+    from .export import ExportConfig, ExportJob, check_given_options, main
 
     return Command(
         name="export",
@@ -190,6 +196,7 @@ def export() -> Command:
             "--images": ("images", _path("image folder (default: the run's)")),
         },
         config=ExportConfig,
+        check_given=check_given_options,
         options=arguments.export_options(),
         quiet_colmap=True,
     )

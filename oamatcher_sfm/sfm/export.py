@@ -347,6 +347,22 @@ def read_model(model_dir: Path) -> pycolmap.Reconstruction:
     return rec
 
 
+# flag: (its field, the formats that use it, why (with the --format asked))
+FORMAT_ONLY = {
+    "--max-image-size": (
+        "max_image_size",
+        UNDISTORTED,
+        "--format undistorted and scene-info, which write images; --format {} "
+        "writes none",
+    ),
+    "--min-shared": (
+        "min_shared",
+        ("scene-info",),
+        "--format scene-info, which lists image pairs; --format {} lists none",
+    ),
+}
+
+
 def check_options(conf: ExportConfig) -> None:
     """Refuse the options `conf.format` has no use for, set to other values than
     their defaults (they would be ignored).
@@ -355,17 +371,25 @@ def check_options(conf: ExportConfig) -> None:
         DataError: --max-image-size or --min-shared with a format that does not
             use it.
     """
-    default, fmt = ExportConfig(), conf.format
-    if conf.max_image_size != default.max_image_size and fmt not in UNDISTORTED:
-        raise DataError(
-            f"--max-image-size is for --format undistorted and scene-info, which "
-            f"write images; --format {fmt} writes none"
-        )
-    if conf.min_shared != default.min_shared and fmt != "scene-info":
-        raise DataError(
-            f"--min-shared is for --format scene-info, which lists image pairs; "
-            f"--format {fmt} lists none"
-        )
+    default = ExportConfig()
+    changed = [
+        flag
+        for flag, (key, _, _) in FORMAT_ONLY.items()
+        if getattr(conf, key) != getattr(default, key)
+    ]
+    check_given_options(conf, frozenset(changed))
+
+
+def check_given_options(conf: ExportConfig, given: frozenset[str]) -> None:
+    """`Command.check_given` of `export`: refuse the options typed (`given`, also
+    with their default value) that `conf.format` has no use for.
+
+    Raises:
+        DataError: the first such option, in one sentence.
+    """
+    for flag, (_, formats, why) in FORMAT_ONLY.items():
+        if flag in given and conf.format not in formats:
+            raise DataError(f"{flag} is for {why.format(conf.format)}")
 
 
 def check_images(

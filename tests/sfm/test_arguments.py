@@ -26,14 +26,14 @@ TABLES = [
 @pytest.mark.parametrize(("table", "config"), TABLES)
 def test_no_flags_give_the_config_defaults(table, config):
     p = argparse.ArgumentParser()
-    O.add_options(p, table(), config())
+    O.add_options(p, table())
     assert O.config_from_args(p.parse_args([]), table(), config()) == config()
 
 
 def test_flags_set_their_fields():
     p = argparse.ArgumentParser()
     table = A.reconstruct_options()
-    O.add_options(p, table, ReconstructConfig())
+    O.add_options(p, table)
     argv = ["--matcher", "sift", "--resize", "640", "--pairs", "sequential",
             "--window", "3", "--min-model-size", "2", "--camera-model", "PINHOLE",
             "--camera-params", "1,2,3,4", "--overwrite", "--no-progress"]  # fmt: skip
@@ -63,7 +63,7 @@ def test_every_key_is_a_config_field():
 def test_localize_options_reach_the_localization_config():
     p = argparse.ArgumentParser()
     table = A.localize_options()
-    O.add_options(p, table, LocalizeRunConfig())
+    O.add_options(p, table)
     argv = ["--num-db", "3", "--retrieval", "vocab_tree", "--upright", "search"]
     argv += ["--query-masks", "qm", "--max-matches", "500", "--no-progress"]
     conf = O.config_from_args(p.parse_args(argv), table, LocalizeRunConfig())
@@ -79,7 +79,7 @@ def test_turns_are_searched_by_default_except_for_queries():
     assert LocalizeRunConfig().localize.upright.mode == "exif"
     p = argparse.ArgumentParser()
     table = A.triangulate_options()
-    O.add_options(p, table, TriangulateConfig())
+    O.add_options(p, table)
     args = p.parse_args(["--upright", "exif", "--upright-min-inliers", "80"])
     conf = O.config_from_args(args, table, TriangulateConfig()).match.upright
     assert (conf.mode, conf.min_inliers) == ("exif", 80)
@@ -91,7 +91,7 @@ def test_precision_reaches_the_matcher(table, config):
     from oamatcher_sfm.matcher import make_matcher_for
 
     p = argparse.ArgumentParser()
-    O.add_options(p, table(), config())
+    O.add_options(p, table())
     for flag in ("fp32", "bf16"):
         args = p.parse_args(["--precision", flag, "--weights", "random"])
         conf = O.config_from_args(args, table(), config())
@@ -108,7 +108,7 @@ def test_precision_reaches_the_matcher(table, config):
 def test_export_max_image_size_is_a_side_or_as_is(capsys):
     p = argparse.ArgumentParser()
     table = A.export_options()
-    O.add_options(p, table, ExportConfig())
+    O.add_options(p, table)
     for flag, value in (("1000", 1000), ("1", 1), ("-1", -1)):
         args = p.parse_args(["--max-image-size", flag])
         assert O.config_from_args(args, table, ExportConfig()).max_image_size == value
@@ -122,7 +122,7 @@ def test_export_max_image_size_is_a_side_or_as_is(capsys):
 def test_localize_radius_is_a_positive_number(capsys):
     p = argparse.ArgumentParser()
     table = A.localize_options()
-    O.add_options(p, table, LocalizeRunConfig())
+    O.add_options(p, table)
     args = p.parse_args(["--radius", "3.5"])
     assert O.config_from_args(args, table, LocalizeRunConfig()).localize.radius == 3.5
     for flag in ("0", "-2", "nan"):  # no match snaps: every query fails

@@ -1,5 +1,6 @@
 """The sfm subcommands: help, every bad-input message, resume through the CLI."""
 
+import itertools
 import json
 import os
 from pathlib import Path
@@ -411,21 +412,29 @@ def test_max_matches_with_sift_is_one_sentence_before_anything_is_written(
     for k in range(2):
         _noise(images / f"{k}.png", k)
     localize = ["localize", "--model", str(ref), "--queries", str(images)]
-    for command in (["reconstruct"], ["triangulate", "--reference", str(ref)]):
+    commands = (["reconstruct"], ["triangulate", "--reference", str(ref)])
+    # typed, the default 1024 is refused as another value is
+    for command, cap in itertools.product(commands, ("500", "1024")):
         args = [*command, "--images", str(images), "--output", str(out)]
-        assert main([*args, "--matcher", "sift", "--max-matches", "500"]) == 2
+        assert main([*args, "--matcher", "sift", "--max-matches", cap]) == 2
         err = capsys.readouterr().err
         assert err == (
-            "error: --max-matches 500 is for the oamatcher matcher, not sift (SIFT "
+            f"error: --max-matches {cap} is for the oamatcher matcher, not sift (SIFT "
             "keeps every match its ratio test passes, as COLMAP does); leave it out "
             "with --matcher sift\n"
         )
         assert not out.exists()
+        assert main([*args, "--matcher", "sift", "--precision", "auto"]) == 2
+        assert capsys.readouterr().err == (
+            "error: --precision is for the oamatcher matcher, not sift (SIFT runs in "
+            "float32); leave it out with --matcher sift\n"
+        )
     argv = [*localize, "--output", str(out / "poses.txt"), "--matcher", "sift"]
     assert main([*argv, "--max-matches", "500"]) == 2
     assert "--max-matches 500 is for the oamatcher" in capsys.readouterr().err
     assert not out.exists()
-    # the default and 'all' say what SIFT does anyway
+    # left out (the Python API cannot tell the default typed), or 'all': what
+    # SIFT does anyway
     for max_matches in (1024, None):
         check_config(ReconstructConfig(matcher="sift", max_matches=max_matches))
 

@@ -343,6 +343,9 @@ def test_options_a_format_ignores_are_refused(scene, tmp_path, capsys):
         ("nerfstudio", "--max-image-size=800", "--format nerfstudio writes none"),
         ("colmap-bin", "--min-shared=5", "--min-shared is for --format scene-info"),
         ("undistorted", "--min-shared=5", "--format undistorted lists none"),
+        # typed with their defaults, as refused as other values
+        ("ply", "--max-image-size=-1", "--max-image-size is for --format undist"),
+        ("colmap-bin", "--min-shared=15", "--min-shared is for --format scene-info"),
     ):
         rc, cap = _export(capsys, root, tmp_path / "x", fmt, option, "--images", root)
         assert rc == 2 and message in cap.err and not (tmp_path / "x").exists()
