@@ -18,17 +18,28 @@ from pathlib import Path
 from ..errors import DataError
 
 
+def check_one_line(names: Iterable[str]) -> None:
+    """Refuse image names a list file cannot hold, before any work is done on
+    them (`quote_name` refuses them too, when the file is written).
+
+    Raises:
+        DataError: the first name that holds a line break.
+    """
+    for name in names:
+        if "\n" in name or "\r" in name:
+            raise DataError(
+                f"the image name {name!r} holds a line break, which a list file "
+                "(one entry a line) cannot hold; rename the image"
+            )
+
+
 def quote_name(name: str) -> str:
     """`name` as a field of a list line.
 
     Raises:
         DataError: `name` holds a line break, which no line can hold.
     """
-    if "\n" in name or "\r" in name:
-        raise DataError(
-            f"the image name {name!r} holds a line break, which a list file (one "
-            "entry a line) cannot hold; rename the image"
-        )
+    check_one_line((name,))
     plain = name and not any(c.isspace() or c in "#'\"\\" for c in name)
     return name if plain else shlex.quote(name)
 

@@ -17,7 +17,14 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError
-from ..io.lists import check_new, quote_name, read_lines, split_line, write_lines
+from ..io.lists import (
+    check_new,
+    check_one_line,
+    quote_name,
+    read_lines,
+    split_line,
+    write_lines,
+)
 from .retrieval import ImageSet, RetrievalConfig, rank_images
 
 logger = logging.getLogger(__name__)
@@ -475,6 +482,7 @@ def main(conf: PairsConfig, job: PairsJob) -> int:
             "%s %s not used by --method %s", ", ".join(unused), verb, conf.method
         )
     names, sources = job_images(job)
+    check_one_line(names)  # write_pairs would refuse it after the retrieval
     check_job_sources(conf, job, names, sources)
     if conf.retrieval.method == "backbone" and conf.method != "exhaustive":
         from ..matcher import make_matcher

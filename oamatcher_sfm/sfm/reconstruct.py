@@ -36,6 +36,7 @@ from ..io import colmap_db, h5
 from ..io.align import RefineConfig
 from ..io.colmap_db import CameraConfig
 from ..io.geometry import from_colmap
+from ..io.lists import check_one_line
 from ..io.masks import CELL
 from ..matcher import (
     MATCHERS,
@@ -312,6 +313,7 @@ def read_images(images: Path, conf: ReconstructConfig, run: Run) -> list[ImageIn
     found = len(infos) + len(skipped)
     run.summary.update(images_found=found, images_usable=len(infos), skipped=skipped)
     check_usable(infos, skipped, images)
+    check_one_line(info.name for info in infos)  # pairs.txt could not hold it
     colmap_db.check_sizes(infos, conf.camera)  # before the matching, not after
     check_model_size(conf.mapper, len(infos), images)
     return infos

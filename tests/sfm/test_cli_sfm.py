@@ -439,6 +439,27 @@ def test_max_matches_with_sift_is_one_sentence_before_anything_is_written(
         check_config(ReconstructConfig(matcher="sift", max_matches=max_matches))
 
 
+def test_a_name_with_a_line_break_is_refused_before_the_pairs(
+    tmp_path, capsys, monkeypatch
+):
+    from oamatcher_sfm.sfm import reconstruct
+
+    def no_pairs(*args, **kwargs):
+        raise AssertionError("pairs were selected before the names were checked")
+
+    monkeypatch.setattr(reconstruct, "select_pairs", no_pairs)
+    images = tmp_path / "im"
+    images.mkdir()
+    for k, name in enumerate(("a.png", "b\nc.png", "d.png")):
+        _noise(images / name, k)
+    argv = ["reconstruct", "--images", str(images), "--matcher", "sift"]
+    assert main([*argv, "--output", str(tmp_path / "out"), "--no-progress"]) == 2
+    assert capsys.readouterr().err == (
+        "error: the image name 'b\\nc.png' holds a line break, which a list file "
+        "(one entry a line) cannot hold; rename the image\n"
+    )
+
+
 def test_an_image_too_small_to_register_is_skipped_with_one_sentence(tmp_path, capsys):
     import shutil
 

@@ -191,6 +191,31 @@ def test_cli_pairs_writes_the_file(tmp_path, capsys):
     assert len(out.read_text().splitlines()) == 3
 
 
+def test_cli_pairs_refuses_a_name_with_a_line_break_before_any_work(
+    tmp_path, capsys, monkeypatch
+):
+    import cv2
+
+    from oamatcher_sfm.cli import main
+    from oamatcher_sfm.sfm import pairs
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("pairs were selected before the names were checked")
+
+    monkeypatch.setattr(pairs, "make_pairs", no_work)
+    (tmp_path / "img").mkdir()
+    for name in ("a.png", "b\nc.png", "d.png"):
+        cv2.imwrite(str(tmp_path / "img" / name), np.zeros((8, 8, 3), np.uint8))
+    out = tmp_path / "pairs.txt"
+    args = ["pairs", "--images", str(tmp_path / "img"), "--output", str(out)]
+    assert main([*args, "--method", "retrieval"]) == 2
+    assert capsys.readouterr().err == (
+        "error: the image name 'b\\nc.png' holds a line break, which a list file "
+        "(one entry a line) cannot hold; rename the image\n"
+    )
+    assert not out.exists()
+
+
 def test_cli_pairs_of_one_image_or_none_is_a_sentence(tmp_path, capsys):
     import cv2
 
