@@ -16,8 +16,15 @@ import pycolmap
 from ..errors import DataError
 
 
-def is_model(path: Path) -> bool:
-    """Whether `path` holds a COLMAP model (cameras.bin or cameras.txt)."""
+def is_model(path: Path, with_images: bool = False) -> bool:
+    """Whether `path` holds a COLMAP model: cameras.bin or cameras.txt; with
+    `with_images`, also the images file of the same format beside it (a search
+    among other folders, which may hold cameras alone)."""
+    if with_images:
+        return any(
+            (path / f"cameras.{ext}").is_file() and (path / f"images.{ext}").is_file()
+            for ext in ("bin", "txt")
+        )
     return (path / "cameras.bin").exists() or (path / "cameras.txt").exists()
 
 

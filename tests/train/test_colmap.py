@@ -20,6 +20,7 @@ from oamatcher_sfm.train.datasets.colmap import (
     ColmapPairs,
     ColmapScenes,
     densify,
+    find_model,
     split_pairs,
 )
 from oamatcher_sfm.train.datasets.megadepth import scale_intrinsics
@@ -181,3 +182,23 @@ def test_model_images_missing_on_disk_are_one_sentence(tmp_path):
         cv2.imwrite(str(tmp_path / "images" / name), np.zeros((8, 8), np.uint8))
     with pytest.raises(DataError, match=f"1 of the 3 images .*first: {names[2]}"):
         ColmapScenes(tmp_path, ColmapDataConfig(max_side=64))
+
+
+def test_find_model_takes_a_folder_with_cameras_and_images_of_one_format(tmp_path):
+    def model(folder, *files):
+        folder.mkdir(parents=True, exist_ok=True)
+        for name in files:
+            (folder / name).write_bytes(b"")
+        return folder
+
+    model(tmp_path / "sparse" / "0", "cameras.bin")  # cameras alone: skipped
+    model(tmp_path / "sparse", "cameras.bin", "images.txt")  # two formats: skipped
+    with pytest.raises(DataError, match="no COLMAP model"):
+        find_model(tmp_path)
+    b = model(tmp_path / "b", "cameras.txt", "images.txt")
+    model(tmp_path / "c", "cameras.bin", "images.bin")
+    assert find_model(tmp_path) == b  # the first by name, after sparse/0, sparse
+    sparse = model(tmp_path / "sparse", "images.bin")
+    assert find_model(tmp_path) == sparse
+    first = model(tmp_path / "sparse" / "0", "images.bin")
+    assert find_model(tmp_path) == first

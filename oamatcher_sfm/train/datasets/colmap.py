@@ -70,24 +70,21 @@ class View:
 
 
 def find_model(scene: Path) -> Path:
-    """The sparse model folder of ``scene`` (``sparse/0`` first)."""
+    """The sparse model folder of ``scene`` (``sparse/0`` first): one with its
+    cameras and images files."""
+    from ...io.colmap_model import is_model  # pycolmap: loaded when used
+
     for cand in (scene / "sparse" / "0", scene / "sparse"):
-        if _is_model(cand):
+        if is_model(cand, with_images=True):
             return cand
-    found = sorted(p.parent for p in scene.rglob("cameras.*") if _is_model(p.parent))
+    cameras = scene.rglob("cameras.*")
+    found = sorted(p.parent for p in cameras if is_model(p.parent, with_images=True))
     if not found:
         raise DataError(
             f"no COLMAP model (cameras/images/points3D .bin or .txt) under {scene}; "
             "run `oamatcher-sfm reconstruct` into it or pass the scene folder."
         )
     return found[0]
-
-
-def _is_model(folder: Path) -> bool:
-    return any(
-        all((folder / f"{n}.{ext}").is_file() for n in ("cameras", "images"))
-        for ext in ("bin", "txt")
-    )
 
 
 def scene_folders(root: str | Path) -> list[Path]:
