@@ -182,13 +182,46 @@ def check_data(
 # ---- table -> argparse -> config -----------------------------------------------------
 
 
-def add_options(p: argparse.ArgumentParser, table: Table) -> None:
-    """Declare the flags of `table` on `p`. A flag left out sets nothing: the
-    config (`config_from_args`) keeps its value, and `given_flags` can tell a
-    default typed from a flag left out."""
+def add_options(p: argparse.ArgumentParser, table: Table, conf: Any = None) -> None:
+    """Declare the flags of `table` on `p`, their help naming the values of the
+    config `conf` as defaults (None: with presets, whose values differ). A flag
+    left out sets nothing: the config (`config_from_args`) keeps its value, and
+    `given_flags` can tell a default typed from a flag left out."""
     for flag, (key, kwargs) in table.items():
+        if conf is not None:
+            kwargs = with_default(flag, kwargs, _get(conf, key))
         kwargs = {**kwargs, "default": argparse.SUPPRESS}
+        if "choices" not in kwargs and "action" not in kwargs:  # not PAIRS__WINDOW
+            kwargs.setdefault("metavar", key.rsplit("__", 1)[-1].upper())
         p.add_argument(flag, *kwargs.pop("aliases", ()), dest=key, **kwargs)
+
+
+def with_default(flag: str, kwargs: Mapping[str, Any], value: Any) -> dict:
+    """The argparse settings `kwargs` of `flag` with its default `value` named at
+    the end of the help, so that --help says what leaving it out means; not for
+    a switch, a value of None or () (a help says what they mean), or a help
+    that names its default already."""
+    kwargs, action = dict(kwargs), kwargs.get("action")
+    text = kwargs.get("help") or ""
+    if value is None and kwargs.get("type") is positive_or_all:
+        value = "all"
+    if (
+        action in ("store_true", "store_false")
+        or value is None
+        or value == ()
+        or text == argparse.SUPPRESS
+        or "default" in text.lower()
+    ):
+        return kwargs
+    if action is argparse.BooleanOptionalAction:
+        shown = flag if value else f"--no-{flag.removeprefix('--')}"
+    elif isinstance(value, tuple | list):
+        shown = " ".join(str(v) for v in value)
+    else:
+        shown = str(value)
+    shown = shown.replace("%", "%%")  # argparse %-formats the help
+    kwargs["help"] = f"{text} (default: {shown})".lstrip()
+    return kwargs
 
 
 def config_from_args(args: argparse.Namespace, table: Table, conf: Any) -> Any:
@@ -203,6 +236,12 @@ def given_flags(args: argparse.Namespace, table: Table) -> frozenset[str]:
     """The flags of `table` typed on the command line (`add_options`), also those
     typed with their default value."""
     return frozenset(flag for flag, (key, _) in table.items() if hasattr(args, key))
+
+
+def _get(conf: Any, key: str) -> Any:
+    for part in key.split("__"):
+        conf = getattr(conf, part)
+    return conf
 
 
 def _set(conf: Any, path: list[str], value: Any) -> Any:
@@ -256,7 +295,7 @@ class Command:
                 default=names[0],
                 help=self.preset_help,
             )
-        add_options(p, self.options)
+        add_options(p, self.options, None if self.presets else self.config())
 
     def run(self, args: argparse.Namespace) -> int:
         """Build the job and the config from `args`, check the options typed
@@ -283,6 +322,7 @@ def _add_input(
     elif default is dataclasses.MISSING:
         kwargs.update(dest=key, required=True)
     else:
+        kwargs = with_default(flag, kwargs, default)
         kwargs["dest"] = key
         if kwargs.get("action") not in ("store_true", "store_false"):
             kwargs.setdefault("default", default)

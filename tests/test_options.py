@@ -88,6 +88,37 @@ def test_options_left_out_keep_the_presets_values():
     assert conf == Conf("a", Inner(4))
 
 
+def _help(capsys, monkeypatch, command: str) -> str:
+    """The --help of `command`, its runs of spaces and line breaks as one space."""
+    monkeypatch.setenv("COLUMNS", "1000")  # one line per flag
+    with pytest.raises(SystemExit):
+        build_parser().parse_args([command, "--help"])
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_help_names_the_dataclass_defaults(capsys, monkeypatch):
+    from oamatcher_sfm.sfm.pairs import PairsConfig
+    from oamatcher_sfm.sfm.reconstruct import ReconstructConfig
+
+    conf, text = PairsConfig(), _help(capsys, monkeypatch, "pairs")
+    assert (
+        "--num-pairs K pairs per image for retrieval / covisibility / spatial "
+        f"(default: {conf.num_pairs}) --window WINDOW sequential: next N "
+        f"(default: {conf.window}) --loop-closures K"
+    ) in text
+    assert "--overwrite replace an existing pairs file --num-pairs" in text  # switch
+    assert "computed at (default: 1024) --max-distance MAX_DISTANCE" in text
+    text = _help(capsys, monkeypatch, "reconstruct")
+    assert ReconstructConfig().max_matches == 1024
+    assert "or 'all' (default: 1024) --scale-search" in text
+    assert "bundle adjustment (default: --no-post-refine) --mapper" in text
+    assert "--output OUTPUT (default: outputs/reconstruct) --matcher" in text  # input
+    assert "default: 840 for oamatcher, the stored size for sift --max-matches" in text
+    assert "or 'all' (default: all)" in _help(capsys, monkeypatch, "localize")
+    for command in commands():  # no argparse dest as a metavar (PAIRS__WINDOW)
+        assert "__" not in _help(capsys, monkeypatch, command.name), command.name
+
+
 def test_check_given_sees_the_options_typed_also_with_their_default():
     seen = []
     command = replace(_command(), check_given=lambda conf, given: seen.append(given))

@@ -39,7 +39,7 @@ def within(table: dict[str, Option], old: str, new: str = "") -> dict[str, Optio
 def matcher_options(kinds: bool = True, scales: bool = True) -> dict[str, Option]:
     """--matcher (with `kinds`), --weights, --device, --precision, --resize,
     --max-matches, --scale-search and --rectify (with `scales`)."""
-    from ..matcher import MATCHERS
+    from ..matcher import MATCHERS, MatcherConfig
 
     table: dict[str, Option] = {}
     if kinds:
@@ -63,7 +63,9 @@ def matcher_options(kinds: bool = True, scales: bool = True) -> dict[str, Option
         {
             "type": pixels,
             "metavar": "PX",
-            "help": "longer side images are matched at (keypoints are scaled back)",
+            "help": "longer side images are matched at (keypoints are scaled "
+            f"back); default: {MatcherConfig.resize_max} for oamatcher"
+            + (", the stored size for sift" if kinds else ""),
         },
     )
     table["--max-matches"] = (
