@@ -233,8 +233,8 @@ def config_from_args(args: argparse.Namespace, table: Table, conf: Any) -> Any:
 
 
 def given_flags(args: argparse.Namespace, table: Table) -> frozenset[str]:
-    """The flags of `table` typed on the command line (`add_options`), also those
-    typed with their default value."""
+    """The flags of `table` typed on the command line (declared by `add_options`
+    or as inputs), also those typed with their default value."""
     return frozenset(flag for flag, (key, _) in table.items() if hasattr(args, key))
 
 
@@ -270,9 +270,9 @@ class Command:
     preset_help: str | None = None
     description: str | None = None
     quiet_colmap: bool = False  # COLMAP's INFO lines only with --verbose
-    # check_given(conf, flags typed): refuses an option typed that the run has no
-    # use for, before `main`; `main`'s own checks see only values, and cannot tell
-    # a default typed from one left out
+    # check_given(conf, flags typed, inputs' and options'): refuses (or warns of)
+    # an option typed that the run has no use for, before `main`; `main`'s own
+    # checks see only values, and cannot tell a default typed from one left out
     check_given: Callable[[Any, frozenset[str]], None] | None = None
 
     def add_to(self, sub: Any) -> argparse.ArgumentParser:
@@ -300,11 +300,13 @@ class Command:
     def run(self, args: argparse.Namespace) -> int:
         """Build the job and the config from `args`, check the options typed
         (`check_given`) and run `main`."""
-        job = self.job(**{key: getattr(args, key) for key, _ in self.inputs.values()})
+        keys = [key for key, _ in self.inputs.values() if hasattr(args, key)]
+        job = self.job(**{key: getattr(args, key) for key in keys})
         base = self.presets[args.preset]() if self.presets else self.config()
         conf = config_from_args(args, self.options, base)
         if self.check_given is not None:
-            self.check_given(conf, given_flags(args, self.options))
+            given = given_flags(args, {**self.inputs, **self.options})
+            self.check_given(conf, given)
         return self.main(conf, job)
 
 
@@ -312,7 +314,8 @@ def _add_input(
     p: argparse.ArgumentParser, flag: str, key: str, f: dataclasses.Field, kwargs: dict
 ) -> None:
     """The flag (or positional argument) of the job field `f`: required without a
-    default, else defaulting to it."""
+    default, else left out of `args` when not typed (`Command.run` leaves the
+    field its default; `given_flags` sees what was typed)."""
     kwargs = dict(kwargs)
     default = f.default
     if f.default_factory is not dataclasses.MISSING:
@@ -323,7 +326,5 @@ def _add_input(
         kwargs.update(dest=key, required=True)
     else:
         kwargs = with_default(flag, kwargs, default)
-        kwargs["dest"] = key
-        if kwargs.get("action") not in ("store_true", "store_false"):
-            kwargs.setdefault("default", default)
+        kwargs.update(dest=key, default=argparse.SUPPRESS)
     p.add_argument(flag, *kwargs.pop("aliases", ()), **kwargs)

@@ -122,10 +122,11 @@ def test_help_names_the_dataclass_defaults(capsys, monkeypatch):
 def test_check_given_sees_the_options_typed_also_with_their_default():
     seen = []
     command = replace(_command(), check_given=lambda conf, given: seen.append(given))
-    assert _parse(command, ["src"])[0] == Conf()
+    assert _parse(command, ["src"]) == (Conf(), Job(Path("src")))
     assert _parse(command, ["src", "--size", "3"])[0] == Conf()  # 3: the default
-    assert _parse(command, ["src", "--name", "b", "--size", "4"])[0].name == "b"
-    assert seen == [frozenset(), {"--size"}, {"--name", "--size"}]
+    conf, job = _parse(command, ["src", "--name", "b", "--output", "out"])
+    assert conf.name == "b" and job == Job(Path("src"))  # out: the default
+    assert seen == [{"source"}, {"source", "--size"}, {"source", "--name", "--output"}]
 
 
 def test_oamatcher_options_typed_with_sift_are_refused_all_but_max_matches_all():

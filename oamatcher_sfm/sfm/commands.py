@@ -94,7 +94,7 @@ def triangulate() -> Command:
 
 
 def pairs() -> Command:
-    from .pairs import PairsConfig, PairsJob, main
+    from .pairs import PairsConfig, PairsJob, main, warn_unused_options
 
     inputs: dict[str, Option] = {
         "--images": ("images", _path("image folder (names relative to it)")),
@@ -124,6 +124,7 @@ def pairs() -> Command:
         job=PairsJob,
         inputs=inputs,
         config=PairsConfig,
+        check_given=warn_unused_options,
         options=arguments.pairs_command_options(),
     )
 

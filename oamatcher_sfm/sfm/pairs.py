@@ -448,39 +448,41 @@ METHOD_FIELDS = {
 }
 
 
-def unused_options(conf: PairsConfig, weights: str | None) -> list[str]:
-    """The flags of `oamatcher-sfm pairs` set in `conf` (away from their defaults),
-    and --weights when given, that `conf.method` does not read."""
-    from functools import reduce
-
+def unused_options(conf: PairsConfig, given: Collection[str]) -> list[str]:
+    """The flags of `oamatcher-sfm pairs` typed (`given`, also those typed with
+    their default value) that `conf.method` does not read, in the order of
+    --help, --weights last."""
     from .arguments import pairs_command_options
 
-    used = set(METHOD_FIELDS.get(conf.method, ()))
+    used = {"method", *METHOD_FIELDS.get(conf.method, ())}
     if conf.method == "sequential" and conf.loop_closures > 0:
         used.add("retrieval")
-    default, unused = PairsConfig(), []
-    for flag, (key, _) in pairs_command_options().items():
-        path = key.split("__")
-        if path[0] in used or path[0] == "method":
-            continue
-        if reduce(getattr, path, conf) != reduce(getattr, path, default):
-            unused.append(flag)
-    if weights is not None and not (
+    unused = [
+        flag
+        for flag, (key, _) in pairs_command_options().items()
+        if flag in given and key.split("__")[0] not in used
+    ]
+    if "--weights" in given and not (
         "retrieval" in used and conf.retrieval.method == "backbone"
     ):
         unused.append("--weights")
     return unused
 
 
-def main(conf: PairsConfig, job: PairsJob) -> int:
-    """Select the pairs of `job` by `conf`, write them and say how many."""
-    check_new(job.output, job.overwrite, "pairs file")
-    unused = unused_options(conf, job.weights)
+def warn_unused_options(conf: PairsConfig, given: frozenset[str]) -> None:
+    """`Command.check_given` of `pairs`: one warning that names the options typed
+    that `conf.method` does not read."""
+    unused = unused_options(conf, given)
     if unused:
         verb = "is" if len(unused) == 1 else "are"
         logger.warning(
             "%s %s not used by --method %s", ", ".join(unused), verb, conf.method
         )
+
+
+def main(conf: PairsConfig, job: PairsJob) -> int:
+    """Select the pairs of `job` by `conf`, write them and say how many."""
+    check_new(job.output, job.overwrite, "pairs file")
     names, sources = job_images(job)
     check_one_line(names)  # write_pairs would refuse it after the retrieval
     check_job_sources(conf, job, names, sources)

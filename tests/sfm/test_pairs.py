@@ -300,6 +300,10 @@ def test_cli_pairs_names_the_options_its_method_does_not_use(tmp_path, caplog):
     caplog.clear()
     assert main([*args, "--method", "sequential", "--window", "1"]) == 0
     assert "not used" not in caplog.text
+    # typed with their defaults, as unused as other values
+    assert PairsConfig().num_pairs == 10 and PairsConfig().window == 5
+    assert main([*args, "--num-pairs", "10", "--window", "5"]) == 0
+    assert "--num-pairs, --window are not used by --method exhaustive" in caplog.text
 
 
 def test_cli_spatial_pairs_of_a_poses_file_keep_to_max_angle(tmp_path):
