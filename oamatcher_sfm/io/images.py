@@ -171,12 +171,20 @@ def resize_max_side(
     Returns the image and the scale (sx, sy) = new / old for `scale_points`.
     """
     h, w = image.shape[:2]
-    if max_side is None or max(h, w) <= max_side:
+    nw, nh = matched_size((w, h), max_side)
+    if (nw, nh) == (w, h):
         return image, (1.0, 1.0)
-    s = max_side / max(h, w)
-    nw, nh = max(1, round(w * s)), max(1, round(h * s))
     out = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
     return out, (nw / w, nh / h)
+
+
+def matched_size(size: tuple[int, int], max_side: int | None) -> tuple[int, int]:
+    """(w, h) of an image of `size` (w, h) after `resize_max_side`."""
+    w, h = size
+    if max_side is None or max(h, w) <= max_side:
+        return w, h
+    s = max_side / max(h, w)
+    return max(1, round(w * s)), max(1, round(h * s))
 
 
 def shrink(image: np.ndarray, factor: float) -> tuple[np.ndarray, tuple[float, float]]:

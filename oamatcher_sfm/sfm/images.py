@@ -20,7 +20,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError, ImageError
-from ..io.images import decode_image, is_image_file, upright_to_raw
+from ..io.images import decode_image, is_image_file, matched_size, upright_to_raw
 from ..io.lists import read_lines
 
 logger = logging.getLogger(__name__)
@@ -126,26 +126,24 @@ def read_image_list(path: Path, root: Path) -> list[str]:
     return names
 
 
-def inspect_image(root: Path, name: str, min_side: int = MIN_SIDE) -> ImageInfo:
+def inspect_image(
+    root: Path, name: str, min_side: int = MIN_SIDE, resize_max: int | None = None
+) -> ImageInfo:
     """Check that both readers open the image and read its stored-frame facts.
 
     The file is read once: its bytes are hashed and decoded.
 
     Raises:
         ImageError: our reader or COLMAP's cannot decode it, they disagree, or a
-            side is shorter than `min_side` pixels.
+            side is shorter than `min_side` pixels once its longer side is resized
+            to `resize_max` (None: as stored), as it is matched.
     """
     path = Path(root) / name
     if not path.is_file():
         raise ImageError(path, "no such file; check the path")
     data = path.read_bytes()
     upright = decode_image(data, path)  # ImageError on corrupt / truncated files
-    if min(upright.shape[:2]) < min_side:
-        raise ImageError(
-            path,
-            f"it is too small to match ({upright.shape[1]}x{upright.shape[0]}, "
-            f"need {min_side} px or more on each side)",
-        )
+    check_matched_size(path, upright.shape[1::-1], min_side, resize_max)
     bitmap = pycolmap.Bitmap.read(str(path), False)
     if bitmap is None or bitmap.width <= 0:
         raise ImageError(path, "COLMAP cannot read it; convert it to JPEG or PNG")
@@ -165,10 +163,43 @@ def inspect_image(root: Path, name: str, min_side: int = MIN_SIDE) -> ImageInfo:
     return ImageInfo(name, path, w, h, orientation, focal, digest)
 
 
+def check_matched_size(
+    path: Path, size: tuple[int, int], min_side: int, resize_max: int | None
+) -> None:
+    """Refuse an image of `size` (w, h) with a side under `min_side` pixels as it is
+    matched (longer side at most `resize_max`): a panorama 20000x200 is 320x3 at
+    --resize 320, where no match is found.
+
+    Raises:
+        ImageError: with the --resize that would keep it, when resizing is why.
+    """
+    w, h = size
+    mw, mh = matched_size(size, resize_max)
+    if min(mw, mh) >= min_side:
+        return
+    if min(w, h) < min_side:
+        raise ImageError(
+            path,
+            f"it is too small to match ({w}x{h}, need {min_side} px or more on "
+            "each side)",
+        )
+    need = -(-min_side * max(w, h) // min(w, h))
+    raise ImageError(
+        path,
+        f"it is too narrow to match at --resize {resize_max} ({w}x{h} is matched "
+        f"at {mw}x{mh}, need {min_side} px or more on each side); give --resize "
+        f"{need} or more, or crop it into pieces",
+    )
+
+
 def scan_images(
-    root: Path, names: Sequence[str] | None = None, progress: bool = True
+    root: Path,
+    names: Sequence[str] | None = None,
+    progress: bool = True,
+    resize_max: int | None = None,
 ) -> tuple[list[ImageInfo], dict[str, str]]:
-    """Usable images under `root` and `{name: reason}` of every file skipped."""
+    """Usable images under `root` and `{name: reason}` of every file skipped;
+    `resize_max`: the longer side images are matched at (None: as stored)."""
     from tqdm import tqdm
 
     if names is None:
@@ -178,7 +209,7 @@ def scan_images(
     infos = []
     for name in tqdm(names, desc="reading images", disable=not progress):
         try:
-            infos.append(inspect_image(root, name))
+            infos.append(inspect_image(root, name, resize_max=resize_max))
         except ImageError as err:
             skipped[name] = err.reason
     for name, reason in sorted(skipped.items()):

@@ -566,7 +566,8 @@ def _match_folder(
     if matcher is None and not job.merge_shards:
         matcher = make_matcher_for(conf)
     names = sorted({n for p in pairs for n in p})
-    infos, skipped = scan_images(Path(job.images), names, progress=conf.progress)
+    matched_at = matcher_resize_max(matcher) if matcher is not None else None
+    infos, skipped = scan_images(Path(job.images), names, conf.progress, matched_at)
     by_name = {i.name: i for i in infos}
     output = Path(job.output)
     if job.shard is None:

@@ -36,6 +36,7 @@ from ..io import colmap_db, h5
 from ..io.align import RefineConfig
 from ..io.colmap_db import CameraConfig
 from ..io.geometry import from_colmap
+from ..io.images import matched_size
 from ..io.lists import check_one_line
 from ..io.masks import CELL
 from ..matcher import (
@@ -234,7 +235,8 @@ def _pipeline(
     if dense and matcher is None:
         with run.timer.stage("load_matcher"):
             matcher = make_matcher_for(conf)
-    infos = read_images(images, conf, run)
+    resize = matcher_resize_max(matcher) if dense else conf.resize_max
+    infos = read_images(images, conf, run, resize)
     with run.timer.stage("pairs"):
         pairs = select_pairs(conf, infos, images, matcher)
     run.summary["pairs"] = len(pairs)
@@ -303,13 +305,17 @@ def select_pairs(
     return pairs
 
 
-def read_images(images: Path, conf: ReconstructConfig, run: Run) -> list[ImageInfo]:
-    """The usable images of the folder (or of `conf.image_list`); raises DataError
-    unless there are two or more."""
+def read_images(
+    images: Path, conf: ReconstructConfig, run: Run, resize_max: int | None
+) -> list[ImageInfo]:
+    """The usable images of the folder (or of `conf.image_list`), as they are
+    matched with their longer side at most `resize_max`; raises DataError unless
+    there are two or more."""
     with run.timer.stage("read_images"):
         listed = read_image_list(conf.image_list, images) if conf.image_list else None
-        infos, skipped = scan_images(images, listed, progress=conf.progress)
-    infos = without_unregistrable(infos, skipped, conf.mapper.min_num_matches)
+        infos, skipped = scan_images(images, listed, conf.progress, resize_max)
+    min_matches = conf.mapper.min_num_matches
+    infos = without_unregistrable(infos, skipped, min_matches, resize_max)
     found = len(infos) + len(skipped)
     run.summary.update(images_found=found, images_usable=len(infos), skipped=skipped)
     check_usable(infos, skipped, images)
@@ -331,21 +337,28 @@ def check_model_size(conf: MapperConfig, num_images: int, images: Path) -> None:
 
 
 def without_unregistrable(
-    infos: list[ImageInfo], skipped: dict[str, str], min_matches: int
+    infos: list[ImageInfo],
+    skipped: dict[str, str],
+    min_matches: int,
+    resize_max: int | None = None,
 ) -> list[ImageInfo]:
     """`infos` less the images too small to ever register, each added to `skipped`
     with a warning: a match starts in one cell of 8x8 pixels of the matching grid
     (SIFT finds as few keypoints), so an image of fewer cells than the verified
-    matches a pair needs has no pair that verifies (a 20x20 thumbnail among
-    photos), and would be matched for nothing and reported only as unregistered."""
+    matches a pair needs, as matched (longer side at most `resize_max`), has no
+    pair that verifies (a 20x20 thumbnail among photos), and would be matched for
+    nothing and reported only as unregistered."""
     kept = []
     for info in infos:
-        cells = -(-info.width // CELL) * -(-info.height // CELL)
+        w, h = matched_size((info.width, info.height), resize_max)
+        cells = -(-w // CELL) * -(-h // CELL)
         if cells >= min_matches:
             kept.append(info)
             continue
+        size = f"{info.width}x{info.height}"
+        size += "" if (w, h) == (info.width, info.height) else f" matched at {w}x{h}"
         skipped[info.name] = reason = (
-            f"it is too small to register ({info.width}x{info.height}: {cells} "
+            f"it is too small to register ({size}: {cells} "
             f"cells of {CELL}x{CELL} px, so at most {cells} matches, fewer than the "
             f"{min_matches} verified matches a pair needs)"
         )

@@ -19,7 +19,7 @@ from ..errors import DataError
 from ..io import colmap_db, h5
 from ..io.align import RefineConfig
 from ..io.colmap_model import read_model, resolve_model, run_models
-from ..matcher import check_max_matches, make_matcher_for
+from ..matcher import check_max_matches, make_matcher_for, matcher_resize_max
 from . import mapping
 from .images import ImageInfo, scan_images
 from .mapping import MapperConfig
@@ -127,7 +127,7 @@ def _triangulate(
     run: Run,
 ) -> None:
     """The stages of `triangulate`, each timed, their figures in `run.summary`."""
-    infos = reference_images(ref, images, conf, run)
+    infos = reference_images(ref, images, conf, run, matcher_resize_max(matcher))
     with run.timer.stage("pairs"):
         sources = PairSources(images, ref, matcher=matcher)
         pairs = make_pairs(conf.pairs, [i.name for i in infos], sources)
@@ -156,16 +156,21 @@ def _triangulate(
 
 
 def reference_images(
-    ref: pycolmap.Reconstruction, images: Path, conf: TriangulateConfig, run: Run
+    ref: pycolmap.Reconstruction,
+    images: Path,
+    conf: TriangulateConfig,
+    run: Run,
+    resize_max: int | None = None,
 ) -> list[ImageInfo]:
-    """The usable images of the reference's posed ones.
+    """The usable images of the reference's posed ones, as they are matched with
+    their longer side at most `resize_max`.
 
     Raises:
         DataError: an image does not fit its camera, or fewer than two are found.
     """
     names = sorted(im.name for im in ref.images.values() if im.has_pose)
     with run.timer.stage("read_images"):
-        infos, skipped = scan_images(images, names, progress=conf.progress)
+        infos, skipped = scan_images(images, names, conf.progress, resize_max)
     counts = {"images_found": len(names), "images_usable": len(infos)}
     run.summary.update(counts, skipped=skipped)
     by_id = {im.name: im for im in ref.images.values()}

@@ -53,12 +53,29 @@ def test_bad_files_skipped_and_no_overlap(tmp_path, capsys):
     (images / "garbage.jpg").write_bytes(b"\xff\xd8 this is no jpeg \xff\xd9")
     ok, enc = cv2.imencode(".jpg", np.full((64, 64, 3), 90, np.uint8))
     (images / "cut.jpg").write_bytes(enc.tobytes()[:300])
+    _noise(images / "strip.png", 3, (1200, 40))  # 160x5 at --resize 160
     out = tmp_path / "out"
-    rc, err = _run(capsys, "--images", images, "--output", out, "--matcher", "sift")
+    rc, err = _run(
+        capsys,
+        "--images",
+        images,
+        "--output",
+        out,
+        "--matcher",
+        "sift",
+        "--resize",
+        160,
+    )
     assert rc == 2 and "may not overlap" in err
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["images_found"] == 5 and summary["images_usable"] == 2
-    assert set(summary["skipped"]) == {"notes.txt", "garbage.jpg", "cut.jpg"}
+    assert summary["images_found"] == 6 and summary["images_usable"] == 2
+    assert set(summary["skipped"]) == {
+        "notes.txt",
+        "garbage.jpg",
+        "cut.jpg",
+        "strip.png",
+    }
+    assert "give --resize 480 or more" in summary["skipped"]["strip.png"]
     assert "truncated" in summary["skipped"]["cut.jpg"]
     assert "not an image file" in summary["skipped"]["notes.txt"]
     assert "skipping cut.jpg" in (out / "reconstruct.log").read_text()

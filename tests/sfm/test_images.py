@@ -46,6 +46,22 @@ def test_tiny_images_are_skipped_before_matching(tmp_path):
     assert "too small" in skipped["dot.png"] and "1x1" in skipped["dot.png"]
 
 
+def test_a_strip_too_narrow_at_the_matching_size_is_skipped(tmp_path):
+    rng = np.random.default_rng(3)
+    cv2.imwrite(str(tmp_path / "strip.png"), rng.integers(0, 255, (40, 2000), np.uint8))
+    cv2.imwrite(str(tmp_path / "wide.png"), rng.integers(0, 255, (300, 2000), np.uint8))
+    infos, skipped = scan_images(tmp_path, progress=False, resize_max=320)
+    assert [i.name for i in infos] == ["wide.png"]  # 320x48 as matched
+    assert skipped == {
+        "strip.png": "it is too narrow to match at --resize 320 (2000x40 is matched "
+        "at 320x6, need 16 px or more on each side); give --resize 800 or more, or "
+        "crop it into pieces"
+    }
+    for resize_max in (800, None):  # matched at 800x16, or as stored
+        infos, skipped = scan_images(tmp_path, progress=False, resize_max=resize_max)
+        assert len(infos) == 2 and skipped == {}
+
+
 def test_image_digest_is_of_the_file_content(tmp_path):
     rng = np.random.default_rng(2)
     a = rng.integers(0, 255, (40, 60), np.uint8)
