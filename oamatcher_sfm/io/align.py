@@ -30,10 +30,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pycolmap
 
-from ..errors import ImageError
 from .geometry import ImagePoints
+from .images import read_stored_gray
 
 SAMPLE_WIDTH = 4096  # cv2.remap maps are laid out in rows of this many samples
 
@@ -99,15 +98,13 @@ class Pyramid:
 
 
 def read_gray(path: Path) -> np.ndarray:
-    """The stored pixels as COLMAP reads them, gray uint8 (H, W).
+    """The stored pixels as COLMAP reads them, gray uint8 (H, W), 16-bit files
+    scaled by the bits their samples use (`io.images.read_stored_gray`).
 
     Raises:
-        ImageError: COLMAP cannot decode the file.
+        ImageError: the file cannot be decoded.
     """
-    bitmap = pycolmap.Bitmap.read(str(path), False)
-    if bitmap is None:
-        raise ImageError(path, "COLMAP cannot read it; convert it to JPEG or PNG")
-    return bitmap.to_array().reshape(bitmap.height, bitmap.width)
+    return read_stored_gray(path)
 
 
 def sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -1,7 +1,8 @@
 """Reading images the one way used for matching and for the COLMAP database.
 
 `read_image` returns the *upright* image: EXIF orientation applied, 16-bit
-scaled to 8-bit, grayscale expanded to RGB, alpha dropped. With the EXIF
+scaled to 8-bit (by the bits its samples use: 12-bit data in a 16-bit file fills
+the range), grayscale expanded to RGB, alpha dropped. With the EXIF
 orientation (`pycolmap.Bitmap.exif_orientation`), `upright_to_raw` moves keypoints
 into the stored (raw) pixel frame when callers need it.
 """
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pycolmap
 
 from ..errors import DataError, ImageError
 from .lists import write_bytes
@@ -61,16 +63,18 @@ def check_image_file(path: str | Path) -> Path:
     return path
 
 
-def decode_image(data: bytes, path: str | Path) -> np.ndarray:
-    """`read_image` of bytes already read from `path` (named in the errors)."""
+def decode_image(data: bytes, path: str | Path, upright: bool = True) -> np.ndarray:
+    """`read_image` of bytes already read from `path` (named in the errors); with
+    `upright` False, the stored pixels (EXIF orientation not applied)."""
     path = Path(path)
     if not data:
         raise ImageError(path, "the file is empty; remove or replace it")
     _check_complete(path, data)
     buf = np.frombuffer(data, dtype=np.uint8)
     # ANYDEPTH keeps 16-bit, ANYCOLOR keeps gray/colour; EXIF orientation is
-    # applied because IGNORE_ORIENTATION is not set.
+    # applied unless IGNORE_ORIENTATION is set.
     flags = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR
+    flags |= 0 if upright else cv2.IMREAD_IGNORE_ORIENTATION
     if data[:2] == b"\xff\xd8":
         image, warnings = _with_stderr(lambda: cv2.imdecode(buf, flags))
         if "Corrupt JPEG data" in warnings:
@@ -84,6 +88,30 @@ def decode_image(data: bytes, path: str | Path) -> np.ndarray:
     if image is None:
         raise ImageError(path, "not a readable image (corrupt or unknown format)")
     return _to_rgb8(image)
+
+
+# COLMAP's gray (`pycolmap.Bitmap.read(path, False)`): Rec. 709 luma, rounded
+REC709_LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+def read_stored_gray(path: str | Path) -> np.ndarray:
+    """The stored pixels (EXIF orientation not applied) as COLMAP's gray, uint8
+    (H, W), with 16-bit files scaled as `read_image` scales them (COLMAP's reader
+    leaves 12-bit samples in a 16-bit file as a few dark grey levels).
+
+    Raises:
+        ImageError: as `read_image`.
+    """
+    path = check_image_file(path)
+    data = path.read_bytes()
+    rgb = decode_image(data, path, upright=False)
+    if data[:4] in (b"II*\0", b"MM\0*"):
+        # OpenCV's TIFF reader applies the orientation tag whatever the flags
+        bitmap = pycolmap.Bitmap.read(str(path), False)
+        orientation = (bitmap.exif_orientation() or 1) if bitmap else 1
+        raw = rgb.shape[1::-1] if orientation <= 4 else rgb.shape[:2]
+        rgb = stored_pixels(rgb, orientation, raw)
+    return np.rint(rgb.astype(np.float32) @ REC709_LUMA).astype(np.uint8)
 
 
 def file_digest(path: str | Path) -> str:
@@ -133,9 +161,21 @@ def _with_stderr(fn):
         return value, sink.read().decode("utf-8", "replace")
 
 
+def _sample_range(image: np.ndarray) -> int:
+    """The largest value of the bits a 16-bit image's samples use (8 at least).
+
+    Cameras write 10- or 12-bit samples into 16-bit PNG and TIFF unscaled, and the
+    files rarely say so (OpenCV ignores PNG's sBIT): scaled by 65535 such an image
+    would be a few grey levels, dark and banded.
+    """
+    bits = max(8, int(image.max()).bit_length())
+    return 2**bits - 1
+
+
 def _to_rgb8(image: np.ndarray) -> np.ndarray:
     if image.dtype == np.uint16:
-        image = (image.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)
+        scale = 255.0 / _sample_range(image)
+        image = (image.astype(np.float32) * scale + 0.5).astype(np.uint8)
     elif image.dtype in (np.float32, np.float64):
         image = (np.clip(image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     elif image.dtype != np.uint8:
@@ -221,3 +261,18 @@ def upright_to_raw(
     }
     rx, ry = table.get(orientation, (x, y))
     return np.stack([rx, ry], axis=1).astype(points.dtype, copy=False)
+
+
+def stored_pixels(
+    image: np.ndarray, orientation: int, raw_size: tuple[int, int]
+) -> np.ndarray:
+    """The stored-frame pixels of an upright image (EXIF orientation undone)."""
+    if orientation == 1:
+        return image
+    uh, uw = image.shape[:2]
+    ys, xs = np.mgrid[0:uh, 0:uw]
+    up = np.stack([xs.ravel(), ys.ravel()], 1)
+    raw = upright_to_raw(up, orientation, raw_size).astype(np.int64)
+    out = np.empty((raw_size[1], raw_size[0], *image.shape[2:]), image.dtype)
+    out[raw[:, 1], raw[:, 0]] = image[ys.ravel(), xs.ravel()]
+    return out

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..io.geometry import f_inliers
-from ..io.images import read_image, upright_to_raw
+from ..io.images import read_image, stored_pixels
 
 UPRIGHT_MODES = ("exif", "none", "search")
 
@@ -49,19 +49,6 @@ def check_mode(conf: UprightConfig) -> None:
     """Raises DataError for an unknown mode."""
     if conf.mode not in UPRIGHT_MODES:
         raise DataError(f"unknown --upright {conf.mode!r}; use one of {UPRIGHT_MODES}")
-
-
-def stored_pixels(image: np.ndarray, orientation: int, raw_size) -> np.ndarray:
-    """The stored-frame pixels of an upright image (EXIF orientation undone)."""
-    if orientation == 1:
-        return image
-    uh, uw = image.shape[:2]
-    ys, xs = np.mgrid[0:uh, 0:uw]
-    up = np.stack([xs.ravel(), ys.ravel()], 1)
-    raw = upright_to_raw(up, orientation, raw_size).astype(np.int64)
-    out = np.empty((raw_size[1], raw_size[0], *image.shape[2:]), image.dtype)
-    out[raw[:, 1], raw[:, 0]] = image[ys.ravel(), xs.ravel()]
-    return out
 
 
 def image_reader(mode: str) -> Callable[[Any], np.ndarray]:

@@ -7,6 +7,7 @@ import pycolmap
 import pytest
 
 from oamatcher_sfm.errors import DataError, ImageError
+from oamatcher_sfm.io.align import read_gray
 from oamatcher_sfm.io.geometry import from_colmap, scale_points, to_colmap
 from oamatcher_sfm.io.images import (
     read_image,
@@ -54,6 +55,36 @@ def test_sixteen_bit_gray_and_alpha(tmp_path):
     cv2.imwrite(str(tmp_path / "b.png"), rgba)
     im = read_image(tmp_path / "b.png")
     assert im.shape == (8, 10, 3) and im[0, 0, 0] == 200 and im[0, 0, 2] == 0
+
+
+@pytest.mark.parametrize("bits", [10, 12, 16])
+def test_a_photo_of_fewer_bits_in_a_16_bit_file_fills_the_range(
+    tmp_path, shared_data, bits
+):
+    # scaled by 65535, 12-bit samples were 17 grey levels for matching, and as
+    # few for the refinement in the photos (COLMAP's reader): no model was made
+    path = shared_data / "strecha" / "fountain-P11" / "images" / "0000.jpg"
+    photo = read_image(path)[:200, :300]
+    samples = photo.astype(np.int64) * (2**bits - 1) // 255  # 0 .. 2**bits - 1
+    cv2.imwrite(str(tmp_path / "a.png"), samples[..., ::-1].astype(np.uint16))
+    got = read_image(tmp_path / "a.png")
+    assert got.dtype == np.uint8 and photo.max() >= 250
+    assert np.abs(got.astype(int) - photo).max() <= 1
+    cv2.imwrite(str(tmp_path / "b.png"), photo[..., ::-1])  # as 8-bit
+    gray = read_gray(tmp_path / "a.png").astype(int)
+    assert np.abs(gray - read_gray(tmp_path / "b.png")).max() <= 1
+
+
+@pytest.mark.parametrize("orientation", [1, 3, 6, 8])
+def test_the_refinement_reads_the_gray_colmap_reads(tmp_path, orientation):
+    rng = np.random.default_rng(orientation)
+    raw = cv2.resize(rng.integers(0, 255, (10, 16, 3), np.uint8), (64, 40))
+    (tmp_path / "a.jpg").write_bytes(jpeg_with_orientation(raw, orientation))
+    cv2.imwrite(str(tmp_path / "b.png"), raw)
+    for name in ("a.jpg", "b.png"):
+        bitmap = pycolmap.Bitmap.read(str(tmp_path / name), False)
+        want = bitmap.to_array().reshape(40, 64).astype(int)  # stored frame
+        assert np.abs(read_gray(tmp_path / name) - want).max() <= 1
 
 
 def test_a_folder_is_named_a_folder(tmp_path):
