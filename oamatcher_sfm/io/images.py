@@ -22,6 +22,7 @@ from ..errors import DataError, ImageError
 from .lists import write_bytes
 
 IMAGE_EXTENSIONS = tuple(".jpg .jpeg .png .bmp .tif .tiff .webp .pgm .ppm".split())
+FLOAT_SLACK = 1e-3  # float pixels a writer's rounding put just outside [0, 1]
 
 
 def is_image_file(path: Path) -> bool:
@@ -87,7 +88,26 @@ def decode_image(data: bytes, path: str | Path, upright: bool = True) -> np.ndar
         image = cv2.imdecode(buf, flags)
     if image is None:
         raise ImageError(path, "not a readable image (corrupt or unknown format)")
+    if image.dtype.kind == "f":
+        _check_float_range(path, image)
     return _to_rgb8(image)
+
+
+def _check_float_range(path: Path, image: np.ndarray) -> None:
+    """Refuse float pixels (a float TIFF) that are not in [0, 1], the range both
+    our reader and COLMAP's map to black..white: 0..255 floats would be white."""
+    if not np.isfinite(image).all():
+        raise ImageError(
+            path, "it has NaN or infinite pixels; save it as an 8- or 16-bit image"
+        )
+    low, high = float(image.min()), float(image.max())
+    if low < -FLOAT_SLACK or high > 1 + FLOAT_SLACK:
+        raise ImageError(
+            path,
+            f"its float pixels run from {low:g} to {high:g}, but floats are read "
+            "as 0 (black) to 1 (white); save it as an 8- or 16-bit image, or "
+            "scaled to 0..1",
+        )
 
 
 # COLMAP's gray (`pycolmap.Bitmap.read(path, False)`): Rec. 709 luma, rounded

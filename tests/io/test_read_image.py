@@ -87,6 +87,22 @@ def test_the_refinement_reads_the_gray_colmap_reads(tmp_path, orientation):
         assert np.abs(read_gray(tmp_path / name) - want).max() <= 1
 
 
+def test_a_float_tiff_is_read_in_0_1_and_refused_beyond(tmp_path):
+    # a float TIFF of 0..255 was clipped to a white image: no match, no model
+    rng = np.random.default_rng(4)
+    pixels = rng.integers(0, 256, (20, 30, 3)).astype(np.float32)
+    cv2.imwrite(str(tmp_path / "unit.tif"), pixels / 255)
+    assert np.abs(read_image(tmp_path / "unit.tif")[..., ::-1] - pixels).max() <= 1
+    cv2.imwrite(str(tmp_path / "a.tif"), pixels)
+    with pytest.raises(ImageError, match="float pixels run from 0 to 255") as err:
+        read_image(tmp_path / "a.tif")
+    assert "a.tif" in str(err.value) and "8- or 16-bit" in str(err.value)
+    pixels[0, 0, 0] = np.nan
+    cv2.imwrite(str(tmp_path / "b.tif"), pixels / 255)
+    with pytest.raises(ImageError, match="b.tif: it has NaN or infinite pixels"):
+        read_image(tmp_path / "b.tif")
+
+
 def test_a_folder_is_named_a_folder(tmp_path):
     # it was "no such file; check the path", of a path that exists
     with pytest.raises(ImageError, match=f"image {tmp_path}: it is a folder"):
