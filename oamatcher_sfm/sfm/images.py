@@ -66,14 +66,31 @@ def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
         raise DataError(f"image folder {root} does not exist; pass --images DIR")
     names, skipped = [], {}
     for path in sorted(root.rglob("*")):
-        if not path.is_file() or any(p.startswith(".") for p in path.parts[-1:]):
+        if path.name.startswith("."):
             continue
         name = path.relative_to(root).as_posix()
+        if not path.is_file():
+            why = _not_a_file(path)
+            if why:
+                skipped[name] = why
+            continue
         if is_image_file(path):
             names.append(name)
         else:
             skipped[name] = f"not an image file (extension {path.suffix or 'none'})"
     return names, skipped
+
+
+def _not_a_file(path: Path) -> str | None:
+    """Why a link found in the folder is not read (None: a plain folder)."""
+    if not path.is_symlink():
+        return None
+    if path.is_dir():
+        return (
+            "a link to a folder, not followed (links can loop); give that folder "
+            "as --images or link its files one by one"
+        )
+    return "a broken link (its target is missing, or a loop of links); fix or remove it"
 
 
 def check_names(names: Sequence[str], path: Path, what: str) -> None:

@@ -35,6 +35,26 @@ def test_image_kinds_read_alike_by_us_and_colmap(tmp_path):
         assert info.orientation == 1 and info.focal is None
 
 
+def test_links_the_scan_does_not_follow_are_reported(tmp_path):
+    # they were passed over in silence: a linked folder of photos went unused
+    root, other = tmp_path / "images", tmp_path / "other"
+    root.mkdir()
+    other.mkdir()
+    for folder in (root, other):
+        cv2.imwrite(str(folder / "a.png"), np.zeros((20, 20), np.uint8))
+    (root / "b.png").symlink_to(other / "a.png")  # a link to a file is read
+    (root / "more").symlink_to(other)
+    (root / "gone.jpg").symlink_to(tmp_path / "missing.jpg")
+    (root / "x.jpg").symlink_to(root / "y.jpg")
+    (root / "y.jpg").symlink_to(root / "x.jpg")
+    names, skipped = list_image_files(root)
+    assert names == ["a.png", "b.png"]
+    assert sorted(skipped) == ["gone.jpg", "more", "x.jpg", "y.jpg"]
+    assert skipped["more"].startswith("a link to a folder, not followed")
+    for name in ("gone.jpg", "x.jpg", "y.jpg"):
+        assert skipped[name].startswith("a broken link (its target is missing")
+
+
 def test_tiny_images_are_skipped_before_matching(tmp_path):
     rng = np.random.default_rng(1)
     cv2.imwrite(str(tmp_path / "ok.png"), rng.integers(0, 255, (40, 60), np.uint8))
