@@ -231,4 +231,25 @@ def scan_images(
             skipped[name] = err.reason
     for name, reason in sorted(skipped.items()):
         logger.warning("skipping %s: %s", name, reason)
+    warn_copies(infos)
     return infos, skipped
+
+
+def warn_copies(infos: Sequence[ImageInfo]) -> None:
+    """Log the groups of names whose files hold the same bytes.
+
+    A copy is matched to its original with no parallax and registered at the same
+    place, doubling the weight of every point the photo sees in the adjustment.
+    """
+    by_digest: dict[str, list[str]] = {}
+    for info in infos:
+        by_digest.setdefault(info.digest, []).append(info.name)
+    copies = [names for names in by_digest.values() if len(names) > 1]
+    for names in copies:
+        logger.warning(
+            "%s hold the same bytes (one photo under %d names): they are matched "
+            "with no parallax and registered at the same place; remove the copies "
+            "unless that is meant",
+            ", ".join(names),
+            len(names),
+        )

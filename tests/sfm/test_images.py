@@ -94,6 +94,25 @@ def test_image_digest_is_of_the_file_content(tmp_path):
     assert second["a.png"] == first["a.png"] and second["b.png"] != first["b.png"]
 
 
+def test_copies_of_one_photo_are_named_in_a_warning(tmp_path, caplog):
+    rng = np.random.default_rng(5)
+    a = rng.integers(0, 255, (40, 60), np.uint8)
+    cv2.imwrite(str(tmp_path / "a.png"), a)
+    cv2.imwrite(str(tmp_path / "b.png"), 255 - a)
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "a copy.png").write_bytes((tmp_path / "a.png").read_bytes())
+    (tmp_path / "link.png").symlink_to(tmp_path / "a.png")
+    with caplog.at_level("WARNING"):
+        infos, skipped = scan_images(tmp_path, progress=False)
+    assert len(infos) == 4 and skipped == {}  # warned about, still used
+    warnings = [r.getMessage() for r in caplog.records if "same bytes" in r.message]
+    assert warnings == [
+        "a.png, link.png, sub/a copy.png hold the same bytes (one photo under 3 "
+        "names): they are matched with no parallax and registered at the same "
+        "place; remove the copies unless that is meant"
+    ]
+
+
 def test_an_image_list_names_images_inside_the_folder_one_way(tmp_path):
     root = tmp_path / "images"
     (root / "sub").mkdir(parents=True)
