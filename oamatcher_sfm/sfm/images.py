@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -21,7 +22,7 @@ import pycolmap
 
 from ..errors import DataError, ImageError
 from ..io.images import decode_image, is_image_file, matched_size, upright_to_raw
-from ..io.lists import read_lines
+from ..io.lists import read_lines, split_line
 
 logger = logging.getLogger(__name__)
 
@@ -115,8 +116,9 @@ def check_names(names: Sequence[str], path: Path, what: str) -> None:
 
 
 def read_image_list(path: Path, root: Path) -> list[str]:
-    """Image names from a list file (one per line, relative to `root`; blank lines
-    and `#` comments skipped), in the file's order, repeats dropped.
+    """Image names from a list file (one per line, relative to `root`, quoted as
+    `'#1.jpg'` where needed; blank lines and `#` comments skipped: a `#` at the
+    start or after a space), in the file's order, repeats dropped.
 
     Raises:
         DataError: the list is missing, not text or empty, or names files not
@@ -126,8 +128,8 @@ def read_image_list(path: Path, root: Path) -> list[str]:
     if not path.is_file():
         raise DataError(f"image list {path} does not exist; one name per line")
     names = []
-    for line in read_lines(path, "image list"):
-        name = line.split("#", 1)[0].strip()
+    for num, line in enumerate(read_lines(path, "image list"), 1):
+        name = _list_entry(line, path, num)
         if name and name not in names:
             names.append(name)
     if not names:
@@ -141,6 +143,25 @@ def read_image_list(path: Path, root: Path) -> list[str]:
             f"{', '.join(missing[:3])}{more}; names are relative to --images"
         )
     return names
+
+
+def _list_entry(line: str, path: Path, num: int) -> str:
+    """The name on line `num` of an image list ('' for none): the line as written,
+    spaces kept, up to a `#` that starts it or follows a space (`a#1.jpg` is a
+    name); or one quoted name (`'#1.jpg'`), as `quote_name` writes it.
+
+    Raises:
+        DataError: a quoted line that is not one name.
+    """
+    if line.strip()[:1] not in ("'", '"'):
+        return re.split(r"(?:^|\s)#", line, maxsplit=1)[0].strip()
+    fields = split_line(line, path, num)
+    if len(fields) != 1:
+        raise DataError(
+            f"line {num} of image list {path} holds {len(fields)} quoted names; "
+            "write one name per line"
+        )
+    return fields[0]
 
 
 def inspect_image(

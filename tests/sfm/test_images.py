@@ -5,6 +5,7 @@ import pytest
 
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.io.images import read_image
+from oamatcher_sfm.io.lists import quote_name
 from oamatcher_sfm.sfm.images import list_image_files, read_image_list, scan_images
 
 
@@ -92,6 +93,26 @@ def test_image_digest_is_of_the_file_content(tmp_path):
     cv2.imwrite(str(tmp_path / "b.png"), 255 - a)  # replaced in place, same name
     second = {i.name: i.digest for i in scan_images(tmp_path, progress=False)[0]}
     assert second["a.png"] == first["a.png"] and second["b.png"] != first["b.png"]
+
+
+def test_an_image_list_reads_names_with_a_hash_or_quotes(tmp_path):
+    # `photo#1.jpg` was cut to `photo` ("names 1 files missing: photo")
+    names = ["photo#1.jpg", "#2.jpg", "a b.jpg", "it's.jpg"]
+    for name in names:
+        cv2.imwrite(str(tmp_path / name), np.zeros((20, 20), np.uint8))
+    lines = [
+        "# kept for the model",
+        "photo#1.jpg  # the first",
+        quote_name("#2.jpg"),
+        "a b.jpg",
+        quote_name("it's.jpg") + "  # quoted as the pairs files are",
+        "",
+    ]
+    (tmp_path / "list.txt").write_text("\n".join(lines))
+    assert read_image_list(tmp_path / "list.txt", tmp_path) == names
+    (tmp_path / "list.txt").write_text("'a b.jpg' 'it''s.jpg'\n")
+    with pytest.raises(DataError, match="line 1 of image list .* holds 2 quoted"):
+        read_image_list(tmp_path / "list.txt", tmp_path)
 
 
 def test_copies_of_one_photo_are_named_in_a_warning(tmp_path, caplog):
