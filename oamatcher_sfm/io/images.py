@@ -40,14 +40,15 @@ def _check_complete(path: Path, data: bytes) -> None:
         raise ImageError(path, "the PNG is truncated (no IEND chunk); re-copy it")
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """Read an image file as upright (H, W, 3) uint8 RGB.
+def read_image(path: str | Path, upright: bool = True) -> np.ndarray:
+    """Read an image file as upright (H, W, 3) uint8 RGB; with ``upright`` False,
+    as stored (EXIF orientation not applied: COLMAP's pixel frame).
 
     Raises `ImageError` naming the file when it is missing, empty, truncated,
     corrupt or not an image.
     """
     path = check_image_file(path)
-    return decode_image(path.read_bytes(), path)
+    return decode_image(path.read_bytes(), path, upright)
 
 
 def check_image_file(path: str | Path) -> Path:

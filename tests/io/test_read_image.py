@@ -43,6 +43,9 @@ def test_exif_orientation_applied_and_mapped_back(tmp_path, orientation):
     centre = np.array([[xs.mean(), ys.mean()]])
     back = upright_to_raw(centre, orientation, (64, 40))
     np.testing.assert_allclose(back[0], [11.5, 6.5], atol=0.3)
+    stored = to_gray_float(read_image(path, upright=False))  # COLMAP's frame
+    ys, xs = np.nonzero(stored > 0.5)
+    np.testing.assert_allclose([xs.mean(), ys.mean()], [11.5, 6.5], atol=0.3)
 
 
 def test_sixteen_bit_gray_and_alpha(tmp_path):

@@ -167,17 +167,38 @@ def test_undistort_moves_a_point_to_its_pinhole_position():
     assert np.abs(centroid(small) - expected).max() > 1  # what distortion moved
 
 
-def test_model_images_missing_on_disk_are_one_sentence(tmp_path):
+def _synthetic_model(root, frames: int = 3, points: int = 60) -> list[str]:
+    """A pycolmap synthetic model of 64x48 cameras in ``root/sparse/0``; its
+    image names (.jpg), sorted (no image written)."""
     import pycolmap
 
     options = pycolmap.SyntheticDatasetOptions(
-        num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=3, num_points3D=60
-    )
+        num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=frames,
+        num_points3D=points, camera_width=64, camera_height=48,
+        camera_params=[80.0, 32.0, 24.0, 0.0],
+    )  # fmt: skip
     rec = pycolmap.synthesize_dataset(options)
-    (tmp_path / "sparse" / "0").mkdir(parents=True)
-    rec.write(str(tmp_path / "sparse" / "0"))
-    names = sorted(im.name for im in rec.images.values())
-    (tmp_path / "images").mkdir()
+    for image in rec.images.values():  # JPEGs, to carry an EXIF orientation
+        image.name = image.name.replace(".png", ".jpg")
+    (root / "sparse" / "0").mkdir(parents=True)
+    rec.write(str(root / "sparse" / "0"))
+    (root / "images").mkdir()
+    return sorted(im.name for im in rec.images.values())
+
+
+def _exif_app1(orientation: int) -> bytes:
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "sfm" / "exif_jpeg.py"
+    spec = importlib.util.spec_from_file_location("exif_jpeg", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.exif_app1(orientation)
+
+
+def test_model_images_missing_on_disk_are_one_sentence(tmp_path):
+    names = _synthetic_model(tmp_path)
     for name in names[:2]:  # the third image is not on disk
         cv2.imwrite(str(tmp_path / "images" / name), np.zeros((8, 8), np.uint8))
     with pytest.raises(DataError, match=f"1 of the 3 images .*first: {names[2]}"):
@@ -202,3 +223,42 @@ def test_find_model_takes_a_folder_with_cameras_and_images_of_one_format(tmp_pat
     assert find_model(tmp_path) == sparse
     first = model(tmp_path / "sparse" / "0", "images.bin")
     assert find_model(tmp_path) == first
+
+
+def _textured_images(root, names: list[str]) -> list[np.ndarray]:
+    """A random 48x64 texture per image, written as JPEG (stored pixels)."""
+    rng = np.random.default_rng(0)
+    stored = []
+    for name in names:
+        gray = cv2.GaussianBlur(rng.uniform(0, 255, (48, 64)), (0, 0), 2)
+        gray = gray.astype(np.uint8)
+        quality = [cv2.IMWRITE_JPEG_QUALITY, 100]
+        cv2.imwrite(str(root / "images" / name), gray, quality)
+        stored.append(cv2.imread(str(root / "images" / name), cv2.IMREAD_GRAYSCALE))
+    return stored
+
+
+@pytest.mark.parametrize("orientation", [3, 6])
+def test_images_are_read_in_the_stored_frame_of_the_model(tmp_path, orientation):
+    # COLMAP's cameras describe the stored pixels; an EXIF turn (even one whose
+    # size fits the camera, 3) gave the network pixels the geometry did not fit
+    names = _synthetic_model(tmp_path, points=300)
+    stored = _textured_images(tmp_path, names)
+    path = tmp_path / "images" / names[0]
+    jpg = path.read_bytes()
+    path.write_bytes(jpg[:2] + _exif_app1(orientation) + jpg[2:])
+    scenes = ColmapScenes(tmp_path, ColmapDataConfig(max_side=64, min_shared=10))
+    k = [v.name for v in scenes.views].index(names[0])
+    image = scenes.view_item(k)["image"][0, :48, :64].numpy()
+    assert np.abs(image - stored[0] / 255.0).max() < 0.02
+
+
+def test_an_image_resized_since_the_model_is_one_sentence(tmp_path):
+    names = _synthetic_model(tmp_path, points=300)
+    _textured_images(tmp_path, names)
+    small = np.zeros((24, 32), np.uint8)
+    cv2.imwrite(str(tmp_path / "images" / names[1]), small)
+    scenes = ColmapScenes(tmp_path, ColmapDataConfig(max_side=64, min_shared=10))
+    k = [v.name for v in scenes.views].index(names[1])
+    with pytest.raises(DataError, match="is 32x24 but its camera .* is 64x48"):
+        scenes.view_item(k)

@@ -19,7 +19,8 @@ being shared points over the smaller observation count). An item is then exactly
 from the depth warp of :func:`~oamatcher_sfm.train.groundtruth.coarse_gt` with its
 occlusion check. Distorted cameras are undistorted (pinhole, same calibration
 matrix) by :mod:`pycolmap`'s own projection; COLMAP's pixel-corner principal point
-becomes the project's pixel-centre one here, in :func:`_intrinsics`.
+becomes the project's pixel-centre one here, in :func:`_intrinsics`. Images are
+read as stored (no EXIF turn), the pixel frame COLMAP's cameras describe.
 """
 
 from __future__ import annotations
@@ -266,6 +267,25 @@ def build_depths(
         v.depth = d
 
 
+def stored_image(view: View) -> np.ndarray:
+    """(H, W) float32 gray of ``view``'s file in the stored pixel frame, the one
+    COLMAP's cameras and poses describe (it applies no EXIF orientation).
+
+    Raises:
+        DataError: the file's size is not its camera's (resized or rotated since
+            the reconstruction), so the model's geometry does not fit its pixels.
+    """
+    gray = to_gray_float(read_image(view.path, upright=False))
+    cam = view.camera
+    if gray.shape != (cam.height, cam.width):
+        raise DataError(
+            f"image {view.path} is {gray.shape[1]}x{gray.shape[0]} but its camera "
+            f"in the COLMAP model is {cam.width}x{cam.height}; train on the images "
+            "the model was made from (not resized or rotated copies)."
+        )
+    return gray
+
+
 def undistort(small: np.ndarray, view: View) -> np.ndarray:
     """``small`` (the stored image resized to the network frame) resampled into
     the pinhole camera of the same K; the maps are computed at the small size."""
@@ -309,7 +329,7 @@ class ColmapScenes:
         """One view padded to the square network input, MegaDepth keys."""
         v, s = self.views[k], self.cfg.max_side
         h, w = v.size
-        gray = to_gray_float(read_image(v.path))
+        gray = stored_image(v)
         small = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
         img = np.zeros((s, s), np.float32)
         img[:h, :w] = undistort(small, v)
