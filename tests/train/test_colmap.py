@@ -262,3 +262,12 @@ def test_an_image_resized_since_the_model_is_one_sentence(tmp_path):
     k = [v.name for v in scenes.views].index(names[1])
     with pytest.raises(DataError, match="is 32x24 but its camera .* is 64x48"):
         scenes.view_item(k)
+
+
+def test_a_truncated_model_file_is_one_sentence(tmp_path):
+    # pycolmap raises IndexError / MemoryError on some truncations
+    _synthetic_model(tmp_path)
+    images = tmp_path / "sparse" / "0" / "images.bin"
+    images.write_bytes(images.read_bytes()[:200])
+    with pytest.raises(DataError, match="cannot read the COLMAP model in"):
+        ColmapScenes(tmp_path, ColmapDataConfig(max_side=64))

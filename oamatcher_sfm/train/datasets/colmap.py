@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from ...errors import DataError
+from ...io.colmap_model import read_model
 from ...io.images import read_image, to_gray_float
 from .megadepth import _fit, scale_intrinsics
 
@@ -117,13 +118,8 @@ def _pose(image) -> np.ndarray:
 
 def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
     """Registered images of ``scene``'s model and ``{point id: xyz}``."""
-    import pycolmap
-
     model_dir = find_model(scene)
-    try:
-        rec = pycolmap.Reconstruction(str(model_dir))
-    except (RuntimeError, ValueError) as err:
-        raise DataError(f"cannot read the COLMAP model {model_dir} ({err}).") from err
+    rec = read_model(model_dir)
     xyz = {int(pid): np.asarray(p.xyz) for pid, p in rec.points3D.items()}
     views = []
     for iid in sorted(rec.reg_image_ids()):
