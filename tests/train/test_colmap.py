@@ -271,3 +271,12 @@ def test_a_truncated_model_file_is_one_sentence(tmp_path):
     images.write_bytes(images.read_bytes()[:200])
     with pytest.raises(DataError, match="cannot read the COLMAP model in"):
         ColmapScenes(tmp_path, ColmapDataConfig(max_side=64))
+
+
+@pytest.mark.parametrize("kind", ["file", "missing"])
+def test_data_that_is_not_a_folder_is_one_sentence(tmp_path, kind):
+    data = tmp_path / "model.bin"
+    if kind == "file":
+        data.write_bytes(b"\0")
+    with pytest.raises(DataError, match="model.bin is not a folder"):
+        ColmapScenes(data)

@@ -92,6 +92,11 @@ def find_model(scene: Path) -> Path:
 def scene_folders(root: str | Path) -> list[Path]:
     """``root`` itself when it holds ``images/``, else its sub-folders that do."""
     root = Path(root)
+    if not root.is_dir():
+        raise DataError(
+            f"--data {root} is not a folder; point it at a scene folder (images/ + "
+            "sparse model) or a folder of them."
+        )
     if (root / "images").is_dir():
         return [root]
     scenes = sorted(p for p in root.iterdir() if (p / "images").is_dir())
