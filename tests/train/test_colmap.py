@@ -225,16 +225,17 @@ def test_find_model_takes_a_folder_with_cameras_and_images_of_one_format(tmp_pat
     assert find_model(tmp_path) == first
 
 
-def _textured_images(root, names: list[str]) -> list[np.ndarray]:
-    """A random 48x64 texture per image, written as JPEG (stored pixels)."""
+def _textured_images(folder, names: list[str]) -> list[np.ndarray]:
+    """A random 48x64 texture per image, written as JPEG into ``folder``; the
+    stored pixels."""
     rng = np.random.default_rng(0)
     stored = []
     for name in names:
         gray = cv2.GaussianBlur(rng.uniform(0, 255, (48, 64)), (0, 0), 2)
         gray = gray.astype(np.uint8)
         quality = [cv2.IMWRITE_JPEG_QUALITY, 100]
-        cv2.imwrite(str(root / "images" / name), gray, quality)
-        stored.append(cv2.imread(str(root / "images" / name), cv2.IMREAD_GRAYSCALE))
+        cv2.imwrite(str(folder / name), gray, quality)
+        stored.append(cv2.imread(str(folder / name), cv2.IMREAD_GRAYSCALE))
     return stored
 
 
@@ -243,7 +244,7 @@ def test_images_are_read_in_the_stored_frame_of_the_model(tmp_path, orientation)
     # COLMAP's cameras describe the stored pixels; an EXIF turn (even one whose
     # size fits the camera, 3) gave the network pixels the geometry did not fit
     names = _synthetic_model(tmp_path, points=300)
-    stored = _textured_images(tmp_path, names)
+    stored = _textured_images(tmp_path / "images", names)
     path = tmp_path / "images" / names[0]
     jpg = path.read_bytes()
     path.write_bytes(jpg[:2] + _exif_app1(orientation) + jpg[2:])
@@ -255,7 +256,7 @@ def test_images_are_read_in_the_stored_frame_of_the_model(tmp_path, orientation)
 
 def test_an_image_resized_since_the_model_is_one_sentence(tmp_path):
     names = _synthetic_model(tmp_path, points=300)
-    _textured_images(tmp_path, names)
+    _textured_images(tmp_path / "images", names)
     small = np.zeros((24, 32), np.uint8)
     cv2.imwrite(str(tmp_path / "images" / names[1]), small)
     scenes = ColmapScenes(tmp_path, ColmapDataConfig(max_side=64, min_shared=10))
@@ -280,3 +281,18 @@ def test_data_that_is_not_a_folder_is_one_sentence(tmp_path, kind):
         data.write_bytes(b"\0")
     with pytest.raises(DataError, match="model.bin is not a folder"):
         ColmapScenes(data)
+
+
+def test_a_reconstruct_output_finds_its_recorded_images(tmp_path):
+    # `reconstruct --output OUT` writes OUT/sparse/0 and OUT/summary.json with
+    # images_dir, and no OUT/images
+    out = tmp_path / "out"
+    names = _synthetic_model(out, points=300)
+    photos = tmp_path / "photos"
+    (out / "images").rename(photos)
+    _textured_images(photos, names)
+    (out / "summary.json").write_text(json.dumps({"images_dir": str(photos)}))
+    cfg = ColmapDataConfig(max_side=64, min_shared=10)
+    for data in (out, out / "sparse" / "0", tmp_path):  # also as a folder of scenes
+        scenes = ColmapScenes(data, cfg)
+        assert [v.path for v in scenes.views] == [photos / n for n in names]

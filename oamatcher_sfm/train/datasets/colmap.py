@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from ...errors import DataError
-from ...io.colmap_model import read_model
+from ...io.colmap_model import read_model, resolve_model
 from ...io.images import read_image, to_gray_float
 from .megadepth import _fit, scale_intrinsics
 
@@ -89,21 +89,36 @@ def find_model(scene: Path) -> Path:
     return found[0]
 
 
+def scene_images(scene: Path) -> Path | None:
+    """The image folder of ``scene``: its ``images/``, else, for the ``--output`` of
+    ``oamatcher-sfm reconstruct`` (or a model folder of one), the image folder its
+    ``summary.json`` records; None when there is neither."""
+    if (scene / "images").is_dir():
+        return scene / "images"
+    try:
+        _, recorded = resolve_model(scene)
+    except DataError:
+        return None
+    return recorded if recorded is not None and recorded.is_dir() else None
+
+
 def scene_folders(root: str | Path) -> list[Path]:
-    """``root`` itself when it holds ``images/``, else its sub-folders that do."""
+    """``root`` itself when it is a scene (:func:`scene_images`), else its
+    sub-folders that are."""
     root = Path(root)
     if not root.is_dir():
         raise DataError(
             f"--data {root} is not a folder; point it at a scene folder (images/ + "
             "sparse model) or a folder of them."
         )
-    if (root / "images").is_dir():
+    if scene_images(root) is not None:
         return [root]
-    scenes = sorted(p for p in root.iterdir() if (p / "images").is_dir())
+    scenes = sorted(p for p in root.iterdir() if p.is_dir() and scene_images(p))
     if not scenes:
         raise DataError(
             f"{root} holds no images/ folder and no scene sub-folder with one; "
-            "point --data at a scene (images/ + sparse model) or a folder of them."
+            "point --data at a scene (images/ + sparse model), a folder of them "
+            "or the --output of `oamatcher-sfm reconstruct`."
         )
     return scenes
 
@@ -125,6 +140,7 @@ def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
     """Registered images of ``scene``'s model and ``{point id: xyz}``."""
     model_dir = find_model(scene)
     rec = read_model(model_dir)
+    images = scene_images(scene)
     xyz = {int(pid): np.asarray(p.xyz) for pid, p in rec.points3D.items()}
     views = []
     for iid in sorted(rec.reg_image_ids()):
@@ -136,7 +152,7 @@ def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
         views.append(
             View(
                 name=im.name,
-                path=scene / "images" / im.name,
+                path=images / im.name,
                 K=_intrinsics(cam),
                 T_w2c=_pose(im),
                 size=(nh, nw),
@@ -151,7 +167,7 @@ def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
     if missing:
         raise DataError(
             f"{len(missing)} of the {len(views)} images of the COLMAP model "
-            f"{model_dir} are not in {scene / 'images'} (first: {missing[0].name}); "
+            f"{model_dir} are not in {images} (first: {missing[0].name}); "
             "restore them or point --data at the scene the model was made from."
         )
     return views, xyz
