@@ -225,6 +225,22 @@ def test_find_model_takes_a_folder_with_cameras_and_images_of_one_format(tmp_pat
     assert find_model(tmp_path) == first
 
 
+def test_a_missing_image_in_a_sub_folder_is_named_with_it(tmp_path):
+    import pycolmap
+
+    names = _synthetic_model(tmp_path)
+    model = tmp_path / "sparse" / "0"
+    rec = pycolmap.Reconstruction(str(model))
+    for image in rec.images.values():
+        image.name = f"day1/{image.name}"
+    rec.write(str(model))
+    (tmp_path / "images" / "day1").mkdir()
+    for name in names[1:]:
+        cv2.imwrite(str(tmp_path / "images" / "day1" / name), np.zeros((8, 8)))
+    with pytest.raises(DataError, match=f"first: day1/{names[0]}\\)"):
+        ColmapScenes(tmp_path, ColmapDataConfig(max_side=64))
+
+
 def _textured_images(folder, names: list[str]) -> list[np.ndarray]:
     """A random 48x64 texture per image, written as JPEG into ``folder``; the
     stored pixels."""

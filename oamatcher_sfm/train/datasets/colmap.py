@@ -163,7 +163,7 @@ def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
         )
     # checked here, not when a pair is first drawn: there it would end a run that
     # has trained for hours, without a checkpoint of its last steps
-    missing = [v.path for v in views if not v.path.is_file()]
+    missing = [v for v in views if not v.path.is_file()]
     if missing:
         raise DataError(
             f"{len(missing)} of the {len(views)} images of the COLMAP model "
