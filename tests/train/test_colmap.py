@@ -312,3 +312,43 @@ def test_a_reconstruct_output_finds_its_recorded_images(tmp_path):
     for data in (out, out / "sparse" / "0", tmp_path):  # also as a folder of scenes
         scenes = ColmapScenes(data, cfg)
         assert [v.path for v in scenes.views] == [photos / n for n in names]
+
+
+def _edit_model(root, edit) -> None:
+    import pycolmap
+
+    model = root / "sparse" / "0"
+    rec = pycolmap.Reconstruction(str(model))
+    edit(rec)
+    rec.write(str(model))
+
+
+def test_non_finite_points_are_left_out(tmp_path):
+    names = _synthetic_model(tmp_path, points=300)
+    _textured_images(tmp_path / "images", names)
+    bad = []
+
+    def spoil(rec):
+        for pid in sorted(rec.points3D)[:5]:
+            rec.points3D[pid].xyz = np.array([np.inf, 0.0, np.nan])
+            bad.append(pid)
+
+    _edit_model(tmp_path, spoil)
+    scenes = ColmapScenes(tmp_path, ColmapDataConfig(max_side=64, min_shared=10))
+    seen = np.concatenate([v.points for v in scenes.views])
+    assert len(seen) > 100 and not set(bad) & set(seen.tolist())
+
+
+def test_a_non_finite_pose_is_one_sentence(tmp_path):
+    names = _synthetic_model(tmp_path, points=300)
+    _textured_images(tmp_path / "images", names)
+
+    def spoil(rec):
+        image = rec.images[sorted(rec.reg_image_ids())[1]]
+        pose = image.frame.rig_from_world
+        pose.translation = np.array([np.nan, 0.0, 0.0])
+        image.frame.rig_from_world = pose
+
+    _edit_model(tmp_path, spoil)
+    with pytest.raises(DataError, match=f"non-finite pose .*first: {names[1]}"):
+        ColmapScenes(tmp_path, ColmapDataConfig(max_side=64, min_shared=10))

@@ -141,14 +141,18 @@ def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
     model_dir = find_model(scene)
     rec = read_model(model_dir)
     images = scene_images(scene)
-    xyz = {int(pid): np.asarray(p.xyz) for pid, p in rec.points3D.items()}
+    xyz = {  # a non-finite point would splat anywhere: left out
+        int(pid): np.asarray(p.xyz)
+        for pid, p in rec.points3D.items()
+        if np.isfinite(p.xyz).all()
+    }
     views = []
     for iid in sorted(rec.reg_image_ids()):
         im = rec.images[iid]
         cam = rec.cameras[im.camera_id]
         h, w = int(cam.height), int(cam.width)
         nh, nw = _fit((h, w), max_side)
-        ids = [p.point3D_id for p in im.points2D if p.has_point3D()]
+        ids = [p.point3D_id for p in im.points2D if p.point3D_id in xyz]
         views.append(
             View(
                 name=im.name,
@@ -161,8 +165,18 @@ def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
                 points=np.unique(np.asarray(ids, dtype=np.int64)),
             )
         )
-    # checked here, not when a pair is first drawn: there it would end a run that
-    # has trained for hours, without a checkpoint of its last steps
+    check_views(views, model_dir, images)
+    return views, xyz
+
+
+def check_views(views: list[View], model_dir: Path, images: Path) -> None:
+    """Raise a DataError when an image of the model is not on disk or its pose or
+    camera is not finite.
+
+    Checked when the views are loaded, not when a pair is first drawn: there it
+    would end a run that has trained for hours, without a checkpoint of its last
+    steps.
+    """
     missing = [v for v in views if not v.path.is_file()]
     if missing:
         raise DataError(
@@ -170,7 +184,13 @@ def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
             f"{model_dir} are not in {images} (first: {missing[0].name}); "
             "restore them or point --data at the scene the model was made from."
         )
-    return views, xyz
+    bad = [v for v in views if not np.isfinite([*v.K.ravel(), *v.T_w2c.ravel()]).all()]
+    if bad:
+        raise DataError(
+            f"the COLMAP model {model_dir} gives {len(bad)} image(s) a non-finite "
+            f"pose or camera (first: {bad[0].name}); repair the model or "
+            "reconstruct it again."
+        )
 
 
 def covisible_pairs(
