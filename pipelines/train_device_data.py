@@ -51,7 +51,7 @@ def copy_scene(scene: Path, dest: Path, max_side: int) -> int:
         sx, sy, w, h = scales[im.camera_id]
         for p in im.points2D:
             p.xy = p.xy * [sx, sy]  # COLMAP's corner convention: exact scaling
-        rgb = read_image(scene_images(scene) / im.name)
+        rgb = read_image(scene_images(scene) / im.name, upright=False)
         small = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
         out = dest / "images" / im.name
         out.parent.mkdir(parents=True, exist_ok=True)

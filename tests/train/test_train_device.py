@@ -63,3 +63,37 @@ def test_train_device_tiny_run(shared_data, colmap_scene, tmp_path):
     assert cfg["data"]["kind"] == "homography+synthetic+colmap"
     assert cfg["data"]["scale"] == [0.25, 4.0]
     assert (out / "train.log").read_text() and (out / "val.jsonl").is_file()
+
+
+def test_device_data_keeps_the_stored_frame_of_an_exif_photo(pipeline_script, tmp_path):
+    # the model describes the stored pixels; the copy, written without a tag,
+    # must hold them, not the EXIF-turned image squeezed into the camera's size
+    import importlib.util
+
+    import cv2
+
+    spec = importlib.util.spec_from_file_location(
+        "exif_jpeg", ROOT / "tests" / "sfm" / "exif_jpeg.py"
+    )
+    exif_jpeg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(exif_jpeg)
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=2, num_points3D=50,
+        camera_width=64, camera_height=48, camera_params=[80.0, 32.0, 24.0, 0.0],
+    )  # fmt: skip
+    rec = pycolmap.synthesize_dataset(options)
+    scene = tmp_path / "scene"
+    (scene / "sparse" / "0").mkdir(parents=True)
+    (scene / "images").mkdir()
+    stored = np.zeros((48, 64, 3), np.uint8)
+    stored[:, :32] = 255  # left half white, as stored
+    for image in rec.images.values():
+        image.name = image.name.replace(".png", ".jpg")
+        exif_jpeg.write_jpeg_with_exif(scene / "images" / image.name, stored, 6)
+    rec.write(str(scene / "sparse" / "0"))
+    copy = pipeline_script("train_device_data").copy_scene
+    assert copy(scene, tmp_path / "out", 32) == 2
+    name = next(iter(rec.images.values())).name
+    small = cv2.imread(str(tmp_path / "out" / "images" / name), cv2.IMREAD_GRAYSCALE)
+    assert small.shape == (24, 32)
+    assert small[:, :14].min() > 200 and small[:, 18:].max() < 50
