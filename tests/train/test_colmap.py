@@ -352,3 +352,15 @@ def test_a_non_finite_pose_is_one_sentence(tmp_path):
     _edit_model(tmp_path, spoil)
     with pytest.raises(DataError, match=f"non-finite pose .*first: {names[1]}"):
         ColmapScenes(tmp_path, ColmapDataConfig(max_side=64, min_shared=10))
+
+
+def test_the_other_models_of_a_run_are_named_as_not_used(tmp_path, caplog):
+    import shutil
+
+    names = _synthetic_model(tmp_path, points=300)
+    _textured_images(tmp_path / "images", names)
+    shutil.copytree(tmp_path / "sparse" / "0", tmp_path / "sparse" / "1")
+    with caplog.at_level("WARNING"):
+        scenes = ColmapScenes(tmp_path, ColmapDataConfig(max_side=64, min_shared=10))
+    assert len(scenes.views) == 3
+    assert "sparse/0 only, not on the run's other models (sparse/1)" in caplog.text

@@ -25,6 +25,7 @@ read as stored (no EXIF turn), the pixel frame COLMAP's cameras describe.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,9 +34,11 @@ import numpy as np
 import torch
 
 from ...errors import DataError
-from ...io.colmap_model import read_model, resolve_model
+from ...io.colmap_model import read_model, resolve_model, run_models
 from ...io.images import read_image, to_gray_float
 from .megadepth import _fit, scale_intrinsics
+
+LOG = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -136,9 +139,23 @@ def _pose(image) -> np.ndarray:
     return T
 
 
+def _warn_other_models(scene: Path, model_dir: Path) -> None:
+    """Say so when ``scene`` is a run with several models (sparse/1...) and only
+    ``model_dir`` is trained on."""
+    others = [f"sparse/{m.name}" for m in run_models(scene) if m != model_dir]
+    if others:
+        LOG.warning(
+            "%s: training on the model %s only, not on the run's other models (%s)",
+            scene,
+            model_dir,
+            ", ".join(others),
+        )
+
+
 def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
     """Registered images of ``scene``'s model and ``{point id: xyz}``."""
     model_dir = find_model(scene)
+    _warn_other_models(scene, model_dir)
     rec = read_model(model_dir)
     images = scene_images(scene)
     xyz = {  # a non-finite point would splat anywhere: left out
