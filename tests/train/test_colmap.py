@@ -364,3 +364,16 @@ def test_the_other_models_of_a_run_are_named_as_not_used(tmp_path, caplog):
         scenes = ColmapScenes(tmp_path, ColmapDataConfig(max_side=64, min_shared=10))
     assert len(scenes.views) == 3
     assert "sparse/0 only, not on the run's other models (sparse/1)" in caplog.text
+
+
+def test_a_model_of_poses_only_is_told_to_triangulate(tmp_path):
+    names = _synthetic_model(tmp_path, points=300)
+    _textured_images(tmp_path / "images", names)
+
+    def poses_only(rec):
+        for pid in list(rec.points3D):
+            rec.delete_point3D(pid)
+
+    _edit_model(tmp_path, poses_only)
+    with pytest.raises(DataError, match="has no 3D points .*oamatcher-sfm triangulate"):
+        ColmapScenes(tmp_path, ColmapDataConfig(max_side=64))

@@ -374,10 +374,21 @@ class ColmapScenes:
             self.views += views
             self.pairs += [(a + base, b + base, ov) for a, b, ov in pairs]
         if not self.pairs:
-            raise DataError(
-                f"no image pair in {root} shares {self.cfg.min_shared} 3D points; "
-                "the reconstruction is too sparse to train on."
+            raise self._no_pairs(root)
+
+    def _no_pairs(self, root: str | Path) -> DataError:
+        """The error when no pair is found: a model without 3D points (poses
+        only, as ground truth often is) is told how to get them."""
+        if not any(len(v.points) for v in self.views):
+            return DataError(
+                f"the COLMAP model under {root} has no 3D points (poses only); "
+                "triangulate it first (`oamatcher-sfm triangulate --reference "
+                "MODEL --images IMAGES --output OUT`) and pass OUT with --data."
             )
+        return DataError(
+            f"no image pair in {root} shares {self.cfg.min_shared} 3D points; "
+            "the reconstruction is too sparse to train on."
+        )
 
     def view_item(self, k: int) -> dict[str, torch.Tensor]:
         """One view padded to the square network input, MegaDepth keys."""
