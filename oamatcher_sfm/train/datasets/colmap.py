@@ -19,8 +19,8 @@ being shared points over the smaller observation count). An item is then exactly
 from the depth warp of :func:`~oamatcher_sfm.train.groundtruth.coarse_gt` with its
 occlusion check. Distorted cameras are undistorted (pinhole, same calibration
 matrix) by :mod:`pycolmap`'s own projection; COLMAP's pixel-corner principal point
-becomes the project's pixel-centre one here, in :func:`_intrinsics`. Images are
-read as stored (no EXIF turn), the pixel frame COLMAP's cameras describe.
+becomes the project's pixel-centre one in :func:`_intrinsics` (``io.geometry``).
+Images are read as stored (no EXIF turn), the pixel frame COLMAP's cameras describe.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ import torch
 
 from ...errors import DataError
 from ...io.colmap_model import read_model, resolve_model, run_models
+from ...io.geometry import from_colmap, scale_points
 from ...io.images import read_image, to_gray_float
 from .megadepth import _fit, scale_intrinsics
 
@@ -129,7 +130,7 @@ def scene_folders(root: str | Path) -> list[Path]:
 def _intrinsics(camera) -> np.ndarray:
     """Pinhole K of a pycolmap camera in the pixel-centre convention."""
     K = np.array(camera.calibration_matrix(), dtype=np.float64)
-    K[:2, 2] -= 0.5
+    K[:2, 2] = from_colmap(K[:2, 2])
     return K
 
 
@@ -349,12 +350,13 @@ def undistort(small: np.ndarray, view: View) -> np.ndarray:
     h, w = small.shape
     sx, sy = view.scale
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    stored = np.stack([(xs.ravel() + 0.5) / sx - 0.5, (ys.ravel() + 0.5) / sy - 0.5])
-    rays = np.linalg.inv(view.K) @ np.vstack([stored, np.ones(h * w)])
-    src = np.asarray(cam.img_from_cam(rays.T, check_cheirality=False))  # corner conv.
-    mx = (src[:, 0] * sx - 0.5).reshape(h, w).astype(np.float32)
-    my = (src[:, 1] * sy - 0.5).reshape(h, w).astype(np.float32)
-    return cv2.remap(small, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    stored = scale_points(np.stack([xs.ravel(), ys.ravel()], 1), (1 / sx, 1 / sy))
+    rays = np.hstack([stored, np.ones((h * w, 1))]) @ np.linalg.inv(view.K).T
+    src = from_colmap(np.asarray(cam.img_from_cam(rays, check_cheirality=False)))
+    m = scale_points(src, view.scale).reshape(h, w, 2).astype(np.float32)
+    return cv2.remap(
+        small, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+    )
 
 
 class ColmapScenes:
