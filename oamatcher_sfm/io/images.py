@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -20,6 +19,7 @@ import pycolmap
 
 from ..errors import DataError, ImageError
 from .lists import write_bytes
+from .stderr import with_stderr
 
 IMAGE_EXTENSIONS = tuple(".jpg .jpeg .png .bmp .tif .tiff .webp .pgm .ppm".split())
 FLOAT_SLACK = 1e-3  # float pixels a writer's rounding put just outside [0, 1]
@@ -78,7 +78,9 @@ def decode_image(data: bytes, path: str | Path, upright: bool = True) -> np.ndar
     flags = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR
     flags |= 0 if upright else cv2.IMREAD_IGNORE_ORIENTATION
     if data[:2] == b"\xff\xd8":
-        image, warnings = _with_stderr(lambda: cv2.imdecode(buf, flags))
+        # libjpeg reports damaged entropy-coded data only as a warning on stderr
+        # and still returns an image, grey or garbled below the damage.
+        image, warnings = with_stderr(lambda: cv2.imdecode(buf, flags))
         if "Corrupt JPEG data" in warnings:
             raise ImageError(
                 path, "the JPEG is corrupt (libjpeg: Corrupt JPEG data); re-copy it"
@@ -162,24 +164,6 @@ def write_image(path: str | Path, bgr: np.ndarray) -> Path:
             f"cannot write {path} ({err.strerror}); check that its folder is writable"
         ) from err
     return path
-
-
-def _with_stderr(fn):
-    """`(fn(), what it wrote to file descriptor 2)`.
-
-    libjpeg reports damaged entropy-coded data only as a warning on stderr and
-    still returns an image, grey or garbled below the damage.
-    """
-    with tempfile.TemporaryFile() as sink:
-        saved = os.dup(2)
-        try:
-            os.dup2(sink.fileno(), 2)
-            value = fn()
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-        sink.seek(0)
-        return value, sink.read().decode("utf-8", "replace")
 
 
 def _sample_range(image: np.ndarray) -> int:

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from ..errors import DataError, ImageError
+from ..io.stderr import without_stderr_lines
 
 logger = logging.getLogger(__name__)
 
@@ -290,6 +291,7 @@ def _training_set(database: Any, counts: Mapping[int, int]) -> np.ndarray:
 
 
 MIN_WORDS = 16  # the smallest vocabulary; faiss needs a descriptor per word
+FAISS_WARNINGS = ("WARNING clustering",)  # faiss k-means: "... please provide at least"
 
 
 def _build_vocab_tree(descriptors: np.ndarray, conf: RetrievalConfig, path: Path):
@@ -316,7 +318,9 @@ def _build_vocab_tree(descriptors: np.ndarray, conf: RetrievalConfig, path: Path
     data = pycolmap.FeatureDescriptorsFloat(
         pycolmap.FeatureExtractorType.SIFT, descriptors.astype(np.float32)
     )
-    index.build(opts, data)
+    # faiss warns on fd 2 when k-means has fewer than 39 descriptors a word,
+    # which `per_word` allows on purpose; users read the lines as errors.
+    without_stderr_lines(lambda: index.build(opts, data), FAISS_WARNINGS)
     index.write(str(path))
     return words
 

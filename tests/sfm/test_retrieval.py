@@ -202,3 +202,19 @@ def test_the_vocabulary_trains_on_a_bounded_seeded_subset(monkeypatch, tmp_path)
     # Read back image by image: the same rows of the whole collection.
     np.testing.assert_array_equal(retrieval._training_set(database, counts), desc[rows])
     database.close()
+
+
+def test_vocab_tree_on_a_few_images_prints_no_faiss_warning(shared_data, capfd):
+    # 4 images of 1024 features: k-means gets fewer than the 39 descriptors a
+    # word faiss asks for, and its "WARNING clustering" lines are left out.
+    root = shared_data / "strecha/fountain-P11/images"
+    names = sorted(p.name for p in root.iterdir())[:4]
+    conf = RetrievalConfig(method="vocab_tree", resize_max=320, max_features=1024)
+    ranking = rank_images(ImageSet(root, names), conf=conf)
+    err = capfd.readouterr().err
+    assert "WARNING clustering" not in err, err
+    # Still a ranking of the other three for each (its order is checked on the
+    # larger set above).
+    assert {q: sorted(r) for q, r in ranking.items()} == {
+        q: sorted(set(names) - {q}) for q in names
+    }
