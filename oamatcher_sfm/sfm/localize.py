@@ -237,6 +237,7 @@ def select_database(
 
 
 UNREADABLE = "unreadable query"  # the reason of a query whose image is not read
+TOO_NARROW = "query too narrow"  # ... of one with too few pixels a side as matched
 NO_DATABASE = "no database image"  # the reason of a query matched with none
 # the reason of a query whose database images are in another model of the run
 OTHER_MODEL = "in another model"
@@ -366,7 +367,7 @@ def localize(  # noqa: PLR0913 (the other models of a run, keyword-only)
         n: f for n, f in (elsewhere or {}).items() if n not in localizer.reg
     }
     results = {q: QueryResult(q) for q in queries.names}
-    infos = _query_infos(queries, results, conf.upright.mode)
+    infos = _query_infos(queries, results, conf.upright.mode, localizer.resize_max)
     db_images = queries.db_images
     if db_images is None:
         readable = [q for q in queries.names if q in infos]
@@ -377,19 +378,40 @@ def localize(  # noqa: PLR0913 (the other models of a run, keyword-only)
 
 
 def _query_infos(
-    queries: Queries, results: dict[str, QueryResult], mode: str
+    queries: Queries,
+    results: dict[str, QueryResult],
+    mode: str,
+    resize_max: int | None,
 ) -> dict[str, Any]:
-    """The readable queries' infos in the frame `mode` matches; the others get
-    their reason in `results`."""
+    """The readable queries' infos in the frame `mode` matches; the others (and
+    those too narrow when matched at `resize_max`) get their reason in `results`."""
     from .images import inspect_image
 
     infos = {}
     for q in queries.names:
         try:
-            infos[q] = inspect_image(queries.root, q)
+            info = inspect_image(queries.root, q)
         except OAMatcherError as err:
             results[q].reason = f"{UNREADABLE}: {err}"
+            continue
+        narrow = too_narrow(queries.root / q, info, resize_max)
+        if narrow is None:
+            infos[q] = info
+        else:
+            results[q].reason = f"{TOO_NARROW}: {narrow}"
     return matching_infos(infos, mode)
+
+
+def too_narrow(path: Path, info: Any, resize_max: int | None) -> str | None:
+    """Why the image at `path` (of `info`) has too few pixels a side to match with
+    its longer side at most `resize_max` (`check_matched_size`), or None."""
+    from .images import MIN_SIDE, check_matched_size
+
+    try:
+        check_matched_size(path, (info.width, info.height), MIN_SIDE, resize_max)
+    except ImageError as err:
+        return err.reason
+    return None
 
 
 class _Localizer:
@@ -397,6 +419,8 @@ class _Localizer:
     infos and matcher features (computed once), the settings."""
 
     def __init__(self, model, db_root: Path, matcher: Any, conf: LocalizeConfig):
+        from ..matcher import matcher_resize_max
+
         self.model, self.db_root, self.conf = model, db_root, conf
         registered = (model.images[i] for i in model.reg_image_ids())
         self.reg = {image.name: image for image in registered}
@@ -405,6 +429,8 @@ class _Localizer:
         self.feats = _Features(matcher, conf.cache_size)
         self.read_image = image_reader(conf.upright.mode)
         self.db_infos: dict[str, Any] = {}
+        self.resize_max = matcher_resize_max(matcher)  # the size images match at
+        self.narrow_db: dict[str, str | None] = {}  # see `_matchable`
         self.refines = conf.refine.enabled and not isinstance(matcher, SiftMatcher)
         # the photos of one query's database images stay read for the next query
         photos = replace(
@@ -475,6 +501,15 @@ class _Localizer:
                 else f"{NO_DATABASE} to match (none retrieved, or none in --db-pairs)"
             )
             return
+        matchable = [d for d in res.db_images if self._matchable(d)]
+        if not matchable:
+            res.reason = (
+                f"{NO_DATABASE} to match: its {len(res.db_images)} database images "
+                f"are too narrow at the matching size (such as {res.db_images[0]!r}: "
+                f"{self.narrow_db[res.db_images[0]]})"
+            )
+            return
+        res.db_images = matchable
         if camera is not None and (camera.width, camera.height) != (
             info.width,
             info.height,
@@ -508,6 +543,18 @@ class _Localizer:
             found = {name: inspect_image(self.db_root, name)}
             self.db_infos[name] = matching_infos(found, self.conf.upright.mode)[name]
         return self.db_infos[name]
+
+    def _matchable(self, name: str) -> bool:
+        """Whether database image `name` keeps `MIN_SIDE` px a side at the size
+        queries are matched at (`check_matched_size`); the first time it does
+        not, a warning says why and it is left out of each query's matches."""
+        if name not in self.narrow_db:
+            info = self._db_info(name)
+            narrow = too_narrow(self.db_root / name, info, self.resize_max)
+            if narrow is not None:
+                logger.warning("database image %s is not matched: %s", name, narrow)
+            self.narrow_db[name] = narrow
+        return self.narrow_db[name] is None
 
     def _correspondences(
         self, res: QueryResult, info: Any
@@ -758,7 +805,7 @@ def search_hint(conf: LocalizeRunConfig, results: Sequence[QueryResult]) -> str 
         r.name
         for r in results
         if r.pose is None
-        and not r.reason.startswith((UNREADABLE, NO_DATABASE, OTHER_MODEL))
+        and not r.reason.startswith((UNREADABLE, TOO_NARROW, NO_DATABASE, OTHER_MODEL))
     ]
     one = len(failed) == 1
     are, see = ("it is", "it sees") if one else ("they are", "they see")

@@ -749,3 +749,49 @@ def test_db_pairs_that_name_no_query_are_refused_before_matching(
             "(such as 'query.png') first on a line; its lines are `query db_image`"
         ) and str(err.value).endswith(tail)
     assert not job.output.exists()
+
+
+class _ResizingMatcher(GeometricMatcher):
+    """A GeometricMatcher that says it matches images at `resize_max`."""
+
+    def __init__(self, *args, resize_max: int):
+        super().__init__(*args)
+        self.conf = replace(LocalizeRunConfig(), resize_max=resize_max)
+
+
+def test_an_image_too_narrow_at_the_matching_size_is_not_matched(
+    scene, tmp_path, caplog
+):
+    # At 1024 px a side, a 2048x24 image is matched at 1024x12: under the 16 px
+    # a side reconstruct/match refuse; a query gets the reason, a database
+    # image is left out of the matches (with one warning), the others still
+    # localize the query.
+    model, pose, camera, root, db = scene
+    queries_root, db_root = tmp_path / "q", tmp_path / "db"
+    queries_root.mkdir()
+    db_root.mkdir()
+    for path in (root / "db").iterdir():
+        (db_root / path.name).symlink_to(path)
+    narrow_db = db["query.png"][0]
+    (db_root / narrow_db).unlink()
+    _paint(db_root / narrow_db, 1, 2048, 24)
+    _paint(queries_root / "wide.png", QUERY_ID, 2048, 24)
+    (queries_root / "query.png").symlink_to(root / "q" / "query.png")
+    names = ["wide.png", "query.png"]
+    pairs = {"wide.png": db["query.png"], "query.png": db["query.png"]}
+    queries = Queries(names, queries_root, {"query.png": camera}, pairs)
+    matcher = _ResizingMatcher(model, pose, camera, resize_max=1024)
+    wide, ok = localize(model, db_root, queries, matcher, QUIET)
+    assert wide.pose is None and wide.reason == (
+        "query too narrow: it is too narrow to match at --resize 1024 (2048x24 is "
+        "matched at 1024x12, need 16 px or more on each side); give --resize 1366 "
+        "or more, or crop it into pieces"
+    )
+    assert ok.pose is not None, ok.reason
+    assert len(ok.db_images) == 6 and narrow_db not in ok.db_images
+    warned = [r.message for r in caplog.records if narrow_db in r.message]
+    assert warned == [
+        f"database image {narrow_db} is not matched: it is too narrow to match at "
+        "--resize 1024 (2048x24 is matched at 1024x12, need 16 px or more on each "
+        "side); give --resize 1366 or more, or crop it into pieces"
+    ]
