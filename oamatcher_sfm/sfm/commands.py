@@ -36,7 +36,7 @@ def reconstruct() -> Command:
 
 
 def match() -> Command:
-    from .match import MatchJob, MatchRunConfig, main
+    from .match import MatchJob, MatchRunConfig, main, warn_unused_by_merge
 
     inputs: dict[str, Option] = {
         "--images": ("images", _path()),
@@ -64,6 +64,7 @@ def match() -> Command:
         job=MatchJob,
         inputs=inputs,
         config=MatchRunConfig,
+        check_given=warn_unused_by_merge,
         options=arguments.match_options(),
         quiet_colmap=True,
     )

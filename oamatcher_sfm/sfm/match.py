@@ -576,7 +576,6 @@ def _match_folder(
     result: dict = {"pairs": len(pairs), "skipped_images": skipped}
     signature = None
     if job.merge_shards:
-        _warn_unused_by_merge(conf)
         resize = merge_resize(output, job.merge_shards, conf.resize_max)
         merge_shards(output, job.merge_shards, pairs, {i.name: i.digest for i in infos})
         h5.set_raw_resize(output / RAW_NAME, resize or 0)
@@ -607,26 +606,22 @@ MATCHING_FIELDS = ("weights", "device", "precision", "max_matches", "scale_searc
 MATCHING_FIELDS += ("rectify", "match")
 
 
-def unused_by_merge(conf: MatchRunConfig) -> list[str]:
-    """The flags of `oamatcher-sfm match` set in `conf` (away from their defaults)
-    that a merge of shards does not use, in the order of `--help`."""
-    from functools import reduce
-
+def unused_by_merge(given: frozenset[str]) -> list[str]:
+    """The flags of `oamatcher-sfm match` typed (`given`, also those typed with
+    their default value) that a merge of shards does not use, in `--help` order."""
     from .arguments import match_options
 
-    default = MatchRunConfig()
-    unused = []
-    for flag, (key, _) in match_options().items():
-        if key.split("__")[0] not in MATCHING_FIELDS:
-            continue
-        path = key.split("__")
-        if reduce(getattr, path, conf) != reduce(getattr, path, default):
-            unused.append(flag)
-    return unused
+    return [
+        flag
+        for flag, (key, _) in match_options().items()
+        if flag in given and key.split("__")[0] in MATCHING_FIELDS
+    ]
 
 
-def _warn_unused_by_merge(conf: MatchRunConfig) -> None:
-    unused = unused_by_merge(conf)
+def warn_unused_by_merge(conf: MatchRunConfig, given: frozenset[str]) -> None:
+    """`Command.check_given` of `match`: with --merge-shards typed, one warning
+    that names the matching options typed, which the merge does not use."""
+    unused = unused_by_merge(given) if "--merge-shards" in given else []
     if unused:
         verb, them = ("is", "it") if len(unused) == 1 else ("are", "them")
         logger.warning(

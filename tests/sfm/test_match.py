@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from oamatcher_sfm.baselines import SiftConfig, SiftMatcher
+from oamatcher_sfm.cli import main
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.io import h5
 from oamatcher_sfm.sfm.images import scan_images
@@ -167,9 +168,15 @@ def test_a_merge_names_the_matching_options_it_does_not_use(folder, tmp_path, ca
     merge = MatchJob(folder, pairs_path, tmp_path / "s", merge_shards=2)
     assert match_folder(merge)["tracks"] == whole["tracks"]
     assert "not used" not in caplog.text
-    # matching options given to a merge do nothing: one warning line names them
-    unused = MatchRunConfig(weights="other.pt", max_matches=5, precision="fp32")
-    assert match_folder(merge, unused)["tracks"] == whole["tracks"]
+    # matching options typed for a merge do nothing: one warning line names
+    # them, also --max-matches typed with its default value (1024)
+    args = ["match", "--images", str(folder), "--pairs-file", str(pairs_path)]
+    args += ["--output", str(tmp_path / "s"), "--merge-shards", "2", "--no-progress"]
+    typed = ["--weights", "other.pt", "--max-matches", "1024", "--precision", "fp32"]
+    assert MatchRunConfig().max_matches == 1024
+    assert main([*args, "--resize", "160"]) == 0
+    assert "not used" not in caplog.text  # --resize: the merge checks it
+    assert main([*args, *typed]) == 0
     warned = "--weights, --precision, --max-matches given here are not used"
     assert caplog.text.count(warned) == 1
     for name in names:
