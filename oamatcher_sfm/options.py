@@ -274,6 +274,9 @@ class Command:
     # an option typed that the run has no use for, before `main`; `main`'s own
     # checks see only values, and cannot tell a default typed from one left out
     check_given: Callable[[Any, frozenset[str]], None] | None = None
+    # check_given gets the job instead of the config (the evals keep the matcher
+    # and its options on the job)
+    check_job: bool = False
 
     def add_to(self, sub: Any) -> argparse.ArgumentParser:
         """The subparser of this command on `sub` (`add_subparsers()`)."""
@@ -306,7 +309,7 @@ class Command:
         conf = config_from_args(args, self.options, base)
         if self.check_given is not None:
             given = given_flags(args, {**self.inputs, **self.options})
-            self.check_given(conf, given)
+            self.check_given(job if self.check_job else conf, given)
         return self.main(conf, job)
 
 

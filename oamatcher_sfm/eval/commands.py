@@ -70,6 +70,7 @@ def run_inputs(kind: str) -> dict[str, Option]:
 
 
 def eval_pose() -> Command:
+    from ..matcher import check_given_matcher_options
     from .pose import ESTIMATORS, PRESETS, PoseEvalConfig, PoseEvalJob, main
 
     inputs: dict[str, Option] = {
@@ -125,6 +126,8 @@ def eval_pose() -> Command:
         inputs=inputs,
         config=PoseEvalConfig,
         options=options,
+        check_given=check_given_matcher_options,
+        check_job=True,
         presets=PRESETS,
         preset_help="megadepth: longer side 840, epipolar 1e-4; scannet: 640x480, "
         "5e-4 (options left out keep the preset's values)",
@@ -132,6 +135,7 @@ def eval_pose() -> Command:
 
 
 def eval_homography() -> Command:
+    from ..matcher import check_given_matcher_options
     from .homography import HomographyEvalConfig, HomographyEvalJob, main
 
     options: dict[str, Option] = {
@@ -182,10 +186,13 @@ def eval_homography() -> Command:
         },
         config=HomographyEvalConfig,
         options=options,
+        check_given=check_given_matcher_options,
+        check_job=True,
     )
 
 
 def show_matches() -> Command:
+    from ..matcher import check_given_matcher_options
     from .figures import ShowMatchesConfig, ShowMatchesJob, main
 
     inputs: dict[str, Option] = {
@@ -228,6 +235,8 @@ def show_matches() -> Command:
         inputs=inputs,
         config=ShowMatchesConfig,
         options=options,
+        check_given=check_given_matcher_options,
+        check_job=True,
     )
 
 

@@ -107,3 +107,36 @@ def test_show_matches_draws_a_large_photo_shrunk(tmp_path):
     # 4000 x 3000 drawn at 2000 x 1500, 800 x 600 as stored, 10 px apart, under
     # two caption lines (50 px)
     assert cv2.imread(str(png)).shape == (1550, 2810, 3)
+
+
+@pytest.mark.parametrize(
+    ("command", "inputs"),
+    [
+        ("eval-pose", ["--scene-info", "scenes"]),
+        ("eval-homography", ["--data", "hpatches"]),
+        ("show-matches", ["a.png", "b.png"]),
+    ],
+)
+def test_oamatcher_options_typed_with_sift_are_refused(
+    tmp_path, capsys, command, inputs
+):
+    # As reconstruct/localize refuse them: before any file is read, also when
+    # typed with its default value (--precision auto).
+    from oamatcher_sfm.cli import main
+
+    output = tmp_path / "out.png"  # a folder name for the evals
+    args = [command, *inputs, "--output", str(output), "--matcher", "sift"]
+    cases = {
+        ("--precision", "auto"): "--precision is for the oamatcher matcher, not sift "
+        "(SIFT runs in float32); leave it out with --matcher sift\n",
+        ("--rectify",): "--rectify is for the oamatcher matcher, not sift (SIFT "
+        "describes its keypoints in their own affine frames already); leave it out "
+        "with --matcher sift\n",
+        ("--scale-search", "0.5"): "--scale-search is for the oamatcher matcher, "
+        "not sift (SIFT detects its keypoints across scales already); leave it out "
+        "with --matcher sift\n",
+    }
+    for typed, refusal in cases.items():
+        assert main([*args, *typed]) == 2
+        assert capsys.readouterr().err == f"error: {refusal}"
+    assert not output.exists()
