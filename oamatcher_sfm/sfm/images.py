@@ -58,6 +58,8 @@ class ImageInfo:
 
 def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
     """Names of the image files under `root` (sorted) and the other files skipped.
+    Hidden files and everything in hidden folders (.thumbnails, .git), named with
+    a leading dot below `root`, are left out unnamed, as Python's glob does.
 
     Raises:
         DataError: `root` is not a folder.
@@ -67,9 +69,10 @@ def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
         raise DataError(f"image folder {root} does not exist; pass --images DIR")
     names, skipped = [], {}
     for path in sorted(root.rglob("*")):
-        if path.name.startswith("."):
+        relative = path.relative_to(root)
+        if any(part.startswith(".") for part in relative.parts):
             continue
-        name = path.relative_to(root).as_posix()
+        name = relative.as_posix()
         if not path.is_file():
             why = _not_a_file(path)
             if why:

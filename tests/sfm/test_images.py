@@ -56,6 +56,21 @@ def test_links_the_scan_does_not_follow_are_reported(tmp_path):
         assert skipped[name].startswith("a broken link (its target is missing")
 
 
+def test_files_in_hidden_folders_are_left_out_as_glob_does(tmp_path):
+    # a viewer's .thumbnails copies and a .git store were matched as photos
+    root = tmp_path / ".photos"  # the folder given may itself be hidden
+    for folder in ("", ".thumbnails", ".git/objects", "sub/.cache", "sub"):
+        (root / folder).mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(root / folder / "a.png"), np.zeros((20, 20), np.uint8))
+    (root / ".git" / "HEAD").write_text("ref: refs/heads/main\n")
+    (root / "sub" / ".cache" / "notes.txt").write_text("x")
+    (root / "readme.md").write_text("x")
+    names, skipped = list_image_files(root)
+    assert names == ["a.png", "sub/a.png"]
+    assert list(skipped) == ["readme.md"]
+    assert [i.name for i in scan_images(root, progress=False)[0]] == names
+
+
 def test_tiny_images_are_skipped_before_matching(tmp_path):
     rng = np.random.default_rng(1)
     cv2.imwrite(str(tmp_path / "ok.png"), rng.integers(0, 255, (40, 60), np.uint8))
