@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ..options import Command, at_least, positive, real
+from ..options import Command, at_least, fraction, positive, real
 from .config import PRESETS, TrainConfig, preset
 
 
@@ -100,6 +100,16 @@ _OPTIONS: dict[str, tuple[str, Callable[[str], Any], str]] = {
         "data__max_side",
         _multiple_of_8,
         "MegaDepth: longer side after resizing",
+    ),
+    "--min-shared": (
+        "data__min_shared",
+        positive,
+        "COLMAP: 3D points two images must share to form a pair",
+    ),
+    "--min-overlap": (
+        "data__min_overlap",
+        fraction,
+        "COLMAP: shared points / the smaller image's observed points, 0 to 1",
     ),
     "--val-pairs": ("data__val_pairs", at_least(0), "held-out validation pairs"),
     "--workers": ("data__num_workers", at_least(0), "data-loader worker processes"),

@@ -54,6 +54,8 @@ class DataConfig:
     scale: tuple[float, float] = (0.7, 1.4)  # homography: zoom of image 1
     perspective: float = 0.15  # homography: corner jitter, fraction of the crop
     max_side: int = 840  # MegaDepth, COLMAP: resize the longer side to this, pad
+    min_shared: int = 50  # COLMAP: 3D points two images must share to form a pair
+    min_overlap: float = 0.1  # COLMAP: shared points / the smaller observation count
     val_pairs: int = 32  # held-out pairs for validation
     val_folder: str = "val"  # photo sub-folder held out (homography)
     scene_info: str = ""  # MegaDepth: folder of scene-info npz files

@@ -148,7 +148,15 @@ def colmap_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[di
     root = cfg.data.scenes or cfg.data.root
     if not root:
         raise DataError("COLMAP training needs --data (or --scenes) <scene folder>.")
-    scenes = ColmapScenes(root, ColmapDataConfig(max_side=cfg.data.max_side))
+    data = cfg.data
+    scenes = ColmapScenes(
+        root,
+        ColmapDataConfig(
+            max_side=data.max_side,
+            min_shared=data.min_shared,
+            min_overlap=data.min_overlap,
+        ),
+    )
     train_ids, val_ids = split_pairs(len(scenes.pairs), cfg.data.val_pairs)
     n_views, n_pairs = len(scenes.views), len(scenes.pairs)
     LOG.info("COLMAP data: %d views, %d pairs", n_views, n_pairs)

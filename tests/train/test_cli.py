@@ -10,6 +10,7 @@ import pytest
 from oamatcher_sfm.cli import build_parser, main
 from oamatcher_sfm.model.checkpoint import load_checkpoint
 from oamatcher_sfm.train.arguments import config_from_args
+from oamatcher_sfm.train.datasets.colmap import ColmapDataConfig
 
 
 def test_train_options_map_to_config():
@@ -24,6 +25,13 @@ def test_train_options_map_to_config():
     assert cfg.optim.weight_decay == 0.1 and cfg.optim.grad_clip == 0.5  # preset
     md = config_from_args(build_parser().parse_args(["train", "--preset", "megadepth"]))
     assert md.data.kind == "megadepth" and md.data.max_side == 840
+    # COLMAP pair selection: the defaults are ColmapDataConfig's
+    colmap = ["train", "--preset", "colmap", "--min-shared", "12", "--min-overlap"]
+    small = config_from_args(build_parser().parse_args([*colmap, "0.05"]))
+    assert (small.data.min_shared, small.data.min_overlap) == (12, 0.05)
+    default = ColmapDataConfig()
+    assert (md.data.min_shared, md.data.min_overlap) == (50, 0.1)
+    assert (default.min_shared, default.min_overlap) == (50, 0.1)
 
 
 @pytest.mark.parametrize(
@@ -50,6 +58,8 @@ def test_train_options_map_to_config():
         ("--max-minutes", "nan", "must be 0 or more, got nan"),
         ("--zoom", "0.5", "must be 1 or more, got 0.5"),
         ("--lr", "fast", "'fast' is not a number"),
+        ("--min-shared", "0", "must be 1 or more, got 0"),
+        ("--min-overlap", "1", "must be a number from 0 up to (not including) 1"),
     ],
 )
 def test_malformed_options_are_one_line_before_training(flag, value, says, capsys):

@@ -377,3 +377,24 @@ def test_a_model_of_poses_only_is_told_to_triangulate(tmp_path):
     _edit_model(tmp_path, poses_only)
     with pytest.raises(DataError, match="has no 3D points .*oamatcher-sfm triangulate"):
         ColmapScenes(tmp_path, ColmapDataConfig(max_side=64))
+
+
+def test_a_small_model_trains_with_a_lower_min_shared(tmp_path, capsys):
+    # 40 points seen by each of 3 images: no pair shares the default 50, and
+    # --min-shared could not be lowered from the command line
+    names = _synthetic_model(tmp_path, points=40)
+    _textured_images(tmp_path / "images", names)
+    argv = ["train", "--preset", "colmap", "--data", str(tmp_path), "--max-side",
+            "64", "--steps", "1", "--max-matches", "16", "--val-pairs", "1",
+            "--validate-every", "0", "--precision", "fp32", "--threads", "1",
+            "--workers", "0"]  # fmt: skip
+    assert main([*argv, "--out", str(tmp_path / "default")]) == 2
+    assert capsys.readouterr().err == (
+        f"error: no image pair in {tmp_path} shares 50 3D points or more with an "
+        "overlap of 0.1 or more; the reconstruction is too sparse to train on at "
+        "these settings (lower --min-shared or --min-overlap).\n"
+    )
+    out = tmp_path / "lower"
+    assert main([*argv, "--out", str(out), "--min-shared", "10"]) == 0
+    assert capsys.readouterr().out == f"model checkpoint: {out / 'model.pt'}\n"
+    assert (out / "model.pt").is_file()

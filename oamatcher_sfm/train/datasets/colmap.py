@@ -37,6 +37,7 @@ from ...errors import DataError
 from ...io.colmap_model import read_model, resolve_model, run_models
 from ...io.geometry import from_colmap, scale_points
 from ...io.images import read_image, to_gray_float
+from ..config import DataConfig
 from .megadepth import _fit, scale_intrinsics
 
 LOG = logging.getLogger(__name__)
@@ -47,8 +48,8 @@ class ColmapDataConfig:
     """Pair selection and depth densification."""
 
     max_side: int = 640  # network input: longer side, padded to a square
-    min_shared: int = 50  # 3D points two images must share to form a pair
-    min_overlap: float = 0.1  # shared points / the smaller observation count
+    min_shared: int = DataConfig.min_shared  # --min-shared of `train`
+    min_overlap: float = DataConfig.min_overlap  # --min-overlap of `train`
     sigma: float = 0.0125  # reach of the interpolation, fraction of the longer side
     min_weight: float = 0.05  # Gaussian weight below which a pixel stays unknown
     edge_std: float = 0.025  # std of nearby log-depths above which: a depth edge
@@ -387,9 +388,12 @@ class ColmapScenes:
                 "triangulate it first (`oamatcher-sfm triangulate --reference "
                 "MODEL --images IMAGES --output OUT`) and pass OUT with --data."
             )
+        cfg = self.cfg
         return DataError(
-            f"no image pair in {root} shares {self.cfg.min_shared} 3D points; "
-            "the reconstruction is too sparse to train on."
+            f"no image pair in {root} shares {cfg.min_shared} 3D points or more "
+            f"with an overlap of {cfg.min_overlap} or more; the reconstruction is "
+            "too sparse to train on at these settings (lower --min-shared or "
+            "--min-overlap)."
         )
 
     def view_item(self, k: int) -> dict[str, torch.Tensor]:
