@@ -16,11 +16,13 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.data.scene_info import load_scene_infos
+from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.eval.pose import evaluate_pair, megadepth, summarize
 from oamatcher_sfm.io.geometry import f_inliers
@@ -67,25 +69,44 @@ def match_three_ways(matcher, image0, image1, k: int, conf: UprightConfig) -> di
     return out
 
 
+def scene_pairs(data: Path, max_pairs: int) -> list[tuple[Path, Any]]:
+    """(image root, pair) of the first `max_pairs` pairs of each scene of `SCENES`
+    under `data`.
+
+    Raises:
+        DataError: the scene-info files hold no pair.
+    """
+    pairs = [
+        (info.path.parent, pair)
+        for name in SCENES
+        for info in load_scene_infos(data / name)
+        for pair in info.pairs()[:max_pairs]
+    ]
+    if not pairs:
+        raise DataError(
+            f"the scene-info files {', '.join(SCENES)} under --data {data} hold no "
+            "image pair (empty pair_infos); stage the Strecha scenes again"
+        )
+    return pairs
+
+
 def run(args) -> dict:
+    pairs = scene_pairs(args.data, args.max_pairs)  # before the checkpoint loads
     matcher = make_matcher("oamatcher", args.weights, args.device, args.resize)
     conf = UprightConfig(mode="search", min_inliers=args.min_inliers)
     protocol = megadepth()
     rows: dict[str, list] = {"upright": [], "exif": [], "search": []}
-    found, checks, n = [], [], 0
-    for info in (s for name in SCENES for s in load_scene_infos(args.data / name)):
-        for pair in info.pairs()[: args.max_pairs]:
-            k = 1 + n % 3
-            n += 1
-            root = info.path.parent
-            image0 = read_image(root / pair.image0)
-            image1 = read_image(root / pair.image1)
-            res = match_three_ways(matcher, image0, image1, k, conf)
-            found.append(int((res.pop("turn_found") + k) % 4 == 0))
-            checks.append(res.pop("upright_check"))
-            for name, (m, seconds) in res.items():
-                row = evaluate_pair({**m, "time_s": seconds}, pair, protocol)
-                rows[name].append({key: v for key, v in row.items() if key[0] != "_"})
+    found, checks = [], []
+    for n, (root, pair) in enumerate(pairs):
+        k = 1 + n % 3
+        image0 = read_image(root / pair.image0)
+        image1 = read_image(root / pair.image1)
+        res = match_three_ways(matcher, image0, image1, k, conf)
+        found.append(int((res.pop("turn_found") + k) % 4 == 0))
+        checks.append(res.pop("upright_check"))
+        for name, (m, seconds) in res.items():
+            row = evaluate_pair({**m, "time_s": seconds}, pair, protocol)
+            rows[name].append({key: v for key, v in row.items() if key[0] != "_"})
     out = {name: summarize(r, protocol) for name, r in rows.items()}
     out["turn_recovered"] = f"{sum(found)} of {len(found)}"
     # On the unturned pairs: how many search would retry, and what the check costs.

@@ -616,3 +616,29 @@ def test_the_localization_report_lies_in_its_work_folder_unless_told(
         bench.main([*argv, "--work", str(tmp_path / work)])
     reports = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*.json"))
     assert [p.as_posix() for p in reports] == ["a/results.json", "b/results.json"]
+
+
+def test_upright_scenes_without_pairs_are_one_sentence(
+    tmp_path, pipeline_script, monkeypatch, capsys
+):
+    # min() of no pairs raised a ValueError after the checkpoint had loaded
+    import numpy as np
+
+    upright = pipeline_script("benchmark_upright")
+    monkeypatch.setattr(upright, "make_matcher", lambda *args: pytest.fail("loaded"))
+    data = tmp_path / "data"
+    for scene in ("fountain-P11", "Herz-Jesus-P8"):
+        (data / scene).mkdir(parents=True)
+        np.savez(
+            data / scene / "scene_info.npz",
+            image_paths=np.array(["images/0000.jpg"], dtype=object),
+            intrinsics=np.array([np.eye(3)], dtype=object),
+            poses=np.array([np.eye(4)], dtype=object),
+            pair_infos=np.array([], dtype=object),
+        )
+    assert upright.run_script(lambda: upright.main(["--data", str(data)])) == 2
+    assert capsys.readouterr().err == (
+        "error: the scene-info files fountain-P11/scene_info.npz, "
+        f"Herz-Jesus-P8/scene_info.npz under --data {data} hold no image pair "
+        "(empty pair_infos); stage the Strecha scenes again\n"
+    )
