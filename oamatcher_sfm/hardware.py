@@ -3,7 +3,7 @@
 Both the `Matcher` (inference) and the trainer pick bfloat16 only where the
 hardware multiplies bf16 natively: CUDA GPUs that support it, and CPUs with AMX
 tiles or the AVX512-BF16 instructions, where oneDNN's bf16 matrix products and
-convolutions run at about twice fp32's rate or more (MODEL_CARD.md has the
+convolutions run at about twice fp32's rate or more (EXPERIMENTS.md has the
 figures). Elsewhere, an AVX2 CPU or an AVX-512 one without BF16, oneDNN
 emulates bf16 (several times slower than fp32 where it was timed, on AVX2), so
 ``auto`` means fp32 there.

@@ -8,7 +8,7 @@ lr 5e-4 after a 100-step linear warm-up from 5e-5, x0.5 every 600 steps, gradien
 clipping 0.5, the paper's losses and MLWS, at most 256 predicted + 256 GT matches
 refined per step (the fine stage costs as much as the backbone). Why these
 numbers: the step timings of ``python -m oamatcher_sfm.train.benchmark`` (in
-MODEL_CARD.md): one CPU core buys one step of the small network at 240x320 per
+EXPERIMENTS.md): one CPU core buys one step of the small network at 240x320 per
 ~1.4 s of CPU time (the paper network 3.6 s, fp32 2.4 s), so the small network
 gets the most steps.
 

@@ -78,7 +78,7 @@ def test_default_reconstruction_of_the_sample(tmp_path, monkeypatch):
     s = json.loads((out / "summary.json").read_text())
     gt = s["ground_truth"]
     print(json.dumps({k: gt[k] for k in gt if not isinstance(gt[k], list)}))
-    # the SfM cap of network matches per pair bounds the points (MODEL_CARD.md)
+    # the SfM cap of network matches per pair bounds the points (EXPERIMENTS.md)
     assert s["registered"] == 10 and s["points3D"] > 4000
     assert s["mean_reprojection_error"] < SAMPLE_FLOORS["reprojection_px"]
     assert gt["center_error_rel_median"] < SAMPLE_FLOORS["center_rel"]

@@ -449,7 +449,7 @@ def _split_cached(
 # Network matches refined per pair in the SfM commands: the most confident ones.
 # Dense pairs give 3,000 to 6,000 at 840 px; the refinement stages cost time in
 # proportion, while the cameras need far fewer, and the less confident matches
-# are the less precise ones (MODEL_CARD.md has the figures).
+# are the less precise ones (EXPERIMENTS.md has the figures).
 SFM_MAX_MATCHES = 1024
 
 

@@ -49,7 +49,7 @@ TURNS = (1, 2, 3)
 # only when it verifies and has more than MARGIN times their inliers: garbage tries
 # (dense matches of views that do not overlap keep tens of RANSAC inliers) never
 # replace weak real matches, while a turned or zoomed pair found gains tenfold or
-# more (MODEL_CARD.md). A shrunk try inside a group joins nothing; it needs to
+# more (EXPERIMENTS.md). A shrunk try inside a group joins nothing; it needs to
 # verify and to have more inliers, as in the two-view search.
 MARGIN = 2
 

@@ -78,7 +78,7 @@ def next_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]:
     the wide augmentations and the synthetic depth scenes joined in; then a final
     phase at the resolution the Matcher uses (longer side 840). Real pairs come
     first: wide homographies and synthetic scenes alone, from the shipped weights,
-    made every dev figure worse (MODEL_CARD.md); that attempt also restarted the
+    made every dev figure worse (EXPERIMENTS.md); that attempt also restarted the
     learning rate at 5e-4, so ``wide`` keeps the continued decay of ``scenes``.
     ``final-840`` warms up again (the input size changes) to half of that and
     halves it every 70 steps, so the generation ends annealed (1.25e-5) rather
@@ -120,7 +120,7 @@ def anneal_generation(scenes: str = "outputs/train_scenes") -> tuple[Phase, ...]
     candidate, short of the shipped weights only on Strecha AUC@5) annealed on the
     same data at the same 480 px, from the learning rate ``wide`` ended at (5e-5)
     halved every 150 steps to 6.25e-6; the second generation's own end, a phase at
-    840 px, fitted the training scenes and lost on the dev sets (MODEL_CARD.md).
+    840 px, fitted the training scenes and lost on the dev sets (EXPERIMENTS.md).
     Another seed than ``wide``'s, so the phase does not replay ``wide``'s first
     pairs."""
     wide = next_generation(scenes)[1]  # later overrides win: wide's data, new rate

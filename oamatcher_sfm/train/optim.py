@@ -13,7 +13,7 @@ Precision modes (``TrainerConfig.precision``):
   and the result is rounded back into the bf16 network. Small updates are thus
   accumulated in fp32 and not lost to bf16 rounding (8 mantissa bits). On CPUs with
   AMX / AVX512-BF16 it is faster than fp32, about as fast as autocast
-  (MODEL_CARD.md has the figures).
+  (EXPERIMENTS.md has the figures).
 """
 
 from __future__ import annotations
