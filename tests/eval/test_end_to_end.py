@@ -249,7 +249,9 @@ def test_the_evals_take_the_matchers_precision(tmp_path, command):
     argv += ["--weights", "random", "--precision", "bf16"]
     args = build_parser().parse_args(argv)
     spec = args.command_spec
-    job = spec.job(**{key: getattr(args, key) for key, _ in spec.inputs.values()})
+    # as `Command.run` builds it: the inputs left out keep the job's defaults
+    keys = [key for key, _ in spec.inputs.values() if hasattr(args, key)]
+    job = spec.job(**{key: getattr(args, key) for key in keys})
     assert job.precision == "bf16" and job_matcher(job).precision == "bf16"
 
 
