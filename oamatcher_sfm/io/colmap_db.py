@@ -131,22 +131,17 @@ def make_camera(image: ImageRecord, conf: CameraConfig) -> pycolmap.Camera:
     return camera
 
 
-def _write_camera(db: pycolmap.Database, camera: pycolmap.Camera, keep_id=False):
+def _write_camera(db: pycolmap.Database, camera: pycolmap.Camera):
     """Write a camera and its one-sensor rig (a sensor belongs to one rig)."""
-    camera_id = db.write_camera(camera, use_camera_id=keep_id)
+    camera_id = db.write_camera(camera)
     rig = pycolmap.Rig()
     rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id))
     return camera_id, db.write_rig(rig)
 
 
-def _write_image(
-    db: pycolmap.Database, name: str, camera_id: int, rig_id: int, image_id=None
-):
+def _write_image(db: pycolmap.Database, name: str, camera_id: int, rig_id: int):
     """Write an image and its frame (one image per frame)."""
-    image = pycolmap.Image(name=name, camera_id=camera_id)
-    if image_id is not None:
-        image.image_id = image_id
-    image_id = db.write_image(image, use_image_id=image_id is not None)
+    image_id = db.write_image(pycolmap.Image(name=name, camera_id=camera_id))
     frame = pycolmap.Frame()
     frame.rig_id = rig_id
     sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
@@ -228,22 +223,28 @@ def create_database(
 def create_database_from_model(
     path: Path, reconstruction: pycolmap.Reconstruction
 ) -> dict[str, int]:
-    """A new database with the cameras and image ids of a known model.
+    """A new database with the cameras, rigs, frames and images of a known model,
+    their ids kept.
 
-    `pycolmap.triangulate_points` pairs database and model images by id, so ids are
-    kept. Returns `{image name: image_id}`.
+    `pycolmap.triangulate_points` pairs database and model images by name, but
+    cameras, rigs and frames by id, and refuses a rig or frame whose sensors or
+    images differ from the model's: a rig of several cameras, or a model whose
+    ids are not those a fresh database would count (a subset of a model, rigs
+    listed out of camera order). Returns `{image name: image_id}`.
     """
     with _new_database(path) as db:
-        rigs = {
-            camera_id: _write_camera(db, camera, keep_id=True)[1]
-            for camera_id, camera in reconstruction.cameras.items()
-        }
+        for camera_id in sorted(reconstruction.cameras):
+            db.write_camera(reconstruction.cameras[camera_id], use_camera_id=True)
+        for rig_id in sorted(reconstruction.rigs):
+            db.write_rig(reconstruction.rigs[rig_id], use_rig_id=True)
         ids = {}
         for image_id in sorted(reconstruction.images):
             image = reconstruction.images[image_id]
-            ids[image.name] = _write_image(
-                db, image.name, image.camera_id, rigs[image.camera_id], image_id
-            )
+            record = pycolmap.Image(name=image.name, camera_id=image.camera_id)
+            record.image_id = image_id
+            ids[image.name] = db.write_image(record, use_image_id=True)
+        for frame_id in sorted(reconstruction.frames):
+            db.write_frame(reconstruction.frames[frame_id], use_frame_id=True)
     return ids
 
 

@@ -131,3 +131,79 @@ def test_a_focal_prior_must_be_positive():
         with pytest.raises(DataError, match="must be a positive factor"):
             colmap_db.check_camera_config(CameraConfig(focal_prior=prior))
     colmap_db.check_camera_config(CameraConfig(focal_prior=0.8))
+
+
+def _without_first_frame(rec: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
+    """The model less its first frame: its ids start at 2, as a subset of a
+    model's images (a fresh database counts from 1)."""
+    sub = pycolmap.Reconstruction()
+    for camera in rec.cameras.values():
+        sub.add_camera(camera)
+    for rig in rec.rigs.values():
+        sub.add_rig(rig)
+    for frame_id in sorted(rec.frames)[1:]:
+        frame = pycolmap.Frame()
+        frame.frame_id, frame.rig_id = frame_id, rec.frames[frame_id].rig_id
+        frame.rig_from_world = rec.frames[frame_id].rig_from_world
+        for data_id in rec.frames[frame_id].data_ids:
+            frame.add_data_id(data_id)
+        sub.add_frame(frame)
+    for image_id, image in rec.images.items():
+        if image.frame_id in sub.frames:
+            kept = pycolmap.Image(image.name, camera_id=image.camera_id)
+            kept.image_id, kept.frame_id = image_id, image.frame_id
+            sub.add_image(kept)
+    for frame_id in sub.frames:
+        sub.register_frame(frame_id)
+    return sub
+
+
+@pytest.mark.parametrize(
+    ("rigs", "cameras", "subset"),
+    [(1, 2, False), (2, 1, False), (1, 1, True)],
+    ids=["rig-of-two-cameras", "two-rigs", "subset-of-a-model"],
+)
+def test_point_triangulator_takes_the_database_of_a_model(
+    tmp_path, rigs, cameras, subset
+):
+    # triangulate's path: a database from the reference, the model's own
+    # observations as keypoints and matches, verified, then COLMAP's point
+    # triangulator with the poses fixed. It refused the database when its rigs
+    # or frames were numbered otherwise than the model's.
+    from oamatcher_sfm.io.geometry import from_colmap
+    from oamatcher_sfm.sfm import mapping
+
+    pycolmap.set_random_seed(1)
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=rigs, num_cameras_per_rig=cameras, num_frames_per_rig=4
+    )
+    options.num_points3D, options.num_points2D_without_point3D = 60, 0
+    full = pycolmap.synthesize_dataset(options)
+    ref = _without_first_frame(full) if subset else full
+    db = tmp_path / "database.db"
+    ids = colmap_db.create_database_from_model(db, ref)
+    assert ids == {im.name: im_id for im_id, im in ref.images.items()}
+    observed = {im.name: im.points2D for im in full.images.values() if im.name in ids}
+    colmap_db.write_keypoints(
+        db, ids, {n: from_colmap([p.xy for p in pts]) for n, pts in observed.items()}
+    )
+    seen = {
+        n: {p.point3D_id: k for k, p in enumerate(pts) if p.has_point3D()}
+        for n, pts in observed.items()
+    }
+    names = sorted(seen)
+    pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1 :]]
+    matches = [
+        (a, b, [[seen[a][p], seen[b][p]] for p in sorted(seen[a].keys() & seen[b])])
+        for a, b in pairs
+    ]
+    colmap_db.write_matches(db, ids, matches)
+    assert mapping.verify(db, mapping.MapperConfig()) == len(pairs)
+    out = tmp_path / "out"
+    out.mkdir()
+    model = pycolmap.triangulate_points(ref, str(db), str(tmp_path), str(out))
+    assert model.num_reg_images() == len(ref.images) == 4 * rigs * cameras - subset
+    assert model.num_points3D() == 60
+    truth = np.array([p.xyz for p in full.points3D.values()])
+    for point in model.points3D.values():
+        assert np.linalg.norm(truth - point.xyz, axis=1).min() < 1e-6
