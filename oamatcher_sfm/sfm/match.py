@@ -569,6 +569,7 @@ def _match_folder(
     matched_at = matcher_resize_max(matcher) if matcher is not None else None
     infos, skipped = scan_images(Path(job.images), names, conf.progress, matched_at)
     by_name = {i.name: i for i in infos}
+    _check_usable(pairs, by_name, skipped, job)
     output = Path(job.output)
     if job.shard is None:
         _check_hloc_files(output)
@@ -647,6 +648,29 @@ def _check_hloc_files(output: Path) -> None:
             f"{RAW_NAME} a match run writes first, so not of this command; "
             "choose another --output or move them away"
         )
+
+
+def _check_usable(
+    pairs: list[Pair],
+    usable: Mapping[str, ImageInfo],
+    skipped: Mapping[str, str],
+    job: MatchJob,
+) -> None:
+    """Refuse a pairs file none of whose pairs has two usable images (a wrong
+    --images, say): the run would write a features.h5 and a matches.h5 of
+    nothing, which hloc's import then reads as pairs matched from another list.
+
+    Raises:
+        DataError: no pair of `pairs` has both images in `usable`.
+    """
+    if any(a in usable and b in usable for a, b in pairs):
+        return
+    name = next(n for p in pairs for n in p if n not in usable)
+    raise DataError(
+        f"none of the {len(pairs)} pairs of {job.pairs_file} has two usable images "
+        f"under --images {job.images} ({name}: {skipped.get(name, 'not usable')}); "
+        "the names must be paths relative to --images"
+    )
 
 
 def _without_self_pairs(pairs: list[Pair], path: Path) -> list[Pair]:

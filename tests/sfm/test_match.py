@@ -413,8 +413,9 @@ def test_match_refuses_a_folder_another_run_holds(tmp_path):
     with OutputLock(out, ".oamatcher-sfm.shard0of2.lock"):
         with pytest.raises(DataError, match="in use by another run"):
             match_folder(MatchJob(tmp_path, pairs, out, (0, 2)), matcher=object())
-        other = match_folder(MatchJob(tmp_path, pairs, out, (1, 2)), matcher=object())
-        assert other["pairs"] == 1  # ran (its images are missing: nothing matched)
+        # shard 1 is let in: it gets as far as the images (missing here)
+        with pytest.raises(DataError, match="has two usable images"):
+            match_folder(MatchJob(tmp_path, pairs, out, (1, 2)), matcher=object())
     assert not list(out.glob("*.lock"))
 
 
@@ -453,6 +454,26 @@ def test_a_pairs_file_of_no_pairs_is_refused(folder, tmp_path, text):
     with pytest.raises(DataError, match=r"pairs.txt holds no pair of two images"):
         match_folder(job, matcher=SiftMatcher())
     assert not (tmp_path / "out" / "features.h5").exists()
+
+
+def test_a_pairs_file_of_no_usable_images_is_refused(folder, tmp_path):
+    # a wrong --images: the run wrote a features.h5 and a matches.h5 of nothing
+    # and ended with status 0; hloc's import then found no pair in them
+    pairs = write_pairs(tmp_path / "pairs.txt", [("0.png", "1.png")])
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    job = MatchJob(elsewhere, pairs, tmp_path / "out")
+    with pytest.raises(DataError, match=r"none of the 1 pairs .* \(0.png: no such"):
+        match_folder(job, matcher=SiftMatcher())
+    assert not (tmp_path / "out" / "features.h5").exists()
+    # a pair with one missing image among usable ones is still left out alone
+    both = [("0.png", "1.png"), ("1.png", "gone.png")]
+    pairs = write_pairs(tmp_path / "both.txt", both)
+    job = MatchJob(folder, pairs, tmp_path / "out")
+    result = match_folder(job, matcher=SiftMatcher())
+    assert (result["match"]["matched"], result["match"]["missing"]) == (1, 1)
+    with h5py.File(tmp_path / "out" / "matches.h5") as f:
+        assert sorted(f) == ["0.png_1.png"]
 
 
 def test_a_shard_that_was_interrupted_is_not_merged(folder, tmp_path):
