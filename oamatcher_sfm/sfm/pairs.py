@@ -73,9 +73,11 @@ def read_pairs(path: Path) -> list[Pair]:
         if not parts:
             continue
         if len(parts) != 2:
+            # hloc writes names with spaces bare, which no reader can split
+            hint = " with a name holding a space in quotes, as 'a b.jpg' c.jpg"
             raise DataError(
                 f"line {num} of pairs file {path} has {len(parts)} "
-                "fields; each line must be `name0 name1`"
+                f"fields; each line must be `name0 name1`{hint * (len(parts) > 2)}"
             )
         pairs.append((parts[0], parts[1]))
     return pairs

@@ -75,6 +75,19 @@ def test_sequential_with_loop_closures_through_make_pairs(monkeypatch, tmp_path)
     assert read_pairs(path) == expect
 
 
+def test_a_pairs_line_of_bare_names_with_spaces_says_to_quote_them(tmp_path):
+    # as hloc's pairs_from_* write them: a reader cannot tell where a name ends
+    path = tmp_path / "pairs.txt"
+    path.write_text("a b.jpg c.jpg\n")
+    with pytest.raises(DataError, match=r"has 3 fields; .* in quotes, as 'a b.jpg'"):
+        read_pairs(path)
+    path.write_text("'a b.jpg' c.jpg\n")
+    assert read_pairs(path) == [("a b.jpg", "c.jpg")]
+    path.write_text("a.jpg\n")
+    with pytest.raises(DataError, match=r"has 1 fields; .* `name0 name1`$"):
+        read_pairs(path)
+
+
 def _model() -> pycolmap.Reconstruction:
     """Images a, b, c on the x axis looking down +z; a-b share 2 points, b-c 1."""
     rec = pycolmap.Reconstruction()
