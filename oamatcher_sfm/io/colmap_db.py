@@ -32,7 +32,10 @@ class CameraConfig:
     """How cameras are made for the database.
 
     mode: `single` (one camera for all, all images the same size), `per_folder`,
-      `per_image`, or `auto` (one per folder, size and EXIF focal, as COLMAP's AUTO).
+      `per_image`, or `auto` (one per folder, size and EXIF focal; COLMAP's
+      AUTO differs: it shares a camera across folders by EXIF make, model,
+      focal and size, and gives an image without EXIF make and model one
+      of its own).
     model: a COLMAP camera model name.
     focal_prior: focal = focal_prior * max(w, h) when EXIF has none (COLMAP's 1.2).
     params: known intrinsics of `model` in COLMAP's convention (e.g. PINHOLE
