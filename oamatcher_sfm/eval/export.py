@@ -181,7 +181,9 @@ def check_images_exist(paths: list[Path], named_in: str) -> None:
 
 
 def pair_key(name0: str, name1: str) -> str:
-    return names_to_pair(name0, name1)
+    """The key of a pair in an eval's match cache (hloc's flat key: a cache
+    made before keeps its pairs)."""
+    return names_to_pair(name0, name1, separator="_")
 
 
 def to_json(data: Any, indent: int | None = 2) -> str:

@@ -4,7 +4,9 @@ Layouts (DESIGN.md):
 - `features.h5[name]`: `keypoints` (N, 2) float32, `scores` (N,) float32,
   `image_size` (2,) int (w, h). Names with `/` become nested groups, as in hloc.
 - `matches.h5[names_to_pair(name0, name1)]`: `matches0` (N0,) int32 (-1 =
-  unmatched), `matching_scores0` (N0,) float16.
+  unmatched), `matching_scores0` (N0,) float16. The key is `name0/name1` (a
+  group per first image, one per pair inside it), as hloc writes it; files with
+  hloc's older flat keys `name0_name1` are still read.
 - `raw_matches.h5[raw_key(name0, name1)]`: `keypoints0`, `keypoints1` (M, 2)
   float32, `scores` (M,) float32; attributes `name0`, `name1`, `hash0`, `hash1`
   (sha256 of the image files) and `matcher` (the matcher's signature): a pair is
@@ -30,20 +32,24 @@ import numpy as np
 from ..errors import DataError
 
 
-def names_to_pair(name0: str, name1: str, separator: str = "_") -> str:
-    """The h5 key of a pair, as hloc names it (`/` in names replaced by `-`)."""
+def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
+    """The h5 key of a pair, as hloc names it (`/` in names replaced by `-`);
+    `separator="_"` gives hloc's older flat key."""
     return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
 
 
 def check_pair_keys(pairs: Iterable[tuple[str, str]]) -> None:
     """Refuse pairs that hloc's `matches.h5` cannot tell apart.
 
+    Checked on hloc's older flat keys, which the pairs that share a key share
+    too, and which hloc's reader also looks up.
+
     Raises:
         DataError: two pairs share a `names_to_pair` key (`x/y.jpg` and `x-y.jpg`).
     """
     seen: dict[str, tuple[str, str]] = {}
     for pair in pairs:
-        key = names_to_pair(*pair)
+        key = names_to_pair(*pair, separator="_")
         other = seen.setdefault(key, pair)
         if other != pair:
             raise DataError(
@@ -320,12 +326,14 @@ def write_matches(
 def read_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (K, 2) into the keypoints of name0 / name1, and their scores (K,).
 
-    Finds the pair in either order, as hloc's `find_pair` does.
+    Finds the pair in either order and under either key, as hloc's `find_pair`
+    does.
     """
+    orders = ((name0, name1, False), (name1, name0, True))
     with _open(path, "r") as f:
-        for a, b, rev in ((name0, name1, False), (name1, name0, True)):
-            key = names_to_pair(a, b)
-            if key in f:
+        for sep, (a, b, rev) in ((s, o) for s in ("/", "_") for o in orders):
+            key = names_to_pair(a, b, sep)
+            if key in f and "matches0" in f[key]:
                 m0 = f[key]["matches0"][()]
                 s0 = f[key]["matching_scores0"][()].astype(np.float32)
                 idx = np.flatnonzero(m0 >= 0)

@@ -393,6 +393,14 @@ def test_match_writes_refined_keypoints(folder, tmp_path):
     assert errors[True] < 0.15
 
 
+def _pair_keys(path):
+    """The keys of the pairs of a matches.h5: the groups holding `matches0`."""
+    keys = []
+    with h5py.File(path) as f:
+        f.visititems(lambda k, obj: keys.append(k) if "matches0" in obj else None)
+    return sorted(keys)
+
+
 def offsets_of(offsets, folder, name):
     from oamatcher_sfm.io.images import read_image
 
@@ -443,8 +451,7 @@ def test_pairs_of_an_image_with_itself_are_left_out(folder, tmp_path, caplog):
     result = match_folder(MatchJob(folder, pairs_path, out), matcher=SiftMatcher())
     assert result["pairs"] == 2 and result["match"]["matched"] == 2
     assert "1 pairs of an image with itself" in caplog.text and "2.png" in caplog.text
-    with h5py.File(out / "matches.h5") as f:
-        assert sorted(f) == ["0.png_1.png", "1.png_2.png"]
+    assert _pair_keys(out / "matches.h5") == ["0.png/1.png", "1.png/2.png"]
 
 
 @pytest.mark.parametrize("text", ["", "# no pairs yet\n", "0.png 0.png\n"])
@@ -472,8 +479,7 @@ def test_a_pairs_file_of_no_usable_images_is_refused(folder, tmp_path):
     job = MatchJob(folder, pairs, tmp_path / "out")
     result = match_folder(job, matcher=SiftMatcher())
     assert (result["match"]["matched"], result["match"]["missing"]) == (1, 1)
-    with h5py.File(tmp_path / "out" / "matches.h5") as f:
-        assert sorted(f) == ["0.png_1.png"]
+    assert _pair_keys(tmp_path / "out" / "matches.h5") == ["0.png/1.png"]
 
 
 def test_a_shard_that_was_interrupted_is_not_merged(folder, tmp_path):
@@ -494,8 +500,7 @@ def test_a_shard_that_was_interrupted_is_not_merged(folder, tmp_path):
     )
     assert (again["match"]["matched"], again["match"]["skipped"]) == (1, 2)
     assert match_folder(merge)["tracks"]["num_tracks"] > 100
-    with h5py.File(out / "matches.h5") as f:
-        assert len(f) == len(pairs)
+    assert len(_pair_keys(out / "matches.h5")) == len(pairs)
 
 
 @pytest.mark.parametrize(
@@ -539,8 +544,7 @@ def test_repeats_of_a_pair_are_matched_once(folder, tmp_path, caplog):
     result = match_folder(MatchJob(folder, pairs_path, out), matcher=SiftMatcher())
     assert result["pairs"] == 2 and result["match"]["matched"] == 2
     assert "left out 2 repeats of a pair" in caplog.text
-    with h5py.File(out / "matches.h5") as f:
-        assert sorted(f) == ["0.png_1.png", "1.png_2.png"]
+    assert _pair_keys(out / "matches.h5") == ["0.png/1.png", "1.png/2.png"]
 
 
 def test_a_match_run_stopped_while_writing_keeps_the_hloc_files_whole(

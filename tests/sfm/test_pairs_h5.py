@@ -1,3 +1,4 @@
+import h5py
 import numpy as np
 import pytest
 
@@ -31,7 +32,34 @@ def test_pairs_and_file_round_trip(tmp_path):
 
 
 def test_names_to_pair_like_hloc():
-    assert h5.names_to_pair("x/a.jpg", "y/b.jpg") == "x-a.jpg_y-b.jpg"
+    assert h5.names_to_pair("x/a.jpg", "y/b.jpg") == "x-a.jpg/y-b.jpg"
+    assert h5.names_to_pair("x/a.jpg", "y/b.jpg", "_") == "x-a.jpg_y-b.jpg"
+
+
+def test_matches_h5_keys_are_hlocs_and_older_files_are_read(tmp_path):
+    # hloc writes, and looks a pair up first, as `name0/name1`, with
+    # '/' in names written '-'; some of its code (localize_inloc) and scripts
+    # index that key directly, which the flat `name0_name1` key failed
+    m0 = np.array([2, -1, 0], np.int32)
+    pairs = {
+        ("x/a b.jpg", "y.jpg"): (m0, np.full(3, 0.25)),
+        ("y.jpg", "z.jpg"): (m0, np.ones(3)),
+    }
+    h5.write_matches(tmp_path / "m.h5", pairs)
+    with h5py.File(tmp_path / "m.h5") as f:
+        assert f["x-a b.jpg/y.jpg/matches0"].dtype == np.int32
+        np.testing.assert_array_equal(f["x-a b.jpg"]["y.jpg"]["matches0"], m0)
+        assert f["y.jpg/z.jpg/matching_scores0"].dtype == np.float16
+        assert sorted(f) == ["x-a b.jpg", "y.jpg"]
+    idx, sc = h5.read_matches(tmp_path / "m.h5", "y.jpg", "x/a b.jpg")  # reversed
+    np.testing.assert_array_equal(idx, [[2, 0], [0, 2]])
+    np.testing.assert_allclose(sc, [0.25, 0.25])
+    # a matches.h5 of hloc's older layout (and of this project's earlier runs)
+    with h5py.File(tmp_path / "old.h5", "w") as f:
+        f.create_group("x-a b.jpg_y.jpg").create_dataset("matches0", data=m0)
+        f["x-a b.jpg_y.jpg"].create_dataset("matching_scores0", data=np.ones(3))
+    idx, _ = h5.read_matches(tmp_path / "old.h5", "x/a b.jpg", "y.jpg")
+    np.testing.assert_array_equal(idx, [[0, 2], [2, 0]])
 
 
 def test_hloc_layout_round_trip(tmp_path):

@@ -39,7 +39,7 @@ def test_reconstruct_sample_outputs_and_accuracy(cache, tmp_path, monkeypatch, c
         assert set(f["000.jpg"]) == {"keypoints", "scores", "image_size"}
         assert list(f["000.jpg"]["image_size"][()]) == [640, 480]
     with h5py.File(out / "matches.h5") as f:
-        assert set(f["000.jpg_001.jpg"]) == {"matches0", "matching_scores0"}
+        assert set(f["000.jpg/001.jpg"]) == {"matches0", "matching_scores0"}
     model = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     assert model.num_reg_images() == 10
     assert (out / "points.ply").stat().st_size > 10_000
