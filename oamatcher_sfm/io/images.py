@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import hashlib
 import os
+import struct
 from pathlib import Path
 
 import cv2
 import numpy as np
-import pycolmap
 
 from ..errors import DataError, ImageError
 from .lists import write_bytes
@@ -67,7 +67,7 @@ def check_image_file(path: str | Path) -> Path:
 
 def decode_image(data: bytes, path: str | Path, upright: bool = True) -> np.ndarray:
     """`read_image` of bytes already read from `path` (named in the errors); with
-    `upright` False, the stored pixels (EXIF orientation not applied)."""
+    `upright` False, the stored pixels (EXIF or TIFF orientation not applied)."""
     path = Path(path)
     if not data:
         raise ImageError(path, "the file is empty; remove or replace it")
@@ -93,7 +93,43 @@ def decode_image(data: bytes, path: str | Path, upright: bool = True) -> np.ndar
         raise ImageError(path, "not a readable image (corrupt or unknown format)")
     if image.dtype.kind == "f":
         _check_float_range(path, image)
-    return _to_rgb8(image)
+    rgb = _to_rgb8(image)
+    if not upright and data[:4] in TIFF_MAGIC:
+        # OpenCV's TIFF decoder turns the pixels by the tag whatever the flags
+        orientation = tiff_orientation(data)
+        raw = rgb.shape[1::-1] if orientation <= 4 else rgb.shape[:2]
+        rgb = stored_pixels(rgb, orientation, raw)
+    return rgb
+
+
+# little- and big-endian TIFF, then BigTIFF
+TIFF_MAGIC = (b"II*\0", b"MM\0*", b"II+\0", b"MM\0+")
+TIFF_ORIENTATION_TAG = 274
+
+
+def tiff_orientation(data: bytes) -> int:
+    """The Orientation tag of a TIFF's first image (the one libtiff hands OpenCV's
+    decoder, read from the bytes at hand: COLMAP reads it only from a path, by
+    decoding the whole file), 1 when absent, not 1..8 or unreadable."""
+    order = "<" if data[:2] == b"II" else ">"
+    big = data[2:4] in (b"+\0", b"\0+")
+    # BigTIFF: 8-byte IFD offset (at 8), entry count and entry values
+    offset, word, size = ("Q", "Q", 20) if big else ("I", "H", 12)
+    try:
+        (ifd,) = struct.unpack_from(order + offset, data, 8 if big else 4)
+        (count,) = struct.unpack_from(order + word, data, ifd)
+        first = ifd + struct.calcsize(word)
+        for k in range(min(count, (len(data) - first) // size)):
+            at = first + k * size
+            tag, kind = struct.unpack_from(order + "HH", data, at)
+            if tag == TIFF_ORIENTATION_TAG and kind in (3, 4):  # SHORT, LONG
+                value_at = at + (12 if big else 8)  # left-justified in its field
+                fmt = order + ("H" if kind == 3 else "I")
+                (value,) = struct.unpack_from(fmt, data, value_at)
+                return value if 1 <= value <= 8 else 1
+    except struct.error:
+        return 1
+    return 1
 
 
 def _check_float_range(path: Path, image: np.ndarray) -> None:
@@ -125,15 +161,7 @@ def read_stored_gray(path: str | Path) -> np.ndarray:
     Raises:
         ImageError: as `read_image`.
     """
-    path = check_image_file(path)
-    data = path.read_bytes()
-    rgb = decode_image(data, path, upright=False)
-    if data[:4] in (b"II*\0", b"MM\0*"):
-        # OpenCV's TIFF reader applies the orientation tag whatever the flags
-        bitmap = pycolmap.Bitmap.read(str(path), False)
-        orientation = (bitmap.exif_orientation() or 1) if bitmap else 1
-        raw = rgb.shape[1::-1] if orientation <= 4 else rgb.shape[:2]
-        rgb = stored_pixels(rgb, orientation, raw)
+    rgb = read_image(path, upright=False)
     return np.rint(rgb.astype(np.float32) @ REC709_LUMA).astype(np.uint8)
 
 
@@ -271,13 +299,12 @@ def upright_to_raw(
 def stored_pixels(
     image: np.ndarray, orientation: int, raw_size: tuple[int, int]
 ) -> np.ndarray:
-    """The stored-frame pixels of an upright image (EXIF orientation undone)."""
-    if orientation == 1:
-        return image
-    uh, uw = image.shape[:2]
-    ys, xs = np.mgrid[0:uh, 0:uw]
-    up = np.stack([xs.ravel(), ys.ravel()], 1)
-    raw = upright_to_raw(up, orientation, raw_size).astype(np.int64)
-    out = np.empty((raw_size[1], raw_size[0], *image.shape[2:]), image.dtype)
-    out[raw[:, 1], raw[:, 0]] = image[ys.ravel(), xs.ravel()]
-    return out
+    """The stored-frame pixels of an upright image (EXIF orientation undone):
+    the pixel at upright (x, y) goes to `upright_to_raw`'s (x, y)."""
+    # 5..8 hold the upright image transposed: raw (y, x) from upright (x, y)
+    turned = image.swapaxes(0, 1) if orientation in (5, 6, 7, 8) else image
+    flips = {2: (1,), 3: (0, 1), 4: (0,), 6: (0,), 7: (0, 1), 8: (1,)}
+    out = np.flip(turned, flips.get(orientation, ()))
+    if out.shape[1::-1] != tuple(raw_size):
+        raise ValueError(f"an image of stored size {raw_size} cannot be {image.shape}")
+    return np.ascontiguousarray(out)

@@ -11,7 +11,9 @@ from oamatcher_sfm.io.align import read_gray
 from oamatcher_sfm.io.geometry import from_colmap, scale_points, to_colmap
 from oamatcher_sfm.io.images import (
     read_image,
+    read_stored_gray,
     resize_max_side,
+    stored_pixels,
     to_gray_float,
     upright_to_raw,
     write_image,
@@ -28,6 +30,54 @@ def jpeg_with_orientation(image_bgr: np.ndarray, orientation: int) -> bytes:
     app1 = b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload
     data = enc.tobytes()
     return data[:2] + app1 + data[2:]
+
+
+def tiff_with_orientation(pixels: np.ndarray, orientation: int) -> bytes:
+    """An uncompressed little-endian TIFF of (H, W, 3) RGB uint8 or uint16 pixels
+    whose Orientation tag (274) is `orientation`."""
+    h, w, _ = pixels.shape
+    bits = 8 * pixels.dtype.itemsize
+    body = pixels.astype(pixels.dtype.newbyteorder("<")).tobytes()
+    tags = [(256, 4, w), (257, 4, h), (258, 3, 0), (259, 3, 1), (262, 3, 2)]
+    tags += [(273, 4, 0), (274, 3, orientation), (277, 3, 3), (278, 4, h)]
+    tags += [(279, 4, len(body))]
+    bits_at = 8 + 2 + 12 * len(tags) + 4  # BitsPerSample's 3 values follow the IFD
+    out = b"II*\x00" + struct.pack("<IH", 8, len(tags))
+    for tag, kind, value in tags:
+        count = 3 if tag == 258 else 1
+        value = {258: bits_at, 273: bits_at + 6}.get(tag, value)
+        packed = struct.pack("<HH", value, 0) if kind == 3 and count == 1 else None
+        packed = packed or struct.pack("<I", value)
+        out += struct.pack("<HHI", tag, kind, count) + packed
+    return out + struct.pack("<I3H", 0, bits, bits, bits) + body
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_a_tiff_read_as_stored_ignores_its_orientation_tag(
+    tmp_path, orientation, dtype
+):
+    # OpenCV's TIFF decoder turns the pixels by the tag even when told to ignore
+    # the orientation: the COLMAP training data was read turned under cameras,
+    # depths and poses of the stored frame
+    rng = np.random.default_rng(orientation)
+    raw = cv2.resize(rng.integers(0, 256, (5, 8, 3), np.uint8), (32, 20))
+    samples = raw.astype(dtype) * (16 if dtype == np.uint16 else 1)  # 12-bit
+    (tmp_path / "a.tif").write_bytes(tiff_with_orientation(samples, orientation))
+    cv2.imwrite(str(tmp_path / "plain.png"), raw[..., ::-1])  # no tag
+    bitmap = pycolmap.Bitmap.read(str(tmp_path / "a.tif"), False)
+    assert bitmap.exif_orientation() == orientation
+    assert (bitmap.width, bitmap.height) == (32, 20)  # COLMAP's stored frame
+    stored = read_image(tmp_path / "a.tif", upright=False)
+    assert stored.shape == (20, 32, 3)
+    assert np.abs(stored.astype(int) - raw).max() <= 1
+    gray = read_stored_gray(tmp_path / "a.tif").astype(int)
+    assert np.abs(gray - read_stored_gray(tmp_path / "plain.png")).max() <= 1
+    up = read_image(tmp_path / "a.tif")  # upright: turned by the tag, as JPEGs
+    back = stored_pixels(up, orientation, (32, 20))
+    assert np.abs(back.astype(int) - raw).max() <= 1
+    if orientation != 1:
+        assert up.shape != stored.shape or not np.array_equal(up, stored)
 
 
 @pytest.mark.parametrize("orientation", [1, 3, 6, 8])
