@@ -4,9 +4,10 @@ The cache (``matches.h5`` of an eval output folder) is keyed by pair as the raw 
 cache of `sfm/h5.py` (``keypoints0``, ``keypoints1``, ``scores``, in pixels of the
 images as stored) and adds what the benchmarks report: ``time_s`` and the image
 sizes as attributes, the overlap masks when the matcher predicts them, and the
-sha256 of both image files. Its ``matcher`` attribute records the matcher and the
-resize protocol; a rerun with the same settings only recomputes the metrics, and
-matches again only the pairs whose files changed.
+digests of both image files (`io/images.image_digest`). Its ``matcher`` attribute
+records the matcher and the resize protocol; a rerun with the same settings only
+recomputes the metrics, and matches again only the pairs whose files (or the
+reading of their pixels) changed.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from ..errors import DataError
 from ..io.align import RefineConfig, kept_matches, refine_images
 from ..io.geometry import ImagePoints, scale_points
 from ..io.h5 import names_to_pair, open_raw
-from ..io.images import file_digest, read_image, to_gray_float
+from ..io.images import image_file_digest, read_image, to_gray_float
 from ..io.lists import write_text
 from ..matcher import AS_GIVEN, PairMatcher, make_matcher, matcher_signature
 from ..sfm.output import OutputLock
@@ -117,8 +118,9 @@ def match_pair(
     matcher: PairMatcher, path0: Path, path1: Path, resize: ResizeConfig
 ) -> dict[str, Any]:
     """Match two image files at the protocol size; keypoints back in stored pixels,
-    with the sha256 of both files (``digests``, what the cache keys them on)."""
-    digests = file_digest(path0), file_digest(path1)
+    with the digests of both files (``digests``, what the cache keys them on:
+    `io/images.image_digest`)."""
+    digests = image_file_digest(path0), image_file_digest(path1)
     image0, image1 = read_image(path0), read_image(path1)
     small0, s0 = resize_for_protocol(image0, resize)
     small1, s1 = resize_for_protocol(image1, resize)
@@ -279,8 +281,9 @@ class MatchCache:
 
     ``signature`` (`cache_signature`) is stored; reopening with another raises
     `DataError`. ``fresh`` drops the cache first (once the folder is ours). Each
-    pair stores the sha256 of its two image files: `holds` is false for a pair
-    whose files changed since (the same names, other pixels).
+    pair stores the digests of its two image files (`image_digest`): `holds` is
+    false for a pair whose files changed since (the same names, other pixels),
+    or whose pixels the reader now reads otherwise.
 
     Raises:
         DataError: another run holds the folder, or the signature differs.
@@ -328,10 +331,10 @@ class MatchCache:
             return False
         attrs = self.file[key].attrs
         stored = tuple(str(attrs.get(f"sha256_{i}", "")) for i in (0, 1))
-        return stored == tuple(file_digest(p) for p in paths)
+        return stored == tuple(image_file_digest(p) for p in paths)
 
     def write(self, key: str, result: dict[str, Any]) -> None:
-        """Write one pair whole (with the sha256 of its files, ``digests``, when
+        """Write one pair whole (with the digests of its files, ``digests``, when
         given), then flag it complete (safe against interruption)."""
         if key in self.file:
             del self.file[key]

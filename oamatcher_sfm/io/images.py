@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import hashlib
 import os
-import struct
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ..errors import DataError, ImageError
+from .headers import TIFF_MAGIC, sample_bits, tiff_orientation
 from .lists import write_bytes
 from .stderr import with_stderr
 
@@ -102,36 +102,6 @@ def decode_image(data: bytes, path: str | Path, upright: bool = True) -> np.ndar
     return rgb
 
 
-# little- and big-endian TIFF, then BigTIFF
-TIFF_MAGIC = (b"II*\0", b"MM\0*", b"II+\0", b"MM\0+")
-TIFF_ORIENTATION_TAG = 274
-
-
-def tiff_orientation(data: bytes) -> int:
-    """The Orientation tag of a TIFF's first image (the one libtiff hands OpenCV's
-    decoder, read from the bytes at hand: COLMAP reads it only from a path, by
-    decoding the whole file), 1 when absent, not 1..8 or unreadable."""
-    order = "<" if data[:2] == b"II" else ">"
-    big = data[2:4] in (b"+\0", b"\0+")
-    # BigTIFF: 8-byte IFD offset (at 8), entry count and entry values
-    offset, word, size = ("Q", "Q", 20) if big else ("I", "H", 12)
-    try:
-        (ifd,) = struct.unpack_from(order + offset, data, 8 if big else 4)
-        (count,) = struct.unpack_from(order + word, data, ifd)
-        first = ifd + struct.calcsize(word)
-        for k in range(min(count, (len(data) - first) // size)):
-            at = first + k * size
-            tag, kind = struct.unpack_from(order + "HH", data, at)
-            if tag == TIFF_ORIENTATION_TAG and kind in (3, 4):  # SHORT, LONG
-                value_at = at + (12 if big else 8)  # left-justified in its field
-                fmt = order + ("H" if kind == 3 else "I")
-                (value,) = struct.unpack_from(fmt, data, value_at)
-                return value if 1 <= value <= 8 else 1
-    except struct.error:
-        return 1
-    return 1
-
-
 def _check_float_range(path: Path, image: np.ndarray) -> None:
     """Refuse float pixels (a float TIFF) that are not in [0, 1], the range both
     our reader and COLMAP's map to black..white: 0..255 floats would be white."""
@@ -166,8 +136,28 @@ def read_stored_gray(path: str | Path) -> np.ndarray:
 
 
 def file_digest(path: str | Path) -> str:
-    """The sha256 of the file's bytes: what caches of matches of it are keyed on."""
+    """The sha256 of the file's bytes (of a checkpoint, a scene file)."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+# The readings of files that changed since caches of matches were first kept,
+# named after the sha256 of the files they change (found by their headers), so
+# that those files' cached matches are made again and no other's: 16-bit samples
+# were scaled by 65535 (12-bit data was 17 grey levels), now by the bits they use.
+READ_16_BIT = "read=16-bit-by-bits-used"
+
+
+def image_digest(data: bytes) -> str:
+    """What caches of matches key an image file of bytes `data` on: its sha256,
+    followed by the reading of its pixels for files of more than 8 bits per
+    sample (`READ_16_BIT`)."""
+    digest = hashlib.sha256(data).hexdigest()
+    return f"{digest} {READ_16_BIT}" if sample_bits(data) > 8 else digest
+
+
+def image_file_digest(path: str | Path) -> str:
+    """`image_digest` of the file at `path`."""
+    return image_digest(Path(path).read_bytes())
 
 
 def write_image(path: str | Path, bgr: np.ndarray) -> Path:

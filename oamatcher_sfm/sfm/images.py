@@ -10,7 +10,6 @@ stored pixels, see cameras and keypoints that fit the files on disk.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import re
 from collections.abc import Sequence
@@ -21,7 +20,13 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError, ImageError
-from ..io.images import decode_image, is_image_file, matched_size, upright_to_raw
+from ..io.images import (
+    decode_image,
+    image_digest,
+    is_image_file,
+    matched_size,
+    upright_to_raw,
+)
 from ..io.lists import read_lines, split_line
 
 logger = logging.getLogger(__name__)
@@ -35,7 +40,9 @@ class ImageInfo:
 
     `width`, `height` are of the stored pixels (as COLMAP reads them);
     `focal` is COLMAP's EXIF focal length in pixels, None without EXIF;
-    `digest` the sha256 of the file's bytes (what cached matches are keyed on).
+    `digest` the sha256 of the file's bytes, and for files of more than 8 bits
+    per sample the reading of their pixels (`io/images.image_digest`): what
+    cached matches are keyed on.
     """
 
     name: str
@@ -200,7 +207,7 @@ def inspect_image(
             "re-save it without the orientation tag",
         )
     focal = bitmap.exif_focal_length()
-    digest = hashlib.sha256(data).hexdigest()
+    digest = image_digest(data)
     return ImageInfo(name, path, w, h, orientation, focal, digest)
 
 

@@ -164,3 +164,42 @@ def test_one_run_at_a_time_holds_the_cache_and_its_folder(tmp_path):
     with pytest.raises(DataError, match="other matcher settings"):
         MatchCache(path, "sift b").__enter__()
     assert [p.name for p in path.parent.iterdir()] == ["matches.h5"]  # no lock left
+
+
+def test_eval_caches_of_16_bit_images_by_the_older_reader_are_not_held(tmp_path):
+    # a pair was held while both files' sha256 matched, whatever read them
+    import hashlib
+
+    import cv2
+
+    from oamatcher_sfm.io.images import image_file_digest
+
+    rng = np.random.default_rng(2)
+    photo = rng.integers(0, 256, (24, 32, 3), np.uint8)
+    cv2.imwrite(str(tmp_path / "a.png"), photo)
+    cv2.imwrite(str(tmp_path / "b.png"), photo.astype(np.uint16) * 16)  # 12-bit
+    cv2.imwrite(str(tmp_path / "c.jpg"), photo)
+    paths = {n: tmp_path / n for n in ("a.png", "b.png", "c.jpg")}
+    sha = {n: hashlib.sha256(p.read_bytes()).hexdigest() for n, p in paths.items()}
+    assert image_file_digest(paths["a.png"]) == sha["a.png"]  # 8-bit: as before
+    assert image_file_digest(paths["c.jpg"]) == sha["c.jpg"]
+    assert image_file_digest(paths["b.png"]).startswith(sha["b.png"] + " ")
+    result = {
+        "keypoints0": np.zeros((1, 2)),
+        "keypoints1": np.zeros((1, 2)),
+        "scores": np.ones(1),
+        "time_s": 0.1,
+        "size0": (32, 24),
+        "size1": (32, 24),
+    }
+    with MatchCache(tmp_path / "matches.h5", "sift a") as cache:
+        for key, (n0, n1) in {
+            "ac": ("a.png", "c.jpg"),
+            "ab": ("a.png", "b.png"),
+        }.items():
+            cache.write(key, {**result, "digests": (sha[n0], sha[n1])})  # old keys
+        assert cache.holds("ac", (paths["a.png"], paths["c.jpg"]))
+        assert not cache.holds("ab", (paths["a.png"], paths["b.png"]))
+        digests = tuple(image_file_digest(paths[n]) for n in ("a.png", "b.png"))
+        cache.write("ab", {**result, "digests": digests})  # matched again
+        assert cache.holds("ab", (paths["a.png"], paths["b.png"]))

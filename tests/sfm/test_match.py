@@ -576,3 +576,37 @@ def test_a_match_run_stopped_while_writing_keeps_the_hloc_files_whole(
     assert again["match"]["skipped"] == 2  # both pairs were in the raw cache
     with h5py.File(out / "features.h5") as f:
         assert sorted(f) == ["0.png", "1.png", "2.png"]
+
+
+def test_caches_of_16_bit_photos_by_the_older_reader_are_matched_again(tmp_path):
+    # the raw cache was keyed on the files' bytes only: pairs of a 12-bit photo in
+    # a 16-bit PNG, matched when it was read as 17 grey levels, were reused
+    import hashlib
+
+    rng = np.random.default_rng(1)
+    canvas = cv2.resize(rng.integers(0, 256, (40, 60, 3), np.uint8), (330, 240))
+    for k, name in enumerate(("a.png", "b.png", "c.png")):
+        crop = canvas[:, 10 * k : 10 * k + 300]
+        cv2.imwrite(
+            str(tmp_path / name), crop.astype(np.uint16) * 16 if k == 2 else crop
+        )
+    infos = {i.name: i for i in scan_images(tmp_path, progress=False)[0]}
+    pairs = pairs_exhaustive(sorted(infos))
+    raw, sift = tmp_path / "raw.h5", SiftMatcher()
+    match_pairs(sift, infos, pairs, raw, MatchConfig(progress=False))
+    with h5py.File(raw, "a") as f:  # as the older reader keyed them
+        for a, b in pairs:
+            for attr, name in (("hash0", a), ("hash1", b)):
+                data = (tmp_path / name).read_bytes()
+                f[h5.raw_key(a, b)].attrs[attr] = hashlib.sha256(data).hexdigest()
+    counting = Counting(sift)
+    counting.signature = sift.signature  # the same matcher identity
+    stats = match_pairs(counting, infos, pairs, raw, MatchConfig(progress=False))
+    assert (stats.matched, stats.skipped, counting.calls) == (2, 1, 2)
+    assert (
+        len(list(h5.iter_raw(raw, pairs, {n: i.digest for n, i in infos.items()}))) == 3
+    )
+    again = match_pairs(
+        Exploding(sift.signature()), infos, pairs, raw, MatchConfig(progress=False)
+    )
+    assert (again.matched, again.skipped) == (0, 3)
