@@ -3,8 +3,11 @@
 The database is made by `io.colmap_db.create_database` (the same cameras and the
 same stored frame as for OAMatcher); pycolmap then extracts SIFT into it (COLMAP
 reads the stored pixels, so the keypoints are in that frame without mapping) and
-matches the pairs. Verification is left to `mapping.verify`, as for OAMatcher,
-so both matchers see the same thresholds.
+matches the pairs. Both matchers see the same pixels: COLMAP reads files of 8
+bits per sample as the project does, and is given the project's gray of deeper
+ones (`io/images.read_stored_gray`: 12-bit data in a 16-bit PNG it reads dark).
+Verification is left to `mapping.verify`, as for OAMatcher, so both matchers see
+the same thresholds.
 
 COLMAP's pairs-file reader splits lines at spaces, so the images get plain
 aliases (their ids) in the database while it matches, and their names back after.
@@ -17,11 +20,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 
 from ..io import colmap_db
 from ..io.colmap_db import CameraConfig
+from ..io.headers import sample_bits
+from ..io.images import read_stored_gray
+from ..io.lists import write_bytes
 from ..io.masks import colmap_masks
 from .images import ImageInfo
 from .merge import Merged
@@ -45,30 +52,15 @@ def sift_database(
     database: Path,
     options: SiftOptions = SiftOptions(),
 ) -> Merged:
-    """SIFT keypoints and matches of `pairs` into a new `database`; with masks,
-    COLMAP-convention copies are written beside the database and given to the
-    extractor.
+    """SIFT keypoints and matches of `pairs` into a new `database` (`_extract`);
+    with masks, COLMAP-convention copies are written beside the database and
+    given to the extractor.
 
     Returns them as a `Merged` (keypoints in the project convention) for the hloc
     files and the track statistics.
     """
     ids = colmap_db.create_database(database, infos, options.camera)
-    extraction = pycolmap.FeatureExtractionOptions()
-    if options.max_image_size:
-        extraction.max_image_size = options.max_image_size
-    reader = pycolmap.ImageReaderOptions()
-    if options.masks is not None:
-        sizes = {i.name: (i.width, i.height) for i in infos}
-        out = Path(database).parent / "colmap_masks"
-        reader.mask_path = str(colmap_masks(options.masks, list(sizes), sizes, out))
-    names = [i.name for i in infos]
-    pycolmap.extract_features(
-        str(database),
-        str(images),
-        image_names=names,
-        reader_options=reader,
-        extraction_options=extraction,
-    )
+    _extract(images, infos, database, options)
     _match_pairs(database, ids, pairs)
     merged = Merged()
     with pycolmap.Database.open(str(database)) as db:
@@ -82,6 +74,37 @@ def sift_database(
     for name, kpts in merged.keypoints.items():
         merged.keypoints[name] = colmap_db.from_colmap(kpts)
     return merged
+
+
+def _extract(
+    images: Path, infos: list[ImageInfo], database: Path, options: SiftOptions
+) -> None:
+    """COLMAP's SIFT extraction of every image into `database`; files of more than
+    8 bits per sample are given to it as the project reads them, 8-bit PNGs of
+    their gray under their names in a scratch folder beside the database."""
+    extraction = pycolmap.FeatureExtractionOptions()
+    if options.max_image_size:
+        extraction.max_image_size = options.max_image_size
+    reader = pycolmap.ImageReaderOptions()
+    if options.masks is not None:
+        sizes = {i.name: (i.width, i.height) for i in infos}
+        out = Path(database).parent / "colmap_masks"
+        reader.mask_path = str(colmap_masks(options.masks, list(sizes), sizes, out))
+    deep = [i for i in infos if sample_bits(i.path.read_bytes()) > 8]
+    plain = [i.name for i in infos if i not in deep]
+    with tempfile.TemporaryDirectory(dir=Path(database).parent) as tmp:
+        for info in deep:  # COLMAP tells a format by its bytes, not the name
+            _, png = cv2.imencode(".png", read_stored_gray(info.path))
+            write_bytes(Path(tmp) / info.name, png.tobytes())
+        for root, names in ((images, plain), (tmp, [i.name for i in deep])):
+            if names:
+                pycolmap.extract_features(
+                    str(database),
+                    str(root),
+                    image_names=names,
+                    reader_options=reader,
+                    extraction_options=extraction,
+                )
 
 
 def _match_pairs(database: Path, ids: dict[str, int], pairs: Sequence[Pair]) -> None:
