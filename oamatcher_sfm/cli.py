@@ -17,7 +17,7 @@ from contextlib import contextmanager
 
 from . import __version__
 from .errors import OAMatcherError
-from .options import Command
+from .options import Command, Parser
 
 
 def commands() -> list[Command]:
@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=__version__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for command in commands():
         command.add_to(sub)
     return parser

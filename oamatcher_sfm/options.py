@@ -255,6 +255,49 @@ def _set(conf: Any, path: list[str], value: Any) -> Any:
 # ---- the command ---------------------------------------------------------------------
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+class Parser(argparse.ArgumentParser):
+    """The parser of a subcommand: an argument before `--` that begins with '-',
+    is no flag (nor the start of one) and names an existing file (`-a.jpg`) is
+    read as that file, as `./-a.jpg`; argparse would take it for an unknown flag
+    and report the positional argument it leaves out as missing. One that looks
+    like a path and names no file is the error, named."""
+
+    unknown: tuple[str, ...] = ()  # such arguments of the last parse, no file
+
+    def parse_known_args(self, args=None, namespace=None):
+        if args is not None:
+            args = list(args)
+            end = args.index("--") if "--" in args else len(args)
+            args[:end] = [self._dashed_file(a) for a in args[:end]]
+            self.unknown = tuple(a for a in args[:end] if self._is_unknown(a))
+        return super().parse_known_args(args, namespace)
+
+    def error(self, message: str):
+        paths = [a for a in self.unknown if any(c in a for c in "./")]
+        if paths:  # a file name, more likely than a flag
+            message = f"no such file {paths[0]} (and no such option); check the path"
+        super().error(message)
+
+    def _is_unknown(self, arg: str) -> bool:
+        if arg[:1] != "-" or arg == "-" or _is_number(arg):  # a value, to argparse
+            return False
+        flags = self._option_string_actions
+        return not any(f.startswith(arg.split("=")[0]) for f in flags)
+
+    def _dashed_file(self, arg: str) -> str:
+        if self._is_unknown(arg) and Path(arg).is_file():
+            return f"./{arg}"
+        return arg
+
+
 @dataclasses.dataclass(frozen=True)
 class Command:
     """One subcommand: its tables, its job and config, and `main(conf, job)`."""

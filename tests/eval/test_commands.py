@@ -140,3 +140,44 @@ def test_oamatcher_options_typed_with_sift_are_refused(
         assert main([*args, *typed]) == 2
         assert capsys.readouterr().err == f"error: {refusal}"
     assert not output.exists()
+
+
+def test_show_matches_reads_image_names_beginning_with_a_dash(tmp_path, monkeypatch):
+    # argparse took -a.png for an unknown option: "the following arguments are
+    # required: image1"
+    from pathlib import Path
+
+    import cv2
+    import numpy as np
+
+    from oamatcher_sfm.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    rng = np.random.default_rng(0)
+    photo = cv2.resize(rng.integers(0, 255, (30, 40, 3), np.uint8), (320, 240))
+    cv2.imwrite("-a.png", photo)
+    cv2.imwrite("b.png", photo[::-1])
+    args = build_parser().parse_args(
+        ["show-matches", "-a.png", "b.png", "--output", "m.png"]
+    )
+    assert (args.image0, args.image1) == (Path("-a.png"), Path("b.png"))
+    args = ["-a.png", "b.png", "--output", "m.png", "--matcher", "sift"]
+    assert main(["show-matches", *args]) == 0
+    assert cv2.imread("m.png").shape == (290, 650, 3)  # both, 10 px apart, captions
+    # after --, every argument is a name (argparse's rule), flags before it
+    args = ["--output", "n.png", "--matcher", "sift", "--", "b.png", "-a.png"]
+    assert main(["show-matches", *args]) == 0 and Path("n.png").is_file()
+
+
+def test_an_image_name_with_a_dash_that_names_no_file_is_one_sentence(
+    tmp_path, monkeypatch, capsys
+):
+    from oamatcher_sfm.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit):
+        main(["show-matches", "-a.png", "b.png", "--output", "m.png"])
+    err = capsys.readouterr().err.splitlines()[-1]
+    assert err.endswith(
+        "error: no such file -a.png (and no such option); check the path"
+    )
