@@ -1,5 +1,7 @@
 """Text files of image names (pairs, query lists, poses): one line per entry, fields
-split by whitespace, `#` comments.
+split by whitespace, `#` comments: a `#` at the start of a line or after
+whitespace, outside quotes, starts one (`photo#1.jpg` is a name), in every list
+(`strip_comment`).
 
 A name with a space, `#`, a quote or a backslash is written in shell quotes
 (`'a b.jpg' c.jpg`), so every name survives the round trip; names without them
@@ -44,14 +46,36 @@ def quote_name(name: str) -> str:
     return name if plain else shlex.quote(name)
 
 
+def strip_comment(line: str, quotes: bool = True) -> str:
+    """`line` up to its comment: a `#` at its start or after whitespace (as the
+    shell reads them; shlex cuts `photo#1.jpg` at the `#`). With `quotes`, a `#`
+    inside quotes or after a backslash is part of a name; without, quotes are
+    letters (an image list's unquoted line is one name as written)."""
+    quote, escaped, field_start = "", False, True
+    for k, c in enumerate(line):
+        literal = escaped or bool(quote)  # this character is part of a name
+        if escaped:
+            escaped = False
+        elif quote:
+            quote = "" if c == quote else quote
+            escaped = c == "\\" and quote == '"'
+        elif c == "#" and field_start:
+            return line[:k]
+        elif quotes and c in "'\"\\":
+            quote, escaped = ("", True) if c == "\\" else (c, False)
+        field_start = c.isspace() and not (literal or quote or escaped)
+    return line
+
+
 def split_line(line: str, path: Path, num: int) -> list[str]:
-    """The fields of line `num` of `path` (none for a blank or comment line).
+    """The fields of line `num` of `path` (none for a blank or comment line):
+    shell quoting, and `strip_comment`'s comments.
 
     Raises:
         DataError: an unclosed quote.
     """
     try:
-        return shlex.split(line, comments=True)
+        return shlex.split(strip_comment(line), comments=False)
     except ValueError as err:
         raise DataError(
             f"line {num} of {path} cannot be read ({err}); quote names with "

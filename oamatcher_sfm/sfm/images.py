@@ -11,7 +11,6 @@ stored pixels, see cameras and keypoints that fit the files on disk.
 from __future__ import annotations
 
 import logging
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -27,7 +26,7 @@ from ..io.images import (
     matched_size,
     upright_to_raw,
 )
-from ..io.lists import read_lines, split_line
+from ..io.lists import read_lines, split_line, strip_comment
 
 logger = logging.getLogger(__name__)
 
@@ -164,7 +163,7 @@ def _list_entry(line: str, path: Path, num: int) -> str:
         DataError: a quoted line that is not one name.
     """
     if line.strip()[:1] not in ("'", '"'):
-        return re.split(r"(?:^|\s)#", line, maxsplit=1)[0].strip()
+        return strip_comment(line, quotes=False).strip()
     fields = split_line(line, path, num)
     if len(fields) != 1:
         raise DataError(

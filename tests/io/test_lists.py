@@ -10,6 +10,7 @@ from oamatcher_sfm.io.lists import (
     quote_name,
     read_lines,
     split_line,
+    strip_comment,
     write_lines,
     write_text,
 )
@@ -23,6 +24,34 @@ def test_names_round_trip_through_a_line(tmp_path):
     assert split_line("   # only a comment", tmp_path / "f.txt", 2) == []
     with pytest.raises(DataError, match="line 3 of .*f.txt cannot be read"):
         split_line("'a b.jpg c.jpg", tmp_path / "f.txt", 3)
+
+
+@pytest.mark.parametrize(
+    ("line", "fields"),
+    [
+        ("photo#1.jpg photo#2.jpg", ["photo#1.jpg", "photo#2.jpg"]),
+        ("a#.jpg b.jpg  # a comment", ["a#.jpg", "b.jpg"]),
+        ("a.jpg b.jpg\t#tab, then a comment", ["a.jpg", "b.jpg"]),
+        ("#a.jpg b.jpg", []),
+        ("'#1.jpg' b.jpg", ["#1.jpg", "b.jpg"]),
+        ("\\#1.jpg 'x #y.jpg'#z #c", ["#1.jpg", "x #y.jpg#z"]),
+        ('"a b#.jpg" c.jpg', ["a b#.jpg", "c.jpg"]),
+        ("a\\ #b.jpg c.jpg", ["a #b.jpg", "c.jpg"]),
+        ('"a\\" #b.jpg" c.jpg', ['a" #b.jpg', "c.jpg"]),
+    ],
+)
+def test_a_hash_starts_a_comment_only_at_the_start_or_after_a_space(
+    tmp_path, line, fields
+):
+    # shlex cut `photo#1.jpg` at the `#`: "line 1 of pairs file has 1 fields"
+    assert split_line(line, tmp_path / "pairs.txt", 1) == fields
+
+
+def test_image_lists_and_pairs_files_share_the_comment_rule():
+    # an image list line is its name as written: quotes are part of it
+    assert strip_comment("it's #1.jpg", quotes=False) == "it's "
+    assert strip_comment("it's #1.jpg") == "it's #1.jpg"  # an open quote
+    assert strip_comment("photo#1.jpg # the first", quotes=False) == "photo#1.jpg "
 
 
 def test_a_failed_write_leaves_the_old_file_and_no_partial(tmp_path, monkeypatch):
