@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from ..errors import DataError, ImageError
-from .headers import TIFF_MAGIC, sample_bits, tiff_orientation
+from .headers import TIFF_MAGIC, header_size, sample_bits, tiff_orientation
 from .lists import write_bytes
 from .stderr import with_stderr
 
@@ -63,6 +63,37 @@ def check_image_file(path: str | Path) -> Path:
     if not path.is_file():
         raise ImageError(path, "no such file; check the path")
     return path
+
+
+HEADER_BYTES = 1 << 18  # a JPEG's SOF follows its EXIF (at most 64 KiB) and ICC
+TAIL_BYTES = 4096  # the end markers `_check_complete` looks for
+
+
+def stored_size(path: str | Path) -> tuple[int, int]:
+    """(w, h) of the stored pixels of the image file at `path` (EXIF orientation
+    not applied: the size COLMAP's camera of it has), from its header and the
+    end of the file; decoded only when its header is not one `header_size` reads.
+
+    Raises:
+        ImageError: as `read_image` for a missing, empty or truncated file, or a
+            header that is not an image's.
+    """
+    path = check_image_file(path)
+    with open(path, "rb") as f:
+        data = f.read(HEADER_BYTES)
+        if data[:4] in TIFF_MAGIC:  # its directory may be anywhere
+            data += f.read()
+        end = f.seek(0, os.SEEK_END)
+        if end > len(data):
+            f.seek(max(len(data), end - TAIL_BYTES))
+            data += f.read()
+    if not data:
+        raise ImageError(path, "the file is empty; remove or replace it")
+    _check_complete(path, data)
+    size = header_size(data)
+    if size is None or min(size) <= 0:
+        return decode_image(path.read_bytes(), path, upright=False).shape[1::-1]
+    return int(size[0]), int(size[1])
 
 
 def decode_image(data: bytes, path: str | Path, upright: bool = True) -> np.ndarray:

@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 from tiff_file import tiff_with_orientation
 
-from oamatcher_sfm.io.headers import sample_bits, tiff_orientation, tiff_tag
+from oamatcher_sfm.io.headers import (
+    header_size,
+    sample_bits,
+    tiff_orientation,
+    tiff_tag,
+)
 
 DEPTH = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR
 
@@ -45,3 +50,33 @@ def test_a_tiff_of_an_odd_orientation_or_a_cut_directory_reads_upright():
     assert tiff_orientation(bytes(data)) == 1
     assert tiff_orientation(bytes(data[:20])) == 1
     assert sample_bits(bytes(data[:20])) == 16  # unknown: may be 16-bit
+
+
+@pytest.mark.parametrize(
+    ("ext", "params"),
+    [
+        (".jpg", []),
+        (".png", []),
+        (".tif", []),
+        (".bmp", []),
+        (".webp", [cv2.IMWRITE_WEBP_QUALITY, 80]),  # lossy
+        (".webp", [cv2.IMWRITE_WEBP_QUALITY, 101]),  # lossless
+        (".pgm", []),
+        (".ppm", []),
+    ],
+)
+def test_header_sizes_are_the_decoded_sizes(ext, params):
+    rng = np.random.default_rng(3)
+    for w, h in ((37, 21), (1000, 3)):
+        pixels = rng.integers(0, 256, (h, w, 3), np.uint8)
+        pixels = pixels[..., 0] if ext == ".pgm" else pixels
+        ok, data = cv2.imencode(ext, pixels, params)
+        assert ok
+        decoded = cv2.imdecode(data, DEPTH)
+        assert header_size(data.tobytes()) == (w, h) == decoded.shape[1::-1]
+
+
+def test_a_header_cut_short_or_of_no_known_format_gives_no_size():
+    ok, data = cv2.imencode(".jpg", np.zeros((30, 40, 3), np.uint8))
+    assert header_size(data.tobytes()[:20]) is None
+    assert header_size(b"GIF89a" + bytes(20)) is None

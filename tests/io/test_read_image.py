@@ -235,3 +235,24 @@ def test_write_image_round_trips_and_fails_whole(tmp_path, monkeypatch):
         write_image(path, np.full((6, 9, 3), 255, np.uint8))
     assert np.array_equal(cv2.imread(str(path)), bgr)  # the old picture stays
     assert sorted(p.name for p in path.parent.iterdir()) == ["m.png"]
+
+
+def test_stored_size_reads_headers_and_refuses_what_read_image_refuses(
+    tmp_path, monkeypatch
+):
+    from oamatcher_sfm.io import images
+
+    raw = np.zeros((40, 64, 3), np.uint8)
+    (tmp_path / "rot.jpg").write_bytes(jpeg_with_orientation(raw, 6))
+    assert images.stored_size(tmp_path / "rot.jpg") == (64, 40)  # COLMAP's frame
+    (tmp_path / "a.tif").write_bytes(tiff_with_orientation(raw, 8))
+    assert images.stored_size(tmp_path / "a.tif") == (64, 40)
+    data = (tmp_path / "rot.jpg").read_bytes()
+    (tmp_path / "cut.jpg").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ImageError, match="cut.jpg: the JPEG is truncated"):
+        images.stored_size(tmp_path / "cut.jpg")
+    monkeypatch.setattr(images, "header_size", lambda data: None)  # decoded
+    assert images.stored_size(tmp_path / "a.tif") == (64, 40)
+    (tmp_path / "text.png").write_text("not an image")
+    with pytest.raises(ImageError, match="text.png: not a readable image"):
+        images.stored_size(tmp_path / "text.png")

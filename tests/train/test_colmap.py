@@ -270,15 +270,30 @@ def test_images_are_read_in_the_stored_frame_of_the_model(tmp_path, orientation)
     assert np.abs(image - stored[0] / 255.0).max() < 0.02
 
 
-def test_an_image_resized_since_the_model_is_one_sentence(tmp_path):
+def test_images_resized_or_damaged_since_the_model_are_one_sentence_at_once(tmp_path):
+    # caught only when a pair of the image was first drawn, maybe hours into a run
     names = _synthetic_model(tmp_path, points=300)
     _textured_images(tmp_path / "images", names)
     small = np.zeros((24, 32), np.uint8)
     cv2.imwrite(str(tmp_path / "images" / names[1]), small)
-    scenes = ColmapScenes(tmp_path, ColmapDataConfig(max_side=64, min_shared=10))
-    k = [v.name for v in scenes.views].index(names[1])
-    with pytest.raises(DataError, match="is 32x24 but its camera .* is 64x48"):
-        scenes.view_item(k)
+    conf = ColmapDataConfig(max_side=64, min_shared=10)
+    with pytest.raises(DataError) as err:
+        ColmapScenes(tmp_path, conf)
+    assert str(err.value) == (
+        f"1 of the 3 images of the COLMAP model {tmp_path / 'sparse' / '0'} do not "
+        f"fit it: {names[1]} is 32x24 but its camera is 64x48; train on the "
+        "images the model was made from (not resized, rotated or damaged "
+        "copies), or reconstruct it again"
+    )
+    jpg = (tmp_path / "images" / names[2]).read_bytes()
+    (tmp_path / "images" / names[2]).write_bytes(jpg[: len(jpg) // 2])
+    with pytest.raises(DataError) as err:
+        ColmapScenes(tmp_path, conf)
+    assert "2 of the 3 images of the COLMAP model" in str(err.value)
+    assert f"{names[1]} is 32x24 but its camera is 64x48; {names[2]}: the " in str(
+        err.value
+    )
+    assert "JPEG is truncated" in str(err.value)
 
 
 def test_a_truncated_model_file_is_one_sentence(tmp_path):

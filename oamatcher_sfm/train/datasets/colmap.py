@@ -33,10 +33,10 @@ import cv2
 import numpy as np
 import torch
 
-from ...errors import DataError
+from ...errors import DataError, ImageError
 from ...io.colmap_model import read_model, resolve_model, run_models
 from ...io.geometry import from_colmap, scale_points
-from ...io.images import read_image, to_gray_float
+from ...io.images import read_image, stored_size, to_gray_float
 from ..config import DataConfig
 from .megadepth import _fit, scale_intrinsics
 
@@ -189,8 +189,8 @@ def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
 
 
 def check_views(views: list[View], model_dir: Path, images: Path) -> None:
-    """Raise a DataError when an image of the model is not on disk or its pose or
-    camera is not finite.
+    """Raise a DataError when an image of the model is not on disk, its pose or
+    camera is not finite, or its file does not fit its camera (`check_sizes`).
 
     Checked when the views are loaded, not when a pair is first drawn: there it
     would end a run that has trained for hours, without a checkpoint of its last
@@ -209,6 +209,33 @@ def check_views(views: list[View], model_dir: Path, images: Path) -> None:
             f"the COLMAP model {model_dir} gives {len(bad)} image(s) a non-finite "
             f"pose or camera (first: {bad[0].name}); repair the model or "
             "reconstruct it again."
+        )
+    check_sizes(views, model_dir)
+
+
+def check_sizes(views: list[View], model_dir: Path) -> None:
+    """Raise a DataError naming the images whose stored size is not their camera's
+    (resized or rotated since the model was made) or whose header is unreadable
+    or end cut off (`io/images.stored_size`: headers and file ends only)."""
+    wrong = []
+    for v in views:
+        want = (int(v.camera.width), int(v.camera.height))
+        try:
+            size = stored_size(v.path)
+        except ImageError as err:
+            wrong.append(f"{v.name}: {err.reason}")
+            continue
+        if size != want:
+            wrong.append(
+                f"{v.name} is {size[0]}x{size[1]} but its camera is {want[0]}x{want[1]}"
+            )
+    if wrong:
+        more = f" and {len(wrong) - 3} more" if len(wrong) > 3 else ""
+        raise DataError(
+            f"{len(wrong)} of the {len(views)} images of the COLMAP model "
+            f"{model_dir} do not fit it: {'; '.join(wrong[:3])}{more}; train on "
+            "the images the model was made from (not resized, rotated or damaged "
+            "copies), or reconstruct it again"
         )
 
 
