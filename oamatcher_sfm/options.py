@@ -283,7 +283,10 @@ class Parser(argparse.ArgumentParser):
     def error(self, message: str):
         paths = [a for a in self.unknown if any(c in a for c in "./")]
         if paths:  # a file name, more likely than a flag
-            message = f"no such file {paths[0]} (and no such option); check the path"
+            message = (
+                f"{paths[0]} begins with '-' but is no option and no existing "
+                f"file; write a file name that begins with '-' as ./{paths[0]}"
+            )
         super().error(message)
 
     def _is_unknown(self, arg: str) -> bool:

@@ -172,6 +172,9 @@ def test_show_matches_reads_image_names_beginning_with_a_dash(tmp_path, monkeypa
 def test_an_image_name_with_a_dash_that_names_no_file_is_one_sentence(
     tmp_path, monkeypatch, capsys
 ):
+    import cv2
+    import numpy as np
+
     from oamatcher_sfm.cli import main
 
     monkeypatch.chdir(tmp_path)
@@ -179,5 +182,13 @@ def test_an_image_name_with_a_dash_that_names_no_file_is_one_sentence(
         main(["show-matches", "-a.png", "b.png", "--output", "m.png"])
     err = capsys.readouterr().err.splitlines()[-1]
     assert err.endswith(
-        "error: no such file -a.png (and no such option); check the path"
+        "error: -a.png begins with '-' but is no option and no existing file; "
+        "write a file name that begins with '-' as ./-a.png"
+    )
+    # an output to be written: the same sentence, not argparse's
+    cv2.imwrite("b.png", np.zeros((8, 8), np.uint8))
+    with pytest.raises(SystemExit):
+        main(["show-matches", "b.png", "b.png", "--output", "-m.png"])
+    assert (
+        "write a file name that begins with '-' as ./-m.png" in capsys.readouterr().err
     )
