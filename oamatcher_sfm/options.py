@@ -282,7 +282,10 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str):
         paths = [a for a in self.unknown if any(c in a for c in "./")]
-        if paths:  # a file name, more likely than a flag
+        # the errors such an argument makes: a flag unknown, or the name or value
+        # it was meant as missing (others are told as argparse tells them)
+        told = ("unrecognized", "required", "expected one argument")
+        if paths and any(words in message for words in told):
             message = (
                 f"{paths[0]} begins with '-' but is no option and no existing "
                 f"file; write a file name that begins with '-' as ./{paths[0]}"
