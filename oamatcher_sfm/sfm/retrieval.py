@@ -307,14 +307,16 @@ def _build_vocab_tree(descriptors: np.ndarray, conf: RetrievalConfig, path: Path
         max(MIN_WORDS, min(conf.num_visual_words, len(descriptors) // per_word))
     )
     # The vocabulary's k-means draws from COLMAP's process-wide generator (it
-    # has no seed option): seeded, a rerun ranks, and so pairs, the same.
+    # has no seed option): seeded, and on one thread (on two, its sums change
+    # with the threads' timing, and so the words), a rerun ranks, and so
+    # pairs, the same.
     pycolmap.set_random_seed(0)
     index = pycolmap.VisualIndex.create(128, 64)
     opts = pycolmap.VisualIndex.BuildOptions()
     opts.num_visual_words = words
     opts.num_iterations = conf.num_iterations
     opts.num_rounds = 1
-    opts.num_threads = 2
+    opts.num_threads = 1
     data = pycolmap.FeatureDescriptorsFloat(
         pycolmap.FeatureExtractorType.SIFT, descriptors.astype(np.float32)
     )
@@ -413,13 +415,16 @@ def _write_features(database: Any, sets: list, conf: RetrievalConfig, progress: 
 
 
 def _query_tree(database: Any, tree: Path, num_images: int, qids: list[int]) -> list:
-    """COLMAP's vocabulary-tree pairs of the query ids, best first per query."""
+    """COLMAP's vocabulary-tree pairs of the query ids, best first per query.
+
+    On one thread: on two, images of near-equal scores swap places from one
+    run to the next."""
     import pycolmap
 
     opts = pycolmap.VocabTreePairingOptions()
     opts.vocab_tree_path = str(tree)
     opts.num_images = num_images
-    opts.num_threads = 2
+    opts.num_threads = 1
     return pycolmap.VocabTreePairGenerator(opts, database, qids).all_pairs()
 
 

@@ -73,6 +73,22 @@ def test_vocab_tree_depth_is_the_head_of_the_full_ranking(mixed):
     assert top == {q: full[q][:3] for q in queries}
 
 
+def test_vocab_tree_reruns_rank_the_same(shared_data, tmp_path):
+    # A user rerunning `pairs --method retrieval` gets the same pairs file (and
+    # so the raw-match cache's pairs): the vocabulary's k-means and the query
+    # give the same ranking in the same order, near-ties included. 18 photos of
+    # two scenes at 320 px; with two threads, reruns ordered 17 of the 18
+    # rankings differently.
+    for scene in ("sfm/sacre_coeur/images", "strecha/Herz-Jesus-P8/images"):
+        for path in sorted((shared_data / scene).iterdir()):
+            os.symlink(path, tmp_path / path.name)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    conf = RetrievalConfig(resize_max=320, max_features=512)
+    first = rank_images(ImageSet(tmp_path, names), conf=conf)
+    assert len(first) == 18 and all(len(r) == 17 for r in first.values())
+    assert rank_images(ImageSet(tmp_path, names), conf=conf) == first
+
+
 def test_gist_top1_is_a_neighbour(mixed):
     root, db, queries = mixed
     gist = RetrievalConfig(method="gist")
