@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import DataError
 from ..io.align import RefineConfig, kept_matches, refine_images
 from ..io.geometry import ImagePoints, scale_points
-from ..io.h5 import names_to_pair, open_raw
+from ..io.h5 import names_to_pair, open_raw, set_aside_unreadable
 from ..io.images import image_file_digest, read_image, to_gray_float
 from ..io.lists import write_text
 from ..matcher import AS_GIVEN, PairMatcher, make_matcher, matcher_signature
@@ -304,6 +304,7 @@ class MatchCache:
                 logger.warning(lock.taken_over)
             if self.fresh:
                 self.path.unlink(missing_ok=True)
+            set_aside_unreadable(self.path, "its pairs are matched again")
             self._file = open_raw(self.path, self.signature)
             self._held = held.pop_all()
         return self

@@ -22,6 +22,8 @@ of the image as stored on disk (the frame COLMAP reads, see `sfm/images.py`).
 
 from __future__ import annotations
 
+import logging
+import os
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from urllib.parse import quote
@@ -30,6 +32,8 @@ import h5py
 import numpy as np
 
 from ..errors import DataError
+
+logger = logging.getLogger(__name__)
 
 
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
@@ -69,15 +73,87 @@ def _open(path: Path, mode: str) -> h5py.File:
     try:
         return h5py.File(str(path), mode)
     except OSError as err:
-        if "unable to lock file" in str(err).lower():
-            raise DataError(
-                f"the h5 file {path} is open in another process ({err}); wait for "
-                "it to finish or use another --output"
-            ) from err
+        _refuse_held(path, err)
         raise DataError(
             f"cannot open h5 file {path} ({err}); it may be truncated by an "
             "interrupted run: delete it and run again"
         ) from err
+
+
+def _refuse_held(path: Path, err: OSError) -> None:
+    """Raise the sentence for a file that another process holds open."""
+    if "unable to lock file" in str(err).lower():
+        raise DataError(
+            f"the h5 file {path} is open in another process ({err}); wait for "
+            "it to finish or use another --output"
+        ) from err
+
+
+def set_aside_unreadable(path: Path, then: str | None) -> Path | None:
+    """Move a cache at `path` that cannot be read as h5 (cut short when the disk
+    filled or the power went, or no h5 file at all) to `NAME.unreadable.h5`
+    (`NAME.unreadable-2.h5`, ...: never over another file), and warn, saying
+    `then` (what the run does without it; None: no warning, the caller raises);
+    returns where it went, None when there is no file or it reads.
+
+    Raises:
+        DataError: another process holds the file open, or it may not be read.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return None
+    if not os.access(path, os.R_OK):
+        raise DataError(f"cannot read {path} (permission denied); check its owner")
+    reason = _unreadable(path)
+    if reason is None:
+        return None
+    aside = _move_aside(path)
+    if then is None:
+        return aside
+    logger.warning(
+        "%s cannot be read (%s): it was cut short or damaged, a run stopped while "
+        "writing it? It is moved to %s (delete that when you no longer need it); %s",
+        *(path, reason, aside, then),
+    )
+    return aside
+
+
+def _unreadable(path: Path) -> str | None:
+    """Why the h5 file at `path` cannot be opened, or its groups and attributes
+    read (their arrays are read when used); None if it can."""
+
+    def attrs(_name: str, obj: h5py.HLObject) -> None:
+        dict(obj.attrs)
+
+    try:
+        with h5py.File(str(path), "r") as f:
+            dict(f.attrs)
+            f.visititems(attrs)
+    except OSError as err:
+        _refuse_held(path, err)
+        return str(err)
+    except (KeyError, RuntimeError, ValueError) as err:  # h5py on broken metadata
+        return str(err)
+    return None
+
+
+def _move_aside(path: Path) -> Path:
+    """Rename `path` to the first free `NAME.unreadable[-k].h5` beside it."""
+    for k in range(1, 1000):
+        tag = "unreadable" if k == 1 else f"unreadable-{k}"
+        aside = path.with_name(f"{path.stem}.{tag}{path.suffix}")
+        try:
+            os.link(path, aside)  # fails on an existing name, unlike a rename
+        except FileExistsError:
+            continue
+        except OSError:  # a file system without hard links
+            if aside.exists():
+                continue
+            path.rename(aside)
+            return aside
+        path.unlink()
+        return aside
+    raise DataError(f"cannot move the unreadable {path} aside; delete it")
 
 
 # ---- raw dense matches cache --------------------------------------------------------

@@ -158,7 +158,8 @@ def merge_shards(
     once every shard holds each pair of its block, made from those images.
 
     Raises:
-        DataError: a shard file is missing, or a shard lacks pairs of its block.
+        DataError: a shard file is missing or cannot be read (it is moved aside),
+            or a shard lacks pairs of its block.
     """
     shards = [raw_path(output, (i, num_shards)) for i in range(num_shards)]
     missing = [s.name for s in shards if not s.exists()]
@@ -167,10 +168,33 @@ def merge_shards(
             f"shards {', '.join(missing)} are missing in {output}; run "
             "`oamatcher-sfm match --shard i/n` for each before merging"
         )
+    _readable_shards(output, num_shards)
     for i, shard in enumerate(shards):
         block = shard_pairs(pairs, (i, num_shards))
         _check_shard_done(shard, block, digests or {}, f"{i}/{num_shards}")
-    return h5.merge_raw_shards(shards, Path(output) / RAW_NAME)
+    merged = Path(output) / RAW_NAME
+    h5.set_aside_unreadable(merged, "the shards are merged into a new one")
+    return h5.merge_raw_shards(shards, merged)
+
+
+def _readable_shards(output: Path, num_shards: int) -> list[Path]:
+    """The shard caches of `output` (those there), each of which reads as h5.
+
+    Raises:
+        DataError: a shard cannot be read; it is moved aside
+            (`h5.set_aside_unreadable`) and the sentence says which to rerun.
+    """
+    shards = [raw_path(output, (i, num_shards)) for i in range(num_shards)]
+    for i, shard in enumerate(shards):
+        aside = h5.set_aside_unreadable(shard, None)
+        if aside is not None:
+            raise DataError(
+                f"{shard} cannot be read (cut short or damaged: a run stopped "
+                f"while writing it?) and is moved to {aside.name}; run "
+                f"`oamatcher-sfm match --shard {i}/{num_shards}` again with the same "
+                "pairs file, then merge"
+            )
+    return [s for s in shards if s.exists()]
 
 
 def merge_resize(output: Path, num_shards: int, asked: int | None) -> int | None:
@@ -185,8 +209,7 @@ def merge_resize(output: Path, num_shards: int, asked: int | None) -> int | None
     """
     from ..matcher import MatcherConfig
 
-    shards = [raw_path(output, (i, num_shards)) for i in range(num_shards)]
-    found = {s: h5.raw_resize(s) for s in shards if s.exists()}
+    found = {s: h5.raw_resize(s) for s in _readable_shards(output, num_shards)}
     found = {s: v for s, v in found.items() if v is not None}
     if not found:
         return asked or MatcherConfig().resize_max
@@ -341,6 +364,7 @@ def match_pairs(
     from tqdm import tqdm
 
     sig = cache_signature(matcher, None, conf, list(images))
+    h5.set_aside_unreadable(path, "its pairs are matched again")
     todo, cached = _split_cached(pairs, images, h5.raw_done(path), sig)
     skipped, missing = len(cached), len(pairs) - len(cached) - len(todo)
     if skipped:

@@ -58,6 +58,21 @@ def test_match_cache_round_trip_and_signature(tmp_path):
         MatchCache(path, "sift b").__enter__()
 
 
+def test_an_unreadable_match_cache_is_moved_aside(tmp_path, caplog):
+    path = tmp_path / "matches.h5"
+    result = {"keypoints0": [[1.5, 2.5]], "keypoints1": [[3, 4]], "scores": [0.5]}
+    result |= {"time_s": 0.25, "size0": (800, 640), "size1": (640, 480)}
+    with MatchCache(path, "sift a") as cache:
+        cache.write("s/a_s/b", result)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with MatchCache(path, "sift a") as cache:
+        assert "s/a_s/b" not in cache  # matched again
+    aside = tmp_path / "matches.unreadable.h5"
+    assert aside.read_bytes() == data[: len(data) // 2]
+    assert f"{path} cannot be read" in caplog.text
+
+
 def test_summaries_and_tables_are_replaced_whole_or_not_at_all(tmp_path, monkeypatch):
     from oamatcher_sfm.eval.export import write_csv, write_json
     from oamatcher_sfm.io import lists

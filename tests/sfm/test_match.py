@@ -71,6 +71,56 @@ def test_resume_skips_finished_pairs(folder, tmp_path):
     assert (again.matched, again.skipped, other.calls) == (6, 0, 6)
 
 
+def _truncate(path, keep=0.5):
+    """What a full disk or a power cut leaves: the head of the file."""
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+    return data[: int(len(data) * keep)]
+
+
+def test_an_unreadable_cache_is_moved_aside_and_matched_again(folder, tmp_path, caplog):
+    infos, _ = scan_images(folder, progress=False)
+    by_name = {i.name: i for i in infos}
+    pairs = pairs_exhaustive(sorted(by_name))
+    raw, sift, quiet = tmp_path / "raw.h5", SiftMatcher(), MatchConfig(progress=False)
+    match_pairs(sift, by_name, pairs[:3], raw, quiet)
+    head = _truncate(raw)
+    stats = match_pairs(sift, by_name, pairs, raw, quiet)
+    assert (stats.matched, stats.skipped) == (6, 0)
+    assert [p[:2] for p in h5.iter_raw(raw, pairs)] == pairs
+    aside = tmp_path / "raw.unreadable.h5"
+    assert aside.read_bytes() == head  # kept as it was, for whoever wants it
+    assert f"{raw} cannot be read" in caplog.text and str(aside) in caplog.text
+    # Again: the first one set aside is not replaced.
+    head2 = _truncate(raw, 0.3)
+    assert match_pairs(sift, by_name, pairs, raw, quiet).matched == 6
+    assert aside.read_bytes() == head
+    assert (tmp_path / "raw.unreadable-2.h5").read_bytes() == head2
+    # A readable cache is left where it is.
+    assert match_pairs(sift, by_name, pairs, raw, quiet).skipped == 6
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "raw.h5",
+        "raw.unreadable-2.h5",
+        "raw.unreadable.h5",
+    ]
+
+
+def test_an_unreadable_shard_is_moved_aside_and_named(folder, tmp_path):
+    names = sorted(p.name for p in folder.glob("*.png"))
+    pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
+    out = tmp_path / "sharded"
+    for i in range(2):
+        match_folder(MatchJob(folder, pairs_path, out, (i, 2)), matcher=SiftMatcher())
+    shard = out / "raw_matches.shard-1-of-2.h5"
+    _truncate(shard)
+    merge = MatchJob(folder, pairs_path, out, merge_shards=2)
+    with pytest.raises(DataError, match=r"shard-1-of-2.h5 cannot be read.*--shard 1/2"):
+        match_folder(merge)
+    assert (out / "raw_matches.shard-1-of-2.unreadable.h5").exists()
+    match_folder(MatchJob(folder, pairs_path, out, (1, 2)), matcher=SiftMatcher())
+    assert match_folder(merge)["tracks"]["num_tracks"] > 100
+
+
 class Counting:
     """SIFT under another identity, counting the pairs it matches."""
 
