@@ -7,17 +7,24 @@ the SfM ones in `sfm/commands.py`, the eval ones in `eval/commands.py`, training
 
 from __future__ import annotations
 
-import argparse
-import logging
-import os
-import signal
 import sys
-from collections.abc import Callable
-from contextlib import contextmanager
 
-from . import __version__
-from .errors import OAMatcherError
-from .options import Command, Parser
+try:  # the console script imports this module first: a Ctrl-C there is one word
+    import argparse
+    import logging
+    import os
+    import signal
+    from collections.abc import Callable
+    from contextlib import contextmanager
+
+    from . import __version__
+    from .errors import OAMatcherError
+    from .options import Command, Parser
+except KeyboardInterrupt:
+    print("interrupted", file=sys.stderr)
+    raise SystemExit(130) from None
+
+RESUME = "interrupted; rerun the same command to resume"
 
 
 def commands() -> list[Command]:
@@ -83,6 +90,19 @@ def sigterm_as_ctrl_c():
         signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
 
 
+def interrupted(err: BaseException) -> bool:
+    """Whether `err` is a Ctrl-C (or SIGTERM, `sigterm_as_ctrl_c`), or an error
+    raised because of one: an import interrupted in C code fails as an
+    ImportError, which pycolmap's turns into a RuntimeError."""
+    seen: set[int] = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, KeyboardInterrupt):
+            return True
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return False
+
+
 def run_script(main: Callable[[], object]) -> int:
     """The entry point of a `pipelines/` script: `main()` inside
     `sigterm_as_ctrl_c()` (`timeout` or a scheduler's SIGTERM stops it as Ctrl-C
@@ -98,19 +118,23 @@ def run_script(main: Callable[[], object]) -> int:
     except OAMatcherError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted; rerun the same command to resume", file=sys.stderr)
+    except BaseException as err:
+        if not interrupted(err):
+            raise
+        print(RESUME, file=sys.stderr)
         return 130
 
 
 def main(argv: list[str] | None = None) -> int:
     try:  # building the parser imports torch and pycolmap: seconds
         args = build_parser().parse_args(argv)
-    except KeyboardInterrupt:  # Ctrl-C at once: nothing started, nothing to resume
-        print("interrupted", file=sys.stderr)
+    except BaseException as err:
+        if not interrupted(err):
+            raise
+        print("interrupted", file=sys.stderr)  # nothing started, nothing to resume
         return 130
-    _set_up_logging(args)
     try:
+        _set_up_logging(args)
         with sigterm_as_ctrl_c():
             return int(args.func(args) or 0)
     except OAMatcherError as err:
@@ -123,11 +147,13 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    except KeyboardInterrupt:
-        print("interrupted; rerun the same command to resume", file=sys.stderr)
-        return 130
     except BrokenPipeError:
         return broken_pipe()
+    except BaseException as err:
+        if not interrupted(err):
+            raise
+        print(RESUME, file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -527,3 +527,65 @@ def test_ctrl_c_while_the_command_line_is_read_is_one_word(monkeypatch, capsys):
     monkeypatch.setattr(cli, "build_parser", slow_imports)
     assert cli.main(["train", "--steps", "1"]) == 130
     assert capsys.readouterr().err == "interrupted\n"
+
+
+def _ctrl_c_in_pycolmaps_import():
+    """What `import pycolmap` raises when Ctrl-C lands in it (seen with
+    `timeout -s INT`): its C++ module's ImportError, turned into a RuntimeError."""
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as err:
+            raise ImportError("initialization failed") from err
+    except ImportError as err:
+        raise RuntimeError("Cannot import the C++ backend pycolmap._core.") from err
+
+
+def test_ctrl_c_in_pycolmaps_import_is_one_line(monkeypatch, capsys):
+    # It was a 40-line traceback ending in "pip install pycolmap/": while the
+    # command line is read, and when the run's first pycolmap import (the
+    # SIGTERM handler's) is interrupted.
+    from contextlib import contextmanager
+
+    from oamatcher_sfm import cli
+
+    def slow_imports():
+        _ctrl_c_in_pycolmaps_import()
+
+    with monkeypatch.context() as patch:
+        patch.setattr(cli, "build_parser", slow_imports)
+        assert cli.main(["train", "--steps", "1"]) == 130
+        assert capsys.readouterr().err == "interrupted\n"
+
+    @contextmanager
+    def pycolmap_loads():
+        _ctrl_c_in_pycolmaps_import()
+        yield
+
+    monkeypatch.setattr(cli, "sigterm_as_ctrl_c", pycolmap_loads)
+    assert cli.main(["pairs", "--images", "x", "--output", "y"]) == 130
+    err = capsys.readouterr().err
+    assert err == "interrupted; rerun the same command to resume\n"
+    assert cli.run_script(lambda: None) == 130
+    assert capsys.readouterr().err == err
+
+
+def test_ctrl_c_while_the_command_line_module_loads_is_one_word():
+    # The console script imports `oamatcher_sfm.cli` first (a third of a second
+    # under load): a Ctrl-C there was a traceback of `import logging`.
+    import subprocess
+    import sys
+
+    interrupt = (
+        "import sys\n"
+        "class Interrupt:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'argparse':\n"
+        "            raise KeyboardInterrupt\n"
+        "sys.meta_path.insert(0, Interrupt())\n"
+        "from oamatcher_sfm.cli import main\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", interrupt], capture_output=True, text=True, timeout=60
+    )
+    assert (done.returncode, done.stderr) == (130, "interrupted\n")
