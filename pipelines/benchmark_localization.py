@@ -309,7 +309,8 @@ def bench_matcher(
     start = time.perf_counter()
     todo = Queries(queries, folder, cameras)
     settings = LocalizeConfig(num_db=conf.num_db, progress=False)
-    results = localize(model, work / "db", todo, matcher, settings)
+    ranking = work / name / f"retrieval.{folder.name}.json"  # reused by a rerun
+    results = localize(model, work / "db", todo, matcher, settings, ranking=ranking)
     out["localize_time_s"] = round(time.perf_counter() - start, 1)
     errors, per_query = [], {}
     for r in results:

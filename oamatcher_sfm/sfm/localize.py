@@ -64,7 +64,7 @@ from .output import OutputLock
 from .pair_run import db_matcher, mask_of, rectifies, reuses_features, scale_search
 from .poses import image_folder, poses_text, read_query_list
 from .refine import PyramidCache
-from .retrieval import ImageSet, RetrievalConfig, rank_images
+from .retrieval import ImageSet, RetrievalConfig, rank_images, stored_ranking
 from .upright import (
     UprightConfig,
     image_reader,
@@ -347,6 +347,7 @@ def localize(  # noqa: PLR0913 (the other models of a run, keyword-only)
     conf: LocalizeConfig = LocalizeConfig(),
     *,
     elsewhere: Mapping[str, str] | None = None,
+    ranking: Path | None = None,
 ) -> list[QueryResult]:
     """Localize every query against `model`, whose images are in `db_root`;
     failures are in the results, never left out.
@@ -355,6 +356,10 @@ def localize(  # noqa: PLR0913 (the other models of a run, keyword-only)
     is the largest of (name -> model folder), in `db_root` too. Retrieval then
     ranks them as well, and a query most of whose database images (retrieved or
     given) are in another model is not matched: its reason names that model.
+
+    `ranking`: a JSON file where the retrieval's ranking is kept
+    (`retrieval.stored_ranking`): a rerun with the same database images,
+    queries and options reads it back instead of ranking again.
 
     Raises:
         DataError: the model has no registered image, or a database image of the
@@ -371,7 +376,7 @@ def localize(  # noqa: PLR0913 (the other models of a run, keyword-only)
     db_images = queries.db_images
     if db_images is None:
         readable = [q for q in queries.names if q in infos]
-        db_images = localizer.retrieve(queries.root, readable)
+        db_images = localizer.retrieve(queries.root, readable, ranking)
     for q in tqdm(list(infos), desc="localizing", disable=not conf.progress):
         localizer(results[q], infos[q], db_images.get(q, []), queries.cameras.get(q))
     return list(results.values())  # one per name, in the order first listed
@@ -439,9 +444,12 @@ class _Localizer:
         self.photos = PyramidCache({n: db_root / n for n in self.reg}, photos)
         self.elsewhere: Mapping[str, str] = {}  # see `localize`
 
-    def retrieve(self, root: Path, names: list[str]) -> dict[str, list[str]]:
+    def retrieve(
+        self, root: Path, names: list[str], store: Path | None = None
+    ) -> dict[str, list[str]]:
         """The database images of the queries `names` under `root`
-        (`select_database` of their retrieval ranking)."""
+        (`select_database` of their retrieval ranking, kept in `store` when
+        given)."""
         if not names:
             return {}
         conf, others = self.conf, sorted(self.elsewhere)
@@ -450,7 +458,11 @@ class _Localizer:
         depth = conf.covisibility_seeds if seeds else conf.num_db
         # deep enough that `depth` images of this model follow the others'
         retrieval = replace(conf.retrieval, depth=depth + len(others))
-        ranking = rank_images(db, ImageSet(root, names), retrieval, self.feats.matcher)
+        asked = (db, ImageSet(root, names), retrieval, self.feats.matcher)
+        if store is None:
+            ranking = rank_images(*asked)
+        else:
+            ranking = stored_ranking(store, *asked)
         moved = {}
         for q, ranked in ranking.items():
             if other_model(ranked[:depth], self.elsewhere):
@@ -850,6 +862,11 @@ def other_models(run: Path, largest: pycolmap.Reconstruction) -> dict[str, str]:
     return elsewhere
 
 
+def ranking_path(poses: Path) -> Path:
+    """Where `localize` keeps the retrieval ranking of a run writing `poses`."""
+    return poses.with_name(poses.name + ".retrieval.json")
+
+
 def main(conf: LocalizeRunConfig, job: LocalizeJob) -> int:
     """Localize the queries of `job`, write the poses and the log, say how many were
     localized; 1 when none was.
@@ -900,7 +917,13 @@ def _run(conf: LocalizeRunConfig, job: LocalizeJob, log_path: Path) -> int:
     matcher = make_matcher_for(conf)
     start = time.perf_counter()
     results = localize(
-        model, images, queries, matcher, conf.localize, elsewhere=elsewhere
+        model,
+        images,
+        queries,
+        matcher,
+        conf.localize,
+        elsewhere=elsewhere,
+        ranking=ranking_path(job.output),
     )
     extra = {"model": str(model_dir), "matcher": conf.matcher}
     extra["config"] = asdict(conf.localize)

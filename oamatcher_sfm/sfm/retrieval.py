@@ -20,11 +20,13 @@ the Strecha scenes; the default is the best of that measurement (`vocab_tree`).
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -477,6 +479,71 @@ def rank_images(
         )
     asked = db if queries is None else queries
     return {q: ranking.get(q, []) for q in asked.names}
+
+
+RANKING_FORMAT = 1  # of the files `stored_ranking` writes
+
+
+def stored_ranking(  # noqa: PLR0913 (rank_images' arguments, and where it is kept)
+    path: Path,
+    db: ImageSet,
+    queries: ImageSet | None = None,
+    conf: RetrievalConfig = RetrievalConfig(),
+    matcher: object | None = None,
+    progress: bool = False,
+) -> Ranking:
+    """`rank_images`, kept in the JSON file at `path` with the key of what it
+    ranked (`ranking_key`): a rerun of the same images and options reads it
+    back; another key, or a file that does not read (cut short), is ranked
+    again and replaces it whole (`io/lists.write_text`)."""
+    from ..io.lists import write_text
+
+    key = ranking_key(db, queries, conf, matcher)
+    try:
+        stored = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        stored = None
+    if isinstance(stored, dict) and stored.get("key") == key:
+        logger.info("retrieval: the ranking stored in %s is reused", path)
+        return {q: list(r) for q, r in stored["ranking"].items()}
+    ranking = rank_images(db, queries, conf, matcher, progress)
+    write_text(Path(path), json.dumps({"key": key, "ranking": ranking}) + "\n")
+    return ranking
+
+
+def ranking_key(
+    db: ImageSet,
+    queries: ImageSet | None,
+    conf: RetrievalConfig,
+    matcher: object | None = None,
+) -> str:
+    """sha256 of what a ranking depends on: the names and file contents of the
+    database images and of the queries (each query's place depends on the
+    others too, which the vocabulary tree indexes), the options, and for
+    ``backbone`` the matcher's signature."""
+    from ..io.images import file_digest
+
+    def contents(images: ImageSet | None) -> list | None:
+        if images is None:
+            return None
+        out = []
+        for name in images.names:
+            try:
+                out.append([name, file_digest(Path(images.root) / name)])
+            except OSError:
+                out.append([name, None])  # skipped by the ranking, as it is now
+        return out
+
+    signature = getattr(matcher, "signature", None)
+    identity = {
+        "format": RANKING_FORMAT,
+        "db": contents(db),
+        "queries": contents(queries),
+        "conf": asdict(conf),
+        "matcher": signature() if conf.method == "backbone" and signature else None,
+    }
+    text = json.dumps(identity, sort_keys=True)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def recall_at_k(

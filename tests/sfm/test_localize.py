@@ -268,6 +268,36 @@ def test_best_per_point_keeps_the_most_confident():
     assert best_per_point(np.zeros((5, 2)), ids, scores).tolist() == [1, 2, 4]
 
 
+def test_a_rerun_reads_the_stored_ranking_and_a_changed_query_ranks_again(
+    scene, tmp_path, monkeypatch
+):
+    import shutil
+
+    from oamatcher_sfm.sfm import retrieval
+
+    model, pose, camera, root, _ = scene
+    shutil.copytree(root / "q", tmp_path / "q")
+    ranked = []
+
+    def rank(db, queries, conf, matcher=None, progress=False):
+        ranked.append(list(queries.names))
+        return {q: sorted(db.names)[: conf.depth] for q in queries.names}
+
+    monkeypatch.setattr(retrieval, "rank_images", rank)
+    matcher = GeometricMatcher(model, pose, camera)
+    queries = Queries(["query.png"], tmp_path / "q", {"query.png": camera})
+    store = tmp_path / "out" / "poses.txt.retrieval.json"
+    conf = replace(QUIET, num_db=3)
+    (first,) = localize(model, root / "db", queries, matcher, conf, ranking=store)
+    assert ranked == [["query.png"]] and store.is_file()
+    assert first.db_images == sorted(first.db_images) and len(first.db_images) == 3
+    (again,) = localize(model, root / "db", queries, matcher, conf, ranking=store)
+    assert ranked == [["query.png"]] and again.db_images == first.db_images
+    _paint(tmp_path / "q" / "query.png", 999, camera.width, camera.height)
+    localize(model, root / "db", queries, matcher, conf, ranking=store)
+    assert ranked == [["query.png"], ["query.png"]]
+
+
 def test_covisibility_selection_grows_from_retrieved_seeds(scene):
     model = scene[0]
     names = sorted(model.images[i].name for i in model.reg_image_ids())

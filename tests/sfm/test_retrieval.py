@@ -234,3 +234,45 @@ def test_vocab_tree_on_a_few_images_prints_no_faiss_warning(shared_data, capfd):
     assert {q: sorted(r) for q, r in ranking.items()} == {
         q: sorted(set(names) - {q}) for q in names
     }
+
+
+def test_a_stored_ranking_is_reused_until_what_it_ranks_changes(
+    shared_data, tmp_path, monkeypatch
+):
+    import shutil
+
+    from oamatcher_sfm.sfm import retrieval
+
+    src = sorted((shared_data / "strecha/fountain-P11/images").iterdir())[:5]
+    for path in src:
+        shutil.copy(path, tmp_path / path.name)
+    names = [p.name for p in src]
+    db, queries = ImageSet(tmp_path, names[:4]), ImageSet(tmp_path, names[4:])
+    gist, store = RetrievalConfig(method="gist"), tmp_path / "out" / "ranking.json"
+    calls = []
+    monkeypatch.setattr(
+        retrieval,
+        "rank_images",
+        lambda *args, **kw: calls.append(args) or rank_images(*args, **kw),
+    )
+    first = retrieval.stored_ranking(store, db, queries, gist)
+    assert first == rank_images(db, queries, gist) and len(calls) == 1
+    assert first["0004.jpg"][0] == "0003.jpg"  # its neighbour in the sequence
+    # a rerun reads it back, even when the file has other bytes
+    assert retrieval.stored_ranking(store, db, queries, gist) == first
+    assert len(calls) == 1
+    # another option, another query image or another database: ranked again
+    retrieval.stored_ranking(store, db, queries, replace(gist, resize_max=640))
+    assert len(calls) == 2
+    shutil.copy(src[0], tmp_path / names[4])  # the query is now a copy of 0000
+    again = retrieval.stored_ranking(store, db, queries, gist)
+    assert len(calls) == 3 and again["0004.jpg"][0] == "0000.jpg"
+    assert retrieval.stored_ranking(store, db, queries, gist) == again
+    assert len(calls) == 3
+    other_db = ImageSet(tmp_path, names[:3])
+    fewer = retrieval.stored_ranking(store, other_db, queries, gist)
+    assert sorted(fewer["0004.jpg"]) == ["0000.jpg", "0001.jpg", "0002.jpg"]
+    # a file cut short is ranked again, not an error
+    store.write_text(store.read_text()[:20])
+    assert retrieval.stored_ranking(store, db, queries, gist) == again
+    assert len(calls) == 5
