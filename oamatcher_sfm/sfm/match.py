@@ -509,11 +509,12 @@ class MatchJob:
 
 def main(conf: MatchRunConfig, job: MatchJob) -> int:
     """Match the pairs file of `job` (this shard of it, or merge the shards); print
-    the counts."""
+    the counts. The flags a merge does not use were named when they were read
+    (`warn_unused_by_merge`, typed ones), so `match_folder` does not again."""
     import json
 
     shard, conf = run_shard(job.shard, job.merge_shards, conf)
-    result = match_folder(replace(job, shard=shard), conf)
+    result = match_folder(replace(job, shard=shard), conf, warn_unused=False)
     print(json.dumps(result, default=str))
     return 0
 
@@ -522,15 +523,20 @@ def match_folder(
     job: MatchJob,
     conf: MatchRunConfig = MatchRunConfig(),
     matcher: PairMatcher | None = None,
+    *,
+    warn_unused: bool = True,
 ) -> dict:
     """Match the pairs file of `job` into its output (raw cache, then hloc
     features/matches.h5); `matcher` replaces the one `conf` names.
 
     With a shard, only that block of pairs is matched into its own cache and the
     merge is left for later; with `merge_shards`, the shard caches are merged
-    first. The folder is locked for the run (a shard locks only its own block, so
-    the shards of one pairs file run side by side; a merge locks the folder and
-    the blocks it reads, so no shard run writes them meanwhile). Returns counts.
+    first, as the shards matched them: with `warn_unused`, one warning names
+    the matching settings of `conf` away from their defaults, and a `matcher`
+    given, which it does not use. The folder is locked for the run (a shard
+    locks only its own block, so the shards of one pairs file run side by side;
+    a merge locks the folder and the blocks it reads, so no shard run writes
+    them meanwhile). Returns counts.
 
     Raises:
         DataError: another live run holds the folder (or this shard of it), or a
@@ -550,6 +556,8 @@ def match_folder(
             "1, in a run without --shard: match each shard first, then merge them"
         )
     job = replace(job, shard=shard)
+    if job.merge_shards and warn_unused:
+        _warn_unused_by_merge_call(conf, matcher)
     # a merge reads the shard caches: it also holds their locks, so that no shard
     # run writes them meanwhile (and none starts until it is done)
     shards = [(i, job.merge_shards) for i in range(job.merge_shards or 0)]
@@ -641,6 +649,35 @@ def unused_by_merge(given: frozenset[str]) -> list[str]:
         for flag, (key, _) in match_options().items()
         if flag in given and key.split("__")[0] in MATCHING_FIELDS
     ]
+
+
+def _warn_unused_by_merge_call(conf: MatchRunConfig, matcher: object) -> None:
+    """`match_folder`'s warning of a merge: the matching settings of `conf`
+    away from the defaults (a config cannot say which were typed), in `--help`
+    order, and a `matcher` given."""
+    from functools import reduce
+
+    from .arguments import match_options
+
+    default, unused = MatchRunConfig(), []
+    for key, _ in match_options().values():
+        path = key.split("__")
+        if path[0] in MATCHING_FIELDS and (
+            reduce(getattr, path, conf) != reduce(getattr, path, default)
+        ):
+            unused.append(".".join(path))
+    said = []
+    if unused:
+        verb = "is" if len(unused) == 1 else "are"
+        said.append(f"{', '.join(unused)} of the MatchRunConfig given {verb} not used")
+    if matcher is not None:
+        said.append("the matcher given is not used")
+    if said:
+        logger.warning(
+            "a merge of shards merges the matches as the shards made them: %s "
+            "(match the shards again to change them)",
+            "; ".join(said),
+        )
 
 
 def warn_unused_by_merge(conf: MatchRunConfig, given: frozenset[str]) -> None:

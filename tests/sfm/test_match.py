@@ -235,6 +235,30 @@ def test_a_merge_names_the_matching_options_it_does_not_use(folder, tmp_path, ca
         np.testing.assert_array_equal(k1, k2)
 
 
+def test_a_merge_called_from_python_names_the_settings_it_does_not_use(
+    folder, tmp_path, caplog
+):
+    # The Python API cannot tell a value typed from a default: it names the
+    # matching settings away from MatchRunConfig's defaults, and a matcher given.
+    names = sorted(p.name for p in folder.glob("*.png"))
+    pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
+    sift = SiftMatcher(SiftConfig(resize_max=160))
+    for i in range(2):
+        match_folder(MatchJob(folder, pairs_path, tmp_path / "s", (i, 2)), matcher=sift)
+    merge = MatchJob(folder, pairs_path, tmp_path / "s", merge_shards=2)
+    assert "not used" not in caplog.text
+    other = MatchRunConfig(precision="fp32", max_matches=2048, resize_max=160)
+    tracks = match_folder(merge, other)["tracks"]
+    warned = "precision, max_matches of the MatchRunConfig given are not used"
+    assert caplog.text.count(warned) == 1
+    caplog.clear()
+    assert match_folder(merge, matcher=sift)["tracks"] == tracks
+    assert caplog.text.count("the matcher given is not used") == 1
+    caplog.clear()
+    assert match_folder(merge, MatchRunConfig(resize_max=160))["tracks"] == tracks
+    assert "not used" not in caplog.text  # resize_max: the merge checks it
+
+
 def test_shard_arguments(monkeypatch):
     monkeypatch.setenv("WORLD_SIZE", "4")
     monkeypatch.setenv("RANK", "2")
