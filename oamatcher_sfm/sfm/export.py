@@ -36,7 +36,6 @@ import pycolmap
 
 from ..errors import DataError
 from ..io import colmap_model
-from ..io.geometry import from_colmap
 from . import poses
 from .output import LOCK_NAME, STAGING_NAME, OutputLock
 
@@ -443,8 +442,10 @@ def check_text_names(rec: pycolmap.Reconstruction) -> None:
 
 def scene_info_of(rec: pycolmap.Reconstruction, conf: ExportConfig) -> dict:
     """LoFTR's scene-info dict of a model with PINHOLE cameras: its registered
-    images (`images/<name>`, in name order), K in the project's pixel-centre
-    convention, world-to-camera poses, and every pair of images that see
+    images (`images/<name>`, in name order), K as COLMAP's camera gives it (the
+    principal point not shifted to pixel centres: LoFTR's and D2-Net's files and
+    the staged ones hold COLMAP's K, and `eval-pose` and training read every file
+    alike), world-to-camera poses, and every pair of images that see
     `conf.min_shared` 3D points or more together, whose overlap is the shared
     points over the fewer points of the two (a co-visibility score in [0, 1])."""
     images = sorted((im for im in rec.images.values() if im.has_pose), key=_name)
@@ -457,8 +458,7 @@ def scene_info_of(rec: pycolmap.Reconstruction, conf: ExportConfig) -> dict:
         shared.update(combinations(ids, 2))
     intrinsics, cams_from_world = [], []
     for im in images:
-        K = rec.cameras[im.camera_id].calibration_matrix().copy()
-        K[:2, 2] = from_colmap(K[:2, 2])  # the principal point in pixel centres
+        K = rec.cameras[im.camera_id].calibration_matrix()
         T = np.eye(4)
         T[:3] = im.cam_from_world().matrix()
         intrinsics.append(K)

@@ -124,9 +124,9 @@ def test_scene_info_is_the_undistorted_model(scene, tmp_path, capsys):
         im1 = by_name[pair.image1.removeprefix("images/")]
         assert cv2.imread(str(out / pair.image0)) is not None
         assert 0 < pair.overlap <= 1
-        # K in pixel centres (COLMAP's principal point less half a pixel)
+        # COLMAP's K, as LoFTR's and the staged files hold it
         fx, fy, cx, cy = back.cameras[im0.camera_id].params
-        assert np.allclose(pair.K0, [[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]])
+        assert np.allclose(pair.K0, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
         rel = im1.cam_from_world() * im0.cam_from_world().inverse()
         assert np.allclose(pair.T_0to1[:3], rel.matrix(), atol=1e-9)
     # a 3D point of image 0 projects where COLMAP says, through K and T0
@@ -134,7 +134,65 @@ def test_scene_info_is_the_undistorted_model(scene, tmp_path, capsys):
     p2d = next(p for p in im.points2D if p.has_point3D())
     x = pairs[0].T0[:3] @ np.r_[back.points3D[p2d.point3D_id].xyz, 1.0]
     uv = (pairs[0].K0 @ x)[:2] / x[2]
-    assert np.allclose(uv, np.asarray(p2d.xy) - 0.5, atol=1e-6)
+    assert np.allclose(uv, np.asarray(p2d.xy), atol=1e-6)
+
+
+def _with_points(rec: pycolmap.Reconstruction, names: list[str]) -> None:
+    """Deregister the images of `rec` not in `names` and give those 40 points
+    seen by all of them (near the point closest to their optical axes)."""
+    ids = [i for i, im in rec.images.items() if im.name in names]
+    for i in set(rec.images) - set(ids):
+        rec.deregister_frame(rec.images[i].frame_id)
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for i in ids:
+        d = rec.images[i].viewing_direction()
+        A += np.eye(3) - np.outer(d, d)
+        b += (np.eye(3) - np.outer(d, d)) @ rec.images[i].projection_center()
+    points = np.linalg.solve(A, b) + np.random.default_rng(0).normal(0, 0.5, (40, 3))
+    for i in ids:
+        image, camera = rec.images[i], rec.cameras[rec.images[i].camera_id]
+        uv = [camera.img_from_cam(image.cam_from_world() * x) for x in points]
+        image.points2D = pycolmap.Point2DList([pycolmap.Point2D(p) for p in uv])
+    for k, x in enumerate(points):
+        track = pycolmap.Track()
+        for i in ids:
+            track.add_element(i, k)
+        rec.add_point3D(x, track, np.zeros(3, np.uint8))
+
+
+def test_scene_info_round_trip_matches_the_staged_file(shared_data, tmp_path, capsys):
+    # The Strecha ground truth exported to scene-info reads back as the staged
+    # scene_info.npz of the scene (made from the same cameras): the same K (COLMAP's
+    # principal point, as LoFTR's files hold it), the same relative poses.
+    from oamatcher_sfm.data.scene_info import load_scene_info
+
+    scene = shared_data / "strecha" / "fountain-P11"
+    rec = pycolmap.Reconstruction(str(scene / "sparse_gt"))
+    names = ["0003.jpg", "0004.jpg", "0005.jpg"]
+    _with_points(rec, names)
+    (tmp_path / "model").mkdir()
+    rec.write_binary(str(tmp_path / "model"))
+    rc, _ = _export(
+        capsys, tmp_path, tmp_path / "si", "scene-info", "--images", scene / "images"
+    )
+    assert rc == 0
+    exported = load_scene_info(tmp_path / "si" / "scene_info.npz")
+    staged = {
+        (p.image0, p.image1): p
+        for p in load_scene_info(scene / "scene_info.npz").pairs()
+    }
+    pairs = exported.pairs()
+    assert [(p.image0, p.image1) for p in pairs] == [
+        ("images/0003.jpg", "images/0004.jpg"),
+        ("images/0003.jpg", "images/0005.jpg"),
+        ("images/0004.jpg", "images/0005.jpg"),
+    ]
+    for pair in pairs:
+        gt = staged[pair.image0, pair.image1]
+        assert np.abs(pair.K0 - gt.K0).max() < 1e-6
+        assert np.abs(pair.K1 - gt.K1).max() < 1e-6
+        assert np.abs(pair.T_0to1 - gt.T_0to1).max() < 1e-9
+    assert np.allclose(pairs[0].K0[:2, 2], [760.345, 503.405], atol=1e-9)
 
 
 def test_bad_inputs_are_one_line(scene, tmp_path, capsys):
