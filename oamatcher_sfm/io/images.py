@@ -96,6 +96,18 @@ def stored_size(path: str | Path) -> tuple[int, int]:
     return int(size[0]), int(size[1])
 
 
+def is_deep(path: str | Path) -> bool:
+    """Whether the image file at `path` declares more than 8 bits per sample
+    (`headers.sample_bits` of its header, all of a TIFF): the files COLMAP's
+    reader cuts to their high byte (12-bit data in a 16-bit file nearly black),
+    which `read_image` scales by the bits their samples use."""
+    with open(path, "rb") as f:
+        data = f.read(HEADER_BYTES)
+        if data[:4] in TIFF_MAGIC:  # its directory may be anywhere
+            data += f.read()
+    return sample_bits(data) > 8
+
+
 def decode_image(data: bytes, path: str | Path, upright: bool = True) -> np.ndarray:
     """`read_image` of bytes already read from `path` (named in the errors); with
     `upright` False, the stored pixels (EXIF or TIFF orientation not applied)."""

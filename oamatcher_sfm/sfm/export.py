@@ -36,6 +36,7 @@ import pycolmap
 
 from ..errors import DataError
 from ..io import colmap_model
+from ..io.images import is_deep, read_image
 from . import poses
 from .output import LOCK_NAME, STAGING_NAME, OutputLock
 
@@ -223,18 +224,58 @@ def nerfstudio_frames(
     return out
 
 
-def undistort(model_dir: Path, output: Path, images: Path, conf: ExportConfig) -> None:
-    """COLMAP's undistorter: output/images, output/sparse, output/stereo."""
+def undistort(
+    rec: pycolmap.Reconstruction, job: ExportJob, output: Path, conf: ExportConfig
+) -> None:
+    """COLMAP's undistorter of the model `rec` of `job`: output/images,
+    output/sparse, output/stereo; the files of more than 8 bits per sample
+    undistorted again from their pixels as the project reads them
+    (`undistort_deep`)."""
     options = pycolmap.UndistortCameraOptions()
     options.max_image_size = conf.max_image_size
     pycolmap.undistort_images(
         str(output),
-        str(model_dir),
-        str(images),
+        str(job.model),
+        str(job.images),
         output_type="COLMAP",
         copy_policy=getattr(pycolmap.FileCopyType, conf.copy),
         undistort_options=options,
     )
+    undistort_deep(rec, Path(job.images), output / "images", options)
+
+
+def undistort_deep(
+    rec: pycolmap.Reconstruction,
+    images: Path,
+    output: Path,
+    options: pycolmap.UndistortCameraOptions,
+) -> list[str]:
+    """Write into `output` the registered images of `rec` whose files in `images`
+    have more than 8 bits per sample (`io/images.is_deep`), 8-bit, from the stored
+    pixels `read_image` reads, as COLMAP's undistorter makes an image (its warp
+    and camera, `undistort_image`; the pixels as they are where the camera needs
+    no undistortion nor resizing, where it copies or links the file). COLMAP's
+    reader keeps the high byte of such files (12-bit data in a 16-bit file nearly
+    black), as do MVS and splatting trainers given the copy. Returns their names.
+
+    Raises:
+        DataError: an image cannot be written.
+    """
+    written = []
+    for image_id in sorted(rec.reg_image_ids()):
+        image = rec.images[image_id]
+        if not is_deep(images / image.name):
+            continue
+        bitmap = pycolmap.Bitmap.from_array(read_image(images / image.name, False))
+        camera = rec.cameras[image.camera_id]
+        if not camera.is_undistorted() or options.max_image_size >= 0:
+            bitmap, _ = pycolmap.undistort_image(options, bitmap, camera)
+        target = output / image.name
+        target.unlink(missing_ok=True)  # a link (copy="softlink") is not written to
+        if not bitmap.write(str(target)):
+            raise DataError(f"cannot write {target}; check that its folder is writable")
+        written.append(image.name)
+    return written
 
 
 def export_model(
@@ -319,7 +360,7 @@ def _write(
         (stage / "transforms.json").write_text(json.dumps(frames, indent=2))
         rec.export_PLY(str(stage / "sparse_pc.ply"))
         return ["transforms.json", "sparse_pc.ply"]
-    undistort(job.model, stage, job.images, conf)
+    undistort(rec, job, stage, conf)
     if conf.format == "undistorted":
         return ["images", "sparse"]
     info = scene_info_of(pycolmap.Reconstruction(str(stage / "sparse")), conf)

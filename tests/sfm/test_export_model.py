@@ -195,6 +195,56 @@ def test_scene_info_round_trip_matches_the_staged_file(shared_data, tmp_path, ca
     assert np.allclose(pairs[0].K0[:2, 2], [760.345, 503.405], atol=1e-9)
 
 
+def _twelve_bit_copies(images, out):
+    """16-bit PNGs of 12-bit samples (0..4095) of the images, which the project
+    reads back as the 8-bit originals."""
+    out.mkdir()
+    for path in images.iterdir():
+        pixels = cv2.imread(str(path)).astype(np.int64)
+        cv2.imwrite(str(out / path.name), (pixels * 4095 // 255).astype(np.uint16))
+    return out
+
+
+def test_undistorted_12_bit_photos_are_their_8_bit_copies(scene, tmp_path, capsys):
+    # COLMAP's reader keeps the high byte of 16-bit samples: the undistorted
+    # images of 12-bit photos were 16-bit PNGs of 17 grey levels (0..4112)
+    root, rec = scene
+    twelve = _twelve_bit_copies(root / "images", tmp_path / "twelve")
+    for out, images in (("a", twelve), ("b", root / "images")):
+        rc, _ = _export(capsys, root, tmp_path / out, "undistorted", "--images", images)
+        assert rc == 0
+    for image in rec.images.values():
+        deep = (tmp_path / "a" / "images" / image.name).read_bytes()
+        assert deep == (tmp_path / "b" / "images" / image.name).read_bytes()
+        assert cv2.imread(str(tmp_path / "a" / "images" / image.name)).mean() > 100
+
+
+def test_undistorted_12_bit_photos_are_not_linked(scene, tmp_path):
+    # A PINHOLE camera needs no undistortion: COLMAP links the file as it is,
+    # which MVS reads nearly black; the 8-bit image replaces the link, and the
+    # photo it led to is left as it was
+    from oamatcher_sfm.sfm.export import ExportConfig, export_model
+
+    root, rec = scene
+    twelve = _twelve_bit_copies(root / "images", tmp_path / "twelve")
+    before = {p.name: p.read_bytes() for p in twelve.iterdir()}
+    pinhole = pycolmap.Reconstruction(rec)
+    for camera in pinhole.cameras.values():
+        f, cx, cy, _ = camera.params
+        camera.model = pycolmap.CameraModelId.PINHOLE
+        camera.params = [f, f, cx, cy]
+    (tmp_path / "model").mkdir()
+    pinhole.write_binary(str(tmp_path / "model"))
+    conf = ExportConfig(format="undistorted", copy="softlink")
+    export_model(tmp_path / "model", tmp_path / "out", conf, twelve)
+    for image in rec.images.values():
+        out = tmp_path / "out" / "images" / image.name
+        assert not out.is_symlink()
+        expected = cv2.imread(str(root / "images" / image.name))
+        assert np.array_equal(cv2.imread(str(out), cv2.IMREAD_UNCHANGED), expected)
+    assert {p.name: p.read_bytes() for p in twelve.iterdir()} == before
+
+
 def test_bad_inputs_are_one_line(scene, tmp_path, capsys):
     root, _ = scene
     out = tmp_path / "busy"
