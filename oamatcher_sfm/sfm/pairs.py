@@ -75,9 +75,10 @@ def read_pairs(path: Path) -> list[Pair]:
         if len(parts) != 2:
             # hloc writes names with spaces bare, which no reader can split
             hint = " with a name holding a space in quotes, as 'a b.jpg' c.jpg"
+            fields = "1 field" if len(parts) == 1 else f"{len(parts)} fields"
             raise DataError(
-                f"line {num} of pairs file {path} has {len(parts)} "
-                f"fields; each line must be `name0 name1`{hint * (len(parts) > 2)}"
+                f"line {num} of pairs file {path} has {fields}; each line must be "
+                f"`name0 name1`{hint * (len(parts) > 2)}"
             )
         pairs.append((parts[0], parts[1]))
     return pairs

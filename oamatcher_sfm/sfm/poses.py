@@ -108,7 +108,9 @@ def read_poses(path: Path) -> dict[str, pycolmap.Rigid3d]:
             continue
         try:
             if len(parts) != 8:
-                raise ValueError(f"{len(parts)} fields")
+                raise ValueError(
+                    "1 field" if len(parts) == 1 else f"{len(parts)} fields"
+                )
             values = np.array([float(v) for v in parts[1:]])
             if not np.isfinite(values).all():
                 raise ValueError("a value is not finite")

@@ -373,6 +373,10 @@ def test_query_list_poses_and_model_resolution(tmp_path):
         )
         with pytest.raises(DataError, match=f"line 2 of .*bad_pose.txt .*{why}"):
             read_poses(tmp_path / "bad_pose.txt")
+    for line, fields in (("x.jpg", "1 field"), ("x.jpg 1 0 0 0", "5 fields")):
+        (tmp_path / "bad_pose.txt").write_text(f"{line}\n")
+        with pytest.raises(DataError, match=rf"tx ty tz` \({fields}\)$"):
+            read_poses(tmp_path / "bad_pose.txt")
     with pytest.raises(DataError, match="does not exist"):
         read_poses(tmp_path / "missing.txt")
     with pytest.raises(DataError, match="no COLMAP model"):

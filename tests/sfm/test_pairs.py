@@ -84,7 +84,9 @@ def test_a_pairs_line_of_bare_names_with_spaces_says_to_quote_them(tmp_path):
     path.write_text("'a b.jpg' c.jpg\n")
     assert read_pairs(path) == [("a b.jpg", "c.jpg")]
     path.write_text("a.jpg\n")
-    with pytest.raises(DataError, match=r"has 1 fields; .* `name0 name1`$"):
+    with pytest.raises(
+        DataError, match=r"has 1 field; each line must be `name0 name1`$"
+    ):
         read_pairs(path)
 
 
