@@ -12,10 +12,13 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 
 from ..errors import DataError
+from ..io.images import is_deep, read_image
+from ..io.lists import write_bytes
 
 logger = logging.getLogger(__name__)
 
@@ -163,3 +166,42 @@ def unregistered(model: pycolmap.Reconstruction | None, names: list[str]) -> lis
         return sorted(names)
     done = {im.name for im in model.images.values() if im.has_pose}
     return sorted(set(names) - done)
+
+
+def recolor_deep(
+    models: list[pycolmap.Reconstruction], images: Path, scratch: Path
+) -> int:
+    """The point colours of the models that register an image file of more than
+    8 bits per sample (`io/images.is_deep`), extracted again by COLMAP
+    (`extract_colors_for_all_images`: each point the mean of its observations)
+    from the photos as `read_image` reads them, in the stored frame: COLMAP's
+    reader, which colours points while mapping, keeps the high byte of such
+    files (12-bit data in a 16-bit file nearly black). The photos are given to it
+    in `scratch` (removed after), 8-bit PNGs of the deep files under their names
+    (COLMAP tells a format by its bytes) and links to the others. Models of 8-bit
+    files keep the mapper's colours (each point's from the first image that
+    registered with it). Returns the models recoloured."""
+    names = {im.name for m in models for im in m.images.values() if im.has_pose}
+    names = {n for n in names if (Path(images) / n).is_file()}
+    deep = {n for n in names if is_deep(Path(images) / n)}
+    if not deep:
+        return 0
+    shutil.rmtree(scratch, ignore_errors=True)  # left by a run that was killed
+    try:
+        for name in names:
+            target = Path(scratch) / name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            source = (Path(images) / name).resolve()
+            if name in deep:
+                rgb = read_image(source, upright=False)
+                write_bytes(target, cv2.imencode(".png", rgb[..., ::-1])[1].tobytes())
+            else:
+                target.symlink_to(source)
+        recolored = 0
+        for model in models:
+            if any(im.name in deep for im in model.images.values() if im.has_pose):
+                model.extract_colors_for_all_images(str(scratch))
+                recolored += 1
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return recolored

@@ -455,6 +455,7 @@ def map_database(
             )
             keep_refined(models[0], merged, database)
             h5.write_hloc(stage.dir, merged, image_sizes(infos))
+    mapping.recolor_deep(models, images, stage / "colors.tmp")
     mapping.write_models(models, stage / "sparse", stage / "points.ply")
     return models
 

@@ -214,6 +214,7 @@ def triangulate_points(
     model = pycolmap.triangulate_points(
         ref, database, str(images), str(scratch), options=options
     )
+    mapping.recolor_deep([model], images, stage / "colors.tmp")
     mapping.write_models([model], stage / "sparse", stage / "points.ply")
     return model
 
