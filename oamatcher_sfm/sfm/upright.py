@@ -30,7 +30,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..io.geometry import f_inliers
-from ..io.images import read_image, stored_pixels
+from ..io.images import read_image
 
 UPRIGHT_MODES = ("exif", "none", "search")
 
@@ -52,11 +52,11 @@ def check_mode(conf: UprightConfig) -> None:
 
 
 def image_reader(mode: str) -> Callable[[Any], np.ndarray]:
-    """info -> pixels in the frame `mode` matches (an `ImageInfo`-like object)."""
+    """info -> pixels in the frame `mode` matches (an `ImageInfo`-like object);
+    with `none`, the stored pixels whatever orientation `info` carries (the
+    infos of `matching_infos` carry 1)."""
     if mode == "none":
-        return lambda info: stored_pixels(
-            read_image(info.path), info.orientation, (info.width, info.height)
-        )
+        return lambda info: read_image(info.path, upright=False)
     return lambda info: read_image(info.path)
 
 

@@ -7,7 +7,7 @@ import pytest
 from exif_jpeg import write_jpeg_with_exif
 
 from oamatcher_sfm.eval.metrics import warp_points
-from oamatcher_sfm.io.images import read_image
+from oamatcher_sfm.io.images import read_image, stored_pixels
 from oamatcher_sfm.matcher import make_matcher
 from oamatcher_sfm.sfm import h5
 from oamatcher_sfm.sfm.images import inspect_image
@@ -15,8 +15,8 @@ from oamatcher_sfm.sfm.match import MatchConfig, match_pairs
 from oamatcher_sfm.sfm.upright import (
     UprightConfig,
     image_reader,
+    matching_infos,
     search_turns,
-    stored_pixels,
     turn,
     unturn_points,
 )
@@ -51,6 +51,27 @@ def test_none_mode_reads_the_stored_pixels(tmp_path, orientation):
     got = image_reader("none")(info)
     assert got.shape == (48, 64, 3) and (got == stored[..., ::-1]).all()
     assert (stored_pixels(read_image(path), orientation, (64, 48)) == got).all()
+    # the infos the pair run and localize read with (orientation 1): the upright
+    # pixels were taken for the stored ones (3), or refused (6, 8: ValueError)
+    as_matched = image_reader("none")(matching_infos({"a": info}, "none")["a"])
+    assert (as_matched == got).all()
+
+
+def test_none_mode_matches_the_stored_pixels(shared_data, tmp_path):
+    # a photo and the same stored pixels tagged as turned by 180 degrees: with
+    # --upright none the matches are the identity (before: 1 of 104, the second
+    # image read upright; tagged 6 or 8 it was a ValueError)
+    img = read_image(shared_data / "train_photos" / "test" / "100007.jpg")
+    write_jpeg_with_exif(tmp_path / "a.jpg", img, 1)
+    write_jpeg_with_exif(tmp_path / "b.jpg", img, 3)
+    infos = {n: inspect_image(tmp_path, n) for n in ("a.jpg", "b.jpg")}
+    matcher = make_matcher("oamatcher", None, "cpu", 320, {})
+    pair = [("a.jpg", "b.jpg")]
+    conf = MatchConfig(upright=UprightConfig(mode="none"), progress=False)
+    match_pairs(matcher, infos, pair, tmp_path / "raw.h5", conf)
+    _, _, k0, k1, _ = next(iter(h5.iter_raw(tmp_path / "raw.h5", pair)))
+    assert len(k0) > 500
+    assert (np.linalg.norm(k1 - k0, axis=1) < 2).mean() > 0.95
 
 
 def _matches(k0, k1):
