@@ -26,8 +26,7 @@ import pycolmap
 
 from ..io import colmap_db
 from ..io.colmap_db import CameraConfig
-from ..io.headers import sample_bits
-from ..io.images import read_stored_gray
+from ..io.images import is_deep, read_stored_gray
 from ..io.lists import write_bytes
 from ..io.masks import colmap_masks
 from .images import ImageInfo
@@ -90,7 +89,7 @@ def _extract(
         sizes = {i.name: (i.width, i.height) for i in infos}
         out = Path(database).parent / "colmap_masks"
         reader.mask_path = str(colmap_masks(options.masks, list(sizes), sizes, out))
-    deep = [i for i in infos if sample_bits(i.path.read_bytes()) > 8]
+    deep = [i for i in infos if is_deep(i.path)]
     plain = [i.name for i in infos if i not in deep]
     with tempfile.TemporaryDirectory(dir=Path(database).parent) as tmp:
         for info in deep:  # COLMAP tells a format by its bytes, not the name
