@@ -65,7 +65,9 @@ class ImageInfo:
 def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
     """Names of the image files under `root` (sorted) and the other files skipped.
     Hidden files and everything in hidden folders (.thumbnails, .git), named with
-    a leading dot below `root`, are left out unnamed, as Python's glob does.
+    a leading dot below `root`, are left out unnamed, as Python's glob does; so is
+    every folder below `root` that holds a run of this project (`run_folder_kind`),
+    named once in `skipped` as `folder/`.
 
     Raises:
         DataError: `root` is not a folder.
@@ -74,9 +76,20 @@ def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
     if not root.is_dir():
         raise DataError(f"image folder {root} does not exist; pass --images DIR")
     names, skipped = [], {}
+    runs: set[tuple[str, ...]] = set()
     for path in sorted(root.rglob("*")):
         relative = path.relative_to(root)
         if any(part.startswith(".") for part in relative.parts):
+            continue
+        if any(relative.parts[:k] in runs for k in range(1, len(relative.parts))):
+            continue
+        kind = run_folder_kind(path)
+        if kind:
+            runs.add(relative.parts)
+            skipped[f"{relative.as_posix()}/"] = (
+                f"the output folder of an oamatcher-sfm {kind} (its pictures are "
+                "not photos of the scene); keep outputs out of the image folder"
+            )
             continue
         name = relative.as_posix()
         if not path.is_file():
@@ -89,6 +102,26 @@ def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
         else:
             skipped[name] = f"not an image file (extension {path.suffix or 'none'})"
     return names, skipped
+
+
+RUN_MARKERS = {  # a file only a run of this project writes, and the run's kind
+    "reconstruct.log": "reconstruction",
+    ".oamatcher-sfm.lock": "run in progress",
+}
+EVAL_MARKERS = ("summary.json", "matches.h5")  # an eval run holds both
+
+
+def run_folder_kind(path: Path) -> str | None:
+    """What run of this project the folder `path` holds (None: no run, or not a
+    plain folder): its pictures, figures and exports are not photos to match."""
+    if path.is_symlink() or not path.is_dir():
+        return None
+    for marker, kind in RUN_MARKERS.items():
+        if (path / marker).is_file():
+            return kind
+    if all((path / marker).is_file() for marker in EVAL_MARKERS):
+        return "evaluation"
+    return None
 
 
 def _not_a_file(path: Path) -> str | None:

@@ -165,3 +165,27 @@ def test_an_image_list_names_images_inside_the_folder_one_way(tmp_path):
             read_image_list(tmp_path / "list.txt", root)
     (tmp_path / "list.txt").write_text("a.png\n")
     assert read_image_list(tmp_path / "list.txt", root) == ["a.png"]
+
+
+def test_run_folders_inside_the_image_folder_are_left_out(tmp_path):
+    # `reconstruct --images DIR --output DIR/out` run twice matched its own
+    # out/model.png and out/pairs.png as photos (registered 6 of 8)
+    root = tmp_path / "photos"
+    runs = {
+        "out": "reconstruct.log",  # a reconstruct / triangulate run
+        "busy": ".oamatcher-sfm.lock",  # a run still writing
+        "eval": "summary.json",  # with matches.h5: an eval run's figures
+    }
+    for folder in ("", "mine", "out", "out/sparse", "busy", "eval/figures"):
+        (root / folder).mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(root / folder / "a.png"), np.zeros((20, 20), np.uint8))
+    for folder, marker in runs.items():
+        (root / folder / marker).write_text("{}")
+    (root / "eval" / "matches.h5").write_bytes(b"")
+    (root / "mine" / "summary.json").write_text("{}")  # someone's file, no run
+    names, skipped = list_image_files(root)
+    assert names == ["a.png", "mine/a.png"]
+    assert sorted(skipped) == ["busy/", "eval/", "mine/summary.json", "out/"]
+    assert "oamatcher-sfm reconstruction" in skipped["out/"]
+    assert "oamatcher-sfm evaluation" in skipped["eval/"]
+    assert [i.name for i in scan_images(root, progress=False)[0]] == names
