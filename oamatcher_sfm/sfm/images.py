@@ -88,7 +88,7 @@ def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
             runs.add(relative.parts)
             skipped[f"{relative.as_posix()}/"] = (
                 f"the output folder of an oamatcher-sfm {kind} (its pictures are "
-                "not photos of the scene); keep outputs out of the image folder"
+                "not photos to match); keep outputs out of the image folder"
             )
             continue
         name = relative.as_posix()
@@ -107,6 +107,7 @@ def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
 RUN_MARKERS = {  # a file only a run of this project writes, and the run's kind
     "reconstruct.log": "reconstruction",
     ".oamatcher-sfm.lock": "run in progress",
+    "run-colmap-geometric.sh": "undistorted export",  # COLMAP's undistorter's too
 }
 EVAL_MARKERS = ("summary.json", "matches.h5")  # an eval run holds both
 

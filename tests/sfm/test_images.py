@@ -175,8 +175,17 @@ def test_run_folders_inside_the_image_folder_are_left_out(tmp_path):
         "out": "reconstruct.log",  # a reconstruct / triangulate run
         "busy": ".oamatcher-sfm.lock",  # a run still writing
         "eval": "summary.json",  # with matches.h5: an eval run's figures
+        "mvs": "run-colmap-geometric.sh",  # undistorted copies (export, COLMAP)
     }
-    for folder in ("", "mine", "out", "out/sparse", "busy", "eval/figures"):
+    for folder in (
+        "",
+        "mine",
+        "out",
+        "out/sparse",
+        "busy",
+        "eval/figures",
+        "mvs/images",
+    ):
         (root / folder).mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(root / folder / "a.png"), np.zeros((20, 20), np.uint8))
     for folder, marker in runs.items():
@@ -185,7 +194,7 @@ def test_run_folders_inside_the_image_folder_are_left_out(tmp_path):
     (root / "mine" / "summary.json").write_text("{}")  # someone's file, no run
     names, skipped = list_image_files(root)
     assert names == ["a.png", "mine/a.png"]
-    assert sorted(skipped) == ["busy/", "eval/", "mine/summary.json", "out/"]
+    assert sorted(skipped) == ["busy/", "eval/", "mine/summary.json", "mvs/", "out/"]
     assert "oamatcher-sfm reconstruction" in skipped["out/"]
     assert "oamatcher-sfm evaluation" in skipped["eval/"]
     assert [i.name for i in scan_images(root, progress=False)[0]] == names
