@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -97,3 +99,45 @@ def test_device_data_keeps_the_stored_frame_of_an_exif_photo(pipeline_script, tm
     small = cv2.imread(str(tmp_path / "out" / "images" / name), cv2.IMREAD_GRAYSCALE)
     assert small.shape == (24, 32)
     assert small[:, :14].min() > 200 and small[:, 18:].max() < 50
+
+
+# Stands in for the trainer: like it, it writes its last lines (the checkpoint's
+# report) after the signal, and exits 130 once they are out.
+FAKE_TRAINER = """import pathlib, signal, sys, time
+out = pathlib.Path(sys.argv[sys.argv.index("--out") + 1])
+stop = []
+for sig in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(sig, lambda *_: stop.append(1))
+print("started", flush=True)
+while not stop:
+    time.sleep(0.01)
+time.sleep(0.3)  # the checkpoint being written
+print("saved at step 3", flush=True)
+(out / "saved").touch()
+sys.exit(130)
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_to_the_process_group_lets_the_run_save(tmp_path, sig):
+    # Ctrl-C in a terminal, or a scheduler's SIGTERM, reaches tee as well: the
+    # trainer's writes after it must not meet a closed pipe
+    (tmp_path / "data" / "photos").mkdir(parents=True)
+    fake = tmp_path / "python"
+    fake.write_text(f"#!{sys.executable}\n{FAKE_TRAINER}")
+    fake.chmod(0o755)
+    out = tmp_path / "out"
+    script = ROOT / "pipelines" / "train_device.sh"
+    proc = subprocess.Popen(
+        ["bash", str(script), str(tmp_path / "data"), str(out)],
+        env={**os.environ, "PYTHON": str(fake)}, start_new_session=True,
+    )  # fmt: skip
+    log = out / "train.log"
+    deadline = time.time() + 30
+    while "started" not in (log.read_text() if log.is_file() else ""):
+        assert time.time() < deadline and proc.poll() is None
+        time.sleep(0.02)
+    os.killpg(proc.pid, sig)
+    assert proc.wait(timeout=30) == 130
+    assert (out / "saved").is_file()
+    assert log.read_text().splitlines() == ["started", "saved at step 3"]
