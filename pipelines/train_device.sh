@@ -52,10 +52,10 @@ mkdir -p "$OUT"
 # Ctrl-C or a scheduler's SIGTERM reaches the whole process group: tee ignores
 # them, so that the trainer's last lines and the checkpoint it writes on them are
 # not cut off by a closed pipe, and this script waits for the trainer to end and
-# exits with its status.
+# exits with its status. The log is appended to: a rerun resumes the run.
 trap : INT TERM
 "$PY" -m oamatcher_sfm.cli train --preset homography --kind "$KIND" \
   --data "$DATA/photos" "${SCENES[@]}" --out "$OUT" \
   --init "$HERE/oamatcher_sfm/weights/oamatcher_default.pt" \
   --rotation 90 --perspective 0.3 --zoom 4 "${SIZE[@]}" 2>&1 \
-  | (trap '' INT TERM; exec tee "$OUT/train.log")
+  | (trap '' INT TERM; exec tee -a "$OUT/train.log")

@@ -141,3 +141,17 @@ def test_a_signal_to_the_process_group_lets_the_run_save(tmp_path, sig):
     assert proc.wait(timeout=30) == 130
     assert (out / "saved").is_file()
     assert log.read_text().splitlines() == ["started", "saved at step 3"]
+
+
+def test_a_rerun_keeps_the_log_of_the_run_it_resumes(tmp_path):
+    (tmp_path / "data" / "photos").mkdir(parents=True)
+    fake = tmp_path / "python"
+    fake.write_text(f"#!{sys.executable}\nimport sys\nprint('step', len(sys.argv))\n")
+    fake.chmod(0o755)
+    out = tmp_path / "out"
+    cmd = ["bash", str(ROOT / "pipelines" / "train_device.sh"), str(tmp_path / "data")]
+    for _ in range(2):
+        env = {**os.environ, "PYTHON": str(fake)}
+        subprocess.run([*cmd, str(out)], env=env, check=True, capture_output=True)
+    lines = (out / "train.log").read_text().splitlines()
+    assert len(lines) == 2 and lines[0] == lines[1] and lines[0].startswith("step ")
