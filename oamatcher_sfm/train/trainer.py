@@ -240,10 +240,7 @@ class Trainer:
         try:
             st = torch.load(path, map_location=self.device, weights_only=False)
         except Exception as err:  # zip/pickle errors differ by torch version
-            raise CheckpointError(
-                f"cannot read training checkpoint {path} ({type(err).__name__}: "
-                f"{err}); delete it to start afresh."
-            ) from err
+            raise CheckpointError(_unreadable(path, err)) from err
         self.load_state(st, path)
 
     def load_state(self, st: dict, path: Path, resume: bool = True) -> None:
@@ -379,6 +376,23 @@ class Trainer:
             torch.distributed.broadcast(flag, 0)
             stop = bool(flag.item())
         return stop
+
+
+def _unreadable(path: Path, err: Exception) -> str:
+    """Why a run's ``last.pt`` cannot be resumed, and what to do: with a
+    ``model.pt`` beside it, deleting it alone would leave a folder that a new run
+    refuses to train into (it would replace that model)."""
+    what = (
+        f"cannot read training checkpoint {path}: truncated, corrupt or not a "
+        f"torch file ({type(err).__name__})"
+    )
+    model = path.parent / "model.pt"
+    if model.is_file():
+        return (
+            f"{what}; copy it again, or start a new run with another --out "
+            f"(--init {model} starts it from the weights saved last)."
+        )
+    return f"{what}; copy it again, or delete it to start afresh."
 
 
 def model_payload(model: nn.Module) -> dict:

@@ -112,6 +112,24 @@ def test_an_unreadable_last_checkpoint_is_one_sentence(shared_data, tmp_path, co
         _new(cfg, ds, tmp_path).load(tmp_path / "last.pt")
 
 
+def test_an_unreadable_last_checkpoint_beside_its_model_names_the_way_on(
+    shared_data, tmp_path
+):
+    # deleting last.pt alone would leave a model.pt that a new run refuses to
+    # replace: the sentence says how to start from that model instead
+    cfg, ds = _tiny(shared_data)
+    run = _new(cfg, ds, tmp_path)
+    run.fit(max_steps=1)
+    last = tmp_path / "last.pt"
+    last.write_bytes(last.read_bytes()[:100_000])  # a copy cut short
+    with pytest.raises(CheckpointError) as err:
+        _new(cfg, ds, tmp_path).load(last)
+    text = str(err.value)
+    assert "delete" not in text and "another --out" in text
+    assert f"--init {tmp_path / 'model.pt'}" in text
+    assert "(RuntimeError)" in text and "miniz" not in text
+
+
 class _FailsFrom:
     """``dataset`` whose items from ``first_bad`` on cannot be read."""
 
