@@ -251,7 +251,9 @@ class Trainer:
                 f"{path} is not a training checkpoint of this trainer (format "
                 f"{st.get('format') if isinstance(st, dict) else None!r})."
             )
-        load_model_payload(self.pm.master, st["model"], path)
+        trained_as = (st.get("train_config") or {}).get("model_preset")
+        other = trained_as if trained_as != self.cfg.model_preset else None
+        load_model_payload(self.pm.master, st["model"], path, other)
         if resume:
             self.opt.load_state_dict(st["optimizer"])
             self.sched.load_state_dict(st["scheduler"])
@@ -408,15 +410,25 @@ def model_payload(model: nn.Module) -> dict:
     }
 
 
-def load_model_payload(model: nn.Module, payload: dict, path: Path) -> None:
+def load_model_payload(
+    model: nn.Module, payload: dict, path: Path, trained_as: str | None = None
+) -> None:
     """Load :func:`model_payload` output, checking the architecture config (the
-    training-only cap ``matching.max_matches_train`` may differ)."""
-    if _arch(payload.get("config")) != _arch(model.conf.to_dict()):
+    training-only cap ``matching.max_matches_train`` may differ); ``trained_as``
+    names the network preset of the checkpoint where it is not this model's."""
+    if _arch(payload.get("config")) == _arch(model.conf.to_dict()):
+        model.load_state_dict(payload["state_dict"])
+        return
+    if trained_as:
         raise CheckpointError(
-            f"{path} was trained with another architecture config; build the model "
-            "with the checkpoint's config or start a fresh run directory."
+            f"{path} was trained with --model-preset {trained_as}, another network "
+            f"than this run's; rerun with --model-preset {trained_as} to resume it, "
+            "or choose another --out for a new run."
         )
-    model.load_state_dict(payload["state_dict"])
+    raise CheckpointError(
+        f"{path} was trained with another architecture config; build the model "
+        "with the checkpoint's config or start a fresh run directory."
+    )
 
 
 def worker_error(err: Exception) -> str | None:

@@ -9,7 +9,7 @@ import socket
 import pytest
 import torch
 
-from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.errors import CheckpointError, DataError
 from oamatcher_sfm.train.config import preset
 from oamatcher_sfm.train.run import build_datasets, train
 
@@ -154,6 +154,25 @@ def test_a_run_resumed_with_other_settings_says_so_and_uses_them(
     last = json.loads((out / "losses.jsonl").read_text().splitlines()[-1])
     assert last["step"] == 2
     assert last["lr"] == pytest.approx(0.002 * lr_factor(2, other.optim))
+
+
+def test_a_run_resumed_with_another_network_names_the_one_it_was_trained_as(
+    shared_data, tmp_path
+):
+    # the sentence told a command-line user to "build the model with the
+    # checkpoint's config"
+    out = tmp_path / "run"
+    cfg = _one_step(shared_data, max_matches_train=32, trainer__precision="fp32")
+    train(cfg, out, device="cpu")
+    paper = cfg.replace(model_preset="paper", trainer__max_steps=2)
+    with pytest.raises(CheckpointError) as err:
+        train(paper, out, device="cpu")
+    assert str(err.value) == (
+        f"{out / 'last.pt'} was trained with --model-preset small, another network "
+        "than this run's; rerun with --model-preset small to resume it, or choose "
+        "another --out for a new run."
+    )
+    assert torch.load(out / "last.pt", weights_only=False)["step"] == 1
 
 
 def test_photos_too_small_to_show_anything_are_left_out(shared_data, tmp_path, caplog):
