@@ -5,6 +5,7 @@ checked against the sample's rendered depth and true cameras."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import cv2
 import numpy as np
@@ -327,6 +328,32 @@ def test_a_reconstruct_output_finds_its_recorded_images(tmp_path):
     for data in (out, out / "sparse" / "0", tmp_path):  # also as a folder of scenes
         scenes = ColmapScenes(data, cfg)
         assert [v.path for v in scenes.views] == [photos / n for n in names]
+
+
+def test_a_reconstruct_output_whose_images_moved_is_named(tmp_path, caplog):
+    # the run's photos moved or deleted: the sentence said the folder held no
+    # images/ folder and no scene (as of a folder without a model), and a folder
+    # of runs left that run out without a word
+    gone = tmp_path / "photos"
+    runs = tmp_path / "runs"
+    for run in ("a", "b"):
+        names = _synthetic_model(runs / run, points=300)
+        _textured_images(runs / run / "images", names)
+    (runs / "b" / "images").rename(gone)
+    (runs / "b" / "summary.json").write_text(json.dumps({"images_dir": str(gone)}))
+    shutil.rmtree(gone)
+    with pytest.raises(DataError) as err:
+        ColmapScenes(runs / "b", ColmapDataConfig(max_side=64))
+    assert str(err.value) == (
+        f"{runs / 'b'} is a reconstruction of the images in {gone}, which is not "
+        f"there any more; restore that folder, or put its images in "
+        f"{runs / 'b' / 'images'}."
+    )
+    with caplog.at_level("WARNING"):
+        scenes = ColmapScenes(runs, ColmapDataConfig(max_side=64, min_shared=10))
+    assert {v.path.parent for v in scenes.views} == {runs / "a" / "images"}
+    assert f"{runs / 'b'} is a reconstruction of the images in {gone}" in caplog.text
+    assert "training goes on without it" in caplog.text
 
 
 def _edit_model(root, edit) -> None:

@@ -107,6 +107,25 @@ def scene_images(scene: Path) -> Path | None:
     return recorded if recorded is not None and recorded.is_dir() else None
 
 
+def images_missing(folder: Path) -> str | None:
+    """Why ``folder``, which holds a model or is a run (``resolve_model``), has no
+    image folder to train on; None for a folder without a model."""
+    try:
+        model, recorded = resolve_model(folder)
+    except DataError:
+        return None
+    if recorded is not None:
+        return (
+            f"{folder} is a reconstruction of the images in {recorded}, which is "
+            f"not there any more; restore that folder, or put its images in "
+            f"{folder / 'images'}"
+        )
+    return (
+        f"{folder} holds a COLMAP model ({model}) but no images/ folder; put the "
+        f"images it was made from in {folder / 'images'}"
+    )
+
+
 def scene_folders(root: str | Path) -> list[Path]:
     """``root`` itself when it is a scene (:func:`scene_images`), else its
     sub-folders that are."""
@@ -118,7 +137,15 @@ def scene_folders(root: str | Path) -> list[Path]:
         )
     if scene_images(root) is not None:
         return [root]
-    scenes = sorted(p for p in root.iterdir() if p.is_dir() and scene_images(p))
+    why = images_missing(root)
+    if why:
+        raise DataError(f"{why}.")
+    folders = sorted(p for p in root.iterdir() if p.is_dir())
+    scenes = [p for p in folders if scene_images(p)]
+    for folder in folders:
+        why = None if folder in scenes else images_missing(folder)
+        if why:
+            LOG.warning("%s; training goes on without it", why)
     if not scenes:
         raise DataError(
             f"{root} holds no images/ folder and no scene sub-folder with one; "
