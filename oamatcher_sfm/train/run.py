@@ -253,16 +253,7 @@ def _fit(run: _Run, out_dir: Path, ctx: DistContext) -> Path:
     trainer = Trainer(run.model, cfg, out_dir, run.data, ctx)
     if last.exists():
         agreed(ctx, lambda: trainer.load(last))
-        LOG.info("resumed %s at step %d", last, trainer.step)
-        changed = config_changes(trainer.resumed_config, cfg.to_dict())
-        if changed:
-            LOG.warning(
-                "%s was trained to step %d with %s; it continues with %s",
-                last,
-                trainer.step,
-                ", ".join(f"{k}={old!r}" for k, old, _ in changed),
-                ", ".join(f"{k}={new!r}" for k, _, new in changed),
-            )
+        _say_resumed(trainer, cfg, last)
     if ctx.main:
         trim_logs(out_dir, trainer.step)
     LOG.info(
@@ -278,6 +269,27 @@ def _fit(run: _Run, out_dir: Path, ctx: DistContext) -> Path:
     if trainer.interrupted:  # saved: the CLI says how to resume
         raise KeyboardInterrupt
     return out_dir / "model.pt"
+
+
+def _say_resumed(trainer: Trainer, cfg: TrainConfig, last: Path) -> None:
+    """Log the step a run resumes at, the settings it changes, and that there is
+    nothing to train when it is at ``--steps`` already."""
+    LOG.info("resumed %s at step %d", last, trainer.step)
+    changed = config_changes(trainer.resumed_config, cfg.to_dict())
+    if changed:
+        LOG.warning(
+            "%s was trained to step %d with %s; it continues with %s",
+            last,
+            trainer.step,
+            ", ".join(f"{k}={old!r}" for k, old, _ in changed),
+            ", ".join(f"{k}={new!r}" for k, _, new in changed),
+        )
+    if trainer.step >= cfg.trainer.max_steps:
+        LOG.warning(
+            "%s is at step %d and --steps is %d: nothing to train (raise "
+            "--steps to go on; its model.pt is kept as it is)",
+            *(last, trainer.step, cfg.trainer.max_steps),
+        )
 
 
 # what a rerun may change without a word: how long, how often, how many workers

@@ -175,6 +175,22 @@ def test_a_run_resumed_with_another_network_names_the_one_it_was_trained_as(
     assert torch.load(out / "last.pt", weights_only=False)["step"] == 1
 
 
+def test_a_rerun_at_or_past_its_steps_says_there_is_nothing_to_train(
+    shared_data, tmp_path, caplog
+):
+    # a rerun with --steps 1 of a run at step 2 printed its model.pt, of step 2,
+    # without a word
+    out = tmp_path / "run"
+    cfg = _one_step(shared_data, max_matches_train=32, trainer__precision="fp32")
+    train(cfg.replace(trainer__max_steps=2), out, device="cpu")
+    with caplog.at_level("WARNING"):
+        train(cfg, out, device="cpu")
+    assert (
+        f"{out / 'last.pt'} is at step 2 and --steps is 1: nothing to train"
+    ) in caplog.text
+    assert torch.load(out / "last.pt", weights_only=False)["step"] == 2
+
+
 def test_photos_too_small_to_show_anything_are_left_out(shared_data, tmp_path, caplog):
     # a folder of 1x1 icons trained for as long as asked, on flat grey pairs
     import cv2
