@@ -177,3 +177,31 @@ def test_homography_pairs_leave_out_unreadable_photos(shared_data, tmp_path, cap
     assert "a_truncated.jpg" in warned and "b_text.jpg" in warned
     with pytest.raises(DataError, match="no photo of the 2 from .* is readable"):
         HomographyPairs(photos[:2])[0]
+
+
+def test_the_figures_of_a_reconstruct_output_are_not_photos(
+    shared_data, tmp_path, caplog
+):
+    # `train --data` of a folder holding a `reconstruct --output` (or of that
+    # output itself) trained on its model.png and pairs.png plots
+    import pycolmap
+
+    options = pycolmap.SyntheticDatasetOptions(num_frames_per_rig=2, num_points3D=20)
+    run = tmp_path / "run"
+    (run / "sparse" / "0").mkdir(parents=True)
+    pycolmap.synthesize_dataset(options).write(str(run / "sparse" / "0"))
+    for name in ("model.png", "pairs.png"):
+        cv2.imwrite(str(run / name), np.full((64, 64, 3), 200, np.uint8))
+    photo = tmp_path / "photo.jpg"
+    photo.write_bytes((shared_data / "train_photos/train/100075.jpg").read_bytes())
+    with caplog.at_level("WARNING"):
+        assert list_photos(tmp_path) == [photo]
+    assert "2 figure(s) that `oamatcher-sfm reconstruct` drew" in caplog.text
+    with pytest.raises(DataError) as err:
+        list_photos(run)
+    assert str(err.value).endswith(
+        "pass the folder of its photos as --data, or train on the reconstruction "
+        f"with --preset colmap --data {run}."
+    )
+    (run / "sparse" / "0" / "cameras.bin").unlink()  # not a run: plain pictures
+    assert list_photos(run) == [run / "model.png", run / "pairs.png"]

@@ -63,21 +63,45 @@ def list_photos(root: str | Path, exclude: str = "", only: str = "") -> list[Pat
         )
     if not root.is_dir():
         raise DataError(f"photo folder {root} does not exist; pass --data <folder>.")
-    files = []
+    files, figures = [], []
     for p in sorted(root.rglob("*")):
         if not is_image_file(p):
             continue
         top = p.relative_to(root).parts[0] if len(p.relative_to(root).parts) > 1 else ""
         if (exclude and top == exclude) or (only and top != only):
             continue
-        files.append(p)
+        (figures if _is_run_figure(p) else files).append(p)
+    if figures and files:
+        LOG.warning(
+            "%s: %d figure(s) that `oamatcher-sfm reconstruct` drew into its "
+            "output (first: %s) are left out: they are drawings, not photos",
+            *(root, len(figures), figures[0]),
+        )
     if not files:
-        raise DataError(_no_photos(root, exclude, only))
+        raise DataError(_no_photos(root, exclude, only, figures))
     return files
 
 
-def _no_photos(root: Path, exclude: str, only: str) -> str:
+def _is_run_figure(path: Path) -> bool:
+    """Whether ``path`` is a figure of a ``reconstruct`` output folder (the
+    model and pairs plots beside its ``sparse/``)."""
+    from ...io.colmap_model import run_models
+    from ...sfm.output import DERIVED
+
+    return (
+        path.suffix == ".png" and path.name in DERIVED and bool(run_models(path.parent))
+    )
+
+
+def _no_photos(root: Path, exclude: str, only: str, figures: list[Path]) -> str:
     """Why ``list_photos`` found nothing, and what to do."""
+    if figures:
+        return (
+            f"{root} holds no photo but the figures of a `oamatcher-sfm "
+            f"reconstruct` output ({figures[0]}); pass the folder of its photos "
+            f"as --data, or train on the reconstruction with --preset colmap "
+            f"--data {figures[0].parent}."
+        )
     if only:
         return (
             f"{root / only} holds no photo to validate on; put held-out photos in "
