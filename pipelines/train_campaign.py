@@ -55,7 +55,11 @@ from oamatcher_sfm.memory import retain_freed_memory
 from oamatcher_sfm.model.checkpoint import load_checkpoint
 from oamatcher_sfm.options import positive
 from oamatcher_sfm.sfm.output import OutputLock
-from oamatcher_sfm.train.arguments import MEMORY_FLAG, add_stop_arguments
+from oamatcher_sfm.train.arguments import (
+    MEMORY_FLAG,
+    add_device_argument,
+    add_stop_arguments,
+)
 from oamatcher_sfm.train.campaign import (
     GENERATIONS,
     Campaign,
@@ -232,7 +236,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--threads", type=positive, default=1)
     p.add_argument("--memory", **MEMORY_FLAG, default="release")
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    add_device_argument(p)
     p.add_argument("--status", action="store_true", help="print the state and exit")
     p.add_argument("--ship", action="store_true", help="evaluate; ship if better")
     p.add_argument(

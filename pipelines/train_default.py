@@ -33,7 +33,11 @@ import torch
 
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.options import at_least, positive
-from oamatcher_sfm.train.arguments import _model_preset, add_stop_arguments
+from oamatcher_sfm.train.arguments import (
+    _model_preset,
+    add_device_argument,
+    add_stop_arguments,
+)
 from oamatcher_sfm.train.config import (
     DataConfig,
     OptimConfig,
@@ -83,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=positive, default=100000)
     p.add_argument("--threads", type=positive, default=1, help="torch CPU threads")
     p.add_argument("--init", type=Path, help="start a new run from these weights")
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    add_device_argument(p)
     p.add_argument(
         "--model-preset",
         default="small",

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ..options import Command, at_least, fraction, positive, real
+from ..options import Command, at_least, device, fraction, positive, real
 from .config import PRESETS, TrainConfig, preset
 
 
@@ -66,6 +66,25 @@ def _precision(text: str) -> str:
     if text not in (*PRECISIONS, "auto"):
         raise argparse.ArgumentTypeError(f"{text!r} is not one of {PRECISIONS} or auto")
     return text
+
+
+def add_device_argument(p: argparse.ArgumentParser, default: str = "auto") -> None:
+    """``--device`` of a training script: auto, cpu or cuda, refused at once
+    where this machine has no CUDA device for ``cuda``."""
+    p.add_argument(
+        "--device",
+        default=default,
+        type=_train_device,
+        metavar="{auto,cpu,cuda}",
+        help="cuda: under torchrun, the GPU of each process's LOCAL_RANK "
+        f"(default {default})",
+    )
+
+
+def _train_device(text: str) -> str:
+    if text not in ("auto", "cpu", "cuda"):
+        raise argparse.ArgumentTypeError(f"{text!r} is not auto, cpu or cuda")
+    return device(text)  # a machine without CUDA: one sentence, not a traceback
 
 
 def _model_preset(text: str) -> str:
@@ -161,7 +180,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--zoom", type=real(1), help="homography: image-1 zoom within [1/zoom, zoom]"
     )
     p.add_argument("--init", type=Path, help="start from these model weights")
-    p.add_argument("--device", default=job.device, choices=["auto", "cpu", "cuda"])
+    add_device_argument(p, job.device)
     p.add_argument("--threads", type=positive, help="torch CPU threads of this process")
     p.add_argument("--memory", **MEMORY_FLAG, default=job.memory)
     for flag, (key, typ, text) in _OPTIONS.items():

@@ -71,6 +71,25 @@ def test_malformed_options_are_one_line_before_training(flag, value, says, capsy
 
 
 @pytest.mark.parametrize(
+    ("value", "says"),
+    [
+        ("cuda", "cuda: no CUDA device on this machine; use --device cpu (or auto)"),
+        ("cuda:0", "'cuda:0' is not auto, cpu or cuda"),
+    ],
+)
+def test_a_device_the_machine_lacks_is_one_line(value, says, capsys, monkeypatch):
+    # --device cuda without CUDA was a traceback from torch.cuda.set_device
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(SystemExit) as exit_:
+        build_parser().parse_args(["train", "--device", value])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument --device: {says}" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
     ("flag", "value", "says"),
     [
         ("--until", "25:99", "'25:99' is not HH:MM"),
