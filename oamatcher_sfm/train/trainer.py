@@ -251,9 +251,7 @@ class Trainer:
                 f"{path} is not a training checkpoint of this trainer (format "
                 f"{st.get('format') if isinstance(st, dict) else None!r})."
             )
-        trained_as = (st.get("train_config") or {}).get("model_preset")
-        other = trained_as if trained_as != self.cfg.model_preset else None
-        load_model_payload(self.pm.master, st["model"], path, other)
+        load_model_payload(self.pm.master, st["model"], path)
         if resume:
             self.opt.load_state_dict(st["optimizer"])
             self.sched.load_state_dict(st["scheduler"])
@@ -410,25 +408,50 @@ def model_payload(model: nn.Module) -> dict:
     }
 
 
-def load_model_payload(
-    model: nn.Module, payload: dict, path: Path, trained_as: str | None = None
-) -> None:
+def load_model_payload(model: nn.Module, payload: dict, path: Path) -> None:
     """Load :func:`model_payload` output, checking the architecture config (the
-    training-only cap ``matching.max_matches_train`` may differ); ``trained_as``
-    names the network preset of the checkpoint where it is not this model's."""
-    if _arch(payload.get("config")) == _arch(model.conf.to_dict()):
-        model.load_state_dict(payload["state_dict"])
-        return
-    if trained_as:
-        raise CheckpointError(
-            f"{path} was trained with --model-preset {trained_as}, another network "
-            f"than this run's; rerun with --model-preset {trained_as} to resume it, "
-            "or choose another --out for a new run."
+    training-only cap ``matching.max_matches_train`` may differ)."""
+    if _arch(payload.get("config")) != _arch(model.conf.to_dict()):
+        raise CheckpointError(_other_network(path, payload.get("config"), True))
+    model.load_state_dict(payload["state_dict"])
+
+
+def _other_network(path: Path, conf: dict | None, resume: bool) -> str:
+    """The sentence for a checkpoint of another network than the run's, naming
+    the ``--model-preset`` it is of when it is one; ``resume``: the run's own
+    ``last.pt``, else an ``--init``."""
+    name = _preset_of(conf)
+    if name and resume:
+        return (
+            f"{path} was trained with --model-preset {name}, another network than "
+            f"this run's; rerun with --model-preset {name} to resume it, or choose "
+            "another --out for a new run."
         )
-    raise CheckpointError(
-        f"{path} was trained with another architecture config; build the model "
-        "with the checkpoint's config or start a fresh run directory."
+    if name:
+        return (
+            f"{path} holds the --model-preset {name} network, not this run's; give "
+            f"--model-preset {name} to start from it, or leave --init out to start "
+            "from random weights."
+        )
+    if resume:
+        return (
+            f"{path} was trained with another architecture config; build the model "
+            "with the checkpoint's config or start a fresh run directory."
+        )
+    return (
+        f"{path} has another architecture than this run's network; pick the "
+        "matching --model-preset or start from random weights."
     )
+
+
+def _preset_of(conf: dict | None) -> str | None:
+    """The network preset whose architecture ``conf`` is, or None."""
+    from ..model.config import PRESETS
+
+    for name, make in PRESETS.items():
+        if _arch(make().to_dict()) == _arch(conf):
+            return name
+    return None
 
 
 def worker_error(err: Exception) -> str | None:
@@ -461,10 +484,7 @@ def load_init_weights(model: nn.Module, path: str | Path) -> str:
             f"to go on with that run instead, give --out {path.parent})"
         )
     if _arch(conf) != _arch(model.conf.to_dict()):
-        raise CheckpointError(
-            f"{path} has another architecture than this run's network; pick the "
-            "matching --model-preset or start from random weights."
-        )
+        raise CheckpointError(_other_network(path, conf, False))
     model.load_state_dict(weights)
     return what
 

@@ -173,6 +173,14 @@ def test_a_run_resumed_with_another_network_names_the_one_it_was_trained_as(
         "another --out for a new run."
     )
     assert torch.load(out / "last.pt", weights_only=False)["step"] == 1
+    for init in (out / "model.pt", out / "last.pt"):  # "pick the matching one"
+        with pytest.raises(CheckpointError) as err:
+            train(paper, tmp_path / "new", init=init, device="cpu")
+        assert str(err.value) == (
+            f"{init} holds the --model-preset small network, not this run's; give "
+            "--model-preset small to start from it, or leave --init out to start "
+            "from random weights."
+        )
 
 
 def test_a_rerun_at_or_past_its_steps_says_there_is_nothing_to_train(
