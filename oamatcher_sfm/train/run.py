@@ -284,12 +284,28 @@ def _say_resumed(trainer: Trainer, cfg: TrainConfig, last: Path) -> None:
             ", ".join(f"{k}={old!r}" for k, old, _ in changed),
             ", ".join(f"{k}={new!r}" for k, _, new in changed),
         )
+    _say_world_changed(trainer, cfg, last)
     if trainer.step >= cfg.trainer.max_steps:
         LOG.warning(
             "%s is at step %d and --steps is %d: nothing to train (raise "
             "--steps to go on; its model.pt is kept as it is)",
             *(last, trainer.step, cfg.trainer.max_steps),
         )
+
+
+def _say_world_changed(trainer: Trainer, cfg: TrainConfig, last: Path) -> None:
+    """Warn when a run resumes on another number of processes than it was
+    trained on: the pairs of a step (the batch of the gradient) change with it."""
+    before, now = trainer.resumed_world, trainer.world
+    if before is None or before == now:
+        return
+    batch = (trainer.resumed_config or {}).get("trainer", {}).get("batch_size")
+    LOG.warning(
+        "%s was trained on %d process(es) and continues on %d: a step takes %d "
+        "pair(s) instead of %d, at the same learning rate",
+        *(last, before, now, now * cfg.trainer.batch_size),
+        before * (batch or cfg.trainer.batch_size),
+    )
 
 
 # what a rerun may change without a word: how long, how often, how many workers

@@ -161,6 +161,7 @@ class Trainer:
         self.opt, self.sched = build_optimizer(self.pm.master, cfg.optim)
         self.step = 0
         self.resumed_config: dict | None = None  # train_config of a loaded last.pt
+        self.resumed_world: int | None = None  # its processes (None: not saved)
         self.interrupted = False  # the last fit() ended on SIGINT / SIGTERM
         self.runner: nn.Module = self.pm.compute
         if self.world > 1:
@@ -221,6 +222,7 @@ class Trainer:
             "scheduler": self.sched.state_dict(),
             "train_config": self.cfg.to_dict(),
             "torch_rng": torch.get_rng_state(),
+            "world": self.world,
         }
 
     def save(self, path: str | Path | None = None) -> Path:
@@ -258,6 +260,7 @@ class Trainer:
             self.step = int(st["step"])
             torch.set_rng_state(st["torch_rng"])
             self.resumed_config = st.get("train_config")
+            self.resumed_world = st.get("world")
             self._apply_optim_config()
         else:  # keep this schedule's learning rates, carry the moments
             groups = self.opt.state_dict()["param_groups"]

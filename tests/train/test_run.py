@@ -199,6 +199,26 @@ def test_a_rerun_at_or_past_its_steps_says_there_is_nothing_to_train(
     assert torch.load(out / "last.pt", weights_only=False)["step"] == 2
 
 
+def test_a_run_resumed_on_another_number_of_processes_says_so(
+    shared_data, tmp_path, caplog
+):
+    # a torchrun run resumed as one process went on with a step of fewer pairs
+    # (and other samples) without a word
+    out = tmp_path / "run"
+    cfg = _one_step(shared_data, max_matches_train=32, trainer__precision="fp32")
+    train(cfg, out, device="cpu")
+    state = torch.load(out / "last.pt", weights_only=False)
+    assert state["world"] == 1
+    state["world"] = 4  # as torchrun --nproc_per_node 4 saves it
+    torch.save(state, out / "last.pt")
+    with caplog.at_level("WARNING"):
+        train(cfg.replace(trainer__max_steps=2), out, device="cpu")
+    assert (
+        f"{out / 'last.pt'} was trained on 4 process(es) and continues on 1: a step "
+        "takes 1 pair(s) instead of 4, at the same learning rate"
+    ) in caplog.text
+
+
 def test_photos_too_small_to_show_anything_are_left_out(shared_data, tmp_path, caplog):
     # a folder of 1x1 icons trained for as long as asked, on flat grey pairs
     import cv2
