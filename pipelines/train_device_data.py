@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.scenes.is_dir():
         from oamatcher_sfm.train.datasets.colmap import scene_folders
 
-        for scene in scene_folders(args.scenes):
+        for scene in scene_folders(args.scenes, "--scenes"):
             k = copy_scene(scene, args.data / "scenes" / scene.name, args.max_side)
             print(f"scene {scene.name}: {k} images")
     size = sum(f.stat().st_size for f in args.data.rglob("*") if f.is_file())

@@ -156,6 +156,7 @@ def colmap_datasets(cfg: TrainConfig) -> tuple[torch.utils.data.Dataset, list[di
             min_shared=data.min_shared,
             min_overlap=data.min_overlap,
         ),
+        flag="--scenes" if cfg.data.scenes else "--data",
     )
     train_ids, val_ids = split_pairs(len(scenes.pairs), cfg.data.val_pairs)
     n_views, n_pairs = len(scenes.views), len(scenes.pairs)

@@ -315,6 +315,29 @@ def test_data_that_is_not_a_folder_is_one_sentence(tmp_path, kind):
         ColmapScenes(data)
 
 
+def test_the_scenes_of_a_mixed_kind_are_named_by_their_option(shared_data, tmp_path):
+    # --kind homography+colmap --scenes S: the sentences about S named --data,
+    # the photo folder of the homography pairs
+    from oamatcher_sfm.train.config import preset
+    from oamatcher_sfm.train.run import build_datasets
+
+    names = _synthetic_model(tmp_path / "scene", points=300)
+    _textured_images(tmp_path / "scene" / "images", names[1:])  # one missing
+    cfg = preset("homography").replace(
+        data__kind="homography+colmap",
+        data__root=str(shared_data / "train_photos"),
+        data__max_side=64,
+    )
+    cases = [
+        (tmp_path / "nowhere", f"--scenes {tmp_path / 'nowhere'} is not a folder"),
+        (tmp_path / "scene", "restore them or point --scenes at the scene"),
+    ]
+    for scenes, says in cases:
+        with pytest.raises(DataError) as err:
+            build_datasets(cfg.replace(data__scenes=str(scenes)))
+        assert says in str(err.value) and "--data" not in str(err.value)
+
+
 def test_a_reconstruct_output_finds_its_recorded_images(tmp_path):
     # `reconstruct --output OUT` writes OUT/sparse/0 and OUT/summary.json with
     # images_dir, and no OUT/images

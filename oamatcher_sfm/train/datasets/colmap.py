@@ -126,13 +126,13 @@ def images_missing(folder: Path) -> str | None:
     )
 
 
-def scene_folders(root: str | Path) -> list[Path]:
+def scene_folders(root: str | Path, flag: str = "--data") -> list[Path]:
     """``root`` itself when it is a scene (:func:`scene_images`), else its
-    sub-folders that are."""
+    sub-folders that are; ``flag``: the option that named ``root``."""
     root = Path(root)
     if not root.is_dir():
         raise DataError(
-            f"--data {root} is not a folder; point it at a scene folder (images/ + "
+            f"{flag} {root} is not a folder; point it at a scene folder (images/ + "
             "sparse model) or a folder of them."
         )
     if scene_images(root) is not None:
@@ -149,7 +149,7 @@ def scene_folders(root: str | Path) -> list[Path]:
     if not scenes:
         raise DataError(
             f"{root} holds no images/ folder and no scene sub-folder with one; "
-            "point --data at a scene (images/ + sparse model), a folder of them "
+            f"point {flag} at a scene (images/ + sparse model), a folder of them "
             "or the --output of `oamatcher-sfm reconstruct`."
         )
     return scenes
@@ -181,8 +181,11 @@ def _warn_other_models(scene: Path, model_dir: Path) -> None:
         )
 
 
-def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
-    """Registered images of ``scene``'s model and ``{point id: xyz}``."""
+def load_views(
+    scene: Path, max_side: int, flag: str = "--data"
+) -> tuple[list[View], dict]:
+    """Registered images of ``scene``'s model and ``{point id: xyz}``; ``flag``
+    names the option of the data folder in the messages."""
     model_dir = find_model(scene)
     _warn_other_models(scene, model_dir)
     rec = read_model(model_dir)
@@ -211,11 +214,13 @@ def load_views(scene: Path, max_side: int) -> tuple[list[View], dict]:
                 points=np.unique(np.asarray(ids, dtype=np.int64)),
             )
         )
-    check_views(views, model_dir, images)
+    check_views(views, model_dir, images, flag)
     return views, xyz
 
 
-def check_views(views: list[View], model_dir: Path, images: Path) -> None:
+def check_views(
+    views: list[View], model_dir: Path, images: Path, flag: str = "--data"
+) -> None:
     """Raise a DataError when an image of the model is not on disk, its pose or
     camera is not finite, or its file does not fit its camera (`check_sizes`).
 
@@ -228,7 +233,7 @@ def check_views(views: list[View], model_dir: Path, images: Path) -> None:
         raise DataError(
             f"{len(missing)} of the {len(views)} images of the COLMAP model "
             f"{model_dir} are not in {images} (first: {missing[0].name}); "
-            "restore them or point --data at the scene the model was made from."
+            f"restore them or point {flag} at the scene the model was made from."
         )
     bad = [v for v in views if not np.isfinite([*v.K.ravel(), *v.T_w2c.ravel()]).all()]
     if bad:
@@ -417,14 +422,21 @@ def undistort(small: np.ndarray, view: View) -> np.ndarray:
 class ColmapScenes:
     """Views, pairs and depths of one or more scene folders (built once)."""
 
-    def __init__(self, root: str | Path, cfg: ColmapDataConfig | None = None):
+    def __init__(
+        self,
+        root: str | Path,
+        cfg: ColmapDataConfig | None = None,
+        flag: str = "--data",
+    ):
+        """``flag``: the option that named ``root``, for the messages."""
         self.cfg = cfg or ColmapDataConfig()
+        self.flag = flag
         if self.cfg.max_side % 8:
             raise ValueError("max_side must be a multiple of 8")
         self.views: list[View] = []
         self.pairs: list[tuple[int, int, float]] = []
-        for scene in scene_folders(root):
-            views, xyz = load_views(scene, self.cfg.max_side)
+        for scene in scene_folders(root, flag):
+            views, xyz = load_views(scene, self.cfg.max_side, flag)
             pairs = covisible_pairs(views, self.cfg.min_shared, self.cfg.min_overlap)
             build_depths(views, xyz, pairs, self.cfg)
             base = len(self.views)
@@ -440,7 +452,7 @@ class ColmapScenes:
             return DataError(
                 f"the COLMAP model under {root} has no 3D points (poses only); "
                 "triangulate it first (`oamatcher-sfm triangulate --reference "
-                "MODEL --images IMAGES --output OUT`) and pass OUT with --data."
+                f"MODEL --images IMAGES --output OUT`) and pass OUT with {self.flag}."
             )
         cfg = self.cfg
         return DataError(
