@@ -1,7 +1,8 @@
 """The training loop: one step, resumable checkpoints, validation, logs, DDP.
 
 ``out_dir`` holds ``last.pt`` (everything needed to resume: model, optimiser,
-schedule, step, config), ``model.pt`` (the model alone, fp32, written by
+schedule, step, config, and the number of processes it ran on), ``model.pt``
+(the model alone, fp32, written by
 :func:`oamatcher_sfm.model.checkpoint.save_checkpoint`: what the Matcher loads),
 ``losses.jsonl`` (one line per ``log_every`` steps: averaged losses, lr, speed)
 and ``val.jsonl`` (one line per validation). Ctrl-C (SIGINT) or SIGTERM ends the
