@@ -3,11 +3,13 @@ split by whitespace, `#` comments: a `#` at the start of a line or after
 whitespace, outside quotes, starts one (`photo#1.jpg` is a name), in every list
 (`strip_comment`).
 
-A name with a space, `#`, a quote or a backslash is written in shell quotes
-(`'a b.jpg' c.jpg`), so every name survives the round trip; names without them
-are written as they are, so the files stay hloc's. Files are written whole or
-not at all (a temporary file beside them, then renamed), so an interrupted run
-never leaves half a list.
+A name the reader would not take back as written (`needs_quotes`: one that
+starts with `#`, or holds whitespace, a quote or a backslash) is written in
+shell quotes (`'a b.jpg' c.jpg`), so every name survives the round trip; all
+others, `photo#1.jpg` among them, are written as they are, so the files stay
+readable by hloc and COLMAP, whose readers split lines at spaces and know no
+quotes. Files are written whole or not at all (a temporary file beside them,
+then renamed), so an interrupted run never leaves half a list.
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from ..errors import DataError
+
+QUOTING = "'\"\\"  # the characters that quote or escape in a list line
 
 
 def check_one_line(names: Iterable[str]) -> None:
@@ -35,15 +39,22 @@ def check_one_line(names: Iterable[str]) -> None:
             )
 
 
+def needs_quotes(name: str) -> bool:
+    """Whether `split_line` would read `name`, written bare, as something else:
+    an empty name, one that starts with `#` (a comment, `strip_comment`), or
+    one that holds whitespace (two fields) or a `QUOTING` character."""
+    return not name or name[0] == "#" or any(c.isspace() or c in QUOTING for c in name)
+
+
 def quote_name(name: str) -> str:
-    """`name` as a field of a list line.
+    """`name` as a field of a list line: as it is, or in shell quotes where it
+    `needs_quotes`.
 
     Raises:
         DataError: `name` holds a line break, which no line can hold.
     """
     check_one_line((name,))
-    plain = name and not any(c.isspace() or c in "#'\"\\" for c in name)
-    return name if plain else shlex.quote(name)
+    return shlex.quote(name) if needs_quotes(name) else name
 
 
 def strip_comment(line: str, quotes: bool = True) -> str:
@@ -61,7 +72,7 @@ def strip_comment(line: str, quotes: bool = True) -> str:
             escaped = c == "\\" and quote == '"'
         elif c == "#" and field_start:
             return line[:k]
-        elif quotes and c in "'\"\\":
+        elif quotes and c in QUOTING:
             quote, escaped = ("", True) if c == "\\" else (c, False)
         field_start = c.isspace() and not (literal or quote or escaped)
     return line

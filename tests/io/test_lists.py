@@ -2,6 +2,7 @@
 
 import os
 
+import pycolmap
 import pytest
 
 from oamatcher_sfm.errors import DataError
@@ -19,11 +20,47 @@ from oamatcher_sfm.io.lists import (
 def test_names_round_trip_through_a_line(tmp_path):
     names = ["plain.jpg", "a b.jpg", "c#1.jpg", "it's.jpg", 'q"x.jpg', "back\\s.jpg"]
     line = " ".join(quote_name(n) for n in names) + "  # a comment\n"
-    assert line.startswith("plain.jpg 'a b.jpg' 'c#1.jpg' ")  # hloc's where it can
+    assert line.startswith("plain.jpg 'a b.jpg' c#1.jpg ")  # hloc's where it can
     assert split_line(line, tmp_path / "f.txt", 1) == names
     assert split_line("   # only a comment", tmp_path / "f.txt", 2) == []
     with pytest.raises(DataError, match="line 3 of .*f.txt cannot be read"):
         split_line("'a b.jpg c.jpg", tmp_path / "f.txt", 3)
+
+
+NAMES = {  # name -> as a list writes it
+    "a#b.jpg": "a#b.jpg",
+    "x/y#1/z#.jpg": "x/y#1/z#.jpg",
+    "é#ü/名前.png": "é#ü/名前.png",
+    "#a.jpg": "'#a.jpg'",
+    "a b.jpg": "'a b.jpg'",
+    "a\tb.jpg": "'a\tb.jpg'",
+    "it's.jpg": "'it'\"'\"'s.jpg'",
+    '"q".jpg': "'\"q\".jpg'",
+    "back\\s.jpg": "'back\\s.jpg'",
+    "dir one/#1 x.jpg": "'dir one/#1 x.jpg'",
+}
+
+
+def test_only_names_the_reader_would_misread_are_quoted(tmp_path):
+    # hloc's and COLMAP's readers split at spaces and know no quotes: every
+    # name holding a `#` was quoted ('a#b.jpg'), which they read as "'a#b.jpg'"
+    from oamatcher_sfm.sfm.images import read_image_list
+    from oamatcher_sfm.sfm.pairs import read_pairs, write_pairs
+    from oamatcher_sfm.sfm.poses import read_poses, read_query_list, write_poses
+
+    assert {n: quote_name(n) for n in NAMES} == NAMES
+    names = list(NAMES)
+    pairs = list(zip(names, names[1:] + names[:1], strict=True))
+    assert read_pairs(write_pairs(tmp_path / "pairs.txt", pairs)) == pairs
+    pose = pycolmap.Rigid3d(pycolmap.Rotation3d([0.1, 0.2, 0.3, 0.9]), [1, 2, 3])
+    poses = read_poses(write_poses(tmp_path / "poses.txt", dict.fromkeys(names, pose)))
+    assert list(poses) == names
+    for name in names:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).touch()
+    write_lines(tmp_path / "list.txt", (quote_name(n) + "\n" for n in names))
+    assert read_image_list(tmp_path / "list.txt", tmp_path) == names
+    assert read_query_list(tmp_path / "list.txt") == (names, {})
 
 
 @pytest.mark.parametrize(
