@@ -18,7 +18,7 @@ try:  # the console script imports this module first: a Ctrl-C there is one word
     from contextlib import contextmanager
 
     from . import __version__
-    from .errors import OAMatcherError
+    from .errors import OAMatcherError, interrupted
     from .options import Command, Parser
 except KeyboardInterrupt:
     print("interrupted", file=sys.stderr)
@@ -88,19 +88,6 @@ def sigterm_as_ctrl_c():
         yield
     finally:
         signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
-
-
-def interrupted(err: BaseException) -> bool:
-    """Whether `err` is a Ctrl-C (or SIGTERM, `sigterm_as_ctrl_c`), or an error
-    raised because of one: an import interrupted in C code fails as an
-    ImportError, which pycolmap's turns into a RuntimeError."""
-    seen: set[int] = set()
-    while err is not None and id(err) not in seen:
-        if isinstance(err, KeyboardInterrupt):
-            return True
-        seen.add(id(err))
-        err = err.__cause__ or err.__context__
-    return False
 
 
 def run_script(main: Callable[[], object]) -> int:

@@ -24,3 +24,26 @@ class CheckpointError(OAMatcherError):
 
 class DataError(OAMatcherError):
     """A dataset, pairs file, model folder or h5 cache that is missing or malformed."""
+
+
+def interrupted(err: BaseException) -> bool:
+    """Whether `err` is a Ctrl-C (or SIGTERM, `cli.sigterm_as_ctrl_c`), or an
+    error raised because of one: an import interrupted in C code fails as an
+    ImportError, which pycolmap's turns into a RuntimeError."""
+    seen: set[int] = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, KeyboardInterrupt):
+            return True
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return False
+
+
+def one_line(err: BaseException) -> str:
+    """`err` in one line, for a summary: the first line of an `OAMatcherError`'s
+    sentence, else of the error's text after its type (`OSError: [Errno 28] ...`)."""
+    lines = str(err).strip().splitlines()
+    first = lines[0] if lines else ""
+    if isinstance(err, OAMatcherError):
+        return first
+    return f"{type(err).__name__}: {first}" if first else type(err).__name__

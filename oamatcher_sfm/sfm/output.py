@@ -9,7 +9,8 @@
   into place at the end (`commit`), so a run that fails before (bad weights,
   no overlap) leaves the previous results as they were.
 - `recorded(output, summary)`: the `Run` a pipeline fills (summary, stage times,
-  staging), closed by `finish_run` however it ends.
+  staging), closed by `finish_run` however it ends: a summary that says
+  `finished`, or where and why it `stopped`.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import DataError, OAMatcherError
+from ..errors import DataError, OAMatcherError, interrupted, one_line
 from ..io.lists import write_text
 
 logger = logging.getLogger(__name__)
@@ -288,10 +289,12 @@ def finish_run(
 
 
 class StageTimer:
-    """Seconds spent in each named stage, for summary.json."""
+    """Seconds spent in each named stage, for summary.json, and the stage an
+    error or interrupt stopped (`stopped_in`)."""
 
     def __init__(self):
         self.times: dict[str, float] = {}
+        self._stopped: tuple[BaseException, str] | None = None
 
     @contextmanager
     def stage(self, name: str):
@@ -299,8 +302,18 @@ class StageTimer:
         logger.info("stage %s", name)
         try:
             yield
+        except BaseException as err:
+            if self._stopped is None or self._stopped[0] is not err:
+                self._stopped = (err, name)  # the innermost stage it left
+            raise
         finally:
             self.times[name] = round(time.perf_counter() - start, 3)
+
+    def stopped_in(self, err: BaseException) -> str | None:
+        """The stage `err` was raised in; None: between stages."""
+        if self._stopped is not None and self._stopped[0] is err:
+            return self._stopped[1]
+        return None
 
 
 @dataclass
@@ -319,16 +332,28 @@ def recorded(
     output: Path, summary: dict, stage: Staging | None = None
 ) -> Iterator[Run]:
     """The `Run` of a pipeline in the locked `output`: its summary says how it ended
-    (`finished`, or the `error` of a failure) and `finish_run` swaps the staged
-    files in (or keeps the previous run) and writes it, whatever happens."""
+    (`finished` true; or false, with where and why it `stopped`, and the `error`
+    of a failure) and `finish_run` swaps the staged files in (or keeps the
+    previous run) and writes it, whatever happens."""
     run = Run(Path(output), summary, stage=stage)
     replacing = finished(output)
     try:
         yield run
         summary["finished"] = True
-    except OAMatcherError as err:
-        summary["error"] = str(err)
+    except BaseException as err:
+        summary.update(finished=False, stopped=stopped(err, run.timer))
+        if not interrupted(err):  # an interrupted run resumes; a failed one is named
+            summary["error"] = (
+                str(err) if isinstance(err, OAMatcherError) else one_line(err)
+            )
         raise
     finally:
         summary["time_s"] = run.timer.times
         finish_run(output, summary, run.stage, replacing)
+
+
+def stopped(err: BaseException, timer: StageTimer) -> dict:
+    """Where and why a run stopped, for its summary: `stage` (None: between
+    stages) and `reason`, "interrupted" (Ctrl-C, SIGTERM) or the error's line."""
+    reason = "interrupted" if interrupted(err) else one_line(err)
+    return {"stage": timer.stopped_in(err), "reason": reason}

@@ -266,3 +266,54 @@ def test_a_run_that_writes_nothing_leaves_no_folder_behind(tmp_path):
     with OutputLock(tmp_path / "mine"):  # a folder it did not make stays
         pass
     assert (tmp_path / "mine").is_dir()
+
+
+def test_an_interrupted_or_failed_run_says_where_and_why_it_stopped(
+    plain, tmp_path, capsys, monkeypatch
+):
+    # summary.json had no `finished` at all, nor the stage or the reason
+    from oamatcher_sfm.sfm import reconstruct as pipeline
+
+    out, verify = tmp_path / "run", pipeline.verify
+
+    def ctrl_c(*args):
+        raise KeyboardInterrupt  # SIGTERM is one too (cli.sigterm_as_ctrl_c)
+
+    def broken(*args):
+        raise RuntimeError("database is locked\n  at colmap::Database")
+
+    monkeypatch.setattr(pipeline, "verify", ctrl_c)
+    assert _reconstruct(capsys, plain, out)[0] == 130
+    s = json.loads((out / "summary.json").read_text())
+    assert s["finished"] is False and "error" not in s  # it resumes
+    assert s["stopped"] == {"stage": "verify", "reason": "interrupted"}
+    assert s["pairs"] == 3 and "match" in s["time_s"]
+    monkeypatch.setattr(pipeline, "verify", broken)
+    with pytest.raises(RuntimeError):
+        _reconstruct(capsys, plain, out)
+    s = json.loads((out / "summary.json").read_text())
+    why = "RuntimeError: database is locked"
+    assert s["finished"] is False and s["error"] == why
+    assert s["stopped"] == {"stage": "verify", "reason": why}
+    monkeypatch.setattr(pipeline, "verify", verify)
+    assert _reconstruct(capsys, plain, out)[0] == 0
+    done = (out / "summary.json").read_text()
+    assert json.loads(done)["finished"] is True and "stopped" not in json.loads(done)
+    # a rerun stopped at once keeps the finished run's summary
+    monkeypatch.setattr(pipeline, "verify", ctrl_c)
+    assert _reconstruct(capsys, plain, out, "--overwrite")[0] == 130
+    assert (out / "summary.json").read_text() == done
+    s = json.loads((out / "summary.failed.json").read_text())
+    assert s["stopped"] == {"stage": "verify", "reason": "interrupted"}
+
+
+def test_a_stop_is_put_in_the_innermost_stage_it_left():
+    from oamatcher_sfm.sfm.output import StageTimer
+
+    timer = StageTimer()
+    with pytest.raises(KeyboardInterrupt) as stop:
+        with timer.stage("mapping"), timer.stage("post_mapping"):
+            raise KeyboardInterrupt
+    assert timer.stopped_in(stop.value) == "post_mapping"
+    assert set(timer.times) == {"mapping", "post_mapping"}
+    assert timer.stopped_in(KeyboardInterrupt()) is None  # raised between stages
