@@ -91,6 +91,24 @@ def test_megadepth_names_missing_depth(tmp_path):
         ds[0]
 
 
+def test_megadepth_an_unreadable_depth_is_one_sentence_and_kept(tmp_path):
+    # a `depth` group read as an empty array (cv2.resize's traceback next), and a
+    # file of junk said no more than h5py's words
+    _fake_megadepth(tmp_path)
+    ds = MegaDepthPairs(tmp_path / "scene.npz", tmp_path, MegaDepthConfig(max_side=80))
+    depth = tmp_path / "depth" / "1.h5"
+    for junk in (b"", b"not an h5!", depth.read_bytes()[:800]):
+        depth.write_bytes(junk)
+        with pytest.raises(DataError, match=r"depth/1.h5 .*: fetch it again") as err:
+            ds[0]
+        assert "\n" not in str(err.value) and depth.read_bytes() == junk
+    for bad in ({"depth/x": 1}, {"depth": np.ones(5)}):  # a group, 1-D
+        with h5py.File(depth, "w") as f:
+            f.update(bad)
+        with pytest.raises(DataError, match="holds no 2-D dataset `depth`"):
+            ds[0]
+
+
 def test_homography_pairs_exact_gt_and_determinism(shared_data):
     photos = list_photos(shared_data / "train_photos", exclude="val")
     assert len(photos) == 400

@@ -49,7 +49,12 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
 
 
 def read_depth(path: Path) -> np.ndarray:
-    """(H, W) float32 depth of a MegaDepth h5 (dataset ``depth``), 0 = unknown."""
+    """(H, W) float32 depth of a MegaDepth h5 (dataset ``depth``), 0 = unknown.
+
+    Raises:
+        DataError: the file is missing, not h5, cut short, or holds no 2-D
+            ``depth`` (a user's data: never moved or deleted).
+    """
     if not path.is_file():
         raise DataError(
             f"depth file {path} does not exist; point --data at the MegaDepth root "
@@ -57,9 +62,15 @@ def read_depth(path: Path) -> np.ndarray:
         )
     try:
         with h5py.File(path, "r") as f:
-            return np.asarray(f["depth"], dtype=np.float32)
-    except (OSError, KeyError) as err:
-        raise DataError(f"cannot read depth file {path} ({err}).") from err
+            depth = f.get("depth")
+            if not isinstance(depth, h5py.Dataset) or depth.ndim != 2:
+                raise ValueError("it holds no 2-D dataset `depth`")
+            return np.asarray(depth, dtype=np.float32)
+    except (OSError, KeyError, RuntimeError, TypeError, ValueError) as err:
+        raise DataError(
+            f"cannot read depth file {path} ({err}); it is cut short or not a "
+            "MegaDepth depth map (an h5 of a 2-D `depth` dataset): fetch it again"
+        ) from err
 
 
 def _fit(size_hw: tuple[int, int], max_side: int) -> tuple[int, int]:
