@@ -18,7 +18,7 @@ try:  # the console script imports this module first: a Ctrl-C there is one word
     from contextlib import contextmanager
 
     from . import __version__
-    from .errors import OAMatcherError, interrupted
+    from .errors import DISK_FULL, DiskFullError, OAMatcherError, interrupted
     from .options import Command, Parser
 except KeyboardInterrupt:
     print("interrupted", file=sys.stderr)
@@ -137,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         return broken_pipe()
     except BaseException as err:
+        if isinstance(err, OSError) and err.errno in DISK_FULL:  # not io/lists'
+            print(f"error: {DiskFullError(err.filename or 'a file')}", file=sys.stderr)
+            return 2
         if not interrupted(err):
             raise
         print(RESUME, file=sys.stderr)

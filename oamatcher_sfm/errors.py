@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 from pathlib import Path
+
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)  # no space left, or over the quota
 
 
 class OAMatcherError(Exception):
@@ -24,6 +27,19 @@ class CheckpointError(OAMatcherError):
 
 class DataError(OAMatcherError):
     """A dataset, pairs file, model folder or h5 cache that is missing or malformed."""
+
+
+class DiskFullError(OAMatcherError):
+    """A file not written because its disk (or the user's quota) is full; what
+    was there before is kept."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        super().__init__(
+            f"the disk is full: {self.path} could not be written (what was there "
+            "is kept); free space or choose another folder, and rerun the same "
+            "command to resume"
+        )
 
 
 def interrupted(err: BaseException) -> bool:

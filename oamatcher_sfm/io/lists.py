@@ -19,7 +19,7 @@ import shlex
 from collections.abc import Iterable
 from pathlib import Path
 
-from ..errors import DataError
+from ..errors import DISK_FULL, DataError, DiskFullError
 
 QUOTING = "'\"\\"  # the characters that quote or escape in a list line
 
@@ -129,13 +129,21 @@ def write_text(path: Path, text: str) -> None:
 
 def write_bytes(path: Path, data: bytes) -> None:
     """Write `data` to `path` whole or not at all (a same-folder temporary file,
-    then `os.replace`), creating the folder."""
+    then `os.replace`), creating the folder.
+
+    Raises:
+        DiskFullError: the disk is full (the file at `path` is kept).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
     try:
         tmp.write_bytes(data)
         os.replace(tmp, path)
+    except OSError as err:
+        if err.errno in DISK_FULL:  # named for `path`, not the temporary file
+            raise DiskFullError(path) from err
+        raise
     finally:
         tmp.unlink(missing_ok=True)
 

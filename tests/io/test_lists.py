@@ -1,11 +1,12 @@
 """Name lists: quoting, atomic writes, and refusing to replace a file."""
 
+import errno
 import os
 
 import pycolmap
 import pytest
 
-from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.errors import DataError, DiskFullError
 from oamatcher_sfm.io.lists import (
     check_new,
     quote_name,
@@ -112,6 +113,54 @@ def test_a_failed_write_leaves_the_old_file_and_no_partial(tmp_path, monkeypatch
         write_text(path, "new\n")
     assert path.read_text() == "a b\nc d\n"
     assert sorted(p.name for p in path.parent.iterdir()) == ["pairs.txt"]
+
+
+def _disk_fills_midway(monkeypatch):
+    """Path.write_bytes writes half its data, then the disk is full."""
+    from pathlib import Path
+
+    def half_then_full(self, data):
+        with open(self, "wb") as f:
+            f.write(data[: len(data) // 2])
+        raise OSError(errno.ENOSPC, "No space left on device", str(self))
+
+    monkeypatch.setattr(Path, "write_bytes", half_then_full)
+
+
+def test_a_full_disk_keeps_the_old_file_and_says_so_in_one_sentence(
+    tmp_path, monkeypatch, capsys
+):
+    # it was OSError's traceback, naming the temporary .partial file
+    import cv2
+    import numpy as np
+
+    from oamatcher_sfm.cli import main
+
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / f"{k}.png"), np.full((90, 120), 40 * k, np.uint8))
+    out = tmp_path / "lists" / "pairs.txt"
+    write_text(out, "0.png 1.png\n")
+    with monkeypatch.context() as full:
+        _disk_fills_midway(full)
+        with pytest.raises(DiskFullError, match=f"the disk is full: {out} could"):
+            write_text(out, "0.png 2.png\n" * 100)
+        argv = ["pairs", "--images", str(tmp_path), "--output", str(out)]
+        assert main([*argv, "--overwrite"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"error: {DiskFullError(out)}"] and "rerun the same" in err[0]
+    assert out.read_text() == "0.png 1.png\n"
+    assert sorted(p.name for p in out.parent.iterdir()) == ["pairs.txt"]
+    assert main([*argv, "--overwrite"]) == 0  # space freed: the same command
+    assert out.read_text().splitlines() == ["0.png 1.png", "0.png 2.png", "1.png 2.png"]
+    # a full disk met by another writer (a log line) is the same sentence
+    from oamatcher_sfm.sfm import pairs
+
+    def log_line(*args):
+        raise OSError(errno.ENOSPC, "No space left on device", "run.log")
+
+    monkeypatch.setattr(pairs, "write_pairs", log_line)
+    assert main([*argv, "--overwrite"]) == 2
+    assert capsys.readouterr().err.endswith(f"error: {DiskFullError('run.log')}\n")
 
 
 def test_an_existing_file_is_replaced_only_when_asked(tmp_path):
