@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import DataError
 from ..io.align import RefineConfig, kept_matches, refine_images
 from ..io.geometry import ImagePoints, scale_points
-from ..io.h5 import names_to_pair, open_raw, set_aside_unreadable
+from ..io.h5 import check_space, names_to_pair, open_raw, set_aside_unreadable
 from ..io.images import image_file_digest, read_image, to_gray_float
 from ..io.lists import write_text
 from ..matcher import AS_GIVEN, PairMatcher, make_matcher, matcher_signature
@@ -274,6 +274,9 @@ def cache_signature(
     return f"{signature or matcher_signature(matcher)} | resize {asdict(resize)}"
 
 
+CACHED_ARRAYS = ("keypoints0", "keypoints1", "scores", "overlap_mask0", "overlap_mask1")
+
+
 class MatchCache:
     """The h5 match cache of one evaluation run (a context manager), which holds
     the lock of its folder (`OutputLock`) while open: one run at a time writes
@@ -337,6 +340,8 @@ class MatchCache:
     def write(self, key: str, result: dict[str, Any]) -> None:
         """Write one pair whole (with the digests of its files, ``digests``, when
         given), then flag it complete (safe against interruption)."""
+        arrays = [np.asarray(v) for k, v in result.items() if k in CACHED_ARRAYS]
+        check_space(self.path, sum(a.nbytes for a in arrays))
         if key in self.file:
             del self.file[key]
         group = self.file.create_group(key)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from urllib.parse import quote
@@ -31,9 +32,13 @@ from urllib.parse import quote
 import h5py
 import numpy as np
 
-from ..errors import DataError
+from ..errors import DataError, DiskFullError
 
 logger = logging.getLogger(__name__)
+
+# free space kept on the disk of an h5 file being written: HDF5's own blocks, and
+# the summary and lists the run writes after a stop
+MIN_FREE_BYTES = 32 * 2**20
 
 
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
@@ -78,6 +83,20 @@ def _open(path: Path, mode: str) -> h5py.File:
             f"cannot open h5 file {path} ({err}); it may be truncated by an "
             "interrupted run: delete it and run again"
         ) from err
+
+
+def check_space(path: Path, nbytes: int = 0) -> None:
+    """Stop before an h5 write of `nbytes` to `path` that its disk may not hold
+    (less than `nbytes + MIN_FREE_BYTES` free): HDF5 that runs out of space
+    while writing ends the process (a segfault in `flush`), with no sentence, no
+    summary and the lock left; stopped here, the pairs written so far are kept
+    for the rerun.
+
+    Raises:
+        DiskFullError: less is free.
+    """
+    if shutil.disk_usage(Path(path).parent).free < nbytes + MIN_FREE_BYTES:
+        raise DiskFullError(path)
 
 
 def _refuse_held(path: Path, err: OSError) -> None:
@@ -189,13 +208,18 @@ def write_raw(  # noqa: PLR0913 (sfm/match.py passes seven by position)
     `identity`: the two images' sha256 and the matcher's signature; `turn`: the
     searches' (quarter turns of image 1, F-RANSAC inliers), see `raw_turns`.
     """
+    arrays = {
+        "keypoints0": np.asarray(keypoints0, np.float32),
+        "keypoints1": np.asarray(keypoints1, np.float32),
+        "scores": np.asarray(scores, np.float32),
+    }
+    check_space(Path(f.filename), sum(a.nbytes for a in arrays.values()))
     key = raw_key(name0, name1)
     if key in f:
         del f[key]  # incomplete, or made from other images or another matcher
     g = f.create_group(key)
-    g.create_dataset("keypoints0", data=np.asarray(keypoints0, np.float32))
-    g.create_dataset("keypoints1", data=np.asarray(keypoints1, np.float32))
-    g.create_dataset("scores", data=np.asarray(scores, np.float32))
+    for name, array in arrays.items():
+        g.create_dataset(name, data=array)
     g.attrs["name0"], g.attrs["name1"] = name0, name1
     g.attrs["hash0"], g.attrs["hash1"], g.attrs["matcher"] = identity
     if turn is not None:
@@ -251,6 +275,7 @@ def raw_resize(path: Path) -> int | None:
 def set_raw_resize(path: Path, resize: int) -> None:
     """Record the longer side the pairs of the raw cache at `path` were matched
     at (0: as stored)."""
+    check_space(path)
     with _open(path, "a") as f:
         f.attrs[RESIZE_ATTR] = resize
 
@@ -261,6 +286,7 @@ def open_raw(path: Path, signature: str | None = None) -> h5py.File:
     Raises:
         DataError: the cache was made by a matcher with other settings.
     """
+    check_space(path)
     f = _open(path, "a")
     if signature is not None:
         old = f.attrs.get("matcher")
@@ -339,6 +365,7 @@ def merge_raw_shards(shards: list[Path], dest: Path) -> Path:
             f"the shards {[str(s) for s in shards]} were matched with different "
             "matcher settings; rerun them with the same options"
         )
+    check_space(dest, sum(shard.stat().st_size for shard in shards))
     with _open(dest, "a") as out:
         if signatures:
             out.attrs["matcher"] = signatures.pop()
@@ -436,6 +463,8 @@ def write_hloc(output: Path, merged, sizes: Mapping[str, tuple[int, int]]) -> No
         s0 = np.zeros(len(m0), np.float32)
         m0[m[:, 0]], s0[m[:, 0]] = m[:, 1], s
         out[(a, b)] = (m0, s0)
+    points = sum(len(k) for k in merged.keypoints.values())
+    check_space(final[0], 12 * points + 6 * sum(len(m0) for m0, _ in out.values()))
     try:
         write_features(
             partial[0],

@@ -122,3 +122,56 @@ def test_a_name_with_a_line_break_is_refused_not_written_unreadable(tmp_path):
     with pytest.raises(DataError, match=r"'b\\nc.jpg' holds a line break"):
         write_pairs(path, [("a.jpg", "b\nc.jpg")])
     assert not path.exists()
+
+
+def _disk_with(monkeypatch, free: int) -> None:
+    """The disk of every h5 file written has `free` bytes left."""
+    import shutil
+
+    usage = shutil.disk_usage("/")
+    monkeypatch.setattr(h5.shutil, "disk_usage", lambda _: usage._replace(free=free))
+
+
+def test_a_cache_on_a_full_disk_stops_whole_and_the_rerun_resumes(
+    tmp_path, monkeypatch
+):
+    # HDF5 out of space mid-write ended the process (a segfault in flush): no
+    # sentence, no summary, the lock left
+    from types import SimpleNamespace
+
+    from oamatcher_sfm.errors import DiskFullError
+    from oamatcher_sfm.eval.export import MatchCache
+
+    raw, k = tmp_path / "raw_matches.h5", np.zeros((1000, 2))  # 20 kB a pair
+    with h5.open_raw(raw, "sig") as f:
+        h5.write_raw(f, "a", "b", k, k, np.ones(1000))
+        with monkeypatch.context() as full:
+            _disk_with(full, h5.MIN_FREE_BYTES + 19_999)
+            with pytest.raises(DiskFullError, match=f"disk is full: {raw} could"):
+                h5.write_raw(f, "b", "c", k, k, np.ones(1000))
+            _disk_with(full, h5.MIN_FREE_BYTES - 1)
+            with pytest.raises(DiskFullError, match="raw_matches.h5 could not"):
+                h5.open_raw(raw, "sig")
+    assert set(h5.raw_done(raw)) == {h5.raw_key("a", "b")}  # b c: never begun
+    with h5.open_raw(raw, "sig") as f:  # space freed: the rerun goes on
+        h5.write_raw(f, "b", "c", k, k, np.ones(1000))
+    assert len(h5.raw_done(raw)) == 2
+    # hloc's files: the old pair is kept whole, no partial file left
+    merged = SimpleNamespace(
+        keypoints={"a": k, "b": k}, scores={"a": np.ones(1000), "b": np.ones(1000)}
+    )
+    merged.matches = {("a", "b"): (np.array([[0, 1]]), np.ones(1))}
+    sizes = {"a": (640, 480), "b": (640, 480)}
+    h5.write_hloc(tmp_path, merged, sizes)
+    before = {n: (tmp_path / n).read_bytes() for n in ("features.h5", "matches.h5")}
+    with monkeypatch.context() as full:
+        _disk_with(full, h5.MIN_FREE_BYTES + 10_000)  # 2000 keypoints: 24 kB
+        with pytest.raises(DiskFullError, match="features.h5 could not be written"):
+            h5.write_hloc(tmp_path, merged, sizes)
+        with MatchCache(tmp_path / "eval" / "matches.h5", "sig") as cache:
+            result = {"keypoints0": k, "keypoints1": k, "scores": np.ones(1000)}
+            with pytest.raises(DiskFullError, match="eval/matches.h5 could not"):
+                cache.write("a_b", result | {"time_s": 1, "size0": (4, 3)})
+            assert "a_b" not in cache
+    assert {n: (tmp_path / n).read_bytes() for n in before} == before
+    assert not list(tmp_path.glob(".*partial"))
