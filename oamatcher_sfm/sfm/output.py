@@ -275,7 +275,9 @@ def finish_run(
     output: Path, summary: dict, staging: Staging | None, replacing: bool
 ) -> None:
     """Swap the staged files in (a finished run, or nothing to protect), else drop
-    them and keep the previous run; then write the summary beside it."""
+    them and keep the previous run; then write the summary beside it (as
+    summary.failed.json when the previous run is kept; the one of an earlier
+    failed rerun is removed once summary.json is replaced)."""
     done = bool(summary.get("finished"))
     keep = done or not replacing
     if staging is not None and keep:
@@ -286,6 +288,8 @@ def finish_run(
     if not keep:
         logger.warning("the previous run in %s is kept (see %s)", output, name)
     write_summary(output, summary, name)
+    if keep:  # a failed rerun's summary, of a run this one has replaced
+        (Path(output) / "summary.failed.json").unlink(missing_ok=True)
 
 
 class StageTimer:

@@ -305,6 +305,10 @@ def test_an_interrupted_or_failed_run_says_where_and_why_it_stopped(
     assert (out / "summary.json").read_text() == done
     s = json.loads((out / "summary.failed.json").read_text())
     assert s["stopped"] == {"stage": "verify", "reason": "interrupted"}
+    # a rerun that finishes: the failed rerun's summary goes (it stayed, beside)
+    monkeypatch.setattr(pipeline, "verify", verify)
+    assert _reconstruct(capsys, plain, out, "--overwrite")[0] == 0
+    assert not (out / "summary.failed.json").exists()
 
 
 def test_a_stop_is_put_in_the_innermost_stage_it_left():
