@@ -95,7 +95,12 @@ def check_space(path: Path, nbytes: int = 0) -> None:
     Raises:
         DiskFullError: less is free.
     """
-    if shutil.disk_usage(Path(path).parent).free < nbytes + MIN_FREE_BYTES:
+    folder = Path(path).parent
+    while not folder.is_dir() and folder != folder.parent:
+        folder = folder.parent  # a cache whose folder is not made yet
+    usage = shutil.disk_usage(folder)
+    # a file system that reports no size at all (some FUSE mounts) is not judged
+    if usage.total and usage.free < nbytes + MIN_FREE_BYTES:
         raise DiskFullError(path)
 
 

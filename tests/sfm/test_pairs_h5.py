@@ -175,3 +175,17 @@ def test_a_cache_on_a_full_disk_stops_whole_and_the_rerun_resumes(
             assert "a_b" not in cache
     assert {n: (tmp_path / n).read_bytes() for n in before} == before
     assert not list(tmp_path.glob(".*partial"))
+
+
+def test_free_space_is_judged_only_where_the_disk_reports_a_size(tmp_path, monkeypatch):
+    # some FUSE mounts report 0 bytes of 0: check_space refused every run there;
+    # a cache in a folder not made yet raised FileNotFoundError
+    import shutil
+
+    usage = shutil.disk_usage("/")
+    monkeypatch.setattr(
+        h5.shutil, "disk_usage", lambda _: usage._replace(total=0, used=0, free=0)
+    )
+    h5.check_space(tmp_path / "raw_matches.h5", 10**6)  # no size: not judged
+    monkeypatch.setattr(h5.shutil, "disk_usage", shutil.disk_usage)
+    h5.check_space(tmp_path / "not" / "made" / "raw_matches.h5")
