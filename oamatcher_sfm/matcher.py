@@ -39,7 +39,7 @@ from .io.geometry import (
 from .io.images import read_image, resize_max_side, shrink, to_gray_float
 from .io.masks import ignored_cells
 from .model.checkpoint import load_checkpoint, tensor_digest
-from .model.config import preset
+from .model.config import PRESETS, preset
 from .model.oamatcher import MatchOptions, OAMatcher
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "oamatcher_default.pt"
@@ -87,6 +87,12 @@ class MatcherConfig:
     # pipelines take (`make_matcher`), since they refine in the stored photos.
     photo_refine: bool = True
 
+    def __post_init__(self) -> None:
+        # Refused here, where the bad value is typed, not deep inside a match.
+        check_config(self)
+        scales = tuple(float(r) for r in self.scale_search)
+        object.__setattr__(self, "scale_search", scales)  # a list keys caches alike
+
 
 def check_intensities(gray: np.ndarray, dtype: np.dtype) -> None:
     """Raises ValueError, in one sentence, for an image (``gray``, from an array of
@@ -108,14 +114,18 @@ def check_intensities(gray: np.ndarray, dtype: np.dtype) -> None:
 INTENSITY_SLACK = 1e-3
 
 
-def check_ranges(conf: MatcherConfig) -> None:
-    """Raises ValueError, in one sentence, for a `MatcherConfig` number with which
-    matching would find nothing (a longer side under 8 pixels: one padded cell; a
-    threshold above 1) or not run (a batch size under 1)."""
+def check_config(conf: MatcherConfig) -> None:
+    """Raises ValueError, in one sentence naming the option, for a `MatcherConfig`
+    value of the wrong type or one with which matching would find nothing (a
+    longer side under 8 pixels: one padded cell; a threshold outside [0, 1]) or
+    not run (a batch size under 1, an unknown precision, preset or device)."""
+    _check_types(conf)
     if conf.resize_max is not None and conf.resize_max < 8:
         raise ValueError(
             f"resize_max {conf.resize_max}: give None (as given) or at least 8"
         )
+    if conf.pad_multiple < 8 or conf.pad_multiple % 8:
+        raise ValueError(f"pad_multiple {conf.pad_multiple}: give a multiple of 8")
     if conf.threshold is not None and not 0 <= conf.threshold <= 1:
         raise ValueError(
             f"threshold {conf.threshold}: give None (the checkpoint's) or a "
@@ -123,17 +133,74 @@ def check_ranges(conf: MatcherConfig) -> None:
         )
     if conf.batch_size < 1:
         raise ValueError(f"batch_size {conf.batch_size}: give at least 1")
+    if conf.max_matches is not None and conf.max_matches < 1:
+        raise ValueError(f"max_matches {conf.max_matches}: give None or at least 1")
+    bad = bad_scales(conf.scale_search)
+    if bad:
+        raise ValueError(
+            f"scale_search {bad}: give relative scales in [1/8, 8] other than 1"
+        )
+    if conf.precision not in PRECISIONS:
+        raise ValueError(f"precision {conf.precision!r}: use {', '.join(PRECISIONS)}")
+    if conf.preset not in PRESETS:
+        raise ValueError(f"preset {conf.preset!r}: use {', '.join(PRESETS)}")
+    check_device_name(conf.device)
+
+
+# the MatcherConfig fields of whole numbers -> whether they also take None
+WHOLE_NUMBERS = {
+    "resize_max": True,
+    "pad_multiple": False,
+    "batch_size": False,
+    "max_matches": True,
+}
+SWITCHES = ("refine", "rectify", "photo_refine")  # the fields of True / False
+
+
+def _check_types(conf: MatcherConfig) -> None:
+    """Raises ValueError for a `MatcherConfig` field of the wrong type (a float or
+    a string where a whole number goes, a string threshold, a lone scale)."""
+    for name, none_ok in WHOLE_NUMBERS.items():
+        value = getattr(conf, name)
+        if not (_is_int(value) or (none_ok and value is None)):
+            also = " or None" if none_ok else ""
+            raise ValueError(f"{name} {value!r}: give a whole number{also}")
+    if conf.threshold is not None and not _is_real(conf.threshold):
+        raise ValueError(f"threshold {conf.threshold!r}: give a number or None")
+    scales = conf.scale_search
+    if not isinstance(scales, tuple | list) or not all(map(_is_real, scales)):
+        raise ValueError(
+            f"scale_search {scales!r}: give a tuple of relative scales, e.g. (0.5, 2)"
+        )
+    for name in SWITCHES:
+        if not isinstance(getattr(conf, name), bool):
+            raise ValueError(f"{name} {getattr(conf, name)!r}: give True or False")
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool)
+
+
+def _is_real(value: object) -> bool:
+    return _is_int(value) or isinstance(value, float | np.floating)
+
+
+def check_device_name(name: object) -> None:
+    """Raises ValueError, in one sentence, for a device that is not auto, cpu or
+    cuda[:i] (the devices the matcher runs on)."""
+    kind, _, index = name.partition(":") if isinstance(name, str) else ("", "", "")
+    if name in ("auto", "cpu") or (kind == "cuda" and (not index or index.isdigit())):
+        return
+    raise ValueError(f"device {name!r}: use auto, cpu or cuda[:i]")
 
 
 def _pick_device(name: str) -> torch.device:
     """The torch device of `MatcherConfig.device`; ValueError, in one sentence, for
     a name torch does not know or a GPU this machine does not have."""
+    check_device_name(name)
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise ValueError(f"device {name!r}: use auto, cpu or cuda[:i]") from None
+    device = torch.device(name)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(
             f"device {name!r}: this machine has no CUDA GPU that torch can use; "
@@ -166,24 +233,6 @@ class Matcher:
         model: OAMatcher | None = None,
     ):
         self.conf = conf if conf is not None else MatcherConfig()
-        if self.conf.pad_multiple % 8:
-            raise ValueError(
-                f"pad_multiple {self.conf.pad_multiple} is not a multiple of 8"
-            )
-        if self.conf.max_matches is not None and self.conf.max_matches < 1:
-            raise ValueError(
-                f"max_matches {self.conf.max_matches}: give None or at least 1"
-            )
-        bad = bad_scales(self.conf.scale_search)
-        if bad:
-            raise ValueError(
-                f"scale_search {bad}: give relative scales in [1/8, 8] other than 1"
-            )
-        if self.conf.precision not in PRECISIONS:
-            raise ValueError(
-                f"precision '{self.conf.precision}': use {', '.join(PRECISIONS)}"
-            )
-        check_ranges(self.conf)
         self.device = _pick_device(device if device != "auto" else self.conf.device)
         if model is None:
             model = self._load(weights)

@@ -162,7 +162,7 @@ def test_max_matches_keeps_the_most_confident_coarse_matches():
     full0 = {tuple(k) for k in full["keypoints0"].tolist()}
     assert {tuple(k) for k in capped["keypoints0"].tolist()} <= full0
     with pytest.raises(ValueError, match="max_matches"):
-        Matcher(model=tiny_model(), conf=replace(conf, max_matches=0))
+        replace(conf, max_matches=0)
 
 
 def test_scale_search_matches_across_a_scale_change(shared_data):
@@ -193,7 +193,7 @@ def test_scale_search_matches_across_a_scale_change(shared_data):
     assert "scale_search" not in plain.signature()  # old caches stay valid
     for bad in ((1.0,), (16.0,), (0.0,)):
         with pytest.raises(ValueError, match="scale_search"):
-            Matcher(conf=replace(conf, scale_search=bad), device="cpu")
+            replace(conf, scale_search=bad)
 
 
 def test_rectify_matches_across_a_strong_tilt(tilted_photo):
@@ -303,9 +303,51 @@ def test_config_values_that_would_match_nothing_are_refused(changed, named):
     # Unchecked, resize_max -5 shrank every image to one pixel and threshold 1.5
     # kept no match (both silently: zero matches), and batch_size 0 failed in
     # range() deep in match_pairs.
-    conf = replace(MatcherConfig(precision="fp32"), **changed)
     with pytest.raises(ValueError, match=named):
-        Matcher(conf=conf, device="cpu", model=tiny_model())
+        replace(MatcherConfig(precision="fp32"), **changed)
+
+
+@pytest.mark.parametrize(
+    ("changed", "named"),
+    [
+        ({"max_matches": 2.5}, "max_matches 2.5: give a whole number or None"),
+        ({"max_matches": "10"}, "max_matches '10': give a whole number"),
+        ({"max_matches": True}, "max_matches True: give a whole number"),
+        ({"resize_max": 100.5}, "resize_max 100.5: give a whole number"),
+        ({"resize_max": "840"}, "resize_max '840': give a whole number"),
+        ({"batch_size": 1.5}, "batch_size 1.5: give a whole number"),
+        ({"pad_multiple": 0}, "pad_multiple 0: give a multiple of 8"),
+        ({"pad_multiple": -8}, "pad_multiple -8: give a multiple of 8"),
+        ({"threshold": "0.2"}, "threshold '0.2': give a number or None"),
+        ({"threshold": float("nan")}, "threshold nan"),
+        ({"scale_search": 0.5}, "scale_search 0.5: give a tuple of relative scales"),
+        ({"scale_search": ("a",)}, "scale_search \\('a',\\): give a tuple"),
+        ({"scale_search": (0.5, 1.0)}, "scale_search \\[1.0\\]"),
+        ({"precision": "fp16"}, "precision 'fp16': use auto, fp32, bf16"),
+        ({"preset": "nope"}, "preset 'nope': use paper, small"),
+        ({"refine": "no"}, "refine 'no': give True or False"),
+        ({"photo_refine": None}, "photo_refine None: give True or False"),
+        ({"device": "mps"}, "device 'mps': use auto, cpu or cuda"),
+        ({"device": "cuda:x"}, "device 'cuda:x': use auto, cpu or cuda"),
+    ],
+)
+def test_config_values_of_the_wrong_kind_are_refused_when_the_config_is_made(
+    changed, named
+):
+    # Each used to pass MatcherConfig and Matcher and fail, if at all, at match
+    # time (max_matches 2.5 and batch_size 1.5 in torch / range(), pad_multiple 0
+    # by dividing by zero), or went on with a wrong meaning (refine='no' is
+    # truthy), or raised a bare TypeError ('840' < 8) or torch's RuntimeError
+    # (mps) from deep inside the model.
+    with pytest.raises(ValueError, match=named):
+        MatcherConfig(**changed)
+
+
+def test_a_list_of_scales_is_the_tuple_of_the_same_scales():
+    # the signature (the cache key) must not tell [0.5] from (0.5,)
+    assert MatcherConfig(scale_search=[0.5, 2]).scale_search == (0.5, 2.0)
+    with pytest.raises(ValueError, match="device 'mps': use auto, cpu or cuda"):
+        Matcher(device="mps", model=tiny_model())
 
 
 def test_config_values_at_the_edges_of_their_ranges_match():
