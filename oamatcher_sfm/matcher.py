@@ -110,6 +110,39 @@ def check_intensities(gray: np.ndarray, dtype: np.dtype) -> None:
         )
 
 
+def image_array(image: object) -> np.ndarray:
+    """The pixels of a `Matcher` input: a path's (`read_image`), an array's (or
+    a tensor's, a list's). Raises ValueError, in one sentence, for anything else:
+    no numbers, or not (H, W), (H, W, 1), RGB (H, W, 3) or RGBA (H, W, 4) with
+    H, W >= 8 (torch's channels-first layout named)."""
+    if isinstance(image, str | Path):
+        return read_image(image)
+    if isinstance(image, torch.Tensor):
+        image = image.detach().cpu().numpy()
+    array = np.asarray(image)
+    if array.dtype.kind not in "biuf":  # bool, int, unsigned, float
+        raise ValueError(
+            f"image of type {type(image).__name__} ({array.dtype}): give a path or "
+            "an array of numbers"
+        )
+    image, shape = array, array.shape
+    if image.ndim == 3 and shape[2] not in CHANNELS and shape[0] in CHANNELS:
+        raise ValueError(
+            f"image of shape {shape} is channels-first; give (H, W, C), e.g. "
+            "np.moveaxis(image, 0, -1)"
+        )
+    if image.ndim not in (2, 3) or min(shape[:2]) < 8 or shape[2:3] not in SIDES:
+        raise ValueError(
+            f"image of shape {shape}: give (H, W), (H, W, 1), RGB (H, W, 3) or "
+            "RGBA (H, W, 4), with H and W at least 8"
+        )
+    return image
+
+
+CHANNELS = (1, 3, 4)  # gray, RGB, RGBA
+SIDES = ((), *((c,) for c in CHANNELS))  # shape[2:3] of the images taken
+
+
 # resampling (area, linear) can overshoot [0, 1] by rounding
 INTENSITY_SLACK = 1e-3
 
@@ -284,13 +317,7 @@ class Matcher:
     def _prepare(
         self, image: ImageInput, mask: np.ndarray | None = None
     ) -> dict[str, Any]:
-        if isinstance(image, str | Path):
-            image = read_image(image)
-        image = np.asarray(image)
-        if image.ndim not in (2, 3) or min(image.shape[:2]) < 8:
-            raise ValueError(
-                f"image of shape {image.shape}: need (H, W[, 3]), H, W >= 8"
-            )
+        image = image_array(image)
         photo = to_gray_float(image)
         check_intensities(photo, image.dtype)
         h0, w0 = photo.shape
@@ -387,8 +414,8 @@ class Matcher:
         mask0: np.ndarray | None = None,
         mask1: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
-        """Match two images (paths or (H, W[, 3]) arrays, uint8 or float in [0, 1]);
-        ``mask0``, ``mask1`` as in :meth:`extract`.
+        """Match two images (paths or arrays, `image_array`: uint8, uint16, bool
+        or float in [0, 1]); ``mask0``, ``mask1`` as in :meth:`extract`.
 
         Returns ``keypoints0``, ``keypoints1`` (M, 2) float32 in original
         pixels (``keypoints1`` refined in the images with ``photo_refine``),

@@ -370,6 +370,38 @@ def test_a_device_this_machine_lacks_is_named_in_one_sentence():
         Matcher(device="gpu", model=tiny_model())
 
 
+@pytest.mark.parametrize(
+    ("image", "named"),
+    [
+        (np.zeros((40, 50, 2), np.uint8), r"shape \(40, 50, 2\): give \(H, W\)"),
+        (np.zeros((40, 50, 5), np.uint8), r"shape \(40, 50, 5\): give \(H, W\)"),
+        (torch.zeros(3, 40, 50), r"\(3, 40, 50\) is channels-first.*moveaxis"),
+        (None, r"type NoneType \(object\): give a path or an array of numbers"),
+        (b"a.jpg", r"type bytes \(\|S5\): give a path or an array"),
+        (np.zeros((40, 50), np.complex64), r"type ndarray \(complex64\)"),
+        (np.zeros((7, 50), np.uint8), r"shape \(7, 50\).*H and W at least 8"),
+    ],
+)
+def test_inputs_that_are_not_images_are_named_in_one_sentence(image, named):
+    # A 2- or 5-channel array used to reach cv2.cvtColor (an OpenCV error of
+    # template arguments); None or bytes were read as 'image of shape ()'.
+    m = Matcher(conf=MatcherConfig(precision="fp32"), device="cpu", model=tiny_model())
+    with pytest.raises(ValueError, match=named):
+        m.match(image, _images()[0])
+
+
+def test_tensors_and_lists_of_pixels_match_as_their_arrays():
+    conf = MatcherConfig(resize_max=64, threshold=0.0, precision="fp32")
+    m = Matcher(conf=conf, device="cpu", model=tiny_model())
+    a, b = _images()
+    want = m.match(a, b)
+    assert len(want["keypoints0"]) > 0
+    as_tensors = torch.from_numpy(a), torch.from_numpy(b).requires_grad_()
+    for got in (m.match(*as_tensors), m.match(a, b.tolist())):
+        np.testing.assert_array_equal(got["keypoints0"], want["keypoints0"])
+        np.testing.assert_array_equal(got["keypoints1"], want["keypoints1"])
+
+
 def test_images_with_nan_or_0_to_255_floats_are_refused():
     # Both used to come back as zero matches (NaN spreads over every cell) or as
     # matches of an input the network was not trained on, with no word why.
