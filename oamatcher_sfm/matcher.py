@@ -143,6 +143,17 @@ CHANNELS = (1, 3, 4)  # gray, RGB, RGBA
 SIDES = ((), *((c,) for c in CHANNELS))  # shape[2:3] of the images taken
 
 
+def is_blank(gray: np.ndarray) -> bool:
+    """Whether an image (gray, in [0, 1]) has no texture at all: all its pixels
+    within `BLANK_RANGE`. The network still finds a few matches in such an image,
+    near its borders (from where the padding is), which nothing in it supports:
+    a blank image gets none."""
+    return float(gray.max() - gray.min()) < BLANK_RANGE
+
+
+BLANK_RANGE = 0.5 / 255  # under half a grey level of 8 bits
+
+
 # resampling (area, linear) can overshoot [0, 1] by rounding
 INTENSITY_SLACK = 1e-3
 
@@ -331,6 +342,7 @@ class Matcher:
             "size": (w0, h0),
             "scale": scale,
             "base_scale": scale,
+            "blank": is_blank(photo),
             "ignore": mask,
             "photo": photo if self.conf.photo_refine else None,
         }
@@ -364,9 +376,9 @@ class Matcher:
 
         Returns ``coarse`` (1, h, w, C), ``fine`` (1, C_f, 4h, 4w) tensors,
         ``mask`` (1, h, w) bool (unpadded cells), ``size`` (W, H) of the
-        original image, ``scale`` (sx, sy) of the resize and ``features_of``,
-        the weights and precision that computed them (:meth:`match_features`
-        takes only its own).
+        original image, ``scale`` (sx, sy) of the resize, ``blank`` (`is_blank`:
+        no matches) and ``features_of``, the weights and precision that computed
+        them (:meth:`match_features` takes only its own).
         """
         p = self._prepare(image, mask)
         images, masks = self._batch([p])
@@ -376,6 +388,7 @@ class Matcher:
             "mask": masks,
             "size": p["size"],
             "scale": p["scale"],
+            "blank": p["blank"],
             "features_of": self._features_of,
         }
 
@@ -535,6 +548,8 @@ class Matcher:
     @staticmethod
     def _to_numpy(out, k: int, p0: dict[str, Any], p1: dict[str, Any]):
         sel = out["batch_indexes"] == k
+        if p0.get("blank") or p1.get("blank"):
+            sel = torch.zeros_like(sel)  # the network's guesses from padding alone
         res = {}
         for name, p in (("0", p0), ("1", p1)):
             kp = out["keypoints" + name][sel].float().cpu().numpy()

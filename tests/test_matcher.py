@@ -402,6 +402,25 @@ def test_tensors_and_lists_of_pixels_match_as_their_arrays():
         np.testing.assert_array_equal(got["keypoints1"], want["keypoints1"])
 
 
+def test_a_blank_image_gets_no_matches_with_every_key():
+    # The network matched a uniform grey image against itself (17 matches with the
+    # shipped weights) and against a photo (8), all near the bottom-left border.
+    conf = MatcherConfig(resize_max=64, threshold=0.0, precision="fp32")
+    m = Matcher(conf=conf, device="cpu", model=tiny_model())
+    a, b = _images()
+    grey = np.full((60, 90), 128, np.uint8)
+    assert len(m.match(a, a)["keypoints0"]) > 0
+    for pair in ((grey, grey), (grey, a), (b, np.zeros((40, 40, 3)))):
+        outs = m.match(*pair), m.match_features(*map(m.extract, pair))
+        for out in outs:
+            assert out["keypoints0"].shape == out["keypoints1"].shape == (0, 2)
+            assert out["keypoints0"].dtype == out["keypoints1"].dtype == np.float32
+            assert out["confidence"].shape == (0,)
+            assert out["confidence"].dtype == np.float32
+            assert out["overlap_mask0"].dtype == bool
+            assert out["overlap_mask0"].ndim == out["overlap_mask1"].ndim == 2
+
+
 def test_images_with_nan_or_0_to_255_floats_are_refused():
     # Both used to come back as zero matches (NaN spreads over every cell) or as
     # matches of an input the network was not trained on, with no word why.
