@@ -143,6 +143,28 @@ CHANNELS = (1, 3, 4)  # gray, RGB, RGBA
 SIDES = ((), *((c,) for c in CHANNELS))  # shape[2:3] of the images taken
 
 
+def mask_array(mask: object, shape: tuple[int, int]) -> np.ndarray | None:
+    """A `Matcher` mask (an array, tensor or list; True or nonzero = ignore) as
+    (H, W) bool, None for None. Raises ValueError, in one sentence, for a mask
+    that is not of the image's ``shape`` (H, W) or not of numbers.
+
+    Nonzero, not the values: a 0 / 255 mask (as read from a mask file) would
+    otherwise weigh each masked pixel 255 times and ignore every cell it touches.
+    """
+    if mask is None:
+        return None
+    if isinstance(mask, torch.Tensor):
+        mask = mask.detach().cpu().numpy()
+    array = np.asarray(mask)
+    if array.shape != shape or array.dtype.kind not in "biuf":
+        h, w = shape
+        raise ValueError(
+            f"mask of shape {array.shape} ({array.dtype}) for an image {h}x{w}: "
+            "give an (H, W) array of the image's size, True or nonzero = ignore"
+        )
+    return array != 0
+
+
 def is_blank(gray: np.ndarray) -> bool:
     """Whether an image (gray, in [0, 1]) has no texture at all: all its pixels
     within `BLANK_RANGE`. The network still finds a few matches in such an image,
@@ -333,8 +355,7 @@ class Matcher:
         check_intensities(photo, image.dtype)
         h0, w0 = photo.shape
         gray, scale = resize_max_side(photo, self.conf.resize_max)
-        if mask is not None and np.shape(mask) != (h0, w0):
-            raise ValueError(f"mask of shape {np.shape(mask)} for an image {h0}x{w0}")
+        mask = mask_array(mask, (h0, w0))
         # base_scale: the scale of the first try of a scale search (`_shrunk`);
         # photo: the image as given, gray, for `photo_refine`
         return {

@@ -4,6 +4,7 @@
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from oamatcher_sfm.baselines import SiftMatcher
 from oamatcher_sfm.errors import DataError
@@ -110,6 +111,24 @@ def test_matcher_starts_no_match_in_masked_cells():
     assert (out1["keypoints1"][:, 1] < 48 + 8).all()  # fine offsets stay near
     with pytest.raises(ValueError, match="mask of shape"):
         m.match(a, b, mask0=mask[:10])
+
+
+def test_a_mask_of_0_and_255_a_tensor_or_a_list_ignores_the_cells_of_its_bools():
+    # A 0 / 255 mask (as cv2.imread gives a mask file) was averaged as numbers:
+    # every cell with one masked pixel of 64 was ignored (here the cell of the
+    # lone pixel too); a tensor or a list failed with AttributeError ('astype').
+    conf = MatcherConfig(resize_max=None, threshold=0.0, precision="fp32")
+    m = Matcher(conf=conf, device="cpu", model=tiny_model(refine=False))
+    a = _textured(0, (64, 64))
+    mask = np.zeros((64, 64), bool)
+    mask[:, :20] = True  # cells of columns 0, 1 whole, of column 2 half (4 of 8)
+    mask[40, 40] = True  # one pixel of one cell
+    want = m.extract(a, mask=mask)["mask"]
+    assert (~want[0]).sum() == 16 + 8  # columns 0, 1 and 2: column 2 at 0.5
+    for same in (mask.astype(np.uint8) * 255, torch.from_numpy(mask), mask.tolist()):
+        assert torch.equal(m.extract(a, mask=same)["mask"], want)
+    with pytest.raises(ValueError, match=r"mask of shape \(64, 10\) \(bool\).*"):
+        m.extract(a, mask=mask[:, :10])
 
 
 def test_sift_drops_keypoints_on_masked_pixels():
