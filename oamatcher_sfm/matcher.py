@@ -516,7 +516,9 @@ class Matcher:
         q1 = _warped(p1, H, p0)
         g1 = self._extract_batch([q1])
         out = self.model.match_features(_select(f0, [k]), g1, self._options())
-        res = unwarped(self._to_numpy(out, 0, p0, q1), H, p1["size"])
+        res = unwarped(
+            self._own_grids(self._to_numpy(out, 0, p0, q1), p0), H, p1["size"]
+        )
         # the try's grid of image 1 is image 0's frame: keep the prediction on 1's
         res["overlap_mask1"] = given["overlap_mask1"]
         return res, self._inliers(res, p0, p1)
@@ -551,10 +553,20 @@ class Matcher:
         out = self.model.match_features(f0, f1, self._options())
         results = []
         for k in range(len(p0)):
-            res = self._to_numpy(out, k, p0[k], p1[k])
+            res = self._own_grids(self._to_numpy(out, k, p0[k], p1[k]), p0[k], p1[k])
             inliers = self._inliers(res, p0[k], p1[k]) if self._searching else 0
             results.append((res, inliers))
         return results
+
+    def _own_grids(self, res: dict, *prepared: dict) -> dict[str, np.ndarray]:
+        """``res`` with its overlap masks cut to the 1/8 grid of each image
+        (``prepared`` 0 and 1, or 0) padded alone, as :meth:`match` gives them;
+        in a batch they are on the grid of its largest image."""
+        m = self.conf.pad_multiple
+        for name, p in zip("01", prepared, strict=False):
+            h, w = (-(-n // m) * m // 8 for n in p["gray"].shape)
+            res["overlap_mask" + name] = res["overlap_mask" + name][:h, :w]
+        return res
 
     @staticmethod
     def _inliers(res: dict[str, np.ndarray], p0: dict, p1: dict) -> int:

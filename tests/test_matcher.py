@@ -421,6 +421,21 @@ def test_a_blank_image_gets_no_matches_with_every_key():
             assert out["overlap_mask0"].ndim == out["overlap_mask1"].ndim == 2
 
 
+def test_overlap_masks_of_a_batch_are_on_each_images_own_grid():
+    # In a batch of images of other sizes, the masks came on the grid of the
+    # batch's largest image ((13, 17) for an image of (8, 11) cells alone), not on
+    # the image's, so that they did not fit it.
+    conf = MatcherConfig(resize_max=None, threshold=0.0, precision="fp32")
+    m = Matcher(conf=conf, device="cpu", model=tiny_model())
+    a, b = _images()  # 100 x 130 and 61 x 83
+    pairs = [(b, a), (a, b), (b, b[:40, :50])]
+    for pair, got in zip(pairs, m.match_pairs(pairs), strict=True):
+        alone = m.match(*pair)
+        for key in ("overlap_mask0", "overlap_mask1"):
+            assert got[key].shape == alone[key].shape
+    assert got["overlap_mask1"].shape == (5, 7)  # 40 x 50 pixels: 5 x 7 cells
+
+
 def test_images_with_nan_or_0_to_255_floats_are_refused():
     # Both used to come back as zero matches (NaN spreads over every cell) or as
     # matches of an input the network was not trained on, with no word why.
