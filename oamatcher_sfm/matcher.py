@@ -753,8 +753,31 @@ def make_matcher(
 
     Raises:
         DataError: an unknown `kind`, a scale search or precision that `kind`
-            does not have.
+            does not have, a setting `MatcherConfig` refuses or a device this
+            machine lacks (`matcher_config`).
         CheckpointError: the weights file is missing, corrupt or does not fit.
+    """
+    conf = matcher_config(kind, weights, device, resize_max, settings)
+    if conf is None:
+        from .baselines import SiftConfig, SiftMatcher
+
+        return SiftMatcher(SiftConfig(resize_max=resize_max or None))
+    return Matcher(weights=weights, device=device, conf=conf)
+
+
+def matcher_config(  # noqa: PLR0913 (make_matcher's arguments, checked alone)
+    kind: str,
+    weights: str | Path | None,
+    device: str,
+    resize_max: int | None,
+    settings: Mapping[str, Any] | None,
+) -> MatcherConfig | None:
+    """The `MatcherConfig` `make_matcher` builds for oamatcher (None for sift),
+    every setting and the weights path checked, the weights not loaded: what a
+    run checks before it makes its output (`check_matcher_for`).
+
+    Raises:
+        DataError, CheckpointError: as `make_matcher`, in one sentence.
     """
     from .errors import DataError
 
@@ -769,11 +792,24 @@ def make_matcher(
     if precision != "auto" and kind != "oamatcher":
         raise oamatcher_only("--precision", kind)
     if kind == "sift":
-        from .baselines import SiftConfig, SiftMatcher
-
-        return SiftMatcher(SiftConfig(resize_max=resize_max or None))
+        return None
     if kind != "oamatcher":
         raise DataError(f"unknown matcher {kind!r}; use one of {', '.join(MATCHERS)}")
+    check_weights_path(weights)
+    try:
+        conf = MatcherConfig(photo_refine=False)  # the pipelines refine in the photos
+        if resize_max is not None:
+            conf = replace(conf, resize_max=resize_max or None)
+        conf = replace(conf, **settings, scale_search=scale_search, precision=precision)
+        _pick_device(device if device != "auto" else conf.device)
+    except ValueError as err:
+        raise DataError(str(err)) from None
+    return conf
+
+
+def check_weights_path(weights: str | Path | None) -> None:
+    """Raises CheckpointError when the checkpoint `make_matcher` would load is
+    not there (the shipped one, or a path given)."""
     if weights is None and not DEFAULT_WEIGHTS.is_file():
         raise CheckpointError(
             f"the default checkpoint {DEFAULT_WEIGHTS} is missing (reinstall "
@@ -785,11 +821,6 @@ def make_matcher(
             f"weights file {weights} does not exist; pass a checkpoint .pt "
             "(or --weights random to test the plumbing)"
         )
-    conf = MatcherConfig(photo_refine=False)  # the pipelines refine in the photos
-    if resize_max is not None:
-        conf = replace(conf, resize_max=resize_max or None)
-    conf = replace(conf, **settings, scale_search=scale_search, precision=precision)
-    return Matcher(weights=weights, device=device, conf=conf)
 
 
 def bad_scales(scales: tuple[float, ...]) -> list[float]:
@@ -806,7 +837,12 @@ def check_scale_search(kind: str, scales: Any) -> tuple[float, ...]:
     """
     from .errors import DataError
 
-    scales = tuple(float(r) for r in scales or ())
+    try:
+        scales = tuple(float(r) for r in scales or ())
+    except (TypeError, ValueError):
+        raise DataError(
+            f"scale_search {scales!r}: give relative scales, e.g. (0.5, 2)"
+        ) from None
     if scales and kind != "oamatcher":
         raise oamatcher_only("--scale-search", kind)
     bad = bad_scales(scales)
@@ -876,7 +912,24 @@ def make_matcher_for(conf: Any):
     """`make_matcher` from the matcher fields of an SfM config (`matcher` if it has
     one, else oamatcher; `weights`, `device`, `precision`, `resize_max`,
     `max_matches`, `scale_search` and `rectify` if it has them)."""
-    return make_matcher(
+    return make_matcher(*_matcher_arguments(conf))
+
+
+def check_matcher_for(conf: Any) -> None:
+    """The checks of `make_matcher_for` (`matcher_config`), without loading the
+    weights: for runs to call before they make their output, so that a bad
+    setting of the Python API (ReconstructConfig(max_matches=2.5), device='mps')
+    leaves no folder behind.
+
+    Raises:
+        DataError, CheckpointError: the first setting that cannot work.
+    """
+    matcher_config(*_matcher_arguments(conf))
+
+
+def _matcher_arguments(conf: Any) -> tuple:
+    """The arguments of `make_matcher` from an SfM config (`make_matcher_for`)."""
+    return (
         getattr(conf, "matcher", "oamatcher"),
         conf.weights,
         conf.device,

@@ -41,6 +41,7 @@ from ..io.lists import check_one_line
 from ..io.masks import CELL
 from ..matcher import (
     MATCHERS,
+    check_matcher_for,
     check_max_matches,
     check_rectify,
     check_scale_search,
@@ -213,6 +214,8 @@ def reconstruct(
             use by another run, or a previous run in the way.
         CheckpointError: missing or mismatched weights.
     """
+    if matcher is None:  # its settings and weights path, before the folder is made
+        check_matcher_for(conf)
     check_config(conf)
     output = Path(output)
     check_output(output, conf.overwrite)

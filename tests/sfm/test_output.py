@@ -321,3 +321,32 @@ def test_a_stop_is_put_in_the_innermost_stage_it_left():
     assert timer.stopped_in(stop.value) == "post_mapping"
     assert set(timer.times) == {"mapping", "post_mapping"}
     assert timer.stopped_in(KeyboardInterrupt()) is None  # raised between stages
+
+
+@pytest.mark.parametrize(
+    ("setting", "named"),
+    [
+        ({"max_matches": 2.5}, "max_matches 2.5: give a whole number or None"),
+        ({"resize_max": "320"}, "resize_max '320': give a whole number or None"),
+        ({"scale_search": 0.5}, "scale_search 0.5: give relative scales"),
+        ({"device": "mps"}, "device 'mps': use auto, cpu or cuda"),
+        ({"weights": "missing.pt"}, "weights file missing.pt does not exist"),
+    ],
+)
+def test_a_bad_matcher_setting_of_the_python_api_leaves_no_folder(
+    tmp_path, monkeypatch, setting, named
+):
+    # Each reached make_matcher only once the run had written reconstruct.log and
+    # summary.json into its new folder, or raised a bare TypeError ('320' < 64,
+    # a float not iterable) or ValueError from Matcher.
+    from dataclasses import replace
+
+    from oamatcher_sfm.errors import CheckpointError
+    from oamatcher_sfm.sfm.reconstruct import ReconstructConfig, reconstruct
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "photos").mkdir()
+    conf = replace(ReconstructConfig(progress=False), **setting)
+    with pytest.raises((DataError, CheckpointError), match=named):
+        reconstruct(tmp_path / "photos", tmp_path / "run", conf)
+    assert not (tmp_path / "run").exists()
