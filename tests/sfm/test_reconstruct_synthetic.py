@@ -200,8 +200,8 @@ def test_odd_api_configs_are_one_sentence_before_the_folder_is_made(tmp_path):
 
     base = ReconstructConfig(weights="random", progress=False)
     for conf, text in [
-        (replace(base, max_matches=0), "--max-matches must be 1 or more, got 0"),
-        (replace(base, max_matches=-5), "--max-matches must be 1 or more, got -5"),
+        (replace(base, max_matches=0), "max_matches 0: give None or at least 1"),
+        (replace(base, max_matches=-5), "max_matches -5: give None or at least 1"),
         (
             replace(base, mapper=MapperConfig(min_num_matches=0)),
             "min_num_matches of 1 or more .* got 0 and 4.0",
