@@ -7,7 +7,7 @@ import pycolmap
 import pytest
 from tiff_file import tiff_with_orientation
 
-from oamatcher_sfm.errors import DataError, ImageError
+from oamatcher_sfm.errors import DataError, DiskFullError, ImageError
 from oamatcher_sfm.io.align import read_gray
 from oamatcher_sfm.io.geometry import from_colmap, scale_points, to_colmap
 from oamatcher_sfm.io.images import (
@@ -227,14 +227,20 @@ def test_write_image_round_trips_and_fails_whole(tmp_path, monkeypatch):
     with pytest.raises(DataError, match="cannot encode .*m.tif2"):
         write_image(tmp_path / "m.tif2", bgr)
 
-    def no_replace(src, dst):
-        raise OSError(28, "No space left on device")
+    for err, error, text in [
+        (OSError(28, "No space left"), DiskFullError, "disk is full: .*m.png could"),
+        (OSError(13, "Permission denied"), DataError, "cannot write .*m.png .Perm"),
+    ]:
 
-    monkeypatch.setattr(os, "replace", no_replace)
-    with pytest.raises(DataError, match="cannot write .*m.png .No space left"):
-        write_image(path, np.full((6, 9, 3), 255, np.uint8))
-    assert np.array_equal(cv2.imread(str(path)), bgr)  # the old picture stays
-    assert sorted(p.name for p in path.parent.iterdir()) == ["m.png"]
+        def no_replace(src, dst, err=err):
+            raise err
+
+        with monkeypatch.context() as failing:
+            failing.setattr(os, "replace", no_replace)
+            with pytest.raises(error, match=text):
+                write_image(path, np.full((6, 9, 3), 255, np.uint8))
+        assert np.array_equal(cv2.imread(str(path)), bgr)  # the old picture stays
+        assert sorted(p.name for p in path.parent.iterdir()) == ["m.png"]
 
 
 def test_stored_size_reads_headers_and_refuses_what_read_image_refuses(
