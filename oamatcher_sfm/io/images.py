@@ -255,11 +255,12 @@ def _to_rgb8(image: np.ndarray) -> np.ndarray:
 
 def to_gray_float(image: np.ndarray) -> np.ndarray:
     """(H, W, 3 or 4) RGB[A] or (H, W[, 1]) gray, uint8, uint16 or float in [0, 1]
-    -> (H, W) float32 in [0, 1]."""
+    -> (H, W) float32 in [0, 1]; uint16 scaled by the bits its samples use, as
+    `read_image` scales a 16-bit file (`_sample_range`)."""
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[..., 0]
     if image.dtype == np.uint16:
-        image = image.astype(np.float32) / 65535.0
+        image = image.astype(np.float32) / float(_sample_range(image))
     elif image.dtype != np.uint8:
         image = image.astype(np.float32)  # cvtColor takes no float64 or bool
     if image.ndim == 3:

@@ -163,6 +163,12 @@ def test_gray_float_of_arrays_of_every_depth_and_channel_count():
     gray = np.array([[0, 32768, 65535]], np.uint16)[..., None]  # (1, 3, 1)
     np.testing.assert_allclose(to_gray_float(gray), [[0, 0.5, 1]], atol=1e-4)
     np.testing.assert_array_equal(to_gray_float(np.eye(2, dtype=bool)), np.eye(2))
+    # 12-bit samples in a uint16 array, as a 16-bit file of them reads (they were
+    # divided by 65535: 41 matches from the array against 246 from the PNG)
+    twelve = np.array([[0, 2048, 4095]], np.uint16)
+    np.testing.assert_allclose(to_gray_float(twelve), [[0, 0.5, 1]], atol=1e-3)
+    small = np.array([[0, 100, 255]], np.uint16)  # 8 bits used: read as 8-bit
+    np.testing.assert_allclose(to_gray_float(small), [[0, 100 / 255, 1]], atol=1e-6)
 
 
 def test_bad_files_name_the_file(tmp_path):
