@@ -9,6 +9,7 @@ and frame, as COLMAP >= 3.12 expects.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -18,10 +19,13 @@ from typing import Protocol
 import numpy as np
 import pycolmap
 
-from ..errors import DataError
+from ..errors import DataError, DiskFullError, OAMatcherError, interrupted
 from .geometry import from_colmap, to_colmap
+from .stderr import with_stderr
 
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
+SQLITE = "SQLite error:"  # how COLMAP words SQLite's failures
+SQLITE_FULL = "database or disk is full"  # SQLITE_FULL: no space left, or the quota
 CAMERA_MODELS = tuple(
     n for n in dir(pycolmap.CameraModelId) if n.isupper() and n != "INVALID"
 )
@@ -178,20 +182,75 @@ def check_sizes(images: Sequence[ImageRecord], conf: CameraConfig) -> None:
         )
 
 
+def sqlite_reason(text: str) -> str:
+    """SQLite's reason in what COLMAP said (the last `SQLite error: ...`, without
+    its source line and "Trying next registered factory"), else `text`'s first
+    line: pycolmap's own error when it opens no database is only "No registered
+    database factory succeeded.", the reason being in the warning it logs."""
+    reasons = [line.split(SQLITE, 1)[1] for line in text.splitlines() if SQLITE in line]
+    if not reasons:
+        return text.strip().partition("\n")[0]
+    return reasons[-1].split(". Trying next registered factory")[0].strip()
+
+
+def database_error(path: Path, text: str) -> OAMatcherError:
+    """The sentence for a database that SQLite could not open or write (`text`:
+    what COLMAP said): a full disk, or its reason."""
+    reason = sqlite_reason(text)
+    if SQLITE_FULL in reason:
+        return DiskFullError(path)
+    return DataError(
+        f"cannot open or write the COLMAP database {path} (SQLite: {reason}); check "
+        "the file and that its folder can be written"
+    )
+
+
+def _attempt_open(path: Path) -> pycolmap.Database | RuntimeError:
+    try:
+        return pycolmap.Database.open(str(path))
+    except RuntimeError as err:  # returned, so that what COLMAP logged is kept
+        return err
+
+
+@contextmanager
+def opened(path: Path) -> Iterator[pycolmap.Database]:
+    """`pycolmap.Database.open(path)` for writing, closed after the block; SQLite's
+    failures to open it (COLMAP's warnings then dropped) or to write it are one
+    sentence.
+
+    Raises:
+        DiskFullError: SQLite found the disk (or the quota) full.
+        DataError: another failure of SQLite, with its reason.
+    """
+    db, said = with_stderr(lambda: _attempt_open(path))
+    if isinstance(db, RuntimeError):
+        raise database_error(path, f"{db}\n{said}") from db
+    if said:
+        os.write(2, said.encode())
+    try:
+        with db:
+            yield db
+    except RuntimeError as err:
+        if interrupted(err) or SQLITE not in str(err):
+            raise
+        raise database_error(path, str(err)) from err
+
+
 @contextmanager
 def _new_database(path: Path) -> Iterator[pycolmap.Database]:
     """A new database at `path`, open; removed again when writing it fails (bad
-    camera params, Ctrl-C), so no half-written database is left behind.
+    camera params, a full disk, Ctrl-C), so no half-written database is left behind.
 
     Raises:
-        DataError: the file exists.
+        DataError: the file exists, or SQLite cannot make it (`opened`).
+        DiskFullError: the disk is full.
     """
     path = Path(path)
     if path.exists():
         raise DataError(f"database {path} already exists; remove it first")
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        with pycolmap.Database.open(str(path)) as db:
+        with opened(path) as db:
             yield db
     except BaseException:
         for suffix in ("", "-journal", "-wal", "-shm"):  # SQLite's side files
@@ -255,7 +314,7 @@ def write_keypoints(
     path: Path, name_to_id: Mapping[str, int], keypoints: Mapping[str, np.ndarray]
 ) -> None:
     """Write project-convention keypoints `{name: (N, 2)}` in COLMAP's convention."""
-    with pycolmap.Database.open(str(path)) as db:
+    with opened(path) as db:
         for name, kpts in keypoints.items():
             pts = to_colmap(np.asarray(kpts, np.float64)).astype(np.float32)
             db.write_keypoints(name_to_id[name], pts.reshape(-1, 2))
@@ -265,7 +324,7 @@ def move_keypoints(path: Path, positions: Mapping[int, np.ndarray]) -> None:
     """Set the positions `{image_id: (N, 2)}` (COLMAP's convention, as a model's
     points2D are) of the keypoints of those images; other columns (SIFT's affine
     shape, which a shift leaves as it is) are kept."""
-    with pycolmap.Database.open(str(path)) as db:
+    with opened(path) as db:
         for image_id, xy in positions.items():
             kpts = np.array(db.read_keypoints(image_id), np.float32)
             kpts[:, :2] = xy
@@ -282,7 +341,7 @@ def write_matches(
     A pair given twice (in either order) is an error, as COLMAP stores one per pair.
     """
     n = 0
-    with pycolmap.Database.open(str(path)) as db:
+    with opened(path) as db:
         for name0, name1, idx in matches:
             id0, id1 = name_to_id[name0], name_to_id[name1]
             if db.exists_matches(id0, id1):

@@ -1,10 +1,11 @@
+import os
 from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
 import pytest
 
-from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.errors import DataError, DiskFullError
 from oamatcher_sfm.io import colmap_db
 from oamatcher_sfm.io.colmap_db import CameraConfig
 
@@ -207,3 +208,41 @@ def test_point_triangulator_takes_the_database_of_a_model(
     truth = np.array([p.xyz for p in full.points3D.values()])
     for point in model.points3D.values():
         assert np.linalg.norm(truth - point.xyz, axis=1).min() < 1e-6
+
+
+# What pycolmap 4.2 says when SQLite cannot make a database on a full disk (a
+# 40 MB tmpfs with 40 KB left): a warning on fd 2, and an error without the reason.
+FULL_WARNING = (
+    "W20261221 23:25:51.002430 140136189102976 database.cc:53] Failed to open "
+    "database with registered factory, because: [database_sqlite.cc:2376] SQLite "
+    "error: database or disk is full. Trying next registered factory.\n"
+)
+
+
+def _open_on_a_full_disk(path):
+    os.write(2, FULL_WARNING.encode())
+    raise RuntimeError("No registered database factory succeeded.")
+
+
+def test_a_full_disk_when_the_database_is_made(tmp_path, monkeypatch, capfd):
+    monkeypatch.setattr(pycolmap.Database, "open", _open_on_a_full_disk)
+    path = tmp_path / "database.db"
+    with pytest.raises(DiskFullError, match=f"disk is full: {path} could not be"):
+        colmap_db.create_database(path, IMAGES)
+    assert list(tmp_path.iterdir()) == []
+    assert "Trying next" not in capfd.readouterr().err  # the sentence says it
+
+
+def test_a_file_that_is_not_a_database_is_named(tmp_path):
+    path = tmp_path / "database.db"
+    path.write_text("not a database\n")
+    reason = "SQLite: file is not a database"
+    with pytest.raises(DataError, match=f"COLMAP database {path} \\({reason}\\)"):
+        colmap_db.write_keypoints(path, {"a.jpg": 1}, {"a.jpg": np.zeros((1, 2))})
+
+
+def test_sqlite_reason_of_colmaps_words():
+    assert colmap_db.sqlite_reason(FULL_WARNING) == "database or disk is full"
+    written = "[database_sqlite.cc:1201] SQLite error: database or disk is full"
+    assert colmap_db.sqlite_reason(written) == "database or disk is full"
+    assert colmap_db.sqlite_reason("Mismatch\nmore") == "Mismatch"
