@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+from collections.abc import Iterator
 from pathlib import Path
 
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)  # no space left, or over the quota
@@ -42,17 +43,26 @@ class DiskFullError(OAMatcherError):
         )
 
 
+def _chain(err: BaseException | None) -> Iterator[BaseException]:
+    """`err`, then the errors it was raised from or while handling, each once."""
+    seen: set[int] = set()
+    while err is not None and id(err) not in seen:
+        yield err
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+
+
 def interrupted(err: BaseException) -> bool:
     """Whether `err` is a Ctrl-C (or SIGTERM, `cli.sigterm_as_ctrl_c`), or an
     error raised because of one: an import interrupted in C code fails as an
     ImportError, which pycolmap's turns into a RuntimeError."""
-    seen: set[int] = set()
-    while err is not None and id(err) not in seen:
-        if isinstance(err, KeyboardInterrupt):
-            return True
-        seen.add(id(err))
-        err = err.__cause__ or err.__context__
-    return False
+    return any(isinstance(e, KeyboardInterrupt) for e in _chain(err))
+
+
+def disk_full(err: BaseException) -> bool:
+    """Whether `err` is, or was raised because of, an OSError of a full disk or
+    quota (`DISK_FULL`): torch.save's own error of one is a RuntimeError."""
+    return any(isinstance(e, OSError) and e.errno in DISK_FULL for e in _chain(err))
 
 
 def one_line(err: BaseException) -> str:

@@ -87,3 +87,43 @@ def counting():
     """``counting(matcher)``: `matcher` wrapped to count its network matches
     (`CountingMatcher`)."""
     return CountingMatcher
+
+
+@pytest.fixture
+def disk_with_room(monkeypatch):
+    """``disk_with_room(module, room)``: the files ``module`` opens for writing
+    take ``room`` bytes in all, then raise the OSError of a full disk (ENOSPC)."""
+    import builtins
+    import errno
+
+    def fill(module, room: int) -> None:
+        left = [room]
+
+        class Filling:
+            def __init__(self, f):
+                self.f = f
+
+            def write(self, data) -> int:
+                n = min(len(data), left[0])
+                self.f.write(bytes(memoryview(data)[:n]))
+                left[0] -= n
+                if n < len(data):
+                    raise OSError(errno.ENOSPC, "No space left on device")
+                return n
+
+            def __getattr__(self, name):
+                return getattr(self.f, name)
+
+            def __enter__(self):
+                return self
+
+            def __exit__(self, *exc) -> None:
+                self.f.close()
+
+        def opened(path, mode="r", *args, **kwargs):
+            f = builtins.open(path, mode, *args, **kwargs)
+            return Filling(f) if "w" in mode or "a" in mode else f
+
+        monkeypatch.setattr(module, "open", opened, raising=False)
+
+    return fill

@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from ..errors import CheckpointError
+from ..errors import CheckpointError, DiskFullError, disk_full
 from .config import OAMatcherConfig
 from .oamatcher import OAMatcher
 
@@ -68,10 +68,32 @@ def save_checkpoint(
         "extra": dict(extra or {}),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    save_whole(payload, path)
     return path
+
+
+def save_whole(obj: Any, path: Path) -> None:
+    """``torch.save(obj)`` to ``path`` whole or not at all: into ``path.tmp``, then
+    renamed over ``path``; however it fails, the temporary file is removed and
+    the file at ``path`` kept.
+
+    Raises:
+        DiskFullError: the disk (or the quota) is full, named for ``path``.
+    """
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        # into a file object: given a name, torch says of a full disk only
+        # "unexpected pos"; Python's file raises the OSError with its errno
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+        os.replace(tmp, path)
+    except BaseException as err:
+        if disk_full(err):
+            raise DiskFullError(path) from err
+        raise
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _first_difference(a: dict, b: dict, prefix: str = "") -> str | None:

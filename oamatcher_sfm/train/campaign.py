@@ -24,7 +24,6 @@ from __future__ import annotations
 import functools
 import logging
 import math
-import os
 import pickle
 import time
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ from typing import Any
 import torch
 
 from ..errors import CheckpointError
+from ..model.checkpoint import save_whole
 from .config import DataConfig, OptimConfig, TrainConfig, TrainerConfig
 from .distributed import DistContext, single_process
 from .trainer import FORMAT as TRAINER_FORMAT
@@ -237,9 +237,7 @@ def write_state(path: Path, trainer_state: dict, info: dict, base: Ref | None) -
     st["optimizer"] = _compact(st["optimizer"])
     payload = {"format": FORMAT, "trainer": st, **info}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    save_whole(payload, path)
 
 
 def state_info(st: dict) -> dict:

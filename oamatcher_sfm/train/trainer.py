@@ -30,7 +30,7 @@ from torch import nn
 from tqdm import tqdm
 
 from ..errors import CheckpointError, DataError
-from ..model.checkpoint import save_checkpoint
+from ..model.checkpoint import save_checkpoint, save_whole
 from .config import TrainConfig
 from .distributed import DistContext, single_process
 from .groundtruth import coarse_gt
@@ -232,7 +232,7 @@ class Trainer:
         if self.rank != 0:
             return path
         path.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_save(self.state(), path)
+        save_whole(self.state(), path)
         extra = {"step": self.step, "train_config": json.dumps(self.cfg.to_dict())}
         save_checkpoint(path.parent / "model.pt", self.pm.master, extra=extra)
         return path
@@ -509,12 +509,6 @@ def _arch(conf: dict | None) -> dict | None:
     out = {k: dict(v) if isinstance(v, dict) else v for k, v in conf.items()}
     out.get("matching", {}).pop("max_matches_train", None)
     return out
-
-
-def _atomic_save(obj, path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def trim_logs(out_dir: Path, step: int) -> None:

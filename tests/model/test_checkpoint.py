@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from oamatcher_sfm.errors import CheckpointError
+from oamatcher_sfm.errors import CheckpointError, DiskFullError
 from oamatcher_sfm.model.checkpoint import load_checkpoint, save_checkpoint
 from oamatcher_sfm.model.config import (
     BackboneConfig,
@@ -110,3 +110,16 @@ def test_pickled_code_is_not_executed(tmp_path):
     torch.save({"format": "oamatcher", "payload": Evil()}, path)
     with pytest.raises(CheckpointError, match="evil.pt"):
         load_checkpoint(path)
+
+
+def test_a_full_disk_keeps_the_checkpoint_and_names_it(tmp_path, model, disk_with_room):
+    # torch.save(obj, name) said "RuntimeError: ... unexpected pos 704 vs 598" and
+    # left the partial model.pt.tmp
+    from oamatcher_sfm.model import checkpoint
+
+    path = save_checkpoint(tmp_path / "model.pt", model, extra={"step": 1})
+    disk_with_room(checkpoint, 4096)
+    with pytest.raises(DiskFullError, match=f"^the disk is full: {path} could not"):
+        save_checkpoint(path, model, extra={"step": 2})
+    assert [p.name for p in tmp_path.iterdir()] == ["model.pt"]
+    assert load_checkpoint(path)[1]["extra"] == {"step": 1}

@@ -9,7 +9,7 @@ from datetime import datetime, timezone
 import pytest
 import torch
 
-from oamatcher_sfm.errors import CheckpointError, DataError, ImageError
+from oamatcher_sfm.errors import CheckpointError, DataError, DiskFullError, ImageError
 from oamatcher_sfm.model.checkpoint import load_checkpoint
 from oamatcher_sfm.model.oamatcher import OAMatcher
 from oamatcher_sfm.train.config import OptimConfig, TrainConfig
@@ -226,3 +226,27 @@ def test_logs_are_valid_json_when_a_value_is_not_finite(shared_data, tmp_path):
         "not_finite": {"loss": "nan", "grad_norm": "inf"},
     }
     assert second["corner_err_median"] is None and "not_finite" not in second
+
+
+def test_a_full_disk_at_a_save_keeps_the_checkpoint_before(
+    shared_data, tmp_path, disk_with_room
+):
+    # torch.save's "RuntimeError: ... unexpected pos", and a partial last.pt.tmp
+    from oamatcher_sfm.model import checkpoint
+
+    cfg, ds = _tiny(shared_data)
+    _new(cfg, ds, tmp_path).fit(max_steps=1)
+    disk_with_room(checkpoint, 4096)
+    full = _new(cfg, ds, tmp_path)
+    full.load(tmp_path / "last.pt")
+    last = tmp_path / "last.pt"
+    with pytest.raises(DiskFullError, match=f"^the disk is full: {last} could not"):
+        full.fit(max_steps=2)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["last.pt", "losses.jsonl", "model.pt"]  # no .tmp left
+    resumed = _new(cfg, ds, tmp_path)
+    resumed.load(last)
+    assert (
+        resumed.step == 1
+        and load_checkpoint(tmp_path / "model.pt")[1]["extra"]["step"] == 1
+    )
