@@ -27,7 +27,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import DataError, OAMatcherError, interrupted, one_line
+from ..errors import DataError, DiskFullError, OAMatcherError, interrupted, one_line
 from ..io.lists import write_text
 
 logger = logging.getLogger(__name__)
@@ -345,19 +345,38 @@ def recorded(
         yield run
         summary["finished"] = True
     except BaseException as err:
-        summary.update(finished=False, stopped=stopped(err, run.timer))
+        shown = unstaged(err, run.stage)
+        summary.update(finished=False, stopped=stopped(err, run.timer, shown))
         if not interrupted(err):  # an interrupted run resumes; a failed one is named
             summary["error"] = (
-                str(err) if isinstance(err, OAMatcherError) else one_line(err)
+                str(shown) if isinstance(shown, OAMatcherError) else one_line(shown)
             )
+        if shown is not err:
+            raise shown from err
         raise
     finally:
         summary["time_s"] = run.timer.times
         finish_run(output, summary, run.stage, replacing)
 
 
-def stopped(err: BaseException, timer: StageTimer) -> dict:
+def stopped(
+    err: BaseException, timer: StageTimer, shown: BaseException | None = None
+) -> dict:
     """Where and why a run stopped, for its summary: `stage` (None: between
-    stages) and `reason`, "interrupted" (Ctrl-C, SIGTERM) or the error's line."""
-    reason = "interrupted" if interrupted(err) else one_line(err)
+    stages) and `reason`, "interrupted" (Ctrl-C, SIGTERM) or the line of the
+    error (of `shown`, the error as the user is told it, when given)."""
+    reason = "interrupted" if interrupted(err) else one_line(shown or err)
     return {"stage": timer.stopped_in(err), "reason": reason}
+
+
+def unstaged(err: BaseException, staging: Staging | None) -> BaseException:
+    """`err`, a full disk named for the file the user knows: a staged file
+    (`OUTPUT/.staging/features.h5`, which the run moves or drops at its end) by
+    its place in the output (`OUTPUT/features.h5`); any other error as it is."""
+    if staging is None or not isinstance(err, DiskFullError):
+        return err
+    try:
+        inside = err.path.relative_to(staging.dir)
+    except ValueError:
+        return err
+    return DiskFullError(staging.output / inside)

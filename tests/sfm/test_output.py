@@ -350,3 +350,31 @@ def test_a_bad_matcher_setting_of_the_python_api_leaves_no_folder(
     with pytest.raises((DataError, CheckpointError), match=named):
         reconstruct(tmp_path / "photos", tmp_path / "run", conf)
     assert not (tmp_path / "run").exists()
+
+
+def _hloc_files_do_not_fit(monkeypatch):
+    """`io/h5.check_space` finds no room for features.h5 (a full disk)."""
+    from oamatcher_sfm.errors import DiskFullError
+    from oamatcher_sfm.io import h5
+
+    check_space = h5.check_space
+
+    def full_for_features(path, nbytes=0):
+        if path.name == "features.h5":
+            raise DiskFullError(path)
+        check_space(path, nbytes)
+
+    monkeypatch.setattr(h5, "check_space", full_for_features)
+
+
+def test_a_full_disk_names_the_output_file_not_the_staged_one(
+    plain, tmp_path, capsys, monkeypatch
+):
+    # it named OUTPUT/.staging/features.h5, which the run moves or drops
+    out = tmp_path / "run"
+    _hloc_files_do_not_fit(monkeypatch)
+    rc, err = _reconstruct(capsys, plain, out)
+    said = f"the disk is full: {out / 'features.h5'} could not be written"
+    assert rc == 2 and f"error: {said}" in err and ".staging" not in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["error"].startswith(said) and s["stopped"]["reason"] == s["error"]
