@@ -242,9 +242,9 @@ def _pipeline(
     infos = read_images(images, conf, run, resize)
     with run.timer.stage("pairs"):
         pairs = select_pairs(conf, infos, images, matcher)
+        run.stage = Staging(run.output)
+        write_pairs(run.stage / "pairs.txt", pairs)
     run.summary["pairs"] = len(pairs)
-    run.stage = Staging(run.output)
-    write_pairs(run.stage / "pairs.txt", pairs)
     if dense:
         merged = match_dense(matcher, infos, pairs, conf, run)
     else:
@@ -440,7 +440,8 @@ def map_database(
     it) into the staging folder; returns the models, largest first."""
     stage, summary = run.stage, run.summary
     database = stage / "database.db"
-    h5.write_hloc(stage.dir, merged, image_sizes(infos))
+    with run.timer.stage("hloc_files"):
+        h5.write_hloc(stage.dir, merged, image_sizes(infos))
     summary.update(merged_statistics(merged))
     with run.timer.stage("verify"):
         summary["verified_pairs"] = verify(database, conf.mapper, summary["pairs"])
@@ -458,8 +459,9 @@ def map_database(
             )
             keep_refined(models[0], merged, database)
             h5.write_hloc(stage.dir, merged, image_sizes(infos))
-    mapping.recolor_deep(models, images, stage / "colors.tmp")
-    mapping.write_models(models, stage / "sparse", stage / "points.ply")
+    with run.timer.stage("write_models"):
+        mapping.recolor_deep(models, images, stage / "colors.tmp")
+        mapping.write_models(models, stage / "sparse", stage / "points.ply")
     return models
 
 

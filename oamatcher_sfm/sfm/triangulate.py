@@ -196,7 +196,8 @@ def match_and_merge(
 ) -> Merged:
     """`reconstruct.match_and_refine`; the hloc files go into the staging folder."""
     merged = match_and_refine(matcher, infos, pairs, conf, run)
-    h5.write_hloc(run.stage.dir, merged, image_sizes(infos))
+    with run.timer.stage("hloc_files"):
+        h5.write_hloc(run.stage.dir, merged, image_sizes(infos))
     run.summary["merged_tracks"] = track_statistics(merged)
     return merged
 

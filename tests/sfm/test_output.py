@@ -378,3 +378,25 @@ def test_a_full_disk_names_the_output_file_not_the_staged_one(
     assert rc == 2 and f"error: {said}" in err and ".staging" not in err
     s = json.loads((out / "summary.json").read_text())
     assert s["error"].startswith(said) and s["stopped"]["reason"] == s["error"]
+
+
+@pytest.mark.parametrize(
+    "case", [("write_hloc", "hloc_files"), ("write_models", "write_models")]
+)
+def test_a_stop_while_writing_the_outputs_names_the_stage(
+    plain, tmp_path, capsys, monkeypatch, case
+):
+    # both ran between stages: the summary said "stage": null
+    from oamatcher_sfm.io import h5
+    from oamatcher_sfm.sfm import mapping
+
+    stops, stage = case
+
+    def ctrl_c(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(h5 if stops == "write_hloc" else mapping, stops, ctrl_c)
+    assert _reconstruct(capsys, plain, tmp_path / "run")[0] == 130
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["stopped"] == {"stage": stage, "reason": "interrupted"}
+    assert stage in s["time_s"] and "match" in s["time_s"]
