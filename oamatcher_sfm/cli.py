@@ -112,9 +112,36 @@ def run_script(main: Callable[[], object]) -> int:
         return 130
 
 
+@contextmanager
+def sigterm_after_imports():
+    """SIGTERM held back inside the block (the seconds of imports), then Python's
+    handler installed (Ctrl-C's) and SIGTERM let through: one sent meanwhile
+    stops the command as Ctrl-C does, as the block ends. Until Python's handler
+    is in place, SIGTERM ends the process with status -15, or in COLMAP's stack
+    dump once loading pycolmap has installed COLMAP's handler (then also after
+    a handler installed before the imports)."""
+    held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
+        signal.pthread_sigmask(signal.SIG_SETMASK, held)  # a SIGTERM held: here
+
+
 def main(argv: list[str] | None = None) -> int:
-    try:  # building the parser imports torch and pycolmap: seconds
-        args = build_parser().parse_args(argv)
+    """The command line; the SIGTERM handler found is restored after it."""
+    old = signal.getsignal(signal.SIGTERM)
+    try:
+        return _main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
+
+
+def _main(argv: list[str] | None) -> int:
+    try:
+        with sigterm_after_imports():  # building the parser imports torch, pycolmap
+            parser = build_parser()
+        args = parser.parse_args(argv)
     except BaseException as err:
         if not interrupted(err):
             raise

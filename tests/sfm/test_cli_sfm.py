@@ -589,3 +589,32 @@ def test_ctrl_c_while_the_command_line_module_loads_is_one_word():
         [sys.executable, "-c", interrupt], capture_output=True, text=True, timeout=60
     )
     assert (done.returncode, done.stderr) == (130, "interrupted\n")
+
+
+# a SIGTERM sent as the imports start, or once pycolmap is loaded (COLMAP's
+# handler installed), before the parser is built
+_SIGTERM_IN_IMPORTS = """
+import os, signal, sys
+from oamatcher_sfm import cli
+build = cli.build_parser
+def build_terminated():
+    if sys.argv[1] == "after":
+        import pycolmap
+    os.kill(os.getpid(), signal.SIGTERM)
+    return build()
+cli.build_parser = build_terminated
+sys.exit(cli.main(["reconstruct", "--images", "x", "--output", "y"]))
+"""
+
+
+@pytest.mark.parametrize("when", ["before", "after"])
+def test_sigterm_during_the_imports_is_one_word(tmp_path, when):
+    # the first seconds ended with status -15 (SIGTERM's default), and once
+    # pycolmap was loaded with COLMAP's stack dump ("*** Aborted at")
+    import subprocess
+    import sys
+
+    argv = [sys.executable, "-c", _SIGTERM_IN_IMPORTS, when]
+    run = subprocess.run(argv, capture_output=True, text=True, cwd=tmp_path)
+    assert (run.returncode, run.stderr) == (130, "interrupted\n")
+    assert not (tmp_path / "y").exists()
