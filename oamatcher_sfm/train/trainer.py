@@ -32,7 +32,7 @@ from tqdm import tqdm
 from ..errors import CheckpointError, DataError
 from ..model.checkpoint import save_checkpoint, save_whole
 from .config import TrainConfig
-from .distributed import DistContext, single_process
+from .distributed import DistContext, QuietExit, agreed, single_process
 from .groundtruth import coarse_gt
 from .losses import total_loss
 from .mlws import label_weights
@@ -151,7 +151,7 @@ class Trainer:
         self.out_dir = Path(out_dir)
         self.dataset = data.dataset
         self.validate_fn = data.validate
-        self.rank, self.world = ctx.rank, ctx.world
+        self.ctx, self.rank, self.world = ctx, ctx.rank, ctx.world
         model = model.to(self.device)
         precision = resolve_precision(cfg.trainer.precision, self.device)
         if channels_last(cfg.trainer.channels_last, precision):
@@ -348,11 +348,16 @@ class Trainer:
         """The next batch; an error reading it (an image unreadable since the run
         began) ends the run with the checkpoint of the last step written, which
         the rerun after the fix resumes, instead of the steps since the last one
-        being lost."""
+        being lost. Under torchrun the ranks agree on it (`agreed`): one whose
+        batch failed left the others waiting in the step's collectives until
+        torchrun ended them, with nothing saved."""
         try:
-            return next(data_iter)
+            return agreed(self.ctx, lambda: next(data_iter))
+        except QuietExit:  # another rank's batch failed: it says why
+            self._save_together()
+            raise
         except Exception as err:
-            self.save()
+            self._save_together()
             sentence = worker_error(err)
             if sentence is None:
                 raise
@@ -360,6 +365,13 @@ class Trainer:
                 f"{sentence}; {self.out_dir / 'last.pt'} holds step {self.step}: "
                 "mend the data and rerun the same command to resume"
             ) from err
+
+    def _save_together(self) -> None:
+        """`save` (rank 0 writes), the other ranks waiting for it: torchrun ends
+        every rank once one has left, rank 0 too while it writes."""
+        self.save()
+        if self.world > 1:
+            torch.distributed.barrier()
 
     def _validate(self) -> dict | None:
         if self.rank != 0 or self.validate_fn is None:

@@ -80,12 +80,36 @@ def test_under_torchrun_only_rank_0_reports(shared_data, tmp_path):
     assert "exitcode  : 130" not in refused.stderr  # rank 1 stopped, not killed
 
 
-def _torchrun(train_options: list[str], port: int) -> subprocess.CompletedProcess:
-    """``torchrun`` of ``oamatcher-sfm train`` on two CPU processes."""
+def _torchrun(
+    train_options: list[str],
+    port: int,
+    program: tuple[str, ...] = ("-m", "oamatcher_sfm.cli"),
+) -> subprocess.CompletedProcess:
+    """``torchrun`` of ``oamatcher-sfm train`` (or of ``program``, a script that
+    runs it) on two CPU processes."""
     torchrun = shutil.which("torchrun") or str(
         Path(sys.executable).with_name("torchrun")
     )
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [torchrun, "--nproc_per_node=2", f"--master_port={port}"]
-    cmd += ["-m", "oamatcher_sfm.cli", "train", *train_options]
+    cmd += [*program, "train", *train_options]
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.slow
+def test_a_data_error_on_rank_1_saves_and_stops_both_ranks(shared_data, tmp_path):
+    # rank 0 went on into the step's collectives, and ended in gloo's "Connection
+    # closed by peer" traceback (NCCL: waiting until torchrun ended it), the
+    # steps since the start lost: no last.pt
+    out = tmp_path / "run"
+    options = (
+        f"--data {shared_data / 'train_photos'} --out {out} --size 64x96 "
+        "--validate-every 0 --max-matches 32 --val-pairs 1 --precision fp32 "
+        "--threads 1 --device cpu --workers 0 --steps 10"
+    ).split()
+    script = Path(__file__).with_name("ddp_failing_data.py")
+    failed = _torchrun(options, 29520, (str(script),))
+    assert failed.returncode != 0
+    assert "error: cannot read image photo5.jpg: truncated" in failed.stderr
+    assert "[rank0]: Traceback" not in failed.stderr, failed.stderr[-3000:]
+    assert torch.load(out / "last.pt", weights_only=False)["step"] == 2
