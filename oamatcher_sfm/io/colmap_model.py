@@ -14,6 +14,28 @@ from pathlib import Path
 import pycolmap
 
 from ..errors import DataError
+from .h5 import check_space
+
+
+def model_bytes(rec: pycolmap.Reconstruction) -> int:
+    """About the bytes of `rec` in COLMAP's binary files and a PLY of its points:
+    24 a keypoint, 8 a track element, 66 a point (51 in points3D.bin, 15 its PLY
+    vertex), 256 an image, frame or camera (its name, pose, header)."""
+    keypoints = sum(im.num_points2D() for im in rec.images.values())
+    track = rec.compute_num_observations()
+    others = rec.num_images() + rec.num_cameras() + rec.num_frames()
+    return 24 * keypoints + 8 * track + 66 * rec.num_points3D() + 256 * others
+
+
+def check_model_space(folder: Path, models: list) -> None:
+    """Stop before writing `models` (binary, and a PLY of the first) into
+    `folder` where its disk may not hold them (`io/h5.check_space`): COLMAP's
+    writers say nothing of a full disk, and leave empty or cut files.
+
+    Raises:
+        DiskFullError: less is free than they take and 32 MiB.
+    """
+    check_space(Path(folder), sum(model_bytes(m) for m in models))
 
 
 def is_model(path: Path, with_images: bool = False) -> bool:

@@ -17,6 +17,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import DataError
+from ..io.colmap_model import check_model_space
 from ..io.images import is_deep, read_image
 from ..io.lists import write_bytes
 
@@ -131,7 +132,12 @@ def run_mapper(
 def write_models(
     models: list[pycolmap.Reconstruction], sparse: Path, ply: Path | None = None
 ) -> list[Path]:
-    """Write models to `sparse/0`, `sparse/1`... (binary), model 0's points to `ply`."""
+    """Write models to `sparse/0`, `sparse/1`... (binary), model 0's points to `ply`.
+
+    Raises:
+        DiskFullError: the disk may not hold them (`check_model_space`).
+    """
+    check_model_space(Path(sparse) / "0", models)
     paths = []
     for k, model in enumerate(models):
         path = Path(sparse) / str(k)
