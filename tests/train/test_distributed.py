@@ -58,11 +58,7 @@ def test_under_torchrun_only_rank_0_reports(shared_data, tmp_path):
     import socket
 
     out = tmp_path / "run"
-    options = (
-        f"--data {shared_data / 'train_photos'} --out {out} --size 64x96 "
-        "--validate-every 0 --max-matches 32 --val-pairs 1 --precision fp32 "
-        "--threads 1 --device cpu --workers 0"
-    ).split()
+    options = _tiny_options(shared_data, out)
     done = _torchrun([*options, "--steps", "1"], 29518)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.count("model checkpoint:") == 1
@@ -78,6 +74,15 @@ def test_under_torchrun_only_rank_0_reports(shared_data, tmp_path):
     assert "interrupted" not in refused.stderr
     assert "model checkpoint" not in refused.stdout
     assert "exitcode  : 130" not in refused.stderr  # rank 1 stopped, not killed
+
+
+def _tiny_options(shared_data: Path, out: Path) -> list[str]:
+    """`train` options of a run of seconds on the shared photos, into `out`."""
+    return (
+        f"--data {shared_data / 'train_photos'} --out {out} --size 64x96 "
+        "--validate-every 0 --max-matches 32 --val-pairs 1 --precision fp32 "
+        "--threads 1 --device cpu --workers 0"
+    ).split()
 
 
 def _torchrun(
@@ -102,11 +107,7 @@ def test_a_data_error_on_rank_1_saves_and_stops_both_ranks(shared_data, tmp_path
     # closed by peer" traceback (NCCL: waiting until torchrun ended it), the
     # steps since the start lost: no last.pt
     out = tmp_path / "run"
-    options = (
-        f"--data {shared_data / 'train_photos'} --out {out} --size 64x96 "
-        "--validate-every 0 --max-matches 32 --val-pairs 1 --precision fp32 "
-        "--threads 1 --device cpu --workers 0 --steps 10"
-    ).split()
+    options = [*_tiny_options(shared_data, out), "--steps", "10"]
     script = Path(__file__).with_name("ddp_failing_data.py")
     failed = _torchrun(options, 29520, (str(script),))
     assert failed.returncode != 0
