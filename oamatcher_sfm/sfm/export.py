@@ -36,6 +36,7 @@ import pycolmap
 
 from ..errors import DataError
 from ..io import colmap_model
+from ..io.h5 import check_space
 from ..io.images import is_deep, read_image
 from . import poses
 from .output import LOCK_NAME, STAGING_NAME, OutputLock
@@ -343,11 +344,30 @@ def export_model(
     return [job.output / name for name in names]
 
 
+MODEL_FORMATS = ("colmap-text", "colmap-bin", "ply", "nerfstudio")
+TEXT_FACTOR = 2  # colmap-text: 1.57x the binary files' bytes on a synthetic model
+
+
+def check_room(rec: pycolmap.Reconstruction, output: Path, fmt: str) -> None:
+    """Stop before COLMAP's writers where the disk of `output` may not hold the
+    model in `fmt` (one of `MODEL_FORMATS`): they say nothing of a full disk and
+    leave empty or cut files.
+
+    Raises:
+        DiskFullError: less is free than the model takes and `io/h5.check_space`'s
+            margin.
+    """
+    nbytes = colmap_model.model_bytes(rec)
+    check_space(output, TEXT_FACTOR * nbytes if fmt == "colmap-text" else nbytes)
+
+
 def _write(
     rec: pycolmap.Reconstruction, stage: Path, conf: ExportConfig, job: ExportJob
 ) -> list[str]:
     """Write `conf.format` into the folder `stage` (`job.output` once moved);
     returns the names of what is listed to the user."""
+    if conf.format in MODEL_FORMATS:
+        check_room(rec, job.output, conf.format)
     if conf.format in ("colmap-text", "colmap-bin"):
         write = rec.write_text if conf.format == "colmap-text" else rec.write_binary
         write(str(stage))

@@ -476,3 +476,29 @@ def test_a_run_of_several_models_says_which_is_exported(scene, tmp_path, caplog)
     caplog.clear()
     export_model(run / "sparse" / "1", tmp_path / "one", conf)
     assert "holds" not in caplog.text
+
+
+@pytest.mark.parametrize("fmt", ["colmap-text", "colmap-bin", "ply", "nerfstudio"])
+def test_a_disk_that_cannot_hold_the_model_stops_before_writing(
+    scene, tmp_path, capsys, monkeypatch, fmt
+):
+    # COLMAP's write_binary / write_text / export_PLY say nothing of a full disk:
+    # the export left empty or cut files and printed them as written
+    import shutil
+    from collections import namedtuple
+
+    from oamatcher_sfm.io import h5
+
+    root, _ = scene
+    usage = namedtuple("usage", "total used free")(2**30, 2**30 - 2**20, 2**20)
+    with monkeypatch.context() as full:
+        full.setattr(h5.shutil, "disk_usage", lambda path: usage)
+        rc, said = _export(
+            capsys, root, tmp_path / fmt, fmt, "--images", root / "images"
+        )
+    out = tmp_path / fmt
+    assert (
+        rc == 2 and f"error: the disk is full: {out} could not be written" in said.err
+    )
+    assert not out.exists() or not list(out.iterdir())
+    assert shutil.disk_usage(tmp_path).free > 0  # the real disk, untouched
