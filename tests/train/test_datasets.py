@@ -223,3 +223,24 @@ def test_the_figures_of_a_reconstruct_output_are_not_photos(
     )
     (run / "sparse" / "0" / "cameras.bin").unlink()  # not a run: plain pictures
     assert list_photos(run) == [run / "model.png", run / "pairs.png"]
+
+
+def test_homography_pairs_keep_a_bounded_photo_cache(tmp_path, monkeypatch):
+    from oamatcher_sfm.train.datasets import homography
+
+    rng = np.random.default_rng(0)
+    for k in range(6):  # 120x160 gray: 19,200 bytes each once decoded
+        texture = rng.integers(0, 255, (30, 40, 3), dtype=np.uint8)
+        big = cv2.resize(texture, (160, 120), interpolation=cv2.INTER_CUBIC)
+        cv2.imwrite(str(tmp_path / f"p{k}.png"), big)
+    photos = list_photos(tmp_path)
+    cfg = HomographyConfig(height=64, width=64)
+    unbounded = HomographyPairs(photos, cfg, seed=4)
+    monkeypatch.setattr(homography, "PHOTO_CACHE_BYTES", 50_000)
+    bounded = HomographyPairs(photos, cfg, seed=4)
+    for n in range(12):
+        a, b = unbounded[n], bounded[n]
+        assert torch.equal(a["image0"], b["image0"])
+        assert torch.equal(a["image1"], b["image1"])
+    assert len(unbounded._cache.items) == 6  # every photo drawn in 12 pairs
+    assert len(bounded._cache.items) == 2 and bounded._cache.total == 2 * 19_200

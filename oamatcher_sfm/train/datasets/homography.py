@@ -24,9 +24,13 @@ import torch
 
 from ...errors import DataError, ImageError
 from ...io.images import is_image_file, read_image, to_gray_float
+from ...sfm.lru import LRU
 
 LOG = logging.getLogger(__name__)
 MIN_SIDE = 16  # px: a photo under it shows nothing to match (io and sfm skip it too)
+# Decoded photos kept per dataset object (each loader worker has its own): a folder
+# of 500 phone photos is 6 GB of 8-bit gray; past the budget a photo is read again.
+PHOTO_CACHE_BYTES = 1 << 30
 
 
 @dataclass(frozen=True)
@@ -213,7 +217,8 @@ class HomographyPairs(torch.utils.data.Dataset):
             raise ValueError("height and width must be multiples of 8")
         self.seed = seed
         self.length = length
-        self._cache: dict[int, np.ndarray | None] = {}  # None: unreadable
+        self._cache = LRU(None, size=len(self.photos), max_bytes=PHOTO_CACHE_BYTES)
+        self._unreadable: set[int] = set()  # warned about once, never read again
         # (long side, short side) of the network input; said once per process
         self._input = (
             max(self.cfg.width, self.cfg.height),
@@ -230,10 +235,12 @@ class HomographyPairs(torch.utils.data.Dataset):
         taken, so that one bad file among many does not end a long run."""
         n = len(self.photos)
         for j in ((k + step) % n for step in range(n)):
-            if j not in self._cache:
-                self._cache[j] = self._read(self.photos[j])
-            if self._cache[j] is not None:
-                return self._cache[j].astype(np.float32) / 255
+            if j in self._unreadable:
+                continue
+            gray = self._cache.get(j, lambda j=j: self._read(self.photos[j]))
+            if gray is not None:
+                return gray.astype(np.float32) / 255
+            self._unreadable.add(j)
         raise DataError(
             f"no photo of the {n} from {self.photos[0].parent} is readable and "
             f"{MIN_SIDE} px a side or more; replace them with readable photos."
