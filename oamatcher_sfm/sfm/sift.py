@@ -11,6 +11,11 @@ the same thresholds.
 
 COLMAP's pairs-file reader splits lines at spaces, so the images get plain
 aliases (their ids) in the database while it matches, and their names back after.
+
+COLMAP writes the database from its worker threads, and SQLite's full disk there
+ends the process (an abort: no sentence, the lock and staging left). So the
+images are extracted and the pairs matched in blocks, and before each block the
+room is checked (`io/h5.check_space`) for the most it can write.
 """
 
 from __future__ import annotations
@@ -26,12 +31,23 @@ import pycolmap
 
 from ..io import colmap_db
 from ..io.colmap_db import CameraConfig
+from ..io.h5 import check_space
 from ..io.images import is_deep, read_stored_gray
 from ..io.lists import write_bytes
 from ..io.masks import colmap_masks
 from .images import ImageInfo
 from .merge import Merged
 from .pairs import Pair
+
+# COLMAP's rows: a SIFT feature is a keypoint of 6 float32 and a descriptor of
+# 128 uint8, a match two uint32 indices. SQLite's write-ahead log keeps about
+# 1000 pages of 4 KiB (and the transaction being written) before they go into
+# the database file.
+FEATURE_BYTES = 6 * 4 + 128
+MATCH_BYTES = 2 * 4
+LOG_BYTES = 1000 * 4096
+IMAGES_PER_BLOCK = 32
+PAIRS_PER_BLOCK = 1225  # COLMAP's own block of imported pairs
 
 
 @dataclass(frozen=True)
@@ -96,33 +112,60 @@ def _extract(
             _, png = cv2.imencode(".png", read_stored_gray(info.path))
             write_bytes(Path(tmp) / info.name, png.tobytes())
         for root, names in ((images, plain), (tmp, [i.name for i in deep])):
-            if names:
+            for start in range(0, len(names), IMAGES_PER_BLOCK):
+                block = names[start : start + IMAGES_PER_BLOCK]
+                check_space(database, features_bytes(len(block), extraction))
                 pycolmap.extract_features(
                     str(database),
                     str(root),
-                    image_names=names,
+                    image_names=block,
                     reader_options=reader,
                     extraction_options=extraction,
                 )
 
 
+def features_bytes(images: int, options: pycolmap.FeatureExtractionOptions) -> int:
+    """The most COLMAP writes for the SIFT of `images` images: `max_num_features`
+    keypoints each, with up to `max_num_orientations` descriptors at each, and
+    SQLite's log (its pages and one image's transaction)."""
+    per_image = options.sift.max_num_features * options.sift.max_num_orientations
+    return (images + 1) * per_image * FEATURE_BYTES + LOG_BYTES
+
+
+def matches_bytes(pairs: Sequence[Pair], keypoints: dict[str, int]) -> int:
+    """The most COLMAP writes for the matches of `pairs` (`keypoints`: the
+    number of each image's): a match for each keypoint of the smaller image."""
+    most = sum(min(keypoints[a], keypoints[b]) for a, b in pairs)
+    return most * MATCH_BYTES + LOG_BYTES
+
+
 def _match_pairs(database: Path, ids: dict[str, int], pairs: Sequence[Pair]) -> None:
     """COLMAP's SIFT matching of `pairs`, through aliases COLMAP's reader parses."""
+    with pycolmap.Database.open(str(database)) as db:
+        keypoints = {name: db.num_keypoints_for_image(i) for name, i in ids.items()}
     _rename(database, {i: f"{i}.alias" for i in ids.values()})
     try:
         with tempfile.TemporaryDirectory() as tmp:
             listing = Path(tmp) / "pairs.txt"
-            listing.write_text(
-                "".join(f"{ids[a]}.alias {ids[b]}.alias\n" for a, b in pairs)
-            )
-            matching = pycolmap.FeatureMatchingOptions()
-            matching.skip_geometric_verification = True
-            pairing = pycolmap.ImportedPairingOptions(match_list_path=str(listing))
-            pycolmap.match_image_pairs(
-                str(database), matching_options=matching, pairing_options=pairing
-            )
+            for start in range(0, len(pairs), PAIRS_PER_BLOCK):
+                block = pairs[start : start + PAIRS_PER_BLOCK]
+                check_space(database, matches_bytes(block, keypoints))
+                listing.write_text(
+                    "".join(f"{ids[a]}.alias {ids[b]}.alias\n" for a, b in block)
+                )
+                _match_listed(database, listing)
     finally:
         _rename(database, {i: name for name, i in ids.items()})
+
+
+def _match_listed(database: Path, listing: Path) -> None:
+    """COLMAP's SIFT matching of the pairs of aliases in `listing`."""
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.skip_geometric_verification = True
+    pairing = pycolmap.ImportedPairingOptions(match_list_path=str(listing))
+    pycolmap.match_image_pairs(
+        str(database), matching_options=matching, pairing_options=pairing
+    )
 
 
 def _rename(database: Path, names: dict[int, str]) -> None:

@@ -1,10 +1,29 @@
 """The SIFT baseline of the SfM commands sees the pixels the project reads."""
 
+import json
+import os
+import shutil
+import tempfile
+from collections import namedtuple
+from pathlib import Path
+
 import cv2
 import numpy as np
+import pycolmap
+import pytest
 
+from oamatcher_sfm.cli import main
+from oamatcher_sfm.errors import DiskFullError
+from oamatcher_sfm.io.h5 import MIN_FREE_BYTES
 from oamatcher_sfm.sfm.images import scan_images
-from oamatcher_sfm.sfm.sift import SiftOptions, sift_database
+from oamatcher_sfm.sfm.output import LOCK_NAME, STAGING_NAME
+from oamatcher_sfm.sfm.sift import (
+    FEATURE_BYTES,
+    LOG_BYTES,
+    SiftOptions,
+    features_bytes,
+    sift_database,
+)
 
 
 def _sift(root, database, masks=None):
@@ -48,3 +67,90 @@ def test_12_bit_photos_in_16_bit_pngs_give_the_keypoints_of_their_8_bit_copies(
     for name, kpts in masked.keypoints.items():
         assert (kpts[:, 1] >= 199.5).all()
         assert len(kpts) == (eight.keypoints[name][:, 1] >= 199.5).sum()
+
+
+def _crops(shared_data, folder, count=2):
+    photos = shared_data / "strecha" / "fountain-P11" / "images"
+    folder.mkdir()
+    for k in range(count):
+        bgr = cv2.imread(str(photos / f"000{k}.jpg"))[200:600, 300:900]
+        cv2.imwrite(str(folder / f"{k}.png"), bgr)
+    return folder
+
+
+def _disk(monkeypatch, free):
+    """`shutil.disk_usage` of a 1 GiB disk with `free()` bytes free."""
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(
+        shutil, "disk_usage", lambda path: usage(2**30, 2**30 - free(), free())
+    )
+
+
+def _keypoints(database):
+    with pycolmap.Database.open(str(database)) as db:
+        return db.num_keypoints(), db.num_matches()
+
+
+def test_a_disk_without_room_for_the_features_stops_before_colmap_writes(
+    tmp_path, shared_data, monkeypatch
+):
+    # SQLite's full disk in COLMAP's extraction thread aborted the process
+    # (rc 134: no sentence, the run's lock and staging left behind)
+    root = _crops(shared_data, tmp_path / "photos")
+    _disk(monkeypatch, lambda: MIN_FREE_BYTES + 2**20)
+    database = tmp_path / "database.db"
+    with pytest.raises(DiskFullError, match=f"disk is full: {database} could not"):
+        _sift(root, database)
+    assert _keypoints(database) == (0, 0)
+
+
+def test_a_disk_filled_while_extracting_stops_before_the_matches(
+    tmp_path, shared_data, monkeypatch
+):
+    root = _crops(shared_data, tmp_path / "photos")
+    extract = pycolmap.extract_features
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(kwargs["image_names"])
+        return extract(*args, **kwargs)
+
+    monkeypatch.setattr(pycolmap, "extract_features", counted)
+    _disk(monkeypatch, lambda: 2**29 if not calls else MIN_FREE_BYTES + 2**20)
+    database = tmp_path / "database.db"
+    with pytest.raises(DiskFullError, match=f"disk is full: {database} could not"):
+        _sift(root, database)
+    keypoints, matches = _keypoints(database)
+    assert calls == [["0.png", "1.png"]] and keypoints > 600 and matches == 0
+
+
+def test_the_room_asked_for_holds_the_photo_with_the_most_features(shared_data):
+    # 13144 SIFT features at COLMAP's max_num_features 8192: two orientations
+    # at some keypoints
+    photo = "51091044_3486849416.jpg"
+    root = shared_data / "sfm" / "sacre_coeur" / "images"
+    infos, _ = scan_images(root, [photo], progress=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        database = Path(tmp) / "database.db"
+        sift_database(root, infos, [], database)
+        keypoints = _keypoints(database)[0]
+        written = os.path.getsize(database)
+    assert keypoints > 8192
+    options = pycolmap.FeatureExtractionOptions()
+    assert keypoints * FEATURE_BYTES < written < 1.05 * keypoints * FEATURE_BYTES
+    assert written < features_bytes(0, options) - LOG_BYTES < 1.3 * written
+
+
+def test_a_full_disk_at_the_sift_features_is_one_sentence_and_no_lock(
+    tmp_path, shared_data, monkeypatch, capsys
+):
+    root = _crops(shared_data, tmp_path / "photos")
+    _disk(monkeypatch, lambda: MIN_FREE_BYTES + 2**20)
+    out = tmp_path / "run"
+    argv = ["reconstruct", "--images", str(root), "--output", str(out)]
+    assert main([*argv, "--matcher", "sift", "--no-progress"]) == 2
+    said = f"the disk is full: {out / 'database.db'} could not be written"
+    assert capsys.readouterr().err.startswith(f"error: {said}")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stopped"] == {"stage": "match", "reason": summary["error"]}
+    assert not (out / LOCK_NAME).exists() and not (out / STAGING_NAME).exists()
