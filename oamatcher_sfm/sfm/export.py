@@ -34,12 +34,13 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ..errors import DataError
+from ..errors import DataError, DiskFullError
 from ..io import colmap_model
 from ..io.h5 import check_space
 from ..io.images import is_deep, read_image
+from ..io.lists import write_bytes
 from . import poses
-from .output import LOCK_NAME, STAGING_NAME, OutputLock
+from .output import LOCK_NAME, STAGING_NAME, OutputLock, Staging, unstaged
 
 logger = logging.getLogger(__name__)
 
@@ -232,8 +233,7 @@ def undistort(
     output/sparse, output/stereo; the files of more than 8 bits per sample
     undistorted again from their pixels as the project reads them
     (`undistort_deep`)."""
-    options = pycolmap.UndistortCameraOptions()
-    options.max_image_size = conf.max_image_size
+    options = undistort_options(conf)
     pycolmap.undistort_images(
         str(output),
         str(job.model),
@@ -243,6 +243,55 @@ def undistort(
         undistort_options=options,
     )
     undistort_deep(rec, Path(job.images), output / "images", options)
+
+
+def undistort_options(conf: ExportConfig) -> pycolmap.UndistortCameraOptions:
+    """COLMAP's undistorter options of `conf` (the longer side at most
+    `max_image_size`)."""
+    options = pycolmap.UndistortCameraOptions()
+    options.max_image_size = conf.max_image_size
+    return options
+
+
+# COLMAP writes JPEGs at quality 100, which take a share of the RGB bytes
+# that grows with the photo's detail (two thirds for a noise image)
+JPEG_SHARE = 0.5
+
+
+def undistorted_bytes(
+    rec: pycolmap.Reconstruction, images: Path, conf: ExportConfig
+) -> int:
+    """About the bytes of `rec` undistorted (`undistort`): its model, and each
+    registered image at its undistorted camera's size as COLMAP writes it
+    (`undistorted_image_bytes`)."""
+    options = undistort_options(conf)
+    total = colmap_model.model_bytes(rec)
+    for image_id in rec.reg_image_ids():
+        image = rec.images[image_id]
+        camera = rec.cameras[image.camera_id]
+        path = Path(images) / image.name
+        total += undistorted_image_bytes(path, camera, options, conf.copy)
+    return total
+
+
+def undistorted_image_bytes(
+    path: Path,
+    camera: pycolmap.Camera,
+    options: pycolmap.UndistortCameraOptions,
+    copy: str,
+) -> int:
+    """About the bytes the undistorted `path` takes: none for a link and the
+    file's for a copy (a camera that needs no undistortion nor resizing, an
+    image of 8 bits per sample: COLMAP places the file), else its RGB pixels at
+    the undistorted camera's size, `JPEG_SHARE` of them in a JPEG."""
+    as_is = camera.is_undistorted() and options.max_image_size < 0
+    if as_is and not is_deep(path):
+        return path.stat().st_size if copy == "copy" else 0
+    undistorted = pycolmap.undistort_camera(options, camera)
+    nbytes = 3 * undistorted.width * undistorted.height
+    if path.suffix.lower() in (".jpg", ".jpeg"):
+        return int(JPEG_SHARE * nbytes)
+    return nbytes
 
 
 def undistort_deep(
@@ -294,6 +343,8 @@ def export_model(
         DataError: unknown format, an unreadable model, a non-empty output
             without overwrite, images missing where the format needs them, a model
             nerfstudio cannot read, or another run writing into `output`.
+        DiskFullError: the disk of `output` may not hold the export, or filled
+            while it was written (nothing is moved in).
     """
     if conf.format not in EXPORT_FORMATS:
         raise DataError(
@@ -331,16 +382,19 @@ def export_model(
     with OutputLock(job.output):
         # Written beside the folder's entries and moved in whole at the end, so an
         # interrupted or failed export leaves the folder as it was.
-        stage = job.output / STAGING_NAME
-        shutil.rmtree(stage, ignore_errors=True)  # left by an export that was killed
-        stage.mkdir()
+        staging = Staging(job.output)  # replaces one of an export that was killed
         try:
-            names = _write(rec, stage, conf, job)
+            names = _write(rec, staging.dir, conf, job)
             prepare_export_folder(job.output, conf.format, conf.overwrite, inputs)
-            for entry in sorted(stage.iterdir()):
+            for entry in sorted(staging.dir.iterdir()):
                 os.replace(entry, job.output / entry.name)
+        except DiskFullError as err:
+            shown = unstaged(err, staging)  # named where it was to go
+            if shown is err:
+                raise
+            raise shown from err
         finally:
-            shutil.rmtree(stage, ignore_errors=True)
+            staging.discard()
     return [job.output / name for name in names]
 
 
@@ -368,6 +422,8 @@ def _write(
     returns the names of what is listed to the user."""
     if conf.format in MODEL_FORMATS:
         check_room(rec, job.output, conf.format)
+    else:
+        check_space(job.output, undistorted_bytes(rec, job.images, conf))
     if conf.format in ("colmap-text", "colmap-bin"):
         write = rec.write_text if conf.format == "colmap-text" else rec.write_binary
         write(str(stage))
@@ -389,8 +445,8 @@ def _write(
             f"no two images of the model in {job.model} see {conf.min_shared} 3D "
             "points together; lower --min-shared (or triangulate points first)"
         )
-    with open(stage / "scene_info.npz", "wb") as f:  # a pickled dict, as LoFTR's
-        pickle.dump(info, f, protocol=4)
+    # a pickled dict, as LoFTR's
+    write_bytes(stage / "scene_info.npz", pickle.dumps(info, protocol=4))
     return ["images", "sparse", "scene_info.npz"]
 
 

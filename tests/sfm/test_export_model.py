@@ -478,12 +478,16 @@ def test_a_run_of_several_models_says_which_is_exported(scene, tmp_path, caplog)
     assert "holds" not in caplog.text
 
 
-@pytest.mark.parametrize("fmt", ["colmap-text", "colmap-bin", "ply", "nerfstudio"])
+@pytest.mark.parametrize(
+    "fmt",
+    ["colmap-text", "colmap-bin", "ply", "nerfstudio", "undistorted", "scene-info"],
+)
 def test_a_disk_that_cannot_hold_the_model_stops_before_writing(
     scene, tmp_path, capsys, monkeypatch, fmt
 ):
     # COLMAP's write_binary / write_text / export_PLY say nothing of a full disk:
-    # the export left empty or cut files and printed them as written
+    # the export left empty or cut files and printed them as written; its
+    # undistorter ended the process (a segfault: the lock and .staging left)
     import shutil
     from collections import namedtuple
 
@@ -502,3 +506,66 @@ def test_a_disk_that_cannot_hold_the_model_stops_before_writing(
     )
     assert not out.exists() or not list(out.iterdir())
     assert shutil.disk_usage(tmp_path).free > 0  # the real disk, untouched
+
+
+def _as_jpegs(rec, images, shared_data):
+    """`rec` with its images renamed .jpg, and crops of a photo under those names."""
+    photo = cv2.imread(
+        str(shared_data / "strecha" / "fountain-P11" / "images" / "0000.jpg")
+    )
+    renamed = pycolmap.Reconstruction(rec)
+    images.mkdir()
+    for k, image in enumerate(renamed.images.values()):
+        image.name = image.name.replace(".png", ".jpg")
+        crop = photo[300 + 40 * k : 420 + 40 * k, 500:660]
+        cv2.imwrite(str(images / image.name), crop, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return renamed
+
+
+@pytest.mark.parametrize("kind", ["png", "jpg"])
+def test_the_room_asked_for_an_undistorted_export_holds_it(
+    scene, tmp_path, shared_data, kind
+):
+    from oamatcher_sfm.sfm.export import ExportConfig, export_model, undistorted_bytes
+
+    root, rec = scene
+    images = root / "images"
+    if kind == "jpg":  # COLMAP writes them again at quality 100
+        images = tmp_path / "images"
+        rec = _as_jpegs(rec, images, shared_data)
+    (tmp_path / "model").mkdir()
+    rec.write_binary(str(tmp_path / "model"))
+    conf = ExportConfig(format="undistorted")
+    asked = undistorted_bytes(rec, images, conf)
+    export_model(tmp_path / "model", tmp_path / "out", conf, images)
+    out = tmp_path / "out"
+    written = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    assert written < asked < (1.2 if kind == "png" else 2.5) * written
+
+
+def test_a_disk_that_fills_at_the_scene_info_leaves_nothing_written(
+    scene, tmp_path, capsys, monkeypatch
+):
+    # OSError's errno 28 named 'a file', not scene_info.npz
+    import builtins
+    import errno
+    import io
+
+    def full_at_scene_info(path, mode="r", *args, **kwargs):
+        if "scene_info.npz" in str(path) and "w" in mode:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return opened(path, mode, *args, **kwargs)
+
+    opened = builtins.open
+    monkeypatch.setattr(builtins, "open", full_at_scene_info)
+    monkeypatch.setattr(io, "open", full_at_scene_info)
+    root, _ = scene
+    out = tmp_path / "si"
+    rc, said = _export(capsys, root, out, "scene-info", "--images", root / "images")
+    named = out / "scene_info.npz"
+    assert rc == 2
+    assert said.err == f"error: the disk is full: {named} could not be written" + (
+        " (what was there is kept); free space or choose another folder, and rerun "
+        "the same command to resume\n"
+    )
+    assert not out.exists()
