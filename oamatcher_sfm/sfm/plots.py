@@ -25,6 +25,8 @@ import cv2
 import numpy as np
 import pycolmap
 
+from ..errors import DataError
+from ..io import colmap_db
 from ..io.images import write_image
 
 BACKGROUND = (32, 32, 32)
@@ -211,8 +213,13 @@ def draw_model(
 
 
 def pair_counts(database: Path) -> tuple[dict, dict]:
-    """`{(name0, name1): n}` of tentative matches and of verified inliers."""
-    with pycolmap.Database.open(str(database)) as db:
+    """`{(name0, name1): n}` of tentative matches and of verified inliers.
+
+    Raises:
+        DataError: SQLite cannot read `database` (corrupt, or locked by another
+            process), in one sentence (`io/colmap_db.opened`).
+    """
+    with colmap_db.opened(database) as db:
         names = {im.image_id: im.name for im in db.read_all_images()}
         ids, matches = db.read_all_matches()
         tentative = {
@@ -331,8 +338,10 @@ def write_pictures(
     names: list[str],
     conf: PlotConfig = PlotConfig(),
 ) -> list[Path]:
-    """`output/pairs.png` always, `output/model.png` when there is a model; none
-    (with a warning) when pycolmap was imported before this package."""
+    """`output/pairs.png`, `output/model.png` when there is a model; none (with
+    a warning) when pycolmap was imported before this package, and no pairs.png
+    (with a warning) when `database` cannot be read: the pictures are optional,
+    and the run that draws them goes on."""
     from .. import ZLIB_SAFE
 
     if not ZLIB_SAFE:
@@ -346,12 +355,17 @@ def write_pictures(
     registered = set()
     if model is not None:
         registered = {model.images[i].name for i in model.reg_image_ids()}
-    tentative, verified = pair_counts(database)
-    paths = [output / "pairs.png"]
     names = sorted(names)
-    write_image(paths[0], draw_pairs(names, tentative, verified, registered, conf))
+    paths = []
+    try:
+        tentative, verified = pair_counts(database)
+    except DataError as err:
+        logger.warning("pairs.png not drawn (the run goes on without it): %s", err)
+    else:
+        paths.append(output / "pairs.png")
+        write_image(paths[0], draw_pairs(names, tentative, verified, registered, conf))
     if model is not None and model.num_reg_images():
         paths.append(output / "model.png")
         labels = {n: k for k, n in enumerate(names)}
-        write_image(paths[1], draw_model(model, conf, labels))
+        write_image(paths[-1], draw_model(model, conf, labels))
     return paths

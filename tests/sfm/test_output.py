@@ -400,3 +400,34 @@ def test_a_stop_while_writing_the_outputs_names_the_stage(
     s = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert s["stopped"] == {"stage": stage, "reason": "interrupted"}
     assert stage in s["time_s"] and "match" in s["time_s"]
+
+
+def test_a_database_unreadable_at_the_pictures_keeps_the_new_run(
+    plain, tmp_path, capsys, monkeypatch
+):
+    # pycolmap's RuntimeError at pairs.png: rc 1 and a traceback, and a rerun's
+    # new model dropped for the previous one (summary.failed.json)
+    from oamatcher_sfm.sfm import plots
+
+    out = tmp_path / "run"
+    assert _reconstruct(capsys, plain, out)[0] == 0
+    counts = plots.pair_counts
+
+    def cut_short(database):
+        database.write_bytes(database.read_bytes()[:100] + b"\0" * 8192)
+        for side in ("-wal", "-shm"):
+            database.with_name(database.name + side).unlink(missing_ok=True)
+        return counts(database)
+
+    monkeypatch.setattr(plots, "pair_counts", cut_short)
+    rc, err = _reconstruct(capsys, plain, out, "--overwrite", "--min-model-size", 3)
+    log = (out / "reconstruct.log").read_text()
+    assert rc == 0 and "Traceback" not in err
+    assert log.count("pairs.png not drawn (the run goes on without it)") == 1
+    s = json.loads((out / "summary.json").read_text())
+    assert s["finished"] and s["registered"] == 3
+    assert s["config"]["mapper"]["min_model_size"] == 3  # the new run's
+    assert (
+        not (out / "summary.failed.json").exists() and not (out / "pairs.png").exists()
+    )
+    assert (out / "model.png").is_file() and (out / "sparse" / "0").is_dir()

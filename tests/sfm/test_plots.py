@@ -164,3 +164,46 @@ def test_pictures_survive_pycolmap_imported_first(tmp_path, first, written):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.split()[-1] == str(written)
     assert (tmp_path / "pairs.png").exists() == bool(written)
+
+
+_HOLD_LOCKED = """
+import sqlite3, sys
+db = sqlite3.connect(sys.argv[1], isolation_level=None)
+db.execute("PRAGMA locking_mode=EXCLUSIVE")
+db.execute("BEGIN EXCLUSIVE")
+db.execute("UPDATE images SET name = name")
+print("locked", flush=True)
+sys.stdin.read()
+"""
+
+
+def test_a_locked_or_corrupt_database_leaves_pairs_png_out_with_one_warning(
+    scene, tmp_path, caplog
+):
+    # pycolmap's RuntimeError 'No registered database factory succeeded.'
+    # stopped the run at its pictures, after its model was written
+    rec, db_path, names = scene
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _HOLD_LOCKED, str(db_path)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline() == "locked\n"
+        paths = plots.write_pictures(tmp_path / "locked", rec, db_path, names)
+    finally:
+        holder.communicate("")
+    assert [p.name for p in paths] == ["model.png"] and paths[0].is_file()
+    said = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert said == [
+        "pairs.png not drawn (the run goes on without it): cannot open or write the "
+        f"COLMAP database {db_path} (SQLite: database is locked); check the file "
+        "and that its folder can be written"
+    ]
+    caplog.clear()
+    db_path.write_bytes(db_path.read_bytes()[:100] + b"\0" * 8192)
+    cut = plots.write_pictures(tmp_path / "cut", rec, db_path, names)
+    assert cut == [tmp_path / "cut" / "model.png"]
+    assert "(SQLite: database disk image is malformed)" in caplog.text
+    assert not (tmp_path / "cut" / "pairs.png").exists()
