@@ -105,7 +105,8 @@ def disk_with_room(monkeypatch):
 
             def write(self, data) -> int:
                 n = min(len(data), left[0])
-                self.f.write(bytes(memoryview(data)[:n]))
+                text = isinstance(data, str)  # a text file: its characters
+                self.f.write(data[:n] if text else bytes(memoryview(data)[:n]))
                 left[0] -= n
                 if n < len(data):
                     raise OSError(errno.ENOSPC, "No space left on device")

@@ -148,6 +148,28 @@ def write_bytes(path: Path, data: bytes) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def append_text(path: Path, text: str) -> None:
+    """Append `text` (UTF-8) to `path` whole or not at all: on a full disk the
+    file is cut back to what it held (a log's last line never half written).
+
+    Raises:
+        DiskFullError: the disk is full (the file is as it was).
+    """
+    path = Path(path)
+    size = path.stat().st_size if path.exists() else None
+    try:
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(text)
+    except OSError as err:
+        if err.errno not in DISK_FULL:
+            raise
+        if size is None:
+            path.unlink(missing_ok=True)
+        else:
+            os.truncate(path, size)
+        raise DiskFullError(path) from err
+
+
 def check_new(path: Path, overwrite: bool, what: str) -> None:
     """Refuse to replace an existing file unless asked to, before any work.
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import signal
 import time
 from collections.abc import Callable, Iterator
@@ -30,6 +29,7 @@ from torch import nn
 from tqdm import tqdm
 
 from ..errors import CheckpointError, DataError
+from ..io.lists import append_text, write_text
 from ..model.checkpoint import save_checkpoint, save_whole
 from .config import TrainConfig
 from .distributed import DistContext, QuietExit, agreed, single_process
@@ -527,7 +527,8 @@ def trim_logs(out_dir: Path, step: int) -> None:
     """Drop the lines of ``losses.jsonl`` and ``val.jsonl`` past ``step``, the
     step a run resumes from (or 0 for a fresh one), and a last line cut short: a
     run killed (``kill -9``, a crash) after its last checkpoint logged steps
-    that the resumed run repeats. Each file is rewritten whole or not at all."""
+    that the resumed run repeats. Each file is rewritten whole or not at all
+    (`io/lists.write_text`: a full disk is `DiskFullError`)."""
     for name in LOGS:
         path = out_dir / name
         if not path.is_file():
@@ -536,9 +537,7 @@ def trim_logs(out_dir: Path, step: int) -> None:
         kept = [line for line in lines if not _past(line, step)]
         if len(kept) == len(lines):
             continue
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text("".join(kept))
-        os.replace(tmp, path)
+        write_text(path, "".join(kept))
         LOG.warning(
             "%s: dropped %d line(s) past step %d, where this run starts",
             path,
@@ -569,8 +568,12 @@ def _last_step(path: Path) -> int:
 
 
 def _append_jsonl(path: Path, record: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(json_record(record), allow_nan=False) + "\n")
+    """Append `record` as one line of `path` (`io/lists.append_text`).
+
+    Raises:
+        DiskFullError: the disk is full (the log is as it was).
+    """
+    append_text(path, json.dumps(json_record(record), allow_nan=False) + "\n")
 
 
 def json_record(record: dict) -> dict:

@@ -202,3 +202,17 @@ def test_every_list_reader_says_what_is_wrong_with_a_file_that_is_not_a_list(
     (tmp_path / "pairs.txt").write_text("\ufeffa.jpg b.jpg\n", encoding="utf-8")
     assert read_lines(tmp_path / "pairs.txt", "pairs file") == ["a.jpg b.jpg"]
     assert read_pairs(tmp_path / "pairs.txt") == [("a.jpg", "b.jpg")]
+
+
+def test_an_append_on_a_full_disk_leaves_the_file_as_it_was(tmp_path, disk_with_room):
+    from oamatcher_sfm.io import lists
+
+    old, new = tmp_path / "old.jsonl", tmp_path / "new.jsonl"
+    old.write_text('{"step": 1}\n')
+    disk_with_room(lists, 5)
+    for path in (old, new):
+        with pytest.raises(DiskFullError, match=f"^the disk is full: {path} could"):
+            lists.append_text(path, '{"step": 2}\n')
+    assert old.read_text() == '{"step": 1}\n' and not new.exists()
+    lists.append_text(old, "")  # nothing to write: no room needed
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.jsonl"]

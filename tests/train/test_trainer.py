@@ -228,6 +228,57 @@ def test_logs_are_valid_json_when_a_value_is_not_finite(shared_data, tmp_path):
     assert second["corner_err_median"] is None and "not_finite" not in second
 
 
+def test_a_full_disk_at_the_losses_log_keeps_it_whole_and_the_checkpoint(
+    shared_data, tmp_path, disk_with_room
+):
+    # OSError's "the disk is full: a file could not be written", and a last
+    # line of losses.jsonl cut short
+    from oamatcher_sfm.io import lists
+    from oamatcher_sfm.train import trainer
+
+    cfg, ds = _tiny(shared_data)
+    _new(cfg, ds, tmp_path).fit(max_steps=1)
+    log, last = tmp_path / "losses.jsonl", tmp_path / "last.pt"
+    before = log.read_text()
+    for module in (trainer, lists):  # where the log is opened, before and now
+        disk_with_room(module, 100)
+    full = _new(cfg, ds, tmp_path)
+    full.load(last)
+    with pytest.raises(DiskFullError, match=f"^the disk is full: {log} could not"):
+        full.fit(max_steps=3)
+    assert log.read_text() == before and json.loads(before)["step"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "last.pt",
+        "losses.jsonl",
+        "model.pt",
+    ]
+    resumed = _new(cfg, ds, tmp_path)
+    resumed.load(last)
+    assert resumed.step == 1
+
+
+def test_a_full_disk_when_the_logs_are_trimmed_keeps_them(tmp_path, monkeypatch):
+    # Path.write_text of losses.jsonl.tmp: OSError naming no file, an empty
+    # .tmp left beside the log
+    import errno
+    from pathlib import Path
+
+    from oamatcher_sfm.train.trainer import trim_logs
+
+    log = tmp_path / "losses.jsonl"
+    log.write_text("".join(f'{{"step": {k}}}\n' for k in (1, 2, 3)))
+
+    def full(self, data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_bytes", full)
+    monkeypatch.setattr(Path, "write_text", full)
+    with pytest.raises(DiskFullError, match=f"^the disk is full: {log} could not"):
+        trim_logs(tmp_path, 1)
+    assert log.read_text().count("step") == 3
+    assert [p.name for p in tmp_path.iterdir()] == ["losses.jsonl"]
+
+
 def test_a_full_disk_at_a_save_keeps_the_checkpoint_before(
     shared_data, tmp_path, disk_with_room
 ):
