@@ -27,6 +27,7 @@ from ..io.images import (
     upright_to_raw,
 )
 from ..io.lists import read_lines, split_line, strip_comment
+from .output import LOCK_NAME
 
 logger = logging.getLogger(__name__)
 
@@ -106,18 +107,21 @@ def list_image_files(root: Path) -> tuple[list[str], dict[str, str]]:
 
 RUN_MARKERS = {  # a file only a run of this project writes, and the run's kind
     "reconstruct.log": "reconstruction",
-    ".oamatcher-sfm.lock": "run in progress",
+    LOCK_NAME: "run in progress",
     "run-colmap-geometric.sh": "undistorted export",  # COLMAP's undistorter's too
 }
 EVAL_MARKERS = ("summary.json", "matches.h5")  # an eval run holds both
 
 
-def run_folder_kind(path: Path) -> str | None:
+def run_folder_kind(path: Path, lock: bool = True) -> str | None:
     """What run of this project the folder `path` holds (None: no run, or not a
-    plain folder): its pictures, figures and exports are not photos to match."""
+    plain folder): its pictures, figures and exports are not photos to match.
+    `lock=False`: a lock alone makes no run (a training run locks its folder)."""
     if path.is_symlink() or not path.is_dir():
         return None
     for marker, kind in RUN_MARKERS.items():
+        if marker == LOCK_NAME and not lock:
+            continue
         if (path / marker).is_file():
             return kind
     if all((path / marker).is_file() for marker in EVAL_MARKERS):

@@ -218,6 +218,7 @@ def _prepare(
     from .trainer import load_init_weights
 
     if ctx.main:
+        check_out(cfg, out_dir)
         stack.enter_context(run_folder(out_dir))
     prec = resolve_precision(cfg.trainer.precision, ctx.device)
     cfg = cfg.replace(trainer__precision=prec)  # the log and checkpoint say which
@@ -352,6 +353,49 @@ def _same(key: str, old: Any, new: Any) -> bool:
     if key in _PATHS and old and new:
         return Path(old).resolve() == Path(new).resolve()
     return old == new
+
+
+def check_out(cfg: TrainConfig, out_dir: Path) -> None:
+    """Refuse an ``out_dir`` that the run's checkpoints and logs would mix into
+    another run of this project (a reconstruction, an export, an evaluation:
+    `sfm/images.run_folder_kind`) or into the data it trains on (a folder of
+    `data_folders`, or one inside it). Writes nothing.
+
+    Raises:
+        DataError: one of these.
+    """
+    from ..sfm.images import run_folder_kind
+
+    kind = run_folder_kind(out_dir, lock=False)
+    if kind:
+        raise DataError(
+            f"--out {out_dir} is the output folder of an oamatcher-sfm {kind}: the "
+            "training run's checkpoints and logs would be mixed into it; choose "
+            "another --out"
+        )
+    where = out_dir.resolve()
+    for flag, folder in data_folders(cfg):
+        if where == folder.resolve() or folder.resolve() in where.parents:
+            place = "is" if where == folder.resolve() else "lies inside"
+            raise DataError(
+                f"--out {out_dir} {place} {flag} {folder}: the training run's "
+                "checkpoints and logs would be mixed into the data it trains on; "
+                f"choose an --out outside {folder}"
+            )
+
+
+def data_folders(cfg: TrainConfig) -> list[tuple[str, Path]]:
+    """``(flag, folder)`` of each place the run's data kinds read."""
+    d = cfg.data
+    kinds = set(d.kind.split("+"))
+    named = []
+    if kinds & {"homography", "megadepth"} or (kinds & {"colmap"} and not d.scenes):
+        named.append(("--data", d.root))
+    if "colmap" in kinds and d.scenes:
+        named.append(("--scenes", d.scenes))
+    if "megadepth" in kinds and d.scene_info:
+        named.append(("--scene-info", d.scene_info))
+    return [(flag, Path(path)) for flag, path in named if path]
 
 
 @contextmanager

@@ -447,15 +447,16 @@ def test_a_model_of_poses_only_is_told_to_triangulate(tmp_path):
 def test_a_small_model_trains_with_a_lower_min_shared(tmp_path, capsys):
     # 40 points seen by each of 3 images: no pair shares the default 50, and
     # --min-shared could not be lowered from the command line
-    names = _synthetic_model(tmp_path, points=40)
-    _textured_images(tmp_path / "images", names)
-    argv = ["train", "--preset", "colmap", "--data", str(tmp_path), "--max-side",
+    scene = tmp_path / "scene"  # the runs beside it: never inside --data
+    names = _synthetic_model(scene, points=40)
+    _textured_images(scene / "images", names)
+    argv = ["train", "--preset", "colmap", "--data", str(scene), "--max-side",
             "64", "--steps", "1", "--max-matches", "16", "--val-pairs", "1",
             "--validate-every", "0", "--precision", "fp32", "--threads", "1",
             "--workers", "0"]  # fmt: skip
     assert main([*argv, "--out", str(tmp_path / "default")]) == 2
     assert capsys.readouterr().err == (
-        f"error: no image pair in {tmp_path} shares 50 3D points or more with an "
+        f"error: no image pair in {scene} shares 50 3D points or more with an "
         "overlap of 0.1 or more; the reconstruction is too sparse to train on at "
         "these settings (lower --min-shared or --min-overlap).\n"
     )

@@ -67,6 +67,43 @@ def test_a_model_without_its_training_checkpoint_is_not_replaced(shared_data, tm
     assert (out / "model.pt").read_bytes() == b"weights of an earlier run"
 
 
+def test_a_run_folder_of_another_kind_or_in_the_data_is_refused(shared_data, tmp_path):
+    # all three were trained into without a word: last.pt, model.pt and
+    # losses.jsonl among a reconstruction's files, or among the photos
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for photo in sorted((shared_data / "train_photos" / "val").iterdir())[:3]:
+        (photos / photo.name).write_bytes(photo.read_bytes())
+    recon = tmp_path / "recon"
+    recon.mkdir()
+    (recon / "reconstruct.log").write_text("[12:00:00 INFO] stage pairs\n")
+    cfg = _one_step(shared_data, data__root=str(photos))
+    before = sorted(tmp_path.rglob("*"))
+    refused = {
+        recon: f"--out {recon} is the output folder of an oamatcher-sfm "
+        "reconstruction: the training run's checkpoints and logs would be mixed "
+        "into it; choose another --out",
+        photos: f"--out {photos} is --data {photos}: the training run's "
+        "checkpoints and logs would be mixed into the data it trains on; choose "
+        f"an --out outside {photos}",
+        photos / "run": f"--out {photos / 'run'} lies inside --data {photos}: the "
+        "training run's checkpoints and logs would be mixed into the data it "
+        f"trains on; choose an --out outside {photos}",
+    }
+    for out, said in refused.items():
+        with pytest.raises(DataError) as err:
+            train(cfg, out, device="cpu")
+        assert str(err.value) == said
+    assert sorted(tmp_path.rglob("*")) == before  # nothing written
+    # a training run's own lock, left by a run that was killed, is no other run
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / ".oamatcher-sfm.lock").write_text('{"pid": 1, "host": "elsewhere"}')
+    synthetic = _one_step(shared_data, data__kind="synthetic", data__root=str(run))
+    with pytest.raises(DataError, match="in use by another run \\(pid 1 on else"):
+        train(synthetic, run, device="cpu")  # the synthetic kind reads no --data
+
+
 def test_no_validation_pairs_write_no_validation_metrics(shared_data, tmp_path, caplog):
     cfg = _one_step(
         shared_data,
