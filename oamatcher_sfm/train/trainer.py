@@ -7,11 +7,13 @@ schedule, step, config, and the number of processes it ran on), ``model.pt``
 ``losses.jsonl`` (one line per ``log_every`` steps: averaged losses, lr, speed)
 and ``val.jsonl`` (one line per validation). Ctrl-C (SIGINT) or SIGTERM ends the
 run after the step in progress, with the checkpoint written as at the deadline;
-a second one aborts at once.
+a second one aborts at once. Under torchrun what rank 0 alone writes (the logs,
+the checkpoints) is `agreed`: a full disk there stops every rank with its sentence.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -316,24 +318,20 @@ class Trainer:
                     acc[k] = acc.get(k, 0.0) + v
                 n_acc += 1
                 bar.update(1)
-                if self.step % tc.log_every == 0 and main:
-                    line = {k: v / n_acc for k, v in acc.items()}
-                    line.update(
-                        step=self.step, s_per_step=(time.time() - t_acc) / n_acc
-                    )
-                    line["time"] = datetime.now(timezone.utc).strftime("%H:%M:%S")
-                    _append_jsonl(self.out_dir / "losses.jsonl", line)
-                    bar.set_postfix(loss=f"{line['loss']:.3f}", refresh=False)
+                if self.step % tc.log_every == 0:
+                    seconds = (time.time() - t_acc) / n_acc
+                    log = functools.partial(self._log, acc, n_acc, seconds, bar)
+                    agreed(self.ctx, log)
                     acc, n_acc, t_acc = {}, 0, time.time()
                 if tc.validate_every and self.step % tc.validate_every == 0:
-                    self._validate()
+                    agreed(self.ctx, self._validate)
                     validated = self.step
-                if time.time() - last_ckpt > tc.checkpoint_every_s:
-                    self.save()
+                if self._rank0s(time.time() - last_ckpt > tc.checkpoint_every_s):
+                    agreed(self.ctx, self.save)
                     last_ckpt = time.time()
             self.interrupted = request["stop"]
         bar.close()
-        self.save()
+        agreed(self.ctx, self.save)
         if self.interrupted and main:
             LOG.warning(
                 "interrupted at step %d; saved to %s: run the same command to resume",
@@ -341,8 +339,19 @@ class Trainer:
                 self.out_dir,
             )
         elif tc.validate_every and validated != self.step:
-            self._validate()
+            agreed(self.ctx, self._validate)
         return self.step
+
+    def _log(self, acc: dict, n_acc: int, s_per_step: float, bar: tqdm) -> None:
+        """A line of ``losses.jsonl``: the means of ``acc`` over ``n_acc`` steps
+        (rank 0 only)."""
+        if self.rank != 0:
+            return
+        line = {k: v / n_acc for k, v in acc.items()}
+        line.update(step=self.step, s_per_step=s_per_step)
+        line["time"] = datetime.now(timezone.utc).strftime("%H:%M:%S")
+        _append_jsonl(self.out_dir / "losses.jsonl", line)
+        bar.set_postfix(loss=f"{line['loss']:.3f}", refresh=False)
 
     def _next_batch(self, data_iter: Iterator) -> dict:
         """The next batch; an error reading it (an image unreadable since the run
@@ -369,9 +378,7 @@ class Trainer:
     def _save_together(self) -> None:
         """`save` (rank 0 writes), the other ranks waiting for it: torchrun ends
         every rank once one has left, rank 0 too while it writes."""
-        self.save()
-        if self.world > 1:
-            torch.distributed.barrier()
+        agreed(self.ctx, self.save)
 
     def _validate(self) -> dict | None:
         if self.rank != 0 or self.validate_fn is None:
@@ -386,12 +393,16 @@ class Trainer:
     def _stop(self, deadline: float, request: dict[str, bool]) -> bool:
         """Past the deadline or asked to stop (decided on rank 0 and shared, so
         ranks stop together)."""
-        stop = time.time() >= deadline or request["stop"]
-        if self.world > 1:
-            flag = torch.tensor([float(stop)], device=self.device)
-            torch.distributed.broadcast(flag, 0)
-            stop = bool(flag.item())
-        return stop
+        return self._rank0s(time.time() >= deadline or request["stop"])
+
+    def _rank0s(self, value: bool) -> bool:
+        """``value`` as rank 0 has it, on every rank: what the ranks do together
+        (stop, save) is decided once."""
+        if self.world == 1:
+            return value
+        flag = torch.tensor([float(value)], device=self.device)
+        torch.distributed.broadcast(flag, 0)
+        return bool(flag.item())
 
 
 def _unreadable(path: Path, err: Exception) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -54,7 +55,6 @@ def test_under_torchrun_only_rank_0_reports(shared_data, tmp_path):
     # rank 1 printed "model checkpoint: ..." too, and when rank 0 refused a
     # locked folder it trained on until torchrun's SIGTERM and printed
     # "interrupted; rerun the same command to resume"
-    import json
     import socket
 
     out = tmp_path / "run"
@@ -89,13 +89,14 @@ def _torchrun(
     train_options: list[str],
     port: int,
     program: tuple[str, ...] = ("-m", "oamatcher_sfm.cli"),
+    env: dict[str, str] | None = None,
 ) -> subprocess.CompletedProcess:
     """``torchrun`` of ``oamatcher-sfm train`` (or of ``program``, a script that
-    runs it) on two CPU processes."""
+    runs it) on two CPU processes, with ``env`` added to the environment."""
     torchrun = shutil.which("torchrun") or str(
         Path(sys.executable).with_name("torchrun")
     )
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
     cmd = [torchrun, "--nproc_per_node=2", f"--master_port={port}"]
     cmd += [*program, "train", *train_options]
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
@@ -114,3 +115,28 @@ def test_a_data_error_on_rank_1_saves_and_stops_both_ranks(shared_data, tmp_path
     assert "error: cannot read image photo5.jpg: truncated" in failed.stderr
     assert "[rank0]: Traceback" not in failed.stderr, failed.stderr[-3000:]
     assert torch.load(out / "last.pt", weights_only=False)["step"] == 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("full_at", "named", "port"),
+    [("last.pt.tmp", "last.pt", 29521), ("losses.jsonl", "losses.jsonl", 29522)],
+)
+def test_a_full_disk_on_rank_0_stops_both_ranks_with_its_sentence(
+    shared_data, tmp_path, full_at, named, port
+):
+    # rank 1 went on into the next step's broadcast: gloo's "Connection closed
+    # by peer" traceback, rank 1 ended by torchrun's SIGTERM (NCCL: waiting
+    # until its timeout)
+    out = tmp_path / "run"
+    options = [*_tiny_options(shared_data, out), "--steps", "10"]
+    options += ["--checkpoint-every", "0", "--log-every", "1"]
+    script = Path(__file__).with_name("ddp_full_disk.py")
+    failed = _torchrun(options, port, (str(script),), {"FULL_AT": full_at})
+    said = f"error: the disk is full: {out / named} could not be written"
+    assert failed.stderr.count(said) == 1, failed.stderr[-3000:]
+    assert failed.returncode != 0 and "[rank1]: Traceback" not in failed.stderr
+    assert "interrupted" not in failed.stderr
+    assert torch.load(out / "last.pt", weights_only=False)["step"] == 2
+    steps = [json.loads(x)["step"] for x in (out / "losses.jsonl").open()]
+    assert steps == ([1, 2] if full_at == "losses.jsonl" else [1, 2, 3])
