@@ -27,7 +27,14 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import DataError, DiskFullError, OAMatcherError, interrupted, one_line
+from ..errors import (
+    DISK_FULL,
+    DataError,
+    DiskFullError,
+    OAMatcherError,
+    interrupted,
+    one_line,
+)
 from ..io.lists import write_text
 
 logger = logging.getLogger(__name__)
@@ -115,10 +122,26 @@ class OutputLock:
             except FileExistsError:
                 self._take_over_if_stale()
                 continue
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.info, f)
+            self._write(fd)
             return
         raise DataError(f"cannot take the lock {self.path}; remove it and run again")
+
+    def _write(self, fd: int) -> None:
+        """The lock's facts into the new lock file `fd`; a lock not written whole
+        is removed (a rerun would take an empty one for another run's).
+
+        Raises:
+            DiskFullError: the disk is full (the folders the lock made removed).
+        """
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(self.info, f)
+        except OSError as err:
+            self.path.unlink(missing_ok=True)
+            self._remove_made()
+            if err.errno in DISK_FULL:
+                raise DiskFullError(self.path) from err
+            raise
 
     def _take_over_if_stale(self) -> None:
         other = _read_lock(self.path)
@@ -149,6 +172,9 @@ class OutputLock:
     def __exit__(self, *exc) -> None:
         if _read_lock(self.path) == self.info:
             self.path.unlink(missing_ok=True)
+        self._remove_made()
+
+    def _remove_made(self) -> None:
         for folder in self.made:  # a run refused or stopped before writing leaves none
             try:
                 folder.rmdir()

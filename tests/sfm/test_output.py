@@ -431,3 +431,37 @@ def test_a_database_unreadable_at_the_pictures_keeps_the_new_run(
         not (out / "summary.failed.json").exists() and not (out / "pairs.png").exists()
     )
     assert (out / "model.png").is_file() and (out / "sparse" / "0").is_dir()
+
+
+def test_a_full_disk_at_the_lock_leaves_no_lock_behind(tmp_path, monkeypatch):
+    # the lock's json.dump failed after its file was made: an empty lock left,
+    # 'the disk is full: a file could not be written', and a rerun within a
+    # minute refused as 'being locked by another run'
+    import errno
+
+    from oamatcher_sfm.errors import DiskFullError
+
+    made = os.fdopen
+
+    class Full:
+        def __init__(self, f):
+            self.f = f
+
+        def write(self, data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+    monkeypatch.setattr(os, "fdopen", lambda fd, mode: Full(made(fd, mode)))
+    out = tmp_path / "new" / "run"
+    with pytest.raises(DiskFullError, match=f"^the disk is full: {out / LOCK} could"):
+        with OutputLock(out):
+            pass
+    assert list(tmp_path.iterdir()) == []  # neither the lock nor its folders
+    monkeypatch.undo()
+    with OutputLock(out) as lock:  # the rerun, once there is room
+        assert json.loads((out / LOCK).read_text()) == lock.info
