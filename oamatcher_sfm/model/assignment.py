@@ -260,11 +260,26 @@ def dual_softmax_mutual(  # noqa: PLR0913 (coarse.py passes seven by position)
         valid0 = torch.ones(f0.shape[:2], dtype=torch.bool, device=f0.device)
     if sums is None:
         max0, arg0, _, arg1 = _exact_maxima(rows)
-        return mutual_matches(max0, arg0, arg1, valid0, threshold)
+        found = mutual_matches(max0, arg0, arg1, valid0, threshold)
+        return _on_valid_columns(found, rows.mask1)
     root0, root1, (b, i, j) = _root_maxima(rows, sums, sums.scales(), threshold)
     mutual = root0[b, i] == root1[b, j]  # the row's maximum is its column's too
     b, i, j = _first_of_ties(b[mutual], i[mutual], j[mutual], f1.shape[1])
-    return b, i, j, root0[b, i].square()
+    return _on_valid_columns((b, i, j, root0[b, i].square()), rows.mask1)
+
+
+def _on_valid_columns(
+    found: tuple[torch.Tensor, ...], mask1: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The matches ``found`` (b, i, j, G) whose column is valid. A row's maximum
+    lies on a padded column only when all its columns are padded (E is 0 there
+    otherwise); then every entry ties at 1 / (N0 N1) and would pass a threshold
+    of 0, where :func:`dual_softmax` gives 0."""
+    if mask1 is None:
+        return found
+    b, i, j, conf = found
+    keep = mask1[b, j]
+    return b[keep], i[keep], j[keep], conf[keep]
 
 
 def _first_of_ties(

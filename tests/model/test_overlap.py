@@ -211,3 +211,22 @@ def test_score_matrix_paths_agree(monkeypatch):
     assert calls == [1]  # the graph took bmm
     s.sum().backward()
     torch.testing.assert_close(f0.grad[0, 0], f1[0].float().sum(0) / 1.6)
+
+
+def test_no_match_on_an_image_whose_cells_are_all_padded():
+    # pair 1's image 1 is all padding: the streamed paths gave every row's
+    # lowest column, G = 1 / (N0 N1), above a threshold of 0
+    g = torch.Generator().manual_seed(5)
+    f0 = torch.randn(2, 12, 8, generator=g)
+    f1 = f0[:, :10] + 0.1 * torch.randn(2, 10, 8, generator=g)
+    m1 = torch.ones(2, 10, dtype=torch.bool)
+    m1[1] = False
+    full = _full_mutual(f0, f1, None, m1, 0.0)
+    assert full[0].numel() >= 8 and set(full[0].tolist()) == {0}
+    for cache in (1 << 25, 0):  # E kept, E computed again
+        streamed = dual_softmax_mutual(f0, f1, None, m1, 0.1, 4, 0.0, cache)
+        _assert_same_matches(streamed, full)
+    # rows spread by more than 80: the exact log-sum-exp path
+    big = 40 * f0
+    exact = dual_softmax_mutual(big, 40 * f1, None, m1, 0.1, 4, 0.0)
+    assert exact[0].numel() >= 8 and set(exact[0].tolist()) == {0}
