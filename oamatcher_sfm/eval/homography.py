@@ -101,26 +101,60 @@ def load_homography_pairs(data: Path) -> list[HomographyPair]:
                 continue
             if len(fields) != 3:
                 raise DataError(f"{file}:{n}: expected 'imgA imgB H_file'.")
-            try:
-                H = np.loadtxt(file.parent / fields[2], dtype=np.float64)
-            except (OSError, ValueError) as err:
-                raise DataError(
-                    f"{file}:{n}: cannot read {fields[2]} ({err})."
-                ) from err
-            if H.shape != (3, 3):
-                raise DataError(f"{file.parent / fields[2]}: not a 3x3 matrix.")
-            # A NaN or singular ground truth would score every estimate as wrong.
-            if not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-12:
-                raise DataError(
-                    f"{file.parent / fields[2]}: not a finite invertible 3x3 "
-                    "matrix; check the H file of this pair."
-                )
+            H = read_homography(file.parent / fields[2], f"{file}:{n}")
             pairs.append(HomographyPair(file.parent.name, file.parent, *fields[:2], H))
     if not pairs:  # else a summary of zeros, as if the matcher had failed
         raise DataError(
             f"no pair in {', '.join(map(str, files))}; add lines 'imgA imgB H_file'."
         )
     return pairs
+
+
+H_LAYOUT = "write three lines of three numbers (spaces or commas between)"
+
+
+def read_homography(path: Path, named_in: str) -> np.ndarray:
+    """The 3x3 matrix of the H file `path` (`named_in`: the pairs line naming it):
+    three lines of three numbers separated by whitespace or commas (as
+    ``np.savetxt`` writes with either delimiter), ``#`` comments and a byte-order
+    mark allowed. Nine numbers on one line are refused, not guessed row-major.
+
+    Raises:
+        DataError: it cannot be read, is not 3x3, or is not finite and
+            invertible (a NaN or singular ground truth would score every
+            estimate as wrong).
+    """
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except OSError as err:
+        raise DataError(
+            f"{named_in}: cannot read the H file {path} ({err.strerror}); check "
+            "the name"
+        ) from err
+    except UnicodeDecodeError as err:
+        raise DataError(
+            f"{named_in}: cannot read the H file {path} (not text); {H_LAYOUT}"
+        ) from err
+    rows = [line.split("#")[0].replace(",", " ").split() for line in text.splitlines()]
+    rows = [row for row in rows if row]
+    if [len(row) for row in rows] != [3, 3, 3]:
+        counts = "/".join(str(len(row)) for row in rows) or "no"
+        raise DataError(
+            f"{path}: not a 3x3 matrix ({counts} numbers on {len(rows)} lines); "
+            f"{H_LAYOUT}"
+        )
+    try:
+        H = np.array([[float(v) for v in row] for row in rows], dtype=np.float64)
+    except ValueError as err:
+        raise DataError(
+            f"{named_in}: cannot read the H file {path} ({err}); {H_LAYOUT}"
+        ) from err
+    if not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-12:
+        raise DataError(
+            f"{path}: not a finite invertible 3x3 matrix; check the H file of this "
+            "pair."
+        )
+    return H
 
 
 def estimate_homography(

@@ -82,3 +82,40 @@ def test_data_may_be_the_pairs_file_itself(tmp_path):
     (seq / "mine.txt").write_text("b.png a.png H.txt\n")
     (pair,) = load_homography_pairs(seq / "mine.txt")
     assert (pair.sequence, pair.folder, pair.image0) == (seq.name, seq, "b.png")
+
+
+@pytest.mark.parametrize(
+    "H_bytes",
+    [
+        b"1,0,5\n0,2,-3\n0,0.001,1\n",  # commas, as np.savetxt(delimiter=",")
+        b"1, 0, 5\n0, 2, -3\n0, 0.001, 1\n",
+        b"\xef\xbb\xbf1 0 5\r\n0 2 -3\r\n0 0.001 1\r\n",  # a Windows editor's file
+        b"# A -> B\n\t1  0\t5 \n0 2 -3\n\n0 0.001 1\n",
+    ],
+)
+def test_an_h_file_may_separate_its_numbers_by_commas_or_spaces(tmp_path, H_bytes):
+    seq = _folder(tmp_path, "")
+    (seq / "H.txt").write_bytes(H_bytes)
+    (pair,) = load_homography_pairs(seq)
+    assert np.array_equal(pair.H, [[1, 0, 5], [0, 2, -3], [0, 0.001, 1]])
+
+
+@pytest.mark.parametrize(
+    ("H_bytes", "reason"),
+    [
+        (b"1 0 5 0 2 -3 0 0.001 1\n", "not a 3x3 matrix"),  # one line: no guess
+        (b"1 0 5\n0 2 -3\n", "not a 3x3 matrix"),
+        (b"0,5 0 10\n0 1 0\n0 0 1\n", r"3x3 matrix \(4/3/3 numbers"),  # 0,5: 0.5
+        (b"1 0 x\n0 1 0\n0 0 1\n", "cannot read"),
+        (b"\x89PNG\r\n\x1a\n\x00\xff", "cannot read"),
+    ],
+)
+def test_an_h_file_that_is_not_three_lines_of_three_numbers_is_refused(
+    tmp_path, H_bytes, reason
+):
+    seq = _folder(tmp_path, "")
+    (seq / "H.txt").write_bytes(H_bytes)
+    with pytest.raises(DataError, match=reason) as err:
+        load_homography_pairs(seq)
+    assert str(seq / "H.txt") in str(err.value)
+    assert "three lines of three numbers" in str(err.value)
