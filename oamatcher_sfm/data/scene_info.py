@@ -13,6 +13,7 @@ images used by no pair may be ``None``.
 
 from __future__ import annotations
 
+import os
 import pickle
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -176,6 +177,10 @@ def load_scene_infos(path: str | Path) -> list[SceneInfo]:
 
 
 def _opt_str(value) -> str | None:
+    """A path as text: bytes (a file written under Python 2, or by np.savez of a
+    bytes array) decoded as file names are (`os.fsdecode`), not "b'...'"."""
+    if isinstance(value, bytes):  # np.bytes_ too
+        return os.fsdecode(value)
     return None if value is None else str(value)
 
 

@@ -128,3 +128,28 @@ def test_a_matrix_with_nan_is_refused(tmp_path, key):
     with pytest.raises(DataError, match="holds NaN or infinity") as err:
         load_scene_info(path)
     assert str(err.value).startswith(f"{path}: a ")
+
+
+def test_a_scene_info_saved_by_np_savez_with_byte_paths(tmp_path):
+    # np.savez's layout (an NpzFile of arrays) with the names as fixed-width bytes,
+    # as a scene-info made under Python 2 reads: names as text, not "b'a.jpg'"
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    T1 = np.eye(4)
+    T1[:3, 3] = (1.0, 0.0, 0.0)
+    pair_infos = np.empty(1, dtype=object)
+    pair_infos[0] = (np.array([1, 0]), 0.4, np.zeros(4))
+    path = tmp_path / "scene.npz"
+    paths = np.array([b"images/a.jpg", "images/é b.jpg".encode()])
+    intrinsics, poses = np.stack([K, 2 * K]), np.stack([np.eye(4), T1])
+    np.savez(
+        path,
+        image_paths=paths,
+        intrinsics=intrinsics,
+        poses=poses,
+        pair_infos=pair_infos,
+    )
+    (pair,) = load_scene_info(path).pairs()
+    assert (pair.image0, pair.image1) == ("images/é b.jpg", "images/a.jpg")
+    assert pair.overlap == 0.4
+    assert np.array_equal(pair.K0, 2 * K) and np.array_equal(pair.K1, K)
+    assert np.allclose(pair.T_0to1[:3, 3], (-1.0, 0.0, 0.0))
