@@ -168,17 +168,20 @@ def refined(
     return out
 
 
-def check_images_exist(paths: list[Path], named_in: str) -> None:
+def check_images_exist(
+    paths: list[Path], named_in: str, fix: str = "check the paths"
+) -> None:
     """Every image of the pairs to evaluate is a file, checked before matching.
 
     Raises:
-        DataError: one is not, `named_in` saying where its name comes from.
+        DataError: one is not, `named_in` saying where its name comes from and
+            `fix` what to do.
     """
     missing = sorted({Path(p) for p in paths if not Path(p).is_file()})
     if missing:
         raise DataError(
             f"{len(missing)} of the images named in {named_in} are not there "
-            f"(first: {missing[0]}); check the paths"
+            f"(first: {missing[0]}); {fix}"
         )
 
 

@@ -225,6 +225,12 @@ def summarize(rows: list[dict[str, Any]], conf: PoseEvalConfig) -> dict[str, Any
     }
 
 
+ROOT_HINT = (
+    "their paths are relative to the folder of each scene-info file unless "
+    "--images names their root (for LoFTR's MegaDepth files, the MegaDepth folder)"
+)
+
+
 def run_pose_eval(
     scenes: list[SceneInfo],
     matcher: PairMatcher,
@@ -246,8 +252,11 @@ def run_pose_eval(
     if not items:
         raise DataError("no pairs to evaluate (check --min-overlap / the scene info).")
     paths = [root / p for _, pair, root, _ in items for p in (pair.image0, pair.image1)]
-    where = "the scene-info files" + (" under --images" if images else "")
-    check_images_exist(paths, where)
+    if images is None:
+        where, fix = "the scene-info files", ROOT_HINT
+    else:
+        where, fix = "the scene-info files under --images", "check --images"
+    check_images_exist(paths, where, fix)
     output = output_folder(job.output)
     signature = cache_signature(matcher, conf.resize, job.signature)
     with MatchCache(output / "matches.h5", signature, job.overwrite) as cache:

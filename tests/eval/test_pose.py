@@ -97,6 +97,12 @@ def test_missing_images_are_one_sentence_before_matching(tmp_path):
     job = EvalJob(output=tmp_path / "out", matcher="none", signature="none")
     with pytest.raises(DataError, match=r"2 of the images named in the scene-info"):
         run_pose_eval([scene], NoMatching(), job)
+    with pytest.raises(DataError, match=r"unless --images names their root"):
+        run_pose_eval([scene], NoMatching(), job)  # LoFTR's files: where to look
+    with pytest.raises(
+        DataError, match=r"under --images .*/root/images/1.jpg.*--images"
+    ):
+        run_pose_eval([scene], NoMatching(), job, images=tmp_path / "root")
     seq = tmp_path / "seq"
     seq.mkdir()
     (seq / "H.txt").write_text("1 0 0\n0 1 0\n0 0 1\n")
