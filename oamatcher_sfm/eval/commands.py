@@ -53,8 +53,8 @@ def run_inputs(kind: str) -> dict[str, Option]:
             "overwrite",
             {
                 "action": "store_true",
-                "help": "rematch: drop OUTPUT/matches.h5 (needed after changing the "
-                "matcher)",
+                "help": "rematch: drop OUTPUT/matches.h5 and the results made from "
+                "it (needed after changing the matcher)",
             },
         ),
         "--compare": (

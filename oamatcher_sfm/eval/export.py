@@ -212,7 +212,18 @@ def to_json(data: Any, indent: int | None = 2) -> str:
     return json.dumps(clean(data), indent=indent, allow_nan=False)
 
 
-EVAL_OUTPUTS = ("matches.h5", "summary.json", "pairs.csv", "figures")
+RESULTS = ("summary.json", "pairs.csv")  # an eval run's, made from its cache
+EVAL_OUTPUTS = ("matches.h5", *RESULTS, "figures")
+
+
+def drop_figures(output: Path) -> None:
+    """Remove the PNGs of ``output/figures`` (an earlier run's), and the folder
+    once empty: what a run leaves there is its own."""
+    folder = Path(output) / "figures"
+    for old in folder.glob("*.png"):
+        old.unlink()
+    if folder.is_dir() and not any(folder.iterdir()):
+        folder.rmdir()
 
 
 def output_folder(output: Path) -> Path:
@@ -286,7 +297,8 @@ class MatchCache:
     the cache and the results beside it.
 
     ``signature`` (`cache_signature`) is stored; reopening with another raises
-    `DataError`. ``fresh`` drops the cache first (once the folder is ours). Each
+    `DataError`. ``fresh`` drops the cache first (once the folder is ours), and
+    the results beside it, made from it (`RESULTS`, the figures). Each
     pair stores the digests of its two image files (`image_digest`): `holds` is
     false for a pair whose files changed since (the same names, other pixels),
     or whose pixels the reader now reads otherwise.
@@ -308,8 +320,11 @@ class MatchCache:
             lock = held.enter_context(OutputLock(self.path.parent))
             if lock.taken_over:
                 logger.warning(lock.taken_over)
-            if self.fresh:
+            if self.fresh:  # with the results made from it
                 self.path.unlink(missing_ok=True)
+                for name in RESULTS:
+                    (self.path.parent / name).unlink(missing_ok=True)
+                drop_figures(self.path.parent)
             set_aside_unreadable(self.path, "its pairs are matched again")
             self._file = open_raw(self.path, self.signature)
             self._held = held.pop_all()

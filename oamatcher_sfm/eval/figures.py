@@ -27,6 +27,7 @@ from .export import (
     EvalJob,
     PairMatcher,
     ResizeConfig,
+    drop_figures,
     job_matcher,
     match_pair,
     protocol_scale,
@@ -68,10 +69,9 @@ def save_png(path: Path, image: np.ndarray) -> Path:
 
 def fresh_figures_folder(output: Path) -> Path:
     """``output/figures``, emptied of the PNGs of an earlier run."""
+    drop_figures(output)
     folder = Path(output) / "figures"
     folder.mkdir(parents=True, exist_ok=True)
-    for old in folder.glob("*.png"):
-        old.unlink()
     return folder
 
 

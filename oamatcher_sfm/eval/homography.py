@@ -37,6 +37,7 @@ from .export import (
     ResizeConfig,
     cache_signature,
     check_images_exist,
+    drop_figures,
     job_matcher,
     match_pair,
     output_folder,
@@ -270,6 +271,8 @@ def run_homography_eval(
         write_json(output / "summary.json", summary)
         if job.save_figures:
             _save_figures(job, pairs, rows, cache, conf)
+        else:  # not the figures of an earlier run beside these results
+            drop_figures(output)
     return summary
 
 

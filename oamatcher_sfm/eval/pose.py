@@ -36,6 +36,7 @@ from .export import (
     ResizeConfig,
     cache_signature,
     check_images_exist,
+    drop_figures,
     job_matcher,
     match_pair,
     output_folder,
@@ -280,6 +281,8 @@ def run_pose_eval(
                 return _matches(cache, items[k], conf)
 
             save_pose_figures(job, items, rows, matches, conf.figures)
+        else:  # not the figures of an earlier run beside these results
+            drop_figures(output)
     return summary
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -282,3 +283,33 @@ def test_a_cached_pair_whose_image_changed_is_matched_again(shared_data, tmp_pat
     cv2.imwrite(str(data / "img2.png"), pixels, [cv2.IMWRITE_PNG_COMPRESSION, 0])
     summary = run_homography_eval(data, matcher, job, conf)
     assert Counting.calls == 2 and summary["corner<1px"] == 1.0
+
+
+def test_a_run_leaves_only_its_own_results_in_its_folder(shared_data, tmp_path):
+    data, H = _graf_sequence(shared_data, tmp_path / "seq")
+    matcher = ExactHomographyMatcher(H, (800, 640), (800, 640))
+    conf = HomographyEvalConfig(refine=RefineConfig(enabled=False))
+    out = tmp_path / "out"
+    job = EvalJob(output=out, matcher="exact", signature="exact", save_figures=True)
+    run_homography_eval(data, matcher, job, conf)
+    assert sorted(p.name for p in (out / "figures").iterdir()) == [
+        "0000_seq_img1_img2_matches.png",
+        "corner_error_curve.png",
+    ]
+    # without --save-figures: not the first run's pictures beside these results
+    run_homography_eval(data, NoMatching(), replace(job, save_figures=False), conf)
+    assert not (out / "figures").exists()
+    assert json.loads((out / "summary.json").read_text())["corner<1px"] == 1.0
+
+    class Interrupted:
+        def match(self, image0, image1):
+            raise KeyboardInterrupt
+
+    # --overwrite drops the cache and what was made from it, before matching: an
+    # interrupted run does not leave 'exact's summary beside 'other's matches
+    other = replace(job, matcher="other", signature="other", overwrite=True)
+    with pytest.raises(KeyboardInterrupt):
+        run_homography_eval(data, Interrupted(), other, conf)
+    assert [p.name for p in out.iterdir() if not p.name.startswith(".")] == [
+        "matches.h5"
+    ]
