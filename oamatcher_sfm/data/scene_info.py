@@ -139,10 +139,7 @@ def load_scene_info(path: str | Path) -> SceneInfo:
     elif isinstance(raw, np.ndarray) and raw.dtype == object and raw.shape == ():
         raw = raw.item()
     if not isinstance(raw, dict) or any(k not in raw for k in REQUIRED_KEYS):
-        raise DataError(
-            f"scene-info file {path} lacks the keys {', '.join(REQUIRED_KEYS)}; "
-            "it is not a LoFTR scene_info file."
-        )
+        raise DataError(_not_scene_info(path, raw))
     try:
         return _scene_info(path, raw)
     except (TypeError, ValueError) as err:  # a value of the wrong kind
@@ -150,6 +147,26 @@ def load_scene_info(path: str | Path) -> SceneInfo:
             f"scene-info file {path} is malformed ({err}); it is not a LoFTR "
             "scene_info file, regenerate it."
         ) from err
+
+
+# LoFTR's ScanNet-1500 test list (assets/scannet_test_1500/test.npz): pairs by
+# frame number with their relative poses, the intrinsics in another file
+SCANNET_INDEX_KEYS = {"name", "rel_pose"}
+
+
+def _not_scene_info(path: Path, raw: object) -> str:
+    """Why `raw`, read from `path`, is not a scene-info file, and what to do."""
+    keys = sorted(map(str, raw)) if isinstance(raw, dict) else []
+    held = f"it holds {', '.join(keys)}" if keys else "it holds no keys"
+    text = f"scene-info file {path} lacks the keys {', '.join(REQUIRED_KEYS)} ({held})"
+    if SCANNET_INDEX_KEYS <= set(keys):
+        return (
+            f"{text}: it is LoFTR's ScanNet-1500 pair list, not a scene-info file; "
+            "write the pairs as one (image_paths, intrinsics, poses with "
+            "T_0to1 = poses[j] inv(poses[i]), pair_infos), as "
+            "../shared/data/pose/scannet_sample/scene_info.npz is."
+        )
+    return f"{text}; it is not a LoFTR scene_info file."
 
 
 def _scene_info(path: Path, raw: dict) -> SceneInfo:

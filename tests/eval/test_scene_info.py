@@ -65,8 +65,14 @@ def test_bad_files_raise_data_error(tmp_path):
         load_scene_info(bad)
     wrong = tmp_path / "wrong.npz"
     wrong.write_bytes(pickle.dumps({"image_paths": []}))
-    with pytest.raises(DataError, match="lacks the keys"):
+    with pytest.raises(DataError, match=r"lacks the keys .* \(it holds image_paths\)"):
         load_scene_info(wrong)
+    # LoFTR's ScanNet-1500 test.npz: a list of pairs, named as such
+    scannet = tmp_path / "test.npz"
+    np.savez(scannet, name=np.array([[711, 0, 1680, 1995]]), rel_pose=np.eye(4)[:3])
+    with pytest.raises(DataError, match="it is LoFTR's ScanNet-1500 pair list") as err:
+        load_scene_info(scannet)
+    assert "(it holds name, rel_pose)" in str(err.value)
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(DataError, match="no scene-info"):
