@@ -16,7 +16,11 @@ run is tried again), and the oamatcher runs' match caches, raw_matches.h5:
     {"config": {...}, "finished": bool, "scenes": {scene: {matcher: {registered,
      num_images, points3D, mean_track_length, mean_reprojection_error,
      center_error_median, center_error_rel_median, rotation_error_median, time_s,
-     error}}}}
+     error, match_time_error}}}}
+
+`time_s.match` is null, with `match_time_error`, where pairs were read from the
+raw_matches.h5 of an earlier run (a rerun after a change of code or options, or
+a resumed scene): that time is not the matcher's.
 
     python pipelines/benchmark_sfm.py --weights random --resize 320   # plumbing
     python pipelines/benchmark_sfm.py                                  # shipped model
@@ -126,12 +130,30 @@ def run_one(scene: Path, matcher: str, output: Path, conf: ReconstructConfig, ar
     result.update({k: summary.get(k) for k in KEYS})
     result["time_s"] = summary.get("time_s")
     result["match"] = summary.get("match")  # pairs retried, kept turned, shrunk...
+    result.update(untimed_matching(result, output))
     result["merged_tracks"] = summary.get("merged_tracks")
     # a failed run keeps the model of the run it was to replace: not this one's
     model = output / "sparse" / "0"
     if "error" not in result and model.is_dir() and (scene / "sparse_gt").is_dir():
         result.update(accuracy(model, scene / "sparse_gt"))
     return result
+
+
+def untimed_matching(result: dict, output: Path) -> dict:
+    """`result`'s match time as null, with the reason as `match_time_error`,
+    where some pairs came from the raw match cache of an earlier run in
+    `output` (a rerun under another key, a resumed or a failed scene): that
+    time is the cache's, not the matcher's. {} otherwise."""
+    counts, times = result.get("match") or {}, result.get("time_s")
+    skipped = counts.get("skipped", 0)
+    if not skipped or not isinstance(times, dict) or "match" not in times:
+        return {}
+    reason = (
+        f"{skipped} of {counts.get('pairs')} pairs were read from raw_matches.h5 "
+        "of an earlier run, so the match time is not the matcher's; delete "
+        f"{output} and {output}.result.json to time it"
+    )
+    return {"time_s": {**times, "match": None}, "match_time_error": reason}
 
 
 def accuracy(model: Path, gt: Path, suffix: str = "") -> dict:

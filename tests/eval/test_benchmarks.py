@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from oamatcher_sfm.errors import DataError
+from oamatcher_sfm.eval.scene_results import failed
 
 
 def _finished_run(folder, gt):
@@ -47,6 +48,37 @@ def test_a_failed_rerun_reports_its_own_figures_not_the_earlier_run(
     result = bench.run_one(scene, "sift", output, bench.ReconstructConfig(), args)
     assert result["error"] == f"{output} is in use by another run"
     assert result["registered"] is None and result["time_s"] is None
+
+
+def test_a_match_time_of_pairs_read_from_the_cache_is_null_with_its_reason(
+    shared_data, tmp_path, pipeline_script, monkeypatch
+):
+    bench = pipeline_script("benchmark_sfm")
+    scene = shared_data / "strecha" / "Herz-Jesus-P8"
+    output = tmp_path / "work" / "oamatcher"
+    counts = {"pairs": 28, "skipped": 0, "matched": 28}
+
+    def reconstruct(images, out, conf):  # its summary, as a finished run gives it
+        if not out.exists():
+            _finished_run(out, scene / "sparse_gt")
+        times = {"match": 0.05 if counts["skipped"] else 110.0, "mapping": 6.5}
+        return {"registered": 8, "time_s": times, "match": dict(counts)}
+
+    monkeypatch.setattr(bench, "reconstruct", reconstruct)
+    args = bench.argparse.Namespace(gt_intrinsics=False, scale_search=(), rectify=False)
+    result = bench.run_one(scene, "oamatcher", output, bench.ReconstructConfig(), args)
+    assert result["time_s"] == {"match": 110.0, "mapping": 6.5}
+    assert "match_time_error" not in result
+    # a rerun (other code, or a resumed run) reads the pairs from raw_matches.h5:
+    # 0.05 s is the cache's time, not the matcher's
+    counts.update(skipped=28, matched=0)
+    result = bench.run_one(scene, "oamatcher", output, bench.ReconstructConfig(), args)
+    assert result["time_s"] == {"match": None, "mapping": 6.5}
+    assert result["match_time_error"].startswith(
+        "28 of 28 pairs were read from raw_matches.h5 of an earlier run"
+    )
+    assert f"delete {output} and {output}.result.json" in result["match_time_error"]
+    assert not failed(result)  # the other figures stand: stored and reused
 
 
 def _strict(text: str):
