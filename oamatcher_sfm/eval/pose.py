@@ -290,17 +290,51 @@ def _evaluate(
     items: list, matcher: PairMatcher, cache: MatchCache, conf: PoseEvalConfig
 ) -> list[dict[str, Any]]:
     """The metrics of each pair (`_pair_items`), matched first unless cached."""
-    rows = []
+    rows, off_centre = [], {}
     for k, (scene, pair, root, key) in enumerate(items):
         paths = (root / pair.image0, root / pair.image1)
         if not cache.holds(key, paths):
             cache.write(key, match_pair(matcher, *paths, conf.resize))
             if (k + 1) % 10 == 0 or k + 1 == len(items):
                 logger.info("matched %d / %d pairs", k + 1, len(items))
-        row = evaluate_pair(_matches(cache, items[k], conf), pair, conf)
+        matches = _matches(cache, items[k], conf)
+        sizes = matches["size0"], matches["size1"]
+        off_centre.update(intrinsics_off_centre(pair, sizes))
+        row = evaluate_pair(matches, pair, conf)
         names = {"image0": pair.image0, "image1": pair.image1}
         rows.append({"scene": scene, **names, "overlap": pair.overlap, **row})
+    if off_centre:
+        logger.warning(intrinsics_warning(off_centre))
     return rows
+
+
+def intrinsics_warning(off_centre: dict[str, str]) -> str:
+    """The sentence for the images of `intrinsics_off_centre`."""
+    name, where = next(iter(off_centre.items()))
+    return (
+        f"the principal point of {len(off_centre)} images lies more than a fifth "
+        f"of the image from its centre (first: {name}, {where}): their "
+        "scene-info K is likely for another size of them (LoFTR's MegaDepth K are "
+        "for the original photos), and their pairs scored with the wrong camera; "
+        "give --images the images K was made for"
+    )
+
+
+def intrinsics_off_centre(
+    pair: ScenePair, sizes: tuple[tuple[int, int], tuple[int, int]]
+) -> dict[str, str]:
+    """{image: where} for each image of `pair` whose K puts the principal point
+    more than a fifth of the image of `sizes` (w, h), as it was matched, from
+    its centre: K made for the image twice or half as large puts it at an edge
+    or halfway to one."""
+    out = {}
+    for name, K, (w, h) in zip(
+        (pair.image0, pair.image1), (pair.K0, pair.K1), sizes, strict=True
+    ):
+        cx, cy = K[0, 2], K[1, 2]
+        if abs(cx - (w - 1) / 2) > w / 5 or abs(cy - (h - 1) / 2) > h / 5:
+            out[name] = f"({cx:.1f}, {cy:.1f}) in {w}x{h}"
+    return out
 
 
 def _matches(cache: MatchCache, item: tuple, conf: PoseEvalConfig) -> dict[str, Any]:

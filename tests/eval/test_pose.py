@@ -11,7 +11,7 @@ import pytest
 from oamatcher_sfm.data.scene_info import load_scene_info
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.eval.export import EvalJob
-from oamatcher_sfm.eval.pose import run_pose_eval
+from oamatcher_sfm.eval.pose import PoseEvalConfig, run_pose_eval
 
 
 class NoMatching:
@@ -118,3 +118,33 @@ def test_pairs_the_match_cache_cannot_tell_apart_are_refused(tmp_path):
     job = EvalJob(output=tmp_path / "out", matcher="none", signature="none")
     with pytest.raises(DataError, match=r"s/a/b.jpg s/c.jpg and s/a-b.jpg s/c.jpg"):
         run_pose_eval([scene], NoMatching(), job)
+
+
+class FewMatches:
+    """Ten matches on the diagonal, the same in both images."""
+
+    def match(self, image0, image1):
+        k = np.stack([np.linspace(20, 300, 10)] * 2, 1)
+        return {"keypoints0": k, "keypoints1": k, "confidence": np.ones(10)}
+
+
+def test_intrinsics_for_another_size_of_the_images_are_warned(
+    shared_data, tmp_path, caplog
+):
+    graf = shared_data / "homography" / "graf"  # 800x640
+    K = np.array([[700.0, 0, 399.5], [0, 700, 319.5], [0, 0, 1]])
+    scene = _scene(tmp_path / "s", [str(graf / "img1.png"), str(graf / "img2.png")])
+    job = EvalJob(output=tmp_path / "out", matcher="few", signature="few")
+    conf = replace(
+        PoseEvalConfig(), refine=replace(PoseEvalConfig().refine, enabled=False)
+    )
+    T1 = np.eye(4)
+    T1[:3, 3] = (1.0, 0.0, 0.0)
+    for Ks, warned in (((K, K), False), ((K, np.diag([2.0, 2, 1]) @ K), True)):
+        info = replace(scene, intrinsics=Ks, poses=(np.eye(4), T1))
+        caplog.clear()
+        summary = run_pose_eval([info], FewMatches(), job, conf)
+        assert summary["pairs"] == 1
+        assert ("K is likely for another size" in caplog.text) is warned
+    assert "the principal point of 1 images lies more than a fifth" in caplog.text
+    assert "(799.0, 639.0) in 800x640" in caplog.text
