@@ -216,14 +216,22 @@ RESULTS = ("summary.json", "pairs.csv")  # an eval run's, made from its cache
 EVAL_OUTPUTS = ("matches.h5", *RESULTS, "figures")
 
 
-def drop_figures(output: Path) -> None:
+def drop_figures(output: Path, say: bool = False) -> None:
     """Remove the PNGs of ``output/figures`` (an earlier run's), and the folder
-    once empty: what a run leaves there is its own."""
+    once empty: what a run leaves there is its own; ``say``: in one warning (a
+    run that draws none)."""
     folder = Path(output) / "figures"
-    for old in folder.glob("*.png"):
-        old.unlink()
+    old = sorted(folder.glob("*.png"))
+    for png in old:
+        png.unlink()
     if folder.is_dir() and not any(folder.iterdir()):
         folder.rmdir()
+    if say and old:
+        logger.warning(
+            "removed the %d figure(s) of an earlier run from %s, which would not "
+            "show these results; rerun with --save-figures to draw them",
+            *(len(old), folder),
+        )
 
 
 def output_folder(output: Path) -> Path:

@@ -272,7 +272,7 @@ def run_homography_eval(
         if job.save_figures:
             _save_figures(job, pairs, rows, cache, conf)
         else:  # not the figures of an earlier run beside these results
-            drop_figures(output)
+            drop_figures(output, say=True)
     return summary
 
 

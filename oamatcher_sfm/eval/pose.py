@@ -282,7 +282,7 @@ def run_pose_eval(
 
             save_pose_figures(job, items, rows, matches, conf.figures)
         else:  # not the figures of an earlier run beside these results
-            drop_figures(output)
+            drop_figures(output, say=True)
     return summary
 
 

@@ -285,7 +285,7 @@ def test_a_cached_pair_whose_image_changed_is_matched_again(shared_data, tmp_pat
     assert Counting.calls == 2 and summary["corner<1px"] == 1.0
 
 
-def test_a_run_leaves_only_its_own_results_in_its_folder(shared_data, tmp_path):
+def test_a_run_leaves_only_its_own_results_in_its_folder(shared_data, tmp_path, caplog):
     data, H = _graf_sequence(shared_data, tmp_path / "seq")
     matcher = ExactHomographyMatcher(H, (800, 640), (800, 640))
     conf = HomographyEvalConfig(refine=RefineConfig(enabled=False))
@@ -299,6 +299,7 @@ def test_a_run_leaves_only_its_own_results_in_its_folder(shared_data, tmp_path):
     # without --save-figures: not the first run's pictures beside these results
     run_homography_eval(data, NoMatching(), replace(job, save_figures=False), conf)
     assert not (out / "figures").exists()
+    assert "removed the 2 figure(s) of an earlier run from" in caplog.text
     assert json.loads((out / "summary.json").read_text())["corner<1px"] == 1.0
 
     class Interrupted:
