@@ -464,8 +464,10 @@ class Matcher:
         pairs: list[tuple[ImageInput, ImageInput]],
         masks: list[tuple[np.ndarray | None, np.ndarray | None]] | None = None,
     ) -> list[dict[str, np.ndarray]]:
-        """Match many pairs of any sizes, ``conf.batch_size`` pairs per forward;
-        ``masks``: per pair, the two images' masks (or None), as in :meth:`extract`.
+        """Match many pairs of any sizes, in order, as :meth:`match` matches each
+        (within float noise): of each ``conf.batch_size`` pairs, those whose
+        images are of one padded size share a forward; ``masks``: per pair, the
+        two images' masks (or None), as in :meth:`extract`.
         """
         results = []
         masks = masks if masks is not None else [(None, None)] * len(pairs)
@@ -479,24 +481,48 @@ class Matcher:
             chunk = both[start : start + self.conf.batch_size]
             p0 = [self._prepare(a, m) for (a, _), (m, _) in chunk]
             p1 = [self._prepare(b, m) for (_, b), (_, m) in chunk]
-            im0, m0 = self._batch(p0)
-            im1, m1 = self._batch(p1)
-            f0, f1 = self.model.extract_pair(im0, im1)
-            f0, f1 = {**f0, "mask": m0}, {**f1, "mask": m1}
-            best = self._match_batch(f0, f1, p0, p1)
-            todo = []
-            if self._searching:
-                todo = [k for k, (res, n) in enumerate(best) if needs_search(res, n)]
-            if todo and self.conf.scale_search:
-                self._search_scales(best, todo, (f0, f1), (p0, p1))
-            for k in todo if self.conf.rectify else ():
-                tried = self._rectified(best[k][0], f0, k, p0[k], p1[k])
-                best[k] = max(best[k], tried, key=itemgetter(1))  # ties: as given
-            for k, (res, _) in enumerate(best):
-                photos = p0[k]["photo"], p1[k]["photo"]
-                results.append(
-                    in_photos(res, *photos, p1[k]) if photos[0] is not None else res
-                )
+            out: list[dict[str, np.ndarray]] = [{}] * len(chunk)
+            # Padding changes the backbone's cells next to it: a pair is batched
+            # only with pairs padded as it is alone, so that it matches as alone.
+            sizes = [
+                (self._padded(a), self._padded(b)) for a, b in zip(p0, p1, strict=True)
+            ]
+            for group in same_size_groups(sizes):
+                ours = [p0[k] for k in group], [p1[k] for k in group]
+                for k, res in zip(group, self._match_group(*ours), strict=True):
+                    out[k] = res
+            results.extend(out)
+        return results
+
+    def _padded(self, prepared: dict[str, Any]) -> tuple[int, int]:
+        """(H, W) of a prepared image padded alone to `MatcherConfig.pad_multiple`."""
+        m = self.conf.pad_multiple
+        return tuple(-(-n // m) * m for n in prepared["gray"].shape)
+
+    def _match_group(
+        self, p0: list[dict[str, Any]], p1: list[dict[str, Any]]
+    ) -> list[dict[str, np.ndarray]]:
+        """The results of pairs (``p0[k]``, ``p1[k]``) whose images 0, and whose
+        images 1, are of one padded size (`same_size_groups`), in one forward."""
+        im0, m0 = self._batch(p0)
+        im1, m1 = self._batch(p1)
+        f0, f1 = self.model.extract_pair(im0, im1)
+        f0, f1 = {**f0, "mask": m0}, {**f1, "mask": m1}
+        best = self._match_batch(f0, f1, p0, p1)
+        todo = []
+        if self._searching:
+            todo = [k for k, (res, n) in enumerate(best) if needs_search(res, n)]
+        if todo and self.conf.scale_search:
+            self._search_scales(best, todo, (f0, f1), (p0, p1))
+        for k in todo if self.conf.rectify else ():
+            tried = self._rectified(best[k][0], f0, k, p0[k], p1[k])
+            best[k] = max(best[k], tried, key=itemgetter(1))  # ties: as given
+        results = []
+        for k, (res, _) in enumerate(best):
+            photos = p0[k]["photo"], p1[k]["photo"]
+            results.append(
+                in_photos(res, *photos, p1[k]) if photos[0] is not None else res
+            )
         return results
 
     @property
@@ -516,25 +542,26 @@ class Matcher:
         q1 = _warped(p1, H, p0)
         g1 = self._extract_batch([q1])
         out = self.model.match_features(_select(f0, [k]), g1, self._options())
-        res = unwarped(
-            self._own_grids(self._to_numpy(out, 0, p0, q1), p0), H, p1["size"]
-        )
+        res = unwarped(self._to_numpy(out, 0, p0, q1), H, p1["size"])
         # the try's grid of image 1 is image 0's frame: keep the prediction on 1's
         res["overlap_mask1"] = given["overlap_mask1"]
         return res, self._inliers(res, p0, p1)
 
     def _search_scales(self, best: list, todo: list[int], feats, prepared) -> None:
         """Replace ``best[k]`` for k in ``todo`` by the try of the scale search
-        with more inliers (the side shrunk is extracted again)."""
-        f0, f1 = (_select(f, todo) for f in feats)
-        p0, p1 = ([p[k] for k in todo] for p in prepared)
+        with more inliers (the side shrunk is extracted again, in batches of one
+        padded size, as `match_pairs` batches)."""
         for r in self.conf.scale_search:
-            q0 = [_shrunk(p, r) for p in p0] if r < 1 else p0
-            q1 = [_shrunk(p, 1 / r) for p in p1] if r > 1 else p1
-            g0 = self._extract_batch(q0) if r < 1 else f0
-            g1 = self._extract_batch(q1) if r > 1 else f1
-            for k, tried in zip(todo, self._match_batch(g0, g1, q0, q1), strict=True):
-                best[k] = max(best[k], tried, key=itemgetter(1))  # ties: as given
+            side = 0 if r < 1 else 1  # the image shrunk
+            shrunk = [_shrunk(prepared[side][k], min(r, 1 / r)) for k in todo]
+            for group in same_size_groups([self._padded(q) for q in shrunk]):
+                rows = [todo[i] for i in group]
+                q = [[p[k] for k in rows] for p in prepared]
+                q[side] = [shrunk[i] for i in group]
+                g = [_select(f, rows) for f in feats]
+                g[side] = self._extract_batch(q[side])
+                for k, tried in zip(rows, self._match_batch(*g, *q), strict=True):
+                    best[k] = max(best[k], tried, key=itemgetter(1))  # ties: as given
 
     def _extract_batch(self, prepared: list[dict[str, Any]]) -> dict[str, Any]:
         images, masks = self._batch(prepared)
@@ -553,20 +580,10 @@ class Matcher:
         out = self.model.match_features(f0, f1, self._options())
         results = []
         for k in range(len(p0)):
-            res = self._own_grids(self._to_numpy(out, k, p0[k], p1[k]), p0[k], p1[k])
+            res = self._to_numpy(out, k, p0[k], p1[k])
             inliers = self._inliers(res, p0[k], p1[k]) if self._searching else 0
             results.append((res, inliers))
         return results
-
-    def _own_grids(self, res: dict, *prepared: dict) -> dict[str, np.ndarray]:
-        """``res`` with its overlap masks cut to the 1/8 grid of each image
-        (``prepared`` 0 and 1, or 0) padded alone, as :meth:`match` gives them;
-        in a batch they are on the grid of its largest image."""
-        m = self.conf.pad_multiple
-        for name, p in zip("01", prepared, strict=False):
-            h, w = (-(-n // m) * m // 8 for n in p["gray"].shape)
-            res["overlap_mask" + name] = res["overlap_mask" + name][:h, :w]
-        return res
 
     @staticmethod
     def _inliers(res: dict[str, np.ndarray], p0: dict, p1: dict) -> int:
@@ -676,6 +693,15 @@ def _scaling(scale: tuple[float, float]) -> np.ndarray:
     """The 3x3 map of `scale_points` (pixel centres onto pixel centres)."""
     sx, sy = scale
     return np.array([[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2], [0, 0, 1.0]])
+
+
+def same_size_groups(sizes: list[Any]) -> list[list[int]]:
+    """The indices of ``sizes`` grouped by equal size, each group in order, the
+    groups in the order of their first index: ``[a, b, a] -> [[0, 2], [1]]``."""
+    groups: dict[Any, list[int]] = {}
+    for k, size in enumerate(sizes):
+        groups.setdefault(size, []).append(k)
+    return list(groups.values())
 
 
 def _select(feats: dict[str, Any], rows: list[int]) -> dict[str, Any]:

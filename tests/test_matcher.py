@@ -421,19 +421,43 @@ def test_a_blank_image_gets_no_matches_with_every_key():
             assert out["overlap_mask0"].ndim == out["overlap_mask1"].ndim == 2
 
 
-def test_overlap_masks_of_a_batch_are_on_each_images_own_grid():
-    # In a batch of images of other sizes, the masks came on the grid of the
-    # batch's largest image ((13, 17) for an image of (8, 11) cells alone), not on
-    # the image's, so that they did not fit it.
+def test_a_pair_in_a_batch_of_other_sizes_matches_as_alone():
+    # Batched with images of other sizes, a pair was padded to the largest, which
+    # changed its matches (the backbone's cells next to the padding) and put its
+    # masks on the largest image's grid ((13, 17) for an image of (8, 11) cells
+    # alone). Now a batch holds only pairs of one padded size: the same matches,
+    # within float noise of the kernels' batch sizes.
     conf = MatcherConfig(resize_max=None, threshold=0.0, precision="fp32")
     m = Matcher(conf=conf, device="cpu", model=tiny_model())
     a, b = _images()  # 100 x 130 and 61 x 83
-    pairs = [(b, a), (a, b), (b, b[:40, :50])]
+    c = np.ascontiguousarray(a[:61, :83])  # b's size
+    pairs = [(b, a), (a, b), (b, c), (b, b[:40, :50]), (c, b)]
     for pair, got in zip(pairs, m.match_pairs(pairs), strict=True):
         alone = m.match(*pair)
-        for key in ("overlap_mask0", "overlap_mask1"):
-            assert got[key].shape == alone[key].shape
-    assert got["overlap_mask1"].shape == (5, 7)  # 40 x 50 pixels: 5 x 7 cells
+        assert len(alone["keypoints0"]) > 10
+        for key in ("keypoints0", "overlap_mask0", "overlap_mask1"):  # cells
+            np.testing.assert_array_equal(got[key], alone[key])
+        for key in ("keypoints1", "confidence"):
+            np.testing.assert_allclose(got[key], alone[key], rtol=0, atol=1e-4)
+    assert got["overlap_mask1"].shape == (8, 11)  # 61 x 83 pixels: 8 x 11 cells
+
+
+def test_the_scale_search_batches_only_images_of_one_padded_size():
+    # Images of 49 and 56 rows are padded alike (56), their halves (24 and 28
+    # rows) are not: the search's tries of the two pairs were one backbone batch
+    # padded to 32 rows. Threshold 1 keeps no match, so that both pairs are tried.
+    conf = MatcherConfig(resize_max=None, threshold=1.0, scale_search=(0.5,))
+    m = Matcher(conf=replace(conf, precision="fp32"), device="cpu", model=tiny_model())
+    a, _ = _images()
+    batches = []
+    batch = m._batch
+    m._batch = lambda prepared: batches.append(prepared) or batch(prepared)
+    outs = m.match_pairs([(a[:49], a), (a[:56], a)])
+    heights = [[p["gray"].shape[0] for p in b] for b in batches]
+    assert heights == [[49, 56], [100, 100], [24], [28]]
+    for out in outs:  # no match: still arrays of the documented shapes
+        assert out["keypoints0"].shape == out["keypoints1"].shape == (0, 2)
+        assert out["keypoints1"].dtype == out["confidence"].dtype == np.float32
 
 
 def test_images_with_nan_or_0_to_255_floats_are_refused():
