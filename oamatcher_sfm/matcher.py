@@ -94,27 +94,41 @@ class MatcherConfig:
         object.__setattr__(self, "scale_search", scales)  # a list keys caches alike
 
 
-def check_intensities(gray: np.ndarray, dtype: np.dtype) -> None:
-    """Raises ValueError, in one sentence, for an image (``gray``, from an array of
-    ``dtype``) with NaN or infinite pixels, which leave no match, or beyond [0, 1],
-    as floats of 0..255 are, which the network was not trained on."""
-    if not np.isfinite(gray).all():
+def grey_levels(array: np.ndarray) -> np.ndarray:
+    """The pixels of an image array (of numbers, `image_array`) as `to_gray_float`
+    reads them: bool, uint8, uint16 and floats as given; other integers (lists,
+    int64 tensors) as the grey levels they hold, uint8 for 0..255, else uint16.
+
+    Raises ValueError, in one sentence naming the values: integers outside
+    0..65535, floats outside [0, 1] (as 0..255 floats are, which the network was
+    not trained on) or NaN or infinite pixels, which leave no match."""
+    if array.dtype.kind == "f" and not np.isfinite(array).all():
         raise ValueError(
             "the image has NaN or infinite pixels; replace them (e.g. np.nan_to_num)"
         )
-    low, high = float(gray.min()), float(gray.max())
-    if low < -INTENSITY_SLACK or high > 1 + INTENSITY_SLACK:
+    if array.dtype.kind == "b" or array.dtype in (np.uint8, np.uint16):
+        return array
+    low, high = array.min().item(), array.max().item()
+    if array.dtype.kind == "f":
+        if low < -INTENSITY_SLACK or high > 1 + INTENSITY_SLACK:
+            raise ValueError(
+                f"the {array.dtype} image has values from {low:g} to {high:g}; "
+                "give floats in [0, 1] (divide 0..255 floats by 255) or integers"
+            )
+        return array
+    if low < 0 or high > np.iinfo(np.uint16).max:
         raise ValueError(
-            f"the {dtype} image has values from {low:g} to {high:g}; give uint8, "
-            "uint16 or floats in [0, 1] (divide 0..255 floats by 255)"
+            f"the {array.dtype} image has values from {low} to {high}; give grey "
+            "levels of 8 bits (0..255) or 16 bits (0..65535), or floats in [0, 1]"
         )
+    return array.astype(np.uint8 if high <= np.iinfo(np.uint8).max else np.uint16)
 
 
 def image_array(image: object) -> np.ndarray:
     """The pixels of a `Matcher` input: a path's (`read_image`), an array's (or
-    a tensor's, a list's). Raises ValueError, in one sentence, for anything else:
-    no numbers, or not (H, W), (H, W, 1), RGB (H, W, 3) or RGBA (H, W, 4) with
-    H, W >= 8 (torch's channels-first layout named)."""
+    a tensor's, a list's), as `grey_levels`. Raises ValueError, in one sentence,
+    for anything else: no numbers, or not (H, W), (H, W, 1), RGB (H, W, 3) or
+    RGBA (H, W, 4) with H, W >= 8 (torch's channels-first layout named)."""
     if isinstance(image, str | Path):
         return read_image(image)
     if isinstance(image, torch.Tensor):
@@ -136,7 +150,7 @@ def image_array(image: object) -> np.ndarray:
             f"image of shape {shape}: give (H, W), (H, W, 1), RGB (H, W, 3) or "
             "RGBA (H, W, 4), with H and W at least 8"
         )
-    return image
+    return grey_levels(image)
 
 
 CHANNELS = (1, 3, 4)  # gray, RGB, RGBA
@@ -176,7 +190,7 @@ def is_blank(gray: np.ndarray) -> bool:
 BLANK_RANGE = 0.5 / 255  # under half a grey level of 8 bits
 
 
-# resampling (area, linear) can overshoot [0, 1] by rounding
+# float pixels that resampling (area, linear) put just outside [0, 1] by rounding
 INTENSITY_SLACK = 1e-3
 
 
@@ -350,9 +364,7 @@ class Matcher:
     def _prepare(
         self, image: ImageInput, mask: np.ndarray | None = None
     ) -> dict[str, Any]:
-        image = image_array(image)
-        photo = to_gray_float(image)
-        check_intensities(photo, image.dtype)
+        photo = to_gray_float(image_array(image))
         h0, w0 = photo.shape
         gray, scale = resize_max_side(photo, self.conf.resize_max)
         mask = mask_array(mask, (h0, w0))
@@ -448,8 +460,10 @@ class Matcher:
         mask0: np.ndarray | None = None,
         mask1: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
-        """Match two images (paths or arrays, `image_array`: uint8, uint16, bool
-        or float in [0, 1]); ``mask0``, ``mask1`` as in :meth:`extract`.
+        """Match two images (paths or arrays, `image_array`: uint8, uint16, bool,
+        float in [0, 1] or other integers of 0..65535, `grey_levels`; colour as
+        RGB, so cv2.imread's BGR is converted first, cv2.COLOR_BGR2RGB);
+        ``mask0``, ``mask1`` as in :meth:`extract`.
 
         Returns ``keypoints0``, ``keypoints1`` (M, 2) float32 in original
         pixels (``keypoints1`` refined in the images with ``photo_refine``),

@@ -473,17 +473,45 @@ def test_images_with_nan_or_0_to_255_floats_are_refused():
     with_nan[3, 4] = np.nan
     with pytest.raises(ValueError, match="NaN or infinite"):
         m.match(a, with_nan)
-    with pytest.raises(
-        ValueError, match="float64 image has values from 3.807 to 250.7"
-    ):
+    with pytest.raises(ValueError, match="float64 image has values from 0 to 254"):
         m.match(a.astype(np.float64), b)
     with pytest.raises(ValueError, match="float32 image has values from -0.4998"):
         m.extract(b - 0.5)
+    # a red in 0..2 was judged by its gray (at most 0.6) and matched
+    red = np.zeros(a.shape, np.float32)
+    red[..., 0] = a[..., 0] / 127.0
+    with pytest.raises(ValueError, match="float32 image has values from 0 to 2;"):
+        m.match(red, b)
     # the same images in [0, 1], uint8 and uint16 match alike
     ref = m.match(a, b)
     for same in (a / 255.0, a.astype(np.uint16) * 257):
         out = m.match(same, b)
         np.testing.assert_allclose(out["keypoints0"], ref["keypoints0"], atol=1e-3)
+
+
+def test_integer_pixels_of_any_dtype_are_their_grey_levels():
+    # Lists of pixels, int64 tensors and int32 arrays (of 8- or 12-bit levels) were
+    # refused ("the int64 image has values from 0 to 254 ... divide 0..255 floats
+    # by 255"); they match as the uint8 / uint16 arrays of the same levels.
+    conf = MatcherConfig(resize_max=64, threshold=0.0, precision="fp32")
+    m = Matcher(conf=conf, device="cpu", model=tiny_model())
+    a, b = _images()
+    twelve = a.astype(np.uint16) * 16  # 12-bit levels
+    cases = [
+        (a.astype(np.int32), a),
+        (a.tolist(), a),
+        (twelve.astype(np.int32), twelve),
+        (torch.from_numpy(a.astype(np.int64)), a),
+    ]
+    for image, same in cases:
+        got, want = m.match(image, b), m.match(same, b)
+        assert len(want["keypoints0"]) > 0
+        for key in ("keypoints0", "keypoints1", "confidence"):
+            np.testing.assert_array_equal(got[key], want[key])
+    wide = a.astype(np.int64)
+    for bad, named in ((wide - 1, "from -1 to 253"), (wide * 300, "from 0 to 76200")):
+        with pytest.raises(ValueError, match=f"int64 image has values {named}; give"):
+            m.match(bad, b)
 
 
 def test_match_pairs_with_masks_of_another_count_says_so():
