@@ -128,33 +128,58 @@ def image_array(image: object) -> np.ndarray:
     """The pixels of a `Matcher` input: a path's (`read_image`), an array's (or
     a tensor's, a list's), as `grey_levels`. Raises ValueError, in one sentence,
     for anything else: no numbers, or not (H, W), (H, W, 1), RGB (H, W, 3) or
-    RGBA (H, W, 4) with H, W >= 8 (torch's channels-first layout named)."""
+    RGBA (H, W, 4) with H, W >= 8 (torch's layouts named, `torch_layout`)."""
     if isinstance(image, str | Path):
         return read_image(image)
-    if isinstance(image, torch.Tensor):
-        image = image.detach().cpu().numpy()
-    array = np.asarray(image)
+    array = np.asarray(numpy_of(image))
     if array.dtype.kind not in "biuf":  # bool, int, unsigned, float
         raise ValueError(
             f"image of type {type(image).__name__} ({array.dtype}): give a path or "
             "an array of numbers"
         )
-    image, shape = array, array.shape
-    if image.ndim == 3 and shape[2] not in CHANNELS and shape[0] in CHANNELS:
-        raise ValueError(
-            f"image of shape {shape} is channels-first; give (H, W, C), e.g. "
-            "np.moveaxis(image, 0, -1)"
-        )
-    if image.ndim not in (2, 3) or min(shape[:2]) < 8 or shape[2:3] not in SIDES:
+    shape = array.shape
+    layout = torch_layout(shape, isinstance(image, torch.Tensor))
+    if layout:
+        raise ValueError(f"image of shape {shape} is {layout}")
+    if array.ndim not in (2, 3) or min(shape[:2]) < 8 or shape[2:3] not in SIDES:
         raise ValueError(
             f"image of shape {shape}: give (H, W), (H, W, 1), RGB (H, W, 3) or "
             "RGBA (H, W, 4), with H and W at least 8"
         )
-    return grey_levels(image)
+    return grey_levels(array)
 
 
 CHANNELS = (1, 3, 4)  # gray, RGB, RGBA
 SIDES = ((), *((c,) for c in CHANNELS))  # shape[2:3] of the images taken
+
+
+def numpy_of(value: object) -> object:
+    """A tensor's values as numpy, on the CPU, floats numpy lacks (bfloat16) as
+    float32; any other value as given."""
+    if not isinstance(value, torch.Tensor):
+        return value
+    value = value.detach().cpu()
+    if value.is_floating_point() and value.dtype not in NUMPY_FLOATS:
+        value = value.float()
+    return value.numpy()
+
+
+NUMPY_FLOATS = (torch.float16, torch.float32, torch.float64)
+
+
+def torch_layout(shape: tuple[int, ...], tensor: bool) -> str:
+    """What is wrong with an image of ``shape`` in torch's layouts, channels-first
+    (C, H, W) or a batch of one (1, C, H, W), and how to give it as (H, W, C)
+    (for a tensor or, ``tensor`` False, an array); "" for other shapes."""
+    what, fix = [], "image"
+    if len(shape) == 4 and shape[0] == 1:
+        what, fix, shape = ["a batch of one image"], "image[0]", shape[1:]
+    if len(shape) == 3 and shape[2] not in CHANNELS and shape[0] in CHANNELS:
+        what.append("channels-first")
+        fix = f"{fix}.permute(1, 2, 0)" if tensor else f"np.moveaxis({fix}, 0, -1)"
+    if not what:
+        return ""
+    return f"{' and '.join(what)}; give (H, W) or (H, W, C), e.g. {fix}"
 
 
 def mask_array(mask: object, shape: tuple[int, int]) -> np.ndarray | None:
@@ -167,9 +192,7 @@ def mask_array(mask: object, shape: tuple[int, int]) -> np.ndarray | None:
     """
     if mask is None:
         return None
-    if isinstance(mask, torch.Tensor):
-        mask = mask.detach().cpu().numpy()
-    array = np.asarray(mask)
+    array = np.asarray(numpy_of(mask))
     if array.shape != shape or array.dtype.kind not in "biuf":
         h, w = shape
         raise ValueError(

@@ -375,7 +375,13 @@ def test_a_device_this_machine_lacks_is_named_in_one_sentence():
     [
         (np.zeros((40, 50, 2), np.uint8), r"shape \(40, 50, 2\): give \(H, W\)"),
         (np.zeros((40, 50, 5), np.uint8), r"shape \(40, 50, 5\): give \(H, W\)"),
-        (torch.zeros(3, 40, 50), r"\(3, 40, 50\) is channels-first.*moveaxis"),
+        (np.zeros((3, 40, 50)), r"\(3, 40, 50\) is channels-first.*moveaxis"),
+        (torch.zeros(3, 40, 50), r"channels-first.*image\.permute\(1, 2, 0\)"),
+        (
+            torch.zeros(1, 3, 40, 50),
+            r"is a batch of one image and channels-first; give \(H, W\) or "
+            r"\(H, W, C\), e.g. image\[0\]\.permute\(1, 2, 0\)",
+        ),
         (None, r"type NoneType \(object\): give a path or an array of numbers"),
         (b"a.jpg", r"type bytes \(\|S5\): give a path or an array"),
         (np.zeros((40, 50), np.complex64), r"type ndarray \(complex64\)"),
@@ -400,6 +406,27 @@ def test_tensors_and_lists_of_pixels_match_as_their_arrays():
     for got in (m.match(*as_tensors), m.match(a, b.tolist())):
         np.testing.assert_array_equal(got["keypoints0"], want["keypoints0"])
         np.testing.assert_array_equal(got["keypoints1"], want["keypoints1"])
+
+
+def test_torch_layouts_as_advised_and_bfloat16_tensors_match():
+    # A bfloat16 tensor (image or mask) raised numpy's "TypeError: Got unsupported
+    # ScalarType BFloat16"; the advice for a channels-first tensor,
+    # np.moveaxis(image, 0, -1), raised a TypeError of torch's transpose.
+    conf = MatcherConfig(resize_max=64, threshold=0.0, precision="fp32")
+    m = Matcher(conf=conf, device="cpu", model=tiny_model())
+    a, b = _images()
+    batch = torch.from_numpy(a).permute(2, 0, 1)[None] / 255.0  # kornia's layout
+    want = m.match(a / 255.0, b)
+    got = m.match(batch[0].permute(1, 2, 0), b)  # as the error advises
+    np.testing.assert_allclose(got["keypoints1"], want["keypoints1"], atol=1e-4)
+    mask = np.zeros(b.shape, bool)
+    mask[:, 40:] = True
+    rounded = torch.from_numpy(b).bfloat16()
+    want = m.match(a, rounded.float().numpy(), mask1=mask)
+    got = m.match(a, rounded, mask1=torch.from_numpy(mask).bfloat16())
+    assert 0 < len(got["keypoints1"]) < len(m.match(a, b)["keypoints1"])
+    for key in ("keypoints0", "keypoints1", "confidence"):
+        np.testing.assert_array_equal(got[key], want[key])
 
 
 def test_a_blank_image_gets_no_matches_with_every_key():
