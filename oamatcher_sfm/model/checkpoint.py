@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -124,16 +125,16 @@ def _read(path: Path) -> dict[str, Any]:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # zip/pickle errors differ by torch version
-        raise CheckpointError(
-            f"checkpoint {path} is truncated, corrupt or not a torch file "
-            f"({type(exc).__name__}); copy it again or re-save it"
-        ) from exc
+        raise CheckpointError(_unloadable(path, exc)) from exc
     if isinstance(payload, dict) and payload.get("format") == _TRAINING_STATE:
         raise CheckpointError(
             f"checkpoint {path} is the resume state of a training run, not model "
             f"weights; pass {path.with_name('model.pt')}, written beside it at the "
             "same step"
         )
+    bare = bare_weights(payload)
+    if bare is not None:
+        raise CheckpointError(_bare_message(path, bare))
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(
             f"checkpoint {path} is not an OAMatcher checkpoint (no format tag); "
@@ -145,6 +146,53 @@ def _read(path: Path) -> dict[str, Any]:
             f"code reads version {FORMAT_VERSION}; use the matching oamatcher-sfm"
         )
     return payload
+
+
+def _unloadable(path: Path, exc: Exception) -> str:
+    """Why torch could not load ``path`` (``exc``), in one sentence."""
+    if isinstance(exc, pickle.UnpicklingError) and "Weights only" in str(exc):
+        return (
+            f"checkpoint {path} holds pickled Python objects (such as a whole model "
+            "saved with torch.save(model), or a trainer's state), which are not "
+            "loaded since they could run code; save the model with "
+            "oamatcher_sfm.model.checkpoint.save_checkpoint"
+        )
+    return (
+        f"checkpoint {path} is truncated, corrupt or not a torch file "
+        f"({type(exc).__name__}); copy it again or re-save it"
+    )
+
+
+# the modules of OAMatcher, the first part of its weights' names
+OAMATCHER_MODULES = ("backbone", "eitm", "oatm", "mrb")
+
+
+def bare_weights(payload: object) -> dict[str, torch.Tensor] | None:
+    """The tensors of a file that holds only weights (a state_dict, as given or
+    under "state_dict" or "model", as trainers save them), None for any other."""
+    if not isinstance(payload, dict) or "format" in payload:
+        return None
+    for state in (payload, payload.get("state_dict"), payload.get("model")):
+        if isinstance(state, dict) and state:
+            if all(isinstance(t, torch.Tensor) for t in state.values()):
+                return state
+    return None
+
+
+def _bare_message(path: Path, state: dict[str, torch.Tensor]) -> str:
+    """Why a file of `bare_weights` ``state`` is refused, and what to do."""
+    names = [str(name).removeprefix("model.") for name in state]
+    if all(name.split(".")[0] in OAMATCHER_MODULES for name in names):
+        return (
+            f"checkpoint {path} holds OAMatcher weights without their architecture "
+            "(a bare state_dict); load them into the OAMatcher they are of, e.g. "
+            "m = OAMatcher(preset('paper')); m.load_state_dict(weights), then pass "
+            "Matcher(model=m) or save them with save_checkpoint('model.pt', m)"
+        )
+    return (
+        f"checkpoint {path} holds the weights of another network (tensors such "
+        f"as {names[0]!r}), not OAMatcher's; pass an OAMatcher checkpoint"
+    )
 
 
 def load_checkpoint(

@@ -112,6 +112,38 @@ def test_pickled_code_is_not_executed(tmp_path):
         load_checkpoint(path)
 
 
+def test_bare_weights_and_pickled_models_are_named_with_what_to_do(tmp_path, model):
+    # A state_dict (as given or under "state_dict", as trainers save it) and another
+    # network's were "not an OAMatcher checkpoint (no format tag); save it with
+    # save_checkpoint"; torch.save(model) was "truncated, corrupt or not a torch file".
+    files = {
+        "sd.pt": model.state_dict(),
+        "trainer.pt": {"state_dict": model.state_dict(), "epoch": 3},
+        "linear.pt": torch.nn.Linear(2, 2).state_dict(),
+        "whole.pt": model,
+    }
+    for name, saved in files.items():
+        torch.save(saved, tmp_path / name)
+    bare = "holds OAMatcher weights without their architecture .*load_state_dict"
+    for name, named in [
+        ("sd.pt", bare),
+        ("trainer.pt", bare),
+        (
+            "linear.pt",
+            "holds the weights of another network \\(tensors such as 'weight'\\)",
+        ),
+        ("whole.pt", "holds pickled Python objects .*save_checkpoint$"),
+    ]:
+        with pytest.raises(CheckpointError, match=f"{name} {named}"):
+            load_checkpoint(tmp_path / name)
+    # as advised: into the OAMatcher they are of, then saved with its architecture
+    again = OAMatcher(tiny())
+    again.load_state_dict(torch.load(tmp_path / "sd.pt", weights_only=True))
+    loaded, _ = load_checkpoint(save_checkpoint(tmp_path / "model.pt", again))
+    got = loaded.state_dict()
+    assert all(torch.equal(got[k], t) for k, t in model.state_dict().items())
+
+
 def test_a_full_disk_keeps_the_checkpoint_and_names_it(tmp_path, model, disk_with_room):
     # torch.save(obj, name) said "RuntimeError: ... unexpected pos 704 vs 598" and
     # left the partial model.pt.tmp
