@@ -37,7 +37,7 @@ from .io.geometry import (
     warp_image,
 )
 from .io.images import read_image, resize_max_side, shrink, to_gray_float
-from .io.masks import ignored_cells
+from .io.masks import ignored_cells, ignored_pixels
 from .model.checkpoint import load_checkpoint, tensor_digest
 from .model.config import PRESETS, preset
 from .model.oamatcher import MatchOptions, OAMatcher
@@ -183,23 +183,34 @@ def torch_layout(shape: tuple[int, ...], tensor: bool) -> str:
 
 
 def mask_array(mask: object, shape: tuple[int, int]) -> np.ndarray | None:
-    """A `Matcher` mask (an array, tensor or list; True or nonzero = ignore) as
+    """A `Matcher` mask (an array, tensor or list of (H, W) or (H, W, C); True or
+    nonzero in any channel = ignore, as mask files, `io.masks.ignored_pixels`) as
     (H, W) bool, None for None. Raises ValueError, in one sentence, for a mask
-    that is not of the image's ``shape`` (H, W) or not of numbers.
+    that is a path, not of the image's ``shape`` (H, W), not of numbers, or with
+    NaN values. One that ignores every pixel leaves the image no match: the
+    matching runs shrink and warp masks (`sfm/pair_run.py`), which may leave
+    every pixel ignored; mask files that do are refused when read (`read_mask`).
 
     Nonzero, not the values: a 0 / 255 mask (as read from a mask file) would
     otherwise weigh each masked pixel 255 times and ignore every cell it touches.
     """
     if mask is None:
         return None
+    if isinstance(mask, str | Path):
+        raise ValueError(
+            f"mask {mask} is a path; give its pixels, e.g. "
+            "cv2.imread(path, cv2.IMREAD_UNCHANGED), nonzero = ignore"
+        )
     array = np.asarray(numpy_of(mask))
-    if array.shape != shape or array.dtype.kind not in "biuf":
+    if array.shape[:2] != shape or array.ndim > 3 or array.dtype.kind not in "biuf":
         h, w = shape
         raise ValueError(
             f"mask of shape {array.shape} ({array.dtype}) for an image {h}x{w}: "
             "give an (H, W) array of the image's size, True or nonzero = ignore"
         )
-    return array != 0
+    if array.dtype.kind == "f" and np.isnan(array).any():
+        raise ValueError("the mask has NaN values; give True or nonzero = ignore")
+    return ignored_pixels(array)
 
 
 def is_blank(gray: np.ndarray) -> bool:

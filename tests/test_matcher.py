@@ -429,6 +429,29 @@ def test_torch_layouts_as_advised_and_bfloat16_tensors_match():
         np.testing.assert_array_equal(got[key], want[key])
 
 
+def test_masks_are_read_as_mask_files_and_nan_or_paths_are_refused():
+    # A mask PNG read as colour ((H, W, 3), 0 / 255) was refused, although mask files
+    # are read so; a mask of NaN left the image no match unsaid; a mask's path was
+    # "mask of shape () (<U5)".
+    conf = MatcherConfig(resize_max=64, threshold=0.0, precision="fp32")
+    m = Matcher(conf=conf, device="cpu", model=tiny_model())
+    a, b = _images()
+    mask = np.zeros(b.shape, bool)
+    mask[:, 40:] = True
+    want = m.match(a, b, mask1=mask)
+    assert 0 < len(want["keypoints1"]) < len(m.match(a, b)["keypoints1"])
+    colour = np.repeat(mask[..., None].astype(np.uint8) * 255, 3, axis=2)
+    got = m.match(a, b, mask1=colour)
+    for key in ("keypoints0", "keypoints1", "confidence"):
+        np.testing.assert_array_equal(got[key], want[key])
+    for bad, named in [
+        (np.full(b.shape, np.nan), "the mask has NaN values"),
+        ("m.png", "mask m.png is a path; give its pixels"),
+    ]:
+        with pytest.raises(ValueError, match=named):
+            m.match(a, b, mask1=bad)
+
+
 def test_a_blank_image_gets_no_matches_with_every_key():
     # The network matched a uniform grey image against itself (17 matches with the
     # shipped weights) and against a photo (8), all near the bottom-left border.

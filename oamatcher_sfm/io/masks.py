@@ -54,7 +54,7 @@ def read_mask(masks: Path, name: str, size: tuple[int, int]) -> np.ndarray:
             f"mask {path} is {mask.shape[1]}x{mask.shape[0]} but image {name} is "
             f"{size[0]}x{size[1]}; give a mask of the stored image's size"
         )
-    ignore = (mask.reshape(mask.shape[0], mask.shape[1], -1) != 0).any(axis=2)
+    ignore = ignored_pixels(mask)
     if ignore.all():
         # an image no match may start in: most likely a mask of COLMAP's convention
         # (white = keep), which left in would drop the image from the model unsaid
@@ -64,6 +64,12 @@ def read_mask(masks: Path, name: str, size: tuple[int, int]) -> np.ndarray:
             "mask) or leave the image out with --image-list"
         )
     return ignore
+
+
+def ignored_pixels(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool, True = ignored, of a mask of (H, W) or (H, W, C) values: the
+    pixels nonzero in any channel (a mask PNG read as colour has three)."""
+    return (mask.reshape(mask.shape[0], mask.shape[1], -1) != 0).any(axis=2)
 
 
 def to_upright(mask: np.ndarray, orientation: int) -> np.ndarray:
