@@ -15,7 +15,7 @@ can be matched against many (``match_features`` gives the network's matches).
 from __future__ import annotations
 
 import copy
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
 from operator import itemgetter
 from pathlib import Path
@@ -509,20 +509,24 @@ class Matcher:
     @torch.inference_mode()
     def match_pairs(
         self,
-        pairs: list[tuple[ImageInput, ImageInput]],
-        masks: list[tuple[np.ndarray | None, np.ndarray | None]] | None = None,
+        pairs: Iterable[tuple[ImageInput, ImageInput]],
+        masks: Iterable[tuple[np.ndarray | None, np.ndarray | None]] | None = None,
     ) -> list[dict[str, np.ndarray]]:
         """Match many pairs of any sizes, in order, as :meth:`match` matches each
         (within float noise): of each ``conf.batch_size`` pairs, those whose
         images are of one padded size share a forward; ``masks``: per pair, the
-        two images' masks (or None), as in :meth:`extract`.
+        two images' masks (or None), as in :meth:`extract`. Both are lists or
+        other iterables (a generator, a zip) of 2-tuples.
         """
         results = []
-        masks = masks if masks is not None else [(None, None)] * len(pairs)
+        pairs = two_each(pairs, "pair", "(image0, image1) per pair")
+        if masks is None:
+            masks = [(None, None)] * len(pairs)
+        masks = two_each(masks, "mask pair", MASK_PAIRS)
         if len(masks) != len(pairs):
             raise ValueError(
                 f"{len(masks)} mask pairs for {len(pairs)} image pairs: give one "
-                "(mask0, mask1) per pair, (None, None) for a pair without masks"
+                f"{MASK_PAIRS}"
             )
         both = list(zip(pairs, masks, strict=True))
         for start in range(0, len(pairs), self.conf.batch_size):
@@ -741,6 +745,27 @@ def _scaling(scale: tuple[float, float]) -> np.ndarray:
     """The 3x3 map of `scale_points` (pixel centres onto pixel centres)."""
     sx, sy = scale
     return np.array([[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2], [0, 0, 1.0]])
+
+
+MASK_PAIRS = "(mask0, mask1) per pair, (None, None) for a pair without masks"
+
+
+def two_each(items: Iterable[Any], item: str, form: str) -> list[Any]:
+    """``items`` as a list of pairs. Raises ValueError, in one sentence, for items
+    that are no iterable or the first ``item`` that is not a tuple or list of two,
+    as a flat list of images is (the pairs' ``form`` named)."""
+    try:
+        listed = list(items)
+    except TypeError:
+        raise ValueError(
+            f"{type(items).__name__} for the {item}s: give a list of one {form}"
+        ) from None
+    for k, pair in enumerate(listed):
+        if not isinstance(pair, tuple | list) or len(pair) != 2:
+            kind = repr(pair) if isinstance(pair, str | Path) else type(pair).__name__
+            size = f" of {len(pair)}" if isinstance(pair, tuple | list) else ""
+            raise ValueError(f"{item} {k} is {kind}{size}: give one {form}")
+    return listed
 
 
 def same_size_groups(sizes: list[Any]) -> list[list[int]]:

@@ -574,6 +574,30 @@ def test_match_pairs_with_masks_of_another_count_says_so():
         m.match_pairs([(a, b)], [(None, None)] * 2)
 
 
+def test_match_pairs_takes_iterables_of_pairs_and_names_what_is_no_pair():
+    # A generator or a zip raised "object of type 'zip' has no len()"; a flat list
+    # of images or a pair of three "too many values to unpack (expected 2)".
+    conf = MatcherConfig(resize_max=64, threshold=0.0, precision="fp32")
+    m = Matcher(conf=conf, device="cpu", model=tiny_model())
+    a, b = _images()
+    want = m.match_pairs([(a, b), (b, a)])
+    mask = np.zeros(b.shape, bool)
+    for got in (
+        m.match_pairs(zip([a, b], [b, a], strict=True)),
+        m.match_pairs((pair for pair in [(a, b), (b, a)]), iter([(None, None)] * 2)),
+    ):
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_array_equal(g["keypoints1"], w["keypoints1"])
+    for pairs, masks, named in [
+        (["a.jpg", "b.jpg"], None, r"^pair 0 is 'a.jpg': give one \(image0, image1\)"),
+        ([(a, b), (a, b, a)], None, r"^pair 1 is tuple of 3: give one \(image0, "),
+        ([(a, b)], [mask], r"^mask pair 0 is ndarray: give one \(mask0, mask1\)"),
+        (5, None, r"^int for the pairs: give a list of one \(image0, image1\)"),
+    ]:
+        with pytest.raises(ValueError, match=named):
+            m.match_pairs(pairs, masks)
+
+
 def test_match_features_refuses_the_features_of_another_matcher():
     # Same architecture, other weights: the features were matched as if they
     # were this matcher's, giving matches that mean nothing, with no error.
