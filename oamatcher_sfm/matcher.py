@@ -330,6 +330,41 @@ def _valid_cells(h: int, w: int, hp: int, wp: int) -> torch.Tensor:
     return rows[:, None] & cols[None, :]
 
 
+def check_arguments(weights: object, conf: object, model: object) -> None:
+    """Raises ValueError, in one sentence, for `Matcher` arguments of the wrong
+    type: a ``conf`` that is no `MatcherConfig` (a dict, as hloc's confs are),
+    ``weights`` that are no path, None or "random", a ``model`` no OAMatcher."""
+    if conf is not None and not isinstance(conf, MatcherConfig):
+        hint = ", e.g. MatcherConfig(**conf)" if isinstance(conf, Mapping) else ""
+        raise ValueError(
+            f"conf of type {type(conf).__name__}: give a MatcherConfig{hint}"
+        )
+    empty = isinstance(weights, str) and not weights.strip()
+    if empty or not (weights is None or isinstance(weights, str | Path)):
+        raise ValueError(
+            f"weights {weights!r}: give None (the shipped checkpoint), the path of "
+            "a checkpoint or 'random'"
+        )
+    if model is not None and not isinstance(model, OAMatcher):
+        raise ValueError(
+            f"model of type {type(model).__name__}: give an OAMatcher, or leave it "
+            "out and give weights"
+        )
+
+
+FEATURES = ("coarse", "fine", "mask")  # the `Matcher.extract` keys matching takes
+
+
+def check_features(name: str, feats: object) -> None:
+    """Raises ValueError, in one sentence, for ``feats`` (named ``name``) that are
+    not `Matcher.extract` output, as images are."""
+    if not isinstance(feats, Mapping) or not all(k in feats for k in FEATURES):
+        raise ValueError(
+            f"{name} of type {type(feats).__name__} is no extract() output: give "
+            "matcher.extract(image), or match images with matcher.match"
+        )
+
+
 class Matcher:
     """OAMatcher for people: ``match``, ``extract`` + ``match_features``, batches.
 
@@ -346,6 +381,7 @@ class Matcher:
         device: str = "auto",
         model: OAMatcher | None = None,
     ):
+        check_arguments(weights, conf, model)
         self.conf = conf if conf is not None else MatcherConfig()
         self.device = _pick_device(device if device != "auto" else self.conf.device)
         if model is None:
@@ -474,6 +510,7 @@ class Matcher:
         or precision), whose matches would mean nothing.
         """
         for name, feats in (("feats0", feats0), ("feats1", feats1)):
+            check_features(name, feats)
             theirs = feats.get("features_of", self._features_of)
             if theirs != self._features_of:
                 raise ValueError(
@@ -481,8 +518,8 @@ class Matcher:
                     f"one ({self._features_of}); extract them with this matcher"
                 )
         out = self.model.match_features(
-            {k: feats0[k] for k in ("coarse", "fine", "mask")},
-            {k: feats1[k] for k in ("coarse", "fine", "mask")},
+            {k: feats0[k] for k in FEATURES},
+            {k: feats1[k] for k in FEATURES},
             self._options(),
         )
         return self._to_numpy(out, 0, feats0, feats1)

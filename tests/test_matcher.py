@@ -619,3 +619,35 @@ def test_match_features_refuses_the_features_of_another_matcher():
     out = m.match_features(m.extract(a), small.extract(b))
     assert len(out["keypoints0"]) > 0
     assert (out["keypoints1"][:, 0] <= b.shape[1] - 0.5).all()
+
+
+@pytest.mark.parametrize(
+    ("arguments", "named"),
+    [
+        ({"conf": {"resize_max": 64}}, r"^conf of type dict: give a MatcherConfig, e"),
+        ({"weights": ""}, r"^weights '': give None \(the shipped checkpoint\)"),
+        ({"weights": 3}, r"^weights 3: give None"),
+        ({"model": "oamatcher.pt"}, r"^model of type str: give an OAMatcher"),
+    ],
+)
+def test_matcher_arguments_of_the_wrong_type_are_named(arguments, named):
+    # hloc's dict confs raised "'dict' object has no attribute 'preset'", weights=3
+    # "expected str, bytes or os.PathLike object, not int", weights="" "checkpoint .
+    # is a folder", a model of a str "'str' object has no attribute 'state_dict'".
+    with pytest.raises(ValueError, match=named):
+        Matcher(device="cpu", **arguments)
+
+
+def test_match_features_of_what_extract_did_not_give_is_named():
+    # images raised "'numpy.ndarray' object has no attribute 'get'", a dict of
+    # other keys KeyError: 'fine'
+    a, b = _images()
+    conf = MatcherConfig(resize_max=64, threshold=0.0, precision="fp32")
+    m = Matcher(conf=conf, device="cpu", model=tiny_model())
+    fa = m.extract(a)
+    for feats0, feats1, named in [
+        (a, m.extract(b), "feats0 of type ndarray is no extract"),
+        (fa, {"coarse": fa["coarse"]}, r"feats1 of type dict is no extract\(\) output"),
+    ]:
+        with pytest.raises(ValueError, match=f"^{named}"):
+            m.match_features(feats0, feats1)
