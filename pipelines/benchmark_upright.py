@@ -25,11 +25,11 @@ from oamatcher_sfm.data.scene_info import load_scene_infos
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.eval.pose import evaluate_pair, megadepth, summarize
-from oamatcher_sfm.io.geometry import f_inliers
+from oamatcher_sfm.io.geometry import f_inliers, turn, unturn_points
 from oamatcher_sfm.io.images import read_image
 from oamatcher_sfm.matcher import make_matcher
 from oamatcher_sfm.options import check_data, pixels, positive
-from oamatcher_sfm.sfm.upright import UprightConfig, search_turns, turn, unturn_points
+from oamatcher_sfm.sfm.upright import UprightConfig, search_turns
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "strecha"

@@ -56,6 +56,28 @@ def f_inliers(k0: np.ndarray, k1: np.ndarray, threshold: float) -> int:
     return 0 if mask is None else int(mask.sum())
 
 
+def turn(image: np.ndarray, k: int) -> np.ndarray:
+    """`image` turned clockwise by k quarter turns."""
+    return np.ascontiguousarray(np.rot90(image, -k))
+
+
+def unturn_points(points: np.ndarray, k: int, size: tuple[int, int]) -> np.ndarray:
+    """(N, 2) points of `turn(image, k)` in the frame of `image`, whose (w, h) is
+    `size`; pixel centres at integer coordinates (DESIGN.md)."""
+    w, h = size
+    x, y = points[:, 0], points[:, 1]
+    k %= 4
+    if k == 0:
+        return points.copy()
+    if k == 1:  # clockwise: (x, y) -> (h - 1 - y, x)
+        back = (y, h - 1 - x)
+    elif k == 2:
+        back = (w - 1 - x, h - 1 - y)
+    else:  # counter-clockwise: (x, y) -> (y, w - 1 - x)
+        back = (w - 1 - y, x)
+    return np.stack(back, axis=1).astype(points.dtype, copy=False)
+
+
 def fit_homography(
     k0: np.ndarray, k1: np.ndarray, threshold: float, min_inliers: int
 ) -> np.ndarray | None:

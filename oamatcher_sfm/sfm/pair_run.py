@@ -16,7 +16,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..io.geometry import f_inliers, scale_points, warp_image
+from ..io.geometry import f_inliers, scale_points, turn, unturn_points, warp_image
 from ..io.images import shrink
 from ..io.masks import read_mask, read_upright_mask
 from ..matcher import (
@@ -26,13 +26,7 @@ from ..matcher import (
     unwarped,
 )
 from .lru import LRU
-from .upright import (
-    check_mode,
-    image_reader,
-    turn,
-    unturn_points,
-    upright_size,
-)
+from .upright import check_mode, image_reader, upright_size
 
 
 def reuses_features(matcher: Any) -> bool:

@@ -17,7 +17,9 @@ matched in matters:
   ties) and its second keypoints are mapped back into the unturned frame, so the
   rest of the pipeline never sees the turn.
 
-Turns are clockwise quarter turns `k` (1, 2, 3), made by `np.rot90(image, -k)`.
+Turns are clockwise quarter turns `k` (1, 2, 3), made by `np.rot90(image, -k)`
+(`io/geometry.py: turn`, `unturn_points`, at the io layer, which `matcher.py`
+may import).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import DataError
-from ..io.geometry import f_inliers
+from ..io.geometry import f_inliers, unturn_points
 from ..io.images import read_image
 
 UPRIGHT_MODES = ("exif", "none", "search")
@@ -71,28 +73,6 @@ def upright_size(info: Any) -> tuple[int, int]:
     """(w, h) of an image (an `ImageInfo`) in the frame it is matched in."""
     w, h = info.width, info.height
     return (w, h) if info.orientation <= 4 else (h, w)
-
-
-def turn(image: np.ndarray, k: int) -> np.ndarray:
-    """`image` turned clockwise by k quarter turns."""
-    return np.ascontiguousarray(np.rot90(image, -k))
-
-
-def unturn_points(points: np.ndarray, k: int, size: tuple[int, int]) -> np.ndarray:
-    """(N, 2) points of `turn(image, k)` in the frame of `image`, whose (w, h) is
-    `size`; pixel centres at integer coordinates (DESIGN.md)."""
-    w, h = size
-    x, y = points[:, 0], points[:, 1]
-    k %= 4
-    if k == 0:
-        return points.copy()
-    if k == 1:  # clockwise: (x, y) -> (h - 1 - y, x)
-        back = (y, h - 1 - x)
-    elif k == 2:
-        back = (w - 1 - x, h - 1 - y)
-    else:  # counter-clockwise: (x, y) -> (y, w - 1 - x)
-        back = (w - 1 - y, x)
-    return np.stack(back, axis=1).astype(points.dtype, copy=False)
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from oamatcher_sfm.io.geometry import f_inliers
+from oamatcher_sfm.io.geometry import f_inliers, turn
 from oamatcher_sfm.io.images import read_image
 from oamatcher_sfm.matcher import make_matcher
 from oamatcher_sfm.sfm import h5
@@ -14,7 +14,7 @@ from oamatcher_sfm.sfm.images import inspect_image
 from oamatcher_sfm.sfm.match import MatchConfig, match_pairs
 from oamatcher_sfm.sfm.pair_run import PairRun
 from oamatcher_sfm.sfm.searches import PENDING
-from oamatcher_sfm.sfm.upright import TurnGroups, UprightConfig, turn
+from oamatcher_sfm.sfm.upright import TurnGroups, UprightConfig
 
 
 def test_groups_compose_quarter_turns():

@@ -7,6 +7,7 @@ import pytest
 from exif_jpeg import write_jpeg_with_exif
 
 from oamatcher_sfm.eval.metrics import warp_points
+from oamatcher_sfm.io.geometry import turn, unturn_points
 from oamatcher_sfm.io.images import read_image, stored_pixels
 from oamatcher_sfm.matcher import make_matcher
 from oamatcher_sfm.sfm import h5
@@ -17,8 +18,6 @@ from oamatcher_sfm.sfm.upright import (
     image_reader,
     matching_infos,
     search_turns,
-    turn,
-    unturn_points,
 )
 
 
