@@ -34,6 +34,8 @@ from .io.geometry import (
     f_inliers,
     fit_homography,
     scale_points,
+    turn,
+    unturn_points,
     warp_image,
 )
 from .io.images import read_image, resize_max_side, shrink, to_gray_float
@@ -78,6 +80,15 @@ class MatcherConfig:
     # the try kept when it has more F-RANSAC inliers; for views of one plane
     # (facades, documents, aerial views) seen from far apart. False: off.
     rectify: bool = False
+    # Also tried by match / match_pairs (not by extract / match_features), for the
+    # pairs the scale search would try and those with fewer F-RANSAC inliers as
+    # given than `TURN_MIN_INLIERS` (`needs_turns`), after the other tries: image 1
+    # turned clockwise by 90, 180 and 270 degrees (`TURNS`, `io.geometry.turn`,
+    # as `--upright search` turns it), its keypoints turned back, the try kept
+    # when it has more F-RANSAC inliers; for photos taken sideways or upside
+    # down, which the network does not match (it is not rotation invariant).
+    # False: off.
+    turn_search: bool = False
     # match / match_pairs (not match_features, which has no photos): each match
     # then refined in the images as given, at their full resolution
     # (`io/align.py`: image 1's keypoint aligned to image 0's patch under the
@@ -268,7 +279,8 @@ WHOLE_NUMBERS = {
     "batch_size": False,
     "max_matches": True,
 }
-SWITCHES = ("refine", "rectify", "photo_refine")  # the fields of True / False
+# the fields of True / False
+SWITCHES = ("refine", "rectify", "turn_search", "photo_refine")
 
 
 def _check_types(conf: MatcherConfig) -> None:
@@ -422,6 +434,7 @@ class Matcher:
             )
             + (f" scale_search={conf.scale_search}" if conf.scale_search else "")
             + (" rectify" if conf.rectify else "")
+            + (" turn_search" if conf.turn_search else "")
             + (" photo_refine" if conf.photo_refine else "")
         )
 
@@ -598,14 +611,18 @@ class Matcher:
         f0, f1 = self.model.extract_pair(im0, im1)
         f0, f1 = {**f0, "mask": m0}, {**f1, "mask": m1}
         best = self._match_batch(f0, f1, p0, p1)
-        todo = []
+        todo, turns = [], []
         if self._searching:
             todo = [k for k, (res, n) in enumerate(best) if needs_search(res, n)]
+        if self.conf.turn_search:
+            turns = [k for k, (res, n) in enumerate(best) if needs_turns(res, n)]
         if todo and self.conf.scale_search:
             self._search_scales(best, todo, (f0, f1), (p0, p1))
         for k in todo if self.conf.rectify else ():
             tried = self._rectified(best[k][0], f0, k, p0[k], p1[k])
             best[k] = max(best[k], tried, key=itemgetter(1))  # ties: as given
+        if turns:
+            self._search_turns(best, turns, f0, (p0, p1))
         results = []
         for k, (res, _) in enumerate(best):
             photos = p0[k]["photo"], p1[k]["photo"]
@@ -616,8 +633,10 @@ class Matcher:
 
     @property
     def _searching(self) -> bool:
-        """Whether match_pairs compares tries of a pair (scale search, rectify)."""
-        return bool(self.conf.scale_search) or self.conf.rectify
+        """Whether match_pairs compares tries of a pair (scale search, rectify,
+        turn search)."""
+        conf = self.conf
+        return bool(conf.scale_search) or conf.rectify or conf.turn_search
 
     def _rectified(
         self, given: dict, f0: dict, k: int, p0: dict, p1: dict
@@ -651,6 +670,22 @@ class Matcher:
                 g[side] = self._extract_batch(q[side])
                 for k, tried in zip(rows, self._match_batch(*g, *q), strict=True):
                     best[k] = max(best[k], tried, key=itemgetter(1))  # ties: as given
+
+    def _search_turns(self, best: list, todo: list[int], f0: dict, prepared) -> None:
+        """Replace ``best[k]`` for k in ``todo`` by the try of the turn search
+        (image 1 turned, extracted in batches of one padded size) with more
+        inliers, its keypoints1 turned back (`turned_back`)."""
+        p0, p1 = prepared
+        for t in TURNS:
+            turned = [_turned(p1[k], t) for k in todo]
+            for group in same_size_groups([self._padded(q) for q in turned]):
+                rows, q1 = [todo[i] for i in group], [turned[i] for i in group]
+                g1 = self._extract_batch(q1)
+                q0 = [p0[k] for k in rows]
+                tries = self._match_batch(_select(f0, rows), g1, q0, q1)
+                for k, (res, inliers) in zip(rows, tries, strict=True):
+                    back = turned_back(res, t, p1[k]["size"], best[k][0])
+                    best[k] = max(best[k], (back, inliers), key=itemgetter(1))
 
     def _extract_batch(self, prepared: list[dict[str, Any]]) -> dict[str, Any]:
         images, masks = self._batch(prepared)
@@ -733,6 +768,18 @@ def needs_search(matches: dict[str, np.ndarray], inliers: int) -> bool:
     return inliers < max(8.0, SEARCH_BELOW * len(matches["keypoints0"]))
 
 
+# `turn_search` tries the pairs with fewer inliers as given, as `--upright search`
+# does (its `UprightConfig.min_inliers`): the junk matches of a turned photo are
+# few, and half of them may fit a fundamental matrix at `SEARCH_INLIER_PX`
+TURN_MIN_INLIERS = 50
+
+
+def needs_turns(matches: dict[str, np.ndarray], inliers: int) -> bool:
+    """Whether the turn search tries a pair matched as given: when the scale
+    search would (`needs_search`) or its inliers are under `TURN_MIN_INLIERS`."""
+    return needs_search(matches, inliers) or inliers < TURN_MIN_INLIERS
+
+
 RECTIFY_PX = 3.0  # homography RANSAC threshold of `rectify`, matching pixels
 RECTIFY_MIN_INLIERS = 12  # fewer homography inliers: no rectified try
 
@@ -775,6 +822,36 @@ def unwarped(
     out["keypoints1"] = kp1[keep].astype(np.float32)
     for key in ("keypoints0", "confidence"):
         out[key] = np.asarray(matches[key])[keep]
+    return out
+
+
+TURNS = (1, 2, 3)  # the clockwise quarter turns of image 1 `turn_search` tries
+
+
+def _turned(prepared: dict[str, Any], t: int) -> dict[str, Any]:
+    """A prepared image (`Matcher._prepare`) turned clockwise by ``t`` quarter
+    turns for a try of the turn search: its pixels, mask, size and scales."""
+    ignore = prepared.get("ignore")
+    swap = (lambda pair: pair[::-1]) if t % 2 else (lambda pair: pair)
+    return {
+        **prepared,
+        "gray": turn(prepared["gray"], t),
+        "ignore": None if ignore is None else turn(ignore, t),
+        "size": swap(prepared["size"]),
+        "scale": swap(prepared["scale"]),
+        "base_scale": swap(prepared["base_scale"]),
+    }
+
+
+def turned_back(
+    matches: dict[str, np.ndarray], t: int, size1: tuple[int, int], given: dict
+) -> dict[str, np.ndarray]:
+    """The matches of a try with image 1 (of (w, h) ``size1``) turned by ``t``,
+    keypoints1 turned back into image 1 as given; the overlap mask of image 1
+    that of the matches ``given`` (the try's is on the turned grid)."""
+    out = dict(matches)
+    out["keypoints1"] = unturn_points(matches["keypoints1"], t, size1)
+    out["overlap_mask1"] = given["overlap_mask1"]
     return out
 
 

@@ -11,8 +11,14 @@ import torch
 
 from oamatcher_sfm.errors import CheckpointError
 from oamatcher_sfm.eval.metrics import warp_points
+from oamatcher_sfm.io.geometry import turn
 from oamatcher_sfm.io.images import read_image
-from oamatcher_sfm.matcher import Matcher, MatcherConfig, needs_search
+from oamatcher_sfm.matcher import (
+    TURN_MIN_INLIERS,
+    Matcher,
+    MatcherConfig,
+    needs_search,
+)
 from oamatcher_sfm.model.checkpoint import save_checkpoint
 from oamatcher_sfm.model.config import (
     BackboneConfig,
@@ -21,6 +27,7 @@ from oamatcher_sfm.model.config import (
     TransformerConfig,
 )
 from oamatcher_sfm.model.oamatcher import OAMatcher
+from oamatcher_sfm.sfm.upright import UprightConfig
 
 
 @pytest.fixture(autouse=True)
@@ -194,6 +201,41 @@ def test_scale_search_matches_across_a_scale_change(shared_data):
     for bad in ((1.0,), (16.0,), (0.0,)):
         with pytest.raises(ValueError, match="scale_search"):
             replace(conf, scale_search=bad)
+
+
+def test_turn_search_matches_a_photo_turned_sideways_or_upside_down(shared_data):
+    # The network is not rotation invariant: a real photo against its copy turned
+    # by 180 degrees gave matches of which under a tenth lie within 3 px of where
+    # the turn puts them. With turn_search the try with image 1 turned back is
+    # kept (k = 1: its sides swap); the pair of the photo with itself, matched as
+    # given, is not tried: 3 turns x 2 searched pairs = 6 images extracted.
+    a = read_image(shared_data / "train_photos" / "test" / "100007.jpg")
+    h, w = a.shape[:2]
+
+    def precision(out, k):
+        x, y = out["keypoints0"].T
+        where = {1: (h - 1 - y, x), 2: (w - 1 - x, h - 1 - y)}[k]
+        err = np.linalg.norm(np.stack(where, 1) - out["keypoints1"], axis=1)
+        return float(np.mean(err < 3))
+
+    conf = MatcherConfig(resize_max=320, precision="fp32")
+    plain = Matcher(conf=conf, device="cpu")
+    search = Matcher(conf=replace(conf, turn_search=True), device="cpu")
+    turned = {k: turn(a, k) for k in (1, 2)}
+    assert precision(plain.match(a, turned[2]), 2) < 0.1
+    extracted = []
+    extract = search._extract_batch
+    search._extract_batch = lambda p: extracted.append(len(p)) or extract(p)
+    same, *found = search.match_pairs([(a, a), (a, turned[1]), (a, turned[2])])
+    assert sum(extracted) == 6
+    assert len(same["keypoints0"]) > 500
+    # image 1's own grid as given: 481 x 321 pixels at 320 x 214, 40 x 27 cells
+    for (k, out), cells in zip(enumerate(found, 1), [(40, 27), (27, 40)], strict=True):
+        assert len(out["keypoints0"]) > 500 and precision(out, k) > 0.9
+        assert out["overlap_mask1"].shape == cells
+    assert "turn_search" in search.signature()
+    assert "turn_search" not in plain.signature()  # old caches stay valid
+    assert TURN_MIN_INLIERS == UprightConfig().min_inliers  # as --upright search
 
 
 def test_rectify_matches_across_a_strong_tilt(tilted_photo):

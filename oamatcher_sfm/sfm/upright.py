@@ -18,8 +18,8 @@ matched in matters:
   rest of the pipeline never sees the turn.
 
 Turns are clockwise quarter turns `k` (1, 2, 3), made by `np.rot90(image, -k)`
-(`io/geometry.py: turn`, `unturn_points`, at the io layer, which `matcher.py`
-may import).
+(`io/geometry.py: turn`, `unturn_points`, at the io layer, which `Matcher`
+imports for `MatcherConfig.turn_search`).
 """
 
 from __future__ import annotations
