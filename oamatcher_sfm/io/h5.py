@@ -345,25 +345,26 @@ def iter_raw(
             )
 
 
-def merge_raw_shards(shards: list[Path], dest: Path) -> Path:
+def merge_raw_shards(
+    shards: list[Path],
+    dest: Path,
+    blocks: Mapping[Path, Iterable[str]] | None = None,
+) -> Path:
     """Copy the complete pairs of shard caches into `dest`, in sorted key order.
 
-    The same shards give the same file whatever order they finished in.
+    The same shards give the same file whatever order they finished in. With
+    `blocks` (shard -> the raw keys of its block of the pairs file), each pair is
+    taken from the shard of its block only: a shard also keeps the pairs of the
+    blocks it ran before the pairs file was edited, made from older images or
+    with older settings, which are not merged.
 
     Raises:
-        DataError: two shards hold the same pair with different matches, or the
-            shards were made with different matcher settings.
+        DataError: the pairs merged were made with different matcher settings.
     """
-    signatures = set()
-    groups: dict[str, tuple[Path, Identity]] = {}
-    for shard in sorted(shards):
-        with _open(shard, "r") as f:
-            if "matcher" in f.attrs:
-                signatures.add(str(f.attrs["matcher"]))
-            for key, g in f.items():
-                if g.attrs.get("complete", False):
-                    groups.setdefault(key, (shard, _identity(g)))
-                    signatures.add(_identity(g)[2])
+    groups = _shard_groups(shards, blocks)
+    signatures = {identity[2] for _, identity in groups.values()}
+    if blocks is None:  # the file-level signature of caches made by `open_raw`
+        signatures |= {_file_signature(shard) for shard in shards}
     signatures.discard("")
     if len(signatures) > 1:
         raise DataError(
@@ -388,6 +389,28 @@ def merge_raw_shards(shards: list[Path], dest: Path) -> Path:
                     del out[key]
                 f.copy(f[key], out, name=key)
     return dest
+
+
+def _shard_groups(
+    shards: list[Path], blocks: Mapping[Path, Iterable[str]] | None
+) -> dict[str, tuple[Path, Identity]]:
+    """`{key: (shard, identity)}` of the complete pairs to merge: each from the
+    shard of its block (`blocks`), or from the first shard holding it."""
+    groups: dict[str, tuple[Path, Identity]] = {}
+    for shard in sorted(shards):
+        wanted = None if blocks is None else set(blocks.get(shard, ()))
+        with _open(shard, "r") as f:
+            for key, g in f.items():
+                if wanted is not None and key not in wanted:
+                    continue
+                if g.attrs.get("complete", False):
+                    groups.setdefault(key, (shard, _identity(g)))
+    return groups
+
+
+def _file_signature(path: Path) -> str:
+    with _open(path, "r") as f:
+        return str(f.attrs.get("matcher", ""))
 
 
 # ---- hloc features.h5 / matches.h5 ---------------------------------------------------

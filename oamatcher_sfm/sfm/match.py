@@ -169,12 +169,16 @@ def merge_shards(
             "`oamatcher-sfm match --shard i/n` for each before merging"
         )
     _readable_shards(output, num_shards)
+    blocks = {}
     for i, shard in enumerate(shards):
         block = shard_pairs(pairs, (i, num_shards))
         _check_shard_done(shard, block, digests or {}, f"{i}/{num_shards}")
+        blocks[shard] = [h5.raw_key(a, b) for a, b in block]
     merged = Path(output) / RAW_NAME
     h5.set_aside_unreadable(merged, "the shards are merged into a new one")
-    return h5.merge_raw_shards(shards, merged)
+    # each pair from the shard of its block: a shard run before the pairs file
+    # was edited keeps pairs of its old block, made from older images or settings
+    return h5.merge_raw_shards(shards, merged, blocks if pairs else None)
 
 
 def _readable_shards(output: Path, num_shards: int) -> list[Path]:

@@ -208,6 +208,32 @@ def test_shards_give_the_same_result(folder, tmp_path):
         np.testing.assert_array_equal(k1, k2)
 
 
+def test_a_merge_takes_each_pair_from_the_shard_of_its_block(folder, tmp_path):
+    # The pairs file loses its last pair between shard runs: its 3rd pair moves
+    # from block 0 to block 1, and shard 0 still holds it as first matched (at
+    # --resize 160); the shards are rerun at 200. The merge takes each pair from
+    # its block's shard, as a whole run at 200 matches them.
+    names = sorted(p.name for p in folder.glob("*.png"))
+    pairs = pairs_exhaustive(names)
+    first = write_pairs(tmp_path / "first.txt", pairs)
+    edited = write_pairs(tmp_path / "edited.txt", pairs[:-1])
+    assert [len(shard_pairs(pairs[:-1], (i, 2))) for i in range(2)] == [2, 3]
+    out = tmp_path / "s"
+    for i in range(2):
+        job = MatchJob(folder, first, out, (i, 2))
+        match_folder(job, matcher=SiftMatcher(SiftConfig(resize_max=160)))
+    now = SiftMatcher(SiftConfig(resize_max=200))
+    for i in range(2):
+        match_folder(MatchJob(folder, edited, out, (i, 2)), matcher=now)
+    merged = match_folder(MatchJob(folder, edited, out, merge_shards=2))
+    whole = match_folder(MatchJob(folder, edited, tmp_path / "whole"), matcher=now)
+    assert merged["tracks"] == whole["tracks"] and whole["tracks"]["num_tracks"] > 100
+    done = h5.raw_done(out / "raw_matches.h5")
+    assert sorted(done) == sorted(h5.raw_key(a, b) for a, b in pairs[:-1])
+    (signature,) = {sig for _, _, sig in done.values()}
+    assert signature.startswith(now.signature())
+
+
 def test_a_merge_names_the_matching_options_it_does_not_use(folder, tmp_path, caplog):
     names = sorted(p.name for p in folder.glob("*.png"))
     pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
