@@ -771,10 +771,11 @@ def read_queries(job: LocalizeJob) -> Queries:
         root = job.query_images or job.queries.parent
     else:
         raise DataError(f"--queries {job.queries} is neither a folder nor a list")
-    if job.intrinsics is not None:
-        cameras.update(read_query_list(job.intrinsics)[1])
     if not names:
         raise DataError(f"no query images in {job.queries}")
+    if job.intrinsics is not None:
+        cameras.update(_given_cameras(job.intrinsics, names, job))
+    _warn_cameraless(names, cameras, job)
     repeated = [n for n, count in Counter(names).items() if count > 1]
     if repeated:  # one pose per name: the poses file cannot hold two
         logger.warning(
@@ -793,6 +794,47 @@ def read_queries(job: LocalizeJob) -> Queries:
             + ("" if db_images else ", and it holds none")
         )
     return Queries(names, root, cameras, db_images)
+
+
+def _given_cameras(
+    path: Path, names: Sequence[str], job: LocalizeJob
+) -> dict[str, pycolmap.Camera]:
+    """The cameras of the `--intrinsics` list `path` (hloc's `name MODEL W H
+    PARAMS` lines) for the queries `names`.
+
+    Raises:
+        DataError: the list holds no camera, or none for a query (its names not
+            those of the queries: relative to another folder, say).
+    """
+    given = read_query_list(path)[1]
+    if not given:
+        raise DataError(
+            f"--intrinsics {path} holds no camera; its lines are `name MODEL W H "
+            "PARAMS...`, as hloc's queries_with_intrinsics.txt"
+        )
+    if given.keys() & set(names):
+        return given
+    root = job.query_images or job.queries
+    raise DataError(
+        f"--intrinsics {path} gives a camera to none of the {len(names)} queries "
+        f"(its first name {next(iter(given))!r}, the first query {names[0]!r}); "
+        f"its names must be the queries' names, relative to {root}"
+    )
+
+
+def _warn_cameraless(
+    names: Sequence[str], cameras: Mapping[str, Any], job: LocalizeJob
+) -> None:
+    """One warning when cameras are given for some queries but not all: the
+    others take the EXIF or prior focal length."""
+    without = [n for n in names if n not in cameras]
+    if cameras.keys() & set(names) and without:
+        listed = job.intrinsics or job.queries
+        logger.warning(
+            "%d of the %d queries have no camera in %s (first: %s): their focal "
+            "length comes from EXIF or the prior",
+            *(len(without), len(names), listed, without[0]),
+        )
 
 
 def read_db_pairs(path: Path | None) -> dict[str, list[str]] | None:

@@ -829,3 +829,41 @@ def test_an_image_too_narrow_at_the_matching_size_is_not_matched(
         "--resize 1024 (2048x24 is matched at 1024x12, need 16 px or more on each "
         "side); give --resize 1366 or more, or crop it into pieces"
     ]
+
+
+def test_intrinsics_naming_no_query_are_refused_and_queries_left_out_named(
+    tmp_path, caplog
+):
+    # hloc's queries_with_intrinsics.txt names queries from the dataset root
+    # (query/a.png) where --queries is the query folder itself (a.png)
+    from oamatcher_sfm.sfm.localize import LocalizeJob, read_queries
+
+    folder = tmp_path / "q"
+    folder.mkdir()
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(folder / name), np.full((48, 64, 3), 99, np.uint8))
+    intrinsics = tmp_path / "intrinsics.txt"
+    job = LocalizeJob(tmp_path / "model", folder, tmp_path / "p.txt")
+    job = replace(job, intrinsics=intrinsics)
+    intrinsics.write_text("query/a.png PINHOLE 64 48 50 51 32 24\n")
+    with pytest.raises(DataError) as err:
+        read_queries(job)
+    assert str(err.value) == (
+        f"--intrinsics {intrinsics} gives a camera to none of the 2 queries (its "
+        "first name 'query/a.png', the first query 'a.png'); its names must be the "
+        f"queries' names, relative to {folder}"
+    )
+    intrinsics.write_text("a.png\n")
+    with pytest.raises(DataError, match=r"intrinsics.txt holds no camera; its lines"):
+        read_queries(job)
+    intrinsics.write_text("a.png PINHOLE 64 48 50 51 32 24\n")
+    queries = read_queries(job)
+    assert queries.names == ["a.png", "b.png"] and list(queries.cameras) == ["a.png"]
+    np.testing.assert_allclose(queries.cameras["a.png"].params, [50, 51, 32, 24])
+    assert (
+        caplog.text.count(
+            f"1 of the 2 queries have no camera in {intrinsics} (first: b.png): their "
+            "focal length comes from EXIF or the prior"
+        )
+        == 1
+    )
