@@ -377,9 +377,46 @@ def localize(  # noqa: PLR0913 (the other models of a run, keyword-only)
     if db_images is None:
         readable = [q for q in queries.names if q in infos]
         db_images = localizer.retrieve(queries.root, readable, ranking)
+    db_images, themselves = _without_themselves(db_images, queries.root, db_root)
+    themselves |= localizer.themselves
+    if themselves:
+        logger.warning(
+            "%d queries are photos of the model's image folder (first: %s): each "
+            "is matched with the other database images, not with itself (which "
+            "gives back the model's pose of it)",
+            *(len(themselves), min(themselves)),
+        )
     for q in tqdm(list(infos), desc="localizing", disable=not conf.progress):
         localizer(results[q], infos[q], db_images.get(q, []), queries.cameras.get(q))
     return list(results.values())  # one per name, in the order first listed
+
+
+def same_photo(a: Path, b: Path) -> bool:
+    """Whether the files `a` and `b` are one photo: the same file, or the same
+    bytes (compared only when their sizes are equal)."""
+    try:
+        if a.samefile(b):
+            return True
+        if a.stat().st_size != b.stat().st_size:
+            return False
+        return a.read_bytes() == b.read_bytes()
+    except OSError:  # a file not there: said when it is read
+        return False
+
+
+def _without_themselves(
+    db_images: Mapping[str, Sequence[str]], root: Path, db_root: Path
+) -> tuple[dict[str, list[str]], set[str]]:
+    """`db_images` (query -> database images, under `root` and `db_root`) less
+    the database images that are the query's own photo, and the queries that had
+    theirs: a photo matched with itself gives back the model's pose of it, which
+    says nothing of how it localizes (hloc's retrieval pairs leave it out too)."""
+    kept, themselves = {}, set()
+    for q, names in db_images.items():
+        kept[q] = [n for n in names if not same_photo(root / q, db_root / n)]
+        if len(kept[q]) < len(names):
+            themselves.add(q)
+    return kept, themselves
 
 
 def _query_infos(
@@ -443,6 +480,7 @@ class _Localizer:
         )
         self.photos = PyramidCache({n: db_root / n for n in self.reg}, photos)
         self.elsewhere: Mapping[str, str] = {}  # see `localize`
+        self.themselves: set[str] = set()  # queries retrieved as their own photo
 
     def retrieve(
         self, root: Path, names: list[str], store: Path | None = None
@@ -456,13 +494,15 @@ class _Localizer:
         db = ImageSet(self.db_root, sorted(self.reg) + others)
         seeds = conf.db_selection == "covisibility"
         depth = conf.covisibility_seeds if seeds else conf.num_db
-        # deep enough that `depth` images of this model follow the others'
-        retrieval = replace(conf.retrieval, depth=depth + len(others))
+        # deep enough that `depth` images of this model follow the others', and
+        # the query itself where it is one of them
+        retrieval = replace(conf.retrieval, depth=depth + len(others) + 1)
         asked = (db, ImageSet(root, names), retrieval, self.feats.matcher)
         if store is None:
             ranking = rank_images(*asked)
         else:
             ranking = stored_ranking(store, *asked)
+        ranking, self.themselves = _without_themselves(ranking, root, self.db_root)
         moved = {}
         for q, ranked in ranking.items():
             if other_model(ranked[:depth], self.elsewhere):

@@ -705,7 +705,8 @@ def test_queries_of_another_model_of_the_run_name_it(
     ranked = {"query.png": second + first, "other.png": first + second}
 
     def rank(db, queries, conf, matcher):
-        assert sorted(db.names) == sorted(first + second) and conf.depth == 2 + 2
+        # num_db, the other model's images, and one for the query's own photo
+        assert sorted(db.names) == sorted(first + second) and conf.depth == 2 + 2 + 1
         return {q: ranked[q] for q in queries.names}
 
     monkeypatch.setattr(L, "rank_images", rank)
@@ -867,3 +868,32 @@ def test_intrinsics_naming_no_query_are_refused_and_queries_left_out_named(
         )
         == 1
     )
+
+
+def test_a_query_that_is_a_photo_of_the_model_is_not_matched_with_itself(
+    scene, tmp_path, monkeypatch, caplog
+):
+    # --queries the model's own image folder: retrieval ranks each query's own
+    # photo first; it is left out, and num_db other images are matched
+    from oamatcher_sfm.sfm import retrieval
+
+    model, pose, camera, root, _ = scene
+    names = sorted(model.images[i].name for i in model.reg_image_ids())
+
+    def rank(db, queries, conf, matcher=None, progress=False):
+        return {q: [q] + [n for n in sorted(db.names) if n != q] for q in queries.names}
+
+    monkeypatch.setattr(retrieval, "rank_images", rank)
+    matcher = GeometricMatcher(model, pose, camera)
+    queries = Queries(names[:2], root / "db")
+    conf, store = replace(QUIET, num_db=3), tmp_path / "poses.txt.retrieval.json"
+    results = localize(model, root / "db", queries, matcher, conf, ranking=store)
+    assert [r.db_images for r in results] == [names[1:4], [names[0], *names[2:4]]]
+    warned = "2 queries are photos of the model's image folder (first: "
+    assert caplog.text.count(warned + f"{names[0]}): each is matched with the") == 1
+    # also a copy under another name, in --db-pairs
+    (tmp_path / "copy.png").write_bytes((root / "db" / names[1]).read_bytes())
+    db = {"copy.png": names[:3]}
+    copy = Queries(["copy.png"], tmp_path, db_images=db)
+    (res,) = localize(model, root / "db", copy, matcher, QUIET)
+    assert res.db_images == [names[0], names[2]]
