@@ -9,8 +9,10 @@ into the stored (raw) pixel frame when callers need it.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
+import unicodedata
 from pathlib import Path
 
 import cv2
@@ -61,8 +63,56 @@ def check_image_file(path: str | Path) -> Path:
     if path.is_dir():
         raise ImageError(path, "it is a folder; give the path of an image file")
     if not path.is_file():
-        raise ImageError(path, "no such file; check the path")
+        raise ImageError(path, f"no such file; {_missing_hint(path)}")
     return path
+
+
+def _missing_hint(path: Path) -> str:
+    """What to check for the missing `path`: the file of its folder whose name
+    differs only in Unicode form (NFC / NFD: macOS writes decomposed names) or
+    in case, where there is one; lists and models name it as written."""
+    near = _folder_keys(path.parent).get(_name_key(path.name))
+    if near is None:
+        return "check the path"
+    if unicodedata.normalize("NFC", near) == unicodedata.normalize("NFC", path.name):
+        how = f"in Unicode form {_form(near)}, not {_form(path.name)}"
+    else:
+        how = "in another case"
+    return (
+        f"the folder holds {near!r}, the same name {how}: write the name as it "
+        "is on disk, or rename the file"
+    )
+
+
+def _form(name: str) -> str:
+    """NFC (composed), NFD (decomposed: as macOS writes names) or mixed."""
+    for form in ("NFC", "NFD"):
+        if unicodedata.is_normalized(form, name):
+            return form
+    return "mixed"
+
+
+def _name_key(name: str) -> str:
+    return unicodedata.normalize("NFC", name).casefold()
+
+
+def _folder_keys(folder: Path) -> dict[str, str]:
+    """`_name_key` -> name of the files in `folder` (none when it is not one)."""
+    try:
+        stamp = folder.stat().st_mtime_ns
+    except OSError:
+        return {}
+    return _listed_keys(str(folder), stamp)
+
+
+@functools.lru_cache(maxsize=8)
+def _listed_keys(folder: str, stamp: int) -> dict[str, str]:
+    # keyed on the folder's mtime: a file added or removed lists it again
+    try:
+        names = sorted(os.listdir(folder))
+    except OSError:
+        return {}
+    return {_name_key(n): n for n in reversed(names)}
 
 
 HEADER_BYTES = 1 << 18  # a JPEG's SOF follows its EXIF (at most 64 KiB) and ICC

@@ -20,6 +20,7 @@ import pycolmap
 
 from ..errors import DataError, ImageError
 from ..io.images import (
+    check_image_file,
     decode_image,
     image_digest,
     is_image_file,
@@ -223,9 +224,7 @@ def inspect_image(
             side is shorter than `min_side` pixels once its longer side is resized
             to `resize_max` (None: as stored), as it is matched.
     """
-    path = Path(root) / name
-    if not path.is_file():
-        raise ImageError(path, "no such file; check the path")
+    path = check_image_file(Path(root) / name)
     data = path.read_bytes()
     upright = decode_image(data, path)  # ImageError on corrupt / truncated files
     check_matched_size(path, upright.shape[1::-1], min_side, resize_max)

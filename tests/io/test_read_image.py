@@ -1,5 +1,6 @@
 import os
 import struct
+import unicodedata
 
 import cv2
 import numpy as np
@@ -141,6 +142,32 @@ def test_a_folder_is_named_a_folder(tmp_path):
     # it was "no such file; check the path", of a path that exists
     with pytest.raises(ImageError, match=f"image {tmp_path}: it is a folder"):
         read_image(tmp_path)
+
+
+def test_a_name_on_disk_in_another_unicode_form_or_case_is_named(tmp_path):
+    # a list written on Linux (NFC) of photos copied from macOS (NFD names), or
+    # typed on a case-insensitive disk: 'no such file' of a file `ls` shows
+    from oamatcher_sfm.sfm.images import inspect_image
+
+    nfc, nfd = (unicodedata.normalize(f, "café.jpg") for f in ("NFC", "NFD"))
+    for name in (nfd, "IMG_1.JPG"):
+        cv2.imwrite(str(tmp_path / name), np.full((32, 32, 3), 99, np.uint8))
+    with pytest.raises(ImageError) as err:
+        inspect_image(tmp_path, nfc)
+    assert err.value.reason == (
+        f"no such file; the folder holds {nfd!r}, the same name in Unicode form "
+        "NFD, not NFC: write the name as it is on disk, or rename the file"
+    )
+    with pytest.raises(ImageError) as err:
+        read_image(tmp_path / "img_1.jpg")
+    assert err.value.reason == (
+        "no such file; the folder holds 'IMG_1.JPG', the same name in another "
+        "case: write the name as it is on disk, or rename the file"
+    )
+    with pytest.raises(ImageError) as err:
+        read_image(tmp_path / "other.jpg")
+    assert err.value.reason == "no such file; check the path"
+    assert inspect_image(tmp_path, nfd).width == 32  # the name as on disk reads
 
 
 def test_gray_float_of_arrays_of_every_depth_and_channel_count():
