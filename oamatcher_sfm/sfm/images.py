@@ -11,7 +11,7 @@ stored pixels, see cameras and keypoints that fit the files on disk.
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
@@ -296,10 +296,15 @@ def scan_images(
             infos.append(inspect_image(root, name, resize_max=resize_max))
         except ImageError as err:
             skipped[name] = err.reason
-    for name, reason in sorted(skipped.items()):
-        logger.warning("skipping %s: %s", name, reason)
+    warn_skipped(skipped)
     warn_copies(infos)
     return infos, skipped
+
+
+def warn_skipped(skipped: Mapping[str, str]) -> None:
+    """One warning per file skipped (`{name: reason}`), in name order."""
+    for name, reason in sorted(skipped.items()):
+        logger.warning("skipping %s: %s", name, reason)
 
 
 def warn_copies(infos: Sequence[ImageInfo]) -> None:

@@ -398,7 +398,7 @@ def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
     Raises:
         DataError: fewer than two images to pair.
     """
-    from .images import list_image_files
+    from .images import list_image_files, warn_skipped
     from .poses import read_poses
 
     model = reference_model(job.model)
@@ -414,8 +414,9 @@ def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
         # the optical axis in the world: the third row of R (cam_from_world)
         directions = {n: p.rotation.matrix()[2] for n, p in poses.items()}
         names = sorted(poses)
-    if job.images is not None:
-        names = list_image_files(job.images)[0]
+    if job.images is not None:  # the files left out named, as reconstruct does
+        names, skipped = list_image_files(job.images)
+        warn_skipped(skipped)
     if names is None:
         raise DataError("no images to pair: pass --images DIR (or --model / --poses)")
     if len(names) < 2:

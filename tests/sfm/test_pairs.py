@@ -206,6 +206,31 @@ def test_cli_pairs_writes_the_file(tmp_path, capsys):
     assert len(out.read_text().splitlines()) == 3
 
 
+def test_cli_pairs_names_the_files_it_leaves_out(tmp_path, caplog):
+    # iPhone .HEIC photos and a linked folder were left out of the pairs without
+    # a word ('1 pairs of 2 images'), where reconstruct names each
+    import os
+
+    import cv2
+
+    from oamatcher_sfm.cli import main
+
+    (tmp_path / "img").mkdir()
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(tmp_path / "img" / name), np.zeros((8, 8, 3), np.uint8))
+    (tmp_path / "img" / "IMG_1.HEIC").write_bytes(b"\0\0\0\x18ftypheic")
+    os.symlink(tmp_path / "img", tmp_path / "img" / "loop")
+    out = tmp_path / "pairs.txt"
+    assert main(["pairs", "--images", str(tmp_path / "img"), "--output", str(out)]) == 0
+    assert out.read_text() == "a.png b.png\n"
+    skipped = [r.getMessage() for r in caplog.records if "skipping" in r.getMessage()]
+    assert skipped == [
+        "skipping IMG_1.HEIC: not an image file (extension .HEIC)",
+        "skipping loop: a link to a folder, not followed (links can loop); give "
+        "that folder as --images or link its files one by one",
+    ]
+
+
 def test_cli_pairs_refuses_a_name_with_a_line_break_before_any_work(
     tmp_path, capsys, monkeypatch
 ):
