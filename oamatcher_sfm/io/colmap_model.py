@@ -98,16 +98,52 @@ def _recorded_images(summary: Path) -> Path | None:
 
 
 def read_model(model_dir: Path) -> pycolmap.Reconstruction:
-    """The COLMAP model in `model_dir` (a folder `resolve_model` found).
+    """The COLMAP model in `model_dir` (a folder `resolve_model` found). A model
+    of poses only without its points3D file (COLMAP's known-poses recipe writes
+    an empty one; people leave it out) is read as one with no point.
 
     Raises:
         DataError: pycolmap cannot read it (a truncated or corrupt file).
     """
     try:
-        return pycolmap.Reconstruction(str(model_dir))
+        ext = _without_points(Path(model_dir))
+        if ext is None:
+            return pycolmap.Reconstruction(str(model_dir))
+        return _read_poses_only(Path(model_dir), ext)
     # a corrupt file's counts and ids surface as any of these from pycolmap
     except (RuntimeError, ValueError, IndexError, MemoryError) as err:
         raise DataError(
             f"cannot read the COLMAP model in {model_dir} ({err}); repair it or "
             "export it again from COLMAP"
         ) from err
+
+
+def _without_points(folder: Path) -> str | None:
+    """The format (bin, txt) of the cameras and images files of `folder` when its
+    points3D file of that format is not there, else None."""
+    for ext in ("bin", "txt"):
+        there = [(folder / f"{n}.{ext}").is_file() for n in MODEL_FILES]
+        if there == [True, True, False]:
+            return ext
+    return None
+
+
+MODEL_FILES = ("cameras", "images", "points3D")  # rigs and frames: optional
+NO_POINTS = {"bin": (0).to_bytes(8, "little"), "txt": b""}  # an empty points3D
+
+
+def _read_poses_only(folder: Path, ext: str) -> pycolmap.Reconstruction:
+    """The model of `folder`, read from a copy with an empty points3D file."""
+    import shutil
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in ("cameras", "images", "rigs", "frames"):
+            if (folder / f"{name}.{ext}").is_file():
+                shutil.copyfile(folder / f"{name}.{ext}", Path(tmp) / f"{name}.{ext}")
+        (Path(tmp) / f"points3D.{ext}").write_bytes(NO_POINTS[ext])
+        model = pycolmap.Reconstruction(tmp)
+    for image in model.images.values():  # keypoints of points the file held
+        for idx in image.get_observation_point2D_idxs():
+            image.reset_point3D_for_point2D(idx)
+    return model
