@@ -15,6 +15,7 @@ then renamed), so an interrupted run never leaves half a list.
 from __future__ import annotations
 
 import os
+import re
 import shlex
 from collections.abc import Iterable
 from pathlib import Path
@@ -83,15 +84,32 @@ def split_line(line: str, path: Path, num: int) -> list[str]:
     shell quoting, and `strip_comment`'s comments.
 
     Raises:
-        DataError: an unclosed quote.
+        DataError: an unclosed quote, or a backslash outside quotes before a
+            letter of a name (a Windows path, which the shell rules would read
+            with the backslashes dropped: `sub\\a.jpg` as `suba.jpg`).
     """
+    line = strip_comment(line)
+    stray = STRAY_BACKSLASH.search(QUOTED.sub("", line))
+    if stray:
+        name = next(f for f in line.split() if stray.group() in f)
+        raise DataError(
+            f"line {num} of {path} names '{name}': names use '/' between folders "
+            f"(write {name.replace(chr(92), '/')}), and a name holding a backslash "
+            "is written in quotes"
+        )
     try:
-        return shlex.split(strip_comment(line), comments=False)
+        return shlex.split(line, comments=False)
     except ValueError as err:
         raise DataError(
             f"line {num} of {path} cannot be read ({err}); quote names with "
             "spaces as 'a b.jpg'"
         ) from err
+
+
+# the quoted parts of a line, and a backslash outside them that escapes nothing
+# the shell rules would need escaped (whitespace, a quote, a backslash, a '#')
+QUOTED = re.compile(r"'[^']*'" + r'|"(?:\\.|[^"\\])*"')
+STRAY_BACKSLASH = re.compile(r"\\[^\s'\"\\#]")
 
 
 def read_lines(path: Path, what: str) -> list[str]:

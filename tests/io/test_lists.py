@@ -28,6 +28,30 @@ def test_names_round_trip_through_a_line(tmp_path):
         split_line("'a b.jpg c.jpg", tmp_path / "f.txt", 3)
 
 
+def test_a_windows_path_outside_quotes_is_named_not_read_without_backslashes(
+    tmp_path,
+):
+    # the shell rules read sub\deeper\n.jpg as 'subdeepern.jpg', which match
+    # then reported missing; hloc reads the backslashes as letters
+    path = tmp_path / "pairs.txt"
+    with pytest.raises(DataError) as err:
+        split_line("sub\\deeper\\n.jpg b.jpg", path, 4)
+    assert str(err.value) == (
+        f"line 4 of {path} names 'sub\\deeper\\n.jpg': names use '/' between "
+        "folders (write sub/deeper/n.jpg), and a name holding a backslash is "
+        "written in quotes"
+    )
+    # the escapes of the shell rules, and backslashes inside quotes, still read
+    line = "a\\ b.jpg \\#1.jpg 'c\\d.jpg' \"e\\\\f.jpg\" it\\'s.jpg"
+    assert split_line(line, path, 5) == [
+        "a b.jpg",
+        "#1.jpg",
+        "c\\d.jpg",
+        "e\\f.jpg",
+        "it's.jpg",
+    ]
+
+
 NAMES = {  # name -> as a list writes it
     "a#b.jpg": "a#b.jpg",
     "x/y#1/z#.jpg": "x/y#1/z#.jpg",
