@@ -508,7 +508,14 @@ class _Localizer:
             if other_model(ranked[:depth], self.elsewhere):
                 moved[q] = list(ranked[:depth])  # `_localize` says where they are
             ranking[q] = [n for n in ranked if n in self.reg]
-        return {**select_database(ranking, self.model, conf), **moved}
+        # one more, and the query's own photo then left out: covisibility grows
+        # it back from the seeds (it sees their points)
+        wide = replace(conf, num_db=conf.num_db + 1)
+        chosen = select_database(ranking, self.model, wide)
+        chosen, grown = _without_themselves(chosen, root, self.db_root)
+        self.themselves |= grown
+        chosen = {q: names[: conf.num_db] for q, names in chosen.items()}
+        return {**chosen, **moved}
 
     def __call__(
         self,

@@ -891,6 +891,10 @@ def test_a_query_that_is_a_photo_of_the_model_is_not_matched_with_itself(
     assert [r.db_images for r in results] == [names[1:4], [names[0], *names[2:4]]]
     warned = "2 queries are photos of the model's image folder (first: "
     assert caplog.text.count(warned + f"{names[0]}): each is matched with the") == 1
+    # covisibility grows the query's own photo back from its seed: left out too
+    seeded = replace(conf, db_selection="covisibility", covisibility_seeds=1)
+    (res, _) = localize(model, root / "db", queries, matcher, seeded, ranking=store)
+    assert res.db_images == names[1:4]  # the seed, then the others by name
     # also a copy under another name, in --db-pairs
     (tmp_path / "copy.png").write_bytes((root / "db" / names[1]).read_bytes())
     db = {"copy.png": names[:3]}
