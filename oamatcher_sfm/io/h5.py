@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import shutil
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
@@ -362,15 +363,14 @@ def merge_raw_shards(
         DataError: the pairs merged were made with different matcher settings.
     """
     groups = _shard_groups(shards, blocks)
-    signatures = {identity[2] for _, identity in groups.values()}
+    by_shard = sorted((shard, key, ident[2]) for key, (shard, ident) in groups.items())
+    made = [(shard, sig) for shard, _, sig in by_shard]
     if blocks is None:  # the file-level signature of caches made by `open_raw`
-        signatures |= {_file_signature(shard) for shard in shards}
-    signatures.discard("")
+        made += [(shard, _file_signature(shard)) for shard in sorted(shards)]
+    made = [(shard, sig) for shard, sig in made if sig]
+    signatures = {sig for _, sig in made}
     if len(signatures) > 1:
-        raise DataError(
-            f"the shards {[str(s) for s in shards]} were matched with different "
-            "matcher settings; rerun them with the same options"
-        )
+        raise DataError(_mixed_settings(made))
     check_space(dest, sum(shard.stat().st_size for shard in shards))
     with _open(dest, "a") as out:
         if signatures:
@@ -389,6 +389,41 @@ def merge_raw_shards(
                     del out[key]
                 f.copy(f[key], out, name=key)
     return dest
+
+
+def _mixed_settings(made: list[tuple[Path, str]]) -> str:
+    """The sentence for shards (`made`: (shard, signature) of each pair merged)
+    matched with different settings: the first two, and the settings of their
+    signatures that differ."""
+    (first, a), (other, b) = made[0], next(m for m in made if m[1] != made[0][1])
+    only_a, only_b = _differing(a, b), _differing(b, a)
+    where = (
+        f"{first} holds pairs matched with {only_a} and pairs matched with {only_b}"
+        if first == other
+        else f"{other} was matched with {only_b}, {first} with {only_a}"
+    )
+    return (
+        f"{where}; match the shards again with the same options (`--shard i/n` "
+        "each), then merge"
+    )
+
+
+# a `key=value` or `'key': value` setting of a matcher signature
+SETTING = re.compile(r"'?(\w+)'?(?:=|: )([^\s,(){}]+)")
+
+
+def _differing(sig: str, other: str) -> str:
+    """The settings of signature `sig` that `other` does not have (`key=value`,
+    space-separated), or 'other settings'."""
+    theirs = dict(SETTING.findall(other))
+    mine = [f"{k}={v}" for k, v in SETTING.findall(sig) if theirs.get(k) != v]
+    mine += [t for t in _flags(sig) if t not in _flags(other)]
+    return " ".join(mine) or "other settings"
+
+
+def _flags(sig: str) -> list[str]:
+    """The bare words of a signature that name a rule in effect (`by-groups`)."""
+    return [t for t in sig.split() if re.fullmatch(r"[a-z]+(-[a-z]+)+", t)]
 
 
 def _shard_groups(

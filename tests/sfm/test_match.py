@@ -234,6 +234,25 @@ def test_a_merge_takes_each_pair_from_the_shard_of_its_block(folder, tmp_path):
     assert signature.startswith(now.signature())
 
 
+def test_a_merge_of_shards_matched_with_other_settings_names_them(folder, tmp_path):
+    # it said 'the shards [...] were matched with different matcher settings',
+    # not which shard nor which setting
+    names = sorted(p.name for p in folder.glob("*.png"))
+    pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
+    out = tmp_path / "s"
+    for i, ratio in enumerate((0.8, 0.7)):
+        sift = SiftMatcher(SiftConfig(resize_max=160, ratio=ratio))
+        match_folder(MatchJob(folder, pairs_path, out, (i, 2)), matcher=sift)
+    with pytest.raises(DataError) as err:
+        match_folder(MatchJob(folder, pairs_path, out, merge_shards=2))
+    assert str(err.value) == (
+        f"{out / 'raw_matches.shard-1-of-2.h5'} was matched with ratio=0.7, "
+        f"{out / 'raw_matches.shard-0-of-2.h5'} with ratio=0.8; match the shards "
+        "again with the same options (`--shard i/n` each), then merge"
+    )
+    assert not (out / "raw_matches.h5").exists()
+
+
 def test_a_merge_names_the_matching_options_it_does_not_use(folder, tmp_path, caplog):
     names = sorted(p.name for p in folder.glob("*.png"))
     pairs_path = write_pairs(tmp_path / "pairs.txt", pairs_exhaustive(names))
