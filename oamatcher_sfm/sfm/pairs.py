@@ -8,6 +8,7 @@ A pair is a tuple `(name0, name1)` of image names relative to the image root, wi
 from __future__ import annotations
 
 import logging
+import re
 from collections import Counter
 from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -45,6 +46,23 @@ def pairs_sequential(names: Sequence[str], window: int) -> list[Pair]:
         (a, names[j])
         for i, a in enumerate(names)
         for j in range(i + 1, min(i + 1 + window, len(names)))
+    ]
+
+
+def sequence_order(names: Sequence[str]) -> list[str]:
+    """`names` in frame order: numbers by value, so `frame2.jpg` comes before
+    `frame10.jpg` (ffmpeg's `frame%d.jpg` is not zero-padded; sorted as text, its
+    frame 1 was paired with frame 10). Zero-padded names keep their order."""
+    return sorted(names, key=lambda n: ([_number_runs(p) for p in n.split("/")], n))
+
+
+def _number_runs(part: str) -> list[tuple[str, int]]:
+    """A folder or file name as (text, number) runs: 'frame10.jpg' ->
+    [('frame', 10), ('.jpg', -1)]."""
+    parts = re.split(r"(\d+)", part)
+    return [
+        (text, int(number) if number else -1)
+        for text, number in zip(parts[::2], [*parts[1::2], ""], strict=True)
     ]
 
 
@@ -246,6 +264,8 @@ def make_pairs(
     names = list(names)
     if conf.method == "exhaustive":
         return pairs_exhaustive(names)
+    if conf.method == "sequential":
+        names = sequence_order(names)
     if conf.method == "retrieval" or (
         conf.method == "sequential" and conf.loop_closures > 0
     ):

@@ -75,6 +75,30 @@ def test_sequential_with_loop_closures_through_make_pairs(monkeypatch, tmp_path)
     assert read_pairs(path) == expect
 
 
+def test_sequential_pairs_follow_frame_numbers_not_text_order(tmp_path):
+    # ffmpeg's frame%d.jpg: sorted as text, frame1 was paired with frame10
+    names = sorted(f"v/frame{i}.jpg" for i in (1, 2, 3, 9, 10, 11))
+    assert names[:2] == ["v/frame1.jpg", "v/frame10.jpg"]
+    conf = PairsConfig(method="sequential", window=1)
+    pairs = make_pairs(conf, names, PairSources(root=tmp_path))
+    assert [(a[7:-4], b[7:-4]) for a, b in pairs] == [
+        ("1", "2"),
+        ("2", "3"),
+        ("3", "9"),
+        ("9", "10"),
+        ("10", "11"),
+    ]
+    # zero-padded names, and folders before their frames, keep their order
+    padded = ["a/f0009.jpg", "a/f0010.jpg", "b/f0001.jpg", "b2/x.jpg", "b10/x.jpg"]
+    pairs = make_pairs(conf, padded, PairSources(root=tmp_path))
+    assert [b for _, b in pairs] == [
+        "a/f0010.jpg",
+        "b/f0001.jpg",
+        "b2/x.jpg",
+        "b10/x.jpg",
+    ]
+
+
 def test_a_pairs_line_of_bare_names_with_spaces_says_to_quote_them(tmp_path):
     # as hloc's pairs_from_* write them: a reader cannot tell where a name ends
     path = tmp_path / "pairs.txt"
