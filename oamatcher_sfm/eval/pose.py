@@ -164,9 +164,10 @@ def estimate_relative_pose(
             return PoseEstimate(None, None, none, "no essential matrix")
         best = (0, None, None, none)
         for E_k in np.split(E, len(E) // 3):
-            inl, R, t, _ = cv2.recoverPose(
-                E_k, x0, x1, np.eye(3), 1e9, mask=mask.copy()
-            )
+            # as LoFTR's: recoverPose narrows `mask` in place to the points in
+            # front of both cameras, so each candidate starts from what the one
+            # before it kept and the inliers are the best candidate's
+            inl, R, t, _ = cv2.recoverPose(E_k, x0, x1, np.eye(3), 1e9, mask=mask)
             if inl > best[0]:
                 best = (inl, R, t[:, 0], mask.ravel() > 0)
     except cv2.error as err:

@@ -48,6 +48,29 @@ def test_relative_pose_with_known_truth(estimator, outliers):
     assert (est.inliers & ~good).sum() <= 0.05 * max(1, (~good).sum())
 
 
+def test_pose_inliers_are_the_matches_in_front_of_both_cameras_as_loftrs():
+    # 40 points behind both cameras (z < 0) project to pixels on their epipolar
+    # lines: RANSAC keeps them, LoFTR's recoverPose(mask=mask) drops them
+    rng = np.random.default_rng(4)
+    R = cv2.Rodrigues(np.array([0.05, -0.2, 0.03]))[0]
+    t = np.array([0.8, 0.1, 0.15])
+    front = np.c_[rng.uniform(-2, 2, 160), rng.uniform(-1.5, 1.5, 160)]
+    front = np.c_[front, rng.uniform(4, 9, 160)]
+    behind = np.c_[rng.uniform(-2, 2, 40), rng.uniform(-1.5, 1.5, 40)]
+    behind = np.c_[behind, rng.uniform(-12, -8, 40)] - t @ R  # z < 0 in both
+    X = np.r_[front, behind]
+    x0, x1 = X @ K0.T, (X @ R.T + t) @ K1.T
+    k0, k1 = x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:]
+    cv2.setRNGSeed(0)
+    est = estimate_relative_pose(k0, k1, K0, K1)
+    assert est.failure == ""
+    t_err, R_err = metrics.relative_pose_error(
+        np.r_[np.c_[R, t], [[0, 0, 0, 1]]], est.R, est.t
+    )
+    assert R_err < 0.01 and t_err < 0.01
+    assert est.inliers.sum() == 160 and est.inliers[:160].all()
+
+
 def test_pose_failures_are_reported_not_raised(monkeypatch):
     k0, k1, _, _ = synthetic_pair(seed=2)
     few = estimate_relative_pose(k0[:4], k1[:4], K0, K1)
