@@ -227,7 +227,7 @@ def summarize(rows: list[dict[str, Any]], conf: HomographyEvalConfig) -> dict[st
         props = metrics.proportions_under(errors, conf.thresholds)
         for t, p in zip(conf.thresholds, props, strict=True):
             out[f"{name}<{t:g}px"] = p
-        out[f"{name}_median_px"] = float(np.median(errors)) if errors else math.inf
+        out[f"{name}_median_px"] = metrics.median_error(errors)
     aucs = metrics.pose_auc(corner, conf.auc_thresholds)
     for t, a in zip(conf.auc_thresholds, aucs, strict=True):
         out[f"corner_auc@{t:g}px"] = a

@@ -167,6 +167,15 @@ def proportions_under(
     return [float(np.mean(errors < t)) for t in thresholds]
 
 
+def median_error(errors: Sequence[float]) -> float:
+    """Median of `errors` with NaN (no error could be computed) as +inf, as
+    `proportions_under` counts it; inf for no errors."""
+    errors = np.asarray(errors, dtype=np.float64)
+    if errors.size == 0:
+        return math.inf
+    return float(np.median(np.where(np.isnan(errors), np.inf, errors)))
+
+
 def paired_bootstrap(
     a: Sequence[float],
     b: Sequence[float],

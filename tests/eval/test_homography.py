@@ -7,7 +7,11 @@ import numpy as np
 import pytest
 
 from oamatcher_sfm.errors import DataError
-from oamatcher_sfm.eval.homography import load_homography_pairs
+from oamatcher_sfm.eval.homography import (
+    HomographyEvalConfig,
+    load_homography_pairs,
+    summarize,
+)
 
 
 def _folder(tmp_path, H_text: str):
@@ -119,3 +123,20 @@ def test_an_h_file_that_is_not_three_lines_of_three_numbers_is_refused(
         load_homography_pairs(seq)
     assert str(seq / "H.txt") in str(err.value)
     assert "three lines of three numbers" in str(err.value)
+
+
+def test_a_pair_without_a_covisible_point_is_a_failure_in_the_median():
+    # image 1 against a copy, the ground truth 5000 px away: no grid point of A
+    # lands in B, so its co-visible error is NaN (eval-homography of graf img1
+    # against img2, img3 and that copy, SIFT)
+    rows = [
+        {"corner_err": c, "covisible_err": v, "failure": ""}
+        for c, v in ((0.92, 0.51), (2.93, 1.10), (5000.0, float("nan")))
+    ]
+    for row in rows:
+        row.update(num_matches=1000, match_precision=0.9, time_s=1.0)
+        row.update({"mma@1px": 0.5, "mma@3px": 0.8, "mma@5px": 0.9})
+    out = summarize(rows, HomographyEvalConfig())
+    assert out["covisible<3px"] == pytest.approx(2 / 3)
+    assert out["covisible_median_px"] == pytest.approx(1.10)
+    assert out["corner_median_px"] == pytest.approx(2.93)

@@ -90,6 +90,14 @@ def test_proportions_under():
     )
 
 
+def test_median_error_counts_an_error_not_computed_as_infinite():
+    # a pair whose ground truth maps no grid point into image B: NaN, a failure
+    assert metrics.median_error([0.51, 1.10, math.nan]) == pytest.approx(1.10)
+    assert metrics.median_error([0.5, math.nan, math.nan]) == math.inf
+    assert metrics.median_error([4.0, 1.0, 2.0, 3.0]) == 2.5
+    assert metrics.median_error([]) == math.inf
+
+
 def test_paired_bootstrap_separates_a_shared_difficulty_from_a_real_gain():
     rng = np.random.default_rng(1)
     hard = rng.exponential(10.0, 60)  # per-pair difficulty, shared by both runs
