@@ -21,7 +21,10 @@ until the end, so an interrupted benchmark keeps the scenes it ran. A rerun with
 the same --work reuses each scene's retrieval figures and each matcher's results
 that were made from the same scene files, queries, weights and options
 (`<work>/<scene>/<part>.result.json`, `eval/scene_results.py`; a failed run is
-tried again); the collection is ranked again.
+tried again); the collection is ranked again. A matcher's `sfm.time_s` is null,
+with `sfm.time_error`, where its pairs were read from the raw_matches.h5 of an
+earlier run (a rerun with other options or code, or after a failure): that time
+is not the matcher's.
 
     python pipelines/benchmark_localization.py --output outputs/bench_loc.json
     python pipelines/benchmark_localization.py --query-crop 0.4 \
@@ -47,6 +50,7 @@ from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.errors import DataError, OAMatcherError
 from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.eval.scene_results import (
+    cached_matching,
     files_identity,
     result_key,
     reuse_or_run,
@@ -286,6 +290,9 @@ def bench_matcher(
         return out
     out["sfm"] = {k: summary.get(k) for k in SFM_KEYS}
     out["sfm"]["time_s"] = round(time.perf_counter() - start, 1)
+    reason = cached_matching(summary.get("match"), work / name)
+    if reason is not None:  # the time of reading the cache, not of matching
+        out["sfm"].update(time_s=None, time_error=reason)
     model = pycolmap.Reconstruction(str(work / name / "sparse" / "0"))
     try:
         align = compare_to_ground_truth(model, gt)

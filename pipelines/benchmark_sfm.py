@@ -49,6 +49,7 @@ from oamatcher_sfm.cli import run_script
 from oamatcher_sfm.errors import OAMatcherError
 from oamatcher_sfm.eval.export import to_json
 from oamatcher_sfm.eval.scene_results import (
+    cached_matching,
     files_identity,
     result_key,
     reuse_or_run,
@@ -144,15 +145,9 @@ def untimed_matching(result: dict, output: Path) -> dict:
     where some pairs came from the raw match cache of an earlier run in
     `output` (a rerun under another key, a resumed or a failed scene): that
     time is the cache's, not the matcher's. {} otherwise."""
-    counts, times = result.get("match") or {}, result.get("time_s")
-    skipped = counts.get("skipped", 0)
-    if not skipped or not isinstance(times, dict) or "match" not in times:
+    times, reason = result.get("time_s"), cached_matching(result.get("match"), output)
+    if reason is None or not isinstance(times, dict) or "match" not in times:
         return {}
-    reason = (
-        f"{skipped} of {counts.get('pairs')} pairs were read from raw_matches.h5 "
-        "of an earlier run, so the match time is not the matcher's; delete "
-        f"{output} and {output}.result.json to time it"
-    )
     return {"time_s": {**times, "match": None}, "match_time_error": reason}
 
 

@@ -124,6 +124,22 @@ def failed(result: dict[str, Any]) -> bool:
     return any("error" in part for part in parts)
 
 
+def cached_matching(counts: dict[str, Any] | None, output: Path) -> str | None:
+    """Why the match time of the reconstruction in `output` is not the matcher's:
+    some of its pairs (`counts`, its summary's `match`) were read from the
+    raw_matches.h5 of an earlier run there (a rerun under another key, a resumed
+    or a failed part); None where every pair was matched now."""
+    counts = counts or {}
+    skipped = counts.get("skipped", 0)
+    if not skipped:
+        return None
+    return (
+        f"{skipped} of {counts.get('pairs')} pairs were read from raw_matches.h5 "
+        "of an earlier run, so the match time is not the matcher's; delete "
+        f"{output} and {output}.result.json to time it"
+    )
+
+
 def write_report(path: Path, report: dict[str, Any], finished: bool) -> None:
     """`report` as strict JSON in `path` (whole or not at all) with `finished`:
     written after each scene, so an interrupted benchmark keeps the scenes it ran."""

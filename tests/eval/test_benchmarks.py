@@ -348,6 +348,39 @@ def test_localization_goes_on_past_a_model_it_cannot_align(
     assert out["recall"] == {"0.25m,2deg": 0.0, "0.5m,5deg": 0.0, "5.0m,10deg": 0.0}
 
 
+def test_a_localization_sfm_time_of_pairs_read_from_the_cache_is_null_with_its_reason(
+    shared_data, tmp_path, pipeline_script, monkeypatch
+):
+    bench = pipeline_script("benchmark_localization")
+    gt_dir = shared_data / "strecha" / "Herz-Jesus-P8" / "sparse_gt"
+    counts = {"pairs": 10, "skipped": 0, "matched": 10}
+
+    def reconstructs(images, out, conf, matcher=None):  # a finished run's summary
+        if not out.exists():
+            _finished_run(out, gt_dir)
+        return {"registered": 5, "match": dict(counts)}
+
+    def unaligned(model, gt):  # the sfm figures are all this test reads
+        raise DataError("the camera centres are degenerate (collinear); cannot align")
+
+    monkeypatch.setattr(bench, "reconstruct", reconstructs)
+    monkeypatch.setattr(bench, "compare_to_ground_truth", unaligned)
+    conf = bench.BenchConfig(work=tmp_path)
+    gt = bench.pycolmap.Reconstruction(str(gt_dir))
+    out = bench.bench_matcher("sift", conf, ["0001.jpg"], gt, tmp_path)
+    assert out["sfm"]["time_s"] >= 0 and "time_error" not in out["sfm"]
+    # a rerun under another key (--num-db 3) reads the 10 pairs from
+    # raw_matches.h5: its time is the cache's, not the matcher's
+    counts.update(skipped=10, matched=0)
+    out = bench.bench_matcher("sift", conf, ["0001.jpg"], gt, tmp_path)
+    assert out["sfm"]["time_s"] is None and out["sfm"]["registered"] == 5
+    assert out["sfm"]["time_error"] == (
+        "10 of 10 pairs were read from raw_matches.h5 of an earlier run, so the "
+        f"match time is not the matcher's; delete {tmp_path / 'sift'} and "
+        f"{tmp_path / 'sift'}.result.json to time it"
+    )
+
+
 def test_an_interrupted_benchmark_keeps_the_scenes_it_ran(
     tmp_path, pipeline_script, monkeypatch
 ):
