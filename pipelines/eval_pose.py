@@ -19,6 +19,7 @@ from pathlib import Path
 
 from oamatcher_sfm.cli import main as cli
 from oamatcher_sfm.cli import run_script
+from oamatcher_sfm.io.images import file_digest
 from oamatcher_sfm.matcher import MATCHERS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,13 +40,17 @@ DATASETS = {
 
 
 def run_name(matcher: str, weights: str | None) -> str:
-    """Output folder of a matcher: sift, oamatcher (shipped), oamatcher-<weights>."""
+    """Output folder of a matcher: sift, oamatcher (shipped), oamatcher-random, or
+    oamatcher-<folder>-<stem>-<first 8 hex digits of the file's sha256>, so that
+    two checkpoints of one folder and file name (x/run/model.pt, y/run/model.pt)
+    keep a match cache each (a missing file: no digest, eval-pose names it)."""
     if matcher != "oamatcher" or weights is None:
         return matcher
     if weights == "random":
         return "oamatcher-random"
     path = Path(weights)
-    return f"oamatcher-{path.parent.name}-{path.stem}"
+    name = f"oamatcher-{path.parent.name}-{path.stem}"
+    return f"{name}-{file_digest(path)[:8]}" if path.is_file() else name
 
 
 def run(

@@ -249,6 +249,37 @@ def test_eval_scripts_refuse_an_unknown_matcher_before_the_first_one_runs(
         assert stop.value.code == 2 and "invalid choice: 'superpoint'" in err
 
 
+def test_eval_pose_gives_two_checkpoints_of_one_name_a_folder_each(
+    tmp_path, pipeline_script, monkeypatch
+):
+    # before, both ran into oamatcher-run-model: the second was refused ("the
+    # match cache ... was made with other matcher settings"), and --overwrite
+    # would have dropped the first one's results
+    bench, outputs = pipeline_script("eval_pose"), []
+
+    def eval_pose(args):
+        out = Path(args[args.index("--output") + 1])
+        out.mkdir(parents=True, exist_ok=True)
+        figures = {"auc@5": 0.1, "auc@10": 0.2, "auc@20": 0.3, "precision@1": 0.5}
+        figures.update(pairs=1, failures=0, matches_per_pair=9, time_per_pair_s=1.0)
+        (out / "summary.json").write_text(json.dumps(figures))
+        outputs.append(out.name)
+        return 0
+
+    monkeypatch.setattr(bench, "cli", eval_pose)
+    monkeypatch.setitem(bench.DATASETS, "strecha", ("megadepth", []))
+    monkeypatch.delitem(bench.DATASETS, "scannet_sample")
+    for folder, data in (("x", b"a checkpoint"), ("y", b"another checkpoint")):
+        weights = tmp_path / folder / "run" / "model.pt"
+        weights.parent.mkdir(parents=True)
+        weights.write_bytes(data)
+        code = bench.run(tmp_path / "eval", ["oamatcher"], str(weights), "cpu", False)
+        assert code == 0
+    assert outputs == ["oamatcher-run-model-8c51bcbc", "oamatcher-run-model-59a28b73"]
+    missing = tmp_path / "run" / "none.pt"  # eval-pose names it
+    assert bench.run_name("oamatcher", str(missing)) == "oamatcher-run-none"
+
+
 def test_scripts_refuse_a_bad_path_before_the_first_run(
     tmp_path, pipeline_script, capsys
 ):
