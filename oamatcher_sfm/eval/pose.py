@@ -23,11 +23,13 @@ from typing import Any
 
 import cv2
 import numpy as np
+import pycolmap
 
 from ..data.scene_info import SceneInfo, ScenePair
 from ..errors import DataError
 from ..io.align import RefineConfig
 from ..io.h5 import check_pair_keys
+from ..io.images import upright_to_raw
 from . import metrics
 from .export import (
     EvalJob,
@@ -298,7 +300,7 @@ def _evaluate(
             cache.write(key, match_pair(matcher, *paths, conf.resize))
             if (k + 1) % 10 == 0 or k + 1 == len(items):
                 logger.info("matched %d / %d pairs", k + 1, len(items))
-        matches = _matches(cache, items[k], conf)
+        matches = stored_frame(_matches(cache, items[k], conf), paths)
         sizes = matches["size0"], matches["size1"]
         off_centre.update(intrinsics_off_centre(pair, sizes))
         row = evaluate_pair(matches, pair, conf)
@@ -307,6 +309,33 @@ def _evaluate(
     if off_centre:
         logger.warning(intrinsics_warning(off_centre))
     return rows
+
+
+def exif_orientation(path: Path) -> int:
+    """The EXIF orientation of the image file at `path` (1 without the tag), as
+    COLMAP reads it."""
+    bitmap = pycolmap.Bitmap.read(str(path), False)
+    orientation = (bitmap.exif_orientation() if bitmap is not None else None) or 1
+    return orientation if 1 <= orientation <= 8 else 1
+
+
+def stored_frame(matches: dict[str, Any], paths: tuple[Path, Path]) -> dict[str, Any]:
+    """`matches` of the upright images (as matched and refined) with the keypoints
+    and sizes of each image of `paths` that carries an EXIF orientation moved into
+    its stored pixel frame: the frame of a scene-info K (COLMAP's, which the
+    scene-info export writes; LoFTR's MegaDepth photos carry no orientation)."""
+    out = dict(matches)
+    for i, path in enumerate(paths):
+        orientation = exif_orientation(path)
+        if orientation == 1:
+            continue
+        w, h = matches[f"size{i}"]
+        raw = (w, h) if orientation <= 4 else (h, w)
+        out[f"keypoints{i}"] = upright_to_raw(
+            matches[f"keypoints{i}"], orientation, raw
+        )
+        out[f"size{i}"] = raw
+    return out
 
 
 def intrinsics_warning(off_centre: dict[str, str]) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pickle
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from oamatcher_sfm.data.scene_info import load_scene_info
 from oamatcher_sfm.errors import DataError
 from oamatcher_sfm.eval.export import EvalJob
 from oamatcher_sfm.eval.pose import PoseEvalConfig, run_pose_eval
+from oamatcher_sfm.matcher import make_matcher
 
 
 class NoMatching:
@@ -148,3 +150,35 @@ def test_intrinsics_for_another_size_of_the_images_are_warned(
         assert ("K is likely for another size" in caplog.text) is warned
     assert "the principal point of 1 images lies more than a fifth" in caplog.text
     assert "(799.0, 639.0) in 800x640" in caplog.text
+
+
+def test_images_with_an_exif_orientation_are_scored_in_their_stored_frame(
+    shared_data, tmp_path, monkeypatch
+):
+    # the scene-info K and poses are for the stored pixels (COLMAP's frame, as
+    # the scene-info export writes them); the images are matched upright.
+    # Herz-Jesus-P8 0000-0001 with an orientation 6 tag on both files (the same
+    # pixels): matched upright and scored with the stored-frame K, R / t errors
+    # were 4.4 / 50 degrees, untagged 0.05 / 0.23
+    monkeypatch.syspath_prepend(str(Path(__file__).parents[1] / "sfm"))
+    from exif_jpeg import exif_app1
+
+    scene = shared_data / "strecha" / "Herz-Jesus-P8"
+    raw = pickle.loads((scene / "scene_info.npz").read_bytes())
+    folder = tmp_path / "tagged"
+    (folder / "images").mkdir(parents=True)
+    for name in raw["image_paths"][:2]:
+        jpg = (scene / name).read_bytes()
+        (folder / name).write_bytes(jpg[:2] + exif_app1(6) + jpg[2:])
+    raw["pair_infos"] = [p for p in raw["pair_infos"] if list(p[0]) == [0, 1]]
+    (folder / "scene_info.npz").write_bytes(pickle.dumps(raw, protocol=4))
+    info = load_scene_info(folder / "scene_info.npz")
+    job = EvalJob(output=tmp_path / "out", matcher="sift", signature="sift")
+    conf = replace(
+        PoseEvalConfig(), refine=replace(PoseEvalConfig().refine, enabled=False)
+    )
+    summary = run_pose_eval([info], make_matcher("sift"), job, conf)
+    row = (tmp_path / "out" / "pairs.csv").read_text().splitlines()[1].split(",")
+    R_err, t_err = float(row[7]), float(row[8])
+    assert summary["pairs"] == 1 and R_err < 0.5 and t_err < 1.0
+    assert summary["auc@5"] > 0.9
