@@ -294,13 +294,14 @@ def _evaluate(
 ) -> list[dict[str, Any]]:
     """The metrics of each pair (`_pair_items`), matched first unless cached."""
     rows, off_centre = [], {}
+    orientations: dict[Path, int] = {}  # each file decoded once for its tag
     for k, (scene, pair, root, key) in enumerate(items):
         paths = (root / pair.image0, root / pair.image1)
         if not cache.holds(key, paths):
             cache.write(key, match_pair(matcher, *paths, conf.resize))
             if (k + 1) % 10 == 0 or k + 1 == len(items):
                 logger.info("matched %d / %d pairs", k + 1, len(items))
-        matches = stored_frame(_matches(cache, items[k], conf), paths)
+        matches = stored_frame(_matches(cache, items[k], conf), paths, orientations)
         sizes = matches["size0"], matches["size1"]
         off_centre.update(intrinsics_off_centre(pair, sizes))
         row = evaluate_pair(matches, pair, conf)
@@ -319,14 +320,23 @@ def exif_orientation(path: Path) -> int:
     return orientation if 1 <= orientation <= 8 else 1
 
 
-def stored_frame(matches: dict[str, Any], paths: tuple[Path, Path]) -> dict[str, Any]:
+def stored_frame(
+    matches: dict[str, Any],
+    paths: tuple[Path, Path],
+    orientations: dict[Path, int] | None = None,
+) -> dict[str, Any]:
     """`matches` of the upright images (as matched and refined) with the keypoints
     and sizes of each image of `paths` that carries an EXIF orientation moved into
     its stored pixel frame: the frame of a scene-info K (COLMAP's, which the
-    scene-info export writes; LoFTR's MegaDepth photos carry no orientation)."""
+    scene-info export writes; LoFTR's MegaDepth photos carry no orientation).
+    `orientations` keeps each path's tag for the run's other pairs (COLMAP reads
+    it by decoding the whole file)."""
     out = dict(matches)
+    known = orientations if orientations is not None else {}
     for i, path in enumerate(paths):
-        orientation = exif_orientation(path)
+        if path not in known:
+            known[path] = exif_orientation(path)
+        orientation = known[path]
         if orientation == 1:
             continue
         w, h = matches[f"size{i}"]

@@ -182,3 +182,22 @@ def test_images_with_an_exif_orientation_are_scored_in_their_stored_frame(
     R_err, t_err = float(row[7]), float(row[8])
     assert summary["pairs"] == 1 and R_err < 0.5 and t_err < 1.0
     assert summary["auc@5"] > 0.9
+
+
+def test_the_stored_frame_reads_each_file_once_a_run(monkeypatch, tmp_path):
+    from oamatcher_sfm.eval import pose
+
+    calls = []
+    monkeypatch.setattr(pose, "exif_orientation", lambda p: calls.append(p) or 6)
+    matches = {
+        "keypoints0": np.array([[1.0, 2.0]]),
+        "keypoints1": np.array([[3.0, 4.0]]),
+        "size0": (40, 30),
+        "size1": (40, 30),
+    }
+    a, b, c = (tmp_path / n for n in ("a.jpg", "b.jpg", "c.jpg"))
+    known: dict = {}
+    first = pose.stored_frame(matches, (a, b), known)
+    pose.stored_frame(matches, (a, c), known)
+    assert calls == [a, b, c]  # a's tag kept for its second pair
+    assert first["size0"] == (30, 40)  # orientation 6: stored sideways
