@@ -395,14 +395,23 @@ def stopped(
     return {"stage": timer.stopped_in(err), "reason": reason}
 
 
+def placed(path: Path) -> Path:
+    """Where a run puts `path`: a staged file (`OUTPUT/.staging/features.h5`,
+    which the run moves or drops at its end) at its place in the output
+    (`OUTPUT/features.h5`), the staging folder itself at `OUTPUT`; any other
+    path as it is."""
+    path = Path(path)
+    for folder in (path, *path.parents):
+        if folder.name == STAGING_NAME:
+            return folder.parent / path.relative_to(folder)
+    return path
+
+
 def unstaged(err: BaseException, staging: Staging | None) -> BaseException:
-    """`err`, a full disk named for the file the user knows: a staged file
-    (`OUTPUT/.staging/features.h5`, which the run moves or drops at its end) by
-    its place in the output (`OUTPUT/features.h5`); any other error as it is."""
+    """`err`, a full disk named for the file the user knows: a file staged in
+    `staging` by its place in the output (`placed`); any other error as it is."""
     if staging is None or not isinstance(err, DiskFullError):
         return err
-    try:
-        inside = err.path.relative_to(staging.dir)
-    except ValueError:
+    if not err.path.is_relative_to(staging.dir):
         return err
-    return DiskFullError(staging.output / inside)
+    return DiskFullError(placed(err.path))

@@ -18,6 +18,7 @@ Drawn with OpenCV; images are BGR uint8.
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,9 +26,10 @@ import cv2
 import numpy as np
 import pycolmap
 
-from ..errors import DataError
+from ..errors import DataError, DiskFullError
 from ..io import colmap_db
 from ..io.images import write_image
+from .output import placed
 
 BACKGROUND = (32, 32, 32)
 UNMATCHED = (64, 64, 64)
@@ -338,10 +340,12 @@ def write_pictures(
     names: list[str],
     conf: PlotConfig = PlotConfig(),
 ) -> list[Path]:
-    """`output/pairs.png`, `output/model.png` when there is a model; none (with
-    a warning) when pycolmap was imported before this package, and no pairs.png
-    (with a warning) when `database` cannot be read: the pictures are optional,
-    and the run that draws them goes on."""
+    """`output/pairs.png`, `output/model.png` when there is a model, and the
+    paths written. The pictures are optional, and the run that draws them goes
+    on: none (with a warning) when pycolmap was imported before this package, no
+    pairs.png when `database` cannot be read, and none that cannot be written
+    (a full disk, no permission), each with one warning naming the files where
+    the run puts them (`output.placed`: `output` may be its staging folder)."""
     from .. import ZLIB_SAFE
 
     if not ZLIB_SAFE:
@@ -356,16 +360,37 @@ def write_pictures(
     if model is not None:
         registered = {model.images[i].name for i in model.reg_image_ids()}
     names = sorted(names)
-    paths = []
+    pictures = []
     try:
         tentative, verified = pair_counts(database)
-    except DataError as err:
-        logger.warning("pairs.png not drawn (the run goes on without it): %s", err)
+    except (DataError, DiskFullError) as err:  # SQLite's reason, or a full disk
+        _left_out("pairs.png not drawn", str(err), output)
     else:
-        paths.append(output / "pairs.png")
-        write_image(paths[0], draw_pairs(names, tentative, verified, registered, conf))
+        pairs = draw_pairs(names, tentative, verified, registered, conf)
+        pictures.append((output / "pairs.png", pairs))
     if model is not None and model.num_reg_images():
-        paths.append(output / "model.png")
         labels = {n: k for k, n in enumerate(names)}
-        write_image(paths[-1], draw_model(model, conf, labels))
-    return paths
+        pictures.append((output / "model.png", draw_model(model, conf, labels)))
+    return [path for path, bgr in pictures if _written(path, bgr, output)]
+
+
+def _written(path: Path, bgr: np.ndarray, output: Path) -> bool:
+    """Whether the picture `bgr` was written to `path` (in `output`); if not,
+    one warning says why."""
+    try:
+        write_image(path, bgr)
+    except DiskFullError as err:  # its advice is for runs that stop
+        why = f"the disk is full: {err.path} could not be written"
+    except DataError as err:
+        why = str(err)
+    else:
+        return True
+    _left_out(f"{path.name} not written", why, output)
+    return False
+
+
+def _left_out(what: str, why: str, output: Path) -> None:
+    """The warning that a picture is left out, `why` naming the files staged in
+    `output` where the run puts them."""
+    why = why.replace(f"{output}{os.sep}", f"{placed(output)}{os.sep}")
+    logger.warning("%s (the run goes on without it): %s", what, why)

@@ -433,6 +433,35 @@ def test_a_database_unreadable_at_the_pictures_keeps_the_new_run(
     assert (out / "model.png").is_file() and (out / "sparse" / "0").is_dir()
 
 
+def test_a_full_disk_at_the_pictures_finishes_the_run_without_them(
+    plain, tmp_path, capsys, monkeypatch
+):
+    # 'the disk is full: OUTPUT/model.png could not be written', rc 2, and a
+    # summary.json of a run that did not finish, beside its written model
+    import errno
+    import pathlib
+
+    write = pathlib.Path.write_bytes
+
+    def full_at_png(path, data):
+        if path.name.endswith(".partial") and ".png." in path.name:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return write(path, data)
+
+    monkeypatch.setattr(pathlib.Path, "write_bytes", full_at_png)
+    out = tmp_path / "run"
+    rc, err = _reconstruct(capsys, plain, out)
+    assert rc == 0 and "error" not in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["finished"] and s["registered"] == 3
+    log = (out / "reconstruct.log").read_text()
+    for picture in ("pairs.png", "model.png"):
+        said = f"{picture} not written (the run goes on without it): the disk is "
+        assert log.count(f"{said}full: {out / picture} could not be written\n") == 1
+        assert not (out / picture).exists()
+    assert (out / "sparse" / "0" / "images.bin").is_file()
+
+
 def test_a_full_disk_at_the_lock_leaves_no_lock_behind(tmp_path, monkeypatch):
     # the lock's json.dump failed after its file was made: an empty lock left,
     # 'the disk is full: a file could not be written', and a rerun within a

@@ -207,3 +207,46 @@ def test_a_locked_or_corrupt_database_leaves_pairs_png_out_with_one_warning(
     assert cut == [tmp_path / "cut" / "model.png"]
     assert "(SQLite: database disk image is malformed)" in caplog.text
     assert not (tmp_path / "cut" / "pairs.png").exists()
+
+
+def _full_at(monkeypatch, picture):
+    """A disk that fills as `picture` is written (OSError errno 28)."""
+    import errno
+    import pathlib
+
+    write = pathlib.Path.write_bytes
+
+    def full(path, data):
+        if path.name.startswith(f".{picture}."):  # io/lists.write_bytes' temporary
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return write(path, data)
+
+    monkeypatch.setattr(pathlib.Path, "write_bytes", full)
+
+
+def test_a_picture_that_cannot_be_written_is_left_out_named_where_the_run_puts_it(
+    scene, tmp_path, caplog, monkeypatch
+):
+    # a full disk at model.png stopped the run after its model was written, and
+    # the database's warning named OUTPUT/.staging/database.db, gone after the run
+    rec, db_path, names = scene
+    out = tmp_path / "run"
+    staged = out / ".staging"
+    staged.mkdir(parents=True)
+    database = staged / "database.db"
+    database.write_bytes(db_path.read_bytes()[:100] + b"\0" * 8192)
+    _full_at(monkeypatch, "model.png")
+    assert plots.write_pictures(staged, rec, database, names) == []
+    said = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert said == [
+        "pairs.png not drawn (the run goes on without it): cannot open or write the "
+        f"COLMAP database {out / 'database.db'} (SQLite: database disk image is "
+        "malformed); check the file and that its folder can be written",
+        "model.png not written (the run goes on without it): the disk is full: "
+        f"{out / 'model.png'} could not be written",
+    ]
+    assert sorted(p.name for p in staged.iterdir()) == ["database.db"]
+    caplog.clear()
+    database.write_bytes(db_path.read_bytes())
+    assert plots.write_pictures(staged, rec, database, names) == [staged / "pairs.png"]
+    assert len(caplog.records) == 1 and cv2.imread(str(staged / "pairs.png")).size
