@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ..errors import DataError, DiskFullError
+from ..errors import DataError, DiskFullError, ImageError
 from ..io import colmap_model
 from ..io.h5 import check_space
 from ..io.images import is_deep, read_image
@@ -309,6 +309,7 @@ def undistort_deep(
     black), as do MVS and splatting trainers given the copy. Returns their names.
 
     Raises:
+        DiskFullError: the disk filled while an image was written (`write_bitmap`).
         DataError: an image cannot be written.
     """
     written = []
@@ -320,12 +321,38 @@ def undistort_deep(
         camera = rec.cameras[image.camera_id]
         if not camera.is_undistorted() or options.max_image_size >= 0:
             bitmap, _ = pycolmap.undistort_image(options, bitmap, camera)
-        target = output / image.name
-        target.unlink(missing_ok=True)  # a link (copy="softlink") is not written to
-        if not bitmap.write(str(target)):
-            raise DataError(f"cannot write {target}; check that its folder is writable")
+        write_bitmap(bitmap, output / image.name)
         written.append(image.name)
     return written
+
+
+def write_bitmap(bitmap: pycolmap.Bitmap, target: Path) -> None:
+    """`bitmap` written to `target` by COLMAP's writer (in place of a link or a
+    file there), and read back whole: on a full disk FreeImage cuts the file
+    short and `Bitmap.write` still says it wrote it.
+
+    Raises:
+        DiskFullError: the file did not come out whole, and its disk holds less
+            than the bitmap's pixels.
+        DataError: it did not, for another reason.
+    """
+    target.unlink(missing_ok=True)  # a link (copy="softlink") is not written to
+    if bitmap.write(str(target)) and _reads_back(target, bitmap):
+        return
+    full = shutil.disk_usage(target.parent).free < bitmap.pitch * bitmap.height
+    target.unlink(missing_ok=True)
+    if full:
+        raise DiskFullError(target)
+    raise DataError(f"cannot write {target}; check that its folder is writable")
+
+
+def _reads_back(path: Path, bitmap: pycolmap.Bitmap) -> bool:
+    """Whether `path` reads as an image of `bitmap`'s size."""
+    try:
+        shape = read_image(path, False).shape
+    except ImageError:
+        return False
+    return shape[:2] == (bitmap.height, bitmap.width)
 
 
 def export_model(

@@ -569,3 +569,39 @@ def test_a_disk_that_fills_at_the_scene_info_leaves_nothing_written(
         "the same command to resume\n"
     )
     assert not out.exists()
+
+
+def test_a_disk_that_fills_at_a_deep_image_says_so(
+    scene, tmp_path, capsys, monkeypatch
+):
+    # FreeImage cuts a file short on a full disk and Bitmap.write says True:
+    # the export ended with rc 0 and an undistorted image cv2 cannot read
+    import collections
+    import shutil
+
+    root, rec = scene
+    twelve = _twelve_bit_copies(root / "images", tmp_path / "twelve")
+    write, usage = pycolmap.Bitmap.write, shutil.disk_usage
+    full = []
+
+    def cut_short(bitmap, path, *args):
+        ok = write(bitmap, path, *args)
+        with open(path, "r+b") as f:
+            f.truncate(4096)
+        full.append(path)  # the disk is full from here on
+        return ok
+
+    def free(path):
+        Usage = collections.namedtuple("Usage", "total used free")
+        return Usage(10**9, 10**9, 0) if full else usage(path)
+
+    monkeypatch.setattr(pycolmap.Bitmap, "write", cut_short)
+    monkeypatch.setattr(shutil, "disk_usage", free)
+    out = tmp_path / "out"
+    rc, said = _export(capsys, root, out, "undistorted", "--images", twelve)
+    first = min(image.name for image in rec.images.values())
+    assert rc == 2 and len(full) == 1
+    assert said.err.startswith(
+        f"error: the disk is full: {out / 'images' / first} could not be written"
+    )
+    assert not out.exists()
