@@ -32,14 +32,16 @@ class DataError(OAMatcherError):
 
 class DiskFullError(OAMatcherError):
     """A file not written because its disk (or the user's quota) is full; what
-    was there before is kept."""
+    was there before is kept. `resumes`: whether a rerun of the command goes on
+    from what it wrote (false: it starts over, `sfm/output.starting_over`)."""
 
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
+    def __init__(self, path: str | Path, resumes: bool = True):
+        self.path, self.resumes = Path(path), resumes
+        rerun = "to resume" if resumes else "(it starts over)"
         super().__init__(
             f"the disk is full: {self.path} could not be written (what was there "
             "is kept); free space or choose another folder, and rerun the same "
-            "command to resume"
+            f"command {rerun}"
         )
 
 

@@ -40,7 +40,14 @@ from ..io.h5 import check_space
 from ..io.images import is_deep, read_image
 from ..io.lists import write_bytes
 from . import poses
-from .output import LOCK_NAME, STAGING_NAME, OutputLock, Staging, unstaged
+from .output import (
+    LOCK_NAME,
+    STAGING_NAME,
+    OutputLock,
+    Staging,
+    starting_over,
+    unstaged,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -406,7 +413,7 @@ def export_model(
     job = ExportJob(model_dir, Path(output), None if images is None else Path(images))
     inputs = tuple(p for p in (job.model, job.images) if p is not None)
     check_export_folder(job.output, conf.format, conf.overwrite, inputs)
-    with OutputLock(job.output):
+    with starting_over(), OutputLock(job.output):  # a rerun exports anew
         # Written beside the folder's entries and moved in whole at the end, so an
         # interrupted or failed export leaves the folder as it was.
         staging = Staging(job.output)  # replaces one of an export that was killed

@@ -359,19 +359,20 @@ class Run:
 
 @contextmanager
 def recorded(
-    output: Path, summary: dict, stage: Staging | None = None
+    output: Path, summary: dict, stage: Staging | None = None, resumes: bool = True
 ) -> Iterator[Run]:
     """The `Run` of a pipeline in the locked `output`: its summary says how it ended
     (`finished` true; or false, with where and why it `stopped`, and the `error`
-    of a failure) and `finish_run` swaps the staged files in (or keeps the
-    previous run) and writes it, whatever happens."""
+    of a failure, a full disk as `unstaged` says it: `resumes`, whether a rerun
+    goes on from what it wrote) and `finish_run` swaps the staged files in (or
+    keeps the previous run) and writes it, whatever happens."""
     run = Run(Path(output), summary, stage=stage)
     replacing = finished(output)
     try:
         yield run
         summary["finished"] = True
     except BaseException as err:
-        shown = unstaged(err, run.stage)
+        shown = unstaged(err, run.stage, resumes)
         summary.update(finished=False, stopped=stopped(err, run.timer, shown))
         if not interrupted(err):  # an interrupted run resumes; a failed one is named
             summary["error"] = (
@@ -407,11 +408,31 @@ def placed(path: Path) -> Path:
     return path
 
 
-def unstaged(err: BaseException, staging: Staging | None) -> BaseException:
-    """`err`, a full disk named for the file the user knows: a file staged in
-    `staging` by its place in the output (`placed`); any other error as it is."""
-    if staging is None or not isinstance(err, DiskFullError):
+def unstaged(
+    err: BaseException, staging: Staging | None, resumes: bool = True
+) -> BaseException:
+    """`err`, a full disk named for the file the user knows (a file staged in
+    `staging` by its place in the output, `placed`), and said to start over
+    when rerun unless the run `resumes`; any other error as it is."""
+    if not isinstance(err, DiskFullError):
         return err
-    if not err.path.is_relative_to(staging.dir):
+    path, resumes = err.path, resumes and err.resumes
+    if staging is not None and path.is_relative_to(staging.dir):
+        path = placed(path)
+    if (path, resumes) == (err.path, err.resumes):
         return err
-    return DiskFullError(placed(err.path))
+    return DiskFullError(path, resumes)
+
+
+@contextmanager
+def starting_over(applies: bool = True) -> Iterator[None]:
+    """A full disk in the block said to start over when rerun, where it
+    `applies`: a run that keeps nothing its rerun reuses (`reconstruct
+    --matcher sift`, whose COLMAP features are not cached; `export`)."""
+    try:
+        yield
+    except DiskFullError as err:
+        shown = unstaged(err, None, not applies)
+        if shown is err:
+            raise
+        raise shown from err

@@ -70,6 +70,7 @@ from .output import (
     check_output,
     recorded,
     run_log,
+    starting_over,
 )
 from .pairs import (
     PairsConfig,
@@ -219,8 +220,9 @@ def reconstruct(
     check_config(conf)
     output = Path(output)
     check_output(output, conf.overwrite)
-    with OutputLock(output) as lock, run_log(output, lock):
-        with recorded(output, {"config": asdict(conf)}) as run:
+    sift = matcher is None and conf.matcher == "sift"  # nothing cached to resume
+    with starting_over(sift), OutputLock(output) as lock, run_log(output, lock):
+        with recorded(output, {"config": asdict(conf)}, resumes=not sift) as run:
             _pipeline(images, conf, matcher, run)
         return run.summary
 

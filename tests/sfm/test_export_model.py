@@ -566,7 +566,7 @@ def test_a_disk_that_fills_at_the_scene_info_leaves_nothing_written(
     assert rc == 2
     assert said.err == f"error: the disk is full: {named} could not be written" + (
         " (what was there is kept); free space or choose another folder, and rerun "
-        "the same command to resume\n"
+        "the same command (it starts over)\n"
     )
     assert not out.exists()
 

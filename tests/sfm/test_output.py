@@ -462,6 +462,32 @@ def test_a_full_disk_at_the_pictures_finishes_the_run_without_them(
     assert (out / "sparse" / "0" / "images.bin").is_file()
 
 
+def test_a_full_disk_says_a_sift_run_starts_over_when_rerun(
+    plain, tmp_path, capsys, monkeypatch
+):
+    # '... and rerun the same command to resume', though --matcher sift caches
+    # nothing: its rerun extracts and matches again
+    import collections
+    import shutil
+
+    from oamatcher_sfm.errors import DiskFullError
+
+    def no_room(path):
+        return collections.namedtuple("Usage", "total used free")(10**9, 10**9, 0)
+
+    monkeypatch.setattr(shutil, "disk_usage", no_room)
+    out = tmp_path / "run"
+    rc, err = _reconstruct(capsys, plain, out)
+    sentence = (
+        f"the disk is full: {out / 'database.db'} could not be written (what was "
+        "there is kept); free space or choose another folder, and rerun the same "
+        "command (it starts over)"
+    )
+    assert rc == 2 and err.splitlines()[-1] == f"error: {sentence}"
+    assert json.loads((out / "summary.json").read_text())["error"] == sentence
+    assert str(DiskFullError(out)).endswith("rerun the same command to resume")
+
+
 def test_a_full_disk_at_the_lock_leaves_no_lock_behind(tmp_path, monkeypatch):
     # the lock's json.dump failed after its file was made: an empty lock left,
     # 'the disk is full: a file could not be written', and a rerun within a
