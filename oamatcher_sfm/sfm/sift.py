@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 import pycolmap
 
+from ..errors import DiskFullError
 from ..io import colmap_db
 from ..io.colmap_db import CameraConfig
 from ..io.h5 import check_space
@@ -108,9 +109,7 @@ def _extract(
     deep = [i for i in infos if is_deep(i.path)]
     plain = [i.name for i in infos if i not in deep]
     with tempfile.TemporaryDirectory(dir=Path(database).parent) as tmp:
-        for info in deep:  # COLMAP tells a format by its bytes, not the name
-            _, png = cv2.imencode(".png", read_stored_gray(info.path))
-            write_bytes(Path(tmp) / info.name, png.tobytes())
+        write_gray_copies(deep, Path(tmp))
         for root, names in ((images, plain), (tmp, [i.name for i in deep])):
             for start in range(0, len(names), IMAGES_PER_BLOCK):
                 block = names[start : start + IMAGES_PER_BLOCK]
@@ -122,6 +121,23 @@ def _extract(
                     reader_options=reader,
                     extraction_options=extraction,
                 )
+
+
+def write_gray_copies(infos: list[ImageInfo], folder: Path) -> None:
+    """8-bit PNGs of the gray of `infos` as the project reads them, under their
+    names in the scratch `folder` (COLMAP tells a format by its bytes, not the
+    name).
+
+    Raises:
+        DiskFullError: the disk is full, named for the folder `folder` lies in
+            (the run's output, where the scratch name means nothing).
+    """
+    for info in infos:
+        _, png = cv2.imencode(".png", read_stored_gray(info.path))
+        try:
+            write_bytes(folder / info.name, png.tobytes())
+        except DiskFullError as err:
+            raise DiskFullError(folder.parent) from err
 
 
 def features_bytes(images: int, options: pycolmap.FeatureExtractionOptions) -> int:

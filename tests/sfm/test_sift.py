@@ -154,3 +154,29 @@ def test_a_full_disk_at_the_sift_features_is_one_sentence_and_no_lock(
     summary = json.loads((out / "summary.json").read_text())
     assert summary["stopped"] == {"stage": "match", "reason": summary["error"]}
     assert not (out / LOCK_NAME).exists() and not (out / STAGING_NAME).exists()
+
+
+def test_a_full_disk_at_the_gray_copies_names_the_output(
+    tmp_path, shared_data, monkeypatch, capsys
+):
+    # 'the disk is full: OUTPUT/tmpbwe112yd/1.png could not be written': the
+    # scratch folder of the 8-bit copies, gone when the run stops
+    import errno
+
+    root = _crops(shared_data, tmp_path / "photos")
+    for path in root.iterdir():  # 16-bit copies, as a camera's 12-bit data
+        cv2.imwrite(str(path), cv2.imread(str(path)).astype(np.uint16) * 16)
+    write = Path.write_bytes
+
+    def full_at_copies(path, data):
+        if path.parent.name.startswith("tmp"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return write(path, data)
+
+    monkeypatch.setattr(Path, "write_bytes", full_at_copies)
+    out = tmp_path / "run"
+    argv = ["reconstruct", "--images", str(root), "--output", str(out)]
+    assert main([*argv, "--matcher", "sift", "--no-progress"]) == 2
+    said = f"error: the disk is full: {out} could not be written (what was there"
+    assert capsys.readouterr().err.startswith(said)
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith("tmp")) == []
