@@ -411,14 +411,15 @@ class PairsJob:
 
 
 def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
-    """The names to pair (the folder's images, else the poses', else the model's
+    """The names to pair (the folder's images that `reconstruct` would use, the
+    others named in a warning, `scan_images`; else the poses', else the model's
     registered ones) and what they are paired from: the folder, the model, the
     camera centres of the poses.
 
     Raises:
         DataError: fewer than two images to pair.
     """
-    from .images import list_image_files, warn_skipped
+    from .images import scan_images
     from .poses import read_poses
 
     model = reference_model(job.model)
@@ -434,9 +435,8 @@ def job_images(job: PairsJob) -> tuple[list[str], PairSources]:
         # the optical axis in the world: the third row of R (cam_from_world)
         directions = {n: p.rotation.matrix()[2] for n, p in poses.items()}
         names = sorted(poses)
-    if job.images is not None:  # the files left out named, as reconstruct does
-        names, skipped = list_image_files(job.images)
-        warn_skipped(skipped)
+    if job.images is not None:  # the images `reconstruct` uses, the others named
+        names = [i.name for i in scan_images(job.images, progress=False)[0]]
     if names is None:
         raise DataError("no images to pair: pass --images DIR (or --model / --poses)")
     if len(names) < 2:

@@ -204,7 +204,7 @@ def test_cli_pairs_writes_the_file(tmp_path, capsys):
 
     (tmp_path / "img").mkdir()
     for i in range(4):
-        cv2.imwrite(str(tmp_path / "img" / f"{i}.png"), np.zeros((8, 8, 3), np.uint8))
+        cv2.imwrite(str(tmp_path / "img" / f"{i}.png"), np.zeros((16, 16, 3), np.uint8))
     (tmp_path / "img" / "notes.txt").write_text("not an image")
     out = tmp_path / "pairs.txt"
     args = ["pairs", "--images", str(tmp_path / "img"), "--output", str(out)]
@@ -269,7 +269,7 @@ def test_cli_pairs_refuses_a_name_with_a_line_break_before_any_work(
     monkeypatch.setattr(pairs, "make_pairs", no_work)
     (tmp_path / "img").mkdir()
     for name in ("a.png", "b\nc.png", "d.png"):
-        cv2.imwrite(str(tmp_path / "img" / name), np.zeros((8, 8, 3), np.uint8))
+        cv2.imwrite(str(tmp_path / "img" / name), np.zeros((16, 16, 3), np.uint8))
     out = tmp_path / "pairs.txt"
     args = ["pairs", "--images", str(tmp_path / "img"), "--output", str(out)]
     assert main([*args, "--method", "retrieval"]) == 2
@@ -290,7 +290,7 @@ def test_cli_pairs_of_one_image_or_none_is_a_sentence(tmp_path, capsys):
     args = ["pairs", "--images", str(tmp_path / "img"), "--output", str(out)]
     assert main(args) == 2
     assert capsys.readouterr().err.startswith("error: no image to pair in ")
-    cv2.imwrite(str(tmp_path / "img" / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "img" / "a.png"), np.zeros((16, 16, 3), np.uint8))
     for method in ("exhaustive", "sequential"):
         assert main([*args, "--method", method]) == 2
         err = capsys.readouterr().err
@@ -353,7 +353,7 @@ def test_cli_pairs_names_the_options_its_method_does_not_use(tmp_path, caplog):
 
     (tmp_path / "img").mkdir()
     for i in range(3):
-        cv2.imwrite(str(tmp_path / "img" / f"{i}.png"), np.zeros((8, 8, 3), np.uint8))
+        cv2.imwrite(str(tmp_path / "img" / f"{i}.png"), np.zeros((16, 16, 3), np.uint8))
     args = ["pairs", "--images", str(tmp_path / "img"), "--overwrite", "--output"]
     args.append(str(tmp_path / "pairs.txt"))
     # --window without --method sequential: exhaustive pairs, and one line says so
@@ -388,3 +388,37 @@ def test_cli_spatial_pairs_of_a_poses_file_keep_to_max_angle(tmp_path):
     assert out.read_text() == "a.jpg b.jpg\na.jpg d.jpg\nb.jpg d.jpg\n"
     assert main([*args, "10"]) == 0
     assert out.read_text() == "a.jpg b.jpg\n"
+
+
+@pytest.mark.parametrize("method", ["exhaustive", "sequential", "retrieval"])
+def test_cli_pairs_skip_and_name_the_files_reconstruct_skips(tmp_path, caplog, method):
+    # exhaustive and sequential paired an empty, a truncated and a 1x480 image
+    # (15 pairs of 6 images); retrieval dropped the 1x480 one without a word
+    import cv2
+
+    from oamatcher_sfm.cli import main
+
+    img = tmp_path / "img"
+    img.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        noise = rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)
+        cv2.imwrite(str(img / f"{k}.jpg"), cv2.GaussianBlur(noise, (5, 5), 0))
+    (img / "empty.jpg").write_bytes(b"")
+    (img / "cut.jpg").write_bytes((img / "0.jpg").read_bytes()[:600])
+    cv2.imwrite(str(img / "thin.png"), np.full((480, 1, 3), 128, np.uint8))
+    out = tmp_path / "pairs.txt"
+    args = ["pairs", "--images", str(img), "--output", str(out), "--method", method]
+    assert main(args) == 0
+    assert sorted(out.read_text().splitlines()) == [
+        "0.jpg 1.jpg",
+        "0.jpg 2.jpg",
+        "1.jpg 2.jpg",
+    ]
+    said = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert said == [
+        "skipping cut.jpg: the JPEG is truncated (no end marker); re-copy it",
+        "skipping empty.jpg: the file is empty; remove or replace it",
+        "skipping thin.png: it is too small to match (1x480, need 16 px or more on "
+        "each side)",
+    ]
