@@ -142,11 +142,14 @@ def _not_a_file(path: Path) -> str | None:
     return "a broken link (its target is missing, or a loop of links); fix or remove it"
 
 
-def check_names(names: Sequence[str], path: Path, what: str) -> None:
-    """Refuse image names not written as a scan of the folder writes them.
+def check_names(
+    names: Sequence[str], path: Path, what: str, root: Path | None = None
+) -> None:
+    """Refuse image names not written as a scan of the folder `root` writes them.
 
     `./a.jpg` and `a.jpg` are one file under two names (two cameras, and h5py
-    stores both as `a.jpg`); `..` and absolute names leave the image folder.
+    stores both as `a.jpg`); `..` and absolute names leave the image folder, or
+    name a file under it (`within`) another way.
 
     Raises:
         DataError: the first such name, with the way to write it.
@@ -156,11 +159,25 @@ def check_names(names: Sequence[str], path: Path, what: str) -> None:
         outside = plain.is_absolute() or ".." in plain.parts
         if plain.as_posix() == name and not outside:
             continue
-        how = "keep to the images under it" if outside else f"write {plain}"
+        inside = within(name, root) if outside else plain.as_posix()
+        how = f"write {inside}" if inside else "keep to the images under it"
         raise DataError(
             f"{what} {path} names the image {name!r}: names are relative to "
             f"--images with '/' between folders and no '.' or '..'; {how}"
         )
+
+
+def within(name: str, root: Path | None) -> str | None:
+    """`name` (absolute, or with `..`, relative to `root`) as the name of a file
+    under `root` (`a/b.jpg`); None when it lies outside, or no `root` is given."""
+    if root is None:
+        return None
+    folder = Path(root).resolve()
+    try:
+        inside = (folder / name).resolve().relative_to(folder)
+    except ValueError:
+        return None
+    return inside.as_posix() if inside.parts else None
 
 
 def read_image_list(path: Path, root: Path) -> list[str]:
@@ -182,7 +199,7 @@ def read_image_list(path: Path, root: Path) -> list[str]:
             names.append(name)
     if not names:
         raise DataError(f"image list {path} names no image; one name per line")
-    check_names(names, path, "image list")
+    check_names(names, path, "image list", Path(root))
     missing = [n for n in names if not (Path(root) / n).is_file()]
     if missing:
         more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""

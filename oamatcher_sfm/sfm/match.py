@@ -597,11 +597,11 @@ def _match_folder(
             f"pairs file {job.pairs_file} holds no pair of two images; write one "
             "`name0 name1` line per pair or use `oamatcher-sfm pairs`"
         )
-    check_names(sorted({n for p in pairs for n in p}), job.pairs_file, "pairs file")
+    names = sorted({n for p in pairs for n in p})
+    check_names(names, job.pairs_file, "pairs file", Path(job.images))
     h5.check_pair_keys(pairs)
     if matcher is None and not job.merge_shards:
         matcher = make_matcher_for(conf)
-    names = sorted({n for p in pairs for n in p})
     matched_at = matcher_resize_max(matcher) if matcher is not None else None
     infos, skipped = scan_images(Path(job.images), names, conf.progress, matched_at)
     by_name = {i.name: i for i in infos}

@@ -156,12 +156,15 @@ def test_an_image_list_names_images_inside_the_folder_one_way(tmp_path):
     cv2.imwrite(str(tmp_path / "out.png"), np.zeros((20, 20), np.uint8))
     for name, hint in [
         ("./a.png", "write a.png"),
-        ("sub/../a.png", "keep to the images"),
-        ("../out.png", "keep to the images"),
-        (str(tmp_path / "out.png"), "keep to the images"),
+        ("sub/../a.png", "write a.png"),
+        ("../out.png", "keep to the images under it"),
+        ("../images/sub/b.png", "write sub/b.png"),
+        (str(tmp_path / "out.png"), "keep to the images under it"),
+        (str(root / "sub" / "b.png"), "write sub/b.png"),  # was 'keep to the images'
+        (str(root), "keep to the images under it"),
     ]:
         (tmp_path / "list.txt").write_text(f"a.png\n{name}\n")
-        with pytest.raises(DataError, match=f"image list .* names the image.*{hint}"):
+        with pytest.raises(DataError, match=f"image list .* names the image.*{hint}$"):
             read_image_list(tmp_path / "list.txt", root)
     (tmp_path / "list.txt").write_text("a.png\n")
     assert read_image_list(tmp_path / "list.txt", root) == ["a.png"]

@@ -624,11 +624,16 @@ def test_a_shard_that_was_interrupted_is_not_merged(folder, tmp_path):
 
 @pytest.mark.parametrize(
     ("name", "hint"),
-    [("./0.png", "write 0.png"), ("../images/0.png", "keep to the images")],
+    [
+        ("./0.png", "write 0.png"),
+        ("../images/0.png", "keep to the images"),
+        ("{folder}/0.png", "write 0.png"),  # was 'keep to the images under it'
+    ],
 )
 def test_a_pairs_file_names_each_image_one_way(folder, tmp_path, name, hint):
     # `./0.png` beside `0.png` is one file under two names: h5py stores both as
     # `0.png`, and the second features.h5 group would fail at the end of the run.
+    name = name.format(folder=folder)
     pairs_path = tmp_path / "pairs.txt"
     pairs_path.write_text(f"0.png 1.png\n{name} 2.png\n")
     with pytest.raises(DataError, match=f"names the image '{name}'.*{hint}"):
