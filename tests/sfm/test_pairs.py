@@ -241,7 +241,7 @@ def test_cli_pairs_names_the_files_it_leaves_out(tmp_path, caplog):
 
     (tmp_path / "img").mkdir()
     for name in ("a.png", "b.png"):
-        cv2.imwrite(str(tmp_path / "img" / name), np.zeros((8, 8, 3), np.uint8))
+        cv2.imwrite(str(tmp_path / "img" / name), np.zeros((16, 16, 3), np.uint8))
     (tmp_path / "img" / "IMG_1.HEIC").write_bytes(b"\0\0\0\x18ftypheic")
     os.symlink(tmp_path / "img", tmp_path / "img" / "loop")
     out = tmp_path / "pairs.txt"
